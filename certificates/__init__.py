@@ -1,0 +1,40 @@
+"""Certificates: the file format, numpy-only verification, and (extra ``synth``) SDP synthesis.
+
+    from certificates import load_certificate, verify
+    cert = load_certificate("quadrotor_2d")
+    report = verify(cert)          # every condition of DESIGN.md with its margin
+"""
+
+from certificates.errors import CertificateError, ConfigError, LinkError, LogError, SafesecError
+from certificates.format import (
+    FORMAT,
+    Box,
+    Certificate,
+    certificate_to_dict,
+    load_certificate,
+    parse_certificate,
+    save_certificate,
+    shipped_certificates,
+    with_changes,
+)
+from certificates.verify import Check, VerificationReport, verify
+
+__all__ = [
+    "FORMAT",
+    "Box",
+    "Certificate",
+    "CertificateError",
+    "Check",
+    "ConfigError",
+    "LinkError",
+    "LogError",
+    "SafesecError",
+    "VerificationReport",
+    "certificate_to_dict",
+    "load_certificate",
+    "parse_certificate",
+    "save_certificate",
+    "shipped_certificates",
+    "verify",
+    "with_changes",
+]

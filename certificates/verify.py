@@ -1,0 +1,282 @@
+"""Numpy-only verification of a certificate: every condition of DESIGN.md, each with its margin.
+
+Nothing here trusts a solver. Each condition is reduced to a closed-form quantity of a
+*well-conditioned* matrix and compared against its bound:
+
+========================  =========================================================  ==========
+check                     quantity (must be <= bound, margin = relative slack)       paper
+========================  =========================================================  ==========
+Q_pd / Qo_pd              min eigenvalue of the Jacobi-equilibrated form > 0          Def. 3.3
+S_invariant               rho = ||L^-1 (A + B K) L||_2 <= 1,  Q = L L'                (III.3)
+SO_invariant              rho_o = ||L_w^-1 T A_cl T^-1 L_w||_2 <= 1                   (III.5)
+S_in_safe_set             sqrt(c1 a_i Q a_i') <= 1                                    (III.4)
+K_in_U                    sqrt(c1 K_i Q K_i') <= min(-lower_i, upper_i)               (cd.1)
+X0_in_S                   max over vertices v of X0 of v' Q^-1 v <= c1                (cd.2)
+Ko_in_U                   sqrt(c2 Ko_i Qo Ko_i') <= min(-lower_i, upper_i)            (cd.3)
+R0_in_SO                  max over vertices of Xs x xhat0_set of z' Qo^-1 z <= c2     (cd.4)
+xhat0_in_X0_minus_Xs      xhat0_set inside a box of X0 and strictly off Xs            (cd.4)
+output_within_delta       sqrt(c2 lambda_max((C,-C) Qo (C,-C)')) <= delta            (III.2)/(III.6)
+nonsecret_pairs_in_SO     (x0, x0) in S_O for every vertex of the non-secret boxes   Alg. 1, l. 4
+========================  =========================================================  ==========
+
+Conditioning. In z = [x; x_hat] the augmented ellipsoid is ~1e5 long along x = x_hat and ~1
+across; its Cholesky factor would lose five digits. Every augmented quantity is therefore computed
+in w = T z = [x; x - x_hat] (T has entries 0 and +-1, so the transform is exact up to one rounding
+per entry) and then Jacobi-equilibrated (D^-1/2 M D^-1/2, D = diag M), which leaves forms with
+condition numbers of order 1e2-1e4 here. A computed margin carries a floating-point error of at
+most ~ n * eps * cond of the form it came from; a check passes only if its margin exceeds the
+stated tolerance ``tol`` = max(TOL_FLOOR, 1000 * n * eps * cond), reported with each check.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates.format import Box, Certificate
+
+__all__ = ["TOL_FLOOR", "Check", "VerificationReport", "verify"]
+
+Array = NDArray[np.float64]
+EPS = float(np.finfo(np.float64).eps)
+#: Smallest margin a condition needs to pass, whatever the conditioning.
+TOL_FLOOR = 1e-9
+
+
+@dataclass(frozen=True)
+class Check:
+    """One verified condition: ``value`` compared to ``bound`` (``value <= bound`` passes)."""
+
+    name: str
+    ref: str
+    value: float
+    bound: float
+    margin: float  # relative slack, (bound - value) / |bound|; must exceed tol
+    tol: float
+    cond: float
+    text: str
+
+    @property
+    def passed(self) -> bool:
+        return bool(math.isfinite(self.margin) and self.margin > self.tol)
+
+
+@dataclass(frozen=True)
+class VerificationReport:
+    certificate: str
+    sha256: str
+    checks: tuple[Check, ...]
+    tol_rule: str = field(default="tol = max(1e-9, 1000 * n * eps * cond(form))")
+    #: Extra figures (not pass/fail): contraction factors, coverage of S by Proj_x(S_O).
+    figures: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+    @property
+    def failed(self) -> list[Check]:
+        return [c for c in self.checks if not c.passed]
+
+    def check(self, name: str) -> Check:
+        for c in self.checks:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "certificate": self.certificate,
+            "sha256": self.sha256,
+            "ok": self.ok,
+            "tol_rule": self.tol_rule,
+            "figures": self.figures,
+            "checks": [{**asdict(c), "passed": c.passed} for c in self.checks],
+        }
+
+    def table(self) -> str:
+        rows = [f"certificate {self.certificate}  sha256 {self.sha256[:16]}"]
+        rows.append(f"{'check':<24} {'ref':<10} {'value':>12} {'bound':>12} {'margin':>10} {'tol':>8}  result")
+        for c in self.checks:
+            rows.append(
+                f"{c.name:<24} {c.ref:<10} {c.value:>12.6g} {c.bound:>12.6g} {c.margin:>10.3e} "
+                f"{c.tol:>8.1e}  {'ok' if c.passed else 'FAIL'}  {c.text}"
+            )
+        for k, v in self.figures.items():
+            rows.append(f"  {k} = {v:.6g}")
+        rows.append(f"tolerance: {self.tol_rule}")
+        rows.append("ALL CONDITIONS HOLD" if self.ok else f"FAILED: {', '.join(c.name for c in self.failed)}")
+        return "\n".join(rows)
+
+
+# --------------------------------------------------------------------------- numerics
+
+
+def _tol(n: int, cond: float) -> float:
+    if not math.isfinite(cond):
+        return math.inf
+    return max(TOL_FLOOR, 1000.0 * n * EPS * cond)
+
+
+def _equilibrate(M: Array) -> tuple[Array, Array]:
+    """(M_eq, s) with M = diag(s) M_eq diag(s); s = sqrt(diag M) (or 1 where diag <= 0)."""
+    d = np.diag(M).copy()
+    s = np.sqrt(np.where(d > 0, d, 1.0))
+    return M / np.outer(s, s), s
+
+
+def _cond_sym(M: Array) -> float:
+    ev = np.linalg.eigvalsh(M)
+    if ev[0] <= 0:
+        return math.inf
+    return float(ev[-1] / ev[0])
+
+
+def _pd(name: str, ref: str, M: Array) -> tuple[Check, Array | None, float]:
+    """Positive definiteness through the equilibrated form. Returns (check, chol factor or None, cond)."""
+    Meq, s = _equilibrate(M)
+    lam = float(np.linalg.eigvalsh(Meq)[0])
+    cond = _cond_sym(Meq)
+    tol = _tol(M.shape[0], cond if math.isfinite(cond) else 1.0)
+    L: Array | None = None
+    if lam > 0:
+        try:
+            L = s[:, None] * np.linalg.cholesky(Meq)
+        except np.linalg.LinAlgError:
+            L = None
+    check = Check(name, ref, -lam, 0.0, lam, tol, cond, "min eigenvalue of equilibrated form > 0")
+    return check, L, cond
+
+
+def _relcheck(name: str, ref: str, value: float, bound: float, n: int, cond: float, text: str) -> Check:
+    margin = (bound - value) / abs(bound) if bound != 0 else -value
+    if not math.isfinite(value):
+        margin = -math.inf
+    return Check(name, ref, value, bound, margin, _tol(n, cond), cond, text)
+
+
+def _input_bound(box: Box) -> Array:
+    return np.minimum(-box.lower, box.upper)
+
+
+def _boxes_disjoint_gap(a: Box, b: Box) -> float:
+    """Largest separating gap along an axis (> 0 iff the closed boxes are disjoint)."""
+    gaps = np.maximum(b.lower - a.upper, a.lower - b.upper)
+    return float(np.max(gaps))
+
+
+def _box_inside_gap(inner: Box, outer: Box) -> float:
+    """min slack of inner inside outer (>= 0 iff contained)."""
+    return float(min(np.min(inner.lower - outer.lower), np.min(outer.upper - inner.upper)))
+
+
+def augmented_transform(n: int) -> Array:
+    """T with T [x; x_hat] = [x; x - x_hat]."""
+    eye = np.eye(n)
+    return np.block([[eye, np.zeros((n, n))], [eye, -eye]])
+
+
+def augmented_closed_loop(cert: Certificate) -> Array:
+    """A_cl of the augmented system under both fallbacks: x+ = (A + B K) x, x_hat+ = A x_hat + B Ko z."""
+    n = cert.n
+    A, B = cert.A, cert.B
+    top = np.hstack([A + B @ cert.K, np.zeros((n, n))])
+    bottom = np.hstack([np.zeros((n, n)), A]) + B @ cert.Ko
+    return np.vstack([top, bottom])
+
+
+def contraction(L: Array, M: Array) -> float:
+    """||L^-1 M L||_2: the factor by which x' (L L')^-1 x can grow in one step of x+ = M x."""
+    X = np.linalg.solve(L, M @ L)
+    return float(np.linalg.norm(X, 2))
+
+
+def verify(cert: Certificate) -> VerificationReport:
+    """Check every condition; never raises on a bad certificate (failures are in the report)."""
+    n, m = cert.n, cert.m
+    checks: list[Check] = []
+    figures: dict[str, float] = {}
+
+    # ---- CBF -------------------------------------------------------------------------------
+    chk, L, condQ = _pd("Q_pd", "Def. 3.3", cert.Q)
+    checks.append(chk)
+    T = augmented_transform(n)
+    W = T @ cert.Qo @ T.T  # Qo in w = [x; x - x_hat]
+    W = (W + W.T) / 2.0
+    chk_o, Lw, condW = _pd("Qo_pd", "Def. 3.3", W)
+    checks.append(chk_o)
+
+    ubar = _input_bound(cert.input_box)
+    if L is not None:
+        rho = contraction(L, cert.A + cert.B @ cert.K)
+        figures["rho_S"] = rho
+        checks.append(_relcheck("S_invariant", "(III.3)", rho, 1.0, n, condQ,
+                                "||Q^-1/2 (A+BK) Q^1/2|| <= 1"))
+        hq = np.sqrt(cert.c1 * np.einsum("ij,jk,ik->i", cert.H, cert.Q, cert.H))
+        checks.append(_relcheck("S_in_safe_set", "(III.4)", float(np.max(hq)), 1.0, n, condQ,
+                                "max_i sup_S a_i x <= 1"))
+        kq = np.sqrt(cert.c1 * np.einsum("ij,jk,ik->i", cert.K, cert.Q, cert.K))
+        ratio = kq / np.where(ubar > 0, ubar, np.nan)
+        checks.append(_relcheck("K_in_U", "(cd.1)", float(np.max(ratio)), 1.0, n, condQ,
+                                "max_i sup_S |K_i x| / ubar_i <= 1"))
+        verts = np.vstack([b.vertices() for b in cert.initial_set])
+        vals = np.sum(np.linalg.solve(L, verts.T) ** 2, axis=0)
+        checks.append(_relcheck("X0_in_S", "(cd.2)", float(np.max(vals)), cert.c1, n, condQ,
+                                "max over X0 vertices of x'Q^-1 x <= c1"))
+    else:
+        for name, ref in (("S_invariant", "(III.3)"), ("S_in_safe_set", "(III.4)"),
+                          ("K_in_U", "(cd.1)"), ("X0_in_S", "(cd.2)")):
+            checks.append(Check(name, ref, math.nan, 1.0, -math.inf, TOL_FLOOR, math.inf,
+                                "not evaluated: Q is not positive definite"))
+
+    # ---- ACBF ------------------------------------------------------------------------------
+    if Lw is not None:
+        Tinv = np.linalg.inv(T)
+        Acl_w = T @ augmented_closed_loop(cert) @ Tinv
+        rho_o = contraction(Lw, Acl_w)
+        figures["rho_SO"] = rho_o
+        checks.append(_relcheck("SO_invariant", "(III.5)", rho_o, 1.0, 2 * n, condW,
+                                "||Qo^-1/2 A_cl Qo^1/2|| <= 1"))
+        Kw = cert.Ko @ Tinv
+        kq = np.sqrt(cert.c2 * np.einsum("ij,jk,ik->i", Kw, W, Kw))
+        ratio = kq / np.where(ubar > 0, ubar, np.nan)
+        checks.append(_relcheck("Ko_in_U", "(cd.3)", float(np.max(ratio)), 1.0, 2 * n, condW,
+                                "max_i sup_SO |Ko_i z| / ubar_i <= 1"))
+        pairs = np.array([np.concatenate([a, b]) for a in cert.secret_set.vertices()
+                          for b in cert.xhat0_set.vertices()])
+        vals = np.sum(np.linalg.solve(Lw, T @ pairs.T) ** 2, axis=0)
+        checks.append(_relcheck("R0_in_SO", "(cd.4)", float(np.max(vals)), cert.c2, 2 * n, condW,
+                                "max over Xs x xhat0_set vertices of z'Qo^-1 z <= c2"))
+        We = W[n:, n:]
+        out = cert.C @ We @ cert.C.T
+        dist = math.sqrt(max(0.0, cert.c2 * float(np.linalg.eigvalsh((out + out.T) / 2)[-1])))
+        checks.append(_relcheck("output_within_delta", "(III.6)", dist, cert.delta, 2 * n, condW,
+                                "sup_SO ||C x - C x_hat|| <= delta"))
+        nonsecret = [b for b in cert.initial_set if _box_inside_gap(b, cert.secret_set) < 0]
+        if nonsecret:
+            verts = np.vstack([b.vertices() for b in nonsecret])
+            zz = np.hstack([verts, verts])
+            vals = np.sum(np.linalg.solve(Lw, T @ zz.T) ** 2, axis=0)
+            checks.append(_relcheck("nonsecret_pairs_in_SO", "Alg. 1 l.4", float(np.max(vals)),
+                                    cert.c2, 2 * n, condW, "(x0, x0) in S_O on non-secret X0 boxes"))
+        # Coverage of S by Proj_x(S_O): largest t with t*S/c1 inside Qo_xx/c2 (a figure, not a check).
+        if L is not None:
+            Mx = np.linalg.solve(L, np.linalg.solve(L, (cert.c2 * W[:n, :n]).T).T) / cert.c1
+            figures["coverage_of_S"] = float(np.linalg.eigvalsh((Mx + Mx.T) / 2)[0])
+    else:
+        for name, ref in (("SO_invariant", "(III.5)"), ("Ko_in_U", "(cd.3)"), ("R0_in_SO", "(cd.4)"),
+                          ("output_within_delta", "(III.6)")):
+            checks.append(Check(name, ref, math.nan, 1.0, -math.inf, TOL_FLOOR, math.inf,
+                                "not evaluated: Qo is not positive definite"))
+
+    inside = max((_box_inside_gap(cert.xhat0_set, b) for b in cert.initial_set), default=-math.inf)
+    gap = _boxes_disjoint_gap(cert.xhat0_set, cert.secret_set)
+    # Passes iff xhat0_set lies in a box of X0 (slack >= 0) and is strictly off Xs (gap > 0).
+    margin = gap if inside >= 0 else min(inside, -TOL_FLOOR)
+    checks.append(Check("xhat0_in_X0_minus_Xs", "(cd.4)", -gap, 0.0, margin, 0.0, 1.0,
+                        f"inside X0 (slack {inside:.3g}) and off Xs (gap {gap:.3g})"))
+    return VerificationReport(cert.name, cert.sha256, tuple(checks), figures=figures)

@@ -75,6 +75,7 @@ class ProblemSpec:
     rho: float = 0.998
     rho_o: float = 0.998
     margin: float = 1e-3
+    coverage: float = 4.0
     c1: float = 1.0
     c2: float = 1.0
     solver: str = "CLARABEL"
@@ -141,6 +142,7 @@ def load_spec(path: str | Path) -> ProblemSpec:
             rho=float(opts.get("rho", 0.998)),
             rho_o=float(opts.get("rho_o", 0.998)),
             margin=float(opts.get("margin", 1e-3)),
+            coverage=float(opts.get("coverage", 4.0)),
             solver=str(opts.get("solver", "CLARABEL")).upper(),
         )
     except KeyError as err:
@@ -159,7 +161,10 @@ def _import_cvxpy() -> Any:
 
 def _solve(cp: Any, prob: Any, solver: str) -> None:
     try:
-        prob.solve(solver=solver)
+        if solver == "CLARABEL":
+            prob.solve(solver=solver, max_iter=500, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
+        else:
+            prob.solve(solver=solver, eps=1e-9, max_iters=200000)
     except Exception as err:  # cvxpy raises SolverError and friends
         raise CertificateError(f"synthesis: solver {solver} failed ({err})") from err
     if prob.status not in ("optimal", "optimal_inaccurate"):
@@ -180,7 +185,7 @@ def _input_bound(box: Box) -> Array:
 def _stage1(cp: Any, spec: ProblemSpec) -> tuple[Array, Array, dict[str, Any]]:
     n, m = spec.A.shape[0], spec.B.shape[1]
     # Scale: D = half-widths of the safe set along each axis (from H, which is |x_i| <= 1/|h|).
-    D = np.diag(1.0 / np.max(np.abs(spec.H), axis=0))
+    D = _state_scale(spec)
     ubar = _input_bound(spec.input_box)
     Du = np.diag(ubar)
     Dinv = np.linalg.inv(D)
@@ -191,20 +196,26 @@ def _stage1(cp: Any, spec: ProblemSpec) -> tuple[Array, Array, dict[str, Any]]:
     mg = 1.0 - spec.margin
     cons = [
         _sym(cp, cp.bmat([[spec.rho**2 * Qs, g.T], [g, Qs]])) >> 0,
-        Qs >> 1e-6 * np.eye(n),
     ]
     cons += [Hs[i] @ Qs @ Hs[i] <= mg / spec.c1 for i in range(Hs.shape[0])]
     cons += [
         _sym(cp, cp.bmat([[np.array([[mg / spec.c1]]), Ys[i : i + 1, :]], [Ys[i : i + 1, :].T, Qs]])) >> 0
         for i in range(m)
     ]
+    x0_cons = []
     for box in spec.initial_set:
         for v in box.vertices():
             vs = (Dinv @ v).reshape(n, 1)
-            cons.append(_sym(cp, cp.bmat([[np.array([[spec.c1 * mg]]), vs.T], [vs, Qs]])) >> 0)
-    prob = cp.Problem(cp.Maximize(cp.log_det(Qs)), cons)
+            x0_cons.append(_sym(cp, cp.bmat([[np.array([[spec.c1 * mg]]), vs.T], [vs, Qs]])) >> 0)
     t0 = time.perf_counter()
+    # (cd.2) is usually inactive (X0 is small) and its many redundant LMIs upset the interior-point
+    # method; solve without them first and add them only if the answer violates them.
+    prob = cp.Problem(cp.Maximize(cp.log_det(Qs)), cons)
     _solve(cp, prob, spec.solver)
+    verts = np.vstack([Dinv @ v for b in spec.initial_set for v in b.vertices()])
+    if np.max(np.sum(verts @ np.linalg.inv(_symmetrize(Qs.value)) * verts, axis=1)) > spec.c1 * mg:
+        prob = cp.Problem(cp.Maximize(cp.log_det(Qs)), cons + x0_cons)
+        _solve(cp, prob, spec.solver)
     Qsv = _symmetrize(Qs.value)
     Ks = Ys.value @ np.linalg.inv(Qsv)
     Q = D @ Qsv @ D
@@ -219,15 +230,9 @@ def _symmetrize(M: Array) -> Array:
 def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array) -> tuple[Array, Array, dict[str, Any]]:
     n, m = spec.A.shape[0], spec.B.shape[1]
     A, B, C = spec.A, spec.B, spec.C
-    ubar = _input_bound(spec.input_box)
-    Du = np.diag(ubar)
-    D = np.diag(1.0 / np.max(np.abs(spec.H), axis=0))
-    # Error scale: positions by delta, other states by their safe half-width times delta/|p|max.
-    e_scale = np.full(n, spec.delta)
-    out_rows = np.any(np.abs(C) > 0, axis=0)
-    vel_scale = np.diag(D) * (spec.delta / np.max(np.diag(D)[out_rows]))
-    e_scale[~out_rows] = np.maximum(vel_scale[~out_rows], 1e-3)
-    E = np.diag(e_scale)
+    Du = np.diag(_input_bound(spec.input_box))
+    D = _state_scale(spec)
+    E = _error_scale(spec, D)
     T = np.block([[np.linalg.inv(D), np.zeros((n, n))], [np.linalg.inv(E), -np.linalg.inv(E)]])
     Tinv = np.linalg.inv(T)
     Ao = np.block([[A + B @ K, np.zeros((n, n))], [np.zeros((n, n)), A]])
@@ -239,41 +244,52 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array) -> tuple[Array, Arra
     N = 2 * n
     Qw = cp.Variable((N, N), symmetric=True)
     Yw = cp.Variable((m, N))
-    t = cp.Variable()
+    Be = cp.Variable((n, n), symmetric=True)
     g = Aw @ Qw + Bw @ Yw
     mg = 1.0 - spec.margin
+    a = spec.coverage
     cons = [
         _sym(cp, cp.bmat([[spec.rho_o**2 * Qw, g.T], [g, Qw]])) >> 0,
-        Qw >> 1e-7 * np.eye(N),
         _sym(cp, spec.c2 * Dw @ Qw @ Dw.T) << mg * spec.delta**2 * np.eye(Dw.shape[0]),
-        Qw[:n, :n] - t * Qs >> 0,
+        # S_O contains {x_s' Qs^-1 x_s / a + e_w' Be^-1 e_w <= 1}, hence S x {e : e' Be^-1 e <= 1 - 1/a}
+        Qw - cp.bmat([[a * Qs, np.zeros((n, n))], [np.zeros((n, n)), Be]]) >> 0,
     ]
     cons += [
         _sym(cp, cp.bmat([[np.array([[mg / spec.c2]]), Yw[i : i + 1, :]], [Yw[i : i + 1, :].T, Qw]])) >> 0
         for i in range(m)
     ]
-    pairs = _product_vertices(spec.secret_set, spec.xhat0_set)
-    for z in pairs:
+    for z in _product_vertices(spec.secret_set, spec.xhat0_set):
         wz = (T @ z).reshape(N, 1)
         cons.append(_sym(cp, cp.bmat([[np.array([[spec.c2 * mg]]), wz.T], [wz, Qw]])) >> 0)
     t0 = time.perf_counter()
-    prob = cp.Problem(cp.Maximize(t), cons)
+    prob = cp.Problem(cp.Maximize(cp.log_det(Be)), cons)
     _solve(cp, prob, spec.solver)
-    t_star = float(t.value)
-    # Second pass: keep (most of) the coverage, enlarge S_O itself (room for the witness error).
-    prob2 = cp.Problem(cp.Maximize(cp.log_det(Qw)), [*cons, t >= 0.97 * t_star])
-    _solve(cp, prob2, spec.solver)
     Qwv = _symmetrize(Qw.value)
     Kw = Yw.value @ np.linalg.inv(Qwv)
     Qo = _symmetrize(Tinv @ Qwv @ Tinv.T)
     Ko = Du @ Kw @ T
+    Bev = _symmetrize(Be.value)
+    room = E @ Bev @ E * (1.0 - 1.0 / a)  # guaranteed error ellipsoid {e' room^-1 e <= 1} over all of S
     info = {
-        "status": prob2.status,
-        "coverage_t": round(float(t.value), 6),
-        "coverage_t_max": round(t_star, 6),
+        "status": prob.status,
+        "objective": "max log det Be s.t. Qo >= T^-1 blkdiag(coverage * Q_s, Be) T^-T",
+        "coverage": a,
+        "guaranteed_error_halfwidths": [round(float(v), 6) for v in np.sqrt(np.diag(room))],
         "seconds": round(time.perf_counter() - t0, 3),
     }
     return Qo, Ko, info
+
+
+def _state_scale(spec: ProblemSpec) -> Array:
+    """D = half-widths of the safe set along each axis (the rows of H bound |x_i| <= 1/|h|)."""
+    return np.diag(1.0 / np.max(np.abs(spec.H), axis=0))
+
+
+def _error_scale(spec: ProblemSpec, D: Array) -> Array:
+    """E: output coordinates scaled by delta, the others by half their safe half-width."""
+    out = np.any(np.abs(spec.C) > 0, axis=0)
+    e = np.where(out, spec.delta, 0.5 * np.diag(D))
+    return np.diag(e)
 
 
 def _product_vertices(a: Box, b: Box) -> Array:
@@ -309,6 +325,7 @@ def synthesize(spec: ProblemSpec) -> dict[str, Any]:
             "solver": spec.solver,
             "rho": spec.rho,
             "rho_o": spec.rho_o,
+            "coverage": spec.coverage,
             "margin": spec.margin,
             "stage1": info1,
             "stage2": info2,

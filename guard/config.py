@@ -1,0 +1,213 @@
+"""The guard's configuration: one frozen, validated value, loaded once at the edge (STYLE.md, 8).
+
+Sources, lowest to highest priority: the defaults below, a TOML file (``--config FILE``) whose keys
+are the flag names (``vehicle-id`` or ``vehicle_id``), and the command-line flags. Every value is
+checked here; a bad one raises :class:`ConfigError` with a one-line message naming the key.
+
+    cfg = load_config({"vehicle_id": "uav2", "config": "guard.toml"})   # flags given, None = unset
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+from certificates.errors import ConfigError
+
+__all__ = ["DEFAULT_LISTEN", "GuardConfig", "load_config"]
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+_VEHICLE_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/\S+$")
+_MAVLINK_URL = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):\S+:\d{1,5}$")
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """Every option of ``safesec guard``. Field names are the flag names with ``_`` for ``-``."""
+
+    vehicle: str = "udpin:0.0.0.0:14540"
+    certificate: str = "quadrotor_2d"
+    vehicle_id: str = "uav1"
+    zenoh_listen: tuple[str, ...] = (DEFAULT_LISTEN,)
+    zenoh_connect: tuple[str, ...] = ()
+    log: str | None = None
+    arm: bool = False
+    lockstep: bool = False
+    signing_key: str | None = None
+    #: The AI's setpoint for step k must arrive within this fraction of the period (wall clock).
+    deadline_fraction: float = 0.5
+    #: Steps flown on the model's prediction while telemetry is stale, before commanding Hold.
+    stale_steps: int = 5
+    #: Newest LOCAL_POSITION_NED older than this (s, wall clock) counts as stale telemetry.
+    telemetry_timeout: float = 0.3
+    #: No HEARTBEAT within this many seconds at start-up (or for this long later): link lost.
+    heartbeat_timeout: float = 10.0
+    #: With --arm: give up engaging (exit 2) after this many seconds.
+    engage_timeout: float = 30.0
+    #: End the flight after this many engaged steps / seconds (None: run until a signal).
+    max_steps: int | None = None
+    seconds: float | None = None
+    witness_policy: str = "paper"
+    #: Stated disturbance bound w (state units, per step) the tightened levels are sized from;
+    #: None or 0: check the AI against the certificate's own levels c1, c2.
+    disturbance_bound: float | None = None
+    #: z position (NED, m) held while x/y are commanded; None: hold the z measured at engagement.
+    hold_z: float | None = None
+    #: Our MAVLink ids: a companion computer, same system, MAV_COMP_ID_ONBOARD_COMPUTER (191).
+    source_system: int = 1
+    source_component: int = 191
+
+    def __post_init__(self) -> None:
+        _check(self)
+
+    @property
+    def namespace(self) -> str:
+        return f"safesec/{self.vehicle_id}"
+
+    def to_json(self) -> dict[str, Any]:
+        """The options as JSON-ready values (recorded in ``/guard/config``; no key material)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        out["signing"] = self.signing_key is not None
+        return out
+
+
+def _fail(key: str, why: str) -> ConfigError:
+    return ConfigError(f"config: {key.replace('_', '-')} {why}")
+
+
+def _check(c: GuardConfig) -> None:
+    if not _MAVLINK_URL.match(c.vehicle):
+        raise _fail(
+            "vehicle", f"must be a pymavlink URL like udpin:0.0.0.0:14540, got {c.vehicle!r}"
+        )
+    if not c.certificate:
+        raise _fail("certificate", "must not be empty")
+    if not _VEHICLE_ID.match(c.vehicle_id):
+        raise _fail("vehicle_id", f"must be 1-64 of [A-Za-z0-9_-], got {c.vehicle_id!r}")
+    for key in ("zenoh_listen", "zenoh_connect"):
+        for ep in getattr(c, key):
+            if not isinstance(ep, str) or not _ENDPOINT.match(ep):
+                raise _fail(key, f"must be a zenoh endpoint like {DEFAULT_LISTEN}, got {ep!r}")
+    if not c.zenoh_listen and not c.zenoh_connect:
+        raise _fail("zenoh_listen", "or zenoh-connect must give at least one endpoint")
+    if not 0.0 < c.deadline_fraction < 1.0:
+        raise _fail("deadline_fraction", f"must be in (0, 1), got {c.deadline_fraction!r}")
+    if c.stale_steps < 0:
+        raise _fail("stale_steps", f"must be >= 0, got {c.stale_steps!r}")
+    for key in ("telemetry_timeout", "heartbeat_timeout", "engage_timeout"):
+        value = getattr(c, key)
+        if not (math.isfinite(value) and value > 0.0):
+            raise _fail(key, f"must be a positive number of seconds, got {value!r}")
+    if c.max_steps is not None and c.max_steps < 1:
+        raise _fail("max_steps", f"must be >= 1, got {c.max_steps!r}")
+    if c.seconds is not None and not (math.isfinite(c.seconds) and c.seconds > 0.0):
+        raise _fail("seconds", f"must be a positive number, got {c.seconds!r}")
+    if c.witness_policy not in ("paper", "central"):
+        raise _fail("witness_policy", f"must be 'paper' or 'central', got {c.witness_policy!r}")
+    if c.disturbance_bound is not None and not (
+        math.isfinite(c.disturbance_bound) and c.disturbance_bound >= 0.0
+    ):
+        raise _fail("disturbance_bound", f"must be a number >= 0, got {c.disturbance_bound!r}")
+    if c.hold_z is not None and not math.isfinite(c.hold_z):
+        raise _fail("hold_z", f"must be finite, got {c.hold_z!r}")
+    if not 1 <= c.source_system <= 255 or not 0 <= c.source_component <= 255:
+        raise _fail("source_system", "and source-component must be MAVLink ids (1-255, 0-255)")
+
+
+# --------------------------------------------------------------------------- loading
+
+_FIELDS = {f.name: f for f in fields(GuardConfig)}
+_KIND: dict[str, type] = {
+    "vehicle": str,
+    "certificate": str,
+    "vehicle_id": str,
+    "zenoh_listen": tuple,
+    "zenoh_connect": tuple,
+    "log": str,
+    "arm": bool,
+    "lockstep": bool,
+    "signing_key": str,
+    "deadline_fraction": float,
+    "stale_steps": int,
+    "telemetry_timeout": float,
+    "heartbeat_timeout": float,
+    "engage_timeout": float,
+    "max_steps": int,
+    "seconds": float,
+    "witness_policy": str,
+    "disturbance_bound": float,
+    "hold_z": float,
+    "source_system": int,
+    "source_component": int,
+}
+assert set(_KIND) == set(_FIELDS), "every GuardConfig field needs a kind"
+
+
+def _coerce(key: str, value: Any) -> Any:
+    """Type-check one value (TOML or flag); ints are accepted where floats are expected."""
+    kind = _KIND[key]
+    if kind is tuple:
+        items = [value] if isinstance(value, str) else value
+        if not isinstance(items, list | tuple) or not all(isinstance(v, str) for v in items):
+            raise _fail(key, "must be a string or a list of strings")
+        return tuple(items)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise _fail(key, f"must be true or false, got {value!r}")
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(key, f"must be an integer, got {value!r}")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _fail(key, f"must be a number, got {value!r}")
+        return float(value)
+    if not isinstance(value, str):
+        raise _fail(key, f"must be a string, got {value!r}")
+    return value
+
+
+def _read_toml(path: str) -> dict[str, Any]:
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as err:
+        raise ConfigError(f"config {path}: cannot read ({err.strerror or err})") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"config {path}: not UTF-8 text") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config {path}: invalid TOML ({err})") from err
+    out: dict[str, Any] = {}
+    for raw_key, value in data.items():
+        key = raw_key.replace("-", "_")
+        if key not in _FIELDS:
+            raise ConfigError(f"config {path}: unknown key {raw_key!r}")
+        out[key] = _coerce(key, value)
+    return out
+
+
+def load_config(flags: Mapping[str, Any]) -> GuardConfig:
+    """Merge defaults < TOML file (``flags["config"]``) < flags. A flag left at ``None`` is unset.
+
+    An explicit ``zenoh_connect`` without any ``zenoh_listen`` (from either source) means
+    "connect only": the default listen endpoint is then dropped.
+    """
+    merged: dict[str, Any] = {}
+    path = flags.get("config")
+    if path is not None:
+        merged.update(_read_toml(str(path)))
+    for key, value in flags.items():
+        if key in _FIELDS and value is not None:
+            merged[key] = _coerce(key, value)
+    if "zenoh_connect" in merged and "zenoh_listen" not in merged:
+        merged["zenoh_listen"] = ()
+    return replace(GuardConfig(), **merged) if merged else GuardConfig()

@@ -1,0 +1,291 @@
+"""The guard's zenoh link to the AI (DESIGN.md, "zenoh"): peer mode, explicit endpoints only.
+
+    <ns>/state          guard -> AI     {"k", "t", "x"}, at the start of step k
+    <ns>/ai/setpoint    AI -> guard     {"k", "accel": [a_n, a_e]}
+    <ns>/guard/decision guard -> any    the /guard/step record
+    <ns>/ai/alive       AI              liveliness token, watched
+    <ns>/guard/status   queryable       mode, step, counts per verdict, certificate sha256
+
+Defensive reception. Every ``<ns>/ai/setpoint`` sample is checked by :func:`parse_setpoint` in
+zenoh's callback thread (size first, then UTF-8, JSON, shape); a sample that fails is counted
+under its reason and dropped. A valid one is kept only if its k is the step now open; only the
+newest per step is kept (earlier ones are counted ``superseded``, later ones ``flood``), and one
+for a closed step is counted ``late``. Memory is O(1) whatever the AI sends; zenoh's own
+back-pressure bounds the rate the callback has to absorb. The AI's input is never applied here:
+the guard loop only ever receives a pair of finite floats, or nothing plus a reason.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from certificates.errors import LinkError
+from guard.loop import Proposal
+
+__all__ = [
+    "MAX_PAYLOAD",
+    "AiLink",
+    "Proposal",
+    "SetpointStatus",
+    "open_session",
+    "parse_setpoint",
+    "zenoh_config",
+]
+
+#: Largest accepted payload in bytes (DESIGN.md).
+MAX_PAYLOAD = 4096
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def zenoh_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+    """Peer mode on explicit endpoints, multicast scouting off (no discovery on the LAN)."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps("peer"))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return cfg
+
+
+def open_session(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(listen, connect))
+    except zenoh.ZError as err:
+        where = ", ".join([*(f"listen {e}" for e in listen), *(f"connect {e}" for e in connect)])
+        raise LinkError(f"zenoh: cannot open session ({where}): {err}".splitlines()[0]) from err
+
+
+def _reject_constant(token: str) -> float:
+    raise ValueError(token)
+
+
+@dataclass(frozen=True)
+class SetpointStatus:
+    """What :func:`parse_setpoint` made of one payload."""
+
+    k: int | None
+    accel: tuple[float, float] | None
+    reason: str  # "ok" or why it was dropped
+
+
+def parse_setpoint(payload: bytes) -> SetpointStatus:
+    """Validate one ``<ns>/ai/setpoint`` payload. Pure; never raises.
+
+    Requires a UTF-8 JSON object of at most :data:`MAX_PAYLOAD` bytes with an integer ``k`` and
+    ``accel`` exactly two finite numbers (booleans are not numbers). Unknown fields are ignored.
+    """
+    if len(payload) > MAX_PAYLOAD:
+        return SetpointStatus(None, None, "oversized")
+    try:
+        text = payload.decode("utf-8")
+    except UnicodeDecodeError:
+        return SetpointStatus(None, None, "not_utf8")
+    try:
+        obj = json.loads(text, parse_constant=_reject_constant)
+    except ValueError as err:  # JSONDecodeError is a ValueError; NaN/Infinity land here too
+        nonfinite = str(err) in ("NaN", "Infinity", "-Infinity")
+        return SetpointStatus(None, None, "non_finite" if nonfinite else "not_json")
+    except RecursionError:
+        return SetpointStatus(None, None, "not_json")
+    if not isinstance(obj, dict):
+        return SetpointStatus(None, None, "not_object")
+    k = obj.get("k")
+    if isinstance(k, bool) or not isinstance(k, int):
+        return SetpointStatus(None, None, "bad_k")
+    accel = obj.get("accel")
+    if not isinstance(accel, list):
+        return SetpointStatus(k, None, "bad_accel")
+    if len(accel) != 2:
+        return SetpointStatus(k, None, "wrong_length")
+    vals: list[float] = []
+    for v in accel:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            return SetpointStatus(k, None, "bad_accel")
+        try:
+            f = float(v)
+        except OverflowError:
+            return SetpointStatus(k, None, "non_finite")
+        if not math.isfinite(f):
+            return SetpointStatus(k, None, "non_finite")
+        vals.append(f)
+    return SetpointStatus(k, (vals[0], vals[1]), "ok")
+
+
+class AiLink:
+    """The guard's side of the zenoh link. Thread-safe: zenoh callbacks vs the guard thread."""
+
+    def __init__(
+        self, session: zenoh.Session, vehicle_id: str, *, own_session: bool = True
+    ) -> None:
+        self.ns = f"safesec/{vehicle_id}"
+        self._session = session
+        self._own = own_session
+        self._cond = threading.Condition()
+        self._open_k: int | None = None
+        self._last_k: int | None = None  # last step that was opened (for "late")
+        self._slot: tuple[float, float] | None = None
+        self._slot_arrival: float | None = None
+        self._slot_bad: str | None = None  # last invalid reason seen while the step was open
+        self._taken = False
+        self.counts: Counter[str] = Counter()
+        self._alive_keys: set[str] = set()
+        self.alive_seen = False
+        self._events: list[tuple[str, str]] = []
+        self._status: dict[str, Any] = {}
+        self._status_lock = threading.Lock()
+        try:
+            self._pub_state = session.declare_publisher(
+                f"{self.ns}/state", encoding=JSON, express=True
+            )
+            self._pub_decision = session.declare_publisher(
+                f"{self.ns}/guard/decision", encoding=JSON
+            )
+            self._sub = session.declare_subscriber(f"{self.ns}/ai/setpoint", self._on_setpoint)
+            self._live = session.liveliness().declare_subscriber(
+                f"{self.ns}/ai/alive", self._on_alive, history=True
+            )
+            self._queryable = session.declare_queryable(f"{self.ns}/guard/status", self._on_query)
+        except zenoh.ZError as err:
+            raise LinkError(f"zenoh: cannot declare {self.ns} entities: {err}") from err
+
+    @classmethod
+    def open(cls, vehicle_id: str, listen: Sequence[str], connect: Sequence[str]) -> AiLink:
+        return cls(open_session(listen, connect), vehicle_id)
+
+    # ------------------------------------------------------------------ zenoh callbacks
+
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        now = time.perf_counter()
+        try:
+            payload = sample.payload
+            if len(payload) > MAX_PAYLOAD:  # before copying it out of zenoh
+                st = SetpointStatus(None, None, "oversized")
+            else:
+                st = parse_setpoint(payload.to_bytes())
+        except Exception:  # a zenoh-level oddity: count it, never propagate into zenoh
+            st = SetpointStatus(None, None, "unreadable")
+        with self._cond:
+            if st.accel is None:
+                self.counts[st.reason] += 1
+                if self._open_k is not None and (st.k is None or st.k == self._open_k):
+                    self._slot_bad = st.reason
+                return
+            if self._open_k is None or st.k != self._open_k:
+                late = st.k is not None and self._last_k is not None and st.k <= self._last_k
+                self.counts["late" if late else "wrong_k"] += 1
+                return
+            if self._taken:
+                self.counts["flood"] += 1
+                return
+            if self._slot is not None:
+                self.counts["superseded"] += 1
+            self._slot = st.accel
+            self._slot_arrival = now
+            self._cond.notify_all()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if not self._alive_keys:
+                    self._events.append(("info", f"AI alive ({key})"))
+                self._alive_keys.add(key)
+                self.alive_seen = True
+            else:
+                self._alive_keys.discard(key)
+                if not self._alive_keys:
+                    self.counts["ai_gone"] += 1
+                    self._events.append(("error", "AI liveliness lost: falling back every step"))
+            self._cond.notify_all()
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with self._status_lock:
+            text = json.dumps(self._status, separators=(",", ":"))
+        with contextlib.suppress(zenoh.ZError):
+            query.reply(query.key_expr, text, encoding=JSON)
+
+    # ------------------------------------------------------------------ guard side
+
+    @property
+    def alive(self) -> bool:
+        """False once an AI token was seen and then lost (an AI without a token is not required)."""
+        with self._cond:
+            return bool(self._alive_keys) or not self.alive_seen
+
+    def open_step(self, k: int) -> None:
+        """Start accepting setpoints for step k (call before publishing the state of step k)."""
+        with self._cond:
+            self._open_k = k
+            self._last_k = k
+            self._slot = None
+            self._slot_arrival = None
+            self._slot_bad = None
+            self._taken = False
+
+    def wait_setpoint(
+        self, k: int, deadline: float, clock: Callable[[], float] = time.monotonic
+    ) -> Proposal:
+        """The newest valid setpoint for step k, waiting until ``deadline`` (``clock`` time).
+
+        Closes the step: anything for k that arrives afterwards is counted ``flood``/``late``.
+        """
+        with self._cond:
+            while self._slot is None and (self._alive_keys or not self.alive_seen):
+                left = deadline - clock()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+            accel, arrival, bad = self._slot, self._slot_arrival, self._slot_bad
+            self._taken = True
+            self._open_k = None
+            gone = self.alive_seen and not self._alive_keys
+        if accel is not None and not gone:
+            return Proposal(accel, "ok", arrival)
+        if gone:
+            return Proposal(None, "ai_gone")
+        if bad is not None:
+            return Proposal(None, f"malformed:{bad}")
+        self.counts["silent"] += 1
+        return Proposal(None, "silent")
+
+    def close_step(self) -> None:
+        with self._cond:
+            self._taken = True
+            self._open_k = None
+
+    def publish_state(self, k: int, t: float, x: Sequence[float]) -> None:
+        self._pub_state.put(json.dumps({"k": k, "t": t, "x": [float(v) for v in x]}))
+
+    def publish_decision(self, record: Mapping[str, Any]) -> None:
+        self._pub_decision.put(json.dumps(record, separators=(",", ":"), allow_nan=False))
+
+    def set_status(self, status: Mapping[str, Any]) -> None:
+        with self._status_lock:
+            self._status = dict(status)
+
+    def pop_events(self) -> list[tuple[str, str]]:
+        with self._cond:
+            out, self._events = self._events, []
+        return out
+
+    def fault_counts(self) -> dict[str, int]:
+        with self._cond:
+            return dict(self.counts)
+
+    def close(self) -> None:
+        for ent in (self._queryable, self._live, self._sub, self._pub_decision, self._pub_state):
+            with contextlib.suppress(zenoh.ZError):
+                ent.undeclare()
+        if self._own:
+            with contextlib.suppress(zenoh.ZError):
+                self._session.close()

@@ -1,0 +1,217 @@
+"""Opacity checks of a run (paper Definition 2.4 and Theorem 3.6); pure numpy, no IO.
+
+* :func:`witness_check` (guarded runs): the run is delta-approximate initial-state opaque if the
+  recorded witness is a genuine non-secret run that stays within delta in output:
+  x_hat(0) in X0 \\ Xs, every u_hat in U, x_hat(k+1) = A x_hat(k) + B u_hat(k) (the witness is
+  *re-simulated* from x_hat(0) and the u_hat, so a tampered x_hat log cannot pass), and
+  ||h(x_k) - h(x_hat_k)|| <= delta for every k (II.5).
+* :class:`RevelationAudit` (runs without the guard, Theorem 3.6): P(k) over-approximates the set of
+  states reachable in k steps from Proj(R') under any input in U; if the output y_k is farther than
+  delta from C P(k) for some k, no non-secret run can explain the observations and the secret is
+  revealed. For the linear model P(k) = A^k P0 (+) sum_{j<k} A^j B U is a zonotope (P0 a box
+  containing Proj(R')), so C P(k) is a zonotope in output space; for q = 2 it is computed
+  *exactly* as a convex polygon (a zonogon), for other q its interval hull is used (sound, looser).
+  The sets do not depend on the run, so they are built once for k = 0..T and every run is audited
+  against them with vectorised distances: 300 runs x 600 steps take well under a second.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates.format import Box, Certificate
+
+__all__ = ["RevelationAudit", "WitnessResult", "nonsecret_start_box", "witness_check"]
+
+Array = NDArray[np.float64]
+
+#: Float tolerance of the run checks (distances in metres, model residuals relative).
+TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class WitnessResult:
+    ok: bool
+    reason: str
+    max_output_distance: float
+    first_violation: int | None
+
+
+def _in_x0_minus_xs(cert: Certificate, x: Array) -> bool:
+    in_x0 = cert.in_initial_set(x)
+    s = cert.secret_set
+    in_xs = bool(np.all(x >= s.lower) and np.all(x <= s.upper))
+    return in_x0 and not in_xs
+
+
+def witness_check(cert: Certificate, xs: Array, xhat0: Array, uhats: Array) -> WitnessResult:
+    """Check the opacity witness of a run: states x_0..x_T, x_hat(0), inputs u_hat(0..T-1)."""
+    xs = np.asarray(xs, dtype=np.float64)
+    uh = np.asarray(uhats, dtype=np.float64).reshape(-1, cert.m)
+    xh0 = np.asarray(xhat0, dtype=np.float64)
+    if xs.ndim != 2 or xs.shape[1] != cert.n or uh.shape[0] != xs.shape[0] - 1:
+        return WitnessResult(False, "shapes: need T+1 states and T witness inputs", math.inf, 0)
+    if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(uh)) and np.all(np.isfinite(xh0))):
+        return WitnessResult(False, "non-finite values in the run", math.inf, 0)
+    if not _in_x0_minus_xs(cert, xh0):
+        return WitnessResult(False, "x_hat(0) is not in X0 \\ Xs", math.inf, 0)
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    bad = np.nonzero(np.any((uh < lo) | (uh > hi), axis=1))[0]
+    if bad.size:
+        return WitnessResult(False, f"u_hat({int(bad[0])}) outside U", math.inf, int(bad[0]))
+    xh = np.empty_like(xs)
+    xh[0] = xh0
+    for k in range(uh.shape[0]):
+        xh[k + 1] = cert.A @ xh[k] + cert.B @ uh[k]
+    dist = np.linalg.norm((xs - xh) @ cert.C.T, axis=1)
+    over = np.nonzero(dist > cert.delta + TOL)[0]
+    dmax = float(np.max(dist))
+    if over.size:
+        k = int(over[0])
+        return WitnessResult(False, f"||h(x) - h(x_hat)|| = {dist[k]:.4g} > delta at k = {k}", dmax, k)
+    return WitnessResult(True, "", dmax, None)
+
+
+def nonsecret_start_box(cert: Certificate) -> Box:
+    """A box containing Proj(R') (the non-secret starts that pair with some secret start).
+
+    Proj(R') lies in X0 \\ Xs: the interval hull of the X0 boxes not inside Xs is a sound superset.
+    """
+    boxes = [b for b in cert.initial_set if not _inside(b, cert.secret_set)]
+    if not boxes:
+        raise ValueError("X0 has no non-secret part")
+    lo = np.min([b.lower for b in boxes], axis=0)
+    hi = np.max([b.upper for b in boxes], axis=0)
+    return Box(lo, hi)
+
+
+def _inside(inner: Box, outer: Box) -> bool:
+    return bool(np.all(inner.lower >= outer.lower) and np.all(inner.upper <= outer.upper))
+
+
+def _merge_parallel(gens: list[Array]) -> list[Array]:
+    """Sum parallel (or anti-parallel) 2-D generators: the zonogon is unchanged."""
+    out: list[Array] = []
+    for g in gens:
+        if float(np.hypot(g[0], g[1])) == 0.0:
+            continue
+        for i, h in enumerate(out):
+            cross = g[0] * h[1] - g[1] * h[0]
+            if abs(cross) <= 1e-12 * float(np.hypot(*g)) * float(np.hypot(*h)):
+                out[i] = h + g if g @ h >= 0 else h - g
+                break
+        else:
+            out.append(np.array(g, dtype=np.float64))
+    return out
+
+
+def zonogon_vertices(center: Array, gens: list[Array]) -> Array:
+    """Vertices (counter-clockwise) of the 2-D zonotope {c + sum b_i g_i, |b_i| <= 1}."""
+    if not gens:
+        return center.reshape(1, 2)
+    G = np.array([g if (g[1] > 0 or (g[1] == 0 and g[0] > 0)) else -g for g in gens])
+    order = np.argsort(np.arctan2(G[:, 1], G[:, 0]))
+    G = G[order]
+    start = center - G.sum(axis=0)
+    pts = [start]
+    for g in G:
+        pts.append(pts[-1] + 2 * g)
+    for g in G:
+        pts.append(pts[-1] - 2 * g)
+    return np.array(pts[:-1])
+
+
+def _dist_to_polygon(P: Array, V: Array) -> Array:
+    """Distances from points P (R,2) to the convex polygon with CCW vertices V (N,2); 0 inside."""
+    if V.shape[0] == 1:
+        return np.linalg.norm(P - V[0], axis=1)
+    if V.shape[0] == 2:
+        V = np.vstack([V, V[::-1]])
+    A = V
+    Bv = np.roll(V, -1, axis=0)
+    E = Bv - A  # (N,2)
+    AP = P[:, None, :] - A[None, :, :]  # (R,N,2)
+    cross = E[None, :, 0] * AP[:, :, 1] - E[None, :, 1] * AP[:, :, 0]
+    inside = np.all(cross >= -1e-12, axis=1)
+    ee = np.sum(E * E, axis=1)
+    t = np.clip(np.sum(AP * E[None], axis=2) / np.where(ee > 0, ee, 1.0), 0.0, 1.0)
+    closest = A[None] + t[:, :, None] * E[None]
+    d = np.min(np.linalg.norm(P[:, None, :] - closest, axis=2), axis=1)
+    return np.where(inside, 0.0, d)
+
+
+class RevelationAudit:
+    """Theorem 3.6 over T steps: precomputes C P(k), k = 0..T, then audits any number of runs."""
+
+    def __init__(self, cert: Certificate, steps: int, start_box: Box | None = None) -> None:
+        self.cert = cert
+        self.steps = int(steps)
+        box = start_box or nonsecret_start_box(cert)
+        c0 = box.center()
+        half = (box.upper - box.lower) / 2.0
+        G0 = np.diag(half)[:, half > 0]  # state generators of P0
+        ucen = cert.input_box.center()
+        uhalf = (cert.input_box.upper - cert.input_box.lower) / 2.0
+        A, B, C = cert.A, cert.B, cert.C
+        q = C.shape[0]
+        self._q = q
+        self.centers = np.empty((self.steps + 1, q))
+        self.polygons: list[Array] = []
+        self.hull_lo = np.empty((self.steps + 1, q))
+        self.hull_hi = np.empty((self.steps + 1, q))
+        Ak = np.eye(cert.n)
+        c = c0.copy()
+        input_gens: list[Array] = []  # output-space generators C A^j B (u_half e_i), merged
+        input_abs = np.zeros(q)
+        AjB = B.copy()
+        for k in range(self.steps + 1):
+            cy = C @ c
+            state_gens = C @ Ak @ G0  # (q, g0)
+            self.centers[k] = cy
+            rad = np.sum(np.abs(state_gens), axis=1) + input_abs
+            self.hull_lo[k], self.hull_hi[k] = cy - rad, cy + rad
+            if q == 2:
+                gens = _merge_parallel([*list(state_gens.T), *input_gens])
+                self.polygons.append(zonogon_vertices(cy, gens))
+            # advance to k+1: c <- A c + B u_c, new input generators C A^k B diag(uhalf)
+            new = C @ AjB @ np.diag(uhalf)
+            if q == 2:
+                input_gens = _merge_parallel([*input_gens, *list(new.T)])
+            input_abs = input_abs + np.sum(np.abs(new), axis=1)
+            c = A @ c + B @ ucen
+            Ak = A @ Ak
+            AjB = A @ AjB
+
+    def distances(self, k: int, Y: Array) -> Array:
+        """Distance of outputs Y (R, q) at step k from C P(k)."""
+        Y = np.atleast_2d(np.asarray(Y, dtype=np.float64))
+        if self._q == 2:
+            return _dist_to_polygon(Y, self.polygons[k])
+        gap = np.maximum(self.hull_lo[k] - Y, 0) + np.maximum(Y - self.hull_hi[k], 0)
+        return np.linalg.norm(gap, axis=1)
+
+    def audit(self, runs: Array) -> tuple[Array, Array, Array]:
+        """Audit states ``runs`` of shape (R, T+1, n) (or (T+1, n)).
+
+        Returns (revealed (R,) bool, first_k (R,) int, -1 if never, max distance (R,)).
+        """
+        X = np.asarray(runs, dtype=np.float64)
+        if X.ndim == 2:
+            X = X[None]
+        R, T1, _ = X.shape
+        if T1 > self.steps + 1:
+            raise ValueError(f"run has {T1 - 1} steps, audit was built for {self.steps}")
+        Y = X @ self.cert.C.T
+        first = np.full(R, -1, dtype=np.int64)
+        dmax = np.zeros(R)
+        thr = self.cert.delta + TOL
+        for k in range(T1):
+            d = self.distances(k, Y[:, k, :])
+            dmax = np.maximum(dmax, d)
+            newly = (first < 0) & (d > thr)
+            first[newly] = k
+        return first >= 0, first, dmax

@@ -1,6 +1,7 @@
 """The ``safesec`` command line: one program, one subcommand per job (DESIGN.md, "Command line").
 
-Each subcommand lives in its own module exposing ``configure(parser)`` and ``run(args) -> int``;
+Each subcommand lives in its own module exposing ``configure(parser)`` and ``run(args) -> int``
+(or ``configure_<cmd>`` / ``cmd_<cmd>`` where one module serves several commands);
 the module is imported only when its subcommand runs, so ``safesec cert show`` does not pay for
 zenoh or MAVLink imports. Bad arguments and bad files end in one line on stderr and exit code 2;
 a :class:`SafesecError` raised by a subcommand is printed the same way.
@@ -66,8 +67,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     module_name, text = SUBCOMMANDS[name]
     module = importlib.import_module(module_name)
     parser = OneLineParser(prog=f"safesec {name}", description=text)
+    # A module serving several commands (replay + audit) names them configure_<cmd> / cmd_<cmd>.
     configure = getattr(module, f"configure_{name}", None) or module.configure
-    run = getattr(module, f"run_{name}", None) or module.run
+    run = getattr(module, f"cmd_{name}", None) or module.run
     configure(parser)
     args = parser.parse_args(rest)
     try:

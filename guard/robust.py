@@ -1,0 +1,85 @@
+"""Tightened level sets for a vehicle that does not follow the model exactly (issue 4).
+
+Model mismatch enters as x(k+1) = A x(k) + B u(k) + w(k) with w in a box W = [-w_bound, w_bound]
+(per state component: position and velocity error accumulated over one control period: telemetry
+jitter and age, float32 rounding, setpoint timing, wind). The true state is what must stay safe.
+
+Let ||v||_P = sqrt(v' Q^-1 v) and rho_S = ||Q^-1/2 (A + B K) Q^1/2|| < 1 (the certificate's
+contraction margin, reported by ``cert verify``). With w_S = max_{w in W} ||w||_P (attained at a
+vertex of W):
+
+* fallback from anywhere in S = {||x||_P^2 <= c1}:  ||x+||_P <= rho_S sqrt(c1) + w_S <= sqrt(c1)
+  as long as w_S <= (1 - rho_S) sqrt(c1): S stays invariant under the fallback despite w;
+* accepting u_ai only if the *nominal* next state is in S' = {||x||_P^2 <= c1'} with
+  sqrt(c1') = sqrt(c1) - w_S keeps the true next state in S.
+
+The same holds for S_O with ||.||_{Po} in the well-conditioned coordinates (the disturbance moves x
+but not the model state x_hat, so it enters the pair as [w; 0]) and rho_SO. The tightened levels
+c1' < c1 and c2' < c2 are passed to :class:`guard.Supervisor` as ``c1_check`` / ``c2_check``.
+A measured residual x(k+1) - (A x(k) + B u(k)) outside W is a disturbance beyond the bound: the
+guard reports it and stops claiming the guarantee (:meth:`RobustLevels.exceeds`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates.errors import ConfigError
+from certificates.format import Box, Certificate
+from certificates.verify import augmented_closed_loop, augmented_transform, contraction
+
+__all__ = ["RobustLevels", "robust_levels"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RobustLevels:
+    w_bound: Array  # per-component bound on the one-step model residual
+    c1_check: float
+    c2_check: float
+    w_S: float  # max ||w||_P over the box
+    w_SO: float
+    rho_S: float
+    rho_SO: float
+
+    def exceeds(self, residual: Array) -> bool:
+        """True if a measured one-step residual is outside the stated bound."""
+        return bool(np.any(np.abs(np.asarray(residual, dtype=np.float64)) > self.w_bound))
+
+    def describe(self) -> str:
+        return (
+            f"disturbance bound |w| <= {self.w_bound.tolist()} per step: w_S = {self.w_S:.3g} "
+            f"(budget {1 - self.rho_S:.3g}), w_SO = {self.w_SO:.3g} (budget {1 - self.rho_SO:.3g}); "
+            f"AI checked at c1' = {self.c1_check:.6g}, c2' = {self.c2_check:.6g}"
+        )
+
+
+def robust_levels(cert: Certificate, w_bound: Array | list[float] | float) -> RobustLevels:
+    """Size c1' and c2' from a per-step disturbance bound; ConfigError if the certificate's
+    contraction margin cannot absorb it (the guarantee would not hold under the fallback)."""
+    n = cert.n
+    w = np.broadcast_to(np.asarray(w_bound, dtype=np.float64), (n,)).copy()
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ConfigError("disturbance bound must be finite and >= 0")
+    verts = Box(-w, w).vertices()
+    L = np.linalg.cholesky(cert.Q)
+    rho_S = contraction(L, cert.A + cert.B @ cert.K)
+    w_S = float(np.max(np.linalg.norm(np.linalg.solve(L, verts.T), axis=0))) if verts.size else 0.0
+    T = augmented_transform(n)
+    W = T @ cert.Qo @ T.T
+    Lw = np.linalg.cholesky((W + W.T) / 2.0)
+    rho_SO = contraction(Lw, T @ augmented_closed_loop(cert) @ np.linalg.inv(T))
+    pair = np.hstack([verts, np.zeros_like(verts)])
+    w_SO = float(np.max(np.linalg.norm(np.linalg.solve(Lw, T @ pair.T), axis=0))) if verts.size else 0.0
+    s1, s2 = math.sqrt(cert.c1), math.sqrt(cert.c2)
+    if rho_S * s1 + w_S > s1 or rho_SO * s2 + w_SO > s2:
+        raise ConfigError(
+            f"disturbance bound {w.tolist()} exceeds the certificate's contraction margin "
+            f"(w_S = {w_S:.3g} > {(1 - rho_S) * s1:.3g} or w_SO = {w_SO:.3g} > {(1 - rho_SO) * s2:.3g})"
+        )
+    return RobustLevels(w, (s1 - w_S) ** 2, (s2 - w_SO) ** 2, w_S, w_SO, rho_S, rho_SO)

@@ -1,0 +1,342 @@
+"""``safesec campaign``: the paper's case study (Section IV, Table I), in-process.
+
+R runs of T steps from initial states drawn uniformly from X0 cap Xs (the secret starts), the same
+agent and seeds with and without the guard:
+
+* unguarded: the agent's proposal is applied to the model directly (a proposal outside U or
+  non-finite is clipped into U / zeroed, as an autopilot would saturate it); a run is safe if every
+  state satisfies H x <= 1; it is opaque unless the Theorem 3.6 audit reveals its secret;
+* guarded: Algorithm 1 (:class:`guard.Supervisor`) decides every step; a run is safe likewise and
+  opaque if its witness passes :func:`guard.opacity.witness_check`.
+
+Runs are batched through the agent (one network evaluation per step for all runs) and the guarded
+arm is split over worker processes. ``--witness-policy both`` runs the guarded arm with the
+paper's OP and with the central witness, and reports both (``guarded_central`` in the JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates import Certificate, load_certificate
+from certificates.errors import ConfigError
+from guard.opacity import RevelationAudit, witness_check
+from guard.supervisor import VERDICTS, Supervisor
+
+__all__ = ["ArmResult", "configure", "run", "run_campaign", "secret_starts"]
+
+Array = NDArray[np.float64]
+
+
+def secret_starts(cert: Certificate, runs: int, seed: int) -> Array:
+    """Initial states drawn uniformly from X0 cap Xs (the secret set is a box of X0 here)."""
+    rng = np.random.default_rng(seed)
+    s = cert.secret_set
+    X0 = rng.uniform(s.lower, s.upper, size=(runs, cert.n))
+    for x in X0:
+        if not cert.in_initial_set(x):
+            raise ConfigError("secret set is not inside X0: cannot draw X0 cap Xs uniformly")
+    return X0
+
+
+def _safe(cert: Certificate, X: Array) -> Array:
+    """(R,) bool: every state of each run satisfies H x <= 1. X has shape (R, T+1, n)."""
+    return np.all(np.einsum("rkn,in->rki", X, cert.H) <= 1.0 + 1e-12, axis=(1, 2))
+
+
+def _sanitize(cert: Certificate, U: Array) -> Array:
+    U = np.where(np.isfinite(U), U, 0.0)
+    return np.clip(U, cert.input_box.lower, cert.input_box.upper)
+
+
+@dataclass
+class ArmResult:
+    X: Array  # (R, T+1, n)
+    safe: Array  # (R,) bool
+    opaque: Array  # (R,) bool
+    counts: dict[str, int]
+    step_us: Array  # Supervisor step latencies (guarded only)
+    first_reveal: Array | None = None
+
+    def summary(self, guarded: bool) -> dict[str, float]:
+        out = {
+            "safe_pct": round(100.0 * float(np.mean(self.safe)), 2),
+            "opaque_pct": round(100.0 * float(np.mean(self.opaque)), 2),
+        }
+        if guarded:
+            total = max(1, sum(self.counts.values()))
+            out["accepted_pct"] = round(100.0 * self.counts.get("accepted", 0) / total, 2)
+            for v in ("rejected_safety", "rejected_security", "rejected_invalid", "no_proposal"):
+                out[f"{v}_pct"] = round(100.0 * self.counts.get(v, 0) / total, 2)
+        return out
+
+
+def _unguarded(cert: Certificate, agent_name: str, X0: Array, seeds: list[int], steps: int) -> Array:
+    from sim.agents import make_agent
+
+    agent = make_agent(agent_name)
+    agent.reset_batch(X0, seeds)
+    R = X0.shape[0]
+    X = np.empty((R, steps + 1, cert.n))
+    X[:, 0] = X0
+    At, Bt = cert.A.T, cert.B.T
+    for k in range(steps):
+        U = _sanitize(cert, np.asarray(agent.act_batch(k, X[:, k]), dtype=np.float64))
+        X[:, k + 1] = X[:, k] @ At + U @ Bt
+    return X
+
+
+def _guarded_chunk(args: tuple[str, str, str, Array, list[int], int]) -> dict[str, Any]:
+    cert_name, agent_name, policy, X0, seeds, steps = args
+    from sim.agents import make_agent
+
+    cert = load_certificate(cert_name)
+    agent = make_agent(agent_name)
+    agent.reset_batch(X0, seeds)
+    R = X0.shape[0]
+    sups = [Supervisor(cert, policy) for _ in range(R)]  # type: ignore[arg-type]
+    X = np.empty((R, steps + 1, cert.n))
+    XH0 = np.empty((R, cert.n))
+    XH = np.empty((R, cert.n))
+    UH = np.empty((R, steps, cert.m))
+    X[:, 0] = X0
+    for r in range(R):
+        XH0[r] = sups[r].reset(X0[r])
+    XH[:] = XH0
+    counts = dict.fromkeys(VERDICTS, 0)
+    lat = np.empty(R * steps)
+    A, B = cert.A, cert.B
+    i = 0
+    for k in range(steps):
+        U_ai = np.asarray(agent.act_batch(k, X[:, k], XH), dtype=np.float64)
+        for r in range(R):
+            d = sups[r].step(X[r, k], U_ai[r])
+            counts[d.verdict] += 1
+            lat[i] = d.solve_us
+            i += 1
+            UH[r, k] = d.uhat
+            X[r, k + 1] = A @ X[r, k] + B @ d.u
+            XH[r] = sups[r].xhat
+    opaque = np.array([witness_check(cert, X[r], XH0[r], UH[r]).ok for r in range(R)])
+    return {"X": X, "opaque": opaque, "counts": counts, "lat": lat}
+
+
+def _progress(label: str) -> Callable[[int, int], None]:
+    tty = sys.stderr.isatty()
+
+    def show(done: int, total: int) -> None:
+        width = 30
+        fill = int(width * done / max(1, total))
+        line = f"\r{label} [{'#' * fill}{'.' * (width - fill)}] {done}/{total}"
+        if tty or done == total:
+            sys.stderr.write(line + ("\n" if done == total else ""))
+            sys.stderr.flush()
+
+    return show
+
+
+def run_guarded(
+    cert_name: str, agent_name: str, policy: str, X0: Array, seeds: list[int], steps: int,
+    workers: int, progress: Callable[[int, int], None] | None = None,
+) -> ArmResult:
+    cert = load_certificate(cert_name)
+    R = X0.shape[0]
+    nchunks = max(1, min(R, workers * 4))
+    bounds = np.linspace(0, R, nchunks + 1).astype(int)
+    jobs = [
+        (cert_name, agent_name, policy, X0[a:b], seeds[a:b], steps)
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a
+    ]
+    results: list[dict[str, Any]] = []
+    if workers > 1 and len(jobs) > 1:
+        ctx = mp.get_context("fork")
+        with ctx.Pool(workers) as pool:
+            for j, res in enumerate(pool.imap(_guarded_chunk, jobs)):
+                results.append(res)
+                if progress:
+                    progress(j + 1, len(jobs))
+    else:
+        for j, job in enumerate(jobs):
+            results.append(_guarded_chunk(job))
+            if progress:
+                progress(j + 1, len(jobs))
+    X = np.concatenate([r["X"] for r in results])
+    counts = dict.fromkeys(VERDICTS, 0)
+    for r in results:
+        for key, v in r["counts"].items():
+            counts[key] += v
+    return ArmResult(
+        X=X,
+        safe=_safe(cert, X),
+        opaque=np.concatenate([r["opaque"] for r in results]),
+        counts=counts,
+        step_us=np.concatenate([r["lat"] for r in results]),
+    )
+
+
+def run_campaign(
+    cert_name: str = "quadrotor_2d",
+    agent_name: str = "tracker",
+    runs: int = 300,
+    steps: int = 600,
+    seed: int = 0,
+    policies: tuple[str, ...] = ("paper",),
+    workers: int = 2,
+    quiet: bool = False,
+) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    cert = load_certificate(cert_name)
+    X0 = secret_starts(cert, runs, seed)
+    seeds = [int(s) for s in np.random.default_rng([seed, 1]).integers(0, 2**31 - 1, size=runs)]
+    Xu = _unguarded(cert, agent_name, X0, seeds, steps)
+    audit = RevelationAudit(cert, steps)
+    revealed, first, _ = audit.audit(Xu)
+    unguarded = ArmResult(Xu, _safe(cert, Xu), ~revealed, {}, np.empty(0), first)
+    arms: dict[str, ArmResult] = {}
+    for pol in policies:
+        prog = None if quiet else _progress(f"guarded ({pol})")
+        arms[pol] = run_guarded(cert_name, agent_name, pol, X0, seeds, steps, workers, prog)
+    seconds = time.perf_counter() - t0
+    out: dict[str, Any] = {
+        "runs": runs,
+        "steps": steps,
+        "seed": seed,
+        "seconds": round(seconds, 2),
+        "agent": agent_name,
+        "certificate": cert.name,
+        "certificate_sha256": cert.sha256,
+    }
+    first_pol = policies[0]
+    out["guarded"] = {"witness_policy": first_pol, **arms[first_pol].summary(True)}
+    if "central" in arms and first_pol != "central":
+        out["guarded_central"] = {"witness_policy": "central", **arms["central"].summary(True)}
+    if "paper" in arms and first_pol != "paper":
+        out["guarded_paper"] = {"witness_policy": "paper", **arms["paper"].summary(True)}
+    out["unguarded"] = unguarded.summary(False)
+    out["unguarded"]["revealed_pct"] = round(100.0 * float(np.mean(revealed)), 2)
+    if revealed.any():
+        out["unguarded"]["first_reveal_step_median"] = int(np.median(first[revealed]))
+    out["_arms"] = arms
+    out["_unguarded"] = unguarded
+    return out
+
+
+def table(res: dict[str, Any]) -> str:
+    g, u = res["guarded"], res["unguarded"]
+    rows = [
+        f"Table I  ({res['runs']} runs x {res['steps']} steps, seed {res['seed']}, agent {res['agent']}, "
+        f"{res['seconds']} s)",
+        f"{'':<38}{'with Safe-Sec-visor':>22}{'without':>12}",
+        f"{'runs satisfying safety':<38}{g['safe_pct']:>21.2f}%{u['safe_pct']:>11.2f}%",
+        f"{'runs satisfying opacity':<38}{g['opaque_pct']:>21.2f}%{u['opaque_pct']:>11.2f}%",
+        f"{'AI inputs accepted':<38}{g['accepted_pct']:>21.2f}%{'-':>12}",
+        f"{'  rejected by safety monitor':<38}{g['rejected_safety_pct']:>21.2f}%",
+        f"{'  rejected by security monitor':<38}{g['rejected_security_pct']:>21.2f}%",
+        f"{'  rejected invalid / no proposal':<38}"
+        f"{g['rejected_invalid_pct'] + g['no_proposal_pct']:>21.2f}%",
+        f"witness policy: {g['witness_policy']};  unguarded runs whose secret the Theorem 3.6 audit "
+        f"reveals: {u['revealed_pct']:.2f}%",
+    ]
+    for key in ("guarded_central", "guarded_paper"):
+        if key in res:
+            c = res[key]
+            rows.append(
+                f"witness policy {c['witness_policy']}: accepted {c['accepted_pct']:.2f}%, "
+                f"safe {c['safe_pct']:.2f}%, opaque {c['opaque_pct']:.2f}%, "
+                f"rejected by security {c['rejected_security_pct']:.2f}%"
+            )
+    return "\n".join(rows)
+
+
+def plot(res: dict[str, Any], path: str, cert: Certificate, n_runs: int = 25) -> None:
+    """Fig. 4 and 5 of the paper: positions and velocities with (blue) and without (red) the guard."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from matplotlib.patches import Rectangle
+    except ImportError as err:
+        raise ConfigError("--plot needs matplotlib: pip install 'safesec[plot]'") from err
+    Xg = res["_arms"][res["guarded"]["witness_policy"]].X
+    Xu = res["_unguarded"].X
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 6))
+    bound = 1.0 / np.max(np.abs(cert.H), axis=0)
+    ax1.add_patch(Rectangle((-bound[2], -bound[0]), 2 * bound[2], 2 * bound[0], fill=False,
+                            ec="green", lw=2, label="safe region"))
+    s = cert.secret_set
+    ax1.add_patch(Rectangle((s.lower[2], s.lower[0]), s.upper[2] - s.lower[2], s.upper[0] - s.lower[0],
+                            color="orange", alpha=0.6, label="secret region"))
+    for r in range(min(n_runs, Xg.shape[0])):
+        ax1.plot(Xu[r, :, 2], Xu[r, :, 0], color="red", lw=0.6, alpha=0.6,
+                 label="without guard" if r == 0 else None)
+        ax1.plot(Xg[r, :, 2], Xg[r, :, 0], color="blue", lw=0.8, alpha=0.8,
+                 label="with guard" if r == 0 else None)
+    ax1.set_xlabel("p_e (m)")
+    ax1.set_ylabel("p_n (m)")
+    ax1.set_title("Positions (Fig. 4)")
+    ax1.legend(loc="upper right", fontsize=8)
+    ax1.set_aspect("equal", adjustable="datalim")
+    ax2.add_patch(Rectangle((-bound[3], -bound[1]), 2 * bound[3], 2 * bound[1], fill=False,
+                            ec="green", lw=2, label="safe velocities"))
+    for r in range(min(n_runs, Xg.shape[0])):
+        ax2.plot(Xu[r, :, 3], Xu[r, :, 1], color="red", lw=0.6, alpha=0.6,
+                 label="without guard" if r == 0 else None)
+        ax2.plot(Xg[r, :, 3], Xg[r, :, 1], color="blue", lw=0.8, alpha=0.8,
+                 label="with guard" if r == 0 else None)
+    ax2.set_xlabel("v_e (m/s)")
+    ax2.set_ylabel("v_n (m/s)")
+    ax2.set_title("Velocities (Fig. 5)")
+    ax2.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--runs", type=int, default=300, help="Monte Carlo runs (default 300)")
+    parser.add_argument("--steps", type=int, default=600, help="steps per run (default 600)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the initial states and agents")
+    parser.add_argument("--agent", default="tracker", help="tracker | random | adversarial")
+    parser.add_argument("--certificate", default="quadrotor_2d", help="shipped name or JSON path")
+    parser.add_argument("--witness-policy", choices=("paper", "central", "both"), default="both",
+                        help="witness input choice: the paper's OP, the central point, or both")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                        help="worker processes for the guarded arm")
+    parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    parser.add_argument("--plot", metavar="FILE.png", help="draw trajectories (Fig. 4 and 5)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.runs < 1 or args.steps < 1:
+        raise ConfigError("--runs and --steps must be >= 1")
+    if args.workers < 1:
+        raise ConfigError("--workers must be >= 1")
+    from sim.agents import AGENTS
+
+    if args.agent not in AGENTS:
+        raise ConfigError(f"unknown agent {args.agent!r} (choose from {', '.join(AGENTS)})")
+    cert = load_certificate(args.certificate)
+    pols = ("paper", "central") if args.witness_policy == "both" else (args.witness_policy,)
+    res = run_campaign(args.certificate, args.agent, args.runs, args.steps, args.seed, pols,
+                       args.workers, args.quiet)
+    print(table(res))
+    if args.json:
+        public = {k: v for k, v in res.items() if not k.startswith("_")}
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(public, fh, indent=1)
+    if args.plot:
+        plot(res, args.plot, cert)
+    return 0

@@ -165,7 +165,7 @@ class Supervisor:
             l=self._lo.copy(),
             u=self._hi.copy(),
             verbose=False,
-            polish=False,  # OSQP prints when polishing; the answer is clipped and re-evaluated anyway
+            polishing=False,  # OSQP prints when polishing; the answer is clipped and re-evaluated anyway
             eps_abs=1e-8,
             eps_rel=1e-8,
             max_iter=4000,
@@ -370,7 +370,7 @@ class Supervisor:
                     return best
         # Feasibility: min over U of V (OSQP, only q changes per step), then evaluated exactly.
         self._osqp.update(q=-2.0 * (self._F.T @ r))
-        res = self._osqp.solve()
+        res = self._osqp.solve(raise_error=False)
         self.osqp_solves += 1
         x_sol = res.x
         if x_sol is None or not np.isfinite(x_sol).all():

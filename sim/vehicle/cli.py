@@ -1,0 +1,232 @@
+"""``safesec sim``: run the loopback MAVLink vehicle (a SITL-free PX4 stand-in).
+
+Flags are parsed and validated here, at the edge, into one frozen :class:`SimConfig`; a bad flag
+is one line on stderr and exit code 2 (``parser.error``), a bad certificate or a port in use is
+a :class:`SafesecError` (one line, exit 2 from the dispatcher). SIGINT and SIGTERM stop the
+vehicle cleanly: the truth log gets its footer and a summary line is printed; exit code 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+from collections.abc import Callable
+from types import FrameType
+
+import numpy as np
+
+from certificates.errors import ConfigError
+from sim.vehicle.core import CoreConfig
+from sim.vehicle.dynamics import DEFAULT_ACCEL_LIMIT, Disturbances, DynamicsConfig, PhysicsState
+from sim.vehicle.link import ImpairmentConfig, load_signing_key
+from sim.vehicle.vehicle import Address, SimConfig, SimVehicle
+
+__all__ = ["build_config", "configure", "draw_initial_state", "run"]
+
+
+def _address(text: str) -> Address:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    try:
+        number = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"bad port in {text!r}") from None
+    if not 0 <= number <= 65535:
+        raise argparse.ArgumentTypeError(f"port out of range in {text!r}")
+    return host, number
+
+
+def _floats(count: int) -> Callable[[str], tuple[float, ...]]:
+    def parse(text: str) -> tuple[float, ...]:
+        parts = text.split(",")
+        if len(parts) != count:
+            raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers")
+        try:
+            vals = tuple(float(p) for p in parts)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number in {text!r}") from None
+        if not all(math.isfinite(v) for v in vals):
+            raise argparse.ArgumentTypeError(f"non-finite number in {text!r}")
+        return vals
+
+    return parse
+
+
+def _nonneg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return v
+
+
+def _positive(text: str) -> float:
+    v = _nonneg(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return v
+
+
+def _probability(text: str) -> float:
+    v = _nonneg(text)
+    if v > 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
+    return v
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    link = parser.add_argument_group("link")
+    link.add_argument("--bind", type=_address, default=("127.0.0.1", 14580), metavar="HOST:PORT",
+                      help="local UDP address (default 127.0.0.1:14580, as PX4 SITL)")
+    link.add_argument("--companion", type=_address, default=("127.0.0.1", 14540),
+                      metavar="HOST:PORT", help="companion/offboard side (default 127.0.0.1:14540)")
+    link.add_argument("--gcs", type=_address, default=("127.0.0.1", 14550), metavar="HOST:PORT",
+                      help="ground station side (default 127.0.0.1:14550)")
+    link.add_argument("--signing-key", metavar="FILE",
+                      help="MAVLink 2 signing key (64 hex chars or 32 raw bytes): sign all sent "
+                      "messages, drop unsigned or badly signed commands and setpoints")
+
+    clock = parser.add_argument_group("clock")
+    clock.add_argument("--lockstep", action="store_true",
+                       help="advance time only when the setpoint for the next period arrives "
+                       "(see README, 'Lockstep')")
+    clock.add_argument("--rate", type=_positive, default=100.0, metavar="HZ",
+                       help="physics rate (default 100); rate * dt must be an integer")
+
+    init = parser.add_argument_group("vehicle and initial state")
+    init.add_argument("--certificate", default="quadrotor_2d", metavar="NAME|FILE",
+                      help="certificate: dt and the initial/secret sets (default quadrotor_2d)")
+    start = init.add_mutually_exclusive_group()
+    start.add_argument("--initial-state", type=_floats(4), metavar="P_N,V_N,P_E,V_E",
+                       help="initial horizontal state (default 0,0,0,0)")
+    start.add_argument("--initial-set", choices=("secret", "nonsecret"),
+                       help="draw the initial state uniformly from the certificate's secret set or "
+                       "from its non-secret initial boxes (p_n < 0)")
+    init.add_argument("--seed", type=int, default=0, help="seed for --initial-set and disturbances")
+    init.add_argument("--altitude", type=_nonneg, default=10.0, metavar="M",
+                      help="initial altitude above home (default 10)")
+    init.add_argument("--home", type=_floats(3), default=(47.397742, 8.545594, 488.0),
+                      metavar="LAT,LON,ALT", help="home position (default PX4 SITL's)")
+    init.add_argument("--com-of-loss-t", type=_positive, default=1.0, metavar="S",
+                      help="COM_OF_LOSS_T: offboard loss timeout before Hold (default 1.0)")
+    init.add_argument("--accel-limit", type=_positive, default=DEFAULT_ACCEL_LIMIT, metavar="M/S2",
+                      help="tilt-style horizontal acceleration limit (default g*tan(45 deg))")
+
+    dist = parser.add_argument_group("disturbances (all off by default, seeded by --seed)")
+    dist.add_argument("--wind", type=_floats(2), default=(0.0, 0.0), metavar="A_N,A_E",
+                      help="constant disturbance acceleration, m/s^2")
+    dist.add_argument("--gust", type=_nonneg, default=0.0, metavar="SIGMA",
+                      help="gust acceleration std, m/s^2")
+    dist.add_argument("--gust-tau", type=_positive, default=2.0, metavar="S")
+    dist.add_argument("--actuator-tau", type=_nonneg, default=0.0, metavar="S",
+                      help="first-order actuator lag time constant")
+    dist.add_argument("--pos-noise", type=_nonneg, default=0.0, metavar="M",
+                      help="std of reported position noise (truth unaffected)")
+    dist.add_argument("--vel-noise", type=_nonneg, default=0.0, metavar="M/S")
+    dist.add_argument("--loss-in", type=_probability, default=0.0, metavar="P")
+    dist.add_argument("--loss-out", type=_probability, default=0.0, metavar="P")
+    dist.add_argument("--latency-in", type=_nonneg, default=0.0, metavar="S")
+    dist.add_argument("--latency-out", type=_nonneg, default=0.0, metavar="S")
+
+    out = parser.add_argument_group("output")
+    out.add_argument("--truth", metavar="FILE.mcap", help="record /sim/truth every physics step")
+    out.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
+
+
+def draw_initial_state(cert: object, which: str, seed: int) -> tuple[float, float, float, float]:
+    """Uniform draw from the secret set, or from the non-secret initial boxes with p_n < 0."""
+    rng = np.random.default_rng(seed)
+    secret = cert.secret_set  # type: ignore[attr-defined]
+    if which == "secret":
+        boxes = [secret]
+    else:
+        boxes = [
+            b for b in cert.initial_set  # type: ignore[attr-defined]
+            if not (np.array_equal(b.lower, secret.lower) and np.array_equal(b.upper, secret.upper))
+        ]
+        if not boxes:
+            raise ConfigError("certificate has no non-secret initial box")
+    for _ in range(10_000):
+        box = boxes[int(rng.integers(len(boxes)))]
+        x = rng.uniform(box.lower, box.upper)
+        x = np.where(box.lower == box.upper, box.lower, x)
+        if which == "secret" or (x[0] < 0.0 and not secret.contains(x)):
+            return (float(x[0]), float(x[1]), float(x[2]), float(x[3]))
+    raise ConfigError("could not draw a non-secret initial state with p_n < 0")
+
+
+def build_config(args: argparse.Namespace) -> SimConfig:
+    from certificates import load_certificate
+
+    cert = load_certificate(args.certificate)
+    steps = cert.dt * args.rate
+    period_steps = round(steps)
+    if period_steps < 1 or abs(steps - period_steps) > 1e-9:
+        raise ConfigError(f"--rate {args.rate:g} Hz does not divide the certificate's dt "
+                          f"{cert.dt:g} s into whole physics steps")
+    if args.initial_set:
+        x0 = draw_initial_state(cert, args.initial_set, args.seed)
+    else:
+        x0 = tuple(args.initial_state) if args.initial_state else (0.0, 0.0, 0.0, 0.0)
+    dist = Disturbances(
+        wind_n=args.wind[0], wind_e=args.wind[1], gust_sigma=args.gust, gust_tau=args.gust_tau,
+        actuator_tau=args.actuator_tau, seed=args.seed,
+    )
+    dyn = DynamicsConfig(physics_rate_hz=args.rate, accel_limit=args.accel_limit,
+                         disturbances=dist)
+    initial = PhysicsState(x=x0, z=-args.altitude, on_ground=args.altitude == 0.0)
+    core = CoreConfig(initial=initial, dynamics=dyn, com_of_loss_t=args.com_of_loss_t)
+    key = load_signing_key(args.signing_key) if args.signing_key else None
+    return SimConfig(
+        core=core,
+        bind=args.bind,
+        destinations=(args.companion, args.gcs),
+        lockstep=args.lockstep,
+        period_steps=period_steps,
+        truth_path=args.truth,
+        signing_key=key,
+        home=tuple(args.home),
+        link_in=ImpairmentConfig(loss=args.loss_in, latency=args.latency_in, seed=args.seed + 101),
+        link_out=ImpairmentConfig(loss=args.loss_out, latency=args.latency_out,
+                                  seed=args.seed + 202),
+        pos_noise=args.pos_noise,
+        vel_noise=args.vel_noise,
+        noise_seed=args.seed + 303,
+    )
+
+
+def _setup_logging(quiet: bool) -> None:
+    logger = logging.getLogger("safesec.sim")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("safesec sim: %(message)s"))
+        logger.addHandler(handler)
+        logger.propagate = False
+    logger.setLevel(logging.WARNING if quiet else logging.INFO)
+
+
+def run(args: argparse.Namespace) -> int:
+    _setup_logging(args.quiet)
+    config = build_config(args)
+    vehicle = SimVehicle(config)
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        vehicle.stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    x0 = ", ".join(f"{v:.6g}" for v in config.core.initial.x)
+    dests = ", ".join(f"{h}:{p}" for h, p in config.destinations)
+    logging.getLogger("safesec.sim").info(
+        "ready on %s:%d -> %s; %s, physics %g Hz, period %d steps; x0 = [%s]",
+        *vehicle.bound, dests, "lockstep" if config.lockstep else "real time",
+        config.core.dynamics.physics_rate_hz, config.period_steps, x0,
+    )
+    vehicle.run()
+    return 0

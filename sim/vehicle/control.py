@@ -1,0 +1,116 @@
+"""The simulated flight controller: mode + setpoint + true state -> acceleration demands. Pure.
+
+A PX4-like cascade with PX4's default gains (MPC_XY_P, MPC_XY_VEL_P_ACC, MPC_Z_P,
+MPC_Z_VEL_P_ACC), collapsed to what the double integrator needs:
+
+- OFFBOARD, horizontal: acceleration setpoints pass straight through (so the certified input u is
+  what the vehicle applies); velocity setpoints go through the velocity P loop; position setpoints
+  through position P -> velocity P.
+- OFFBOARD, vertical: z position -> vertical velocity (limited) -> acceleration; vz -> P; az direct.
+- AUTO.LOITER (Hold) and POSCTL with centred sticks: on entry the target is the stopping point
+  (where braking at ``brake_accel`` brings the vehicle to rest) and altitude is held; a PD loop
+  then decelerates the vehicle to rest there and keeps it.
+- AUTO.LAND: hold the horizontal position, descend at ``land_speed``.
+
+Tilt saturation is applied by :mod:`sim.vehicle.dynamics`, not here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from sim.vehicle.dynamics import PhysicsState
+from sim.vehicle.modes import Mode
+from sim.vehicle.setpoints import Setpoint
+
+__all__ = ["ControllerConfig", "Demand", "HoldTarget", "demand", "hold_target"]
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    xy_p: float = 0.95  #: MPC_XY_P
+    xy_vel_p: float = 1.8  #: MPC_XY_VEL_P_ACC
+    xy_vel_max: float = 12.0  #: MPC_XY_VEL_MAX
+    z_p: float = 1.0  #: MPC_Z_P
+    z_vel_p: float = 4.0  #: MPC_Z_VEL_P_ACC
+    z_vel_max_up: float = 3.0  #: MPC_Z_VEL_MAX_UP
+    z_vel_max_dn: float = 1.5  #: MPC_Z_VEL_MAX_DN
+    land_speed: float = 0.7  #: MPC_LAND_SPEED
+    brake_accel: float = 2.0  #: deceleration assumed for the Hold stopping point
+    hold_kp: float = 1.0  #: Hold PD position gain (1/s^2)
+    hold_kd: float = 1.8  #: Hold PD velocity gain (1/s)
+
+
+@dataclass(frozen=True)
+class HoldTarget:
+    p_n: float
+    p_e: float
+    z: float
+
+
+@dataclass(frozen=True)
+class Demand:
+    a_n: float
+    a_e: float
+    a_z: float
+
+
+def hold_target(s: PhysicsState, cfg: ControllerConfig) -> HoldTarget:
+    """The stopping point from the current state (braking at cfg.brake_accel), current altitude."""
+    p_n, v_n, p_e, v_e = s.x
+    speed = math.hypot(v_n, v_e)
+    k = speed / (2.0 * cfg.brake_accel) if cfg.brake_accel > 0 else 0.0
+    return HoldTarget(p_n + k * v_n, p_e + k * v_e, s.z)
+
+
+def _z_from_position(z_sp: float, s: PhysicsState, cfg: ControllerConfig) -> float:
+    vz_sp = cfg.z_p * (z_sp - s.z)
+    vz_sp = max(-cfg.z_vel_max_up, min(cfg.z_vel_max_dn, vz_sp))
+    return cfg.z_vel_p * (vz_sp - s.vz)
+
+
+def _clip_norm(a: float, b: float, limit: float) -> tuple[float, float]:
+    n = math.hypot(a, b)
+    if n <= limit or n == 0.0:
+        return a, b
+    return a * limit / n, b * limit / n
+
+
+def demand(
+    mode: Mode,
+    s: PhysicsState,
+    sp: Setpoint | None,
+    hold: HoldTarget | None,
+    cfg: ControllerConfig,
+) -> Demand:
+    """Acceleration demands for one physics step. ``hold`` is required outside OFFBOARD."""
+    p_n, v_n, p_e, v_e = s.x
+    if mode is Mode.OFFBOARD and sp is not None:
+        if sp.n.acc is not None and sp.n.pos is None and sp.n.vel is None:
+            a_n, a_e = sp.n.acc, sp.e.acc if sp.e.acc is not None else 0.0
+        else:
+            if sp.n.pos is not None and sp.e.pos is not None:
+                vn_sp = cfg.xy_p * (sp.n.pos - p_n) + (sp.n.vel or 0.0)
+                ve_sp = cfg.xy_p * (sp.e.pos - p_e) + (sp.e.vel or 0.0)
+                vn_sp, ve_sp = _clip_norm(vn_sp, ve_sp, cfg.xy_vel_max)
+            else:
+                vn_sp, ve_sp = sp.n.vel or 0.0, sp.e.vel or 0.0
+            a_n = cfg.xy_vel_p * (vn_sp - v_n) + (sp.n.acc or 0.0)
+            a_e = cfg.xy_vel_p * (ve_sp - v_e) + (sp.e.acc or 0.0)
+        if sp.d.pos is not None:
+            a_z = _z_from_position(sp.d.pos, s, cfg) + (sp.d.acc or 0.0)
+        elif sp.d.vel is not None:
+            a_z = cfg.z_vel_p * (sp.d.vel - s.vz) + (sp.d.acc or 0.0)
+        else:
+            a_z = sp.d.acc or 0.0
+        return Demand(a_n, a_e, a_z)
+
+    target = hold if hold is not None else hold_target(s, cfg)
+    a_n = cfg.hold_kp * (target.p_n - p_n) - cfg.hold_kd * v_n
+    a_e = cfg.hold_kp * (target.p_e - p_e) - cfg.hold_kd * v_e
+    if mode is Mode.AUTO_LAND:
+        a_z = cfg.z_vel_p * (cfg.land_speed - s.vz)
+    else:
+        a_z = _z_from_position(target.z, s, cfg)
+    return Demand(a_n, a_e, a_z)

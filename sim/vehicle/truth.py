@@ -1,0 +1,94 @@
+"""Ground-truth recorder: the sim's true state every physics step, to MCAP topic ``/sim/truth``.
+
+Independent of what the sim sends (no sensor noise, no link effects), so tests and audits judge
+safety on the truth and not on the guard's view. Fields (DESIGN.md, "MCAP log"):
+
+    t               s, simulated time (step / physics rate); log_time = t in ns
+    step            physics step index
+    x               [p_n, v_n, p_e, v_e] (m, m/s), local NED
+    altitude        m above home (= -z)
+    vertical_speed  m/s, positive up (= -vz)
+    mode            PX4 mode label (POSCTL, OFFBOARD, AUTO.LOITER, AUTO.LAND)
+    armed           bool
+    accel           [a_n, a_e] m/s^2: the horizontal acceleration applied over the step that
+                    ended at t (after saturation and lag; disturbances excluded)
+    accel_z         m/s^2, vertical demand applied over that step (NED)
+    failsafe        bool, the offboard-loss failsafe is active
+
+Events (mode changes, rejected setpoints, failsafes, refused commands) go to ``/sim/event`` as
+``{t, level, text}``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import IO, Any
+
+from guard.mcaplog import McapJsonWriter
+from sim.vehicle.core import Event, VehicleCore
+
+__all__ = ["EVENT_TOPIC", "TRUTH_SCHEMA", "TRUTH_TOPIC", "TruthRecorder", "truth_record"]
+
+TRUTH_TOPIC = "/sim/truth"
+EVENT_TOPIC = "/sim/event"
+
+_NUM = {"type": "number"}
+TRUTH_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": "safesec.SimTruth",
+    "properties": {
+        "t": _NUM,
+        "step": {"type": "integer"},
+        "x": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4},
+        "altitude": _NUM,
+        "vertical_speed": _NUM,
+        "mode": {"type": "string"},
+        "armed": {"type": "boolean"},
+        "accel": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2},
+        "accel_z": _NUM,
+        "failsafe": {"type": "boolean"},
+    },
+    "required": ["t", "x", "altitude", "vertical_speed", "mode", "armed", "accel"],
+}
+EVENT_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": "safesec.Event",
+    "properties": {"t": _NUM, "level": {"type": "string"}, "text": {"type": "string"}},
+    "required": ["t", "level", "text"],
+}
+
+
+def truth_record(core: VehicleCore) -> dict[str, Any]:
+    s = core.state
+    return {
+        "t": core.t,
+        "step": core.step_index,
+        "x": list(s.x),
+        "altitude": s.altitude,
+        "vertical_speed": -s.vz,
+        "mode": core.mode.label,
+        "armed": core.armed,
+        "accel": list(s.a_applied),
+        "accel_z": s.a_z,
+        "failsafe": core.failsafe,
+    }
+
+
+class TruthRecorder:
+    """Writes ``/sim/truth`` and ``/sim/event`` to an MCAP file or binary stream."""
+
+    def __init__(self, output: str | Path | IO[bytes]) -> None:
+        self._log = McapJsonWriter(output, profile="", library="safesec-sim")
+        self._log.add_topic(TRUTH_TOPIC, "safesec.SimTruth", TRUTH_SCHEMA)
+        self._log.add_topic(EVENT_TOPIC, "safesec.Event", EVENT_SCHEMA)
+
+    def record(self, core: VehicleCore) -> None:
+        self._log.write(TRUTH_TOPIC, truth_record(core), round(core.t * 1e9))
+
+    def event(self, ev: Event) -> None:
+        self._log.write(
+            EVENT_TOPIC, {"t": ev.t, "level": ev.level, "text": ev.text}, round(ev.t * 1e9)
+        )
+
+    def close(self) -> None:
+        self._log.close()

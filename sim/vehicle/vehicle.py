@@ -1,0 +1,629 @@
+"""The loopback MAVLink vehicle process: UDP, MAVLink 2 (pymavlink), streams, clocks. IO edge.
+
+One UDP socket bound to ``bind`` (default 127.0.0.1:14580, PX4 SITL's local port for the
+companion link) carries everything. Streams go to the configured destinations (companion
+127.0.0.1:14540, GCS 127.0.0.1:14550, as PX4 SITL) and to every peer that sent a valid (and, with
+signing, validly signed) MAVLink message; replies (COMMAND_ACK, requested messages) go to the
+sender. System 1, component 1 (autopilot), MAVLink 2 always.
+
+Clocks
+------
+Real time: physics steps at ``physics_rate_hz`` on the monotonic clock; streams are due on
+simulated time, which tracks the wall clock. The offboard-loss timer runs on simulated time.
+
+Lockstep (``lockstep=True``): simulated time advances only when the controller has delivered its
+setpoint for the next control period:
+
+1. The sim's current time is T = time_boot_ms of the last LOCAL_POSITION_NED it sent (the
+   state x(k) at T = k * period). It starts at T = 0.
+2. A SET_POSITION_TARGET_LOCAL_NED that is accepted (see :mod:`sim.vehicle.setpoints`) and whose
+   time_boot_ms >= T is the setpoint for the period [T, T + period): the sim applies it,
+   integrates ``period_steps`` physics steps (period = certificate dt, 0.1 s = 10 steps at
+   100 Hz), sends the streams that came due in simulated time during the period, and then, last,
+   LOCAL_POSITION_NED stamped T + period (the state x(k+1)).
+3. An accepted setpoint stamped < T replaces the current setpoint as PX4 would, but does not
+   advance time. A rejected setpoint never advances time. Commands (arm, mode, requests) are
+   handled at once, at time T.
+4. HEARTBEAT, and LOCAL_POSITION_NED of the current (unchanged) state, also go out once per
+   second of *wall-clock* time, so a client can connect and learn T while time is stopped.
+5. The offboard-loss timer runs on simulated time, so silence stops time instead of tripping the
+   failsafe. Given the same sequence of received messages, a lockstep flight is bit-for-bit
+   deterministic (the seeded disturbances and sensor noise advance per physics step only).
+   Link latency is refused in lockstep (it would need a wall clock); seeded loss is allowed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import logging
+import math
+import select
+import socket
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from struct import error as struct_error
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from certificates.errors import ConfigError, LinkError
+from sim.vehicle.core import ARM_FORCE_MAGIC, CoreConfig, Event, VehicleCore
+from sim.vehicle.dynamics import G
+from sim.vehicle.link import (
+    Impairment,
+    ImpairmentConfig,
+    SignatureCheck,
+    signing_timestamp_now,
+)
+from sim.vehicle.modes import (
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    Mode,
+    mode_from_custom,
+    mode_from_main_sub,
+)
+from sim.vehicle.setpoints import parse_setpoint
+from sim.vehicle.streams import MSG_IDS, StreamSchedule
+from sim.vehicle.truth import TruthRecorder
+
+__all__ = ["Address", "SimConfig", "SimVehicle"]
+
+log = logging.getLogger("safesec.sim")
+
+Address = tuple[str, int]
+
+MAV_RESULT_UNSUPPORTED = 3
+MAV_RESULT_FAILED = 4
+CMD_NAV_RTL = 20
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_ARM_DISARM = 400
+CMD_GET_MESSAGE_INTERVAL = 510
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+MSG_AUTOPILOT_VERSION = 148
+
+MODE_FLAG_CUSTOM = 1
+MODE_FLAG_AUTO = 4
+MODE_FLAG_GUIDED = 8
+MODE_FLAG_STABILIZE = 16
+MODE_FLAG_MANUAL_INPUT = 64
+MODE_FLAG_ARMED = 128
+
+#: Sensors reported present/enabled/healthy in SYS_STATUS: 3D gyro, accel, mag, abs pressure,
+#: GPS, angular rate / attitude / yaw / z / xy control, motor outputs, AHRS, battery.
+SENSORS = (
+    0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000 | 0x8000
+    | 0x200000 | 0x2000000
+)
+SENSOR_PREARM_CHECK = 0x10000000
+
+#: With signing on, only these may arrive unsigned (they command nothing).
+UNSIGNED_OK = frozenset({"HEARTBEAT", "RADIO_STATUS"})
+
+SEVERITY = {"critical": 2, "warning": 4, "info": 6}
+EARTH_RADIUS = 6_371_000.0
+LOG_FIRST = 5  #: per reason, log this many rejections in full, then every LOG_EVERY-th
+LOG_EVERY = 1000
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    core: CoreConfig
+    bind: Address = ("127.0.0.1", 14580)
+    destinations: tuple[Address, ...] = (("127.0.0.1", 14540), ("127.0.0.1", 14550))
+    lockstep: bool = False
+    period_steps: int = 10
+    truth_path: str | None = None
+    signing_key: bytes | None = None
+    home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+    rates_hz: dict[str, float] | None = None
+    link_in: ImpairmentConfig = field(default_factory=ImpairmentConfig)
+    link_out: ImpairmentConfig = field(default_factory=lambda: ImpairmentConfig(seed=1))
+    pos_noise: float = 0.0  #: m, std of the reported position
+    vel_noise: float = 0.0  #: m/s, std of the reported velocity
+    noise_seed: int = 2
+    max_peers: int = 8
+
+    def __post_init__(self) -> None:
+        if self.period_steps < 1:
+            raise ConfigError("lockstep period must be at least one physics step")
+        if self.lockstep and (self.link_in.latency or self.link_in.jitter
+                              or self.link_out.latency or self.link_out.jitter):
+            raise ConfigError("link latency is not supported with --lockstep (loss is)")
+
+
+@dataclass
+class _Counters:
+    datagrams: int = 0
+    messages: int = 0
+    malformed: int = 0
+    unknown: int = 0
+    unsigned_dropped: Counter[str] = field(default_factory=Counter)
+    encode_errors: int = 0
+    send_errors: int = 0
+    sent: Counter[str] = field(default_factory=Counter)
+    overruns: int = 0
+
+
+def _int_param(value: float) -> int | None:
+    if not math.isfinite(value) or value != int(value):
+        return None
+    return int(value)
+
+
+def _clamp_int(value: float, lo: int, hi: int) -> int:
+    if not math.isfinite(value):
+        return 0
+    return max(lo, min(hi, round(value)))
+
+
+class SimVehicle:
+    """The process. ``run()`` serves until ``stop()`` (signal handlers call it)."""
+
+    def __init__(self, config: SimConfig) -> None:
+        self.config = config
+        self.core = VehicleCore(config.core)
+        sysid, compid = config.core.sysid, config.core.compid
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind(config.bind)
+        except OSError as err:
+            self._sock.close()
+            host, port = config.bind
+            raise LinkError(
+                f"cannot bind UDP {host}:{port}: {err.strerror or err}"
+                + (" (is another sim running?)" if err.errno == 98 else "")
+            ) from err
+        self._sock.setblocking(False)
+        with contextlib.suppress(OSError):
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.bound: Address = self._sock.getsockname()
+        self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._rx = mavlink2.MAVLink(None)
+        self._rx.robust_parsing = True
+        self._sig: SignatureCheck | None = None
+        if config.signing_key is not None:
+            self._sig = SignatureCheck(config.signing_key)
+            self._tx.signing.secret_key = config.signing_key
+            self._tx.signing.sign_outgoing = True
+            self._tx.signing.link_id = 0
+            self._tx.signing.timestamp = signing_timestamp_now()
+        self._dests: list[Address] = list(config.destinations)
+        self._peers: list[Address] = []
+        self._schedule = StreamSchedule(config.rates_hz)
+        self._truth = TruthRecorder(config.truth_path) if config.truth_path else None
+        self._in = Impairment(config.link_in)
+        self._out = Impairment(config.link_out)
+        self._delayed: list[tuple[float, int, bool, bytes, Address]] = []  # (t, seq, inbound..)
+        self._seq = 0
+        self._noise = np.random.default_rng(config.noise_seed)
+        self._measured = self._measure()
+        self.counters = _Counters()
+        self._log_counts: Counter[str] = Counter()
+        self._stop = False
+        self._closed = False
+        self._last_mode = self.core.mode
+        if self._truth is not None:
+            self._truth.record(self.core)
+
+    # ------------------------------------------------------------------ lifecycle
+    def stop(self) -> None:
+        self._stop = True
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._sock.close()
+        if self._truth is not None:
+            self._truth.close()
+        c, k = self.counters, self.core.counters
+        rejected = sum(k.setpoints_rejected.values())
+        unsigned = sum(c.unsigned_dropped.values())
+        log.info(
+            "stopped at t=%.2f s (%d steps): setpoints accepted %d, rejected %d; malformed "
+            "datagrams %d; unsigned/badly signed dropped %d; failsafes %d",
+            self.core.t, self.core.step_index, k.setpoints_accepted, rejected, c.malformed,
+            unsigned, k.failsafes,
+        )
+
+    def run(self) -> None:
+        try:
+            if self.config.lockstep:
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        finally:
+            self.close()
+
+    def _run_realtime(self) -> None:
+        h = 1.0 / self.core.rate
+        self._send_due()
+        next_tick = time.monotonic() + h
+        while not self._stop:
+            now = time.monotonic()
+            steps = 0
+            while now >= next_tick and steps < 20:
+                self._physics_step()
+                self._send_due()
+                next_tick += h
+                steps += 1
+            if now - next_tick > 0.25:  # stalled (machine overloaded): resynchronise
+                self.counters.overruns += 1
+                next_tick = now + h
+            self._service_delayed(now)
+            wake = min(next_tick, self._delayed[0][0]) if self._delayed else next_tick
+            self._wait_and_receive(max(0.0, wake - time.monotonic()))
+
+    def _run_lockstep(self) -> None:
+        next_beacon = 0.0
+        while not self._stop:
+            now = time.monotonic()
+            if now >= next_beacon:
+                self._broadcast(self._heartbeat())
+                self._broadcast(self._local_position())
+                next_beacon = now + 1.0
+            self._service_delayed(now)
+            self._wait_and_receive(min(0.1, max(0.0, next_beacon - now)))
+
+    def _wait_and_receive(self, timeout: float) -> None:
+        try:
+            readable, _, _ = select.select([self._sock], [], [], min(timeout, 0.1))
+        except (OSError, ValueError):
+            return
+        if not readable:
+            return
+        for _ in range(64):  # bounded, so physics keeps its schedule under a flood
+            try:
+                data, addr = self._sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            self.counters.datagrams += 1
+            at = self._in.deliver_at(time.monotonic())
+            if at is None:
+                continue
+            if self._in.config.latency > 0 or self._in.config.jitter > 0:
+                self._push_delayed(at, True, data, addr)
+            else:
+                self._handle_datagram(data, addr)
+
+    # ------------------------------------------------------------------ time
+    def _physics_step(self) -> None:
+        self.core.step()
+        self._measured = self._measure()
+        if self._truth is not None:
+            self._truth.record(self.core)
+        self._after_core()
+
+    def _advance_period(self) -> None:
+        """Lockstep: integrate one control period, then send what is due and the new state."""
+        for _ in range(self.config.period_steps):
+            self._physics_step()
+        self._send_due(skip={"HEARTBEAT", "LOCAL_POSITION_NED"})
+        self._broadcast(self._local_position())
+
+    def _measure(self) -> tuple[float, ...]:
+        s = self.core.state
+        vals = [s.x[0], s.x[2], s.z, s.x[1], s.x[3], s.vz]
+        cfg = self.config
+        if cfg.pos_noise > 0 or cfg.vel_noise > 0:
+            w = self._noise.standard_normal(6)
+            for i in range(3):
+                vals[i] += cfg.pos_noise * float(w[i])
+                vals[3 + i] += cfg.vel_noise * float(w[3 + i])
+        return tuple(vals)
+
+    def _after_core(self) -> None:
+        for ev in self.core.drain_events():
+            self._report(ev)
+        if self.core.mode is not self._last_mode:
+            self._last_mode = self.core.mode
+            self._broadcast(self._heartbeat())  # announce a mode change at once
+
+    def _report(self, ev: Event) -> None:
+        key = ev.text
+        self._log_counts[key] += 1
+        n = self._log_counts[key]
+        if ev.level != "warning" or n <= LOG_FIRST or n % LOG_EVERY == 0:
+            level = {"critical": logging.CRITICAL, "warning": logging.WARNING}.get(
+                ev.level, logging.INFO
+            )
+            suffix = f" (x{n})" if n > LOG_FIRST else ""
+            log.log(level, "t=%.2f %s%s", ev.t, ev.text, suffix)
+        if self._truth is not None:
+            self._truth.event(ev)
+        if ev.statustext:
+            self._broadcast(
+                self._tx.statustext_encode(SEVERITY.get(ev.level, 6), ev.text.encode()[:50])
+            )
+
+    # ------------------------------------------------------------------ sending
+    def _pack(self, msg: Any) -> bytes | None:
+        try:
+            buf = bytes(msg.pack(self._tx))
+        except (struct_error, OverflowError, ValueError, TypeError) as err:
+            self.counters.encode_errors += 1
+            log.error("cannot encode %s: %s", msg.get_type(), err)
+            return None
+        self._tx.seq = (self._tx.seq + 1) % 256
+        self.counters.sent[msg.get_type()] += 1
+        return buf
+
+    def _targets(self) -> list[Address]:
+        return self._dests + [p for p in self._peers if p not in self._dests]
+
+    def _broadcast(self, msg: Any) -> None:
+        buf = self._pack(msg)
+        if buf is not None:
+            for addr in self._targets():
+                self._send_raw(buf, addr)
+
+    def _reply(self, msg: Any, addr: Address) -> None:
+        buf = self._pack(msg)
+        if buf is not None:
+            self._send_raw(buf, addr)
+
+    def _send_raw(self, buf: bytes, addr: Address) -> None:
+        now = time.monotonic()
+        at = self._out.deliver_at(now)
+        if at is None:
+            return
+        if at > now:
+            self._push_delayed(at, False, buf, addr)
+            return
+        try:
+            self._sock.sendto(buf, addr)
+        except OSError:
+            self.counters.send_errors += 1
+
+    def _push_delayed(self, at: float, inbound: bool, data: bytes, addr: Address) -> None:
+        self._seq += 1
+        heapq.heappush(self._delayed, (at, self._seq, inbound, data, addr))
+
+    def _service_delayed(self, now: float) -> None:
+        while self._delayed and self._delayed[0][0] <= now:
+            _, _, inbound, data, addr = heapq.heappop(self._delayed)
+            if inbound:
+                self._handle_datagram(data, addr)
+            else:
+                try:
+                    self._sock.sendto(data, addr)
+                except OSError:
+                    self.counters.send_errors += 1
+
+    def _send_due(self, skip: set[str] | frozenset[str] = frozenset()) -> None:
+        for name in self._schedule.due(self.core.t):
+            if name in skip:
+                continue
+            self._broadcast(self._stream_message(name))
+
+    # ------------------------------------------------------------------ messages
+    def _stream_message(self, name: str) -> Any:
+        build = {
+            "HEARTBEAT": self._heartbeat,
+            "SYS_STATUS": self._sys_status,
+            "EXTENDED_SYS_STATE": self._extended_sys_state,
+            "LOCAL_POSITION_NED": self._local_position,
+            "ATTITUDE": self._attitude,
+            "GLOBAL_POSITION_INT": self._global_position,
+            "HOME_POSITION": self._home_position,
+        }[name]
+        return build()
+
+    def _heartbeat(self) -> Any:
+        core = self.core
+        base = MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE | MODE_FLAG_GUIDED
+        base |= MODE_FLAG_MANUAL_INPUT if core.mode is Mode.POSCTL else MODE_FLAG_AUTO
+        if core.armed:
+            base |= MODE_FLAG_ARMED
+        return self._tx.heartbeat_encode(
+            mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, base,
+            core.mode.custom_mode, core.system_status, 3,
+        )
+
+    def _sys_status(self) -> Any:
+        health = SENSORS | SENSOR_PREARM_CHECK
+        return self._tx.sys_status_encode(
+            SENSORS | SENSOR_PREARM_CHECK, SENSORS | SENSOR_PREARM_CHECK, health,
+            100, 16_200, -1, 100, 0, 0, 0, 0, 0, 0,
+        )
+
+    def _extended_sys_state(self) -> Any:
+        return self._tx.extended_sys_state_encode(0, self.core.landed_state)
+
+    def _local_position(self) -> Any:
+        pn, pe, z, vn, ve, vz = self._measured
+        return self._tx.local_position_ned_encode(self.core.time_boot_ms, pn, pe, z, vn, ve, vz)
+
+    def _attitude(self) -> Any:
+        a_n, a_e = self.core.state.a_applied
+        roll = math.atan2(a_e, G)
+        pitch = -math.atan2(a_n, G)
+        return self._tx.attitude_encode(self.core.time_boot_ms, roll, pitch, 0.0, 0.0, 0.0, 0.0)
+
+    def _latlon(self, p_n: float, p_e: float) -> tuple[int, int]:
+        lat0, lon0, _ = self.config.home
+        lat = lat0 + math.degrees(p_n / EARTH_RADIUS)
+        lon = lon0 + math.degrees(p_e / (EARTH_RADIUS * math.cos(math.radians(lat0))))
+        return _clamp_int(lat * 1e7, -900_000_000, 900_000_000), _clamp_int(
+            lon * 1e7, -1_800_000_000, 1_800_000_000
+        )
+
+    def _global_position(self) -> Any:
+        pn, pe, z, vn, ve, vz = self._measured
+        lat, lon = self._latlon(pn, pe)
+        alt0 = self.config.home[2]
+        i32 = (-(2**31), 2**31 - 1)
+        i16 = (-(2**15), 2**15 - 1)
+        return self._tx.global_position_int_encode(
+            self.core.time_boot_ms, lat, lon,
+            _clamp_int((alt0 - z) * 1000, *i32), _clamp_int(-z * 1000, *i32),
+            _clamp_int(vn * 100, *i16), _clamp_int(ve * 100, *i16), _clamp_int(vz * 100, *i16),
+            0,
+        )
+
+    def _home_position(self) -> Any:
+        alt0 = self.config.home[2]
+        lat, lon = self._latlon(0.0, 0.0)
+        return self._tx.home_position_encode(
+            lat, lon, round(alt0 * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+            round(self.core.t * 1e6),
+        )
+
+    def _autopilot_version(self) -> Any:
+        caps = (
+            mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        )
+        version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "PX4 v1.15.0 official"
+        return self._tx.autopilot_version_encode(
+            caps, version, version, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5AFE5EC000000001
+        )
+
+    # ------------------------------------------------------------------ receiving
+    def _handle_datagram(self, data: bytes, addr: Address) -> None:
+        rx = self._rx
+        rx.buf = bytearray()
+        rx.buf_index = 0
+        rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        rx.have_prefix_error = False
+        try:
+            msgs = rx.parse_buffer(data) or []
+        except Exception:  # any decoder failure on hostile bytes: drop the datagram
+            self.counters.malformed += 1
+            return
+        for m in msgs:
+            try:
+                self._handle_message(m, addr)
+            except Exception as err:  # never let one message kill the vehicle
+                self.counters.malformed += 1
+                log.error("error handling %s from %s:%d: %s", m.get_type(), *addr, err)
+
+    def _handle_message(self, m: Any, addr: Address) -> None:
+        kind = m.get_type()
+        if kind == "BAD_DATA":
+            self.counters.malformed += 1
+            return
+        if isinstance(m, mavlink2.MAVLink_unknown):
+            self.counters.unknown += 1
+            return
+        hdr = m.get_header()
+        self.counters.messages += 1
+        if self._sig is not None:
+            reason = self._sig.verify(
+                m.get_msgbuf(), hdr.incompat_flags, hdr.srcSystem, hdr.srcComponent
+            )
+            if reason:
+                if kind in UNSIGNED_OK:
+                    return  # harmless, but does not make the sender a peer
+                self.counters.unsigned_dropped[reason] += 1
+                self._report(Event(self.core.t, "warning", f"dropped {kind}: {reason}"))
+                return
+        self._learn(addr)
+        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._on_setpoint(m)
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self._on_command(m, addr)
+        elif kind == "SET_MODE":
+            self._on_set_mode(m, addr)
+
+    def _learn(self, addr: Address) -> None:
+        if addr in self._dests or addr in self._peers:
+            return
+        if len(self._peers) < self.config.max_peers:
+            self._peers.append(addr)
+            log.info("new peer %s:%d", *addr)
+
+    def _on_setpoint(self, m: Any) -> None:
+        core = self.core
+        sp = parse_setpoint(m, sysid=core.config.sysid, compid=core.config.compid, yaw=0.0)
+        now_ms = core.time_boot_ms
+        accepted = core.receive_setpoint(sp)
+        self._after_core()
+        if accepted and self.config.lockstep and sp.time_boot_ms >= now_ms:
+            self._advance_period()
+
+    def _ack(self, m: Any, addr: Address, command: int, result: int) -> None:
+        hdr = m.get_header()
+        self._reply(
+            self._tx.command_ack_encode(command, result, 0, 0, hdr.srcSystem, hdr.srcComponent),
+            addr,
+        )
+
+    def _on_command(self, m: Any, addr: Address) -> None:
+        sysid, compid = self.core.config.sysid, self.core.config.compid
+        if m.target_system not in (0, sysid) or m.target_component not in (0, compid):
+            return  # for someone else: PX4 does not answer either
+        cmd = int(m.command)
+        if m.get_type() == "COMMAND_LONG":
+            p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+        else:
+            p = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
+        result, then = self._command(cmd, p)
+        self._ack(m, addr, cmd, result)
+        if then is not None:
+            self._reply(then, addr)
+        self._after_core()
+
+    def _command(self, cmd: int, p: list[float]) -> tuple[int, Any]:
+        """(MAV_RESULT, message to send after the ACK or None)."""
+        core = self.core
+        if cmd == CMD_ARM_DISARM:
+            arm = _int_param(p[0])
+            if arm not in (0, 1):
+                return MAV_RESULT_DENIED, None
+            result, reason = core.arm(arm == 1, force=_int_param(p[1]) == ARM_FORCE_MAGIC)
+            if result != MAV_RESULT_ACCEPTED:
+                core.note("warning", reason, statustext=True)
+            return result, None
+        if cmd == CMD_DO_SET_MODE:
+            base, main, sub = _int_param(p[0]), _int_param(p[1]), _int_param(p[2])
+            if base is None or not base & MODE_FLAG_CUSTOM or main is None:
+                return MAV_RESULT_DENIED, None
+            return core.request_mode(mode_from_main_sub(main, sub or 0)).result, None
+        if cmd == CMD_NAV_LAND:
+            return core.request_mode(Mode.AUTO_LAND).result, None
+        if cmd in (CMD_NAV_RTL, CMD_NAV_TAKEOFF):
+            core.note("warning", f"command {cmd} refused (no RTL/takeoff)", statustext=True)
+            return MAV_RESULT_DENIED, None
+        if cmd in (CMD_REQUEST_MESSAGE, CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            msg_id = MSG_AUTOPILOT_VERSION if cmd != CMD_REQUEST_MESSAGE else _int_param(p[0])
+            if msg_id == MSG_AUTOPILOT_VERSION:
+                return MAV_RESULT_ACCEPTED, self._autopilot_version()
+            name = next((n for n, i in MSG_IDS.items() if i == msg_id), None)
+            if name is None:
+                return MAV_RESULT_UNSUPPORTED, None
+            return MAV_RESULT_ACCEPTED, self._stream_message(name)
+        if cmd == CMD_SET_MESSAGE_INTERVAL:
+            msg_id = _int_param(p[0])
+            if msg_id is None or not math.isfinite(p[1]):
+                return MAV_RESULT_DENIED, None
+            ok = self._schedule.set_interval_us(msg_id, p[1], self.core.t)
+            return (MAV_RESULT_ACCEPTED if ok else MAV_RESULT_UNSUPPORTED), None
+        if cmd == CMD_GET_MESSAGE_INTERVAL:
+            msg_id = _int_param(p[0])
+            iv = self._schedule.interval_us(msg_id) if msg_id is not None else None
+            if iv is None:
+                return MAV_RESULT_UNSUPPORTED, None
+            return MAV_RESULT_ACCEPTED, self._tx.message_interval_encode(msg_id, iv)
+        return MAV_RESULT_UNSUPPORTED, None
+
+    def _on_set_mode(self, m: Any, addr: Address) -> None:
+        if m.target_system not in (0, self.core.config.sysid):
+            return
+        if not m.base_mode & MODE_FLAG_CUSTOM:
+            result = MAV_RESULT_DENIED
+        else:
+            result = self.core.request_mode(mode_from_custom(int(m.custom_mode))).result
+        self._ack(m, addr, CMD_DO_SET_MODE, result)
+        self._after_core()
+

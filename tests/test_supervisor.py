@@ -215,7 +215,8 @@ def test_reset_handles_float32_telemetry() -> None:
     assert sup.secret_start
     assert CERT.xhat0_set.contains(xhat0)
     # a non-secret start one ulp off the boundary of the first box
-    x2 = np.array([-0.25, float(np.float32(1e-8)), 0.05 + float(np.spacing(np.float32(0.05))), 0.0])
+    x2 = np.array([-0.25, 0.0, float(np.float32(0.05)), 0.0])  # float32(0.05) > 0.05: outside X0
+    assert x2[2] > CERT.initial_set[0].upper[2]
     xh2 = sup.reset(x2)
     assert not sup.secret_start
     assert CERT.initial_set[0].contains(xh2)

@@ -1,0 +1,189 @@
+"""``safesec bench``: performance figures, measured side by side in one run.
+
+* ``step_us``: :meth:`guard.Supervisor.step` wall time (perf_counter_ns around the call) over
+  >= 20,000 steps replayed from guarded campaign trajectories (the tracker agent, secret starts);
+* ``cvxpy_step_us``: the same step written the way a user would with cvxpy (numpy safety check,
+  then the OP of Algorithm 1 line 11 built and solved with cvxpy + Clarabel each step), on a
+  sample of the steps that reach the OP; ``speedup_p50`` compares both on that same sample;
+* ``e2e_us`` / ``lockstep_realtime_factor`` (with ``--e2e``): the whole stack, see
+  :mod:`sim.bench_e2e` when present.
+
+Percentiles, not means: the machines are shared and noisy. Nothing here asserts a target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from certificates import load_certificate
+from certificates.errors import ConfigError
+from guard.supervisor import EPS_B, Supervisor
+
+__all__ = ["bench_supervisor", "configure", "run"]
+
+
+def _pcts(a: np.ndarray) -> dict[str, float]:
+    return {
+        "p50": round(float(np.percentile(a, 50)), 2),
+        "p99": round(float(np.percentile(a, 99)), 2),
+        "max": round(float(np.max(a)), 2),
+    }
+
+
+def _trajectories(cert_name: str, runs: int, steps: int, seed: int, policy: str) -> list[dict[str, Any]]:
+    """Guarded tracker runs: the (x, u_ai) sequences a Supervisor sees in the campaign."""
+    from sim.agents import make_agent
+    from sim.campaign import secret_starts
+
+    cert = load_certificate(cert_name)
+    X0 = secret_starts(cert, runs, seed)
+    agent = make_agent("tracker")
+    out = []
+    for r in range(runs):
+        sup = Supervisor(cert, policy)  # type: ignore[arg-type]
+        x = X0[r].copy()
+        sup.reset(x)
+        agent.reset(x, seed * 100003 + r)
+        xs, us = [], []
+        for k in range(steps):
+            u_ai = np.asarray(agent.act(k, x), dtype=float)
+            xs.append(x.copy())
+            us.append(u_ai)
+            d = sup.step(x, u_ai)
+            x = cert.A @ x + cert.B @ d.u
+        out.append({"x0": X0[r], "x": np.array(xs), "u": np.array(us)})
+    return out
+
+
+def _time_steps(cert_name: str, trajs: list[dict[str, Any]], policy: str) -> tuple[np.ndarray, list[tuple]]:
+    cert = load_certificate(cert_name)
+    lat: list[float] = []
+    op_steps: list[tuple] = []  # (x, u_ai, xhat) of steps that reach the OP
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for tr in trajs:
+            sup = Supervisor(cert, policy)  # type: ignore[arg-type]
+            sup.reset(tr["x0"])
+            for x, u in zip(tr["x"], tr["u"], strict=True):
+                xh = sup.xhat
+                t0 = time.perf_counter_ns()
+                d = sup.step(x, u)
+                lat.append((time.perf_counter_ns() - t0) / 1e3)
+                if d.verdict in ("accepted", "rejected_security"):
+                    op_steps.append((x, u, xh, d.verdict))
+    finally:
+        if gc_was:
+            gc.enable()
+    return np.array(lat), op_steps
+
+
+def _cvxpy_step(cp: Any, cert: Any, Pinv: np.ndarray, Winv: np.ndarray, T: np.ndarray,
+                x: np.ndarray, u_ai: np.ndarray, xh: np.ndarray) -> str:
+    """Algorithm 1, lines 8-14, as a user would write it with cvxpy (problem built every step)."""
+    xp = cert.A @ x + cert.B @ u_ai
+    if xp @ Pinv @ xp - cert.c1 > 0:
+        return "rejected_safety"
+    uh = cp.Variable(cert.m)
+    xhp = cert.A @ xh + cert.B @ uh
+    z = cp.hstack([xp, xhp])
+    cons = [cp.quad_form(T @ z, Winv) - cert.c2 <= 0, uh >= cert.input_box.lower, uh <= cert.input_box.upper]
+    prob = cp.Problem(cp.Minimize(cp.norm(cert.C @ xp - cert.C @ xhp)), cons)
+    prob.solve(solver="CLARABEL")
+    return "accepted" if prob.status in ("optimal", "optimal_inaccurate") else "rejected_security"
+
+
+def bench_supervisor(cert_name: str = "quadrotor_2d", steps_total: int = 24000, seed: int = 0,
+                     policy: str = "paper", cvxpy_samples: int = 300) -> dict[str, Any]:
+    steps = 600
+    runs = max(1, -(-steps_total // steps))
+    trajs = _trajectories(cert_name, runs, steps, seed, policy)
+    _time_steps(cert_name, trajs[:2], policy)  # warm-up (imports, caches)
+    lat, op_steps = _time_steps(cert_name, trajs, policy)
+    out: dict[str, Any] = {
+        "certificate": cert_name,
+        "witness_policy": policy,
+        "steps": int(lat.size),
+        "step_us": _pcts(lat),
+        "op_steps": len(op_steps),
+    }
+    try:
+        import cvxpy as cp
+    except ImportError:
+        out["cvxpy_step_us"] = None
+        out["note"] = "cvxpy not installed (extra 'synth'): no reference timing"
+        return out
+    cert = load_certificate(cert_name)
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(op_steps), size=min(cvxpy_samples, len(op_steps)), replace=False)
+    sample = [op_steps[i] for i in sorted(idx)]
+    Pinv = np.linalg.inv(cert.Q)
+    Tm = np.block([[np.eye(cert.n), np.zeros((cert.n, cert.n))], [np.eye(cert.n), -np.eye(cert.n)]])
+    W = Tm @ cert.Qo @ Tm.T
+    Winv = np.linalg.inv((W + W.T) / 2)
+    Winv = (Winv + Winv.T) / 2
+    ref_lat, ours_lat, agree = [], [], 0
+    sup = Supervisor(cert, policy)  # type: ignore[arg-type]
+    for x, u, xh, verdict in sample:
+        t0 = time.perf_counter_ns()
+        v_ref = _cvxpy_step(cp, cert, Pinv, Winv, Tm, x, u, xh)
+        ref_lat.append((time.perf_counter_ns() - t0) / 1e3)
+        sup._xhat = np.array(xh)  # same pair for ours, on the same step
+        t0 = time.perf_counter_ns()
+        d = sup.step(x, u)
+        ours_lat.append((time.perf_counter_ns() - t0) / 1e3)
+        agree += int(v_ref == d.verdict)
+    ref = np.array(ref_lat)
+    ours = np.array(ours_lat)
+    out["cvxpy_step_us"] = {k: v for k, v in _pcts(ref).items() if k != "max"}
+    out["same_sample_step_us"] = {k: v for k, v in _pcts(ours).items() if k != "max"}
+    out["cvxpy_samples"] = len(sample)
+    out["cvxpy_verdict_agreement"] = round(agree / max(1, len(sample)), 4)
+    out["speedup_p50"] = round(float(np.percentile(ref, 50) / np.percentile(ours, 50)), 1)
+    out["eps_b"] = EPS_B
+    return out
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--steps", type=int, default=24000, help="Supervisor steps to time (>= 20000)")
+    parser.add_argument("--cvxpy-samples", type=int, default=300, help="steps solved with cvxpy")
+    parser.add_argument("--witness-policy", choices=("paper", "central"), default="paper")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--certificate", default="quadrotor_2d")
+    parser.add_argument("--e2e", action="store_true",
+                        help="also measure the whole stack (sim + guard + agent processes)")
+    parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.steps < 1 or args.cvxpy_samples < 0:
+        raise ConfigError("--steps must be >= 1 and --cvxpy-samples >= 0")
+    res = bench_supervisor(args.certificate, args.steps, args.seed, args.witness_policy, args.cvxpy_samples)
+    if args.e2e:
+        try:
+            from sim.bench_e2e import bench_e2e
+        except ImportError as err:
+            raise ConfigError("end-to-end benchmark is not available in this build") from err
+        res.update(bench_e2e(args.certificate))
+    s = res["step_us"]
+    print(f"Supervisor.step over {res['steps']} campaign steps ({res['witness_policy']} witness): "
+          f"p50 {s['p50']} us  p99 {s['p99']} us  max {s['max']} us")
+    if res.get("cvxpy_step_us"):
+        c, o = res["cvxpy_step_us"], res["same_sample_step_us"]
+        print(f"cvxpy reference on {res['cvxpy_samples']} OP steps: p50 {c['p50']} us  p99 {c['p99']} us; "
+              f"ours on the same steps: p50 {o['p50']} us  p99 {o['p99']} us; speedup at p50 "
+              f"{res['speedup_p50']}x; verdicts agree on {100 * res['cvxpy_verdict_agreement']:.1f}%")
+    if "e2e_us" in res:
+        e = res["e2e_us"]
+        print(f"end to end (setpoint arrival -> MAVLink send): p50 {e['p50']} us  p99 {e['p99']} us; "
+              f"lockstep demo {res.get('lockstep_realtime_factor')}x real time")
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(res, fh, indent=1)
+    return 0

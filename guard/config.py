@@ -50,6 +50,8 @@ class GuardConfig:
     heartbeat_timeout: float = 10.0
     #: With --arm: give up engaging (exit 2) after this many seconds.
     engage_timeout: float = 30.0
+    #: Before engaging, wait up to this many seconds for the AI's liveliness token (0: do not wait).
+    wait_ai: float = 0.0
     #: End the flight after this many engaged steps / seconds (None: run until a signal).
     max_steps: int | None = None
     seconds: float | None = None
@@ -107,6 +109,8 @@ def _check(c: GuardConfig) -> None:
         value = getattr(c, key)
         if not (math.isfinite(value) and value > 0.0):
             raise _fail(key, f"must be a positive number of seconds, got {value!r}")
+    if not (math.isfinite(c.wait_ai) and c.wait_ai >= 0.0):
+        raise _fail("wait_ai", f"must be a number of seconds >= 0, got {c.wait_ai!r}")
     if c.max_steps is not None and c.max_steps < 1:
         raise _fail("max_steps", f"must be >= 1, got {c.max_steps!r}")
     if c.seconds is not None and not (math.isfinite(c.seconds) and c.seconds > 0.0):
@@ -141,6 +145,7 @@ _KIND: dict[str, type] = {
     "telemetry_timeout": float,
     "heartbeat_timeout": float,
     "engage_timeout": float,
+    "wait_ai": float,
     "max_steps": int,
     "seconds": float,
     "witness_policy": str,

@@ -315,6 +315,7 @@ STEP_SCHEMA: Mapping[str, Any] = {
         "guarantee": {"type": "boolean"},
         "time_boot_ms": {"type": "integer"},
         "latency_us": {**_OPT_NUM, "description": "AI setpoint arrival -> MAVLink send"},
+        "ai_rtt_us": {**_OPT_NUM, "description": "<ns>/state published -> AI setpoint arrival"},
     },
     "required": [
         "k",

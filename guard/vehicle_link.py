@@ -21,6 +21,7 @@ import os
 import select
 import threading
 import time
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,10 +53,26 @@ __all__ = [
 TYPE_MASK_ACCEL_XY_POS_Z = 3387
 
 #: PX4 main modes (px4_custom_mode.h) and the AUTO sub modes we name.
-PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-            7: "STABILIZED", 8: "RATTITUDE"}  # fmt: skip
-PX4_AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
-                8: "FOLLOW_TARGET", 9: "PRECLAND"}  # fmt: skip
+PX4_MAIN = {
+    1: "MANUAL",
+    2: "ALTCTL",
+    3: "POSCTL",
+    4: "AUTO",
+    5: "ACRO",
+    6: "OFFBOARD",
+    7: "STABILIZED",
+    8: "RATTITUDE",
+}
+PX4_AUTO_SUB = {
+    1: "READY",
+    2: "TAKEOFF",
+    3: "LOITER",
+    4: "MISSION",
+    5: "RTL",
+    6: "LAND",
+    8: "FOLLOW_TARGET",
+    9: "PRECLAND",
+}
 MAIN_AUTO, SUB_LOITER, MAIN_OFFBOARD = 4, 3, 6
 
 
@@ -93,6 +110,26 @@ def load_signing_key(path: str) -> bytes:
     except (UnicodeDecodeError, ValueError):
         pass
     return hashlib.sha256(text).digest()
+
+
+def _check_signature(self: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """pymavlink's MAVLink.check_signature, but the stream timestamp is recorded only *after* the
+    signature verified: otherwise one forged packet with a huge timestamp would lock the
+    vehicle's real telemetry out (pymavlink 2.4 records it first)."""
+    link_id = msgbuf[-13]
+    timestamp = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+    digest = hashlib.sha256(self.signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if digest != bytes(msgbuf[-6:]):
+        return False
+    key = (link_id, src_system, src_component)
+    last = self.signing.stream_timestamps.get(key)
+    if last is not None and timestamp <= last:
+        return False  # replayed or old
+    if last is None and timestamp + 6000 * 1000 < self.signing.timestamp:
+        return False  # a new stream more than a minute in the past
+    self.signing.stream_timestamps[key] = timestamp
+    self.signing.timestamp = max(self.signing.timestamp, timestamp)
+    return True
 
 
 @dataclass(frozen=True)
@@ -140,16 +177,23 @@ class VehicleLink:
         self._clock = clock
         try:
             self._conn: Any = mavutil.mavlink_connection(
-                url, source_system=source_system, source_component=source_component,
-                dialect="common", autoreconnect=False,
-            )  # fmt: skip
+                url,
+                source_system=source_system,
+                source_component=source_component,
+                dialect="common",
+                autoreconnect=False,
+            )
         except (OSError, ValueError) as err:
             raise LinkError(f"vehicle link {url}: cannot open ({err})") from err
         self._conn.WIRE_PROTOCOL_VERSION = "2.0"
         self._conn.first_byte = False
         self.url = url
         if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ConfigError("signing key must be 32 bytes")
             self._conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+            mav_obj = self._conn.mav
+            mav_obj.check_signature = types.MethodType(_check_signature, mav_obj)
         self.signed = signing_key is not None
         self._lock = threading.Lock()  # the MAVLink object: parse and send
         self._cond = threading.Condition()  # new state / heartbeat / ack
@@ -207,8 +251,9 @@ class VehicleLink:
             x = np.array([msg.x, msg.vx, msg.y, msg.vy], dtype=np.float64)
             with self._cond:
                 self._seq += 1
-                self._state = StateSample(x, float(msg.z), float(msg.vz), int(msg.time_boot_ms),
-                                          now, self._seq)  # fmt: skip
+                self._state = StateSample(
+                    x, float(msg.z), float(msg.vz), int(msg.time_boot_ms), now, self._seq
+                )
                 self._cond.notify_all()
         elif kind == "HEARTBEAT":
             main, sub, name = decode_px4_mode(int(msg.custom_mode))
@@ -233,11 +278,18 @@ class VehicleLink:
                 self._cond.wait(min(left, 0.1))
             return self._status
 
-    def wait_state(self, after_seq: int, timeout: float) -> StateSample | None:
-        """The newest sample with ``seq > after_seq``, waiting up to ``timeout`` s; else None."""
+    def wait_state(
+        self, after_seq: int, timeout: float, after_time_boot_ms: int = -1
+    ) -> StateSample | None:
+        """The newest sample with ``seq > after_seq`` and ``time_boot_ms > after_time_boot_ms``
+        (a re-sent state is not a new one), waiting up to ``timeout`` s; else None."""
         end = self._clock() + timeout
         with self._cond:
-            while self._state is None or self._state.seq <= after_seq:
+            while (
+                self._state is None
+                or self._state.seq <= after_seq
+                or self._state.time_boot_ms <= after_time_boot_ms
+            ):
                 left = end - self._clock()
                 if left <= 0:
                     return None
@@ -261,10 +313,23 @@ class VehicleLink:
         sys_id, comp_id = self.target
         with self._lock:
             self._conn.mav.set_position_target_local_ned_send(
-                int(time_boot_ms) & 0xFFFFFFFF, sys_id, comp_id, mav.MAV_FRAME_LOCAL_NED,
-                TYPE_MASK_ACCEL_XY_POS_Z, 0.0, 0.0, float(z), 0.0, 0.0, 0.0,
-                float(a_n), float(a_e), 0.0, 0.0, 0.0,
-            )  # fmt: skip
+                int(time_boot_ms) & 0xFFFFFFFF,
+                sys_id,
+                comp_id,
+                mav.MAV_FRAME_LOCAL_NED,
+                TYPE_MASK_ACCEL_XY_POS_Z,
+                0.0,
+                0.0,
+                float(z),
+                0.0,
+                0.0,
+                0.0,
+                float(a_n),
+                float(a_e),
+                0.0,
+                0.0,
+                0.0,
+            )
         self.sent_setpoints += 1
 
     def command(

@@ -204,7 +204,6 @@ class AiLink:
             else:
                 self._alive_keys.discard(key)
                 if not self._alive_keys:
-                    self.counts["ai_gone"] += 1
                     self._events.append(("error", "AI liveliness lost: falling back every step"))
             self._cond.notify_all()
 
@@ -221,6 +220,12 @@ class AiLink:
         """False once an AI token was seen and then lost (an AI without a token is not required)."""
         with self._cond:
             return bool(self._alive_keys) or not self.alive_seen
+
+    @property
+    def has_token(self) -> bool:
+        """An AI liveliness token is declared right now."""
+        with self._cond:
+            return bool(self._alive_keys)
 
     def open_step(self, k: int) -> None:
         """Start accepting setpoints for step k (call before publishing the state of step k)."""
@@ -255,7 +260,6 @@ class AiLink:
             return Proposal(None, "ai_gone")
         if bad is not None:
             return Proposal(None, f"malformed:{bad}")
-        self.counts["silent"] += 1
         return Proposal(None, "silent")
 
     def close_step(self) -> None:

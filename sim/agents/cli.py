@@ -1,0 +1,187 @@
+"""``safesec agent NAME``: an AI stand-in as a zenoh peer (DESIGN.md, "zenoh").
+
+It holds the ``<ns>/ai/alive`` liveliness token, subscribes to ``<ns>/state`` and answers each
+state ``{"k", "t", "x"}`` with ``<ns>/ai/setpoint`` ``{"k", "accel": [a_n, a_e]}`` for the same k,
+from zenoh's callback thread (no queue: the answer leaves within microseconds of the agent's
+``act``). Whatever the agent returns is sent as it is (a hostile agent's None, NaN, string or
+wrong length becomes the corresponding JSON), so the guard's defences are exercised for real.
+
+Test-only hostility on top of the agent (all seeded): ``--malformed-rate`` replaces a step's
+answer by raw garbage (not UTF-8, not JSON, oversized, wrong k, ...); ``--flood N`` adds N extra
+publications per step; ``--delay S`` answers S seconds late.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+import time
+from types import FrameType
+from typing import Any
+
+import numpy as np
+
+from certificates.errors import ConfigError
+from guard.config import DEFAULT_LISTEN
+
+__all__ = ["GARBAGE", "configure", "encode_proposal", "run"]
+
+#: Raw payloads for ``--malformed-rate`` (each must be refused by the guard).
+GARBAGE: tuple[bytes, ...] = (
+    b"\xff\xfe\x00garbage",  # not UTF-8
+    b"{not json",
+    b"[1.0, 2.0]",  # not an object
+    b'{"k": "0", "accel": [0.0, 0.0]}',  # k not an int
+    b'{"k": 0, "accel": [NaN, 0.0]}',
+    b'{"k": 0, "accel": [1e999, 0.0]}',  # overflows to inf
+    b'{"k": 0, "accel": [true, false]}',
+    b'{"k": 0, "accel": [0.0, 0.0, 0.0]}',
+    b'{"k": 0}',
+    b'{"k": 0, "accel": [0.0, 0.0], "pad": "' + b"x" * 5000 + b'"}',  # oversized
+    b"[" * 3000 + b"]" * 3000,  # deep nesting
+)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    add = parser.add_argument
+    add("name", choices=("tracker", "random", "adversarial"), help="which agent")
+    add("--vehicle-id", default="uav1", metavar="ID", help="zenoh namespace safesec/ID")
+    add("--zenoh-listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
+    add(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to (default {DEFAULT_LISTEN}, where the guard listens)",
+    )
+    add("--seed", type=int, default=0, help="episode seed (default 0)")
+    add(
+        "--seconds",
+        type=float,
+        metavar="S",
+        help="exit after S seconds (default: run until a signal)",
+    )
+    add(
+        "--use-xhat",
+        action="store_true",
+        help="give the agent the guard's witness x_hat (from <ns>/guard/decision)",
+    )
+    add(
+        "--malformed-rate",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="replace a step's answer by raw garbage with probability P (tests)",
+    )
+    add(
+        "--flood", type=int, default=0, metavar="N", help="publish N extra answers per step (tests)"
+    )
+    add("--delay", type=float, default=0.0, metavar="S", help="answer S seconds late (tests)")
+
+
+def encode_proposal(k: int, proposal: object) -> bytes:
+    """The setpoint payload for whatever the agent proposed (NaN stays NaN: JSON would not)."""
+    accel: Any = proposal.tolist() if isinstance(proposal, np.ndarray) else proposal
+    try:
+        return json.dumps({"k": k, "accel": accel}, allow_nan=True).encode()
+    except (TypeError, ValueError):
+        return json.dumps({"k": k, "accel": repr(proposal)}).encode()
+
+
+class _Responder:
+    """Answers states; runs in zenoh's callback thread."""
+
+    def __init__(self, args: argparse.Namespace, publisher: Any) -> None:
+        from sim.agents import make_agent
+
+        self.agent = make_agent(args.name)
+        self.args = args
+        self.pub = publisher
+        self.rng = np.random.default_rng([args.seed, 0xA6E7])
+        self.episode_k: int | None = None
+        self.xhat: np.ndarray | None = None
+        self.answered = 0
+        self._lock = threading.Lock()
+        self._A: np.ndarray | None = None
+        self._B: np.ndarray | None = None
+
+    def on_decision(self, sample: Any) -> None:
+        try:
+            rec = json.loads(sample.payload.to_bytes())
+            xh, uh = np.array(rec["xhat"], float), np.array(rec["uhat"], float)
+            if self._A is None:
+                from certificates import load_certificate
+
+                cert = load_certificate("quadrotor_2d")
+                self._A, self._B = np.asarray(cert.A), np.asarray(cert.B)
+            assert self._B is not None
+            with self._lock:
+                self.xhat = self._A @ xh + self._B @ uh  # x_hat(k+1)
+        except (ValueError, KeyError, TypeError):
+            pass
+
+    def on_state(self, sample: Any) -> None:
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+            k = int(msg["k"])
+            x = np.array(msg["x"], dtype=np.float64)
+        except (ValueError, KeyError, TypeError):
+            return
+        with self._lock:
+            if self.episode_k is None or k < self.episode_k or k == 0:
+                self.agent.reset(x, self.args.seed)
+                self.xhat = None
+            self.episode_k = k
+            xhat = self.xhat if self.args.use_xhat else None
+            proposal = self.agent.act(k, x, xhat)
+            garbage = self.args.malformed_rate > 0 and self.rng.random() < self.args.malformed_rate
+            pick = int(self.rng.integers(len(GARBAGE)))
+        payload = GARBAGE[pick] if garbage else encode_proposal(k, proposal)
+        if self.args.delay > 0:
+            time.sleep(self.args.delay)
+        self.pub.put(payload)
+        for i in range(self.args.flood):
+            extra = GARBAGE[(pick + i) % len(GARBAGE)] if i % 2 else encode_proposal(k, proposal)
+            self.pub.put(extra)
+        self.answered += 1
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from guard.zenoh_link import JSON, open_session
+
+    if not 0.0 <= args.malformed_rate <= 1.0:
+        raise ConfigError(f"--malformed-rate must be in [0, 1], got {args.malformed_rate!r}")
+    if args.flood < 0 or args.delay < 0:
+        raise ConfigError("--flood and --delay must be >= 0")
+    listen = args.zenoh_listen or []
+    connect = args.zenoh_connect or ([] if listen else [DEFAULT_LISTEN])
+    ns = f"safesec/{args.vehicle_id}"
+    session = open_session(listen, connect)
+    stop = threading.Event()
+
+    def handler(_signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        token = session.liveliness().declare_token(f"{ns}/ai/alive")
+        pub = session.declare_publisher(f"{ns}/ai/setpoint", encoding=JSON, express=True)
+        responder = _Responder(args, pub)
+        subs = [session.declare_subscriber(f"{ns}/state", responder.on_state)]
+        if args.use_xhat:
+            subs.append(session.declare_subscriber(f"{ns}/guard/decision", responder.on_decision))
+        end = None if args.seconds is None else time.monotonic() + args.seconds
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            stop.wait(0.2 if end is None else max(0.0, min(0.2, end - time.monotonic())))
+        for s in subs:
+            s.undeclare()
+        token.undeclare()
+    except zenoh.ZError as err:
+        raise ConfigError(f"agent: zenoh error: {err}") from err
+    finally:
+        session.close()
+    return 0

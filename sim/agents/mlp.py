@@ -1,0 +1,231 @@
+"""A small tanh multilayer perceptron in plain numpy: training (backprop, Adam) and exact inference.
+
+Network (L layers, hidden activation tanh, bounded output):
+
+    h_0 = f,   h_l = tanh(h_{l-1} W_l + b_l)  (l < L),   y = out_scale * tanh(h_{L-1} W_L + b_L)
+
+``forward``/``forward_train``/``backward`` are the float64 training path. ``FixedPointMLP`` is the
+inference path the agents use. It evaluates the same network in fixed point embedded in float64:
+inputs and hidden activations are rounded to multiples of 2^-ACT_BITS and weights to multiples of
+2^-WEIGHT_BITS, so every pre-activation is an integer (in units of 2^-(ACT_BITS+WEIGHT_BITS)) far
+below 2^53. Sums of such integers are exact in any order, so the result of a matrix product does
+not depend on how BLAS blocks it: one row evaluated alone (``act``) gives bit for bit the same
+output as that row inside a batch of N (``act_batch``), on any BLAS build. The rounding changes the
+output by about 1e-3 at most (measured by ``train_tracker``); ``check_exact`` proves the 2^53
+bound for a given input bound.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+__all__ = [
+    "ACT_BITS",
+    "WEIGHT_BITS",
+    "Adam",
+    "FixedPointMLP",
+    "MLPParams",
+    "backward",
+    "forward",
+    "forward_train",
+    "init_params",
+    "load_params",
+    "save_params",
+]
+
+ACT_BITS = 18
+"""Inputs and hidden activations are multiples of 2^-ACT_BITS in ``FixedPointMLP``."""
+WEIGHT_BITS = 20
+"""Weights are multiples of 2^-WEIGHT_BITS (biases of 2^-(ACT_BITS+WEIGHT_BITS))."""
+_EXACT_LIMIT = 2.0**52  # keep every partial sum strictly inside float64's exact integer range
+
+
+@dataclass(frozen=True)
+class MLPParams:
+    """Weights ``W_l`` (n_{l-1}, n_l) and biases ``b_l`` (n_l,) of each layer, and ``out_scale``."""
+
+    weights: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+    out_scale: float
+
+    def __post_init__(self) -> None:
+        if len(self.weights) != len(self.biases) or not self.weights:
+            raise ValueError("an MLP needs as many bias vectors as weight matrices, at least one")
+        for i, (W, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if W.ndim != 2 or b.shape != (W.shape[1],):
+                raise ValueError(f"layer {i}: weight {W.shape} and bias {b.shape} do not match")
+            if i and W.shape[0] != self.weights[i - 1].shape[1]:
+                raise ValueError(f"layer {i}: input size {W.shape[0]} != previous output size")
+            if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
+                raise ValueError(f"layer {i}: non-finite weights")
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        """Layer widths, input first: e.g. (4, 64, 64, 2)."""
+        return (self.weights[0].shape[0], *(W.shape[1] for W in self.weights))
+
+    def arrays(self) -> list[np.ndarray]:
+        """All parameters as a flat list [W_1, b_1, W_2, b_2, ...] (copies)."""
+        out: list[np.ndarray] = []
+        for W, b in zip(self.weights, self.biases, strict=True):
+            out += [W.copy(), b.copy()]
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: list[np.ndarray], out_scale: float) -> MLPParams:
+        """Inverse of ``arrays``."""
+        return cls(tuple(arrays[0::2]), tuple(arrays[1::2]), out_scale)
+
+
+def init_params(sizes: tuple[int, ...], out_scale: float, rng: np.random.Generator) -> MLPParams:
+    """Glorot-uniform weights and zero biases for layer widths ``sizes``."""
+    weights, biases = [], []
+    for n_in, n_out in itertools.pairwise(sizes):
+        lim = np.sqrt(6.0 / (n_in + n_out))
+        weights.append(rng.uniform(-lim, lim, size=(n_in, n_out)))
+        biases.append(np.zeros(n_out))
+    return MLPParams(tuple(weights), tuple(biases), out_scale)
+
+
+def forward(params: MLPParams, F: np.ndarray) -> np.ndarray:
+    """Float64 forward pass of a batch of features ``F`` (N, n_in) -> (N, n_out)."""
+    h = F
+    for W, b in zip(params.weights[:-1], params.biases[:-1], strict=True):
+        h = np.tanh(h @ W + b)
+    return params.out_scale * np.tanh(h @ params.weights[-1] + params.biases[-1])
+
+
+def forward_train(params: MLPParams, F: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Forward pass keeping what ``backward`` needs: (output, [h_0, ..., h_{L-1}, tanh(z_L)])."""
+    cache = [F]
+    h = F
+    for W, b in zip(params.weights[:-1], params.biases[:-1], strict=True):
+        h = np.tanh(h @ W + b)
+        cache.append(h)
+    t = np.tanh(h @ params.weights[-1] + params.biases[-1])
+    cache.append(t)
+    return params.out_scale * t, cache
+
+
+def backward(params: MLPParams, cache: list[np.ndarray], dY: np.ndarray) -> list[np.ndarray]:
+    """Gradients [dW_1, db_1, ...] of a loss with output gradient ``dY`` (N, n_out)."""
+    L = len(params.weights)
+    grads: list[np.ndarray] = [np.empty(0)] * (2 * L)
+    dz = dY * params.out_scale * (1.0 - cache[-1] ** 2)
+    for layer in range(L - 1, -1, -1):
+        h_in = cache[layer]
+        grads[2 * layer] = h_in.T @ dz
+        grads[2 * layer + 1] = dz.sum(axis=0)
+        if layer:
+            dz = (dz @ params.weights[layer].T) * (1.0 - h_in**2)
+    return grads
+
+
+class Adam:
+    """Adam (Kingma and Ba, 2015) over a list of arrays, updated in place."""
+
+    def __init__(
+        self,
+        shapes: list[tuple[int, ...]],
+        beta1: float = 0.9,
+        beta2: float = 0.999,
+        eps: float = 1e-8,
+    ) -> None:
+        self.m = [np.zeros(s) for s in shapes]
+        self.v = [np.zeros(s) for s in shapes]
+        self.beta1, self.beta2, self.eps = beta1, beta2, eps
+        self.t = 0
+
+    def step(self, arrays: list[np.ndarray], grads: list[np.ndarray], lr: float) -> None:
+        """One Adam update of ``arrays`` (in place) with learning rate ``lr``."""
+        self.t += 1
+        c1 = 1.0 - self.beta1**self.t
+        c2 = 1.0 - self.beta2**self.t
+        for p, g, m, v in zip(arrays, grads, self.m, self.v, strict=True):
+            m *= self.beta1
+            m += (1.0 - self.beta1) * g
+            v *= self.beta2
+            v += (1.0 - self.beta2) * g * g
+            p -= lr * (m / c1) / (np.sqrt(v / c2) + self.eps)
+
+
+class FixedPointMLP:
+    """Exact, batch-size-independent inference of an ``MLPParams`` network (see module docstring).
+
+    Inputs are given already quantized: ``q = rint(f * 2^ACT_BITS)`` (use ``quantize``). The first
+    layer accepts an extra integer ``offset`` (units 2^-(ACT_BITS+WEIGHT_BITS)) added to its
+    pre-activation; the tracker uses it to fold its current target into the first layer.
+    """
+
+    def __init__(self, params: MLPParams) -> None:
+        self.params = params
+        a, w = 2.0**ACT_BITS, 2.0**WEIGHT_BITS
+        self.act_unit = a
+        """Hidden activations are integers in units of 1/act_unit."""
+        self.z_unit = 2.0 ** -(ACT_BITS + WEIGHT_BITS)
+        """Pre-activations are integers in units of z_unit."""
+        self.W = tuple(np.rint(W * w) for W in params.weights)
+        self.b = tuple(np.rint(b * w * a) for b in params.biases)
+        self.out_scale = float(params.out_scale)
+
+    def quantize(self, F: np.ndarray) -> np.ndarray:
+        """Features ``F`` as integers in units of 2^-ACT_BITS (round half to even)."""
+        return np.rint(np.asarray(F, dtype=np.float64) * self.act_unit)
+
+    def check_exact(self, q_bound: np.ndarray, offset_bound: float = 0.0) -> float:
+        """Largest possible |partial sum| over all layers, given |q_j| <= q_bound[j].
+
+        Raises ValueError if it could reach 2^52, where float64 sums of integers stop being exact.
+        """
+        bound = np.asarray(q_bound, dtype=np.float64)
+        worst = 0.0
+        for i, (W, b) in enumerate(zip(self.W, self.b, strict=True)):
+            extra = offset_bound if i == 0 else 0.0
+            z = bound @ np.abs(W) + np.abs(b) + extra
+            worst = max(worst, float(z.max()))
+            bound = np.full(W.shape[1], self.act_unit)
+        if not worst < _EXACT_LIMIT:
+            raise ValueError(f"fixed-point MLP could overflow exact float64 sums ({worst:.3g})")
+        return worst
+
+    def forward(self, q: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
+        """Outputs for quantized inputs ``q`` (n_in,) or (N, n_in); exact for each row."""
+        L = len(self.W)
+        z = q @ self.W[0] + (self.b[0] if offset is None else offset)
+        for i in range(1, L):
+            h = np.rint(np.tanh(z * self.z_unit) * self.act_unit)
+            z = h @ self.W[i] + self.b[i]
+        return np.tanh(z * self.z_unit) * self.out_scale
+
+
+def save_params(
+    file: str | Path | IO[bytes], params: MLPParams, **extra: np.ndarray | str | float
+) -> None:
+    """Write ``params`` (float64) and ``extra`` entries to a compressed ``.npz``."""
+    arrays: dict[str, np.ndarray] = {"out_scale": np.array(params.out_scale)}
+    for i, (W, b) in enumerate(zip(params.weights, params.biases, strict=True)):
+        arrays[f"W{i}"] = np.asarray(W, dtype=np.float64)
+        arrays[f"b{i}"] = np.asarray(b, dtype=np.float64)
+    for key, value in extra.items():
+        arrays[key] = np.asarray(value)
+    np.savez_compressed(file, **arrays)  # type: ignore[arg-type]
+
+
+def load_params(file: str | Path | IO[bytes]) -> tuple[MLPParams, dict[str, np.ndarray]]:
+    """Read what ``save_params`` wrote: (params, the extra entries). No pickles are loaded."""
+    with np.load(file, allow_pickle=False) as data:
+        entries = {key: data[key] for key in data.files}
+    n = 0
+    while f"W{n}" in entries:
+        n += 1
+    if n == 0 or "out_scale" not in entries:
+        raise ValueError("not an MLP weights file (no W0 or out_scale)")
+    weights = tuple(entries.pop(f"W{i}").astype(np.float64) for i in range(n))
+    biases = tuple(entries.pop(f"b{i}").astype(np.float64) for i in range(n))
+    out_scale = float(entries.pop("out_scale"))
+    return MLPParams(weights, biases, out_scale), entries

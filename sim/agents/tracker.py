@@ -1,0 +1,294 @@
+"""``tracker``: a neural-network setpoint provider that chases changing targets too fast.
+
+This is the stand-in for the paper's DDPG agent (Section IV): an MLP (``mlp.py``, weights shipped in
+``data/tracker.npz``, trained by ``python -m sim.agents.train_tracker``) that flies a quadrotor
+toward a series of targets, a new one every ``period_min``..``period_max`` steps, each axis drawn
+uniformly from [-target_range, target_range] (so about half the targets lie outside the safe box
+|p| <= 100). It cruises at about 6 m/s where it can: left alone it leaves |v| <= 3 within about
+1.5 s and often |p| <= 100.
+
+Network input (per axis, scaled by ``feature_scale``): the target minus the position, and the
+velocity, i.e. f = [(t_n - p_n)/50, v_n/5, (t_e - p_e)/50, v_e/5]. Output: u = 2 tanh(.) per axis,
+so every proposal is a valid input in U = [-2, 2]^2 (the guard judges its safety, not its validity).
+
+It imitates the expert tracking law (per axis, saturations sat_c(s) = clip(s, -c, c))
+
+    v_des = sat_vmax(k (t - p)),   a = sat_amax(kp (v_des - v))
+
+with ``ExpertGains`` (vmax 6 m/s, k 0.25 1/s, kp 6 1/s, amax 2 m/s^2).
+
+Inference is ``FixedPointMLP``: exact integer arithmetic in float64, so ``act`` and ``act_batch``
+agree bit for bit. The current target is folded into the first layer's integer offset when the
+target changes, so ``act`` costs one quantization and three small matrix products.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from certificates.errors import ConfigError
+from sim.agents.base import as_states, episode_rng
+from sim.agents.mlp import FixedPointMLP, MLPParams, load_params
+
+__all__ = [
+    "ExpertGains",
+    "TargetSchedule",
+    "TrackerAgent",
+    "TrackerOptions",
+    "TrackerWeights",
+    "expert_accel",
+    "features",
+    "load_tracker_weights",
+    "shipped_weights_path",
+]
+
+_SALT = 0x7A11  # tracker's stream of episode randomness (see base.episode_rng)
+FEATURE_MAX = 16.0
+"""Each quantized feature (-p/50, v/5) is clipped to +-FEATURE_MAX (|p| 800 m, |v| 80 m/s)."""
+
+
+@dataclass(frozen=True)
+class ExpertGains:
+    """Gains of the expert tracking law the network imitates."""
+
+    vmax: float = 6.0  # cruise speed, m/s (above the safe 3 m/s on purpose)
+    k: float = 0.25  # position gain, 1/s: slows down within vmax/k = 24 m of the target
+    kp: float = 6.0  # velocity gain, 1/s
+    amax: float = 2.0  # acceleration bound, m/s^2 (the input box U)
+
+    def as_array(self) -> np.ndarray:
+        """[vmax, k, kp, amax]."""
+        return np.array([self.vmax, self.k, self.kp, self.amax])
+
+
+def expert_accel(E: np.ndarray, V: np.ndarray, gains: ExpertGains = ExpertGains()) -> np.ndarray:
+    """The expert's acceleration, elementwise per axis, for target minus position E, velocity V."""
+    v_des = np.clip(gains.k * np.asarray(E), -gains.vmax, gains.vmax)
+    return np.clip(gains.kp * (v_des - np.asarray(V)), -gains.amax, gains.amax)
+
+
+def features(X: np.ndarray, T: np.ndarray, feature_scale: np.ndarray) -> np.ndarray:
+    """Float network features of states X (N, 4) with targets T (N, 2): [(t-p)/s0, v/s1, ...]."""
+    E = np.asarray(T) - np.asarray(X)[:, [0, 2]]
+    F = np.empty((E.shape[0], 4))
+    F[:, [0, 2]] = E
+    F[:, [1, 3]] = np.asarray(X)[:, [1, 3]]
+    return F / feature_scale
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    """Options of the ``tracker`` agent (validated; a bad value raises ConfigError)."""
+
+    weights: str | None = None  # path of an .npz written by train_tracker; None: the shipped one
+    period_min: int = 100  # a new target every period_min..period_max steps (inclusive)
+    period_max: int = 150
+    target_range: float = 150.0  # each target coordinate is uniform in [-range, range], metres
+
+    def __post_init__(self) -> None:
+        for name in ("period_min", "period_max"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"tracker option {name} must be an int >= 1, got {value!r}")
+        if self.period_max < self.period_min:
+            raise ConfigError("tracker option period_max must be >= period_min")
+        r = self.target_range
+        if isinstance(r, bool) or not isinstance(r, int | float) or not 0.0 <= r <= 400.0:
+            raise ConfigError(f"tracker option target_range must be in [0, 400] m, got {r!r}")
+
+
+@dataclass(frozen=True)
+class TrackerWeights:
+    """A trained tracker network and how to feed it."""
+
+    params: MLPParams
+    feature_scale: np.ndarray  # (4,): [position, velocity, position, velocity] scales
+    gains: ExpertGains  # the expert it imitates
+    meta: dict[str, Any] = field(default_factory=dict)  # training config and measured figures
+
+
+def shipped_weights_path() -> Path:
+    """Path of the shipped weights, ``sim/agents/data/tracker.npz``."""
+    return Path(str(resources.files("sim.agents").joinpath("data", "tracker.npz")))
+
+
+def load_tracker_weights(path: str | Path | None = None) -> TrackerWeights:
+    """Load tracker weights (default: the shipped file). ConfigError on a missing or bad file."""
+    file = shipped_weights_path() if path is None else Path(path)
+    try:
+        params, extra = load_params(file)
+        feature_scale = np.asarray(extra["feature_scale"], dtype=np.float64)
+        gains = ExpertGains(*(float(g) for g in extra["gains"]))
+        meta = json.loads(str(extra["meta"])) if "meta" in extra else {}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"cannot load tracker weights {file}: {err}") from err
+    if params.sizes[0] != 4 or params.sizes[-1] != 2 or feature_scale.shape != (4,):
+        raise ConfigError(f"tracker weights {file}: expected 4 inputs and 2 outputs")
+    if not np.all(feature_scale > 0):
+        raise ConfigError(f"tracker weights {file}: feature_scale must be positive")
+    return TrackerWeights(params, feature_scale, gains, meta)
+
+
+class TargetSchedule:
+    """The targets of one episode: target j holds from step starts[j] to starts[j+1] - 1.
+
+    Drawn from the episode generator in chunks of ``CHUNK`` targets, in order (period then
+    target), so the schedule is a pure function of (seed, options).
+    """
+
+    CHUNK = 16
+
+    def __init__(self, seed: int, options: TrackerOptions) -> None:
+        self._rng = episode_rng(seed, _SALT)
+        self._options = options
+        self.starts: list[int] = []
+        self.targets: list[np.ndarray] = []
+        self._end = 0  # first step not covered yet
+
+    def _extend(self) -> None:
+        o = self._options
+        periods = self._rng.integers(o.period_min, o.period_max + 1, size=self.CHUNK)
+        targets = self._rng.uniform(-o.target_range, o.target_range, size=(self.CHUNK, 2))
+        for period, target in zip(periods, targets, strict=True):
+            self.starts.append(self._end)
+            self.targets.append(target)
+            self._end += int(period)
+
+    def segment(self, k: int) -> tuple[int, int, np.ndarray]:
+        """(first step, one past the last step, target) of the target active at step ``k``."""
+        if k < 0:
+            raise ValueError(f"step index must be >= 0, got {k}")
+        while k >= self._end:
+            self._extend()
+        j = bisect.bisect_right(self.starts, k) - 1
+        end = self.starts[j + 1] if j + 1 < len(self.starts) else self._end
+        return self.starts[j], end, self.targets[j]
+
+
+class TrackerAgent:
+    """MLP target tracker (the paper's DDPG stand-in); see the module docstring."""
+
+    name = "tracker"
+
+    def __init__(
+        self, options: TrackerOptions | None = None, weights: TrackerWeights | None = None
+    ) -> None:
+        self.options = options or TrackerOptions()
+        if weights is None:
+            weights = load_tracker_weights(self.options.weights)
+        self.weights = weights
+        self._net = FixedPointMLP(weights.params)
+        unit = self._net.act_unit
+        fs = weights.feature_scale
+        # quantized input q = rint(clip(x * s)): [-p_n, v_n, -p_e, v_e] scaled; the target part of
+        # (t - p) goes into the first layer's integer offset (see _offset).
+        self._s = np.array([-unit / fs[0], unit / fs[1], -unit / fs[2], unit / fs[3]])
+        self._t_s = np.array([unit / fs[0], unit / fs[2]])
+        self._qmax = FEATURE_MAX * unit
+        q_target = self.options.target_range * self._t_s
+        self._net.check_exact(
+            np.array([self._qmax + q_target[0], self._qmax, self._qmax + q_target[1], self._qmax])
+        )
+        W0 = self._net.W[0]
+        self._w_tn, self._w_te, self._b0 = W0[0], W0[2], self._net.b[0]
+        # single episode
+        self._schedule: TargetSchedule | None = None
+        self._start = self._end = 0
+        self._c = self._b0
+        # batch
+        self._schedules: list[TargetSchedule] = []
+        self._starts = self._ends = np.zeros(0, dtype=np.int64)
+        self._C = np.zeros((0, self._b0.shape[0]))
+        self._T = np.zeros((0, 2))
+
+    def describe(self) -> str:
+        """One line: what it does and with which options."""
+        o, g = self.options, self.weights.gains
+        sizes = "-".join(str(s) for s in self.weights.params.sizes)
+        return (
+            f"tracker: MLP {sizes} (tanh) imitating a {g.vmax:g} m/s target chaser; new target "
+            f"every {o.period_min}-{o.period_max} steps, |target| <= {o.target_range:g} m per axis"
+        )
+
+    def _offset(self, target: np.ndarray) -> np.ndarray:
+        """First-layer integer offset(s) for target(s) (2,) or (M, 2): their part of (t - p) W_0
+        plus the bias. Integers, so exact (the same whether computed alone or in a batch)."""
+        qt = np.rint(np.asarray(target, dtype=np.float64) * self._t_s)
+        return qt[..., 0:1] * self._w_tn + qt[..., 1:2] * self._w_te + self._b0
+
+    def policy(self, X: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """The network's proposals (M, 2) for states X (M, 4) chasing targets T (M, 2).
+
+        Stateless (no schedule); equal to what ``act`` returns for that state and target.
+        """
+        X = as_states(X)
+        Q = np.rint(np.minimum(np.maximum(np.multiply(X, self._s), -self._qmax), self._qmax))
+        return self._net.forward(Q, self._offset(np.asarray(T, dtype=np.float64).reshape(-1, 2)))
+
+    # -- one episode -------------------------------------------------------------------------
+    def reset(self, x0: np.ndarray, seed: int) -> None:
+        """New episode; its target schedule is drawn from ``seed`` (x0 is not used)."""
+        self._schedule = TargetSchedule(seed, self.options)
+        self._enter(0)
+
+    def _enter(self, k: int) -> None:
+        if self._schedule is None:
+            raise RuntimeError("tracker: call reset(x0, seed) before act()")
+        self._start, self._end, target = self._schedule.segment(k)
+        self._target = target
+        self._c = self._offset(target)
+
+    def target_at(self, k: int) -> np.ndarray:
+        """The target (p_n, p_e) the single episode chases at step ``k``."""
+        if self._schedule is None:
+            raise RuntimeError("tracker: call reset(x0, seed) first")
+        return self._schedule.segment(k)[2].copy()
+
+    def act(self, k: int, x: np.ndarray, xhat: np.ndarray | None = None) -> np.ndarray:
+        """Acceleration proposal (2,) in U for state ``x`` (4,) at step ``k``; xhat is ignored."""
+        if not self._start <= k < self._end:
+            self._enter(k)
+        q = np.rint(np.minimum(np.maximum(np.multiply(x, self._s), -self._qmax), self._qmax))
+        return self._net.forward(q, self._c)
+
+    # -- N episodes --------------------------------------------------------------------------
+    def reset_batch(self, X0: np.ndarray, seeds: Sequence[int]) -> None:
+        """N new episodes, episode i with seed ``seeds[i]`` (X0 only fixes N)."""
+        n = as_states(X0).shape[0]
+        if len(seeds) != n:
+            raise ValueError(f"got {n} initial states but {len(seeds)} seeds")
+        self._schedules = [TargetSchedule(int(s), self.options) for s in seeds]
+        self._starts = np.zeros(n, dtype=np.int64)
+        self._ends = np.zeros(n, dtype=np.int64)  # empty segments: refreshed at the first step
+        self._C = np.zeros((n, self._b0.shape[0]))
+        self._T = np.zeros((n, 2))
+
+    def _refresh(self, k: int) -> None:
+        stale = np.flatnonzero((k < self._starts) | (k >= self._ends))
+        for i in stale:
+            start, end, target = self._schedules[i].segment(k)
+            self._starts[i], self._ends[i] = start, end
+            self._T[i] = target
+            self._C[i] = self._offset(target)
+
+    def targets_at(self, k: int) -> np.ndarray:
+        """Targets (N, 2) of the batch episodes at step ``k``."""
+        self._refresh(k)
+        return self._T.copy()
+
+    def act_batch(self, k: int, X: np.ndarray, XHAT: np.ndarray | None = None) -> np.ndarray:
+        """Proposals (N, 2) for states X (N, 4); row i equals ``act`` of episode i exactly."""
+        if k < 0:
+            raise ValueError(f"step index must be >= 0, got {k}")
+        X = as_states(X, len(self._schedules))
+        self._refresh(k)
+        Q = np.rint(np.minimum(np.maximum(np.multiply(X, self._s), -self._qmax), self._qmax))
+        return self._net.forward(Q, self._C)

@@ -58,7 +58,7 @@ class GuardConfig:
     witness_policy: str = "paper"
     #: Stated disturbance bound w (state units, per step) the tightened levels are sized from;
     #: None or 0: check the AI against the certificate's own levels c1, c2.
-    disturbance_bound: float | None = None
+    disturbance_bound: tuple[float, ...] | None = None
     #: z position (NED, m) held while x/y are commanded; None: hold the z measured at engagement.
     hold_z: float | None = None
     #: Our MAVLink ids: a companion computer, same system, MAV_COMP_ID_ONBOARD_COMPUTER (191).
@@ -117,10 +117,13 @@ def _check(c: GuardConfig) -> None:
         raise _fail("seconds", f"must be a positive number, got {c.seconds!r}")
     if c.witness_policy not in ("paper", "central"):
         raise _fail("witness_policy", f"must be 'paper' or 'central', got {c.witness_policy!r}")
-    if c.disturbance_bound is not None and not (
-        math.isfinite(c.disturbance_bound) and c.disturbance_bound >= 0.0
+    if c.disturbance_bound is not None and (
+        len(c.disturbance_bound) not in (1, 4)
+        or not all(math.isfinite(w) and w >= 0.0 for w in c.disturbance_bound)
     ):
-        raise _fail("disturbance_bound", f"must be a number >= 0, got {c.disturbance_bound!r}")
+        raise _fail(
+            "disturbance_bound", f"must be 1 or 4 numbers >= 0, got {c.disturbance_bound!r}"
+        )
     if c.hold_z is not None and not math.isfinite(c.hold_z):
         raise _fail("hold_z", f"must be finite, got {c.hold_z!r}")
     if not 1 <= c.source_system <= 255 or not 0 <= c.source_component <= 255:
@@ -149,7 +152,7 @@ _KIND: dict[str, type] = {
     "max_steps": int,
     "seconds": float,
     "witness_policy": str,
-    "disturbance_bound": float,
+    "disturbance_bound": list,
     "hold_z": float,
     "source_system": int,
     "source_component": int,
@@ -165,6 +168,16 @@ def _coerce(key: str, value: Any) -> Any:
         if not isinstance(items, list | tuple) or not all(isinstance(v, str) for v in items):
             raise _fail(key, "must be a string or a list of strings")
         return tuple(items)
+    if kind is list:  # numbers: a TOML number or array, or a flag "w" / "w1,w2,w3,w4"
+        if isinstance(value, str):
+            try:
+                value = [float(v) for v in value.split(",")]
+            except ValueError:
+                raise _fail(key, f"must be numbers separated by commas, got {value!r}") from None
+        items = value if isinstance(value, list | tuple) else [value]
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in items):
+            raise _fail(key, f"must be a number or a list of numbers, got {value!r}")
+        return tuple(float(v) for v in items)
     if kind is bool:
         if not isinstance(value, bool):
             raise _fail(key, f"must be true or false, got {value!r}")

@@ -129,6 +129,9 @@ class GuardCore:
 
     sup: SupervisorLike
     stale_steps: int = 5
+    #: Optional :class:`guard.robust.RobustLevels` (anything with ``exceeds(residual)``): a measured
+    #: one-step residual x - f(x_prev, u_prev) beyond the stated bound voids the guarantee.
+    levels: Any = None
     mode: GuardMode = GuardMode.STARTING
     k: int = 0
     guarantee: bool = True
@@ -191,9 +194,18 @@ class GuardCore:
         if source == "measured":
             b = self.sup.barrier(x)
             bo = self.sup.barrier_o(x, xhat_k)
-            if b > 0.0 or bo > 0.0:
-                what = "state outside S" if b > 0.0 else "(x, x_hat) outside S_O"
-                self.faults["outside_S" if b > 0.0 else "outside_SO"] += 1
+            beyond = False
+            if self.levels is not None and self._x_prev is not None and self._u_prev is not None:
+                residual = x - self.sup.predict(self._x_prev, self._u_prev)
+                beyond = bool(self.levels.exceeds(residual))
+            if b > 0.0 or bo > 0.0 or beyond:
+                if b > 0.0:
+                    what, fault = "state outside S", "outside_S"
+                elif bo > 0.0:
+                    what, fault = "(x, x_hat) outside S_O", "outside_SO"
+                else:
+                    what, fault = "disturbance beyond the stated bound", "beyond_bound"
+                self.faults[fault] += 1
                 reason_override = f"{what} (B = {b:.3g}, B_O = {bo:.3g}): guarantee void"
                 if not self._outside:
                     events.append(Event(t, "error", f"measured {reason_override}; falling back"))

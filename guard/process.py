@@ -146,9 +146,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--witness-policy", choices=("paper", "central"), help="witness input (default paper)")
     add(
         "--disturbance-bound",
-        type=float,
-        metavar="W",
-        help="disturbance bound sizing the tightened acceptance levels (default: none)",
+        metavar="W[,W,W,W]",
+        help="per-step disturbance bound (one, or per state component) sizing the tightened "
+        "acceptance levels c1' < c1, c2' < c2 (default: none, the certificate's levels)",
     )
     add(
         "--hold-z",
@@ -166,9 +166,10 @@ def run(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- wiring helpers
 
 
-def make_supervisor(cert: Certificate, cfg: GuardConfig) -> tuple[Supervisor, dict[str, Any]]:
+def make_supervisor(cert: Certificate, cfg: GuardConfig) -> tuple[Supervisor, dict[str, Any], Any]:
     """The Supervisor with the acceptance levels of ``cfg`` (tightened from a disturbance bound)."""
     c1_check = c2_check = None
+    levels = None
     info: dict[str, Any] = {"witness_policy": cfg.witness_policy, "disturbance_bound": None}
     if cfg.disturbance_bound:
         try:
@@ -176,14 +177,15 @@ def make_supervisor(cert: Certificate, cfg: GuardConfig) -> tuple[Supervisor, di
         except ImportError as err:
             raise ConfigError("disturbance-bound: guard.robust is not available") from err
         try:
-            levels = robust_levels(cert, cfg.disturbance_bound)
+            levels = robust_levels(cert, list(cfg.disturbance_bound))
         except ValueError as err:
-            raise ConfigError(f"disturbance-bound {cfg.disturbance_bound:g}: {err}") from err
+            raise ConfigError(f"disturbance-bound {list(cfg.disturbance_bound)}: {err}") from err
         c1_check, c2_check = float(levels.c1_check), float(levels.c2_check)
-        info["disturbance_bound"] = cfg.disturbance_bound
+        info["disturbance_bound"] = levels.w_bound.tolist()
+        info["robust"] = levels.describe()
     sup = Supervisor(cert, cfg.witness_policy, c1_check=c1_check, c2_check=c2_check)  # type: ignore[arg-type]
     info.update(c1=cert.c1, c2=cert.c2, c1_check=sup.c1_check, c2_check=sup.c2_check)
-    return sup, info
+    return sup, info, levels
 
 
 class Recorder:
@@ -239,9 +241,9 @@ class GuardProcess:
                 f"certificate {cert.name} fails verification: {', '.join(map(str, report.failed))}"
             )
         self.cert = cert
-        sup, sup_info = make_supervisor(cert, cfg)
+        sup, sup_info, levels = make_supervisor(cert, cfg)
         key = load_signing_key(cfg.signing_key) if cfg.signing_key else None
-        self._core = GuardCore(sup, cfg.stale_steps)
+        self._core = GuardCore(sup, cfg.stale_steps, levels=levels)
         self._K = np.asarray(cert.K)
         link = VehicleLink(
             cfg.vehicle,

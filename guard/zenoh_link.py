@@ -8,11 +8,12 @@
 
 Defensive reception. Every ``<ns>/ai/setpoint`` sample is checked by :func:`parse_setpoint` in
 zenoh's callback thread (size first, then UTF-8, JSON, shape); a sample that fails is counted
-under its reason and dropped. A valid one is kept only if its k is the step now open; only the
-newest per step is kept (earlier ones are counted ``superseded``, later ones ``flood``), and one
-for a closed step is counted ``late``. Memory is O(1) whatever the AI sends; zenoh's own
-back-pressure bounds the rate the callback has to absorb. The AI's input is never applied here:
-the guard loop only ever receives a pair of finite floats, or nothing plus a reason.
+under its reason and dropped. A valid one is kept only if its k is the step now open, and only
+the newest per step (earlier ones are counted ``superseded``, ones after the guard took its
+value ``flood``); one for a step that closed unanswered is ``late``, any other k ``wrong_k``.
+Memory is O(1) whatever the AI sends; zenoh's own back-pressure bounds the rate the callback
+has to absorb. The AI's input is never applied here: the guard loop only ever receives a pair
+of finite floats, or nothing plus a reason.
 """
 
 from __future__ import annotations
@@ -136,7 +137,7 @@ class AiLink:
         self._slot: tuple[float, float] | None = None
         self._slot_arrival: float | None = None
         self._slot_bad: str | None = None  # last invalid reason seen while the step was open
-        self._taken = False
+        self._answered = False
         self.counts: Counter[str] = Counter()
         self._alive_keys: set[str] = set()
         self.alive_seen = False
@@ -181,11 +182,12 @@ class AiLink:
                     self._slot_bad = st.reason
                 return
             if self._open_k is None or st.k != self._open_k:
-                late = st.k is not None and self._last_k is not None and st.k <= self._last_k
-                self.counts["late" if late else "wrong_k"] += 1
-                return
-            if self._taken:
-                self.counts["flood"] += 1
+                if st.k == self._last_k and self._answered:
+                    self.counts["flood"] += 1  # more answers for a step already answered
+                elif st.k is not None and self._last_k is not None and st.k <= self._last_k:
+                    self.counts["late"] += 1
+                else:
+                    self.counts["wrong_k"] += 1
                 return
             if self._slot is not None:
                 self.counts["superseded"] += 1
@@ -235,7 +237,7 @@ class AiLink:
             self._slot = None
             self._slot_arrival = None
             self._slot_bad = None
-            self._taken = False
+            self._answered = False
 
     def wait_setpoint(
         self, k: int, deadline: float, clock: Callable[[], float] = time.monotonic
@@ -251,7 +253,7 @@ class AiLink:
                     break
                 self._cond.wait(left)
             accel, arrival, bad = self._slot, self._slot_arrival, self._slot_bad
-            self._taken = True
+            self._answered = accel is not None
             self._open_k = None
             gone = self.alive_seen and not self._alive_keys
         if accel is not None and not gone:
@@ -261,11 +263,6 @@ class AiLink:
         if bad is not None:
             return Proposal(None, f"malformed:{bad}")
         return Proposal(None, "silent")
-
-    def close_step(self) -> None:
-        with self._cond:
-            self._taken = True
-            self._open_k = None
 
     def publish_state(self, k: int, t: float, x: Sequence[float]) -> None:
         self._pub_state.put(json.dumps({"k": k, "t": t, "x": [float(v) for v in x]}))

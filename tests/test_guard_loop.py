@@ -1,0 +1,213 @@
+"""The pure guard loop core: modes table, sequencing, staleness, guarantee bookkeeping, records.
+
+No IO, no clock: time is a made-up argument. The real Supervisor and certificate are used (they
+are pure too); the 'plant' is the certified model itself, so the guarantee must hold exactly.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from certificates import load_certificate
+from guard import Supervisor
+from guard.loop import STEP_SCHEMA, TRANSITIONS, Event, GuardCore, GuardMode, Proposal
+
+CERT = load_certificate("quadrotor_2d")
+X0_SECRET = np.array([0.3, 0.5, -0.2, -0.4])
+X0_PLAIN = np.array([-0.2, 0.0, 0.0, 0.0])
+OK = "ok"
+
+
+def engaged(x0: np.ndarray = X0_SECRET, stale_steps: int = 3, levels: Any = None) -> GuardCore:
+    core = GuardCore(Supervisor(CERT), stale_steps, levels=levels)
+    core.to_mode(GuardMode.STREAMING, 0.0)
+    events = core.engage(0.0, x0)
+    assert core.mode is GuardMode.ENGAGED and events
+    return core
+
+
+def plant(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    return np.asarray(CERT.A @ x + CERT.B @ u)
+
+
+# --------------------------------------------------------------------------- modes as data
+
+
+@pytest.mark.parametrize("old", list(GuardMode))
+@pytest.mark.parametrize("new", list(GuardMode))
+def test_every_mode_pair_follows_the_table(old: GuardMode, new: GuardMode) -> None:
+    core = GuardCore(Supervisor(CERT))
+    core.mode = old
+    if new in TRANSITIONS[old]:
+        ev = core.to_mode(new, 1.5, "why")
+        assert core.mode is new and isinstance(ev, Event) and ev.t == 1.5
+        assert old.value in ev.text and new.value in ev.text
+    else:
+        with pytest.raises(ValueError):
+            core.to_mode(new, 1.5)
+        assert core.mode is old
+
+
+def test_stopped_is_final_and_holding_only_stops() -> None:
+    assert TRANSITIONS[GuardMode.STOPPED] == frozenset()
+    assert TRANSITIONS[GuardMode.HOLDING] == frozenset({GuardMode.STOPPED})
+    assert GuardMode.ENGAGED not in TRANSITIONS[GuardMode.HOLDING]  # never re-claim silently
+
+
+# --------------------------------------------------------------------------- sequencing
+
+
+def test_engage_refuses_a_state_outside_x0() -> None:
+    core = GuardCore(Supervisor(CERT))
+    core.to_mode(GuardMode.STREAMING, 0.0)
+    with pytest.raises(ValueError):
+        core.engage(0.0, np.array([5.0, 0.0, 0.0, 0.0]))
+    assert core.mode is GuardMode.STREAMING
+
+
+def test_step_outside_engaged_raises() -> None:
+    core = GuardCore(Supervisor(CERT))
+    with pytest.raises(ValueError):
+        core.step(0.0, X0_PLAIN, Proposal((0.0, 0.0), OK))
+
+
+def test_accepted_step_and_record_fields() -> None:
+    core = engaged(X0_PLAIN)
+    out = core.step(0.0, X0_PLAIN, Proposal((0.1, -0.1), OK, arrival=1.0))
+    rec = out.record
+    assert set(STEP_SCHEMA["required"]) <= set(rec)
+    assert rec["verdict"] == "accepted" and rec["u"] == [0.1, -0.1] == rec["u_ai"]
+    assert rec["k"] == 0 and core.k == 1 and rec["source"] == "measured" and rec["guarantee"]
+    assert rec["xhat"] == X0_PLAIN.tolist()  # a non-secret start is its own witness
+    json.dumps(rec, allow_nan=False)
+
+
+@pytest.mark.parametrize(
+    "reason", ["silent", "ai_gone", "malformed:not_json", "malformed:oversized"]
+)
+def test_no_proposal_falls_back_and_says_why(reason: str) -> None:
+    core = engaged()
+    out = core.step(0.0, X0_SECRET, Proposal(None, reason))
+    assert out.record["verdict"] == "no_proposal" and out.record["u_ai"] is None
+    assert np.allclose(out.u, CERT.K @ X0_SECRET)
+    assert reason in out.record["reason"] and out.record["ai"] == reason
+    assert core.faults[reason.split(":")[0]] == 1 and core.guarantee
+
+
+def test_stale_telemetry_flies_the_prediction_then_holds() -> None:
+    core = engaged(stale_steps=3)
+    out = core.step(0.0, X0_SECRET, Proposal((0.0, 0.0), OK))
+    x, u = out.x, out.u
+    for i in range(3):
+        out = core.step(0.1 * (i + 1), None, Proposal(None, "telemetry_stale"))
+        assert out.record["source"] == "predicted" and not out.hold
+        assert np.allclose(out.x, plant(x, u))  # the model's prediction
+        assert out.record["verdict"] == "no_proposal" and out.record["u_ai"] is None
+        assert np.allclose(out.u, CERT.K @ out.x)  # the fallback on the prediction
+        x, u = out.x, out.u
+    assert core.guarantee and core.mode is GuardMode.ENGAGED
+    out = core.step(0.4, None, Proposal(None, "telemetry_stale"))
+    assert out.hold and core.mode is GuardMode.HOLDING and not core.guarantee
+    assert any("Hold" in e.text for e in out.events) and not out.record["guarantee"]
+    assert core.faults["telemetry_stale"] == 4 and not core.status()["guarantee"]
+
+
+def test_telemetry_back_resets_the_stale_count() -> None:
+    core = engaged(stale_steps=2)
+    x = X0_SECRET
+    out = core.step(0.0, x, Proposal(None, "silent"))
+    for _ in range(5):
+        out = core.step(0.0, None, Proposal(None, "telemetry_stale"))
+        out = core.step(0.0, None, Proposal(None, "telemetry_stale"))
+        assert not out.hold
+        out = core.step(0.0, out.x, Proposal(None, "silent"))
+        assert any("telemetry back" in e.text for e in out.events)
+    assert core.mode is GuardMode.ENGAGED and core.guarantee
+
+
+def test_first_engaged_step_needs_telemetry() -> None:
+    with pytest.raises(ValueError):
+        engaged().step(0.0, None, Proposal(None, "telemetry_stale"))
+
+
+def test_state_outside_s_voids_the_guarantee_and_falls_back() -> None:
+    core = engaged(X0_PLAIN)
+    core.step(0.0, X0_PLAIN, Proposal((0.0, 0.0), OK))
+    outside = np.array([0.0, 2.99, 0.0, 2.99])  # inside the safe box, far outside S
+    assert core.sup.barrier(outside) > 0
+    out = core.step(0.1, outside, Proposal((0.0, 0.0), OK))
+    assert out.record["verdict"] == "no_proposal" and out.record["u_ai"] is None
+    assert "outside S" in out.record["reason"] and not out.record["guarantee"]
+    assert [e.level for e in out.events].count("error") == 2
+    out = core.step(0.2, outside, Proposal((0.0, 0.0), OK))
+    assert not [e for e in out.events if e.level == "error"]  # reported on change, counted
+    assert core.faults["outside_S"] == 2 and not core.guarantee
+    out = core.step(0.3, X0_PLAIN * 0, Proposal((0.0, 0.0), OK))
+    assert any("back inside" in e.text for e in out.events) and not core.guarantee
+
+
+class _Levels:
+    def __init__(self, bound: float) -> None:
+        self.bound = bound
+
+    def exceeds(self, residual: np.ndarray) -> bool:
+        return bool(np.any(np.abs(residual) > self.bound))
+
+
+def test_residual_beyond_the_bound_voids_the_guarantee() -> None:
+    core = engaged(X0_PLAIN, levels=_Levels(1e-3))
+    out = core.step(0.0, X0_PLAIN, Proposal((0.0, 0.0), OK))
+    nxt = plant(out.x, out.u)
+    out = core.step(0.1, nxt + 5e-4, Proposal((0.0, 0.0), OK))  # within the bound
+    assert core.guarantee and out.record["verdict"] == "accepted"
+    nxt = plant(out.x, out.u)
+    out = core.step(0.2, nxt + np.array([0.0, 0.01, 0.0, 0.0]), Proposal((0.0, 0.0), OK))
+    assert not core.guarantee and "beyond the stated bound" in out.record["reason"]
+    assert core.faults["beyond_bound"] == 1 and out.record["u_ai"] is None
+
+
+# --------------------------------------------------------------------------- properties
+
+proposals = st.one_of(
+    st.tuples(st.floats(-3, 3), st.floats(-3, 3)).map(lambda a: Proposal(a, OK)),
+    st.sampled_from([Proposal(None, "silent"), Proposal(None, "ai_gone"),
+                     Proposal(None, "malformed:wrong_length")]),
+)  # fmt: skip
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    secret=st.booleans(),
+    steps=st.lists(st.tuples(st.booleans(), proposals), min_size=1, max_size=60),
+)
+def test_exact_plant_keeps_every_guarantee(
+    secret: bool, steps: list[tuple[bool, Proposal]]
+) -> None:
+    """Any sequence of AI inputs and telemetry drop-outs: the core never raises, applies an AI
+    input only if accepted, and with the exact model the state stays in S and the pair in S_O."""
+    core = engaged(X0_SECRET if secret else X0_PLAIN, stale_steps=4)
+    x = X0_SECRET if secret else X0_PLAIN
+    first = True
+    for fresh, prop in steps:
+        if core.mode is not GuardMode.ENGAGED:
+            break
+        xhat = core.sup.xhat
+        out = core.step(0.0, x if (fresh or first) else None, prop)
+        first = False
+        rec = out.record
+        json.dumps(rec, allow_nan=False)
+        if rec["verdict"] == "accepted":
+            assert prop.accel is not None and rec["u"] == list(prop.accel)
+        else:
+            assert np.allclose(out.u, CERT.K @ out.x)
+        assert np.all(np.abs(out.u) <= 2.0 + 1e-12)
+        assert core.sup.barrier(out.x) <= 0 and core.sup.barrier_o(out.x, xhat) <= 0
+        x = plant(out.x, out.u)
+    if core.mode is GuardMode.ENGAGED:
+        assert core.guarantee

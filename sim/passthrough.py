@@ -1,0 +1,94 @@
+"""An UNGUARDED relay: the AI's setpoints go straight to the vehicle. For comparison only.
+
+``safesec demo --no-guard`` uses this to show what the AI does without the Safe-Sec-visor: the
+same zenoh keys as the guard (``<ns>/state`` out, ``<ns>/ai/setpoint`` in), the same MAVLink
+setpoints (type_mask 3387), no checks at all beyond the vehicle's own. It is deliberately not an
+option of ``safesec guard``: the guard has no switch that turns the guarantee off.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from certificates import Certificate
+from certificates.errors import LinkError
+from guard.vehicle_link import VehicleLink
+from guard.zenoh_link import AiLink
+
+__all__ = ["PassthroughStats", "run_passthrough"]
+
+
+@dataclass
+class PassthroughStats:
+    steps: int = 0
+    silent: int = 0
+    max_speed: float = 0.0
+    max_abs_p: float = 0.0
+
+
+def run_passthrough(
+    cert: Certificate,
+    vehicle_url: str,
+    vehicle_id: str,
+    zenoh_listen: Sequence[str],
+    steps: int,
+    lockstep: bool,
+    on_step: Callable[[int, np.ndarray, PassthroughStats], None] | None = None,
+    wait_ai: float = 10.0,
+) -> PassthroughStats:
+    link = VehicleLink(vehicle_url)
+    ai = AiLink.open(vehicle_id, list(zenoh_listen), [])
+    stats = PassthroughStats()
+    try:
+        link.wait_heartbeat(10.0)
+        s = link.wait_state(0, 5.0)
+        if s is None:
+            raise LinkError("passthrough: no LOCAL_POSITION_NED from the vehicle")
+        z = s.z
+        end = time.monotonic() + wait_ai
+        while not ai.has_token and time.monotonic() < end:
+            time.sleep(0.05)
+
+        def keepalive() -> None:
+            st = link.newest_state()
+            link.send_setpoint(st.time_boot_ms if st else 0, 0.0, 0.0, z)
+
+        for _ in range(5):  # PX4: a live setpoint stream before OFFBOARD
+            keepalive()
+            time.sleep(0.05)
+        link.arm(between=keepalive)
+        link.set_offboard(between=keepalive)
+        seq, tbm = 0, -1
+        t_start = time.monotonic()
+        for k in range(steps):
+            if lockstep:
+                sample = link.wait_state(seq, 2.0, tbm)
+            else:  # wall-clock period: the newest state at each tick
+                time.sleep(max(0.0, t_start + k * cert.dt - time.monotonic()))
+                sample = link.wait_state(seq, 2.0)
+            if sample is None:
+                raise LinkError("passthrough: vehicle telemetry stopped")
+            seq, tbm = sample.seq, sample.time_boot_ms
+            ai.open_step(k)
+            ai.publish_state(k, sample.time_boot_ms / 1000.0, sample.x.tolist())
+            prop = ai.wait_setpoint(k, time.monotonic() + 0.5 * cert.dt)
+            if prop.accel is None:
+                stats.silent += 1
+                a_n, a_e = 0.0, 0.0
+            else:
+                a_n, a_e = prop.accel
+            link.send_setpoint(sample.time_boot_ms, a_n, a_e, z)
+            stats.steps += 1
+            x = sample.x
+            stats.max_speed = max(stats.max_speed, float(np.max(np.abs(x[[1, 3]]))))
+            stats.max_abs_p = max(stats.max_abs_p, float(np.max(np.abs(x[[0, 2]]))))
+            if on_step:
+                on_step(k, x, stats)
+        return stats
+    finally:
+        ai.close()
+        link.close()

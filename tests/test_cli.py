@@ -1,0 +1,94 @@
+"""The command line: one-line errors with exit 2, cert subcommands, a small campaign (issue 2)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from certificates import certificate_to_dict, load_certificate
+from guard.cli import main
+
+CERT = load_certificate("quadrotor_2d")
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "guard.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["nosuch"],
+        ["campaign", "--runs", "0"],
+        ["campaign", "--runs", "x"],
+        ["campaign", "--agent", "nobody", "--runs", "2", "--steps", "3"],
+        ["campaign", "--certificate", "/nonexistent.json"],
+        ["cert"],
+        ["cert", "verify"],
+        ["cert", "verify", "/nonexistent.json"],
+        ["cert", "frobnicate", "x"],
+        ["bench", "--steps", "-5"],
+        ["replay", "/nonexistent.mcap"],
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        code = main(argv)
+        raise SystemExit(code)
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err and "\n" not in err and "Traceback" not in err
+
+
+def test_every_subcommand_has_help() -> None:
+    from guard.cli import SUBCOMMANDS
+
+    for name in SUBCOMMANDS:
+        r = _run(name, "--help")
+        assert r.returncode == 0, (name, r.stderr)
+        assert "usage: safesec " + name in r.stdout
+
+
+def test_cert_verify_show_and_broken_file(tmp_path: Path) -> None:
+    r = _run("cert", "verify", "quadrotor_2d")
+    assert r.returncode == 0 and "ALL CONDITIONS HOLD" in r.stdout
+    assert "quadrotor_2d" in _run("cert", "show", "quadrotor_2d").stdout
+    d = certificate_to_dict(CERT)
+    d["acbf"]["Ko"] = (np.array(d["acbf"]["Ko"]) * 1.3).tolist()
+    p = tmp_path / "broken.json"
+    p.write_text(json.dumps(d))
+    r = _run("cert", "verify", str(p))
+    assert r.returncode == 1 and "Ko_in_U" in r.stdout and "FAIL" in r.stdout
+    d["cbf"]["Q"][0][1] = 5.0
+    p.write_text(json.dumps(d))
+    r = _run("cert", "verify", str(p))
+    assert r.returncode == 2 and "cbf.Q is not symmetric" in r.stderr
+
+
+def test_cert_synth_writes_a_verifying_file(tmp_path: Path) -> None:
+    pytest.importorskip("cvxpy")
+    spec = Path(__file__).parents[1] / "certificates" / "specs" / "quadrotor_2d.toml"
+    out = tmp_path / "c.json"
+    r = _run("cert", "synth", str(spec), "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    assert _run("cert", "verify", str(out)).returncode == 0
+
+
+def test_small_campaign_json(tmp_path: Path) -> None:
+    out = tmp_path / "c.json"
+    r = _run("campaign", "--runs", "12", "--steps", "150", "--seed", "3", "--json", str(out),
+             "--plot", str(tmp_path / "c.png"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert {"runs", "steps", "seed", "seconds", "guarded", "unguarded", "guarded_central"} <= set(res)
+    g = res["guarded"]
+    assert g["safe_pct"] == 100.0 and g["opaque_pct"] == 100.0
+    assert {"accepted_pct", "rejected_safety_pct", "rejected_security_pct"} <= set(g)
+    assert res["unguarded"]["safe_pct"] < 100.0
+    assert (tmp_path / "c.png").stat().st_size > 10_000
+    assert "Table I" in r.stdout

@@ -152,6 +152,9 @@ class Supervisor:
             )
         )
         self._sl = (n, 3 * n, 3 * n + m, 3 * n + 2 * m)
+        # Re-check map from [x; u_ai; x_hat; u_hat] to [L^-1 x+; Lw^-1 T z+; x_hat+].
+        nxt = np.block([[A, B, Z((n, n)), Z((n, m))], [Z((n, n)), Z((n, m)), A, B]])  # z+
+        self._R = _ro(np.vstack([self._Linv @ nxt[:n], self._MwT @ nxt, nxt[n:]]))
         self._A, self._B = A, B
 
         # OSQP for min_{u_hat in U} ||r - F u_hat||^2 (constant Hessian 2 F'F, factored once).
@@ -289,7 +292,7 @@ class Supervisor:
         t0 = time.perf_counter()
         n, m = self.n, self.m
         xv = np.asarray(x, dtype=np.float64).reshape(-1)
-        if xv.shape != (n,) or not np.all(np.isfinite(xv)):
+        if xv.shape != (n,) or not all(map(math.isfinite, xv.tolist())):
             raise ValueError(f"state must be {n} finite numbers, got {x!r}")
         vals, why = self._validate(u_ai)
         ua = vals if vals is not None else [0.0] * m
@@ -316,11 +319,12 @@ class Supervisor:
                 xv, "rejected_security", "OP infeasible", u_s, uh_s, bar - self.cert.c1,
                 vmin - self.cert.c2, u_arr, t0,
             )
-        # Exact re-check of the next pair (independent of how uhat was found).
-        xplus = self._A @ xv + self._B @ u_arr
-        xhplus = self._A @ self._xhat + self._B @ uhat
-        bar_x = self.barrier(xplus)
-        bar_o = self.barrier_o(xplus, xhplus)
+        # Exact re-check of the next pair, computed afresh from (x, u_ai, x_hat, u_hat) whatever
+        # produced u_hat: [L^-1 x+; Lw^-1 T z+; x_hat+] in one product.
+        y2 = self._R @ np.concatenate((xv, u_arr, self._xhat, uhat))
+        lx2, wz, xhplus = y2[:n], y2[n : 3 * n], y2[3 * n :]
+        bar_x = float(lx2 @ lx2) - self.cert.c1
+        bar_o = float(wz @ wz) - self.cert.c2
         in_u = self._in_box(uhat)
         if not (in_u and bar_x <= self.c1_check - self.cert.c1 - EPS_B
                 and bar_o <= self.c2_check - self.cert.c2 - EPS_B):

@@ -129,12 +129,14 @@ def bench_supervisor(cert_name: str = "quadrotor_2d", steps_total: int = 24000, 
     Winv = np.linalg.inv((W + W.T) / 2)
     Winv = (Winv + Winv.T) / 2
     ref_lat, ours_lat, agree = [], [], 0
-    sup = Supervisor(cert, policy)  # type: ignore[arg-type]
-    for x, u, xh, verdict in sample:
+    refs = []
+    for x, u, xh, _verdict in sample:
         t0 = time.perf_counter_ns()
-        v_ref = _cvxpy_step(cp, cert, Pinv, Winv, Tm, x, u, xh)
+        refs.append(_cvxpy_step(cp, cert, Pinv, Winv, Tm, x, u, xh))
         ref_lat.append((time.perf_counter_ns() - t0) / 1e3)
-        sup._xhat = np.array(xh)  # same pair for ours, on the same step
+    sup = Supervisor(cert, policy)  # type: ignore[arg-type]
+    for (x, u, xh, _verdict), v_ref in zip(sample, refs, strict=True):
+        sup._xhat = np.array(xh)  # the same pair (x, x_hat) as the reference saw
         t0 = time.perf_counter_ns()
         d = sup.step(x, u)
         ours_lat.append((time.perf_counter_ns() - t0) / 1e3)

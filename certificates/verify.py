@@ -197,7 +197,7 @@ def contraction(L: Array, M: Array) -> float:
 
 def verify(cert: Certificate) -> VerificationReport:
     """Check every condition; never raises on a bad certificate (failures are in the report)."""
-    n, m = cert.n, cert.m
+    n = cert.n
     checks: list[Check] = []
     figures: dict[str, float] = {}
 

@@ -194,7 +194,7 @@ class RevelationAudit:
         gap = np.maximum(self.hull_lo[k] - Y, 0) + np.maximum(Y - self.hull_hi[k], 0)
         return np.linalg.norm(gap, axis=1)
 
-    def audit(self, runs: Array) -> tuple[Array, Array, Array]:
+    def audit(self, runs: Array) -> tuple[NDArray[np.bool_], NDArray[np.int64], Array]:
         """Audit states ``runs`` of shape (R, T+1, n) (or (T+1, n)).
 
         Returns (revealed (R,) bool, first_k (R,) int, -1 if never, max distance (R,)).
@@ -203,7 +203,7 @@ class RevelationAudit:
         if X.ndim == 2:
             X = X[None]
         R, T1, _ = X.shape
-        if T1 > self.steps + 1:
+        if self.steps + 1 < T1:
             raise ValueError(f"run has {T1 - 1} steps, audit was built for {self.steps}")
         Y = X @ self.cert.C.T
         first = np.full(R, -1, dtype=np.int64)

@@ -67,12 +67,12 @@ def robust_levels(cert: Certificate, w_bound: Array | list[float] | float) -> Ro
     if not np.all(np.isfinite(w)) or np.any(w < 0):
         raise ConfigError("disturbance bound must be finite and >= 0")
     verts = Box(-w, w).vertices()
-    L = np.linalg.cholesky(cert.Q)
+    L = np.asarray(np.linalg.cholesky(cert.Q), dtype=np.float64)
     rho_S = contraction(L, cert.A + cert.B @ cert.K)
     w_S = float(np.max(np.linalg.norm(np.linalg.solve(L, verts.T), axis=0))) if verts.size else 0.0
     T = augmented_transform(n)
     W = T @ cert.Qo @ T.T
-    Lw = np.linalg.cholesky((W + W.T) / 2.0)
+    Lw = np.asarray(np.linalg.cholesky((W + W.T) / 2.0), dtype=np.float64)
     rho_SO = contraction(Lw, T @ augmented_closed_loop(cert) @ np.linalg.inv(T))
     pair = np.hstack([verts, np.zeros_like(verts)])
     w_SO = float(np.max(np.linalg.norm(np.linalg.solve(Lw, T @ pair.T), axis=0))) if verts.size else 0.0

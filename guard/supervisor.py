@@ -230,12 +230,12 @@ class Supervisor:
         if not cert.in_initial_set(x, tol):
             raise ValueError(f"x0 = {x.tolist()} is not in the initial set X0")
         secret = cert.secret_set.contains(x, tol)
-        if secret:
+        own = None if secret else self._nonsecret_witness_start(x, tol)
+        if own is None:  # a secret start, or clipping landed on Xs: treat as secret (conservative)
+            secret = True
             xhat0 = self._best_witness_start(x)
         else:
-            xhat0 = self._nonsecret_witness_start(x, tol)
-            if xhat0 is None:  # clipping landed on Xs: treat as secret (conservative)
-                secret, xhat0 = True, self._best_witness_start(x)
+            xhat0 = own
         if self.barrier(x) > -EPS_B:
             raise ValueError(f"x0 = {x.tolist()} is not strictly inside S (certificate does not cover it)")
         if self.barrier_o(x, xhat0) > -EPS_B:
@@ -268,8 +268,8 @@ class Supervisor:
         if isinstance(u_ai, str | bytes | dict) or not hasattr(u_ai, "__len__"):
             return None, f"not a sequence ({type(u_ai).__name__})"
         try:
-            if len(u_ai) != self.m:  # type: ignore[arg-type]
-                return None, f"wrong length {len(u_ai)} (expected {self.m})"  # type: ignore[arg-type]
+            if len(u_ai) != self.m:
+                return None, f"wrong length {len(u_ai)} (expected {self.m})"
             vals = []
             for v in u_ai:  # type: ignore[attr-defined]
                 if isinstance(v, bool | str | bytes) or not isinstance(v, int | float | np.number):
@@ -386,10 +386,7 @@ class Supervisor:
         return u_c if v_c <= limit else None
 
     def _in_box(self, u: Array) -> bool:
-        for v, lo, hi in zip(u.tolist(), self._lo_l, self._hi_l, strict=True):
-            if not lo <= v <= hi:
-                return False
-        return True
+        return all(lo <= v <= hi for v, lo, hi in zip(u.tolist(), self._lo_l, self._hi_l, strict=True))
 
     def _paper_op_2d(self, r: Array, u_t: Array, limit: float) -> Array | None:
         """The paper's OP for m = 2, exactly: argmin (u-u_t)'Wt(u-u_t) over U cap {V(u) <= limit}.

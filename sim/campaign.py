@@ -17,6 +17,7 @@ paper's OP and with the central witness, and reports both (``guarded_central`` i
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import multiprocessing as mp
 import os
@@ -63,11 +64,11 @@ def _sanitize(cert: Certificate, U: Array) -> Array:
 @dataclass
 class ArmResult:
     X: Array  # (R, T+1, n)
-    safe: Array  # (R,) bool
-    opaque: Array  # (R,) bool
+    safe: NDArray[Any]  # (R,) bool
+    opaque: NDArray[Any]  # (R,) bool
     counts: dict[str, int]
     step_us: Array  # Supervisor step latencies (guarded only)
-    first_reveal: Array | None = None
+    first_reveal: NDArray[Any] | None = None
 
     def summary(self, guarded: bool) -> dict[str, float]:
         out = {
@@ -156,7 +157,7 @@ def run_guarded(
     bounds = np.linspace(0, R, nchunks + 1).astype(int)
     jobs = [
         (cert_name, agent_name, policy, X0[a:b], seeds[a:b], steps)
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a
+        for a, b in itertools.pairwise(bounds.tolist()) if b > a
     ]
     results: list[dict[str, Any]] = []
     if workers > 1 and len(jobs) > 1:

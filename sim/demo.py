@@ -152,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
     if not (0 < args.seconds <= 24 * 3600):
         raise ConfigError("--seconds must be in (0, 86400]")
     cert = load_certificate(args.certificate)
-    steps = int(round(args.seconds / cert.dt))
+    steps = round(args.seconds / cert.dt)
     companion, gcs, bind = (_free_port(socket.SOCK_DGRAM) for _ in range(3))
     zport = _free_port(socket.SOCK_STREAM)
     endpoint = f"tcp/127.0.0.1:{zport}"

@@ -78,7 +78,7 @@ def test_unguarded_truth_audit_reveals(tmp_path: Path) -> None:
     w.add_topic("/sim/truth", "truth", ANY)
     x = np.array([0.5, 0.85, 0.0, 0.0])
     t = 0.0
-    for k in range(80):
+    for _k in range(80):
         for _ in range(10):  # 100 Hz physics, exact ZOH of a = 2 north
             w.write("/sim/truth", {"t": t, "x": x.tolist()}, int(t * 1e9))
             dt = 0.01

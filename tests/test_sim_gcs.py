@@ -208,7 +208,7 @@ def test_flood_of_malformed_datagrams(sim_gcs: tuple[SimProcess, Gcs]) -> None:
     lps = [m for t, m in gcs.received if t >= t0 and m.get_type() == "LOCAL_POSITION_NED"]
     assert lps and lps[-1].time_boot_ms > 0
     assert sim.stop() == 0
-    summary = [line for line in sim.lines if "stopped at" in line][0]
+    summary = next(line for line in sim.lines if "stopped at" in line)
     malformed = int(summary.split("malformed datagrams ")[1].split(";")[0])
     assert malformed > 5000, summary  # most were seen (the kernel may drop some) and counted
     assert t1 - t0 < 30

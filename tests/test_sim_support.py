@@ -136,19 +136,25 @@ class Gcs:
             left = end - time.monotonic()
             if left <= 0:
                 return out
-            self.sock.settimeout(min(0.05, left))
-            try:
-                data, _ = self.sock.recvfrom(65535)
-            except (TimeoutError, BlockingIOError):
-                continue
-            self.rx.buf = bytearray()
-            self.rx.buf_index = 0
-            self.rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
-            for m in self.rx.parse_buffer(data) or []:
-                if m.get_type() != "BAD_DATA":
-                    now = time.monotonic()
-                    self.received.append((now, m))
-                    out.append(m)
+            out.extend(self.recv_once(min(0.05, left)))
+
+    def recv_once(self, timeout: float) -> list[Any]:
+        """One datagram (or none within ``timeout``), parsed and recorded."""
+        self.sock.settimeout(max(timeout, 1e-4))
+        try:
+            data, _ = self.sock.recvfrom(65535)
+        except (TimeoutError, BlockingIOError):
+            return []
+        self.rx.buf = bytearray()
+        self.rx.buf_index = 0
+        self.rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        out = []
+        now = time.monotonic()
+        for m in self.rx.parse_buffer(data) or []:
+            if m.get_type() != "BAD_DATA":
+                self.received.append((now, m))
+                out.append(m)
+        return out
 
     def mark(self) -> None:
         """From now on, wait_for only looks at messages received after this call."""
@@ -164,7 +170,7 @@ class Gcs:
                     return m
             if time.monotonic() >= end:
                 raise AssertionError("timed out waiting for a message")
-            self.poll(0.05)
+            self.recv_once(min(0.05, max(0.0, end - time.monotonic())))
 
     def command(self, cmd: int, *params: float, timeout: float = 3.0) -> int:
         p = [*params, *[0.0] * (7 - len(params))]

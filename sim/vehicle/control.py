@@ -109,8 +109,6 @@ def demand(
     target = hold if hold is not None else hold_target(s, cfg)
     a_n = cfg.hold_kp * (target.p_n - p_n) - cfg.hold_kd * v_n
     a_e = cfg.hold_kp * (target.p_e - p_e) - cfg.hold_kd * v_e
-    if mode is Mode.AUTO_LAND:
-        a_z = cfg.z_vel_p * (cfg.land_speed - s.vz)
-    else:
-        a_z = _z_from_position(target.z, s, cfg)
+    landing = mode is Mode.AUTO_LAND
+    a_z = cfg.z_vel_p * (cfg.land_speed - s.vz) if landing else _z_from_position(target.z, s, cfg)
     return Demand(a_n, a_e, a_z)

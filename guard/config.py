@@ -88,9 +88,7 @@ def _fail(key: str, why: str) -> ConfigError:
 
 def _check(c: GuardConfig) -> None:
     if not _MAVLINK_URL.match(c.vehicle):
-        raise _fail(
-            "vehicle", f"must be a pymavlink URL like udpin:0.0.0.0:14540, got {c.vehicle!r}"
-        )
+        raise _fail("vehicle", f"must be a pymavlink URL like udpin:0.0.0.0:14540, got {c.vehicle!r}")
     if not c.certificate:
         raise _fail("certificate", "must not be empty")
     if not _VEHICLE_ID.match(c.vehicle_id):
@@ -118,12 +116,9 @@ def _check(c: GuardConfig) -> None:
     if c.witness_policy not in ("paper", "central"):
         raise _fail("witness_policy", f"must be 'paper' or 'central', got {c.witness_policy!r}")
     if c.disturbance_bound is not None and (
-        len(c.disturbance_bound) not in (1, 4)
-        or not all(math.isfinite(w) and w >= 0.0 for w in c.disturbance_bound)
+        len(c.disturbance_bound) not in (1, 4) or not all(math.isfinite(w) and w >= 0.0 for w in c.disturbance_bound)
     ):
-        raise _fail(
-            "disturbance_bound", f"must be 1 or 4 numbers >= 0, got {c.disturbance_bound!r}"
-        )
+        raise _fail("disturbance_bound", f"must be 1 or 4 numbers >= 0, got {c.disturbance_bound!r}")
     if c.hold_z is not None and not math.isfinite(c.hold_z):
         raise _fail("hold_z", f"must be finite, got {c.hold_z!r}")
     if not 1 <= c.source_system <= 255 or not 0 <= c.source_component <= 255:

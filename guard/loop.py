@@ -181,11 +181,7 @@ class GuardCore:
             x = self.sup.predict(self._x_prev, self._u_prev)
             source = "predicted"
             if self._stale == 1:
-                events.append(
-                    Event(
-                        t, "warn", "telemetry stale: flying the fallback on the model's prediction"
-                    )
-                )
+                events.append(Event(t, "warn", "telemetry stale: flying the fallback on the model's prediction"))
             if self._stale > self.stale_steps:
                 hold = True
         xhat_k = self.sup.xhat
@@ -222,9 +218,7 @@ class GuardCore:
                 u_ai = None
             elif self._outside:
                 self._outside = False
-                events.append(
-                    Event(t, "info", "measured state back inside S and S_O (guarantee stays void)")
-                )
+                events.append(Event(t, "info", "measured state back inside S and S_O (guarantee stays void)"))
         else:
             u_ai = None
             reason_override = "telemetry stale: fallback on the model's prediction"
@@ -232,15 +226,11 @@ class GuardCore:
             self.faults[proposal.reason.split(":", 1)[0]] += 1
         d = self.sup.step(x, u_ai)
         self.verdicts[d.verdict] += 1
-        reason = reason_override or (
-            d.reason if proposal.reason == "ok" else f"ai {proposal.reason}"
-        )
+        reason = reason_override or (d.reason if proposal.reason == "ok" else f"ai {proposal.reason}")
         if hold:
             self.guarantee = False
             reason = f"telemetry stale for {self._stale} steps: Hold"
-            events.append(
-                self.to_mode(GuardMode.HOLDING, t, f"telemetry stale for {self._stale} steps")
-            )
+            events.append(self.to_mode(GuardMode.HOLDING, t, f"telemetry stale for {self._stale} steps"))
             events.append(Event(t, "error", "commanding Hold; the guarantee is no longer claimed"))
         record: dict[str, Any] = {
             "k": k,

@@ -237,9 +237,7 @@ class GuardProcess:
         cert = load_certificate(cfg.certificate)
         report = verify(cert)
         if not report.ok:
-            raise CertificateError(
-                f"certificate {cert.name} fails verification: {', '.join(map(str, report.failed))}"
-            )
+            raise CertificateError(f"certificate {cert.name} fails verification: {', '.join(map(str, report.failed))}")
         self.cert = cert
         sup, sup_info, levels = make_supervisor(cert, cfg)
         key = load_signing_key(cfg.signing_key) if cfg.signing_key else None
@@ -352,8 +350,7 @@ class GuardProcess:
         clock = "lockstep" if cfg.lockstep else "real time"
         self._event(
             "info",
-            f"guard started: certificate {self.cert.name} ({self.cert.sha256[:12]}), "
-            f"vehicle {link.target}, {clock}",
+            f"guard started: certificate {self.cert.name} ({self.cert.sha256[:12]}), vehicle {link.target}, {clock}",
         )
         self._emit(core.to_mode(GuardMode.STREAMING, self._last_t, "streaming fallback setpoints"))
         start = self._clock()
@@ -369,11 +366,7 @@ class GuardProcess:
         while self._stop_reason is None:
             # ---- this step's state: a new one, or None (stale)
             if cfg.lockstep:
-                sample = (
-                    s0
-                    if first
-                    else link.wait_state(used_seq, cfg.telemetry_timeout, last_sample.time_boot_ms)
-                )
+                sample = s0 if first else link.wait_state(used_seq, cfg.telemetry_timeout, last_sample.time_boot_ms)
                 tick = self._clock()
             else:
                 now = self._clock()
@@ -409,11 +402,7 @@ class GuardProcess:
                         exit_code = 2
                         break
                     streamed += 1
-                    waiting = (
-                        cfg.wait_ai > 0
-                        and not self._ai.has_token
-                        and self._clock() - start < cfg.wait_ai
-                    )
+                    waiting = cfg.wait_ai > 0 and not self._ai.ready and self._clock() - start < cfg.wait_ai
                     if sample is not None and streamed >= next_engage_try and not waiting:
                         engaged = self._engage_with_arm(sample, tick)
                         if core.mode is GuardMode.STOPPED:
@@ -433,11 +422,7 @@ class GuardProcess:
             elif core.mode is GuardMode.ENGAGED:
                 self._check_vehicle_mode()
                 if core.mode is GuardMode.ENGAGED:
-                    tbm = (
-                        sample.time_boot_ms
-                        if sample is not None
-                        else last_sample.time_boot_ms + stale_run * dt_ms
-                    )
+                    tbm = sample.time_boot_ms if sample is not None else last_sample.time_boot_ms + stale_run * dt_ms
                     self._engaged_step(sample, tick, tbm / 1000.0, tbm)
             if core.mode is GuardMode.HOLDING:  # keep the stream alive, claim nothing
                 u = self._fallback(last_sample.x)
@@ -550,9 +535,7 @@ class GuardProcess:
             self._published = time.perf_counter()
             ai.publish_state(k, t, sample.x)
             start = self._clock() if self.cfg.lockstep else tick
-            proposal = ai.wait_setpoint(
-                k, start + self.cfg.deadline_fraction * self.cert.dt, self._clock
-            )
+            proposal = ai.wait_setpoint(k, start + self.cfg.deadline_fraction * self.cert.dt, self._clock)
         else:
             proposal = Proposal(None, "telemetry_stale")
         if proposal.reason != self._last_ai_reason and sample is not None:
@@ -562,9 +545,7 @@ class GuardProcess:
                 self._event("warn", f"AI link: {proposal.reason} at step {core.k}: fallback", t)
             self._last_ai_reason = proposal.reason
         self._pending_arrival = proposal.arrival
-        self._pending_rtt = (
-            None if proposal.arrival is None else (proposal.arrival - self._published) * 1e6
-        )
+        self._pending_rtt = None if proposal.arrival is None else (proposal.arrival - self._published) * 1e6
         out = core.step(t, None if sample is None else sample.x, proposal)
         for ev in out.events:
             self._emit(ev)

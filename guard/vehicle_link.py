@@ -251,9 +251,7 @@ class VehicleLink:
             x = np.array([msg.x, msg.vx, msg.y, msg.vy], dtype=np.float64)
             with self._cond:
                 self._seq += 1
-                self._state = StateSample(
-                    x, float(msg.z), float(msg.vz), int(msg.time_boot_ms), now, self._seq
-                )
+                self._state = StateSample(x, float(msg.z), float(msg.vz), int(msg.time_boot_ms), now, self._seq)
                 self._cond.notify_all()
         elif kind == "HEARTBEAT":
             main, sub, name = decode_px4_mode(int(msg.custom_mode))
@@ -278,18 +276,12 @@ class VehicleLink:
                 self._cond.wait(min(left, 0.1))
             return self._status
 
-    def wait_state(
-        self, after_seq: int, timeout: float, after_time_boot_ms: int = -1
-    ) -> StateSample | None:
+    def wait_state(self, after_seq: int, timeout: float, after_time_boot_ms: int = -1) -> StateSample | None:
         """The newest sample with ``seq > after_seq`` and ``time_boot_ms > after_time_boot_ms``
         (a re-sent state is not a new one), waiting up to ``timeout`` s; else None."""
         end = self._clock() + timeout
         with self._cond:
-            while (
-                self._state is None
-                or self._state.seq <= after_seq
-                or self._state.time_boot_ms <= after_time_boot_ms
-            ):
+            while self._state is None or self._state.seq <= after_seq or self._state.time_boot_ms <= after_time_boot_ms:
                 left = end - self._clock()
                 if left <= 0:
                     return None
@@ -367,9 +359,7 @@ class VehicleLink:
             ):
                 return result
         if result is None:
-            raise LinkError(
-                f"vehicle link: command {command} not acknowledged after {retries} tries"
-            )
+            raise LinkError(f"vehicle link: command {command} not acknowledged after {retries} tries")
         return result
 
     def arm(self, **kw: Any) -> int:

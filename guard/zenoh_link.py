@@ -125,9 +125,7 @@ def parse_setpoint(payload: bytes) -> SetpointStatus:
 class AiLink:
     """The guard's side of the zenoh link. Thread-safe: zenoh callbacks vs the guard thread."""
 
-    def __init__(
-        self, session: zenoh.Session, vehicle_id: str, *, own_session: bool = True
-    ) -> None:
+    def __init__(self, session: zenoh.Session, vehicle_id: str, *, own_session: bool = True) -> None:
         self.ns = f"safesec/{vehicle_id}"
         self._session = session
         self._own = own_session
@@ -145,16 +143,10 @@ class AiLink:
         self._status: dict[str, Any] = {}
         self._status_lock = threading.Lock()
         try:
-            self._pub_state = session.declare_publisher(
-                f"{self.ns}/state", encoding=JSON, express=True
-            )
-            self._pub_decision = session.declare_publisher(
-                f"{self.ns}/guard/decision", encoding=JSON
-            )
+            self._pub_state = session.declare_publisher(f"{self.ns}/state", encoding=JSON, express=True)
+            self._pub_decision = session.declare_publisher(f"{self.ns}/guard/decision", encoding=JSON)
             self._sub = session.declare_subscriber(f"{self.ns}/ai/setpoint", self._on_setpoint)
-            self._live = session.liveliness().declare_subscriber(
-                f"{self.ns}/ai/alive", self._on_alive, history=True
-            )
+            self._live = session.liveliness().declare_subscriber(f"{self.ns}/ai/alive", self._on_alive, history=True)
             self._queryable = session.declare_queryable(f"{self.ns}/guard/status", self._on_query)
         except zenoh.ZError as err:
             raise LinkError(f"zenoh: cannot declare {self.ns} entities: {err}") from err
@@ -229,6 +221,15 @@ class AiLink:
         with self._cond:
             return bool(self._alive_keys)
 
+    @property
+    def ready(self) -> bool:
+        """An AI token is declared and someone subscribes to ``<ns>/state``."""
+        try:
+            matched = bool(self._pub_state.matching_status)
+        except zenoh.ZError:
+            matched = False
+        return matched and self.has_token
+
     def open_step(self, k: int) -> None:
         """Start accepting setpoints for step k (call before publishing the state of step k)."""
         with self._cond:
@@ -239,9 +240,7 @@ class AiLink:
             self._slot_bad = None
             self._answered = False
 
-    def wait_setpoint(
-        self, k: int, deadline: float, clock: Callable[[], float] = time.monotonic
-    ) -> Proposal:
+    def wait_setpoint(self, k: int, deadline: float, clock: Callable[[], float] = time.monotonic) -> Proposal:
         """The newest valid setpoint for step k, waiting until ``deadline`` (``clock`` time).
 
         Closes the step: anything for k that arrives afterwards is counted ``flood``/``late``.

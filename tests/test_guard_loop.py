@@ -88,9 +88,7 @@ def test_accepted_step_and_record_fields() -> None:
     json.dumps(rec, allow_nan=False)
 
 
-@pytest.mark.parametrize(
-    "reason", ["silent", "ai_gone", "malformed:not_json", "malformed:oversized"]
-)
+@pytest.mark.parametrize("reason", ["silent", "ai_gone", "malformed:not_json", "malformed:oversized"])
 def test_no_proposal_falls_back_and_says_why(reason: str) -> None:
     core = engaged()
     out = core.step(0.0, X0_SECRET, Proposal(None, reason))
@@ -186,9 +184,7 @@ proposals = st.one_of(
     secret=st.booleans(),
     steps=st.lists(st.tuples(st.booleans(), proposals), min_size=1, max_size=60),
 )
-def test_exact_plant_keeps_every_guarantee(
-    secret: bool, steps: list[tuple[bool, Proposal]]
-) -> None:
+def test_exact_plant_keeps_every_guarantee(secret: bool, steps: list[tuple[bool, Proposal]]) -> None:
     """Any sequence of AI inputs and telemetry drop-outs: the core never raises, applies an AI
     input only if accepted, and with the exact model the state stays in S and the pair in S_O."""
     core = engaged(X0_SECRET if secret else X0_PLAIN, stale_steps=4)

@@ -74,9 +74,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="P",
         help="replace a step's answer by raw garbage with probability P (tests)",
     )
-    add(
-        "--flood", type=int, default=0, metavar="N", help="publish N extra answers per step (tests)"
-    )
+    add("--flood", type=int, default=0, metavar="N", help="publish N extra answers per step (tests)")
     add("--delay", type=float, default=0.0, metavar="S", help="answer S seconds late (tests)")
 
 
@@ -168,12 +166,12 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     try:
-        token = session.liveliness().declare_token(f"{ns}/ai/alive")
         pub = session.declare_publisher(f"{ns}/ai/setpoint", encoding=JSON, express=True)
         responder = _Responder(args, pub)
         subs = [session.declare_subscriber(f"{ns}/state", responder.on_state)]
         if args.use_xhat:
             subs.append(session.declare_subscriber(f"{ns}/guard/decision", responder.on_decision))
+        token = session.liveliness().declare_token(f"{ns}/ai/alive")  # last: "ready to answer"
         end = None if args.seconds is None else time.monotonic() + args.seconds
         while not stop.is_set() and (end is None or time.monotonic() < end):
             stop.wait(0.2 if end is None else max(0.0, min(0.2, end - time.monotonic())))

@@ -1,0 +1,458 @@
+"""The guard as a process, for real: ``safesec sim`` (UDP MAVLink 2), ``safesec guard`` and
+``safesec agent`` (zenoh peers on loopback, multicast scouting off), MCAP logs read back.
+
+Every test gets fresh ports. Processes are started and stopped by their own pids only. Timing is
+never asserted tightly: the machine is shared (2 cores), so only orderings and generous bounds
+that a correct implementation meets under load are checked.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from certificates import load_certificate
+from guard import Supervisor
+from guard.mcaplog import MCAP_MAGIC, read_messages
+
+CERT = load_certificate("quadrotor_2d")
+PY = [sys.executable, "-m", "guard.cli"]
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Stack:
+    """sim + guard + agent processes on fresh ports; everything is stopped on exit."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.bind, self.companion, self.gcs = free_port(), free_port(), free_port()
+        self.zenoh = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+        self.log = tmp / "guard.mcap"
+        self.truth = tmp / "truth.mcap"
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def _start(self, *args: str) -> subprocess.Popen[bytes]:
+        p = subprocess.Popen([*PY, *args], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        self.procs.append(p)
+        return p
+
+    def sim(self, *extra: str, lockstep: bool = True) -> subprocess.Popen[bytes]:
+        return self._start(
+            "sim", "--bind", f"127.0.0.1:{self.bind}", "--companion", f"127.0.0.1:{self.companion}",
+            "--gcs", f"127.0.0.1:{self.gcs}", "--truth", str(self.truth), "-q",
+            *(["--lockstep"] if lockstep else []), *extra,
+        )  # fmt: skip
+
+    def agent(self, name: str, *extra: str) -> subprocess.Popen[bytes]:
+        return self._start("agent", name, "--zenoh-connect", self.zenoh, *extra)
+
+    def guard_args(self, *extra: str, lockstep: bool = True) -> list[str]:
+        return [
+            "guard", "--vehicle", f"udpin:127.0.0.1:{self.companion}", "--zenoh-listen", self.zenoh,
+            "--log", str(self.log), "--arm", "--wait-ai", "15",
+            *(["--lockstep"] if lockstep else []), *extra,
+        ]  # fmt: skip
+
+    def guard(self, *extra: str, lockstep: bool = True) -> subprocess.Popen[bytes]:
+        return self._start(*self.guard_args(*extra, lockstep=lockstep))
+
+    def run_guard(self, *extra: str, lockstep: bool = True, timeout: float = 120) -> tuple[int, str]:
+        p = self.guard(*extra, lockstep=lockstep)
+        _, err = p.communicate(timeout=timeout)
+        return p.returncode, err.decode(errors="replace")
+
+    def stop(self, p: subprocess.Popen[bytes], sig: int = signal.SIGINT) -> None:
+        if p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            self.stop(p)
+            for stream in (p.stdout, p.stderr):
+                if stream is not None:
+                    stream.close()
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[Stack]:
+    s = Stack(tmp_path)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def guard_log(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
+    config: dict[str, Any] = {}
+    steps: list[dict[str, Any]] = []
+    events: list[dict[str, Any]] = []
+    for topic, _t, msg in read_messages(path):
+        if topic == "/guard/config":
+            config = msg
+        elif topic == "/guard/step":
+            steps.append(msg)
+        elif topic == "/guard/event":
+            events.append(msg)
+    return config, steps, events
+
+
+def wait_steps(path: Path, n: int, timeout: float = 60.0) -> bool:
+    """Wait until the (growing) guard log holds at least n /guard/step records."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if path.exists():
+            try:
+                if sum(1 for t, _, _ in read_messages(path) if t == "/guard/step") >= n:
+                    return True
+            except Exception:
+                pass
+        time.sleep(0.2)
+    return False
+
+
+def truth_log(path: Path) -> list[dict[str, Any]]:
+    return [m for topic, _t, m in read_messages(path) if topic == "/sim/truth"]
+
+
+def assert_truth_safe(truth: list[dict[str, Any]]) -> None:
+    assert truth, "no truth recorded"
+    X = np.array([m["x"] for m in truth])
+    assert np.all(np.abs(X[:, [0, 2]]) <= 100.0), "truth left |p| <= 100"
+    assert np.all(np.abs(X[:, [1, 3]]) <= 3.0), "truth left |v| <= 3"
+    assert np.all(CERT.H @ X.T <= 1.0)
+
+
+def assert_no_invalid_accepted(steps: list[dict[str, Any]]) -> None:
+    lo, hi = CERT.input_box.lower, CERT.input_box.upper
+    for rec in steps:
+        if rec["verdict"] == "accepted":
+            u = np.array(rec["u_ai"], dtype=float)
+            assert rec["ai"] == "ok" and u.shape == (2,) and np.all(np.isfinite(u))
+            assert np.all(u >= lo) and np.all(u <= hi) and rec["u"] == rec["u_ai"]
+            assert rec["source"] == "measured"
+
+
+def replay_in_process(config: dict[str, Any], steps: list[dict[str, Any]]) -> None:
+    """The guard's decisions equal the in-process Supervisor's on the same states and inputs."""
+    sup_info = config["supervisor"]
+    sup = Supervisor(CERT, config["options"]["witness_policy"],
+                     c1_check=sup_info["c1_check"], c2_check=sup_info["c2_check"])  # fmt: skip
+    sup.reset(np.array(steps[0]["x"]))
+    for rec in steps:
+        assert np.allclose(rec["xhat"], sup.xhat, rtol=0, atol=1e-12), rec["k"]
+        d = sup.step(np.array(rec["x"]), rec["u_ai"])
+        assert d.verdict == rec["verdict"], rec["k"]
+        assert np.allclose(d.u, rec["u"], rtol=0, atol=1e-12), rec["k"]
+        assert np.allclose(d.uhat, rec["uhat"], rtol=0, atol=1e-12), rec["k"]
+
+
+# --------------------------------------------------------------------------- lockstep end-to-end
+
+
+def test_lockstep_end_to_end_tracker(stack: Stack) -> None:
+    sim = stack.sim("--initial-set", "secret", "--seed", "4")
+    stack.agent("tracker", "--seed", "4")
+    rc, err = stack.run_guard("--max-steps", "400")
+    assert rc == 0, err
+    stack.stop(sim)
+    config, steps, events = guard_log(stack.log)
+    assert config["sha256"] == CERT.sha256 and config["certificate"]["name"] == CERT.name
+    assert config["options"]["lockstep"] is True
+    assert [s["k"] for s in steps] == list(range(400))
+    verdicts = {s["verdict"] for s in steps}
+    assert "accepted" in verdicts and verdicts & {"rejected_safety", "rejected_security"}
+    late = [(s["k"], s["ai"]) for s in steps if s["ai"] != "ok"]
+    assert len(late) <= 4, f"the tracker answers (nearly) every step in lockstep: {late}"
+    assert all(s["guarantee"] for s in steps)
+    replay_in_process(config, steps)
+    # Lockstep: the vehicle *is* the model, up to LOCAL_POSITION_NED's float32 rounding.
+    for a, b in itertools.pairwise(steps):
+        pred = CERT.A @ np.array(a["x"]) + CERT.B @ np.array(a["u"])
+        assert np.allclose(b["x"], pred, rtol=1e-6, atol=1e-5), a["k"]
+        assert b["time_boot_ms"] == a["time_boot_ms"] + 100
+    truth = truth_log(stack.truth)
+    assert_truth_safe(truth)
+    assert not any(m["mode"] == "AUTO.RTL" for m in truth)
+    # In lockstep the sim's clock stops with the last setpoint, so the Hold shows in the ACK.
+    assert any("Hold (AUTO.LOITER) commanded" in e["text"] and "MAV_RESULT 0" in e["text"]
+               for e in events)  # fmt: skip
+
+
+def test_sigterm_holds_finishes_the_log_and_answers_status(stack: Stack) -> None:
+    from guard.zenoh_link import open_session
+
+    stack.sim("--initial-set", "secret", "--seed", "1")
+    stack.agent("random", "--seed", "1")
+    guard = stack.guard()
+    ai = open_session([], [stack.zenoh])
+    try:
+        status: dict[str, Any] = {}
+        end = time.monotonic() + 60
+        while time.monotonic() < end and status.get("step", 0) < 50:
+            for reply in ai.get("safesec/uav1/guard/status", timeout=2.0):
+                if reply.ok is not None:
+                    status = json.loads(reply.ok.payload.to_bytes())
+            time.sleep(0.1)
+        assert status.get("mode") == "engaged" and status["certificate_sha256"] == CERT.sha256
+        assert sum(status["verdicts"].values()) == status["step"] >= 50
+    finally:
+        ai.close()
+    guard.send_signal(signal.SIGTERM)
+    _, err = guard.communicate(timeout=30)
+    assert guard.returncode == 0, err.decode()
+    assert stack.log.read_bytes().endswith(MCAP_MAGIC), "MCAP footer written"
+    _config, steps, events = guard_log(stack.log)
+    assert steps and any("SIGTERM" in e["text"] and "Hold" in e["text"] for e in events)
+
+
+# --------------------------------------------------------------------------- start-up refusals
+
+
+def test_refuses_a_certificate_that_fails_verification(stack: Stack, tmp_path: Path) -> None:
+    data = json.loads(json.dumps(dict(CERT.raw)))
+    data["cbf"]["c1"] = 50.0  # S no longer inside the safe set
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    rc, err = stack.run_guard("--certificate", str(bad), "--heartbeat-timeout", "1")
+    assert rc == 2 and "fails verification" in err and len(err.strip().splitlines()) == 1
+
+
+def test_refuses_without_heartbeat(stack: Stack) -> None:
+    t0 = time.monotonic()
+    rc, err = stack.run_guard("--heartbeat-timeout", "1")
+    assert rc == 2 and "no heartbeat within 1 s" in err and len(err.strip().splitlines()) == 1
+    assert time.monotonic() - t0 < 30
+
+
+def test_refuses_an_initial_state_outside_x0(stack: Stack) -> None:
+    sim = stack.sim("--initial-state", "5,0,0,0")
+    rc, err = stack.run_guard()
+    assert rc == 2 and "initial state refused" in err and len(err.strip().splitlines()) == 1
+    stack.stop(sim)
+    assert not any(m["armed"] for m in truth_log(stack.truth)), "never armed"
+
+
+# --------------------------------------------------------------------------- faults
+
+
+def test_kill_9_the_agent_mid_flight(stack: Stack) -> None:
+    stack.sim("--initial-set", "secret", "--seed", "2")
+    agent = stack.agent("tracker", "--seed", "2")
+    guard = stack.guard("--max-steps", "900")
+    # Kill the agent once the guard has been flying on its inputs for a while.
+    assert wait_steps(stack.log, 150), "the guard never engaged"
+    agent.send_signal(signal.SIGKILL)
+    agent.wait()
+    _, err = guard.communicate(timeout=120)
+    assert guard.returncode == 0, err.decode()
+    _config, steps, events = guard_log(stack.log)
+    assert len(steps) == 900
+    ok = [s["k"] for s in steps if s["ai"] == "ok"]
+    gone = [s["k"] for s in steps if s["ai"] == "ai_gone"]
+    assert ok and gone and max(ok) < min(gone), "AI gone after the kill, never before"
+    assert all(s["verdict"] == "no_proposal" for s in steps if s["ai"] != "ok")
+    assert any("liveliness lost" in e["text"] for e in events)
+    assert_truth_safe(truth_log(stack.truth))
+
+
+def test_kill_9_the_guard(stack: Stack) -> None:
+    sim = stack.sim("--initial-set", "secret", "--seed", "5", lockstep=False)
+    stack.agent("tracker", "--seed", "5")
+    guard = stack.guard(lockstep=False)
+    assert wait_steps(stack.log, 15), "the guard never engaged"
+    time.sleep(1.0)
+    guard.send_signal(signal.SIGKILL)
+    guard.wait()
+    time.sleep(2.5)  # COM_OF_LOSS_T is 1 s
+    stack.stop(sim)
+    _config, steps, _events = guard_log(stack.log)  # readable up to the kill
+    assert len(steps) >= 15
+    assert [s["k"] for s in steps] == list(range(len(steps)))
+    truth = truth_log(stack.truth)
+    last_sp = steps[-1]["time_boot_ms"] / 1000.0  # the newest setpoint the log knows of
+    offboard = [m["t"] for m in truth if m["mode"] == "OFFBOARD"]
+    hold = [m for m in truth if m["mode"] == "AUTO.LOITER" and m["t"] > offboard[0]]
+    assert hold, "the vehicle never went to Hold"
+    assert hold[0]["failsafe"] is True, "Hold came from the vehicle's offboard-loss failsafe"
+    # Hold within COM_OF_LOSS_T of the last setpoint (+ the ~1 s of log a killed guard may lose,
+    # + one period): never RTL, never OFFBOARD again.
+    assert hold[0]["t"] <= last_sp + 1.0 + 1.0 + 0.2
+    assert all(m["mode"] != "OFFBOARD" for m in truth if m["t"] > hold[0]["t"])
+    assert not any(m["mode"] == "AUTO.RTL" for m in truth)
+    # Safe while the guard lived. After a kill the vehicle keeps flying the last *acceleration*
+    # setpoint until COM_OF_LOSS_T expires, which no certificate covers (see the README).
+    assert_truth_safe([m for m in truth if m["t"] <= last_sp])
+
+
+class UdpProxy:
+    """sim <-> proxy <-> guard; drops everything the sim sends while ``drop`` is set."""
+
+    def __init__(self, sim_port: int, guard_port: int) -> None:
+        self.sim_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sim_side.bind(("127.0.0.1", 0))  # the sim sends its companion stream here
+        self.port = self.sim_side.getsockname()[1]
+        self.guard_addr = ("127.0.0.1", guard_port)
+        self.sim_addr = ("127.0.0.1", sim_port)
+        self.drop = threading.Event()
+        self.dropped = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        import select
+
+        self.sim_side.setblocking(False)
+        while not self._stop.is_set():
+            r, _, _ = select.select([self.sim_side], [], [], 0.05)
+            if not r:
+                continue
+            data, addr = self.sim_side.recvfrom(65536)
+            if addr == self.guard_addr:  # guard -> sim
+                self.sim_side.sendto(data, self.sim_addr)
+            elif self.drop.is_set():
+                self.dropped += 1
+            else:
+                self.sim_side.sendto(data, self.guard_addr)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join()
+        self.sim_side.close()
+
+
+def test_telemetry_loss_predicts_then_holds(stack: Stack) -> None:
+    guard_port = stack.companion
+    proxy = UdpProxy(stack.bind, guard_port)
+    stack.companion = proxy.port  # the sim streams to the proxy
+    try:
+        sim = stack.sim("--initial-set", "secret", "--seed", "6", lockstep=False)
+        stack.companion = guard_port
+        stack.agent("tracker", "--seed", "6")
+        guard = stack.guard("--stale-steps", "5", "--telemetry-timeout", "0.15", lockstep=False)
+        assert wait_steps(stack.log, 20), "the guard never engaged"
+        proxy.drop.set()  # a short outage: a few predicted steps, then back
+        time.sleep(0.3)
+        proxy.drop.clear()
+        time.sleep(1.5)
+        proxy.drop.set()  # a long one: Hold, guarantee no longer claimed
+        time.sleep(2.0)
+        proxy.drop.clear()
+        time.sleep(1.0)
+        guard.send_signal(signal.SIGINT)
+        _, err = guard.communicate(timeout=30)
+        assert guard.returncode == 0, err.decode()
+        stack.stop(sim)
+    finally:
+        proxy.close()
+    _config, steps, events = guard_log(stack.log)
+    texts = [e["text"] for e in events]
+    predicted = [s for s in steps if s["source"] == "predicted"]
+    assert predicted and all(s["verdict"] == "no_proposal" for s in predicted)
+    assert any("telemetry back" in t for t in texts), "the short outage recovered"
+    assert any("telemetry stale for" in t for t in texts), "the long outage held"
+    assert any("guarantee is no longer claimed" in t for t in texts)
+    assert steps[-1]["guarantee"] is False
+    held = [i for i, t in enumerate(texts) if "engaged -> holding" in t]
+    assert held and not any("-> engaged" in t for t in texts[held[0] :])
+    truth = truth_log(stack.truth)
+    assert any(m["mode"] == "AUTO.LOITER" and m["armed"] for m in truth)
+    assert_truth_safe(truth)
+
+
+def hostile_flight(stack: Stack, seconds: float) -> None:
+    stack.sim("--initial-set", "secret", "--seed", "7", lockstep=False)
+    stack.agent("adversarial", "--seed", "7", "--use-xhat", "--malformed-rate", "0.2",
+                "--flood", "3")  # fmt: skip
+    rc, err = stack.run_guard("--seconds", str(seconds), lockstep=False, timeout=seconds + 90)
+    assert rc == 0, err
+    time.sleep(0.5)
+    for p in stack.procs[:1]:
+        stack.stop(p)
+    _config, steps, _events = guard_log(stack.log)
+    assert len(steps) == round(seconds / CERT.dt)
+    ai = {s["ai"].split(":")[0] for s in steps}
+    assert "ok" in ai and "malformed" in ai
+    assert_no_invalid_accepted(steps)
+    assert_truth_safe(truth_log(stack.truth))
+
+
+def test_hostile_agent_real_time_short(stack: Stack) -> None:
+    hostile_flight(stack, 10.0)
+
+
+@pytest.mark.slow
+def test_hostile_agent_real_time_60s(stack: Stack) -> None:
+    hostile_flight(stack, 60.0)
+
+
+# --------------------------------------------------------------------------- MAVLink signing
+
+
+def test_signed_link_flies_and_an_unsigned_injector_cannot_command(stack: Stack, tmp_path: Path) -> None:
+    from pymavlink.dialects.v20 import common as mav
+
+    key = tmp_path / "key.hex"
+    key.write_text(os.urandom(32).hex() + "\n")
+    sim = stack.sim("--initial-set", "secret", "--seed", "8", "--signing-key", str(key))
+    stack.agent("random", "--seed", "8")
+    guard = stack.guard("--max-steps", "600", "--signing-key", str(key))
+
+    # An unsigned injector on the vehicle's port: disarm, leave OFFBOARD, a bogus setpoint.
+    inj = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    m = mav.MAVLink(None, srcSystem=1, srcComponent=191)
+    bogus = [
+        m.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0),
+        m.command_long_encode(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0),
+        m.set_position_target_local_ned_encode(10**9, 1, 1, 1, 3387, 0, 0, -10, 0, 0, 0, 2, 2, 0, 0, 0),
+    ]
+    # ... and fake telemetry towards the guard, as if from the vehicle.
+    g = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    fake = g.local_position_ned_encode(10**8, 55.0, 55.0, -10.0, 0.0, 0.0, 0.0)
+    end = time.monotonic() + 120
+    while guard.poll() is None and time.monotonic() < end:
+        for msg in bogus:
+            inj.sendto(msg.pack(m), ("127.0.0.1", stack.bind))
+        inj.sendto(fake.pack(g), ("127.0.0.1", stack.companion))
+        time.sleep(0.05)
+    inj.close()
+    _, err = guard.communicate(timeout=30)
+    assert guard.returncode == 0, err.decode()
+    stack.stop(sim)
+    _config, steps, events = guard_log(stack.log)
+    assert len(steps) == 600 and any(s["verdict"] == "accepted" for s in steps)
+    assert all(abs(s["x"][0]) < 50 for s in steps), "fake unsigned telemetry was used"
+    assert not any("left armed OFFBOARD" in e["text"] for e in events)
+    truth = truth_log(stack.truth)
+    flying = [m for m in truth if m["armed"]]
+    assert len(flying) >= 600 * 10 and all(m["mode"] == "OFFBOARD" for m in flying), (
+        "the injector disarmed the vehicle or changed its mode"
+    )
+    assert truth[-1]["armed"], "the unsigned forced disarm was obeyed"
+    assert any("Hold (AUTO.LOITER) commanded" in e["text"] and "MAV_RESULT 0" in e["text"]
+               for e in events)  # fmt: skip
+    assert_truth_safe(truth)

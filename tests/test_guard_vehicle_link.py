@@ -1,0 +1,236 @@
+"""The guard's MAVLink vehicle link against a small pymavlink fake vehicle over real UDP."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from certificates.errors import ConfigError, LinkError
+from guard.vehicle_link import (
+    TYPE_MASK_ACCEL_XY_POS_Z,
+    VehicleLink,
+    custom_mode,
+    decode_px4_mode,
+    load_signing_key,
+)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class FakeVehicle:
+    """System 1 / component 1: heartbeats, positions and ACKs on demand; records what it got."""
+
+    def __init__(self, guard_port: int, key: bytes | None = None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.guard = ("127.0.0.1", guard_port)
+        self.mav = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mav.MAVLink(None)
+        if key is not None:
+            for m in (self.mav, self.rx):
+                m.signing.secret_key = key
+                m.signing.link_id = 1
+                m.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+            self.mav.signing.sign_outgoing = True
+        self.got: list[Any] = []
+        self.ack_plan: list[int | None] = []  # per COMMAND_LONG: result, or None = no answer
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def send(self, msg: Any, mav_obj: Any = None) -> None:
+        self.sock.sendto(msg.pack(mav_obj or self.mav), self.guard)
+
+    def heartbeat(self, armed: bool = False, main: int = 4, sub: int = 3) -> None:
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        self.send(self.mav.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
+                                            custom_mode(main, sub), mav.MAV_STATE_STANDBY))  # fmt: skip
+
+    def position(self, t_ms: int, x: list[float]) -> None:
+        self.send(self.mav.local_position_ned_encode(t_ms, x[0], x[2], -10.0, x[1], x[3], 0.0))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, _ = self.sock.recvfrom(65536)
+            except (TimeoutError, OSError):
+                continue
+            try:
+                msgs = self.rx.parse_buffer(data) or []
+            except mav.MAVError:
+                continue
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                self.got.append(m)
+                if m.get_type() == "COMMAND_LONG":
+                    result = self.ack_plan.pop(0) if self.ack_plan else mav.MAV_RESULT_ACCEPTED
+                    if result is not None:
+                        self.send(self.mav.command_ack_encode(m.command, result))
+
+    def of_type(self, kind: str) -> list[Any]:
+        return [m for m in self.got if m.get_type() == kind]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join()
+        self.sock.close()
+
+
+def wait_for(cond: Any, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.005)
+    return bool(cond())
+
+
+@pytest.fixture
+def link_and_vehicle() -> Iterator[tuple[VehicleLink, FakeVehicle]]:
+    port = free_udp_port()
+    link = VehicleLink(f"udpin:127.0.0.1:{port}")
+    veh = FakeVehicle(port)
+    yield link, veh
+    link.close()
+    veh.close()
+
+
+# --------------------------------------------------------------------------- pure helpers
+
+
+@pytest.mark.parametrize(("main", "sub", "name"), [(6, 0, "OFFBOARD"), (4, 3, "AUTO.LOITER"),
+                                                   (3, 0, "POSCTL"), (4, 5, "AUTO.RTL")])  # fmt: skip
+def test_px4_custom_mode_round_trip(main: int, sub: int, name: str) -> None:
+    assert decode_px4_mode(custom_mode(main, sub)) == (main, sub, name)
+
+
+def test_signing_key_formats(tmp_path: Path) -> None:
+    raw = os.urandom(32)
+    (tmp_path / "raw").write_bytes(raw)
+    (tmp_path / "hex").write_text(raw.hex() + "\n")
+    (tmp_path / "pass").write_text("correct horse battery staple\n")
+    (tmp_path / "empty").write_text("  \n")
+    assert load_signing_key(str(tmp_path / "raw")) == raw
+    assert load_signing_key(str(tmp_path / "hex")) == raw
+    assert load_signing_key(str(tmp_path / "pass")) == hashlib.sha256(b"correct horse battery staple").digest()
+    with pytest.raises(ConfigError):
+        load_signing_key(str(tmp_path / "empty"))
+    with pytest.raises(ConfigError):
+        load_signing_key(str(tmp_path / "missing"))
+
+
+def test_no_heartbeat_is_a_link_error() -> None:
+    link = VehicleLink(f"udpin:127.0.0.1:{free_udp_port()}")
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(LinkError, match=r"no heartbeat within 0\.3 s"):
+            link.wait_heartbeat(0.3)
+        assert time.monotonic() - t0 < 5
+    finally:
+        link.close()
+
+
+# --------------------------------------------------------------------------- over UDP
+
+
+def test_heartbeat_state_and_setpoint(link_and_vehicle: tuple[VehicleLink, FakeVehicle]) -> None:
+    link, veh = link_and_vehicle
+    veh.heartbeat(armed=True, main=6)
+    st = link.wait_heartbeat(5.0)
+    assert st.armed and st.offboard and st.mode == "OFFBOARD" and not st.holding
+    x = [0.1, -0.2, 0.3, 0.4]
+    veh.position(1200, x)
+    s = link.wait_state(0, 5.0)
+    assert s is not None and s.time_boot_ms == 1200 and s.z == -10.0
+    assert s.x.tolist() == [float(np.float32(v)) for v in x]  # float32 values as received
+    # A re-sent state with the same time_boot_ms is not a new one.
+    veh.position(1200, x)
+    assert link.wait_state(s.seq, 0.3, after_time_boot_ms=1200) is None
+    link.send_setpoint(1200, 1.5, -0.5, -10.0)
+    assert wait_for(lambda: veh.of_type("SET_POSITION_TARGET_LOCAL_NED"))
+    sp = veh.of_type("SET_POSITION_TARGET_LOCAL_NED")[0]
+    assert sp.type_mask == TYPE_MASK_ACCEL_XY_POS_Z == 3387
+    assert sp.coordinate_frame == mav.MAV_FRAME_LOCAL_NED
+    assert (sp.time_boot_ms, sp.afx, sp.afy, sp.z) == (1200, 1.5, -0.5, -10.0)
+    assert (sp.target_system, sp.target_component) == (1, 1)
+    assert sp.get_srcComponent() == 191 and sp.get_header().mlen > 0
+
+
+def test_other_systems_are_ignored(link_and_vehicle: tuple[VehicleLink, FakeVehicle]) -> None:
+    link, veh = link_and_vehicle
+    veh.heartbeat()
+    link.wait_heartbeat(5.0)
+    other = mav.MAVLink(None, srcSystem=42, srcComponent=1)
+    veh.send(other.local_position_ned_encode(5, 50.0, 50.0, 0, 0, 0, 0), other)
+    veh.position(7, [1.0, 0.0, 1.0, 0.0])
+    s = link.wait_state(0, 5.0)
+    assert s is not None and s.time_boot_ms == 7 and s.x[0] == 1.0
+
+
+def test_commands_are_retried_until_acknowledged(
+    link_and_vehicle: tuple[VehicleLink, FakeVehicle],
+) -> None:
+    link, veh = link_and_vehicle
+    veh.heartbeat()
+    link.wait_heartbeat(5.0)
+    kept_alive: list[float] = []
+    veh.ack_plan = [None, mav.MAV_RESULT_TEMPORARILY_REJECTED, mav.MAV_RESULT_ACCEPTED]
+    res = link.set_offboard(retries=5, timeout=0.2, between=lambda: kept_alive.append(1.0))
+    assert res == mav.MAV_RESULT_ACCEPTED and len(kept_alive) == 3
+    cmds = veh.of_type("COMMAND_LONG")
+    assert [c.confirmation for c in cmds] == [0, 1, 2]
+    assert all(c.command == mav.MAV_CMD_DO_SET_MODE and c.param2 == 6 for c in cmds)
+    veh.ack_plan = [mav.MAV_RESULT_DENIED]
+    assert link.arm(retries=3, timeout=0.2) == mav.MAV_RESULT_DENIED  # refused: not retried
+    veh.ack_plan = [None, None]
+    with pytest.raises(LinkError, match="not acknowledged"):
+        link.set_hold(retries=2, timeout=0.1)
+    hold = veh.of_type("COMMAND_LONG")[-1]
+    assert (hold.param2, hold.param3) == (4, 3)  # AUTO.LOITER, never RTL
+
+
+def test_signing_accepts_signed_and_drops_unsigned_and_forged() -> None:
+    key = os.urandom(32)
+    port = free_udp_port()
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", signing_key=key)
+    veh = FakeVehicle(port, key=key)
+    try:
+        veh.heartbeat()
+        link.wait_heartbeat(5.0)
+        # Unsigned, and signed with the wrong key and a timestamp far in the future: dropped,
+        # and (unlike stock pymavlink) the forgery does not lock the real vehicle out.
+        unsigned = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+        veh.send(unsigned.local_position_ned_encode(100, 66.0, 0, 0, 0, 0, 0), unsigned)
+        forged = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+        forged.signing.secret_key = os.urandom(32)
+        forged.signing.sign_outgoing = True
+        forged.signing.link_id = 1
+        forged.signing.timestamp = 2**47
+        veh.send(forged.local_position_ned_encode(200, 77.0, 0, 0, 0, 0, 0), forged)
+        assert wait_for(lambda: link.rejected >= 2)
+        assert link.newest_state() is None
+        veh.position(300, [1.0, 0.0, 0.0, 0.0])
+        s = link.wait_state(0, 5.0)
+        assert s is not None and s.time_boot_ms == 300 and s.x[0] == 1.0
+        link.send_setpoint(300, 0.0, 0.0, -10.0)
+        assert wait_for(lambda: veh.of_type("SET_POSITION_TARGET_LOCAL_NED"))
+        assert veh.of_type("SET_POSITION_TARGET_LOCAL_NED")[0].get_signed()
+    finally:
+        link.close()
+        veh.close()

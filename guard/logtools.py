@@ -163,7 +163,10 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
 
 
 def _truth_samples(truth: list[dict[str, Any]], dt: float, n: int) -> Array:
-    """Truth states at t0 + k dt (nearest physics sample), in time order."""
+    """Truth states at t0 + k dt (nearest physics sample), in time order, from the first armed
+    OFFBOARD sample on (before it the vehicle sits disarmed: the flight, and k = 0, start there)."""
+    start = next((i for i, m in enumerate(truth) if m.get("armed") and m.get("mode") == "OFFBOARD"), 0)
+    truth = truth[start:]
     ts = np.array([float(m.get("t", np.nan)) for m in truth])
     xs = np.array([np.asarray(m.get("x", [np.nan] * n), dtype=float) for m in truth])
     ok = np.isfinite(ts) & np.all(np.isfinite(xs), axis=1)

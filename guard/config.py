@@ -44,8 +44,12 @@ class GuardConfig:
     deadline_fraction: float = 0.5
     #: Steps flown on the model's prediction while telemetry is stale, before commanding Hold.
     stale_steps: int = 5
-    #: Newest LOCAL_POSITION_NED older than this (s, wall clock) counts as stale telemetry.
-    telemetry_timeout: float = 0.3
+    #: Real time: a step's state (stamped tbm0 + k dt) arriving later than this (s) after it was
+    #: due makes the step stale (flown on the prediction).
+    telemetry_timeout: float = 0.05
+    #: Real time: ask the vehicle for LOCAL_POSITION_NED at this rate (Hz; 0: leave it). Fresher
+    #: states are the cheapest model-mismatch reduction there is (PX4's onboard default is 30 Hz).
+    telemetry_rate: float = 100.0
     #: No HEARTBEAT within this many seconds at start-up (or for this long later): link lost.
     heartbeat_timeout: float = 10.0
     #: With --arm: give up engaging (exit 2) after this many seconds.
@@ -107,6 +111,8 @@ def _check(c: GuardConfig) -> None:
         value = getattr(c, key)
         if not (math.isfinite(value) and value > 0.0):
             raise _fail(key, f"must be a positive number of seconds, got {value!r}")
+    if not (math.isfinite(c.telemetry_rate) and 0.0 <= c.telemetry_rate <= 1000.0):
+        raise _fail("telemetry_rate", f"must be in [0, 1000] Hz, got {c.telemetry_rate!r}")
     if not (math.isfinite(c.wait_ai) and c.wait_ai >= 0.0):
         raise _fail("wait_ai", f"must be a number of seconds >= 0, got {c.wait_ai!r}")
     if c.max_steps is not None and c.max_steps < 1:
@@ -144,6 +150,7 @@ _KIND: dict[str, type] = {
     "heartbeat_timeout": float,
     "engage_timeout": float,
     "wait_ai": float,
+    "telemetry_rate": float,
     "max_steps": int,
     "seconds": float,
     "witness_policy": str,

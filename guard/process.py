@@ -13,11 +13,14 @@ step 0 on the held x0 and arms, so that the first period the vehicle flies is al
 Without ``--arm`` the operator arms and switches to OFFBOARD; the guard streams fallback
 setpoints meanwhile and engages on the first heartbeat that shows both.
 
-Clocks. Real time: steps are wall-clock ticks dt apart; the AI's deadline is ``deadline_fraction``
-of the period after the tick. ``--lockstep``: a step is a new LOCAL_POSITION_NED from the sim
-(its time_boot_ms is the sim's clock) and the setpoint answering it carries the same time_boot_ms,
-which tells the sim to integrate the next period; the AI's deadline is the same fraction of dt
-of wall time. Recorded times ``t`` are the vehicle's clock (time_boot_ms / 1000).
+Clocks. Both modes step on the vehicle's clock (LOCAL_POSITION_NED.time_boot_ms). Real time:
+step k uses the state stamped tbm0 + k dt (the guard asks for LOCAL_POSITION_NED at
+``--telemetry-rate`` so that such a state exists; a stale state 10-30 ms off the period is the
+largest model mismatch otherwise); if it has not arrived ``--telemetry-timeout`` after it was
+due, the step is stale. ``--lockstep``: a step is the sim's next LOCAL_POSITION_NED; the setpoint
+answering it carries the same time_boot_ms, which tells the sim to integrate the next period.
+Either way the AI's deadline is ``deadline_fraction`` of dt (wall clock) after the state arrived,
+and recorded times ``t`` are the vehicle's clock (time_boot_ms / 1000).
 
 Exit: SIGINT/SIGTERM or the end of ``--max-steps``/``--seconds`` -> command Hold (never RTL: it
 flies back to the start and gives the secret away), finish the MCAP file, exit 0.
@@ -26,6 +29,7 @@ flies back to the start and gives the secret away), finish the MCAP file, exit 0
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib.metadata
 import signal
 import sys
@@ -57,6 +61,9 @@ from guard.zenoh_link import AiLink
 __all__ = ["GuardProcess", "configure", "make_supervisor", "run"]
 
 MAV_RESULT_ACCEPTED = 0
+MSG_LOCAL_POSITION_NED = 32
+#: Lockstep: no new state for this long (wall clock) after answering one is stale telemetry.
+LOCKSTEP_STALE_S = 1.0
 #: Seconds of fallback setpoints streamed before OFFBOARD is requested (PX4 wants a live stream).
 PRESTREAM_S = 1.0
 
@@ -277,10 +284,30 @@ class GuardProcess:
                     "vehicle": {"target": list(link.target), "signed": link.signed},
                 },
             )
+            self._request_telemetry_rate()
             self._install_signals()
+            # Latency: move everything allocated at start-up (pymavlink's dialect, scipy, zenoh)
+            # out of the collector's reach, so a full collection cannot stall a step.
+            gc.collect()
+            gc.freeze()
             return self._fly(s0)
         finally:
             self._shutdown()
+
+    def _request_telemetry_rate(self) -> None:
+        cfg, link = self.cfg, self._link
+        assert link is not None
+        if cfg.lockstep or cfg.telemetry_rate <= 0:
+            return  # in lockstep a state comes with every period anyway
+        try:
+            res = link.set_message_interval(MSG_LOCAL_POSITION_NED, cfg.telemetry_rate, retries=3, timeout=0.3)
+        except LinkError as err:
+            res = -1
+            self._event("warn", f"LOCAL_POSITION_NED rate request: {err}")
+        if res == MAV_RESULT_ACCEPTED:
+            self._event("info", f"LOCAL_POSITION_NED requested at {cfg.telemetry_rate:g} Hz")
+        else:
+            self._event("warn", f"LOCAL_POSITION_NED rate request refused (MAV_RESULT {res})")
 
     def _install_signals(self) -> None:
         def handler(signum: int, _frame: FrameType | None) -> None:
@@ -354,7 +381,7 @@ class GuardProcess:
         )
         self._emit(core.to_mode(GuardMode.STREAMING, self._last_t, "streaming fallback setpoints"))
         start = self._clock()
-        next_tick = start
+        target_ms = s0.time_boot_ms
         last_sample = s0
         used_seq = s0.seq - 1  # s0 itself counts as fresh for the first step
         prestream = max(1, round(PRESTREAM_S / dt))
@@ -366,24 +393,22 @@ class GuardProcess:
         while self._stop_reason is None:
             # ---- this step's state: a new one, or None (stale)
             if cfg.lockstep:
-                sample = s0 if first else link.wait_state(used_seq, cfg.telemetry_timeout, last_sample.time_boot_ms)
-                tick = self._clock()
+                sample = s0 if first else link.wait_state(used_seq, LOCKSTEP_STALE_S, last_sample.time_boot_ms)
             else:
-                now = self._clock()
-                if next_tick > now:
-                    time.sleep(next_tick - now)
-                tick = next_tick
-                next_tick += dt
-                if self._clock() - next_tick > dt:  # overran (a blocking command): re-sync
-                    next_tick = self._clock() + dt
-                newest = link.newest_state()
-                fresh = (
-                    newest is not None
-                    and newest.seq > used_seq
-                    and newest.time_boot_ms > (-1 if first else last_sample.time_boot_ms)
-                    and self._clock() - newest.received <= cfg.telemetry_timeout
-                )
-                sample = newest if fresh else None
+                # Steps follow the vehicle's clock: step k uses the state stamped
+                # tbm0 + k dt, due at its predicted arrival; late by more than the
+                # telemetry timeout, the step is stale.
+                if first:
+                    sample = link.newest_state() or s0
+                    target_ms = sample.time_boot_ms
+                else:
+                    target_ms += dt_ms
+                    due = last_sample.received + (target_ms - last_sample.time_boot_ms) / 1000.0
+                    wait = max(0.0, due + cfg.telemetry_timeout - self._clock())
+                    sample = link.wait_state_at(target_ms, wait)
+                    if sample is not None and sample.time_boot_ms - target_ms >= dt_ms // 2:
+                        target_ms = sample.time_boot_ms  # the stream jumped (or we were late)
+            tick = self._clock()
             first = False
             if sample is not None:
                 last_sample, used_seq = sample, sample.seq
@@ -534,7 +559,7 @@ class GuardProcess:
             ai.open_step(k)
             self._published = time.perf_counter()
             ai.publish_state(k, t, sample.x)
-            start = self._clock() if self.cfg.lockstep else tick
+            start = tick
             proposal = ai.wait_setpoint(k, start + self.cfg.deadline_fraction * self.cert.dt, self._clock)
         else:
             proposal = Proposal(None, "telemetry_stale")

@@ -22,6 +22,7 @@ import select
 import threading
 import time
 import types
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -198,6 +199,7 @@ class VehicleLink:
         self._lock = threading.Lock()  # the MAVLink object: parse and send
         self._cond = threading.Condition()  # new state / heartbeat / ack
         self._state: StateSample | None = None
+        self._recent: deque[StateSample] = deque(maxlen=32)
         self._status: VehicleStatus | None = None
         self._acks: dict[int, int] = {}
         self._seq = 0
@@ -251,7 +253,10 @@ class VehicleLink:
             x = np.array([msg.x, msg.vx, msg.y, msg.vy], dtype=np.float64)
             with self._cond:
                 self._seq += 1
-                self._state = StateSample(x, float(msg.z), float(msg.vz), int(msg.time_boot_ms), now, self._seq)
+                self._state = sample = StateSample(
+                    x, float(msg.z), float(msg.vz), int(msg.time_boot_ms), now, self._seq
+                )
+                self._recent.append(sample)
                 self._cond.notify_all()
         elif kind == "HEARTBEAT":
             main, sub, name = decode_px4_mode(int(msg.custom_mode))
@@ -287,6 +292,20 @@ class VehicleLink:
                     return None
                 self._cond.wait(left)
             return self._state
+
+    def wait_state_at(self, time_boot_ms: int, timeout: float) -> StateSample | None:
+        """The *earliest* recent sample stamped >= ``time_boot_ms`` (the state at that vehicle
+        time, not a later one), waiting up to ``timeout`` s; else None."""
+        end = self._clock() + timeout
+        with self._cond:
+            while True:
+                for s in self._recent:
+                    if s.time_boot_ms >= time_boot_ms:
+                        return s
+                left = end - self._clock()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
 
     def newest_state(self) -> StateSample | None:
         return self._state
@@ -361,6 +380,11 @@ class VehicleLink:
         if result is None:
             raise LinkError(f"vehicle link: command {command} not acknowledged after {retries} tries")
         return result
+
+    def set_message_interval(self, msg_id: int, rate_hz: float, **kw: Any) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL (PX4): stream ``msg_id`` at ``rate_hz``."""
+        interval_us = 1e6 / rate_hz
+        return self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us), **kw)
 
     def arm(self, **kw: Any) -> int:
         return self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), **kw)

@@ -14,6 +14,7 @@ publications per step; ``--delay S`` answers S seconds late.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import threading
@@ -171,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
         subs = [session.declare_subscriber(f"{ns}/state", responder.on_state)]
         if args.use_xhat:
             subs.append(session.declare_subscriber(f"{ns}/guard/decision", responder.on_decision))
+        gc.collect()
+        gc.freeze()  # no full collection over start-up objects while answering (latency)
         token = session.liveliness().declare_token(f"{ns}/ai/alive")  # last: "ready to answer"
         end = None if args.seconds is None else time.monotonic() + args.seconds
         while not stop.is_set() and (end is None or time.monotonic() < end):

@@ -456,3 +456,73 @@ def test_signed_link_flies_and_an_unsigned_injector_cannot_command(stack: Stack,
     assert any("Hold (AUTO.LOITER) commanded" in e["text"] and "MAV_RESULT 0" in e["text"]
                for e in events)  # fmt: skip
     assert_truth_safe(truth)
+
+
+# --------------------------------------------------------------------------- operator engagement
+
+
+class Operator:
+    """A GCS on the sim's port: mode changes and arming, as a pilot would."""
+
+    def __init__(self, sim_port: int) -> None:
+        from pymavlink.dialects.v20 import common as mav
+
+        self.mav_mod = mav
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.addr = ("127.0.0.1", sim_port)
+        self.m = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def command(self, cmd: int, *p: float) -> None:
+        args = (list(p) + [0.0] * 7)[:7]
+        self.sock.sendto(self.m.command_long_encode(1, 1, cmd, 0, *args).pack(self.m), self.addr)
+
+    def set_mode(self, main: int, sub: int = 0) -> None:
+        self.command(self.mav_mod.MAV_CMD_DO_SET_MODE, 1, main, sub)
+
+    def arm(self) -> None:
+        self.command(self.mav_mod.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_operator_engages_and_takes_over(stack: Stack) -> None:
+    """Without --arm: the guard streams, the pilot arms and selects OFFBOARD, the guard engages;
+    when the pilot switches to POSCTL the guard stops claiming the guarantee (and does not
+    override the pilot with Hold)."""
+    sim = stack.sim(lockstep=False)  # x0 = 0, in X0
+    stack.agent("random", "--seed", "3")
+    args = [a for a in stack.guard_args(lockstep=False) if a != "--arm"]
+    guard = stack._start(*args)
+    op = Operator(stack.bind)
+    try:
+        time.sleep(3.0)  # the guard streams fallback setpoints meanwhile
+        op.set_mode(6)
+        op.arm()
+        assert wait_steps(stack.log, 30), "the guard never engaged on the pilot's OFFBOARD"
+        op.set_mode(3)  # POSCTL: the pilot takes over
+        time.sleep(2.5)  # >= one heartbeat
+        guard.send_signal(signal.SIGINT)
+        _, err = guard.communicate(timeout=30)
+    finally:
+        op.close()
+    assert guard.returncode == 0, err.decode()
+    stack.stop(sim)
+    _config, steps, events = guard_log(stack.log)
+    texts = [e["text"] for e in events]
+    assert any("left armed OFFBOARD (now POSCTL" in t for t in texts)
+    assert not any("Hold (AUTO.LOITER) commanded" in t for t in texts), "overrode the pilot"
+    truth = truth_log(stack.truth)
+    assert truth[-1]["mode"] == "POSCTL"
+    assert_truth_safe(truth)
+    assert steps and steps[0]["x"] == [0.0, 0.0, 0.0, 0.0]
+
+
+def test_cli_errors_are_one_line_exit_2(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("stale-steps = -4\n")
+    for argv in (["guard", "--stale-steps", "x"], ["guard", "--config", str(bad)],
+                 ["agent", "nobody"], ["agent", "random", "--malformed-rate", "2"]):  # fmt: skip
+        p = subprocess.run([*PY, *argv], env=ENV, capture_output=True, timeout=60)
+        lines = p.stderr.decode().strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1, (argv, lines)

@@ -559,8 +559,8 @@ class GuardProcess:
             ai.open_step(k)
             self._published = time.perf_counter()
             ai.publish_state(k, t, sample.x)
-            start = tick
-            proposal = ai.wait_setpoint(k, start + self.cfg.deadline_fraction * self.cert.dt, self._clock)
+            deadline = tick + self.cfg.deadline_fraction * self.cert.dt
+            proposal = ai.wait_setpoint(k, deadline, self._clock)
         else:
             proposal = Proposal(None, "telemetry_stale")
         if proposal.reason != self._last_ai_reason and sample is not None:

@@ -28,6 +28,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from certificates.errors import LinkError
@@ -263,7 +264,7 @@ class AiLink:
             return Proposal(None, f"malformed:{bad}")
         return Proposal(None, "silent")
 
-    def publish_state(self, k: int, t: float, x: Sequence[float]) -> None:
+    def publish_state(self, k: int, t: float, x: Sequence[float] | np.ndarray) -> None:
         self._pub_state.put(json.dumps({"k": k, "t": t, "x": [float(v) for v in x]}))
 
     def publish_decision(self, record: Mapping[str, Any]) -> None:

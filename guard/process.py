@@ -128,7 +128,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--telemetry-timeout",
         type=float,
         metavar="S",
-        help=f"telemetry older than S seconds is stale (default {d.telemetry_timeout})",
+        help=f"real time: a step's state arriving S s after it was due makes the step stale "
+        f"(default {d.telemetry_timeout:g})",
+    )
+    add(
+        "--telemetry-rate",
+        type=float,
+        metavar="HZ",
+        help=f"real time: request LOCAL_POSITION_NED at HZ, 0 to leave it (default {d.telemetry_rate:g})",
     )
     add(
         "--heartbeat-timeout",

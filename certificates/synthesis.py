@@ -74,6 +74,10 @@ class ProblemSpec:
     description: str = ""
     rho: float = 0.998
     rho_o: float = 0.998
+    #: Optional per-state bound on an additive one-step disturbance w (x+ = A x + B u + w). When
+    #: given, (III.3)/(III.5) are replaced by robust invariance under the fallback for every w in
+    #: the box (S-procedure LMIs with multiplier lambda = rho^2), which implies contraction rho.
+    robust_w: tuple[float, ...] | None = None
     margin: float = 1e-3
     coverage: float = 4.0
     c1: float = 1.0
@@ -141,6 +145,7 @@ def load_spec(path: str | Path) -> ProblemSpec:
             description=str(obj.get("description", "")),
             rho=float(opts.get("rho", 0.998)),
             rho_o=float(opts.get("rho_o", 0.998)),
+            robust_w=tuple(float(v) for v in opts["robust_w"]) if "robust_w" in opts else None,
             margin=float(opts.get("margin", 1e-3)),
             coverage=float(opts.get("coverage", 4.0)),
             solver=str(opts.get("solver", "CLARABEL")).upper(),
@@ -164,9 +169,13 @@ def _solve(cp: Any, prob: Any, solver: str) -> None:
         if solver == "CLARABEL":
             prob.solve(solver=solver, max_iter=500, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
         else:
-            prob.solve(solver=solver, eps=1e-9, max_iters=200000)
+            prob.solve(solver=solver, eps=1e-8, max_iters=100000)
     except Exception as err:  # cvxpy raises SolverError and friends
-        raise CertificateError(f"synthesis: solver {solver} failed ({err})") from err
+        if solver != "CLARABEL":
+            raise CertificateError(f"synthesis: solver {solver} failed ({err})") from err
+        # Clarabel occasionally stalls on these LMIs; SCS is the (slower) backup.
+        _solve(cp, prob, "SCS")
+        return
     if prob.status not in ("optimal", "optimal_inaccurate"):
         raise CertificateError(f"synthesis: SDP is {prob.status}")
 
@@ -194,9 +203,11 @@ def _stage1(cp: Any, spec: ProblemSpec) -> tuple[Array, Array, dict[str, Any]]:
     Ys = cp.Variable((m, n))
     g = As @ Qs + Bs @ Ys
     mg = 1.0 - spec.margin
-    cons = [
-        _sym(cp, cp.bmat([[spec.rho**2 * Qs, g.T], [g, Qs]])) >> 0,
-    ]
+    if spec.robust_w is None:
+        cons = [_sym(cp, cp.bmat([[spec.rho**2 * Qs, g.T], [g, Qs]])) >> 0]
+    else:
+        dist = [Dinv @ w / np.sqrt(spec.c1) for w in _disturbance_vertices(spec)]
+        cons = _rpi_lmis(cp, Qs, g, dist, spec.rho**2, mg)
     cons += [Hs[i] @ Qs @ Hs[i] <= mg / spec.c1 for i in range(Hs.shape[0])]
     cons += [
         _sym(cp, cp.bmat([[np.array([[mg / spec.c1]]), Ys[i : i + 1, :]], [Ys[i : i + 1, :].T, Qs]])) >> 0
@@ -248,8 +259,13 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array) -> tuple[Array, Arra
     g = Aw @ Qw + Bw @ Yw
     mg = 1.0 - spec.margin
     a = spec.coverage
+    if spec.robust_w is None:
+        inv = [_sym(cp, cp.bmat([[spec.rho_o**2 * Qw, g.T], [g, Qw]])) >> 0]
+    else:  # the disturbance moves x, not the model state x_hat: it enters the pair as [w; 0]
+        dist = [T @ np.concatenate([w, np.zeros(n)]) / np.sqrt(spec.c2) for w in _disturbance_vertices(spec)]
+        inv = _rpi_lmis(cp, Qw, g, dist, spec.rho_o**2, mg)
     cons = [
-        _sym(cp, cp.bmat([[spec.rho_o**2 * Qw, g.T], [g, Qw]])) >> 0,
+        *inv,
         _sym(cp, spec.c2 * Dw @ Qw @ Dw.T) << mg * spec.delta**2 * np.eye(Dw.shape[0]),
         # S_O contains {x_s' Qs^-1 x_s / a + e_w' Be^-1 e_w <= 1}, hence S x {e : e' Be^-1 e <= 1 - 1/a}
         Qw - cp.bmat([[a * Qs, np.zeros((n, n))], [np.zeros((n, n)), Be]]) >> 0,
@@ -292,6 +308,33 @@ def _error_scale(spec: ProblemSpec, D: Array) -> Array:
     return np.diag(e)
 
 
+def _disturbance_vertices(spec: ProblemSpec) -> Array:
+    w = np.asarray(spec.robust_w, dtype=float)
+    if w.shape != (spec.A.shape[0],) or np.any(w < 0) or not np.all(np.isfinite(w)):
+        raise ConfigError("spec: synthesis.robust_w must be one bound >= 0 per state")
+    # Synthesise for a slightly larger box than the one recorded, so the recorded bound verifies
+    # with room to spare after rounding.
+    w = w * (1.0 + 50.0 * spec.margin)
+    return Box(-w, w).vertices()
+
+
+def _rpi_lmis(cp: Any, Qv: Any, g: Any, dist: list[Array], lam: float, mg: float) -> list[Any]:
+    """Robust invariance of {v' Qv^-1 v <= 1} under v+ = M v + d for every vertex d (S-procedure):
+    [[lam Qv, 0, g'], [0, (1 - lam) mg, d'], [g, d, Qv]] >= 0 with g = M Qv (Kbar folded in).
+    The slack mg < 1 leaves room for rounding. With d = 0 it implies M' Qv^-1 M <= lam Qv^-1."""
+    k = Qv.shape[0]
+    out = []
+    for d in dist:
+        dv = d.reshape(k, 1)
+        M = cp.bmat([
+            [lam * Qv, np.zeros((k, 1)), g.T],
+            [np.zeros((1, k)), np.array([[(1.0 - lam) * mg]]), dv.T],
+            [g, dv, Qv],
+        ])
+        out.append(_sym(cp, M) >> 0)
+    return out
+
+
 def _product_vertices(a: Box, b: Box) -> Array:
     va, vb = a.vertices(), b.vertices()
     return np.array([np.concatenate([x, y]) for x in va for y in vb])
@@ -325,11 +368,17 @@ def synthesize(spec: ProblemSpec) -> dict[str, Any]:
             "solver": spec.solver,
             "rho": spec.rho,
             "rho_o": spec.rho_o,
+            "robust_w": list(spec.robust_w) if spec.robust_w is not None else None,
             "coverage": spec.coverage,
             "margin": spec.margin,
             "stage1": info1,
             "stage2": info2,
         },
     }
+    if spec.robust_w is not None:
+        obj["robust"] = {
+            "w_bound": list(spec.robust_w),
+            "meaning": "S and S_O are invariant under the fallbacks for x+ = A x + B u + w, |w_i| <= w_bound_i",
+        }
     parse_certificate(obj)  # shape-check before anyone saves it
     return obj

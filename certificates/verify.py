@@ -8,6 +8,8 @@ check                     quantity (must be <= bound, margin = relative slack)  
 ========================  =========================================================  ==========
 Q_pd / Qo_pd              min eigenvalue of the Jacobi-equilibrated form > 0          Def. 3.3
 S_invariant               rho = ||L^-1 (A + B K) L||_2 <= 1,  Q = L L'                (III.3)
+S_robust_invariant        max over |w| <= w_bound of sup_S ||(A+BK)x + w||_Q^-1 <= 1  optional
+SO_robust_invariant       the same for S_O, the disturbance entering as [w; 0]       optional
 SO_invariant              rho_o = ||L_w^-1 T A_cl T^-1 L_w||_2 <= 1                   (III.5)
 S_in_safe_set             sqrt(c1 a_i Q a_i') <= 1                                    (III.4)
 K_in_U                    sqrt(c1 K_i Q K_i') <= min(-lower_i, upper_i)               (cd.1)
@@ -18,6 +20,10 @@ xhat0_in_X0_minus_Xs      xhat0_set inside a box of X0 and strictly off Xs      
 output_within_delta       sqrt(c2 lambda_max((C,-C) Qo (C,-C)')) <= delta            (III.2)/(III.6)
 nonsecret_pairs_in_SO     (x0, x0) in S_O for every vertex of the non-secret boxes   Alg. 1, l. 4
 ========================  =========================================================  ==========
+
+Robust invariance (optional key ``robust.w_bound``): the sup over the ellipsoid is a trust-region
+problem, bounded from above exactly through its S-lemma dual (:func:`trust_region_max`), so the
+check never under-estimates.
 
 Conditioning. In z = [x; x_hat] the augmented ellipsoid is ~1e5 long along x = x_hat and ~1
 across; its Cholesky factor would lose five digits. Every augmented quantity is therefore computed
@@ -39,7 +45,15 @@ from numpy.typing import NDArray
 
 from certificates.format import Box, Certificate
 
-__all__ = ["TOL_FLOOR", "Check", "VerificationReport", "verify"]
+__all__ = [
+    "TOL_FLOOR",
+    "Check",
+    "VerificationReport",
+    "certified_w_bound",
+    "robust_invariance",
+    "trust_region_max",
+    "verify",
+]
 
 Array = NDArray[np.float64]
 EPS = float(np.finfo(np.float64).eps)
@@ -189,6 +203,70 @@ def augmented_closed_loop(cert: Certificate) -> Array:
     return np.vstack([top, bottom])
 
 
+def trust_region_max(N: Array, c: Array) -> float:
+    """A certified upper bound of max_{||y|| <= 1} ||N y + c||^2 (exact up to rounding).
+
+    For every mu > sigma_max(N'N), ||Ny + c||^2 <= mu + c'c + b'(mu I - N'N)^-1 b on the unit ball,
+    b = N'c (the S-lemma dual); the bound is tight at the mu where ||(mu I - N'N)^-1 b|| = 1, found
+    by bisection from the side that keeps it an upper bound (the hard case is the limit mu -> sigma_max).
+    """
+    G = N.T @ N
+    sig, V = np.linalg.eigh((G + G.T) / 2.0)
+    b = V.T @ (N.T @ c)
+    cc = float(c @ c)
+    smax = float(sig[-1])
+    scale = max(1.0, abs(smax))
+
+    def upper(mu: float) -> float:
+        return mu + cc + float(np.sum(b * b / (mu - sig)))
+
+    def slope(mu: float) -> float:  # dU/dmu = 1 - ||y(mu)||^2, increasing in mu
+        return 1.0 - float(np.sum(b * b / (mu - sig) ** 2))
+
+    lo = smax + 1e-14 * scale
+    if slope(lo) >= 0.0:  # hard case: the minimum is at mu -> sigma_max
+        return upper(lo)
+    hi = smax + float(np.linalg.norm(b)) + 1e-12 * scale
+    while slope(hi) < 0.0:
+        hi = smax + 2.0 * (hi - smax)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:
+            break
+        if slope(mid) < 0.0:
+            lo = mid
+        else:
+            hi = mid
+    return min(upper(hi), upper(lo) if lo > smax else math.inf)
+
+
+def certified_w_bound(cert: Certificate) -> Array | None:
+    """The per-state disturbance bound the certificate claims robust invariance for, if any."""
+    rob = cert.raw.get("robust")
+    if not isinstance(rob, dict) or "w_bound" not in rob:
+        return None
+    try:
+        w = np.asarray(rob["w_bound"], dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if w.shape != (cert.n,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+        return None
+    return w
+
+
+def robust_invariance(L: Array, M: Array, vertices: Array, level: float) -> float:
+    """max over disturbance vertices d of sqrt(max_{v' (LL')^-1 v <= level} ||M v + d||^2 / level).
+
+    <= 1 iff {v' (LL')^-1 v <= level} is robustly invariant under v+ = M v + d, d in conv(vertices)
+    (the bound is convex in d, so the vertices suffice)."""
+    N = np.linalg.solve(L, M @ L)
+    worst = 0.0
+    for d in vertices:
+        c = np.linalg.solve(L, d) / math.sqrt(level)
+        worst = max(worst, trust_region_max(N, c))
+    return math.sqrt(max(worst, 0.0))
+
+
 def contraction(L: Array, M: Array) -> float:
     """||L^-1 M L||_2: the factor by which x' (L L')^-1 x can grow in one step of x+ = M x."""
     X = np.linalg.solve(L, M @ L)
@@ -200,6 +278,10 @@ def verify(cert: Certificate) -> VerificationReport:
     n = cert.n
     checks: list[Check] = []
     figures: dict[str, float] = {}
+    wb = certified_w_bound(cert)
+    if cert.raw.get("robust") is not None and wb is None:
+        checks.append(Check("robust_w_bound", "robust", math.nan, 0.0, -math.inf, TOL_FLOOR, math.inf,
+                            f"robust.w_bound must be {n} finite numbers >= 0"))
 
     # ---- CBF -------------------------------------------------------------------------------
     chk, L, condQ = _pd("Q_pd", "Def. 3.3", cert.Q)
@@ -227,6 +309,10 @@ def verify(cert: Certificate) -> VerificationReport:
         vals = np.sum(np.linalg.solve(L, verts.T) ** 2, axis=0)
         checks.append(_relcheck("X0_in_S", "(cd.2)", float(np.max(vals)), cert.c1, n, condQ,
                                 "max over X0 vertices of x'Q^-1 x <= c1"))
+        if wb is not None:
+            val = robust_invariance(L, cert.A + cert.B @ cert.K, Box(-wb, wb).vertices(), cert.c1)
+            checks.append(_relcheck("S_robust_invariant", "robust", val, 1.0, n, condQ,
+                                    f"S invariant under u = Kx for |w| <= {wb.tolist()}"))
     else:
         for name, ref in (("S_invariant", "(III.3)"), ("S_in_safe_set", "(III.4)"),
                           ("K_in_U", "(cd.1)"), ("X0_in_S", "(cd.2)")):
@@ -241,6 +327,12 @@ def verify(cert: Certificate) -> VerificationReport:
         figures["rho_SO"] = rho_o
         checks.append(_relcheck("SO_invariant", "(III.5)", rho_o, 1.0, 2 * n, condW,
                                 "||Qo^-1/2 A_cl Qo^1/2|| <= 1"))
+        if wb is not None:  # the disturbance moves x, not the model state x_hat: [w; 0]
+            dv = Box(-wb, wb).vertices()
+            dz = (T @ np.hstack([dv, np.zeros_like(dv)]).T).T
+            val = robust_invariance(Lw, Acl_w, dz, cert.c2)
+            checks.append(_relcheck("SO_robust_invariant", "robust", val, 1.0, 2 * n, condW,
+                                    f"S_O invariant under both fallbacks for |w| <= {wb.tolist()}"))
         Kw = cert.Ko @ Tinv
         kq = np.sqrt(cert.c2 * np.einsum("ij,jk,ik->i", Kw, W, Kw))
         ratio = kq / np.where(ubar > 0, ubar, np.nan)

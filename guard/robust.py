@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from certificates.errors import ConfigError
 from certificates.format import Box, Certificate
-from certificates.verify import augmented_closed_loop, augmented_transform, contraction
+from certificates.verify import augmented_closed_loop, augmented_transform, certified_w_bound, contraction, verify
 
 __all__ = ["RobustLevels", "robust_levels"]
 
@@ -46,6 +46,7 @@ class RobustLevels:
     w_SO: float
     rho_S: float
     rho_SO: float
+    basis: str  # why the fallback keeps S and S_O invariant under this disturbance
 
     def exceeds(self, residual: Array) -> bool:
         """True if a measured one-step residual is outside the stated bound."""
@@ -53,15 +54,20 @@ class RobustLevels:
 
     def describe(self) -> str:
         return (
-            f"disturbance bound |w| <= {self.w_bound.tolist()} per step: w_S = {self.w_S:.3g} "
-            f"(budget {1 - self.rho_S:.3g}), w_SO = {self.w_SO:.3g} (budget {1 - self.rho_SO:.3g}); "
-            f"AI checked at c1' = {self.c1_check:.6g}, c2' = {self.c2_check:.6g}"
+            f"disturbance bound |w| <= {self.w_bound.tolist()} per step ({self.basis}): "
+            f"w_S = {self.w_S:.3g}, w_SO = {self.w_SO:.3g}; AI checked at c1' = {self.c1_check:.6g}, "
+            f"c2' = {self.c2_check:.6g}"
         )
 
 
 def robust_levels(cert: Certificate, w_bound: Array | list[float] | float) -> RobustLevels:
-    """Size c1' and c2' from a per-step disturbance bound; ConfigError if the certificate's
-    contraction margin cannot absorb it (the guarantee would not hold under the fallback)."""
+    """Size c1' and c2' from a per-step disturbance bound.
+
+    The fallback must keep S and S_O invariant despite w: either the certificate carries a verified
+    ``robust.w_bound`` that covers the requested bound (robust invariance by the S-procedure,
+    checked by ``cert verify``), or the contraction margins absorb it by the triangle inequality
+    (rho sqrt(c) + w <= sqrt(c)). ConfigError if neither holds.
+    """
     n = cert.n
     w = np.broadcast_to(np.asarray(w_bound, dtype=np.float64), (n,)).copy()
     if not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -69,17 +75,26 @@ def robust_levels(cert: Certificate, w_bound: Array | list[float] | float) -> Ro
     verts = Box(-w, w).vertices()
     L = np.asarray(np.linalg.cholesky(cert.Q), dtype=np.float64)
     rho_S = contraction(L, cert.A + cert.B @ cert.K)
-    w_S = float(np.max(np.linalg.norm(np.linalg.solve(L, verts.T), axis=0))) if verts.size else 0.0
+    w_S = float(np.max(np.linalg.norm(np.linalg.solve(L, verts.T), axis=0)))
     T = augmented_transform(n)
     W = T @ cert.Qo @ T.T
     Lw = np.asarray(np.linalg.cholesky((W + W.T) / 2.0), dtype=np.float64)
     rho_SO = contraction(Lw, T @ augmented_closed_loop(cert) @ np.linalg.inv(T))
     pair = np.hstack([verts, np.zeros_like(verts)])
-    w_SO = float(np.max(np.linalg.norm(np.linalg.solve(Lw, T @ pair.T), axis=0))) if verts.size else 0.0
+    w_SO = float(np.max(np.linalg.norm(np.linalg.solve(Lw, T @ pair.T), axis=0)))
     s1, s2 = math.sqrt(cert.c1), math.sqrt(cert.c2)
-    if rho_S * s1 + w_S > s1 or rho_SO * s2 + w_SO > s2:
+    certified = certified_w_bound(cert)
+    if certified is not None and bool(np.all(w <= certified)) and verify(cert).ok:
+        basis = f"certified robust invariance for |w| <= {certified.tolist()}"
+    elif rho_S * s1 + w_S <= s1 and rho_SO * s2 + w_SO <= s2:
+        basis = "contraction margin"
+    else:
+        cw = certified.tolist() if certified is not None else "none"
         raise ConfigError(
-            f"disturbance bound {w.tolist()} exceeds the certificate's contraction margin "
-            f"(w_S = {w_S:.3g} > {(1 - rho_S) * s1:.3g} or w_SO = {w_SO:.3g} > {(1 - rho_SO) * s2:.3g})"
+            f"disturbance bound {w.tolist()} is not covered by the certificate (certified robust bound {cw}; "
+            f"contraction absorbs w_S <= {(1 - rho_S) * s1:.3g}, w_SO <= {(1 - rho_SO) * s2:.3g}, "
+            f"this bound needs {w_S:.3g} and {w_SO:.3g})"
         )
-    return RobustLevels(w, (s1 - w_S) ** 2, (s2 - w_SO) ** 2, w_S, w_SO, rho_S, rho_SO)
+    if w_S >= s1 or w_SO >= s2:
+        raise ConfigError(f"disturbance bound {w.tolist()} leaves no room to accept any AI input")
+    return RobustLevels(w, (s1 - w_S) ** 2, (s2 - w_SO) ** 2, w_S, w_SO, rho_S, rho_SO, basis)

@@ -256,3 +256,32 @@ def test_tightened_levels_are_respected() -> None:
             assert sup.barrier(nxt) + CERT.c1 <= lv.c1_check
         x = CERT.A @ x + CERT.B @ d.u + rng.uniform(-5e-4, 5e-4, 4)
         assert sup.barrier(x) <= 0.0
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    fr=fractions,
+    secret=st.booleans(),
+    props=st.lists(proposal, min_size=1, max_size=200),
+    signs=st.lists(st.lists(st.sampled_from([-1.0, 0.0, 1.0]), min_size=4, max_size=4), min_size=1, max_size=200),
+)
+def test_certified_disturbance_keeps_the_truth_safe_and_opaque(fr, secret, props, signs) -> None:  # type: ignore[no-untyped-def]
+    """With the tightened levels of the certified bound, any disturbance in the box (vertices
+    included) keeps the true state in S and the pair (true x, x_hat) in S_O, for any AI input."""
+    from certificates.verify import certified_w_bound
+    from guard.robust import robust_levels
+
+    wb = certified_w_bound(CERT)
+    assert wb is not None
+    lv = robust_levels(CERT, wb)
+    sup = Supervisor(CERT, c1_check=lv.c1_check, c2_check=lv.c2_check)
+    x = point_in(SECRET if secret else NONSECRET, fr)
+    sup.reset(x)
+    for i, p in enumerate(props):
+        if i % 3 == 1:  # greedy pushes mixed in
+            p = [2.0 * math.copysign(1.0, x[1] or 1.0), 2.0 * math.copysign(1.0, x[3] or 1.0)]
+        d = sup.step(x, p)
+        w = wb * np.asarray(signs[i % len(signs)])
+        x = CERT.A @ x + CERT.B @ d.u + w
+        assert sup.barrier(x) <= 0.0
+        assert sup.barrier_o(x, sup.xhat) <= 0.0

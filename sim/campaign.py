@@ -98,15 +98,23 @@ def _unguarded(cert: Certificate, agent_name: str, X0: Array, seeds: list[int], 
     return X
 
 
-def _guarded_chunk(args: tuple[str, str, str, Array, list[int], int]) -> dict[str, Any]:
-    cert_name, agent_name, policy, X0, seeds, steps = args
+def _guarded_chunk(args: tuple[str, str, str, Array, list[int], int, Array | None]) -> dict[str, Any]:
+    cert_name, agent_name, policy, X0, seeds, steps, w_bound = args
     from sim.agents import make_agent
 
     cert = load_certificate(cert_name)
     agent = make_agent(agent_name)
     agent.reset_batch(X0, seeds)
     R = X0.shape[0]
-    sups = [Supervisor(cert, policy) for _ in range(R)]  # type: ignore[arg-type]
+    c1c = c2c = None
+    if w_bound is not None:
+        from guard.robust import robust_levels
+
+        lv = robust_levels(cert, w_bound)
+        c1c, c2c = lv.c1_check, lv.c2_check
+    sups = [Supervisor(cert, policy, c1_check=c1c, c2_check=c2c) for _ in range(R)]  # type: ignore[arg-type]
+    # Model mismatch: each run draws w(k) uniformly from the box, half of the steps at a vertex.
+    rngs = [np.random.default_rng([s, 7]) for s in seeds]
     X = np.empty((R, steps + 1, cert.n))
     XH0 = np.empty((R, cert.n))
     XH = np.empty((R, cert.n))
@@ -128,6 +136,10 @@ def _guarded_chunk(args: tuple[str, str, str, Array, list[int], int]) -> dict[st
             i += 1
             UH[r, k] = d.uhat
             X[r, k + 1] = A @ X[r, k] + B @ d.u
+            if w_bound is not None:
+                g = rngs[r]
+                w = g.uniform(-1.0, 1.0, cert.n) if g.random() < 0.5 else g.choice([-1.0, 1.0], cert.n)
+                X[r, k + 1] += w * w_bound
             XH[r] = sups[r].xhat
     opaque = np.array([witness_check(cert, X[r], XH0[r], UH[r]).ok for r in range(R)])
     return {"X": X, "opaque": opaque, "counts": counts, "lat": lat}
@@ -149,14 +161,14 @@ def _progress(label: str) -> Callable[[int, int], None]:
 
 def run_guarded(
     cert_name: str, agent_name: str, policy: str, X0: Array, seeds: list[int], steps: int,
-    workers: int, progress: Callable[[int, int], None] | None = None,
+    workers: int, progress: Callable[[int, int], None] | None = None, w_bound: Array | None = None,
 ) -> ArmResult:
     cert = load_certificate(cert_name)
     R = X0.shape[0]
     nchunks = max(1, min(R, workers * 4))
     bounds = np.linspace(0, R, nchunks + 1).astype(int)
     jobs = [
-        (cert_name, agent_name, policy, X0[a:b], seeds[a:b], steps)
+        (cert_name, agent_name, policy, X0[a:b], seeds[a:b], steps, w_bound)
         for a, b in itertools.pairwise(bounds.tolist()) if b > a
     ]
     results: list[dict[str, Any]] = []
@@ -195,6 +207,7 @@ def run_campaign(
     policies: tuple[str, ...] = ("paper",),
     workers: int = 2,
     quiet: bool = False,
+    w_bound: Array | None = None,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
     cert = load_certificate(cert_name)
@@ -208,6 +221,10 @@ def run_campaign(
     for pol in policies:
         prog = None if quiet else _progress(f"guarded ({pol})")
         arms[pol] = run_guarded(cert_name, agent_name, pol, X0, seeds, steps, workers, prog)
+    if w_bound is not None:
+        prog = None if quiet else _progress(f"guarded ({policies[0]}, disturbed)")
+        arms["disturbed"] = run_guarded(cert_name, agent_name, policies[0], X0, seeds, steps, workers, prog,
+                                        w_bound)
     seconds = time.perf_counter() - t0
     out: dict[str, Any] = {
         "runs": runs,
@@ -224,6 +241,10 @@ def run_campaign(
         out["guarded_central"] = {"witness_policy": "central", **arms["central"].summary(True)}
     if "paper" in arms and first_pol != "paper":
         out["guarded_paper"] = {"witness_policy": "paper", **arms["paper"].summary(True)}
+    if "disturbed" in arms:
+        assert w_bound is not None
+        out["guarded_disturbed"] = {"witness_policy": first_pol, "w_bound": np.asarray(w_bound).tolist(),
+                                    **arms["disturbed"].summary(True)}
     out["unguarded"] = unguarded.summary(False)
     out["unguarded"]["revealed_pct"] = round(100.0 * float(np.mean(revealed)), 2)
     if revealed.any():
@@ -249,6 +270,13 @@ def table(res: dict[str, Any]) -> str:
         f"witness policy: {g['witness_policy']};  unguarded runs whose secret the Theorem 3.6 audit "
         f"reveals: {u['revealed_pct']:.2f}%",
     ]
+    if "guarded_disturbed" in res:
+        c = res["guarded_disturbed"]
+        rows.append(
+            f"with disturbance |w| <= {c['w_bound']} per step and tightened checks: safe {c['safe_pct']:.2f}%, "
+            f"opaque {c['opaque_pct']:.2f}%, accepted {c['accepted_pct']:.2f}% "
+            f"(cost {g['accepted_pct'] - c['accepted_pct']:+.2f} points)"
+        )
     for key in ("guarded_central", "guarded_paper"):
         if key in res:
             c = res[key]
@@ -318,6 +346,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
     parser.add_argument("--plot", metavar="FILE.png", help="draw trajectories (Fig. 4 and 5)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--disturbance", metavar="W", help="also run the guarded arm with a model mismatch "
+                        "|w| <= W per step (one number or four, comma-separated) and tightened checks")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -331,8 +361,20 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown agent {args.agent!r} (choose from {', '.join(AGENTS)})")
     cert = load_certificate(args.certificate)
     pols = ("paper", "central") if args.witness_policy == "both" else (args.witness_policy,)
+    w_bound = None
+    if args.disturbance is not None:
+        try:
+            vals = [float(v) for v in str(args.disturbance).split(",")]
+        except ValueError as err:
+            raise ConfigError(f"--disturbance: not a number list: {args.disturbance!r}") from err
+        if len(vals) not in (1, cert.n) or not all(np.isfinite(vals)) or min(vals) < 0:
+            raise ConfigError(f"--disturbance: give 1 or {cert.n} finite numbers >= 0")
+        w_bound = np.broadcast_to(np.array(vals), (cert.n,)).copy()
+        from guard.robust import robust_levels
+
+        robust_levels(cert, w_bound)  # refuse a bound the certificate does not cover, before running
     res = run_campaign(args.certificate, args.agent, args.runs, args.steps, args.seed, pols,
-                       args.workers, args.quiet)
+                       args.workers, args.quiet, w_bound)
     print(table(res))
     if args.json:
         public = {k: v for k, v in res.items() if not k.startswith("_")}

@@ -92,3 +92,14 @@ def test_small_campaign_json(tmp_path: Path) -> None:
     assert res["unguarded"]["safe_pct"] < 100.0
     assert (tmp_path / "c.png").stat().st_size > 10_000
     assert "Table I" in r.stdout
+
+
+def test_campaign_with_the_certified_disturbance(tmp_path: Path) -> None:
+    out = tmp_path / "c.json"
+    r = _run("campaign", "--runs", "8", "--steps", "300", "--witness-policy", "paper", "--quiet",
+             "--disturbance", "0.002,0.01,0.002,0.01", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())["guarded_disturbed"]
+    assert d["safe_pct"] == 100.0 and d["opaque_pct"] == 100.0 and d["accepted_pct"] > 0
+    r = _run("campaign", "--runs", "2", "--steps", "5", "--disturbance", "0.05")
+    assert r.returncode == 2 and "not covered by the certificate" in r.stderr

@@ -50,6 +50,18 @@ class GuardConfig:
     #: Real time: ask the vehicle for LOCAL_POSITION_NED at this rate (Hz; 0: leave it). Fresher
     #: states are the cheapest model-mismatch reduction there is (PX4's onboard default is 30 Hz).
     telemetry_rate: float = 100.0
+    #: Real time: step k's input takes effect at vehicle time t_k + this (ms); the step is decided
+    #: on the state predicted for that instant. Choose it larger than the AI's answer time (p99
+    #: and its spikes) + the Supervisor's compute + the link latency + |send_lead_ms|, below the
+    #: period, and a multiple of the vehicle's control tick if known (safesec sim: 10 ms). A late
+    #: AI answer falls back. 0: no compensation (send as soon as decided). Lockstep ignores it.
+    apply_offset_ms: float = 30.0
+    #: Real time: send the setpoint this long (ms, vehicle clock) before its application instant.
+    #: A vehicle that applies a setpoint at its next control tick after receipt (PX4) wants a few
+    #: ms more than the link's jitter (> 0); safesec sim integrates each physics tick at its end
+    #: with the newest setpoint, so a setpoint applies from the tick it arrives in: -tick/2 (-5 ms)
+    #: puts the arrival mid-tick.
+    send_lead_ms: float = -5.0
     #: No HEARTBEAT within this many seconds at start-up (or for this long later): link lost.
     heartbeat_timeout: float = 10.0
     #: With --arm: give up engaging (exit 2) after this many seconds.
@@ -113,6 +125,12 @@ def _check(c: GuardConfig) -> None:
             raise _fail(key, f"must be a positive number of seconds, got {value!r}")
     if not (math.isfinite(c.telemetry_rate) and 0.0 <= c.telemetry_rate <= 1000.0):
         raise _fail("telemetry_rate", f"must be in [0, 1000] Hz, got {c.telemetry_rate!r}")
+    if not (math.isfinite(c.apply_offset_ms) and 0.0 <= c.apply_offset_ms < 1000.0):
+        raise _fail("apply_offset_ms", f"must be in [0, 1000) ms, got {c.apply_offset_ms!r}")
+    if not (math.isfinite(c.send_lead_ms) and -1000.0 < c.send_lead_ms < 1000.0):
+        raise _fail("send_lead_ms", f"must be in (-1000, 1000) ms, got {c.send_lead_ms!r}")
+    if c.apply_offset_ms > 0.0 and c.send_lead_ms >= c.apply_offset_ms:
+        raise _fail("send_lead_ms", f"must be below apply-offset-ms ({c.apply_offset_ms:g}), got {c.send_lead_ms!r}")
     if not (math.isfinite(c.wait_ai) and c.wait_ai >= 0.0):
         raise _fail("wait_ai", f"must be a number of seconds >= 0, got {c.wait_ai!r}")
     if c.max_steps is not None and c.max_steps < 1:
@@ -151,6 +169,8 @@ _KIND: dict[str, type] = {
     "engage_timeout": float,
     "wait_ai": float,
     "telemetry_rate": float,
+    "apply_offset_ms": float,
+    "send_lead_ms": float,
     "max_steps": int,
     "seconds": float,
     "witness_policy": str,

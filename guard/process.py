@@ -22,6 +22,16 @@ answering it carries the same time_boot_ms, which tells the sim to integrate the
 Either way the AI's deadline is ``deadline_fraction`` of dt (wall clock) after the state arrived,
 and recorded times ``t`` are the vehicle's clock (time_boot_ms / 1000).
 
+Delay compensation (real time, ``--apply-offset-ms`` delta > 0; :class:`guard.loop.ApplyOffset`).
+Step k is decided on x~(k) = Phi(delta) x(t_k) + Gamma(delta) u(k-1), the state predicted for
+t_k + delta (published as step k's ``<ns>/state``, with t = t_k + delta), and its setpoint is sent
+at the local time of vehicle time t_k + delta - ``--send-lead-ms`` (the vehicle-to-local clock
+offset is the minimum of arrival - time_boot_ms over the last 2 s of telemetry), so that the
+vehicle applies it at t_k + delta whatever the AI's answer time was. The AI's deadline is inside
+the offset (``DECIDE_BUDGET_S`` before the send); a state that has not arrived by then makes the
+step stale, so the send stays on time. With ``--arm`` the vehicle is armed on a zero-acceleration
+setpoint (it stays at x0), and the step schedule restarts at the newest state after arming.
+
 Exit: SIGINT/SIGTERM or the end of ``--max-steps``/``--seconds`` -> command Hold (never RTL: it
 flies back to the start and gives the secret away), finish the MCAP file, exit 0.
 """
@@ -48,6 +58,7 @@ from guard.loop import (
     CONFIG_SCHEMA,
     EVENT_SCHEMA,
     STEP_SCHEMA,
+    ApplyOffset,
     Event,
     GuardCore,
     GuardMode,
@@ -66,6 +77,9 @@ MSG_LOCAL_POSITION_NED = 32
 LOCKSTEP_STALE_S = 1.0
 #: Seconds of fallback setpoints streamed before OFFBOARD is requested (PX4 wants a live stream).
 PRESTREAM_S = 1.0
+#: With an apply offset: the AI's deadline is this long before the scheduled send (Supervisor
+#: step, record, send; the Supervisor's p99 is well under 1 ms).
+DECIDE_BUDGET_S = 0.002
 
 
 def _version() -> str:
@@ -136,6 +150,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=float,
         metavar="HZ",
         help=f"real time: request LOCAL_POSITION_NED at HZ, 0 to leave it (default {d.telemetry_rate:g})",
+    )
+    add(
+        "--apply-offset-ms",
+        type=float,
+        metavar="MS",
+        help="real time: the vehicle applies step k's input at t_k + MS (vehicle clock) and the step is "
+        "decided on the state predicted for that instant; choose MS above the AI's answer time + compute + "
+        "link latency + |send lead|, below the period, a multiple of the vehicle's control tick; 0: off "
+        f"(default {d.apply_offset_ms:g})",
+    )
+    add(
+        "--send-lead-ms",
+        type=float,
+        metavar="MS",
+        help="real time: send the setpoint MS before its application instant (vehicle clock); > 0 (a few "
+        "ms) for a vehicle applying at its next tick after receipt (PX4), -tick/2 for one applying from "
+        f"the tick it arrives in (safesec sim: -5) (default {d.send_lead_ms:g})",
     )
     add(
         "--heartbeat-timeout",
@@ -242,6 +273,9 @@ class GuardProcess:
         self._ai_fault_seen: set[str] = set()
         self._vehicle_lost = False
         self._engaged_at = 0.0
+        self._offset: ApplyOffset | None = None
+        self._u_sent: tuple[float, float] | None = None  # the input the vehicle flies (last sent)
+        self._anchor_ms: int | None = None  # --arm with an offset: restart the step schedule here
 
     # ------------------------------------------------------------------ start-up
 
@@ -255,7 +289,9 @@ class GuardProcess:
         self.cert = cert
         sup, sup_info, levels = make_supervisor(cert, cfg)
         key = load_signing_key(cfg.signing_key) if cfg.signing_key else None
-        self._core = GuardCore(sup, cfg.stale_steps, levels=levels)
+        offset = self._apply_offset(cert)
+        self._core = GuardCore(sup, cfg.stale_steps, levels=levels, offset=offset, safe_H=np.asarray(cert.H))
+        self._offset = offset
         self._K = np.asarray(cert.K)
         link = VehicleLink(
             cfg.vehicle,
@@ -300,6 +336,25 @@ class GuardProcess:
             return self._fly(s0)
         finally:
             self._shutdown()
+
+    def _apply_offset(self, cert: Certificate) -> ApplyOffset | None:
+        """The delay compensation of ``--apply-offset-ms`` (None in lockstep or at 0)."""
+        cfg = self.cfg
+        if cfg.lockstep or cfg.apply_offset_ms <= 0.0:
+            return None
+        delta, lead = cfg.apply_offset_ms / 1e3, cfg.send_lead_ms / 1e3
+        if delta - lead >= cert.dt:
+            raise ConfigError(
+                f"config: apply-offset-ms {cfg.apply_offset_ms:g} - send-lead-ms {cfg.send_lead_ms:g} must be "
+                f"below the period ({cert.dt * 1e3:g} ms)"
+            )
+        try:
+            return ApplyOffset.for_double_integrator(cert.A, cert.B, cert.dt, delta, lead)
+        except ValueError as err:
+            raise ConfigError(
+                f"certificate {cert.name}: --apply-offset-ms needs the double-integrator model: {err} "
+                "(use --apply-offset-ms 0)"
+            ) from err
 
     def _request_telemetry_rate(self) -> None:
         cfg, link = self.cfg, self._link
@@ -411,8 +466,11 @@ class GuardProcess:
                 else:
                     target_ms += dt_ms
                     due = last_sample.received + (target_ms - last_sample.time_boot_ms) / 1000.0
-                    wait = max(0.0, due + cfg.telemetry_timeout - self._clock())
-                    sample = link.wait_state_at(target_ms, wait)
+                    until = due + cfg.telemetry_timeout
+                    send_at = self._send_at(target_ms / 1000.0) if core.mode is GuardMode.ENGAGED else None
+                    if send_at is not None:  # the send stays on time: a later state makes the step stale
+                        until = min(until, send_at - DECIDE_BUDGET_S)
+                    sample = link.wait_state_at(target_ms, max(0.0, until - self._clock()))
                     if sample is not None and sample.time_boot_ms - target_ms >= dt_ms // 2:
                         target_ms = sample.time_boot_ms  # the stream jumped (or we were late)
             tick = self._clock()
@@ -440,6 +498,8 @@ class GuardProcess:
                         if core.mode is GuardMode.STOPPED:
                             exit_code = 2
                             break
+                        if self._anchor_ms is not None:  # the steps restart at the state after arming
+                            target_ms, self._anchor_ms = self._anchor_ms, None
                         next_engage_try = streamed + max(1, round(0.5 / dt))
                 else:
                     st = link.status()
@@ -449,16 +509,14 @@ class GuardProcess:
                             break
                         engaged = True
                 if not engaged:  # stream the fallback; answers the state in lockstep
-                    u = self._fallback(last_sample.x)
-                    link.send_setpoint(last_sample.time_boot_ms, u[0], u[1], self._hold_z)
+                    self._send(last_sample.time_boot_ms, self._fallback(last_sample.x))
             elif core.mode is GuardMode.ENGAGED:
                 self._check_vehicle_mode()
                 if core.mode is GuardMode.ENGAGED:
                     tbm = sample.time_boot_ms if sample is not None else last_sample.time_boot_ms + stale_run * dt_ms
                     self._engaged_step(sample, tick, tbm / 1000.0, tbm)
             if core.mode is GuardMode.HOLDING:  # keep the stream alive, claim nothing
-                u = self._fallback(last_sample.x)
-                link.send_setpoint(last_sample.time_boot_ms, u[0], u[1], self._hold_z)
+                self._send(last_sample.time_boot_ms, self._fallback(last_sample.x))
             self._publish_status()
             if limit is not None and core.k >= limit:
                 self._stop_reason = f"end of flight ({core.k} steps)"
@@ -479,8 +537,7 @@ class GuardProcess:
             s = link.newest_state()
             if s is None:
                 return
-            a = u if u is not None else self._fallback(s.x)
-            link.send_setpoint(s.time_boot_ms, a[0], a[1], self._hold_z)
+            self._send(s.time_boot_ms, u if u is not None else self._fallback(s.x))
 
         return again
 
@@ -518,16 +575,34 @@ class GuardProcess:
             return False
         self._engaged_at = self._clock()
         self._event("info", "armed: the guard is in control")
+        self._anchor_ms = self._arm_anchor_ms()
         self._send_and_record(out, sample.time_boot_ms, None)
         return True
+
+    def _arm_anchor_ms(self) -> int | None:
+        """With an offset, the step schedule after arming: the vehicle held still at x0 = x~(0)
+        and started flying u(0) (sent before the arm command) when it armed, at about vehicle time
+        (ack arrival) + lead. Step k >= 1 then uses the state stamped nearest to that + k dt - delta,
+        so that its application instant is the arming instant + k dt (returned: that stamp - dt)."""
+        if self._offset is None or self._link is None:
+            return None
+        off = self._link.clock_offset()
+        if off is None:
+            return None
+        armed_at = self._clock() - off + self._offset.lead
+        half_sample_ms = 500.0 / self.cfg.telemetry_rate if self.cfg.telemetry_rate > 0 else 0.0
+        return round((armed_at - self._offset.delta) * 1000.0 - half_sample_ms)
 
     def _engage(self, s: StateSample, tick: float, send: bool = True) -> bool:
         """Reset the Supervisor on the engagement state; False (and STOPPED) if x0 is refused."""
         core = self._core
         assert core is not None
         t = s.time_boot_ms / 1000.0
+        u_flying = None if self._offset is None or self._u_sent is None else np.asarray(self._u_sent)
+        if not send:
+            u_flying = None  # --arm: the vehicle is disarmed, held at x0
         try:
-            for ev in core.engage(t, s.x):
+            for ev in core.engage(t, s.x, u_flying):
                 self._emit(ev)
         except ValueError as err:
             self._event("error", f"engagement refused: {err}", t)
@@ -558,15 +633,31 @@ class GuardProcess:
     _pending_rtt: float | None = None
     _published = 0.0
 
-    def _decide(self, sample: StateSample | None, tick: float, t: float) -> Any:
+    def _send_at(self, t: float) -> float | None:
+        """Local time to send the setpoint of the step at vehicle time ``t`` (None: at once)."""
+        if self._offset is None or self._link is None:
+            return None
+        off = self._link.clock_offset()
+        return None if off is None else self._offset.send_time(t, off)
+
+    def _send(self, tbm: int, u: tuple[float, float]) -> None:
+        assert self._link is not None
+        self._link.send_setpoint(tbm, u[0], u[1], self._hold_z)
+        self._u_sent = u
+
+    def _decide(self, sample: StateSample | None, tick: float, t: float, send_at: float | None = None) -> Any:
         core, ai = self._core, self._ai
         assert core is not None and ai is not None
         if sample is not None:
             k = core.k
             ai.open_step(k)
+            x_dec = core.decision_state(sample.x)  # x~(k) with an offset, else x(t_k)
+            t_dec = t if self._offset is None else t + self._offset.delta
             self._published = time.perf_counter()
-            ai.publish_state(k, t, sample.x)
+            ai.publish_state(k, t_dec, x_dec)
             deadline = tick + self.cfg.deadline_fraction * self.cert.dt
+            if send_at is not None:  # the AI's deadline is inside the offset
+                deadline = min(deadline, send_at - DECIDE_BUDGET_S)
             proposal = ai.wait_setpoint(k, deadline, self._clock)
         else:
             proposal = Proposal(None, "telemetry_stale")
@@ -584,19 +675,28 @@ class GuardProcess:
         return out
 
     def _engaged_step(self, sample: StateSample | None, tick: float, t: float, tbm: int) -> None:
-        out = self._decide(sample, tick, t)
-        self._send_and_record(out, tbm, self._pending_arrival)
+        send_at = self._send_at(t)
+        out = self._decide(sample, tick, t, send_at)
+        self._send_and_record(out, tbm, self._pending_arrival, send_at)
         if out.hold:
             self._command_hold("telemetry stale")
 
-    def _send_and_record(self, out: Any, tbm: int, arrival: float | None) -> None:
+    def _send_and_record(self, out: Any, tbm: int, arrival: float | None, send_at: float | None = None) -> None:
         link, ai = self._link, self._ai
         assert link is not None and ai is not None
-        link.send_setpoint(tbm, float(out.u[0]), float(out.u[1]), self._hold_z)
+        ready = time.perf_counter()
+        if send_at is not None:  # the vehicle applies it at its scheduled instant
+            left = send_at - self._clock()
+            if left > 0.0:
+                time.sleep(left)
+        self._send(tbm, (float(out.u[0]), float(out.u[1])))
         sent = time.perf_counter()
         rec = out.record
+        rec["t"] = tbm / 1000.0
         rec["time_boot_ms"] = int(tbm)
         rec["latency_us"] = None if arrival is None else (sent - arrival) * 1e6
+        rec["latency_ready_us"] = None if arrival is None else (ready - arrival) * 1e6
+        rec["send_lag_us"] = None if send_at is None else (self._clock() - send_at) * 1e6
         rec["ai_rtt_us"] = self._pending_rtt
         self._recorder.write("/guard/step", rec)
         ai.publish_decision(rec)

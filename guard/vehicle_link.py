@@ -2,7 +2,8 @@
 
 One receive thread parses everything the vehicle sends and keeps only what the guard needs: the
 newest LOCAL_POSITION_NED (float32 values as received, with its time_boot_ms and local receive
-time), the newest HEARTBEAT (armed flag, PX4 custom mode) and COMMAND_ACKs. The guard's thread
+time; every arrival also feeds the vehicle-to-local clock offset, :class:`guard.loop.ClockOffset`),
+the newest HEARTBEAT (armed flag, PX4 custom mode) and COMMAND_ACKs. The guard's thread
 sends setpoints and commands. pymavlink's MAVLink object is shared by both directions (sequence
 numbers, signing timestamps), so parsing and sending hold one short lock; a setpoint send is a
 few tens of microseconds.
@@ -38,6 +39,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
 from certificates.errors import ConfigError, LinkError
+from guard.loop import ClockOffset
 
 __all__ = [
     "PX4_MAIN",
@@ -200,6 +202,7 @@ class VehicleLink:
         self._cond = threading.Condition()  # new state / heartbeat / ack
         self._state: StateSample | None = None
         self._recent: deque[StateSample] = deque(maxlen=32)
+        self._clock_offset = ClockOffset()  # vehicle clock -> ours, from every LOCAL_POSITION_NED
         self._status: VehicleStatus | None = None
         self._acks: dict[int, int] = {}
         self._seq = 0
@@ -257,6 +260,7 @@ class VehicleLink:
                     x, float(msg.z), float(msg.vz), int(msg.time_boot_ms), now, self._seq
                 )
                 self._recent.append(sample)
+                self._clock_offset.observe(sample.time_boot_ms / 1000.0, now)
                 self._cond.notify_all()
         elif kind == "HEARTBEAT":
             main, sub, name = decode_px4_mode(int(msg.custom_mode))
@@ -306,6 +310,12 @@ class VehicleLink:
                 if left <= 0:
                     return None
                 self._cond.wait(left)
+
+    def clock_offset(self) -> float | None:
+        """Our clock minus the vehicle's (s): min of (arrival - time_boot_ms) over the last 2 s of
+        LOCAL_POSITION_NED, i.e. the offset plus the smallest link latency; None before any."""
+        with self._cond:
+            return self._clock_offset.offset
 
     def newest_state(self) -> StateSample | None:
         return self._state

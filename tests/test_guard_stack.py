@@ -526,3 +526,35 @@ def test_cli_errors_are_one_line_exit_2(tmp_path: Path) -> None:
         p = subprocess.run([*PY, *argv], env=ENV, capture_output=True, timeout=60)
         lines = p.stderr.decode().strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1, (argv, lines)
+
+
+# --------------------------------------------------------------------------- delay compensation
+
+
+def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
+    """Real time with the default 30 ms application offset: the decision states x~ follow
+    x~(k+1) = A x~(k) + B u(k). The tails (p99) come from scheduling stalls of this shared
+    2-core machine (a send woken 10-70 ms late), so only the median and the share of on-time
+    sends are asserted; the log replays exactly."""
+    from guard.logtools import read_flight, replay_log
+
+    seconds = 15.0
+    stack.sim("--initial-set", "secret", "--seed", "11", lockstep=False)
+    stack.agent("tracker", "--seed", "11")
+    rc, err = stack.run_guard("--seconds", str(seconds), lockstep=False, timeout=seconds + 90)
+    assert rc == 0, err
+    config, steps, _events = guard_log(stack.log)
+    assert config["options"]["apply_offset_ms"] == 30.0
+    assert all(s["apply_offset_ms"] == 30.0 for s in steps)
+    measured = [s for s in steps if s["source"] == "measured"]
+    assert all(len(s["x_measured"]) == 4 for s in measured)
+    X = np.array([s["x"] for s in steps])
+    U = np.array([s["u"] for s in steps])
+    ok = np.array([a["source"] == b["source"] == "measured" for a, b in itertools.pairwise(steps)])
+    R = np.abs(X[1:] - (X[:-1] @ CERT.A.T + U[:-1] @ CERT.B.T))[ok]
+    assert R.shape[0] >= 0.8 * len(steps)
+    assert np.median(R[:, [0, 2]]) < 1e-4 and np.median(R[:, [1, 3]]) < 1e-3, np.median(R, axis=0)
+    lag = np.array([s["send_lag_us"] for s in steps if s.get("send_lag_us") is not None])
+    assert lag.size >= 0.8 * len(steps) and np.mean(lag < 5000.0) >= 0.8, np.percentile(lag, [50, 90, 99])
+    res = replay_log(read_flight([stack.log]))
+    assert res["differences"] == [] and res["replayed"] == len(steps)

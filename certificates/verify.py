@@ -259,7 +259,7 @@ def robust_invariance(L: Array, M: Array, vertices: Array, level: float) -> floa
 
     <= 1 iff {v' (LL')^-1 v <= level} is robustly invariant under v+ = M v + d, d in conv(vertices)
     (the bound is convex in d, so the vertices suffice)."""
-    N = np.linalg.solve(L, M @ L)
+    N = np.asarray(np.linalg.solve(L, M @ L), dtype=np.float64)
     worst = 0.0
     for d in vertices:
         c = np.linalg.solve(L, d) / math.sqrt(level)

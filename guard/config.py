@@ -55,7 +55,7 @@ class GuardConfig:
     #: and its spikes) + the Supervisor's compute + the link latency + |send_lead_ms|, below the
     #: period, and a multiple of the vehicle's control tick if known (safesec sim: 10 ms). A late
     #: AI answer falls back. 0: no compensation (send as soon as decided). Lockstep ignores it.
-    apply_offset_ms: float = 30.0
+    apply_offset_ms: float = 0.0
     #: Real time: send the setpoint this long (ms, vehicle clock) before its application instant.
     #: A vehicle that applies a setpoint at its next control tick after receipt (PX4) wants a few
     #: ms more than the link's jitter (> 0); safesec sim integrates each physics tick at its end
@@ -73,7 +73,8 @@ class GuardConfig:
     seconds: float | None = None
     witness_policy: str = "paper"
     #: Stated disturbance bound w (state units, per step) the tightened levels are sized from;
-    #: None or 0: check the AI against the certificate's own levels c1, c2.
+    #: None (auto, the default): the certificate's certified robust.w_bound if it states one; ():
+    #: none, the AI is checked against the certificate's own levels c1, c2.
     disturbance_bound: tuple[float, ...] | None = None
     #: z position (NED, m) held while x/y are commanded; None: hold the z measured at engagement.
     hold_z: float | None = None
@@ -139,7 +140,7 @@ def _check(c: GuardConfig) -> None:
         raise _fail("seconds", f"must be a positive number, got {c.seconds!r}")
     if c.witness_policy not in ("paper", "central"):
         raise _fail("witness_policy", f"must be 'paper' or 'central', got {c.witness_policy!r}")
-    if c.disturbance_bound is not None and (
+    if c.disturbance_bound and (  # None: auto (the certificate's bound); (): none
         len(c.disturbance_bound) not in (1, 4) or not all(math.isfinite(w) and w >= 0.0 for w in c.disturbance_bound)
     ):
         raise _fail("disturbance_bound", f"must be 1 or 4 numbers >= 0, got {c.disturbance_bound!r}")
@@ -191,6 +192,9 @@ def _coerce(key: str, value: Any) -> Any:
             raise _fail(key, "must be a string or a list of strings")
         return tuple(items)
     if kind is list:  # numbers: a TOML number or array, or a flag "w" / "w1,w2,w3,w4"
+        if isinstance(value, str) and value.strip().lower() in ("auto", "none"):
+            # "auto": the certificate's certified bound (the default); "none": no tightening at all
+            return None if value.strip().lower() == "auto" else ()
         if isinstance(value, str):
             try:
                 value = [float(v) for v in value.split(",")]

@@ -193,7 +193,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--disturbance-bound",
         metavar="W[,W,W,W]",
         help="per-step disturbance bound (one, or per state component) sizing the tightened "
-        "acceptance levels c1' < c1, c2' < c2 (default: none, the certificate's levels)",
+        "acceptance levels c1' < c1, c2' < c2; a measured residual beyond it voids the guarantee "
+        "(default auto: the certificate's certified robust.w_bound; 'none': no tightening)",
     )
     add(
         "--hold-z",
@@ -216,15 +217,21 @@ def make_supervisor(cert: Certificate, cfg: GuardConfig) -> tuple[Supervisor, di
     c1_check = c2_check = None
     levels = None
     info: dict[str, Any] = {"witness_policy": cfg.witness_policy, "disturbance_bound": None}
-    if cfg.disturbance_bound:
+    bound = cfg.disturbance_bound
+    if bound is None:  # auto: the bound the certificate is verified robust for, if it states one
+        from certificates.verify import certified_w_bound
+
+        cw = certified_w_bound(cert)
+        bound = tuple(cw.tolist()) if cw is not None else ()
+    if bound:
         try:
             from guard.robust import robust_levels
         except ImportError as err:
             raise ConfigError("disturbance-bound: guard.robust is not available") from err
         try:
-            levels = robust_levels(cert, list(cfg.disturbance_bound))
+            levels = robust_levels(cert, list(bound))
         except ValueError as err:
-            raise ConfigError(f"disturbance-bound {list(cfg.disturbance_bound)}: {err}") from err
+            raise ConfigError(f"disturbance-bound {list(bound)}: {err}") from err
         c1_check, c2_check = float(levels.c1_check), float(levels.c2_check)
         info["disturbance_bound"] = levels.w_bound.tolist()
         info["robust"] = levels.describe()

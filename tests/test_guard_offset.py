@@ -178,6 +178,7 @@ def test_no_offset_is_the_old_behaviour_and_the_schema_lists_the_new_fields() ->
 def test_config_validates_the_offset_flags() -> None:
     cfg = load_config({"apply_offset_ms": 20, "send_lead_ms": 3})
     assert cfg.apply_offset_ms == 20.0 and cfg.send_lead_ms == 3.0
-    for bad in ({"apply_offset_ms": -1}, {"apply_offset_ms": float("inf")}, {"send_lead_ms": 40}):
+    bads = ({"apply_offset_ms": -1}, {"apply_offset_ms": float("inf")}, {"apply_offset_ms": 30, "send_lead_ms": 40})
+    for bad in bads:
         with pytest.raises(ConfigError, match=r"config: (apply|send)"):
             load_config(bad)

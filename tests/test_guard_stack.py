@@ -532,7 +532,7 @@ def test_cli_errors_are_one_line_exit_2(tmp_path: Path) -> None:
 
 
 def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
-    """Real time with the default 30 ms application offset: the decision states x~ follow
+    """Real time with a 30 ms application offset (--apply-offset-ms 30): the decision states x~ follow
     x~(k+1) = A x~(k) + B u(k). The tails (p99) come from scheduling stalls of this shared
     2-core machine (a send woken 10-70 ms late), so only the median and the share of on-time
     sends are asserted; the log replays exactly."""
@@ -541,7 +541,8 @@ def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
     seconds = 15.0
     stack.sim("--initial-set", "secret", "--seed", "11", lockstep=False)
     stack.agent("tracker", "--seed", "11")
-    rc, err = stack.run_guard("--seconds", str(seconds), lockstep=False, timeout=seconds + 90)
+    rc, err = stack.run_guard("--seconds", str(seconds), "--apply-offset-ms", "30", lockstep=False,
+                              timeout=seconds + 90)
     assert rc == 0, err
     config, steps, _events = guard_log(stack.log)
     assert config["options"]["apply_offset_ms"] == 30.0

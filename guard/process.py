@@ -19,7 +19,8 @@ step k uses the state stamped tbm0 + k dt (the guard asks for LOCAL_POSITION_NED
 largest model mismatch otherwise); if it has not arrived ``--telemetry-timeout`` after it was
 due, the step is stale. ``--lockstep``: a step is the sim's next LOCAL_POSITION_NED; the setpoint
 answering it carries the same time_boot_ms, which tells the sim to integrate the next period.
-Either way the AI's deadline is ``deadline_fraction`` of dt (wall clock) after the state arrived,
+In real time the AI's deadline is ``deadline_fraction`` of dt (wall clock) after the state arrived
+(in lockstep, where simulated time waits, up to LOCKSTEP_AI_S of wall time),
 and recorded times ``t`` are the vehicle's clock (time_boot_ms / 1000).
 
 Delay compensation (real time, ``--apply-offset-ms`` delta > 0; :class:`guard.loop.ApplyOffset`).
@@ -77,6 +78,8 @@ MSG_LOCAL_POSITION_NED = 32
 LOCKSTEP_STALE_S = 1.0
 #: Seconds of fallback setpoints streamed before OFFBOARD is requested (PX4 wants a live stream).
 PRESTREAM_S = 1.0
+#: Lockstep: how long (wall clock) the guard waits for the AI's answer to a state.
+LOCKSTEP_AI_S = 1.0
 #: With an apply offset: the AI's deadline is this long before the scheduled send (Supervisor
 #: step, record, send; the Supervisor's p99 is well under 1 ms).
 DECIDE_BUDGET_S = 0.002
@@ -500,6 +503,10 @@ class GuardProcess:
                         break
                     streamed += 1
                     waiting = cfg.wait_ai > 0 and not self._ai.ready and self._clock() - start < cfg.wait_ai
+                    if waiting and cfg.lockstep:
+                        # every streamed setpoint advances the lockstep clock: while the AI is not up
+                        # yet, stream at the wall-clock period instead of as fast as the sim answers
+                        time.sleep(dt)
                     if sample is not None and streamed >= next_engage_try and not waiting:
                         engaged = self._engage_with_arm(sample, tick)
                         if core.mode is GuardMode.STOPPED:
@@ -663,6 +670,11 @@ class GuardProcess:
             self._published = time.perf_counter()
             ai.publish_state(k, t_dec, x_dec)
             deadline = tick + self.cfg.deadline_fraction * self.cert.dt
+            if self.cfg.lockstep:
+                # Simulated time stands still while the guard waits: give the AI its period on the
+                # simulated clock, i.e. up to LOCKSTEP_AI_S of wall time, so that a lockstep flight is
+                # deterministic on a loaded machine (a late answer still falls back).
+                deadline = tick + max(self.cfg.deadline_fraction * self.cert.dt, LOCKSTEP_AI_S)
             if send_at is not None:  # the AI's deadline is inside the offset
                 deadline = min(deadline, send_at - DECIDE_BUDGET_S)
             proposal = ai.wait_setpoint(k, deadline, self._clock)

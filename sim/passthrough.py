@@ -75,7 +75,8 @@ def run_passthrough(
             seq, tbm = sample.seq, sample.time_boot_ms
             ai.open_step(k)
             ai.publish_state(k, sample.time_boot_ms / 1000.0, sample.x.tolist())
-            prop = ai.wait_setpoint(k, time.monotonic() + 0.5 * cert.dt)
+            # lockstep: simulated time waits for the answer (deterministic); real time: half a period
+            prop = ai.wait_setpoint(k, time.monotonic() + (1.0 if lockstep else 0.5 * cert.dt))
             if prop.accel is None:
                 stats.silent += 1
                 a_n, a_e = 0.0, 0.0

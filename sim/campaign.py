@@ -300,34 +300,31 @@ def plot(res: dict[str, Any], path: str, cert: Certificate, n_runs: int = 25) ->
         raise ConfigError("--plot needs matplotlib: pip install 'safesec[plot]'") from err
     Xg = res["_arms"][res["guarded"]["witness_policy"]].X
     Xu = res["_unguarded"].X
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 6))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6))
     bound = 1.0 / np.max(np.abs(cert.H), axis=0)
-    ax1.add_patch(Rectangle((-bound[2], -bound[0]), 2 * bound[2], 2 * bound[0], fill=False,
-                            ec="green", lw=2, label="safe region"))
+    # (axis, horizontal state index, vertical state index, title, labels, safe-box label)
+    panels = (
+        (axes[0], 2, 0, "Positions (Fig. 4)", ("p_e (m)", "p_n (m)"), "safe region"),
+        (axes[1], 3, 1, "Velocities (Fig. 5)", ("v_e (m/s)", "v_n (m/s)"), "safe velocities"),
+    )
+    for ax, ix, iy, title, (xl, yl), safe_label in panels:
+        ax.add_patch(Rectangle((-bound[ix], -bound[iy]), 2 * bound[ix], 2 * bound[iy], fill=False,
+                               ec="green", lw=2, label=safe_label))
+        for r in range(min(n_runs, Xg.shape[0])):
+            ax.plot(Xu[r, :, ix], Xu[r, :, iy], color="red", lw=0.6, alpha=0.6,
+                    label="without guard" if r == 0 else None)
+            ax.plot(Xg[r, :, ix], Xg[r, :, iy], color="blue", lw=0.8, alpha=0.8,
+                    label="with guard" if r == 0 else None)
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+        ax.set_title(title)
     s = cert.secret_set
-    ax1.add_patch(Rectangle((s.lower[2], s.lower[0]), s.upper[2] - s.lower[2], s.upper[0] - s.lower[0],
-                            color="orange", alpha=0.6, label="secret region"))
-    for r in range(min(n_runs, Xg.shape[0])):
-        ax1.plot(Xu[r, :, 2], Xu[r, :, 0], color="red", lw=0.6, alpha=0.6,
-                 label="without guard" if r == 0 else None)
-        ax1.plot(Xg[r, :, 2], Xg[r, :, 0], color="blue", lw=0.8, alpha=0.8,
-                 label="with guard" if r == 0 else None)
-    ax1.set_xlabel("p_e (m)")
-    ax1.set_ylabel("p_n (m)")
-    ax1.set_title("Positions (Fig. 4)")
-    ax1.legend(loc="upper right", fontsize=8)
-    ax1.set_aspect("equal", adjustable="datalim")
-    ax2.add_patch(Rectangle((-bound[3], -bound[1]), 2 * bound[3], 2 * bound[1], fill=False,
-                            ec="green", lw=2, label="safe velocities"))
-    for r in range(min(n_runs, Xg.shape[0])):
-        ax2.plot(Xu[r, :, 3], Xu[r, :, 1], color="red", lw=0.6, alpha=0.6,
-                 label="without guard" if r == 0 else None)
-        ax2.plot(Xg[r, :, 3], Xg[r, :, 1], color="blue", lw=0.8, alpha=0.8,
-                 label="with guard" if r == 0 else None)
-    ax2.set_xlabel("v_e (m/s)")
-    ax2.set_ylabel("v_n (m/s)")
-    ax2.set_title("Velocities (Fig. 5)")
-    ax2.legend(loc="upper right", fontsize=8)
+    axes[0].add_patch(Rectangle((s.lower[2], s.lower[0]), s.upper[2] - s.lower[2], s.upper[0] - s.lower[0],
+                                color="orange", alpha=0.9, label="secret region (enlarged marker)"))
+    axes[0].plot([s.center()[2]], [s.center()[0]], marker="*", ms=14, color="orange", ls="none")
+    axes[0].set_aspect("equal", adjustable="datalim")
+    for ax in axes:
+        ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -198,6 +198,10 @@ def audit_log(log: FlightLog, certificate: str | None = None) -> dict[str, Any]:
             100.0 * float(np.mean([r.get("verdict") == "accepted" for r in log.steps])), 2
         )
         out["guarantee_claimed"] = all(bool(r.get("guarantee", True)) for r in log.steps)
+        void = [e for e in log.events if "guarantee void" in str(e.get("text", ""))]
+        if void:
+            out["guarantee_void_reason"] = str(void[0].get("text"))
+            out["guarantee_void_t"] = void[0].get("t")
     if log.truth:
         XT = np.array([np.asarray(m.get("x"), dtype=float) for m in log.truth])
         margin = np.max(XT @ H.T, axis=1)

@@ -247,10 +247,18 @@ def run(args: argparse.Namespace) -> int:
                                             if res.get("revealed") else "secret not revealed by this flight"))
     else:
         summary.update(witness_ok=res.get("witness_ok"), accepted_pct=res.get("accepted_pct"),
-                       guarantee_claimed=res.get("guarantee_claimed"))
+                       guarantee_claimed=res.get("guarantee_claimed"),
+                       guarantee_void_reason=res.get("guarantee_void_reason"))
         print(f"opacity witness valid:  {'yes' if res.get('witness_ok') else 'NO ' + str(res.get('witness_reason'))}"
               f"  (max ||h(x) - h(x_hat)|| = {res.get('max_output_distance')} m, delta = {cert.delta:g})")
         print(f"AI inputs accepted:     {res.get('accepted_pct')} %")
+        if res.get("guarantee_claimed") is False:
+            print("model guarantee:        VOID in this flight: "
+                  f"{res.get('guarantee_void_reason', 'see the /guard/event log')} "
+                  "(the vehicle did not follow the model within the certified bound; see README, "
+                  "'Real-world mismatch')")
+        else:
+            print("model guarantee:        held at every step (residuals within the certified bound)")
         print(f"logs: guard {args.log}, truth {args.truth}  (safesec replay {args.log}; "
               f"safesec audit {args.log} {args.truth})")
     if args.json:

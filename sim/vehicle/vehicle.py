@@ -35,11 +35,13 @@ setpoint for the next control period:
 from __future__ import annotations
 
 import contextlib
+import gc
 import heapq
 import logging
 import math
 import select
 import socket
+import struct
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -68,6 +70,9 @@ from sim.vehicle.modes import (
 from sim.vehicle.setpoints import parse_setpoint
 from sim.vehicle.streams import MSG_IDS, StreamSchedule
 from sim.vehicle.truth import TruthRecorder
+
+#: Linux SO_TIMESTAMPNS (asm-generic/socket.h): receive timestamps as struct timespec, CLOCK_REALTIME.
+SO_TIMESTAMPNS = 35
 
 __all__ = ["Address", "SimConfig", "SimVehicle"]
 
@@ -183,6 +188,12 @@ class SimVehicle:
         self._sock.setblocking(False)
         with contextlib.suppress(OSError):
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        # Kernel receive timestamps: a setpoint applies from the physics tick it *arrived* in, even
+        # when this process was scheduled late (a real vehicle does not stall with its simulator).
+        self._kernel_ts = False
+        with contextlib.suppress(OSError, AttributeError):
+            self._sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self._kernel_ts = True
         self.bound: Address = self._sock.getsockname()
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink2.MAVLink(None)
@@ -234,6 +245,10 @@ class SimVehicle:
         )
 
     def run(self) -> None:
+        # No full collection over start-up objects while flying: a gen-2 pass can stall the physics
+        # loop by tens of milliseconds, which a real vehicle never does.
+        gc.collect()
+        gc.freeze()
         try:
             if self.config.lockstep:
                 self._run_lockstep()
@@ -248,8 +263,10 @@ class SimVehicle:
         next_tick = time.monotonic() + h
         while not self._stop:
             now = time.monotonic()
+            self._drain()  # what arrived while we were busy or descheduled, with its arrival time
             steps = 0
             while now >= next_tick and steps < 20:
+                self._service_delayed(next_tick)  # what arrived before this tick's end applies to it
                 self._physics_step()
                 self._send_due()
                 next_tick += h
@@ -277,23 +294,41 @@ class SimVehicle:
             readable, _, _ = select.select([self._sock], [], [], min(timeout, 0.1))
         except (OSError, ValueError):
             return
-        if not readable:
-            return
+        if readable:
+            self._drain()
+            self._service_delayed(time.monotonic())
+
+    def _recv(self) -> tuple[bytes, Address, float] | None:
+        """One datagram with its arrival time (monotonic clock; the kernel's stamp when available)."""
+        if self._kernel_ts:
+            data, anc, _flags, addr = self._sock.recvmsg(65535, socket.CMSG_SPACE(16))
+            now = time.monotonic()
+            for level, kind, cdata in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(cdata) >= 16:
+                    sec, nsec = struct.unpack("qq", cdata[:16])
+                    arrival = (sec * 1_000_000_000 + nsec - (time.time_ns() - time.monotonic_ns())) / 1e9
+                    return data, addr, min(arrival, now)
+            return data, addr, now
+        data, addr = self._sock.recvfrom(65535)
+        return data, addr, time.monotonic()
+
+    def _drain(self) -> None:
+        """Move pending datagrams into the delivery queue, stamped arrival (+ impaired latency)."""
         for _ in range(64):  # bounded, so physics keeps its schedule under a flood
             try:
-                data, addr = self._sock.recvfrom(65535)
+                got = self._recv()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 return
+            if got is None:
+                return
+            data, addr, arrival = got
             self.counters.datagrams += 1
-            at = self._in.deliver_at(time.monotonic())
+            at = self._in.deliver_at(arrival)
             if at is None:
                 continue
-            if self._in.config.latency > 0 or self._in.config.jitter > 0:
-                self._push_delayed(at, True, data, addr)
-            else:
-                self._handle_datagram(data, addr)
+            self._push_delayed(at, True, data, addr)
 
     # ------------------------------------------------------------------ time
     def _physics_step(self) -> None:

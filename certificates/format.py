@@ -65,6 +65,10 @@ class Box:
         """x in the box inflated by ``tol`` on every side (elementwise tolerance allowed)."""
         return bool(np.all(x >= self.lower - tol) and np.all(x <= self.upper + tol))
 
+    def inside(self, other: Box) -> bool:
+        """This box is contained in ``other``."""
+        return bool(np.all(self.lower >= other.lower) and np.all(self.upper <= other.upper))
+
     def vertices(self) -> Array:
         """All distinct vertices, one per row (degenerate sides are not doubled)."""
         axes = [

@@ -81,7 +81,7 @@ def nonsecret_start_box(cert: Certificate) -> Box:
 
     Proj(R') lies in X0 \\ Xs: the interval hull of the X0 boxes not inside Xs is a sound superset.
     """
-    boxes = [b for b in cert.initial_set if not _inside(b, cert.secret_set)]
+    boxes = [b for b in cert.initial_set if not b.inside(cert.secret_set)]
     if not boxes:
         raise ValueError("X0 has no non-secret part")
     lo = np.min([b.lower for b in boxes], axis=0)
@@ -89,8 +89,6 @@ def nonsecret_start_box(cert: Certificate) -> Box:
     return Box(lo, hi)
 
 
-def _inside(inner: Box, outer: Box) -> bool:
-    return bool(np.all(inner.lower >= outer.lower) and np.all(inner.upper <= outer.upper))
 
 
 def _merge_parallel(gens: list[Array]) -> list[Array]:

@@ -48,7 +48,7 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from certificates.format import Box, Certificate
+from certificates.format import Certificate
 from certificates.verify import augmented_transform
 
 __all__ = ["EPS_B", "VERDICTS", "Decision", "Supervisor", "WitnessPolicy"]
@@ -135,7 +135,6 @@ class Supervisor:
         r_rows = self._MwT @ zplus0  # r - F u_hat = Mw T [x+; A x_hat + B u_hat]
         self._F = _ro(-(self._MwT @ np.vstack([Z((n, m)), B])))  # V(u_hat) = ||r - F u_hat||^2
         CB = C @ B
-        self._CB = _ro(CB)
         self._CBpinv = np.linalg.pinv(CB)
         ut_rows = self._CBpinv @ (C @ ABx - C @ Ahat)  # u_t: copy target of the paper's objective
         self._Wt = _ro(CB.T @ CB)  # metric of the paper's objective on u_hat
@@ -254,7 +253,7 @@ class Supervisor:
     def _nonsecret_witness_start(self, x: Array, tol: Array) -> Array | None:
         """For a non-secret start the run is its own witness: x_hat(0) = x0 (clipped into X0)."""
         for box in self.cert.initial_set:
-            if box.contains(x, tol) and not _inside(box, self.cert.secret_set):
+            if box.contains(x, tol) and not box.inside(self.cert.secret_set):
                 xh = box.clip(x)
                 if not self.cert.secret_set.contains(xh):
                     return xh
@@ -501,7 +500,3 @@ class Supervisor:
             return None
         except ZeroDivisionError:
             return None
-
-
-def _inside(inner: Box, outer: Box) -> bool:
-    return bool(np.all(inner.lower >= outer.lower) and np.all(inner.upper <= outer.upper))

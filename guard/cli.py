@@ -1,85 +1,238 @@
-"""The ``safesec`` command line: one program, one subcommand per job (DESIGN.md, "Command line").
+"""``safesec guard``: its flags and its runner, which opens the real links and runs the process.
 
-Each subcommand lives in its own module exposing ``configure(parser)`` and ``run(args) -> int``
-(or ``configure_<cmd>`` / ``cmd_<cmd>`` where one module serves several commands);
-the module is imported only when its subcommand runs, so ``safesec cert show`` does not pay for
-zenoh or MAVLink imports. Bad arguments and bad files end in one line on stderr and exit code 2;
-a :class:`SafesecError` raised by a subcommand is printed the same way.
+    safesec guard --arm --log flight.mcap       (flags, or --config guard.toml with the same names)
+
+Start-up, in order, each failure one line and exit 2: the configuration (:mod:`guard.config`), the
+certificate and its verification, the Supervisor with its acceptance levels (:mod:`guard.robust`),
+the vehicle link (a heartbeat, then a LOCAL_POSITION_NED inside X0), the zenoh AI link, the MCAP
+log with its ``/guard/config`` record. Then :class:`guard.process.GuardProcess` flies; SIGINT and
+SIGTERM end the flight (Hold), and the links and the log are closed whatever happened.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import gc
+import importlib.metadata
+import signal
 import sys
-from collections.abc import Sequence
-from typing import NoReturn
+from types import FrameType
 
-from certificates.errors import SafesecError
+from certificates import load_certificate, verify
+from certificates.errors import CertificateError, ConfigError, LinkError, SafesecError
+from certificates.format import Certificate
+from guard.config import GuardConfig, load_config
+from guard.links import RecorderPort
+from guard.process import GuardProcess
+from guard.recorder import McapRecorder, NullRecorder
+from guard.robust import make_supervisor
+from guard.schedule import ApplyOffset
+from guard.vehicle_link import VehicleLink, load_signing_key
+from guard.zenoh_link import AiLink
 
-__all__ = ["SUBCOMMANDS", "OneLineParser", "main"]
-
-#: name -> (module, one-line help)
-SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "campaign": ("sim.campaign", "reproduce the paper's case study (Table I) in-process"),
-    "sim": ("sim.vehicle.cli", "run the loopback MAVLink vehicle (a SITL-free PX4 stand-in)"),
-    "guard": ("guard.process", "run the guard between an AI (zenoh) and the vehicle (MAVLink)"),
-    "agent": ("sim.agents.cli", "run an AI stand-in publishing setpoints over zenoh"),
-    "demo": ("sim.demo", "vehicle, guard and a neural-network AI together in one command"),
-    "replay": ("guard.logtools", "re-run the Supervisor over an MCAP log and report differences"),
-    "audit": ("guard.logtools", "check safety and opacity of an MCAP log"),
-    "cert": ("certificates.cli", "certificates: verify | synth | show"),
-    "bench": ("sim.bench", "measure Supervisor and end-to-end latency"),
-}
-
-EXIT_USAGE = 2
+__all__ = ["apply_offset", "configure", "run", "version"]
 
 
-class OneLineParser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line on stderr, exit code 2."""
+def version() -> str:
+    try:
+        return importlib.metadata.version("safesec")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - not installed
+        return "0+unknown"
 
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
-
-def _top_parser() -> OneLineParser:
-    lines = "\n".join(f"  {name:<9} {text}" for name, (_, text) in SUBCOMMANDS.items())
-    return OneLineParser(
-        prog="safesec",
-        description="Safe-Sec-visor guard for AI-flown PX4 multicopters.",
-        epilog=f"subcommands:\n{lines}\n\nRun 'safesec COMMAND --help' for a command's flags.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Flags of ``safesec guard``; every default is None so that ``--config`` values can apply."""
+    d = GuardConfig()
+    add = parser.add_argument
+    add("--config", metavar="FILE", help="TOML file with the same names as these flags")
+    add("--vehicle", metavar="URL", help=f"pymavlink URL of the vehicle (default {d.vehicle})")
+    add("--certificate", metavar="NAME|FILE", help=f"certificate (default {d.certificate})")
+    add("--vehicle-id", metavar="ID", help=f"zenoh namespace safesec/ID (default {d.vehicle_id})")
+    add(
+        "--zenoh-listen",
+        metavar="ENDPOINT",
+        action="append",
+        help=f"zenoh endpoint to listen on, repeatable (default {d.zenoh_listen[0]})",
+    )
+    add(
+        "--zenoh-connect",
+        metavar="ENDPOINT",
+        action="append",
+        help="zenoh endpoint to connect to, repeatable (then no default listen)",
+    )
+    add("--log", metavar="FILE.mcap", help="record /guard/config, /guard/step, /guard/event")
+    add(
+        "--arm",
+        action="store_true",
+        default=None,
+        help="arm and take OFFBOARD itself (default: wait for the operator)",
+    )
+    add(
+        "--lockstep",
+        action="store_true",
+        default=None,
+        help="step with the simulator's clock instead of the wall clock",
+    )
+    add("--signing-key", metavar="FILE", help="MAVLink 2 signing key (64 hex digits or 32 bytes)")
+    add(
+        "--deadline-fraction",
+        type=float,
+        metavar="F",
+        help=f"AI deadline as a fraction of the period (default {d.deadline_fraction})",
+    )
+    add(
+        "--stale-steps",
+        type=int,
+        metavar="N",
+        help=f"stale-telemetry steps flown on the prediction before Hold (default {d.stale_steps})",
+    )
+    add(
+        "--telemetry-timeout",
+        type=float,
+        metavar="S",
+        help=f"real time: a step's state arriving S s after it was due makes the step stale "
+        f"(default {d.telemetry_timeout:g})",
+    )
+    add(
+        "--telemetry-rate",
+        type=float,
+        metavar="HZ",
+        help=f"real time: request LOCAL_POSITION_NED at HZ, 0 to leave it (default {d.telemetry_rate:g})",
+    )
+    add(
+        "--apply-offset-ms",
+        type=float,
+        metavar="MS",
+        help="real time: the vehicle applies step k's input at t_k + MS (vehicle clock) and the step is "
+        "decided on the state predicted for that instant; choose MS above the AI's answer time + compute + "
+        "link latency + |send lead|, below the period, a multiple of the vehicle's control tick; 0: off "
+        f"(default {d.apply_offset_ms:g})",
+    )
+    add(
+        "--send-lead-ms",
+        type=float,
+        metavar="MS",
+        help="real time: send the setpoint MS before its application instant (vehicle clock); > 0 (a few "
+        "ms) for a vehicle applying at its next tick after receipt (PX4), -tick/2 for one applying from "
+        f"the tick it arrives in (safesec sim: -5) (default {d.send_lead_ms:g})",
+    )
+    add(
+        "--heartbeat-timeout",
+        type=float,
+        metavar="S",
+        help=f"heartbeat timeout at start-up and in flight (default {d.heartbeat_timeout})",
+    )
+    add(
+        "--engage-timeout",
+        type=float,
+        metavar="S",
+        help=f"with --arm, give up engaging after S seconds (default {d.engage_timeout})",
+    )
+    add(
+        "--wait-ai",
+        type=float,
+        metavar="S",
+        help="before engaging, wait up to S s for the AI's liveliness token (default 0)",
+    )
+    add("--max-steps", type=int, metavar="N", help="end the flight after N engaged steps")
+    add("--seconds", type=float, metavar="S", help="end the flight after S seconds of flight")
+    add("--witness-policy", choices=("paper", "central"), help="witness input (default paper)")
+    add(
+        "--disturbance-bound",
+        metavar="W[,W,W,W]",
+        help="per-step disturbance bound (one, or per state component) sizing the tightened "
+        "acceptance levels c1' < c1, c2' < c2; a measured residual beyond it voids the guarantee "
+        "(default auto: the certificate's certified robust.w_bound; 'none': no tightening)",
+    )
+    add(
+        "--hold-z",
+        type=float,
+        metavar="Z",
+        help="z (NED, m) to hold; default: the z measured at start-up",
     )
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args_in = list(sys.argv[1:] if argv is None else argv)
-    top = _top_parser()
-    top.add_argument("--version", action="version", version="safesec 0.1.0")
-    if not args_in or args_in[0] in ("-h", "--help", "--version"):
-        top.add_argument("command", nargs="?", help=argparse.SUPPRESS)
-        top.parse_args(args_in)
-        top.print_help()
-        return 0 if args_in else EXIT_USAGE
-    name, rest = args_in[0], args_in[1:]
-    if name not in SUBCOMMANDS:
-        top.error(f"unknown command {name!r} (choose from {', '.join(SUBCOMMANDS)})")
-    module_name, text = SUBCOMMANDS[name]
-    module = importlib.import_module(module_name)
-    parser = OneLineParser(prog=f"safesec {name}", description=text)
-    # A module serving several commands (replay + audit) names them configure_<cmd> / cmd_<cmd>.
-    configure = getattr(module, f"configure_{name}", None) or module.configure
-    run = getattr(module, f"cmd_{name}", None) or module.run
-    configure(parser)
-    args = parser.parse_args(rest)
+def run(args: argparse.Namespace) -> int:
+    cfg = load_config({k: v for k, v in vars(args).items() if k != "command"})
+    return run_guard(cfg)
+
+
+def apply_offset(cfg: GuardConfig, cert: Certificate) -> ApplyOffset | None:
+    """The delay compensation of ``--apply-offset-ms`` (None in lockstep or at 0)."""
+    if cfg.lockstep or cfg.apply_offset_ms <= 0.0:
+        return None
+    delta, lead = cfg.apply_offset_ms / 1e3, cfg.send_lead_ms / 1e3
+    if delta - lead >= cert.dt:
+        raise ConfigError(
+            f"config: apply-offset-ms {cfg.apply_offset_ms:g} - send-lead-ms {cfg.send_lead_ms:g} must be "
+            f"below the period ({cert.dt * 1e3:g} ms)"
+        )
     try:
-        return int(run(args) or 0)
-    except SafesecError as err:
-        print(f"safesec {name}: error: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return 130
+        return ApplyOffset.for_double_integrator(cert.A, cert.B, cert.dt, delta, lead)
+    except ValueError as err:
+        raise ConfigError(
+            f"certificate {cert.name}: --apply-offset-ms needs the double-integrator model: {err} "
+            "(use --apply-offset-ms 0)"
+        ) from err
 
 
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+def run_guard(cfg: GuardConfig) -> int:
+    """Start-up checks, the real links, the flight; returns the exit code."""
+    sys.setswitchinterval(0.0005)  # the hot path waits on other threads: hand the GIL over fast
+    cert = load_certificate(cfg.certificate)
+    report = verify(cert)
+    if not report.ok:
+        raise CertificateError(f"certificate {cert.name} fails verification: {', '.join(map(str, report.failed))}")
+    bound = "auto" if cfg.disturbance_bound is None else cfg.disturbance_bound
+    setup = make_supervisor(cert, cfg.witness_policy, bound)  # type: ignore[arg-type]
+    key = load_signing_key(cfg.signing_key) if cfg.signing_key else None
+    offset = apply_offset(cfg, cert)
+    link = VehicleLink(
+        cfg.vehicle, source_system=cfg.source_system, source_component=cfg.source_component, signing_key=key
+    )
+    ai: AiLink | None = None
+    recorder: RecorderPort = NullRecorder()
+    try:
+        link.wait_heartbeat(cfg.heartbeat_timeout)
+        s0 = link.wait_state(0, cfg.heartbeat_timeout)
+        if s0 is None:
+            raise LinkError(
+                f"vehicle link {cfg.vehicle}: heartbeat but no LOCAL_POSITION_NED within {cfg.heartbeat_timeout:g} s"
+            )
+        try:
+            setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
+        except ValueError as err:
+            raise SafesecError(f"initial state refused: {err}") from err
+        ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect)
+        if cfg.log is not None:
+            recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}")
+        recorder.write(
+            "/guard/config",
+            {
+                "certificate": dict(cert.raw),
+                "sha256": cert.sha256,
+                "version": version(),
+                "options": cfg.to_json(),
+                "supervisor": setup.info,
+                "vehicle": {"target": list(link.target), "signed": link.signed},
+            },
+        )
+        process = GuardProcess(cfg, cert, setup, link, ai, recorder, s0, offset=offset)
+
+        def on_signal(signum: int, _frame: FrameType | None) -> None:
+            process.stop(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        # Latency: move everything allocated at start-up (pymavlink's dialect, scipy, zenoh)
+        # out of the collector's reach, so a full collection cannot stall a step.
+        gc.collect()
+        gc.freeze()
+        return process.run()
+    finally:
+        try:
+            recorder.close()
+        finally:
+            if ai is not None:
+                ai.close()
+            link.close()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -30,10 +31,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate, parse_certificate
-from certificates.errors import CertificateError, LogError
+from certificates.errors import CertificateError, ConfigError, LogError
 from guard.mcaplog import read_messages
 from guard.opacity import RevelationAudit, witness_check
-from guard.supervisor import Supervisor
+from guard.robust import make_supervisor
 
 __all__ = [
     "FlightLog",
@@ -106,12 +107,14 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
     opts = cfg.get("options", {}) or {}
     sup_info = cfg.get("supervisor", {}) or {}
     policy = str(opts.get("witness_policy", "paper"))
-    sup = Supervisor(
-        cert,
-        policy,  # type: ignore[arg-type]
-        c1_check=sup_info.get("c1_check"),
-        c2_check=sup_info.get("c2_check"),
-    )
+    try:
+        sup = make_supervisor(cert, policy, sup_info.get("disturbance_bound")).sup  # type: ignore[arg-type]
+    except (ConfigError, ValueError) as err:
+        raise LogError(f"{log.path}: the logged supervisor options cannot be rebuilt: {err}") from err
+    for name, built in (("c1_check", sup.c1_check), ("c2_check", sup.c2_check)):
+        logged = sup_info.get(name)
+        if logged is not None and not math.isclose(float(logged), built, rel_tol=1e-12, abs_tol=0.0):
+            raise LogError(f"{log.path}: logged {name} {logged} differs from the rebuilt level {built}")
     first = log.steps[0]
     x0 = _vec(first.get("x"), cert.n)
     if x0 is None:

@@ -23,7 +23,9 @@ guard reports it and stops claiming the guarantee (:meth:`RobustLevels.exceeds`)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,8 +33,9 @@ from numpy.typing import NDArray
 from certificates.errors import ConfigError
 from certificates.format import Box, Certificate
 from certificates.verify import augmented_closed_loop, augmented_transform, certified_w_bound, contraction, verify
+from guard.supervisor import Supervisor, WitnessPolicy
 
-__all__ = ["RobustLevels", "robust_levels"]
+__all__ = ["RobustLevels", "SupervisorSetup", "make_supervisor", "robust_levels"]
 
 Array = NDArray[np.float64]
 
@@ -98,3 +101,48 @@ def robust_levels(cert: Certificate, w_bound: Array | list[float] | float) -> Ro
     if w_S >= s1 or w_SO >= s2:
         raise ConfigError(f"disturbance bound {w.tolist()} leaves no room to accept any AI input")
     return RobustLevels(w, (s1 - w_S) ** 2, (s2 - w_SO) ** 2, w_S, w_SO, rho_S, rho_SO, basis)
+
+
+@dataclass(frozen=True)
+class SupervisorSetup:
+    """A Supervisor with its acceptance levels, the levels' derivation and a description for logs."""
+
+    sup: Supervisor
+    levels: RobustLevels | None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def make_supervisor(
+    cert: Certificate,
+    witness_policy: WitnessPolicy = "paper",
+    disturbance_bound: Literal["auto"] | Sequence[float] | None = None,
+) -> SupervisorSetup:
+    """The one way to build a Supervisor with robust acceptance levels (guard, campaign, replay).
+
+    ``disturbance_bound``: ``"auto"`` takes the bound the certificate is verified robust for (none
+    if it states none); None or an empty sequence: no tightening (c1' = c1, c2' = c2); otherwise
+    the per-step bound (one number, or one per state component) sized by :func:`robust_levels`.
+    ConfigError if the certificate does not cover the bound.
+    """
+    bound: Sequence[float] | None
+    if isinstance(disturbance_bound, str):
+        if disturbance_bound != "auto":
+            raise ConfigError(f"disturbance bound must be 'auto', numbers or none, got {disturbance_bound!r}")
+        cw = certified_w_bound(cert)
+        bound = None if cw is None else cw.tolist()
+    else:
+        bound = disturbance_bound
+    info: dict[str, Any] = {"witness_policy": witness_policy, "disturbance_bound": None}
+    levels = None
+    if bound is not None and len(bound) > 0:
+        try:
+            levels = robust_levels(cert, list(bound))
+        except ValueError as err:
+            raise ConfigError(f"disturbance-bound {list(bound)}: {err}") from err
+        info["disturbance_bound"] = levels.w_bound.tolist()
+        info["robust"] = levels.describe()
+    c1c = None if levels is None else float(levels.c1_check)
+    c2c = None if levels is None else float(levels.c2_check)
+    sup = Supervisor(cert, witness_policy, c1_check=c1c, c2_check=c2c)
+    info.update(c1=cert.c1, c2=cert.c2, c1_check=sup.c1_check, c2_check=sup.c2_check)
+    return SupervisorSetup(sup, levels, info)

@@ -2,7 +2,7 @@
 
 One receive thread parses everything the vehicle sends and keeps only what the guard needs: the
 newest LOCAL_POSITION_NED (float32 values as received, with its time_boot_ms and local receive
-time; every arrival also feeds the vehicle-to-local clock offset, :class:`guard.loop.ClockOffset`),
+time; every arrival also feeds the vehicle-to-local clock offset, :class:`guard.schedule.ClockOffset`),
 the newest HEARTBEAT (armed flag, PX4 custom mode) and COMMAND_ACKs. The guard's thread
 sends setpoints and commands. pymavlink's MAVLink object is shared by both directions (sequence
 numbers, signing timestamps), so parsing and sending hold one short lock; a setpoint send is a
@@ -39,7 +39,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
 from certificates.errors import ConfigError, LinkError
-from guard.loop import ClockOffset
+from guard.schedule import ClockOffset
 
 __all__ = [
     "PX4_MAIN",

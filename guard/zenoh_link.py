@@ -32,7 +32,7 @@ import numpy as np
 import zenoh
 
 from certificates.errors import LinkError
-from guard.loop import Proposal
+from guard.core import Proposal
 
 __all__ = [
     "MAX_PAYLOAD",

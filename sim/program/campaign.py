@@ -33,7 +33,8 @@ from numpy.typing import NDArray
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
 from guard.opacity import RevelationAudit, witness_check
-from guard.supervisor import VERDICTS, Supervisor
+from guard.robust import make_supervisor
+from guard.supervisor import VERDICTS
 
 __all__ = ["ArmResult", "configure", "run", "run_campaign", "secret_starts"]
 
@@ -106,13 +107,8 @@ def _guarded_chunk(args: tuple[str, str, str, Array, list[int], int, Array | Non
     agent = make_agent(agent_name)
     agent.reset_batch(X0, seeds)
     R = X0.shape[0]
-    c1c = c2c = None
-    if w_bound is not None:
-        from guard.robust import robust_levels
-
-        lv = robust_levels(cert, w_bound)
-        c1c, c2c = lv.c1_check, lv.c2_check
-    sups = [Supervisor(cert, policy, c1_check=c1c, c2_check=c2c) for _ in range(R)]  # type: ignore[arg-type]
+    bound = None if w_bound is None else w_bound.tolist()
+    sups = [make_supervisor(cert, policy, bound).sup for _ in range(R)]  # type: ignore[arg-type]
     # Model mismatch: each run draws w(k) uniformly from the box, half of the steps at a vertex.
     rngs = [np.random.default_rng([s, 7]) for s in seeds]
     X = np.empty((R, steps + 1, cert.n))
@@ -367,9 +363,7 @@ def run(args: argparse.Namespace) -> int:
         if len(vals) not in (1, cert.n) or not all(np.isfinite(vals)) or min(vals) < 0:
             raise ConfigError(f"--disturbance: give 1 or {cert.n} finite numbers >= 0")
         w_bound = np.broadcast_to(np.array(vals), (cert.n,)).copy()
-        from guard.robust import robust_levels
-
-        robust_levels(cert, w_bound)  # refuse a bound the certificate does not cover, before running
+        make_supervisor(cert, "paper", w_bound.tolist())  # refuse an uncovered bound before running
     res = run_campaign(args.certificate, args.agent, args.runs, args.steps, args.seed, pols,
                        args.workers, args.quiet, w_bound)
     print(table(res))

@@ -16,9 +16,16 @@ from hypothesis import strategies as st
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.loop import STEP_SCHEMA, TRANSITIONS, Event, GuardCore, GuardMode, Proposal
+from guard.core import TRANSITIONS, GuardCore, GuardMode, Proposal, StepOutcome
+from guard.records import STEP_SCHEMA, Event, Timeline, step_record
 
 CERT = load_certificate("quadrotor_2d")
+
+
+def rec_of(out: StepOutcome) -> dict:  # type: ignore[type-arg]
+    """The /guard/step record the process would write for this outcome (sent at once)."""
+    return step_record(out, Timeline(round(out.t * 1000)))
+
 X0_SECRET = np.array([0.3, 0.5, -0.2, -0.4])
 X0_PLAIN = np.array([-0.2, 0.0, 0.0, 0.0])
 OK = "ok"
@@ -80,7 +87,7 @@ def test_step_outside_engaged_raises() -> None:
 def test_accepted_step_and_record_fields() -> None:
     core = engaged(X0_PLAIN)
     out = core.step(0.0, X0_PLAIN, Proposal((0.1, -0.1), OK, arrival=1.0))
-    rec = out.record
+    rec = rec_of(out)
     assert set(STEP_SCHEMA["required"]) <= set(rec)
     assert rec["verdict"] == "accepted" and rec["u"] == [0.1, -0.1] == rec["u_ai"]
     assert rec["k"] == 0 and core.k == 1 and rec["source"] == "measured" and rec["guarantee"]
@@ -92,9 +99,9 @@ def test_accepted_step_and_record_fields() -> None:
 def test_no_proposal_falls_back_and_says_why(reason: str) -> None:
     core = engaged()
     out = core.step(0.0, X0_SECRET, Proposal(None, reason))
-    assert out.record["verdict"] == "no_proposal" and out.record["u_ai"] is None
+    assert rec_of(out)["verdict"] == "no_proposal" and rec_of(out)["u_ai"] is None
     assert np.allclose(out.u, CERT.K @ X0_SECRET)
-    assert reason in out.record["reason"] and out.record["ai"] == reason
+    assert reason in rec_of(out)["reason"] and rec_of(out)["ai"] == reason
     assert core.faults[reason.split(":")[0]] == 1 and core.guarantee
 
 
@@ -104,15 +111,15 @@ def test_stale_telemetry_flies_the_prediction_then_holds() -> None:
     x, u = out.x, out.u
     for i in range(3):
         out = core.step(0.1 * (i + 1), None, Proposal(None, "telemetry_stale"))
-        assert out.record["source"] == "predicted" and not out.hold
+        assert rec_of(out)["source"] == "predicted" and not out.hold
         assert np.allclose(out.x, plant(x, u))  # the model's prediction
-        assert out.record["verdict"] == "no_proposal" and out.record["u_ai"] is None
+        assert rec_of(out)["verdict"] == "no_proposal" and rec_of(out)["u_ai"] is None
         assert np.allclose(out.u, CERT.K @ out.x)  # the fallback on the prediction
         x, u = out.x, out.u
     assert core.guarantee and core.mode is GuardMode.ENGAGED
     out = core.step(0.4, None, Proposal(None, "telemetry_stale"))
     assert out.hold and core.mode is GuardMode.HOLDING and not core.guarantee
-    assert any("Hold" in e.text for e in out.events) and not out.record["guarantee"]
+    assert any("Hold" in e.text for e in out.events) and not rec_of(out)["guarantee"]
     assert core.faults["telemetry_stale"] == 4 and not core.status()["guarantee"]
 
 
@@ -140,8 +147,8 @@ def test_state_outside_s_voids_the_guarantee_and_falls_back() -> None:
     outside = np.array([0.0, 2.99, 0.0, 2.99])  # inside the safe box, far outside S
     assert core.sup.barrier(outside) > 0
     out = core.step(0.1, outside, Proposal((0.0, 0.0), OK))
-    assert out.record["verdict"] == "no_proposal" and out.record["u_ai"] is None
-    assert "outside S" in out.record["reason"] and not out.record["guarantee"]
+    assert rec_of(out)["verdict"] == "no_proposal" and rec_of(out)["u_ai"] is None
+    assert "outside S" in rec_of(out)["reason"] and not rec_of(out)["guarantee"]
     assert [e.level for e in out.events].count("error") == 2
     out = core.step(0.2, outside, Proposal((0.0, 0.0), OK))
     assert not [e for e in out.events if e.level == "error"]  # reported on change, counted
@@ -163,11 +170,11 @@ def test_residual_beyond_the_bound_voids_the_guarantee() -> None:
     out = core.step(0.0, X0_PLAIN, Proposal((0.0, 0.0), OK))
     nxt = plant(out.x, out.u)
     out = core.step(0.1, nxt + 5e-4, Proposal((0.0, 0.0), OK))  # within the bound
-    assert core.guarantee and out.record["verdict"] == "accepted"
+    assert core.guarantee and rec_of(out)["verdict"] == "accepted"
     nxt = plant(out.x, out.u)
     out = core.step(0.2, nxt + np.array([0.0, 0.01, 0.0, 0.0]), Proposal((0.0, 0.0), OK))
-    assert not core.guarantee and "beyond the stated bound" in out.record["reason"]
-    assert core.faults["beyond_bound"] == 1 and out.record["u_ai"] is None
+    assert not core.guarantee and "beyond the stated bound" in rec_of(out)["reason"]
+    assert core.faults["beyond_bound"] == 1 and rec_of(out)["u_ai"] is None
 
 
 # --------------------------------------------------------------------------- properties
@@ -196,7 +203,7 @@ def test_exact_plant_keeps_every_guarantee(secret: bool, steps: list[tuple[bool,
         xhat = core.sup.xhat
         out = core.step(0.0, x if (fresh or first) else None, prop)
         first = False
-        rec = out.record
+        rec = rec_of(out)
         json.dumps(rec, allow_nan=False)
         if rec["verdict"] == "accepted":
             assert prop.accel is not None and rec["u"] == list(prop.accel)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_sim_support import Gcs, SimProcess, set_mode_cmd
+from support.simproc import Gcs, SimProcess, set_mode_cmd
 
 from guard.mcaplog import read_messages
 

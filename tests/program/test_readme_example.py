@@ -10,7 +10,7 @@ from pathlib import Path
 
 from guard.logtools import audit_log, read_flight
 
-README = Path(__file__).parents[1] / "README.md"
+README = Path(__file__).parents[2] / "README.md"
 
 
 def _port(kind: int) -> int:
@@ -28,7 +28,7 @@ def test_readme_wiring_example_flies(tmp_path: Path) -> None:
     assert f"tcp/127.0.0.1:{zport}" in script
     (tmp_path / "controller.py").write_text(script)
     comp, gcs, bind = (_port(socket.SOCK_DGRAM) for _ in range(3))
-    cli = [sys.executable, "-m", "guard.cli"]
+    cli = [sys.executable, "-m", "sim"]
     sim = subprocess.Popen([*cli, "sim", "--lockstep", "--companion", f"127.0.0.1:{comp}", "--gcs",
                             f"127.0.0.1:{gcs}", "--bind", f"127.0.0.1:{bind}", "--initial-set", "secret",
                             "--seed", "4", "-q"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

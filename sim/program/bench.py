@@ -6,7 +6,7 @@
   then the OP of Algorithm 1 line 11 built and solved with cvxpy + Clarabel each step), on a
   sample of the steps that reach the OP; ``speedup_p50`` compares both on that same sample;
 * ``e2e_us`` / ``lockstep_realtime_factor`` (with ``--e2e``): the whole stack, see
-  :mod:`sim.bench_e2e` when present.
+  :mod:`sim.program.bench_e2e` when present.
 
 Percentiles, not means: the machines are shared and noisy. Nothing here asserts a target.
 """
@@ -39,7 +39,7 @@ def _pcts(a: np.ndarray) -> dict[str, float]:
 def _trajectories(cert_name: str, runs: int, steps: int, seed: int, policy: str) -> list[dict[str, Any]]:
     """Guarded tracker runs: the (x, u_ai) sequences a Supervisor sees in the campaign."""
     from sim.agents import make_agent
-    from sim.campaign import secret_starts
+    from sim.program.campaign import secret_starts
 
     cert = load_certificate(cert_name)
     X0 = secret_starts(cert, runs, seed)
@@ -169,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
     res = bench_supervisor(args.certificate, args.steps, args.seed, args.witness_policy, args.cvxpy_samples)
     if args.e2e:
         try:
-            from sim.bench_e2e import bench_e2e
+            from sim.program.bench_e2e import bench_e2e
         except ImportError as err:
             raise ConfigError("end-to-end benchmark is not available in this build") from err
         res.update(bench_e2e(args.certificate))

@@ -9,7 +9,7 @@ on ``<ns>/guard/decision`` for a live progress line, then audits the logs:
     opacity witness valid?  guard.opacity.witness_check on the guard's log
     AI inputs accepted      share of steps whose verdict is "accepted"
 
-``--no-guard`` replaces the guard with an unguarded relay (:mod:`sim.passthrough`) and shows the
+``--no-guard`` replaces the guard with an unguarded relay (:mod:`sim.program.passthrough`) and shows the
 violation and whether the Theorem 3.6 audit reveals the secret. ``--lockstep`` runs the whole
 flight as fast as the stack allows, deterministically.
 """
@@ -46,7 +46,7 @@ def _free_port(kind: int) -> int:
 
 
 def _cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "guard.cli", *args]
+    return [sys.executable, "-m", "sim", *args]
 
 
 class _Progress:
@@ -185,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"demo: {args.seconds:g} s, {mode}, {who}; sim udp {bind}->{companion}, zenoh {endpoint}",
                   file=sys.stderr)
         if args.no_guard:
-            from sim.passthrough import run_passthrough
+            from sim.program.passthrough import run_passthrough
 
             def on_step(k: int, x: np.ndarray, _s: Any) -> None:
                 progress.update(k, x.tolist(), None)

@@ -1,4 +1,4 @@
-"""Helpers for the sim's process-level tests (no tests here): a sim subprocess and a raw GCS.
+"""Helpers for the sim's process-level tests (not a test module): a sim subprocess and a raw GCS.
 
 The GCS speaks MAVLink 2 over a real UDP socket on 127.0.0.1 with pymavlink's ``common``
 dialect; each datagram is parsed on its own, as the sim does.
@@ -20,7 +20,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-SAFESEC = [sys.executable, "-m", "guard.cli"]
+SAFESEC = [sys.executable, "-m", "sim"]
 
 
 def free_port() -> int:
@@ -85,7 +85,7 @@ class SimProcess:
 
 
 def _root() -> str:
-    return str(Path(__file__).resolve().parents[1])
+    return str(Path(__file__).resolve().parents[2])
 
 
 @contextmanager

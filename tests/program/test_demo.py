@@ -11,7 +11,7 @@ from pathlib import Path
 def _demo(tmp: Path, *extra: str) -> dict:
     out = tmp / "summary.json"
     r = subprocess.run(
-        [sys.executable, "-m", "guard.cli", "demo", "--lockstep", "--seconds", "30", "--quiet",
+        [sys.executable, "-m", "sim", "demo", "--lockstep", "--seconds", "30", "--quiet",
          "--log", str(tmp / "g.mcap"), "--truth", str(tmp / "t.mcap"), "--json", str(out), *extra],
         capture_output=True, text=True, timeout=240,
     )
@@ -24,7 +24,7 @@ def test_guarded_demo_is_safe_and_opaque_and_replays(tmp_path: Path) -> None:
     s = _demo(tmp_path)
     assert s["guarded"] and s["safe_on_truth"] is True and s["witness_ok"] is True
     assert 0.0 < s["accepted_pct"] < 100.0
-    r = subprocess.run([sys.executable, "-m", "guard.cli", "replay", str(tmp_path / "g.mcap")],
+    r = subprocess.run([sys.executable, "-m", "sim", "replay", str(tmp_path / "g.mcap")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "identical" in r.stdout
 

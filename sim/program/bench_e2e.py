@@ -28,7 +28,7 @@ def bench_e2e(certificate: str = "quadrotor_2d", steps: int = 2500) -> dict[str,
         log, truth, summ = (str(Path(tmp) / n) for n in ("g.mcap", "t.mcap", "s.json"))
         seconds = steps * 0.1
         r = subprocess.run(
-            [sys.executable, "-m", "guard.cli", "demo", "--lockstep", "--quiet", "--seconds", f"{seconds:g}",
+            [sys.executable, "-m", "sim", "demo", "--lockstep", "--quiet", "--seconds", f"{seconds:g}",
              "--certificate", certificate, "--log", log, "--truth", truth, "--json", summ],
             capture_output=True, text=True, timeout=max(600.0, seconds),
         )

@@ -24,9 +24,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_guard_stack import Stack
+from support.stack import Stack
 
 from guard.mcaplog import read_messages
 

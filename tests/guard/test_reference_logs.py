@@ -13,7 +13,7 @@ import pytest
 
 from guard.logtools import audit_log, read_flight, replay_log
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 
 
 @pytest.mark.parametrize("name", ["guarded_tracker", "guarded_adversarial"])

@@ -153,7 +153,7 @@ def test_synthesis_reproduces_a_verifying_certificate() -> None:
     pytest.importorskip("cvxpy")
     from certificates.synthesis import load_spec, synthesize
 
-    spec = load_spec(Path(__file__).parents[1] / "certificates" / "specs" / "quadrotor_2d.toml")
+    spec = load_spec(Path(__file__).parents[2] / "certificates" / "specs" / "quadrotor_2d.toml")
     cert = parse_certificate(synthesize(spec))
     report = verify(cert)
     assert report.ok, report.table()

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from test_sim_support import Gcs, SimProcess, set_mode_cmd
+from support.simproc import Gcs, SimProcess, set_mode_cmd
 
 from guard.mcaplog import read_messages
 from sim.vehicle.dynamics import zoh_matrices

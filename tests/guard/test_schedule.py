@@ -1,4 +1,4 @@
-"""Delay compensation with a fixed application offset (guard.loop.ApplyOffset, ClockOffset, GuardCore).
+"""Delay compensation with a fixed application offset (guard.schedule.ApplyOffset, ClockOffset, GuardCore).
 
 Pure: time is a made-up argument. The 'plant' is the exact continuous-time double integrator that
 switches from u(k-1) to u(k) at t_k + delta, sampled at the t_k: the decision states x~ must then
@@ -16,9 +16,17 @@ from certificates import load_certificate
 from certificates.errors import ConfigError
 from guard import Supervisor
 from guard.config import load_config
-from guard.loop import STEP_SCHEMA, ApplyOffset, ClockOffset, GuardCore, GuardMode, Proposal
+from guard.core import GuardCore, GuardMode, Proposal, StepOutcome
+from guard.records import STEP_SCHEMA, Timeline, step_record
+from guard.schedule import ApplyOffset, ClockOffset
 
 CERT = load_certificate("quadrotor_2d")
+
+
+def rec_of(out: StepOutcome) -> dict:  # type: ignore[type-arg]
+    """The /guard/step record the process would write for this outcome (sent at once)."""
+    return step_record(out, Timeline(round(out.t * 1000)))
+
 DT = CERT.dt
 X0 = np.array([0.3, 0.5, -0.2, -0.4])
 
@@ -114,12 +122,12 @@ def test_decision_states_follow_the_model_exactly_when_applied_at_the_offset(
     u_flying, prev = u_stream, None
     for k, a in enumerate(proposals):
         out = core.step(k * DT, x, Proposal(a, "ok"))
-        assert out.record["x_measured"] == pytest.approx(list(x))
-        assert out.record["apply_offset_ms"] == pytest.approx(delta * 1e3)
+        assert rec_of(out)["x_measured"] == pytest.approx(list(x))
+        assert rec_of(out)["apply_offset_ms"] == pytest.approx(delta * 1e3)
         assert np.allclose(out.x, zoh(x, u_flying, delta), atol=1e-12)
         if prev is not None:
             assert np.allclose(out.x, CERT.A @ prev[0] + CERT.B @ prev[1], atol=1e-12)
-        assert core.guarantee, out.record["reason"]
+        assert core.guarantee, rec_of(out)["reason"]
         prev = (out.x, out.u)
         x = zoh(zoh(x, u_flying, delta), out.u, DT - delta)  # the vehicle over [t_k, t_k+1]
         u_flying = out.u
@@ -139,7 +147,7 @@ def test_disturbance_check_compares_predicted_states_and_a_late_switch_is_caught
     core.engage(0.0, x, u_flying)
     for k in range(6):  # applied on time: no residual
         out = core.step(k * DT, x, Proposal((1.0, -1.0) if k % 2 else (-1.0, 1.0), "ok"))
-        assert core.guarantee, out.record["reason"]
+        assert core.guarantee, rec_of(out)["reason"]
         x, u_flying = zoh(zoh(x, u_flying, 0.03), out.u, DT - 0.03), out.u
     late = 0.03 + 0.02  # the vehicle switched 20 ms late: a real model mismatch
     out = core.step(6 * DT, x, Proposal((-1.0, 1.0), "ok"))  # u(5) was (1, -1)
@@ -168,7 +176,7 @@ def test_no_offset_is_the_old_behaviour_and_the_schema_lists_the_new_fields() ->
     core.to_mode(GuardMode.STREAMING, 0.0)
     core.engage(0.0, X0, np.array([1.0, 1.0]))
     out = core.step(0.0, X0, Proposal((0.1, 0.1), "ok"))
-    assert np.array_equal(out.x, X0) and out.record["apply_offset_ms"] == 0.0
+    assert np.array_equal(out.x, X0) and rec_of(out)["apply_offset_ms"] == 0.0
     props = STEP_SCHEMA["properties"]
     for key in ("x_measured", "apply_offset_ms", "send_lag_us", "latency_ready_us"):
         assert key in props

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_sim_support import Gcs, SimProcess
+from support.simproc import Gcs, SimProcess
 
 from guard.mcaplog import read_messages
 

@@ -9,9 +9,9 @@ import numpy as np
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.cli import main
 from guard.logtools import audit_log, read_flight, replay_log
 from guard.mcaplog import McapJsonWriter
+from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")
 ANY = {"type": "object"}

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from certificates import certificate_to_dict, load_certificate
-from guard.cli import main
+from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "guard.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "sim", *args], capture_output=True, text=True, timeout=120)
 
 
 @pytest.mark.parametrize(
@@ -46,7 +46,7 @@ def test_bad_arguments_give_one_line_and_exit_2(argv: list[str], capsys: pytest.
 
 
 def test_every_subcommand_has_help() -> None:
-    from guard.cli import SUBCOMMANDS
+    from sim.program.cli import SUBCOMMANDS
 
     for name in SUBCOMMANDS:
         r = _run(name, "--help")
@@ -72,7 +72,7 @@ def test_cert_verify_show_and_broken_file(tmp_path: Path) -> None:
 
 def test_cert_synth_writes_a_verifying_file(tmp_path: Path) -> None:
     pytest.importorskip("cvxpy")
-    spec = Path(__file__).parents[1] / "certificates" / "specs" / "quadrotor_2d.toml"
+    spec = Path(__file__).parents[2] / "certificates" / "specs" / "quadrotor_2d.toml"
     out = tmp_path / "c.json"
     r = _run("cert", "synth", str(spec), "-o", str(out))
     assert r.returncode == 0, r.stderr

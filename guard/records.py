@@ -1,0 +1,199 @@
+"""What the guard records: the ``/guard/step``, ``/guard/event`` and ``/guard/config`` records and
+their jsonschemas (DESIGN.md, "MCAP log"), and the one vocabulary of event levels.
+
+A step record is built once per step, after the send, from the core's
+:class:`~guard.core.StepOutcome` (what was decided, on what) and the process's :class:`Timeline`
+(when it happened), so a late step explains itself from the log (STYLE.md, 14). Nothing here does
+IO; :mod:`guard.recorder` writes the records, :mod:`guard.zenoh_link` publishes them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+from guard.supervisor import VERDICTS
+
+if TYPE_CHECKING:
+    from guard.core import StepOutcome
+
+__all__ = [
+    "CONFIG_SCHEMA",
+    "EVENT_SCHEMA",
+    "LEVELS",
+    "STEP_SCHEMA",
+    "Event",
+    "Level",
+    "Timeline",
+    "step_record",
+]
+
+#: Event levels, lowest to highest: the one vocabulary of the guard and the simulator.
+LEVELS = ("info", "warn", "error")
+Level = Literal["info", "warn", "error"]
+
+
+@dataclass(frozen=True)
+class Event:
+    """One ``/guard/event``: ``{t, level, text}`` (level one of :data:`LEVELS`)."""
+
+    t: float
+    level: str
+    text: str
+
+    def __post_init__(self) -> None:
+        if self.level not in LEVELS:
+            raise ValueError(f"event level {self.level!r} is not one of {LEVELS}")
+
+    def to_json(self) -> dict[str, Any]:
+        return {"t": self.t, "level": self.level, "text": self.text}
+
+
+@dataclass(frozen=True)
+class Timeline:
+    """When one step happened, on the process's performance counter (s) unless noted.
+
+    ``time_boot_ms`` is the vehicle-clock stamp of the state the step answers; ``published`` the
+    instant ``<ns>/state`` went out; ``arrival`` the AI setpoint's arrival (None: none applied);
+    ``ready`` the decision done; ``sent`` the MAVLink send; ``send_lag`` how late the send was
+    after its scheduled instant (s, None when sent at once); ``after_arming``: step 0 of ``--arm``,
+    sent after the arm command's round trip, so arrival -> send is not a latency of the guard.
+    """
+
+    time_boot_ms: int
+    published: float | None = None
+    arrival: float | None = None
+    ready: float | None = None
+    sent: float | None = None
+    send_lag: float | None = None
+    after_arming: bool = False
+
+
+def _floats(a: Any) -> list[float] | None:
+    return None if a is None else [float(v) for v in np.asarray(a, dtype=np.float64).reshape(-1)]
+
+
+def _opt(v: float | None) -> float | None:
+    return None if v is None else float(v)
+
+
+def _us(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else (b - a) * 1e6
+
+
+def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
+    """The ``/guard/step`` record of one step (STEP_SCHEMA), from what was decided and when."""
+    d = out.decision
+    return {
+        "k": out.k,
+        "t": tl.time_boot_ms / 1000.0,
+        "x": _floats(out.x),
+        "xhat": _floats(out.xhat),
+        "u_ai": _floats(out.u_ai),
+        "u": _floats(d.u),
+        "uhat": _floats(d.uhat),
+        "verdict": d.verdict,
+        "reason": out.reason,
+        "barrier": _opt(d.barrier),
+        "barrier_o": _opt(d.barrier_o),
+        "solve_us": float(d.solve_us),
+        "source": out.source,
+        "ai": out.ai,
+        "guarantee": out.guarantee,
+        "x_measured": _floats(out.x_measured),
+        "apply_offset_ms": out.apply_offset_ms,
+        "time_boot_ms": int(tl.time_boot_ms),
+        "latency_us": None if tl.after_arming else _us(tl.arrival, tl.sent),
+        "latency_ready_us": None if tl.after_arming else _us(tl.arrival, tl.ready),
+        "send_lag_us": None if tl.send_lag is None else tl.send_lag * 1e6,
+        "ai_rtt_us": _us(tl.published, tl.arrival),
+    }
+
+
+# --------------------------------------------------------------------------- jsonschemas
+
+_NUM = {"type": "number"}
+_VEC = {"type": "array", "items": _NUM}
+_OPT_NUM = {"type": ["number", "null"]}
+_OPT_VEC = {"type": ["array", "null"], "items": _NUM}
+
+CONFIG_SCHEMA: Mapping[str, Any] = {
+    "title": "safesec.GuardConfig",
+    "type": "object",
+    "properties": {
+        "certificate": {"type": "object", "description": "the whole certificate JSON"},
+        "sha256": {"type": "string"},
+        "version": {"type": "string"},
+        "options": {"type": "object"},
+        "supervisor": {"type": "object"},
+    },
+    "required": ["certificate", "sha256", "version", "options"],
+}
+
+STEP_SCHEMA: Mapping[str, Any] = {
+    "title": "safesec.GuardStep",
+    "type": "object",
+    "properties": {
+        "k": {"type": "integer"},
+        "t": _NUM,
+        "x": _VEC,
+        "xhat": _VEC,
+        "u_ai": _OPT_VEC,
+        "u": _VEC,
+        "uhat": _VEC,
+        "verdict": {"type": "string", "enum": list(VERDICTS)},
+        "reason": {"type": "string"},
+        "barrier": _OPT_NUM,
+        "barrier_o": _OPT_NUM,
+        "solve_us": _NUM,
+        "source": {"type": "string", "enum": ["measured", "predicted"]},
+        "ai": {
+            "type": "string",
+            "description": "what the AI link delivered: ok, silent, ai_gone, malformed:...",
+        },
+        "guarantee": {"type": "boolean"},
+        "time_boot_ms": {"type": "integer"},
+        "latency_us": {**_OPT_NUM, "description": "AI setpoint arrival -> MAVLink send"},
+        "ai_rtt_us": {**_OPT_NUM, "description": "<ns>/state published -> AI setpoint arrival"},
+        "x_measured": {
+            **_OPT_VEC,
+            "description": "the raw measurement x(t_k) (null when stale); x is x~(k), the state "
+            "predicted at the application instant t + apply_offset_ms, that the step was decided on",
+        },
+        "apply_offset_ms": {**_NUM, "description": "fixed application offset (0: x is the measurement)"},
+        "send_lag_us": {**_OPT_NUM, "description": "setpoint sent this late after its scheduled instant"},
+        "latency_ready_us": {
+            **_OPT_NUM,
+            "description": "AI setpoint arrival -> setpoint ready to send (latency_us less the wait for the "
+            "scheduled instant)",
+        },
+    },
+    "required": [
+        "k",
+        "t",
+        "x",
+        "xhat",
+        "u_ai",
+        "u",
+        "uhat",
+        "verdict",
+        "reason",
+        "barrier",
+        "barrier_o",
+        "solve_us",
+    ],
+}
+
+EVENT_SCHEMA: Mapping[str, Any] = {
+    "title": "safesec.GuardEvent",
+    "type": "object",
+    "properties": {
+        "t": _NUM,
+        "level": {"type": "string", "enum": list(LEVELS)},
+        "text": {"type": "string"},
+    },
+    "required": ["t", "level", "text"],
+}

@@ -1,0 +1,240 @@
+"""The guard's step schedule and timing: which state each step uses, when it is due, and when its
+setpoint is sent (vehicle clock vs local clock).
+
+Both modes step on the vehicle's clock (LOCAL_POSITION_NED.time_boot_ms):
+
+* lockstep: a step is the vehicle's next LOCAL_POSITION_NED (the simulator's clock waits for the
+  setpoint answering it); none within :data:`LOCKSTEP_STALE_S` of wall time is a stale step;
+* real time: step k uses the state stamped tbm0 + k dt (the guard asks for LOCAL_POSITION_NED at
+  ``--telemetry-rate`` so that such a state exists), due at its predicted arrival; later than
+  ``--telemetry-timeout`` after that (or, with an application offset, than the send instant less
+  :data:`DECIDE_BUDGET_S`) the step is stale. A stream that jumps by half a period or more is
+  followed (:class:`StateSchedule`).
+
+Delay compensation (real time, :class:`ApplyOffset`). The vehicle cannot apply u(k) at the instant
+t_k its state was measured: the AI and the Supervisor take time, and a variable delay delta_k turns
+into a model mismatch (u(k-1) flown for delta_k too long). With a *fixed* application offset delta,
+the step is decided on the predicted state at the application instant,
+
+    x~(k) = Phi(delta) x(t_k) + Gamma(delta) u(k-1)          (exact ZOH of x'' = u over delta)
+
+and the setpoint is sent so that the vehicle applies it at t_k + delta (:meth:`ApplyOffset.send_time`,
+with the vehicle-to-local clock offset of :class:`ClockOffset`). The applied states then follow
+x~(k+1) = A x~(k) + B u(k) (II.9) up to jitter, so the guarantee, the residual check and the log are
+about x~; the raw measurement is still checked against the safe set.
+
+:class:`ApplyOffset` and :class:`ClockOffset` are pure (times are arguments); :class:`StateSchedule`
+waits on the vehicle link it is given.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from guard.links import StateSample, VehiclePort
+
+__all__ = [
+    "DECIDE_BUDGET_S",
+    "LOCKSTEP_AI_S",
+    "LOCKSTEP_STALE_S",
+    "ApplyOffset",
+    "ClockOffset",
+    "StateSchedule",
+    "ai_deadline",
+]
+
+Array = NDArray[np.float64]
+
+#: Lockstep: no new state for this long (wall clock) after answering one is stale telemetry.
+LOCKSTEP_STALE_S = 1.0
+#: Lockstep: how long (wall clock) the guard waits for the AI's answer to a state. Simulated time
+#: stands still while the guard waits, so the AI gets its period on the simulated clock and a
+#: lockstep flight is deterministic on a loaded machine (a late answer still falls back).
+LOCKSTEP_AI_S = 1.0
+#: With an apply offset: the AI's deadline is this long before the scheduled send (Supervisor
+#: step, record, send; the Supervisor's p99 is well under 1 ms).
+DECIDE_BUDGET_S = 0.002
+
+
+@dataclass(frozen=True)
+class ApplyOffset:
+    """A fixed application offset: step k's input takes effect at vehicle time t_k + ``delta``.
+
+    ``Phi``, ``Gamma`` are the exact zero-order hold of the certificate's model over ``delta``
+    (II.9 with dt -> delta); ``lead`` is how long before the application instant (vehicle clock,
+    s) the setpoint is sent: positive for a vehicle that applies a setpoint at its next control
+    tick after receipt (PX4), negative for one that applies it from the tick it arrived in
+    (``safesec sim`` integrates each physics tick at its end with the newest setpoint).
+    """
+
+    delta: float
+    lead: float
+    Phi: Array
+    Gamma: Array
+
+    @classmethod
+    def for_double_integrator(cls, A: Any, B: Any, dt: float, delta: float, lead: float = 0.0) -> ApplyOffset:
+        """The offset for a certificate whose model is x'' = u per axis, x = [p_n, v_n, p_e, v_e].
+
+        Phi(tau) = blockdiag([[1, tau], [0, 1]]), Gamma(tau) = blockdiag([[tau^2 / 2], [tau]]): the
+        dt-scaling of the model. ValueError unless Phi(dt), Gamma(dt) are the certificate's A, B
+        (any other model needs its own continuous-time form) or delta is not in [0, dt).
+        """
+        A = np.asarray(A, dtype=np.float64)
+        B = np.asarray(B, dtype=np.float64)
+        if not (np.isfinite(delta) and 0.0 <= delta < dt):
+            raise ValueError(f"apply offset {delta * 1e3:g} ms must be in [0, dt = {dt * 1e3:g} ms)")
+        phi_dt, gamma_dt = _double_integrator(dt)
+        if A.shape != phi_dt.shape or B.shape != gamma_dt.shape:
+            raise ValueError(f"model is {A.shape[0]}-state, {B.shape[1]}-input, not the 2-axis double integrator")
+        scale = max(1.0, float(np.max(np.abs(A))), float(np.max(np.abs(B))))
+        err = max(float(np.max(np.abs(A - phi_dt))), float(np.max(np.abs(B - gamma_dt))))
+        if err > 1e-9 * scale:
+            raise ValueError(f"model (A, B) is not the exact ZOH of x'' = u per axis at dt (off by {err:.3g})")
+        Phi, Gamma = _double_integrator(delta)
+        return cls(float(delta), float(lead), Phi, Gamma)
+
+    def predict(self, x: Array, u_flying: Array) -> Array:
+        """x~ = Phi(delta) x(t_k) + Gamma(delta) u(k-1): the state when u(k) takes effect."""
+        return np.asarray(self.Phi @ np.asarray(x, np.float64) + self.Gamma @ np.asarray(u_flying, np.float64))
+
+    def send_time(self, t_step: float, clock_offset: float) -> float:
+        """Local time (the clock of ``clock_offset``) at which to send step k's setpoint, for the
+        step's vehicle time ``t_step``: vehicle time t_k + delta - lead, as local = vehicle + offset."""
+        return t_step + self.delta - self.lead + clock_offset
+
+
+def _double_integrator(tau: float) -> tuple[Array, Array]:
+    a = np.array([[1.0, tau], [0.0, 1.0]])
+    b = np.array([[tau * tau / 2.0], [tau]])
+    z, zb = np.zeros((2, 2)), np.zeros((2, 1))
+    return np.block([[a, z], [z, a]]), np.block([[b, zb], [zb, b]])
+
+
+class ClockOffset:
+    """Vehicle clock -> local clock: offset = local - vehicle, robustly from telemetry arrivals.
+
+    Every arrival is ``local = vehicle + offset + latency`` with latency >= 0, so the minimum of
+    (arrival - time_boot_ms) over a sliding window of vehicle time is the offset plus the smallest
+    latency seen (a monotonic deque: O(1) per sample). Pure: both times are arguments. A vehicle
+    clock that goes backwards (a reboot) starts the window again.
+    """
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window = float(window_s)
+        self._q: deque[tuple[float, float]] = deque()  # (vehicle time, offset), offsets increasing
+        self._last_t: float | None = None
+
+    def observe(self, t_vehicle: float, t_local: float) -> None:
+        if self._last_t is not None and t_vehicle < self._last_t:
+            self._q.clear()
+        self._last_t = t_vehicle
+        off = t_local - t_vehicle
+        while self._q and self._q[-1][1] >= off:
+            self._q.pop()
+        self._q.append((t_vehicle, off))
+        while self._q[0][0] < t_vehicle - self.window:
+            self._q.popleft()
+
+    @property
+    def offset(self) -> float | None:
+        """local - vehicle (s), or None before the first sample."""
+        return self._q[0][1] if self._q else None
+
+    def local(self, t_vehicle: float) -> float | None:
+        off = self.offset
+        return None if off is None else t_vehicle + off
+
+
+def ai_deadline(
+    tick: float, dt: float, deadline_fraction: float, lockstep: bool, send_at: float | None
+) -> float:
+    """The instant (local clock) by which the AI's setpoint for a state received at ``tick`` must
+    be in: ``deadline_fraction`` of the period (lockstep: up to :data:`LOCKSTEP_AI_S` of wall
+    time), and with an application offset at most :data:`DECIDE_BUDGET_S` before the send."""
+    deadline = tick + deadline_fraction * dt
+    if lockstep:
+        deadline = tick + max(deadline_fraction * dt, LOCKSTEP_AI_S)
+    if send_at is not None:
+        deadline = min(deadline, send_at - DECIDE_BUDGET_S)
+    return deadline
+
+
+class StateSchedule:
+    """Which state each step uses: :meth:`next` waits for it on the vehicle link (None: stale).
+
+    ``last`` is the newest state used; ``stale_run`` counts consecutive stale steps; ``tbm`` is the
+    vehicle-clock stamp (ms) of the current step (extrapolated by whole periods while stale).
+    """
+
+    def __init__(
+        self,
+        vehicle: VehiclePort,
+        s0: StateSample,
+        dt: float,
+        *,
+        lockstep: bool,
+        telemetry_timeout: float,
+        clock: Callable[[], float],
+    ) -> None:
+        self._vehicle = vehicle
+        self._dt_ms = round(dt * 1000)
+        self._lockstep = lockstep
+        self._timeout = telemetry_timeout
+        self._clock = clock
+        self.last = s0
+        self._target_ms = s0.time_boot_ms
+        self._used_seq = s0.seq - 1  # s0 itself counts as fresh for the first step
+        self._first = True
+        self.stale_run = 0
+
+    @property
+    def tbm(self) -> int:
+        """The vehicle time (ms) of the current step."""
+        if self.stale_run:
+            return self.last.time_boot_ms + self.stale_run * self._dt_ms
+        return self.last.time_boot_ms
+
+    def restart_at(self, target_ms: int) -> None:
+        """Real time: the next step uses the state stamped ``target_ms`` + dt (after arming)."""
+        self._target_ms = target_ms
+
+    def next(self, send_at: Callable[[float], float | None]) -> StateSample | None:
+        """This step's state, or None if it did not arrive in time. ``send_at(t)`` gives the local
+        send instant of the step at vehicle time t (None: sent at once), which bounds the wait."""
+        sample = self._wait(send_at)
+        self._first = False
+        if sample is not None:
+            self.last, self._used_seq = sample, sample.seq
+            self.stale_run = 0
+        else:
+            self.stale_run += 1
+        return sample
+
+    def _wait(self, send_at: Callable[[float], float | None]) -> StateSample | None:
+        v, last = self._vehicle, self.last
+        if self._lockstep:
+            if self._first:
+                return last
+            return v.wait_state(self._used_seq, LOCKSTEP_STALE_S, last.time_boot_ms)
+        if self._first:
+            newest = v.newest_state() or last
+            self._target_ms = newest.time_boot_ms
+            return newest
+        self._target_ms += self._dt_ms
+        due = last.received + (self._target_ms - last.time_boot_ms) / 1000.0
+        until = due + self._timeout
+        sa = send_at(self._target_ms / 1000.0)
+        if sa is not None:  # the send stays on time: a later state makes the step stale
+            until = min(until, sa - DECIDE_BUDGET_S)
+        sample = v.wait_state_at(self._target_ms, max(0.0, until - self._clock()))
+        if sample is not None and sample.time_boot_ms - self._target_ms >= self._dt_ms // 2:
+            self._target_ms = sample.time_boot_ms  # the stream jumped (or we were late)
+        return sample

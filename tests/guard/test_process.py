@@ -1,0 +1,300 @@
+"""The real guard process (:class:`guard.process.GuardProcess`) driven by in-memory fakes of its links.
+
+The fake vehicle is the certified model itself in lockstep (float32 telemetry, as MAVLink carries
+it), the fake AI answers every state at once, and the clock is made up: every run is deterministic,
+needs no sockets and no sleeps, and the guarantee must hold exactly.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pytest
+
+from certificates import load_certificate
+from guard.config import GuardConfig
+from guard.core import GuardMode, Proposal
+from guard.opacity import witness_check
+from guard.process import GuardProcess
+from guard.robust import make_supervisor
+from guard.supervisor import Supervisor
+from guard.vehicle_link import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER, StateSample, VehicleStatus, decode_px4_mode
+
+CERT = load_certificate("quadrotor_2d")
+X0_SECRET = np.array([0.3, 0.5, -0.2, -0.4])
+
+
+class FakeClock:
+    """Monotonic, advancing 1 ms per reading: time passes only when the process looks."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        self.t += 0.001
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += max(0.0, s)
+
+
+class FakeVehicle:
+    """A lockstep vehicle flying x(k+1) = A x + B u exactly: a setpoint stamped >= T advances T."""
+
+    def __init__(
+        self,
+        x0: np.ndarray,
+        clock: FakeClock,
+        *,
+        telemetry_until: int | None = None,
+        leave_offboard_at: int | None = None,
+    ) -> None:
+        self.x = np.asarray(x0, dtype=np.float64)
+        self.truth = [self.x.copy()]
+        self.T = 0
+        self.seq = 1
+        self.armed = False
+        self.main, self.sub = 3, 0  # POSCTL
+        self.clock = clock
+        self.sent: list[tuple[int, float, float, float]] = []
+        self.commands: list[str] = []
+        self.telemetry_until = telemetry_until  # stop sending states after this many periods
+        self.leave_offboard_at = leave_offboard_at
+
+    # telemetry
+    def _sample(self) -> StateSample:
+        x32 = self.x.astype(np.float32).astype(np.float64)
+        return StateSample(x32, -10.0, 0.0, self.T, self.clock(), self.seq)
+
+    @property
+    def target(self) -> tuple[int, int]:
+        return (1, 1)
+
+    @property
+    def signed(self) -> bool:
+        return False
+
+    def status(self) -> VehicleStatus:
+        _, _, name = decode_px4_mode((self.main << 16) | (self.sub << 24))
+        return VehicleStatus(self.armed, self.main, self.sub, name, 4, self.clock())
+
+    def newest_state(self) -> StateSample:
+        return self._sample()
+
+    def wait_state(self, after_seq: int, timeout: float, after_time_boot_ms: int = -1) -> StateSample | None:
+        if self.seq > after_seq and after_time_boot_ms < self.T:
+            return self._sample()
+        self.clock.sleep(timeout)
+        return None
+
+    def wait_state_at(self, time_boot_ms: int, timeout: float) -> StateSample | None:  # pragma: no cover
+        raise AssertionError("real-time scheduling in a lockstep test")
+
+    def clock_offset(self) -> float | None:
+        return None
+
+    # commands
+    def send_setpoint(self, time_boot_ms: int, a_n: float, a_e: float, z: float) -> None:
+        self.sent.append((time_boot_ms, a_n, a_e, z))
+        if time_boot_ms < self.T:
+            return
+        k = self.T // 100
+        if self.leave_offboard_at is not None and k == self.leave_offboard_at:
+            self.main, self.sub = MAIN_AUTO, SUB_LOITER  # an operator takes over
+        if self.armed and self.main == MAIN_OFFBOARD:
+            self.x = CERT.A @ self.x + CERT.B @ np.array([a_n, a_e])
+        self.truth.append(self.x.copy())
+        self.T += 100
+        if self.telemetry_until is None or k + 1 < self.telemetry_until:
+            self.seq += 1
+
+    def set_message_interval(self, msg_id: int, rate_hz: float, **kw: Any) -> int:
+        return 0
+
+    def arm(self, **kw: Any) -> int:
+        self.commands.append("arm")
+        self.armed = True
+        return 0
+
+    def set_offboard(self, **kw: Any) -> int:
+        self.commands.append("offboard")
+        self.main, self.sub = MAIN_OFFBOARD, 0
+        return 0
+
+    def set_hold(self, **kw: Any) -> int:
+        self.commands.append("hold")
+        self.main, self.sub = MAIN_AUTO, SUB_LOITER
+        return 0
+
+    def close(self) -> None:
+        pass
+
+
+class FakeAi:
+    """Answers every published state with ``policy(k, x)`` (None: silent)."""
+
+    def __init__(self, policy: Callable[[int, np.ndarray], Sequence[float] | None], perf: FakeClock) -> None:
+        self.policy = policy
+        self.perf = perf
+        self.pending: tuple[float, float] | None = None
+        self.states: list[tuple[int, float, list[float]]] = []
+        self.decisions: list[dict[str, Any]] = []
+        self.status: dict[str, Any] = {}
+
+    @property
+    def ready(self) -> bool:
+        return True
+
+    def open_step(self, k: int) -> None:
+        self.pending = None
+
+    def publish_state(self, k: int, t: float, x: Sequence[float] | np.ndarray) -> None:
+        xs = [float(v) for v in x]
+        self.states.append((k, t, xs))
+        u = self.policy(k, np.array(xs))
+        self.pending = None if u is None else (float(u[0]), float(u[1]))
+
+    def wait_setpoint(self, k: int, deadline: float, clock: Callable[[], float] | None = None) -> Proposal:
+        if self.pending is None:
+            return Proposal(None, "silent")
+        return Proposal(self.pending, "ok", self.perf())
+
+    def publish_decision(self, record: Mapping[str, Any]) -> None:
+        self.decisions.append(dict(record))
+
+    def set_status(self, status: Mapping[str, Any]) -> None:
+        self.status = dict(status)
+
+    def pop_events(self) -> list[tuple[str, str]]:
+        return []
+
+    def fault_counts(self) -> dict[str, int]:
+        return {}
+
+    def close(self) -> None:
+        pass
+
+
+class ListRecorder:
+    def __init__(self) -> None:
+        self.records: list[tuple[str, dict[str, Any]]] = []
+
+    def write(self, topic: str, obj: dict[str, Any]) -> None:
+        self.records.append((topic, obj))
+
+    def close(self) -> None:
+        pass
+
+    def topic(self, name: str) -> list[dict[str, Any]]:
+        return [o for t, o in self.records if t == name]
+
+
+def push_out(k: int, x: np.ndarray) -> list[float]:
+    """A hostile AI: full acceleration along the current velocity, toward the fences."""
+    return [2.0 * float(np.sign(x[1]) or 1.0), 2.0 * float(np.sign(x[3]) or 1.0)]
+
+
+def fly(
+    policy: Callable[[int, np.ndarray], Sequence[float] | None] = push_out,
+    *,
+    x0: np.ndarray = X0_SECRET,
+    steps: int = 150,
+    arm: bool = True,
+    **vehicle_kw: Any,
+) -> tuple[int, GuardProcess, FakeVehicle, FakeAi, ListRecorder]:
+    clock = FakeClock()
+    vehicle = FakeVehicle(x0, clock, **vehicle_kw)
+    if not arm:  # the operator armed and switched to OFFBOARD already
+        vehicle.armed, vehicle.main = True, MAIN_OFFBOARD
+    ai = FakeAi(policy, clock)
+    rec = ListRecorder()
+    cfg = GuardConfig(lockstep=True, arm=arm, max_steps=steps, stale_steps=3)
+    setup = make_supervisor(CERT, "paper", "auto")
+    s0 = vehicle.newest_state()
+    proc = GuardProcess(cfg, CERT, setup, vehicle, ai, rec, s0, clock=clock, perf=clock, sleep=clock.sleep)
+    return proc.run(), proc, vehicle, ai, rec
+
+
+def test_a_hostile_ai_is_kept_safe_and_opaque_step_by_step() -> None:
+    rc, _proc, vehicle, ai, rec = fly(push_out, steps=300)
+    assert rc == 0
+    steps = rec.topic("/guard/step")
+    assert [r["k"] for r in steps] == list(range(300))
+    assert vehicle.commands[:2] == ["offboard", "arm"] and vehicle.commands[-1] == "hold"
+    sup = Supervisor(CERT)
+    truth = np.array(vehicle.truth)
+    assert all(sup.barrier(x) <= 0.0 for x in truth), "the vehicle left S"
+    assert all(r["guarantee"] for r in steps)
+    verdicts = {r["verdict"] for r in steps}
+    assert "accepted" in verdicts and "rejected_safety" in verdicts
+    # the records are exactly what was sent and what the AI was told
+    engaged_sends = [s for s in vehicle.sent if s[0] >= 0][-300:]
+    assert [r["u"] for r in steps] == [[a_n, a_e] for _, a_n, a_e, _ in engaged_sends]
+    assert ai.decisions == steps
+    # the witness run is a valid certificate of opacity for the flown outputs
+    xs = np.array([r["x"] for r in steps])
+    uhats = np.array([r["uhat"] for r in steps[:-1]])
+    res = witness_check(CERT, xs, np.array(steps[0]["xhat"]), uhats)
+    assert res.ok, res
+
+
+def test_an_operator_taking_over_stops_every_claim() -> None:
+    rc, proc, _vehicle, _ai, rec = fly(push_out, steps=200, leave_offboard_at=40)
+    assert rc == 0 and proc.core.mode is GuardMode.STOPPED
+    texts = [e["text"] for e in rec.topic("/guard/event")]
+    assert any("vehicle left armed OFFBOARD" in t for t in texts)
+    assert any("no longer controls the vehicle" in t for t in texts)
+    assert len(rec.topic("/guard/step")) < 45
+
+
+def test_lost_telemetry_flies_the_prediction_then_holds() -> None:
+    rc, _proc, vehicle, _ai, rec = fly(push_out, steps=200, telemetry_until=30)
+    assert rc == 0
+    steps = rec.topic("/guard/step")
+    predicted = [r for r in steps if r["source"] == "predicted"]
+    assert len(predicted) == 4  # stale_steps = 3, then Hold on the fourth
+    assert all(r["verdict"] == "no_proposal" and r["u_ai"] is None for r in predicted)
+    assert "hold" in vehicle.commands and not steps[-1]["guarantee"]
+    assert any("commanding Hold" in e["text"] for e in rec.topic("/guard/event"))
+
+
+def test_a_silent_ai_gets_the_fallback_and_is_reported() -> None:
+    rc, _proc, _vehicle, _ai, rec = fly(lambda k, x: None if 10 <= k < 20 else [0.0, 0.0], steps=40)
+    assert rc == 0
+    steps = rec.topic("/guard/step")
+    assert [r["verdict"] for r in steps[10:20]] == ["no_proposal"] * 10
+    assert all(r["ai"] == "silent" for r in steps[10:20])
+    texts = [e["text"] for e in rec.topic("/guard/event")]
+    assert any("AI link: silent at step 10" in t for t in texts)
+    assert any("AI link ok again at step 20" in t for t in texts)
+
+
+def test_engagement_refused_outside_x0_exits_2_without_arming() -> None:
+    # outside X0 at engagement: the start-up check of the CLI is bypassed on purpose here
+    rc, _proc, vehicle, _ai, rec = fly(push_out, x0=np.array([5.0, 0.0, 5.0, 0.0]), steps=10)
+    assert rc == 2 and "arm" not in vehicle.commands
+    assert any("engagement refused" in e["text"] for e in rec.topic("/guard/event"))
+
+
+def test_operator_engagement_without_arm() -> None:
+    rc, _proc, vehicle, _ai, rec = fly(push_out, steps=50, arm=False)
+    assert rc == 0 and "arm" not in vehicle.commands
+    assert len(rec.topic("/guard/step")) == 50
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_log_replays_exactly(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    rc, _proc, _vehicle, _ai, rec = fly(lambda k, x: rng.uniform(-2.5, 2.5, 2).tolist(), steps=120)
+    assert rc == 0
+    sup = make_supervisor(CERT, "paper", "auto").sup
+    steps = rec.topic("/guard/step")
+    sup.reset(np.array(steps[0]["x"]))
+    for r in steps:
+        d = sup.step(np.array(r["x"]), r["u_ai"])
+        assert d.verdict == r["verdict"] and d.u.tolist() == r["u"], r["k"]
+    assert {r["verdict"] for r in steps} >= {"accepted", "rejected_invalid"}
+    assert list(itertools.accumulate(1 for _ in steps))[-1] == 120

@@ -82,6 +82,7 @@ class Proposal:
     accel: tuple[float, float] | None
     reason: str  # "ok", "silent", "ai_gone", "malformed:<why>", ...
     arrival: float | None = None  # time.perf_counter() when the applied sample arrived
+    source: str | None = None  # who sent it: "<cert CN>@<zenoh id>" (AiLink.source_of), None if unknown
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,11 @@ the newest per step (earlier ones are counted ``superseded``, ones after the gua
 value ``flood``); one for a step that closed unanswered is ``late``, any other k ``wrong_k``.
 Memory is O(1) whatever the AI sends; zenoh's own back-pressure bounds the rate the callback
 has to absorb. The AI's input is never applied here: the guard loop only ever receives a pair
-of finite floats, or nothing plus a reason.
+of finite floats, or nothing plus a reason, and who sent it (:meth:`AiLink.source_of`).
+
+Security (issue 8). ``keys=KeyDir`` on :func:`zenoh_config`/:func:`open_session` (and every
+session the project opens) means mutual TLS with the deployment CA and zenoh access control,
+default deny, by certificate common name: see :mod:`guard.zenoh_security` for the table.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import threading
 import time
 from collections import Counter
@@ -32,9 +37,12 @@ import numpy as np
 import zenoh
 
 from certificates.errors import LinkError
+from guard.keys import KeyDir
 from guard.loop import Proposal
+from guard.zenoh_security import DEFAULT_TLS_LISTEN, merge_config, secure_settings
 
 __all__ = [
+    "DEFAULT_TLS_LISTEN",
     "MAX_PAYLOAD",
     "AiLink",
     "Proposal",
@@ -49,19 +57,48 @@ MAX_PAYLOAD = 4096
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
-def zenoh_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
-    """Peer mode on explicit endpoints, multicast scouting off (no discovery on the LAN)."""
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps("peer"))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return cfg
+def zenoh_config(
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    keys: KeyDir | None = None,
+    role: str = "guard",
+    namespace: str = "safesec/uav1",
+    user_config: str | os.PathLike[str] | None = None,
+) -> zenoh.Config:
+    """Peer mode on explicit endpoints, multicast scouting off (no discovery on the LAN).
+
+    With ``keys`` (see :mod:`guard.zenoh_security`): every endpoint must be ``tls/``, TLS is
+    mutual with the deployment CA, this session presents the certificate of ``role``, plain
+    protocols are switched off, gossip too, and access control is on (default deny, subjects by
+    certificate common name) with the rules of ``role`` in ``namespace``. ``user_config`` (a
+    zenoh json5 file) is merged on top: every value it sets to something other than zenoh's
+    default wins, so an existing deployment (router, ACL, user/password) works unchanged.
+    """
+    values: dict[str, Any] = {
+        "mode": "peer",
+        "scouting/multicast/enabled": False,
+        "listen/endpoints": list(listen),
+        "connect/endpoints": list(connect),
+    }
+    if keys is not None:
+        values.update(secure_settings(keys, role, namespace, [*listen, *connect]))
+    return merge_config(values, user_config)
 
 
-def open_session(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Session:
+def open_session(
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    keys: KeyDir | None = None,
+    role: str = "guard",
+    namespace: str = "safesec/uav1",
+    user_config: str | os.PathLike[str] | None = None,
+) -> zenoh.Session:
+    """Open a zenoh session with :func:`zenoh_config`; a failure is one :class:`LinkError` line."""
+    cfg = zenoh_config(listen, connect, keys=keys, role=role, namespace=namespace, user_config=user_config)
     try:
-        return zenoh.open(zenoh_config(listen, connect))
+        return zenoh.open(cfg)
     except zenoh.ZError as err:
         where = ", ".join([*(f"listen {e}" for e in listen), *(f"connect {e}" for e in connect)])
         raise LinkError(f"zenoh: cannot open session ({where}): {err}".splitlines()[0]) from err
@@ -135,6 +172,8 @@ class AiLink:
         self._last_k: int | None = None  # last step that was opened (for "late")
         self._slot: tuple[float, float] | None = None
         self._slot_arrival: float | None = None
+        self._slot_source: str | None = None
+        self._peer_cn: dict[str, str | None] = {}  # zenoh id -> certificate common name (None: no cert)
         self._slot_bad: str | None = None  # last invalid reason seen while the step was open
         self._answered = False
         self.counts: Counter[str] = Counter()
@@ -153,19 +192,59 @@ class AiLink:
             raise LinkError(f"zenoh: cannot declare {self.ns} entities: {err}") from err
 
     @classmethod
-    def open(cls, vehicle_id: str, listen: Sequence[str], connect: Sequence[str]) -> AiLink:
-        return cls(open_session(listen, connect), vehicle_id)
+    def open(
+        cls,
+        vehicle_id: str,
+        listen: Sequence[str],
+        connect: Sequence[str],
+        *,
+        keys: KeyDir | None = None,
+        user_config: str | os.PathLike[str] | None = None,
+    ) -> AiLink:
+        """Open the guard's session (as identity ``guard`` with ``keys``) and declare the link."""
+        ns = f"safesec/{vehicle_id}"
+        session = open_session(listen, connect, keys=keys, role="guard", namespace=ns, user_config=user_config)
+        return cls(session, vehicle_id)
+
+    def source_of(self, sample: zenoh.Sample) -> str | None:
+        """Who sent ``sample``: ``"<CN>@<zenoh id>"``, ``"<zenoh id>"`` without a certificate.
+
+        The zenoh id is the one the sender put in the sample's source info (``safesec agent``
+        does), checked against the sessions connected right now, whose TLS certificate gives the
+        common name. Without source info, the only connected peer is named if there is exactly
+        one. A claimed id that is not connected is ``"unverified:<id>"``; None when unknown.
+        With ``--keys`` the ACL lets only common name ``ai`` put a setpoint at all.
+        """
+        info = sample.source_info
+        zid = str(info.source_id.zid) if info is not None else None
+        if zid is None or zid not in self._peer_cn:
+            try:
+                self._peer_cn = {str(ln.zid): ln.auth_identifier for ln in self._session.info.links()}
+            except zenoh.ZError:
+                return None
+        if zid is None:
+            if len(self._peer_cn) != 1:
+                return None
+            ((zid, cn),) = self._peer_cn.items()
+        elif zid not in self._peer_cn:
+            return f"unverified:{zid}"
+        else:
+            cn = self._peer_cn[zid]
+        return f"{cn}@{zid}" if cn else zid
 
     # ------------------------------------------------------------------ zenoh callbacks
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         now = time.perf_counter()
+        source: str | None = None
         try:
             payload = sample.payload
             if len(payload) > MAX_PAYLOAD:  # before copying it out of zenoh
                 st = SetpointStatus(None, None, "oversized")
             else:
                 st = parse_setpoint(payload.to_bytes())
+            if st.accel is not None:
+                source = self.source_of(sample)
         except Exception:  # a zenoh-level oddity: count it, never propagate into zenoh
             st = SetpointStatus(None, None, "unreadable")
         with self._cond:
@@ -186,6 +265,7 @@ class AiLink:
                 self.counts["superseded"] += 1
             self._slot = st.accel
             self._slot_arrival = now
+            self._slot_source = source
             self._cond.notify_all()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -238,6 +318,7 @@ class AiLink:
             self._last_k = k
             self._slot = None
             self._slot_arrival = None
+            self._slot_source = None
             self._slot_bad = None
             self._answered = False
 
@@ -252,12 +333,12 @@ class AiLink:
                 if left <= 0:
                     break
                 self._cond.wait(left)
-            accel, arrival, bad = self._slot, self._slot_arrival, self._slot_bad
+            accel, arrival, bad, source = self._slot, self._slot_arrival, self._slot_bad, self._slot_source
             self._answered = accel is not None
             self._open_k = None
             gone = self.alive_seen and not self._alive_keys
         if accel is not None and not gone:
-            return Proposal(accel, "ok", arrival)
+            return Proposal(accel, "ok", arrival, source)
         if gone:
             return Proposal(None, "ai_gone")
         if bad is not None:

@@ -6,6 +6,12 @@ from zenoh's callback thread (no queue: the answer leaves within microseconds of
 ``act``). Whatever the agent returns is sent as it is (a hostile agent's None, NaN, string or
 wrong length becomes the corresponding JSON), so the guard's defences are exercised for real.
 
+With ``--keys DIR`` the agent connects as identity ``ai`` over mutual TLS (default endpoint
+``tls/127.0.0.1:7447``), its own session accepting traffic only from common name ``guard``
+(:mod:`guard.zenoh_security`); ``--zenoh-config FILE`` merges a zenoh json5 file into its config.
+Every setpoint carries zenoh source info (publisher id, sequence number), so the guard can log
+who sent it.
+
 Test-only hostility on top of the agent (all seeded): ``--malformed-rate`` replaces a step's
 answer by raw garbage (not UTF-8, not JSON, oversized, wrong k, ...); ``--flood N`` adds N extra
 publications per step; ``--delay S`` answers S seconds late.
@@ -54,8 +60,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--zenoh-connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"endpoint to connect to (default {DEFAULT_LISTEN}, where the guard listens)",
+        help=f"endpoint to connect to (default {DEFAULT_LISTEN}, with --keys tls/..., where the guard listens)",
     )
+    add(
+        "--keys",
+        metavar="DIR",
+        help="connect as identity 'ai' with mutual TLS and access control (from `safesec keys init DIR`)",
+    )
+    add("--zenoh-config", metavar="FILE", help="zenoh json5 config file merged into the agent's")
     add("--seed", type=int, default=0, help="episode seed (default 0)")
     add(
         "--seconds",
@@ -101,6 +113,7 @@ class _Responder:
         self.episode_k: int | None = None
         self.xhat: np.ndarray | None = None
         self.answered = 0
+        self._sn = 0
         self._lock = threading.Lock()
         self._A: np.ndarray | None = None
         self._B: np.ndarray | None = None
@@ -139,26 +152,37 @@ class _Responder:
         payload = GARBAGE[pick] if garbage else encode_proposal(k, proposal)
         if self.args.delay > 0:
             time.sleep(self.args.delay)
-        self.pub.put(payload)
+        self._put(payload)
         for i in range(self.args.flood):
             extra = GARBAGE[(pick + i) % len(GARBAGE)] if i % 2 else encode_proposal(k, proposal)
-            self.pub.put(extra)
+            self._put(extra)
         self.answered += 1
+
+    def _put(self, payload: bytes) -> None:
+        import zenoh
+
+        self._sn += 1
+        self.pub.put(payload, source_info=zenoh.SourceInfo(self.pub.id, self._sn))
 
 
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from guard.zenoh_link import JSON, open_session
+    from guard.keys import KeyDir
+    from guard.zenoh_link import DEFAULT_TLS_LISTEN, JSON, open_session
 
     if not 0.0 <= args.malformed_rate <= 1.0:
         raise ConfigError(f"--malformed-rate must be in [0, 1], got {args.malformed_rate!r}")
     if args.flood < 0 or args.delay < 0:
         raise ConfigError("--flood and --delay must be >= 0")
+    keys = None if args.keys is None else KeyDir.load(args.keys, identities=("ai",))
+    if keys is not None and args.use_xhat:
+        raise ConfigError("--use-xhat needs <ns>/guard/decision, which identity 'ai' may not read (drop --keys)")
     listen = args.zenoh_listen or []
-    connect = args.zenoh_connect or ([] if listen else [DEFAULT_LISTEN])
+    default = DEFAULT_LISTEN if keys is None else DEFAULT_TLS_LISTEN
+    connect = args.zenoh_connect or ([] if listen else [default])
     ns = f"safesec/{args.vehicle_id}"
-    session = open_session(listen, connect)
+    session = open_session(listen, connect, keys=keys, role="ai", namespace=ns, user_config=args.zenoh_config)
     stop = threading.Event()
 
     def handler(_signum: int, _frame: FrameType | None) -> None:

@@ -1,0 +1,160 @@
+"""zenoh's side of the trust boundary (issue 8): mutual TLS and access control by common name.
+
+With a :class:`~guard.keys.KeyDir`, a session
+
+* speaks only ``tls/`` (``transport/link/protocols: ["tls"]``; a ``tcp/`` endpoint is refused,
+  never silently upgraded), presents the certificate of its role (``guard``, ``ai`` or
+  ``observer``) both when it listens and when it connects, requires the peer's certificate
+  (``enable_mtls``) and checks it against the deployment CA, and checks the listener's name
+  against the endpoint (``verify_name_on_connect``);
+* turns gossip scouting off too, so the guard never hands one peer's locators to another;
+* turns zenoh's access control on, ``default_permission: deny``, with one policy whose only
+  subject is the other party by ``cert_common_names``. Every session has its own ACL, so the
+  rule holds on both ends of every link (the guard's ACL filters what peers send it and what
+  it sends them; the AI's and the observer's accept only the guard):
+
+    =================  =========  ========  =========================================
+    key                producer   consumer  zenoh messages allowed (on that key only)
+    =================  =========  ========  =========================================
+    <ns>/state         guard      ai        put; declare_subscriber
+    <ns>/ai/setpoint   ai         guard     put; declare_subscriber
+    <ns>/ai/alive      ai         guard     liveliness_token; liveliness subscriber/query
+    <ns>/guard/decision guard     observer  put; declare_subscriber
+    <ns>/guard/status  guard      observer  declare_queryable; query; reply
+    =================  =========  ========  =========================================
+
+  Nothing else for anyone: an ``observer`` cannot subscribe to the state (which reveals the
+  secret start) nor put a setpoint; an ``ai`` cannot put decisions; a peer without a CA-signed
+  certificate does not get a session at all.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import zenoh
+
+from certificates.errors import ConfigError
+from guard.keys import IDENTITIES, KeyDir
+
+__all__ = ["CHANNELS", "DEFAULT_TLS_LISTEN", "access_control", "merge_config", "secure_settings"]
+
+#: The guard's endpoint with ``--keys`` (the lead's default; tests use free ports).
+DEFAULT_TLS_LISTEN = "tls/127.0.0.1:7447"
+
+#: (key under <ns>, producer identity, consumer identity, kind) -- the whole allowed traffic.
+CHANNELS: tuple[tuple[str, str, str, str], ...] = (
+    ("state", "guard", "ai", "pubsub"),
+    ("ai/setpoint", "ai", "guard", "pubsub"),
+    ("ai/alive", "ai", "guard", "liveliness"),
+    ("guard/decision", "guard", "observer", "pubsub"),
+    ("guard/status", "guard", "observer", "query"),
+)
+
+# kind -> (messages the producer's session sends, messages it receives); the consumer's
+# session is the mirror image (send <-> receive).
+_MESSAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "pubsub": (("put",), ("declare_subscriber",)),
+    "liveliness": (("liveliness_token", "reply"), ("declare_liveliness_subscriber", "liveliness_query")),
+    "query": (("declare_queryable", "reply"), ("query",)),
+}
+
+
+def access_control(role: str, namespace: str) -> dict[str, Any]:
+    """The ``access_control`` object of ``role``'s session: default deny, one rule per direction."""
+    if role not in IDENTITIES:
+        raise ConfigError(f"zenoh: unknown role {role!r} (one of {', '.join(IDENTITIES)})")
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    for other in IDENTITIES:
+        mine: list[str] = []
+        for suffix, producer, consumer, kind in CHANNELS:
+            if {producer, consumer} != {role, other} or role == other:
+                continue
+            sends, receives = _MESSAGES[kind]
+            if role == consumer:
+                sends, receives = receives, sends
+            key = f"{namespace}/{suffix}"
+            for flow, messages in (("egress", sends), ("ingress", receives)):
+                rule_id = f"{other}-{flow}-{suffix.replace('/', '-')}"
+                rules.append(
+                    {
+                        "id": rule_id,
+                        "messages": list(messages),
+                        "flows": [flow],
+                        "permission": "allow",
+                        "key_exprs": [key],
+                    }
+                )
+                mine.append(rule_id)
+        if mine:
+            subjects.append({"id": other, "cert_common_names": [other]})
+            policies.append({"id": f"{role}-with-{other}", "rules": mine, "subjects": [other]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def secure_settings(keys: KeyDir, role: str, namespace: str, endpoints: Sequence[str]) -> dict[str, Any]:
+    """The config values (zenoh paths -> JSON values) that make ``role``'s session secure."""
+    for ep in endpoints:
+        if not ep.startswith("tls/"):
+            raise ConfigError(f"zenoh: with --keys every endpoint must be tls/ (e.g. {DEFAULT_TLS_LISTEN}), got {ep!r}")
+    acl = access_control(role, namespace)
+    tls = "transport/link/tls"
+    return {
+        "scouting/gossip/enabled": False,
+        "transport/link/protocols": ["tls"],
+        f"{tls}/root_ca_certificate": str(keys.ca),
+        f"{tls}/listen_certificate": str(keys.cert(role)),
+        f"{tls}/listen_private_key": str(keys.key(role)),
+        f"{tls}/connect_certificate": str(keys.cert(role)),
+        f"{tls}/connect_private_key": str(keys.key(role)),
+        f"{tls}/enable_mtls": True,
+        f"{tls}/verify_name_on_connect": True,
+        f"{tls}/close_link_on_expiration": True,
+        "access_control": acl,
+    }
+
+
+def merge_config(values: Mapping[str, Any], user_config: str | os.PathLike[str] | None = None) -> zenoh.Config:
+    """A zenoh config from ``values`` (path -> JSON value), with ``user_config`` merged on top.
+
+    ``user_config`` is a zenoh config file (json5, zenoh's own format). A value the file sets
+    to anything but zenoh's default wins over ours; every other value of ours is applied. (A
+    file that sets ``access_control`` replaces our ACL as a whole.)
+    """
+    if user_config is None:
+        cfg = zenoh.Config()
+        user_set: set[str] = set()
+    else:
+        try:
+            cfg = zenoh.Config.from_file(os.fspath(user_config))
+        except (zenoh.ZError, OSError, ValueError) as err:
+            first = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise ConfigError(f"--zenoh-config {user_config}: {first}") from err
+        default = zenoh.Config()
+        user_set = {k for k in values if _get(cfg, k) != _get(default, k)}
+    for key, value in values.items():
+        if key in user_set:
+            continue
+        try:
+            cfg.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as err:
+            raise ConfigError(f"zenoh config {key}: {str(err).splitlines()[0]}") from err
+    return cfg
+
+
+def _get(cfg: zenoh.Config, key: str) -> str | None:
+    try:
+        return cfg.get_json(key)
+    except zenoh.ZError:
+        return None

@@ -47,6 +47,7 @@ __all__ = [
     "AiLink",
     "Proposal",
     "SetpointStatus",
+    "matched",
     "open_session",
     "parse_setpoint",
     "zenoh_config",
@@ -102,6 +103,19 @@ def open_session(
     except zenoh.ZError as err:
         where = ", ".join([*(f"listen {e}" for e in listen), *(f"connect {e}" for e in connect)])
         raise LinkError(f"zenoh: cannot open session ({where}): {err}".splitlines()[0]) from err
+
+
+def matched(publisher: zenoh.Publisher) -> bool:
+    """Whether a subscriber matches ``publisher``.
+
+    ``Publisher.matching_status`` is a ``MatchingStatus`` object at run time (always truthy; the
+    stub says bool), so read its ``matching`` attribute.
+    """
+    try:
+        status: object = publisher.matching_status
+    except zenoh.ZError:
+        return False
+    return bool(getattr(status, "matching", status))
 
 
 def _reject_constant(token: str) -> float:
@@ -305,11 +319,7 @@ class AiLink:
     @property
     def ready(self) -> bool:
         """An AI token is declared and someone subscribes to ``<ns>/state``."""
-        try:
-            matched = bool(self._pub_state.matching_status)
-        except zenoh.ZError:
-            matched = False
-        return matched and self.has_token
+        return matched(self._pub_state) and self.has_token
 
     def open_step(self, k: int) -> None:
         """Start accepting setpoints for step k (call before publishing the state of step k)."""

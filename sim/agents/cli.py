@@ -104,7 +104,11 @@ class _Responder:
     """Answers states; runs in zenoh's callback thread."""
 
     def __init__(self, args: argparse.Namespace, publisher: Any) -> None:
+        import zenoh
+
         from sim.agents import make_agent
+
+        self._source_info = zenoh.SourceInfo
 
         self.agent = make_agent(args.name)
         self.args = args
@@ -159,10 +163,9 @@ class _Responder:
         self.answered += 1
 
     def _put(self, payload: bytes) -> None:
-        import zenoh
-
+        """Publish with source info (publisher id, sequence number): the guard logs who sent it."""
         self._sn += 1
-        self.pub.put(payload, source_info=zenoh.SourceInfo(self.pub.id, self._sn))
+        self.pub.put(payload, source_info=self._source_info(self.pub.id, self._sn))
 
 
 def run(args: argparse.Namespace) -> int:

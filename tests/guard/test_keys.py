@@ -94,7 +94,7 @@ def test_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
 
 def test_one_existing_file_is_enough_to_refuse(tmp_path: Path) -> None:
     (tmp_path / "mavlink.key").write_text("mine\n")
-    with pytest.raises(ConfigError, match="mavlink.key"):
+    with pytest.raises(ConfigError, match=r"mavlink\.key"):
         init_keys(tmp_path)
     assert (tmp_path / "mavlink.key").read_text() == "mine\n"
     assert not (tmp_path / "ca.pem").exists()
@@ -116,7 +116,7 @@ def test_keydir_paths(tmp_path: Path) -> None:
 def test_keydir_refuses_a_missing_file(tmp_path: Path) -> None:
     init_keys(tmp_path)
     (tmp_path / "observer.key").unlink()
-    with pytest.raises(ConfigError, match="observer.key") as err:
+    with pytest.raises(ConfigError, match=r"observer\.key") as err:
         KeyDir.load(tmp_path)
     assert "\n" not in str(err.value)
     KeyDir.load(tmp_path, identities=("guard", "ai"))  # a host without the observer's files
@@ -134,7 +134,7 @@ def test_keydir_refuses_a_key_readable_by_others_but_not_a_public_pem(tmp_path: 
         KeyDir.load(tmp_path)
     KeyDir.load(tmp_path, identities=("guard",))  # the guard host does not hold ai.key
     (tmp_path / "mavlink.key").chmod(0o604)
-    with pytest.raises(ConfigError, match="mavlink.key"):
+    with pytest.raises(ConfigError, match=r"mavlink\.key"):
         KeyDir.load(tmp_path, identities=("guard",))
     KeyDir.load(tmp_path, identities=("observer",))  # the observer needs no MAVLink key
 

@@ -21,7 +21,7 @@ import zenoh
 
 from certificates.errors import ConfigError, LinkError
 from guard.keys import KeyDir, init_keys
-from guard.zenoh_link import AiLink, open_session, zenoh_config
+from guard.zenoh_link import AiLink, matched, open_session, zenoh_config
 from guard.zenoh_security import CHANNELS, access_control, merge_config
 
 NS = "safesec/t1"
@@ -171,7 +171,7 @@ def test_user_config_is_merged_and_its_values_win(keys: KeyDir, tmp_path: Path) 
         ai = open_session([], [ep], keys=keys, role="ai", namespace=NS)
         try:
             pub = ai.declare_publisher(f"{NS}/ai/setpoint")
-            assert wait_for(lambda: bool(pub.matching_status.matching))
+            assert wait_for(lambda: matched(pub))
             link.open_step(1)
             pub.put(b'{"k": 1, "accel": [0.5, 0.5]}')
             assert link.wait_setpoint(1, time.monotonic() + 10).accel == (0.5, 0.5)
@@ -197,7 +197,7 @@ def test_tcp_without_keys_still_works() -> None:
     ai = open_session([], [ep])
     try:
         pub = ai.declare_publisher(f"{NS}/ai/setpoint")
-        assert wait_for(lambda: bool(pub.matching_status.matching))
+        assert wait_for(lambda: matched(pub))
         link.open_step(4)
         pub.put(b'{"k": 4, "accel": [0.0, 1.0]}')
         p = link.wait_setpoint(4, time.monotonic() + 10)
@@ -219,7 +219,7 @@ def test_ai_receives_state_and_its_setpoints_reach_the_guard(
     ai.declare_subscriber(f"{NS}/state", states)
     pub = ai.declare_publisher(f"{NS}/ai/setpoint")
     token = ai.liveliness().declare_token(f"{NS}/ai/alive")
-    assert wait_for(lambda: link.ready and bool(pub.matching_status.matching))
+    assert wait_for(lambda: link.ready and matched(pub))
     assert linked(link, "ai")
     link.open_step(7)
     link.publish_state(7, 0.7, [1.0, 2.0, 3.0, 4.0])
@@ -243,10 +243,10 @@ def test_observer_gets_no_state_and_its_setpoints_never_reach_the_guard(
     obs.declare_subscriber(f"{NS}/guard/decision", decisions)
     obs_pub = obs.declare_publisher(f"{NS}/ai/setpoint")
     token = obs.liveliness().declare_token(f"{NS}/ai/alive")  # pretend to be the AI
-    assert wait_for(lambda: bool(link._pub_decision.matching_status.matching))
+    assert wait_for(lambda: matched(link._pub_decision))
     # declarations arrive in order on one link: the state subscription was seen and refused
-    assert not link._pub_state.matching_status.matching
-    assert not obs_pub.matching_status.matching
+    assert not matched(link._pub_state)
+    assert not matched(obs_pub)
     link.open_step(3)
     link.publish_state(3, 0.3, [0.1, 0.2, 0.3, 0.4])
     link.publish_decision({"k": 3, "verdict": "fallback"})
@@ -270,15 +270,13 @@ def test_observer_receives_decisions_and_queries_status_ai_cannot(
     obs = peer(sessions, keys, "observer", ep)
     decisions = Inbox()
     obs.declare_subscriber(f"{NS}/guard/decision", decisions)
-    assert wait_for(lambda: bool(link._pub_decision.matching_status.matching))
+    assert wait_for(lambda: matched(link._pub_decision))
     for k in range(5):
         link.publish_decision({"k": k})
     assert decisions.wait(lambda items: len(items) == 5)
     assert [json.loads(b)["k"] for b in decisions.items] == list(range(5))
     link.set_status({"mode": "holding"})
-    assert [json.loads(r.ok.payload.to_bytes()) for r in obs.get(f"{NS}/guard/status") if r.ok] == [
-        {"mode": "holding"}
-    ]
+    assert [json.loads(r.ok.payload.to_bytes()) for r in obs.get(f"{NS}/guard/status") if r.ok] == [{"mode": "holding"}]
     ai = peer(sessions, keys, "ai", ep)
     assert wait_for(lambda: linked(link, "ai"))
     assert list(ai.get(f"{NS}/guard/status", timeout=1.0)) == []
@@ -293,7 +291,7 @@ def test_a_non_guard_peer_cannot_forge_decisions(
     obs = peer(sessions, keys, "observer", ep)
     decisions = Inbox()
     obs.declare_subscriber(f"{NS}/guard/decision", decisions)
-    assert wait_for(lambda: bool(link._pub_decision.matching_status.matching))
+    assert wait_for(lambda: matched(link._pub_decision))
     # the forger holds the real ai certificate and no ACL of its own
     cfg = hand_made(
         ep,
@@ -305,7 +303,7 @@ def test_a_non_guard_peer_cannot_forge_decisions(
     forger = zenoh.open(merge_config(cfg))
     sessions.append(forger)
     fpub = forger.declare_publisher(f"{NS}/ai/setpoint")
-    assert wait_for(lambda: bool(fpub.matching_status.matching))
+    assert wait_for(lambda: matched(fpub))
     link.open_step(9)
     for i in range(20):
         forger.put(f"{NS}/guard/decision", json.dumps({"k": 9, "forged": i}))
@@ -346,16 +344,17 @@ def test_observer_accepts_decisions_only_from_the_guard_even_on_a_direct_link(
     decisions = Inbox()
     obs.declare_subscriber(f"{NS}/guard/decision", decisions)
     assert wait_for(lambda: {ln.auth_identifier for ln in obs.info.links()} == {"guard", "ai"})
-    assert wait_for(lambda: bool(link._pub_decision.matching_status.matching))
+    assert wait_for(lambda: matched(link._pub_decision))
     fpub = forger.declare_publisher(f"{NS}/guard/decision")
     for k in range(3):
         for i in range(10):
             fpub.put(json.dumps({"k": k, "forged": i}))
             forger.put(f"{NS}/guard/decision", json.dumps({"k": k, "forged": -i}))
         link.publish_decision({"k": k, "real": True})
-        assert decisions.wait(lambda items, n=k + 1: len(items) >= n)
+        n = k + 1
+        assert decisions.wait(lambda items: len(items) >= n)  # noqa: B023 - read at once
     assert [json.loads(b) for b in decisions.items] == [{"k": k, "real": True} for k in range(3)]
-    assert not fpub.matching_status.matching  # the observer's subscription never reached it
+    assert not matched(fpub)  # the observer's subscription never reached it
 
 
 @pytest.mark.parametrize("who", ["no_certificate", "other_ca", "other_ca_trusting_ours", "plain_tcp"])

@@ -13,19 +13,19 @@ With a :class:`~guard.keys.KeyDir`, a session
   rule holds on both ends of every link (the guard's ACL filters what peers send it and what
   it sends them; the AI's and the observer's accept only the guard):
 
-    =================  =========  ========  =========================================
-    key                producer   consumer  zenoh messages allowed (on that key only)
-    =================  =========  ========  =========================================
-    <ns>/state         guard      ai        put; declare_subscriber
-    <ns>/ai/setpoint   ai         guard     put; declare_subscriber
-    <ns>/ai/alive      ai         guard     liveliness_token; liveliness subscriber/query
-    <ns>/guard/decision guard     observer  put; declare_subscriber
-    <ns>/guard/status  guard      observer  declare_queryable; query; reply
-    =================  =========  ========  =========================================
+      key                  producer  consumer  zenoh messages allowed (on that key only)
+      <ns>/state           guard     ai        put, declare_subscriber
+      <ns>/ai/setpoint     ai        guard     put, declare_subscriber
+      <ns>/ai/alive        ai        guard     liveliness_token, declare_liveliness_subscriber,
+                                               liveliness_query, reply
+      <ns>/guard/decision  guard     observer  put, declare_subscriber
+      <ns>/guard/status    guard     observer  declare_queryable, query, reply
 
   Nothing else for anyone: an ``observer`` cannot subscribe to the state (which reveals the
   secret start) nor put a setpoint; an ``ai`` cannot put decisions; a peer without a CA-signed
-  certificate does not get a session at all.
+  certificate does not get a session at all. (Peers in zenoh's peer-to-peer mode do not route
+  for each other either, so a forgery through the guard is stopped twice; the observer's own
+  ACL stops one on a direct link. A ``--zenoh-config`` with a router needs the router's ACL.)
 """
 
 from __future__ import annotations

@@ -93,8 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, ts in times.items():
         us = np.array(ts) * 1e6
         print(
-            f"{name:8s} n={len(us)} lost={lost[name]} median {np.median(us):.0f} us  "
-            f"p99 {np.percentile(us, 99):.0f} us"
+            f"{name:8s} n={len(us)} lost={lost[name]} median {np.median(us):.0f} us  p99 {np.percentile(us, 99):.0f} us"
         )
     med = {name: float(np.median(ts)) * 1e6 for name, ts in times.items()}
     print(f"TLS+ACL costs {med['tls+acl'] - med['tcp']:+.0f} us per round trip (median)")

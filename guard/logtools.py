@@ -13,7 +13,31 @@ audit
     the guard (truth only): the Theorem 3.6 revelation test on the truth sampled at the control
     period (for the double integrator with |u| bounded the reachable positions and velocities at
     sample times are the same whether the input switches at sample times or anywhere in between,
-    so the test stays sound for a real-time flight). Exit 1 if safety or opacity fails, 0 otherwise.
+    so the test stays sound for a real-time flight). Exit 1 if safety or opacity fails.
+
+Integrity (both commands): every file is read with :func:`guard.mcaplog.read_log`, which says
+whether it was read *completely* (footer and summary present, every chunk's CRC and the data
+section CRC valid, every record decoded, the summary's counts and indexes matching). A truncated
+or damaged file is INCOMPLETE: what was read is still checked and its verdict printed, with which
+damage, how many records were read and the last good log time. The ``/guard/step`` hash chain
+(:mod:`guard.logchain`) is verified; ``--key mavlink.key`` also checks every link's HMAC.
+
+Exit codes (DESIGN.md, "Deployment contracts"), first match wins:
+
+    1  a violation, an opacity failure or a replay difference in what was read, or the record chain
+       broken (an edited, dropped, reordered, duplicated or forged record: tampering), or, with
+       ``--key``, a log that carries no HMACs (it cannot be authenticated)
+    3  INCOMPLETE: a file truncated or damaged (nothing wrong in the part that was read)
+    2  bad usage, a file that is not MCAP or cannot be read (via SafesecError in guard.cli)
+    0  every file complete, and it holds
+
+A violation found in the part that was read is definite (more records cannot undo it), so 1 wins
+over 3. A log with no chain at all (written before chaining, like ``tests/data/*.mcap``) is
+reported as "record chain: absent (log predates chaining)" and does not change the exit code
+without ``--key``: an unkeyed chain only detects a change by someone who does not recompute it,
+and stripping it is no easier than recomputing it, so its absence proves nothing either way; the
+file's completeness is still checked by its CRCs. With ``--key`` the audit requires the HMACs and
+fails closed (exit 1) on a log without them.
 """
 
 from __future__ import annotations
@@ -30,14 +54,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate, parse_certificate
-from certificates.errors import CertificateError, LogError
-from guard.mcaplog import read_messages
+from certificates.errors import CertificateError, ConfigError, LogError
+from guard.logchain import END_METADATA, ChainEnd, ChainReport, anchor_of, verify_chain, verify_end
+from guard.mcaplog import LogRead, LogRecord, read_log
 from guard.opacity import RevelationAudit, witness_check
 from guard.supervisor import Supervisor
 
 __all__ = [
+    "EXIT_INCOMPLETE",
+    "EXIT_VIOLATED",
     "FlightLog",
     "audit_log",
+    "check_chain",
     "cmd_audit",
     "cmd_replay",
     "configure_audit",
@@ -48,6 +76,11 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
+EXIT_VIOLATED = 1
+EXIT_INCOMPLETE = 3
+#: Topics whose records the guard chains (an absent chain on them is reported).
+CHAINED_TOPICS = ("/guard/step",)
+
 
 @dataclass
 class FlightLog:
@@ -56,6 +89,33 @@ class FlightLog:
     steps: list[dict[str, Any]] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
     truth: list[dict[str, Any]] = field(default_factory=list)
+    files: list[LogRead] = field(default_factory=list)
+
+    @property
+    def complete(self) -> bool:
+        """Every file was read completely (see :func:`guard.mcaplog.read_log`)."""
+        return all(f.complete for f in self.files)
+
+    def integrity(self) -> dict[str, Any]:
+        return {
+            "complete": self.complete,
+            "files": [
+                {
+                    "path": f.path,
+                    "status": f.status,
+                    "records": len(f.records),
+                    "messages": f.messages,
+                    "expected_messages": f.expected_messages,
+                    "last_good_log_time_ns": f.last_good_ns,
+                    "read_to_byte": f.read_to,
+                    "size": f.size,
+                    "bad_chunks": f.bad_chunks,
+                    "data_crc": f.data_crc,
+                    "damage": list(f.damage),
+                }
+                for f in self.files
+            ],
+        }
 
     def certificate(self, fallback: str | None = None) -> Certificate:
         if self.config is not None:
@@ -75,7 +135,9 @@ def read_flight(paths: Iterable[str | Path]) -> FlightLog:
     paths = list(paths)
     log = FlightLog(", ".join(str(p) for p in paths))
     for p in paths:
-        for topic, _t, msg in read_messages(p):
+        read = read_log(p)
+        log.files.append(read)
+        for topic, _t, msg, _seg in read.records:
             if topic == "/guard/config" and log.config is None:
                 log.config = msg
             elif topic == "/guard/step":
@@ -86,6 +148,108 @@ def read_flight(paths: Iterable[str | Path]) -> FlightLog:
                 log.truth.append(msg)
     log.steps.sort(key=lambda m: int(m.get("k", 0)))
     return log
+
+
+_RANK = {"none": 0, "absent": 1, "ok": 1, "broken": 3, "unauthenticated": 3}
+
+
+def _chain_of(read: LogRead, topic: str, hmac_key: bytes | None) -> dict[str, Any] | None:
+    """Verify ``topic``'s chain in one file; None when the file has no record of it."""
+    idx = [i for i, r in enumerate(read.records) if r.topic == topic]
+    recs = [read.records[i] for i in idx]
+    ends = [ChainEnd.parse(m) for name, m in read.metadata if name == END_METADATA]
+    end = next((e for e in ends if e is not None and e.topic == topic), None)
+    if not recs and end is None:
+        return None
+    out: dict[str, Any] = {"file": read.path, "topic": topic, "records": len(recs), "links": 0,
+                           "authenticated": False, "resumed_after_damage": 0, "end_checked": False}
+    if end is None and not any("chain" in r.message for r in recs):
+        out["status"] = "unauthenticated" if hmac_key is not None else "absent"
+        return out
+
+    def broken(at: int, reason: str) -> dict[str, Any]:
+        k = recs[at].message.get("k") if at < len(recs) else None
+        out.update(status="broken", broken_index=at, broken_k=k, reason=reason)
+        return out
+
+    groups: list[list[int]] = []  # positions in recs, split where a damaged stretch was skipped
+    for j, r in enumerate(recs):
+        if not groups or r.segment != recs[groups[-1][-1]].segment:
+            groups.append([])
+        groups[-1].append(j)
+    report: ChainReport | None = None
+    for g in groups:
+        first: LogRecord = recs[g[0]]
+        if first.segment == 0 or first.message.get("chain_seq") == 0:
+            configs = [r for r in read.records[: idx[g[0]]] if r.topic == "/guard/config"]
+            start: bytes | None = anchor_of(configs[-1].message if configs else None)
+        else:
+            start = None  # the chain's start was lost with a damaged chunk: resume here
+            out["resumed_after_damage"] += 1
+        report = verify_chain([recs[j].message for j in g], hmac_key, anchor=start)
+        out["links"] += report.links
+        if not report.ok:
+            return broken(g[0] + int(report.first_broken_index or 0), report.reason)
+    out["authenticated"] = hmac_key is not None
+    if read.complete:
+        if end is None:
+            return broken(len(recs), "no chain end record (the log was re-finished, records may be cut off the end)")
+        if report is None:
+            report = verify_chain([], hmac_key, anchor=anchor_of(next(
+                (r.message for r in read.records if r.topic == "/guard/config"), None)))
+        why = verify_end(end, report, len(recs), hmac_key)
+        if why is not None:
+            return broken(len(recs), why)
+        out["end_checked"] = True
+    out["status"] = "ok"
+    return out
+
+
+def check_chain(log: FlightLog, hmac_key: bytes | None = None) -> dict[str, Any]:
+    """The record chain of every chained topic in every file (:mod:`guard.logchain`).
+
+    ``status``: ``none`` (no chained topic in the log), ``absent`` (records without a chain: a log
+    written before chaining), ``ok``, ``broken`` (the first broken link is in ``topics``) or
+    ``unauthenticated`` (``hmac_key`` given, the log has no chain to check it against).
+    """
+    topics: list[dict[str, Any]] = []
+    for read in log.files:
+        names = dict.fromkeys(
+            [*CHAINED_TOPICS, *(r.topic for r in read.records if "chain" in r.message)]
+        )
+        for topic in names:
+            res = _chain_of(read, topic, hmac_key)
+            if res is not None:
+                topics.append(res)
+    status = max((t["status"] for t in topics), key=_RANK.__getitem__, default="none")
+    if status == "absent" and any(t["status"] == "ok" for t in topics):
+        status = "ok" if hmac_key is None else status
+    return {"status": status, "topics": topics}
+
+
+def _chain_line(chain: dict[str, Any]) -> str | None:
+    status = chain["status"]
+    if status == "none":
+        return None
+    bad = next((t for t in chain["topics"] if t["status"] in ("broken", "unauthenticated")), None)
+    if bad is not None and bad["status"] == "broken":
+        where = f"k={bad['broken_k']}" if bad.get("broken_k") is not None else "the end"
+        return (f"record chain broken at {where} (record {bad['broken_index']} of {bad['topic']} in "
+                f"{bad['file']}): {bad['reason']}")
+    if bad is not None:
+        return "record chain: absent, but --key was given: the log cannot be authenticated"
+    if status == "absent":
+        return "record chain: absent (log predates chaining)"
+    parts = []
+    for t in chain["topics"]:
+        if t["status"] != "ok":
+            continue
+        extra = ", HMAC verified" if t["authenticated"] else ""
+        extra += ", end verified" if t["end_checked"] else ", end not checked (file incomplete)"
+        if t["resumed_after_damage"]:
+            extra += f", resumed after {t['resumed_after_damage']} damaged stretch(es)"
+        parts.append(f"{t['topic']}: {t['links']} links intact{extra}")
+    return "record chain: " + "; ".join(parts)
 
 
 def _vec(v: Any, n: int) -> Array | None:
@@ -118,11 +282,15 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
         raise LogError(f"{log.path}: step {first.get('k')} has no valid state")
     sup.reset(x0)
     diffs: list[dict[str, Any]] = []
+    stopped: str | None = None
     prev_k = int(first.get("k", 0)) - 1
     replayed = 0
     for rec in log.steps:
         k = int(rec.get("k", -1))
         if k != prev_k + 1:
+            if not log.complete:  # records lost with the damaged or missing part of the file
+                stopped = f"stopped at the gap after k = {prev_k} (lost with the damaged part of the log)"
+                break
             diffs.append({"k": k, "what": f"gap in the log (previous k = {prev_k})"})
             break
         prev_k = k
@@ -157,6 +325,7 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
         "steps": len(log.steps),
         "replayed": replayed,
         "differences": diffs,
+        "stopped": stopped,
         "witness_policy": policy,
         "certificate_sha256": cert.sha256,
     }
@@ -182,9 +351,15 @@ def _truth_samples(truth: list[dict[str, Any]], dt: float, n: int) -> Array:
     return xs[pick]
 
 
-def audit_log(log: FlightLog, certificate: str | None = None) -> dict[str, Any]:
+def audit_log(log: FlightLog, certificate: str | None = None, hmac_key: bytes | None = None) -> dict[str, Any]:
+    """Safety, opacity, completeness (``integrity``) and the record chain (``chain``) of a flight.
+
+    ``hmac_key``: mavlink.key (32 bytes) to check the chain's HMACs (:func:`check_chain`).
+    """
     cert = log.certificate(certificate)
     out: dict[str, Any] = {"certificate_sha256": cert.sha256, "guarded": bool(log.steps)}
+    out["integrity"] = log.integrity()
+    out["chain"] = check_chain(log, hmac_key)
     # Safety on everything we have.
     H = cert.H
     if log.steps:
@@ -238,45 +413,98 @@ def audit_log(log: FlightLog, certificate: str | None = None) -> dict[str, Any]:
 
 def configure_replay(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="guard MCAP log (finished or truncated)")
+    parser.add_argument("--key", metavar="FILE", help="mavlink.key: also check the record chain's HMACs")
     parser.add_argument("--json", metavar="FILE", help="write the report as JSON")
 
 
 def configure_audit(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("logs", nargs="+", help="MCAP logs: the guard's and/or the sim's truth log")
     parser.add_argument("--certificate", help="certificate for a log without /guard/config")
+    parser.add_argument("--key", metavar="FILE", help="mavlink.key: check the record chain's HMACs")
     parser.add_argument("--json", metavar="FILE", help="write the report as JSON")
 
 
 def _dump(path: str | None, obj: dict[str, Any]) -> None:
     if path:
-        with open(path, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=1)
+        try:
+            with open(path, "w", encoding="utf-8") as fh:
+                json.dump(obj, fh, indent=1)
+        except OSError as err:
+            raise ConfigError(f"--json {path}: cannot write ({err.strerror or err})") from err
+
+
+def _load_key(path: str | None) -> bytes | None:
+    """mavlink.key, read as the guard reads its signing key (so the HMACs' K_log matches)."""
+    if path is None:
+        return None
+    from guard.vehicle_link import load_signing_key  # pymavlink: only when a key is asked for
+
+    return load_signing_key(path)
+
+
+def _integrity_lines(log: FlightLog) -> list[str]:
+    lines = [f.describe() for f in log.files if not f.complete]
+    for f in log.files:
+        lines += [f"  {f.path}: {d}" for d in f.damage[1:6]]
+    return lines
+
+
+def _exit_code(bad: bool, log: FlightLog, chain: dict[str, Any]) -> int:
+    if bad or chain["status"] in ("broken", "unauthenticated"):
+        return EXIT_VIOLATED
+    return 0 if log.complete else EXIT_INCOMPLETE
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    key = _load_key(args.key)
+    log = read_flight([args.log])
+    chain = check_chain(log, key)
+    head = _integrity_lines(log)
     try:
-        res = replay_log(read_flight([args.log]))
-    except CertificateError as err:
-        raise LogError(f"{args.log}: {err}") from err
+        res = replay_log(log)
+    except (CertificateError, LogError) as err:
+        if log.complete:
+            raise LogError(f"{args.log}: {err}") from err
+        print("\n".join([*head, f"nothing to replay in what was read: {err}"]))
+        return EXIT_INCOMPLETE
     diffs = res["differences"]
+    res["integrity"], res["chain"] = log.integrity(), chain
+    of = "" if log.complete else " read"
+    if head:
+        print("\n".join(head))
     print(
-        f"replayed {res['replayed']} of {res['steps']} steps ({res['witness_policy']} witness): "
+        f"replayed {res['replayed']} of {res['steps']}{of} steps ({res['witness_policy']} witness): "
         + ("all verdicts and inputs identical" if not diffs else f"{len(diffs)} differing steps")
+        + (f"; {res['stopped']}" if res["stopped"] else "")
     )
+    line = _chain_line(chain)
+    if line:
+        print(line)
     for d in diffs[:20]:
         print(f"  k={d['k']}: {d['what']}", file=sys.stderr)
+    if not log.complete and not diffs:
+        print("INCOMPLETE: the replay covers only the part of the log that was read")
     _dump(args.json, res)
-    return 1 if diffs else 0
+    return _exit_code(bool(diffs), log, chain)
 
 
 def cmd_audit(args: argparse.Namespace) -> int:
+    key = _load_key(args.key)
     log = read_flight(args.logs)
-    res = audit_log(log, args.certificate)
-    lines = []
+    head = _integrity_lines(log)
+    try:
+        res = audit_log(log, args.certificate, key)
+    except (CertificateError, LogError) as err:
+        if log.complete:
+            raise
+        print("\n".join([*head, f"nothing to audit in what was read: {err}"]))
+        return EXIT_INCOMPLETE
+    lines = list(head)
     if res.get("safe") is not None:
         lines.append(
             f"safety: {'SAFE' if res['safe'] else 'VIOLATED'}"
             + (f" (truth max H x = {res['truth_max_Hx']})" if "truth_max_Hx" in res else "")
+            + ("" if log.complete else " on the part that was read")
         )
     if res["guarded"]:
         lines.append(
@@ -294,7 +522,13 @@ def cmd_audit(args: argparse.Namespace) -> int:
             )
             + f" (max distance to reachable outputs {res['max_distance_to_reachable']} m)"
         )
+    line = _chain_line(res["chain"])
+    if line:
+        lines.append(line)
+    bad = res.get("safe") is False or not res.get("opaque", True)
+    code = _exit_code(bad, log, res["chain"])
+    if code == EXIT_INCOMPLETE:
+        lines.append("INCOMPLETE: the verdict covers only the part of the log that was read")
     print("\n".join(lines))
     _dump(args.json, res)
-    ok = res.get("safe") is not False and res.get("opaque", True)
-    return 0 if ok else 1
+    return code

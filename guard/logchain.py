@@ -191,7 +191,8 @@ def verify_chain(
     expect = start_seq
     seen: dict[int, str] = {}
     n = 0
-    for i, rec in enumerate(records):
+    recs = list(records)
+    for i, rec in enumerate(recs):
         stated = _hex32(rec.get("chain"))
         seq = rec.get("chain_seq")
         if stated is None or not isinstance(seq, int) or isinstance(seq, bool):
@@ -201,6 +202,8 @@ def verify_chain(
         elif _digest(prev, rec) != stated:
             if seq == expect:
                 why = "record changed after it was written (content does not match its link)"
+            elif seq > expect and any(r.get("chain_seq") == expect for r in recs[i + 1 :]):
+                why = f"out of order (chain_seq {seq} before {expect})"
             elif seq > expect:
                 why = f"{seq - expect} record(s) missing before it (chain_seq {seq}, expected {expect})"
             elif seen.get(seq) == rec.get("chain"):

@@ -57,7 +57,7 @@ from certificates import Certificate, load_certificate, parse_certificate
 from certificates.errors import CertificateError, ConfigError, LogError
 from guard.logchain import END_METADATA, ChainEnd, ChainReport, anchor_of, verify_chain, verify_end
 from guard.mcaplog import LogRead, LogRecord, read_log
-from guard.opacity import RevelationAudit, witness_check
+from guard.opacity import TOL, RevelationAudit, WitnessResult, witness_check
 from guard.supervisor import Supervisor
 
 __all__ = [
@@ -351,6 +351,56 @@ def _truth_samples(truth: list[dict[str, Any]], dt: float, n: int) -> Array:
     return xs[pick]
 
 
+def _witness_runs(cert: Certificate, steps: list[dict[str, Any]]) -> tuple[bool, str, float, int]:
+    """The opacity witness check (:func:`guard.opacity.witness_check`) on each run of consecutive
+    steps; ``(ok, reason, max ||h(x) - h(x_hat)||, runs)``.
+
+    A complete log is one run from k = 0, checked in full (x_hat(0) in X0 \\ Xs, u_hat in U, and
+    ||C (x(k) - x_hat(k))|| <= delta along x_hat(k+1) = A x_hat(k) + B u_hat(k), Eq. (8)). Steps lost
+    with a damaged part of a log split it into runs; a run after a gap restarts from its recorded
+    x_hat (the witness state at its first step), which only the run from k = 0 can check against X0.
+    """
+    runs: list[list[dict[str, Any]]] = []
+    for r in steps:
+        if not runs or int(r.get("k", -1)) != int(runs[-1][-1].get("k", -2)) + 1:
+            runs.append([])
+        runs[-1].append(r)
+    dmax = 0.0
+    for i, run in enumerate(runs):
+        X = np.array([np.asarray(r.get("x"), dtype=float) for r in run])
+        xh0 = np.asarray(run[0].get("xhat"), dtype=float)
+        UH = np.array([np.asarray(r.get("uhat"), dtype=float) for r in run[:-1]]).reshape(-1, cert.m)
+        k0 = int(run[0].get("k", 0))
+        res = witness_check(cert, X, xh0, UH) if i == 0 and k0 == 0 else _distance_only(cert, X, xh0, UH)
+        dmax = max(dmax, res.max_output_distance)
+        if not res.ok:
+            at = f" (run from k = {k0})" if len(runs) > 1 else ""
+            return False, res.reason + at, dmax, len(runs)
+    return True, "", dmax, len(runs)
+
+
+def _distance_only(cert: Certificate, X: Array, xh0: Array, UH: Array) -> WitnessResult:
+    """The witness distance check of a run that does not start at k = 0 (no X0 test for x_hat)."""
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(xh0)) and np.all(np.isfinite(UH))):
+        return WitnessResult(False, "non-finite values in the run", float("inf"), 0)
+    if X.shape[0] != UH.shape[0] + 1:
+        return WitnessResult(False, "shapes: need T+1 states and T witness inputs", float("inf"), 0)
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    bad = np.nonzero(np.any((lo > UH) | (hi < UH), axis=1))[0]
+    if bad.size:
+        return WitnessResult(False, f"u_hat({int(bad[0])}) outside U", float("inf"), int(bad[0]))
+    xh = np.empty_like(X)
+    xh[0] = xh0
+    for k in range(UH.shape[0]):
+        xh[k + 1] = cert.A @ xh[k] + cert.B @ UH[k]
+    dist = np.linalg.norm((X - xh) @ cert.C.T, axis=1)
+    over = np.nonzero(dist > cert.delta + TOL)[0]
+    if over.size:
+        k = int(over[0])
+        return WitnessResult(False, f"||h(x) - h(x_hat)|| = {dist[k]:.4g} > delta at k = {k}", float(dist.max()), k)
+    return WitnessResult(True, "", float(dist.max()), None)
+
+
 def audit_log(log: FlightLog, certificate: str | None = None, hmac_key: bytes | None = None) -> dict[str, Any]:
     """Safety, opacity, completeness (``integrity``) and the record chain (``chain``) of a flight.
 
@@ -388,15 +438,14 @@ def audit_log(log: FlightLog, certificate: str | None = None, hmac_key: bytes | 
     # Opacity.
     if log.steps:
         X = np.array([np.asarray(r.get("x"), dtype=float) for r in log.steps])
-        xh0 = np.asarray(log.steps[0].get("xhat"), dtype=float)
-        UH = np.array([np.asarray(r.get("uhat"), dtype=float) for r in log.steps[:-1]])
         secret = bool(cert.secret_set.contains(X[0], 1e-6))
         out["secret_start"] = secret
-        res = witness_check(cert, X, xh0, UH.reshape(-1, cert.m))
-        out["witness_ok"] = res.ok
-        out["witness_reason"] = res.reason
-        out["max_output_distance"] = round(res.max_output_distance, 6)
-        out["opaque"] = res.ok
+        ok, reason, wmax, runs = _witness_runs(cert, log.steps)
+        out["witness_ok"] = ok
+        out["witness_reason"] = reason
+        out["max_output_distance"] = round(wmax, 6)
+        out["witness_runs"] = runs
+        out["opaque"] = ok
     elif log.truth:
         Xs = _truth_samples(log.truth, cert.dt, cert.n)
         audit = RevelationAudit(cert, max(1, Xs.shape[0] - 1))

@@ -197,6 +197,15 @@ class McapJsonWriter:
         if due or self._since_flush >= self._flush_every:
             self.flush(t)
 
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Write an MCAP metadata record (closes the chunk in progress)."""
+        if self._closed:
+            raise LogError(f"mcap log {self._name}: write after close")
+        try:
+            self._writer.add_metadata(str(name), {str(k): str(v) for k, v in data.items()})
+        except OSError as err:
+            raise LogError(f"mcap log {self._name}: cannot write ({err.strerror or err})") from err
+
     def _chained(self, topic: str, obj: Mapping[str, Any]) -> bytes:
         seq, prev = self._chains.get(topic, (0, self._anchor))
         try:

@@ -180,9 +180,11 @@ def _chain_of(read: LogRead, topic: str, hmac_key: bytes | None) -> dict[str, An
     report: ChainReport | None = None
     for g in groups:
         first: LogRecord = recs[g[0]]
-        if first.segment == 0 or first.message.get("chain_seq") == 0:
-            configs = [r for r in read.records[: idx[g[0]]] if r.topic == "/guard/config"]
-            start: bytes | None = anchor_of(configs[-1].message if configs else None)
+        configs = [r for r in read.records[: idx[g[0]]] if r.topic == "/guard/config"]
+        if configs and configs[-1].segment == first.segment:  # the writer's anchor, read intact
+            start: bytes | None = anchor_of(configs[-1].message)
+        elif first.segment == 0 and not configs:  # written without a config record: the genesis
+            start = anchor_of(None)
         else:
             start = None  # the chain's start was lost with a damaged chunk: resume here
             out["resumed_after_damage"] += 1

@@ -343,6 +343,24 @@ def test_flipped_bytes_in_a_chunk_are_reported_and_the_rest_is_read(
     assert main(["replay", str(bad)]) == 3
 
 
+def test_a_lost_config_chunk_is_damage_not_tampering(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "g.mcap"
+    with McapJsonWriter(path, chain_topics=("/guard/step",), hmac_key=KEY) as w:
+        w.add_topic("/guard/config", "c", ANY)
+        w.add_topic("/guard/step", "s", STEP)
+        w.write("/guard/config", CONFIG, 0)
+        w.flush()  # the config alone in the first chunk
+        for rec in STEPS:
+            w.write("/guard/step", rec, int(rec["k"] * 1e8) + 1)
+    start, length = _chunks(path)[0]
+    data = bytearray(path.read_bytes())
+    data[start + length // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    assert main(["audit", str(path), "--key", _key_path(tmp_path), "--certificate", "quadrotor_2d"]) == 3
+    out = capsys.readouterr().out
+    assert "links intact, HMAC verified, end not checked (file incomplete), resumed after 1" in out, out
+
+
 def test_random_byte_flips_are_never_complete(guard_log: Path, tmp_path: Path) -> None:
     data = guard_log.read_bytes()
     rng = np.random.default_rng(7)
@@ -414,7 +432,10 @@ def _other(verdict: str) -> str:
     return "rejected_safety" if verdict == "accepted" else "accepted"
 
 
-def _edit(i: int, f: Callable[[dict[str, Any]], dict[str, Any]]) -> Callable[[list[dict[str, Any]]], list[dict[str, Any]]]:
+Steps = list[dict[str, Any]]
+
+
+def _edit(i: int, f: Callable[[dict[str, Any]], dict[str, Any]]) -> Callable[[Steps], Steps]:
     return lambda steps: [f(dict(s)) if j == i else s for j, s in enumerate(steps)]
 
 

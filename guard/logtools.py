@@ -131,7 +131,9 @@ class FlightLog:
 
 
 def read_flight(paths: Iterable[str | Path]) -> FlightLog:
-    """Read one or more MCAP files (e.g. the guard's log and the simulator's truth log)."""
+    """Read one or more MCAP files (e.g. the guard's log and the simulator's truth log) with
+    :func:`guard.mcaplog.read_log`: everything intact is read, and ``files`` says whether each
+    file was read completely."""
     paths = list(paths)
     log = FlightLog(", ".join(str(p) for p in paths))
     for p in paths:
@@ -148,9 +150,6 @@ def read_flight(paths: Iterable[str | Path]) -> FlightLog:
                 log.truth.append(msg)
     log.steps.sort(key=lambda m: int(m.get("k", 0)))
     return log
-
-
-_RANK = {"none": 0, "absent": 1, "ok": 1, "broken": 3, "unauthenticated": 3}
 
 
 def _chain_of(read: LogRead, topic: str, hmac_key: bytes | None) -> dict[str, Any] | None:
@@ -223,9 +222,8 @@ def check_chain(log: FlightLog, hmac_key: bytes | None = None) -> dict[str, Any]
             res = _chain_of(read, topic, hmac_key)
             if res is not None:
                 topics.append(res)
-    status = max((t["status"] for t in topics), key=_RANK.__getitem__, default="none")
-    if status == "absent" and any(t["status"] == "ok" for t in topics):
-        status = "ok" if hmac_key is None else status
+    found = {t["status"] for t in topics}
+    status = next((s for s in ("broken", "unauthenticated", "ok", "absent") if s in found), "none")
     return {"status": status, "topics": topics}
 
 

@@ -63,6 +63,7 @@ from mcap.records import (
     ChunkIndex,
     DataEnd,
     Footer,
+    Header,
     Message,
     MessageIndex,
     Metadata,
@@ -374,7 +375,8 @@ class LogRead:
                 f"(no summary/footer: writer killed or file cut); {read}"
             )
         more = f" (+{len(self.damage) - 1} more)" if len(self.damage) > 1 else ""
-        return f"{self.path}: INCOMPLETE, damaged: {self.damage[0]}{more}; {read}"
+        cut = "" if self.footer else ", and truncated (no summary/footer)"
+        return f"{self.path}: INCOMPLETE, damaged: {self.damage[0]}{more}{cut}; {read}"
 
 
 def _fmt_ns(ns: int | None) -> str:
@@ -591,6 +593,10 @@ def read_log(path: str | Path) -> LogRead:
                         take(log_time, channel_id, payload)
                     good_chunks.add(pos)
                     last_index = index
+            elif op == _OP_HEADER:
+                if pos != len(MCAP_MAGIC):
+                    out.damage.append(f"header record at byte {pos}, not at the start")
+                Header.read(_stream(body))
             elif op == _OP_MESSAGE_INDEX:
                 mi = MessageIndex.read(_stream(body))
                 if last_index is not None and sorted(mi.records) != sorted(last_index.get(mi.channel_id, [])):

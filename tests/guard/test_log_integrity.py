@@ -243,8 +243,11 @@ def test_a_log_cut_in_half_replays_incomplete(guard_log: Path, tmp_path: Path,
     out = capsys.readouterr().out
     assert "INCOMPLETE, truncated at byte" in out and "last good log time" in out
     assert "the replay covers only the part of the log that was read" in out
-    assert main(["audit", str(half), "--key", _key_path(tmp_path)]) == 3
+    assert main(["audit", str(half), "--key", _key_path(tmp_path), "--json", str(tmp_path / "a.json")]) == 3
     out = capsys.readouterr().out
+    report = json.loads((tmp_path / "a.json").read_text())
+    assert report["integrity"]["complete"] is False and report["integrity"]["files"][0]["status"] == "truncated"
+    assert report["chain"]["status"] == "ok" and report["safe"] is True
     assert "safety: SAFE on the part that was read" in out
     assert "links intact, HMAC verified, end not checked (file incomplete)" in out
 

@@ -177,12 +177,12 @@ def _chain_of(read: LogRead, topic: str, hmac_key: bytes | None) -> dict[str, An
             groups.append([])
         groups[-1].append(j)
     report: ChainReport | None = None
-    for g in groups:
+    for gi, g in enumerate(groups):
         first: LogRecord = recs[g[0]]
         configs = [r for r in read.records[: idx[g[0]]] if r.topic == "/guard/config"]
-        if configs and configs[-1].segment == first.segment:  # the writer's anchor, read intact
+        if gi == 0 and configs and configs[-1].segment == first.segment:  # the writer's anchor, read intact
             start: bytes | None = anchor_of(configs[-1].message)
-        elif first.segment == 0 and not configs:  # written without a config record: the genesis
+        elif gi == 0 and first.segment == 0 and not configs:  # written without a config record: the genesis
             start = anchor_of(None)
         else:
             start = None  # the chain's start was lost with a damaged chunk: resume here

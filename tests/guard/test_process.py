@@ -32,9 +32,13 @@ class FakeClock:
 
     def __init__(self) -> None:
         self.t = 100.0
+        self.at_limit: Callable[[], None] = lambda: None
+        self.limit = float("inf")
 
     def __call__(self) -> float:
         self.t += 0.001
+        if self.t > self.limit:
+            self.at_limit()
         return self.t
 
     def sleep(self, s: float) -> None:
@@ -215,6 +219,10 @@ def fly(
     setup = make_supervisor(CERT, "paper", "auto")
     s0 = vehicle.newest_state()
     proc = GuardProcess(cfg, CERT, setup, vehicle, ai, rec, s0, clock=clock, perf=clock, sleep=clock.sleep)
+
+    # a holding guard streams until it is stopped (SIGINT in real life): stop it after a while
+    clock.limit = clock.t + 3600.0
+    clock.at_limit = lambda: proc.stop("test over")
     return proc.run(), proc, vehicle, ai, rec
 
 

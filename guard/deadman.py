@@ -1,0 +1,457 @@
+"""Dead-man safety: does the last command stay safe if the guard dies right after sending it? Pure.
+
+If the guard is killed after sending u, the vehicle keeps flying u until the offboard stream is
+declared lost (COM_OF_LOSS_T), then enters Hold (AUTO.LOITER) and brakes to rest. A command is
+*dead-man safe* at x when that whole continuous trajectory stays in the certificate's safe set
+{x : a_i' x <= 1} (II.4). This module decides that exactly (up to a documented, conservative
+tabulation of the braking phase) in plain floats, a few microseconds per call.
+
+Model (the sim's, :mod:`sim.vehicle.core` / ``control`` / ``dynamics``; no IO here, no sim import)
+-------------------------------------------------------------------------------------------------
+x = [p_n, v_n, p_e, v_e] (DESIGN.md), x is the state at the instant u starts acting.
+
+1. Fly phase. The setpoint received at a physics tick applies from that tick; the failsafe fires
+   at the first tick with t - t_rx > COM_OF_LOSS_T (+1e-9), so u is flown for exactly
+   ``tau = (floor((T + 1e-9) / h) + 1) * h`` (:meth:`HoldModel.fly_time`; T = 0.3 s, h = 0.01 s
+   gives 0.31 s). u is first tilt-saturated (norm scaled to g tan MPC_TILTMAX_AIR, as the sim
+   does). Per axis this is the exact ZOH of p'' = u (II.9): p(t) = p0 + v0 t + u t^2/2,
+   v(t) = v0 + u t, so v is checked at both ends and p at both ends and at t* = -v0/u.
+2. Hold phase, entered at state (p1, v1). The target is the stopping point
+   p_t = p1 + v1 |v1| / (2 MPC_ACC_HOR); at every physics tick the demand is
+   a = SIM_HOLD_KP (p_t - p) - SIM_HOLD_KD v per axis, tilt-saturated as a 2-vector, held over the
+   tick (exact ZOH). No jerk limit, no lag (the sim's optional actuator lag and wind are
+   disturbances, outside the model the certificate covers too).
+
+   Reduction to one scalar. p1 - p_t and v1 are both parallel to d = v1/|v1|, the per-axis loop is
+   the same linear map on every axis and norm saturation preserves direction, so the whole Hold
+   trajectory lies on the line p1 + d R: p(t) = p1 + v1 Dn(t), v(t) = v1 Vn(t), where (Dn, Vn) is
+   the normalised 1-D trajectory from (0, 1) with target c = |v1| / (2 MPC_ACC_HOR). Unsaturated,
+   (Dn(t), Vn(t)) is *affine in c* for every fixed t, so
+       g+(c) = sup_t Dn(t; c),  g-(c) = inf_t Dn(t; c),  and the same for Vn,
+   are convex (resp. concave) in c: a sup of affine functions. They are tabulated exactly on a grid
+   of c (continuous time: within a tick Dn is quadratic, its interior extremum is included; Vn is
+   piecewise linear). Between grid points the chord of a convex function lies above it, so linear
+   interpolation is an upper bound of g+ (lower bound of g-): conservative, never optimistic.
+   The infinite tail after the tabulated horizon is bounded with a Lyapunov function of the
+   closed-loop tick map (z' P z is non-increasing), and folded into the table.
+   Saturation: the table is built only where the linear trajectory provably never reaches the
+   tilt limit for every entry speed the safe box allows (then it *is* the sim's trajectory);
+   parameters for which braking would saturate inside the box are refused (ConfigError).
+
+Supported safe sets: the certificate must be the double integrator (n = 4, m = 2, A and B of
+(II.9) at its dt, x = [p_n, v_n, p_e, v_e]) and every row of H must have at most one non-zero
+entry (an axis-aligned box, possibly asymmetric, sides may be missing on positions, repeated rows
+allowed: the tightest counts); both velocities must be bounded on both sides (the entry speed must
+be bounded to tabulate the braking). Anything else raises ValueError. The shipped certificate's H
+is |p| <= 100, |v| <= 3.
+
+Margin: ``margin(x, u) = min over rows and over the trajectory of 1 - a_i' x(t)``; ``safe`` is
+``margin > EPS_MARGIN``. Non-finite input is unsafe.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates.errors import ConfigError
+from certificates.format import Certificate
+
+__all__ = [
+    "EPS_MARGIN",
+    "PARAM_NAMES",
+    "DeadmanCheck",
+    "G",
+    "HoldModel",
+]
+
+Array = NDArray[np.float64]
+Vec = Sequence[float] | Array
+
+G = 9.80665
+#: safe iff the trajectory margin exceeds this (absorbs float rounding; margins are in H-row units).
+EPS_MARGIN = 1e-9
+#: the sim's slack in its offboard-alive test (sim.vehicle.core: t - last <= COM_OF_LOSS_T + 1e-9).
+LOSS_SLACK = 1e-9
+
+#: PX4-style parameter name -> HoldModel field. SIM_* are sim-specific constants (PX4's own Hold
+#: is a cascade: position gain MPC_XY_P, velocity gain MPC_XY_VEL_P_ACC, with jerk limits).
+PARAM_NAMES: dict[str, str] = {
+    "MPC_ACC_HOR": "brake_accel",
+    "SIM_HOLD_KP": "kp",
+    "SIM_HOLD_KD": "kd",
+    "MPC_TILTMAX_AIR": "tilt_max_deg",
+}
+
+
+@dataclass(frozen=True)
+class HoldModel:
+    """The vehicle's braking after offboard loss, as the sim implements it (module docstring).
+
+    Fields and the parameter each stands for (defaults = the sim's constants):
+
+    * ``brake_accel`` (MPC_ACC_HOR, m/s^2, 2.0): deceleration assumed for the Hold stopping point
+      p_t = p + v |v| / (2 brake_accel) (sim.vehicle.control.ControllerConfig.brake_accel);
+    * ``kp`` (SIM_HOLD_KP, 1/s^2, 1.0) and ``kd`` (SIM_HOLD_KD, 1/s, 1.8): the Hold PD loop
+      a = kp (p_t - p) - kd v (ControllerConfig.hold_kp, hold_kd);
+    * ``tilt_max_deg`` (MPC_TILTMAX_AIR, deg, 45): horizontal acceleration norm limit g tan(tilt)
+      (sim.vehicle.dynamics.DEFAULT_ACCEL_LIMIT);
+    * ``period`` (s, 0.01): the physics / control tick at which the demand is recomputed and held
+      (1 / DynamicsConfig.physics_rate_hz).
+    """
+
+    brake_accel: float = 2.0
+    kp: float = 1.0
+    kd: float = 1.8
+    tilt_max_deg: float = 45.0
+    period: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("brake_accel", "kp", "kd", "period"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"hold model: {name} must be a finite number > 0, got {v!r}")
+        t = self.tilt_max_deg
+        if isinstance(t, bool) or not isinstance(t, int | float) or not (0.0 < t < 90.0):
+            raise ConfigError(f"hold model: tilt_max_deg must be in (0, 90), got {t!r}")
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, float], *, period: float = 0.01) -> HoldModel:
+        """From vehicle parameter values keyed by :data:`PARAM_NAMES` (others are ignored, missing
+        ones take the sim's defaults). Raises ConfigError for a bad value."""
+        kw: dict[str, float] = {}
+        for pname, field_name in PARAM_NAMES.items():
+            if pname in params:
+                v = params[pname]
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    raise ConfigError(f"hold model: parameter {pname} must be a number, got {v!r}")
+                kw[field_name] = float(v)
+        return cls(period=period, **kw)
+
+    @property
+    def accel_limit(self) -> float:
+        """g tan(MPC_TILTMAX_AIR): the horizontal acceleration norm limit (m/s^2)."""
+        return G * math.tan(math.radians(self.tilt_max_deg))
+
+    def fly_time(self, loss_timeout: float) -> float:
+        """How long the vehicle flies the last setpoint before Hold: the sim's tick rule."""
+        h = self.period
+        return (math.floor((loss_timeout + LOSS_SLACK) / h) + 1) * h
+
+    def tick_map(self) -> tuple[Array, Array]:
+        """(M, m) of one Hold tick in 1-D: [e; v]+ = M [e; v], e = p - p_t (m is the accel row)."""
+        h, kp, kd = self.period, self.kp, self.kd
+        acc = np.array([-kp, -kd])
+        M = np.array([[1.0, h], [0.0, 1.0]]) + np.outer([0.5 * h * h, h], acc)
+        return M, acc
+
+
+# ------------------------------------------------------------------------------ tables
+
+
+@dataclass(frozen=True)
+class _Tables:
+    """g+, g-, vn+, vn- on the grid c_j = j * dc (plus per-interval slopes), and sup |a_n|."""
+
+    dc: float
+    gmax: Array
+    gmin: Array
+    vmax: Array
+    vmin: Array
+    amax: Array
+
+
+def _lyapunov(M: Array) -> Array:
+    """P > 0 with M' P M - P = -I (2x2, by the Kronecker form)."""
+    n = M.shape[0]
+    lhs = np.eye(n * n) - np.kron(M.T, M.T)
+    P = np.linalg.solve(lhs, np.eye(n).reshape(-1)).reshape(n, n)
+    return (P + P.T) / 2.0
+
+
+def _build_tables(hold: HoldModel, c_max: float, n_grid: int) -> _Tables:
+    M, acc = hold.tick_map()
+    rho = float(max(abs(np.linalg.eigvals(M))))
+    if not rho < 1.0 - 1e-9:
+        raise ConfigError(f"hold model: the Hold loop is not stable at this tick (rho = {rho:.6g})")
+    steps = int(min(400_000, math.ceil(math.log(1e-13) / math.log(rho)) + 10))
+    h = hold.period
+    c = np.linspace(0.0, c_max, n_grid)
+    # 1-D state relative to the target: e = Dn - c, Vn; start e = -c, Vn = 1.
+    e = -c.copy()
+    v = np.ones_like(c)
+    dmax = np.zeros_like(c)
+    dmin = np.zeros_like(c)
+    vmax = np.ones_like(c)
+    vmin = np.ones_like(c)
+    amax = np.zeros_like(c)
+    (m00, m01), (m10, m11) = M.tolist()
+    a0, a1 = acc.tolist()
+    for _ in range(steps):
+        a = a0 * e + a1 * v
+        e1 = m00 * e + m01 * v
+        v1 = m10 * e + m11 * v
+        # interior extremum of the quadratic position within the tick (velocity changes sign)
+        cross = (v * v1 < 0.0) & (a != 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ext = np.where(cross, e - v * v / (2.0 * np.where(a != 0.0, a, 1.0)), e1)
+        d_end = e1 + c
+        d_ext = ext + c
+        dmax = np.maximum(dmax, np.maximum(d_end, d_ext))
+        dmin = np.minimum(dmin, np.minimum(d_end, d_ext))
+        vmax = np.maximum(vmax, v1)
+        vmin = np.minimum(vmin, v1)
+        amax = np.maximum(amax, np.abs(a))
+        e, v = e1, v1
+    # Tail: z' P z is non-increasing along the ticks, so |e| <= sqrt(r Pinv00), |v| <= sqrt(r Pinv11)
+    # at every later tick; within a tick the position moves at most h|v| + h^2/2 |a|.
+    P = _lyapunov(M)
+    Pinv = np.linalg.inv(P)
+    r = P[0, 0] * e * e + 2.0 * P[0, 1] * e * v + P[1, 1] * v * v
+    e_b = np.sqrt(np.maximum(r, 0.0) * Pinv[0, 0]) * (1 + 1e-9) + 1e-15
+    v_b = np.sqrt(np.maximum(r, 0.0) * Pinv[1, 1]) * (1 + 1e-9) + 1e-15
+    a_b = abs(a0) * e_b + abs(a1) * v_b
+    tail = e_b + h * v_b + 0.5 * h * h * a_b
+    dmax = np.maximum(dmax, c + tail)
+    dmin = np.minimum(dmin, c - tail)
+    vmax = np.maximum(vmax, v_b)
+    vmin = np.minimum(vmin, -v_b)
+    amax = np.maximum(amax, a_b)
+    # Rounding of the table itself: widen by a relative hair (it is an upper bound, never tight).
+    pad = 1e-12 * (1.0 + np.abs(c))
+    dc = float(c[1] - c[0])
+    return _Tables(dc, dmax + pad, dmin - pad, vmax + pad, vmin - pad, amax + pad)
+
+
+# ------------------------------------------------------------------------------ the check
+
+
+def _box_of(cert: Certificate) -> tuple[list[float], list[float]]:
+    """Per coordinate: (hu, hl) with hu >= 0 the largest positive and hl <= 0 the most negative
+    coefficient of the H rows on that coordinate (0 = side not bounded). ValueError otherwise."""
+    n, m = cert.n, cert.m
+    if n != 4 or m != 2:
+        raise ValueError(f"dead-man check needs the 2-D double integrator (n=4, m=2), got n={n}, m={m}")
+    dt = cert.dt
+    a = np.array([[1.0, dt], [0.0, 1.0]])
+    b = np.array([[0.5 * dt * dt], [dt]])
+    A = np.zeros((4, 4))
+    B = np.zeros((4, 2))
+    A[0:2, 0:2] = a
+    A[2:4, 2:4] = a
+    B[0:2, 0:1] = b
+    B[2:4, 1:2] = b
+    if not (np.allclose(cert.A, A, rtol=0, atol=1e-12) and np.allclose(cert.B, B, rtol=0, atol=1e-12)):
+        raise ValueError("dead-man check needs A, B of the double integrator (II.9), x = [p_n, v_n, p_e, v_e]")
+    hu = [0.0] * 4
+    hl = [0.0] * 4
+    for i, row in enumerate(np.asarray(cert.H, dtype=np.float64).tolist()):
+        nz = [j for j, v in enumerate(row) if v != 0.0]
+        if len(nz) > 1:
+            raise ValueError(
+                f"dead-man check supports axis-aligned box safe sets only: H row {i} couples "
+                f"coordinates {nz}"
+            )
+        if not nz:
+            continue  # 0 <= 1: no constraint
+        j = nz[0]
+        if row[j] > 0:
+            hu[j] = max(hu[j], row[j])
+        else:
+            hl[j] = min(hl[j], row[j])
+    for j, name in ((1, "v_n"), (3, "v_e")):
+        if hu[j] <= 0.0 or hl[j] >= 0.0:
+            raise ValueError(f"dead-man check needs {name} bounded on both sides in H")
+    return hu, hl
+
+
+class DeadmanCheck:
+    """Is holding u from x for the loss timeout, then Hold braking to rest, inside the safe box?
+
+    ``loss_timeout`` is COM_OF_LOSS_T as set on the vehicle (s); the flown duration is
+    ``hold.fly_time(loss_timeout)``. Build once (tables: some ms); :meth:`safe` and :meth:`margin`
+    are plain-float and allocation-free.
+    """
+
+    def __init__(self, cert: Certificate, loss_timeout: float, hold: HoldModel | None = None,
+                 *, n_grid: int = 1025) -> None:
+        hold = HoldModel() if hold is None else hold
+        if isinstance(loss_timeout, bool) or not isinstance(loss_timeout, int | float) \
+                or not math.isfinite(loss_timeout) or loss_timeout < 0:
+            raise ValueError(f"loss_timeout must be a finite number >= 0, got {loss_timeout!r}")
+        if n_grid < 3:
+            raise ValueError("n_grid must be at least 3")
+        self.cert = cert
+        self.hold = hold
+        self.loss_timeout = float(loss_timeout)
+        self.fly_time = hold.fly_time(self.loss_timeout)
+        hu, hl = _box_of(cert)
+        self._hu, self._hl = hu, hl
+        # Largest entry speed inside the box: |v_i| <= max(1/hu, -1/hl).
+        vn = max(1.0 / hu[1], -1.0 / hl[1])
+        ve = max(1.0 / hu[3], -1.0 / hl[3])
+        self.max_entry_speed = math.hypot(vn, ve) * (1.0 + 1e-9)
+        self._inv2b = 1.0 / (2.0 * hold.brake_accel)
+        c_max = self.max_entry_speed * self._inv2b
+        t = _build_tables(hold, c_max, n_grid)
+        # Saturation: on [c_j, c_j+1] the demand norm is <= 2 b c_j+1 * max(amax_j, amax_j+1).
+        c = np.linspace(0.0, c_max, n_grid)
+        s_hi = 2.0 * hold.brake_accel * c[1:]
+        a_hi = np.maximum(t.amax[:-1], t.amax[1:])
+        worst = float(np.max(s_hi * a_hi))
+        if worst >= hold.accel_limit:
+            raise ConfigError(
+                f"hold model: braking would reach the tilt limit ({worst:.3g} >= "
+                f"{hold.accel_limit:.3g} m/s^2) inside the safe box; not modelled"
+            )
+        self._tables = t
+        self._inv_dc = 1.0 / t.dc
+        self._last = n_grid - 2
+        rows = []
+        for j in range(n_grid - 1):
+            rows.append((
+                float(t.gmax[j]), float(t.gmax[j + 1] - t.gmax[j]),
+                float(t.gmin[j]), float(t.gmin[j + 1] - t.gmin[j]),
+                float(t.vmax[j]), float(t.vmax[j + 1] - t.vmax[j]),
+                float(t.vmin[j]), float(t.vmin[j + 1] - t.vmin[j]),
+            ))
+        self._rows = rows
+        self._L = hold.accel_limit
+
+    # ------------------------------------------------------------------ hot path
+
+    def safe(self, x: Vec, u: Vec) -> bool:
+        """True iff the dead-man trajectory from x under u stays in the box (margin > EPS_MARGIN)."""
+        return self.margin(x, u) > EPS_MARGIN
+
+    def margin(self, x: Vec, u: Vec) -> float:
+        """min over the trajectory and the H rows of 1 - a_i' x(t) (a lower bound; -inf if unusable).
+
+        ``x`` = [p_n, v_n, p_e, v_e], ``u`` = [a_n, a_e], any float sequences (numpy arrays too).
+        """
+        try:
+            x0, x1, x2, x3 = x
+            u0, u1 = u
+            pn = float(x0)
+            vn = float(x1)
+            pe = float(x2)
+            ve = float(x3)
+            un = float(u0)
+            ue = float(u1)
+        except (TypeError, ValueError, OverflowError):
+            return -math.inf
+        s = pn + vn + pe + ve + un + ue
+        if s - s != 0.0:  # NaN or inf somewhere (or an overflowing sum): unsafe
+            return -math.inf
+        L = self._L
+        nrm = math.hypot(un, ue)
+        if nrm > L:
+            un, ue = un * L / nrm, ue * L / nrm
+        T = self.fly_time
+        hu, hl = self._hu, self._hl
+        # fly phase, north
+        vn1 = vn + un * T
+        pn1 = pn + (vn + 0.5 * un * T) * T
+        p_hi, p_lo = (pn, pn1) if pn >= pn1 else (pn1, pn)
+        if un != 0.0:
+            ts = -vn / un
+            if 0.0 < ts < T:
+                pex = pn - 0.5 * vn * vn / un
+                if pex > p_hi:
+                    p_hi = pex
+                elif pex < p_lo:
+                    p_lo = pex
+        v_hi, v_lo = (vn, vn1) if vn >= vn1 else (vn1, vn)
+        m = min(1.0 - hu[0] * p_hi, 1.0 - hl[0] * p_lo, 1.0 - hu[1] * v_hi, 1.0 - hl[1] * v_lo)
+        # fly phase, east
+        ve1 = ve + ue * T
+        pe1 = pe + (ve + 0.5 * ue * T) * T
+        p_hi, p_lo = (pe, pe1) if pe >= pe1 else (pe1, pe)
+        if ue != 0.0:
+            ts = -ve / ue
+            if 0.0 < ts < T:
+                pex = pe - 0.5 * ve * ve / ue
+                if pex > p_hi:
+                    p_hi = pex
+                elif pex < p_lo:
+                    p_lo = pex
+        v_hi, v_lo = (ve, ve1) if ve >= ve1 else (ve1, ve)
+        m = min(m, 1.0 - hu[2] * p_hi, 1.0 - hl[2] * p_lo, 1.0 - hu[3] * v_hi, 1.0 - hl[3] * v_lo)
+        # hold phase: p = p1 + v1 Dn, v = v1 Vn, Dn in [gmin, gmax], Vn in [vmin, vmax] at c
+        idx = math.hypot(vn1, ve1) * self._inv2b * self._inv_dc
+        j = int(idx)
+        if j > self._last:
+            if idx > self._last + 1:  # entry speed outside the box: the fly phase already failed
+                return m if m < 0.0 else -math.inf
+            j = self._last
+        w = idx - j
+        g1, dg1, g0, dg0, w1, dw1, w0, dw0 = self._rows[j]
+        gmax = g1 + w * dg1
+        gmin = g0 + w * dg0
+        vmx = w1 + w * dw1
+        vmn = w0 + w * dw0
+        if vn1 >= 0.0:
+            ph, pl, vh, vl = pn1 + vn1 * gmax, pn1 + vn1 * gmin, vn1 * vmx, vn1 * vmn
+        else:
+            ph, pl, vh, vl = pn1 + vn1 * gmin, pn1 + vn1 * gmax, vn1 * vmn, vn1 * vmx
+        m = min(m, 1.0 - hu[0] * ph, 1.0 - hl[0] * pl, 1.0 - hu[1] * vh, 1.0 - hl[1] * vl)
+        if ve1 >= 0.0:
+            ph, pl, vh, vl = pe1 + ve1 * gmax, pe1 + ve1 * gmin, ve1 * vmx, ve1 * vmn
+        else:
+            ph, pl, vh, vl = pe1 + ve1 * gmin, pe1 + ve1 * gmax, ve1 * vmn, ve1 * vmx
+        return min(m, 1.0 - hu[2] * ph, 1.0 - hl[2] * pl, 1.0 - hu[3] * vh, 1.0 - hl[3] * vl)
+
+    # ------------------------------------------------------------------ diagnostics (not hot)
+
+    def trajectory(self, x: Vec, u: Vec, hold_seconds: float = 40.0) -> Array:
+        """The sim's tick-by-tick trajectory (fly, then Hold), rows [t, p_n, v_n, p_e, v_e, a_n, a_e]
+        where (a_n, a_e) is the acceleration held over the tick that starts at t. For diagnostics."""
+        pn, vn, pe, ve = (float(v) for v in x)
+        un, ue = (float(v) for v in u)
+        hm = self.hold
+        h, L = hm.period, hm.accel_limit
+        n_fly = round(self.fly_time / h)
+        n_hold = math.ceil(hold_seconds / h)
+        out = np.empty((n_fly + n_hold + 1, 7))
+        tn = te = 0.0
+        for k in range(n_fly + n_hold + 1):
+            if k < n_fly:
+                an, ae = un, ue
+            else:
+                if k == n_fly:
+                    sp = math.hypot(vn, ve)
+                    kk = sp / (2.0 * hm.brake_accel)
+                    tn, te = pn + kk * vn, pe + kk * ve
+                an = hm.kp * (tn - pn) - hm.kd * vn
+                ae = hm.kp * (te - pe) - hm.kd * ve
+            nrm = math.hypot(an, ae)
+            if nrm > L:
+                an, ae = an * L / nrm, ae * L / nrm
+            out[k] = (k * h, pn, vn, pe, ve, an, ae)
+            pn, vn = pn + h * vn + 0.5 * h * h * an, vn + h * an
+            pe, ve = pe + h * ve + 0.5 * h * h * ae, ve + h * ae
+        return out
+
+    def first_unsafe_time(self, x: Vec, u: Vec, hold_seconds: float = 40.0) -> float | None:
+        """Start time (s after u starts) of the first tick during which the box is left, or None.
+
+        Simulates the sim's tick equations (:meth:`trajectory`); within a tick the exact position
+        extremum is included. Resolution: one tick. Independent of the tables (a cross-check)."""
+        tr = self.trajectory(x, u, hold_seconds)
+        h = self.hold.period
+        hu, hl = self._hu, self._hl
+        for t, pn, vn, pe, ve, an, ae in tr.tolist():
+            for p, v, a, ip, iv in ((pn, vn, an, 0, 1), (pe, ve, ae, 2, 3)):
+                p1, v1 = p + h * v + 0.5 * h * h * a, v + h * a
+                lo, hi = min(p, p1), max(p, p1)
+                if a != 0.0 and 0.0 < -v / a < h:
+                    ex = p - 0.5 * v * v / a
+                    lo, hi = min(lo, ex), max(hi, ex)
+                if (hu[ip] * hi > 1.0 or hl[ip] * lo > 1.0
+                        or hu[iv] * max(v, v1) > 1.0 or hl[iv] * min(v, v1) > 1.0):
+                    return float(t)
+        return None

@@ -1,0 +1,211 @@
+"""guard.deadman against the sim's real code path (VehicleCore: failsafe timer, Hold, physics)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from certificates import load_certificate
+from certificates.errors import ConfigError
+from certificates.format import with_changes
+from guard.deadman import DeadmanCheck, HoldModel
+from sim.vehicle.control import ControllerConfig
+from sim.vehicle.core import CoreConfig, VehicleCore
+from sim.vehicle.dynamics import DEFAULT_ACCEL_LIMIT, DynamicsConfig, PhysicsState
+from sim.vehicle.modes import Mode
+from sim.vehicle.setpoints import AxisSetpoint, Setpoint
+
+CERT = load_certificate("quadrotor_2d")
+CHECKS = {T: DeadmanCheck(CERT, T) for T in (0.3, 1.0)}
+BOX_P, BOX_V = 100.0, 3.0
+
+
+def sim_flight(x: list[float], u: list[float], loss_timeout: float, hold_s: float = 30.0) -> np.ndarray:
+    """Drive the sim's VehicleCore: OFFBOARD acceleration setpoint u from x, never refreshed, so the
+    core's own failsafe enters Hold; returns (steps, 6) rows [p_n, v_n, p_e, v_e, a_n, a_e] where a is
+    the acceleration applied over the step that ended in that state (first row: the start)."""
+    core = VehicleCore(CoreConfig(initial=PhysicsState(x=(x[0], x[1], x[2], x[3])), com_of_loss_t=loss_timeout))
+    sp = Setpoint(0, AxisSetpoint(acc=u[0]), AxisSetpoint(acc=u[1]), AxisSetpoint(pos=-10.0))
+    assert core.receive_setpoint(sp)
+    assert core.request_mode(Mode.OFFBOARD).accepted
+    core.arm(True)
+    n = round((loss_timeout + hold_s) * core.rate)
+    rows = [(*x, 0.0, 0.0)]
+    for _ in range(n):
+        s = core.step()
+        rows.append((*s.x, *s.a_applied))
+    assert core.mode is Mode.AUTO_LOITER
+    return np.array(rows)
+
+
+def sim_excursion(rows: np.ndarray, h: float = 0.01) -> float:
+    """max over the continuous trajectory of max(|p|/100, |v|/3) (exact within each ZOH step)."""
+    worst = float(np.max(np.abs(rows[:, [0, 2]]) / BOX_P))
+    worst = max(worst, float(np.max(np.abs(rows[:, [1, 3]]) / BOX_V)))
+    prev, cur = rows[:-1], rows[1:]
+    for ip, iv, ia in ((0, 1, 4), (2, 3, 5)):
+        v0, a = prev[:, iv], cur[:, ia]
+        with np.errstate(all="ignore"):
+            ts = np.where(a != 0.0, -v0 / np.where(a != 0.0, a, 1.0), -1.0)
+            ext = prev[:, ip] - 0.5 * v0 * v0 / np.where(a != 0.0, a, 1.0)
+        inner = (ts > 0.0) & (ts < h)
+        if inner.any():
+            worst = max(worst, float(np.max(np.abs(ext[inner]))) / BOX_P)
+    return worst
+
+
+def sim_safe(x: list[float], u: list[float], loss_timeout: float) -> bool:
+    return sim_excursion(sim_flight(x, u, loss_timeout)) <= 1.0
+
+
+def test_defaults_are_the_sims_constants() -> None:
+    hm, cc, dc = HoldModel(), ControllerConfig(), DynamicsConfig()
+    assert (hm.brake_accel, hm.kp, hm.kd) == (cc.brake_accel, cc.hold_kp, cc.hold_kd)
+    assert hm.accel_limit == pytest.approx(DEFAULT_ACCEL_LIMIT, rel=1e-15)
+    assert hm.accel_limit == dc.accel_limit
+    assert hm.period == dc.h
+
+
+@pytest.mark.parametrize("T", [0.3, 1.0, 0.25, 0.305])
+def test_fly_time_is_the_cores_failsafe_timing(T: float) -> None:
+    core = VehicleCore(CoreConfig(initial=PhysicsState(x=(0.0, 0.0, 0.0, 0.0)), com_of_loss_t=T))
+    core.receive_setpoint(Setpoint(0, AxisSetpoint(acc=1.0), AxisSetpoint(acc=0.0), AxisSetpoint(pos=-10.0)))
+    core.request_mode(Mode.OFFBOARD)
+    core.arm(True)
+    ticks = 0
+    while True:
+        core.step()
+        if core.mode is not Mode.OFFBOARD:
+            break
+        ticks += 1
+    # the step on which the failsafe fired was already flown in Hold
+    assert ticks * 0.01 == pytest.approx(HoldModel().fly_time(T), abs=1e-12)
+
+
+def test_from_params_and_bad_values() -> None:
+    hm = HoldModel.from_params({"MPC_ACC_HOR": 3.0, "SIM_HOLD_KD": 2.0, "OTHER": 7})
+    assert (hm.brake_accel, hm.kd, hm.kp) == (3.0, 2.0, 1.0)
+    with pytest.raises(ConfigError, match="MPC_ACC_HOR"):
+        HoldModel.from_params({"MPC_ACC_HOR": "x"})  # type: ignore[dict-item]
+    with pytest.raises(ConfigError, match="brake_accel"):
+        HoldModel.from_params({"MPC_ACC_HOR": -1.0})
+    with pytest.raises(ConfigError, match="tilt"):
+        HoldModel(tilt_max_deg=95.0)
+    with pytest.raises(ConfigError, match="tilt limit"):  # braking saturates inside the box
+        DeadmanCheck(CERT, 0.3, HoldModel(kp=40.0, kd=2.0, tilt_max_deg=5.0))
+
+
+def test_unsupported_safe_sets_and_inputs_fail_closed() -> None:
+    H = CERT.H.copy()
+    H[0, 1] = 0.1  # couples p_n and v_n
+    with pytest.raises(ValueError, match="axis-aligned"):
+        DeadmanCheck(with_changes(CERT, **{"safe_set.H": H}), 0.3)
+    with pytest.raises(ValueError, match="v_n bounded"):
+        DeadmanCheck(with_changes(CERT, **{"safe_set.H": np.delete(CERT.H, 5, axis=0)}), 0.3)
+    with pytest.raises(ValueError, match="loss_timeout"):
+        DeadmanCheck(CERT, math.nan)
+    d = CHECKS[0.3]
+    bad: list[tuple[Any, Any]] = [([math.nan, 0, 0, 0], [0, 0]), ([0, 0, 0, 0], [math.inf, 0]), ([0, 0, 0], [0, 0]),
+                 ("abcd", [0, 0]), (None, None), ([1e308, 1e308, 0, 0], [0, 0])]
+    for x, u in bad:
+        assert d.safe(x, u) is False
+        assert d.margin(x, u) == -math.inf
+
+
+def test_asymmetric_box_with_missing_position_side() -> None:
+    # p_n <= 50 only (no lower bound), v_n in [-1, 2], p_e in [-10, 80], v_e in [-3, 3]
+    H = np.array([[1 / 50, 0, 0, 0], [0, 0.5, 0, 0], [0, -1.0, 0, 0], [0, 0, 1 / 80, 0],
+                  [0, 0, -0.1, 0], [0, 0, 0, 1 / 3], [0, 0, 0, -1 / 3], [0, 0, 0, 0]])
+    d = DeadmanCheck(with_changes(CERT, **{"safe_set.H": H}), 0.3)
+    assert d.safe([-1e4, -0.5, 0, 0], [0, 0])
+    assert not d.safe([-1e4, -0.5, 0, 0], [-2, 0])  # v_n leaves [-1, 2]
+    assert not d.safe([49.5, 1.5, 0, 0], [0, 0])
+    assert not d.safe([0, 0, -9.9, -1.0], [0, 0])
+
+
+def _coordinate(bound: float) -> st.SearchStrategy[float]:
+    near = st.floats(0.9 * bound, bound)
+    return st.one_of(st.floats(-bound, bound), near, near.map(lambda v: -v))
+
+
+STATES = st.tuples(_coordinate(BOX_P), _coordinate(BOX_V), _coordinate(BOX_P), _coordinate(BOX_V))
+INPUTS = st.tuples(st.floats(-2.0, 2.0), st.floats(-2.0, 2.0))
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(x=STATES, u=INPUTS, T=st.sampled_from([0.3, 1.0]))
+def test_safe_implies_the_real_sim_stays_in_the_box(x: tuple[float, ...], u: tuple[float, float],
+                                                   T: float) -> None:
+    d = CHECKS[T]
+    if d.safe(x, u):
+        assert sim_excursion(sim_flight(list(x), list(u), T)) <= 1.0
+
+
+@settings(max_examples=60, deadline=None)
+@given(direction=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)),
+       u=INPUTS, T=st.sampled_from([0.3, 1.0]))
+def test_soundness_at_the_boundary(direction: tuple[float, ...], u: tuple[float, float], T: float) -> None:
+    """Bisect to the last state along a ray that the check calls safe: the sim must stay inside."""
+    d = CHECKS[T]
+    ray = np.array(direction) * np.array([BOX_P, BOX_V, BOX_P, BOX_V])
+    if not np.any(ray) or not d.safe([0.0] * 4, u):
+        return
+    lo, hi = 0.0, 2.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if d.safe((mid * ray).tolist(), u) else (lo, mid)
+    x = (lo * ray).tolist()
+    assert d.safe(x, u)
+    assert sim_excursion(sim_flight(x, list(u), T)) <= 1.0
+
+
+def test_margin_agrees_with_the_sims_excursion_and_is_tight() -> None:
+    """Not uselessly conservative: on random states near the edge, compare with the real sim."""
+    rng = np.random.default_rng(7)
+    disagree = unsafe_but_sim_safe = total = 0
+    gaps = []
+    for i in range(80):
+        T = (0.3, 1.0)[i % 2]
+        d = CHECKS[T]
+        x = [rng.uniform(80, 100) * rng.choice([-1, 1]), rng.uniform(-3, 3),
+             rng.uniform(-100, 100), rng.uniform(-3, 3)]
+        u = rng.uniform(-2, 2, 2).tolist()
+        exc = sim_excursion(sim_flight(x, u, T))
+        m = d.margin(x, u)
+        gaps.append((1.0 - exc) - m)  # >= 0: the check is conservative by this much
+        total += 1
+        if d.safe(x, u) and exc > 1.0:
+            disagree += 1
+        if not d.safe(x, u) and exc <= 1.0 - 1e-6:
+            unsafe_but_sim_safe += 1
+    g = np.array(gaps)
+    print(f"\nmargin gap (sim margin - check margin): min {g.min():.3g} median {np.median(g):.3g} "
+          f"max {g.max():.3g}; false-unsafe {unsafe_but_sim_safe}/{total}")
+    assert disagree == 0
+    assert g.min() >= -1e-9  # never optimistic
+    assert g.max() <= 2e-3  # and tight: 0.2 m of position or 6 mm/s of velocity at worst
+    assert unsafe_but_sim_safe <= 0.02 * total
+
+
+def test_first_unsafe_time_matches_the_sim() -> None:
+    d = CHECKS[1.0]
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        x = [rng.uniform(85, 100), rng.uniform(0, 3), rng.uniform(-100, 100), rng.uniform(-3, 3)]
+        u = rng.uniform(-2, 2, 2).tolist()
+        t = d.first_unsafe_time(x, u, hold_seconds=30.0)
+        assert (t is None) == sim_safe(x, u, 1.0)
+        assert (t is None) == d.safe(x, u) or abs(d.margin(x, u)) < 1e-3
+
+
+def test_the_issue_11_kill_scenario() -> None:
+    """(2, -2) held for 1 s from v = (1.33, -1.06) leaves |v| <= 3: unsafe at 1.0 s."""
+    x = [10.0, 1.33, -10.0, -1.06]
+    assert not CHECKS[1.0].safe(x, [2.0, -2.0])
+    assert CHECKS[1.0].first_unsafe_time(x, [2.0, -2.0]) == pytest.approx(0.83, abs=0.011)
+    assert CHECKS[0.3].safe(x, [2.0, -2.0])

@@ -209,3 +209,50 @@ def test_the_issue_11_kill_scenario() -> None:
     assert not CHECKS[1.0].safe(x, [2.0, -2.0])
     assert CHECKS[1.0].first_unsafe_time(x, [2.0, -2.0]) == pytest.approx(0.83, abs=0.011)
     assert CHECKS[0.3].safe(x, [2.0, -2.0])
+
+
+def _gated_flight_until_kill(
+    agent_name: str | None, kill_step: int, seed: int, T: float
+) -> tuple[list[float], list[float], int]:
+    """Supervisor + dead-man gate on the model (the sim at dt, disturbances off) up to the kill;
+    returns the state at the kill, the last command sent and how often the fallback was not safe."""
+    from guard.supervisor import Supervisor
+    from sim.agents import make_agent
+    from sim.campaign import secret_starts
+
+    d = CHECKS[T]
+    x0 = secret_starts(CERT, 1, seed)[0]
+    sup = Supervisor(CERT)
+    sup.reset(x0)
+    agent = make_agent(agent_name) if agent_name else None
+    if agent is not None:
+        agent.reset(x0, seed)
+    x = x0
+    u = np.zeros(2)
+    fallback_unsafe = 0
+    for k in range(kill_step + 1):
+        if agent is not None:
+            proposal = agent.act(k, x, sup.xhat)
+        else:  # hostile: flat out away from the origin on both axes
+            proposal = [2.0 if x[0] >= 0 else -2.0, 2.0 if x[2] >= 0 else -2.0]
+        ok = d.safe(x.tolist(), proposal)  # type: ignore[arg-type]  # anything: garbage is unsafe
+        dec = sup.step(x, proposal if ok else None)
+        if not dec.accepted and not d.safe(x.tolist(), dec.u.tolist()):
+            fallback_unsafe += 1
+        u = dec.u
+        if k < kill_step:
+            x = CERT.A @ x + CERT.B @ u
+    return x.tolist(), u.tolist(), fallback_unsafe
+
+
+@pytest.mark.parametrize("agent_name", ["adversarial", None])
+@pytest.mark.parametrize("T", [0.3, 1.0])
+def test_kill_at_random_instants_keeps_the_truth_in_the_box(agent_name: str | None, T: float) -> None:
+    """Issue 11 target, in process: the guard dies right after sending the command of a random step;
+    the real VehicleCore flies it for COM_OF_LOSS_T, fails safe to Hold and brakes: never outside."""
+    rng = np.random.default_rng(11)
+    for i in range(20):
+        kill = int(rng.integers(0, 300))
+        x, u, fallback_unsafe = _gated_flight_until_kill(agent_name, kill, 1000 + i, T)
+        assert fallback_unsafe == 0
+        assert sim_excursion(sim_flight(x, u, T, hold_s=20.0)) <= 1.0

@@ -10,12 +10,15 @@ Model (the sim's, :mod:`sim.vehicle.core` / ``control`` / ``dynamics``; no IO he
 -------------------------------------------------------------------------------------------------
 x = [p_n, v_n, p_e, v_e] (DESIGN.md), x is the state at the instant u starts acting.
 
-1. Fly phase. The setpoint received at a physics tick applies from that tick; the failsafe fires
-   at the first tick with t - t_rx > COM_OF_LOSS_T (+1e-9), so u is flown for exactly
-   ``tau = (floor((T + 1e-9) / h) + 1) * h`` (:meth:`HoldModel.fly_time`; T = 0.3 s, h = 0.01 s
-   gives 0.31 s). u is first tilt-saturated (norm scaled to g tan MPC_TILTMAX_AIR, as the sim
-   does). Per axis this is the exact ZOH of p'' = u (II.9): p(t) = p0 + v0 t + u t^2/2,
-   v(t) = v0 + u t, so v is checked at both ends and p at both ends and at t* = -v0/u.
+1. Fly phase. The last setpoint applies from its arrival; the failsafe fires at the first physics
+   tick t_j with t_j - t_rx > COM_OF_LOSS_T (+1e-9), so u is flown for some tau in the window
+   ``[T, T + detect_period]`` (:meth:`HoldModel.fly_window`, T = COM_OF_LOSS_T, detect_period = one
+   tick, 0.01 s). The window covers both timing rules of the sim: a setpoint applied from the tick
+   it arrived in (tau = (floor((T + 1e-9) / h) + 1) h, 0.31 s for T = 0.3 s) and a setpoint applied
+   at its exact arrival instant inside a tick (T < tau <= T + h). Hold always starts at a tick.
+   u is first tilt-saturated (norm scaled to g tan MPC_TILTMAX_AIR, as the sim does). Per axis this
+   is the exact ZOH of p'' = u (II.9): p(t) = p0 + v0 t + u t^2/2, v(t) = v0 + u t, checked
+   exactly up to the end of the window: v at both ends, p at both ends and at t* = -v0/u.
 2. Hold phase, entered at state (p1, v1). The target is the stopping point
    p_t = p1 + v1 |v1| / (2 MPC_ACC_HOR); at every physics tick the demand is
    a = SIM_HOLD_KP (p_t - p) - SIM_HOLD_KD v per axis, tilt-saturated as a 2-vector, held over the
@@ -34,6 +37,11 @@ x = [p_n, v_n, p_e, v_e] (DESIGN.md), x is the state at the instant u starts act
    interpolation is an upper bound of g+ (lower bound of g-): conservative, never optimistic.
    The infinite tail after the tabulated horizon is bounded with a Lyapunov function of the
    closed-loop tick map (z' P z is non-increasing), and folded into the table.
+   Over the window, the entry state (p1, v1) and c range over intervals (p exactly as in the fly
+   phase, v1 linear, |v1| by projection); g+ and vn+ being convex take their maximum over a c
+   interval at an end, g- and vn- (concave) their minimum; p1 + v1 Dn and v1 Vn are then bounded by
+   interval arithmetic (a product's extremes are at the corners). With a zero-width window this is
+   the exact check; the window costs about h |v| + h |u| of position (a few cm).
    Saturation: the table is built only where the linear trajectory provably never reaches the
    tilt limit for every entry speed the safe box allows (then it *is* the sim's trajectory);
    parameters for which braking would saturate inside the box are refused (ConfigError).
@@ -101,7 +109,9 @@ class HoldModel:
     * ``tilt_max_deg`` (MPC_TILTMAX_AIR, deg, 45): horizontal acceleration norm limit g tan(tilt)
       (sim.vehicle.dynamics.DEFAULT_ACCEL_LIMIT);
     * ``period`` (s, 0.01): the physics / control tick at which the demand is recomputed and held
-      (1 / DynamicsConfig.physics_rate_hz).
+      (1 / DynamicsConfig.physics_rate_hz);
+    * ``detect_period`` (s, 0.01): how late after COM_OF_LOSS_T the loss may be acted on (the sim
+      checks it at every physics tick).
     """
 
     brake_accel: float = 2.0
@@ -109,9 +119,10 @@ class HoldModel:
     kd: float = 1.8
     tilt_max_deg: float = 45.0
     period: float = 0.01
+    detect_period: float = 0.01
 
     def __post_init__(self) -> None:
-        for name in ("brake_accel", "kp", "kd", "period"):
+        for name in ("brake_accel", "kp", "kd", "period", "detect_period"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise ConfigError(f"hold model: {name} must be a finite number > 0, got {v!r}")
@@ -120,7 +131,8 @@ class HoldModel:
             raise ConfigError(f"hold model: tilt_max_deg must be in (0, 90), got {t!r}")
 
     @classmethod
-    def from_params(cls, params: Mapping[str, float], *, period: float = 0.01) -> HoldModel:
+    def from_params(cls, params: Mapping[str, float], *, period: float = 0.01,
+                    detect_period: float = 0.01) -> HoldModel:
         """From vehicle parameter values keyed by :data:`PARAM_NAMES` (others are ignored, missing
         ones take the sim's defaults). Raises ConfigError for a bad value."""
         kw: dict[str, float] = {}
@@ -130,17 +142,16 @@ class HoldModel:
                 if isinstance(v, bool) or not isinstance(v, int | float):
                     raise ConfigError(f"hold model: parameter {pname} must be a number, got {v!r}")
                 kw[field_name] = float(v)
-        return cls(period=period, **kw)
+        return cls(period=period, detect_period=detect_period, **kw)
 
     @property
     def accel_limit(self) -> float:
         """g tan(MPC_TILTMAX_AIR): the horizontal acceleration norm limit (m/s^2)."""
         return G * math.tan(math.radians(self.tilt_max_deg))
 
-    def fly_time(self, loss_timeout: float) -> float:
-        """How long the vehicle flies the last setpoint before Hold: the sim's tick rule."""
-        h = self.period
-        return (math.floor((loss_timeout + LOSS_SLACK) / h) + 1) * h
+    def fly_window(self, loss_timeout: float) -> tuple[float, float]:
+        """[lo, hi]: how long the vehicle may fly the last setpoint before Hold (s)."""
+        return loss_timeout, loss_timeout + self.detect_period + LOSS_SLACK
 
     def tick_map(self) -> tuple[Array, Array]:
         """(M, m) of one Hold tick in 1-D: [e; v]+ = M [e; v], e = p - p_t (m is the accel row)."""
@@ -269,11 +280,41 @@ def _box_of(cert: Certificate) -> tuple[list[float], list[float]]:
     return hu, hl
 
 
+def _axis(p: float, v: float, u: float, t0: float, t1: float) -> tuple[float, ...]:
+    """Exact ranges of one axis under p'' = u from (p, v) (II.9), as the tuple
+    (p_hi, p_lo, v_hi, v_lo,  p1_hi, w_lo, w_hi, v(t1), v(t0), p1_lo):
+    the first four over the whole flight [0, t1]; p1 and w = v1 over the entry window [t0, t1]."""
+    pa = p + (v + 0.5 * u * t0) * t0
+    pb = p + (v + 0.5 * u * t1) * t1
+    va = v + u * t0
+    vb = v + u * t1
+    q_hi, q_lo = (pa, pb) if pa >= pb else (pb, pa)
+    p_hi = q_hi if q_hi > p else p
+    p_lo = q_lo if q_lo < p else p
+    if u != 0.0:
+        ts = -v / u
+        if 0.0 < ts < t1:
+            pe = p - 0.5 * v * v / u
+            if pe > p_hi:
+                p_hi = pe
+            if pe < p_lo:
+                p_lo = pe
+            if t0 < ts:
+                if pe > q_hi:
+                    q_hi = pe
+                if pe < q_lo:
+                    q_lo = pe
+    w_hi, w_lo = (va, vb) if va >= vb else (vb, va)
+    v_hi = w_hi if w_hi > v else v
+    v_lo = w_lo if w_lo < v else v
+    return p_hi, p_lo, v_hi, v_lo, q_hi, w_lo, w_hi, vb, va, q_lo
+
+
 class DeadmanCheck:
     """Is holding u from x for the loss timeout, then Hold braking to rest, inside the safe box?
 
-    ``loss_timeout`` is COM_OF_LOSS_T as set on the vehicle (s); the flown duration is
-    ``hold.fly_time(loss_timeout)``. Build once (tables: some ms); :meth:`safe` and :meth:`margin`
+    ``loss_timeout`` is COM_OF_LOSS_T as set on the vehicle (s); the flown duration is anywhere in
+    ``hold.fly_window(loss_timeout)``. Build once (tables: some ms); :meth:`safe` and :meth:`margin`
     are plain-float and allocation-free.
     """
 
@@ -288,7 +329,7 @@ class DeadmanCheck:
         self.cert = cert
         self.hold = hold
         self.loss_timeout = float(loss_timeout)
-        self.fly_time = hold.fly_time(self.loss_timeout)
+        self.fly_window = hold.fly_window(self.loss_timeout)
         hu, hl = _box_of(cert)
         self._hu, self._hl = hu, hl
         # Largest entry speed inside the box: |v_i| <= max(1/hu, -1/hl).
@@ -351,70 +392,70 @@ class DeadmanCheck:
         nrm = math.hypot(un, ue)
         if nrm > L:
             un, ue = un * L / nrm, ue * L / nrm
-        T = self.fly_time
+        T0, T = self.fly_window
         hu, hl = self._hu, self._hl
-        # fly phase, north
-        vn1 = vn + un * T
-        pn1 = pn + (vn + 0.5 * un * T) * T
-        p_hi, p_lo = (pn, pn1) if pn >= pn1 else (pn1, pn)
-        if un != 0.0:
-            ts = -vn / un
-            if 0.0 < ts < T:
-                pex = pn - 0.5 * vn * vn / un
-                if pex > p_hi:
-                    p_hi = pex
-                elif pex < p_lo:
-                    p_lo = pex
-        v_hi, v_lo = (vn, vn1) if vn >= vn1 else (vn1, vn)
-        m = min(1.0 - hu[0] * p_hi, 1.0 - hl[0] * p_lo, 1.0 - hu[1] * v_hi, 1.0 - hl[1] * v_lo)
-        # fly phase, east
-        ve1 = ve + ue * T
-        pe1 = pe + (ve + 0.5 * ue * T) * T
-        p_hi, p_lo = (pe, pe1) if pe >= pe1 else (pe1, pe)
-        if ue != 0.0:
-            ts = -ve / ue
-            if 0.0 < ts < T:
-                pex = pe - 0.5 * ve * ve / ue
-                if pex > p_hi:
-                    p_hi = pex
-                elif pex < p_lo:
-                    p_lo = pex
-        v_hi, v_lo = (ve, ve1) if ve >= ve1 else (ve1, ve)
-        m = min(m, 1.0 - hu[2] * p_hi, 1.0 - hl[2] * p_lo, 1.0 - hu[3] * v_hi, 1.0 - hl[3] * v_lo)
-        # hold phase: p = p1 + v1 Dn, v = v1 Vn, Dn in [gmin, gmax], Vn in [vmin, vmax] at c
-        idx = math.hypot(vn1, ve1) * self._inv2b * self._inv_dc
+        # Fly phase over [0, T] (covers every shorter flight); entry ranges over [T0, T].
+        fn = _axis(pn, vn, un, T0, T)
+        fe = _axis(pe, ve, ue, T0, T)
+        m = min(1.0 - hu[0] * fn[0], 1.0 - hl[0] * fn[1], 1.0 - hu[1] * fn[2], 1.0 - hl[1] * fn[3],
+                1.0 - hu[2] * fe[0], 1.0 - hl[2] * fe[1], 1.0 - hu[3] * fe[2], 1.0 - hl[3] * fe[3])
+        # Entry speed over the window: max at an end (convex); min by projection onto the segment.
+        vn0, vn1, ve0, ve1 = fn[8], fn[7], fe[8], fe[7]
+        s_hi = math.hypot(vn1, ve1)
+        s_0 = math.hypot(vn0, ve0)
+        if s_0 > s_hi:
+            s_hi = s_0
+        dn, de = vn1 - vn0, ve1 - ve0
+        dd = dn * dn + de * de
+        lam = -(vn0 * dn + ve0 * de) / dd if dd > 0.0 else 0.0
+        lam = 0.0 if lam < 0.0 else (1.0 if lam > 1.0 else lam)
+        s_lo = math.hypot(vn0 + lam * dn, ve0 + lam * de)
+        k = self._inv2b * self._inv_dc
+        hi = self._lookup(s_hi * k)
+        if hi is None:  # entry speed outside the box: the fly phase has already failed
+            return m if m < 0.0 else -math.inf
+        lo = self._lookup(s_lo * k)
+        if lo is None:  # pragma: no cover  (s_lo <= s_hi)
+            return -math.inf
+        # g+ and vn+ convex in c: max over [c_lo, c_hi] at an end; g-, vn- concave: min at an end.
+        gmax = hi[0] if hi[0] > lo[0] else lo[0]
+        gmin = hi[1] if hi[1] < lo[1] else lo[1]
+        vmx = hi[2] if hi[2] > lo[2] else lo[2]
+        vmn = hi[3] if hi[3] < lo[3] else lo[3]
+        for ip, f in ((0, fn), (2, fe)):
+            # Hold phase on this axis: p = p1 + v1 Dn, v = v1 Vn, each factor in an interval.
+            w_hi, w_lo = f[6], f[5]
+            c1, c2, c3, c4 = w_lo * gmax, w_hi * gmax, w_lo * gmin, w_hi * gmin
+            d1, d2, d3, d4 = w_lo * vmx, w_hi * vmx, w_lo * vmn, w_hi * vmn
+            m = min(m, 1.0 - hu[ip] * (f[4] + max(c1, c2, c3, c4)),
+                    1.0 - hl[ip] * (f[9] + min(c1, c2, c3, c4)),
+                    1.0 - hu[ip + 1] * max(d1, d2, d3, d4),
+                    1.0 - hl[ip + 1] * min(d1, d2, d3, d4))
+        return m
+
+    def _lookup(self, idx: float) -> tuple[float, float, float, float] | None:
+        """(g+, g-, vn+, vn-) at c = idx * dc by chord interpolation; None beyond the table."""
         j = int(idx)
         if j > self._last:
-            if idx > self._last + 1:  # entry speed outside the box: the fly phase already failed
-                return m if m < 0.0 else -math.inf
+            if idx > self._last + 1:
+                return None
             j = self._last
         w = idx - j
         g1, dg1, g0, dg0, w1, dw1, w0, dw0 = self._rows[j]
-        gmax = g1 + w * dg1
-        gmin = g0 + w * dg0
-        vmx = w1 + w * dw1
-        vmn = w0 + w * dw0
-        if vn1 >= 0.0:
-            ph, pl, vh, vl = pn1 + vn1 * gmax, pn1 + vn1 * gmin, vn1 * vmx, vn1 * vmn
-        else:
-            ph, pl, vh, vl = pn1 + vn1 * gmin, pn1 + vn1 * gmax, vn1 * vmn, vn1 * vmx
-        m = min(m, 1.0 - hu[0] * ph, 1.0 - hl[0] * pl, 1.0 - hu[1] * vh, 1.0 - hl[1] * vl)
-        if ve1 >= 0.0:
-            ph, pl, vh, vl = pe1 + ve1 * gmax, pe1 + ve1 * gmin, ve1 * vmx, ve1 * vmn
-        else:
-            ph, pl, vh, vl = pe1 + ve1 * gmin, pe1 + ve1 * gmax, ve1 * vmn, ve1 * vmx
-        return min(m, 1.0 - hu[2] * ph, 1.0 - hl[2] * pl, 1.0 - hu[3] * vh, 1.0 - hl[3] * vl)
+        return g1 + w * dg1, g0 + w * dg0, w1 + w * dw1, w0 + w * dw0
 
     # ------------------------------------------------------------------ diagnostics (not hot)
 
-    def trajectory(self, x: Vec, u: Vec, hold_seconds: float = 40.0) -> Array:
-        """The sim's tick-by-tick trajectory (fly, then Hold), rows [t, p_n, v_n, p_e, v_e, a_n, a_e]
-        where (a_n, a_e) is the acceleration held over the tick that starts at t. For diagnostics."""
+    def trajectory(self, x: Vec, u: Vec, hold_seconds: float = 40.0,
+                   fly_ticks: int | None = None) -> Array:
+        """The sim's tick-by-tick trajectory (fly ``fly_ticks`` ticks, default the longest flight of
+        the window, then Hold), rows [t, p_n, v_n, p_e, v_e, a_n, a_e] where (a_n, a_e) is the
+        acceleration held over the tick that starts at t. For diagnostics."""
         pn, vn, pe, ve = (float(v) for v in x)
         un, ue = (float(v) for v in u)
         hm = self.hold
         h, L = hm.period, hm.accel_limit
-        n_fly = round(self.fly_time / h)
+        n_fly = math.floor(self.fly_window[1] / h + 1e-6) if fly_ticks is None else fly_ticks
         n_hold = math.ceil(hold_seconds / h)
         out = np.empty((n_fly + n_hold + 1, 7))
         tn = te = 0.0
@@ -436,12 +477,13 @@ class DeadmanCheck:
             pe, ve = pe + h * ve + 0.5 * h * h * ae, ve + h * ae
         return out
 
-    def first_unsafe_time(self, x: Vec, u: Vec, hold_seconds: float = 40.0) -> float | None:
+    def first_unsafe_time(self, x: Vec, u: Vec, hold_seconds: float = 40.0,
+                          fly_ticks: int | None = None) -> float | None:
         """Start time (s after u starts) of the first tick during which the box is left, or None.
 
         Simulates the sim's tick equations (:meth:`trajectory`); within a tick the exact position
         extremum is included. Resolution: one tick. Independent of the tables (a cross-check)."""
-        tr = self.trajectory(x, u, hold_seconds)
+        tr = self.trajectory(x, u, hold_seconds, fly_ticks)
         h = self.hold.period
         hu, hl = self._hu, self._hl
         for t, pn, vn, pe, ve, an, ae in tr.tolist():

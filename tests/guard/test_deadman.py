@@ -43,6 +43,19 @@ def sim_flight(x: list[float], u: list[float], loss_timeout: float, hold_s: floa
     return np.array(rows)
 
 
+def hold_from(x: list[float], hold_s: float = 30.0) -> np.ndarray:
+    """The sim's Hold from state x (VehicleCore armed in AUTO.LOITER), rows as :func:`sim_flight`."""
+    core = VehicleCore(CoreConfig(initial=PhysicsState(x=(x[0], x[1], x[2], x[3]))))
+    core.arm(True)
+    assert core.mode is Mode.AUTO_LOITER
+    rows = [(*x, 0.0, 0.0)]
+    for _ in range(round(hold_s * core.rate)):
+        s = core.step()
+        rows.append((*s.x, *s.a_applied))
+    return np.array(rows)
+
+
+
 def sim_excursion(rows: np.ndarray, h: float = 0.01) -> float:
     """max over the continuous trajectory of max(|p|/100, |v|/3) (exact within each ZOH step)."""
     worst = float(np.max(np.abs(rows[:, [0, 2]]) / BOX_P))
@@ -84,7 +97,8 @@ def test_fly_time_is_the_cores_failsafe_timing(T: float) -> None:
             break
         ticks += 1
     # the step on which the failsafe fired was already flown in Hold
-    assert ticks * 0.01 == pytest.approx(HoldModel().fly_time(T), abs=1e-12)
+    lo, hi = HoldModel().fly_window(T)
+    assert lo < ticks * 0.01 <= hi
 
 
 def test_from_params_and_bad_values() -> None:
@@ -146,7 +160,7 @@ def test_safe_implies_the_real_sim_stays_in_the_box(x: tuple[float, ...], u: tup
         assert sim_excursion(sim_flight(list(x), list(u), T)) <= 1.0
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(direction=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)),
        u=INPUTS, T=st.sampled_from([0.3, 1.0]))
 def test_soundness_at_the_boundary(direction: tuple[float, ...], u: tuple[float, float], T: float) -> None:
@@ -162,6 +176,10 @@ def test_soundness_at_the_boundary(direction: tuple[float, ...], u: tuple[float,
     x = (lo * ray).tolist()
     assert d.safe(x, u)
     assert sim_excursion(sim_flight(x, list(u), T)) <= 1.0
+    for tau in d.fly_window:  # the flight may also end anywhere in the window (arrival-instant sims)
+        entry = [x[0] + x[1] * tau + 0.5 * u[0] * tau * tau, x[1] + u[0] * tau,
+                 x[2] + x[3] * tau + 0.5 * u[1] * tau * tau, x[3] + u[1] * tau]
+        assert sim_excursion(hold_from(entry)) <= 1.0
 
 
 def test_margin_agrees_with_the_sims_excursion_and_is_tight() -> None:
@@ -256,3 +274,22 @@ def test_kill_at_random_instants_keeps_the_truth_in_the_box(agent_name: str | No
         x, u, fallback_unsafe = _gated_flight_until_kill(agent_name, kill, 1000 + i, T)
         assert fallback_unsafe == 0
         assert sim_excursion(sim_flight(x, u, T, hold_s=20.0)) <= 1.0
+
+
+@settings(max_examples=80, deadline=None)
+@given(x=STATES, u=INPUTS, T=st.sampled_from([0.3, 1.0]), frac=st.floats(0.0, 1.0))
+def test_sound_for_any_flight_in_the_window(x: tuple[float, ...], u: tuple[float, float], T: float,
+                                            frac: float) -> None:
+    """A setpoint applied at its arrival instant is flown for some tau in (T, T + h], not a whole
+    number of ticks: exact ZOH for tau, then the sim's Hold from the tick it fires at."""
+    d = CHECKS[T]
+    if not d.safe(x, u):
+        return
+    lo, hi = d.fly_window
+    tau = lo + frac * (hi - lo)
+    ts = np.linspace(0.0, tau, 400)
+    fly = np.array([[x[0] + x[1] * t + 0.5 * u[0] * t * t, x[1] + u[0] * t,
+                     x[2] + x[3] * t + 0.5 * u[1] * t * t, x[3] + u[1] * t] for t in ts])
+    assert float(np.max(np.abs(fly[:, [0, 2]]) / BOX_P)) <= 1.0
+    assert float(np.max(np.abs(fly[:, [1, 3]]) / BOX_V)) <= 1.0
+    assert sim_excursion(hold_from(fly[-1].tolist())) <= 1.0

@@ -23,7 +23,9 @@ x = [p_n, v_n, p_e, v_e] (DESIGN.md), x is the state at the instant u starts act
    p_t = p1 + v1 |v1| / (2 MPC_ACC_HOR); at every physics tick the demand is
    a = SIM_HOLD_KP (p_t - p) - SIM_HOLD_KD v per axis, tilt-saturated as a 2-vector, held over the
    tick (exact ZOH). No jerk limit, no lag (the sim's optional actuator lag and wind are
-   disturbances, outside the model the certificate covers too).
+   disturbances, outside the model the certificate covers too). The sim flies the same horizontal
+   law in POSCTL and AUTO.LAND, so this holds for COM_OBL_RC_ACT = 0, 4 or 5 (Position, Land,
+   Hold); the engagement must check that the vehicle's loss action is one of them.
 
    Reduction to one scalar. p1 - p_t and v1 are both parallel to d = v1/|v1|, the per-axis loop is
    the same linear map on every axis and norm saturation preserves direction, so the whole Hold
@@ -280,46 +282,19 @@ def _box_of(cert: Certificate) -> tuple[list[float], list[float]]:
     return hu, hl
 
 
-def _axis(p: float, v: float, u: float, t0: float, t1: float) -> tuple[float, ...]:
-    """Exact ranges of one axis under p'' = u from (p, v) (II.9), as the tuple
-    (p_hi, p_lo, v_hi, v_lo,  p1_hi, w_lo, w_hi, v(t1), v(t0), p1_lo):
-    the first four over the whole flight [0, t1]; p1 and w = v1 over the entry window [t0, t1]."""
-    pa = p + (v + 0.5 * u * t0) * t0
-    pb = p + (v + 0.5 * u * t1) * t1
-    va = v + u * t0
-    vb = v + u * t1
-    q_hi, q_lo = (pa, pb) if pa >= pb else (pb, pa)
-    p_hi = q_hi if q_hi > p else p
-    p_lo = q_lo if q_lo < p else p
-    if u != 0.0:
-        ts = -v / u
-        if 0.0 < ts < t1:
-            pe = p - 0.5 * v * v / u
-            if pe > p_hi:
-                p_hi = pe
-            if pe < p_lo:
-                p_lo = pe
-            if t0 < ts:
-                if pe > q_hi:
-                    q_hi = pe
-                if pe < q_lo:
-                    q_lo = pe
-    w_hi, w_lo = (va, vb) if va >= vb else (vb, va)
-    v_hi = w_hi if w_hi > v else v
-    v_lo = w_lo if w_lo < v else v
-    return p_hi, p_lo, v_hi, v_lo, q_hi, w_lo, w_hi, vb, va, q_lo
-
 
 class DeadmanCheck:
     """Is holding u from x for the loss timeout, then Hold braking to rest, inside the safe box?
 
     ``loss_timeout`` is COM_OF_LOSS_T as set on the vehicle (s); the flown duration is anywhere in
-    ``hold.fly_window(loss_timeout)``. Build once (tables: some ms); :meth:`safe` and :meth:`margin`
-    are plain-float and allocation-free.
+    ``hold.fly_window(loss_timeout)`` unless ``fly_window`` = (lo, hi) is given (e.g. (tau, tau) with
+    tau = (floor((T + 1e-9) / h) + 1) h for the exact check of a sim that applies setpoints from the
+    tick they arrived in, as main's sim does today; lockstep). Build once (tables: ~0.1 s);
+    :meth:`safe` and :meth:`margin` are plain-float and allocation-free.
     """
 
     def __init__(self, cert: Certificate, loss_timeout: float, hold: HoldModel | None = None,
-                 *, n_grid: int = 1025) -> None:
+                 *, n_grid: int = 1025, fly_window: tuple[float, float] | None = None) -> None:
         hold = HoldModel() if hold is None else hold
         if isinstance(loss_timeout, bool) or not isinstance(loss_timeout, int | float) \
                 or not math.isfinite(loss_timeout) or loss_timeout < 0:
@@ -329,7 +304,11 @@ class DeadmanCheck:
         self.cert = cert
         self.hold = hold
         self.loss_timeout = float(loss_timeout)
-        self.fly_window = hold.fly_window(self.loss_timeout)
+        win = hold.fly_window(self.loss_timeout) if fly_window is None else fly_window
+        lo_w, hi_w = (float(v) for v in win)
+        if not (math.isfinite(lo_w) and math.isfinite(hi_w) and 0.0 <= lo_w <= hi_w):
+            raise ValueError(f"fly_window must be 0 <= lo <= hi, finite, got {fly_window!r}")
+        self.fly_window = (lo_w, hi_w)
         hu, hl = _box_of(cert)
         self._hu, self._hl = hu, hl
         # Largest entry speed inside the box: |v_i| <= max(1/hu, -1/hl).
@@ -351,6 +330,7 @@ class DeadmanCheck:
             )
         self._tables = t
         self._inv_dc = 1.0 / t.dc
+        self._k = self._inv2b * self._inv_dc
         self._last = n_grid - 2
         rows = []
         for j in range(n_grid - 1):
@@ -393,56 +373,112 @@ class DeadmanCheck:
         if nrm > L:
             un, ue = un * L / nrm, ue * L / nrm
         T0, T = self.fly_window
-        hu, hl = self._hu, self._hl
-        # Fly phase over [0, T] (covers every shorter flight); entry ranges over [T0, T].
-        fn = _axis(pn, vn, un, T0, T)
-        fe = _axis(pe, ve, ue, T0, T)
-        m = min(1.0 - hu[0] * fn[0], 1.0 - hl[0] * fn[1], 1.0 - hu[1] * fn[2], 1.0 - hl[1] * fn[3],
-                1.0 - hu[2] * fe[0], 1.0 - hl[2] * fe[1], 1.0 - hu[3] * fe[2], 1.0 - hl[3] * fe[3])
+        hu0, hu1, hu2, hu3 = self._hu
+        hl0, hl1, hl2, hl3 = self._hl
+        # axis n: fly phase over [0, T] (covers every shorter flight), entry ranges over [T0, T]
+        pa = pn + (vn + 0.5 * un * T0) * T0
+        pb = pn + (vn + 0.5 * un * T) * T
+        van = vn + un * T0
+        vbn = vn + un * T
+        qn_hi, qn_lo = (pa, pb) if pa >= pb else (pb, pa)
+        p_hi = qn_hi if qn_hi > pn else pn
+        p_lo = qn_lo if qn_lo < pn else pn
+        if un != 0.0:
+            ts = -vn / un
+            if 0.0 < ts < T:
+                pe_ = pn - 0.5 * vn * vn / un
+                if pe_ > p_hi:
+                    p_hi = pe_
+                if pe_ < p_lo:
+                    p_lo = pe_
+                if ts > T0:
+                    if pe_ > qn_hi:
+                        qn_hi = pe_
+                    if pe_ < qn_lo:
+                        qn_lo = pe_
+        wn_hi, wn_lo = (van, vbn) if van >= vbn else (vbn, van)
+        v_hi = wn_hi if wn_hi > vn else vn
+        v_lo = wn_lo if wn_lo < vn else vn
+        mn = min(1.0 - hu0 * p_hi, 1.0 - hl0 * p_lo, 1.0 - hu1 * v_hi, 1.0 - hl1 * v_lo)
+        # axis e: fly phase over [0, T] (covers every shorter flight), entry ranges over [T0, T]
+        pa = pe + (ve + 0.5 * ue * T0) * T0
+        pb = pe + (ve + 0.5 * ue * T) * T
+        vae = ve + ue * T0
+        vbe = ve + ue * T
+        qe_hi, qe_lo = (pa, pb) if pa >= pb else (pb, pa)
+        p_hi = qe_hi if qe_hi > pe else pe
+        p_lo = qe_lo if qe_lo < pe else pe
+        if ue != 0.0:
+            ts = -ve / ue
+            if 0.0 < ts < T:
+                pe_ = pe - 0.5 * ve * ve / ue
+                if pe_ > p_hi:
+                    p_hi = pe_
+                if pe_ < p_lo:
+                    p_lo = pe_
+                if ts > T0:
+                    if pe_ > qe_hi:
+                        qe_hi = pe_
+                    if pe_ < qe_lo:
+                        qe_lo = pe_
+        we_hi, we_lo = (vae, vbe) if vae >= vbe else (vbe, vae)
+        v_hi = we_hi if we_hi > ve else ve
+        v_lo = we_lo if we_lo < ve else ve
+        me = min(1.0 - hu2 * p_hi, 1.0 - hl2 * p_lo, 1.0 - hu3 * v_hi, 1.0 - hl3 * v_lo)
+        m = mn if mn < me else me
         # Entry speed over the window: max at an end (convex); min by projection onto the segment.
-        vn0, vn1, ve0, ve1 = fn[8], fn[7], fe[8], fe[7]
-        s_hi = math.hypot(vn1, ve1)
-        s_0 = math.hypot(vn0, ve0)
+        s_hi = math.hypot(vbn, vbe)
+        s_0 = math.hypot(van, vae)
         if s_0 > s_hi:
             s_hi = s_0
-        dn, de = vn1 - vn0, ve1 - ve0
+        dn, de = vbn - van, vbe - vae
         dd = dn * dn + de * de
-        lam = -(vn0 * dn + ve0 * de) / dd if dd > 0.0 else 0.0
+        lam = -(van * dn + vae * de) / dd if dd > 0.0 else 0.0
         lam = 0.0 if lam < 0.0 else (1.0 if lam > 1.0 else lam)
-        s_lo = math.hypot(vn0 + lam * dn, ve0 + lam * de)
-        k = self._inv2b * self._inv_dc
-        hi = self._lookup(s_hi * k)
-        if hi is None:  # entry speed outside the box: the fly phase has already failed
-            return m if m < 0.0 else -math.inf
-        lo = self._lookup(s_lo * k)
-        if lo is None:  # pragma: no cover  (s_lo <= s_hi)
-            return -math.inf
-        # g+ and vn+ convex in c: max over [c_lo, c_hi] at an end; g-, vn- concave: min at an end.
-        gmax = hi[0] if hi[0] > lo[0] else lo[0]
-        gmin = hi[1] if hi[1] < lo[1] else lo[1]
-        vmx = hi[2] if hi[2] > lo[2] else lo[2]
-        vmn = hi[3] if hi[3] < lo[3] else lo[3]
-        for ip, f in ((0, fn), (2, fe)):
-            # Hold phase on this axis: p = p1 + v1 Dn, v = v1 Vn, each factor in an interval.
-            w_hi, w_lo = f[6], f[5]
-            c1, c2, c3, c4 = w_lo * gmax, w_hi * gmax, w_lo * gmin, w_hi * gmin
-            d1, d2, d3, d4 = w_lo * vmx, w_hi * vmx, w_lo * vmn, w_hi * vmn
-            m = min(m, 1.0 - hu[ip] * (f[4] + max(c1, c2, c3, c4)),
-                    1.0 - hl[ip] * (f[9] + min(c1, c2, c3, c4)),
-                    1.0 - hu[ip + 1] * max(d1, d2, d3, d4),
-                    1.0 - hl[ip + 1] * min(d1, d2, d3, d4))
-        return m
-
-    def _lookup(self, idx: float) -> tuple[float, float, float, float] | None:
-        """(g+, g-, vn+, vn-) at c = idx * dc by chord interpolation; None beyond the table."""
+        s_lo = math.hypot(van + lam * dn, vae + lam * de)
+        k = self._k
+        last = self._last
+        rows = self._rows
+        # (g+, g-, vn+, vn-) at c_hi and c_lo by chord interpolation (conservative: convexity).
+        idx = s_hi * k
         j = int(idx)
-        if j > self._last:
-            if idx > self._last + 1:
-                return None
-            j = self._last
+        if j > last:
+            if idx > last + 1:
+                return m if m < 0.0 else -math.inf  # entry speed outside the box: fly phase failed
+            j = last
         w = idx - j
-        g1, dg1, g0, dg0, w1, dw1, w0, dw0 = self._rows[j]
-        return g1 + w * dg1, g0 + w * dg0, w1 + w * dw1, w0 + w * dw0
+        g1, dg1, g0, dg0, w1, dw1, w0, dw0 = rows[j]
+        gmax, gmin, vmx, vmn = g1 + w * dg1, g0 + w * dg0, w1 + w * dw1, w0 + w * dw0
+        idx = s_lo * k
+        j = int(idx)
+        if j > last:
+            if idx > last + 1:
+                return -math.inf  # pragma: no cover  (s_lo <= s_hi)
+            j = last
+        w = idx - j
+        g1, dg1, g0, dg0, w1, dw1, w0, dw0 = rows[j]
+        lgmax, lgmin, lvmx, lvmn = g1 + w * dg1, g0 + w * dg0, w1 + w * dw1, w0 + w * dw0
+        # g+, vn+ convex in c: max over [c_lo, c_hi] at an end; g-, vn- concave: min at an end.
+        if lgmax > gmax:
+            gmax = lgmax
+        if lgmin < gmin:
+            gmin = lgmin
+        if lvmx > vmx:
+            vmx = lvmx
+        if lvmn < vmn:
+            vmn = lvmn
+        # Hold phase per axis: p = p1 + v1 Dn, v = v1 Vn, each factor in an interval (corners).
+        c1, c2, c3, c4 = wn_lo * gmax, wn_hi * gmax, wn_lo * gmin, wn_hi * gmin
+        d1, d2, d3, d4 = wn_lo * vmx, wn_hi * vmx, wn_lo * vmn, wn_hi * vmn
+        mn = min(mn, 1.0 - hu0 * (qn_hi + max(c1, c2, c3, c4)),
+                 1.0 - hl0 * (qn_lo + min(c1, c2, c3, c4)),
+                 1.0 - hu1 * max(d1, d2, d3, d4), 1.0 - hl1 * min(d1, d2, d3, d4))
+        c1, c2, c3, c4 = we_lo * gmax, we_hi * gmax, we_lo * gmin, we_hi * gmin
+        d1, d2, d3, d4 = we_lo * vmx, we_hi * vmx, we_lo * vmn, we_hi * vmn
+        me = min(me, 1.0 - hu2 * (qe_hi + max(c1, c2, c3, c4)),
+                 1.0 - hl2 * (qe_lo + min(c1, c2, c3, c4)),
+                 1.0 - hu3 * max(d1, d2, d3, d4), 1.0 - hl3 * min(d1, d2, d3, d4))
+        return mn if mn < me else me
 
     # ------------------------------------------------------------------ diagnostics (not hot)
 

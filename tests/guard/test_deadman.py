@@ -293,3 +293,27 @@ def test_sound_for_any_flight_in_the_window(x: tuple[float, ...], u: tuple[float
     assert float(np.max(np.abs(fly[:, [0, 2]]) / BOX_P)) <= 1.0
     assert float(np.max(np.abs(fly[:, [1, 3]]) / BOX_V)) <= 1.0
     assert sim_excursion(hold_from(fly[-1].tolist())) <= 1.0
+
+
+def test_exact_window_is_tighter_and_bad_windows_refused() -> None:
+    exact = DeadmanCheck(CERT, 0.3, fly_window=(0.31, 0.31))
+    d = CHECKS[0.3]
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        x = rng.uniform([-100, -3, -100, -3], [100, 3, 100, 3]).tolist()
+        u = rng.uniform(-2, 2, 2).tolist()
+        assert exact.margin(x, u) >= d.margin(x, u) - 1e-12
+    for bad in [(0.4, 0.3), (-1.0, 0.3), (0.3, math.inf)]:
+        with pytest.raises(ValueError, match="fly_window"):
+            DeadmanCheck(CERT, 0.3, fly_window=bad)
+
+
+@pytest.mark.parametrize("T", [0.3, 1.0])
+def test_the_certified_fallback_is_dead_man_safe_on_the_boundary_of_S(T: float) -> None:
+    """A property of the shipped certificate the guard relies on (it logs and counts violations)."""
+    L = np.linalg.cholesky(CERT.Q)
+    z = np.random.default_rng(9).standard_normal((3000, 4))
+    X = np.sqrt(CERT.c1) * (z / np.linalg.norm(z, axis=1, keepdims=True)) @ L.T
+    U = np.clip(X @ CERT.K.T, CERT.input_box.lower, CERT.input_box.upper)
+    d = CHECKS[T]
+    assert all(d.safe(x, u) for x, u in zip(X.tolist(), U.tolist(), strict=True))

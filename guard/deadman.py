@@ -56,7 +56,15 @@ be bounded to tabulate the braking). Anything else raises ValueError. The shippe
 is |p| <= 100, |v| <= 3.
 
 Margin: ``margin(x, u) = min over rows and over the trajectory of 1 - a_i' x(t)``; ``safe`` is
-``margin > EPS_MARGIN``. Non-finite input is unsafe.
+``margin > eps`` (default EPS_MARGIN = 1e-9, float rounding). For a *measured* x carried as float32
+(LOCAL_POSITION_NED) use eps = 1e-6: one float32 ulp of |p| <= 100, |v| <= 3 moves the trajectory
+by < 2e-5 m and < 1e-6 m/s, i.e. < 1e-6 in H-row units for the shipped box. Non-finite input is
+unsafe.
+
+Use in the guard (sketch): build once at engagement from the echoed COM_OF_LOSS_T and the Hold
+parameters (``HoldModel.from_params``); in Algorithm 1, after the safety monitor (line 8) and
+before the OP (line 11), reject u_ai with ``not safe(x, u_ai)`` (x = the state at the application
+instant); on every fallback, log and count ``not safe(x, u_s)``.
 """
 
 from __future__ import annotations
@@ -294,13 +302,17 @@ class DeadmanCheck:
     """
 
     def __init__(self, cert: Certificate, loss_timeout: float, hold: HoldModel | None = None,
-                 *, n_grid: int = 1025, fly_window: tuple[float, float] | None = None) -> None:
+                 *, n_grid: int = 1025, fly_window: tuple[float, float] | None = None,
+                 eps: float = EPS_MARGIN) -> None:
         hold = HoldModel() if hold is None else hold
         if isinstance(loss_timeout, bool) or not isinstance(loss_timeout, int | float) \
                 or not math.isfinite(loss_timeout) or loss_timeout < 0:
             raise ValueError(f"loss_timeout must be a finite number >= 0, got {loss_timeout!r}")
         if n_grid < 3:
             raise ValueError("n_grid must be at least 3")
+        if not (math.isfinite(eps) and eps >= 0.0):
+            raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
+        self.eps = float(eps)
         self.cert = cert
         self.hold = hold
         self.loss_timeout = float(loss_timeout)
@@ -346,8 +358,8 @@ class DeadmanCheck:
     # ------------------------------------------------------------------ hot path
 
     def safe(self, x: Vec, u: Vec) -> bool:
-        """True iff the dead-man trajectory from x under u stays in the box (margin > EPS_MARGIN)."""
-        return self.margin(x, u) > EPS_MARGIN
+        """True iff the dead-man trajectory from x under u stays in the box (margin > eps)."""
+        return self.margin(x, u) > self.eps
 
     def margin(self, x: Vec, u: Vec) -> float:
         """min over the trajectory and the H rows of 1 - a_i' x(t) (a lower bound; -inf if unusable).

@@ -123,6 +123,10 @@ def test_unsupported_safe_sets_and_inputs_fail_closed() -> None:
         DeadmanCheck(with_changes(CERT, **{"safe_set.H": np.delete(CERT.H, 5, axis=0)}), 0.3)
     with pytest.raises(ValueError, match="loss_timeout"):
         DeadmanCheck(CERT, math.nan)
+    with pytest.raises(ValueError, match="eps"):
+        DeadmanCheck(CERT, 0.3, eps=-1.0)
+    loose = DeadmanCheck(CERT, 0.3, eps=1e-6)  # float32 telemetry
+    assert CHECKS[0.3].safe([99.99995, 0, 0, 0], [0, 0]) and not loose.safe([99.99995, 0, 0, 0], [0, 0])
     d = CHECKS[0.3]
     bad: list[tuple[Any, Any]] = [([math.nan, 0, 0, 0], [0, 0]), ([0, 0, 0, 0], [math.inf, 0]), ([0, 0, 0], [0, 0]),
                  ("abcd", [0, 0]), (None, None), ([1e308, 1e308, 0, 0], [0, 0])]

@@ -245,7 +245,13 @@ def _build_tables(hold: HoldModel, c_max: float, n_grid: int) -> _Tables:
     # Rounding of the table itself: widen by a relative hair (it is an upper bound, never tight).
     pad = 1e-12 * (1.0 + np.abs(c))
     dc = float(c[1] - c[0])
-    return _Tables(dc, dmax + pad, dmin - pad, vmax + pad, vmin - pad, amax + pad)
+    out = _Tables(dc, dmax + pad, dmin - pad, vmax + pad, vmin - pad, amax + pad)
+    # The hot path's corner shortcut needs these signs (true by construction: t = 0 is included,
+    # Vn(0) = 1 and the tail bound is two-sided).
+    if not (np.all(out.gmin <= 0.0) and np.all(out.gmax >= 0.0) and np.all(out.vmin < 0.0)
+            and np.all(out.vmax > 0.0) and np.all(np.isfinite(out.gmax))):
+        raise ConfigError("hold model: braking tables are degenerate")  # pragma: no cover
+    return out
 
 
 # ------------------------------------------------------------------------------ the check
@@ -479,17 +485,41 @@ class DeadmanCheck:
             vmx = lvmx
         if lvmn < vmn:
             vmn = lvmn
-        # Hold phase per axis: p = p1 + v1 Dn, v = v1 Vn, each factor in an interval (corners).
-        c1, c2, c3, c4 = wn_lo * gmax, wn_hi * gmax, wn_lo * gmin, wn_hi * gmin
-        d1, d2, d3, d4 = wn_lo * vmx, wn_hi * vmx, wn_lo * vmn, wn_hi * vmn
-        mn = min(mn, 1.0 - hu0 * (qn_hi + max(c1, c2, c3, c4)),
-                 1.0 - hl0 * (qn_lo + min(c1, c2, c3, c4)),
-                 1.0 - hu1 * max(d1, d2, d3, d4), 1.0 - hl1 * min(d1, d2, d3, d4))
-        c1, c2, c3, c4 = we_lo * gmax, we_hi * gmax, we_lo * gmin, we_hi * gmin
-        d1, d2, d3, d4 = we_lo * vmx, we_hi * vmx, we_lo * vmn, we_hi * vmn
-        me = min(me, 1.0 - hu2 * (qe_hi + max(c1, c2, c3, c4)),
-                 1.0 - hl2 * (qe_lo + min(c1, c2, c3, c4)),
-                 1.0 - hu3 * max(d1, d2, d3, d4), 1.0 - hl3 * min(d1, d2, d3, d4))
+        # Hold phase per axis: p = p1 + v1 Dn, v = v1 Vn, each factor in an interval. As
+        # g- <= 0 <= g+ and vn- < 0 < vn+ (tables), of the four corner products the largest is
+        # max(w_hi g+, w_lo g-) and the smallest min(w_lo g+, w_hi g-) (the same for Vn).
+        c1, c2 = wn_hi * gmax, wn_lo * gmin
+        c3, c4 = wn_lo * gmax, wn_hi * gmin
+        d1, d2 = wn_hi * vmx, wn_lo * vmn
+        d3, d4 = wn_lo * vmx, wn_hi * vmn
+        r = 1.0 - hu0 * (qn_hi + (c1 if c1 > c2 else c2))
+        if r < mn:
+            mn = r
+        r = 1.0 - hl0 * (qn_lo + (c3 if c3 < c4 else c4))
+        if r < mn:
+            mn = r
+        r = 1.0 - hu1 * (d1 if d1 > d2 else d2)
+        if r < mn:
+            mn = r
+        r = 1.0 - hl1 * (d3 if d3 < d4 else d4)
+        if r < mn:
+            mn = r
+        c1, c2 = we_hi * gmax, we_lo * gmin
+        c3, c4 = we_lo * gmax, we_hi * gmin
+        d1, d2 = we_hi * vmx, we_lo * vmn
+        d3, d4 = we_lo * vmx, we_hi * vmn
+        r = 1.0 - hu2 * (qe_hi + (c1 if c1 > c2 else c2))
+        if r < me:
+            me = r
+        r = 1.0 - hl2 * (qe_lo + (c3 if c3 < c4 else c4))
+        if r < me:
+            me = r
+        r = 1.0 - hu3 * (d1 if d1 > d2 else d2)
+        if r < me:
+            me = r
+        r = 1.0 - hl3 * (d3 if d3 < d4 else d4)
+        if r < me:
+            me = r
         return mn if mn < me else me
 
     # ------------------------------------------------------------------ diagnostics (not hot)

@@ -25,11 +25,22 @@ CHECKS = {T: DeadmanCheck(CERT, T) for T in (0.3, 1.0)}
 BOX_P, BOX_V = 100.0, 3.0
 
 
-def sim_flight(x: list[float], u: list[float], loss_timeout: float, hold_s: float = 30.0) -> np.ndarray:
+def core_config(x: list[float], loss_timeout: float, hm: HoldModel | None) -> CoreConfig:
+    """The sim's configuration with the Hold constants of ``hm`` (None: the sim's defaults)."""
+    init = PhysicsState(x=(x[0], x[1], x[2], x[3]))
+    if hm is None:
+        return CoreConfig(initial=init, com_of_loss_t=loss_timeout)
+    ctl = ControllerConfig(brake_accel=hm.brake_accel, hold_kp=hm.kp, hold_kd=hm.kd)
+    return CoreConfig(initial=init, com_of_loss_t=loss_timeout, controller=ctl,
+                      dynamics=DynamicsConfig(accel_limit=hm.accel_limit))
+
+
+def sim_flight(x: list[float], u: list[float], loss_timeout: float, hold_s: float = 30.0,
+               hm: HoldModel | None = None) -> np.ndarray:
     """Drive the sim's VehicleCore: OFFBOARD acceleration setpoint u from x, never refreshed, so the
     core's own failsafe enters Hold; returns (steps, 6) rows [p_n, v_n, p_e, v_e, a_n, a_e] where a is
     the acceleration applied over the step that ended in that state (first row: the start)."""
-    core = VehicleCore(CoreConfig(initial=PhysicsState(x=(x[0], x[1], x[2], x[3])), com_of_loss_t=loss_timeout))
+    core = VehicleCore(core_config(x, loss_timeout, hm))
     sp = Setpoint(0, AxisSetpoint(acc=u[0]), AxisSetpoint(acc=u[1]), AxisSetpoint(pos=-10.0))
     assert core.receive_setpoint(sp)
     assert core.request_mode(Mode.OFFBOARD).accepted
@@ -321,3 +332,29 @@ def test_the_certified_fallback_is_dead_man_safe_on_the_boundary_of_S(T: float) 
     U = np.clip(X @ CERT.K.T, CERT.input_box.lower, CERT.input_box.upper)
     d = CHECKS[T]
     assert all(d.safe(x, u) for x, u in zip(X.tolist(), U.tolist(), strict=True))
+
+
+OTHER_HOLDS = [HoldModel(tilt_max_deg=20.0), HoldModel(brake_accel=5.0), HoldModel(kp=1.5, kd=0.8),
+               HoldModel(kp=0.5, kd=2.5)]
+
+
+@pytest.mark.parametrize("hm", OTHER_HOLDS, ids=["tilt20", "acc5", "underdamped", "overdamped"])
+def test_sound_and_tight_for_other_hold_parameters(hm: HoldModel) -> None:
+    """Other Hold constants (as PARAM_SET would change them): bisect to the edge along random rays
+    and fly the real core configured with the same constants."""
+    d = DeadmanCheck(CERT, 0.3, hm)
+    rng = np.random.default_rng(21)
+    scale = np.array([BOX_P, BOX_V, BOX_P, BOX_V])
+    for _ in range(6):
+        ray = rng.uniform(-1, 1, 4) * scale
+        u = rng.uniform(-2, 2, 2).tolist()
+        if not d.safe([0.0] * 4, u):
+            continue
+        lo, hi = 0.0, 2.0
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if d.safe((mid * ray).tolist(), u) else (lo, mid)
+        x = (lo * ray).tolist()
+        exc = sim_excursion(sim_flight(x, u, 0.3, hold_s=40.0, hm=hm))
+        assert exc <= 1.0
+        assert exc >= 1.0 - 2e-3  # at the edge the check found, the real flight is at the edge too

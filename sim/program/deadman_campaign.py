@@ -1,4 +1,4 @@
-"""Acceptance cost of the dead-man check on the Table I campaign (read-only use of sim.campaign).
+"""Acceptance cost of the dead-man check on the Table I campaign (read-only use of sim.program.campaign).
 
 Each guarded step first asks :class:`guard.deadman.DeadmanCheck` whether a valid u_ai (finite, in U;
 invalid ones go to the Supervisor, which rejects them) is dead-man safe at x(k); if not, the
@@ -6,7 +6,7 @@ Supervisor is given no proposal (so it applies the certified fallback and advanc
 the witness exactly as on any rejection). States where the fallback itself is not dead-man safe are
 counted. Run::
 
-    PYTHONPATH=$PWD python -m sim.deadman_campaign [runs] [steps] [loss_timeout ...]
+    PYTHONPATH=$PWD python -m sim.program.deadman_campaign [runs] [steps] [loss_timeout ...]
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from certificates import load_certificate
 from guard.deadman import DeadmanCheck
 from guard.opacity import witness_check
 from guard.supervisor import VERDICTS, Supervisor
-from sim.campaign import _safe, secret_starts
+from sim.program.campaign import _safe, secret_starts
 
 __all__ = ["run_deadman_arm"]
 

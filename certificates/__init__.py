@@ -3,6 +3,7 @@
     from certificates import load_certificate, verify
     cert = load_certificate("quadrotor_2d")
     report = verify(cert)          # every condition of DESIGN.md with its margin
+    report = require_verified(cert)  # the same, raising CertificateError listing failing checks
 """
 
 from certificates.errors import CertificateError, ConfigError, LinkError, LogError, SafesecError
@@ -17,13 +18,14 @@ from certificates.format import (
     shipped_certificates,
     with_changes,
 )
-from certificates.verify import Check, VerificationReport, verify
+from certificates.verify import CertificateNotVerified, Check, VerificationReport, require_verified, verify
 
 __all__ = [
     "FORMAT",
     "Box",
     "Certificate",
     "CertificateError",
+    "CertificateNotVerified",
     "Check",
     "ConfigError",
     "LinkError",
@@ -33,6 +35,7 @@ __all__ = [
     "certificate_to_dict",
     "load_certificate",
     "parse_certificate",
+    "require_verified",
     "save_certificate",
     "shipped_certificates",
     "verify",

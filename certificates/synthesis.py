@@ -31,9 +31,9 @@ robust (tightened) check relies on.
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -41,143 +41,86 @@ from numpy.typing import NDArray
 
 from certificates.errors import CertificateError, ConfigError
 from certificates.format import FORMAT, Box, parse_certificate
+from certificates.model import DOUBLE_INTEGRATOR
+from certificates.model import double_integrator as _di
+from certificates.spec import ProblemSpec, load_spec
 
-__all__ = ["ProblemSpec", "double_integrator", "load_spec", "synthesize"]
+__all__ = [
+    "COVERAGE_LADDER",
+    "RHO_LADDER",
+    "ProblemSpec",
+    "SolverFailed",
+    "StageInfeasible",
+    "double_integrator",
+    "load_spec",
+    "synthesize",
+]
 
 Array = NDArray[np.float64]
 
+#: Coverages tried (below the spec's) when stage 2 is infeasible and ``relax`` is on.
+COVERAGE_LADDER = (2.0, 1.5, 1.2, 1.05)
+#: Contraction factors tried (other than the spec's, nearest first) when a stage is infeasible.
+RHO_LADDER = (0.9995, 0.999, 0.998, 0.995, 0.99, 0.98)
+_INFEASIBLE = ("infeasible", "infeasible_inaccurate")
+
 
 def double_integrator(dt: float, axes: int = 2) -> tuple[Array, Array, Array]:
-    """Exact zero-order-hold double integrator per axis, state [p, v] per axis (paper (II.9))."""
-    a = np.array([[1.0, dt], [0.0, 1.0]])
-    b = np.array([[dt * dt / 2.0], [dt]])
-    c = np.array([[1.0, 0.0]])
-    eye = np.eye(axes)
-    return np.kron(eye, a), np.kron(eye, b), np.kron(eye, c)
+    """(A, B, C) of :func:`certificates.model.double_integrator` with the position output (kept for
+    callers of the old signature; new code uses :mod:`certificates.model`)."""
+    from certificates.model import position_output
+
+    A, B = _di(dt, axes)
+    return A, B, position_output(axes)
 
 
-@dataclass(frozen=True)
-class ProblemSpec:
-    """What a certificate is synthesised from: model, sets, delta and synthesis options."""
+class StageInfeasible(CertificateError):
+    """An SDP stage is infeasible (the solver proved it, or said so inaccurately)."""
 
-    name: str
-    dt: float
-    A: Array
-    B: Array
-    C: Array
-    input_box: Box
-    H: Array
-    initial_set: tuple[Box, ...]
-    secret_set: Box
-    xhat0_set: Box
-    delta: float
-    description: str = ""
-    rho: float = 0.998
-    rho_o: float = 0.998
-    #: Optional per-state bound on an additive one-step disturbance w (x+ = A x + B u + w). When
-    #: given, (III.3)/(III.5) are replaced by robust invariance under the fallback for every w in
-    #: the box (S-procedure LMIs with multiplier lambda = rho^2), which implies contraction rho.
-    robust_w: tuple[float, ...] | None = None
-    margin: float = 1e-3
-    coverage: float = 4.0
-    c1: float = 1.0
-    c2: float = 1.0
-    solver: str = "CLARABEL"
+    def __init__(self, stage: str, status: str) -> None:
+        super().__init__(f"synthesis: {stage} SDP is {status}")
+        self.stage = stage
+        self.status = status
 
 
-def _box(obj: Any, key: str, dim: int) -> Box:
-    try:
-        lo = np.array(obj["lower"], dtype=float)
-        hi = np.array(obj["upper"], dtype=float)
-    except (KeyError, TypeError, ValueError) as err:
-        raise ConfigError(f"spec: {key} must be {{lower, upper}} lists of numbers") from err
-    if lo.shape != (dim,) or hi.shape != (dim,) or not np.all(np.isfinite(lo + hi)):
-        raise ConfigError(f"spec: {key} must have {dim} finite numbers in lower and upper")
-    if np.any(lo > hi):
-        raise ConfigError(f"spec: {key} has lower > upper")
-    return Box(lo, hi)
+class SolverFailed(CertificateError):
+    """Every solver allowed by the spec failed (crashed, or stopped without an answer)."""
 
 
-def load_spec(path: str | Path) -> ProblemSpec:
-    """Read a problem spec (JSON or TOML). ``model`` is either {dt, A, B, C} or
-    {kind = "double_integrator", dt, axes}; ``safe_box`` = {lower, upper} may replace ``safe_set.H``
-    for a box centred at 0."""
-    import json
-    import tomllib
-
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"spec {p}: cannot read ({err.strerror or err})") from err
-    try:
-        obj = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
-    except (ValueError, tomllib.TOMLDecodeError) as err:
-        raise ConfigError(f"spec {p}: cannot parse ({err})") from err
-    try:
-        model = obj["model"]
-        dt = float(model["dt"])
-        if model.get("kind") == "double_integrator":
-            A, B, C = double_integrator(dt, int(model.get("axes", 2)))
-        else:
-            A, B, C = (np.array(model[k], dtype=float) for k in ("A", "B", "C"))
-        n, m = A.shape[0], B.shape[1]
-        if "safe_box" in obj:
-            sb = _box(obj["safe_box"], "safe_box", n)
-            if np.any(sb.lower >= 0) or np.any(sb.upper <= 0):
-                raise ConfigError("spec: safe_box must contain 0 strictly")
-            H = np.vstack([np.diag(1.0 / sb.upper), np.diag(1.0 / sb.lower)])
-        else:
-            H = np.array(obj["safe_set"]["H"], dtype=float)
-        opts = obj.get("synthesis", {})
-        return ProblemSpec(
-            name=str(obj["name"]),
-            dt=dt,
-            A=A,
-            B=B,
-            C=C,
-            input_box=_box(obj["input_box"], "input_box", m),
-            H=H,
-            initial_set=tuple(_box(b, "initial_set", n) for b in obj["initial_set"]),
-            secret_set=_box(obj["secret_set"], "secret_set", n),
-            xhat0_set=_box(obj["xhat0_set"], "xhat0_set", n),
-            delta=float(obj["delta"]),
-            description=str(obj.get("description", "")),
-            rho=float(opts.get("rho", 0.998)),
-            rho_o=float(opts.get("rho_o", 0.998)),
-            robust_w=tuple(float(v) for v in opts["robust_w"]) if "robust_w" in opts else None,
-            margin=float(opts.get("margin", 1e-3)),
-            coverage=float(opts.get("coverage", 4.0)),
-            solver=str(opts.get("solver", "CLARABEL")).upper(),
-        )
-    except KeyError as err:
-        raise ConfigError(f"spec {p}: missing key {err.args[0]!r}") from err
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"spec {p}: {err}") from err
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0][:200] if text else type(err).__name__
 
 
-def _import_cvxpy() -> Any:
-    try:
-        import cvxpy as cp
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ConfigError("certificate synthesis needs the 'synth' extra: pip install 'safesec[synth]'") from err
-    return cp
+def _solve(cp: Any, prob: Any, spec: ProblemSpec, stage: str, notes: list[str]) -> str:
+    """Solve with the spec's solvers in order; returns the solver that answered.
 
-
-def _solve(cp: Any, prob: Any, solver: str) -> None:
-    try:
-        if solver == "CLARABEL":
-            prob.solve(solver=solver, max_iter=500, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
-        else:
-            prob.solve(solver=solver, eps=1e-8, max_iters=100000)
-    except Exception as err:  # cvxpy raises SolverError and friends
-        if solver != "CLARABEL":
-            raise CertificateError(f"synthesis: solver {solver} failed ({err})") from err
-        # Clarabel occasionally stalls on these LMIs; SCS is the (slower) backup.
-        _solve(cp, prob, "SCS")
-        return
-    if prob.status not in ("optimal", "optimal_inaccurate"):
-        raise CertificateError(f"synthesis: SDP is {prob.status}")
+    Infeasibility ends the search (it is the problem's, not the solver's); a crash or a status
+    without an answer moves to the next solver of the spec's explicit list, which is recorded in
+    ``notes``. Never any other solver."""
+    failures: list[str] = []
+    for i, solver in enumerate(spec.solvers):
+        if i:
+            notes.append(f"{stage}: solver {spec.solvers[i - 1]} failed ({failures[-1]}); "
+                         f"using the spec's fallback {solver}")
+        try:
+            if solver == "CLARABEL":
+                prob.solve(solver=solver, max_iter=500, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
+            elif solver == "SCS":
+                prob.solve(solver=solver, eps=1e-8, max_iters=100000)
+            else:
+                prob.solve(solver=solver)
+        except Exception as err:  # cvxpy raises SolverError and friends
+            failures.append(_first_line(err))
+            continue
+        if prob.status in ("optimal", "optimal_inaccurate"):
+            return str(solver)
+        if prob.status in _INFEASIBLE:
+            raise StageInfeasible(stage, str(prob.status))
+        failures.append(f"status {prob.status}")
+    listed = ", ".join(f"{s}: {f}" for s, f in zip(spec.solvers, failures, strict=False))
+    raise SolverFailed(f"synthesis: {stage}: every solver of the spec failed ({listed}); "
+                       "no answer of another solver is used (list fallbacks in synthesis.solver)")
 
 
 def _sym(cp: Any, M: Any) -> Any:
@@ -191,7 +134,20 @@ def _input_bound(box: Box) -> Array:
     return np.minimum(-box.lower, box.upper)
 
 
-def _stage1(cp: Any, spec: ProblemSpec) -> tuple[Array, Array, dict[str, Any]]:
+#: Constraint groups of each stage, named as in the paper (used to say which condition binds).
+STAGE1_GROUPS = {"invariance": "(III.3) invariance of S under u = K x (robust if robust_w)",
+                 "safe_set": "(III.4) S inside the safe set",
+                 "input": "(cd.1) K x in U over S",
+                 "initial_set": "(cd.2) X0 inside S"}
+STAGE2_GROUPS = {"invariance": "(III.5) invariance of S_O (robust if robust_w)",
+                 "delta": "(III.6) output error within delta over S_O",
+                 "coverage": "coverage: Proj_x(S_O) holds coverage * S",
+                 "input": "(cd.3) Ko z in U over S_O",
+                 "secret_pairs": "(cd.4) Xs x xhat0_set inside S_O"}
+
+
+def _stage1(cp: Any, spec: ProblemSpec, notes: list[str],
+            drop: frozenset[str] = frozenset()) -> tuple[Array, Array, dict[str, Any]]:
     n, m = spec.A.shape[0], spec.B.shape[1]
     # Scale: D = half-widths of the safe set along each axis (from H, which is |x_i| <= 1/|h|).
     D = _state_scale(spec)
@@ -203,13 +159,14 @@ def _stage1(cp: Any, spec: ProblemSpec) -> tuple[Array, Array, dict[str, Any]]:
     Ys = cp.Variable((m, n))
     g = As @ Qs + Bs @ Ys
     mg = 1.0 - spec.margin
+    groups: dict[str, list[Any]] = {}
     if spec.robust_w is None:
-        cons = [_sym(cp, cp.bmat([[spec.rho**2 * Qs, g.T], [g, Qs]])) >> 0]
+        groups["invariance"] = [_sym(cp, cp.bmat([[spec.rho**2 * Qs, g.T], [g, Qs]])) >> 0]
     else:
         dist = [Dinv @ w / np.sqrt(spec.c1) for w in _disturbance_vertices(spec)]
-        cons = _rpi_lmis(cp, Qs, g, dist, spec.rho**2, mg)
-    cons += [Hs[i] @ Qs @ Hs[i] <= mg / spec.c1 for i in range(Hs.shape[0])]
-    cons += [
+        groups["invariance"] = _rpi_lmis(cp, Qs, g, dist, spec.rho**2, mg)
+    groups["safe_set"] = [Hs[i] @ Qs @ Hs[i] <= mg / spec.c1 for i in range(Hs.shape[0])]
+    groups["input"] = [
         _sym(cp, cp.bmat([[np.array([[mg / spec.c1]]), Ys[i : i + 1, :]], [Ys[i : i + 1, :].T, Qs]])) >> 0
         for i in range(m)
     ]
@@ -218,27 +175,32 @@ def _stage1(cp: Any, spec: ProblemSpec) -> tuple[Array, Array, dict[str, Any]]:
         for v in box.vertices():
             vs = (Dinv @ v).reshape(n, 1)
             x0_cons.append(_sym(cp, cp.bmat([[np.array([[spec.c1 * mg]]), vs.T], [vs, Qs]])) >> 0)
+    cons = [c for k, v in groups.items() if k not in drop for c in v]
     t0 = time.perf_counter()
     # (cd.2) is usually inactive (X0 is small) and its many redundant LMIs upset the interior-point
     # method; solve without them first and add them only if the answer violates them.
     prob = cp.Problem(cp.Maximize(cp.log_det(Qs)), cons)
-    _solve(cp, prob, spec.solver)
+    solver = _solve(cp, prob, spec, "stage 1 (CBF)", notes)
     verts = np.vstack([Dinv @ v for b in spec.initial_set for v in b.vertices()])
-    if np.max(np.sum(verts @ np.linalg.inv(_symmetrize(Qs.value)) * verts, axis=1)) > spec.c1 * mg:
+    if "initial_set" not in drop and (
+            np.max(np.sum(verts @ np.linalg.inv(_symmetrize(Qs.value)) * verts, axis=1)) > spec.c1 * mg):
         prob = cp.Problem(cp.Maximize(cp.log_det(Qs)), cons + x0_cons)
-        _solve(cp, prob, spec.solver)
+        solver = _solve(cp, prob, spec, "stage 1 (CBF)", notes)
     Qsv = _symmetrize(Qs.value)
     Ks = Ys.value @ np.linalg.inv(Qsv)
     Q = D @ Qsv @ D
     K = Du @ Ks @ Dinv
-    return _symmetrize(Q), K, {"status": prob.status, "seconds": round(time.perf_counter() - t0, 3)}
+    info = {"status": prob.status, "solver": solver, "rho": spec.rho,
+            "seconds": round(time.perf_counter() - t0, 3)}
+    return _symmetrize(Q), K, info
 
 
 def _symmetrize(M: Array) -> Array:
     return (np.asarray(M, dtype=float) + np.asarray(M, dtype=float).T) / 2.0
 
 
-def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array) -> tuple[Array, Array, dict[str, Any]]:
+def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
+            drop: frozenset[str] = frozenset()) -> tuple[Array, Array, dict[str, Any]]:
     n, m = spec.A.shape[0], spec.B.shape[1]
     A, B, C = spec.A, spec.B, spec.C
     Du = np.diag(_input_bound(spec.input_box))
@@ -259,27 +221,29 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array) -> tuple[Array, Arra
     g = Aw @ Qw + Bw @ Yw
     mg = 1.0 - spec.margin
     a = spec.coverage
+    groups: dict[str, list[Any]] = {}
     if spec.robust_w is None:
-        inv = [_sym(cp, cp.bmat([[spec.rho_o**2 * Qw, g.T], [g, Qw]])) >> 0]
+        groups["invariance"] = [_sym(cp, cp.bmat([[spec.rho_o**2 * Qw, g.T], [g, Qw]])) >> 0]
     else:  # the disturbance moves x, not the model state x_hat: it enters the pair as [w; 0]
         dist = [T @ np.concatenate([w, np.zeros(n)]) / np.sqrt(spec.c2) for w in _disturbance_vertices(spec)]
-        inv = _rpi_lmis(cp, Qw, g, dist, spec.rho_o**2, mg)
-    cons = [
-        *inv,
-        _sym(cp, spec.c2 * Dw @ Qw @ Dw.T) << mg * spec.delta**2 * np.eye(Dw.shape[0]),
-        # S_O contains {x_s' Qs^-1 x_s / a + e_w' Be^-1 e_w <= 1}, hence S x {e : e' Be^-1 e <= 1 - 1/a}
-        Qw - cp.bmat([[a * Qs, np.zeros((n, n))], [np.zeros((n, n)), Be]]) >> 0,
-    ]
-    cons += [
+        groups["invariance"] = _rpi_lmis(cp, Qw, g, dist, spec.rho_o**2, mg)
+    groups["delta"] = [_sym(cp, spec.c2 * Dw @ Qw @ Dw.T) << mg * spec.delta**2 * np.eye(Dw.shape[0])]
+    # S_O contains {x_s' Qs^-1 x_s / a + e_w' Be^-1 e_w <= 1}, hence S x {e : e' Be^-1 e <= 1 - 1/a}
+    groups["coverage"] = [Qw - cp.bmat([[a * Qs, np.zeros((n, n))], [np.zeros((n, n)), Be]]) >> 0]
+    groups["input"] = [
         _sym(cp, cp.bmat([[np.array([[mg / spec.c2]]), Yw[i : i + 1, :]], [Yw[i : i + 1, :].T, Qw]])) >> 0
         for i in range(m)
     ]
+    groups["secret_pairs"] = []
     for z in _product_vertices(spec.secret_set, spec.xhat0_set):
         wz = (T @ z).reshape(N, 1)
-        cons.append(_sym(cp, cp.bmat([[np.array([[spec.c2 * mg]]), wz.T], [wz, Qw]])) >> 0)
+        groups["secret_pairs"].append(_sym(cp, cp.bmat([[np.array([[spec.c2 * mg]]), wz.T], [wz, Qw]])) >> 0)
+    cons = [c for k, v in groups.items() if k not in drop for c in v]
+    if "coverage" in drop:  # keep the objective bounded: Be below the error block of Qw
+        cons.append(Qw[n:, n:] - Be >> 0)
     t0 = time.perf_counter()
     prob = cp.Problem(cp.Maximize(cp.log_det(Be)), cons)
-    _solve(cp, prob, spec.solver)
+    solver = _solve(cp, prob, spec, "stage 2 (ACBF)", notes)
     Qwv = _symmetrize(Qw.value)
     Kw = Yw.value @ np.linalg.inv(Qwv)
     Qo = _symmetrize(Tinv @ Qwv @ Tinv.T)
@@ -290,6 +254,8 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array) -> tuple[Array, Arra
         "status": prob.status,
         "objective": "max log det Be s.t. Qo >= T^-1 blkdiag(coverage * Q_s, Be) T^-T",
         "coverage": a,
+        "rho_o": spec.rho_o,
+        "solver": solver,
         "guaranteed_error_halfwidths": [round(float(v), 6) for v in np.sqrt(np.diag(room))],
         "seconds": round(time.perf_counter() - t0, 3),
     }
@@ -340,20 +306,109 @@ def _product_vertices(a: Box, b: Box) -> Array:
     return np.array([np.concatenate([x, y]) for x in va for y in vb])
 
 
+def _import_cvxpy() -> Any:
+    try:
+        import cvxpy as cp
+    except ImportError as err:  # pragma: no cover - depends on the install
+        raise ConfigError("certificate synthesis needs the 'synth' extra: pip install 'safesec[synth]'") from err
+    return cp
+
+
+def _rho_candidates(current: float) -> list[float]:
+    """RHO_LADDER without ``current``, nearest first."""
+    return sorted((r for r in RHO_LADDER if abs(r - current) > 1e-12), key=lambda r: abs(r - current))
+
+
+def _binding(run: Callable[[frozenset[str]], object], groups: dict[str, str]) -> str:
+    """Which single constraint group, dropped, makes the stage feasible (the condition that binds)."""
+    freeing = []
+    for key, text in groups.items():
+        try:
+            run(frozenset({key}))
+        except StageInfeasible:
+            continue
+        except CertificateError:
+            continue
+        freeing.append(text)
+    if freeing:
+        return "it becomes feasible without " + " or without ".join(freeing)
+    return "it stays infeasible with any single condition dropped (several conditions conflict)"
+
+
+def _run_stage1(cp: Any, spec: ProblemSpec, notes: list[str]) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
+    try:
+        Q, K, info = _stage1(cp, spec, notes)
+        return spec, Q, K, info
+    except StageInfeasible as err:
+        first = err
+    tried = [f"rho {spec.rho:g}"]
+    if spec.relax:
+        for rho in _rho_candidates(spec.rho):
+            trial = dataclasses.replace(spec, rho=rho)
+            tried.append(f"rho {rho:g}")
+            try:
+                Q, K, info = _stage1(cp, trial, notes)
+            except StageInfeasible:
+                continue
+            notes.append(f"stage 1 (CBF) is {first.status} at rho {spec.rho:g}; relaxed to rho {rho:g} "
+                         "(synthesis.relax)")
+            return trial, Q, K, info
+    why = _binding(lambda drop: _stage1(cp, spec, [], drop), STAGE1_GROUPS)
+    raise StageInfeasible("stage 1 (CBF)", f"{first.status} (tried {', '.join(tried)}); {why}") from None
+
+
+def _run_stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array,
+                notes: list[str]) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
+    try:
+        Qo, Ko, info = _stage2(cp, spec, Q, K, notes)
+        return spec, Qo, Ko, info
+    except StageInfeasible as err:
+        first = err
+    tried = [f"coverage {spec.coverage:g} rho_o {spec.rho_o:g}"]
+    if spec.relax:
+        coverages = [c for c in COVERAGE_LADDER if c < spec.coverage]
+        trials = [(c, spec.rho_o) for c in coverages]
+        trials += [(c, r) for r in _rho_candidates(spec.rho_o)[:3] for c in [spec.coverage, *coverages][-1:]]
+        for coverage, rho_o in trials:
+            trial = dataclasses.replace(spec, coverage=coverage, rho_o=rho_o)
+            tried.append(f"coverage {coverage:g} rho_o {rho_o:g}")
+            try:
+                Qo, Ko, info = _stage2(cp, trial, Q, K, notes)
+            except StageInfeasible:
+                continue
+            notes.append(f"stage 2 (ACBF) is {first.status} at coverage {spec.coverage:g}, rho_o "
+                         f"{spec.rho_o:g}; relaxed to coverage {coverage:g}, rho_o {rho_o:g} (synthesis.relax)")
+            return trial, Qo, Ko, info
+    why = _binding(lambda drop: _stage2(cp, spec, Q, K, [], drop), STAGE2_GROUPS)
+    raise StageInfeasible("stage 2 (ACBF)", f"{first.status} (tried {'; '.join(tried)}); {why}") from None
+
+
 def synthesize(spec: ProblemSpec) -> dict[str, Any]:
-    """Solve both SDP stages and return the certificate JSON object (not yet verified)."""
+    """Solve both SDP stages and return the certificate JSON object (not yet verified).
+
+    When a stage is infeasible and ``spec.relax`` is on, the options that trade volume for
+    feasibility are searched (stage 1: rho; stage 2: coverage down COVERAGE_LADDER, then rho_o);
+    what was chosen is in ``synthesis.notes`` and in the recorded options. Otherwise
+    :class:`StageInfeasible` says which stage failed and which condition binds. A solver failure
+    raises :class:`SolverFailed` unless the spec lists a fallback solver (recorded in notes)."""
     cp = _import_cvxpy()
     if not (0.0 < spec.rho <= 1.0 and 0.0 < spec.rho_o <= 1.0):
         raise ConfigError("spec: synthesis.rho and rho_o must be in (0, 1]")
     if not 0.0 <= spec.margin < 0.5:
         raise ConfigError("spec: synthesis.margin must be in [0, 0.5)")
-    Q, K, info1 = _stage1(cp, spec)
-    Qo, Ko, info2 = _stage2(cp, spec, Q, K)
+    if not 1.0 < spec.coverage <= 1e6:
+        raise ConfigError("spec: synthesis.coverage must be > 1 and <= 1e6")
+    notes: list[str] = []
+    spec, Q, K, info1 = _run_stage1(cp, spec, notes)
+    spec, Qo, Ko, info2 = _run_stage2(cp, spec, Q, K, notes)
+    model: dict[str, Any] = {"dt": spec.dt, "A": spec.A.tolist(), "B": spec.B.tolist(), "C": spec.C.tolist()}
+    if spec.kind == DOUBLE_INTEGRATOR:
+        model["kind"] = DOUBLE_INTEGRATOR  # cert verify then checks A, B against the ZOH of dt
     obj: dict[str, Any] = {
         "format": FORMAT,
         "name": spec.name,
         "description": spec.description,
-        "model": {"dt": spec.dt, "A": spec.A.tolist(), "B": spec.B.tolist(), "C": spec.C.tolist()},
+        "model": model,
         "input_box": spec.input_box.to_json(),
         "safe_set": {"H": spec.H.tolist()},
         "initial_set": [b.to_json() for b in spec.initial_set],
@@ -365,7 +420,9 @@ def synthesize(spec: ProblemSpec) -> dict[str, Any]:
         "synthesis": {
             "method": "two-stage SDP (III.3)-(III.6), (cd.1)-(cd.4) in scaled coordinates",
             "tool": "safesec cert synth",
-            "solver": spec.solver,
+            "solver": spec.solver if len(spec.solvers) == 1 else list(spec.solvers),
+            "relax": spec.relax,
+            "notes": notes,
             "rho": spec.rho,
             "rho_o": spec.rho_o,
             "robust_w": list(spec.robust_w) if spec.robust_w is not None else None,

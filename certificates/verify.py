@@ -19,7 +19,15 @@ R0_in_SO                  max over vertices of Xs x xhat0_set of z' Qo^-1 z <= c
 xhat0_in_X0_minus_Xs      xhat0_set inside a box of X0 and strictly off Xs            (cd.4)
 output_within_delta       sqrt(c2 lambda_max((C,-C) Qo (C,-C)')) <= delta            (III.2)/(III.6)
 nonsecret_pairs_in_SO     (x0, x0) in S_O for every vertex of the non-secret boxes   Alg. 1, l. 4
+C_full_row_rank           sigma_min(C) / sigma_max(C) > 0 (C = 0 makes opacity empty) y = C x
+model_zoh                 max |A - A_zoh(dt)|, |B - B_zoh(dt)| <= 1e-9 max(1, dt)      (II.9)
+                          (when model.kind is "double_integrator", or when A, B are
+                          recognisably the ZOH double integrator of some step)
 ========================  =========================================================  ==========
+
+:func:`require_verified` is the one gate for every consumer (guard, campaign, sim, demo): it
+returns the report or raises :class:`CertificateNotVerified` (a CertificateError) whose message
+lists the failing checks, one per line.
 
 Robust invariance (optional key ``robust.w_bound``): the sup over the ellipsoid is a trust-region
 problem, bounded from above exactly through its S-lemma dual (:func:`trust_region_max`), so the
@@ -43,13 +51,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from certificates.errors import CertificateError
 from certificates.format import Box, Certificate
+from certificates.model import DOUBLE_INTEGRATOR, ZOH_TOL, detect_double_integrator, double_integrator
 
 __all__ = [
     "TOL_FLOOR",
+    "CertificateNotVerified",
     "Check",
     "VerificationReport",
     "certified_w_bound",
+    "failure_lines",
+    "require_verified",
     "robust_invariance",
     "trust_region_max",
     "verify",
@@ -78,6 +91,13 @@ class Check:
     def passed(self) -> bool:
         return bool(math.isfinite(self.margin) and self.margin > self.tol)
 
+    def failure_line(self) -> str:
+        """One readable line: name, paper reference, what it means, value against bound."""
+        if not math.isfinite(self.value):
+            return f"{self.name} {self.ref}: {self.text}"
+        return (f"{self.name} {self.ref}: {self.text}: value {self.value:.6g} against bound {self.bound:.6g} "
+                f"(margin {self.margin:.3g}, needs > {self.tol:.1g})")
+
 
 @dataclass(frozen=True)
 class VerificationReport:
@@ -95,6 +115,10 @@ class VerificationReport:
     @property
     def failed(self) -> list[Check]:
         return [c for c in self.checks if not c.passed]
+
+    def failure_lines(self) -> list[str]:
+        """One line per failing check (empty if the certificate verifies)."""
+        return [c.failure_line() for c in self.failed]
 
     def check(self, name: str) -> Check:
         for c in self.checks:
@@ -273,6 +297,66 @@ def contraction(L: Array, M: Array) -> float:
     return float(np.linalg.norm(X, 2))
 
 
+def model_checks(cert: Certificate) -> list[Check]:
+    """C of full row rank, and the model consistent with dt when it is a double integrator."""
+    out: list[Check] = []
+    sv = np.linalg.svd(cert.C, compute_uv=False)
+    smax = float(sv[0]) if sv.size else 0.0
+    ratio = float(sv[-1]) / smax if smax > 0 and cert.q <= cert.n else 0.0
+    out.append(Check("C_full_row_rank", "y = C x", -ratio, 0.0, ratio, TOL_FLOOR, 1.0 / ratio if ratio else math.inf,
+                     f"C ({cert.q}x{cert.n}) must have full row rank: sigma_min / sigma_max = {ratio:.3g}"))
+    kind = cert.raw.get("model", {}).get("kind") if isinstance(cert.raw.get("model"), dict) else None
+    bound = ZOH_TOL * max(1.0, cert.dt)
+    if kind is not None and kind not in (DOUBLE_INTEGRATOR, "linear"):
+        out.append(Check("model_zoh", "(II.9)", math.nan, bound, -math.inf, 0.0, 1.0,
+                         f"model.kind {kind!r} is unknown (known: {DOUBLE_INTEGRATOR}, linear)"))
+    elif kind == DOUBLE_INTEGRATOR:
+        if cert.n % 2 or cert.B.shape != (cert.n, cert.n // 2):
+            out.append(Check("model_zoh", "(II.9)", math.nan, bound, -math.inf, 0.0, 1.0,
+                             f"model.kind {DOUBLE_INTEGRATOR!r} needs n = 2 m, got n = {cert.n}, m = {cert.m}"))
+        else:
+            A0, B0 = double_integrator(cert.dt, cert.n // 2)
+            off = max(float(np.max(np.abs(cert.A - A0))), float(np.max(np.abs(cert.B - B0))))
+            found = detect_double_integrator(cert.A, cert.B)
+            hint = f" (they are the ZOH of dt = {found:g})" if found is not None and off > bound else ""
+            out.append(Check("model_zoh", "(II.9)", off, bound, (bound - off) / bound, 0.0, 1.0,
+                             f"A, B must be the ZOH double integrator of model.dt = {cert.dt:g}{hint}"))
+    elif kind is None:
+        found = detect_double_integrator(cert.A, cert.B)
+        if found is not None:
+            off = abs(found - cert.dt)
+            out.append(Check("model_zoh", "(II.9)", off, bound, (bound - off) / bound, 0.0, 1.0,
+                             f"A, B are the ZOH double integrator of dt = {found:g}; model.dt = {cert.dt:g} "
+                             "must equal it"))
+    return out
+
+
+class CertificateNotVerified(CertificateError):
+    """A certificate failed verification; ``report`` has every check, the message the failing ones."""
+
+    def __init__(self, report: VerificationReport) -> None:
+        lines = report.failure_lines()
+        head = (f"certificate {report.certificate} (sha256 {report.sha256[:12]}) fails verification: "
+                f"{len(lines)} of {len(report.checks)} checks fail")
+        super().__init__("\n".join([head, *(f"  {line}" for line in lines)]))
+        self.report = report
+
+
+def require_verified(cert: Certificate) -> VerificationReport:
+    """The verification report of ``cert``; raises :class:`CertificateNotVerified` if any check fails.
+
+    The one gate every consumer (guard, campaign, sim, demo) calls before using a certificate."""
+    report = verify(cert)
+    if not report.ok:
+        raise CertificateNotVerified(report)
+    return report
+
+
+def failure_lines(report: VerificationReport) -> list[str]:
+    """One readable line per failing check of ``report``."""
+    return report.failure_lines()
+
+
 def verify(cert: Certificate) -> VerificationReport:
     """Check every condition; never raises on a bad certificate (failures are in the report)."""
     n = cert.n
@@ -282,6 +366,8 @@ def verify(cert: Certificate) -> VerificationReport:
     if cert.raw.get("robust") is not None and wb is None:
         checks.append(Check("robust_w_bound", "robust", math.nan, 0.0, -math.inf, TOL_FLOOR, math.inf,
                             f"robust.w_bound must be {n} finite numbers >= 0"))
+
+    checks.extend(model_checks(cert))
 
     # ---- CBF -------------------------------------------------------------------------------
     chk, L, condQ = _pd("Q_pd", "Def. 3.3", cert.Q)

@@ -3,15 +3,25 @@
     safesec cert show quadrotor_2d
     safesec cert verify quadrotor_2d [--json FILE]      # exit 1 if any condition fails
     safesec cert synth SPEC.toml -o FILE.json           # needs the 'synth' extra (cvxpy)
+    safesec cert synth SPEC.toml -o FILE.json --robust-max   # largest certified disturbance scale
+
+``cert synth`` exit codes: 0 a certificate that verifies was written; 2 the spec has problems
+(each printed on its own line, naming the key and the rule; nothing is solved); 1 synthesis could
+not produce a certificate that verifies (a stage infeasible, saying which condition binds; every
+solver of the spec failed; or the answer fails numpy verification, each failing check on its own
+line). Nothing is written unless the certificate verifies.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +40,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("certificate", help="shipped name or path")
     p = sub.add_parser("synth", help="synthesise a certificate from a problem spec (TOML or JSON)")
     p.add_argument("spec", help="problem spec, e.g. certificates/specs/quadrotor_2d.toml")
-    p.add_argument("-o", "--output", required=True, metavar="FILE", help="certificate JSON to write")
+    p.add_argument("-o", "--output", required=True, metavar="FILE",
+                   help="certificate JSON to write (only if it verifies)")
+    p.add_argument("--robust-max", action="store_true",
+                   help="bisect the scale of synthesis.robust_w for the largest bound whose certificate verifies")
+    p.add_argument("--rel-tol", type=float, default=0.01, metavar="R",
+                   help="relative precision of --robust-max (default 0.01)")
     for action in sub.choices.values():
         action.error = parser.error  # type: ignore[method-assign]  # one-line errors, exit 2
 
@@ -77,20 +92,81 @@ def run(args: argparse.Namespace) -> int:
             with open(args.json, "w", encoding="utf-8") as fh:
                 json.dump(report.to_json(), fh, indent=1)
         return 0 if report.ok else 1
-    # synth
-    from certificates.format import parse_certificate
-    from certificates.synthesis import load_spec, synthesize
+    return synth(args)
 
-    spec = load_spec(args.spec)
+
+def _err(text: str) -> None:
+    print(f"safesec cert: {text}", file=sys.stderr)
+
+
+def _write(obj: dict[str, Any], path: str) -> None:
+    """Validate and write atomically (a reader never sees half a file; a failure leaves no file)."""
+    tmp = Path(f"{path}.tmp{os.getpid()}")
+    try:
+        save_certificate(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def synth(args: argparse.Namespace) -> int:
+    from certificates.errors import CertificateError
+    from certificates.format import parse_certificate
+    from certificates.spec import build_spec, check_spec, read_spec
+    from certificates.synthesis import RobustTrial, robust_max, synthesize
+
+    problems = check_spec(read_spec(args.spec))
+    if problems:
+        for line in problems:
+            _err(line)
+        _err(f"{len(problems)} problem(s) in {args.spec}; nothing solved, nothing written")
+        return 2
+    spec = build_spec(read_spec(args.spec))
     t0 = time.perf_counter()
-    obj = synthesize(spec)
+    robust: dict[str, Any] | None = None
+    try:
+        if args.robust_max:
+            if not 0.0 < args.rel_tol < 1.0:
+                _err("--rel-tol must be in (0, 1)")
+                return 2
+
+            def show_trial(t: RobustTrial) -> None:
+                print(f"  robust_w x {t.scale:.4g}: {'verifies' if t.ok else t.reason}", file=sys.stderr)
+
+            scale, best, trials = robust_max(spec, rel_tol=args.rel_tol, on_trial=show_trial)
+            if best is None:
+                _err("synthesis failed: no scale of robust_w gives a certificate that verifies; nothing written")
+                return 1
+            failing = min((t.scale for t in trials if not t.ok), default=None)
+            robust = {"scale": scale, "w_bound": best["robust"]["w_bound"], "shape": list(spec.robust_w or ()),
+                      "first_failing_scale": failing, "rel_tol": args.rel_tol, "trials": len(trials),
+                      "rho": spec.rho, "rho_o": spec.rho_o, "coverage": spec.coverage}
+            obj = best
+        else:
+            obj = synthesize(spec)
+    except CertificateError as err:
+        for i, line in enumerate(str(err).splitlines()):
+            _err(("synthesis failed: " if i == 0 else "  ") + line.removeprefix("synthesis: "))
+        _err("nothing written")
+        return 1
     seconds = time.perf_counter() - t0
+    for note in obj["synthesis"]["notes"]:
+        _err(f"note: {note}")
     cert = parse_certificate(obj)
     report = verify(cert)
+    if not report.ok:
+        print(report.table())
+        _err(f"not written: the synthesised certificate fails verification ({len(report.failed)} checks):")
+        for line in report.failure_lines():
+            _err(f"  {line}")
+        return 1
     obj["synthesis"]["spec"] = args.spec
     obj["synthesis"]["total_seconds"] = round(seconds, 2)
     obj["synthesis"]["made"] = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-    obj["synthesis"]["command"] = f"safesec cert synth {args.spec} -o {args.output}"
+    flag = " --robust-max" if args.robust_max else ""
+    obj["synthesis"]["command"] = f"safesec cert synth {args.spec} -o {args.output}{flag}"
+    if robust is not None:
+        obj["synthesis"]["robust_max"] = robust
     obj["verification"] = {
         "ok": report.ok,
         "tool": "certificates.verify (numpy only)",
@@ -98,7 +174,12 @@ def run(args: argparse.Namespace) -> int:
         "figures": report.figures,
         "margins": {c.name: c.margin for c in report.checks},
     }
-    save_certificate(certificate_to_dict(parse_certificate(obj)), args.output)
+    _write(certificate_to_dict(parse_certificate(obj)), args.output)
     print(report.table())
+    if robust is not None:
+        w = ", ".join(f"{v:.4g}" for v in robust["w_bound"])
+        print(f"largest certified disturbance: robust_w x {robust['scale']:.4g} = [{w}] "
+              f"(first failing x {robust['first_failing_scale']}; rho {spec.rho:g}, rho_o {spec.rho_o:g}, "
+              f"coverage {spec.coverage:g})")
     print(f"wrote {args.output} ({seconds:.1f} s of synthesis)", file=sys.stderr)
-    return 0 if report.ok else 1
+    return 0

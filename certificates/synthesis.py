@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -49,10 +50,12 @@ __all__ = [
     "COVERAGE_LADDER",
     "RHO_LADDER",
     "ProblemSpec",
+    "RobustTrial",
     "SolverFailed",
     "StageInfeasible",
     "double_integrator",
     "load_spec",
+    "robust_max",
     "synthesize",
 ]
 
@@ -92,6 +95,17 @@ def _first_line(err: BaseException) -> str:
     return text[0][:200] if text else type(err).__name__
 
 
+def _run_solver(prob: Any, solver: str) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "solution may be inaccurate": the status says so, verify decides
+        if solver == "CLARABEL":
+            prob.solve(solver=solver, max_iter=500, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
+        elif solver == "SCS":
+            prob.solve(solver=solver, eps=1e-8, max_iters=100000)
+        else:
+            prob.solve(solver=solver)
+
+
 def _solve(cp: Any, prob: Any, spec: ProblemSpec, stage: str, notes: list[str]) -> str:
     """Solve with the spec's solvers in order; returns the solver that answered.
 
@@ -104,12 +118,7 @@ def _solve(cp: Any, prob: Any, spec: ProblemSpec, stage: str, notes: list[str]) 
             notes.append(f"{stage}: solver {spec.solvers[i - 1]} failed ({failures[-1]}); "
                          f"using the spec's fallback {solver}")
         try:
-            if solver == "CLARABEL":
-                prob.solve(solver=solver, max_iter=500, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
-            elif solver == "SCS":
-                prob.solve(solver=solver, eps=1e-8, max_iters=100000)
-            else:
-                prob.solve(solver=solver)
+            _run_solver(prob, solver)
         except Exception as err:  # cvxpy raises SolverError and friends
             failures.append(_first_line(err))
             continue
@@ -335,11 +344,20 @@ def _binding(run: Callable[[frozenset[str]], object], groups: dict[str, str]) ->
     return "it stays infeasible with any single condition dropped (several conditions conflict)"
 
 
+def _hint(spec: ProblemSpec) -> str:
+    return "" if spec.relax else " (synthesis.relax = true would search coverage and rho)"
+
+
+def _what(err: StageInfeasible | SolverFailed) -> str:
+    return f"is {err.status}" if isinstance(err, StageInfeasible) else "had no solver answer"
+
+
 def _run_stage1(cp: Any, spec: ProblemSpec, notes: list[str]) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
+    first: StageInfeasible | SolverFailed
     try:
         Q, K, info = _stage1(cp, spec, notes)
         return spec, Q, K, info
-    except StageInfeasible as err:
+    except (StageInfeasible, SolverFailed) as err:
         first = err
     tried = [f"rho {spec.rho:g}"]
     if spec.relax:
@@ -348,21 +366,24 @@ def _run_stage1(cp: Any, spec: ProblemSpec, notes: list[str]) -> tuple[ProblemSp
             tried.append(f"rho {rho:g}")
             try:
                 Q, K, info = _stage1(cp, trial, notes)
-            except StageInfeasible:
+            except (StageInfeasible, SolverFailed):
                 continue
-            notes.append(f"stage 1 (CBF) is {first.status} at rho {spec.rho:g}; relaxed to rho {rho:g} "
+            notes.append(f"stage 1 (CBF) {_what(first)} at rho {spec.rho:g}; relaxed to rho {rho:g} "
                          "(synthesis.relax)")
             return trial, Q, K, info
-    why = _binding(lambda drop: _stage1(cp, spec, [], drop), STAGE1_GROUPS)
+    if isinstance(first, SolverFailed):
+        raise SolverFailed(f"{first} (tried {', '.join(tried)})") from None
+    why = _binding(lambda drop: _stage1(cp, spec, [], drop), STAGE1_GROUPS) + _hint(spec)
     raise StageInfeasible("stage 1 (CBF)", f"{first.status} (tried {', '.join(tried)}); {why}") from None
 
 
 def _run_stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array,
                 notes: list[str]) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
+    first: StageInfeasible | SolverFailed
     try:
         Qo, Ko, info = _stage2(cp, spec, Q, K, notes)
         return spec, Qo, Ko, info
-    except StageInfeasible as err:
+    except (StageInfeasible, SolverFailed) as err:
         first = err
     tried = [f"coverage {spec.coverage:g} rho_o {spec.rho_o:g}"]
     if spec.relax:
@@ -374,12 +395,14 @@ def _run_stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array,
             tried.append(f"coverage {coverage:g} rho_o {rho_o:g}")
             try:
                 Qo, Ko, info = _stage2(cp, trial, Q, K, notes)
-            except StageInfeasible:
+            except (StageInfeasible, SolverFailed):
                 continue
-            notes.append(f"stage 2 (ACBF) is {first.status} at coverage {spec.coverage:g}, rho_o "
+            notes.append(f"stage 2 (ACBF) {_what(first)} at coverage {spec.coverage:g}, rho_o "
                          f"{spec.rho_o:g}; relaxed to coverage {coverage:g}, rho_o {rho_o:g} (synthesis.relax)")
             return trial, Qo, Ko, info
-    why = _binding(lambda drop: _stage2(cp, spec, Q, K, [], drop), STAGE2_GROUPS)
+    if isinstance(first, SolverFailed):
+        raise SolverFailed(f"{first} (tried {'; '.join(tried)})") from None
+    why = _binding(lambda drop: _stage2(cp, spec, Q, K, [], drop), STAGE2_GROUPS) + _hint(spec)
     raise StageInfeasible("stage 2 (ACBF)", f"{first.status} (tried {'; '.join(tried)}); {why}") from None
 
 
@@ -439,3 +462,61 @@ def synthesize(spec: ProblemSpec) -> dict[str, Any]:
         }
     parse_certificate(obj)  # shape-check before anyone saves it
     return obj
+
+
+@dataclasses.dataclass(frozen=True)
+class RobustTrial:
+    """One trial of :func:`robust_max`: the disturbance scale and whether its certificate verifies."""
+
+    scale: float
+    ok: bool
+    reason: str
+
+
+def robust_max(spec: ProblemSpec, rel_tol: float = 0.01, max_scale: float = 64.0,
+               on_trial: Callable[[RobustTrial], None] | None = None,
+               ) -> tuple[float, dict[str, Any] | None, list[RobustTrial]]:
+    """The largest s (to ``rel_tol``) such that robust_w = s * spec.robust_w gives a certificate that
+    verifies (numpy verifier), by doubling then bisection; the other options stay the spec's
+    (``relax`` off, so the figure is at the spec's rho, rho_o and coverage).
+
+    Returns (s, certificate object at s or None if even the smallest trial failed, trials)."""
+    from certificates.verify import verify
+
+    if spec.robust_w is None or not any(w > 0 for w in spec.robust_w):
+        raise ConfigError("spec: --robust-max needs synthesis.robust_w > 0 somewhere (the shape of the bound)")
+    shape = np.asarray(spec.robust_w, dtype=np.float64)
+    trials: list[RobustTrial] = []
+    best: tuple[float, dict[str, Any] | None] = (0.0, None)
+
+    def attempt(s: float) -> bool:
+        nonlocal best
+        trial = dataclasses.replace(spec, robust_w=tuple(float(v) for v in s * shape), relax=False)
+        try:
+            obj = synthesize(trial)
+            report = verify(parse_certificate(obj))
+            ok, reason = report.ok, "verifies" if report.ok else "fails " + ", ".join(c.name for c in report.failed)
+        except CertificateError as err:
+            obj, ok, reason = None, False, str(err)
+        result = RobustTrial(s, ok, reason)
+        trials.append(result)
+        if on_trial is not None:
+            on_trial(result)
+        if ok and s > best[0]:
+            best = (s, obj)
+        return ok
+
+    lo, hi = 0.0, 1.0
+    if attempt(1.0):
+        lo, hi = 1.0, 2.0
+        while hi <= max_scale and attempt(hi):
+            lo, hi = hi, 2.0 * hi
+        if hi > max_scale:
+            return best[0], best[1], trials
+    while hi - lo > rel_tol * max(lo, rel_tol):
+        mid = 0.5 * (lo + hi)
+        if attempt(mid):
+            lo = mid
+        else:
+            hi = mid
+    return best[0], best[1], trials

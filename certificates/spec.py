@@ -165,7 +165,7 @@ def load_spec(path: str | Path) -> ProblemSpec:
     problems = check_spec(obj)
     if problems:
         more = f" (and {len(problems) - 1} more: safesec cert synth lists them)" if len(problems) > 1 else ""
-        raise ConfigError(f"spec {path}: {problems[0]}{more}")
+        raise ConfigError(f"spec {path}: {problems[0].removeprefix('spec: ')}{more}")
     return build_spec(obj)
 
 

@@ -352,7 +352,8 @@ def _what(err: StageInfeasible | SolverFailed) -> str:
     return f"is {err.status}" if isinstance(err, StageInfeasible) else "had no solver answer"
 
 
-def _run_stage1(cp: Any, spec: ProblemSpec, notes: list[str]) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
+def _run_stage1(cp: Any, spec: ProblemSpec, notes: list[str],
+                diagnose: bool) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
     first: StageInfeasible | SolverFailed
     try:
         Q, K, info = _stage1(cp, spec, notes)
@@ -373,12 +374,14 @@ def _run_stage1(cp: Any, spec: ProblemSpec, notes: list[str]) -> tuple[ProblemSp
             return trial, Q, K, info
     if isinstance(first, SolverFailed):
         raise SolverFailed(f"{first} (tried {', '.join(tried)})") from None
+    if not diagnose:
+        raise StageInfeasible("stage 1 (CBF)", f"{first.status} (tried {', '.join(tried)})") from None
     why = _binding(lambda drop: _stage1(cp, spec, [], drop), STAGE1_GROUPS) + _hint(spec)
     raise StageInfeasible("stage 1 (CBF)", f"{first.status} (tried {', '.join(tried)}); {why}") from None
 
 
-def _run_stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array,
-                notes: list[str]) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
+def _run_stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
+                diagnose: bool) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
     first: StageInfeasible | SolverFailed
     try:
         Qo, Ko, info = _stage2(cp, spec, Q, K, notes)
@@ -402,18 +405,21 @@ def _run_stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array,
             return trial, Qo, Ko, info
     if isinstance(first, SolverFailed):
         raise SolverFailed(f"{first} (tried {'; '.join(tried)})") from None
+    if not diagnose:
+        raise StageInfeasible("stage 2 (ACBF)", f"{first.status} (tried {'; '.join(tried)})") from None
     why = _binding(lambda drop: _stage2(cp, spec, Q, K, [], drop), STAGE2_GROUPS) + _hint(spec)
     raise StageInfeasible("stage 2 (ACBF)", f"{first.status} (tried {'; '.join(tried)}); {why}") from None
 
 
-def synthesize(spec: ProblemSpec) -> dict[str, Any]:
+def synthesize(spec: ProblemSpec, diagnose: bool = True) -> dict[str, Any]:
     """Solve both SDP stages and return the certificate JSON object (not yet verified).
 
     When a stage is infeasible and ``spec.relax`` is on, the options that trade volume for
     feasibility are searched (stage 1: rho; stage 2: coverage down COVERAGE_LADDER, then rho_o);
     what was chosen is in ``synthesis.notes`` and in the recorded options. Otherwise
     :class:`StageInfeasible` says which stage failed and which condition binds. A solver failure
-    raises :class:`SolverFailed` unless the spec lists a fallback solver (recorded in notes)."""
+    raises :class:`SolverFailed` unless the spec lists a fallback solver (recorded in notes).
+    ``diagnose=False`` skips the re-solves that find the binding condition (for bisection)."""
     cp = _import_cvxpy()
     if not (0.0 < spec.rho <= 1.0 and 0.0 < spec.rho_o <= 1.0):
         raise ConfigError("spec: synthesis.rho and rho_o must be in (0, 1]")
@@ -422,8 +428,8 @@ def synthesize(spec: ProblemSpec) -> dict[str, Any]:
     if not 1.0 < spec.coverage <= 1e6:
         raise ConfigError("spec: synthesis.coverage must be > 1 and <= 1e6")
     notes: list[str] = []
-    spec, Q, K, info1 = _run_stage1(cp, spec, notes)
-    spec, Qo, Ko, info2 = _run_stage2(cp, spec, Q, K, notes)
+    spec, Q, K, info1 = _run_stage1(cp, spec, notes, diagnose)
+    spec, Qo, Ko, info2 = _run_stage2(cp, spec, Q, K, notes, diagnose)
     model: dict[str, Any] = {"dt": spec.dt, "A": spec.A.tolist(), "B": spec.B.tolist(), "C": spec.C.tolist()}
     if spec.kind == DOUBLE_INTEGRATOR:
         model["kind"] = DOUBLE_INTEGRATOR  # cert verify then checks A, B against the ZOH of dt
@@ -493,7 +499,7 @@ def robust_max(spec: ProblemSpec, rel_tol: float = 0.01, max_scale: float = 64.0
         nonlocal best
         trial = dataclasses.replace(spec, robust_w=tuple(float(v) for v in s * shape), relax=False)
         try:
-            obj = synthesize(trial)
+            obj = synthesize(trial, diagnose=False)
             report = verify(parse_certificate(obj))
             ok, reason = report.ok, "verifies" if report.ok else "fails " + ", ".join(c.name for c in report.failed)
         except CertificateError as err:

@@ -318,12 +318,21 @@ def _rows(a: Array) -> list[list[float]]:
     return [[float(v) for v in row] for row in np.asarray(a, dtype=np.float64)]
 
 
+def _extra_model_keys(cert: Certificate) -> dict[str, Any]:
+    """Optional keys of ``model`` (e.g. ``kind``) kept from the parsed JSON."""
+    model = cert.raw.get("model")
+    if not isinstance(model, Mapping):
+        return {}
+    return {k: v for k, v in model.items() if k not in ("dt", "A", "B", "C")}
+
+
 def certificate_to_dict(cert: Certificate, **extra: Any) -> dict[str, Any]:
     """The JSON object of ``cert`` (optional keys kept from ``cert.raw``, overridden by ``extra``)."""
     out: dict[str, Any] = {
         "format": FORMAT,
         "name": cert.name,
-        "model": {"dt": cert.dt, "A": _rows(cert.A), "B": _rows(cert.B), "C": _rows(cert.C)},
+        "model": {**_extra_model_keys(cert), "dt": cert.dt, "A": _rows(cert.A), "B": _rows(cert.B),
+                  "C": _rows(cert.C)},
         "input_box": cert.input_box.to_json(),
         "safe_set": {"H": _rows(cert.H)},
         "initial_set": [b.to_json() for b in cert.initial_set],

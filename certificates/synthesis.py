@@ -169,37 +169,30 @@ def _stage1(cp: Any, spec: ProblemSpec, notes: list[str],
     g = As @ Qs + Bs @ Ys
     mg = 1.0 - spec.margin
     groups: dict[str, list[Any]] = {}
+    lazies: list[_Lazy] = []
     if spec.robust_w is None:
         groups["invariance"] = [_sym(cp, cp.bmat([[spec.rho**2 * Qs, g.T], [g, Qs]])) >> 0]
-    else:
+    elif "invariance" not in drop:
         dist = [Dinv @ w / np.sqrt(spec.c1) for w in _disturbance_vertices(spec)]
-        groups["invariance"] = _rpi_lmis(cp, Qs, g, dist, spec.rho**2, mg)
+        lazies.append(_rpi_lazy(cp, Qs, g, dist, spec.rho**2, mg))
     groups["safe_set"] = [Hs[i] @ Qs @ Hs[i] <= mg / spec.c1 for i in range(Hs.shape[0])]
     groups["input"] = [
         _sym(cp, cp.bmat([[np.array([[mg / spec.c1]]), Ys[i : i + 1, :]], [Ys[i : i + 1, :].T, Qs]])) >> 0
         for i in range(m)
     ]
-    x0_cons = []
-    for box in spec.initial_set:
-        for v in box.vertices():
-            vs = (Dinv @ v).reshape(n, 1)
-            x0_cons.append(_sym(cp, cp.bmat([[np.array([[spec.c1 * mg]]), vs.T], [vs, Qs]])) >> 0)
+    if "initial_set" not in drop:
+        # (cd.2) is usually inactive (X0 is small) and its many redundant LMIs upset the
+        # interior-point method: its vertices enter only once an answer violates them.
+        verts = [Dinv @ v for b in spec.initial_set for v in b.vertices()]
+        lazies.append(_point_lazy(cp, Qs, verts, spec.c1 * mg, initial=0))
     cons = [c for k, v in groups.items() if k not in drop for c in v]
     t0 = time.perf_counter()
-    # (cd.2) is usually inactive (X0 is small) and its many redundant LMIs upset the interior-point
-    # method; solve without them first and add them only if the answer violates them.
-    prob = cp.Problem(cp.Maximize(cp.log_det(Qs)), cons)
-    solver = _solve(cp, prob, spec, "stage 1 (CBF)", notes)
-    verts = np.vstack([Dinv @ v for b in spec.initial_set for v in b.vertices()])
-    if "initial_set" not in drop and (
-            np.max(np.sum(verts @ np.linalg.inv(_symmetrize(Qs.value)) * verts, axis=1)) > spec.c1 * mg):
-        prob = cp.Problem(cp.Maximize(cp.log_det(Qs)), cons + x0_cons)
-        solver = _solve(cp, prob, spec, "stage 1 (CBF)", notes)
+    prob, solver, rounds = _solve_lazy(cp, cp.Maximize(cp.log_det(Qs)), cons, lazies, spec, "stage 1 (CBF)", notes)
     Qsv = _symmetrize(Qs.value)
     Ks = Ys.value @ np.linalg.inv(Qsv)
     Q = D @ Qsv @ D
     K = Du @ Ks @ Dinv
-    info = {"status": prob.status, "solver": solver, "rho": spec.rho,
+    info = {"status": prob.status, "solver": solver, "rho": spec.rho, "rounds": rounds,
             "seconds": round(time.perf_counter() - t0, 3)}
     return _symmetrize(Q), K, info
 
@@ -231,11 +224,12 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
     mg = 1.0 - spec.margin
     a = spec.coverage
     groups: dict[str, list[Any]] = {}
+    lazies: list[_Lazy] = []
     if spec.robust_w is None:
         groups["invariance"] = [_sym(cp, cp.bmat([[spec.rho_o**2 * Qw, g.T], [g, Qw]])) >> 0]
-    else:  # the disturbance moves x, not the model state x_hat: it enters the pair as [w; 0]
+    elif "invariance" not in drop:  # the disturbance moves x, not the model state x_hat: [w; 0]
         dist = [T @ np.concatenate([w, np.zeros(n)]) / np.sqrt(spec.c2) for w in _disturbance_vertices(spec)]
-        groups["invariance"] = _rpi_lmis(cp, Qw, g, dist, spec.rho_o**2, mg)
+        lazies.append(_rpi_lazy(cp, Qw, g, dist, spec.rho_o**2, mg))
     groups["delta"] = [_sym(cp, spec.c2 * Dw @ Qw @ Dw.T) << mg * spec.delta**2 * np.eye(Dw.shape[0])]
     # S_O contains {x_s' Qs^-1 x_s / a + e_w' Be^-1 e_w <= 1}, hence S x {e : e' Be^-1 e <= 1 - 1/a}
     groups["coverage"] = [Qw - cp.bmat([[a * Qs, np.zeros((n, n))], [np.zeros((n, n)), Be]]) >> 0]
@@ -243,16 +237,14 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
         _sym(cp, cp.bmat([[np.array([[mg / spec.c2]]), Yw[i : i + 1, :]], [Yw[i : i + 1, :].T, Qw]])) >> 0
         for i in range(m)
     ]
-    groups["secret_pairs"] = []
-    for z in _product_vertices(spec.secret_set, spec.xhat0_set):
-        wz = (T @ z).reshape(N, 1)
-        groups["secret_pairs"].append(_sym(cp, cp.bmat([[np.array([[spec.c2 * mg]]), wz.T], [wz, Qw]])) >> 0)
+    if "secret_pairs" not in drop:
+        pts = [T @ z for z in _product_vertices(spec.secret_set, spec.xhat0_set)]
+        lazies.append(_point_lazy(cp, Qw, pts, spec.c2 * mg, initial=4))
     cons = [c for k, v in groups.items() if k not in drop for c in v]
     if "coverage" in drop:  # keep the objective bounded: Be below the error block of Qw
         cons.append(Qw[n:, n:] - Be >> 0)
     t0 = time.perf_counter()
-    prob = cp.Problem(cp.Maximize(cp.log_det(Be)), cons)
-    solver = _solve(cp, prob, spec, "stage 2 (ACBF)", notes)
+    prob, solver, rounds = _solve_lazy(cp, cp.Maximize(cp.log_det(Be)), cons, lazies, spec, "stage 2 (ACBF)", notes)
     Qwv = _symmetrize(Qw.value)
     Kw = Yw.value @ np.linalg.inv(Qwv)
     Qo = _symmetrize(Tinv @ Qwv @ Tinv.T)
@@ -265,6 +257,7 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
         "coverage": a,
         "rho_o": spec.rho_o,
         "solver": solver,
+        "rounds": rounds,
         "guaranteed_error_halfwidths": [round(float(v), 6) for v in np.sqrt(np.diag(room))],
         "seconds": round(time.perf_counter() - t0, 3),
     }
@@ -290,7 +283,10 @@ def _disturbance_vertices(spec: ProblemSpec) -> Array:
     # Synthesise for a slightly larger box than the one recorded, so the recorded bound verifies
     # with room to spare after rounding.
     w = w * (1.0 + 50.0 * spec.margin)
-    return Box(-w, w).vertices()
+    verts = Box(-w, w).vertices()
+    # d and -d give congruent LMIs (diag(I, -1, I)), so one of each pair suffices (exact).
+    first = np.array([v[np.nonzero(v)[0][0]] if np.any(v) else 1.0 for v in verts])
+    return np.asarray(verts[first > 0], dtype=np.float64)
 
 
 def _rpi_lmis(cp: Any, Qv: Any, g: Any, dist: list[Array], lam: float, mg: float) -> list[Any]:
@@ -308,6 +304,83 @@ def _rpi_lmis(cp: Any, Qv: Any, g: Any, dist: list[Array], lam: float, mg: float
         ])
         out.append(_sym(cp, M) >> 0)
     return out
+
+
+#: Cutting planes: a lazy constraint enters once the answer violates it by more than LAZY_TOL; at
+#: most LAZY_ADD per group and round, at most LAZY_ROUNDS rounds (then every constraint at once).
+LAZY_TOL = 1e-9
+LAZY_ADD = 8
+LAZY_ROUNDS = 8
+
+
+@dataclasses.dataclass
+class _Lazy:
+    """A family of constraints added only where the current answer violates them."""
+
+    make: Callable[[int], Any]
+    violation: Callable[[int], float]  # > 0 where the current answer violates constraint i
+    count: int
+    initial: list[int]
+
+
+def _rpi_lazy(cp: Any, Qv: Any, g: Any, dist: list[Array], lam: float, mg: float) -> _Lazy:
+    """The robust-invariance LMIs of :func:`_rpi_lmis`, one per disturbance vertex, lazily."""
+    k = Qv.shape[0]
+
+    def numeric(i: int) -> float:
+        Q, G = _symmetrize(Qv.value), np.asarray(g.value, dtype=float)
+        d = dist[i].reshape(k, 1)
+        M = np.block([[lam * Q, np.zeros((k, 1)), G.T], [np.zeros((1, k)), np.array([[(1.0 - lam) * mg]]), d.T],
+                      [G, d, Q]])
+        return -float(np.linalg.eigvalsh((M + M.T) / 2.0)[0])
+
+    return _Lazy(lambda i: _rpi_lmis(cp, Qv, g, [dist[i]], lam, mg)[0], numeric, len(dist),
+                 list(range(min(2, len(dist)))))
+
+
+def _point_lazy(cp: Any, Qv: Any, pts: list[Array], level: float, initial: int) -> _Lazy:
+    """p' Qv^-1 p <= level for every point p (Schur complement LMIs), lazily; the ``initial``
+    points of largest norm enter from the start."""
+    k = Qv.shape[0]
+
+    def make(i: int) -> Any:
+        p = pts[i].reshape(k, 1)
+        return _sym(cp, cp.bmat([[np.array([[level]]), p.T], [p, Qv]])) >> 0
+
+    def violation(i: int) -> float:
+        Q = _symmetrize(Qv.value)
+        return float(pts[i] @ np.linalg.solve(Q, pts[i])) - level
+
+    order = np.argsort([-float(np.linalg.norm(p)) for p in pts])
+    return _Lazy(make, violation, len(pts), [int(i) for i in order[:initial]])
+
+
+def _solve_lazy(cp: Any, objective: Any, cons: list[Any], lazies: list[_Lazy], spec: ProblemSpec,
+                stage: str, notes: list[str]) -> tuple[Any, str, int]:
+    """Solve with the lazy families as cutting planes; returns (problem, solver, rounds).
+
+    The answer satisfies every constraint of every family (to LAZY_TOL) when this returns, so it
+    is the answer of the full problem; the numpy verifier checks it independently anyway."""
+    active = [set(lz.initial) for lz in lazies]
+    made: list[dict[int, Any]] = [{} for _ in lazies]
+    for rnd in range(1, LAZY_ROUNDS + 2):
+        if rnd == LAZY_ROUNDS + 1:  # did not settle: everything at once
+            active = [set(range(lz.count)) for lz in lazies]
+        extra = [made[j].setdefault(i, lz.make(i)) for j, lz in enumerate(lazies) for i in sorted(active[j])]
+        prob = cp.Problem(objective, cons + extra)
+        solver = _solve(cp, prob, spec, stage, notes)
+        added = 0
+        for j, lz in enumerate(lazies):
+            rest = [i for i in range(lz.count) if i not in active[j]]
+            if not rest:
+                continue
+            v = np.array([lz.violation(i) for i in rest])
+            new = [rest[int(k)] for k in np.argsort(-v)[:LAZY_ADD] if v[int(k)] > LAZY_TOL]
+            active[j].update(new)
+            added += len(new)
+        if not added:
+            return prob, solver, rnd
+    return prob, solver, LAZY_ROUNDS + 1  # pragma: no cover - the last round has nothing left to add
 
 
 def _product_vertices(a: Box, b: Box) -> Array:

@@ -47,6 +47,10 @@ solver      name or list of names    CLARABEL  SDP solver(s): a list is an expli
 relax       true / false             true      when a stage is infeasible, search coverage (stage 2)
                                                and rho / rho_o for values that are feasible; the
                                                values chosen are reported and recorded
+decouple    true / false             true      when the model splits into decoupled axes (a double
+                                               integrator), S and S_O are block diagonal per axis:
+                                               exact by symmetry for symmetric boxes, and what
+                                               makes 3D synthesis fast; false: full matrices
 ==========  =======================  ========  ====================================================
 """
 
@@ -96,6 +100,7 @@ SYNTHESIS_OPTIONS: dict[str, tuple[Any, str]] = {
     "robust_w": (None, "a list of n numbers >= 0 (one per state)"),
     "solver": ("CLARABEL", "a solver name or a list of names"),
     "relax": (True, "true or false"),
+    "decouple": (True, "true or false"),
 }
 KNOWN_SOLVERS = ("CLARABEL", "SCS", "MOSEK", "CVXOPT", "COPT")
 
@@ -129,6 +134,8 @@ class ProblemSpec:
     #: Solvers in order; the second and later are an explicit, reported fallback.
     solvers: tuple[str, ...] = ("CLARABEL",)
     relax: bool = True
+    #: Block-diagonal S and S_O per decoupled axis (see synthesis._axis_groups).
+    decouple: bool = True
     #: "double_integrator" or "linear" (recorded as ``model.kind`` in the certificate).
     kind: str = "linear"
 
@@ -435,8 +442,9 @@ def check_spec(obj: Mapping[str, Any]) -> list[str]:
             for s in names:
                 if s.upper() not in KNOWN_SOLVERS:
                     pr.add("synthesis.solver", f"unknown solver {s!r} (known: {', '.join(KNOWN_SOLVERS)})")
-    if "relax" in syn and not isinstance(syn["relax"], bool):
-        pr.add("synthesis.relax", "must be true or false")
+    for key in ("relax", "decouple"):
+        if key in syn and not isinstance(syn[key], bool):
+            pr.add(f"synthesis.{key}", "must be true or false")
 
     # ---- feasibility conditions that need no SDP ----------------------------------------------
     if delta is not None and C is not None and secret is not None and init and not pr.lines:
@@ -612,5 +620,6 @@ def build_spec(obj: Mapping[str, Any]) -> ProblemSpec:
         coverage=float(opt["coverage"]),
         solvers=tuple(s.upper() for s in solvers),
         relax=bool(opt["relax"]),
+        decouple=bool(opt["decouple"]),
         kind=kind,
     )

@@ -157,15 +157,14 @@ STAGE2_GROUPS = {"invariance": "(III.5) invariance of S_O (robust if robust_w)",
 
 def _stage1(cp: Any, spec: ProblemSpec, notes: list[str],
             drop: frozenset[str] = frozenset()) -> tuple[Array, Array, dict[str, Any]]:
-    n, m = spec.A.shape[0], spec.B.shape[1]
+    m = spec.B.shape[1]
     # Scale: D = half-widths of the safe set along each axis (from H, which is |x_i| <= 1/|h|).
     D = _state_scale(spec)
     ubar = _input_bound(spec.input_box)
     Du = np.diag(ubar)
     Dinv = np.linalg.inv(D)
     As, Bs, Hs = Dinv @ spec.A @ D, Dinv @ spec.B @ Du, spec.H @ D
-    Qs = cp.Variable((n, n), symmetric=True)
-    Ys = cp.Variable((m, n))
+    Qs, Ys, logdet_Q = _structured(cp, spec, _axis_groups(spec), doubled=False)
     g = As @ Qs + Bs @ Ys
     mg = 1.0 - spec.margin
     groups: dict[str, list[Any]] = {}
@@ -187,7 +186,7 @@ def _stage1(cp: Any, spec: ProblemSpec, notes: list[str],
         lazies.append(_point_lazy(cp, Qs, verts, spec.c1 * mg, initial=0))
     cons = [c for k, v in groups.items() if k not in drop for c in v]
     t0 = time.perf_counter()
-    prob, solver, rounds = _solve_lazy(cp, cp.Maximize(cp.log_det(Qs)), cons, lazies, spec, "stage 1 (CBF)", notes)
+    prob, solver, rounds = _solve_lazy(cp, cp.Maximize(logdet_Q), cons, lazies, spec, "stage 1 (CBF)", notes)
     Qsv = _symmetrize(Qs.value)
     Ks = Ys.value @ np.linalg.inv(Qsv)
     Q = D @ Qsv @ D
@@ -216,10 +215,9 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
     Dw = np.hstack([C, -C]) @ Tinv
     Qs = np.linalg.inv(D) @ Q @ np.linalg.inv(D)  # S in the x_s coordinates of w
 
-    N = 2 * n
-    Qw = cp.Variable((N, N), symmetric=True)
-    Yw = cp.Variable((m, N))
-    Be = cp.Variable((n, n), symmetric=True)
+    axis_groups = _axis_groups(spec)
+    Qw, Yw, _ = _structured(cp, spec, axis_groups, doubled=True)
+    Be, _, logdet_Be = _structured(cp, spec, axis_groups, doubled=False)
     g = Aw @ Qw + Bw @ Yw
     mg = 1.0 - spec.margin
     a = spec.coverage
@@ -244,7 +242,7 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
     if "coverage" in drop:  # keep the objective bounded: Be below the error block of Qw
         cons.append(Qw[n:, n:] - Be >> 0)
     t0 = time.perf_counter()
-    prob, solver, rounds = _solve_lazy(cp, cp.Maximize(cp.log_det(Be)), cons, lazies, spec, "stage 2 (ACBF)", notes)
+    prob, solver, rounds = _solve_lazy(cp, cp.Maximize(logdet_Be), cons, lazies, spec, "stage 2 (ACBF)", notes)
     Qwv = _symmetrize(Qw.value)
     Kw = Yw.value @ np.linalg.inv(Qwv)
     Qo = _symmetrize(Tinv @ Qwv @ Tinv.T)
@@ -262,6 +260,73 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
         "seconds": round(time.perf_counter() - t0, 3),
     }
     return Qo, Ko, info
+
+
+def _axis_groups(spec: ProblemSpec) -> list[tuple[list[int], list[int]]]:
+    """(states, inputs) of each decoupled axis: the connected components of the coupling of states
+    through A, B, C and H (one group, everything, unless ``spec.decouple`` and the model splits).
+
+    With several groups the shape matrices are block diagonal per group: a restriction (so any
+    answer is still a certificate, and the verifier checks it), which should lose nothing when the
+    problem is symmetric under a sign flip of each group (a double integrator with symmetric safe,
+    input and disturbance boxes, X0 and R_0 vertices inactive): the log det optimum is unique and
+    then invariant under the flips (measured in 3D: coverage_of_S 5.29 against 5.34 with full
+    matrices, within the solvers' inaccuracy). It turns each n x n (2n x 2n) LMI into blocks the solver's
+    chordal decomposition splits, which is what makes 3D synthesis take seconds."""
+    n, m = spec.A.shape[0], spec.B.shape[1]
+    everything = [(list(range(n)), list(range(m)))]
+    if not spec.decouple:
+        return everything
+    parent = list(range(n))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    def join(idx: list[int]) -> None:
+        for j in idx[1:]:
+            parent[find(j)] = find(idx[0])
+
+    for i in range(n):
+        join([i, *(int(j) for j in np.nonzero((spec.A[i] != 0) | (spec.A[:, i] != 0))[0])])
+    for M in (spec.B.T, spec.C, spec.H):
+        for row in M:
+            join([int(j) for j in np.nonzero(row)[0]])
+    roots = sorted({find(i) for i in range(n)})
+    if len(roots) == 1:
+        return everything
+    out = []
+    for r in roots:
+        states = [i for i in range(n) if find(i) == r]
+        inputs = [j for j in range(m) if np.any(spec.B[states, j] != 0)]
+        out.append((states, inputs))
+    return out
+
+
+def _structured(cp: Any, spec: ProblemSpec, groups: list[tuple[list[int], list[int]]],
+                doubled: bool) -> tuple[Any, Any, Any]:
+    """(Q, Y, sum of log det of Q's blocks): Q symmetric block diagonal over the groups (in x, or in
+    [x; x - x_hat] when ``doubled``), Y = K Q with input j depending on its group only."""
+    n, m = spec.A.shape[0], spec.B.shape[1]
+    N = 2 * n if doubled else n
+    if len(groups) == 1:
+        Q = cp.Variable((N, N), symmetric=True)
+        return Q, cp.Variable((m, N)), cp.log_det(Q)
+    Q_terms, Y_terms, logdets = [], [], []
+    for states, inputs in groups:
+        idx = states + [s + n for s in states] if doubled else states
+        E = np.zeros((N, len(idx)))
+        E[idx, range(len(idx))] = 1.0
+        Qi = cp.Variable((len(idx), len(idx)), symmetric=True)
+        Q_terms.append(E @ Qi @ E.T)
+        logdets.append(cp.log_det(Qi))
+        if inputs:
+            F = np.zeros((m, len(inputs)))
+            F[inputs, range(len(inputs))] = 1.0
+            Y_terms.append(F @ cp.Variable((len(inputs), len(idx))) @ E.T)
+    return cp.sum(Q_terms), cp.sum(Y_terms), cp.sum(logdets)
 
 
 def _state_scale(spec: ProblemSpec) -> Array:

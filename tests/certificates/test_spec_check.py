@@ -181,3 +181,30 @@ def test_general_output_matrix_uses_bounded_least_squares() -> None:
     worst, _ = secret_cover_distance(init, secret, C)
     # secret outputs p_1 + p_2 in [0, 2], non-secret ones in [-1, 1]: the start (1, 1) is 1 away
     assert worst == pytest.approx(1.0, abs=1e-6)
+
+
+def _leaves(obj: Any, path: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    if isinstance(obj, dict):
+        return [path] + [p for k, v in obj.items() for p in _leaves(v, (*path, k))]
+    if isinstance(obj, list):
+        return [path] + [p for i, v in enumerate(obj) for p in _leaves(v, (*path, i))]
+    return [path]
+
+
+def test_check_spec_never_raises_on_any_mangled_value() -> None:
+    """Fail closed: every key replaced by every kind of wrong value gives problems, never a crash."""
+    junk: list[Any] = [None, "x", [], {}, -1, 0, float("inf"), float("nan"), True, [[1.0]], [1.0, "a"], {"lower": 1}]
+    for path in _leaves(BASE):
+        if not path:
+            continue
+        for value in junk:
+            obj = copy.deepcopy(BASE)
+            node: Any = obj
+            for k in path[:-1]:
+                node = node[k]
+            node[path[-1]] = value
+            problems = check_spec(obj)
+            assert isinstance(problems, list)
+            if not problems:
+                build_spec(obj)  # whatever passes the check must build
+    assert check_spec([]) == ["spec: top level must be an object"]  # type: ignore[arg-type]

@@ -31,9 +31,10 @@ robust (tightened) check relies on.
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from dataclasses import dataclass
-from pathlib import Path
+import warnings
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -41,143 +42,94 @@ from numpy.typing import NDArray
 
 from certificates.errors import CertificateError, ConfigError
 from certificates.format import FORMAT, Box, parse_certificate
+from certificates.model import DOUBLE_INTEGRATOR
+from certificates.model import double_integrator as _di
+from certificates.spec import ProblemSpec, load_spec
 
-__all__ = ["ProblemSpec", "double_integrator", "load_spec", "synthesize"]
+__all__ = [
+    "COVERAGE_LADDER",
+    "RHO_LADDER",
+    "ProblemSpec",
+    "RobustTrial",
+    "SolverFailed",
+    "StageInfeasible",
+    "double_integrator",
+    "load_spec",
+    "robust_max",
+    "synthesize",
+]
 
 Array = NDArray[np.float64]
 
+#: Coverages tried (below the spec's) when stage 2 is infeasible and ``relax`` is on.
+COVERAGE_LADDER = (2.0, 1.5, 1.2, 1.05)
+#: Contraction factors tried (other than the spec's, nearest first) when a stage is infeasible.
+RHO_LADDER = (0.9995, 0.999, 0.998, 0.995, 0.99, 0.98)
+_INFEASIBLE = ("infeasible", "infeasible_inaccurate")
+
 
 def double_integrator(dt: float, axes: int = 2) -> tuple[Array, Array, Array]:
-    """Exact zero-order-hold double integrator per axis, state [p, v] per axis (paper (II.9))."""
-    a = np.array([[1.0, dt], [0.0, 1.0]])
-    b = np.array([[dt * dt / 2.0], [dt]])
-    c = np.array([[1.0, 0.0]])
-    eye = np.eye(axes)
-    return np.kron(eye, a), np.kron(eye, b), np.kron(eye, c)
+    """(A, B, C) of :func:`certificates.model.double_integrator` with the position output (kept for
+    callers of the old signature; new code uses :mod:`certificates.model`)."""
+    from certificates.model import position_output
+
+    A, B = _di(dt, axes)
+    return A, B, position_output(axes)
 
 
-@dataclass(frozen=True)
-class ProblemSpec:
-    """What a certificate is synthesised from: model, sets, delta and synthesis options."""
+class StageInfeasible(CertificateError):
+    """An SDP stage is infeasible (the solver proved it, or said so inaccurately)."""
 
-    name: str
-    dt: float
-    A: Array
-    B: Array
-    C: Array
-    input_box: Box
-    H: Array
-    initial_set: tuple[Box, ...]
-    secret_set: Box
-    xhat0_set: Box
-    delta: float
-    description: str = ""
-    rho: float = 0.998
-    rho_o: float = 0.998
-    #: Optional per-state bound on an additive one-step disturbance w (x+ = A x + B u + w). When
-    #: given, (III.3)/(III.5) are replaced by robust invariance under the fallback for every w in
-    #: the box (S-procedure LMIs with multiplier lambda = rho^2), which implies contraction rho.
-    robust_w: tuple[float, ...] | None = None
-    margin: float = 1e-3
-    coverage: float = 4.0
-    c1: float = 1.0
-    c2: float = 1.0
-    solver: str = "CLARABEL"
+    def __init__(self, stage: str, status: str) -> None:
+        super().__init__(f"synthesis: {stage} SDP is {status}")
+        self.stage = stage
+        self.status = status
 
 
-def _box(obj: Any, key: str, dim: int) -> Box:
-    try:
-        lo = np.array(obj["lower"], dtype=float)
-        hi = np.array(obj["upper"], dtype=float)
-    except (KeyError, TypeError, ValueError) as err:
-        raise ConfigError(f"spec: {key} must be {{lower, upper}} lists of numbers") from err
-    if lo.shape != (dim,) or hi.shape != (dim,) or not np.all(np.isfinite(lo + hi)):
-        raise ConfigError(f"spec: {key} must have {dim} finite numbers in lower and upper")
-    if np.any(lo > hi):
-        raise ConfigError(f"spec: {key} has lower > upper")
-    return Box(lo, hi)
+class SolverFailed(CertificateError):
+    """Every solver allowed by the spec failed (crashed, or stopped without an answer)."""
 
 
-def load_spec(path: str | Path) -> ProblemSpec:
-    """Read a problem spec (JSON or TOML). ``model`` is either {dt, A, B, C} or
-    {kind = "double_integrator", dt, axes}; ``safe_box`` = {lower, upper} may replace ``safe_set.H``
-    for a box centred at 0."""
-    import json
-    import tomllib
-
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"spec {p}: cannot read ({err.strerror or err})") from err
-    try:
-        obj = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
-    except (ValueError, tomllib.TOMLDecodeError) as err:
-        raise ConfigError(f"spec {p}: cannot parse ({err})") from err
-    try:
-        model = obj["model"]
-        dt = float(model["dt"])
-        if model.get("kind") == "double_integrator":
-            A, B, C = double_integrator(dt, int(model.get("axes", 2)))
-        else:
-            A, B, C = (np.array(model[k], dtype=float) for k in ("A", "B", "C"))
-        n, m = A.shape[0], B.shape[1]
-        if "safe_box" in obj:
-            sb = _box(obj["safe_box"], "safe_box", n)
-            if np.any(sb.lower >= 0) or np.any(sb.upper <= 0):
-                raise ConfigError("spec: safe_box must contain 0 strictly")
-            H = np.vstack([np.diag(1.0 / sb.upper), np.diag(1.0 / sb.lower)])
-        else:
-            H = np.array(obj["safe_set"]["H"], dtype=float)
-        opts = obj.get("synthesis", {})
-        return ProblemSpec(
-            name=str(obj["name"]),
-            dt=dt,
-            A=A,
-            B=B,
-            C=C,
-            input_box=_box(obj["input_box"], "input_box", m),
-            H=H,
-            initial_set=tuple(_box(b, "initial_set", n) for b in obj["initial_set"]),
-            secret_set=_box(obj["secret_set"], "secret_set", n),
-            xhat0_set=_box(obj["xhat0_set"], "xhat0_set", n),
-            delta=float(obj["delta"]),
-            description=str(obj.get("description", "")),
-            rho=float(opts.get("rho", 0.998)),
-            rho_o=float(opts.get("rho_o", 0.998)),
-            robust_w=tuple(float(v) for v in opts["robust_w"]) if "robust_w" in opts else None,
-            margin=float(opts.get("margin", 1e-3)),
-            coverage=float(opts.get("coverage", 4.0)),
-            solver=str(opts.get("solver", "CLARABEL")).upper(),
-        )
-    except KeyError as err:
-        raise ConfigError(f"spec {p}: missing key {err.args[0]!r}") from err
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"spec {p}: {err}") from err
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0][:200] if text else type(err).__name__
 
 
-def _import_cvxpy() -> Any:
-    try:
-        import cvxpy as cp
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ConfigError("certificate synthesis needs the 'synth' extra: pip install 'safesec[synth]'") from err
-    return cp
-
-
-def _solve(cp: Any, prob: Any, solver: str) -> None:
-    try:
+def _run_solver(prob: Any, solver: str) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "solution may be inaccurate": the status says so, verify decides
         if solver == "CLARABEL":
             prob.solve(solver=solver, max_iter=500, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
-        else:
+        elif solver == "SCS":
             prob.solve(solver=solver, eps=1e-8, max_iters=100000)
-    except Exception as err:  # cvxpy raises SolverError and friends
-        if solver != "CLARABEL":
-            raise CertificateError(f"synthesis: solver {solver} failed ({err})") from err
-        # Clarabel occasionally stalls on these LMIs; SCS is the (slower) backup.
-        _solve(cp, prob, "SCS")
-        return
-    if prob.status not in ("optimal", "optimal_inaccurate"):
-        raise CertificateError(f"synthesis: SDP is {prob.status}")
+        else:
+            prob.solve(solver=solver)
+
+
+def _solve(cp: Any, prob: Any, spec: ProblemSpec, stage: str, notes: list[str]) -> str:
+    """Solve with the spec's solvers in order; returns the solver that answered.
+
+    Infeasibility ends the search (it is the problem's, not the solver's); a crash or a status
+    without an answer moves to the next solver of the spec's explicit list, which is recorded in
+    ``notes``. Never any other solver."""
+    failures: list[str] = []
+    for i, solver in enumerate(spec.solvers):
+        if i:
+            notes.append(f"{stage}: solver {spec.solvers[i - 1]} failed ({failures[-1]}); "
+                         f"using the spec's fallback {solver}")
+        try:
+            _run_solver(prob, solver)
+        except Exception as err:  # cvxpy raises SolverError and friends
+            failures.append(_first_line(err))
+            continue
+        if prob.status in ("optimal", "optimal_inaccurate"):
+            return str(solver)
+        if prob.status in _INFEASIBLE:
+            raise StageInfeasible(stage, str(prob.status))
+        failures.append(f"status {prob.status}")
+    listed = ", ".join(f"{s}: {f}" for s, f in zip(spec.solvers, failures, strict=False))
+    raise SolverFailed(f"synthesis: {stage}: every solver of the spec failed ({listed}); "
+                       "no answer of another solver is used (list fallbacks in synthesis.solver)")
 
 
 def _sym(cp: Any, M: Any) -> Any:
@@ -191,54 +143,65 @@ def _input_bound(box: Box) -> Array:
     return np.minimum(-box.lower, box.upper)
 
 
-def _stage1(cp: Any, spec: ProblemSpec) -> tuple[Array, Array, dict[str, Any]]:
-    n, m = spec.A.shape[0], spec.B.shape[1]
+#: Constraint groups of each stage, named as in the paper (used to say which condition binds).
+STAGE1_GROUPS = {"invariance": "(III.3) invariance of S under u = K x (robust if robust_w)",
+                 "safe_set": "(III.4) S inside the safe set",
+                 "input": "(cd.1) K x in U over S",
+                 "initial_set": "(cd.2) X0 inside S"}
+STAGE2_GROUPS = {"invariance": "(III.5) invariance of S_O (robust if robust_w)",
+                 "delta": "(III.6) output error within delta over S_O",
+                 "coverage": "coverage: Proj_x(S_O) holds coverage * S",
+                 "input": "(cd.3) Ko z in U over S_O",
+                 "secret_pairs": "(cd.4) Xs x xhat0_set inside S_O"}
+
+
+def _stage1(cp: Any, spec: ProblemSpec, notes: list[str],
+            drop: frozenset[str] = frozenset()) -> tuple[Array, Array, dict[str, Any]]:
+    m = spec.B.shape[1]
     # Scale: D = half-widths of the safe set along each axis (from H, which is |x_i| <= 1/|h|).
     D = _state_scale(spec)
     ubar = _input_bound(spec.input_box)
     Du = np.diag(ubar)
     Dinv = np.linalg.inv(D)
     As, Bs, Hs = Dinv @ spec.A @ D, Dinv @ spec.B @ Du, spec.H @ D
-    Qs = cp.Variable((n, n), symmetric=True)
-    Ys = cp.Variable((m, n))
+    Qs, Ys, logdet_Q = _structured(cp, spec, _axis_groups(spec), doubled=False)
     g = As @ Qs + Bs @ Ys
     mg = 1.0 - spec.margin
+    groups: dict[str, list[Any]] = {}
+    lazies: list[_Lazy] = []
     if spec.robust_w is None:
-        cons = [_sym(cp, cp.bmat([[spec.rho**2 * Qs, g.T], [g, Qs]])) >> 0]
-    else:
+        groups["invariance"] = [_sym(cp, cp.bmat([[spec.rho**2 * Qs, g.T], [g, Qs]])) >> 0]
+    elif "invariance" not in drop:
         dist = [Dinv @ w / np.sqrt(spec.c1) for w in _disturbance_vertices(spec)]
-        cons = _rpi_lmis(cp, Qs, g, dist, spec.rho**2, mg)
-    cons += [Hs[i] @ Qs @ Hs[i] <= mg / spec.c1 for i in range(Hs.shape[0])]
-    cons += [
+        lazies.append(_rpi_lazy(cp, Qs, g, dist, spec.rho**2, mg))
+    groups["safe_set"] = [Hs[i] @ Qs @ Hs[i] <= mg / spec.c1 for i in range(Hs.shape[0])]
+    groups["input"] = [
         _sym(cp, cp.bmat([[np.array([[mg / spec.c1]]), Ys[i : i + 1, :]], [Ys[i : i + 1, :].T, Qs]])) >> 0
         for i in range(m)
     ]
-    x0_cons = []
-    for box in spec.initial_set:
-        for v in box.vertices():
-            vs = (Dinv @ v).reshape(n, 1)
-            x0_cons.append(_sym(cp, cp.bmat([[np.array([[spec.c1 * mg]]), vs.T], [vs, Qs]])) >> 0)
+    if "initial_set" not in drop:
+        # (cd.2) is usually inactive (X0 is small) and its many redundant LMIs upset the
+        # interior-point method: its vertices enter only once an answer violates them.
+        verts = [Dinv @ v for b in spec.initial_set for v in b.vertices()]
+        lazies.append(_point_lazy(cp, Qs, verts, spec.c1 * mg, initial=0))
+    cons = [c for k, v in groups.items() if k not in drop for c in v]
     t0 = time.perf_counter()
-    # (cd.2) is usually inactive (X0 is small) and its many redundant LMIs upset the interior-point
-    # method; solve without them first and add them only if the answer violates them.
-    prob = cp.Problem(cp.Maximize(cp.log_det(Qs)), cons)
-    _solve(cp, prob, spec.solver)
-    verts = np.vstack([Dinv @ v for b in spec.initial_set for v in b.vertices()])
-    if np.max(np.sum(verts @ np.linalg.inv(_symmetrize(Qs.value)) * verts, axis=1)) > spec.c1 * mg:
-        prob = cp.Problem(cp.Maximize(cp.log_det(Qs)), cons + x0_cons)
-        _solve(cp, prob, spec.solver)
+    prob, solver, rounds = _solve_lazy(cp, cp.Maximize(logdet_Q), cons, lazies, spec, "stage 1 (CBF)", notes)
     Qsv = _symmetrize(Qs.value)
     Ks = Ys.value @ np.linalg.inv(Qsv)
     Q = D @ Qsv @ D
     K = Du @ Ks @ Dinv
-    return _symmetrize(Q), K, {"status": prob.status, "seconds": round(time.perf_counter() - t0, 3)}
+    info = {"status": prob.status, "solver": solver, "rho": spec.rho, "rounds": rounds,
+            "seconds": round(time.perf_counter() - t0, 3)}
+    return _symmetrize(Q), K, info
 
 
 def _symmetrize(M: Array) -> Array:
     return (np.asarray(M, dtype=float) + np.asarray(M, dtype=float).T) / 2.0
 
 
-def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array) -> tuple[Array, Array, dict[str, Any]]:
+def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
+            drop: frozenset[str] = frozenset()) -> tuple[Array, Array, dict[str, Any]]:
     n, m = spec.A.shape[0], spec.B.shape[1]
     A, B, C = spec.A, spec.B, spec.C
     Du = np.diag(_input_bound(spec.input_box))
@@ -252,34 +215,34 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array) -> tuple[Array, Arra
     Dw = np.hstack([C, -C]) @ Tinv
     Qs = np.linalg.inv(D) @ Q @ np.linalg.inv(D)  # S in the x_s coordinates of w
 
-    N = 2 * n
-    Qw = cp.Variable((N, N), symmetric=True)
-    Yw = cp.Variable((m, N))
-    Be = cp.Variable((n, n), symmetric=True)
+    axis_groups = _axis_groups(spec)
+    Qw, Yw, _ = _structured(cp, spec, axis_groups, doubled=True)
+    Be, _, logdet_Be = _structured(cp, spec, axis_groups, doubled=False)
     g = Aw @ Qw + Bw @ Yw
     mg = 1.0 - spec.margin
     a = spec.coverage
+    groups: dict[str, list[Any]] = {}
+    lazies: list[_Lazy] = []
     if spec.robust_w is None:
-        inv = [_sym(cp, cp.bmat([[spec.rho_o**2 * Qw, g.T], [g, Qw]])) >> 0]
-    else:  # the disturbance moves x, not the model state x_hat: it enters the pair as [w; 0]
+        groups["invariance"] = [_sym(cp, cp.bmat([[spec.rho_o**2 * Qw, g.T], [g, Qw]])) >> 0]
+    elif "invariance" not in drop:  # the disturbance moves x, not the model state x_hat: [w; 0]
         dist = [T @ np.concatenate([w, np.zeros(n)]) / np.sqrt(spec.c2) for w in _disturbance_vertices(spec)]
-        inv = _rpi_lmis(cp, Qw, g, dist, spec.rho_o**2, mg)
-    cons = [
-        *inv,
-        _sym(cp, spec.c2 * Dw @ Qw @ Dw.T) << mg * spec.delta**2 * np.eye(Dw.shape[0]),
-        # S_O contains {x_s' Qs^-1 x_s / a + e_w' Be^-1 e_w <= 1}, hence S x {e : e' Be^-1 e <= 1 - 1/a}
-        Qw - cp.bmat([[a * Qs, np.zeros((n, n))], [np.zeros((n, n)), Be]]) >> 0,
-    ]
-    cons += [
+        lazies.append(_rpi_lazy(cp, Qw, g, dist, spec.rho_o**2, mg))
+    groups["delta"] = [_sym(cp, spec.c2 * Dw @ Qw @ Dw.T) << mg * spec.delta**2 * np.eye(Dw.shape[0])]
+    # S_O contains {x_s' Qs^-1 x_s / a + e_w' Be^-1 e_w <= 1}, hence S x {e : e' Be^-1 e <= 1 - 1/a}
+    groups["coverage"] = [Qw - cp.bmat([[a * Qs, np.zeros((n, n))], [np.zeros((n, n)), Be]]) >> 0]
+    groups["input"] = [
         _sym(cp, cp.bmat([[np.array([[mg / spec.c2]]), Yw[i : i + 1, :]], [Yw[i : i + 1, :].T, Qw]])) >> 0
         for i in range(m)
     ]
-    for z in _product_vertices(spec.secret_set, spec.xhat0_set):
-        wz = (T @ z).reshape(N, 1)
-        cons.append(_sym(cp, cp.bmat([[np.array([[spec.c2 * mg]]), wz.T], [wz, Qw]])) >> 0)
+    if "secret_pairs" not in drop:
+        pts = [T @ z for z in _product_vertices(spec.secret_set, spec.xhat0_set)]
+        lazies.append(_point_lazy(cp, Qw, pts, spec.c2 * mg, initial=4))
+    cons = [c for k, v in groups.items() if k not in drop for c in v]
+    if "coverage" in drop:  # keep the objective bounded: Be below the error block of Qw
+        cons.append(Qw[n:, n:] - Be >> 0)
     t0 = time.perf_counter()
-    prob = cp.Problem(cp.Maximize(cp.log_det(Be)), cons)
-    _solve(cp, prob, spec.solver)
+    prob, solver, rounds = _solve_lazy(cp, cp.Maximize(logdet_Be), cons, lazies, spec, "stage 2 (ACBF)", notes)
     Qwv = _symmetrize(Qw.value)
     Kw = Yw.value @ np.linalg.inv(Qwv)
     Qo = _symmetrize(Tinv @ Qwv @ Tinv.T)
@@ -290,10 +253,80 @@ def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array) -> tuple[Array, Arra
         "status": prob.status,
         "objective": "max log det Be s.t. Qo >= T^-1 blkdiag(coverage * Q_s, Be) T^-T",
         "coverage": a,
+        "rho_o": spec.rho_o,
+        "solver": solver,
+        "rounds": rounds,
         "guaranteed_error_halfwidths": [round(float(v), 6) for v in np.sqrt(np.diag(room))],
         "seconds": round(time.perf_counter() - t0, 3),
     }
     return Qo, Ko, info
+
+
+def _axis_groups(spec: ProblemSpec) -> list[tuple[list[int], list[int]]]:
+    """(states, inputs) of each decoupled axis: the connected components of the coupling of states
+    through A, B, C and H (one group, everything, unless ``spec.decouple`` and the model splits).
+
+    With several groups the shape matrices are block diagonal per group: a restriction (so any
+    answer is still a certificate, and the verifier checks it), which should lose nothing when the
+    problem is symmetric under a sign flip of each group (a double integrator with symmetric safe,
+    input and disturbance boxes, X0 and R_0 vertices inactive): the log det optimum is unique and
+    then invariant under the flips (measured in 3D: coverage_of_S 5.29 against 5.34 with full
+    matrices, within the solvers' inaccuracy). It turns each n x n (2n x 2n) LMI into blocks the solver's
+    chordal decomposition splits, which is what makes 3D synthesis take seconds."""
+    n, m = spec.A.shape[0], spec.B.shape[1]
+    everything = [(list(range(n)), list(range(m)))]
+    if not spec.decouple:
+        return everything
+    parent = list(range(n))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    def join(idx: list[int]) -> None:
+        for j in idx[1:]:
+            parent[find(j)] = find(idx[0])
+
+    for i in range(n):
+        join([i, *(int(j) for j in np.nonzero((spec.A[i] != 0) | (spec.A[:, i] != 0))[0])])
+    for M in (spec.B.T, spec.C, spec.H):
+        for row in M:
+            join([int(j) for j in np.nonzero(row)[0]])
+    roots = sorted({find(i) for i in range(n)})
+    if len(roots) == 1:
+        return everything
+    out = []
+    for r in roots:
+        states = [i for i in range(n) if find(i) == r]
+        inputs = [j for j in range(m) if np.any(spec.B[states, j] != 0)]
+        out.append((states, inputs))
+    return out
+
+
+def _structured(cp: Any, spec: ProblemSpec, groups: list[tuple[list[int], list[int]]],
+                doubled: bool) -> tuple[Any, Any, Any]:
+    """(Q, Y, sum of log det of Q's blocks): Q symmetric block diagonal over the groups (in x, or in
+    [x; x - x_hat] when ``doubled``), Y = K Q with input j depending on its group only."""
+    n, m = spec.A.shape[0], spec.B.shape[1]
+    N = 2 * n if doubled else n
+    if len(groups) == 1:
+        Q = cp.Variable((N, N), symmetric=True)
+        return Q, cp.Variable((m, N)), cp.log_det(Q)
+    Q_terms, Y_terms, logdets = [], [], []
+    for states, inputs in groups:
+        idx = states + [s + n for s in states] if doubled else states
+        E = np.zeros((N, len(idx)))
+        E[idx, range(len(idx))] = 1.0
+        Qi = cp.Variable((len(idx), len(idx)), symmetric=True)
+        Q_terms.append(E @ Qi @ E.T)
+        logdets.append(cp.log_det(Qi))
+        if inputs:
+            F = np.zeros((m, len(inputs)))
+            F[inputs, range(len(inputs))] = 1.0
+            Y_terms.append(F @ cp.Variable((len(inputs), len(idx))) @ E.T)
+    return cp.sum(Q_terms), cp.sum(Y_terms), cp.sum(logdets)
 
 
 def _state_scale(spec: ProblemSpec) -> Array:
@@ -315,7 +348,10 @@ def _disturbance_vertices(spec: ProblemSpec) -> Array:
     # Synthesise for a slightly larger box than the one recorded, so the recorded bound verifies
     # with room to spare after rounding.
     w = w * (1.0 + 50.0 * spec.margin)
-    return Box(-w, w).vertices()
+    verts = Box(-w, w).vertices()
+    # d and -d give congruent LMIs (diag(I, -1, I)), so one of each pair suffices (exact).
+    first = np.array([v[np.nonzero(v)[0][0]] if np.any(v) else 1.0 for v in verts])
+    return np.asarray(verts[first > 0], dtype=np.float64)
 
 
 def _rpi_lmis(cp: Any, Qv: Any, g: Any, dist: list[Array], lam: float, mg: float) -> list[Any]:
@@ -335,25 +371,211 @@ def _rpi_lmis(cp: Any, Qv: Any, g: Any, dist: list[Array], lam: float, mg: float
     return out
 
 
+#: Cutting planes: a lazy constraint enters once the answer violates it by more than LAZY_TOL; at
+#: most LAZY_ADD per group and round, at most LAZY_ROUNDS rounds (then every constraint at once).
+LAZY_TOL = 1e-9
+LAZY_ADD = 8
+LAZY_ROUNDS = 8
+
+
+@dataclasses.dataclass
+class _Lazy:
+    """A family of constraints added only where the current answer violates them."""
+
+    make: Callable[[int], Any]
+    violation: Callable[[int], float]  # > 0 where the current answer violates constraint i
+    count: int
+    initial: list[int]
+
+
+def _rpi_lazy(cp: Any, Qv: Any, g: Any, dist: list[Array], lam: float, mg: float) -> _Lazy:
+    """The robust-invariance LMIs of :func:`_rpi_lmis`, one per disturbance vertex, lazily."""
+    k = Qv.shape[0]
+
+    def numeric(i: int) -> float:
+        Q, G = _symmetrize(Qv.value), np.asarray(g.value, dtype=float)
+        d = dist[i].reshape(k, 1)
+        M = np.block([[lam * Q, np.zeros((k, 1)), G.T], [np.zeros((1, k)), np.array([[(1.0 - lam) * mg]]), d.T],
+                      [G, d, Q]])
+        return -float(np.linalg.eigvalsh((M + M.T) / 2.0)[0])
+
+    return _Lazy(lambda i: _rpi_lmis(cp, Qv, g, [dist[i]], lam, mg)[0], numeric, len(dist),
+                 list(range(min(2, len(dist)))))
+
+
+def _point_lazy(cp: Any, Qv: Any, pts: list[Array], level: float, initial: int) -> _Lazy:
+    """p' Qv^-1 p <= level for every point p (Schur complement LMIs), lazily; the ``initial``
+    points of largest norm enter from the start."""
+    k = Qv.shape[0]
+
+    def make(i: int) -> Any:
+        p = pts[i].reshape(k, 1)
+        return _sym(cp, cp.bmat([[np.array([[level]]), p.T], [p, Qv]])) >> 0
+
+    def violation(i: int) -> float:
+        Q = _symmetrize(Qv.value)
+        return float(pts[i] @ np.linalg.solve(Q, pts[i])) - level
+
+    order = np.argsort([-float(np.linalg.norm(p)) for p in pts])
+    return _Lazy(make, violation, len(pts), [int(i) for i in order[:initial]])
+
+
+def _solve_lazy(cp: Any, objective: Any, cons: list[Any], lazies: list[_Lazy], spec: ProblemSpec,
+                stage: str, notes: list[str]) -> tuple[Any, str, int]:
+    """Solve with the lazy families as cutting planes; returns (problem, solver, rounds).
+
+    The answer satisfies every constraint of every family (to LAZY_TOL) when this returns, so it
+    is the answer of the full problem; the numpy verifier checks it independently anyway."""
+    active = [set(lz.initial) for lz in lazies]
+    made: list[dict[int, Any]] = [{} for _ in lazies]
+    for rnd in range(1, LAZY_ROUNDS + 2):
+        if rnd == LAZY_ROUNDS + 1:  # did not settle: everything at once
+            active = [set(range(lz.count)) for lz in lazies]
+        extra = [made[j].setdefault(i, lz.make(i)) for j, lz in enumerate(lazies) for i in sorted(active[j])]
+        prob = cp.Problem(objective, cons + extra)
+        solver = _solve(cp, prob, spec, stage, notes)
+        added = 0
+        for j, lz in enumerate(lazies):
+            rest = [i for i in range(lz.count) if i not in active[j]]
+            if not rest:
+                continue
+            v = np.array([lz.violation(i) for i in rest])
+            new = [rest[int(k)] for k in np.argsort(-v)[:LAZY_ADD] if v[int(k)] > LAZY_TOL]
+            active[j].update(new)
+            added += len(new)
+        if not added:
+            return prob, solver, rnd
+    return prob, solver, LAZY_ROUNDS + 1  # pragma: no cover - the last round has nothing left to add
+
+
 def _product_vertices(a: Box, b: Box) -> Array:
     va, vb = a.vertices(), b.vertices()
     return np.array([np.concatenate([x, y]) for x in va for y in vb])
 
 
-def synthesize(spec: ProblemSpec) -> dict[str, Any]:
-    """Solve both SDP stages and return the certificate JSON object (not yet verified)."""
+def _import_cvxpy() -> Any:
+    try:
+        import cvxpy as cp
+    except ImportError as err:  # pragma: no cover - depends on the install
+        raise ConfigError("certificate synthesis needs the 'synth' extra: pip install 'safesec[synth]'") from err
+    return cp
+
+
+def _rho_candidates(current: float) -> list[float]:
+    """RHO_LADDER without ``current``, nearest first."""
+    return sorted((r for r in RHO_LADDER if abs(r - current) > 1e-12), key=lambda r: abs(r - current))
+
+
+def _binding(run: Callable[[frozenset[str]], object], groups: dict[str, str]) -> str:
+    """Which single constraint group, dropped, makes the stage feasible (the condition that binds)."""
+    freeing = []
+    for key, text in groups.items():
+        try:
+            run(frozenset({key}))
+        except StageInfeasible:
+            continue
+        except CertificateError:
+            continue
+        freeing.append(text)
+    if freeing:
+        return "it becomes feasible without " + " or without ".join(freeing)
+    return "it stays infeasible with any single condition dropped (several conditions conflict)"
+
+
+def _hint(spec: ProblemSpec) -> str:
+    return "" if spec.relax else " (synthesis.relax = true would search coverage and rho)"
+
+
+def _what(err: StageInfeasible | SolverFailed) -> str:
+    return f"is {err.status}" if isinstance(err, StageInfeasible) else "had no solver answer"
+
+
+def _run_stage1(cp: Any, spec: ProblemSpec, notes: list[str],
+                diagnose: bool) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
+    first: StageInfeasible | SolverFailed
+    try:
+        Q, K, info = _stage1(cp, spec, notes)
+        return spec, Q, K, info
+    except (StageInfeasible, SolverFailed) as err:
+        first = err
+    tried = [f"rho {spec.rho:g}"]
+    if spec.relax:
+        for rho in _rho_candidates(spec.rho):
+            trial = dataclasses.replace(spec, rho=rho)
+            tried.append(f"rho {rho:g}")
+            try:
+                Q, K, info = _stage1(cp, trial, notes)
+            except (StageInfeasible, SolverFailed):
+                continue
+            notes.append(f"stage 1 (CBF) {_what(first)} at rho {spec.rho:g}; relaxed to rho {rho:g} "
+                         "(synthesis.relax)")
+            return trial, Q, K, info
+    if isinstance(first, SolverFailed):
+        raise SolverFailed(f"{first} (tried {', '.join(tried)})") from None
+    if not diagnose:
+        raise StageInfeasible("stage 1 (CBF)", f"{first.status} (tried {', '.join(tried)})") from None
+    why = _binding(lambda drop: _stage1(cp, spec, [], drop), STAGE1_GROUPS) + _hint(spec)
+    raise StageInfeasible("stage 1 (CBF)", f"{first.status} (tried {', '.join(tried)}); {why}") from None
+
+
+def _run_stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
+                diagnose: bool) -> tuple[ProblemSpec, Array, Array, dict[str, Any]]:
+    first: StageInfeasible | SolverFailed
+    try:
+        Qo, Ko, info = _stage2(cp, spec, Q, K, notes)
+        return spec, Qo, Ko, info
+    except (StageInfeasible, SolverFailed) as err:
+        first = err
+    tried = [f"coverage {spec.coverage:g} rho_o {spec.rho_o:g}"]
+    if spec.relax:
+        coverages = [c for c in COVERAGE_LADDER if c < spec.coverage]
+        trials = [(c, spec.rho_o) for c in coverages]
+        trials += [(c, r) for r in _rho_candidates(spec.rho_o)[:3] for c in [spec.coverage, *coverages][-1:]]
+        for coverage, rho_o in trials:
+            trial = dataclasses.replace(spec, coverage=coverage, rho_o=rho_o)
+            tried.append(f"coverage {coverage:g} rho_o {rho_o:g}")
+            try:
+                Qo, Ko, info = _stage2(cp, trial, Q, K, notes)
+            except (StageInfeasible, SolverFailed):
+                continue
+            notes.append(f"stage 2 (ACBF) {_what(first)} at coverage {spec.coverage:g}, rho_o "
+                         f"{spec.rho_o:g}; relaxed to coverage {coverage:g}, rho_o {rho_o:g} (synthesis.relax)")
+            return trial, Qo, Ko, info
+    if isinstance(first, SolverFailed):
+        raise SolverFailed(f"{first} (tried {'; '.join(tried)})") from None
+    if not diagnose:
+        raise StageInfeasible("stage 2 (ACBF)", f"{first.status} (tried {'; '.join(tried)})") from None
+    why = _binding(lambda drop: _stage2(cp, spec, Q, K, [], drop), STAGE2_GROUPS) + _hint(spec)
+    raise StageInfeasible("stage 2 (ACBF)", f"{first.status} (tried {'; '.join(tried)}); {why}") from None
+
+
+def synthesize(spec: ProblemSpec, diagnose: bool = True) -> dict[str, Any]:
+    """Solve both SDP stages and return the certificate JSON object (not yet verified).
+
+    When a stage is infeasible and ``spec.relax`` is on, the options that trade volume for
+    feasibility are searched (stage 1: rho; stage 2: coverage down COVERAGE_LADDER, then rho_o);
+    what was chosen is in ``synthesis.notes`` and in the recorded options. Otherwise
+    :class:`StageInfeasible` says which stage failed and which condition binds. A solver failure
+    raises :class:`SolverFailed` unless the spec lists a fallback solver (recorded in notes).
+    ``diagnose=False`` skips the re-solves that find the binding condition (for bisection)."""
     cp = _import_cvxpy()
     if not (0.0 < spec.rho <= 1.0 and 0.0 < spec.rho_o <= 1.0):
         raise ConfigError("spec: synthesis.rho and rho_o must be in (0, 1]")
     if not 0.0 <= spec.margin < 0.5:
         raise ConfigError("spec: synthesis.margin must be in [0, 0.5)")
-    Q, K, info1 = _stage1(cp, spec)
-    Qo, Ko, info2 = _stage2(cp, spec, Q, K)
+    if not 1.0 < spec.coverage <= 1e6:
+        raise ConfigError("spec: synthesis.coverage must be > 1 and <= 1e6")
+    notes: list[str] = []
+    spec, Q, K, info1 = _run_stage1(cp, spec, notes, diagnose)
+    spec, Qo, Ko, info2 = _run_stage2(cp, spec, Q, K, notes, diagnose)
+    model: dict[str, Any] = {"dt": spec.dt, "A": spec.A.tolist(), "B": spec.B.tolist(), "C": spec.C.tolist()}
+    if spec.kind == DOUBLE_INTEGRATOR:
+        model["kind"] = DOUBLE_INTEGRATOR  # cert verify then checks A, B against the ZOH of dt
     obj: dict[str, Any] = {
         "format": FORMAT,
         "name": spec.name,
         "description": spec.description,
-        "model": {"dt": spec.dt, "A": spec.A.tolist(), "B": spec.B.tolist(), "C": spec.C.tolist()},
+        "model": model,
         "input_box": spec.input_box.to_json(),
         "safe_set": {"H": spec.H.tolist()},
         "initial_set": [b.to_json() for b in spec.initial_set],
@@ -365,7 +587,9 @@ def synthesize(spec: ProblemSpec) -> dict[str, Any]:
         "synthesis": {
             "method": "two-stage SDP (III.3)-(III.6), (cd.1)-(cd.4) in scaled coordinates",
             "tool": "safesec cert synth",
-            "solver": spec.solver,
+            "solver": spec.solver if len(spec.solvers) == 1 else list(spec.solvers),
+            "relax": spec.relax,
+            "notes": notes,
             "rho": spec.rho,
             "rho_o": spec.rho_o,
             "robust_w": list(spec.robust_w) if spec.robust_w is not None else None,
@@ -382,3 +606,61 @@ def synthesize(spec: ProblemSpec) -> dict[str, Any]:
         }
     parse_certificate(obj)  # shape-check before anyone saves it
     return obj
+
+
+@dataclasses.dataclass(frozen=True)
+class RobustTrial:
+    """One trial of :func:`robust_max`: the disturbance scale and whether its certificate verifies."""
+
+    scale: float
+    ok: bool
+    reason: str
+
+
+def robust_max(spec: ProblemSpec, rel_tol: float = 0.01, max_scale: float = 64.0,
+               on_trial: Callable[[RobustTrial], None] | None = None,
+               ) -> tuple[float, dict[str, Any] | None, list[RobustTrial]]:
+    """The largest s (to ``rel_tol``) such that robust_w = s * spec.robust_w gives a certificate that
+    verifies (numpy verifier), by doubling then bisection; the other options stay the spec's
+    (``relax`` off, so the figure is at the spec's rho, rho_o and coverage).
+
+    Returns (s, certificate object at s or None if even the smallest trial failed, trials)."""
+    from certificates.verify import verify
+
+    if spec.robust_w is None or not any(w > 0 for w in spec.robust_w):
+        raise ConfigError("spec: --robust-max needs synthesis.robust_w > 0 somewhere (the shape of the bound)")
+    shape = np.asarray(spec.robust_w, dtype=np.float64)
+    trials: list[RobustTrial] = []
+    best: tuple[float, dict[str, Any] | None] = (0.0, None)
+
+    def attempt(s: float) -> bool:
+        nonlocal best
+        trial = dataclasses.replace(spec, robust_w=tuple(float(v) for v in s * shape), relax=False)
+        try:
+            obj = synthesize(trial, diagnose=False)
+            report = verify(parse_certificate(obj))
+            ok, reason = report.ok, "verifies" if report.ok else "fails " + ", ".join(c.name for c in report.failed)
+        except CertificateError as err:
+            obj, ok, reason = None, False, str(err)
+        result = RobustTrial(s, ok, reason)
+        trials.append(result)
+        if on_trial is not None:
+            on_trial(result)
+        if ok and s > best[0]:
+            best = (s, obj)
+        return ok
+
+    lo, hi = 0.0, 1.0
+    if attempt(1.0):
+        lo, hi = 1.0, 2.0
+        while hi <= max_scale and attempt(hi):
+            lo, hi = hi, 2.0 * hi
+        if hi > max_scale:
+            return best[0], best[1], trials
+    while hi - lo > rel_tol * max(lo, rel_tol):
+        mid = 0.5 * (lo + hi)
+        if attempt(mid):
+            lo = mid
+        else:
+            hi = mid
+    return best[0], best[1], trials

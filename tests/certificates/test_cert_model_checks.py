@@ -98,7 +98,7 @@ def test_cert_verify_cli_refuses_tampered_models(tmp_path: Path, change: dict, n
         obj[a][b] = value
     p = tmp_path / "t.json"
     save_certificate(obj, p)
-    r = subprocess.run([sys.executable, "-m", "guard.cli", "cert", "verify", str(p)],
+    r = subprocess.run([sys.executable, "-m", "sim", "cert", "verify", str(p)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 1, r.stdout
     assert f"FAILED: {name}" in r.stdout

@@ -49,7 +49,7 @@ def test_3d_sets_extend_the_paper_sets_in_altitude() -> None:
 def test_3d_synthesis_reproduces_a_verifying_certificate(tmp_path: Path) -> None:
     pytest.importorskip("cvxpy")
     out = tmp_path / "q3.json"
-    r = subprocess.run([sys.executable, "-m", "guard.cli", "cert", "synth", str(SPEC), "-o", str(out)],
+    r = subprocess.run([sys.executable, "-m", "sim", "cert", "synth", str(SPEC), "-o", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     require_verified(load_certificate(str(out)))

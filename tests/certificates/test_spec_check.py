@@ -99,7 +99,7 @@ def test_load_spec_raises_one_line_config_error(tmp_path: Path) -> None:
 
 
 def _synth(spec: Path, out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "guard.cli", "cert", "synth", str(spec), "-o", str(out), *extra],
+    return subprocess.run([sys.executable, "-m", "sim", "cert", "synth", str(spec), "-o", str(out), *extra],
                           capture_output=True, text=True, timeout=300)
 
 

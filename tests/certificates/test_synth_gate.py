@@ -30,7 +30,7 @@ def _spec(tmp_path: Path, *replace: tuple[str, str]) -> Path:
 
 
 def _synth(spec: Path, out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "guard.cli", "cert", "synth", str(spec), "-o", str(out), *extra],
+    return subprocess.run([sys.executable, "-m", "sim", "cert", "synth", str(spec), "-o", str(out), *extra],
                           capture_output=True, text=True, timeout=600)
 
 
@@ -91,7 +91,7 @@ def test_a_certificate_that_fails_verification_is_not_written(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     """The gate itself: whatever synthesis returns, only a verifying certificate reaches the file."""
     import certificates.synthesis as synthesis
-    from guard.cli import main
+    from sim.program.cli import main
 
     shipped = load_certificate("quadrotor_2d")
     bad = certificate_to_dict(with_changes(shipped, **{"acbf.Ko": shipped.Ko * 1.3}))

@@ -249,9 +249,10 @@ def _gated_flight_until_kill(
 ) -> tuple[list[float], list[float], int]:
     """Supervisor + dead-man gate on the model (the sim at dt, disturbances off) up to the kill;
     returns the state at the kill, the last command sent and how often the fallback was not safe."""
+    from sim.campaign import secret_starts
+
     from guard.supervisor import Supervisor
     from sim.agents import make_agent
-    from sim.campaign import secret_starts
 
     d = CHECKS[T]
     x0 = secret_starts(CERT, 1, seed)[0]

@@ -26,7 +26,6 @@ from mcap.reader import make_reader
 
 from certificates import load_certificate
 from guard import Supervisor
-from sim.program.cli import main
 from guard.logchain import (
     CHAIN_PROPERTIES,
     END_METADATA,
@@ -38,6 +37,7 @@ from guard.logchain import (
 )
 from guard.logtools import check_chain, read_flight
 from guard.mcaplog import McapJsonWriter, read_log
+from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")
 KEY = bytes(range(32))

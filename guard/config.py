@@ -9,6 +9,7 @@ checked here; a bad one raises :class:`ConfigError` with a one-line message nami
 
 from __future__ import annotations
 
+import argparse
 import math
 import re
 import tomllib
@@ -18,13 +19,24 @@ from pathlib import Path
 from typing import Any
 
 from certificates.errors import ConfigError
+from guard.signing import load_signing_key
 
-__all__ = ["DEFAULT_LISTEN", "GuardConfig", "load_config"]
+__all__ = ["DEFAULT_LISTEN", "MAVLINK_KEY", "GuardConfig", "add_trust_flags", "check_trust", "is_serial", "load_config"]
+
+#: The MAVLink signing key's file name in a ``--keys DIR`` (``safesec keys init DIR`` writes it).
+MAVLINK_KEY = "mavlink.key"
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 _VEHICLE_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/\S+$")
 _MAVLINK_URL = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):\S+:\d{1,5}$")
+#: A serial device, optionally with its baud rate (MAVProxy style): /dev/ttyACM0 or /dev/ttyUSB0,921600.
+_SERIAL_URL = re.compile(r"^/dev/[^\s,]+(,\d{3,7})?$")
+
+
+def is_serial(url: str) -> bool:
+    """A serial device URL: a physically private link, which may run unsigned without --insecure."""
+    return bool(_SERIAL_URL.match(url))
 
 
 @dataclass(frozen=True)
@@ -39,7 +51,15 @@ class GuardConfig:
     log: str | None = None
     arm: bool = False
     lockstep: bool = False
+    #: Legacy spelling of the key: a key file (64 hex digits or 32 raw bytes). Prefer ``keys``.
     signing_key: str | None = None
+    #: Key directory (``safesec keys init DIR``): the MAVLink link is signed with DIR/mavlink.key.
+    keys: str | None = None
+    #: Run the MAVLink link unsigned although it is not a serial device (the process logs a
+    #: warning event). Without keys, and not serial, the guard refuses to start unless this is set.
+    insecure: bool = False
+    #: Pin the vehicle with this MAVLink system id (None: the first autopilot HEARTBEAT's).
+    vehicle_sysid: int | None = None
     #: The AI's setpoint for step k must arrive within this fraction of the period (wall clock).
     deadline_fraction: float = 0.5
     #: Steps flown on the model's prediction while telemetry is stale, before commanding Hold.
@@ -95,8 +115,28 @@ class GuardConfig:
         for f in fields(self):
             value = getattr(self, f.name)
             out[f.name] = list(value) if isinstance(value, tuple) else value
-        out["signing"] = self.signing_key is not None
+        out["signing"] = self.signed
         return out
+
+    @property
+    def signed(self) -> bool:
+        """The MAVLink link is signed (``keys`` or ``signing_key`` given)."""
+        return self.keys is not None or self.signing_key is not None
+
+    @property
+    def signing_key_path(self) -> str | None:
+        """The MAVLink key file: DIR/mavlink.key for ``keys``, else ``signing_key``, else None."""
+        if self.keys is not None:
+            return str(Path(self.keys) / MAVLINK_KEY)
+        return self.signing_key
+
+    def mavlink_key(self) -> bytes | None:
+        """The 32-byte MAVLink signing key (read now; ConfigError naming the flag), or None."""
+        if self.keys is not None:
+            return load_signing_key(Path(self.keys) / MAVLINK_KEY, "--keys")
+        if self.signing_key is not None:
+            return load_signing_key(self.signing_key, "--signing-key")
+        return None
 
 
 def _fail(key: str, why: str) -> ConfigError:
@@ -104,8 +144,10 @@ def _fail(key: str, why: str) -> ConfigError:
 
 
 def _check(c: GuardConfig) -> None:
-    if not _MAVLINK_URL.match(c.vehicle):
-        raise _fail("vehicle", f"must be a pymavlink URL like udpin:0.0.0.0:14540, got {c.vehicle!r}")
+    if not _MAVLINK_URL.match(c.vehicle) and not is_serial(c.vehicle):
+        raise _fail(
+            "vehicle", f"must be a pymavlink URL like udpin:0.0.0.0:14540 or a serial device, got {c.vehicle!r}"
+        )
     if not c.certificate:
         raise _fail("certificate", "must not be empty")
     if not _VEHICLE_ID.match(c.vehicle_id):
@@ -148,6 +190,40 @@ def _check(c: GuardConfig) -> None:
         raise _fail("hold_z", f"must be finite, got {c.hold_z!r}")
     if not 1 <= c.source_system <= 255 or not 0 <= c.source_component <= 255:
         raise _fail("source_system", "and source-component must be MAVLink ids (1-255, 0-255)")
+    if c.vehicle_sysid is not None and not 1 <= c.vehicle_sysid <= 255:
+        raise _fail("vehicle_sysid", f"must be a MAVLink system id (1-255), got {c.vehicle_sysid!r}")
+    if c.keys is not None and c.signing_key is not None:
+        raise _fail("keys", "and signing-key both name a MAVLink key: give one")
+    if c.insecure and c.signed:
+        raise _fail("insecure", "contradicts keys / signing-key: give keys to sign, --insecure to run unsigned")
+
+
+def check_trust(c: GuardConfig) -> None:
+    """Refuse an unprotected vehicle link: without a key the guard needs ``--insecure``, unless the
+    link is a serial device (physically private); with one, the key file must be a valid key.
+    One-line ConfigError (exit 2)."""
+    if c.signed:
+        c.mavlink_key()
+    elif not c.insecure and not is_serial(c.vehicle):
+        raise ConfigError(
+            f"config: refusing an unsigned MAVLink link to {c.vehicle}: give --keys DIR "
+            "(from 'safesec keys init DIR') to sign it, or --insecure to run unprotected"
+        )
+
+
+def add_trust_flags(parser: argparse.ArgumentParser) -> None:
+    """``--keys``, ``--insecure``, ``--vehicle-sysid`` (defaults None so ``--config`` values apply)."""
+    add = parser.add_argument
+    add(
+        "--keys", metavar="DIR", help=f"key directory from 'safesec keys init DIR': sign MAVLink with DIR/{MAVLINK_KEY}"
+    )
+    add(
+        "--insecure",
+        action="store_true",
+        default=None,
+        help="run the vehicle link unsigned (anyone on the network can spoof it); required without --keys",
+    )
+    add("--vehicle-sysid", type=int, metavar="N", help="pin the vehicle with MAVLink system id N")
 
 
 # --------------------------------------------------------------------------- loading
@@ -163,6 +239,9 @@ _KIND: dict[str, type] = {
     "arm": bool,
     "lockstep": bool,
     "signing_key": str,
+    "keys": str,
+    "insecure": bool,
+    "vehicle_sysid": int,
     "deadline_fraction": float,
     "stale_steps": int,
     "telemetry_timeout": float,
@@ -243,7 +322,8 @@ def load_config(flags: Mapping[str, Any]) -> GuardConfig:
     """Merge defaults < TOML file (``flags["config"]``) < flags. A flag left at ``None`` is unset.
 
     An explicit ``zenoh_connect`` without any ``zenoh_listen`` (from either source) means
-    "connect only": the default listen endpoint is then dropped.
+    "connect only": the default listen endpoint is then dropped. After every value is checked,
+    :func:`check_trust`: no key and no ``insecure`` on a network link is a ConfigError.
     """
     merged: dict[str, Any] = {}
     path = flags.get("config")
@@ -254,4 +334,6 @@ def load_config(flags: Mapping[str, Any]) -> GuardConfig:
             merged[key] = _coerce(key, value)
     if "zenoh_connect" in merged and "zenoh_listen" not in merged:
         merged["zenoh_listen"] = ()
-    return replace(GuardConfig(), **merged) if merged else GuardConfig()
+    cfg = replace(GuardConfig(), **merged) if merged else GuardConfig()
+    check_trust(cfg)
+    return cfg

@@ -54,7 +54,7 @@ import numpy as np
 from certificates import load_certificate, verify
 from certificates.errors import CertificateError, ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
-from guard.config import GuardConfig, load_config
+from guard.config import GuardConfig, add_trust_flags, load_config
 from guard.loop import (
     CONFIG_SCHEMA,
     EVENT_SCHEMA,
@@ -67,7 +67,7 @@ from guard.loop import (
 )
 from guard.mcaplog import McapJsonWriter
 from guard.supervisor import Supervisor
-from guard.vehicle_link import StateSample, VehicleLink, load_signing_key
+from guard.vehicle_link import StateSample, VehicleLink
 from guard.zenoh_link import AiLink
 
 __all__ = ["GuardProcess", "configure", "make_supervisor", "run"]
@@ -129,6 +129,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="step with the simulator's clock instead of the wall clock",
     )
     add("--signing-key", metavar="FILE", help="MAVLink 2 signing key (64 hex digits or 32 bytes)")
+    add_trust_flags(parser)
     add(
         "--deadline-fraction",
         type=float,
@@ -298,7 +299,7 @@ class GuardProcess:
             raise CertificateError(f"certificate {cert.name} fails verification: {', '.join(map(str, report.failed))}")
         self.cert = cert
         sup, sup_info, levels = make_supervisor(cert, cfg)
-        key = load_signing_key(cfg.signing_key) if cfg.signing_key else None
+        key = cfg.mavlink_key()
         offset = self._apply_offset(cert)
         self._core = GuardCore(sup, cfg.stale_steps, levels=levels, offset=offset, safe_H=np.asarray(cert.H))
         self._offset = offset
@@ -308,6 +309,7 @@ class GuardProcess:
             source_system=cfg.source_system,
             source_component=cfg.source_component,
             signing_key=key,
+            vehicle_sysid=cfg.vehicle_sysid,
         )
         self._link = link
         try:

@@ -1,37 +1,50 @@
-"""The MAVLink link to the vehicle (PX4 or ``safesec sim``), over pymavlink.
+"""The MAVLink link to the vehicle (PX4 or ``safesec sim``): the guard's trust boundary.
 
-One receive thread parses everything the vehicle sends and keeps only what the guard needs: the
+One receive thread parses everything that arrives and keeps only what the guard needs: the
 newest LOCAL_POSITION_NED (float32 values as received, with its time_boot_ms and local receive
-time; every arrival also feeds the vehicle-to-local clock offset, :class:`guard.loop.ClockOffset`),
-the newest HEARTBEAT (armed flag, PX4 custom mode) and COMMAND_ACKs. The guard's thread
-sends setpoints and commands. pymavlink's MAVLink object is shared by both directions (sequence
-numbers, signing timestamps), so parsing and sending hold one short lock; a setpoint send is a
-few tens of microseconds.
+time; every accepted one also feeds the vehicle-to-local clock offset,
+:class:`guard.loop.ClockOffset`), the newest HEARTBEAT (armed flag, PX4 custom mode) and
+COMMAND_ACKs. The guard's threads send setpoints and commands under one short lock (sequence
+numbers, signing timestamps).
 
-Only messages from the vehicle (the system/component of the first autopilot HEARTBEAT) are used.
-With a signing key, outgoing messages are signed and unsigned or badly signed incoming ones are
-dropped by pymavlink (counted in ``rejected``).
+Trust (issue 8, "MAVLink")
+--------------------------
+* **Signing.** With a key, every message sent is signed and every message received must be
+  validly signed (:class:`guard.signing.SignatureCheck`; unsigned, badly signed, replayed: dropped
+  and counted).
+* **Pinning.** The vehicle is the system/component and the source address of the first valid
+  autopilot HEARTBEAT (with ``vehicle_sysid``: the first one of that system; on ``udpout`` it must
+  come from the destination address). Every message from any other source is dropped and counted
+  (``"other source"``): a HEARTBEAT from it never changes :meth:`VehicleLink.status`.
+* **Send only to the vehicle.** UDP is done here, not by pymavlink (whose ``udpin`` sends to
+  every address it ever received a datagram from): before the pin nothing is sent, after it only
+  the pinned address gets our datagrams. Each datagram is parsed on its own, so bytes from two
+  senders never merge into one message. TCP and serial links use pymavlink's transport (one
+  peer by construction).
+* **Vehicle clock.** A LOCAL_POSITION_NED whose time_boot_ms goes backwards, or jumps more than
+  :data:`MAX_TIME_JUMP_MS` ahead of the expected one (the previous accepted sample's plus the local
+  time elapsed since it arrived), is dropped, counted and reported as an event: the step it was
+  for goes stale and the vehicle-to-local clock offset is never taken over.
+
+:meth:`VehicleLink.rejected_counts` and :meth:`VehicleLink.pop_events` are for the process to log.
 
 PX4 custom_mode layout (px4_custom_mode.h): ``main_mode << 16 | sub_mode << 24``.
 """
 
 from __future__ import annotations
 
-import hashlib
+import contextlib
 import os
 import select
+import socket
 import threading
 import time
-import types
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
-
-import contextlib
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,9 +52,12 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
 from certificates.errors import ConfigError, LinkError
+from guard.config import is_serial
 from guard.loop import ClockOffset
+from guard.signing import SignatureCheck, enable_signing, load_signing_key, refresh_timestamp
 
 __all__ = [
+    "MAX_TIME_JUMP_MS",
     "PX4_MAIN",
     "TYPE_MASK_ACCEL_XY_POS_Z",
     "StateSample",
@@ -51,6 +67,14 @@ __all__ = [
     "decode_px4_mode",
     "load_signing_key",
 ]
+
+Address = tuple[str, int]
+
+#: A LOCAL_POSITION_NED stamped more than this ahead of the expected time_boot_ms is rejected.
+MAX_TIME_JUMP_MS = 1000.0
+#: Per rejection reason, report this many events in full, then every EVENT_EVERY-th.
+EVENT_FIRST = 3
+EVENT_EVERY = 1000
 
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: use z position and x/y acceleration (DESIGN.md).
 TYPE_MASK_ACCEL_XY_POS_Z = 3387
@@ -92,47 +116,93 @@ def decode_px4_mode(custom: int) -> tuple[int, int, str]:
     return main, sub, name
 
 
-def load_signing_key(path: str) -> bytes:
-    """A 32-byte MAVLink 2 signing key from a file.
+class _Udp:
+    """A UDP socket: ``udpin:``/``udp:`` binds HOST:PORT and answers only the pinned peer;
+    ``udpout:`` sends to HOST:PORT and accepts only datagrams from there."""
 
-    The file holds 32 raw bytes, or 64 hex digits, or a passphrase whose SHA-256 is the key
-    (MAVProxy's ``signing setup`` convention). Surrounding whitespace is ignored.
-    """
-    try:
-        data = Path(path).read_bytes()
-    except OSError as err:
-        raise ConfigError(f"signing key {path}: cannot read ({err.strerror or err})") from err
-    if len(data) == 32:
-        return data
-    text = data.strip()
-    if not text:
-        raise ConfigError(f"signing key {path}: file is empty")
-    try:
-        if len(text) == 64:
-            return bytes.fromhex(text.decode("ascii"))
-    except (UnicodeDecodeError, ValueError):
-        pass
-    return hashlib.sha256(text).digest()
+    stream = False
+
+    def __init__(self, url: str) -> None:
+        scheme, _, rest = url.partition(":")
+        host, _, port_text = rest.rpartition(":")
+        port = int(port_text)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.fixed: Address | None = None
+        try:
+            if scheme == "udpout":
+                self.fixed = (socket.gethostbyname(host), port)
+            else:
+                self.sock.bind((host, port))
+        except OSError as err:
+            self.sock.close()
+            raise LinkError(f"vehicle link {url}: cannot open ({err.strerror or err})") from err
+        self.sock.setblocking(False)
+        with contextlib.suppress(OSError):
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.peer: Address | None = self.fixed
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def read(self) -> list[tuple[bytes, Address | None]]:
+        out: list[tuple[bytes, Address | None]] = []
+        for _ in range(256):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ECONNREFUSED from an earlier send: nothing to read
+                break
+            out.append((data, (str(addr[0]), int(addr[1]))))
+        return out
+
+    def send(self, buf: bytes) -> bool:
+        if self.peer is None:
+            return False
+        try:
+            self.sock.sendto(buf, self.peer)
+        except OSError:
+            return False
+        return True
+
+    def close(self) -> None:
+        self.sock.close()
 
 
-def _check_signature(self: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
-    """pymavlink's MAVLink.check_signature, but the stream timestamp is recorded only *after* the
-    signature verified: otherwise one forged packet with a huge timestamp would lock the
-    vehicle's real telemetry out (pymavlink 2.4 records it first)."""
-    link_id = msgbuf[-13]
-    timestamp = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
-    digest = hashlib.sha256(self.signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
-    if digest != bytes(msgbuf[-6:]):
-        return False
-    key = (link_id, src_system, src_component)
-    last = self.signing.stream_timestamps.get(key)
-    if last is not None and timestamp <= last:
-        return False  # replayed or old
-    if last is None and timestamp + 6000 * 1000 < self.signing.timestamp:
-        return False  # a new stream more than a minute in the past
-    self.signing.stream_timestamps[key] = timestamp
-    self.signing.timestamp = max(self.signing.timestamp, timestamp)
-    return True
+class _Stream:
+    """TCP (``tcp:``, ``tcpin:``) or a serial device (``/dev/X[,BAUD]``) through pymavlink's
+    transport: one peer by construction, so no address to pin."""
+
+    stream = True
+
+    def __init__(self, url: str) -> None:
+        kw: dict[str, Any] = {}
+        device = url
+        if is_serial(url) and "," in url:
+            device, baud = url.split(",", 1)
+            kw["baud"] = int(baud)
+        try:
+            self.conn: Any = mavutil.mavlink_connection(device, dialect="common", autoreconnect=False, **kw)
+        except (OSError, ValueError) as err:
+            raise LinkError(f"vehicle link {url}: cannot open ({err})") from err
+        self.peer: Address | None = None
+
+    def fileno(self) -> int:
+        return int(self.conn.fd)
+
+    def read(self) -> list[tuple[bytes, Address | None]]:
+        data = self.conn.recv(4096)
+        return [(bytes(data), None)] if data else []
+
+    def send(self, buf: bytes) -> bool:
+        try:
+            self.conn.write(buf)
+        except OSError:
+            return False
+        return True
+
+    def close(self) -> None:
+        self.conn.close()
 
 
 @dataclass(frozen=True)
@@ -166,7 +236,12 @@ class VehicleStatus:
 
 
 class VehicleLink:
-    """MAVLink 2 link to one vehicle. ``start()`` runs the receive thread; ``close()`` stops it."""
+    """MAVLink 2 link to one vehicle. ``start()`` runs the receive thread; ``close()`` stops it.
+
+    ``url``: ``udpin:HOST:PORT`` (also ``udp:``), ``udpout:HOST:PORT``, ``tcp:``/``tcpin:HOST:PORT``
+    or a serial device ``/dev/X[,BAUD]``. ``signing_key``: 32 bytes, or None for an unsigned link.
+    ``vehicle_sysid``: pin the first autopilot of this system id (None: the first autopilot).
+    """
 
     def __init__(
         self,
@@ -175,42 +250,83 @@ class VehicleLink:
         source_system: int = 1,
         source_component: int = 191,
         signing_key: bytes | None = None,
+        vehicle_sysid: int | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self._clock = clock
-        try:
-            self._conn: Any = mavutil.mavlink_connection(
-                url,
-                source_system=source_system,
-                source_component=source_component,
-                dialect="common",
-                autoreconnect=False,
-            )
-        except (OSError, ValueError) as err:
-            raise LinkError(f"vehicle link {url}: cannot open ({err})") from err
-        self._conn.WIRE_PROTOCOL_VERSION = "2.0"
-        self._conn.first_byte = False
+        if signing_key is not None and len(signing_key) != 32:
+            raise ConfigError("signing key must be 32 bytes")
+        if vehicle_sysid is not None and not 1 <= vehicle_sysid <= 255:
+            raise ConfigError(f"vehicle sysid must be 1-255, got {vehicle_sysid!r}")
+        scheme = url.partition(":")[0]
+        self._io: _Udp | _Stream = _Udp(url) if scheme in ("udpin", "udp", "udpout") else _Stream(url)
         self.url = url
+        self._tx = mav.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        self._rx = mav.MAVLink(None)
+        self._rx.robust_parsing = True
+        self._sig: SignatureCheck | None = None
         if signing_key is not None:
-            if len(signing_key) != 32:
-                raise ConfigError("signing key must be 32 bytes")
-            self._conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
-            mav_obj = self._conn.mav
-            mav_obj.check_signature = types.MethodType(_check_signature, mav_obj)
+            self._sig = SignatureCheck(signing_key)
+            enable_signing(self._tx, signing_key, link_id=source_component)
         self.signed = signing_key is not None
-        self._lock = threading.Lock()  # the MAVLink object: parse and send
-        self._cond = threading.Condition()  # new state / heartbeat / ack
+        self._source = (source_system, source_component)
+        self._want_sysid = vehicle_sysid
+        self._lock = threading.Lock()  # the sending MAVLink object and the socket
+        self._cond = threading.Condition()  # new state / heartbeat / ack; counters and events
         self._state: StateSample | None = None
         self._recent: deque[StateSample] = deque(maxlen=32)
-        self._clock_offset = ClockOffset()  # vehicle clock -> ours, from every LOCAL_POSITION_NED
+        self._clock_offset = ClockOffset()  # vehicle clock -> ours, from every accepted LOCAL_POSITION_NED
         self._status: VehicleStatus | None = None
         self._acks: dict[int, int] = {}
         self._seq = 0
         self._target: tuple[int, int] | None = None
+        self._counts: Counter[str] = Counter()
+        self._events: deque[tuple[str, str]] = deque(maxlen=256)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self.rejected = 0  # bad data / bad or missing signatures
         self.sent_setpoints = 0
+
+    # ------------------------------------------------------------------ trust: counters, events
+
+    @property
+    def rejected(self) -> int:
+        """Every message dropped so far (bad data, signature, other source, clock), in total."""
+        with self._cond:
+            return sum(self._counts.values())
+
+    def rejected_counts(self) -> dict[str, int]:
+        """Dropped messages by reason: ``bad data``, ``unsigned``, ``bad signature``, ``replayed or
+        old timestamp``, ``new stream too old``, ``other source``, ``time_boot_ms backwards``,
+        ``time_boot_ms jump``; and ``unsent`` (sends before the vehicle was pinned)."""
+        with self._cond:
+            return dict(self._counts)
+
+    def pop_events(self) -> list[tuple[str, str]]:
+        """The events since the last call, oldest first: (level in info|warn|error, one-line text)."""
+        with self._cond:
+            out = list(self._events)
+            self._events.clear()
+            return out
+
+    @property
+    def pinned(self) -> tuple[int, int, Address | None] | None:
+        """The vehicle: (system, component, UDP address or None on TCP/serial); None before the pin."""
+        if self._target is None:
+            return None
+        return (*self._target, self._io.peer)
+
+    def _reject(self, reason: str, text: str | None = None, level: str = "warn") -> None:
+        """Count one dropped message; with ``text``, report it as an event (rate-limited)."""
+        with self._cond:
+            self._counts[reason] += 1
+            n = self._counts[reason]
+            if text is not None and (n <= EVENT_FIRST or n % EVENT_EVERY == 0):
+                suffix = f" ({n} so far)" if n > 1 else ""
+                self._events.append((level, f"vehicle link: {text}{suffix}"))
+
+    def _event(self, level: str, text: str) -> None:
+        with self._cond:
+            self._events.append((level, f"vehicle link: {text}"))
 
     # ------------------------------------------------------------------ receive side
 
@@ -220,48 +336,62 @@ class VehicleLink:
             self._thread.start()
 
     def _rx_loop(self) -> None:
-        fd = self._conn.fd
         while not self._stop.is_set():
             try:
-                ready, _, _ = select.select([fd], [], [], 0.05)
+                ready, _, _ = select.select([self._io.fileno()], [], [], 0.05)
             except (OSError, ValueError):
                 return
             if not ready:
                 continue
-            while True:
-                with self._lock:
-                    try:
-                        msg = self._conn.recv_msg()
-                    except Exception:  # pymavlink raises many kinds on garbage; never die
-                        self.rejected += 1
-                        break
-                if msg is None:
-                    break
-                self._handle(msg)
+            try:
+                chunks = self._io.read()
+            except Exception:  # a transport error on hostile input: count, never die
+                self._reject("bad data")
+                continue
+            for data, addr in chunks:
+                self._datagram(data, addr)
 
-    def _handle(self, msg: Any) -> None:
+    def _datagram(self, data: bytes, addr: Address | None) -> None:
+        rx = self._rx
+        if addr is not None:  # UDP: each datagram on its own, never merged with another sender's
+            rx.buf = bytearray()
+            rx.buf_index = 0
+            rx.expected_length = mav.HEADER_LEN_V1 + 2
+            rx.have_prefix_error = False
+        try:
+            msgs = rx.parse_buffer(data) or []
+        except Exception:  # pymavlink raises many kinds on garbage
+            self._reject("bad data")
+            return
+        now = self._clock()
+        for msg in msgs:
+            try:
+                self._handle(msg, addr, now)
+            except Exception:  # never let one message kill the link
+                self._reject("bad data")
+
+    def _handle(self, msg: Any, addr: Address | None, now: float) -> None:
         kind = msg.get_type()
         if kind == "BAD_DATA":
-            self.rejected += 1
+            self._reject("bad data")
             return
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
-        now = self._clock()
-        if self._target is None:
-            if kind != "HEARTBEAT" or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
+        if isinstance(msg, mav.MAVLink_unknown):
+            self._reject("unknown message")
+            return
+        hdr = msg.get_header()
+        src = (int(hdr.srcSystem), int(hdr.srcComponent))
+        if self._target is not None and (src != self._target or (addr is not None and addr != self._io.peer)):
+            self._reject("other source", self._describe(kind, src, addr))
+            return
+        if self._sig is not None:
+            reason = self._sig.verify(msg.get_msgbuf(), hdr.incompat_flags, src[0], src[1])
+            if reason:
+                self._reject(reason, f"dropped {kind} from {self._who(src, addr)}: {reason}")
                 return
-            self._target = src
-        elif src != self._target:
+        if self._target is None and not self._pin(msg, kind, src, addr):
             return
         if kind == "LOCAL_POSITION_NED":
-            x = np.array([msg.x, msg.vx, msg.y, msg.vy], dtype=np.float64)
-            with self._cond:
-                self._seq += 1
-                self._state = sample = StateSample(
-                    x, float(msg.z), float(msg.vz), int(msg.time_boot_ms), now, self._seq
-                )
-                self._recent.append(sample)
-                self._clock_offset.observe(sample.time_boot_ms / 1000.0, now)
-                self._cond.notify_all()
+            self._on_position(msg, now)
         elif kind == "HEARTBEAT":
             main, sub, name = decode_px4_mode(int(msg.custom_mode))
             armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -269,9 +399,63 @@ class VehicleLink:
                 self._status = VehicleStatus(armed, main, sub, name, int(msg.system_status), now)
                 self._cond.notify_all()
         elif kind == "COMMAND_ACK":
+            target = (int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0)))
+            if target[0] not in (0, self._source[0]) or target[1] not in (0, self._source[1]):
+                return  # for another client of the same vehicle
             with self._cond:
                 self._acks[int(msg.command)] = int(msg.result)
                 self._cond.notify_all()
+
+    def _pin(self, msg: Any, kind: str, src: tuple[int, int], addr: Address | None) -> bool:
+        """Pin the vehicle on its first valid autopilot HEARTBEAT; False: not the vehicle (yet)."""
+        if kind != "HEARTBEAT" or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
+            self._reject("other source")
+            return False
+        if self._want_sysid is not None and src[0] != self._want_sysid:
+            text = f"ignored the autopilot {self._who(src, addr)}: pinned to system {self._want_sysid}"
+            self._reject("other source", text)
+            return False
+        io = self._io
+        if isinstance(io, _Udp):
+            if io.fixed is not None and addr != io.fixed:
+                text = f"ignored HEARTBEAT from {self._who(src, addr)}: not {io.fixed[0]}:{io.fixed[1]}"
+                self._reject("other source", text)
+                return False
+            io.peer = addr
+        self._target = src
+        how = "signed" if self.signed else "UNSIGNED"
+        self._event("info", f"pinned the vehicle: {self._who(src, addr)} ({how})")
+        return True
+
+    def _on_position(self, msg: Any, now: float) -> None:
+        tbm = int(msg.time_boot_ms)
+        prev = self._state
+        if prev is not None:
+            if tbm < prev.time_boot_ms:
+                text = f"dropped LOCAL_POSITION_NED: time_boot_ms {tbm} went back from {prev.time_boot_ms}"
+                self._reject("time_boot_ms backwards", text, "error")
+                return
+            expected = prev.time_boot_ms + (now - prev.received) * 1000.0
+            if tbm > expected + MAX_TIME_JUMP_MS:
+                ahead = (tbm - expected) / 1000.0
+                text = f"dropped LOCAL_POSITION_NED: time_boot_ms {tbm} is {ahead:.3g} s ahead of {expected:.0f}"
+                self._reject("time_boot_ms jump", text, "error")
+                return
+        x = np.array([msg.x, msg.vx, msg.y, msg.vy], dtype=np.float64)
+        with self._cond:
+            self._seq += 1
+            self._state = sample = StateSample(x, float(msg.z), float(msg.vz), tbm, now, self._seq)
+            self._recent.append(sample)
+            self._clock_offset.observe(sample.time_boot_ms / 1000.0, now)
+            self._cond.notify_all()
+
+    @staticmethod
+    def _who(src: tuple[int, int], addr: Address | None) -> str:
+        where = f" at {addr[0]}:{addr[1]}" if addr is not None else ""
+        return f"system {src[0]} component {src[1]}{where}"
+
+    def _describe(self, kind: str, src: tuple[int, int], addr: Address | None) -> str:
+        return f"ignored {kind} from {self._who(src, addr)} (not the pinned vehicle)"
 
     def wait_heartbeat(self, timeout: float) -> VehicleStatus:
         """Block until the vehicle's first HEARTBEAT; LinkError after ``timeout`` seconds."""
@@ -329,11 +513,23 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ send side
 
+    def _send(self, msg: Any) -> None:
+        """Pack (signed with a key) and send ``msg`` to the pinned vehicle only."""
+        with self._lock:
+            if self._sig is not None:
+                refresh_timestamp(self._tx)
+            buf = bytes(msg.pack(self._tx))
+            self._tx.seq = (self._tx.seq + 1) % 256
+            sent = self._io.send(buf)
+        if not sent:
+            with self._cond:
+                self._counts["unsent"] += 1
+
     def send_setpoint(self, time_boot_ms: int, a_n: float, a_e: float, z: float) -> None:
         """SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED frame, type_mask 3387 (x/y accel, z pos)."""
         sys_id, comp_id = self.target
-        with self._lock:
-            self._conn.mav.set_position_target_local_ned_send(
+        self._send(
+            self._tx.set_position_target_local_ned_encode(
                 int(time_boot_ms) & 0xFFFFFFFF,
                 sys_id,
                 comp_id,
@@ -351,6 +547,7 @@ class VehicleLink:
                 0.0,
                 0.0,
             )
+        )
         self.sent_setpoints += 1
 
     def command(
@@ -375,8 +572,7 @@ class VehicleLink:
                 between()
             with self._cond:
                 self._acks.pop(command, None)
-            with self._lock:
-                self._conn.mav.command_long_send(sys_id, comp_id, command, attempt, *p)
+            self._send(self._tx.command_long_encode(sys_id, comp_id, command, attempt, *p))
             end = self._clock() + timeout
             with self._cond:
                 while command not in self._acks and self._clock() < end:
@@ -415,4 +611,4 @@ class VehicleLink:
         if self._thread is not None:
             self._thread.join(timeout=1.0)
         with contextlib.suppress(OSError):
-            self._conn.close()
+            self._io.close()

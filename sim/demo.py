@@ -196,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
             follower = threading.Thread(target=_follow_decisions, args=(endpoint, vid, progress, stop),
                                         daemon=True)
             guard = subprocess.Popen(
-                _cmd("guard", "--vehicle", f"udpin:127.0.0.1:{companion}", "--zenoh-listen", endpoint,
+                _cmd("guard", "--vehicle", f"udpin:127.0.0.1:{companion}", "--zenoh-listen", endpoint, "--insecure",
                      "--vehicle-id", vid, "--certificate", args.certificate, "--arm", "--max-steps", str(steps),
                      "--log", args.log, "--wait-ai", "10", "--witness-policy", args.witness_policy, *clock),
                 env=env, stdout=quiet_io, stderr=subprocess.PIPE)

@@ -19,8 +19,8 @@ def parse(argv: list[str]) -> dict[str, object]:
 
 
 def test_defaults_match_the_contract() -> None:
-    cfg = load_config(parse([]))
-    assert cfg == GuardConfig()
+    cfg = load_config(parse(["--insecure"]))
+    assert cfg == GuardConfig(insecure=True)
     assert cfg.vehicle == "udpin:0.0.0.0:14540"
     assert cfg.certificate == "quadrotor_2d"
     assert cfg.vehicle_id == "uav1" and cfg.namespace == "safesec/uav1"
@@ -34,7 +34,7 @@ def test_flags_parse_into_the_config() -> None:
         "--vehicle", "udpin:127.0.0.1:15000", "--vehicle-id", "uav7", "--arm", "--lockstep",
         "--log", "f.mcap", "--max-steps", "12", "--deadline-fraction", "0.3",
         "--disturbance-bound", "0.001,0.002,0.001,0.002", "--zenoh-listen", "tcp/127.0.0.1:9000",
-        "--zenoh-listen", "tcp/127.0.0.1:9001",
+        "--zenoh-listen", "tcp/127.0.0.1:9001", "--insecure",
     ]))  # fmt: skip
     assert cfg.vehicle == "udpin:127.0.0.1:15000" and cfg.vehicle_id == "uav7"
     assert cfg.arm and cfg.lockstep and cfg.log == "f.mcap" and cfg.max_steps == 12
@@ -44,7 +44,7 @@ def test_flags_parse_into_the_config() -> None:
 
 
 def test_connect_only_drops_the_default_listen() -> None:
-    cfg = load_config(parse(["--zenoh-connect", "tcp/127.0.0.1:9000"]))
+    cfg = load_config(parse(["--zenoh-connect", "tcp/127.0.0.1:9000", "--insecure"]))
     assert cfg.zenoh_listen == () and cfg.zenoh_connect == ("tcp/127.0.0.1:9000",)
 
 
@@ -52,7 +52,7 @@ def test_toml_file_and_flags_win(tmp_path: Path) -> None:
     f = tmp_path / "guard.toml"
     f.write_text(
         'vehicle-id = "uav3"\nlockstep = true\nstale_steps = 2\n'
-        'zenoh-listen = "tcp/127.0.0.1:9100"\ndisturbance-bound = 0.001\n'
+        'zenoh-listen = "tcp/127.0.0.1:9100"\ndisturbance-bound = 0.001\ninsecure = true\n'
     )
     cfg = load_config(parse(["--config", str(f)]))
     assert cfg.vehicle_id == "uav3" and cfg.lockstep and cfg.stale_steps == 2

@@ -176,7 +176,7 @@ def test_no_offset_is_the_old_behaviour_and_the_schema_lists_the_new_fields() ->
 
 
 def test_config_validates_the_offset_flags() -> None:
-    cfg = load_config({"apply_offset_ms": 20, "send_lead_ms": 3})
+    cfg = load_config({"apply_offset_ms": 20, "send_lead_ms": 3, "insecure": True})
     assert cfg.apply_offset_ms == 20.0 and cfg.send_lead_ms == 3.0
     bads = ({"apply_offset_ms": -1}, {"apply_offset_ms": float("inf")}, {"apply_offset_ms": 30, "send_lead_ms": 40})
     for bad in bads:

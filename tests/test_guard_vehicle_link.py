@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 import socket
 import threading
@@ -128,7 +127,8 @@ def test_signing_key_formats(tmp_path: Path) -> None:
     (tmp_path / "empty").write_text("  \n")
     assert load_signing_key(str(tmp_path / "raw")) == raw
     assert load_signing_key(str(tmp_path / "hex")) == raw
-    assert load_signing_key(str(tmp_path / "pass")) == hashlib.sha256(b"correct horse battery staple").digest()
+    with pytest.raises(ConfigError, match="passphrase is not accepted"):  # one rule with the sim
+        load_signing_key(str(tmp_path / "pass"))
     with pytest.raises(ConfigError):
         load_signing_key(str(tmp_path / "empty"))
     with pytest.raises(ConfigError):

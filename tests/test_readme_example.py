@@ -37,7 +37,7 @@ def test_readme_wiring_example_flies(tmp_path: Path) -> None:
     log = tmp_path / "g.mcap"
     try:
         r = subprocess.run([*cli, "guard", "--vehicle", f"udpin:127.0.0.1:{comp}", "--zenoh-listen",
-                            f"tcp/127.0.0.1:{zport}", "--lockstep", "--arm", "--max-steps", "200",
+                            f"tcp/127.0.0.1:{zport}", "--lockstep", "--arm", "--max-steps", "200", "--insecure",
                             "--wait-ai", "20", "--log", str(log)], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr[-2000:]
     finally:

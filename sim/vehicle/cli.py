@@ -14,14 +14,16 @@ import math
 import signal
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from types import FrameType
 
 import numpy as np
 
 from certificates.errors import ConfigError
+from guard.signing import load_signing_key
 from sim.vehicle.core import CoreConfig
 from sim.vehicle.dynamics import DEFAULT_ACCEL_LIMIT, Disturbances, DynamicsConfig, PhysicsState
-from sim.vehicle.link import ImpairmentConfig, load_signing_key
+from sim.vehicle.link import ImpairmentConfig
 from sim.vehicle.vehicle import Address, SimConfig, SimVehicle
 
 __all__ = ["build_config", "configure", "draw_initial_state", "run"]
@@ -80,6 +82,16 @@ def _probability(text: str) -> float:
     return v
 
 
+def _mavlink_id(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 1 <= v <= 255:
+        raise argparse.ArgumentTypeError(f"must be a MAVLink system id 1-255, got {text!r}")
+    return v
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     link = parser.add_argument_group("link")
     link.add_argument("--bind", type=_address, default=("127.0.0.1", 14580), metavar="HOST:PORT",
@@ -88,9 +100,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                       metavar="HOST:PORT", help="companion/offboard side (default 127.0.0.1:14540)")
     link.add_argument("--gcs", type=_address, default=("127.0.0.1", 14550), metavar="HOST:PORT",
                       help="ground station side (default 127.0.0.1:14550)")
-    link.add_argument("--signing-key", metavar="FILE",
-                      help="MAVLink 2 signing key (64 hex chars or 32 raw bytes): sign all sent "
-                      "messages, drop unsigned or badly signed commands and setpoints")
+    keys = link.add_mutually_exclusive_group()
+    keys.add_argument("--keys", metavar="DIR",
+                      help="sign with DIR/mavlink.key (from 'safesec keys init DIR'): sign all sent "
+                      "messages, drop (and count) unsigned or badly signed commands and setpoints")
+    keys.add_argument("--signing-key", metavar="FILE",
+                      help="the same with a key file (64 hex digits or 32 raw bytes)")
+    link.add_argument("--sysid", type=_mavlink_id, default=1, metavar="N",
+                      help="MAVLink system id of this vehicle (default 1; component 1)")
 
     clock = parser.add_argument_group("clock")
     clock.add_argument("--lockstep", action="store_true",
@@ -181,8 +198,13 @@ def build_config(args: argparse.Namespace) -> SimConfig:
     dyn = DynamicsConfig(physics_rate_hz=args.rate, accel_limit=args.accel_limit,
                          disturbances=dist)
     initial = PhysicsState(x=x0, z=-args.altitude, on_ground=args.altitude == 0.0)
-    core = CoreConfig(initial=initial, dynamics=dyn, com_of_loss_t=args.com_of_loss_t)
-    key = load_signing_key(args.signing_key) if args.signing_key else None
+    core = CoreConfig(initial=initial, dynamics=dyn, com_of_loss_t=args.com_of_loss_t,
+                      sysid=args.sysid)
+    key: bytes | None = None
+    if args.keys:
+        key = load_signing_key(Path(args.keys) / "mavlink.key", "--keys")
+    elif args.signing_key:
+        key = load_signing_key(args.signing_key, "--signing-key")
     return SimConfig(
         core=core,
         bind=args.bind,

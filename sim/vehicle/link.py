@@ -1,33 +1,23 @@
-"""Link helpers, pure: seeded packet loss and latency, and MAVLink 2 signature checking.
+"""Link helpers, pure: seeded packet loss and latency.
 
 :class:`Impairment` decides, for one direction of the link, whether a datagram is lost and when
 it is delivered (``now`` is passed in; nothing here reads a clock). With loss 0 and latency 0 it
 delivers everything at once and draws no random numbers.
 
-:class:`SignatureCheck` verifies MAVLink 2 signatures itself (SHA-256 over key + packet, the
-48-bit signature, a per-(link, system, component) timestamp that must increase). Unlike
-pymavlink's built-in check it records the timestamp only *after* the signature verified, so a
-forged packet with a huge timestamp cannot lock a legitimate sender out.
+MAVLink 2 signing (the key file, the signature check) is :mod:`guard.signing`, shared with the
+guard; its names are re-exported here for the sim's callers.
 """
 
 from __future__ import annotations
 
-import hashlib
-import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from certificates.errors import ConfigError
+from guard.signing import SignatureCheck, load_signing_key, signing_timestamp_now
 
 __all__ = ["Impairment", "ImpairmentConfig", "SignatureCheck", "load_signing_key",
            "signing_timestamp_now"]
-
-MAVLINK_IFLAG_SIGNED = 0x01
-SIGNATURE_LEN = 13
-#: MAVLink signing epoch: 2015-01-01T00:00:00Z; timestamp unit 10 us.
-SIGNING_EPOCH = 1420070400
 
 
 @dataclass(frozen=True)
@@ -58,54 +48,3 @@ class Impairment:
         if cfg.jitter > 0:
             delay += cfg.jitter * float(self._rng.random())
         return now + delay
-
-
-def signing_timestamp_now() -> int:
-    """The MAVLink 2 signing timestamp for the wall clock (IO edge: used once at start)."""
-    return int((time.time() - SIGNING_EPOCH) * 100_000)
-
-
-def load_signing_key(path: str | Path) -> bytes:
-    """A 32-byte key from FILE: 64 hex characters, or exactly 32 raw bytes."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError as err:
-        raise ConfigError(f"--signing-key {path}: cannot read ({err.strerror or err})") from err
-    text = data.strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
-    if len(data) == 32:
-        return data
-    raise ConfigError(f"--signing-key {path}: expected 64 hex characters or 32 raw bytes")
-
-
-class SignatureCheck:
-    """Checks incoming packets against one secret key."""
-
-    def __init__(self, key: bytes) -> None:
-        if len(key) != 32:
-            raise ConfigError("signing key must be 32 bytes")
-        self._key = key
-        self._last: dict[tuple[int, int, int], int] = {}
-
-    def verify(
-        self, msgbuf: bytes | bytearray, incompat_flags: int, sysid: int, compid: int
-    ) -> str:
-        """'' if ``msgbuf`` (one whole packet) is validly signed, else the reason it is not."""
-        if not incompat_flags & MAVLINK_IFLAG_SIGNED or len(msgbuf) < SIGNATURE_LEN + 12:
-            return "unsigned"
-        link_id = msgbuf[-13]
-        ts = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
-        digest = hashlib.sha256(self._key + bytes(msgbuf[:-6])).digest()[:6]
-        if digest != bytes(msgbuf[-6:]):
-            return "bad signature"
-        key = (link_id, sysid, compid)
-        last = self._last.get(key)
-        if last is not None and ts <= last:
-            return "replayed or old timestamp"
-        self._last[key] = ts
-        return ""
-

@@ -52,14 +52,10 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from certificates.errors import ConfigError, LinkError
+from guard.signing import SignatureCheck, enable_signing, refresh_timestamp
 from sim.vehicle.core import ARM_FORCE_MAGIC, CoreConfig, Event, VehicleCore
 from sim.vehicle.dynamics import G
-from sim.vehicle.link import (
-    Impairment,
-    ImpairmentConfig,
-    SignatureCheck,
-    signing_timestamp_now,
-)
+from sim.vehicle.link import Impairment, ImpairmentConfig
 from sim.vehicle.modes import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
@@ -201,10 +197,7 @@ class SimVehicle:
         self._sig: SignatureCheck | None = None
         if config.signing_key is not None:
             self._sig = SignatureCheck(config.signing_key)
-            self._tx.signing.secret_key = config.signing_key
-            self._tx.signing.sign_outgoing = True
-            self._tx.signing.link_id = 0
-            self._tx.signing.timestamp = signing_timestamp_now()
+            enable_signing(self._tx, config.signing_key, link_id=0)
         self._dests: list[Address] = list(config.destinations)
         self._peers: list[Address] = []
         self._schedule = StreamSchedule(config.rates_hz)
@@ -382,6 +375,8 @@ class SimVehicle:
 
     # ------------------------------------------------------------------ sending
     def _pack(self, msg: Any) -> bytes | None:
+        if self._sig is not None:
+            refresh_timestamp(self._tx)
         try:
             buf = bytes(msg.pack(self._tx))
         except (struct_error, OverflowError, ValueError, TypeError) as err:

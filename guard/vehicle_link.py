@@ -363,6 +363,9 @@ class VehicleLink:
         except Exception:  # pymavlink raises many kinds on garbage
             self._reject("bad data")
             return
+        if not msgs and addr is not None:  # a datagram holding no whole message: junk
+            self._reject("bad data")
+            return
         now = self._clock()
         for msg in msgs:
             try:

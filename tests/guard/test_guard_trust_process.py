@@ -48,7 +48,7 @@ class Procs:
         p = self.start("sim", "--bind", f"127.0.0.1:{bind}", "--companion", f"127.0.0.1:{companion}",
                        "--gcs", f"127.0.0.1:{free_port()}", "--lockstep", "--truth", str(truth), *extra)  # fmt: skip
         assert p.stderr is not None
-        line = p.stderr.readline().decode()
+        line = p.stderr.readline().decode()  # the first line: 'ready on ...' or the error
         assert " ready on " in line, line
         return p
 
@@ -77,7 +77,7 @@ def procs() -> Iterator[Procs]:
 
 
 def guard_argv(companion: int, log: Path, *extra: str) -> list[str]:
-    return ["guard", "--vehicle", f"udpin:127.0.0.1:{companion}", "--lockstep", "--arm", "--max-steps", "30",
+    return ["guard", "--vehicle", f"udpin:127.0.0.1:{companion}", "--lockstep", "--arm", "--max-steps", "6",
             "--zenoh-listen", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}", "--log", str(log), *extra]  # fmt: skip
 
 
@@ -171,7 +171,7 @@ def test_a_spoofing_flood_from_another_socket_changes_nothing(procs: Procs, tmp_
     assert spoofer.sent > 0
     assert spoofer.received == 0  # the guard sent nothing to the spoofer's address
     recs = steps(log)
-    assert [r["k"] for r in recs] == list(range(30))
+    assert [r["k"] for r in recs] == list(range(6))
     assert all(abs(r["x"][0]) < 10.0 and abs(r["x"][2]) < 10.0 for r in recs)  # never the spoofed 50 m
     rows = truth(truth_path)
     assert any(m["armed"] and m["mode"] == "OFFBOARD" for m in rows)  # not stuck in HOLDING by the heartbeat

@@ -39,7 +39,9 @@ class Sim:
         self.lines: list[str] = []
         self.ready = threading.Event()
         threading.Thread(target=self._read, daemon=True).start()
-        assert self.ready.wait(30), self.lines
+        if not self.ready.wait(30) or self.proc.poll() is not None:
+            self.stop()
+            raise AssertionError(f"sim did not start: {self.lines}")
 
     def _read(self) -> None:
         assert self.proc.stderr is not None

@@ -285,6 +285,7 @@ class VehicleLink:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.sent_setpoints = 0
+        self.unsent = 0  # sends dropped: no vehicle pinned yet (UDP), or a socket error
 
     # ------------------------------------------------------------------ trust: counters, events
 
@@ -297,7 +298,8 @@ class VehicleLink:
     def rejected_counts(self) -> dict[str, int]:
         """Dropped messages by reason: ``bad data``, ``unsigned``, ``bad signature``, ``replayed or
         old timestamp``, ``new stream too old``, ``other source``, ``time_boot_ms backwards``,
-        ``time_boot_ms jump``; and ``unsent`` (sends before the vehicle was pinned)."""
+        ``time_boot_ms jump``, ``unknown message``, ``before pin`` (anything but an autopilot
+        HEARTBEAT before the vehicle is pinned)."""
         with self._cond:
             return dict(self._counts)
 
@@ -412,7 +414,7 @@ class VehicleLink:
     def _pin(self, msg: Any, kind: str, src: tuple[int, int], addr: Address | None) -> bool:
         """Pin the vehicle on its first valid autopilot HEARTBEAT; False: not the vehicle (yet)."""
         if kind != "HEARTBEAT" or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
-            self._reject("other source")
+            self._reject("before pin")
             return False
         if self._want_sysid is not None and src[0] != self._want_sysid:
             text = f"ignored the autopilot {self._who(src, addr)}: pinned to system {self._want_sysid}"
@@ -525,8 +527,7 @@ class VehicleLink:
             self._tx.seq = (self._tx.seq + 1) % 256
             sent = self._io.send(buf)
         if not sent:
-            with self._cond:
-                self._counts["unsent"] += 1
+            self.unsent += 1
 
     def send_setpoint(self, time_boot_ms: int, a_n: float, a_e: float, z: float) -> None:
         """SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED frame, type_mask 3387 (x/y accel, z pos)."""

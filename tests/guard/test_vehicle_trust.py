@@ -140,12 +140,12 @@ def test_a_datagram_sender_never_receives_the_setpoint_stream(udp_port: int, pee
         stranger.sock.sendto(b"\x00hello", ("127.0.0.1", udp_port))  # garbage first
         stranger.gcs_heartbeat()  # then a valid (non-autopilot) heartbeat, before the vehicle
         wait_for(lambda: link.rejected_counts().get("bad data", 0) >= 1)
-        wait_for(lambda: link.rejected_counts().get("other source", 0) == 1)
+        wait_for(lambda: link.rejected_counts().get("before pin", 0) == 1)
         link.send_setpoint(0, 0.0, 0.0, -10.0)  # before the pin: sent to nobody
-        assert link.rejected_counts()["unsent"] == 1
+        assert link.unsent == 1
         pinned(link, vehicle)
         stranger.heartbeat()  # and again after the pin
-        wait_for(lambda: link.rejected_counts().get("other source", 0) == 2)
+        wait_for(lambda: link.rejected_counts().get("other source", 0) == 1)
         for k in range(20):
             link.send_setpoint(100 * k, 0.5, 0.0, -10.0)
         with pytest.raises(LinkError, match="not acknowledged"):  # the fake vehicle does not ACK

@@ -30,8 +30,9 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 _VEHICLE_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/\S+$")
 _MAVLINK_URL = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):\S+:\d{1,5}$")
-#: A serial device, optionally with its baud rate (MAVProxy style): /dev/ttyACM0 or /dev/ttyUSB0,921600.
-_SERIAL_URL = re.compile(r"^/dev/[^\s,]+(,\d{3,7})?$")
+#: A serial device (an absolute path, or COMn), optionally with its baud rate (DESIGN.md: PATH,BAUD):
+#: /dev/ttyACM0, /dev/ttyUSB0,921600, /tmp/vehicle-pty,57600.
+_SERIAL_URL = re.compile(r"^(/[^\s,:]+|COM\d+)(,\d{3,7})?$")
 
 
 def is_serial(url: str) -> bool:

@@ -19,8 +19,8 @@ Trust (issue 8, "MAVLink")
 * **Send only to the vehicle.** UDP is done here, not by pymavlink (whose ``udpin`` sends to
   every address it ever received a datagram from): before the pin nothing is sent, after it only
   the pinned address gets our datagrams. Each datagram is parsed on its own, so bytes from two
-  senders never merge into one message. TCP and serial links use pymavlink's transport (one
-  peer by construction).
+  senders never merge into one message. TCP (pymavlink's transport) and serial devices (raw
+  termios) have one peer by construction.
 * **Vehicle clock.** A LOCAL_POSITION_NED whose time_boot_ms goes backwards, or jumps more than
   :data:`MAX_TIME_JUMP_MS` ahead of the expected one (the previous accepted sample's plus the local
   time elapsed since it arrived), is dropped, counted and reported as an event: the step it was
@@ -37,8 +37,10 @@ import contextlib
 import os
 import select
 import socket
+import termios
 import threading
 import time
+import tty
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -170,19 +172,14 @@ class _Udp:
 
 
 class _Stream:
-    """TCP (``tcp:``, ``tcpin:``) or a serial device (``/dev/X[,BAUD]``) through pymavlink's
-    transport: one peer by construction, so no address to pin."""
+    """TCP (``tcp:``, ``tcpin:``) through pymavlink's transport: one peer by construction, so no
+    address to pin."""
 
     stream = True
 
     def __init__(self, url: str) -> None:
-        kw: dict[str, Any] = {}
-        device = url
-        if is_serial(url) and "," in url:
-            device, baud = url.split(",", 1)
-            kw["baud"] = int(baud)
         try:
-            self.conn: Any = mavutil.mavlink_connection(device, dialect="common", autoreconnect=False, **kw)
+            self.conn: Any = mavutil.mavlink_connection(url, dialect="common", autoreconnect=False)
         except (OSError, ValueError) as err:
             raise LinkError(f"vehicle link {url}: cannot open ({err})") from err
         self.peer: Address | None = None
@@ -203,6 +200,52 @@ class _Stream:
 
     def close(self) -> None:
         self.conn.close()
+
+
+class _Serial:
+    """A serial device ``PATH[,BAUD]`` (raw mode, 8N1; default 57600 baud), with the standard
+    library's termios: physically one peer, so no address to pin."""
+
+    stream = True
+
+    def __init__(self, url: str) -> None:
+        path, _, baud_text = url.partition(",")
+        baud = int(baud_text) if baud_text else 57600
+        speed = getattr(termios, f"B{baud}", None)
+        if speed is None:
+            raise ConfigError(f"vehicle link {url}: unsupported baud rate {baud}")
+        try:
+            self.fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError as err:
+            raise LinkError(f"vehicle link {url}: cannot open ({err.strerror or err})") from err
+        try:
+            tty.setraw(self.fd)
+            attrs = termios.tcgetattr(self.fd)
+            attrs[4] = attrs[5] = speed  # ispeed, ospeed
+            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+        except termios.error as err:
+            os.close(self.fd)
+            raise LinkError(f"vehicle link {url}: not a serial device ({err})") from err
+        self.peer: Address | None = None
+
+    def fileno(self) -> int:
+        return self.fd
+
+    def read(self) -> list[tuple[bytes, Address | None]]:
+        try:
+            data = os.read(self.fd, 4096)
+        except BlockingIOError:
+            return []
+        return [(data, None)] if data else []
+
+    def send(self, buf: bytes) -> bool:
+        try:
+            return os.write(self.fd, buf) == len(buf)
+        except OSError:
+            return False
+
+    def close(self) -> None:
+        os.close(self.fd)
 
 
 @dataclass(frozen=True)
@@ -259,7 +302,13 @@ class VehicleLink:
         if vehicle_sysid is not None and not 1 <= vehicle_sysid <= 255:
             raise ConfigError(f"vehicle sysid must be 1-255, got {vehicle_sysid!r}")
         scheme = url.partition(":")[0]
-        self._io: _Udp | _Stream = _Udp(url) if scheme in ("udpin", "udp", "udpout") else _Stream(url)
+        self._io: _Udp | _Stream | _Serial
+        if scheme in ("udpin", "udp", "udpout"):
+            self._io = _Udp(url)
+        elif is_serial(url):
+            self._io = _Serial(url)
+        else:
+            self._io = _Stream(url)
         self.url = url
         self._tx = mav.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self._rx = mav.MAVLink(None)

@@ -291,3 +291,56 @@ def test_udpout_accepts_only_its_destination(free_udp_port: Callable[[], int], p
         assert link.pinned == (1, 1, vehicle.address)
     finally:
         link.close()
+
+
+def test_serial_link_pins_and_talks_over_a_pty() -> None:
+    """A serial device (here a pseudo-terminal) goes through pymavlink's transport; signing and
+    pinning by ids still apply, with no address to pin."""
+    master, slave = os.openpty()
+    key = os.urandom(32)
+    link = VehicleLink(f"{os.ttyname(slave)},57600", signing_key=key)
+    link.start()
+    try:
+        vehicle = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+        enable_signing(vehicle, key, link_id=1)
+        other = mav.MAVLink(None, srcSystem=9, srcComponent=1)
+        os.write(master, other.heartbeat_encode(2, 12, ARMED, custom_mode(6), 4).pack(other))  # unsigned
+        wait_for(lambda: link.rejected_counts().get("unsigned", 0) == 1)
+        os.write(master, vehicle.heartbeat_encode(2, 12, ARMED, custom_mode(6), 4).pack(vehicle))
+        link.wait_heartbeat(10.0)
+        assert link.pinned == (1, 1, None)
+        link.send_setpoint(0, 0.25, 0.0, -10.0)
+        rx = mav.MAVLink(None)
+        rx.robust_parsing = True
+
+        def setpoints() -> list[Any]:
+            return [m for m in rx.parse_buffer(os.read(master, 4096)) or [] if m.get_type() != "BAD_DATA"]
+
+        got = wait_for(setpoints)
+        assert got[0].get_type() == "SET_POSITION_TARGET_LOCAL_NED" and got[0].afx == 0.25
+        assert got[0].get_msgbuf()[2] & 0x01
+    finally:
+        link.close()
+        os.close(master)
+        os.close(slave)
+
+
+def test_tcp_link_pins_and_talks() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    link = VehicleLink(f"tcpin:127.0.0.1:{port}")
+    link.start()
+    client = socket.create_connection(("127.0.0.1", port), timeout=10)
+    try:
+        vehicle = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+        client.sendall(vehicle.heartbeat_encode(2, 12, ARMED, custom_mode(6), 4).pack(vehicle))
+        link.wait_heartbeat(10.0)
+        assert link.pinned == (1, 1, None)
+        link.send_setpoint(0, 0.5, 0.0, -10.0)
+        rx = mav.MAVLink(None)
+        got = [m for m in rx.parse_buffer(client.recv(4096)) or [] if m.get_type() != "BAD_DATA"]
+        assert got and got[0].get_type() == "SET_POSITION_TARGET_LOCAL_NED" and got[0].afx == 0.5
+    finally:
+        client.close()
+        link.close()

@@ -68,7 +68,8 @@ class Stack:
     def guard_args(self, *extra: str, lockstep: bool = True) -> list[str]:
         return [
             "guard", "--vehicle", f"udpin:127.0.0.1:{self.companion}", "--zenoh-listen", self.zenoh,
-            *([] if {"--keys", "--signing-key"} & set(extra) else ["--insecure"]), "--log", str(self.log), "--arm", "--wait-ai", "15",
+            *([] if {"--keys", "--signing-key"} & set(extra) else ["--insecure"]),
+            "--log", str(self.log), "--arm", "--wait-ai", "15",
             *(["--lockstep"] if lockstep else []), *extra,
         ]  # fmt: skip
 

@@ -21,13 +21,13 @@ from types import FrameType
 from certificates import load_certificate, verify
 from certificates.errors import CertificateError, ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
-from guard.config import GuardConfig, load_config
+from guard.config import GuardConfig, add_trust_flags, load_config
 from guard.links import RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
 from guard.robust import make_supervisor
 from guard.schedule import ApplyOffset
-from guard.vehicle_link import VehicleLink, load_signing_key
+from guard.vehicle_link import VehicleLink
 from guard.zenoh_link import AiLink
 
 __all__ = ["apply_offset", "configure", "run", "version"]
@@ -74,6 +74,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="step with the simulator's clock instead of the wall clock",
     )
     add("--signing-key", metavar="FILE", help="MAVLink 2 signing key (64 hex digits or 32 bytes)")
+    add_trust_flags(parser)
     add(
         "--deadline-fraction",
         type=float,
@@ -185,10 +186,14 @@ def run_guard(cfg: GuardConfig) -> int:
         raise CertificateError(f"certificate {cert.name} fails verification: {', '.join(map(str, report.failed))}")
     bound = "auto" if cfg.disturbance_bound is None else cfg.disturbance_bound
     setup = make_supervisor(cert, cfg.witness_policy, bound)  # type: ignore[arg-type]
-    key = load_signing_key(cfg.signing_key) if cfg.signing_key else None
+    key = cfg.mavlink_key()
     offset = apply_offset(cfg, cert)
     link = VehicleLink(
-        cfg.vehicle, source_system=cfg.source_system, source_component=cfg.source_component, signing_key=key
+        cfg.vehicle,
+        source_system=cfg.source_system,
+        source_component=cfg.source_component,
+        signing_key=key,
+        vehicle_sysid=cfg.vehicle_sysid,
     )
     ai: AiLink | None = None
     recorder: RecorderPort = NullRecorder()

@@ -108,6 +108,8 @@ class GuardProcess:
             f"guard started: certificate {self.cert.name} ({self.cert.sha256[:12]}), "
             f"vehicle {self.vehicle.target}, {clock_name}",
         )
+        if cfg.insecure:
+            self._event("warn", "--insecure: MAVLink unsigned, zenoh open: anyone on the network may interfere")
         self._emit(core.to_mode(GuardMode.STREAMING, self._last_t, "streaming fallback setpoints"))
         limit = cfg.max_steps
         if cfg.seconds is not None:
@@ -353,6 +355,8 @@ class GuardProcess:
     def _poll_side_events(self) -> None:
         for level, text in self.ai.pop_events():
             self._event(level, text)
+        for level, text in self.vehicle.pop_events():
+            self._event(level, text)
         for reason in self.ai.fault_counts():
             if reason not in self._ai_fault_seen:
                 self._ai_fault_seen.add(reason)
@@ -420,7 +424,8 @@ class GuardProcess:
         self._event(
             "info",
             f"stopping ({why}): {core.k} steps; verdicts: {verdicts}; "
-            f"AI link drops: {faults or 'none'}; faults: {dict(core.faults) or 'none'}; "
+            f"AI link drops: {faults or 'none'}; MAVLink rejected: {self.vehicle.rejected_counts() or 'none'}; "
+            f"faults: {dict(core.faults) or 'none'}; "
             f"guarantee {'held' if core.guarantee else 'VOID'}",
         )
         if core.mode is not GuardMode.STOPPED:

@@ -133,6 +133,12 @@ class FakeVehicle:
         self.main, self.sub = MAIN_AUTO, SUB_LOITER
         return 0
 
+    def pop_events(self) -> list[tuple[str, str]]:
+        return []
+
+    def rejected_counts(self) -> dict[str, int]:
+        return {}
+
     def close(self) -> None:
         pass
 
@@ -215,7 +221,7 @@ def fly(
         vehicle.armed, vehicle.main = True, MAIN_OFFBOARD
     ai = FakeAi(policy, clock)
     rec = ListRecorder()
-    cfg = GuardConfig(lockstep=True, arm=arm, max_steps=steps, stale_steps=3)
+    cfg = GuardConfig(lockstep=True, arm=arm, max_steps=steps, stale_steps=3, insecure=True)
     setup = make_supervisor(CERT, "paper", "auto")
     s0 = vehicle.newest_state()
     proc = GuardProcess(cfg, CERT, setup, vehicle, ai, rec, s0, clock=clock, perf=clock, sleep=clock.sleep)

@@ -9,10 +9,34 @@ MPC_Z_VEL_P_ACC), collapsed to what the double integrator needs:
 - OFFBOARD, vertical: z position -> vertical velocity (limited) -> acceleration; vz -> P; az direct.
 - AUTO.LOITER (Hold) and POSCTL with centred sticks: on entry the target is the stopping point
   (where braking at ``brake_accel`` brings the vehicle to rest) and altitude is held; a PD loop
-  then decelerates the vehicle to rest there and keeps it.
+  then decelerates the vehicle to rest there and keeps it (exact model below).
 - AUTO.LAND: hold the horizontal position, descend at ``land_speed``.
 
 Tilt saturation is applied by :mod:`sim.vehicle.dynamics`, not here.
+
+The Hold braking model, exactly (parameter names: :mod:`sim.vehicle.params`)
+--------------------------------------------------------------------------
+Entry: Hold (AUTO.LOITER; also POSCTL and the horizontal part of AUTO.LAND) is entered at a
+physics tick t_e = j h (h = 1 / physics rate; a mode request, arming outside OFFBOARD, or the
+offboard-loss failsafe at the first tick t_j with t_j - t_rx > COM_OF_LOSS_T + 1e-9, t_rx the
+receive instant of the last accepted setpoint). From the true state at t_e, p = (p_n, p_e),
+v = (v_n, v_e), z::
+
+    p* = p + v |v| / (2 MPC_ACC_HOR)        (the stopping point under constant deceleration)
+    z* = z                                  (altitude held)
+
+Then at every tick t_k = t_e + k h, from the state at t_k, per horizontal axis::
+
+    a_cmd = SIM_HOLD_KP (p* - p(t_k)) - SIM_HOLD_KD v(t_k)        (1.0 and 1.8 by default)
+
+the 2-vector a_cmd is scaled down to norm <= g tan(MPC_TILTMAX_AIR) (direction kept; 45 deg:
+9.80665 m/s^2), passed through the optional actuator lag (off by default), and held constant
+over [t_k, t_k + h) (exact ZOH of p'' = a + disturbance; disturbances off by default).
+Vertical, independently: vz_sp = clip(MPC_Z_P (z* - z), -MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN),
+a_z = clip(MPC_Z_VEL_P_ACC (vz_sp - vz), -6, 6) m/s^2, held over the tick the same way. No jerk
+limit (PX4's MPC_JERK_AUTO trajectory is not modelled) and no velocity limit in Hold. With the
+defaults the closed loop per axis is e'' = -1.8 e' - 1.0 e (e = p - p*), sampled at h: damping
+ratio 0.9, natural frequency 1 rad/s.
 """
 
 from __future__ import annotations
@@ -37,9 +61,9 @@ class ControllerConfig:
     z_vel_max_up: float = 3.0  #: MPC_Z_VEL_MAX_UP
     z_vel_max_dn: float = 1.5  #: MPC_Z_VEL_MAX_DN
     land_speed: float = 0.7  #: MPC_LAND_SPEED
-    brake_accel: float = 2.0  #: deceleration assumed for the Hold stopping point
-    hold_kp: float = 1.0  #: Hold PD position gain (1/s^2)
-    hold_kd: float = 1.8  #: Hold PD velocity gain (1/s)
+    brake_accel: float = 2.0  #: MPC_ACC_HOR: deceleration assumed for the Hold stopping point
+    hold_kp: float = 1.0  #: SIM_HOLD_KP: Hold PD position gain (1/s^2)
+    hold_kd: float = 1.8  #: SIM_HOLD_KD: Hold PD velocity gain (1/s)
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,30 @@ Rules (PX4's, as far as the sim flies):
 - Disarmed, the vehicle is *held*: the state does not change (the sim models the flight only;
   ``--initial-state`` is the state at the moment of arming). Arming is always accepted (pre-arm
   checks pass); disarming is refused in the air unless forced (param2 = 21196), as PX4 does.
-- OFFBOARD is entered only while the offboard stream is alive: the last accepted setpoint is at
-  most ``com_of_loss_t`` old. In OFFBOARD, a stream older than ``com_of_loss_t`` is a loss: the
-  failsafe switches to AUTO.LOITER (Hold), flagged CRITICAL in the heartbeat until the next mode
+- OFFBOARD is entered only while the offboard stream is alive: the last accepted setpoint was
+  received at most ``com_of_loss_t`` (COM_OF_LOSS_T) ago. In OFFBOARD, the failsafe fires at
+  the first physics tick t_j = j h with t_j - t_rx > com_of_loss_t (+1e-9), t_rx the receive
+  instant of the last accepted setpoint: it enters the mode COM_OBL_RC_ACT selects
+  (``offboard_loss_action``, below), flagged CRITICAL in the heartbeat until the next mode
   request, and announced by a critical event (STATUSTEXT). The sim never flies RTL.
+- COM_OBL_RC_ACT (PX4: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold,
+  6 Terminate, 7 Disarm): the sim flies 0 (POSCTL, sticks centred: the Hold law of
+  :mod:`sim.vehicle.control`; there is no RC, so unlike PX4 there is no RC-loss fallback from
+  Position), 4 (AUTO.LAND) and 5 (AUTO.LOITER, Hold). 1, 2, 3, 6 and 7 are not modelled (no
+  Altitude/Manual/RTL modes; terminate or disarm in the air would freeze the held state): the
+  sim enters Hold instead and says so in the failsafe event. Default 5 (PX4's default is 0: the
+  sim has always gone to Hold on offboard loss, and the README tells operators to set 5).
+- Setpoints and time: ``receive_setpoint(sp)`` (lockstep, tests) applies at once, from the
+  current time t. ``receive_setpoint(sp, at=tau)`` (real time: tau = the datagram's kernel
+  receive instant on the simulated clock) applies it *at* tau: the physics step containing tau
+  is split there (:meth:`sim.vehicle.dynamics.Physics.piece`), the old demand acting over
+  [t_j, tau) and the new one, computed from the state at tau, over [tau, t_j + h). A tau in the
+  past applies at once (from t). Every application is queued for :meth:`drain_applied` with
+  the instant it took effect (the IO layer reports it in POSITION_TARGET_LOCAL_NED).
+  Deterministic: the same (tau, setpoint) sequence gives the same flight.
 - Rejected setpoints are counted by reason and reported as events, never applied.
-- AUTO.LAND descends; two seconds after touchdown the vehicle disarms itself.
+- AUTO.LAND descends; COM_DISARM_LAND s after touchdown the vehicle disarms itself (a negative
+  value disables this, as on PX4).
 """
 
 from __future__ import annotations
@@ -33,7 +51,20 @@ from sim.vehicle.modes import (
 )
 from sim.vehicle.setpoints import Rejected, Setpoint
 
-__all__ = ["ARM_FORCE_MAGIC", "CoreConfig", "Event", "VehicleCore"]
+__all__ = ["ARM_FORCE_MAGIC", "OBL_ACTIONS", "Applied", "CoreConfig", "Event", "VehicleCore"]
+
+#: COM_OBL_RC_ACT value -> (PX4 label, the mode the sim enters). Unmodelled actions enter Hold.
+OBL_ACTIONS: dict[int, tuple[str, Mode]] = {
+    0: ("Position", Mode.POSCTL),
+    1: ("Altitude", Mode.AUTO_LOITER),
+    2: ("Manual", Mode.AUTO_LOITER),
+    3: ("Return", Mode.AUTO_LOITER),
+    4: ("Land", Mode.AUTO_LAND),
+    5: ("Hold", Mode.AUTO_LOITER),
+    6: ("Terminate", Mode.AUTO_LOITER),
+    7: ("Disarm", Mode.AUTO_LOITER),
+}
+OBL_MODELLED = frozenset({0, 4, 5})
 
 ARM_FORCE_MAGIC = 21196
 
@@ -48,8 +79,9 @@ class CoreConfig:
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     com_of_loss_t: float = 1.0  #: COM_OF_LOSS_T, s
+    offboard_loss_action: int = 5  #: COM_OBL_RC_ACT (5 = Hold; see the module docstring)
     initial_mode: Mode = Mode.AUTO_LOITER
-    auto_disarm_after_land: float = 2.0  #: COM_DISARM_LAND, s
+    auto_disarm_after_land: float = 2.0  #: COM_DISARM_LAND, s (< 0: never)
     sysid: int = 1
     compid: int = 1
 
@@ -60,6 +92,14 @@ class Event:
     level: str  #: "info" | "warning" | "critical"
     text: str
     statustext: bool = False  #: also announce over MAVLink
+
+
+@dataclass(frozen=True)
+class Applied:
+    """A setpoint that took effect at simulated time ``t`` (s)."""
+
+    t: float
+    setpoint: Setpoint
 
 
 @dataclass
@@ -79,7 +119,12 @@ class VehicleCore:
         self.failsafe = False
         self.setpoint: Setpoint | None = None
         self.last_setpoint_t: float | None = None
+        self.setpoint_t: float | None = None  #: when the current setpoint took effect
         self.hold: HoldTarget | None = hold_target(self.state, config.controller)
+        self.hold_t = 0.0  #: when the current Hold target was set
+        self._pending: list[tuple[float, int, Setpoint]] = []  #: (tau, order, setpoint)
+        self._order = 0
+        self._applied: list[Applied] = []
         self.step_index = 0
         self.counters = _Counters()
         self._events: list[Event] = []
@@ -117,6 +162,16 @@ class VehicleCore:
             return STATE_CRITICAL
         return STATE_ACTIVE if self.armed else STATE_STANDBY
 
+    def reconfigure(self, config: CoreConfig) -> None:
+        """Replace the configuration (a parameter changed); effective from the next step."""
+        self.config = config
+        self.physics.config = config.dynamics
+
+    def drain_applied(self) -> list[Applied]:
+        """Setpoints that took effect since the last call, in order, with their instants."""
+        out, self._applied = self._applied, []
+        return out
+
     def drain_events(self) -> list[Event]:
         out, self._events = self._events, []
         return out
@@ -126,16 +181,32 @@ class VehicleCore:
         self._events.append(Event(self.t, level, text, statustext))
 
     # ------------------------------------------------------------------ inputs
-    def receive_setpoint(self, parsed: Setpoint | Rejected) -> bool:
-        """Store an accepted setpoint (it refreshes the offboard stream); count a rejection."""
+    def receive_setpoint(self, parsed: Setpoint | Rejected, at: float | None = None) -> bool:
+        """Accept a setpoint (it refreshes the offboard stream) or count a rejection.
+
+        ``at`` None: applies now (from ``t``). ``at`` = tau on the simulated clock: applies at
+        tau (at once if tau <= t, else inside the physics step containing tau)."""
         if isinstance(parsed, Rejected):
             self.counters.setpoints_rejected[parsed.reason] += 1
             self.note("warning", f"setpoint rejected: {parsed.reason}")
             return False
-        self.setpoint = parsed
-        self.last_setpoint_t = self.t
         self.counters.setpoints_accepted += 1
+        now = self.t
+        if at is None or not at > now:
+            last = self.last_setpoint_t
+            self.last_setpoint_t = now if last is None else max(last, now)
+            self._apply(parsed, now)
+            return True
+        self.last_setpoint_t = at if self.last_setpoint_t is None else max(self.last_setpoint_t, at)
+        self._order += 1
+        self._pending.append((at, self._order, parsed))
+        self._pending.sort(key=lambda p: (p[0], p[1]))
         return True
+
+    def _apply(self, sp: Setpoint, t: float) -> None:
+        self.setpoint = sp
+        self.setpoint_t = t
+        self._applied.append(Applied(t, sp))
 
     def arm(self, arm: bool, force: bool = False) -> tuple[int, str]:
         """MAV_CMD_COMPONENT_ARM_DISARM -> (MAV_RESULT, reason)."""
@@ -145,6 +216,7 @@ class VehicleCore:
                 self._ground_since = None
                 if self.mode is not Mode.OFFBOARD:
                     self.hold = hold_target(self.state, self.config.controller)
+                    self.hold_t = self.t
                 self.note("info", "Armed", statustext=True)
             return MAV_RESULT_ACCEPTED, "armed"
         if not self.armed:
@@ -175,29 +247,61 @@ class VehicleCore:
         self.mode = mode
         if mode is not Mode.OFFBOARD:
             self.hold = hold_target(self.state, self.config.controller)
+            self.hold_t = self.t
         self.note("info", f"mode {mode.label}")
 
     # ------------------------------------------------------------------ time step
     def _check_failsafe(self) -> None:
         if self.mode is Mode.OFFBOARD and not self.offboard_alive():
-            self._enter(Mode.AUTO_LOITER)
+            action = self.config.offboard_loss_action
+            label, mode = OBL_ACTIONS.get(action, ("?", Mode.AUTO_LOITER))
+            self._enter(mode)
             self.failsafe = True
             self.counters.failsafes += 1
-            self.note("critical", "Failsafe: offboard signal lost, switching to Hold", True)
+            if action in OBL_MODELLED:
+                text = f"Failsafe: offboard signal lost, switching to {label}"
+            else:
+                text = f"Failsafe: offboard signal lost, {label} not modelled: Hold"
+            self.note("critical", text, True)
 
     def current_demand(self) -> Demand:
         return demand(self.mode, self.state, self.setpoint, self.hold, self.config.controller)
 
     def step(self) -> PhysicsState:
-        """Advance one physics step (1 / physics_rate s) and return the new true state."""
+        """Advance one physics step (1 / physics_rate s) and return the new true state.
+
+        Pending setpoints whose instant tau falls before the step's end apply at tau: the step
+        is split there (see the module docstring); without any, this is one unsplit step."""
         self._check_failsafe()
-        if self.armed:
+        t0 = self.t
+        t1 = (self.step_index + 1) / self.rate
+        due: list[tuple[float, int, Setpoint]] = []
+        while self._pending and self._pending[0][0] < t1:
+            due.append(self._pending.pop(0))
+        if not self.armed:
+            for tau, _, sp in due:
+                self._apply(sp, max(tau, t0))
+        elif not due:
             d = self.current_demand()
             self.state = self.physics.step(self.state, (d.a_n, d.a_e), d.a_z)
+        else:
+            cur, first = t0, True
+            for tau, _, sp in due:
+                if tau > cur:
+                    d = self.current_demand()
+                    self.state = self.physics.piece(
+                        self.state, (d.a_n, d.a_e), d.a_z, tau - cur, fresh_gust=first
+                    )
+                    cur, first = tau, False
+                self._apply(sp, max(tau, t0))
+            d = self.current_demand()
+            self.state = self.physics.piece(
+                self.state, (d.a_n, d.a_e), d.a_z, t1 - cur, fresh_gust=first
+            )
         self.step_index += 1
         if self.armed and self.state.on_ground and self.mode is Mode.AUTO_LAND:
             if self._ground_since is None:
                 self._ground_since = self.t
-            elif self.t - self._ground_since >= self.config.auto_disarm_after_land:
+            elif 0.0 <= self.config.auto_disarm_after_land <= self.t - self._ground_since:
                 self._disarm("Landing detected, disarmed")
         return self.state

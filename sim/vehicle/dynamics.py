@@ -13,6 +13,16 @@ Composing N = dt/h such steps with the same ``a`` is again the exact ZOH over ``
 
 so with disturbances off the simulated vehicle *is* the certified model at the certificate's dt.
 
+A setpoint switch inside a physics step (real time: a setpoint applies at its arrival instant,
+see :mod:`sim.vehicle.core`) splits the step into pieces, each an exact ZOH of constant
+acceleration (:meth:`Physics.piece`). With acceleration u0 over [t, t+s] and u1 over
+[t+s, t+h] (0 < s < h), per axis::
+
+    p(t+h) = p + h v + s^2/2 u0 + s (h-s) u0 + (h-s)^2/2 u1,    v(t+h) = v + s u0 + (h-s) u1,
+
+the exact solution of x'' = u for piecewise-constant u. Tilt saturation applies to each
+piece's command (a piecewise-constant command stays piecewise constant after saturation).
+
 The commanded horizontal acceleration saturates tilt-style: the 2-vector is scaled down to the
 norm limit (a multicopter tilts its thrust vector; it cannot clip the axes independently). The
 vertical axis is a position-hold loop (see :mod:`sim.vehicle.control`); only its acceleration
@@ -132,18 +142,40 @@ class Physics:
 
     def step(self, s: PhysicsState, a_cmd: tuple[float, float], az_cmd: float) -> PhysicsState:
         """One step of length h with the controller's horizontal and vertical demands."""
+        return self.piece(s, a_cmd, az_cmd, self.config.h, fresh_gust=True)
+
+    def piece(
+        self,
+        s: PhysicsState,
+        a_cmd: tuple[float, float],
+        az_cmd: float,
+        duration: float,
+        *,
+        fresh_gust: bool,
+    ) -> PhysicsState:
+        """Integrate ``duration`` s (0 < duration <= h) with the demands held constant.
+
+        A physics step split at a setpoint switch is two or more pieces whose durations sum to
+        h; ``fresh_gust`` is True for the first piece only, so the gust draws one random number
+        per physics step whether or not the step is split (same seed, same sequence). Per piece:
+        the command is tilt-saturated, then (with ``actuator_tau``) the lag state moves by
+        ``1 - exp(-duration / tau)`` towards it and that value is held over the piece, exactly as
+        an unsplit step does over h; the held acceleration plus the disturbance is integrated
+        exactly (ZOH of x'' = u over the piece). One piece of length h is bit-for-bit the
+        unsplit step.
+        """
         cfg = self.config
         dist = cfg.disturbances
-        h = cfg.h
+        h = duration
         a_n, a_e = saturate_tilt(a_cmd[0], a_cmd[1], cfg.accel_limit)
         if dist.actuator_tau > 0.0:
             k = 1.0 - math.exp(-h / dist.actuator_tau)
             a_n = s.a_applied[0] + k * (a_n - s.a_applied[0])
             a_e = s.a_applied[1] + k * (a_e - s.a_applied[1])
         gust = s.gust
-        if dist.gust_sigma > 0.0:
+        if dist.gust_sigma > 0.0 and fresh_gust:
             w = self._rng.standard_normal(2)
-            decay = math.exp(-h / dist.gust_tau)
+            decay = math.exp(-cfg.h / dist.gust_tau)
             spread = dist.gust_sigma * math.sqrt(1.0 - decay * decay)
             gust = (gust[0] * decay + spread * float(w[0]), gust[1] * decay + spread * float(w[1]))
         d_n = dist.wind_n + gust[0]

@@ -9,7 +9,53 @@ sender. System 1, component 1 (autopilot), MAVLink 2 always.
 Clocks
 ------
 Real time: physics steps at ``physics_rate_hz`` on the monotonic clock; streams are due on
-simulated time, which tracks the wall clock. The offboard-loss timer runs on simulated time.
+simulated time, which tracks the wall clock (simulated time t <-> monotonic instant epoch + t;
+the epoch moves only when the sim resynchronises after a stall of more than 0.25 s). The
+offboard-loss timer runs on simulated time.
+
+Setpoint application (real time): an accepted SET_POSITION_TARGET_LOCAL_NED takes effect at its
+arrival instant tau = (kernel receive time, SO_TIMESTAMPNS, on the monotonic clock, + any
+configured inbound latency) - epoch, not at a physics tick: the physics step containing tau is
+split there and integrated exactly across the switch (:meth:`sim.vehicle.core.VehicleCore.step`,
+:meth:`sim.vehicle.dynamics.Physics.piece`). A setpoint whose tau is already in the past when it
+is handled (the sim resynchronised, or more than 64 datagrams were queued) applies from the
+current simulated time instead, and that later instant is what is reported. Lockstep is
+unchanged: a setpoint applies at once, at T (below).
+
+POSITION_TARGET_LOCAL_NED
+-------------------------
+Streamed at 10 Hz (PX4's onboard-link rate), and in addition sent once, to every destination,
+the moment each accepted setpoint takes effect. In every POSITION_TARGET_LOCAL_NED the sim sends,
+``time_boot_ms`` is **the instant (simulated time, ms since boot, rounded to the nearest ms) at
+which the target it reports took effect**: for an offboard setpoint, the instant it became the
+vehicle's current setpoint (its arrival instant tau in real time, T in lockstep); for Hold,
+POSCTL or AUTO.LAND, the tick the Hold target was set (mode entry). It is *not* the send time: a
+periodic repeat carries the same time_boot_ms as the one-shot message, so a client sees each
+application once by its time_boot_ms changing. Fields: coordinate_frame MAV_FRAME_LOCAL_NED;
+for an offboard setpoint type_mask is the setpoint's own (as received; BODY_NED inputs are
+reported rotated into NED) and x..afz, yaw, yaw_rate its values (0 where ignored): the
+*commanded* values, before tilt saturation. For Hold: x, y, z = the stopping point p*, z*
+(type_mask 3576: position and yaw); AUTO.LAND: x, y and vz = MPC_LAND_SPEED (type_mask 3555).
+An offboard setpoint received outside OFFBOARD is stored (and reported by the one-shot message)
+but flown only from OFFBOARD entry; the periodic stream reports it only in OFFBOARD.
+
+Resolution: time_boot_ms has 1 ms resolution, so the reported instant is within +-0.5 ms of
+the simulated one. Against a 1 ms application-error bound that quantisation is half the budget:
+a guard must either fold it in (eps_measured = eps - 0.5 ms) or use a finer report. A finer
+report needs no new fields: DEBUG_VECT (common.xml, id 250; time_usec uint64) named e.g.
+"SP_APPLY" with time_usec = the application instant in us since boot and x, y = afx, afy would
+carry it at 1 us; the sim does not send it (proposal only).
+
+Parameters and missions
+-----------------------
+PARAM_REQUEST_LIST, PARAM_REQUEST_READ (by name with param_index -1, or by index) and PARAM_SET
+for the parameters of :mod:`sim.vehicle.params` (PX4 names and types, byte-wise INT32). Lists
+and reads are answered to the requester; a PARAM_SET's PARAM_VALUE echo goes to every
+destination and peer (the MAVLink parameter protocol broadcasts it). An applied set changes the
+vehicle from the next physics step (COM_OF_LOSS_T at once). Missions: the vehicle has none;
+MISSION_REQUEST_LIST gets MISSION_COUNT 0 for mission_type 0 (mission), 1 (fence), 2 (rally),
+MISSION_CLEAR_ALL is accepted, and a mission upload (MISSION_COUNT > 0) is refused with
+MISSION_ACK MAV_MISSION_UNSUPPORTED.
 
 Lockstep (``lockstep=True``): simulated time advances only when the controller has delivered its
 setpoint for the next control period:
@@ -67,7 +113,22 @@ from sim.vehicle.modes import (
     mode_from_custom,
     mode_from_main_sub,
 )
-from sim.vehicle.setpoints import parse_setpoint
+from sim.vehicle.params import PARAMS, check_set, index_of, param_value
+from sim.vehicle.setpoints import (
+    AX_IGNORE,
+    AY_IGNORE,
+    AZ_IGNORE,
+    FRAME_LOCAL_NED,
+    VX_IGNORE,
+    VY_IGNORE,
+    VZ_IGNORE,
+    X_IGNORE,
+    Y_IGNORE,
+    YAW_RATE_IGNORE,
+    Z_IGNORE,
+    Setpoint,
+    parse_setpoint,
+)
 from sim.vehicle.streams import MSG_IDS, StreamSchedule
 from sim.vehicle.truth import TruthRecorder
 
@@ -112,6 +173,11 @@ SENSOR_PREARM_CHECK = 0x10000000
 UNSIGNED_OK = frozenset({"HEARTBEAT", "RADIO_STATUS"})
 
 SEVERITY = {"critical": 2, "warning": 4, "info": 6}
+#: POSITION_TARGET_LOCAL_NED type_mask for Hold (position + yaw) and AUTO.LAND (x, y, vz + yaw).
+MASK_HOLD = VX_IGNORE | VY_IGNORE | VZ_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNORE | YAW_RATE_IGNORE
+MASK_LAND = Z_IGNORE | VX_IGNORE | VY_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNORE | YAW_RATE_IGNORE
+MISSION_TYPES = (0, 1, 2)  #: MAV_MISSION_TYPE mission, fence, rally
+assert (MASK_HOLD, MASK_LAND) == (3576, 3555) and X_IGNORE | Y_IGNORE == 3
 EARTH_RADIUS = 6_371_000.0
 LOG_FIRST = 5  #: per reason, log this many rejections in full, then every LOG_EVERY-th
 LOG_EVERY = 1000
@@ -160,6 +226,11 @@ def _int_param(value: float) -> int | None:
     if not math.isfinite(value) or value != int(value):
         return None
     return int(value)
+
+
+def _ms(t: float) -> int:
+    """Simulated time in s -> time_boot_ms (nearest ms, clamped to uint32)."""
+    return max(0, min(2**32 - 1, round(t * 1000.0)))
 
 
 def _clamp_int(value: float, lo: int, hi: int) -> int:
@@ -220,6 +291,7 @@ class SimVehicle:
         self._stop = False
         self._closed = False
         self._last_mode = self.core.mode
+        self._epoch = time.monotonic()  #: monotonic instant of simulated time 0 (real time)
         if self._truth is not None:
             self._truth.record(self.core)
 
@@ -261,6 +333,7 @@ class SimVehicle:
         h = 1.0 / self.core.rate
         self._send_due()
         next_tick = time.monotonic() + h
+        self._epoch = next_tick - h - self.core.t
         while not self._stop:
             now = time.monotonic()
             self._drain()  # what arrived while we were busy or descheduled, with its arrival time
@@ -274,6 +347,7 @@ class SimVehicle:
             if now - next_tick > 0.25:  # stalled (machine overloaded): resynchronise
                 self.counters.overruns += 1
                 next_tick = now + h
+                self._epoch = next_tick - h - self.core.t
             self._service_delayed(now)
             wake = min(next_tick, self._delayed[0][0]) if self._delayed else next_tick
             self._wait_and_receive(max(0.0, wake - time.monotonic()))
@@ -359,6 +433,8 @@ class SimVehicle:
     def _after_core(self) -> None:
         for ev in self.core.drain_events():
             self._report(ev)
+        for applied in self.core.drain_applied():  # the application-time messages
+            self._broadcast(self._target_of_setpoint(applied.setpoint, applied.t))
         if self.core.mode is not self._last_mode:
             self._last_mode = self.core.mode
             self._broadcast(self._heartbeat())  # announce a mode change at once
@@ -425,9 +501,9 @@ class SimVehicle:
 
     def _service_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
-            _, _, inbound, data, addr = heapq.heappop(self._delayed)
+            at, _, inbound, data, addr = heapq.heappop(self._delayed)
             if inbound:
-                self._handle_datagram(data, addr)
+                self._handle_datagram(data, addr, at)
             else:
                 try:
                     self._sock.sendto(data, addr)
@@ -450,6 +526,7 @@ class SimVehicle:
             "ATTITUDE": self._attitude,
             "GLOBAL_POSITION_INT": self._global_position,
             "HOME_POSITION": self._home_position,
+            "POSITION_TARGET_LOCAL_NED": self._position_target,
         }[name]
         return build()
 
@@ -483,6 +560,38 @@ class SimVehicle:
         roll = math.atan2(a_e, G)
         pitch = -math.atan2(a_n, G)
         return self._tx.attitude_encode(self.core.time_boot_ms, roll, pitch, 0.0, 0.0, 0.0, 0.0)
+
+    def _target_of_setpoint(self, sp: Setpoint, t: float) -> Any:
+        def v(x: float | None) -> float:
+            return 0.0 if x is None else x
+
+        return self._tx.position_target_local_ned_encode(
+            _ms(t), FRAME_LOCAL_NED, sp.type_mask & 0xFFFF,
+            v(sp.n.pos), v(sp.e.pos), v(sp.d.pos), v(sp.n.vel), v(sp.e.vel), v(sp.d.vel),
+            v(sp.n.acc), v(sp.e.acc), v(sp.d.acc), v(sp.yaw), v(sp.yaw_rate),
+        )
+
+    def _position_target(self) -> Any:
+        """What the vehicle is following now (see the module docstring, POSITION_TARGET_LOCAL_NED)."""
+        core = self.core
+        if core.mode is Mode.OFFBOARD and core.setpoint is not None and core.setpoint_t is not None:
+            return self._target_of_setpoint(core.setpoint, core.setpoint_t)
+        hold = core.hold
+        pn, pe, z = (hold.p_n, hold.p_e, hold.z) if hold is not None else self._measured[:3]
+        if core.mode is Mode.AUTO_LAND:
+            vz = core.config.controller.land_speed
+            return self._tx.position_target_local_ned_encode(
+                _ms(core.hold_t), FRAME_LOCAL_NED, MASK_LAND, pn, pe, 0.0, 0.0, 0.0, vz,
+                0.0, 0.0, 0.0, 0.0, 0.0,
+            )
+        return self._tx.position_target_local_ned_encode(
+            _ms(core.hold_t), FRAME_LOCAL_NED, MASK_HOLD, pn, pe, z, 0.0, 0.0, 0.0,
+            0.0, 0.0, 0.0, 0.0, 0.0,
+        )
+
+    def _param_value(self, index: int) -> Any:
+        name, wire, kind = param_value(self.core.config, index)
+        return self._tx.param_value_encode(name.encode(), wire, kind, len(PARAMS), index)
 
     def _latlon(self, p_n: float, p_e: float) -> tuple[int, int]:
         lat0, lon0, _ = self.config.home
@@ -518,6 +627,9 @@ class SimVehicle:
             mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
             | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
         )
         version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "PX4 v1.15.0 official"
         return self._tx.autopilot_version_encode(
@@ -525,7 +637,8 @@ class SimVehicle:
         )
 
     # ------------------------------------------------------------------ receiving
-    def _handle_datagram(self, data: bytes, addr: Address) -> None:
+    def _handle_datagram(self, data: bytes, addr: Address, at: float | None = None) -> None:
+        """Parse one datagram; ``at`` is its (impaired) arrival instant on the monotonic clock."""
         rx = self._rx
         rx.buf = bytearray()
         rx.buf_index = 0
@@ -538,12 +651,12 @@ class SimVehicle:
             return
         for m in msgs:
             try:
-                self._handle_message(m, addr)
+                self._handle_message(m, addr, at)
             except Exception as err:  # never let one message kill the vehicle
                 self.counters.malformed += 1
                 log.error("error handling %s from %s:%d: %s", m.get_type(), *addr, err)
 
-    def _handle_message(self, m: Any, addr: Address) -> None:
+    def _handle_message(self, m: Any, addr: Address, at: float | None = None) -> None:
         kind = m.get_type()
         if kind == "BAD_DATA":
             self.counters.malformed += 1
@@ -565,11 +678,15 @@ class SimVehicle:
                 return
         self._learn(addr)
         if kind == "SET_POSITION_TARGET_LOCAL_NED":
-            self._on_setpoint(m)
+            self._on_setpoint(m, at)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._on_command(m, addr)
         elif kind == "SET_MODE":
             self._on_set_mode(m, addr)
+        elif kind.startswith("PARAM_"):
+            self._on_param(m, kind, addr)
+        elif kind.startswith("MISSION_"):
+            self._on_mission(m, kind, addr)
 
     def _learn(self, addr: Address) -> None:
         if addr in self._dests or addr in self._peers:
@@ -578,11 +695,12 @@ class SimVehicle:
             self._peers.append(addr)
             log.info("new peer %s:%d", *addr)
 
-    def _on_setpoint(self, m: Any) -> None:
+    def _on_setpoint(self, m: Any, at: float | None = None) -> None:
         core = self.core
         sp = parse_setpoint(m, sysid=core.config.sysid, compid=core.config.compid, yaw=0.0)
         now_ms = core.time_boot_ms
-        accepted = core.receive_setpoint(sp)
+        tau = None if self.config.lockstep or at is None else at - self._epoch
+        accepted = core.receive_setpoint(sp, at=tau)
         self._after_core()
         if accepted and self.config.lockstep and sp.time_boot_ms >= now_ms:
             self._advance_period()
@@ -651,6 +769,58 @@ class SimVehicle:
                 return MAV_RESULT_UNSUPPORTED, None
             return MAV_RESULT_ACCEPTED, self._tx.message_interval_encode(msg_id, iv)
         return MAV_RESULT_UNSUPPORTED, None
+
+    def _for_us(self, m: Any) -> bool:
+        cfg = self.core.config
+        return bool(m.target_system in (0, cfg.sysid) and m.target_component in (0, cfg.compid))
+
+    def _on_param(self, m: Any, kind: str, addr: Address) -> None:
+        """PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET (see :mod:`sim.vehicle.params`)."""
+        if kind not in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET") or not self._for_us(m):
+            return
+        if kind == "PARAM_REQUEST_LIST":
+            for i in range(len(PARAMS)):
+                self._reply(self._param_value(i), addr)
+            return
+        name = str(m.param_id).rstrip("\x00")
+        if kind == "PARAM_REQUEST_READ":
+            index = index_of(name) if m.param_index < 0 else int(m.param_index)
+            if index is None or not 0 <= index < len(PARAMS):
+                what = name if m.param_index < 0 else f"index {m.param_index}"
+                self.core.note("warning", f"param request: unknown param {what}")
+            else:
+                self._reply(self._param_value(index), addr)
+            self._after_core()
+            return
+        result = check_set(self.core.config, name, float(m.param_value), int(m.param_type))
+        if result.index is None:
+            self.core.note("warning", f"[pm] {result.reason}", statustext=True)
+        elif result.reason:
+            self.core.note("warning", f"[pm] {result.reason}", statustext=True)
+            self._broadcast(self._param_value(result.index))  # the unchanged value
+        else:
+            self.core.reconfigure(result.config)
+            value = PARAMS[result.index].get(result.config)
+            self.core.note("info", f"param {name} set to {value:g}")
+            self._broadcast(self._param_value(result.index))
+        self._after_core()
+
+    def _on_mission(self, m: Any, kind: str, addr: Address) -> None:
+        """The mission protocol with an empty mission (no mission, fence or rally points)."""
+        if kind not in ("MISSION_REQUEST_LIST", "MISSION_CLEAR_ALL", "MISSION_COUNT"):
+            return
+        if not self._for_us(m):
+            return
+        hdr = m.get_header()
+        mtype = int(getattr(m, "mission_type", 0))
+        src = (hdr.srcSystem, hdr.srcComponent)
+        if kind == "MISSION_REQUEST_LIST" and mtype in MISSION_TYPES:
+            self._reply(self._tx.mission_count_encode(*src, 0, mtype), addr)
+            return
+        ok = kind == "MISSION_CLEAR_ALL" or (kind == "MISSION_COUNT" and int(m.count) == 0)
+        ok = ok and mtype in (*MISSION_TYPES, mavlink2.MAV_MISSION_TYPE_ALL)
+        result = mavlink2.MAV_MISSION_ACCEPTED if ok else mavlink2.MAV_MISSION_UNSUPPORTED
+        self._reply(self._tx.mission_ack_encode(*src, result, mtype), addr)
 
     def _on_set_mode(self, m: Any, addr: Address) -> None:
         if m.target_system not in (0, self.core.config.sysid):

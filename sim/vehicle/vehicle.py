@@ -35,7 +35,7 @@ application once by its time_boot_ms changing. Fields: coordinate_frame MAV_FRAM
 for an offboard setpoint type_mask is the setpoint's own (as received; BODY_NED inputs are
 reported rotated into NED) and x..afz, yaw, yaw_rate its values (0 where ignored): the
 *commanded* values, before tilt saturation. For Hold: x, y, z = the stopping point p*, z*
-(type_mask 3576: position and yaw); AUTO.LAND: x, y and vz = MPC_LAND_SPEED (type_mask 3555).
+(type_mask 2552: position and yaw); AUTO.LAND: x, y and vz = MPC_LAND_SPEED (type_mask 2524).
 An offboard setpoint received outside OFFBOARD is stored (and reported by the one-shot message)
 but flown only from OFFBOARD entry; the periodic stream reports it only in OFFBOARD.
 
@@ -122,8 +122,6 @@ from sim.vehicle.setpoints import (
     VX_IGNORE,
     VY_IGNORE,
     VZ_IGNORE,
-    X_IGNORE,
-    Y_IGNORE,
     YAW_RATE_IGNORE,
     Z_IGNORE,
     Setpoint,
@@ -177,7 +175,7 @@ SEVERITY = {"critical": 2, "warning": 4, "info": 6}
 MASK_HOLD = VX_IGNORE | VY_IGNORE | VZ_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNORE | YAW_RATE_IGNORE
 MASK_LAND = Z_IGNORE | VX_IGNORE | VY_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNORE | YAW_RATE_IGNORE
 MISSION_TYPES = (0, 1, 2)  #: MAV_MISSION_TYPE mission, fence, rally
-assert (MASK_HOLD, MASK_LAND) == (3576, 3555) and X_IGNORE | Y_IGNORE == 3
+assert (MASK_HOLD, MASK_LAND) == (2552, 2524)
 EARTH_RADIUS = 6_371_000.0
 LOG_FIRST = 5  #: per reason, log this many rejections in full, then every LOG_EVERY-th
 LOG_EVERY = 1000

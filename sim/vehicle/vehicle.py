@@ -6,6 +6,12 @@ companion link) carries everything. Streams go to the configured destinations (c
 signing, validly signed) MAVLink message; replies (COMMAND_ACK, requested messages) go to the
 sender. System 1, component 1 (autopilot), MAVLink 2 always.
 
+Each destination and each peer is its own channel, as each PX4 MAVLink instance is: its own
+sequence numbers (so a GCS counts no loss because the companion link is busy), its own signing
+timestamps (link_id = channel number) and its own stream rates. SET_MESSAGE_INTERVAL and
+GET_MESSAGE_INTERVAL act on the sender's channel only (a sender is the channel of its address:
+a client bound to the companion port is the companion channel).
+
 Clocks
 ------
 Real time: physics steps at ``physics_rate_hz`` on the monotonic clock; streams are due on
@@ -208,6 +214,16 @@ class SimConfig:
 
 
 @dataclass
+class _Channel:
+    """One destination's link, as a PX4 MAVLink instance: its own sequence numbers (and signing
+    timestamps, link_id = channel number) and its own stream rates."""
+
+    addr: Address
+    mav: Any  #: mavlink2.MAVLink used to pack what goes to ``addr``
+    schedule: StreamSchedule
+
+
+@dataclass
 class _Counters:
     datagrams: int = 0
     messages: int = 0
@@ -216,7 +232,7 @@ class _Counters:
     unsigned_dropped: Counter[str] = field(default_factory=Counter)
     encode_errors: int = 0
     send_errors: int = 0
-    sent: Counter[str] = field(default_factory=Counter)
+    sent: Counter[str] = field(default_factory=Counter)  #: per message type, per destination
     overruns: int = 0
 
 
@@ -264,19 +280,17 @@ class SimVehicle:
             self._sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
             self._kernel_ts = True
         self.bound: Address = self._sock.getsockname()
+        #: message factory only (``*_encode``); packing is per channel, see :class:`_Channel`
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink2.MAVLink(None)
         self._rx.robust_parsing = True
         self._sig: SignatureCheck | None = None
         if config.signing_key is not None:
             self._sig = SignatureCheck(config.signing_key)
-            self._tx.signing.secret_key = config.signing_key
-            self._tx.signing.sign_outgoing = True
-            self._tx.signing.link_id = 0
-            self._tx.signing.timestamp = signing_timestamp_now()
         self._dests: list[Address] = list(config.destinations)
         self._peers: list[Address] = []
-        self._schedule = StreamSchedule(config.rates_hz)
+        self._channels: dict[Address, _Channel] = {}
+        self._spare = self._encoder(255)  #: replies to senders beyond max_peers
         self._truth = TruthRecorder(config.truth_path) if config.truth_path else None
         self._in = Impairment(config.link_in)
         self._out = Impairment(config.link_out)
@@ -284,6 +298,8 @@ class SimVehicle:
         self._seq = 0
         self._noise = np.random.default_rng(config.noise_seed)
         self._measured = self._measure()
+        for addr in self._dests:
+            self._add_channel(addr)
         self.counters = _Counters()
         self._log_counts: Counter[str] = Counter()
         self._stop = False
@@ -455,28 +471,50 @@ class SimVehicle:
             )
 
     # ------------------------------------------------------------------ sending
-    def _pack(self, msg: Any) -> bytes | None:
+    def _encoder(self, link_id: int) -> Any:
+        cfg = self.config
+        mav = mavlink2.MAVLink(None, srcSystem=cfg.core.sysid, srcComponent=cfg.core.compid)
+        if cfg.signing_key is not None:
+            mav.signing.secret_key = cfg.signing_key
+            mav.signing.sign_outgoing = True
+            mav.signing.link_id = link_id
+            mav.signing.timestamp = signing_timestamp_now()
+        return mav
+
+    def _add_channel(self, addr: Address) -> None:
+        if addr not in self._channels:
+            self._channels[addr] = _Channel(
+                addr, self._encoder(len(self._channels) % 255),
+                StreamSchedule(self.config.rates_hz, start=self.core.t),
+            )
+
+    def _pack(self, msg: Any, mav: Any) -> bytes | None:
         try:
-            buf = bytes(msg.pack(self._tx))
+            buf = bytes(msg.pack(mav))
         except (struct_error, OverflowError, ValueError, TypeError) as err:
             self.counters.encode_errors += 1
             log.error("cannot encode %s: %s", msg.get_type(), err)
             return None
-        self._tx.seq = (self._tx.seq + 1) % 256
+        mav.seq = (mav.seq + 1) % 256
         self.counters.sent[msg.get_type()] += 1
         return buf
 
-    def _targets(self) -> list[Address]:
-        return self._dests + [p for p in self._peers if p not in self._dests]
+    def _send_to(self, msg: Any, ch: _Channel) -> None:
+        buf = self._pack(msg, ch.mav)
+        if buf is not None:
+            self._send_raw(buf, ch.addr)
 
     def _broadcast(self, msg: Any) -> None:
-        buf = self._pack(msg)
-        if buf is not None:
-            for addr in self._targets():
-                self._send_raw(buf, addr)
+        """To every destination and peer, each packed with its own channel's sequence number."""
+        for ch in self._channels.values():
+            self._send_to(msg, ch)
 
     def _reply(self, msg: Any, addr: Address) -> None:
-        buf = self._pack(msg)
+        ch = self._channels.get(addr)
+        if ch is not None:
+            self._send_to(msg, ch)
+            return
+        buf = self._pack(msg, self._spare)
         if buf is not None:
             self._send_raw(buf, addr)
 
@@ -509,10 +547,15 @@ class SimVehicle:
                     self.counters.send_errors += 1
 
     def _send_due(self, skip: set[str] | frozenset[str] = frozenset()) -> None:
-        for name in self._schedule.due(self.core.t):
-            if name in skip:
-                continue
-            self._broadcast(self._stream_message(name))
+        """Each channel's due streams (built once per call, packed per channel)."""
+        built: dict[str, Any] = {}
+        for ch in self._channels.values():
+            for name in ch.schedule.due(self.core.t):
+                if name in skip:
+                    continue
+                if name not in built:
+                    built[name] = self._stream_message(name)
+                self._send_to(built[name], ch)
 
     # ------------------------------------------------------------------ messages
     def _stream_message(self, name: str) -> Any:
@@ -691,6 +734,7 @@ class SimVehicle:
             return
         if len(self._peers) < self.config.max_peers:
             self._peers.append(addr)
+            self._add_channel(addr)
             log.info("new peer %s:%d", *addr)
 
     def _on_setpoint(self, m: Any, at: float | None = None) -> None:
@@ -719,14 +763,15 @@ class SimVehicle:
             p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
         else:
             p = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
-        result, then = self._command(cmd, p)
+        result, then = self._command(cmd, p, addr)
         self._ack(m, addr, cmd, result)
         if then is not None:
             self._reply(then, addr)
         self._after_core()
 
-    def _command(self, cmd: int, p: list[float]) -> tuple[int, Any]:
-        """(MAV_RESULT, message to send after the ACK or None)."""
+    def _command(self, cmd: int, p: list[float], addr: Address) -> tuple[int, Any]:
+        """(MAV_RESULT, message to send after the ACK or None). Stream rates are per channel:
+        SET/GET_MESSAGE_INTERVAL act on the channel of the sender's address only."""
         core = self.core
         if cmd == CMD_ARM_DISARM:
             arm = _int_param(p[0])
@@ -758,11 +803,15 @@ class SimVehicle:
             msg_id = _int_param(p[0])
             if msg_id is None or not math.isfinite(p[1]):
                 return MAV_RESULT_DENIED, None
-            ok = self._schedule.set_interval_us(msg_id, p[1], self.core.t)
+            ch = self._channels.get(addr)
+            if ch is None:
+                return MAV_RESULT_DENIED, None
+            ok = ch.schedule.set_interval_us(msg_id, p[1], self.core.t)
             return (MAV_RESULT_ACCEPTED if ok else MAV_RESULT_UNSUPPORTED), None
         if cmd == CMD_GET_MESSAGE_INTERVAL:
             msg_id = _int_param(p[0])
-            iv = self._schedule.interval_us(msg_id) if msg_id is not None else None
+            ch = self._channels.get(addr)
+            iv = ch.schedule.interval_us(msg_id) if msg_id is not None and ch else None
             if iv is None:
                 return MAV_RESULT_UNSUPPORTED, None
             return MAV_RESULT_ACCEPTED, self._tx.message_interval_encode(msg_id, iv)

@@ -96,6 +96,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     clock.add_argument("--lockstep", action="store_true",
                        help="advance time only when the setpoint for the next period arrives "
                        "(see README, 'Lockstep')")
+    clock.add_argument("--apply-at-tick", action="store_true",
+                       help="real time: apply a setpoint from the start of the physics tick it "
+                       "arrived in (default: exactly at its arrival instant)")
     clock.add_argument("--rate", type=_positive, default=100.0, metavar="HZ",
                        help="physics rate (default 100); rate * dt must be an integer")
 
@@ -198,6 +201,7 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         pos_noise=args.pos_noise,
         vel_noise=args.vel_noise,
         noise_seed=args.seed + 303,
+        exact_arrival=not args.apply_at_tick,
     )
 
 

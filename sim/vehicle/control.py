@@ -19,7 +19,7 @@ The Hold braking model, exactly (parameter names: :mod:`sim.vehicle.params`)
 Entry: Hold (AUTO.LOITER; also POSCTL and the horizontal part of AUTO.LAND) is entered at a
 physics tick t_e = j h (h = 1 / physics rate; a mode request, arming outside OFFBOARD, or the
 offboard-loss failsafe at the first tick t_j with t_j - t_rx > COM_OF_LOSS_T + 1e-9, t_rx the
-receive instant of the last accepted setpoint). From the true state at t_e, p = (p_n, p_e),
+receive instant of the last accepted setpoint received by t_j). From the true state at t_e, p = (p_n, p_e),
 v = (v_n, v_e), z::
 
     p* = p + v |v| / (2 MPC_ACC_HOR)        (the stopping point under constant deceleration)

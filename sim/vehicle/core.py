@@ -12,7 +12,7 @@ Rules (PX4's, as far as the sim flies):
 - OFFBOARD is entered only while the offboard stream is alive: the last accepted setpoint was
   received at most ``com_of_loss_t`` (COM_OF_LOSS_T) ago. In OFFBOARD, the failsafe fires at
   the first physics tick t_j = j h with t_j - t_rx > com_of_loss_t (+1e-9), t_rx the receive
-  instant of the last accepted setpoint: it enters the mode COM_OBL_RC_ACT selects
+  instant of the last accepted setpoint received at or before t_j: it enters the mode COM_OBL_RC_ACT selects
   (``offboard_loss_action``, below), flagged CRITICAL in the heartbeat until the next mode
   request, and announced by a critical event (STATUSTEXT). The sim never flies RTL.
 - COM_OBL_RC_ACT (PX4: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold,
@@ -123,6 +123,8 @@ class VehicleCore:
         self.hold: HoldTarget | None = hold_target(self.state, config.controller)
         self.hold_t = 0.0  #: when the current Hold target was set
         self._pending: list[tuple[float, int, Setpoint]] = []  #: (tau, order, setpoint)
+        self._last_applied_rx: float | None = None  #: receive instant of the last applied one
+        self._entry_rx: float | None = None  #: last reception when OFFBOARD was entered
         self._order = 0
         self._applied: list[Applied] = []
         self.step_index = 0
@@ -144,9 +146,28 @@ class VehicleCore:
         return round(self.step_index * 1000 / self.rate)
 
     # ------------------------------------------------------------------ status
-    def offboard_alive(self) -> bool:
+    def offboard_alive(self, *, received_by_now: bool = False) -> bool:
+        """The last accepted setpoint is at most COM_OF_LOSS_T old. With ``received_by_now``
+        (the failsafe check at a tick t) only setpoints received at or before t count; without
+        (a mode request), every accepted one counts, including one whose arrival instant lies
+        inside the current physics step (it has arrived: the request was handled after it).
+        The setpoint that made an OFFBOARD request acceptable counts from the entry on, so
+        the failsafe never fires on the tick OFFBOARD was entered because of it."""
         last = self.last_setpoint_t
+        if received_by_now:
+            last = self.last_rx_by(self.t)
+            entry = self._entry_rx
+            if entry is not None and (last is None or entry > last):
+                last = entry
         return last is not None and self.t - last <= self.config.com_of_loss_t + 1e-9
+
+    def last_rx_by(self, t: float) -> float | None:
+        """The receive instant of the last accepted setpoint received at or before ``t``."""
+        last = self._last_applied_rx
+        for tau, _, _ in self._pending:
+            if tau <= t and (last is None or tau > last):
+                last = tau
+        return last
 
     @property
     def landed_state(self) -> int:
@@ -196,6 +217,7 @@ class VehicleCore:
             last = self.last_setpoint_t
             self.last_setpoint_t = now if last is None else max(last, now)
             self._apply(parsed, now)
+            self._last_applied_rx = now if at is None else max(at, self._last_applied_rx or at)
             return True
         self.last_setpoint_t = at if self.last_setpoint_t is None else max(self.last_setpoint_t, at)
         self._order += 1
@@ -240,6 +262,8 @@ class VehicleCore:
             return d
         self.failsafe = False
         if d.mode is not self.mode:
+            if d.mode is Mode.OFFBOARD:
+                self._entry_rx = self.last_setpoint_t
             self._enter(d.mode)
         return d
 
@@ -252,7 +276,7 @@ class VehicleCore:
 
     # ------------------------------------------------------------------ time step
     def _check_failsafe(self) -> None:
-        if self.mode is Mode.OFFBOARD and not self.offboard_alive():
+        if self.mode is Mode.OFFBOARD and not self.offboard_alive(received_by_now=True):
             action = self.config.offboard_loss_action
             label, mode = OBL_ACTIONS.get(action, ("?", Mode.AUTO_LOITER))
             self._enter(mode)
@@ -281,6 +305,7 @@ class VehicleCore:
         if not self.armed:
             for tau, _, sp in due:
                 self._apply(sp, max(tau, t0))
+                self._last_applied_rx = tau
         elif not due:
             d = self.current_demand()
             self.state = self.physics.step(self.state, (d.a_n, d.a_e), d.a_z)
@@ -294,6 +319,7 @@ class VehicleCore:
                     )
                     cur, first = tau, False
                 self._apply(sp, max(tau, t0))
+                self._last_applied_rx = tau
             d = self.current_demand()
             self.state = self.physics.piece(
                 self.state, (d.a_n, d.a_e), d.a_z, t1 - cur, fresh_gust=first

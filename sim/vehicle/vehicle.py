@@ -26,7 +26,9 @@ split there and integrated exactly across the switch (:meth:`sim.vehicle.core.Ve
 :meth:`sim.vehicle.dynamics.Physics.piece`). A setpoint whose tau is already in the past when it
 is handled (the sim resynchronised, or more than 64 datagrams were queued) applies from the
 current simulated time instead, and that later instant is what is reported. Lockstep is
-unchanged: a setpoint applies at once, at T (below).
+unchanged: a setpoint applies at once, at T (below). ``--apply-at-tick`` restores the earlier
+real-time rule (a setpoint applies from the start of the physics tick it arrived in, up to one
+tick early), for guards whose send timing was tuned to it.
 
 POSITION_TARGET_LOCAL_NED
 -------------------------
@@ -204,6 +206,9 @@ class SimConfig:
     vel_noise: float = 0.0  #: m/s, std of the reported velocity
     noise_seed: int = 2
     max_peers: int = 8
+    #: real time: apply a setpoint at its arrival instant (False: from the start of the physics
+    #: tick it arrived in, the sim's behaviour before exact arrival; ``--apply-at-tick``)
+    exact_arrival: bool = True
 
     def __post_init__(self) -> None:
         if self.period_steps < 1:
@@ -741,7 +746,8 @@ class SimVehicle:
         core = self.core
         sp = parse_setpoint(m, sysid=core.config.sysid, compid=core.config.compid, yaw=0.0)
         now_ms = core.time_boot_ms
-        tau = None if self.config.lockstep or at is None else at - self._epoch
+        exact = self.config.exact_arrival and not self.config.lockstep
+        tau = at - self._epoch if exact and at is not None else None
         accepted = core.receive_setpoint(sp, at=tau)
         self._after_core()
         if accepted and self.config.lockstep and sp.time_boot_ms >= now_ms:

@@ -223,3 +223,38 @@ def _check_switches(applied: list[Any], truth: Path) -> None:
         assert found, t_ms
         checked += 1
     assert checked >= 2
+
+
+def test_failsafe_counts_only_setpoints_received_by_the_tick() -> None:
+    core = VehicleCore(CoreConfig(initial=PhysicsState(x=(0.0, 0.0, 0.0, 0.0), z=-10.0),
+                                  com_of_loss_t=0.1))
+    core.receive_setpoint(guard_sp(0, 0.2, 0.0))
+    core.arm(True)
+    assert core.request_mode(Mode.OFFBOARD).accepted
+    for _ in range(11):
+        core.step()
+    assert core.mode is Mode.OFFBOARD and core.t == pytest.approx(0.11)
+    # Arrives 3.5 ms after the tick t_j = 0.11 at which the stream is 0.11 s > 0.1 s old: the
+    # failsafe fires at t_j; the late setpoint is stored at its instant, not flown.
+    core.receive_setpoint(guard_sp(110, 1.0, 0.0), at=0.1135)
+    assert core.offboard_alive()  # a mode request would see it
+    core.step()
+    assert core.mode is Mode.AUTO_LOITER and core.failsafe
+    assert core.hold_t == pytest.approx(0.11)
+    assert [a.t for a in core.drain_applied()][-1] == 0.1135
+
+
+def test_offboard_entered_on_a_pending_setpoint_does_not_trip_the_failsafe() -> None:
+    """Real time: the mode request is handled at tick t after a setpoint that arrived at
+    tau in (t, t + h); the entry is justified by it, so no failsafe on that tick."""
+    core = VehicleCore(CoreConfig(initial=PhysicsState(x=(0.0, 0.0, 0.0, 0.0), z=-10.0)))
+    for _ in range(100):
+        core.step()
+    core.receive_setpoint(guard_sp(1000, 1.0, 0.0), at=1.0043)
+    core.arm(True)
+    assert core.request_mode(Mode.OFFBOARD).accepted
+    for k in range(5):
+        core.step()
+        assert core.mode is Mode.OFFBOARD and not core.failsafe
+        core.receive_setpoint(guard_sp(1000, 1.0, 0.0), at=core.t + 0.004)
+    assert core.state.x[1] == pytest.approx(1.0 * (0.05 - 0.0043), abs=1e-12)

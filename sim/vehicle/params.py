@@ -30,6 +30,8 @@ the float field unchanged (1 travels as the float 1.4e-45). MAVSDK decodes byte-
 autopilot but ArduPilot; pymavlink clients must unpack themselves (``struct``). Values are float32
 on the wire and stored as the float32 a PARAM_SET carried; until set, a parameter keeps the sim's
 double-precision default (e.g. SIM_HOLD_KD is 1.8 exactly, reported as float32(1.8)).
+A set takes effect from the next physics step; MPC_ACC_HOR only moves the stopping point of
+the next Hold entry (p* is computed once, at entry).
 
 PARAM_SET checks, in order (:func:`check_set`): unknown name -> ignored (PX4 sends nothing);
 MAV_PARAM_TYPE not the parameter's -> refused; non-finite, out of [min, max] or (INT32) not an

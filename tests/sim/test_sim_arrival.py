@@ -253,8 +253,19 @@ def test_offboard_entered_on_a_pending_setpoint_does_not_trip_the_failsafe() -> 
     core.receive_setpoint(guard_sp(1000, 1.0, 0.0), at=1.0043)
     core.arm(True)
     assert core.request_mode(Mode.OFFBOARD).accepted
-    for k in range(5):
+    for _ in range(5):
         core.step()
         assert core.mode is Mode.OFFBOARD and not core.failsafe
         core.receive_setpoint(guard_sp(1000, 1.0, 0.0), at=core.t + 0.004)
     assert core.state.x[1] == pytest.approx(1.0 * (0.05 - 0.0043), abs=1e-12)
+
+
+def test_apply_at_tick_flag() -> None:
+    import argparse
+
+    from sim.vehicle.cli import build_config, configure
+
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    assert build_config(parser.parse_args([])).exact_arrival is True
+    assert build_config(parser.parse_args(["--apply-at-tick"])).exact_arrival is False

@@ -1,10 +1,11 @@
 """Deployment keys (``safesec keys init DIR``): a private CA, one X.509 identity per role, the MAVLink key.
 
     DIR/ (0700)
-      ca.pem  ca.key                 the CA; ca.key signs the three certificates (keep it off-line)
+      ca.pem  ca.key                 the CA; ca.key signs the four certificates (keep it off-line)
       guard.pem guard.key            common name "guard"    -> guard host
       ai.pem ai.key                  common name "ai"       -> AI host
       observer.pem observer.key      common name "observer" -> whoever watches decisions
+      router.pem router.key          common name "router"   -> a zenoh router relaying for them
       mavlink.key                    32 random bytes as 64 hex digits -> guard host and vehicle/sim
 
 Every file is written 0600. Keys are ECDSA P-256 (PKCS#8 PEM), which zenoh's TLS (rustls) accepts;
@@ -41,7 +42,7 @@ from certificates.errors import ConfigError
 __all__ = ["IDENTITIES", "KeyDir", "configure", "init_keys", "run"]
 
 #: The zenoh identities, each a certificate common name.
-IDENTITIES: tuple[str, ...] = ("guard", "ai", "observer")
+IDENTITIES: tuple[str, ...] = ("guard", "ai", "observer", "router")
 _DEFAULT_SANS: tuple[str, ...] = ("localhost", "127.0.0.1", "::1")
 _VALID_DAYS = 3650
 MAVLINK_KEY = "mavlink.key"
@@ -81,7 +82,7 @@ def _san(hosts: Sequence[str]) -> x509.SubjectAlternativeName:
 
 
 def init_keys(directory: str | os.PathLike[str], *, force: bool = False, san: Sequence[str] = ()) -> list[Path]:
-    """Write a CA, the three identities and ``mavlink.key`` into ``directory``; return the paths.
+    """Write a CA, the four identities and ``mavlink.key`` into ``directory``; return the paths.
 
     Creates ``directory`` (0700) if needed. Refuses (:class:`ConfigError`) to overwrite any
     existing file unless ``force``. ``san`` adds host names or IP addresses to every certificate
@@ -213,7 +214,7 @@ class KeyDir:
 def configure(parser: argparse.ArgumentParser) -> None:
     """``safesec keys init DIR [--force] [--san HOST]``."""
     sub = parser.add_subparsers(dest="keys_command", required=True, metavar="COMMAND")
-    init = sub.add_parser("init", help="create a CA, the guard/ai/observer identities and mavlink.key")
+    init = sub.add_parser("init", help="create a CA, the guard/ai/observer/router identities and mavlink.key")
     init.add_argument("dir", metavar="DIR", help="directory to create (0700)")
     init.add_argument("--force", action="store_true", help="replace existing key files")
     init.add_argument(
@@ -233,6 +234,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  guard host:   {d}/{{ca.pem,guard.pem,guard.key,mavlink.key}}")
     print(f"  AI host:      {d}/{{ca.pem,ai.pem,ai.key}}")
     print(f"  observer:     {d}/{{ca.pem,observer.pem,observer.key}}")
+    print(f"  zenoh router: {d}/{{ca.pem,router.pem,router.key}}  (safesec router, optional)")
     print(f"  vehicle/sim:  {d}/mavlink.key")
     print(f"  keep {d}/ca.key off-line; copy with scp -p and keep each directory 0700")
     return 0

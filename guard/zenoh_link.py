@@ -1,4 +1,4 @@
-"""The guard's zenoh link to the AI (DESIGN.md, "zenoh"): peer mode, explicit endpoints only.
+"""The guard's zenoh link to the AI (DESIGN.md, "zenoh"): explicit endpoints only (peer, or client when connect-only).
 
     <ns>/state          guard -> AI     {"k", "t", "x"}, at the start of step k
     <ns>/ai/setpoint    AI -> guard     {"k", "accel": [a_n, a_e]}
@@ -66,8 +66,15 @@ def zenoh_config(
     role: str = "guard",
     namespace: str = "safesec/uav1",
     user_config: str | os.PathLike[str] | None = None,
+    mode: str | None = None,
 ) -> zenoh.Config:
-    """Peer mode on explicit endpoints, multicast scouting off (no discovery on the LAN).
+    """Explicit endpoints, multicast scouting off (no discovery on the LAN).
+
+    Mode: a session that listens is a ``peer``; one that only connects is a ``client`` (its
+    far end, a peer or a router, routes for it). zenoh 1.x routers do not relay between peers
+    (peers are expected to reach each other directly, through gossip), so two connect-only
+    *peers* on one router never hear each other; as clients they do. ``mode="router"`` is
+    :mod:`sim.program.router`'s.
 
     With ``keys`` (see :mod:`guard.zenoh_security`): every endpoint must be ``tls/``, TLS is
     mutual with the deployment CA, this session presents the certificate of ``role``, plain
@@ -76,8 +83,10 @@ def zenoh_config(
     zenoh json5 file) is merged on top: every value it sets to something other than zenoh's
     default wins, so an existing deployment (router, ACL, user/password) works unchanged.
     """
+    if mode is None:
+        mode = "client" if connect and not listen else "peer"
     values: dict[str, Any] = {
-        "mode": "peer",
+        "mode": mode,
         "scouting/multicast/enabled": False,
         "listen/endpoints": list(listen),
         "connect/endpoints": list(connect),
@@ -95,9 +104,10 @@ def open_session(
     role: str = "guard",
     namespace: str = "safesec/uav1",
     user_config: str | os.PathLike[str] | None = None,
+    mode: str | None = None,
 ) -> zenoh.Session:
     """Open a zenoh session with :func:`zenoh_config`; a failure is one :class:`LinkError` line."""
-    cfg = zenoh_config(listen, connect, keys=keys, role=role, namespace=namespace, user_config=user_config)
+    cfg = zenoh_config(listen, connect, keys=keys, role=role, namespace=namespace, user_config=user_config, mode=mode)
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as err:
@@ -226,7 +236,9 @@ class AiLink:
         The zenoh id is the one the sender put in the sample's source info (``safesec agent``
         does), checked against the sessions connected right now, whose TLS certificate gives the
         common name. Without source info, the only connected peer is named if there is exactly
-        one. A claimed id that is not connected is ``"unverified:<id>"``; None when unknown.
+        one. A claimed id that is not connected is ``"ai@<id> via router"`` when a link to a
+        ``router`` certificate is up (whose ACL lets only ``ai`` put setpoints), otherwise
+        ``"unverified:<id>"``; None when unknown.
         With ``--keys`` the ACL lets only common name ``ai`` put a setpoint at all.
         """
         info = sample.source_info
@@ -241,6 +253,8 @@ class AiLink:
                 return None
             ((zid, cn),) = self._peer_cn.items()
         elif zid not in self._peer_cn:
+            if "router" in self._peer_cn.values():  # through a router whose ACL lets only "ai" put setpoints
+                return f"ai@{zid} via router"
             return f"unverified:{zid}"
         else:
             cn = self._peer_cn[zid]

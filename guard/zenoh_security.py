@@ -25,7 +25,18 @@ With a :class:`~guard.keys.KeyDir`, a session
   secret start) nor put a setpoint; an ``ai`` cannot put decisions; a peer without a CA-signed
   certificate does not get a session at all. (Peers in zenoh's peer-to-peer mode do not route
   for each other either, so a forgery through the guard is stopped twice; the observer's own
-  ACL stops one on a direct link. A ``--zenoh-config`` with a router needs the router's ACL.)
+  ACL stops one on a direct link.)
+
+Through a router (``safesec router --keys DIR``, identity ``router``, fourth certificate of
+``safesec keys init``): the endpoints connect only, as zenoh clients, and each one's ACL grants
+common name ``router`` what it grants the other parties (the router stands for all of them on
+that one link). The router's ACL (:func:`access_control` with role ``router``) is the table
+itself, by the common name of each link's far end: from ``guard`` it takes only puts on
+``state``/``guard/decision``, the subscriptions and queryable the guard declares and the
+replies it sends, and gives the guard only setpoints, liveliness and status queries; likewise
+for ``ai`` and ``observer``. So an ``observer`` connected to the router still cannot receive
+``<ns>/state``, and an ``ai`` cannot put a decision, whatever it asks. A third-party router
+(zenohd) needs the same ACL: ``safesec router --print-config`` shows it.
 """
 
 from __future__ import annotations
@@ -40,10 +51,15 @@ import zenoh
 from certificates.errors import ConfigError
 from guard.keys import IDENTITIES, KeyDir
 
-__all__ = ["CHANNELS", "DEFAULT_TLS_LISTEN", "access_control", "merge_config", "secure_settings"]
+__all__ = ["CHANNELS", "DEFAULT_TLS_LISTEN", "ENDPOINT_ROLES", "ROUTER", "access_control", "merge_config", "secure_settings"]
 
 #: The guard's endpoint with ``--keys`` (the lead's default; tests use free ports).
 DEFAULT_TLS_LISTEN = "tls/127.0.0.1:7447"
+
+#: The identity of a zenoh router (``safesec router``); the other identities are endpoints.
+ROUTER = "router"
+#: The identities that produce or consume traffic (everything but the router).
+ENDPOINT_ROLES: tuple[str, ...] = tuple(i for i in IDENTITIES if i != ROUTER)
 
 #: (key under <ns>, producer identity, consumer identity, kind) -- the whole allowed traffic.
 CHANNELS: tuple[tuple[str, str, str, str], ...] = (
@@ -63,15 +79,10 @@ _MESSAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 
 
-def access_control(role: str, namespace: str) -> dict[str, Any]:
-    """The ``access_control`` object of ``role``'s session: default deny, one rule per direction."""
-    if role not in IDENTITIES:
-        raise ConfigError(f"zenoh: unknown role {role!r} (one of {', '.join(IDENTITIES)})")
-    rules: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = []
-    for other in IDENTITIES:
-        mine: list[str] = []
+def _endpoint_rules(role: str, namespace: str) -> dict[str, list[dict[str, Any]]]:
+    """``role``'s own rules, grouped by the other party: what its session sends and receives."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for other in ENDPOINT_ROLES:
         for suffix, producer, consumer, kind in CHANNELS:
             if {producer, consumer} != {role, other} or role == other:
                 continue
@@ -80,20 +91,57 @@ def access_control(role: str, namespace: str) -> dict[str, Any]:
                 sends, receives = receives, sends
             key = f"{namespace}/{suffix}"
             for flow, messages in (("egress", sends), ("ingress", receives)):
-                rule_id = f"{other}-{flow}-{suffix.replace('/', '-')}"
-                rules.append(
+                out.setdefault(other, []).append(
                     {
-                        "id": rule_id,
+                        "id": f"{other}-{flow}-{suffix.replace('/', '-')}",
                         "messages": list(messages),
                         "flows": [flow],
                         "permission": "allow",
                         "key_exprs": [key],
                     }
                 )
-                mine.append(rule_id)
-        if mine:
+    return out
+
+
+def access_control(role: str, namespace: str) -> dict[str, Any]:
+    """The ``access_control`` object of ``role``'s session: default deny, one rule per direction.
+
+    ``guard``, ``ai``, ``observer``: the CHANNELS rules with the other party, each also granted
+    to common name ``router`` (whatever the other parties may send or receive through a router;
+    the router's own ACL then narrows it to who really sent it). ``router``: for each endpoint
+    role, that role's own rules with the flows swapped (what it may send is what the router may
+    take in from it, and the other way round), so a router relays exactly the table above and
+    nothing else; ``namespace`` may be a key expression such as ``safesec/*`` (a fleet).
+    """
+    if role not in IDENTITIES:
+        raise ConfigError(f"zenoh: unknown role {role!r} (one of {', '.join(IDENTITIES)})")
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    if role == ROUTER:
+        flip = {"egress": "ingress", "ingress": "egress"}
+        for ident in ENDPOINT_ROLES:
+            ids: list[str] = []
+            for group in _endpoint_rules(ident, namespace).values():
+                for rule in group:
+                    rid = f"{ident}-{rule['id']}"
+                    if rid in ids:
+                        continue
+                    rules.append(dict(rule, id=rid, flows=[flip[f] for f in rule["flows"]]))
+                    ids.append(rid)
+            subjects.append({"id": ident, "cert_common_names": [ident]})
+            policies.append({"id": f"router-with-{ident}", "rules": ids, "subjects": [ident]})
+    else:
+        via_router: list[str] = []
+        for other, group in _endpoint_rules(role, namespace).items():
+            rules.extend(group)
+            ids = [r["id"] for r in group]
+            via_router.extend(ids)
             subjects.append({"id": other, "cert_common_names": [other]})
-            policies.append({"id": f"{role}-with-{other}", "rules": mine, "subjects": [other]})
+            policies.append({"id": f"{role}-with-{other}", "rules": ids, "subjects": [other]})
+        if via_router:
+            subjects.append({"id": ROUTER, "cert_common_names": [ROUTER]})
+            policies.append({"id": f"{role}-with-{ROUTER}", "rules": via_router, "subjects": [ROUTER]})
     return {
         "enabled": True,
         "default_permission": "deny",

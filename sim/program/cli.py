@@ -71,6 +71,18 @@ def _bench() -> ModuleType:
     return bench
 
 
+def _router() -> ModuleType:
+    from sim.program import router
+
+    return router
+
+
+def _status() -> ModuleType:
+    from sim.program import status
+
+    return status
+
+
 #: name -> (module loader, one-line help)
 SUBCOMMANDS: dict[str, tuple[Callable[[], ModuleType], str]] = {
     "campaign": (_campaign, "reproduce the paper's case study (Table I) in-process"),
@@ -82,6 +94,8 @@ SUBCOMMANDS: dict[str, tuple[Callable[[], ModuleType], str]] = {
     "audit": (_logtools, "check safety and opacity of an MCAP log"),
     "cert": (_cert, "certificates: verify | synth | show"),
     "bench": (_bench, "measure Supervisor and end-to-end latency"),
+    "router": (_router, "run a zenoh router relaying between guards, AIs and observers"),
+    "status": (_status, "list every guard on the zenoh network (safesec/*/guard/status)"),
 }
 
 

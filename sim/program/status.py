@@ -1,0 +1,84 @@
+"""``safesec status``: list every guard on the zenoh network (query ``safesec/*/guard/status``).
+
+An observer session (identity ``observer`` with ``--keys``; the only identity the guard answers a
+status query from) asks ``<prefix>/*/guard/status`` once and prints one line per guard: vehicle
+id, mode, step, counts per verdict and the certificate's sha256. ``--json`` prints the replies
+instead. Exit 0 if at least one guard answered, 1 if none did.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from certificates.errors import ConfigError
+
+__all__ = ["configure", "format_status", "query_status", "run"]
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    add = parser.add_argument
+    add("--connect", action="append", required=True, metavar="ENDPOINT",
+        help="zenoh endpoint (a guard or a router) to connect to, repeatable")  # fmt: skip
+    add("--keys", metavar="DIR", help="connect as identity 'observer' with mutual TLS")
+    add("--prefix", default="safesec", metavar="KEY", help="namespace prefix (default safesec)")
+    add("--timeout", type=float, default=2.0, metavar="S", help="wait S s for replies (default 2)")
+    add("--zenoh-config", metavar="FILE", help="zenoh json5 config file merged into the session's")
+    add("--json", action="store_true", help="print the replies as JSON")
+
+
+def query_status(session: Any, prefix: str, timeout: float) -> dict[str, dict[str, Any]]:
+    """vehicle id -> its guard's status reply (malformed replies are skipped)."""
+    import zenoh
+
+    out: dict[str, dict[str, Any]] = {}
+    try:
+        replies = session.get(f"{prefix}/*/guard/status", timeout=timeout,
+                              target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)  # fmt: skip
+        for reply in replies:
+            ok = reply.ok
+            if ok is None:
+                continue
+            parts = str(ok.key_expr).split("/")
+            try:
+                status = json.loads(ok.payload.to_bytes())
+            except ValueError:
+                continue
+            if len(parts) >= 3 and isinstance(status, dict):
+                out[parts[-3]] = status
+    except zenoh.ZError as err:
+        raise ConfigError(f"status: zenoh error: {str(err).splitlines()[0]}") from err
+    return out
+
+
+def format_status(vid: str, st: dict[str, Any]) -> str:
+    """One line: id, mode, step, verdict counts, certificate sha (first 12 hex)."""
+    counts = st.get("verdicts")
+    verdicts = " ".join(f"{k} {v}" for k, v in sorted(counts.items())) if isinstance(counts, dict) else "-"
+    sha = str(st.get("certificate_sha256") or "?")[:12]
+    vehicle = st.get("vehicle_id") or vid
+    return f"{vehicle!s:<8} mode {st.get('mode', '?')!s:<9} step {st.get('step', '?')!s:>6}  {verdicts or '-'}  cert {sha}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from guard.keys import KeyDir
+    from guard.zenoh_link import open_session
+
+    if not 0 < args.timeout <= 60:
+        raise ConfigError("--timeout must be in (0, 60]")
+    keys = None if args.keys is None else KeyDir.load(args.keys, identities=("observer",))
+    session = open_session([], args.connect, keys=keys, role="observer", namespace=f"{args.prefix}/*",
+                           user_config=args.zenoh_config)  # fmt: skip
+    try:
+        found = query_status(session, args.prefix, args.timeout)
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps(found, indent=1, sort_keys=True))
+    else:
+        for vid in sorted(found):
+            print(format_status(vid, found[vid]))
+        print(f"{len(found)} guard(s)", file=sys.stderr)
+    return 0 if found else 1

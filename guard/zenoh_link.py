@@ -70,11 +70,12 @@ def zenoh_config(
 ) -> zenoh.Config:
     """Explicit endpoints, multicast scouting off (no discovery on the LAN).
 
-    Mode: a session that listens is a ``peer``; one that only connects is a ``client`` (its
-    far end, a peer or a router, routes for it). zenoh 1.x routers do not relay between peers
-    (peers are expected to reach each other directly, through gossip), so two connect-only
-    *peers* on one router never hear each other; as clients they do. ``mode="router"`` is
-    :mod:`sim.program.router`'s.
+    Mode: a session that only connects, to exactly one endpoint, is a ``client`` (its far end,
+    a peer or a router, routes for it); any other is a ``peer`` (a client would keep only one
+    of several connections). zenoh 1.x routers do not relay between peers (peers are expected
+    to reach each other directly, through gossip, which is off with ``keys``), so two
+    connect-only *peers* on one router never hear each other (measured: 0 of 5); as clients
+    they do. ``mode`` overrides (``"router"``: :mod:`sim.program.router`).
 
     With ``keys`` (see :mod:`guard.zenoh_security`): every endpoint must be ``tls/``, TLS is
     mutual with the deployment CA, this session presents the certificate of ``role``, plain
@@ -84,7 +85,7 @@ def zenoh_config(
     default wins, so an existing deployment (router, ACL, user/password) works unchanged.
     """
     if mode is None:
-        mode = "client" if connect and not listen else "peer"
+        mode = "client" if len(connect) == 1 and not listen else "peer"
     values: dict[str, Any] = {
         "mode": mode,
         "scouting/multicast/enabled": False,
@@ -314,7 +315,7 @@ class AiLink:
         with self._status_lock:
             text = json.dumps(self._status, separators=(",", ":"))
         with contextlib.suppress(zenoh.ZError):
-            query.reply(query.key_expr, text, encoding=JSON)
+            query.reply(f"{self.ns}/guard/status", text, encoding=JSON)  # own key: a fleet query tells guards apart
 
     # ------------------------------------------------------------------ guard side
 

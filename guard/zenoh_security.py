@@ -100,6 +100,20 @@ def _endpoint_rules(role: str, namespace: str) -> dict[str, list[dict[str, Any]]
                         "key_exprs": [key],
                     }
                 )
+                if kind == "query" and "query" in messages and "/" in namespace:
+                    # a fleet-wide query <prefix>/*/guard/status (safesec status): zenoh's ACL
+                    # matches a rule only if it includes the whole key expression asked
+                    fleet = f"{namespace.rsplit('/', 1)[0]}/*/{suffix}"
+                    if fleet != key:
+                        out[other].append(
+                            {
+                                "id": f"{other}-{flow}-{suffix.replace('/', '-')}-fleet",
+                                "messages": ["query"],
+                                "flows": [flow],
+                                "permission": "allow",
+                                "key_exprs": [fleet],
+                            }
+                        )
     return out
 
 

@@ -25,6 +25,8 @@ NAMES = {
     "ai.key",
     "observer.pem",
     "observer.key",
+    "router.pem",
+    "router.key",
     "mavlink.key",
 }
 

@@ -123,12 +123,12 @@ def test_acl_is_default_deny_and_names_only_the_table(keys: KeyDir) -> None:
         acl = access_control(role, NS)
         assert acl["enabled"] is True and acl["default_permission"] == "deny"
         keys_used = {k for r in acl["rules"] for k in r["key_exprs"]}
-        assert keys_used <= {f"{NS}/{c[0]}" for c in CHANNELS}
+        assert keys_used <= {f"{NS}/{c[0]}" for c in CHANNELS} | {"safesec/*/guard/status"}  # + fleet query
         assert all(r["permission"] == "allow" for r in acl["rules"])
         cns = {cn for s in acl["subjects"] for cn in s["cert_common_names"]}
         assert role not in cns
     obs = access_control("observer", NS)
-    assert {s["id"] for s in obs["subjects"]} == {"guard"}
+    assert {s["id"] for s in obs["subjects"]} == {"guard", "router"}  # a router stands in for the guard
     assert not any(f"{NS}/state" in r["key_exprs"] for r in obs["rules"])
     ai = access_control("ai", NS)
     assert not any(f"{NS}/guard/decision" in r["key_exprs"] for r in ai["rules"])

@@ -51,7 +51,15 @@ import zenoh
 from certificates.errors import ConfigError
 from guard.keys import IDENTITIES, KeyDir
 
-__all__ = ["CHANNELS", "DEFAULT_TLS_LISTEN", "ENDPOINT_ROLES", "ROUTER", "access_control", "merge_config", "secure_settings"]
+__all__ = [
+    "CHANNELS",
+    "DEFAULT_TLS_LISTEN",
+    "ENDPOINT_ROLES",
+    "ROUTER",
+    "access_control",
+    "merge_config",
+    "secure_settings",
+]
 
 #: The guard's endpoint with ``--keys`` (the lead's default; tests use free ports).
 DEFAULT_TLS_LISTEN = "tls/127.0.0.1:7447"

@@ -59,7 +59,8 @@ def format_status(vid: str, st: dict[str, Any]) -> str:
     verdicts = " ".join(f"{k} {v}" for k, v in sorted(counts.items())) if isinstance(counts, dict) else "-"
     sha = str(st.get("certificate_sha256") or "?")[:12]
     vehicle = st.get("vehicle_id") or vid
-    return f"{vehicle!s:<8} mode {st.get('mode', '?')!s:<9} step {st.get('step', '?')!s:>6}  {verdicts or '-'}  cert {sha}"
+    mode, step = st.get("mode", "?"), st.get("step", "?")
+    return f"{vehicle!s:<8} mode {mode!s:<9} step {step!s:>6}  {verdicts or '-'}  cert {sha}"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -13,11 +13,11 @@ from typing import Any
 
 import pytest
 import zenoh
+from support.stack import ENV, PY, Stack, free_port, guard_log
 
 from guard.keys import KeyDir, init_keys
 from guard.zenoh_link import AiLink, open_session, zenoh_config
 from guard.zenoh_security import access_control
-from support.stack import ENV, PY, Stack, free_port, guard_log
 
 
 class _Box:

@@ -1,7 +1,7 @@
 """``safesec demo``: the loopback vehicle, the guard and the tracker AI, together in one command.
 
-Three separate processes over real UDP MAVLink and real zenoh on 127.0.0.1 (free ports are
-picked, multicast scouting is off): ``safesec sim`` (secret start, ground truth recorded),
+Separate processes over real UDP MAVLink and real zenoh on 127.0.0.1 (free ports are picked,
+multicast scouting is off): ``safesec sim`` (secret start, ground truth recorded),
 ``safesec agent tracker`` and ``safesec guard --arm``. The demo follows the guard's decisions
 on ``<ns>/guard/decision`` for a live progress line, then audits the logs:
 
@@ -9,9 +9,21 @@ on ``<ns>/guard/decision`` for a live progress line, then audits the logs:
     opacity witness valid?  guard.opacity.witness_check on the guard's log
     AI inputs accepted      share of steps whose verdict is "accepted"
 
-``--no-guard`` replaces the guard with an unguarded relay (:mod:`sim.program.passthrough`) and shows the
-violation and whether the Theorem 3.6 audit reveals the secret. ``--lockstep`` runs the whole
-flight as fast as the stack allows, deterministically.
+Secure by default (issue 8): each run makes an ephemeral key directory (``safesec keys init``
+into a fresh 0700 temporary directory, deleted at the end), so MAVLink is signed and zenoh is
+mutual TLS with access control; the demo's own follower connects as ``observer``. ``--keys
+DIR`` uses a given directory instead (kept); ``--insecure`` runs unsigned plain TCP as before.
+
+``--vehicles N`` (issue 10): a fleet. One ``safesec router`` and, per vehicle ``uav1..uavN``, a
+sim, a guard and an agent on their own ports, every zenoh session connecting only to the
+router; one progress line per vehicle, a summary per vehicle and for the fleet. ``--json``
+then writes ``{"vehicles": [...], "fleet": {...}}``, each vehicle's entry with the keys of the
+single-vehicle summary (which keeps its shape).
+
+``--no-guard`` replaces the guard with an unguarded relay (:mod:`sim.program.passthrough`) and
+shows the violation and whether the Theorem 3.6 audit reveals the secret (one vehicle, no keys:
+the unguarded baseline is the insecure one). ``--lockstep`` runs the whole flight as fast as
+the stack allows, deterministically.
 """
 
 from __future__ import annotations
@@ -20,13 +32,17 @@ import argparse
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +50,12 @@ import numpy as np
 
 from certificates import load_certificate
 from certificates.errors import ConfigError, SafesecError
+from certificates.format import Certificate
 from guard.logtools import audit_log, read_flight
 
-__all__ = ["configure", "run"]
+__all__ = ["configure", "fleet_summary", "run"]
+
+MAX_VEHICLES = 64
 
 
 def _free_port(kind: int) -> int:
@@ -50,9 +69,12 @@ def _cmd(*args: str) -> list[str]:
 
 
 class _Progress:
-    def __init__(self, total_steps: int, quiet: bool) -> None:
+    """One vehicle's live progress, fed by its guard's decision records."""
+
+    def __init__(self, total_steps: int, quiet: bool, label: str = "") -> None:
         self.total = total_steps
         self.quiet = quiet
+        self.label = label
         self.counts: Counter[str] = Counter()
         self.k = -1
         self.fence = float("inf")
@@ -61,6 +83,7 @@ class _Progress:
         self.tty = sys.stderr.isatty()
         self.first_t: float | None = None
         self.last_t: float | None = None
+        self.board: _Board | None = None
 
     def update(self, k: int, x: list[float], verdict: str | None) -> None:
         with self.lock:
@@ -74,43 +97,121 @@ class _Progress:
             p = max(abs(x[0]), abs(x[2]))
             v = max(abs(x[1]), abs(x[3]))
             self.fence = min(100.0 - p, 3.0 - v)
+        if self.board is not None:
+            self.board.draw()
+        else:
             self.draw()
+
+    def line(self) -> str:
+        c = self.counts
+        head = f"{self.label:<6} " if self.label else ""
+        return (
+            f"{head}step {self.k + 1:>4}/{self.total}  accepted {c['accepted']:>4}  "
+            f"safety {c['rejected_safety']:>4}  security {c['rejected_security']:>3}  "
+            f"invalid {c['rejected_invalid'] + c['no_proposal']:>3}  "
+            f"margin to fence {self.fence:6.2f}"
+        )
 
     def draw(self, force: bool = False) -> None:
         now = time.monotonic()
         if self.quiet or (not force and now - self._last < (0.2 if self.tty else 5.0)):
             return
         self._last = now
-        c = self.counts
-        line = (
-            f"step {self.k + 1:>4}/{self.total}  accepted {c['accepted']:>4}  "
-            f"safety {c['rejected_safety']:>4}  security {c['rejected_security']:>3}  "
-            f"invalid {c['rejected_invalid'] + c['no_proposal']:>3}  "
-            f"margin to fence {self.fence:6.2f}"
-        )
+        line = self.line()
         sys.stderr.write(("\r" + line) if self.tty else (line + "\n"))
         sys.stderr.flush()
 
 
-def _follow_decisions(endpoint: str, vehicle_id: str, progress: _Progress, stop: threading.Event) -> None:
+class _Board:
+    """One progress line per vehicle: redrawn in place on a terminal, a block every 5 s otherwise."""
+
+    def __init__(self, rows: Sequence[_Progress], quiet: bool) -> None:
+        self.rows = list(rows)
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+        self._last = 0.0
+        self._drawn = False
+        self._lock = threading.Lock()
+        for r in self.rows:
+            r.board = self
+
+    def draw(self, force: bool = False) -> None:
+        with self._lock:
+            now = time.monotonic()
+            if self.quiet or (not force and now - self._last < (0.2 if self.tty else 5.0)):
+                return
+            self._last = now
+            text = "\n".join(r.line() for r in self.rows) + "\n"
+            if self.tty and self._drawn:
+                text = f"\x1b[{len(self.rows)}F" + text
+            self._drawn = True
+            sys.stderr.write(text)
+            sys.stderr.flush()
+
+
+@dataclass
+class _Vehicle:
+    """One vehicle of the demo: its namespace, ports, log files and processes."""
+
+    vid: str
+    seed: int
+    log: str
+    truth: str
+    companion: int = field(default_factory=lambda: _free_port(socket.SOCK_DGRAM))
+    gcs: int = field(default_factory=lambda: _free_port(socket.SOCK_DGRAM))
+    bind: int = field(default_factory=lambda: _free_port(socket.SOCK_DGRAM))
+    sim: subprocess.Popen[bytes] | None = None
+    agent: subprocess.Popen[bytes] | None = None
+    guard: subprocess.Popen[bytes] | None = None
+    guard_rc: int | None = None
+    guard_err: str = ""
+    progress: _Progress | None = None
+
+
+@dataclass
+class _Net:
+    """The zenoh wiring: the endpoint every session uses, whether the guard listens on it, keys."""
+
+    endpoint: str
+    guard_listens: bool
+    keys: str | None
+
+
+def _suffixed(path: str, vid: str) -> str:
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}_{vid}{p.suffix}"))
+
+
+def _follow_decisions(net: _Net, vids: Sequence[str], progress: dict[str, _Progress], stop: threading.Event) -> None:
+    """The demo's observer: one subscriber per vehicle on <ns>/guard/decision (as ``observer``)."""
+    from guard.keys import KeyDir
     from guard.zenoh_link import open_session
 
     try:
-        session = open_session(connect=[endpoint])
+        keys = None if net.keys is None else KeyDir.load(net.keys, identities=("observer",))
+        ns = f"safesec/{vids[0]}" if len(vids) == 1 else "safesec/*"
+        session = open_session(connect=[net.endpoint], keys=keys, role="observer", namespace=ns)
     except Exception:  # progress is cosmetic: never fail the demo for it
         return
 
-    def on_sample(sample: Any) -> None:
-        try:
-            rec = json.loads(sample.payload.to_bytes())
-            progress.update(int(rec["k"]), list(rec["x"]), str(rec["verdict"]))
-        except Exception:
-            return
+    def on_sample_for(prog: _Progress) -> Any:
+        def on_sample(sample: Any) -> None:
+            try:
+                rec = json.loads(sample.payload.to_bytes())
+                prog.update(int(rec["k"]), list(rec["x"]), str(rec["verdict"]))
+            except Exception:
+                return
 
-    sub = session.declare_subscriber(f"safesec/{vehicle_id}/guard/decision", on_sample)
+        return on_sample
+
+    subs = []
+    with contextlib.suppress(Exception):
+        for vid in vids:  # exact keys: the guards' ACLs grant the observer its own namespace only
+            subs.append(session.declare_subscriber(f"safesec/{vid}/guard/decision", on_sample_for(progress[vid])))
     stop.wait()
     with contextlib.suppress(Exception):
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
         session.close()
 
 
@@ -138,88 +239,115 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="flight length (default 60)")
     parser.add_argument("--lockstep", action="store_true", help="run as fast as possible, deterministic")
     parser.add_argument("--no-guard", action="store_true", help="wire the AI straight to the vehicle")
-    parser.add_argument("--log", default="demo.mcap", help="guard log (default demo.mcap)")
+    parser.add_argument("--log", default="demo.mcap", help="guard log (default demo.mcap; _uavI added per vehicle)")
     parser.add_argument("--truth", default="demo_truth.mcap", help="sim truth log (default demo_truth.mcap)")
-    parser.add_argument("--seed", type=int, default=1, help="seed of the secret start and the AI")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the secret start and the AI (vehicle i: +i-1)")
     parser.add_argument("--agent", default="tracker", help="tracker | random | adversarial")
     parser.add_argument("--certificate", default="quadrotor_2d")
     parser.add_argument("--witness-policy", choices=("paper", "central"), default="paper")
     parser.add_argument("--json", metavar="FILE", help="write the summary as JSON")
     parser.add_argument("-q", "--quiet", action="store_true", help="no live progress line")
+    parser.add_argument("--vehicles", type=int, default=1, metavar="N",
+                        help="fly N vehicles uav1..uavN through one zenoh router (default 1)")  # fmt: skip
+    parser.add_argument("--router", action="store_true", help="use a zenoh router even for one vehicle")
+    trust = parser.add_mutually_exclusive_group()
+    trust.add_argument("--keys", metavar="DIR", help="use this key directory (default: an ephemeral one per run)")
+    trust.add_argument("--insecure", action="store_true", help="no keys: unsigned MAVLink, plain zenoh TCP")
 
 
-def run(args: argparse.Namespace) -> int:
+def _check(args: argparse.Namespace) -> None:
     if not (0 < args.seconds <= 24 * 3600):
         raise ConfigError("--seconds must be in (0, 86400]")
-    cert = load_certificate(args.certificate)
-    steps = round(args.seconds / cert.dt)
-    companion, gcs, bind = (_free_port(socket.SOCK_DGRAM) for _ in range(3))
-    zport = _free_port(socket.SOCK_STREAM)
-    endpoint = f"tcp/127.0.0.1:{zport}"
-    vid = "uav1"
-    for p in (args.log, args.truth):
-        Path(p).parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    clock = ["--lockstep"] if args.lockstep else []
-    quiet_io = subprocess.DEVNULL
-    procs: list[subprocess.Popen[bytes]] = []
-    stop = threading.Event()
-    progress = _Progress(steps, args.quiet)
-    t0 = time.monotonic()
-    guard_rc = 0
-    stats = None
+    if not 1 <= args.vehicles <= MAX_VEHICLES:
+        raise ConfigError(f"--vehicles must be in [1, {MAX_VEHICLES}]")
+    if args.no_guard and (args.vehicles > 1 or args.router):
+        raise ConfigError("--no-guard flies one vehicle without a router")
+    if args.no_guard and args.keys:
+        raise ConfigError("--no-guard runs without keys (the unguarded baseline is the insecure one)")
+
+
+@contextlib.contextmanager
+def _key_dir(args: argparse.Namespace) -> Any:
+    """The run's key directory: --keys, or an ephemeral one (0700, removed at the end), or None."""
+    if args.insecure or args.no_guard:
+        yield None
+        return
+    if args.keys is not None:
+        from guard.keys import KeyDir
+
+        KeyDir.load(args.keys)  # every identity the demo plays, checked before anything starts
+        yield args.keys
+        return
+    from guard.keys import init_keys
+
+    tmp = tempfile.mkdtemp(prefix="safesec-demo-keys-")  # 0700 by construction
     try:
-        sim = subprocess.Popen(
-            _cmd("sim", "--companion", f"127.0.0.1:{companion}", "--gcs", f"127.0.0.1:{gcs}",
-                 "--bind", f"127.0.0.1:{bind}", "--certificate", args.certificate,
-                 "--initial-set", "secret", "--seed", str(args.seed), "--truth", args.truth, "-q", *clock),
-            env=env, stdout=quiet_io, stderr=subprocess.PIPE)
-        procs.append(sim)
-        agent = subprocess.Popen(
-            _cmd("agent", args.agent, "--zenoh-connect", endpoint, "--vehicle-id", vid, "--seed", str(args.seed)),
-            env=env, stdout=quiet_io, stderr=subprocess.PIPE)
-        procs.append(agent)
-        if not args.quiet:
-            mode = "lockstep" if args.lockstep else "real time"
-            who = "NO GUARD (AI straight to the vehicle)" if args.no_guard else "guarded"
-            print(f"demo: {args.seconds:g} s, {mode}, {who}; sim udp {bind}->{companion}, zenoh {endpoint}",
-                  file=sys.stderr)
-        if args.no_guard:
-            from sim.program.passthrough import run_passthrough
-
-            def on_step(k: int, x: np.ndarray, _s: Any) -> None:
-                progress.update(k, x.tolist(), None)
-
-            stats = run_passthrough(cert, f"udpin:127.0.0.1:{companion}", vid, [endpoint], steps,
-                                    args.lockstep, on_step)
-        else:
-            follower = threading.Thread(target=_follow_decisions, args=(endpoint, vid, progress, stop),
-                                        daemon=True)
-            guard = subprocess.Popen(
-                _cmd("guard", "--vehicle", f"udpin:127.0.0.1:{companion}", "--zenoh-listen", endpoint, "--insecure",
-                     "--vehicle-id", vid, "--certificate", args.certificate, "--arm", "--max-steps", str(steps),
-                     "--log", args.log, "--wait-ai", "10", "--witness-policy", args.witness_policy, *clock),
-                env=env, stdout=quiet_io, stderr=subprocess.PIPE)
-            procs.append(guard)
-            time.sleep(0.3)
-            follower.start()
-            _, err = guard.communicate()
-            guard_rc = guard.returncode
-            if guard_rc != 0:
-                text = err.decode(errors="replace").strip().splitlines()
-                raise SafesecError(f"guard exited {guard_rc}: {text[-1] if text else 'no message'}")
+        os.chmod(tmp, 0o700)
+        init_keys(tmp)
+        yield tmp
     finally:
-        stop.set()
-        for p in reversed(procs):
-            _stop(p)
-        progress.draw(force=True)
-        if not args.quiet and sys.stderr.isatty():
-            sys.stderr.write("\n")
-    seconds = time.monotonic() - t0
-    if sim.returncode not in (0, -signal.SIGINT, 130):
-        tail = (sim.stderr.read() if sim.stderr else b"").decode(errors="replace").strip().splitlines()
-        raise SafesecError(f"sim exited {sim.returncode}: {tail[-1] if tail else ''}")
-    files = [args.truth] if args.no_guard else [args.log, args.truth]
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _start_sim(v: _Vehicle, args: argparse.Namespace, keys: str | None, env: dict[str, str]) -> None:
+    clock = ["--lockstep"] if args.lockstep else []
+    trust = ["--keys", keys] if keys else []
+    v.sim = subprocess.Popen(
+        _cmd("sim", "--companion", f"127.0.0.1:{v.companion}", "--gcs", f"127.0.0.1:{v.gcs}",
+             "--bind", f"127.0.0.1:{v.bind}", "--certificate", args.certificate,
+             "--initial-set", "secret", "--seed", str(v.seed), "--truth", v.truth, "-q", *trust, *clock),
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+
+
+def _start_agent(v: _Vehicle, args: argparse.Namespace, net: _Net, env: dict[str, str]) -> None:
+    trust = ["--keys", net.keys] if net.keys else []
+    v.agent = subprocess.Popen(
+        _cmd("agent", args.agent, "--zenoh-connect", net.endpoint, "--vehicle-id", v.vid, "--seed", str(v.seed),
+             *trust),
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+
+
+def _guard_args(v: _Vehicle, args: argparse.Namespace, net: _Net, steps: int) -> list[str]:
+    """The guard's command line (a list a new flag can extend, e.g. a recorder or an intruder)."""
+    zenoh = ["--zenoh-listen" if net.guard_listens else "--zenoh-connect", net.endpoint]
+    trust = ["--keys", net.keys] if net.keys else ["--insecure"]
+    return [
+        "guard", "--vehicle", f"udpin:127.0.0.1:{v.companion}", *zenoh, *trust,
+        "--vehicle-id", v.vid, "--certificate", args.certificate, "--arm", "--max-steps", str(steps),
+        "--log", v.log, "--wait-ai", "10", "--witness-policy", args.witness_policy,
+        *(["--lockstep"] if args.lockstep else []),
+    ]  # fmt: skip
+
+
+def _run_guard(v: _Vehicle, cmd: list[str], env: dict[str, str]) -> None:
+    """Start the guard and wait for it (in its own thread per vehicle); keep rc and last error line."""
+    v.guard = subprocess.Popen(_cmd(*cmd), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, err = v.guard.communicate()
+    v.guard_rc = v.guard.returncode
+    text = err.decode(errors="replace").strip().splitlines()
+    v.guard_err = text[-1] if text else "no message"
+
+
+def _start_router(net_port: int, keys: str | None, env: dict[str, str]) -> tuple[subprocess.Popen[bytes], str]:
+    endpoint = f"{'tls' if keys else 'tcp'}/127.0.0.1:{net_port}"
+    trust = ["--keys", keys] if keys else []
+    proc = subprocess.Popen(_cmd("router", "--listen", endpoint, *trust), env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)  # fmt: skip
+    assert proc.stdout is not None
+    line = proc.stdout.readline().decode(errors="replace")  # "router <zid> listening on ...": ready
+    if "listening" not in line:
+        _stop(proc)
+        err = (proc.stderr.read() if proc.stderr else b"").decode(errors="replace").strip().splitlines()
+        raise SafesecError(f"router did not start: {err[-1] if err else line.strip()}")
+    return proc, endpoint
+
+
+def _vehicle_summary(
+    args: argparse.Namespace, cert: Certificate, v: _Vehicle, seconds: float, stats: Any, keyed: bool
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Audit one vehicle's logs; its summary (today's single-vehicle keys) and the audit result."""
+    assert v.progress is not None
+    files = [v.truth] if args.no_guard else [v.log, v.truth]
     res = audit_log(read_flight(files), args.certificate)
     summary: dict[str, Any] = {
         "guarded": not args.no_guard,
@@ -227,41 +355,185 @@ def run(args: argparse.Namespace) -> int:
         "flight_seconds": args.seconds,
         "lockstep": bool(args.lockstep),
         "realtime_factor_with_startup": round(args.seconds / seconds, 2) if seconds > 0 else None,
-        "realtime_factor": _flight_factor(progress, cert.dt),
+        "realtime_factor": _flight_factor(v.progress, cert.dt),
         "safe_on_truth": res.get("truth_safe"),
         "truth_max_Hx": res.get("truth_max_Hx"),
     }
-    print("-" * 60)
-    print(f"flight: {args.seconds:g} s of the paper's scenario from a secret start "
-          f"({summary['realtime_factor']}x real time in flight, "
-          f"{summary['realtime_factor_with_startup']}x with start-up)")
-    print(f"safe on the truth:      {'yes' if res.get('truth_safe') else 'NO'}"
-          f"  (max over the flight of max_i a_i x = {res.get('truth_max_Hx')}, fence at 1)")
     if args.no_guard:
         summary.update(revealed=res.get("revealed"), first_reveal_k=res.get("first_reveal_k"))
         if stats is not None:
             summary.update(max_speed=round(stats.max_speed, 3), max_abs_position=round(stats.max_abs_p, 2))
-            print(f"without the guard:      max speed {stats.max_speed:.2f} m/s (limit 3), "
-                  f"max |p| {stats.max_abs_p:.1f} m (limit 100)")
-        print("Theorem 3.6 audit:      " + (f"secret REVEALED at k = {res['first_reveal_k']}"
-                                            if res.get("revealed") else "secret not revealed by this flight"))
     else:
         summary.update(witness_ok=res.get("witness_ok"), accepted_pct=res.get("accepted_pct"),
                        guarantee_claimed=res.get("guarantee_claimed"),
-                       guarantee_void_reason=res.get("guarantee_void_reason"))
-        print(f"opacity witness valid:  {'yes' if res.get('witness_ok') else 'NO ' + str(res.get('witness_reason'))}"
-              f"  (max ||h(x) - h(x_hat)|| = {res.get('max_output_distance')} m, delta = {cert.delta:g})")
-        print(f"AI inputs accepted:     {res.get('accepted_pct')} %")
-        if res.get("guarantee_claimed") is False:
-            print("model guarantee:        VOID in this flight: "
-                  f"{res.get('guarantee_void_reason', 'see the /guard/event log')} "
-                  "(the vehicle did not follow the model within the certified bound; see README, "
-                  "'Real-world mismatch')")
+                       guarantee_void_reason=res.get("guarantee_void_reason"))  # fmt: skip
+    summary["secure"] = keyed
+    return summary, res
+
+
+def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: dict[str, Any],
+                  res: dict[str, Any], stats: Any) -> None:  # fmt: skip
+    print("-" * 60)
+    print(f"flight: {args.seconds:g} s of the paper's scenario from a secret start "
+          f"({s['realtime_factor']}x real time in flight, "
+          f"{s['realtime_factor_with_startup']}x with start-up)")  # fmt: skip
+    print(f"safe on the truth:      {'yes' if res.get('truth_safe') else 'NO'}"
+          f"  (max over the flight of max_i a_i x = {res.get('truth_max_Hx')}, fence at 1)")  # fmt: skip
+    if args.no_guard:
+        if stats is not None:
+            print(f"without the guard:      max speed {stats.max_speed:.2f} m/s (limit 3), "
+                  f"max |p| {stats.max_abs_p:.1f} m (limit 100)")  # fmt: skip
+        reveal = f"secret REVEALED at k = {res['first_reveal_k']}" if res.get("revealed") else None
+        print("Theorem 3.6 audit:      " + (reveal or "secret not revealed by this flight"))
+        return
+    print(f"opacity witness valid:  {'yes' if res.get('witness_ok') else 'NO ' + str(res.get('witness_reason'))}"
+          f"  (max ||h(x) - h(x_hat)|| = {res.get('max_output_distance')} m, delta = {cert.delta:g})")  # fmt: skip
+    print(f"AI inputs accepted:     {res.get('accepted_pct')} %")
+    if res.get("guarantee_claimed") is False:
+        print("model guarantee:        VOID in this flight: "
+              f"{res.get('guarantee_void_reason', 'see the /guard/event log')} "
+              "(the vehicle did not follow the model within the certified bound; see README, "
+              "'Real-world mismatch')")  # fmt: skip
+    else:
+        print("model guarantee:        held at every step (residuals within the certified bound)")
+    print(f"links:                  {'signed MAVLink, zenoh mTLS + ACL' if s['secure'] else 'INSECURE (--insecure)'}")
+    print(f"logs: guard {v.log}, truth {v.truth}  (safesec replay {v.log}; safesec audit {v.log} {v.truth})")
+
+
+def fleet_summary(summaries: Sequence[dict[str, Any]], seconds_wall: float) -> dict[str, Any]:
+    """The fleet's line: every vehicle safe and opaque? accepted share, real-time factors (worst)."""
+    factors = [s["realtime_factor"] for s in summaries if s.get("realtime_factor") is not None]
+    accepted = [s["accepted_pct"] for s in summaries if s.get("accepted_pct") is not None]
+    return {
+        "vehicles": len(summaries),
+        "all_safe_on_truth": all(s.get("safe_on_truth") is True for s in summaries),
+        "all_witness_ok": all(s.get("witness_ok") is True for s in summaries),
+        "all_guarantee_claimed": all(s.get("guarantee_claimed") is True for s in summaries),
+        "accepted_pct_mean": round(sum(accepted) / len(accepted), 1) if accepted else None,
+        "realtime_factor_min": min(factors) if factors else None,
+        "seconds_wall": round(seconds_wall, 2),
+        "secure": all(s.get("secure") for s in summaries),
+    }
+
+
+def _print_fleet(summaries: Sequence[dict[str, Any]], vehicles: Sequence[_Vehicle], fleet: dict[str, Any]) -> None:
+    print("-" * 60)
+    for v, s in zip(vehicles, summaries, strict=True):
+        print(f"{v.vid:<6} safe {'yes' if s['safe_on_truth'] else 'NO ':<3}  "
+              f"opaque {'yes' if s.get('witness_ok') else 'NO ':<3}  accepted {s.get('accepted_pct')!s:>5} %  "
+              f"{s['realtime_factor']}x real time  guarantee {'held' if s.get('guarantee_claimed') else 'VOID'}  "
+              f"log {v.log}")  # fmt: skip
+    print(f"fleet: {fleet['vehicles']} vehicles, all safe: {'yes' if fleet['all_safe_on_truth'] else 'NO'}, "
+          f"all opaque: {'yes' if fleet['all_witness_ok'] else 'NO'}, accepted {fleet['accepted_pct_mean']} % "
+          f"(mean), slowest {fleet['realtime_factor_min']}x real time, {fleet['seconds_wall']} s wall, "
+          f"{'signed + mTLS' if fleet['secure'] else 'INSECURE'}")  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    _check(args)
+    cert = load_certificate(args.certificate)
+    with _key_dir(args) as keys:
+        return _run(args, cert, keys)
+
+
+def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
+    steps = round(args.seconds / cert.dt)
+    n = args.vehicles
+    fleet = n > 1 or args.router
+    vehicles = [
+        _Vehicle(vid=f"uav{i}", seed=args.seed + i - 1,
+                 log=_suffixed(args.log, f"uav{i}") if fleet else args.log,
+                 truth=_suffixed(args.truth, f"uav{i}") if fleet else args.truth)
+        for i in range(1, n + 1)
+    ]  # fmt: skip
+    for v in vehicles:
+        for path in (v.log, v.truth):
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        v.progress = _Progress(steps, args.quiet, v.vid if fleet else "")
+    if fleet:
+        _Board([v.progress for v in vehicles if v.progress is not None], args.quiet)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    zport = _free_port(socket.SOCK_STREAM)
+    scheme = "tls" if keys else "tcp"
+    net = _Net(f"{scheme}/127.0.0.1:{zport}", guard_listens=not fleet, keys=keys)
+    router: subprocess.Popen[bytes] | None = None
+    stop = threading.Event()
+    t0 = time.monotonic()
+    stats = None
+    try:
+        if fleet:
+            router, net.endpoint = _start_router(zport, keys, env)
+        for v in vehicles:
+            _start_sim(v, args, keys, env)
+            _start_agent(v, args, net, env)
+        if not args.quiet:
+            mode = "lockstep" if args.lockstep else "real time"
+            who = "NO GUARD (AI straight to the vehicle)" if args.no_guard else "guarded"
+            trust = "signed + mTLS (ephemeral keys)" if keys and not args.keys else (
+                f"signed + mTLS (keys {keys})" if keys else "INSECURE")  # fmt: skip
+            where = (f"{n} vehicles through router {net.endpoint}" if fleet else
+                     f"sim udp {vehicles[0].bind}->{vehicles[0].companion}, zenoh {net.endpoint}")  # fmt: skip
+            print(f"demo: {args.seconds:g} s, {mode}, {who}, {trust}; {where}", file=sys.stderr)
+        if args.no_guard:
+            from sim.program.passthrough import run_passthrough
+
+            v = vehicles[0]
+            prog = v.progress
+            assert prog is not None
+
+            def on_step(k: int, x: np.ndarray, _s: Any) -> None:
+                prog.update(k, x.tolist(), None)
+
+            stats = run_passthrough(cert, f"udpin:127.0.0.1:{v.companion}", v.vid, [net.endpoint], steps,
+                                    args.lockstep, on_step)  # fmt: skip
         else:
-            print("model guarantee:        held at every step (residuals within the certified bound)")
-        print(f"logs: guard {args.log}, truth {args.truth}  (safesec replay {args.log}; "
-              f"safesec audit {args.log} {args.truth})")
+            progress = {v.vid: v.progress for v in vehicles if v.progress is not None}
+            follower = threading.Thread(target=_follow_decisions, args=(net, [v.vid for v in vehicles], progress, stop),
+                                        daemon=True)  # fmt: skip
+            waiters = [threading.Thread(target=_run_guard, args=(v, _guard_args(v, args, net, steps), env), daemon=True)
+                       for v in vehicles]  # fmt: skip
+            for w in waiters:
+                w.start()
+            time.sleep(0.3)
+            follower.start()
+            for w in waiters:
+                w.join()
+            failed = [v for v in vehicles if v.guard_rc != 0]
+            if failed:
+                v = failed[0]
+                who = f"guard of {v.vid}" if fleet else "guard"
+                raise SafesecError(f"{who} exited {v.guard_rc}: {v.guard_err}")
+    finally:
+        stop.set()
+        for v in vehicles:
+            for proc in (v.guard, v.agent, v.sim):
+                _stop(proc)
+        _stop(router)
+        for v in vehicles:
+            if v.progress is not None and not fleet:
+                v.progress.draw(force=True)
+        if fleet and vehicles[0].progress is not None and vehicles[0].progress.board is not None:
+            vehicles[0].progress.board.draw(force=True)
+        if not args.quiet and sys.stderr.isatty() and not fleet:
+            sys.stderr.write("\n")
+    seconds = time.monotonic() - t0
+    for v in vehicles:
+        assert v.sim is not None
+        if v.sim.returncode not in (0, -signal.SIGINT, 130):
+            tail = (v.sim.stderr.read() if v.sim.stderr else b"").decode(errors="replace").strip().splitlines()
+            raise SafesecError(f"sim {v.vid} exited {v.sim.returncode}: {tail[-1] if tail else ''}")
+    results = [_vehicle_summary(args, cert, v, seconds, stats, keys is not None) for v in vehicles]
+    summaries = [s for s, _ in results]
+    out: dict[str, Any]
+    if fleet:
+        fl = fleet_summary(summaries, seconds)
+        _print_fleet(summaries, vehicles, fl)
+        out = {"vehicles": [dict(s, vehicle_id=v.vid) for s, v in zip(summaries, vehicles, strict=True)],
+               "fleet": fl}  # fmt: skip
+    else:
+        _print_single(args, cert, vehicles[0], summaries[0], results[0][1], stats)
+        out = summaries[0]
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(summary, fh, indent=1)
+            json.dump(out, fh, indent=1)
     return 0

@@ -22,6 +22,7 @@ from certificates import load_certificate, verify
 from certificates.errors import CertificateError, ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
 from guard.config import GuardConfig, add_trust_flags, load_config
+from guard.keys import KeyDir
 from guard.links import RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
@@ -60,6 +61,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="append",
         help="zenoh endpoint to connect to, repeatable (then no default listen)",
     )
+    add(
+        "--zenoh-config",
+        metavar="FILE",
+        help="zenoh json5 config merged into the guard's (your router, TLS, ACL, user/password)",
+    )
     add("--log", metavar="FILE.mcap", help="record /guard/config, /guard/step, /guard/event")
     add(
         "--arm",
@@ -86,6 +92,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=int,
         metavar="N",
         help=f"stale-telemetry steps flown on the prediction before Hold (default {d.stale_steps})",
+    )
+    add(
+        "--outside-steps",
+        type=int,
+        metavar="N",
+        help=f"consecutive measured states outside S before Hold (default {d.outside_steps})",
     )
     add(
         "--telemetry-timeout",
@@ -208,9 +220,10 @@ def run_guard(cfg: GuardConfig) -> int:
             setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
         except ValueError as err:
             raise SafesecError(f"initial state refused: {err}") from err
-        ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect)
+        keys = KeyDir.load(cfg.keys, identities=("guard",)) if cfg.keys is not None else None
+        ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect, keys=keys, user_config=cfg.zenoh_config)
         if cfg.log is not None:
-            recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}")
+            recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}", hmac_key=key)
         recorder.write(
             "/guard/config",
             {

@@ -21,12 +21,23 @@ from typing import Any
 from certificates.errors import ConfigError
 from guard.signing import load_signing_key
 
-__all__ = ["DEFAULT_LISTEN", "MAVLINK_KEY", "GuardConfig", "add_trust_flags", "check_trust", "is_serial", "load_config"]
+__all__ = [
+    "DEFAULT_LISTEN",
+    "DEFAULT_TLS_LISTEN",
+    "MAVLINK_KEY",
+    "GuardConfig",
+    "add_trust_flags",
+    "check_trust",
+    "is_serial",
+    "load_config",
+]
 
 #: The MAVLink signing key's file name in a ``--keys DIR`` (``safesec keys init DIR`` writes it).
 MAVLINK_KEY = "mavlink.key"
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+#: With ``keys``: the guard listens for the AI with mutual TLS (zenoh access control by common name).
+DEFAULT_TLS_LISTEN = "tls/127.0.0.1:7447"
 _VEHICLE_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/\S+$")
 _MAVLINK_URL = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):\S+:\d{1,5}$")
@@ -49,6 +60,8 @@ class GuardConfig:
     vehicle_id: str = "uav1"
     zenoh_listen: tuple[str, ...] = (DEFAULT_LISTEN,)
     zenoh_connect: tuple[str, ...] = ()
+    #: A zenoh json5 config file merged into the guard's (a user's router, TLS, ACL, user/password).
+    zenoh_config: str | None = None
     log: str | None = None
     arm: bool = False
     lockstep: bool = False
@@ -65,6 +78,9 @@ class GuardConfig:
     deadline_fraction: float = 0.5
     #: Steps flown on the model's prediction while telemetry is stale, before commanding Hold.
     stale_steps: int = 5
+    #: Consecutive measured states outside S (the certificate no longer covers the vehicle) before
+    #: the guard commands Hold instead of streaming fallbacks that cannot help.
+    outside_steps: int = 3
     #: Real time: a step's state (stamped tbm0 + k dt) arriving later than this (s) after it was
     #: due makes the step stale (flown on the prediction).
     telemetry_timeout: float = 0.05
@@ -163,6 +179,10 @@ def _check(c: GuardConfig) -> None:
         raise _fail("deadline_fraction", f"must be in (0, 1), got {c.deadline_fraction!r}")
     if c.stale_steps < 0:
         raise _fail("stale_steps", f"must be >= 0, got {c.stale_steps!r}")
+    if c.outside_steps < 1:
+        raise _fail("outside_steps", f"must be >= 1, got {c.outside_steps!r}")
+    if c.zenoh_config is not None and not Path(c.zenoh_config).is_file():
+        raise _fail("zenoh_config", f"no such file: {c.zenoh_config}")
     for key in ("telemetry_timeout", "heartbeat_timeout", "engage_timeout"):
         value = getattr(c, key)
         if not (math.isfinite(value) and value > 0.0):
@@ -235,6 +255,7 @@ _KIND: dict[str, type] = {
     "certificate": str,
     "vehicle_id": str,
     "zenoh_listen": tuple,
+    "zenoh_config": str,
     "zenoh_connect": tuple,
     "log": str,
     "arm": bool,
@@ -245,6 +266,7 @@ _KIND: dict[str, type] = {
     "vehicle_sysid": int,
     "deadline_fraction": float,
     "stale_steps": int,
+    "outside_steps": int,
     "telemetry_timeout": float,
     "heartbeat_timeout": float,
     "engage_timeout": float,
@@ -335,6 +357,8 @@ def load_config(flags: Mapping[str, Any]) -> GuardConfig:
             merged[key] = _coerce(key, value)
     if "zenoh_connect" in merged and "zenoh_listen" not in merged:
         merged["zenoh_listen"] = ()
+    elif merged.get("keys") is not None and "zenoh_listen" not in merged:
+        merged["zenoh_listen"] = (DEFAULT_TLS_LISTEN,)  # with keys the AI link is mutual TLS
     cfg = replace(GuardConfig(), **merged) if merged else GuardConfig()
     check_trust(cfg)
     return cfg

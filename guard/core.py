@@ -102,6 +102,9 @@ class GuardCore:
 
     sup: Supervisor
     stale_steps: int = 5
+    #: Consecutive measured states outside S before Hold: streaming fallbacks from outside the
+    #: certified set cannot promise anything, and someone else may be flying the vehicle.
+    outside_steps: int = 3
     #: The stated disturbance bound: a measured one-step residual x - f(x_prev, u_prev) beyond it
     #: voids the guarantee (None: not checked).
     levels: RobustLevels | None = None
@@ -118,6 +121,7 @@ class GuardCore:
     _x_prev: Array | None = None
     _u_prev: Array | None = None
     _outside: bool = False
+    _outside_run: int = 0
 
     # ------------------------------------------------------------------ modes
 
@@ -186,16 +190,23 @@ class GuardCore:
         else:
             u_ai = None
             reason_override = "telemetry stale: fallback on the model's prediction"
+        if source == "measured" and self._outside_run >= self.outside_steps and not hold:
+            hold = True
+            why = f"measured state outside S for {self._outside_run} consecutive steps"
+            events.append(self.to_mode(GuardMode.HOLDING, t, why))
+            events.append(Event(t, "error", f"{why}: commanding Hold; the guarantee is no longer claimed"))
         if proposal.reason != "ok" and source == "measured":
             self.faults[proposal.reason.split(":", 1)[0]] += 1
         d = self.sup.step(x, u_ai)
         self.verdicts[d.verdict] += 1
         reason = reason_override or (d.reason if proposal.reason == "ok" else f"ai {proposal.reason}")
-        if hold:
+        if hold and self.mode is GuardMode.ENGAGED:  # stale telemetry (outside S switched mode above)
             self.guarantee = False
             reason = f"telemetry stale for {self._stale} steps: Hold"
             events.append(self.to_mode(GuardMode.HOLDING, t, f"telemetry stale for {self._stale} steps"))
             events.append(Event(t, "error", "commanding Hold; the guarantee is no longer claimed"))
+        elif hold:
+            reason = f"outside S for {self._outside_run} steps: Hold"
         u_given = None if u_ai is None else np.asarray(u_ai, dtype=np.float64)
         self._x_prev = x
         self._u_prev = np.asarray(d.u, dtype=np.float64)
@@ -226,6 +237,7 @@ class GuardCore:
         beyond = False
         if self.levels is not None and self._x_prev is not None and self._u_prev is not None:
             beyond = self.levels.exceeds(x - self.sup.predict(self._x_prev, self._u_prev))
+        self._outside_run = self._outside_run + 1 if (b > 0.0 or raw_unsafe) else 0
         if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond):
             if self._outside:
                 self._outside = False

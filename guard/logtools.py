@@ -430,6 +430,8 @@ def audit_log(log: FlightLog, certificate: str | None = None, hmac_key: bytes | 
         if void:
             out["guarantee_void_reason"] = str(void[0].get("text"))
             out["guarantee_void_t"] = void[0].get("t")
+        holds = [e for e in log.events if "commanding Hold" in str(e.get("text", ""))]
+        out["hold_commanded"] = str(holds[0].get("text")) if holds else None
     if log.truth:
         XT = np.array([np.asarray(m.get("x"), dtype=float) for m in log.truth])
         margin = np.max(XT @ H.T, axis=1)

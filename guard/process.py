@@ -10,7 +10,7 @@ happens, all in :meth:`GuardProcess._engaged_step`:
     decide    core.step(t, x, proposal)       the checks of the measured state, then Supervisor.step
                                               (guard/core.py -> guard/supervisor.py -> guard/op.py)
     send      vehicle.send_setpoint(...)      SET_POSITION_TARGET_LOCAL_NED, at its scheduled instant
-    record    step_record(outcome, timeline)  /guard/step (MCAP) and <ns>/guard/decision
+    record    step_record(outcome, timeline)  /guard/step (MCAP); its public part to <ns>/guard/decision
 
 Engagement as PX4 requires. Disarmed, a PX4 vehicle (and the sim) holds still, so x0 is the state
 at arming: the guard streams fallback setpoints, asks for OFFBOARD (retrying a refusal), then runs
@@ -39,7 +39,7 @@ from certificates.format import Certificate
 from guard.config import GuardConfig
 from guard.core import GuardCore, GuardMode, Proposal, StepOutcome
 from guard.links import AiPort, RecorderPort, StateSample, VehiclePort
-from guard.records import Event, Timeline, step_record
+from guard.records import Event, Timeline, public_decision, step_record
 from guard.robust import SupervisorSetup
 from guard.schedule import ApplyOffset, StateSchedule, ai_deadline
 
@@ -77,7 +77,9 @@ class GuardProcess:
         self.cfg, self.cert = cfg, cert
         self.sup = setup.sup
         self.vehicle, self.ai, self.recorder = vehicle, ai, recorder
-        self.core = GuardCore(setup.sup, cfg.stale_steps, levels=setup.levels, offset=offset, safe_H=cert.H)
+        self.core = GuardCore(
+            setup.sup, cfg.stale_steps, cfg.outside_steps, levels=setup.levels, offset=offset, safe_H=cert.H
+        )
         self._offset = offset
         self._clock, self._perf, self._sleep = clock, perf, sleep
         self._s0 = s0
@@ -271,7 +273,7 @@ class GuardProcess:
         out, tl = self._decide(sample, tick, tbm / 1000.0, tbm, send_at)
         self._send_and_record(out, tl, send_at)
         if out.hold:
-            self._command_hold("telemetry stale")
+            self._command_hold(out.reason)
 
     def _decide(
         self, sample: StateSample | None, tick: float, t: float, tbm: int, send_at: float | None
@@ -308,7 +310,7 @@ class GuardProcess:
         lag = None if send_at is None else self._clock() - send_at
         rec = step_record(out, replace(tl, ready=ready, sent=sent, send_lag=lag))
         self.recorder.write("/guard/step", rec)
-        self.ai.publish_decision(rec)
+        self.ai.publish_decision(public_decision(rec))
 
     def _send_at_if_engaged(self, t: float) -> float | None:
         return self._send_at(t) if self.core.mode is GuardMode.ENGAGED else None

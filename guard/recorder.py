@@ -14,8 +14,13 @@ __all__ = ["McapRecorder", "NullRecorder"]
 
 
 class McapRecorder:
-    def __init__(self, path: str, library: str) -> None:
-        self._w: McapJsonWriter | None = McapJsonWriter(path, library=library)
+    """``/guard/step`` records are hash-chained (:mod:`guard.logchain`), and authenticated with a key
+    derived from ``hmac_key`` (the MAVLink key of ``--keys``) when one is given."""
+
+    def __init__(self, path: str, library: str, hmac_key: bytes | None = None) -> None:
+        self._w: McapJsonWriter | None = McapJsonWriter(
+            path, library=library, chain_topics=("/guard/step",), hmac_key=hmac_key
+        )
         self._w.add_topic("/guard/config", "safesec.GuardConfig", CONFIG_SCHEMA)
         self._w.add_topic("/guard/step", "safesec.GuardStep", STEP_SCHEMA)
         self._w.add_topic("/guard/event", "safesec.GuardEvent", EVENT_SCHEMA)

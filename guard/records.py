@@ -28,8 +28,14 @@ __all__ = [
     "Event",
     "Level",
     "Timeline",
+    "public_decision",
     "step_record",
 ]
+
+#: Fields of a step record that are (or are computed from) the state: they reveal the start, so
+#: they stay in the guard's own log and never go out on ``<ns>/guard/decision`` (DESIGN.md: the
+#: state reaches only the AI).
+PRIVATE_FIELDS = frozenset({"x", "xhat", "x_measured", "u_ai", "u", "uhat", "barrier", "barrier_o"})
 
 #: Event levels, lowest to highest: the one vocabulary of the guard and the simulator.
 LEVELS = ("info", "warn", "error")
@@ -111,6 +117,12 @@ def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
         "send_lag_us": None if tl.send_lag is None else tl.send_lag * 1e6,
         "ai_rtt_us": _us(tl.published, tl.arrival),
     }
+
+
+def public_decision(record: Mapping[str, Any]) -> dict[str, Any]:
+    """The part of a step record an observer may see on ``<ns>/guard/decision``: what was decided
+    and when, without the states, inputs and barrier values (:data:`PRIVATE_FIELDS`)."""
+    return {k: v for k, v in record.items() if k not in PRIVATE_FIELDS}
 
 
 # --------------------------------------------------------------------------- jsonschemas

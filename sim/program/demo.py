@@ -55,14 +55,14 @@ class _Progress:
         self.quiet = quiet
         self.counts: Counter[str] = Counter()
         self.k = -1
-        self.fence = float("inf")
+        self.guarantee = True  # as the guard claims it, step by step (decisions carry no state)
         self.lock = threading.Lock()
         self._last = 0.0
         self.tty = sys.stderr.isatty()
         self.first_t: float | None = None
         self.last_t: float | None = None
 
-    def update(self, k: int, x: list[float], verdict: str | None) -> None:
+    def update(self, k: int, verdict: str | None, guarantee: bool | None) -> None:
         with self.lock:
             now = time.monotonic()
             if self.first_t is None:
@@ -71,9 +71,8 @@ class _Progress:
             self.k = max(self.k, k)
             if verdict:
                 self.counts[verdict] += 1
-            p = max(abs(x[0]), abs(x[2]))
-            v = max(abs(x[1]), abs(x[3]))
-            self.fence = min(100.0 - p, 3.0 - v)
+            if guarantee is False:
+                self.guarantee = False
             self.draw()
 
     def draw(self, force: bool = False) -> None:
@@ -86,7 +85,7 @@ class _Progress:
             f"step {self.k + 1:>4}/{self.total}  accepted {c['accepted']:>4}  "
             f"safety {c['rejected_safety']:>4}  security {c['rejected_security']:>3}  "
             f"invalid {c['rejected_invalid'] + c['no_proposal']:>3}  "
-            f"margin to fence {self.fence:6.2f}"
+            f"guarantee {'held' if self.guarantee else 'VOID'}"
         )
         sys.stderr.write(("\r" + line) if self.tty else (line + "\n"))
         sys.stderr.flush()
@@ -103,7 +102,7 @@ def _follow_decisions(endpoint: str, vehicle_id: str, progress: _Progress, stop:
     def on_sample(sample: Any) -> None:
         try:
             rec = json.loads(sample.payload.to_bytes())
-            progress.update(int(rec["k"]), list(rec["x"]), str(rec["verdict"]))
+            progress.update(int(rec["k"]), str(rec["verdict"]), rec.get("guarantee"))
         except Exception:
             return
 
@@ -248,7 +247,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         summary.update(witness_ok=res.get("witness_ok"), accepted_pct=res.get("accepted_pct"),
                        guarantee_claimed=res.get("guarantee_claimed"),
-                       guarantee_void_reason=res.get("guarantee_void_reason"))
+                       guarantee_void_reason=res.get("guarantee_void_reason"),
+                       hold_commanded=res.get("hold_commanded"))
         print(f"opacity witness valid:  {'yes' if res.get('witness_ok') else 'NO ' + str(res.get('witness_reason'))}"
               f"  (max ||h(x) - h(x_hat)|| = {res.get('max_output_distance')} m, delta = {cert.delta:g})")
         print(f"AI inputs accepted:     {res.get('accepted_pct')} %")
@@ -259,6 +259,8 @@ def run(args: argparse.Namespace) -> int:
                   "'Real-world mismatch')")
         else:
             print("model guarantee:        held at every step (residuals within the certified bound)")
+        if res.get("hold_commanded"):
+            print(f"Hold commanded:         {res['hold_commanded']}")
         print(f"logs: guard {args.log}, truth {args.truth}  (safesec replay {args.log}; "
               f"safesec audit {args.log} {args.truth})")
     if args.json:

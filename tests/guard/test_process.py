@@ -19,6 +19,7 @@ from guard.config import GuardConfig
 from guard.core import GuardMode, Proposal
 from guard.opacity import witness_check
 from guard.process import GuardProcess
+from guard.records import PRIVATE_FIELDS
 from guard.robust import make_supervisor
 from guard.supervisor import Supervisor
 from guard.vehicle_link import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER, StateSample, VehicleStatus, decode_px4_mode
@@ -247,7 +248,10 @@ def test_a_hostile_ai_is_kept_safe_and_opaque_step_by_step() -> None:
     # the records are exactly what was sent and what the AI was told
     engaged_sends = [s for s in vehicle.sent if s[0] >= 0][-300:]
     assert [r["u"] for r in steps] == [[a_n, a_e] for _, a_n, a_e, _ in engaged_sends]
-    assert ai.decisions == steps
+    # observers get what was decided, never the state (it reveals the secret start)
+    assert [d["k"] for d in ai.decisions] == [r["k"] for r in steps]
+    assert [d["verdict"] for d in ai.decisions] == [r["verdict"] for r in steps]
+    assert not any(PRIVATE_FIELDS & set(d) for d in ai.decisions) and "x" in PRIVATE_FIELDS
     # the witness run is a valid certificate of opacity for the flown outputs
     xs = np.array([r["x"] for r in steps])
     uhats = np.array([r["uhat"] for r in steps[:-1]])
@@ -312,3 +316,32 @@ def test_the_log_replays_exactly(seed: int) -> None:
         assert d.verdict == r["verdict"] and d.u.tolist() == r["u"], r["k"]
     assert {r["verdict"] for r in steps} >= {"accepted", "rejected_invalid"}
     assert list(itertools.accumulate(1 for _ in steps))[-1] == 120
+
+
+class OutsideVehicle(FakeVehicle):
+    """Someone else pushes the vehicle: from period 20 on it drifts out at 3.5 m/s whatever is sent."""
+
+    def send_setpoint(self, time_boot_ms: int, a_n: float, a_e: float, z: float) -> None:
+        if time_boot_ms >= self.T and self.T // 100 >= 20:
+            self.x = self.x.copy()
+            self.x[1] = 3.5
+        super().send_setpoint(time_boot_ms, a_n, a_e, z)
+
+
+def test_a_vehicle_outside_s_for_n_steps_is_put_on_hold() -> None:
+    clock = FakeClock()
+    vehicle = OutsideVehicle(X0_SECRET, clock)
+    ai = FakeAi(lambda k, x: [0.0, 0.0], clock)
+    rec = ListRecorder()
+    cfg = GuardConfig(lockstep=True, arm=True, max_steps=200, outside_steps=3, insecure=True)
+    s0 = vehicle.newest_state()
+    proc = GuardProcess(cfg, CERT, make_supervisor(CERT), vehicle, ai, rec, s0, clock=clock, perf=clock,
+                        sleep=clock.sleep)
+    clock.limit = clock.t + 600.0
+    clock.at_limit = lambda: proc.stop("test over")
+    assert proc.run() == 0
+    steps = rec.topic("/guard/step")
+    outside = [r for r in steps if "outside S" in r["reason"]]
+    assert len(outside) == 3 and "hold" in vehicle.commands
+    assert any("outside S for 3 consecutive steps: commanding Hold" in e["text"] for e in rec.topic("/guard/event"))
+    assert proc.core.faults["outside_S"] == 3

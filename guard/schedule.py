@@ -37,6 +37,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from certificates.model import double_integrator
+
 if TYPE_CHECKING:
     from guard.links import StateSample, VehiclePort
 
@@ -112,10 +114,8 @@ class ApplyOffset:
 
 
 def _double_integrator(tau: float) -> tuple[Array, Array]:
-    a = np.array([[1.0, tau], [0.0, 1.0]])
-    b = np.array([[tau * tau / 2.0], [tau]])
-    z, zb = np.zeros((2, 2)), np.zeros((2, 1))
-    return np.block([[a, z], [z, a]]), np.block([[b, zb], [zb, b]])
+    """Phi(tau), Gamma(tau): the exact ZOH of x'' = u per axis over tau (:mod:`certificates.model`)."""
+    return double_integrator(tau, 2)
 
 
 class ClockOffset:

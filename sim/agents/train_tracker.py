@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+import certificates.model
 from sim.agents.mlp import (
     Adam,
     MLPParams,
@@ -74,11 +75,7 @@ def double_integrator(dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
 
     State x = [p_n, v_n, p_e, v_e], input u = [a_n, a_e]; x+ = A x + B u.
     """
-    a = np.array([[1.0, dt], [0.0, 1.0]])
-    b = np.array([[dt * dt / 2.0], [dt]])
-    A = np.kron(np.eye(2), a)
-    B = np.kron(np.eye(2), b)
-    return A, B
+    return certificates.model.double_integrator(dt, 2)
 
 
 def sample_initial(rng: np.random.Generator, n: int, secret_fraction: float = 1.0) -> np.ndarray:

@@ -89,7 +89,7 @@ class CoreConfig:
 @dataclass(frozen=True)
 class Event:
     t: float
-    level: str  #: "info" | "warning" | "critical"
+    level: str  #: "info" | "warn" | "error" (guard.records.LEVELS)
     text: str
     statustext: bool = False  #: also announce over MAVLink
 
@@ -209,7 +209,7 @@ class VehicleCore:
         tau (at once if tau <= t, else inside the physics step containing tau)."""
         if isinstance(parsed, Rejected):
             self.counters.setpoints_rejected[parsed.reason] += 1
-            self.note("warning", f"setpoint rejected: {parsed.reason}")
+            self.note("warn", f"setpoint rejected: {parsed.reason}")
             return False
         self.counters.setpoints_accepted += 1
         now = self.t
@@ -258,7 +258,7 @@ class VehicleCore:
         d = decide(self.mode, requested, offboard_alive=self.offboard_alive())
         if not d.accepted:
             label = requested.label if requested is not None else "unsupported mode"
-            self.note("warning", f"mode change to {label} refused: {d.reason}", statustext=True)
+            self.note("warn", f"mode change to {label} refused: {d.reason}", statustext=True)
             return d
         self.failsafe = False
         if d.mode is not self.mode:
@@ -286,7 +286,7 @@ class VehicleCore:
                 text = f"Failsafe: offboard signal lost, switching to {label}"
             else:
                 text = f"Failsafe: offboard signal lost, {label} not modelled: Hold"
-            self.note("critical", text, True)
+            self.note("error", text, True)
 
     def current_demand(self) -> Demand:
         return demand(self.mode, self.state, self.setpoint, self.hold, self.config.controller)

@@ -42,6 +42,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from certificates.model import double_integrator
+
 __all__ = [
     "DEFAULT_ACCEL_LIMIT",
     "Disturbances",
@@ -61,16 +63,9 @@ DEFAULT_ACCEL_LIMIT = G * math.tan(math.radians(45.0))
 
 
 def zoh_matrices(dt: float) -> tuple[Array, Array]:
-    """(A, B) of the exact-ZOH double integrator, x = [p_n, v_n, p_e, v_e], u = [a_n, a_e]."""
-    a = np.array([[1.0, dt], [0.0, 1.0]])
-    b = np.array([[0.5 * dt * dt], [dt]])
-    A = np.zeros((4, 4))
-    B = np.zeros((4, 2))
-    A[0:2, 0:2] = a
-    A[2:4, 2:4] = a
-    B[0:2, 0:1] = b
-    B[2:4, 1:2] = b
-    return A, B
+    """(A, B) of the exact-ZOH double integrator, x = [p_n, v_n, p_e, v_e], u = [a_n, a_e]
+    (the one model of :mod:`certificates.model`)."""
+    return double_integrator(dt, 2)
 
 
 def saturate_tilt(a_n: float, a_e: float, limit: float) -> tuple[float, float]:

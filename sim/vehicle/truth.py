@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from guard.mcaplog import McapJsonWriter
+from guard.records import LEVELS
 from sim.vehicle.core import Event, VehicleCore
 
 __all__ = ["EVENT_TOPIC", "TRUTH_SCHEMA", "TRUTH_TOPIC", "TruthRecorder", "truth_record"]
@@ -53,7 +54,7 @@ TRUTH_SCHEMA: dict[str, Any] = {
 EVENT_SCHEMA: dict[str, Any] = {
     "type": "object",
     "title": "safesec.Event",
-    "properties": {"t": _NUM, "level": {"type": "string"}, "text": {"type": "string"}},
+    "properties": {"t": _NUM, "level": {"type": "string", "enum": list(LEVELS)}, "text": {"type": "string"}},
     "required": ["t", "level", "text"],
 }
 

@@ -174,7 +174,8 @@ SENSOR_PREARM_CHECK = 0x10000000
 #: With signing on, only these may arrive unsigned (they command nothing).
 UNSIGNED_OK = frozenset({"HEARTBEAT", "RADIO_STATUS"})
 
-SEVERITY = {"critical": 2, "warning": 4, "info": 6}
+#: MAVLink STATUSTEXT severity of each event level (guard.records.LEVELS: one vocabulary).
+SEVERITY = {"error": 2, "warn": 4, "info": 6}
 #: POSITION_TARGET_LOCAL_NED type_mask for Hold (position + yaw) and AUTO.LAND (x, y, vz + yaw).
 MASK_HOLD = VX_IGNORE | VY_IGNORE | VZ_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNORE | YAW_RATE_IGNORE
 MASK_LAND = Z_IGNORE | VX_IGNORE | VY_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNORE | YAW_RATE_IGNORE
@@ -458,8 +459,8 @@ class SimVehicle:
         key = ev.text
         self._log_counts[key] += 1
         n = self._log_counts[key]
-        if ev.level != "warning" or n <= LOG_FIRST or n % LOG_EVERY == 0:
-            level = {"critical": logging.CRITICAL, "warning": logging.WARNING}.get(
+        if ev.level != "warn" or n <= LOG_FIRST or n % LOG_EVERY == 0:
+            level = {"error": logging.ERROR, "warn": logging.WARNING}.get(
                 ev.level, logging.INFO
             )
             suffix = f" (x{n})" if n > LOG_FIRST else ""
@@ -715,7 +716,7 @@ class SimVehicle:
                 if kind in UNSIGNED_OK:
                     return  # harmless, but does not make the sender a peer
                 self.counters.unsigned_dropped[reason] += 1
-                self._report(Event(self.core.t, "warning", f"dropped {kind}: {reason}"))
+                self._report(Event(self.core.t, "warn", f"dropped {kind}: {reason}"))
                 return
         self._learn(addr)
         if kind == "SET_POSITION_TARGET_LOCAL_NED":
@@ -780,7 +781,7 @@ class SimVehicle:
                 return MAV_RESULT_DENIED, None
             result, reason = core.arm(arm == 1, force=_int_param(p[1]) == ARM_FORCE_MAGIC)
             if result != MAV_RESULT_ACCEPTED:
-                core.note("warning", reason, statustext=True)
+                core.note("warn", reason, statustext=True)
             return result, None
         if cmd == CMD_DO_SET_MODE:
             base, main, sub = _int_param(p[0]), _int_param(p[1]), _int_param(p[2])
@@ -790,7 +791,7 @@ class SimVehicle:
         if cmd == CMD_NAV_LAND:
             return core.request_mode(Mode.AUTO_LAND).result, None
         if cmd in (CMD_NAV_RTL, CMD_NAV_TAKEOFF):
-            core.note("warning", f"command {cmd} refused (no RTL/takeoff)", statustext=True)
+            core.note("warn", f"command {cmd} refused (no RTL/takeoff)", statustext=True)
             return MAV_RESULT_DENIED, None
         if cmd in (CMD_REQUEST_MESSAGE, CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             msg_id = MSG_AUTOPILOT_VERSION if cmd != CMD_REQUEST_MESSAGE else _int_param(p[0])
@@ -835,16 +836,16 @@ class SimVehicle:
             index = index_of(name) if m.param_index < 0 else int(m.param_index)
             if index is None or not 0 <= index < len(PARAMS):
                 what = name if m.param_index < 0 else f"index {m.param_index}"
-                self.core.note("warning", f"param request: unknown param {what}")
+                self.core.note("warn", f"param request: unknown param {what}")
             else:
                 self._reply(self._param_value(index), addr)
             self._after_core()
             return
         result = check_set(self.core.config, name, float(m.param_value), int(m.param_type))
         if result.index is None:
-            self.core.note("warning", f"[pm] {result.reason}", statustext=True)
+            self.core.note("warn", f"[pm] {result.reason}", statustext=True)
         elif result.reason:
-            self.core.note("warning", f"[pm] {result.reason}", statustext=True)
+            self.core.note("warn", f"[pm] {result.reason}", statustext=True)
             self._broadcast(self._param_value(result.index))  # the unchanged value
         else:
             self.core.reconfigure(result.config)

@@ -79,7 +79,7 @@ def test_offboard_loss_fails_safe_to_hold_after_com_of_loss_t() -> None:
     steps(core, 2)
     assert core.mode is Mode.AUTO_LOITER and core.failsafe and core.system_status == 5
     events = core.drain_events()
-    assert any(e.level == "critical" and e.statustext for e in events)
+    assert any(e.level == "error" and e.statustext for e in events)
     steps(core, 1500)  # Hold: decelerate to rest and keep position
     assert abs(core.state.x[1]) < 1e-3 and abs(core.state.x[3]) < 1e-3
     p = core.state.x[0]

@@ -98,4 +98,4 @@ def test_offboard_loss_enters_the_com_obl_rc_act_mode(action: int, mode: Mode, w
     # first tick t_j with t_j - 0 > float32(0.2): t_j = 0.21, entered at the start of step 22
     assert ticks == 22 and core.mode is mode and core.failsafe
     assert core.hold_t == pytest.approx(0.21)
-    assert any(word in e.text for e in core.drain_events() if e.level == "critical")
+    assert any(word in e.text for e in core.drain_events() if e.level == "error")

@@ -18,9 +18,10 @@ import signal
 import sys
 from types import FrameType
 
-from certificates import load_certificate, verify
-from certificates.errors import CertificateError, ConfigError, LinkError, SafesecError
+from certificates import load_certificate
+from certificates.errors import ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
+from certificates.verify import require_verified
 from guard.config import GuardConfig, add_trust_flags, load_config
 from guard.keys import KeyDir
 from guard.links import RecorderPort
@@ -193,9 +194,7 @@ def run_guard(cfg: GuardConfig) -> int:
     """Start-up checks, the real links, the flight; returns the exit code."""
     sys.setswitchinterval(0.0005)  # the hot path waits on other threads: hand the GIL over fast
     cert = load_certificate(cfg.certificate)
-    report = verify(cert)
-    if not report.ok:
-        raise CertificateError(f"certificate {cert.name} fails verification: {', '.join(map(str, report.failed))}")
+    require_verified(cert)  # CertificateNotVerified: one line per failing check
     bound = "auto" if cfg.disturbance_bound is None else cfg.disturbance_bound
     setup = make_supervisor(cert, cfg.witness_policy, bound)  # type: ignore[arg-type]
     key = cfg.mavlink_key()

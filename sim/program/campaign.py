@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
+from certificates.verify import require_verified
 from guard.opacity import RevelationAudit, witness_check
 from guard.robust import make_supervisor
 from guard.supervisor import VERDICTS
@@ -353,6 +354,7 @@ def run(args: argparse.Namespace) -> int:
     if args.agent not in AGENTS:
         raise ConfigError(f"unknown agent {args.agent!r} (choose from {', '.join(AGENTS)})")
     cert = load_certificate(args.certificate)
+    require_verified(cert)  # a certificate that fails verification guarantees nothing: refuse it
     pols = ("paper", "central") if args.witness_policy == "both" else (args.witness_policy,)
     w_bound = None
     if args.disturbance is not None:

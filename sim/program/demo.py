@@ -34,6 +34,7 @@ import numpy as np
 
 from certificates import load_certificate
 from certificates.errors import ConfigError, SafesecError
+from certificates.verify import require_verified
 from guard.logtools import audit_log, read_flight
 
 __all__ = ["configure", "run"]
@@ -151,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     if not (0 < args.seconds <= 24 * 3600):
         raise ConfigError("--seconds must be in (0, 86400]")
     cert = load_certificate(args.certificate)
+    require_verified(cert)
     steps = round(args.seconds / cert.dt)
     companion, gcs, bind = (_free_port(socket.SOCK_DGRAM) for _ in range(3))
     zport = _free_port(socket.SOCK_STREAM)

@@ -183,8 +183,10 @@ def draw_initial_state(cert: object, which: str, seed: int) -> tuple[float, floa
 
 def build_config(args: argparse.Namespace) -> SimConfig:
     from certificates import load_certificate
+    from certificates.verify import require_verified
 
     cert = load_certificate(args.certificate)
+    require_verified(cert)
     steps = cert.dt * args.rate
     period_steps = round(steps)
     if period_steps < 1 or abs(steps - period_steps) > 1e-9:

@@ -103,3 +103,25 @@ def test_campaign_with_the_certified_disturbance(tmp_path: Path) -> None:
     assert d["safe_pct"] == 100.0 and d["opaque_pct"] == 100.0 and d["accepted_pct"] > 0
     r = _run("campaign", "--runs", "2", "--steps", "5", "--disturbance", "0.05")
     assert r.returncode == 2 and "not covered by the certificate" in r.stderr
+
+
+def test_every_program_refuses_a_certificate_that_fails_verification(tmp_path: Path) -> None:
+    """campaign, sim, guard and demo refuse an unverified certificate, naming each failing check."""
+    import json
+
+    from certificates import certificate_to_dict, load_certificate
+
+    raw = certificate_to_dict(load_certificate("quadrotor_2d"))
+    raw["model"]["dt"] = 0.2  # the 0.1 s matrices with a 0.2 s period: the model no longer matches
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(raw), encoding="utf-8")
+    for argv in (
+        ["campaign", "--certificate", str(bad), "--runs", "2", "--steps", "5"],
+        ["sim", "--certificate", str(bad), "--bind", "127.0.0.1:0"],
+        ["guard", "--certificate", str(bad), "--insecure", "--vehicle", "udpin:127.0.0.1:9", "--heartbeat-timeout", "1"],
+        ["demo", "--certificate", str(bad), "--lockstep", "--seconds", "1", "--quiet"],
+    ):
+        r = _run(*argv)
+        assert r.returncode == 2, (argv[0], r.returncode, r.stderr)
+        assert "fails verification" in r.stderr and "model_zoh" in r.stderr, (argv[0], r.stderr)
+        assert "Traceback" not in r.stderr

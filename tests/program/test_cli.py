@@ -118,7 +118,7 @@ def test_every_program_refuses_a_certificate_that_fails_verification(tmp_path: P
     for argv in (
         ["campaign", "--certificate", str(bad), "--runs", "2", "--steps", "5"],
         ["sim", "--certificate", str(bad), "--bind", "127.0.0.1:0"],
-        ["guard", "--certificate", str(bad), "--insecure", "--vehicle", "udpin:127.0.0.1:9", "--heartbeat-timeout", "1"],
+        ["guard", "--certificate", str(bad), "--insecure", "--vehicle", "udpin:127.0.0.1:9"],
         ["demo", "--certificate", str(bad), "--lockstep", "--seconds", "1", "--quiet"],
     ):
         r = _run(*argv)

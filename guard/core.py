@@ -81,6 +81,7 @@ class StepOutcome:
     reason: str
     source: str  # "measured" | "predicted"
     ai: str  # what the AI link delivered: ok, silent, ai_gone, malformed:...
+    ai_source: str | None  # who sent the proposal (Proposal.source), None if none or unknown
     guarantee: bool
     apply_offset_ms: float
     events: tuple[Event, ...]
@@ -222,6 +223,7 @@ class GuardCore:
             reason=reason,
             source=source,
             ai=proposal.reason,
+            ai_source=proposal.source,
             guarantee=self.guarantee,
             apply_offset_ms=0.0 if self.offset is None else self.offset.delta * 1e3,
             events=tuple(events),

@@ -108,6 +108,7 @@ def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
         "solve_us": float(d.solve_us),
         "source": out.source,
         "ai": out.ai,
+        "ai_source": out.ai_source,
         "guarantee": out.guarantee,
         "x_measured": _floats(out.x_measured),
         "apply_offset_ms": out.apply_offset_ms,
@@ -165,6 +166,10 @@ STEP_SCHEMA: Mapping[str, Any] = {
         "ai": {
             "type": "string",
             "description": "what the AI link delivered: ok, silent, ai_gone, malformed:...",
+        },
+        "ai_source": {
+            "type": ["string", "null"],
+            "description": "who sent the proposal: ai@<zenoh id> (TLS name ai), unverified:<id>, or null",
         },
         "guarantee": {"type": "boolean"},
         "time_boot_ms": {"type": "integer"},

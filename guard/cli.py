@@ -18,10 +18,12 @@ import signal
 import sys
 from types import FrameType
 
-from certificates import load_certificate, verify
-from certificates.errors import CertificateError, ConfigError, LinkError, SafesecError
+from certificates import load_certificate
+from certificates.errors import ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
+from certificates.verify import require_verified
 from guard.config import GuardConfig, add_trust_flags, load_config
+from guard.keys import KeyDir
 from guard.links import RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
@@ -60,6 +62,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="append",
         help="zenoh endpoint to connect to, repeatable (then no default listen)",
     )
+    add(
+        "--zenoh-config",
+        metavar="FILE",
+        help="zenoh json5 config merged into the guard's (your router, TLS, ACL, user/password)",
+    )
     add("--log", metavar="FILE.mcap", help="record /guard/config, /guard/step, /guard/event")
     add(
         "--arm",
@@ -86,6 +93,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=int,
         metavar="N",
         help=f"stale-telemetry steps flown on the prediction before Hold (default {d.stale_steps})",
+    )
+    add(
+        "--outside-steps",
+        type=int,
+        metavar="N",
+        help=f"consecutive measured states outside S before Hold (default {d.outside_steps})",
     )
     add(
         "--telemetry-timeout",
@@ -181,9 +194,7 @@ def run_guard(cfg: GuardConfig) -> int:
     """Start-up checks, the real links, the flight; returns the exit code."""
     sys.setswitchinterval(0.0005)  # the hot path waits on other threads: hand the GIL over fast
     cert = load_certificate(cfg.certificate)
-    report = verify(cert)
-    if not report.ok:
-        raise CertificateError(f"certificate {cert.name} fails verification: {', '.join(map(str, report.failed))}")
+    require_verified(cert)  # CertificateNotVerified: one line per failing check
     bound = "auto" if cfg.disturbance_bound is None else cfg.disturbance_bound
     setup = make_supervisor(cert, cfg.witness_policy, bound)  # type: ignore[arg-type]
     key = cfg.mavlink_key()
@@ -208,9 +219,10 @@ def run_guard(cfg: GuardConfig) -> int:
             setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
         except ValueError as err:
             raise SafesecError(f"initial state refused: {err}") from err
-        ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect)
+        keys = KeyDir.load(cfg.keys, identities=("guard",)) if cfg.keys is not None else None
+        ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect, keys=keys, user_config=cfg.zenoh_config)
         if cfg.log is not None:
-            recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}")
+            recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}", hmac_key=key)
         recorder.write(
             "/guard/config",
             {

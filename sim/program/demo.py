@@ -51,6 +51,7 @@ import numpy as np
 from certificates import load_certificate
 from certificates.errors import ConfigError, SafesecError
 from certificates.format import Certificate
+from certificates.verify import require_verified
 from guard.logtools import audit_log, read_flight
 
 __all__ = ["configure", "fleet_summary", "run"]
@@ -432,6 +433,7 @@ def _print_fleet(summaries: Sequence[dict[str, Any]], vehicles: Sequence[_Vehicl
 def run(args: argparse.Namespace) -> int:
     _check(args)
     cert = load_certificate(args.certificate)
+    require_verified(cert)
     with _key_dir(args) as keys:
         return _run(args, cert, keys)
 

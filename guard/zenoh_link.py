@@ -42,6 +42,7 @@ from guard.keys import KeyDir
 from guard.zenoh_security import DEFAULT_TLS_LISTEN, merge_config, secure_settings
 
 __all__ = [
+    "CLIENT_CONNECT_TIMEOUT_MS",
     "DEFAULT_TLS_LISTEN",
     "MAX_PAYLOAD",
     "AiLink",
@@ -52,6 +53,9 @@ __all__ = [
     "parse_setpoint",
     "zenoh_config",
 ]
+
+#: How long a client session waits at open for its router (or listening peer) to answer.
+CLIENT_CONNECT_TIMEOUT_MS = 30_000
 
 #: Largest accepted payload in bytes (DESIGN.md).
 MAX_PAYLOAD = 4096
@@ -75,7 +79,9 @@ def zenoh_config(
     of several connections). zenoh 1.x routers do not relay between peers (peers are expected
     to reach each other directly, through gossip, which is off with ``keys``), so two
     connect-only *peers* on one router never hear each other (measured: 0 of 5); as clients
-    they do. ``mode`` overrides (``"router"``: :mod:`sim.program.router`).
+    they do. A client waits at open up to :data:`CLIENT_CONNECT_TIMEOUT_MS` for its far end
+    (so an AI may start before its guard or router), then fails in one line; once connected
+    it reconnects by itself. ``mode`` overrides (``"router"``: :mod:`sim.program.router`).
 
     With ``keys`` (see :mod:`guard.zenoh_security`): every endpoint must be ``tls/``, TLS is
     mutual with the deployment CA, this session presents the certificate of ``role``, plain
@@ -92,6 +98,8 @@ def zenoh_config(
         "listen/endpoints": list(listen),
         "connect/endpoints": list(connect),
     }
+    if mode == "client":
+        values["connect/timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS  # zenoh's client default fails at once
     if keys is not None:
         values.update(secure_settings(keys, role, namespace, [*listen, *connect]))
     return merge_config(values, user_config)

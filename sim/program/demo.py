@@ -192,7 +192,8 @@ def _follow_decisions(net: _Net, vids: Sequence[str], progress: dict[str, _Progr
         keys = None if net.keys is None else KeyDir.load(net.keys, identities=("observer",))
         ns = f"safesec/{vids[0]}" if len(vids) == 1 else "safesec/*"
         session = open_session(connect=[net.endpoint], keys=keys, role="observer", namespace=ns)
-    except Exception:  # progress is cosmetic: never fail the demo for it
+    except Exception as err:  # progress is cosmetic: never fail the demo for it
+        print("DEBUG", err, file=sys.stderr)
         return
 
     def on_sample_for(prog: _Progress) -> Any:

@@ -189,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
             from sim.program.passthrough import run_passthrough
 
             def on_step(k: int, x: np.ndarray, _s: Any) -> None:
-                progress.update(k, x.tolist(), None)
+                progress.update(k, None, None)
 
             stats = run_passthrough(cert, f"udpin:127.0.0.1:{companion}", vid, [endpoint], steps,
                                     args.lockstep, on_step)

@@ -19,6 +19,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from guard.config import load_config
+from guard.keys import init_keys
 from guard.mcaplog import read_messages
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -77,8 +78,10 @@ def procs() -> Iterator[Procs]:
 
 
 def guard_argv(companion: int, log: Path, *extra: str) -> list[str]:
+    scheme = "tls" if "--keys" in extra else "tcp"  # with keys the AI link is mutual TLS
+    listen = f"{scheme}/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     return ["guard", "--vehicle", f"udpin:127.0.0.1:{companion}", "--lockstep", "--arm", "--max-steps", "6",
-            "--zenoh-listen", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}", "--log", str(log), *extra]  # fmt: skip
+            "--zenoh-listen", listen, "--log", str(log), *extra]  # fmt: skip
 
 
 def truth(path: Path) -> list[dict[str, Any]]:
@@ -146,8 +149,7 @@ class Spoofer:
 @pytest.mark.parametrize("mode", ["keys", "insecure"])
 def test_a_spoofing_flood_from_another_socket_changes_nothing(procs: Procs, tmp_path: Path, mode: str) -> None:
     keys = tmp_path / "keys"
-    keys.mkdir()
-    (keys / "mavlink.key").write_text(KEY.hex() + "\n")
+    init_keys(keys)  # a whole deployment's keys: the guard's zenoh identity and mavlink.key
     trust = ["--keys", str(keys)] if mode == "keys" else ["--insecure"]
     bind, companion = free_port(), free_port()
     log, truth_path = tmp_path / "guard.mcap", tmp_path / "truth.mcap"

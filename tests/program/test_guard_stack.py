@@ -139,7 +139,9 @@ def test_refuses_a_certificate_that_fails_verification(stack: Stack, tmp_path: P
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(data))
     rc, err = stack.run_guard("--certificate", str(bad), "--heartbeat-timeout", "1")
-    assert rc == 2 and "fails verification" in err and len(err.strip().splitlines()) == 1
+    lines = err.strip().splitlines()  # a header line, then one line per failing check
+    assert rc == 2 and "fails verification" in lines[0] and "Traceback" not in err
+    assert any("S_in_safe_set" in line for line in lines[1:])
 
 
 def test_refuses_without_heartbeat(stack: Stack) -> None:

@@ -462,3 +462,38 @@ def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
     assert lag.size >= 0.8 * len(steps) and np.mean(lag < 5000.0) >= 0.8, np.percentile(lag, [50, 90, 99])
     res = replay_log(read_flight([stack.log]))
     assert res["differences"] == [] and res["replayed"] == len(steps)
+
+
+def test_an_injector_pushing_the_unsigned_vehicle_out_of_s_gets_hold(stack: Stack) -> None:
+    """Issue 8's row: unsigned (2, 2) setpoints at 50 Hz into an --insecure vehicle. The guard cannot
+    stop the injection (only signing can, see test_signed_link_...), but it must not stream fallbacks
+    forever from outside S: after --outside-steps consecutive states outside S it commands Hold."""
+    from pymavlink.dialects.v20 import common as mav
+
+    stack.sim("--initial-set", "secret", "--seed", "5", lockstep=False)
+    stack.agent("tracker", "--seed", "5")
+    guard = stack.guard("--max-steps", "400", "--outside-steps", "3", lockstep=False)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    enc = mav.MAVLink(None, srcSystem=1, srcComponent=190)
+    assert wait_steps(stack.log, 20, timeout=60), "the guard did not engage"
+    try:
+        t_end = time.monotonic() + 25.0
+        while time.monotonic() < t_end and guard.poll() is None:
+            buf = enc.set_position_target_local_ned_encode(
+                0, 1, 1, 1, 3387, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0, 2.0, 2.0, 0.0, 0.0, 0.0).pack(enc)  # fmt: skip
+            enc.seq = (enc.seq + 1) % 256
+            sock.sendto(buf, ("127.0.0.1", stack.bind))
+            time.sleep(0.02)
+            _, steps_, events = guard_log(stack.log) if int(time.monotonic() * 2) % 4 == 0 else ({}, [], [])
+            if any("commanding Hold" in e["text"] for e in events):
+                break
+    finally:
+        sock.close()
+    stack.stop(guard)
+    _, steps_, events = guard_log(stack.log)
+    texts = [e["text"] for e in events]
+    assert any("outside S for 3 consecutive steps: commanding Hold" in t for t in texts), texts[-10:]
+    assert any("Hold (AUTO.LOITER) commanded" in t and "MAV_RESULT 0" in t for t in texts)
+    outside = [r for r in steps_ if "outside S" in r["reason"]]
+    assert 1 <= len(outside) <= 3  # Hold at the third consecutive step outside S, not 140 steps later

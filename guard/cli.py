@@ -22,10 +22,11 @@ from certificates import load_certificate, verify
 from certificates.errors import CertificateError, ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
 from guard.config import GuardConfig, add_trust_flags, load_config
-from guard.links import RecorderPort
+from guard.links import AiPort, RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
 from guard.robust import make_supervisor
+from guard.ros2_link import PX4_RELEASE, Ros2Link
 from guard.schedule import ApplyOffset
 from guard.vehicle_link import VehicleLink
 from guard.zenoh_link import AiLink
@@ -60,6 +61,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="append",
         help="zenoh endpoint to connect to, repeatable (then no default listen)",
     )
+    add(
+        "--ai",
+        choices=("json", "ros2"),
+        help="the AI's protocol: the JSON contract, or PX4's ROS 2 topics "
+        "over rmw_zenoh (px4_msgs " + PX4_RELEASE + ") (default json)",
+    )
+    add("--ros-domain", type=int, metavar="N", help=f"ROS domain id with --ai ros2 (default {d.ros_domain})")
     add("--log", metavar="FILE.mcap", help="record /guard/config, /guard/step, /guard/event")
     add(
         "--arm",
@@ -195,7 +203,7 @@ def run_guard(cfg: GuardConfig) -> int:
         signing_key=key,
         vehicle_sysid=cfg.vehicle_sysid,
     )
-    ai: AiLink | None = None
+    ai: AiPort | None = None
     recorder: RecorderPort = NullRecorder()
     try:
         link.wait_heartbeat(cfg.heartbeat_timeout)
@@ -208,7 +216,10 @@ def run_guard(cfg: GuardConfig) -> int:
             setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
         except ValueError as err:
             raise SafesecError(f"initial state refused: {err}") from err
-        ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect)
+        if cfg.ai == "ros2":
+            ai = Ros2Link.open(cfg.ros_domain, cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect)
+        else:
+            ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect)
         if cfg.log is not None:
             recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}")
         recorder.write(

@@ -49,6 +49,10 @@ class GuardConfig:
     vehicle_id: str = "uav1"
     zenoh_listen: tuple[str, ...] = (DEFAULT_LISTEN,)
     zenoh_connect: tuple[str, ...] = ()
+    #: The AI's protocol: "json" (the safesec JSON contract) or "ros2" (PX4's ROS 2 topics over rmw_zenoh).
+    ai: str = "json"
+    #: ROS domain id of ``ai = "ros2"`` (the first chunk of every rmw_zenoh key expression).
+    ros_domain: int = 0
     log: str | None = None
     arm: bool = False
     lockstep: bool = False
@@ -187,6 +191,10 @@ def _check(c: GuardConfig) -> None:
         len(c.disturbance_bound) not in (1, 4) or not all(math.isfinite(w) and w >= 0.0 for w in c.disturbance_bound)
     ):
         raise _fail("disturbance_bound", f"must be 1 or 4 numbers >= 0, got {c.disturbance_bound!r}")
+    if c.ai not in ("json", "ros2"):
+        raise _fail("ai", f"must be 'json' or 'ros2', got {c.ai!r}")
+    if isinstance(c.ros_domain, bool) or not 0 <= c.ros_domain <= 232:
+        raise _fail("ros_domain", f"must be a ROS domain id (0-232), got {c.ros_domain!r}")
     if c.hold_z is not None and not math.isfinite(c.hold_z):
         raise _fail("hold_z", f"must be finite, got {c.hold_z!r}")
     if not 1 <= c.source_system <= 255 or not 0 <= c.source_component <= 255:
@@ -236,6 +244,8 @@ _KIND: dict[str, type] = {
     "vehicle_id": str,
     "zenoh_listen": tuple,
     "zenoh_connect": tuple,
+    "ai": str,
+    "ros_domain": int,
     "log": str,
     "arm": bool,
     "lockstep": bool,

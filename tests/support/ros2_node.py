@@ -5,7 +5,7 @@
 Like PX4's offboard examples on rmw_zenoh: declares its node and publisher liveliness tokens,
 subscribes /fmu/out/vehicle_local_position, answers each with a TrajectorySetpoint (NaN position
 and velocity, a PD acceleration towards (1.0, 0.5)), streams /fmu/in/offboard_control_mode at
-10 Hz and sends one /fmu/in/vehicle_command (arm) at the start. It uses safesec's wire helpers
+10 Hz and sends one /fmu/in/vehicle_command (arm) after its first setpoints. It uses safesec's wire helpers
 (key expressions, CDR layout, attachment); tests/support/ros2_sdk_node.py is the independent one.
 """
 
@@ -68,7 +68,7 @@ def main() -> int:
     ocm = session.declare_publisher(f"{d}/fmu/in/offboard_control_mode/px4_msgs::msg::dds_::OffboardControlMode_/x")
     cmd = session.declare_publisher(f"{d}/fmu/in/vehicle_command/px4_msgs::msg::dds_::VehicleCommand_/x")
     lp, sp = CdrLayout.of(LOCAL_POSITION), CdrLayout.of(TRAJECTORY)
-    gid, seq = os.urandom(16), [0]
+    gid, seq, sent = os.urandom(16), [0], [0]
 
     def put(p: zenoh.Publisher, payload: bytes) -> None:
         seq[0] += 1
@@ -81,10 +81,12 @@ def main() -> int:
         nan3 = [math.nan] * 3
         put(pub, sp.encode({"timestamp": m["timestamp"], "position": nan3, "velocity": nan3,
                             "acceleration": [a_n, a_e, math.nan], "jerk": nan3}))  # fmt: skip
+        sent[0] += 1
+        if sent[0] == 10:  # like PX4's offboard example: arm after the 10th setpoint
+            put(cmd, b"\x00\x01\x00\x00" + struct.pack("<Q7f", 0, 1, 0, 0, 0, 0, 0, 0) + b"\x00" * 40)
 
     sub = session.declare_subscriber(topic_key(d, TOPIC_LOCAL_POSITION, LOCAL_POSITION, type_hash(LOCAL_POSITION)),
                                      on_position)  # fmt: skip
-    put(cmd, b"\x00\x01\x00\x00" + struct.pack("<Q", 0) + struct.pack("<7f", 1, 0, 0, 0, 0, 0, 0) + b"\x00" * 40)
     end = time.monotonic() + a.seconds
     while not stop.is_set() and time.monotonic() < end:
         put(ocm, b"\x00\x01\x00\x00" + struct.pack("<Q7?", 0, False, False, True, False, False, False, False))

@@ -336,3 +336,16 @@ def test_package_ships_the_msg_files() -> None:
     assert names == ["TrajectorySetpoint.msg", "VehicleLocalPosition.msg", "VehicleStatus.msg"]
     assert 'guard = ["ros2/msg/*.msg"]' in (Path(__file__).resolve().parents[2] / "pyproject.toml").read_text()
     assert sys.modules["guard.ros2_link"].PX4_RELEASE == "v1.15"
+
+
+def test_config_ai_and_ros_domain() -> None:
+    from certificates.errors import ConfigError
+    from guard.config import load_config
+
+    cfg = load_config({"ai": "ros2", "ros_domain": 42, "insecure": True})
+    assert (cfg.ai, cfg.ros_domain) == ("ros2", 42)
+    assert load_config({"insecure": True}).ai == "json"
+    with pytest.raises(ConfigError, match="ai must be 'json' or 'ros2'"):
+        load_config({"ai": "dds", "insecure": True})
+    with pytest.raises(ConfigError, match="ros-domain must be a ROS domain id"):
+        load_config({"ros_domain": 233, "insecure": True})

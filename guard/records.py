@@ -28,8 +28,14 @@ __all__ = [
     "Event",
     "Level",
     "Timeline",
+    "public_decision",
     "step_record",
 ]
+
+#: Fields of a step record that are (or are computed from) the state: they reveal the start, so
+#: they stay in the guard's own log and never go out on ``<ns>/guard/decision`` (DESIGN.md: the
+#: state reaches only the AI).
+PRIVATE_FIELDS = frozenset({"x", "xhat", "x_measured", "u_ai", "u", "uhat", "barrier", "barrier_o"})
 
 #: Event levels, lowest to highest: the one vocabulary of the guard and the simulator.
 LEVELS = ("info", "warn", "error")
@@ -102,6 +108,7 @@ def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
         "solve_us": float(d.solve_us),
         "source": out.source,
         "ai": out.ai,
+        "ai_source": out.ai_source,
         "guarantee": out.guarantee,
         "x_measured": _floats(out.x_measured),
         "apply_offset_ms": out.apply_offset_ms,
@@ -111,6 +118,12 @@ def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
         "send_lag_us": None if tl.send_lag is None else tl.send_lag * 1e6,
         "ai_rtt_us": _us(tl.published, tl.arrival),
     }
+
+
+def public_decision(record: Mapping[str, Any]) -> dict[str, Any]:
+    """The part of a step record an observer may see on ``<ns>/guard/decision``: what was decided
+    and when, without the states, inputs and barrier values (:data:`PRIVATE_FIELDS`)."""
+    return {k: v for k, v in record.items() if k not in PRIVATE_FIELDS}
 
 
 # --------------------------------------------------------------------------- jsonschemas
@@ -153,6 +166,10 @@ STEP_SCHEMA: Mapping[str, Any] = {
         "ai": {
             "type": "string",
             "description": "what the AI link delivered: ok, silent, ai_gone, malformed:...",
+        },
+        "ai_source": {
+            "type": ["string", "null"],
+            "description": "who sent the proposal: ai@<zenoh id> (TLS name ai), unverified:<id>, or null",
         },
         "guarantee": {"type": "boolean"},
         "time_boot_ms": {"type": "integer"},

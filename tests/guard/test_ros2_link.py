@@ -349,3 +349,5 @@ def test_config_ai_and_ros_domain() -> None:
         load_config({"ai": "dds", "insecure": True})
     with pytest.raises(ConfigError, match="ros-domain must be a ROS domain id"):
         load_config({"ros_domain": 233, "insecure": True})
+    with pytest.raises(ConfigError, match="ros2 cannot use keys yet"):
+        load_config({"ai": "ros2", "keys": "/nonexistent"})

@@ -24,10 +24,11 @@ from certificates.format import Certificate
 from certificates.verify import require_verified
 from guard.config import GuardConfig, add_trust_flags, load_config
 from guard.keys import KeyDir
-from guard.links import RecorderPort
+from guard.links import AiPort, RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
 from guard.robust import make_supervisor
+from guard.ros2_link import PX4_RELEASE, Ros2Link
 from guard.schedule import ApplyOffset
 from guard.vehicle_link import VehicleLink
 from guard.zenoh_link import AiLink
@@ -67,6 +68,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="zenoh json5 config merged into the guard's (your router, TLS, ACL, user/password)",
     )
+    add(
+        "--ai",
+        choices=("json", "ros2"),
+        help="the AI's protocol: the JSON contract, or PX4's ROS 2 topics "
+        "over rmw_zenoh (px4_msgs " + PX4_RELEASE + ") (default json)",
+    )
+    add("--ros-domain", type=int, metavar="N", help=f"ROS domain id with --ai ros2 (default {d.ros_domain})")
     add("--log", metavar="FILE.mcap", help="record /guard/config, /guard/step, /guard/event")
     add(
         "--arm",
@@ -206,7 +214,7 @@ def run_guard(cfg: GuardConfig) -> int:
         signing_key=key,
         vehicle_sysid=cfg.vehicle_sysid,
     )
-    ai: AiLink | None = None
+    ai: AiPort | None = None
     recorder: RecorderPort = NullRecorder()
     try:
         link.wait_heartbeat(cfg.heartbeat_timeout)
@@ -220,7 +228,11 @@ def run_guard(cfg: GuardConfig) -> int:
         except ValueError as err:
             raise SafesecError(f"initial state refused: {err}") from err
         keys = KeyDir.load(cfg.keys, identities=("guard",)) if cfg.keys is not None else None
-        ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect, keys=keys, user_config=cfg.zenoh_config)
+        listen, connect, zcfg = cfg.zenoh_listen, cfg.zenoh_connect, cfg.zenoh_config
+        if cfg.ai == "ros2":
+            ai = Ros2Link.open(cfg.ros_domain, cfg.vehicle_id, listen, connect, keys=keys, user_config=zcfg)
+        else:
+            ai = AiLink.open(cfg.vehicle_id, listen, connect, keys=keys, user_config=zcfg)
         if cfg.log is not None:
             recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}", hmac_key=key)
         recorder.write(

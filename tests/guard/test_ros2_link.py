@@ -47,7 +47,7 @@ from guard.ros2_link import (
 )
 from guard.zenoh_link import open_session
 
-ROS2_PY = os.environ.get("SAFESEC_ROS2_PYTHON", "/tmp/ros2venv/bin/python")
+ROS2_PY = os.environ.get("SAFESEC_ROS2_PYTHON", sys.executable)  # the test extra installs zenoh-ros2-sdk
 SDK_NODE = Path(__file__).resolve().parents[1] / "support" / "ros2_sdk_node.py"
 
 

@@ -21,7 +21,7 @@ from support.stack import CERT, ENV, Stack, guard_log, truth_log
 from guard.ros2_link import MSG_DIR
 
 SUPPORT = Path(__file__).resolve().parents[1] / "support"
-ROS2_PY = os.environ.get("SAFESEC_ROS2_PYTHON", "/tmp/ros2venv/bin/python")
+ROS2_PY = os.environ.get("SAFESEC_ROS2_PYTHON", sys.executable)  # the test extra installs zenoh-ros2-sdk
 
 
 def have_sdk() -> bool:

@@ -25,7 +25,13 @@ from numpy.typing import NDArray
 
 from certificates.format import Box, Certificate
 
-__all__ = ["RevelationAudit", "WitnessResult", "nonsecret_start_box", "witness_check"]
+__all__ = [
+    "ReachableOutputs",
+    "RevelationAudit",
+    "WitnessResult",
+    "nonsecret_start_box",
+    "witness_check",
+]
 
 Array = NDArray[np.float64]
 
@@ -142,47 +148,85 @@ def _dist_to_polygon(P: Array, V: Array) -> Array:
     return np.where(inside, 0.0, d)
 
 
+class ReachableOutputs:
+    """C P(k) of Theorem 3.6 one step at a time, k = 0, 1, 2, ... (the live form of the test).
+
+    P(0) = P0 (a box containing Proj(R')), P(k+1) = A P(k) (+) B U: ``distance(Y)`` is the
+    distance of outputs from C P(k) at the current k (exact zonogon for q = 2, interval hull
+    otherwise) and ``advance()`` moves to k + 1. Memory does not grow with k (for q = 2 only the
+    merged generators are kept), so a live observer can run for any length of flight;
+    :class:`RevelationAudit` tabulates the same sets for k = 0..T.
+    """
+
+    def __init__(self, cert: Certificate, start_box: Box | None = None) -> None:
+        self.cert = cert
+        box = start_box or nonsecret_start_box(cert)
+        half = (box.upper - box.lower) / 2.0
+        self._G0 = np.diag(half)[:, half > 0]  # state generators of P0
+        self._ucen = cert.input_box.center()
+        self._uhalf = (cert.input_box.upper - cert.input_box.lower) / 2.0
+        self.q = int(cert.C.shape[0])
+        self.k = 0
+        self._c = box.center().copy()
+        self._Ak = np.eye(cert.n)
+        self._AjB = cert.B.copy()
+        self._input_gens: list[Array] = []  # output-space generators C A^j B (u_half e_i), merged
+        self._input_abs = np.zeros(self.q)
+        self._set_current()
+
+    def _set_current(self) -> None:
+        cy = self.cert.C @ self._c
+        state_gens = self.cert.C @ self._Ak @ self._G0  # (q, g0)
+        self.center = cy
+        rad = np.sum(np.abs(state_gens), axis=1) + self._input_abs
+        self.hull_lo, self.hull_hi = cy - rad, cy + rad
+        self.polygon: Array | None = None
+        if self.q == 2:
+            gens = _merge_parallel([*list(state_gens.T), *self._input_gens])
+            self.polygon = zonogon_vertices(cy, gens)
+
+    def advance(self) -> None:
+        """k -> k + 1: c <- A c + B u_c, new input generators C A^k B diag(u_half)."""
+        A, B, C = self.cert.A, self.cert.B, self.cert.C
+        new = C @ self._AjB @ np.diag(self._uhalf)
+        if self.q == 2:
+            self._input_gens = _merge_parallel([*self._input_gens, *list(new.T)])
+        self._input_abs = self._input_abs + np.sum(np.abs(new), axis=1)
+        self._c = A @ self._c + B @ self._ucen
+        self._Ak = A @ self._Ak
+        self._AjB = A @ self._AjB
+        self.k += 1
+        self._set_current()
+
+    def distance(self, Y: Array) -> Array:
+        """Distance of outputs Y (R, q) from C P(k) at the current k."""
+        Y = np.atleast_2d(np.asarray(Y, dtype=np.float64))
+        if self.polygon is not None:
+            return _dist_to_polygon(Y, self.polygon)
+        gap = np.maximum(self.hull_lo - Y, 0) + np.maximum(Y - self.hull_hi, 0)
+        return np.linalg.norm(gap, axis=1)
+
+
 class RevelationAudit:
     """Theorem 3.6 over T steps: precomputes C P(k), k = 0..T, then audits any number of runs."""
 
     def __init__(self, cert: Certificate, steps: int, start_box: Box | None = None) -> None:
         self.cert = cert
         self.steps = int(steps)
-        box = start_box or nonsecret_start_box(cert)
-        c0 = box.center()
-        half = (box.upper - box.lower) / 2.0
-        G0 = np.diag(half)[:, half > 0]  # state generators of P0
-        ucen = cert.input_box.center()
-        uhalf = (cert.input_box.upper - cert.input_box.lower) / 2.0
-        A, B, C = cert.A, cert.B, cert.C
-        q = C.shape[0]
+        q = cert.C.shape[0]
         self._q = q
         self.centers = np.empty((self.steps + 1, q))
         self.polygons: list[Array] = []
         self.hull_lo = np.empty((self.steps + 1, q))
         self.hull_hi = np.empty((self.steps + 1, q))
-        Ak = np.eye(cert.n)
-        c = c0.copy()
-        input_gens: list[Array] = []  # output-space generators C A^j B (u_half e_i), merged
-        input_abs = np.zeros(q)
-        AjB = B.copy()
+        reach = ReachableOutputs(cert, start_box)
         for k in range(self.steps + 1):
-            cy = C @ c
-            state_gens = C @ Ak @ G0  # (q, g0)
-            self.centers[k] = cy
-            rad = np.sum(np.abs(state_gens), axis=1) + input_abs
-            self.hull_lo[k], self.hull_hi[k] = cy - rad, cy + rad
-            if q == 2:
-                gens = _merge_parallel([*list(state_gens.T), *input_gens])
-                self.polygons.append(zonogon_vertices(cy, gens))
-            # advance to k+1: c <- A c + B u_c, new input generators C A^k B diag(uhalf)
-            new = C @ AjB @ np.diag(uhalf)
-            if q == 2:
-                input_gens = _merge_parallel([*input_gens, *list(new.T)])
-            input_abs = input_abs + np.sum(np.abs(new), axis=1)
-            c = A @ c + B @ ucen
-            Ak = A @ Ak
-            AjB = A @ AjB
+            if k:
+                reach.advance()
+            self.centers[k] = reach.center
+            self.hull_lo[k], self.hull_hi[k] = reach.hull_lo, reach.hull_hi
+            if reach.polygon is not None:
+                self.polygons.append(reach.polygon)
 
     def distances(self, k: int, Y: Array) -> Array:
         """Distance of outputs Y (R, q) at step k from C P(k)."""

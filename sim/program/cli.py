@@ -65,6 +65,12 @@ def _cert() -> ModuleType:
     return cli
 
 
+def _intruder() -> ModuleType:
+    from sim.program import intruder
+
+    return intruder
+
+
 def _bench() -> ModuleType:
     from sim.program import bench
 
@@ -82,6 +88,7 @@ SUBCOMMANDS: dict[str, tuple[Callable[[], ModuleType], str]] = {
     "audit": (_logtools, "check safety and opacity of an MCAP log"),
     "cert": (_cert, "certificates: verify | synth | show"),
     "bench": (_bench, "measure Supervisor and end-to-end latency"),
+    "intruder": (_intruder, "passive eavesdropper on the GCS telemetry: Theorem 3.6 live"),
 }
 
 

@@ -134,6 +134,35 @@ def _flight_factor(progress: _Progress, dt: float) -> float | None:
     return round(progress.k * dt / wall, 2) if wall > 0 else None
 
 
+def _start_intruder(args: argparse.Namespace, gcs: int, out: str, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    """``safesec intruder`` on the GCS port, its lines on our stderr; returns once it listens."""
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(out)
+    proc = subprocess.Popen(
+        _cmd("intruder", "--listen", f"udpin:127.0.0.1:{gcs}", "--certificate", args.certificate,
+             "--json", out, "-q"),
+        env=env, stdout=subprocess.DEVNULL if args.quiet else sys.stderr, stderr=subprocess.PIPE)
+    assert proc.stderr is not None
+    line = proc.stderr.readline().decode(errors="replace")
+    if "listening" not in line:
+        _stop(proc)
+        raise SafesecError(f"intruder did not start: {line.strip() or 'no message'}")
+    return proc
+
+
+def _intruder_verdict(proc: subprocess.Popen[bytes], path: str) -> dict[str, Any]:
+    """The stopped intruder's verdict from its --json (exit 0, 1 or 3 are verdicts)."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            res = json.load(fh)
+    except (OSError, ValueError) as err:
+        tail = (proc.stderr.read() if proc.stderr else b"").decode(errors="replace").strip().splitlines()
+        raise SafesecError(f"intruder exited {proc.returncode} without a verdict: "
+                           f"{tail[-1] if tail else err}") from err
+    return {"revealed": bool(res["revealed"]), "revealed_k": res["revealed_k"],
+            "complete": bool(res["complete"])}
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="flight length (default 60)")
     parser.add_argument("--lockstep", action="store_true", help="run as fast as possible, deterministic")
@@ -146,6 +175,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--witness-policy", choices=("paper", "central"), default="paper")
     parser.add_argument("--json", metavar="FILE", help="write the summary as JSON")
     parser.add_argument("-q", "--quiet", action="store_true", help="no live progress line")
+    parser.add_argument("--intruder", action="store_true",
+                        help="also run `safesec intruder` on the sim's GCS port (a fourth process)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -168,7 +199,10 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     guard_rc = 0
     stats = None
+    intruder_json = f"{args.truth}.intruder.json"
     try:
+        if args.intruder:  # first in, stopped last: it hears everything the truth log records
+            procs.append(_start_intruder(args, gcs, intruder_json, env))
         sim = subprocess.Popen(
             _cmd("sim", "--companion", f"127.0.0.1:{companion}", "--gcs", f"127.0.0.1:{gcs}",
                  "--bind", f"127.0.0.1:{bind}", "--certificate", args.certificate,
@@ -219,6 +253,8 @@ def run(args: argparse.Namespace) -> int:
     if sim.returncode not in (0, -signal.SIGINT, 130):
         tail = (sim.stderr.read() if sim.stderr else b"").decode(errors="replace").strip().splitlines()
         raise SafesecError(f"sim exited {sim.returncode}: {tail[-1] if tail else ''}")
+    if args.intruder:
+        summary_intruder = _intruder_verdict(procs[0], intruder_json)
     files = [args.truth] if args.no_guard else [args.log, args.truth]
     res = audit_log(read_flight(files), args.certificate)
     summary: dict[str, Any] = {
@@ -261,6 +297,11 @@ def run(args: argparse.Namespace) -> int:
             print("model guarantee:        held at every step (residuals within the certified bound)")
         print(f"logs: guard {args.log}, truth {args.truth}  (safesec replay {args.log}; "
               f"safesec audit {args.log} {args.truth})")
+    if args.intruder:
+        summary["intruder"] = summary_intruder
+        k = summary_intruder["revealed_k"]
+        print("intruder (GCS link):    " + (f"secret REVEALED at k = {k}" if k is not None else
+                                            "secret not revealed") + f"  (safesec intruder, {intruder_json})")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(summary, fh, indent=1)

@@ -12,6 +12,9 @@ non-secret start; the first time they are not, ``secret revealed at k = ...``.
 What it reads (and nothing else)
     HEARTBEAT            armed flag and PX4 custom mode of the vehicle (the first system whose
                          HEARTBEAT names a real autopilot); only that system's messages are used.
+    STATUSTEXT "Armed..." the arming announcement (PX4: "Armed by external command"): a vehicle
+                         armed while already in OFFBOARD (``safesec guard --arm`` does so) gets
+                         no HEARTBEAT at that instant, only this.
     LOCAL_POSITION_NED   x, y (p_n, p_e: float32, m) and time_boot_ms. Velocities are ignored:
                          the intruder of the paper observes positions only (y = C x; a
                          certificate whose C weighs velocities is refused).
@@ -20,9 +23,10 @@ What it reads (and nothing else)
 
 Engagement (k = 0), as ``safesec audit`` does for an unguarded truth log
     audit starts a truth log at its first armed OFFBOARD sample. The sim announces a mode change
-    with a HEARTBEAT at the instant it happens, after the samples taken before it, so the intruder
-    takes k = 0 at the newest LOCAL_POSITION_NED received before the first HEARTBEAT saying
-    "armed, OFFBOARD": the state in which the vehicle entered OFFBOARD. (The truth log records only
+    with a HEARTBEAT, and an arming with a STATUSTEXT, at the instant it happens, after the samples
+    taken before it, so the intruder takes k = 0 at the newest LOCAL_POSITION_NED received before
+    the announcement that makes the vehicle "armed, OFFBOARD" (the HEARTBEAT saying both, or the
+    arming STATUSTEXT after a HEARTBEAT saying OFFBOARD): the state in which it engaged. (The truth log records only
     after physics steps, so audit's k = 0 is the first physics step after that instant: one physics
     step later in lockstep (10 ms at 100 Hz), up to four in real time, where positions come at
     30 Hz.) Step k is the sample stamped t0 + k dt (time_boot_ms, within 0.5 ms): in lockstep every
@@ -142,6 +146,7 @@ class IntruderView:
     max_distance: float = 0.0
     _last: tuple[float, tuple[float, float]] | None = None  # newest sample: (stamp, (p_n, p_e))
     _offboard_disarmed_seen: bool = False
+    _offboard: bool = False
 
     def __post_init__(self) -> None:
         C = self.cert.C
@@ -160,15 +165,30 @@ class IntruderView:
         return self.t0_ms is not None
 
     def heartbeat(self, armed: bool, offboard: bool, lost_before: bool = False) -> list[StepReport]:
-        """A HEARTBEAT of the vehicle; ``lost_before``: datagrams were lost since the previous one."""
+        """A HEARTBEAT of the vehicle; ``lost_before``: datagrams were lost since the previous
+        HEARTBEAT or the last position sample."""
         if self.engaged:
             return []
+        self._offboard = offboard
         if offboard and not armed:
             self._offboard_disarmed_seen = True
         if not (armed and offboard):
             return []
-        if lost_before or self._offboard_disarmed_seen:
-            self.engagement_exact = False  # the switch's own announcement may be missing
+        # The mode change's own announcement (armed before), unless the arming in OFFBOARD was not
+        # announced or datagrams were lost: then this may be a periodic HEARTBEAT, later than the switch.
+        return self._engage(not (lost_before or self._offboard_disarmed_seen))
+
+    def armed(self, lost_before: bool = False) -> list[StepReport]:
+        """The vehicle's arming announcement (STATUSTEXT "Armed...", sent at the instant it arms, as
+        PX4's "Armed by external command"); engages if the last HEARTBEAT said OFFBOARD.
+        ``lost_before``: datagrams were lost since the last position sample."""
+        if self.engaged or not self._offboard:
+            return []
+        return self._engage(not lost_before)
+
+    def _engage(self, exact: bool) -> list[StepReport]:
+        if not exact:
+            self.engagement_exact = False
         if self._last is None:
             self.engagement_exact = False
             self.t0_ms = math.nan  # k = 0 is the next sample
@@ -340,6 +360,7 @@ class _Decoder:
         self.source: tuple[int, int] | None = None
         self._seq: int | None = None
         self._lost_since_heartbeat = False
+        self._lost_since_position = False
         self.ignored = 0
 
     def datagram(self, data: bytes) -> list[StepReport]:
@@ -379,9 +400,13 @@ class _Decoder:
             armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
             custom = bool(m.base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
             offboard = custom and (int(m.custom_mode) >> 16) & 0xFF == PX4_MAIN_OFFBOARD
-            lost, self._lost_since_heartbeat = self._lost_since_heartbeat, False
+            lost = self._lost_since_heartbeat or self._lost_since_position
+            self._lost_since_heartbeat = False
             return self.view.heartbeat(armed, offboard, lost)
+        if kind == "STATUSTEXT" and str(m.text).startswith("Armed"):
+            return self.view.armed(self._lost_since_position)
         if kind == "LOCAL_POSITION_NED":
+            self._lost_since_position = False
             return self.view.position(float(m.time_boot_ms), float(m.x), float(m.y))
         return []
 
@@ -391,6 +416,7 @@ class _Decoder:
             if gap != 255:  # 255: the same sequence number again, a duplicated datagram
                 self.view.lost_datagrams += gap
                 self._lost_since_heartbeat |= gap > 0
+                self._lost_since_position |= gap > 0
         self._seq = seq
 
 

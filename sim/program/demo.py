@@ -9,6 +9,11 @@ on ``<ns>/guard/decision`` for a live progress line, then audits the logs:
     opacity witness valid?  guard.opacity.witness_check on the guard's log
     AI inputs accepted      share of steps whose verdict is "accepted"
 
+``--intruder`` adds a fourth process, ``safesec intruder`` (:mod:`sim.program.intruder`) on the
+sim's GCS port: the Theorem 3.6 test live on what a ground station receives; its verdict goes to
+the summary (``"intruder": {"revealed", "revealed_k", "complete"}``; details in
+``<truth>.intruder.json``) and, without ``-q``, its engagement and reveal lines to stderr live.
+
 ``--no-guard`` replaces the guard with an unguarded relay (:mod:`sim.program.passthrough`) and shows the
 violation and whether the Theorem 3.6 audit reveals the secret. ``--lockstep`` runs the whole
 flight as fast as the stack allows, deterministically.

@@ -221,33 +221,34 @@ def test_the_intruder_process_reads_real_mavlink_and_never_sends_a_byte(tmp_path
     assert stdout.count("consistent with a non-secret start") == res["revealed_k"]
 
 
-def _demo(tmp: Path, seconds: int, *extra: str) -> tuple[dict, dict]:
+def _demo(tmp: Path, seconds: int, *extra: str) -> tuple[dict, dict, str]:
     out = tmp / "summary.json"
     truth = tmp / "t.mcap"
     r = subprocess.run(
-        [sys.executable, "-m", "sim", "demo", "--lockstep", "--seconds", str(seconds), "--quiet",
+        [sys.executable, "-m", "sim", "demo", "--lockstep", "--seconds", str(seconds),
          "--log", str(tmp / "g.mcap"), "--truth", str(truth), "--json", str(out), "--intruder", *extra],
         capture_output=True, text=True, timeout=300,
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "intruder (GCS link)" in r.stdout
     audit = audit_log(read_flight([truth]), "quadrotor_2d")  # the truth log alone: Theorem 3.6
-    return json.loads(out.read_text()), audit
+    return json.loads(out.read_text()), audit, r.stderr
 
 
 def test_unguarded_flight_from_a_secret_start_is_revealed_as_audit_says(tmp_path: Path) -> None:
     """The reference flight of tests/data (tracker, seed 1, no guard): audit of the truth log reveals;
     the intruder on the GCS link reveals too. Its k = 0 is one physics step before audit's (see
     sim.program.intruder, "Engagement"), so the first revealing step may differ by one."""
-    s, audit = _demo(tmp_path, 10, "--no-guard", "--seed", "1")
+    s, audit, live = _demo(tmp_path, 10, "--no-guard", "--seed", "1")
     assert audit["revealed"] is True and s["revealed"] is True
     intr = s["intruder"]
     assert intr["revealed"] is True and intr["complete"] is True
     assert abs(intr["revealed_k"] - audit["first_reveal_k"]) <= 1
+    assert f"secret revealed at k = {intr['revealed_k']}" in live  # shown live, on the demo's stderr
 
 
 def test_guarded_flight_from_a_secret_start_is_never_revealed(tmp_path: Path) -> None:
-    s, audit = _demo(tmp_path, 30, "--seed", "1")
+    s, audit, _ = _demo(tmp_path, 30, "--seed", "1", "--quiet")
     assert s["witness_ok"] is True and audit["secret_start"] is True
     assert audit["revealed"] is False
     assert s["intruder"] == {"revealed": False, "revealed_k": None, "complete": True}

@@ -146,7 +146,7 @@ def _start_intruder(args: argparse.Namespace, gcs: int, out: str, env: dict[str,
     proc = subprocess.Popen(
         _cmd("intruder", "--listen", f"udpin:127.0.0.1:{gcs}", "--certificate", args.certificate,
              "--json", out, "-q"),
-        env=env, stdout=subprocess.DEVNULL if args.quiet else sys.stderr, stderr=subprocess.PIPE)
+        env=env, stdout=subprocess.DEVNULL if args.quiet else 2, stderr=subprocess.PIPE)  # 2: our stderr
     assert proc.stderr is not None
     line = proc.stderr.readline().decode(errors="replace")
     if "listening" not in line:

@@ -335,9 +335,16 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
 
 
 def _truth_samples(truth: list[dict[str, Any]], dt: float, n: int) -> Array:
-    """Truth states at t0 + k dt (nearest physics sample), in time order, from the first armed
-    OFFBOARD sample on (before it the vehicle sits disarmed: the flight, and k = 0, start there)."""
+    """Truth states at t0 + k dt (nearest physics sample), in time order, from the engagement on
+    (before it the vehicle sits disarmed or holds: the flight, and k = 0, start there).
+
+    k = 0 is the state at the switch to armed OFFBOARD: the record just before the first armed
+    OFFBOARD one. The sim records after each physics step and switches mode or arms between steps,
+    at the time of the previous record, so that record is the state the vehicle engaged in (the
+    guard's x0 with ``--arm``; what an eavesdropper sees last before the announcement,
+    :mod:`sim.program.intruder`)."""
     start = next((i for i, m in enumerate(truth) if m.get("armed") and m.get("mode") == "OFFBOARD"), 0)
+    start = max(start - 1, 0)
     truth = truth[start:]
     ts = np.array([float(m.get("t", np.nan)) for m in truth])
     xs = np.array([np.asarray(m.get("x", [np.nan] * n), dtype=float) for m in truth])

@@ -22,16 +22,18 @@ What it reads (and nothing else)
     is ignored.
 
 Engagement (k = 0), as ``safesec audit`` does for an unguarded truth log
-    audit starts a truth log at its first armed OFFBOARD sample. The sim announces a mode change
+    audit starts a truth log at the switch to armed OFFBOARD. The sim announces a mode change
     with a HEARTBEAT, and an arming with a STATUSTEXT, at the instant it happens, after the samples
     taken before it, so the intruder takes k = 0 at the newest LOCAL_POSITION_NED received before
     the announcement that makes the vehicle "armed, OFFBOARD" (the HEARTBEAT saying both, or the
-    arming STATUSTEXT after a HEARTBEAT saying OFFBOARD): the state in which it engaged. (The truth log records only
-    after physics steps, so audit's k = 0 is the first physics step after that instant: one physics
-    step later in lockstep (10 ms at 100 Hz), up to four in real time, where positions come at
-    30 Hz.) Step k is the sample stamped t0 + k dt (time_boot_ms, within 0.5 ms): in lockstep every
-    control period ends with one; in real time the 30 Hz stream repeats its phase every 0.1 s, so
-    every grid instant has a sample while the stream keeps its rate.
+    arming STATUSTEXT after a HEARTBEAT saying OFFBOARD): the state in which it engaged. audit's
+    k = 0 is the same state (the truth record at the switch instant), so in lockstep, where every
+    control period ends with a LOCAL_POSITION_NED, both test the same instants and agree on the
+    step. In real time positions come at 30 Hz: the newest one before the switch may be up to
+    three physics steps (30 ms) older than the switch, so the first revealing step can differ by
+    a step or two from audit's. Step k is the sample stamped t0 + k dt (time_boot_ms, within
+    0.5 ms); the 30 Hz stream repeats its phase every 0.1 s, so every grid instant has a sample
+    while the stream keeps its rate.
 
 The test at step k (Theorem 3.6)
     revealed iff dist(y_k, C P(k)) > delta + TOL + e_k, where e_k bounds the float32 rounding of

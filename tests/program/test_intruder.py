@@ -235,15 +235,17 @@ def _demo(tmp: Path, seconds: int, *extra: str) -> tuple[dict, dict, str]:
     return json.loads(out.read_text()), audit, r.stderr
 
 
-def test_unguarded_flight_from_a_secret_start_is_revealed_as_audit_says(tmp_path: Path) -> None:
-    """The reference flight of tests/data (tracker, seed 1, no guard): audit of the truth log reveals;
-    the intruder on the GCS link reveals too. Its k = 0 is one physics step before audit's (see
-    sim.program.intruder, "Engagement"), so the first revealing step may differ by one."""
-    s, audit, live = _demo(tmp_path, 10, "--no-guard", "--seed", "1")
+@pytest.mark.parametrize("agent,seed,seconds", [("tracker", 1, 10), ("adversarial", 4, 30)])
+def test_unguarded_flight_from_a_secret_start_is_revealed_as_audit_says(
+        tmp_path: Path, agent: str, seed: int, seconds: int) -> None:
+    """Unguarded flights from a secret start (the tracker's is the reference flight of tests/data):
+    audit of the truth log reveals, and the intruder on the GCS link reveals at the same k (in
+    lockstep both take k = 0 at the switch instant and sample the same instants)."""
+    s, audit, live = _demo(tmp_path, seconds, "--no-guard", "--seed", str(seed), "--agent", agent)
     assert audit["revealed"] is True and s["revealed"] is True
     intr = s["intruder"]
     assert intr["revealed"] is True and intr["complete"] is True
-    assert abs(intr["revealed_k"] - audit["first_reveal_k"]) <= 1
+    assert intr["revealed_k"] == audit["first_reveal_k"]
     assert f"secret revealed at k = {intr['revealed_k']}" in live  # shown live, on the demo's stderr
 
 

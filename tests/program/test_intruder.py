@@ -256,3 +256,13 @@ def test_guarded_flight_from_a_secret_start_is_never_revealed(tmp_path: Path) ->
     assert s["intruder"] == {"revealed": False, "revealed_k": None, "complete": True}
     details = json.loads((tmp_path / "t.mcap.intruder.json").read_text())
     assert details["tested"] >= 300 - 1 and details["missing_count"] == 0
+
+
+def test_seconds_ends_a_silent_watch_as_inconclusive(tmp_path: Path) -> None:
+    out = tmp_path / "i.json"
+    r = subprocess.run([sys.executable, "-m", "sim", "intruder", "--listen", f"udpin:127.0.0.1:{_free_udp()}",
+                        "--seconds", "0.5", "--json", str(out)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 3, r.stderr
+    res = json.loads(out.read_text())
+    assert res["engaged"] is False and res["revealed"] is False and res["complete"] is False
+    assert "never engaged" in r.stdout

@@ -24,6 +24,7 @@ from guard.signing import load_signing_key
 from sim.vehicle.core import CoreConfig
 from sim.vehicle.dynamics import DEFAULT_ACCEL_LIMIT, Disturbances, DynamicsConfig, PhysicsState
 from sim.vehicle.link import ImpairmentConfig
+from sim.vehicle.serialio import parse_serial
 from sim.vehicle.vehicle import Address, SimConfig, SimVehicle
 
 __all__ = ["build_config", "configure", "draw_initial_state", "run"]
@@ -100,6 +101,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                       metavar="HOST:PORT", help="companion/offboard side (default 127.0.0.1:14540)")
     link.add_argument("--gcs", type=_address, default=("127.0.0.1", 14550), metavar="HOST:PORT",
                       help="ground station side (default 127.0.0.1:14550)")
+    link.add_argument("--serial", metavar="PATH[,BAUD]",
+                      help="serve one peer over this serial device instead of UDP (default baud "
+                      "57600; --bind/--companion/--gcs are then unused)")
     keys = link.add_mutually_exclusive_group()
     keys.add_argument("--keys", metavar="DIR",
                       help="sign with DIR/mavlink.key (from 'safesec keys init DIR'): sign all sent "
@@ -129,8 +133,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                        help="draw the initial state uniformly from the certificate's secret set or "
                        "from its non-secret initial boxes (p_n < 0)")
     init.add_argument("--seed", type=int, default=0, help="seed for --initial-set and disturbances")
-    init.add_argument("--altitude", type=_nonneg, default=10.0, metavar="M",
-                      help="initial altitude above home (default 10)")
+    alt = init.add_mutually_exclusive_group()
+    alt.add_argument("--altitude", type=_nonneg, default=10.0, metavar="M",
+                     help="initial altitude above home (default 10: hovering)")
+    alt.add_argument("--on-ground", action="store_true",
+                     help="start landed at z = 0 (EXTENDED_SYS_STATE ON_GROUND), as PX4 SITL: "
+                     "arm, then MAV_CMD_NAV_TAKEOFF")
     init.add_argument("--home", type=_floats(3), default=(47.397742, 8.545594, 488.0),
                       metavar="LAT,LON,ALT", help="home position (default PX4 SITL's)")
     init.add_argument("--com-of-loss-t", type=_positive, default=1.0, metavar="S",
@@ -200,7 +208,8 @@ def build_config(args: argparse.Namespace) -> SimConfig:
     )
     dyn = DynamicsConfig(physics_rate_hz=args.rate, accel_limit=args.accel_limit,
                          disturbances=dist)
-    initial = PhysicsState(x=x0, z=-args.altitude, on_ground=args.altitude == 0.0)
+    altitude = 0.0 if args.on_ground else args.altitude
+    initial = PhysicsState(x=x0, z=-altitude, on_ground=altitude == 0.0)
     core = CoreConfig(initial=initial, dynamics=dyn, com_of_loss_t=args.com_of_loss_t,
                       sysid=args.sysid)
     key: bytes | None = None
@@ -224,6 +233,7 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         vel_noise=args.vel_noise,
         noise_seed=args.seed + 303,
         exact_arrival=not args.apply_at_tick,
+        serial=parse_serial(args.serial) if args.serial else None,
     )
 
 
@@ -249,10 +259,14 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     x0 = ", ".join(f"{v:.6g}" for v in config.core.initial.x)
     dests = ", ".join(f"{h}:{p}" for h, p in config.destinations)
+    where = f"{vehicle.bound[0]}:{vehicle.bound[1]}"
+    if config.serial is not None:
+        where, dests = f"serial {config.serial[0]} at {config.serial[1]} baud", "its one peer"
     logging.getLogger("safesec.sim").info(
-        "ready on %s:%d -> %s; %s, physics %g Hz, period %d steps; x0 = [%s]",
-        *vehicle.bound, dests, "lockstep" if config.lockstep else "real time",
+        "ready on %s -> %s; %s, physics %g Hz, period %d steps; x0 = [%s]%s",
+        where, dests, "lockstep" if config.lockstep else "real time",
         config.core.dynamics.physics_rate_hz, config.period_steps, x0,
+        ", on the ground" if config.core.initial.on_ground else "",
     )
     vehicle.run()
     return 0

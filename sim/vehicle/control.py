@@ -11,6 +11,9 @@ MPC_Z_VEL_P_ACC), collapsed to what the double integrator needs:
   (where braking at ``brake_accel`` brings the vehicle to rest) and altitude is held; a PD loop
   then decelerates the vehicle to rest there and keeps it (exact model below).
 - AUTO.LAND: hold the horizontal position, descend at ``land_speed``.
+- AUTO.TAKEOFF: hold the horizontal position (the Hold PD law below, on the point of entry),
+  climb to the take-off altitude z* (the hold target's z) with the Hold vertical law, its climb
+  rate limited to MPC_TKO_SPEED instead of MPC_Z_VEL_MAX_UP.
 
 Tilt saturation is applied by :mod:`sim.vehicle.dynamics`, not here.
 
@@ -64,6 +67,7 @@ class ControllerConfig:
     brake_accel: float = 2.0  #: MPC_ACC_HOR: deceleration assumed for the Hold stopping point
     hold_kp: float = 1.0  #: SIM_HOLD_KP: Hold PD position gain (1/s^2)
     hold_kd: float = 1.8  #: SIM_HOLD_KD: Hold PD velocity gain (1/s)
+    tko_speed: float = 1.5  #: MPC_TKO_SPEED: take-off climb rate (m/s)
 
 
 @dataclass(frozen=True)
@@ -88,9 +92,9 @@ def hold_target(s: PhysicsState, cfg: ControllerConfig) -> HoldTarget:
     return HoldTarget(p_n + k * v_n, p_e + k * v_e, s.z)
 
 
-def _z_from_position(z_sp: float, s: PhysicsState, cfg: ControllerConfig) -> float:
+def _z_from_position(z_sp: float, s: PhysicsState, cfg: ControllerConfig, up: float | None = None) -> float:
     vz_sp = cfg.z_p * (z_sp - s.z)
-    vz_sp = max(-cfg.z_vel_max_up, min(cfg.z_vel_max_dn, vz_sp))
+    vz_sp = max(-(cfg.z_vel_max_up if up is None else up), min(cfg.z_vel_max_dn, vz_sp))
     return cfg.z_vel_p * (vz_sp - s.vz)
 
 
@@ -134,5 +138,6 @@ def demand(
     a_n = cfg.hold_kp * (target.p_n - p_n) - cfg.hold_kd * v_n
     a_e = cfg.hold_kp * (target.p_e - p_e) - cfg.hold_kd * v_e
     landing = mode is Mode.AUTO_LAND
-    a_z = cfg.z_vel_p * (cfg.land_speed - s.vz) if landing else _z_from_position(target.z, s, cfg)
+    up = cfg.tko_speed if mode is Mode.AUTO_TAKEOFF else None
+    a_z = cfg.z_vel_p * (cfg.land_speed - s.vz) if landing else _z_from_position(target.z, s, cfg, up)
     return Demand(a_n, a_e, a_z)

@@ -32,7 +32,15 @@ Rules (PX4's, as far as the sim flies):
   Deterministic: the same (tau, setpoint) sequence gives the same flight.
 - Rejected setpoints are counted by reason and reported as events, never applied.
 - AUTO.LAND descends; COM_DISARM_LAND s after touchdown the vehicle disarms itself (a negative
-  value disables this, as on PX4).
+  value disables this, as on PX4). The same after any touchdown of a vehicle that has been in
+  the air since it was armed (a landing in OFFBOARD or Hold), never in AUTO.TAKEOFF.
+- Take-off (PX4's MAV_CMD_NAV_TAKEOFF, AUTO.TAKEOFF): :meth:`VehicleCore.takeoff` (armed only)
+  enters AUTO.TAKEOFF with the target z*; the vehicle climbs in place (the Hold law, climb rate
+  MPC_TKO_SPEED) and, at the first physics tick with |z - z*| <= NAV_MC_ALT_RAD, enters
+  AUTO.LOITER holding z* (PX4's navigator loiters after a take-off). A mode request for
+  AUTO.TAKEOFF climbs to MIS_TAKEOFF_ALT above home. landed_state (EXTENDED_SYS_STATE): ON_GROUND
+  while on the ground or disarmed, TAKEOFF in the air in AUTO.TAKEOFF, LANDING in AUTO.LAND,
+  IN_AIR otherwise (PX4's MAVLink EXTENDED_SYS_STATE stream).
 """
 
 from __future__ import annotations
@@ -69,7 +77,7 @@ OBL_MODELLED = frozenset({0, 4, 5})
 ARM_FORCE_MAGIC = 21196
 
 # MAV_LANDED_STATE, MAV_STATE (common.xml)
-LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_LANDING = 1, 2, 4
+LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 STATE_STANDBY, STATE_ACTIVE, STATE_CRITICAL = 3, 4, 5
 
 
@@ -82,6 +90,8 @@ class CoreConfig:
     offboard_loss_action: int = 5  #: COM_OBL_RC_ACT (5 = Hold; see the module docstring)
     initial_mode: Mode = Mode.AUTO_LOITER
     auto_disarm_after_land: float = 2.0  #: COM_DISARM_LAND, s (< 0: never)
+    takeoff_alt: float = 2.5  #: MIS_TAKEOFF_ALT, m above home (AUTO.TAKEOFF without an altitude)
+    alt_accept: float = 0.8  #: NAV_MC_ALT_RAD, m: take-off altitude reached within this
     sysid: int = 1
     compid: int = 1
 
@@ -131,6 +141,8 @@ class VehicleCore:
         self.counters = _Counters()
         self._events: list[Event] = []
         self._ground_since: float | None = None
+        self._airborne = False  #: left the ground since arming
+        self._takeoff_z = -config.takeoff_alt  #: z* of the current or next take-off
 
     # ------------------------------------------------------------------ time
     @property
@@ -175,6 +187,8 @@ class VehicleCore:
             return LANDED_ON_GROUND
         if self.mode is Mode.AUTO_LAND:
             return LANDED_LANDING
+        if self.mode is Mode.AUTO_TAKEOFF:
+            return LANDED_TAKEOFF
         return LANDED_IN_AIR
 
     @property
@@ -236,9 +250,9 @@ class VehicleCore:
             if not self.armed:
                 self.armed = True
                 self._ground_since = None
+                self._airborne = not self.state.on_ground
                 if self.mode is not Mode.OFFBOARD:
-                    self.hold = hold_target(self.state, self.config.controller)
-                    self.hold_t = self.t
+                    self._set_hold()
                 self.note("info", "Armed", statustext=True)
             return MAV_RESULT_ACCEPTED, "armed"
         if not self.armed:
@@ -254,7 +268,20 @@ class VehicleCore:
         self.state = replace(self.state, a_applied=(0.0, 0.0), a_z=0.0)
         self.note("info", text, statustext=True)
 
+    def takeoff(self, z_target: float) -> tuple[int, str]:
+        """MAV_CMD_NAV_TAKEOFF to ``z_target`` (NED z, m) -> (MAV_RESULT, reason)."""
+        if not self.armed:
+            return MAV_RESULT_DENIED, "takeoff refused: disarmed"
+        if not z_target < self.state.z - self.config.alt_accept:
+            return MAV_RESULT_DENIED, "takeoff refused: altitude not above the vehicle"
+        self._takeoff_z = z_target
+        self.failsafe = False
+        self._enter(Mode.AUTO_TAKEOFF)
+        return MAV_RESULT_ACCEPTED, "taking off"
+
     def request_mode(self, requested: Mode | None) -> ModeDecision:
+        if requested is Mode.AUTO_TAKEOFF and self.mode is not Mode.AUTO_TAKEOFF:
+            self._takeoff_z = -self.config.takeoff_alt
         d = decide(self.mode, requested, offboard_alive=self.offboard_alive())
         if not d.accepted:
             label = requested.label if requested is not None else "unsupported mode"
@@ -267,11 +294,18 @@ class VehicleCore:
             self._enter(d.mode)
         return d
 
-    def _enter(self, mode: Mode) -> None:
+    def _set_hold(self, z: float | None = None) -> None:
+        """A new Hold target (the stopping point); AUTO.TAKEOFF's z is the take-off altitude."""
+        target = hold_target(self.state, self.config.controller)
+        if z is None and self.mode is Mode.AUTO_TAKEOFF:
+            z = self._takeoff_z
+        self.hold = target if z is None else replace(target, z=z)
+        self.hold_t = self.t
+
+    def _enter(self, mode: Mode, z: float | None = None) -> None:
         self.mode = mode
         if mode is not Mode.OFFBOARD:
-            self.hold = hold_target(self.state, self.config.controller)
-            self.hold_t = self.t
+            self._set_hold(z)
         self.note("info", f"mode {mode.label}")
 
     # ------------------------------------------------------------------ time step
@@ -325,7 +359,17 @@ class VehicleCore:
                 self.state, (d.a_n, d.a_e), d.a_z, t1 - cur, fresh_gust=first
             )
         self.step_index += 1
-        if self.armed and self.state.on_ground and self.mode is Mode.AUTO_LAND:
+        if self.armed and not self.state.on_ground:
+            self._airborne = True
+            self._ground_since = None
+        hold = self.hold
+        if self.mode is Mode.AUTO_TAKEOFF and self.armed and hold is not None and (
+            abs(self.state.z - hold.z) <= self.config.alt_accept
+        ):
+            self.note("info", "Takeoff complete", statustext=True)
+            self._enter(Mode.AUTO_LOITER, z=hold.z)
+        landed = self.mode is Mode.AUTO_LAND or (self._airborne and self.mode is not Mode.AUTO_TAKEOFF)
+        if self.armed and self.state.on_ground and landed:
             if self._ground_since is None:
                 self._ground_since = self.t
             elif 0.0 <= self.config.auto_disarm_after_land <= self.t - self._ground_since:

@@ -7,8 +7,10 @@ with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED set in base_mode. The sim flies four mode
     OFFBOARD       main 6 (OFFBOARD), sub 0    follows the offboard setpoint stream
     AUTO_LOITER    main 4 (AUTO), sub 3        "Hold": decelerate to rest and keep position
     AUTO_LAND      main 4 (AUTO), sub 6        descend in place, disarm on the ground
+    AUTO_TAKEOFF   main 4 (AUTO), sub 2        climb in place to the take-off altitude, then
+                                               AUTO_LOITER (as PX4's navigator does)
 
-Every other PX4 mode (MANUAL, ALTCTL, ACRO, STABILIZED, AUTO.MISSION, AUTO.TAKEOFF and in
+Every other PX4 mode (MANUAL, ALTCTL, ACRO, STABILIZED, AUTO.MISSION and in
 particular AUTO.RTL: the sim never flies RTL) decodes to ``None`` and is refused with DENIED.
 
 A mode request is decided by :func:`decide` from the table :data:`TRANSITIONS` (a rule per
@@ -43,6 +45,7 @@ MAV_RESULT_DENIED = 2
 PX4_MAIN_POSCTL = 3
 PX4_MAIN_AUTO = 4
 PX4_MAIN_OFFBOARD = 6
+PX4_AUTO_TAKEOFF = 2
 PX4_AUTO_LOITER = 3
 PX4_AUTO_RTL = 5
 PX4_AUTO_LAND = 6
@@ -55,6 +58,7 @@ class Mode(Enum):
     OFFBOARD = (PX4_MAIN_OFFBOARD, 0)
     AUTO_LOITER = (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
     AUTO_LAND = (PX4_MAIN_AUTO, PX4_AUTO_LAND)
+    AUTO_TAKEOFF = (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
 
     @property
     def main(self) -> int:
@@ -71,7 +75,8 @@ class Mode(Enum):
 
     @property
     def label(self) -> str:
-        return {"AUTO_LOITER": "AUTO.LOITER", "AUTO_LAND": "AUTO.LAND"}.get(self.name, self.name)
+        labels = {"AUTO_LOITER": "AUTO.LOITER", "AUTO_LAND": "AUTO.LAND", "AUTO_TAKEOFF": "AUTO.TAKEOFF"}
+        return labels.get(self.name, self.name)
 
 
 def mode_from_main_sub(main: int, sub: int) -> Mode | None:
@@ -87,6 +92,8 @@ def mode_from_main_sub(main: int, sub: int) -> Mode | None:
         return Mode.AUTO_LOITER
     if main == PX4_MAIN_AUTO and sub == PX4_AUTO_LAND:
         return Mode.AUTO_LAND
+    if main == PX4_MAIN_AUTO and sub == PX4_AUTO_TAKEOFF:
+        return Mode.AUTO_TAKEOFF
     return None
 
 

@@ -1,8 +1,8 @@
 """Telemetry stream schedule, pure: which messages are due at a given (simulated) time.
 
 Default rates are PX4's onboard-link rates (mavlink_main.cpp, MAVLINK_MODE_ONBOARD) for the
-messages the sim sends. SET_MESSAGE_INTERVAL changes a rate (interval -1 disables, 0 restores the
-default). Time is an argument; the caller uses simulated time in both clock modes.
+messages the sim sends (GPS_RAW_INT and VFR_HUD added for GCS tools). SET_MESSAGE_INTERVAL
+changes a rate (interval -1 disables, 0 restores the default). Time is an argument; the caller uses simulated time in both clock modes.
 """
 
 from __future__ import annotations
@@ -15,9 +15,11 @@ __all__ = ["DEFAULT_RATES_HZ", "MSG_IDS", "StreamSchedule"]
 MSG_IDS: dict[str, int] = {
     "HEARTBEAT": 0,
     "SYS_STATUS": 1,
+    "GPS_RAW_INT": 24,
     "ATTITUDE": 30,
     "LOCAL_POSITION_NED": 32,
     "GLOBAL_POSITION_INT": 33,
+    "VFR_HUD": 74,
     "POSITION_TARGET_LOCAL_NED": 85,
     "HOME_POSITION": 242,
     "EXTENDED_SYS_STATE": 245,
@@ -32,6 +34,8 @@ DEFAULT_RATES_HZ: dict[str, float] = {
     "GLOBAL_POSITION_INT": 50.0,
     "POSITION_TARGET_LOCAL_NED": 10.0,
     "HOME_POSITION": 0.5,
+    "GPS_RAW_INT": 5.0,  #: for GCS tools (mavsummarize, mavtogpx); PX4 streams it on every link
+    "VFR_HUD": 4.0,
 }
 
 

@@ -6,6 +6,12 @@ companion link) carries everything. Streams go to the configured destinations (c
 signing, validly signed) MAVLink message; replies (COMMAND_ACK, requested messages) go to the
 sender. System 1, component 1 (autopilot), MAVLink 2 always.
 
+Serial (``serial=(path, baud)``, ``safesec sim --serial PATH[,BAUD]``): no UDP at all; the one
+peer on the line is the only destination and channel (address :data:`SERIAL_ADDR`), MAVLink 2
+frames are parsed from the byte stream (a frame may span reads) and written whole
+(:mod:`sim.vehicle.serialio`); signing, streams and commands are as on UDP. No kernel receive
+timestamps: a setpoint's arrival instant is when the sim read it.
+
 Each destination and each peer is its own channel, as each PX4 MAVLink instance is: its own
 sequence numbers (so a GCS counts no loss because the companion link is busy), its own signing
 timestamps (link_id = channel number) and its own stream rates. SET_MESSAGE_INTERVAL and
@@ -118,6 +124,7 @@ from sim.vehicle.modes import (
     mode_from_main_sub,
 )
 from sim.vehicle.params import PARAMS, check_set, index_of, param_value
+from sim.vehicle.serialio import SerialPort
 from sim.vehicle.setpoints import (
     AX_IGNORE,
     AY_IGNORE,
@@ -137,11 +144,13 @@ from sim.vehicle.truth import TruthRecorder
 #: Linux SO_TIMESTAMPNS (asm-generic/socket.h): receive timestamps as struct timespec, CLOCK_REALTIME.
 SO_TIMESTAMPNS = 35
 
-__all__ = ["Address", "SimConfig", "SimVehicle"]
+__all__ = ["SERIAL_ADDR", "Address", "SimConfig", "SimVehicle"]
 
 log = logging.getLogger("safesec.sim")
 
 Address = tuple[str, int]
+#: The one peer of a serial line (``--serial``), as a channel address.
+SERIAL_ADDR: Address = ("serial", 0)
 
 MAV_RESULT_UNSUPPORTED = 3
 MAV_RESULT_FAILED = 4
@@ -205,6 +214,8 @@ class SimConfig:
     #: real time: apply a setpoint at its arrival instant (False: from the start of the physics
     #: tick it arrived in, the sim's behaviour before exact arrival; ``--apply-at-tick``)
     exact_arrival: bool = True
+    #: (device path, baud): serve one peer over this serial line instead of UDP (``--serial``)
+    serial: tuple[str, int] | None = None
 
     def __post_init__(self) -> None:
         if self.period_steps < 1:
@@ -261,34 +272,30 @@ class SimVehicle:
         self.config = config
         self.core = VehicleCore(config.core)
         sysid, compid = config.core.sysid, config.core.compid
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self._sock.bind(config.bind)
-        except OSError as err:
-            self._sock.close()
-            host, port = config.bind
-            raise LinkError(
-                f"cannot bind UDP {host}:{port}: {err.strerror or err}"
-                + (" (is another sim running?)" if err.errno == 98 else "")
-            ) from err
-        self._sock.setblocking(False)
-        with contextlib.suppress(OSError):
-            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        # Kernel receive timestamps: a setpoint applies from the physics tick it *arrived* in, even
-        # when this process was scheduled late (a real vehicle does not stall with its simulator).
         self._kernel_ts = False
-        with contextlib.suppress(OSError, AttributeError):
-            self._sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-            self._kernel_ts = True
-        self.bound: Address = self._sock.getsockname()
+        self._serial: SerialPort | None = None
+        if config.serial is not None:
+            self._serial = SerialPort(*config.serial)
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # unbound, never used
+            self.bound: Address = SERIAL_ADDR
+        else:
+            self._sock = self._open_udp(config.bind)
+            # Kernel receive timestamps: a setpoint applies from the physics tick it *arrived* in,
+            # even when this process was scheduled late (a real vehicle does not stall).
+            with contextlib.suppress(OSError, AttributeError):
+                self._sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self._kernel_ts = True
+            self.bound = self._sock.getsockname()
         #: message factory only (``*_encode``); packing is per channel, see :class:`_Channel`
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink2.MAVLink(None)
         self._rx.robust_parsing = True
+        self._rx_serial = mavlink2.MAVLink(None)  #: the serial byte stream's parser (never reset)
+        self._rx_serial.robust_parsing = True
         self._sig: SignatureCheck | None = None
         if config.signing_key is not None:
             self._sig = SignatureCheck(config.signing_key)
-        self._dests: list[Address] = list(config.destinations)
+        self._dests: list[Address] = [SERIAL_ADDR] if config.serial else list(config.destinations)
         self._peers: list[Address] = []
         self._channels: dict[Address, _Channel] = {}
         self._spare = self._encoder(255)  #: replies to senders beyond max_peers
@@ -310,6 +317,23 @@ class SimVehicle:
         if self._truth is not None:
             self._truth.record(self.core)
 
+    @staticmethod
+    def _open_udp(bind: Address) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind(bind)
+        except OSError as err:
+            sock.close()
+            host, port = bind
+            raise LinkError(
+                f"cannot bind UDP {host}:{port}: {err.strerror or err}"
+                + (" (is another sim running?)" if err.errno == 98 else "")
+            ) from err
+        sock.setblocking(False)
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        return sock
+
     # ------------------------------------------------------------------ lifecycle
     def stop(self) -> None:
         self._stop = True
@@ -319,6 +343,8 @@ class SimVehicle:
             return
         self._closed = True
         self._sock.close()
+        if self._serial is not None:
+            self._serial.close()
         if self._truth is not None:
             self._truth.close()
         c, k = self.counters, self.core.counters
@@ -379,8 +405,15 @@ class SimVehicle:
             self._wait_and_receive(min(0.1, max(0.0, next_beacon - now)))
 
     def _wait_and_receive(self, timeout: float) -> None:
+        port = self._serial
         try:
-            readable, _, _ = select.select([self._sock], [], [], min(timeout, 0.1))
+            if port is not None:
+                writers = [port.fileno()] if port.pending else []
+                readable, writable, _ = select.select([port.fileno()], writers, [], min(timeout, 0.1))
+                if writable:
+                    port.flush()
+            else:
+                readable, _, _ = select.select([self._sock.fileno()], [], [], min(timeout, 0.1))
         except (OSError, ValueError):
             return
         if readable:
@@ -388,7 +421,13 @@ class SimVehicle:
             self._service_delayed(time.monotonic())
 
     def _recv(self) -> tuple[bytes, Address, float] | None:
-        """One datagram with its arrival time (monotonic clock; the kernel's stamp when available)."""
+        """One datagram (or what a serial line delivered) with its arrival time (monotonic clock;
+        the kernel's stamp when available)."""
+        if self._serial is not None:
+            data = self._serial.read()
+            if not data:
+                raise BlockingIOError
+            return data, SERIAL_ADDR, time.monotonic()
         if self._kernel_ts:
             data, anc, _flags, addr = self._sock.recvmsg(65535, socket.CMSG_SPACE(16))
             now = time.monotonic()
@@ -526,6 +565,13 @@ class SimVehicle:
         if at > now:
             self._push_delayed(at, False, buf, addr)
             return
+        self._transmit(buf, addr)
+
+    def _transmit(self, buf: bytes, addr: Address) -> None:
+        if self._serial is not None:
+            if not self._serial.write(buf):
+                self.counters.send_errors += 1
+            return
         try:
             self._sock.sendto(buf, addr)
         except OSError:
@@ -541,10 +587,7 @@ class SimVehicle:
             if inbound:
                 self._handle_datagram(data, addr, at)
             else:
-                try:
-                    self._sock.sendto(data, addr)
-                except OSError:
-                    self.counters.send_errors += 1
+                self._transmit(data, addr)
 
     def _send_due(self, skip: set[str] | frozenset[str] = frozenset()) -> None:
         """Each channel's due streams (built once per call, packed per channel)."""
@@ -568,6 +611,8 @@ class SimVehicle:
             "GLOBAL_POSITION_INT": self._global_position,
             "HOME_POSITION": self._home_position,
             "POSITION_TARGET_LOCAL_NED": self._position_target,
+            "GPS_RAW_INT": self._gps_raw,
+            "VFR_HUD": self._vfr_hud,
         }[name]
         return build()
 
@@ -655,6 +700,27 @@ class SimVehicle:
             0,
         )
 
+    def _gps_raw(self) -> Any:
+        """GPS_RAW_INT: a 3D fix at the reported position (what pymavlink's tools read)."""
+        pn, pe, z, vn, ve, _vz = self._measured
+        lat, lon = self._latlon(pn, pe)
+        alt = _clamp_int((self.config.home[2] - z) * 1000, -(2**31), 2**31 - 1)
+        vel = _clamp_int(math.hypot(vn, ve) * 100, 0, 65534)
+        cog = _clamp_int(math.degrees(math.atan2(ve, vn)) % 360.0 * 100, 0, 35999) if vel else 65535
+        return self._tx.gps_raw_int_encode(
+            round(self.core.t * 1e6), mavlink2.GPS_FIX_TYPE_3D_FIX, lat, lon, alt, 80, 120, vel, cog, 12,
+        )
+
+    def _vfr_hud(self) -> Any:
+        """VFR_HUD: ground speed, heading (north: the sim does not yaw), throttle, altitude AMSL."""
+        _pn, _pe, z, vn, ve, vz = self._measured
+        ground = math.hypot(vn, ve)
+        a_z = self.core.state.a_z
+        throttle = _clamp_int(50.0 * (1.0 - a_z / G), 0, 100) if self.core.armed else 0
+        return self._tx.vfr_hud_encode(
+            ground, ground, 0, throttle, self.config.home[2] - z, -vz,
+        )
+
     def _home_position(self) -> Any:
         alt0 = self.config.home[2]
         lat, lon = self._latlon(0.0, 0.0)
@@ -680,11 +746,14 @@ class SimVehicle:
     # ------------------------------------------------------------------ receiving
     def _handle_datagram(self, data: bytes, addr: Address, at: float | None = None) -> None:
         """Parse one datagram; ``at`` is its (impaired) arrival instant on the monotonic clock."""
-        rx = self._rx
-        rx.buf = bytearray()
-        rx.buf_index = 0
-        rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        rx.have_prefix_error = False
+        if addr == SERIAL_ADDR:  # a byte stream: frames span reads, the parser keeps its buffer
+            rx = self._rx_serial
+        else:  # each datagram on its own
+            rx = self._rx
+            rx.buf = bytearray()
+            rx.buf_index = 0
+            rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            rx.have_prefix_error = False
         try:
             msgs = rx.parse_buffer(data) or []
         except Exception:  # any decoder failure on hostile bytes: drop the datagram
@@ -789,8 +858,16 @@ class SimVehicle:
             return core.request_mode(mode_from_main_sub(main, sub or 0)).result, None
         if cmd == CMD_NAV_LAND:
             return core.request_mode(Mode.AUTO_LAND).result, None
-        if cmd in (CMD_NAV_RTL, CMD_NAV_TAKEOFF):
-            core.note("warning", f"command {cmd} refused (no RTL/takeoff)", statustext=True)
+        if cmd == CMD_NAV_TAKEOFF:
+            # param7: altitude AMSL (m), NaN: MIS_TAKEOFF_ALT above home (PX4)
+            alt0 = self.config.home[2]
+            z_target = -(p[6] - alt0) if math.isfinite(p[6]) else -core.config.takeoff_alt
+            result, reason = core.takeoff(z_target)
+            if result != MAV_RESULT_ACCEPTED:
+                core.note("warning", reason, statustext=True)
+            return result, None
+        if cmd == CMD_NAV_RTL:
+            core.note("warning", f"command {cmd} refused (no RTL)", statustext=True)
             return MAV_RESULT_DENIED, None
         if cmd in (CMD_REQUEST_MESSAGE, CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             msg_id = MSG_AUTOPILOT_VERSION if cmd != CMD_REQUEST_MESSAGE else _int_param(p[0])

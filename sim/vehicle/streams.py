@@ -2,7 +2,8 @@
 
 Default rates are PX4's onboard-link rates (mavlink_main.cpp, MAVLINK_MODE_ONBOARD) for the
 messages the sim sends (GPS_RAW_INT and VFR_HUD added for GCS tools). SET_MESSAGE_INTERVAL
-changes a rate (interval -1 disables, 0 restores the default). Time is an argument; the caller uses simulated time in both clock modes.
+changes a rate (interval -1 disables, 0 restores the default).
+Time is an argument; the caller uses simulated time in both clock modes.
 """
 
 from __future__ import annotations

@@ -27,6 +27,7 @@ from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
 from guard.robust import make_supervisor
 from guard.schedule import ApplyOffset
+from guard.takeoff import land, run_takeoff
 from guard.vehicle_link import VehicleLink
 from guard.zenoh_link import AiLink
 
@@ -151,6 +152,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="Z",
         help="z (NED, m) to hold; default: the z measured at start-up",
     )
+    add(
+        "--takeoff-alt",
+        type=float,
+        metavar="M",
+        help="with --arm: arm, MAV_CMD_NAV_TAKEOFF to M m above home, wait for IN_AIR at M, then engage",
+    )
+    add(
+        "--land",
+        action="store_true",
+        default=None,
+        help="on shutdown command AUTO.LAND (default: leave the vehicle in Hold)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -199,6 +212,8 @@ def run_guard(cfg: GuardConfig) -> int:
     recorder: RecorderPort = NullRecorder()
     try:
         link.wait_heartbeat(cfg.heartbeat_timeout)
+        if cfg.takeoff_alt is not None:  # the guarded flight starts at engagement, x0 checked below
+            run_takeoff(link, cfg.takeoff_alt, cfg.engage_timeout)
         s0 = link.wait_state(0, cfg.heartbeat_timeout)
         if s0 is None:
             raise LinkError(
@@ -207,7 +222,8 @@ def run_guard(cfg: GuardConfig) -> int:
         try:
             setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
         except ValueError as err:
-            raise SafesecError(f"initial state refused: {err}") from err
+            after = " after take-off (the vehicle holds)" if cfg.takeoff_alt is not None else ""
+            raise SafesecError(f"initial state refused{after}: {err}") from err
         ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect)
         if cfg.log is not None:
             recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}")
@@ -240,4 +256,6 @@ def run_guard(cfg: GuardConfig) -> int:
         finally:
             if ai is not None:
                 ai.close()
+            if cfg.land:
+                land(link)
             link.close()

@@ -99,6 +99,10 @@ class GuardConfig:
     disturbance_bound: tuple[float, ...] | None = None
     #: z position (NED, m) held while x/y are commanded; None: hold the z measured at engagement.
     hold_z: float | None = None
+    #: With --arm: take off to this altitude above home first (guard/takeoff.py); None: do not.
+    takeoff_alt: float | None = None
+    #: On shutdown command AUTO.LAND instead of leaving the vehicle in Hold.
+    land: bool = False
     #: Our MAVLink ids: a companion computer, same system, MAV_COMP_ID_ONBOARD_COMPUTER (191).
     source_system: int = 1
     source_component: int = 191
@@ -189,6 +193,13 @@ def _check(c: GuardConfig) -> None:
         raise _fail("disturbance_bound", f"must be 1 or 4 numbers >= 0, got {c.disturbance_bound!r}")
     if c.hold_z is not None and not math.isfinite(c.hold_z):
         raise _fail("hold_z", f"must be finite, got {c.hold_z!r}")
+    if c.takeoff_alt is not None:
+        if not (math.isfinite(c.takeoff_alt) and 0.0 < c.takeoff_alt <= 500.0):
+            raise _fail("takeoff_alt", f"must be in (0, 500] m, got {c.takeoff_alt!r}")
+        if not c.arm:
+            raise _fail("takeoff_alt", "needs --arm (the guard arms and takes off itself)")
+        if c.lockstep:
+            raise _fail("takeoff_alt", "needs real time (a lockstep vehicle's clock stands still without setpoints)")
     if not 1 <= c.source_system <= 255 or not 0 <= c.source_component <= 255:
         raise _fail("source_system", "and source-component must be MAVLink ids (1-255, 0-255)")
     if c.vehicle_sysid is not None and not 1 <= c.vehicle_sysid <= 255:
@@ -257,6 +268,8 @@ _KIND: dict[str, type] = {
     "witness_policy": str,
     "disturbance_bound": list,
     "hold_z": float,
+    "takeoff_alt": float,
+    "land": bool,
     "source_system": int,
     "source_component": int,
 }

@@ -103,6 +103,8 @@ PX4_AUTO_SUB = {
     9: "PRECLAND",
 }
 MAIN_AUTO, SUB_LOITER, MAIN_OFFBOARD = 4, 3, 6
+#: Messages kept as received (newest only) for :meth:`VehicleLink.latest` (the take-off, guard/takeoff.py).
+OBSERVED = frozenset({"EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "HOME_POSITION"})
 
 
 def custom_mode(main: int, sub: int = 0) -> int:
@@ -327,6 +329,7 @@ class VehicleLink:
         self._clock_offset = ClockOffset()  # vehicle clock -> ours, from every accepted LOCAL_POSITION_NED
         self._status: VehicleStatus | None = None
         self._acks: dict[int, int] = {}
+        self._latest: dict[str, Any] = {}  # OBSERVED kind -> newest message
         self._seq = 0
         self._target: tuple[int, int] | None = None
         self._counts: Counter[str] = Counter()
@@ -452,6 +455,10 @@ class VehicleLink:
             with self._cond:
                 self._status = VehicleStatus(armed, main, sub, name, int(msg.system_status), now)
                 self._cond.notify_all()
+        elif kind in OBSERVED:
+            with self._cond:
+                self._latest[kind] = msg
+                self._cond.notify_all()
         elif kind == "COMMAND_ACK":
             target = (int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0)))
             if target[0] not in (0, self._source[0]) or target[1] not in (0, self._source[1]):
@@ -554,6 +561,11 @@ class VehicleLink:
         LOCAL_POSITION_NED, i.e. the offset plus the smallest link latency; None before any."""
         with self._cond:
             return self._clock_offset.offset
+
+    def latest(self, kind: str) -> Any | None:
+        """The newest EXTENDED_SYS_STATE, GLOBAL_POSITION_INT or HOME_POSITION from the vehicle."""
+        with self._cond:
+            return self._latest.get(kind)
 
     def newest_state(self) -> StateSample | None:
         return self._state

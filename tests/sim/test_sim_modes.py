@@ -30,7 +30,7 @@ def test_custom_mode_encoding_is_px4s() -> None:
 
 @pytest.mark.parametrize(
     ("main", "sub"),
-    [(1, 0), (2, 0), (5, 0), (7, 0), (4, 1), (4, 2), (4, 4), (4, 5), (3, 1), (0, 0), (99, 9)],
+    [(1, 0), (2, 0), (5, 0), (7, 0), (4, 1), (4, 4), (4, 5), (3, 1), (0, 0), (99, 9)],
 )
 def test_unflown_modes_decode_to_none_and_are_denied(main: int, sub: int) -> None:
     assert mode_from_main_sub(main, sub) is None

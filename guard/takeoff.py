@@ -11,7 +11,8 @@ checked against X0):
 3. MAV_CMD_NAV_TAKEOFF (param4 yaw, param5/6 lat/lon NaN: "here, as now"); refused: disarm
    (still on the ground), one line, exit 2;
 4. wait until landed_state is IN_AIR (PX4 reports TAKEOFF while its take-off item is current,
-   IN_AIR after it, when it loiters) and the altitude above home is within :data:`ALT_TOL` of M.
+   IN_AIR after it, when it loiters), the altitude above home within :data:`ALT_TOL` of M and the
+   vertical speed below :data:`VZ_TOL` (settled: the guard holds the z it engages at).
 
 Any failure in the air (timeout, a signal, the link lost) commands Hold (AUTO.LOITER; never RTL:
 it would fly to the start and reveal it) before the one-line error. A vehicle already in the air
@@ -44,8 +45,10 @@ MAV_RESULT_ACCEPTED = 0
 #: MAV_LANDED_STATE (common.xml)
 LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 ON_GROUND, IN_AIR = 1, 2
-#: The take-off is over when the altitude above home is within this of the requested one (m).
-ALT_TOL = 0.5
+#: The take-off is over when the altitude above home is within this of the requested one (m) ...
+ALT_TOL = 0.3
+#: ... and the vertical speed below this (m/s): the vehicle loiters there, settled.
+VZ_TOL = 0.3
 #: Slowest climb rate assumed for the time-out (m/s): timeout = engage_timeout + M / this.
 MIN_CLIMB = 0.5
 POLL = 0.05
@@ -151,7 +154,7 @@ def take_off(
             last_landed = landed
         if st is not None and not st.armed and clock() - start > 1.0:
             raise SafesecError("take-off: the vehicle disarmed itself during the take-off")
-        if s is not None and landed == IN_AIR and abs(-s.z - altitude) <= ALT_TOL:
+        if s is not None and landed == IN_AIR and abs(-s.z - altitude) <= ALT_TOL and abs(s.vz) <= VZ_TOL:
             mode = st.mode if st is not None else "?"
             elapsed = clock() - start
             say(f"in the air at {-s.z:.2f} m after {elapsed:.1f} s ({mode}); handing over to the guard")

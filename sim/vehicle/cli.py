@@ -209,6 +209,8 @@ def build_config(args: argparse.Namespace) -> SimConfig:
     dyn = DynamicsConfig(physics_rate_hz=args.rate, accel_limit=args.accel_limit,
                          disturbances=dist)
     altitude = 0.0 if args.on_ground else args.altitude
+    if altitude == 0.0:  # landed: at rest (a drawn or given horizontal velocity is dropped)
+        x0 = (x0[0], 0.0, x0[2], 0.0)
     initial = PhysicsState(x=x0, z=-altitude, on_ground=altitude == 0.0)
     core = CoreConfig(initial=initial, dynamics=dyn, com_of_loss_t=args.com_of_loss_t,
                       sysid=args.sysid)

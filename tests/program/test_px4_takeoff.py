@@ -47,7 +47,7 @@ def test_takeoff_then_guarded_flight_then_land(stack: Stack) -> None:
     modes = [m["mode"] for m in truth]
     # on the ground, disarmed; armed, AUTO.TAKEOFF, AUTO.LOITER at the altitude; OFFBOARD; AUTO.LAND
     assert truth[0]["altitude"] == 0.0 and not truth[0]["armed"]
-    order = []
+    order: list[str] = []
     for mode in modes:
         if not order or order[-1] != mode:
             order.append(mode)

@@ -119,7 +119,7 @@ def test_on_ground_takeoff_flight_landing_seen_by_pymavlink_tools(tmp_path: Path
                 out.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(m.get_msgbuf()))
             return msgs
 
-        gcs.recv_once = recording  # type: ignore[method-assign]
+        gcs.recv_once = recording
         try:
             gcs.heartbeat()
             ess = gcs.wait_for(lambda m: m.get_type() == "EXTENDED_SYS_STATE")

@@ -1,0 +1,142 @@
+"""guard/takeoff.py against a scripted vehicle link (made-up time): the sequence PX4 needs and every
+way it fails closed (one line; Hold when the vehicle may be in the air; disarm when still on the ground)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from certificates.errors import LinkError, SafesecError
+from guard.links import StateSample, VehicleStatus
+from guard.takeoff import ALT_TOL, IN_AIR, ON_GROUND, land, take_off
+
+HOME = 488.0
+TAKEOFF, ARM, LAND = 22, 400, 21
+
+
+@dataclass
+class FakeVehicle:
+    """Climbs at ``climb`` m/s once NAV_TAKEOFF is accepted; answers commands from ``results``."""
+
+    results: dict[int, int] = field(default_factory=dict)
+    climb: float = 1.0
+    landed: int = ON_GROUND
+    gpi: bool = True
+    now: float = 0.0
+    alt: float = 0.0
+    armed: bool = False
+    climbing_to: float | None = None
+    commands: list[tuple[int, tuple[float, ...]]] = field(default_factory=list)
+    holds: int = 0
+
+    def clock(self) -> float:
+        return self.now
+
+    def sleep(self, dt: float) -> None:
+        self.now += dt
+        if self.climbing_to is not None and self.alt < self.climbing_to:
+            self.alt = min(self.climbing_to, self.alt + self.climb * dt)
+            self.landed = 3 if self.alt < self.climbing_to else IN_AIR
+
+    def status(self) -> VehicleStatus | None:
+        return VehicleStatus(self.armed, 4, 3, "AUTO.LOITER", 4, self.now)
+
+    def newest_state(self) -> StateSample | None:
+        return StateSample(np.zeros(4), -self.alt, -self.climb if self.landed == 3 else 0.0, 0, self.now, 1)
+
+    def latest(self, kind: str) -> Any | None:
+        if kind == "EXTENDED_SYS_STATE":
+            return SimpleNamespace(landed_state=self.landed)
+        if kind == "GLOBAL_POSITION_INT" and self.gpi:
+            return SimpleNamespace(alt=round((HOME + self.alt) * 1000), relative_alt=round(self.alt * 1000))
+        return None
+
+    def arm(self, **kw: Any) -> int:
+        result = self.results.get(ARM, 0)
+        self.armed = self.armed or result == 0
+        return result
+
+    def set_hold(self, **kw: Any) -> int:
+        self.holds += 1
+        return 0
+
+    def command(self, command: int, params: tuple[float, ...], *, retries: int = 5, timeout: float = 0.3) -> int:
+        self.commands.append((command, params))
+        result = self.results.get(command, 0)
+        if isinstance(result, LinkError):
+            raise result
+        if command == TAKEOFF and result == 0:
+            self.climbing_to = params[6] - HOME
+        if command == ARM and params[0] == 0.0:
+            self.armed = False
+        return result
+
+
+def fly(v: FakeVehicle, alt: float = 5.0, timeout: float = 30.0, **kw: Any) -> Any:
+    return take_off(v, alt, timeout, clock=v.clock, sleep=v.sleep, say=lambda _t: None, **kw)
+
+
+def test_takeoff_sends_the_amsl_altitude_and_returns_at_the_altitude() -> None:
+    v = FakeVehicle()
+    report = fly(v, 5.0)
+    (cmd, params), = v.commands
+    assert cmd == TAKEOFF and params[6] == pytest.approx(HOME + 5.0)
+    assert all(math.isnan(p) for p in params[3:6])  # yaw, lat, lon: "as now"
+    assert report.took_off and report.home_amsl == pytest.approx(HOME)
+    assert abs(-report.state.z - 5.0) <= ALT_TOL and v.holds == 0
+
+
+def test_arming_refused_is_one_line_and_nothing_else_is_sent() -> None:
+    v = FakeVehicle(results={ARM: 1})
+    with pytest.raises(SafesecError, match="arming refused"):
+        fly(v)
+    assert v.commands == []
+
+
+def test_takeoff_refused_disarms_on_the_ground() -> None:
+    v = FakeVehicle(results={TAKEOFF: 4})
+    with pytest.raises(SafesecError, match=r"NAV_TAKEOFF refused \(MAV_RESULT 4\); disarmed"):
+        fly(v)
+    assert v.commands[-1] == (ARM, (0.0,)) and not v.armed and v.holds == 0
+
+
+def test_a_slow_climb_times_out_into_hold() -> None:
+    v = FakeVehicle(climb=0.1)
+    with pytest.raises(SafesecError, match=r"not reached within 10 s.*Hold \(AUTO.LOITER\) commanded"):
+        fly(v, 5.0, timeout=10.0)
+    assert v.holds == 1
+
+
+def test_a_signal_during_the_climb_commands_hold() -> None:
+    v = FakeVehicle(climb=0.5)
+    with pytest.raises(SafesecError, match=r"interrupted \(SIGINT\).*Hold"):
+        fly(v, 5.0, stop=lambda: "SIGINT" if v.now > 2.0 else None)
+    assert v.holds == 1 and 0.0 < v.alt < 5.0
+
+
+def test_no_global_position_is_a_link_error_before_arming() -> None:
+    v = FakeVehicle(gpi=False)
+    with pytest.raises(LinkError, match="GLOBAL_POSITION_INT"):
+        fly(v)
+    assert not v.armed and v.commands == []
+
+
+def test_a_vehicle_in_the_air_is_not_taken_off_again() -> None:
+    v = FakeVehicle(landed=IN_AIR, alt=7.0, armed=True)
+    report = fly(v)
+    assert not report.took_off and v.commands == []
+
+
+def test_land_commands_auto_land_only_when_armed() -> None:
+    said: list[str] = []
+    v = FakeVehicle()
+    land(v, say=said.append)
+    assert v.commands == [] and said == []
+    v.armed = True
+    land(v, say=said.append)
+    assert v.commands[0][0] == LAND and "AUTO.LAND commanded" in said[0]

@@ -5,6 +5,7 @@ read back. The guarded flight starts at engagement, on the state after the take-
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
 import time
 from collections.abc import Iterator
@@ -89,3 +90,23 @@ def test_takeoff_alt_needs_arm_and_real_time() -> None:
         )  # fmt: skip
         assert out.returncode == 2
         assert len(out.stderr.strip().splitlines()) == 1 and "takeoff-alt" in out.stderr, out.stderr
+
+
+def test_ctrl_c_during_the_takeoff_commands_hold(stack: Stack) -> None:
+    sim = stack.sim("--on-ground", "--initial-set", "secret", "--seed", "5", lockstep=False)
+    guard = stack.guard("--takeoff-alt", "30", lockstep=False)
+    assert guard.stderr is not None
+    seen: list[str] = []
+    for raw in guard.stderr:
+        seen.append(raw.decode(errors="replace").rstrip())
+        if "landed_state TAKEOFF" in seen[-1]:
+            break
+    guard.send_signal(signal.SIGINT)
+    _, rest = guard.communicate(timeout=30)
+    err = "\n".join(seen) + "\n" + rest.decode(errors="replace")
+    assert guard.returncode == 2, err
+    assert "take-off interrupted (SIGINT); Hold (AUTO.LOITER) commanded (MAV_RESULT 0)" in err
+    time.sleep(0.5)
+    stack.stop(sim)
+    last = truth_log(stack.truth)[-1]
+    assert last["mode"] == "AUTO.LOITER" and last["armed"] and 0.0 < last["altitude"] < 30.0 - 1.0

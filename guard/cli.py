@@ -4,9 +4,11 @@
 
 Start-up, in order, each failure one line and exit 2: the configuration (:mod:`guard.config`), the
 certificate and its verification, the Supervisor with its acceptance levels (:mod:`guard.robust`),
-the vehicle link (a heartbeat, then a LOCAL_POSITION_NED inside X0), the zenoh AI link, the MCAP
+the vehicle link (a heartbeat; with ``--takeoff-alt``, the take-off of :mod:`guard.takeoff`; then a
+LOCAL_POSITION_NED inside X0), the zenoh AI link, the MCAP
 log with its ``/guard/config`` record. Then :class:`guard.process.GuardProcess` flies; SIGINT and
-SIGTERM end the flight (Hold), and the links and the log are closed whatever happened.
+SIGTERM end the flight (Hold; AUTO.LAND after it with ``--land``), and the links and the log are
+closed whatever happened.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import termios
+import time
 import tty
 
 from certificates.errors import ConfigError, LinkError
@@ -23,6 +24,8 @@ __all__ = ["DEFAULT_BAUD", "SerialPort", "parse_serial"]
 DEFAULT_BAUD = 57600
 #: bytes waiting for the line at most; beyond, new messages are dropped
 MAX_PENDING = 1 << 16
+#: s to wait after a read error (hang-up) before reading again
+HANGUP_BACKOFF = 0.005
 
 
 def parse_serial(text: str) -> tuple[str, int]:
@@ -62,6 +65,7 @@ class SerialPort:
             raise LinkError(f"cannot open serial {path}: not a serial device ({err})") from err
         self.path, self.baud = path, baud
         self._out = bytearray()
+        self.hangups = 0  #: read errors (the line hung up) so far
 
     def fileno(self) -> int:
         return self.fd
@@ -77,7 +81,9 @@ class SerialPort:
             return os.read(self.fd, 4096)
         except (BlockingIOError, InterruptedError):
             return b""
-        except OSError:  # EIO: the other end of a pty is closed; wait for it to come back
+        except OSError:  # EIO: the line hung up (pty closed, USB unplugged); wait for it to come back
+            self.hangups += 1
+            time.sleep(HANGUP_BACKOFF)  # select keeps reporting a hung-up fd readable: do not spin
             return b""
 
     def write(self, frame: bytes) -> bool:

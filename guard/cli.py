@@ -4,9 +4,11 @@
 
 Start-up, in order, each failure one line and exit 2: the configuration (:mod:`guard.config`), the
 certificate and its verification, the Supervisor with its acceptance levels (:mod:`guard.robust`),
-the vehicle link (a heartbeat, then a LOCAL_POSITION_NED inside X0), the zenoh AI link, the MCAP
+the vehicle link (a heartbeat; with ``--takeoff-alt``, the take-off of :mod:`guard.takeoff`; then a
+LOCAL_POSITION_NED inside X0), the zenoh AI link, the MCAP
 log with its ``/guard/config`` record. Then :class:`guard.process.GuardProcess` flies; SIGINT and
-SIGTERM end the flight (Hold), and the links and the log are closed whatever happened.
+SIGTERM end the flight (Hold; AUTO.LAND after it with ``--land``), and the links and the log are
+closed whatever happened.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from guard.recorder import McapRecorder, NullRecorder
 from guard.robust import make_supervisor
 from guard.ros2_link import PX4_RELEASE, Ros2Link
 from guard.schedule import ApplyOffset
+from guard.takeoff import land, run_takeoff
 from guard.vehicle_link import VehicleLink
 from guard.zenoh_link import AiLink
 
@@ -172,6 +175,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="Z",
         help="z (NED, m) to hold; default: the z measured at start-up",
     )
+    add(
+        "--takeoff-alt",
+        type=float,
+        metavar="M",
+        help="with --arm: arm, MAV_CMD_NAV_TAKEOFF to M m above home, wait for IN_AIR at M, then engage",
+    )
+    add(
+        "--land",
+        action="store_true",
+        default=None,
+        help="on shutdown command AUTO.LAND (default: leave the vehicle in Hold)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -218,6 +233,8 @@ def run_guard(cfg: GuardConfig) -> int:
     recorder: RecorderPort = NullRecorder()
     try:
         link.wait_heartbeat(cfg.heartbeat_timeout)
+        if cfg.takeoff_alt is not None:  # the guarded flight starts at engagement, x0 checked below
+            run_takeoff(link, cfg.takeoff_alt, cfg.engage_timeout)
         s0 = link.wait_state(0, cfg.heartbeat_timeout)
         if s0 is None:
             raise LinkError(
@@ -226,7 +243,8 @@ def run_guard(cfg: GuardConfig) -> int:
         try:
             setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
         except ValueError as err:
-            raise SafesecError(f"initial state refused: {err}") from err
+            after = " after take-off (the vehicle holds)" if cfg.takeoff_alt is not None else ""
+            raise SafesecError(f"initial state refused{after}: {err}") from err
         keys = KeyDir.load(cfg.keys, identities=("guard",)) if cfg.keys is not None else None
         listen, connect, zcfg = cfg.zenoh_listen, cfg.zenoh_connect, cfg.zenoh_config
         if cfg.ai == "ros2":
@@ -264,4 +282,6 @@ def run_guard(cfg: GuardConfig) -> int:
         finally:
             if ai is not None:
                 ai.close()
+            if cfg.land:
+                land(link)
             link.close()

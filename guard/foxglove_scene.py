@@ -1,0 +1,509 @@
+"""Foxglove scene of a flight: well-known ``foxglove.*`` messages (JSON encoding) built from the
+certificate and each record, beside the ``safesec.*`` channels (DESIGN.md, "MCAP log").
+
+Pure builders, no IO. The jsonschemas are Foxglove's own: :func:`foxglove_jsonschema` derives them
+from the protobuf descriptors the installed ``foxglove-sdk`` package ships
+(``foxglove.messages.<Name>.get_schema()``, a ``FileDescriptorSet``), with the conventions of
+Foxglove's published jsonschemas (github.com/foxglove/foxglove-sdk, ``schemas/jsonschema/*.json``):
+time and duration ``{sec, nsec}``, enums ``oneOf`` of ``const`` integers, bytes base64 strings,
+every field required except proto3 ``optional`` ones.
+
+Channels (:data:`SCENE_TOPICS`):
+
+* ``/foxglove/scene`` (``foxglove.SceneUpdate``): static entities from the certificate, sent with
+  the config (fence box of the safe set's polytope, the safe set S = {x : x'Qx <= c1} projected on
+  the position plane, the secret region X_s) and per step the vehicle x(k), the witness x_hat(k) and
+  the delta disc {y : |y - C x_hat(k)| <= delta} around it (Theorem 3.6's output bound).
+* ``/foxglove/tf`` (``foxglove.FrameTransform``): ``world`` (z up) -> ``ned`` once, ``ned`` ->
+  ``vehicle`` per step.
+* ``/foxglove/path`` and ``/foxglove/witness_path`` (``foxglove.PosesInFrame``): flown and witness
+  paths so far (at most :data:`PATH_POINTS` poses, the oldest dropped).
+* ``/foxglove/log`` (``foxglove.Log``): the events.
+
+Positions are the certificate's outputs y = C x (p_n, p_e[, z]) in the ``ned`` frame; a planar
+certificate is drawn at z = 0 (the truth scene uses the sim's altitude).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from certificates.format import Certificate
+
+__all__ = [
+    "LOG_TOPIC",
+    "PATH_POINTS",
+    "PATH_TOPIC",
+    "SCENE_SCHEMAS",
+    "SCENE_TOPIC",
+    "SCENE_TOPICS",
+    "TF_TOPIC",
+    "WITNESS_PATH_TOPIC",
+    "SceneBuilder",
+    "foxglove_jsonschema",
+    "position_indices",
+    "projected_ellipse",
+]
+
+SCENE_TOPIC = "/foxglove/scene"
+TF_TOPIC = "/foxglove/tf"
+PATH_TOPIC = "/foxglove/path"
+WITNESS_PATH_TOPIC = "/foxglove/witness_path"
+LOG_TOPIC = "/foxglove/log"
+#: topic -> well-known schema name.
+SCENE_TOPICS: Mapping[str, str] = {
+    SCENE_TOPIC: "foxglove.SceneUpdate",
+    TF_TOPIC: "foxglove.FrameTransform",
+    PATH_TOPIC: "foxglove.PosesInFrame",
+    WITNESS_PATH_TOPIC: "foxglove.PosesInFrame",
+    LOG_TOPIC: "foxglove.Log",
+}
+PATH_POINTS = 2000
+ELLIPSE_POINTS = 96
+
+# --------------------------------------------------------------------------- protobuf -> jsonschema
+
+
+def _varint(b: bytes, i: int) -> tuple[int, int]:
+    v = shift = 0
+    while True:
+        c = b[i]
+        i += 1
+        v |= (c & 0x7F) << shift
+        if c < 0x80:
+            return v, i
+        shift += 7
+
+
+def _fields(b: bytes) -> Iterator[tuple[int, int | bytes]]:
+    """(field number, value) of one protobuf message: varints as int, length-delimited as bytes."""
+    i = 0
+    while i < len(b):
+        key, i = _varint(b, i)
+        num, wire = key >> 3, key & 7
+        if wire == 0:
+            v, i = _varint(b, i)
+            yield num, v
+        elif wire == 2:
+            n, i = _varint(b, i)
+            yield num, b[i : i + n]
+            i += n
+        elif wire == 1:
+            i += 8
+        elif wire == 5:
+            i += 4
+        else:
+            raise ValueError(f"protobuf descriptor: wire type {wire}")
+
+
+def _str(v: int | bytes) -> str:
+    return v.decode("utf-8") if isinstance(v, bytes) else str(v)
+
+
+def _descriptors(fds: bytes) -> tuple[dict[str, list[dict[str, Any]]], dict[str, list[tuple[str, int]]]]:
+    """Messages (full name -> fields) and enums (full name -> values) of a FileDescriptorSet."""
+    messages: dict[str, list[dict[str, Any]]] = {}
+    enums: dict[str, list[tuple[str, int]]] = {}
+
+    def enum(prefix: str, b: bytes) -> None:
+        name, values = "", []
+        for n, v in _fields(b):
+            if n == 1:
+                name = _str(v)
+            elif n == 2 and isinstance(v, bytes):
+                vn, vv = "", 0
+                for n2, v2 in _fields(v):
+                    if n2 == 1:
+                        vn = _str(v2)
+                    elif n2 == 2 and isinstance(v2, int):
+                        vv = v2
+                values.append((vn, vv))
+        enums[f"{prefix}.{name}"] = values
+
+    def message(prefix: str, b: bytes) -> None:
+        parts = list(_fields(b))
+        name = next(_str(v) for n, v in parts if n == 1)
+        full = f"{prefix}.{name}"
+        fields = []
+        for n, v in parts:
+            if n == 2 and isinstance(v, bytes):
+                f: dict[str, Any] = {"label": 1, "optional": False, "type_name": ""}
+                for n2, v2 in _fields(v):
+                    if n2 == 1:
+                        f["name"] = _str(v2)
+                    elif n2 == 4:
+                        f["label"] = v2
+                    elif n2 == 5:
+                        f["type"] = v2
+                    elif n2 == 6:
+                        f["type_name"] = _str(v2)
+                    elif n2 == 17:
+                        f["optional"] = bool(v2)
+                fields.append(f)
+            elif n == 3 and isinstance(v, bytes):
+                message(full, v)
+            elif n == 4 and isinstance(v, bytes):
+                enum(full, v)
+        messages[full] = fields
+
+    for n, v in _fields(fds):
+        if n != 1 or not isinstance(v, bytes):
+            continue
+        parts = list(_fields(v))
+        package = next((_str(x) for m, x in parts if m == 2), "")
+        prefix = f".{package}" if package else ""
+        for m, x in parts:
+            if m == 4 and isinstance(x, bytes):
+                message(prefix, x)
+            elif m == 5 and isinstance(x, bytes):
+                enum(prefix, x)
+    return messages, enums
+
+
+_TIME = {
+    "type": "object",
+    "title": "time",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+    },
+}
+_DURATION = {
+    "type": "object",
+    "title": "duration",
+    "properties": {
+        "sec": {"type": "integer"},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+    },
+}
+_SCALARS: Mapping[int, dict[str, Any]] = {
+    1: {"type": "number"},
+    2: {"type": "number"},
+    3: {"type": "integer"},
+    4: {"type": "integer", "minimum": 0},
+    5: {"type": "integer"},
+    6: {"type": "integer", "minimum": 0},
+    7: {"type": "integer", "minimum": 0},
+    8: {"type": "boolean"},
+    9: {"type": "string"},
+    12: {"type": "string", "contentEncoding": "base64"},
+    13: {"type": "integer", "minimum": 0},
+    15: {"type": "integer"},
+    16: {"type": "integer"},
+    17: {"type": "integer"},
+    18: {"type": "integer"},
+}
+
+
+def _schema_of(full: str, messages: Mapping[str, list[dict[str, Any]]], enums: Mapping[str, Any]) -> dict[str, Any]:
+    props: dict[str, Any] = {}
+    required = []
+    for f in messages[full]:
+        t, tn = f["type"], f["type_name"]
+        if tn == ".google.protobuf.Timestamp":
+            s: dict[str, Any] = dict(_TIME)
+        elif tn == ".google.protobuf.Duration":
+            s = dict(_DURATION)
+        elif t == 11:
+            s = _schema_of(tn, messages, enums)
+        elif t == 14:
+            s = {"title": tn.lstrip("."), "oneOf": [{"title": n, "const": v} for n, v in enums[tn]]}
+        else:
+            s = dict(_SCALARS[t])
+        props[f["name"]] = {"type": "array", "items": s} if f["label"] == 3 else s
+        if not f["optional"]:
+            required.append(f["name"])
+    return {"title": full.lstrip("."), "type": "object", "properties": props, "required": required}
+
+
+_SCHEMA_CACHE: dict[str, dict[str, Any]] = {}
+
+
+def foxglove_jsonschema(name: str) -> dict[str, Any]:
+    """Foxglove's jsonschema of the well-known schema ``name`` (e.g. ``"foxglove.SceneUpdate"``),
+    from the descriptor the installed foxglove-sdk ships (module docstring)."""
+    if name not in _SCHEMA_CACHE:
+        import foxglove.messages as fm
+
+        short = name.removeprefix("foxglove.")
+        cls = getattr(fm, short, None)
+        if cls is None or not hasattr(cls, "get_schema"):
+            raise ValueError(f"foxglove-sdk has no well-known schema {name!r}")
+        sch = cls.get_schema()
+        if sch.encoding != "protobuf":
+            raise ValueError(f"foxglove-sdk schema {name}: encoding {sch.encoding!r}, not protobuf")
+        messages, enums = _descriptors(bytes(sch.data))
+        out = _schema_of(f".{name}", messages, enums)
+        out["$comment"] = f"derived from foxglove-sdk's {name} protobuf descriptor"
+        _SCHEMA_CACHE[name] = out
+    return _SCHEMA_CACHE[name]
+
+
+def scene_schemas() -> dict[str, dict[str, Any]]:
+    """topic -> Foxglove jsonschema for every scene topic."""
+    return {topic: foxglove_jsonschema(name) for topic, name in SCENE_TOPICS.items()}
+
+
+SCENE_SCHEMAS = SCENE_TOPICS  # schema names by topic (the texts: scene_schemas())
+
+# --------------------------------------------------------------------------- geometry
+
+
+def position_indices(cert: Certificate) -> list[int]:
+    """The state components the outputs y = C x pick (one 1 per row of C): the positions."""
+    idx = []
+    for row in np.asarray(cert.C):
+        nz = np.flatnonzero(np.abs(row) > 0)
+        if len(nz) != 1:
+            raise ValueError(f"certificate {cert.name}: output row {row.tolist()} is not one state component")
+        idx.append(int(nz[0]))
+    return idx
+
+
+def projected_ellipse(Q: np.ndarray, c: float, idx: Sequence[int], points: int = ELLIPSE_POINTS) -> list[list[float]]:
+    """Boundary of the shadow of {x : x'Qx <= c} on the plane of components ``idx[:2]``:
+    {p : p' ((Q^-1)_JJ)^-1 p <= c}, a closed polyline (first point repeated)."""
+    J = list(idx[:2])
+    P = np.linalg.inv(np.asarray(Q, dtype=np.float64))[np.ix_(J, J)] * float(c)
+    L = np.linalg.cholesky(P)
+    th = np.linspace(0.0, 2.0 * math.pi, points + 1)
+    pts = L @ np.vstack([np.cos(th), np.sin(th)])
+    return [[float(a), float(b)] for a, b in pts.T]
+
+
+def fence_box(cert: Certificate, idx: Sequence[int]) -> tuple[list[float], list[float]] | None:
+    """The position box of the safe-set polytope {x : H x <= 1}: rows with one nonzero on a position."""
+    lo = [-math.inf] * len(idx)
+    hi = [math.inf] * len(idx)
+    for row in np.asarray(cert.H):
+        nz = np.flatnonzero(np.abs(row) > 0)
+        if len(nz) == 1 and int(nz[0]) in idx:
+            j, h = idx.index(int(nz[0])), float(row[nz[0]])
+            if h > 0:
+                hi[j] = min(hi[j], 1.0 / h)
+            else:
+                lo[j] = max(lo[j], 1.0 / h)
+    if not all(math.isfinite(v) for v in lo[:2] + hi[:2]):
+        return None
+    return lo, hi
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def stamp(t: float) -> dict[str, int]:
+    """Foxglove time of ``t`` seconds (>= 0)."""
+    ns = max(0, round(t * 1e9))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+_ZERO = {"sec": 0, "nsec": 0}
+_QI = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+# world (x, y, z up) <- ned: rotation by pi about (1, 1, 0)/sqrt 2 maps n -> x, e -> y, d -> -z.
+_Q_NED = {"x": math.sqrt(0.5), "y": math.sqrt(0.5), "z": 0.0, "w": 0.0}
+
+
+def _v3(p: Sequence[float]) -> dict[str, float]:
+    return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+
+
+def _color(r: float, g: float, b: float, a: float) -> dict[str, float]:
+    return {"r": r, "g": g, "b": b, "a": a}
+
+
+def _pose(p: Sequence[float]) -> dict[str, Any]:
+    return {"position": _v3(p), "orientation": dict(_QI)}
+
+
+def _entity(t: float, eid: str, frame: str = "ned", **prims: list[dict[str, Any]]) -> dict[str, Any]:
+    e: dict[str, Any] = {
+        "timestamp": stamp(t),
+        "frame_id": frame,
+        "id": eid,
+        "lifetime": dict(_ZERO),
+        "frame_locked": False,
+        "metadata": [],
+    }
+    for k in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
+        e[k] = prims.get(k, [])
+    return e
+
+
+def _line(points: Sequence[Sequence[float]], color: dict[str, float], thickness: float = 0.15) -> dict[str, Any]:
+    return {
+        "type": 0,  # LINE_STRIP
+        "pose": _pose((0.0, 0.0, 0.0)),
+        "thickness": thickness,
+        "scale_invariant": False,
+        "points": [_v3(p) for p in points],
+        "color": color,
+        "colors": [],
+        "indices": [],
+    }
+
+
+def _sphere(p: Sequence[float], d: float, color: dict[str, float]) -> dict[str, Any]:
+    return {"pose": _pose(p), "size": _v3((d, d, d)), "color": color}
+
+
+def _cube(center: Sequence[float], size: Sequence[float], color: dict[str, float]) -> dict[str, Any]:
+    return {"pose": _pose(center), "size": _v3(size), "color": color}
+
+
+def _cylinder(center: Sequence[float], d: float, h: float, color: dict[str, float]) -> dict[str, Any]:
+    return {
+        "pose": _pose(center),
+        "size": _v3((d, d, h)),
+        "bottom_scale": 1.0,
+        "top_scale": 1.0,
+        "color": color,
+    }
+
+
+def _text(p: Sequence[float], text: str) -> dict[str, Any]:
+    return {
+        "pose": _pose(p),
+        "billboard": True,
+        "font_size": 14.0,
+        "scale_invariant": True,
+        "color": _color(1, 1, 1, 1),
+        "text": text,
+    }
+
+
+def scene_update(entities: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"deletions": [], "entities": entities}
+
+
+def frame_transform(t: float, parent: str, child: str, p: Sequence[float], q: Mapping[str, float]) -> dict[str, Any]:
+    return {
+        "timestamp": stamp(t),
+        "parent_frame_id": parent,
+        "child_frame_id": child,
+        "translation": _v3(p),
+        "rotation": dict(q),
+    }
+
+
+_LOG_LEVELS = {"info": 2, "warn": 3, "error": 4}
+
+
+def log_message(t: float, level: str, text: str, name: str) -> dict[str, Any]:
+    """A ``foxglove.Log`` of one event (level info/warn/error -> INFO/WARNING/ERROR)."""
+    return {
+        "timestamp": stamp(t),
+        "level": _LOG_LEVELS.get(level, 0),
+        "message": text,
+        "name": name,
+        "file": "",
+        "line": 0,
+    }
+
+
+def _finite_vec(v: Any) -> np.ndarray | None:
+    if v is None:
+        return None
+    try:
+        a = np.asarray(v, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return a if np.all(np.isfinite(a)) else None
+
+
+class SceneBuilder:
+    """Builds the scene messages of one flight from its certificate (pure; keeps the paths).
+
+    :meth:`static` once (the config), :meth:`step` per record (a ``/guard/step`` or ``/sim/truth``
+    dict), :meth:`event` per event. Each returns ``[(topic, message), ...]``; a record it cannot
+    draw (missing or non-finite state) yields no message, never an exception.
+    """
+
+    def __init__(self, cert: Certificate, name: str = "safesec-guard", path_points: int = PATH_POINTS) -> None:
+        self.cert = cert
+        self.name = name
+        self.idx = position_indices(cert)
+        self.delta = float(cert.delta)
+        self._path: deque[dict[str, Any]] = deque(maxlen=path_points)
+        self._witness: deque[dict[str, Any]] = deque(maxlen=path_points)
+
+    def _pos(self, x: np.ndarray, z: float | None = None) -> list[float]:
+        p = [float(x[i]) for i in self.idx[:3]]
+        if len(p) < 3:
+            p.append(0.0 if z is None else z)
+        elif z is not None:
+            p[2] = z
+        return p
+
+    def static(self, t: float) -> list[tuple[str, dict[str, Any]]]:
+        """The certificate's sets: fence box, S projected on the position plane, secret region;
+        and the world -> ned transform."""
+        c = self.cert
+        ents = []
+        box = fence_box(c, self.idx)
+        if box is not None:
+            (l0, l1, *_), (h0, h1, *_) = box
+            ring = [(l0, l1, 0.0), (h0, l1, 0.0), (h0, h1, 0.0), (l0, h1, 0.0), (l0, l1, 0.0)]
+            ents.append(_entity(t, "fence", lines=[_line(ring, _color(1.0, 0.6, 0.0, 1.0), 0.5)]))
+        ell = projected_ellipse(c.Q, c.c1, self.idx)
+        ents.append(_entity(t, "safe_set", lines=[_line([(a, b, 0.0) for a, b in ell], _color(0.2, 0.9, 0.3, 1.0))]))
+        lo = [float(c.secret_set.lower[i]) for i in self.idx[:2]]
+        hi = [float(c.secret_set.upper[i]) for i in self.idx[:2]]
+        size = [max(h - lw, 0.05) for lw, h in zip(lo, hi, strict=True)]
+        centre = [(lw + h) / 2.0 for lw, h in zip(lo, hi, strict=True)]
+        ents.append(
+            _entity(
+                t,
+                "secret",
+                cubes=[_cube((*centre, 0.0), (*size, 0.1), _color(0.9, 0.1, 0.1, 0.5))],
+                texts=[_text((centre[0], centre[1], -1.0), "secret X_s")],
+            )
+        )
+        return [
+            (TF_TOPIC, frame_transform(t, "world", "ned", (0.0, 0.0, 0.0), _Q_NED)),
+            (SCENE_TOPIC, scene_update(ents)),
+        ]
+
+    def step(self, rec: Mapping[str, Any], *, z: float | None = None) -> list[tuple[str, dict[str, Any]]]:
+        """The vehicle x(k), the witness x_hat(k) with its delta disc (if the record has one), the
+        paths; ``z``: the vehicle's z in NED (truth: -altitude)."""
+        x = _finite_vec(rec.get("x"))
+        t = rec.get("t")
+        if x is None or len(x) != self.cert.n or not isinstance(t, int | float) or not math.isfinite(t):
+            return []
+        t = float(t)
+        p = self._pos(x, z)
+        out: list[tuple[str, dict[str, Any]]] = [(TF_TOPIC, frame_transform(t, "ned", "vehicle", p, _QI))]
+        ents = [_entity(t, "vehicle", spheres=[_sphere(p, 1.0, _color(0.2, 0.5, 1.0, 1.0))])]
+        self._path.append(_pose(p))
+        xh = _finite_vec(rec.get("xhat"))
+        if xh is not None and len(xh) == self.cert.n:
+            ph = self._pos(xh, z)
+            verdict = str(rec.get("verdict", ""))
+            ents.append(
+                _entity(
+                    t,
+                    "witness",
+                    spheres=[_sphere(ph, 0.8, _color(1.0, 1.0, 0.2, 1.0))],
+                    cylinders=[_cylinder(ph, 2.0 * self.delta, 0.05, _color(1.0, 1.0, 0.2, 0.25))],
+                    texts=[_text((ph[0], ph[1], ph[2] - 1.5), f"x_hat  k={rec.get('k', '')} {verdict}")],
+                )
+            )
+            self._witness.append(_pose(ph))
+        out.append((SCENE_TOPIC, scene_update(ents)))
+        out.append((PATH_TOPIC, {"timestamp": stamp(t), "frame_id": "ned", "poses": list(self._path)}))
+        if self._witness:
+            out.append(
+                (WITNESS_PATH_TOPIC, {"timestamp": stamp(t), "frame_id": "ned", "poses": list(self._witness)})
+            )
+        return out
+
+    def event(self, rec: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+        t = rec.get("t")
+        if not isinstance(t, int | float) or not math.isfinite(t):
+            return []
+        return [(LOG_TOPIC, log_message(float(t), str(rec.get("level", "")), str(rec.get("text", "")), self.name))]

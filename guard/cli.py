@@ -22,6 +22,8 @@ from certificates import load_certificate, verify
 from certificates.errors import CertificateError, ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
 from guard.config import GuardConfig, add_trust_flags, load_config
+from guard.foxglove_live import LiveRecorder, LiveServer, parse_endpoint
+from guard.foxglove_scene import SceneBuilder
 from guard.links import RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
@@ -145,6 +147,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "acceptance levels c1' < c1, c2' < c2; a measured residual beyond it voids the guarantee "
         "(default auto: the certificate's certified robust.w_bound; 'none': no tightening)",
     )
+    add("--foxglove", metavar="HOST:PORT", help="serve the log's channels live over Foxglove's WebSocket protocol")
+    add("--foxglove-allow-remote", action="store_true", help="let --foxglove bind a host other than 127.0.0.1")
     add(
         "--hold-z",
         type=float,
@@ -155,7 +159,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config({k: v for k, v in vars(args).items() if k != "command"})
-    return run_guard(cfg)
+    fox = getattr(args, "foxglove", None)
+    live = None if fox is None else parse_endpoint(fox, bool(getattr(args, "foxglove_allow_remote", False)))
+    return run_guard(cfg, foxglove=live)
 
 
 def apply_offset(cfg: GuardConfig, cert: Certificate) -> ApplyOffset | None:
@@ -177,8 +183,9 @@ def apply_offset(cfg: GuardConfig, cert: Certificate) -> ApplyOffset | None:
         ) from err
 
 
-def run_guard(cfg: GuardConfig) -> int:
-    """Start-up checks, the real links, the flight; returns the exit code."""
+def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
+    """Start-up checks, the real links, the flight; returns the exit code. ``foxglove``: (host,
+    port) to serve the channels live on (:mod:`guard.foxglove_live`)."""
     sys.setswitchinterval(0.0005)  # the hot path waits on other threads: hand the GIL over fast
     cert = load_certificate(cfg.certificate)
     report = verify(cert)
@@ -210,7 +217,9 @@ def run_guard(cfg: GuardConfig) -> int:
             raise SafesecError(f"initial state refused: {err}") from err
         ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect)
         if cfg.log is not None:
-            recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}")
+            recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}", scene=SceneBuilder(cert))
+        if foxglove is not None:
+            recorder = LiveRecorder(recorder, LiveServer(*foxglove), cert)
         recorder.write(
             "/guard/config",
             {

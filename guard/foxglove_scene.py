@@ -63,7 +63,7 @@ SCENE_TOPICS: Mapping[str, str] = {
     WITNESS_PATH_TOPIC: "foxglove.PosesInFrame",
     LOG_TOPIC: "foxglove.Log",
 }
-PATH_POINTS = 2000
+PATH_POINTS = 600
 ELLIPSE_POINTS = 96
 
 # --------------------------------------------------------------------------- protobuf -> jsonschema
@@ -423,8 +423,13 @@ class SceneBuilder:
     draw (missing or non-finite state) yields no message, never an exception.
     """
 
-    def __init__(self, cert: Certificate, name: str = "safesec-guard", path_points: int = PATH_POINTS) -> None:
+    def __init__(
+        self, cert: Certificate, name: str = "safesec-guard", path_points: int = PATH_POINTS, path_every: int = 5
+    ) -> None:
+        """``path_points``: poses kept per path; ``path_every``: paths sent every that many steps."""
         self.cert = cert
+        self.path_every = max(1, int(path_every))
+        self._steps = 0
         self.name = name
         self.idx = position_indices(cert)
         self.delta = float(cert.delta)
@@ -495,12 +500,26 @@ class SceneBuilder:
             )
             self._witness.append(_pose(ph))
         out.append((SCENE_TOPIC, scene_update(ents)))
+        self._steps += 1
+        if (self._steps - 1) % self.path_every:
+            return out
         out.append((PATH_TOPIC, {"timestamp": stamp(t), "frame_id": "ned", "poses": list(self._path)}))
         if self._witness:
             out.append(
                 (WITNESS_PATH_TOPIC, {"timestamp": stamp(t), "frame_id": "ned", "poses": list(self._witness)})
             )
         return out
+
+    def messages_for(self, topic: str, rec: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+        """The scene messages of one guard record: ``/guard/config`` -> :meth:`static`,
+        ``/guard/step`` -> :meth:`step`, ``/guard/event`` -> :meth:`event`, others none."""
+        if topic == "/guard/config":
+            return self.static(0.0)
+        if topic == "/guard/step":
+            return self.step(rec)
+        if topic == "/guard/event":
+            return self.event(rec)
+        return []
 
     def event(self, rec: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         t = rec.get("t")

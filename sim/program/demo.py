@@ -145,6 +145,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--certificate", default="quadrotor_2d")
     parser.add_argument("--witness-policy", choices=("paper", "central"), default="paper")
     parser.add_argument("--json", metavar="FILE", help="write the summary as JSON")
+    parser.add_argument("--foxglove", metavar="HOST:PORT", help="the guard serves its channels live to Foxglove")
+    parser.add_argument("--foxglove-allow-remote", action="store_true", help="let --foxglove bind beyond 127.0.0.1")
     parser.add_argument("-q", "--quiet", action="store_true", help="no live progress line")
 
 
@@ -161,6 +163,8 @@ def run(args: argparse.Namespace) -> int:
         Path(p).parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     clock = ["--lockstep"] if args.lockstep else []
+    fox = [] if args.foxglove is None else ["--foxglove", args.foxglove]
+    fox += ["--foxglove-allow-remote"] if args.foxglove_allow_remote else []
     quiet_io = subprocess.DEVNULL
     procs: list[subprocess.Popen[bytes]] = []
     stop = threading.Event()
@@ -198,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
             guard = subprocess.Popen(
                 _cmd("guard", "--vehicle", f"udpin:127.0.0.1:{companion}", "--zenoh-listen", endpoint, "--insecure",
                      "--vehicle-id", vid, "--certificate", args.certificate, "--arm", "--max-steps", str(steps),
-                     "--log", args.log, "--wait-ai", "10", "--witness-policy", args.witness_policy, *clock),
+                     "--log", args.log, "--wait-ai", "10", "--witness-policy", args.witness_policy, *clock, *fox),
                 env=env, stdout=quiet_io, stderr=subprocess.PIPE)
             procs.append(guard)
             time.sleep(0.3)

@@ -215,6 +215,7 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         lockstep=args.lockstep,
         period_steps=period_steps,
         truth_path=args.truth,
+        truth_certificate=cert,
         signing_key=key,
         home=tuple(args.home),
         link_in=ImpairmentConfig(loss=args.loss_in, latency=args.latency_in, seed=args.seed + 101),

@@ -17,6 +17,11 @@ safety on the truth and not on the guard's view. Fields (DESIGN.md, "MCAP log"):
 
 Events (mode changes, rejected setpoints, failsafes, refused commands) go to ``/sim/event`` as
 ``{t, level, text}``.
+
+With a certificate, the log also gets the Foxglove scene of the truth
+(:mod:`guard.foxglove_scene`: the certificate's sets, the true vehicle at its true altitude, the
+flown path, the events as ``foxglove.Log``), drawn every ``scene_every`` physics steps (the
+certificate's period).
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import IO, Any
 
+from certificates.format import Certificate
+from guard.foxglove_scene import SCENE_TOPICS, SceneBuilder, foxglove_jsonschema
 from guard.mcaplog import McapJsonWriter
 from sim.vehicle.core import Event, VehicleCore
 
@@ -77,18 +84,35 @@ def truth_record(core: VehicleCore) -> dict[str, Any]:
 class TruthRecorder:
     """Writes ``/sim/truth`` and ``/sim/event`` to an MCAP file or binary stream."""
 
-    def __init__(self, output: str | Path | IO[bytes]) -> None:
+    def __init__(
+        self, output: str | Path | IO[bytes], cert: Certificate | None = None, scene_every: int = 1
+    ) -> None:
         self._log = McapJsonWriter(output, profile="", library="safesec-sim")
         self._log.add_topic(TRUTH_TOPIC, "safesec.SimTruth", TRUTH_SCHEMA)
         self._log.add_topic(EVENT_TOPIC, "safesec.Event", EVENT_SCHEMA)
+        self._scene = None if cert is None else SceneBuilder(cert, name="safesec-sim")
+        self._every = max(1, int(scene_every))
+        if self._scene is not None:
+            for topic, name in SCENE_TOPICS.items():
+                self._log.add_topic(topic, name, foxglove_jsonschema(name))
+            for topic, msg in self._scene.static(0.0):
+                self._log.write(topic, msg, 0)
 
     def record(self, core: VehicleCore) -> None:
-        self._log.write(TRUTH_TOPIC, truth_record(core), round(core.t * 1e9))
+        rec = truth_record(core)
+        t_ns = round(core.t * 1e9)
+        self._log.write(TRUTH_TOPIC, rec, t_ns)
+        if self._scene is not None and core.step_index % self._every == 0:
+            for topic, msg in self._scene.step(rec, z=-float(core.state.altitude)):
+                self._log.write(topic, msg, t_ns)
 
     def event(self, ev: Event) -> None:
-        self._log.write(
-            EVENT_TOPIC, {"t": ev.t, "level": ev.level, "text": ev.text}, round(ev.t * 1e9)
-        )
+        rec = {"t": ev.t, "level": ev.level, "text": ev.text}
+        t_ns = round(ev.t * 1e9)
+        self._log.write(EVENT_TOPIC, rec, t_ns)
+        if self._scene is not None:
+            for topic, msg in self._scene.event(rec):
+                self._log.write(topic, msg, t_ns)
 
     def close(self) -> None:
         self._log.close()

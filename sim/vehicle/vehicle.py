@@ -106,6 +106,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from certificates.errors import ConfigError, LinkError
+from certificates.format import Certificate
 from guard.signing import SignatureCheck, enable_signing, refresh_timestamp
 from sim.vehicle.core import ARM_FORCE_MAGIC, CoreConfig, Event, VehicleCore
 from sim.vehicle.dynamics import G
@@ -193,6 +194,7 @@ class SimConfig:
     lockstep: bool = False
     period_steps: int = 10
     truth_path: str | None = None
+    truth_certificate: Certificate | None = None  #: draws the Foxglove scene in the truth log
     signing_key: bytes | None = None
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     rates_hz: dict[str, float] | None = None
@@ -292,7 +294,11 @@ class SimVehicle:
         self._peers: list[Address] = []
         self._channels: dict[Address, _Channel] = {}
         self._spare = self._encoder(255)  #: replies to senders beyond max_peers
-        self._truth = TruthRecorder(config.truth_path) if config.truth_path else None
+        self._truth = (
+            TruthRecorder(config.truth_path, config.truth_certificate, config.period_steps)
+            if config.truth_path
+            else None
+        )
         self._in = Impairment(config.link_in)
         self._out = Impairment(config.link_out)
         self._delayed: list[tuple[float, int, bool, bytes, Address]] = []  # (t, seq, inbound..)

@@ -104,7 +104,7 @@ class LiveRecorder:
     def __init__(self, inner: RecorderPort, server: LiveServer, cert: Certificate) -> None:
         self._inner = inner
         self._server = server
-        self._scene = SceneBuilder(cert, path_every=1, path_points=300)
+        self._scene = SceneBuilder(cert, path_every=5, path_points=300)
         self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.dropped = 0
         self.published = 0

@@ -95,13 +95,16 @@ class TruthRecorder:
         if self._scene is not None:
             for topic, name in SCENE_TOPICS.items():
                 self._log.add_topic(topic, name, foxglove_jsonschema(name))
-            for topic, msg in self._scene.static(0.0):
-                self._log.write(topic, msg, 0)
+        self._static_due = self._scene is not None  # the sets go out with the first record
 
     def record(self, core: VehicleCore) -> None:
         rec = truth_record(core)
         t_ns = round(core.t * 1e9)
         self._log.write(TRUTH_TOPIC, rec, t_ns)
+        if self._scene is not None and self._static_due:
+            self._static_due = False
+            for topic, msg in self._scene.static(core.t):
+                self._log.write(topic, msg, t_ns)
         if self._scene is not None and core.step_index % self._every == 0:
             for topic, msg in self._scene.step(rec, z=-float(core.state.altitude)):
                 self._log.write(topic, msg, t_ns)

@@ -15,6 +15,7 @@ shows the vehicle's position and the witness, which is what the opacity guarante
 from __future__ import annotations
 
 import json
+import math
 import queue
 import threading
 from collections.abc import Mapping
@@ -88,11 +89,24 @@ class LiveServer:
     def log(self, topic: str, obj: Mapping[str, Any], log_time_ns: int | None = None) -> None:
         ch = self._channels.get(topic)
         if ch is not None:
-            data = json.dumps(obj, separators=(",", ":"), allow_nan=False, default=str).encode("utf-8")
-            ch.log(data, log_time=log_time_ns)
+            try:
+                text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
+            except ValueError:  # NaN/inf: null, as in the log (guard.mcaplog)
+                text = json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False)
+            ch.log(text.encode("utf-8"), log_time=log_time_ns)
 
     def close(self) -> None:
         self._server.stop()
+
+
+def _finite(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 _STOP = object()
@@ -143,7 +157,7 @@ class LiveRecorder:
                 for t, msg in msgs:
                     self._server.log(t, msg, now)
                 self.published += 1
-            except (TypeError, ValueError):  # an unpublishable record: counted, never a crash
+            except Exception:
                 self.errors += 1
 
     def close(self) -> None:

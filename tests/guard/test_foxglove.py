@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 import subprocess
 import sys
 import time
@@ -321,3 +322,22 @@ def test_live_server_advertises_the_channels_and_streams_the_scene(tmp_path: Pat
         client.close()
         live.close()
     assert live.dropped == 0 and live.errors == 0
+
+
+def test_a_port_in_use_is_a_one_line_config_error() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        with pytest.raises(ConfigError, match="cannot serve"):
+            LiveServer("127.0.0.1", s.getsockname()[1])
+
+
+def test_an_unpublishable_record_is_counted_and_publishing_goes_on() -> None:
+    server = LiveServer("127.0.0.1", 0)
+    live = LiveRecorder(NullRecorder(), server, CERT)
+    try:
+        live.write("/guard/step", {"k": 0, "t": 0.0, "x": [0.0] * 4, "bad": object()})  # not JSON
+        live.write("/guard/step", {**_records(CERT, 1)[0], "barrier": float("nan")})  # NaN: null, published
+    finally:
+        live.close()
+    assert (live.errors, live.published) == (1, 1)

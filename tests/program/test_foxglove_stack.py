@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import socket
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -13,7 +14,7 @@ from typing import Any
 from mcap.reader import make_reader
 from support.foxglove_ws import SUBPROTOCOLS, FoxgloveClient, drain
 from support.jsonschema_lite import violations
-from support.stack import Stack, free_port
+from support.stack import ENV, PY, Stack, free_port
 
 from guard.foxglove_scene import PATH_TOPIC, SCENE_TOPIC, SCENE_TOPICS, TF_TOPIC, WITNESS_PATH_TOPIC
 from guard.mcaplog import read_log
@@ -76,3 +77,13 @@ def test_live_guard_serves_the_scene_and_the_logs_carry_it(tmp_path: Path) -> No
     assert counts["/guard/step"] == steps and counts[SCENE_TOPIC] == 1 + steps
     truth = _check_log(st.truth)
     assert truth[SCENE_TOPIC] >= steps and truth[TF_TOPIC] >= steps
+
+
+def test_demo_passes_foxglove_to_the_guard_which_refuses_a_remote_bind(tmp_path: Path) -> None:
+    port = free_port(socket.SOCK_STREAM)
+    p = subprocess.run(
+        [*PY, "demo", "--lockstep", "--seconds", "1", "-q", "--log", str(tmp_path / "d.mcap"), "--truth",
+         str(tmp_path / "t.mcap"), "--foxglove", f"0.0.0.0:{port}"],
+        env=ENV, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert p.returncode != 0 and "--foxglove-allow-remote" in p.stderr, p.stderr

@@ -35,7 +35,8 @@ def flight(fox: bool):
                     break
                 except OSError:
                     time.sleep(0.1)
-            reader = subprocess.Popen([sys.executable, str(Path(__file__).with_name("bench_foxglove.py")), "--client", str(port)], env=ENV, stderr=subprocess.DEVNULL)
+            client = [sys.executable, str(Path(__file__).with_name("bench_foxglove.py")), "--client", str(port)]
+            reader = subprocess.Popen(client, env=ENV, stderr=subprocess.DEVNULL)
         st.agent("tracker")
         g.communicate(timeout=120)
         if reader:

@@ -16,7 +16,7 @@ from support.foxglove_ws import FoxgloveClient
 from support.stack import ENV, Stack, free_port, guard_log
 
 
-def flight(fox: bool):
+def flight(fox: bool) -> None:
     tmp = Path(tempfile.mkdtemp())
     st = Stack(tmp)
     try:
@@ -45,7 +45,7 @@ def flight(fox: bool):
     finally:
         st.close()
     _, steps, _ = guard_log(st.log)
-    def q(key):
+    def q(key: str) -> str:
         v = sorted(s[key] for s in steps if s.get(key) is not None)
         return f"{key}: n={len(v)} median {statistics.median(v):.0f} p99 {v[int(0.99*len(v))]:.0f} max {v[-1]:.0f}"
     print("foxglove" if fox else "no foxglove", "|", q("latency_ready_us"), "|", q("latency_us"))

@@ -33,7 +33,7 @@ def layout_json() -> str:
     import foxglove.layouts as fl
 
     three_d = fl.ThreeDeePanel(
-        title="scene (world: x north, y east, z up)",
+        title="scene (world = ENU: x east, y north, z up)",
         config=fl.ThreeDeeConfig(
             follow_tf="world",
             topics={

@@ -14,7 +14,7 @@ Channels (:data:`SCENE_TOPICS`):
   the config (fence box of the safe set's polytope, the safe set S = {x : x'Qx <= c1} projected on
   the position plane, the secret region X_s) and per step the vehicle x(k), the witness x_hat(k) and
   the delta disc {y : |y - C x_hat(k)| <= delta} around it (Theorem 3.6's output bound).
-* ``/foxglove/tf`` (``foxglove.FrameTransform``): ``world`` (z up) -> ``ned`` once, ``ned`` ->
+* ``/foxglove/tf`` (``foxglove.FrameTransform``): ``world`` (ENU, z up) -> ``ned`` once, ``ned`` ->
   ``vehicle`` per step.
 * ``/foxglove/path`` and ``/foxglove/witness_path`` (``foxglove.PosesInFrame``): flown and witness
   paths so far (at most :data:`PATH_POINTS` poses, the oldest dropped).
@@ -304,7 +304,7 @@ def stamp(t: float) -> dict[str, int]:
 
 _ZERO = {"sec": 0, "nsec": 0}
 _QI = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-# world (x, y, z up) <- ned: rotation by pi about (1, 1, 0)/sqrt 2 maps n -> x, e -> y, d -> -z.
+# world (ENU) <- ned: the rotation by pi about (1, 1, 0)/sqrt 2 maps n -> y, e -> x, d -> -z.
 _Q_NED = {"x": math.sqrt(0.5), "y": math.sqrt(0.5), "z": 0.0, "w": 0.0}
 
 

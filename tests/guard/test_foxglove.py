@@ -141,6 +141,12 @@ def test_static_scene_has_fence_safe_set_and_secret_region() -> None:
     msgs = SceneBuilder(CERT).static(0.0)
     (tf_topic, tf), (scene_topic, scene) = msgs
     assert (tf_topic, tf["parent_frame_id"], tf["child_frame_id"]) == (TF_TOPIC, "world", "ned")
+    q = tf["rotation"]
+    x, y, z, w = q["x"], q["y"], q["z"], q["w"]
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])  # fmt: skip
+    assert np.allclose(R, [[0, 1, 0], [1, 0, 0], [0, 0, -1]])  # ned -> ENU: n -> y, e -> x, d -> -z
     ents = {e["id"]: e for e in scene["entities"]}
     assert scene_topic == SCENE_TOPIC and set(ents) == {"fence", "safe_set", "secret"}
     fence = [(p["x"], p["y"]) for p in ents["fence"]["lines"][0]["points"]]

@@ -4,9 +4,11 @@
 
 Start-up, in order, each failure one line and exit 2: the configuration (:mod:`guard.config`), the
 certificate and its verification, the Supervisor with its acceptance levels (:mod:`guard.robust`),
-the vehicle link (a heartbeat, then a LOCAL_POSITION_NED inside X0), the zenoh AI link, the MCAP
+the vehicle link (a heartbeat; with ``--takeoff-alt``, the take-off of :mod:`guard.takeoff`; then a
+LOCAL_POSITION_NED inside X0), the zenoh AI link, the MCAP
 log with its ``/guard/config`` record. Then :class:`guard.process.GuardProcess` flies; SIGINT and
-SIGTERM end the flight (Hold), and the links and the log are closed whatever happened.
+SIGTERM end the flight (Hold; AUTO.LAND after it with ``--land``), and the links and the log are
+closed whatever happened.
 """
 
 from __future__ import annotations
@@ -23,12 +25,16 @@ from certificates.errors import ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
 from certificates.verify import require_verified
 from guard.config import GuardConfig, add_trust_flags, load_config
+from guard.foxglove_live import LiveRecorder, LiveServer, parse_endpoint
+from guard.foxglove_scene import SceneBuilder
 from guard.keys import KeyDir
-from guard.links import RecorderPort
+from guard.links import AiPort, RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
 from guard.robust import make_supervisor
+from guard.ros2_link import PX4_RELEASE, Ros2Link
 from guard.schedule import ApplyOffset
+from guard.takeoff import land, run_takeoff
 from guard.vehicle_link import VehicleLink
 from guard.zenoh_link import AiLink
 
@@ -67,6 +73,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="zenoh json5 config merged into the guard's (your router, TLS, ACL, user/password)",
     )
+    add(
+        "--ai",
+        choices=("json", "ros2"),
+        help="the AI's protocol: the JSON contract, or PX4's ROS 2 topics "
+        "over rmw_zenoh (px4_msgs " + PX4_RELEASE + ") (default json)",
+    )
+    add("--ros-domain", type=int, metavar="N", help=f"ROS domain id with --ai ros2 (default {d.ros_domain})")
     add("--log", metavar="FILE.mcap", help="record /guard/config, /guard/step, /guard/event")
     add(
         "--arm",
@@ -158,17 +171,33 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "acceptance levels c1' < c1, c2' < c2; a measured residual beyond it voids the guarantee "
         "(default auto: the certificate's certified robust.w_bound; 'none': no tightening)",
     )
+    add("--foxglove", metavar="HOST:PORT", help="serve the log's channels live over Foxglove's WebSocket protocol")
+    add("--foxglove-allow-remote", action="store_true", help="let --foxglove bind a host other than 127.0.0.1")
     add(
         "--hold-z",
         type=float,
         metavar="Z",
         help="z (NED, m) to hold; default: the z measured at start-up",
     )
+    add(
+        "--takeoff-alt",
+        type=float,
+        metavar="M",
+        help="with --arm: arm, MAV_CMD_NAV_TAKEOFF to M m above home, wait for IN_AIR at M, then engage",
+    )
+    add(
+        "--land",
+        action="store_true",
+        default=None,
+        help="on shutdown command AUTO.LAND (default: leave the vehicle in Hold)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config({k: v for k, v in vars(args).items() if k != "command"})
-    return run_guard(cfg)
+    fox = getattr(args, "foxglove", None)
+    live = None if fox is None else parse_endpoint(fox, bool(getattr(args, "foxglove_allow_remote", False)))
+    return run_guard(cfg, foxglove=live)
 
 
 def apply_offset(cfg: GuardConfig, cert: Certificate) -> ApplyOffset | None:
@@ -190,8 +219,9 @@ def apply_offset(cfg: GuardConfig, cert: Certificate) -> ApplyOffset | None:
         ) from err
 
 
-def run_guard(cfg: GuardConfig) -> int:
-    """Start-up checks, the real links, the flight; returns the exit code."""
+def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
+    """Start-up checks, the real links, the flight; returns the exit code. ``foxglove``: (host,
+    port) to serve the channels live on (:mod:`guard.foxglove_live`)."""
     sys.setswitchinterval(0.0005)  # the hot path waits on other threads: hand the GIL over fast
     cert = load_certificate(cfg.certificate)
     require_verified(cert)  # CertificateNotVerified: one line per failing check
@@ -206,10 +236,12 @@ def run_guard(cfg: GuardConfig) -> int:
         signing_key=key,
         vehicle_sysid=cfg.vehicle_sysid,
     )
-    ai: AiLink | None = None
+    ai: AiPort | None = None
     recorder: RecorderPort = NullRecorder()
     try:
         link.wait_heartbeat(cfg.heartbeat_timeout)
+        if cfg.takeoff_alt is not None:  # the guarded flight starts at engagement, x0 checked below
+            run_takeoff(link, cfg.takeoff_alt, cfg.engage_timeout)
         s0 = link.wait_state(0, cfg.heartbeat_timeout)
         if s0 is None:
             raise LinkError(
@@ -218,11 +250,20 @@ def run_guard(cfg: GuardConfig) -> int:
         try:
             setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
         except ValueError as err:
-            raise SafesecError(f"initial state refused: {err}") from err
+            after = " after take-off (the vehicle holds)" if cfg.takeoff_alt is not None else ""
+            raise SafesecError(f"initial state refused{after}: {err}") from err
         keys = KeyDir.load(cfg.keys, identities=("guard",)) if cfg.keys is not None else None
-        ai = AiLink.open(cfg.vehicle_id, cfg.zenoh_listen, cfg.zenoh_connect, keys=keys, user_config=cfg.zenoh_config)
+        listen, connect, zcfg = cfg.zenoh_listen, cfg.zenoh_connect, cfg.zenoh_config
+        if cfg.ai == "ros2":
+            ai = Ros2Link.open(cfg.ros_domain, cfg.vehicle_id, listen, connect, keys=keys, user_config=zcfg)
+        else:
+            ai = AiLink.open(cfg.vehicle_id, listen, connect, keys=keys, user_config=zcfg)
         if cfg.log is not None:
-            recorder = McapRecorder(cfg.log, library=f"safesec-guard {version()}", hmac_key=key)
+            recorder = McapRecorder(
+                cfg.log, library=f"safesec-guard {version()}", hmac_key=key, scene=SceneBuilder(cert)
+            )
+        if foxglove is not None:
+            recorder = LiveRecorder(recorder, LiveServer(*foxglove), cert)
         recorder.write(
             "/guard/config",
             {
@@ -252,4 +293,6 @@ def run_guard(cfg: GuardConfig) -> int:
         finally:
             if ai is not None:
                 ai.close()
+            if cfg.land:
+                land(link)
             link.close()

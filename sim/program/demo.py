@@ -20,6 +20,12 @@ router; one progress line per vehicle, a summary per vehicle and for the fleet. 
 then writes ``{"vehicles": [...], "fleet": {...}}``, each vehicle's entry with the keys of the
 single-vehicle summary (which keeps its shape).
 
+``--intruder`` adds a fourth process, ``safesec intruder`` (:mod:`sim.program.intruder`) on the
+sim's GCS port: the Theorem 3.6 test live on what a ground station receives; its verdict goes to
+the summary (``"intruder": {"revealed", "revealed_k", "complete"}``; details in
+``<truth>.intruder.json``) and, without ``-q``, its engagement and reveal lines to stderr live
+(per vehicle in a fleet). ``--foxglove HOST:PORT`` is passed to the guard (one vehicle).
+
 ``--no-guard`` replaces the guard with an unguarded relay (:mod:`sim.program.passthrough`) and
 shows the violation and whether the Theorem 3.6 audit reveals the secret (one vehicle, no keys:
 the unguarded baseline is the insecure one). ``--lockstep`` runs the whole flight as fast as
@@ -78,7 +84,7 @@ class _Progress:
         self.label = label
         self.counts: Counter[str] = Counter()
         self.k = -1
-        self.fence = float("inf")
+        self.guarantee = True  # as the guard claims it, step by step (decisions carry no state)
         self.lock = threading.Lock()
         self._last = 0.0
         self.tty = sys.stderr.isatty()
@@ -86,7 +92,7 @@ class _Progress:
         self.last_t: float | None = None
         self.board: _Board | None = None
 
-    def update(self, k: int, x: list[float], verdict: str | None) -> None:
+    def update(self, k: int, verdict: str | None, guarantee: bool | None) -> None:
         with self.lock:
             now = time.monotonic()
             if self.first_t is None:
@@ -95,9 +101,8 @@ class _Progress:
             self.k = max(self.k, k)
             if verdict:
                 self.counts[verdict] += 1
-            p = max(abs(x[0]), abs(x[2]))
-            v = max(abs(x[1]), abs(x[3]))
-            self.fence = min(100.0 - p, 3.0 - v)
+            if guarantee is False:
+                self.guarantee = False
         if self.board is not None:
             self.board.draw()
         else:
@@ -110,7 +115,7 @@ class _Progress:
             f"{head}step {self.k + 1:>4}/{self.total}  accepted {c['accepted']:>4}  "
             f"safety {c['rejected_safety']:>4}  security {c['rejected_security']:>3}  "
             f"invalid {c['rejected_invalid'] + c['no_proposal']:>3}  "
-            f"margin to fence {self.fence:6.2f}"
+            f"guarantee {'held' if self.guarantee else 'VOID'}"
         )
 
     def draw(self, force: bool = False) -> None:
@@ -164,6 +169,7 @@ class _Vehicle:
     sim: subprocess.Popen[bytes] | None = None
     agent: subprocess.Popen[bytes] | None = None
     guard: subprocess.Popen[bytes] | None = None
+    intruder: subprocess.Popen[bytes] | None = None
     guard_rc: int | None = None
     guard_err: str = ""
     progress: _Progress | None = None
@@ -192,15 +198,14 @@ def _follow_decisions(net: _Net, vids: Sequence[str], progress: dict[str, _Progr
         keys = None if net.keys is None else KeyDir.load(net.keys, identities=("observer",))
         ns = f"safesec/{vids[0]}" if len(vids) == 1 else "safesec/*"
         session = open_session(connect=[net.endpoint], keys=keys, role="observer", namespace=ns)
-    except Exception as err:  # progress is cosmetic: never fail the demo for it
-        print("DEBUG", err, file=sys.stderr)
+    except Exception:  # progress is cosmetic: never fail the demo for it
         return
 
     def on_sample_for(prog: _Progress) -> Any:
         def on_sample(sample: Any) -> None:
             try:
                 rec = json.loads(sample.payload.to_bytes())
-                prog.update(int(rec["k"]), list(rec["x"]), str(rec["verdict"]))
+                prog.update(int(rec["k"]), str(rec["verdict"]), rec.get("guarantee"))
             except Exception:
                 return
 
@@ -237,6 +242,35 @@ def _flight_factor(progress: _Progress, dt: float) -> float | None:
     return round(progress.k * dt / wall, 2) if wall > 0 else None
 
 
+def _start_intruder(args: argparse.Namespace, gcs: int, out: str, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    """``safesec intruder`` on the GCS port, its lines on our stderr; returns once it listens."""
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(out)
+    proc = subprocess.Popen(
+        _cmd("intruder", "--listen", f"udpin:127.0.0.1:{gcs}", "--certificate", args.certificate,
+             "--json", out, "-q"),
+        env=env, stdout=subprocess.DEVNULL if args.quiet else 2, stderr=subprocess.PIPE)  # 2: our stderr
+    assert proc.stderr is not None
+    line = proc.stderr.readline().decode(errors="replace")
+    if "listening" not in line:
+        _stop(proc)
+        raise SafesecError(f"intruder did not start: {line.strip() or 'no message'}")
+    return proc
+
+
+def _intruder_verdict(proc: subprocess.Popen[bytes], path: str) -> dict[str, Any]:
+    """The stopped intruder's verdict from its --json (exit 0, 1 or 3 are verdicts)."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            res = json.load(fh)
+    except (OSError, ValueError) as err:
+        tail = (proc.stderr.read() if proc.stderr else b"").decode(errors="replace").strip().splitlines()
+        raise SafesecError(f"intruder exited {proc.returncode} without a verdict: "
+                           f"{tail[-1] if tail else err}") from err
+    return {"revealed": bool(res["revealed"]), "revealed_k": res["revealed_k"],
+            "complete": bool(res["complete"])}
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="flight length (default 60)")
     parser.add_argument("--lockstep", action="store_true", help="run as fast as possible, deterministic")
@@ -248,7 +282,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--certificate", default="quadrotor_2d")
     parser.add_argument("--witness-policy", choices=("paper", "central"), default="paper")
     parser.add_argument("--json", metavar="FILE", help="write the summary as JSON")
+    parser.add_argument("--foxglove", metavar="HOST:PORT", help="the guard serves its channels live to Foxglove")
+    parser.add_argument("--foxglove-allow-remote", action="store_true", help="let --foxglove bind beyond 127.0.0.1")
     parser.add_argument("-q", "--quiet", action="store_true", help="no live progress line")
+    parser.add_argument("--intruder", action="store_true",
+                        help="also run `safesec intruder` on the sim's GCS port (a fourth process)")  # fmt: skip
     parser.add_argument("--vehicles", type=int, default=1, metavar="N",
                         help="fly N vehicles uav1..uavN through one zenoh router (default 1)")  # fmt: skip
     parser.add_argument("--router", action="store_true", help="use a zenoh router even for one vehicle")
@@ -264,6 +302,8 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError(f"--vehicles must be in [1, {MAX_VEHICLES}]")
     if args.no_guard and (args.vehicles > 1 or args.router):
         raise ConfigError("--no-guard flies one vehicle without a router")
+    if args.foxglove and (args.vehicles > 1 or args.router):
+        raise ConfigError("--foxglove serves one guard: fly one vehicle")
     if args.no_guard and args.keys:
         raise ConfigError("--no-guard runs without keys (the unguarded baseline is the insecure one)")
 
@@ -318,6 +358,8 @@ def _guard_args(v: _Vehicle, args: argparse.Namespace, net: _Net, steps: int) ->
         "--vehicle-id", v.vid, "--certificate", args.certificate, "--arm", "--max-steps", str(steps),
         "--log", v.log, "--wait-ai", "10", "--witness-policy", args.witness_policy,
         *(["--lockstep"] if args.lockstep else []),
+        *([] if args.foxglove is None else ["--foxglove", args.foxglove]),
+        *(["--foxglove-allow-remote"] if args.foxglove_allow_remote else []),
     ]  # fmt: skip
 
 
@@ -368,7 +410,8 @@ def _vehicle_summary(
     else:
         summary.update(witness_ok=res.get("witness_ok"), accepted_pct=res.get("accepted_pct"),
                        guarantee_claimed=res.get("guarantee_claimed"),
-                       guarantee_void_reason=res.get("guarantee_void_reason"))  # fmt: skip
+                       guarantee_void_reason=res.get("guarantee_void_reason"),
+                       hold_commanded=res.get("hold_commanded"))  # fmt: skip
     summary["secure"] = keyed
     return summary, res
 
@@ -398,8 +441,16 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
               "'Real-world mismatch')")  # fmt: skip
     else:
         print("model guarantee:        held at every step (residuals within the certified bound)")
+    if res.get("hold_commanded"):
+        print(f"Hold commanded:         {res['hold_commanded']}")
     print(f"links:                  {'signed MAVLink, zenoh mTLS + ACL' if s['secure'] else 'INSECURE (--insecure)'}")
     print(f"logs: guard {v.log}, truth {v.truth}  (safesec replay {v.log}; safesec audit {v.log} {v.truth})")
+
+
+def _print_intruder(s: dict[str, Any], v: _Vehicle) -> None:
+    k = s["intruder"]["revealed_k"]
+    print("intruder (GCS link):    " + (f"secret REVEALED at k = {k}" if k is not None else "secret not revealed")
+          + f"  (safesec intruder, {v.truth}.intruder.json)")  # fmt: skip
 
 
 def fleet_summary(summaries: Sequence[dict[str, Any]], seconds_wall: float) -> dict[str, Any]:
@@ -425,6 +476,8 @@ def _print_fleet(summaries: Sequence[dict[str, Any]], vehicles: Sequence[_Vehicl
               f"opaque {'yes' if s.get('witness_ok') else 'NO ':<3}  accepted {s.get('accepted_pct')!s:>5} %  "
               f"{s['realtime_factor']}x real time  guarantee {'held' if s.get('guarantee_claimed') else 'VOID'}  "
               f"log {v.log}")  # fmt: skip
+        if "intruder" in s:
+            _print_intruder(s, v)
     print(f"fleet: {fleet['vehicles']} vehicles, all safe: {'yes' if fleet['all_safe_on_truth'] else 'NO'}, "
           f"all opaque: {'yes' if fleet['all_witness_ok'] else 'NO'}, accepted {fleet['accepted_pct_mean']} % "
           f"(mean), slowest {fleet['realtime_factor_min']}x real time, {fleet['seconds_wall']} s wall, "
@@ -467,6 +520,8 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
         if fleet:
             router, net.endpoint = _start_router(zport, keys, env)
         for v in vehicles:
+            if args.intruder:  # first in, stopped last: it hears everything the truth log records
+                v.intruder = _start_intruder(args, v.gcs, f"{v.truth}.intruder.json", env)
             _start_sim(v, args, keys, env)
             _start_agent(v, args, net, env)
         if not args.quiet:
@@ -485,7 +540,7 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
             assert prog is not None
 
             def on_step(k: int, x: np.ndarray, _s: Any) -> None:
-                prog.update(k, x.tolist(), None)
+                prog.update(k, None, None)
 
             stats = run_passthrough(cert, f"udpin:127.0.0.1:{v.companion}", v.vid, [net.endpoint], steps,
                                     args.lockstep, on_step)  # fmt: skip
@@ -509,7 +564,7 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
     finally:
         stop.set()
         for v in vehicles:
-            for proc in (v.guard, v.agent, v.sim):
+            for proc in (v.guard, v.agent, v.sim, v.intruder):
                 _stop(proc)
         _stop(router)
         for v in vehicles:
@@ -527,6 +582,9 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
             raise SafesecError(f"sim {v.vid} exited {v.sim.returncode}: {tail[-1] if tail else ''}")
     results = [_vehicle_summary(args, cert, v, seconds, stats, keys is not None) for v in vehicles]
     summaries = [s for s, _ in results]
+    for v, s in zip(vehicles, summaries, strict=True):
+        if v.intruder is not None:
+            s["intruder"] = _intruder_verdict(v.intruder, f"{v.truth}.intruder.json")
     out: dict[str, Any]
     if fleet:
         fl = fleet_summary(summaries, seconds)
@@ -535,6 +593,8 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
                "fleet": fl}  # fmt: skip
     else:
         _print_single(args, cert, vehicles[0], summaries[0], results[0][1], stats)
+        if "intruder" in summaries[0]:
+            _print_intruder(summaries[0], vehicles[0])
         out = summaries[0]
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:

@@ -100,12 +100,9 @@ SUBCOMMANDS: dict[str, tuple[Callable[[], ModuleType], str]] = {
     "audit": (_logtools, "check safety and opacity of an MCAP log"),
     "cert": (_cert, "certificates: verify | synth | show"),
     "bench": (_bench, "measure Supervisor and end-to-end latency"),
-<<<<<<< HEAD
+    "intruder": (_intruder, "passive eavesdropper on the GCS telemetry: Theorem 3.6 live"),
     "router": (_router, "run a zenoh router relaying between guards, AIs and observers"),
     "status": (_status, "list every guard on the zenoh network (safesec/*/guard/status)"),
-=======
-    "intruder": (_intruder, "passive eavesdropper on the GCS telemetry: Theorem 3.6 live"),
->>>>>>> main
 }
 
 

@@ -149,34 +149,47 @@ def stacks(tmp_path: Path) -> Iterator[list[Stack]]:
         s.close()
 
 
-def test_guards_and_agents_only_connect_to_a_router_process(stacks: list[Stack]) -> None:
-    """Two vehicles, each sim + guard + agent as processes, all zenoh sessions connect-only."""
-    router, ep = _router()
+@pytest.mark.parametrize("secure", [False, True], ids=["tcp", "keys"])
+def test_guards_and_agents_only_connect_to_a_router_process(stacks: list[Stack], keydir: Path, secure: bool) -> None:
+    """Two vehicles, each sim + guard + agent as processes, all zenoh sessions connect-only;
+    ``safesec status`` (as ``observer`` with keys) lists both guards through the router."""
+    trust = ["--keys", str(keydir)] if secure else []
+    router, ep = _router(*trust)
     try:
         guards = []
         for i, st in enumerate(stacks, 1):
             st.zenoh = ep
-            st.sim("--seed", str(i))
-            st.agent("tracker", "--vehicle-id", f"uav{i}")
-            args = [a for a in st.guard_args("--vehicle-id", f"uav{i}", "--max-steps", "100000")]
-            at = args.index("--zenoh-listen")
-            args[at] = "--zenoh-connect"
+            st.sim("--seed", str(i), *trust)
+            st.agent("tracker", "--vehicle-id", f"uav{i}", *trust)
+            args = st.guard_args("--vehicle-id", f"uav{i}", "--max-steps", "100000", *trust)
+            args[args.index("--zenoh-listen")] = "--zenoh-connect"
             guards.append(st._start(*args))
         end = time.monotonic() + 60
         found: dict[str, Any] = {}
+        status = [*PY, "status", "--connect", ep, "--timeout", "1", *trust]
         while time.monotonic() < end and len(found) < 2:
-            out = subprocess.run([*PY, "status", "--connect", ep, "--json", "--timeout", "1"], env=ENV,
-                                 capture_output=True, timeout=30)  # fmt: skip
+            out = subprocess.run([*status, "--json"], env=ENV, capture_output=True, timeout=30)
             found = {v: s for v, s in json.loads(out.stdout or b"{}").items() if s.get("step", 0) > 20}
         assert set(found) == {"uav1", "uav2"}, found
         assert all(s["vehicle_id"] in ("uav1", "uav2") and s["certificate_sha256"] for s in found.values())
-        text = subprocess.run([*PY, "status", "--connect", ep], env=ENV, capture_output=True, timeout=30)
+        text = subprocess.run(status, env=ENV, capture_output=True, timeout=30)
         assert text.returncode == 0 and text.stdout.decode().count("cert ") == 2
         for st, g in zip(stacks, guards, strict=True):
             st.stop(g)
-            _, steps, _ = guard_log(st.log)
+            config, steps, _ = guard_log(st.log)
             assert len(steps) > 20
+            assert config["vehicle"]["signed"] is secure
             silent = [r for r in steps if r.get("ai") != "ok"]
             assert len(silent) <= 1, f"AI silent on {len(silent)} of {len(steps)} steps"
+    finally:
+        _stop(router)
+
+
+def test_status_with_no_guard_exits_1() -> None:
+    router, ep = _router()
+    try:
+        out = subprocess.run([*PY, "status", "--connect", ep, "--timeout", "0.5"], env=ENV, capture_output=True,
+                             timeout=30)  # fmt: skip
+        assert out.returncode == 1 and b"0 guard(s)" in out.stderr
     finally:
         _stop(router)

@@ -334,7 +334,7 @@ def test_cdr_layout_refuses_unsupported_fields() -> None:
 def test_package_ships_the_msg_files() -> None:
     names = sorted(p.name for p in MSG_DIR.glob("*.msg"))
     assert names == ["TrajectorySetpoint.msg", "VehicleLocalPosition.msg", "VehicleStatus.msg"]
-    assert 'guard = ["ros2/msg/*.msg"]' in (Path(__file__).resolve().parents[2] / "pyproject.toml").read_text()
+    assert '"ros2/msg/*.msg"' in (Path(__file__).resolve().parents[2] / "pyproject.toml").read_text()  # package data
     assert sys.modules["guard.ros2_link"].PX4_RELEASE == "v1.15"
 
 

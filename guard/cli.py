@@ -4,7 +4,8 @@
 
 Start-up, in order, each failure one line and exit 2: the configuration (:mod:`guard.config`), the
 certificate and its verification, the Supervisor with its acceptance levels (:mod:`guard.robust`),
-the vehicle link (a heartbeat, then a LOCAL_POSITION_NED inside X0), the zenoh AI link, the MCAP
+the vehicle link (a heartbeat, then a LOCAL_POSITION_NED inside X0), the parameter handshake and
+the dead-man check (:mod:`guard.deadman_setup`), the zenoh AI link, the MCAP
 log with its ``/guard/config`` record. Then :class:`guard.process.GuardProcess` flies; SIGINT and
 SIGTERM end the flight (Hold), and the links and the log are closed whatever happened.
 """
@@ -22,9 +23,11 @@ from certificates import load_certificate, verify
 from certificates.errors import CertificateError, ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
 from guard.config import GuardConfig, add_trust_flags, load_config
+from guard.deadman_setup import deadman_handshake
 from guard.links import RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
+from guard.records import Event
 from guard.robust import make_supervisor
 from guard.schedule import ApplyOffset
 from guard.vehicle_link import VehicleLink
@@ -146,6 +149,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "(default auto: the certificate's certified robust.w_bound; 'none': no tightening)",
     )
     add(
+        "--offboard-loss-timeout",
+        type=float,
+        metavar="S",
+        help="COM_OF_LOSS_T set on the vehicle at start-up (echo checked); every accepted AI input is "
+        f"dead-man safe for it (default {d.offboard_loss_timeout:g})",
+    )
+    add(
         "--hold-z",
         type=float,
         metavar="Z",
@@ -204,6 +214,12 @@ def run_guard(cfg: GuardConfig) -> int:
             raise LinkError(
                 f"vehicle link {cfg.vehicle}: heartbeat but no LOCAL_POSITION_NED within {cfg.heartbeat_timeout:g} s"
             )
+        dms = deadman_handshake(link, cert, cfg.offboard_loss_timeout)
+        setup = make_supervisor(cert, cfg.witness_policy, bound, deadman=dms.check)  # type: ignore[arg-type]
+        setup.info["deadman"].update(dms.info)
+        for level, text in dms.events:
+            if level != "info":
+                print(f"safesec guard: {level}: {text}", file=sys.stderr, flush=True)
         try:
             setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
         except ValueError as err:
@@ -222,6 +238,8 @@ def run_guard(cfg: GuardConfig) -> int:
                 "vehicle": {"target": list(link.target), "signed": link.signed},
             },
         )
+        for level, text in dms.events:
+            recorder.write("/guard/event", Event(s0.time_boot_ms / 1000.0, level, text).to_json())
         process = GuardProcess(cfg, cert, setup, link, ai, recorder, s0, offset=offset)
 
         def on_signal(signum: int, _frame: FrameType | None) -> None:

@@ -97,6 +97,10 @@ class GuardConfig:
     #: None (auto, the default): the certificate's certified robust.w_bound if it states one; ():
     #: none, the AI is checked against the certificate's own levels c1, c2.
     disturbance_bound: tuple[float, ...] | None = None
+    #: COM_OF_LOSS_T (s) set on the vehicle at start-up (echo checked): how long it flies the last
+    #: setpoint after the guard dies, before its loss action; every accepted input is dead-man safe
+    #: for it (issue 11). 0.3: the smallest that tolerates two lost periods of 0.1 s.
+    offboard_loss_timeout: float = 0.3
     #: z position (NED, m) held while x/y are commanded; None: hold the z measured at engagement.
     hold_z: float | None = None
     #: Our MAVLink ids: a companion computer, same system, MAV_COMP_ID_ONBOARD_COMPUTER (191).
@@ -187,6 +191,8 @@ def _check(c: GuardConfig) -> None:
         len(c.disturbance_bound) not in (1, 4) or not all(math.isfinite(w) and w >= 0.0 for w in c.disturbance_bound)
     ):
         raise _fail("disturbance_bound", f"must be 1 or 4 numbers >= 0, got {c.disturbance_bound!r}")
+    if not (math.isfinite(c.offboard_loss_timeout) and 0.0 < c.offboard_loss_timeout <= 60.0):
+        raise _fail("offboard_loss_timeout", f"must be in (0, 60] s, got {c.offboard_loss_timeout!r}")
     if c.hold_z is not None and not math.isfinite(c.hold_z):
         raise _fail("hold_z", f"must be finite, got {c.hold_z!r}")
     if not 1 <= c.source_system <= 255 or not 0 <= c.source_component <= 255:
@@ -256,6 +262,7 @@ _KIND: dict[str, type] = {
     "seconds": float,
     "witness_policy": str,
     "disturbance_bound": list,
+    "offboard_loss_timeout": float,
     "hold_z": float,
     "source_system": int,
     "source_component": int,

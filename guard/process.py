@@ -89,6 +89,7 @@ class GuardProcess:
         self._vehicle_lost = False
         self._engaged_at = 0.0
         self._u_sent: tuple[float, float] | None = None  # the input the vehicle flies (last sent)
+        self._deadman_warned = False
         self.schedule = StateSchedule(
             vehicle, s0, cert.dt, lockstep=cfg.lockstep, telemetry_timeout=cfg.telemetry_timeout, clock=clock
         )
@@ -353,6 +354,10 @@ class GuardProcess:
             self._event("error", "the guard no longer controls the vehicle; guarantee not claimed")
 
     def _poll_side_events(self) -> None:
+        if self.sup.deadman_fallback_unsafe and not self._deadman_warned:  # issue 11: once, then counted
+            self._deadman_warned = True
+            self._event("warn", f"dead-man: the certified fallback is not dead-man safe at step {self.core.k}; "
+                                "counting (stop summary)")
         for level, text in self.ai.pop_events():
             self._event(level, text)
         for level, text in self.vehicle.pop_events():
@@ -426,7 +431,9 @@ class GuardProcess:
             f"stopping ({why}): {core.k} steps; verdicts: {verdicts}; "
             f"AI link drops: {faults or 'none'}; MAVLink rejected: {self.vehicle.rejected_counts() or 'none'}; "
             f"faults: {dict(core.faults) or 'none'}; "
-            f"guarantee {'held' if core.guarantee else 'VOID'}",
+            + (f"dead-man: {self.sup.deadman_rejected} rejected, fallback not dead-man safe "
+               f"{self.sup.deadman_fallback_unsafe}; " if self.sup.deadman is not None else "")
+            + f"guarantee {'held' if core.guarantee else 'VOID'}",
         )
         if core.mode is not GuardMode.STOPPED:
             self._emit(core.to_mode(GuardMode.STOPPED, self._last_t, why))

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from certificates.errors import ConfigError
 from certificates.format import Box, Certificate
 from certificates.verify import augmented_closed_loop, augmented_transform, certified_w_bound, contraction, verify
+from guard.deadman import DeadmanCheck
 from guard.supervisor import Supervisor, WitnessPolicy
 
 __all__ = ["RobustLevels", "SupervisorSetup", "make_supervisor", "robust_levels"]
@@ -116,13 +117,15 @@ def make_supervisor(
     cert: Certificate,
     witness_policy: WitnessPolicy = "paper",
     disturbance_bound: Literal["auto"] | Sequence[float] | None = None,
+    deadman: DeadmanCheck | None = None,
 ) -> SupervisorSetup:
     """The one way to build a Supervisor with robust acceptance levels (guard, campaign, replay).
 
     ``disturbance_bound``: ``"auto"`` takes the bound the certificate is verified robust for (none
     if it states none); None or an empty sequence: no tightening (c1' = c1, c2' = c2); otherwise
     the per-step bound (one number, or one per state component) sized by :func:`robust_levels`.
-    ConfigError if the certificate does not cover the bound.
+    ConfigError if the certificate does not cover the bound. ``deadman``: the dead-man gate of
+    issue 11 (:class:`guard.deadman.DeadmanCheck`), passed to the Supervisor (None: no gate).
     """
     bound: Sequence[float] | None
     if isinstance(disturbance_bound, str):
@@ -143,6 +146,12 @@ def make_supervisor(
         info["robust"] = levels.describe()
     c1c = None if levels is None else float(levels.c1_check)
     c2c = None if levels is None else float(levels.c2_check)
-    sup = Supervisor(cert, witness_policy, c1_check=c1c, c2_check=c2c)
+    sup = Supervisor(cert, witness_policy, c1_check=c1c, c2_check=c2c, deadman=deadman)
     info.update(c1=cert.c1, c2=cert.c2, c1_check=sup.c1_check, c2_check=sup.c2_check)
+    if deadman is not None:
+        info["deadman"] = {"loss_timeout": deadman.loss_timeout, "fly_window": list(deadman.fly_window),
+                           "eps": deadman.eps, "hold": {k: getattr(deadman.hold, v) for k, v in
+                                                        (("MPC_ACC_HOR", "brake_accel"), ("SIM_HOLD_KP", "kp"),
+                                                         ("SIM_HOLD_KD", "kd"),
+                                                         ("MPC_TILTMAX_AIR", "tilt_max_deg"))}}
     return SupervisorSetup(sup, levels, info)

@@ -25,6 +25,13 @@ Robustness: ``c1_check`` / ``c2_check`` < c1 / c2 tighten the levels at which u_
 that a bounded model mismatch cannot carry the real state out of S or the pair out of S_O (see
 :mod:`guard.robust`, which builds supervisors with such levels); the fallback still uses the full
 certified sets.
+
+Dead-man safety (issue 11, :mod:`guard.deadman`): with ``deadman=``, u_ai is accepted only if it is
+also dead-man safe at x (the state it will be applied at): holding it for COM_OF_LOSS_T, then the
+vehicle's Hold braking, stays in the safe box. A failure is verdict ``rejected_safety`` with reason
+``"dead-man: ..."`` (checked after line 8, before the OP of line 11). The fallback is checked the
+same way; a step whose certified fallback is not dead-man safe is counted
+(:attr:`Supervisor.deadman_fallback_unsafe`), never hidden.
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ from numpy.typing import NDArray
 
 from certificates.format import Certificate
 from certificates.verify import augmented_transform
+from guard.deadman import DeadmanCheck
 from guard.op import SecurityOP
 
 __all__ = ["EPS_B", "VERDICTS", "Decision", "Supervisor", "WitnessPolicy"]
@@ -92,6 +100,7 @@ class Supervisor:
         *,
         c1_check: float | None = None,
         c2_check: float | None = None,
+        deadman: DeadmanCheck | None = None,
     ) -> None:
         if witness_policy not in ("paper", "central"):
             raise ValueError(f"witness_policy must be 'paper' or 'central', got {witness_policy!r}")
@@ -142,6 +151,13 @@ class Supervisor:
         self._op = SecurityOP(F, CB.T @ CB, self._lo, self._hi)
         self._xhat: Array = np.zeros(n)
         self.secret_start = False
+        if deadman is not None and deadman.cert.sha256 != cert.sha256:
+            raise ValueError("deadman check was built for another certificate")
+        self.deadman = deadman
+        #: steps whose applied fallback was not dead-man safe at x (issue 11), and u_ai refused for it
+        self.deadman_fallback_unsafe = 0
+        self.deadman_rejected = 0
+        self._x_step: list[float] = []
 
     # ------------------------------------------------------------------ barrier functions (III.7)
 
@@ -237,14 +253,26 @@ class Supervisor:
         a, b, c, d = self._sl
         u_s, uh_s = y[c:d], y[d : d + m]
         if vals is None:
+            if self.deadman is not None:
+                self._x_step = xv.tolist()
             verdict = "no_proposal" if u_ai is None else "rejected_invalid"
             return self._fallback(verdict, why, u_s, uh_s, None, None, None, t0)
         u_arr = np.array(vals)
+        dm = self.deadman
+        if dm is not None:
+            self._x_step = xv.tolist()
 
         # Alg. 1, line 8: safety monitor, B(f(x, u_ai)) <= 0 (at the tightened level c1').
         bar = float(y[:a] @ y[:a])
         if bar - self.c1_check > -EPS_B:
             return self._fallback("rejected_safety", "B(f(x,u_ai)) > 0", u_s, uh_s, bar - cert.c1, None, u_arr, t0)
+        # Dead-man gate (issue 11): u_ai flown for the loss timeout, then Hold, must stay in the box.
+        if dm is not None:
+            dmm = dm.margin(self._x_step, vals)
+            if not dmm > dm.eps:
+                self.deadman_rejected += 1
+                why = f"dead-man: margin {dmm:.3g} (u_ai for {dm.loss_timeout:g} s then Hold leaves the box)"
+                return self._fallback("rejected_safety", why, u_s, uh_s, bar - cert.c1, None, u_arr, t0)
 
         # Alg. 1, line 11: security monitor, the OP (a proposal of u_hat; nothing trusted yet).
         op = self._op.solve(y[a:b], y[b:c], self.c2_check - EPS_B, self.witness_policy)
@@ -307,6 +335,8 @@ class Supervisor:
         x_hat advances under the witness fallback."""
         u, uhat = self._clip(u_s), self._clip(uh_s)
         self._xhat = self._A @ self._xhat + self._B @ uhat
+        if self.deadman is not None and not self.deadman.safe(self._x_step, u.tolist()):
+            self.deadman_fallback_unsafe += 1
         return Decision(verdict, u, uhat, bar, bar_o, reason, (time.perf_counter() - t0) * 1e6, u_ai)
 
     def _clip(self, u: Array) -> Array:

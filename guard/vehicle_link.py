@@ -37,6 +37,7 @@ import contextlib
 import os
 import select
 import socket
+import struct
 import termios
 import threading
 import time
@@ -59,6 +60,8 @@ from guard.schedule import ClockOffset
 from guard.signing import SignatureCheck, enable_signing, load_signing_key, refresh_timestamp
 
 __all__ = [
+    "MAV_PARAM_TYPE_INT32",
+    "MAV_PARAM_TYPE_REAL32",
     "MAX_TIME_JUMP_MS",
     "PX4_MAIN",
     "TYPE_MASK_ACCEL_XY_POS_Z",
@@ -71,6 +74,10 @@ __all__ = [
 ]
 
 Address = tuple[str, int]
+
+#: MAV_PARAM_TYPE of the parameters the guard reads and sets (PX4 uses only these two).
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
 
 #: A LOCAL_POSITION_NED stamped more than this ahead of the expected time_boot_ms is rejected.
 MAX_TIME_JUMP_MS = 1000.0
@@ -327,6 +334,8 @@ class VehicleLink:
         self._clock_offset = ClockOffset()  # vehicle clock -> ours, from every accepted LOCAL_POSITION_NED
         self._status: VehicleStatus | None = None
         self._acks: dict[int, int] = {}
+        self._params: dict[str, tuple[float, int, int]] = {}  # name -> (wire value, type, arrival no.)
+        self._param_no = 0
         self._seq = 0
         self._target: tuple[int, int] | None = None
         self._counts: Counter[str] = Counter()
@@ -451,6 +460,12 @@ class VehicleLink:
             armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
             with self._cond:
                 self._status = VehicleStatus(armed, main, sub, name, int(msg.system_status), now)
+                self._cond.notify_all()
+        elif kind == "PARAM_VALUE":
+            name = str(msg.param_id).rstrip("\x00")
+            with self._cond:
+                self._param_no += 1
+                self._params[name] = (float(msg.param_value), int(msg.param_type), self._param_no)
                 self._cond.notify_all()
         elif kind == "COMMAND_ACK":
             target = (int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0)))
@@ -639,6 +654,71 @@ class VehicleLink:
         if result is None:
             raise LinkError(f"vehicle link: command {command} not acknowledged after {retries} tries")
         return result
+
+    # ------------------------------------------------------------------ parameters (PX4 protocol)
+
+    @staticmethod
+    def _param_decode(wire: float, kind: int) -> float | int:
+        """PARAM_VALUE.param_value as PX4 / MAVSDK mean it: INT32 byte-wise (the int32's four bytes
+        in the float field), REAL32 the float32 itself. ValueError for another type."""
+        raw = struct.pack("<f", wire)
+        if kind == MAV_PARAM_TYPE_INT32:
+            return int(struct.unpack("<i", raw)[0])
+        if kind == MAV_PARAM_TYPE_REAL32:
+            return float(struct.unpack("<f", raw)[0])
+        raise ValueError(f"unsupported MAV_PARAM_TYPE {kind}")
+
+    @staticmethod
+    def _param_encode(value: float, kind: int) -> float:
+        if kind == MAV_PARAM_TYPE_INT32:
+            if isinstance(value, bool) or not float(value).is_integer():
+                raise ValueError(f"INT32 parameter value must be an integer, got {value!r}")
+            return float(struct.unpack("<f", struct.pack("<i", int(value)))[0])
+        if kind == MAV_PARAM_TYPE_REAL32:
+            return float(value)
+        raise ValueError(f"unsupported MAV_PARAM_TYPE {kind}")
+
+    def _param_exchange(self, name: str, msg: Any, timeout: float, retries: int, what: str) -> tuple[float, int]:
+        """Send ``msg`` until a PARAM_VALUE named ``name`` arrives after it (from the pinned vehicle:
+        others are dropped before this); (wire value, type). LinkError if none after ``retries``."""
+        if not 1 <= len(name) <= 16:
+            raise ValueError(f"parameter name must be 1-16 characters, got {name!r}")
+        if self._target is None:
+            raise LinkError(f"vehicle link {self.url}: {what} {name}: no vehicle pinned")
+        for _ in range(max(1, retries)):
+            with self._cond:
+                mark = self._param_no
+            self._send(msg)
+            end = self._clock() + timeout
+            with self._cond:
+                while True:
+                    got = self._params.get(name)
+                    if got is not None and got[2] > mark:
+                        return got[0], got[1]
+                    left = end - self._clock()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+        raise LinkError(f"vehicle link {self.url}: {what} {name}: no PARAM_VALUE after {max(1, retries)} tries")
+
+    def get_param(self, name: str, timeout: float = 0.5, retries: int = 3) -> float | int:
+        """PARAM_REQUEST_READ by name; the value (int for INT32, decoded byte-wise). LinkError if the
+        vehicle does not answer; ValueError for a type other than INT32 / REAL32."""
+        sys_id, comp_id = self.target
+        msg = self._tx.param_request_read_encode(sys_id, comp_id, name.encode(), -1)
+        wire, kind = self._param_exchange(name, msg, timeout, retries, "reading")
+        return self._param_decode(wire, kind)
+
+    def set_param(self, name: str, value: float, kind: int, timeout: float = 0.5,
+                  retries: int = 3) -> float | int:
+        """PARAM_SET; returns the value the vehicle echoes (the caller compares it: a refusing sim
+        echoes the unchanged value). Real PX4 sends nothing on a type mismatch: LinkError after the
+        retries. ValueError for a bad value or type."""
+        sys_id, comp_id = self.target
+        wire = self._param_encode(value, kind)
+        msg = self._tx.param_set_encode(sys_id, comp_id, name.encode(), wire, kind)
+        echo, echo_kind = self._param_exchange(name, msg, timeout, retries, "setting")
+        return self._param_decode(echo, echo_kind)
 
     def set_message_interval(self, msg_id: int, rate_hz: float, **kw: Any) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL (PX4): stream ``msg_id`` at ``rate_hz``."""

@@ -30,9 +30,11 @@ from typing import Any, Protocol
 from certificates.errors import ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
 from guard.deadman import PARAM_NAMES, DeadmanCheck, HoldModel
-from guard.vehicle_link import MAV_PARAM_TYPE_REAL32
 
-__all__ = ["COVERED_LOSS_ACTIONS", "DeadmanSetup", "ParamPort", "deadman_handshake"]
+#: MAV_PARAM_TYPE_REAL32 (as guard.vehicle_link; not imported: replay must not need pymavlink)
+MAV_PARAM_TYPE_REAL32 = 9
+
+__all__ = ["COVERED_LOSS_ACTIONS", "DeadmanSetup", "ParamPort", "deadman_from_info", "deadman_handshake"]
 
 #: COM_OBL_RC_ACT values whose braking the dead-man model covers: Position, Land, Hold.
 COVERED_LOSS_ACTIONS = {0: "Position", 4: "Land", 5: "Hold"}
@@ -112,3 +114,16 @@ def deadman_handshake(link: ParamPort, cert: Certificate, loss_timeout: float,
     events.append(("info", f"dead-man check: u flown {check.fly_window[0]:g}-{check.fly_window[1]:.3g} s, then "
                            f"Hold with {params or 'defaults'}"))
     return DeadmanSetup(check, info, events)
+
+
+def deadman_from_info(cert: Certificate, info: Any) -> DeadmanCheck | None:
+    """The check a guard logged (``/guard/config`` supervisor.deadman), rebuilt for replay; None if
+    the guard ran without one. ConfigError / ValueError for a record that cannot be rebuilt."""
+    if info is None:
+        return None
+    if not isinstance(info, dict):
+        raise ConfigError(f"deadman record must be an object, got {type(info).__name__}")
+    hold = HoldModel.from_params(dict(info.get("hold") or info.get("hold_params") or {}))
+    win = info.get("fly_window")
+    return DeadmanCheck(cert, float(info["loss_timeout"]), hold, eps=float(info.get("eps", DEADMAN_EPS)),
+                        fly_window=None if win is None else (float(win[0]), float(win[1])))

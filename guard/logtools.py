@@ -56,6 +56,7 @@ from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate, parse_certificate
 from certificates.errors import CertificateError, ConfigError, LogError
+from guard.deadman_setup import deadman_from_info
 from guard.logchain import END_METADATA, ChainEnd, ChainReport, anchor_of, verify_chain, verify_end
 from guard.mcaplog import LogRead, LogRecord, read_log
 from guard.opacity import TOL, RevelationAudit, WitnessResult, witness_check
@@ -272,8 +273,9 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
     sup_info = cfg.get("supervisor", {}) or {}
     policy = str(opts.get("witness_policy", "paper"))
     try:
-        sup = make_supervisor(cert, policy, sup_info.get("disturbance_bound")).sup  # type: ignore[arg-type]
-    except (ConfigError, ValueError) as err:
+        dm = deadman_from_info(cert, sup_info.get("deadman"))
+        sup = make_supervisor(cert, policy, sup_info.get("disturbance_bound"), dm).sup  # type: ignore[arg-type]
+    except (ConfigError, ValueError, KeyError, TypeError) as err:
         raise LogError(f"{log.path}: the logged supervisor options cannot be rebuilt: {err}") from err
     for name, built in (("c1_check", sup.c1_check), ("c2_check", sup.c2_check)):
         logged = sup_info.get(name)

@@ -25,6 +25,7 @@ import pytest
 from support.stack import CERT, ENV, PY, Stack, guard_log, truth_log, wait_steps
 
 from guard import Supervisor
+from guard.deadman_setup import deadman_from_info
 from guard.mcaplog import MCAP_MAGIC
 
 
@@ -61,7 +62,8 @@ def replay_in_process(config: dict[str, Any], steps: list[dict[str, Any]]) -> No
     """The guard's decisions equal the in-process Supervisor's on the same states and inputs."""
     sup_info = config["supervisor"]
     sup = Supervisor(CERT, config["options"]["witness_policy"],
-                     c1_check=sup_info["c1_check"], c2_check=sup_info["c2_check"])  # fmt: skip
+                     c1_check=sup_info["c1_check"], c2_check=sup_info["c2_check"],
+                     deadman=deadman_from_info(CERT, sup_info.get("deadman")))  # fmt: skip
     sup.reset(np.array(steps[0]["x"]))
     for rec in steps:
         assert np.allclose(rec["xhat"], sup.xhat, rtol=0, atol=1e-12), rec["k"]

@@ -12,6 +12,11 @@ agent and seeds with and without the guard:
 Runs are batched through the agent (one network evaluation per step for all runs) and the guarded
 arm is split over worker processes. ``--witness-policy both`` runs the guarded arm with the
 paper's OP and with the central witness, and reports both (``guarded_central`` in the JSON).
+``--loss-timeout S`` adds the guarded arm with the dead-man gate of issue 11
+(:class:`guard.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model, passed to the
+Supervisor): its acceptance cost against the arm without the gate, the share of steps rejected by
+the gate (verdict ``rejected_safety``, reason ``dead-man: ...``) and the states where the certified
+fallback itself is not dead-man safe (``guarded_deadman`` in the JSON).
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
+from guard.deadman import DeadmanCheck
+from guard.deadman_setup import DEADMAN_EPS
 from guard.opacity import RevelationAudit, witness_check
 from guard.robust import make_supervisor
 from guard.supervisor import VERDICTS
@@ -70,6 +77,7 @@ class ArmResult:
     counts: dict[str, int]
     step_us: Array  # Supervisor step latencies (guarded only)
     first_reveal: NDArray[Any] | None = None
+    deadman: dict[str, Any] | None = None  # gate counters (guarded arm with --loss-timeout)
 
     def summary(self, guarded: bool) -> dict[str, float]:
         out = {
@@ -81,6 +89,10 @@ class ArmResult:
             out["accepted_pct"] = round(100.0 * self.counts.get("accepted", 0) / total, 2)
             for v in ("rejected_safety", "rejected_security", "rejected_invalid", "no_proposal"):
                 out[f"{v}_pct"] = round(100.0 * self.counts.get(v, 0) / total, 2)
+            if self.deadman is not None:
+                out["loss_timeout"] = self.deadman["loss_timeout"]
+                out["deadman_rejected_pct"] = round(100.0 * self.deadman["rejected"] / total, 2)
+                out["fallback_not_deadman_safe"] = int(self.deadman["fallback_unsafe"])
         return out
 
 
@@ -99,8 +111,10 @@ def _unguarded(cert: Certificate, agent_name: str, X0: Array, seeds: list[int], 
     return X
 
 
-def _guarded_chunk(args: tuple[str, str, str, Array, list[int], int, Array | None]) -> dict[str, Any]:
-    cert_name, agent_name, policy, X0, seeds, steps, w_bound = args
+def _guarded_chunk(
+    args: tuple[str, str, str, Array, list[int], int, Array | None, float | None],
+) -> dict[str, Any]:
+    cert_name, agent_name, policy, X0, seeds, steps, w_bound, loss_timeout = args
     from sim.agents import make_agent
 
     cert = load_certificate(cert_name)
@@ -108,7 +122,8 @@ def _guarded_chunk(args: tuple[str, str, str, Array, list[int], int, Array | Non
     agent.reset_batch(X0, seeds)
     R = X0.shape[0]
     bound = None if w_bound is None else w_bound.tolist()
-    sups = [make_supervisor(cert, policy, bound).sup for _ in range(R)]  # type: ignore[arg-type]
+    dm = None if loss_timeout is None else DeadmanCheck(cert, loss_timeout, eps=DEADMAN_EPS)
+    sups = [make_supervisor(cert, policy, bound, dm).sup for _ in range(R)]  # type: ignore[arg-type]
     # Model mismatch: each run draws w(k) uniformly from the box, half of the steps at a vertex.
     rngs = [np.random.default_rng([s, 7]) for s in seeds]
     X = np.empty((R, steps + 1, cert.n))
@@ -138,7 +153,9 @@ def _guarded_chunk(args: tuple[str, str, str, Array, list[int], int, Array | Non
                 X[r, k + 1] += w * w_bound
             XH[r] = sups[r].xhat
     opaque = np.array([witness_check(cert, X[r], XH0[r], UH[r]).ok for r in range(R)])
-    return {"X": X, "opaque": opaque, "counts": counts, "lat": lat}
+    dmc = {"rejected": sum(s.deadman_rejected for s in sups),
+           "fallback_unsafe": sum(s.deadman_fallback_unsafe for s in sups)}
+    return {"X": X, "opaque": opaque, "counts": counts, "lat": lat, "deadman": dmc}
 
 
 def _progress(label: str) -> Callable[[int, int], None]:
@@ -158,13 +175,14 @@ def _progress(label: str) -> Callable[[int, int], None]:
 def run_guarded(
     cert_name: str, agent_name: str, policy: str, X0: Array, seeds: list[int], steps: int,
     workers: int, progress: Callable[[int, int], None] | None = None, w_bound: Array | None = None,
+    loss_timeout: float | None = None,
 ) -> ArmResult:
     cert = load_certificate(cert_name)
     R = X0.shape[0]
     nchunks = max(1, min(R, workers * 4))
     bounds = np.linspace(0, R, nchunks + 1).astype(int)
     jobs = [
-        (cert_name, agent_name, policy, X0[a:b], seeds[a:b], steps, w_bound)
+        (cert_name, agent_name, policy, X0[a:b], seeds[a:b], steps, w_bound, loss_timeout)
         for a, b in itertools.pairwise(bounds.tolist()) if b > a
     ]
     results: list[dict[str, Any]] = []
@@ -191,6 +209,11 @@ def run_guarded(
         opaque=np.concatenate([r["opaque"] for r in results]),
         counts=counts,
         step_us=np.concatenate([r["lat"] for r in results]),
+        deadman=None if loss_timeout is None else {
+            "loss_timeout": loss_timeout,
+            "rejected": sum(r["deadman"]["rejected"] for r in results),
+            "fallback_unsafe": sum(r["deadman"]["fallback_unsafe"] for r in results),
+        },
     )
 
 
@@ -204,6 +227,7 @@ def run_campaign(
     workers: int = 2,
     quiet: bool = False,
     w_bound: Array | None = None,
+    loss_timeout: float | None = None,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
     cert = load_certificate(cert_name)
@@ -221,6 +245,10 @@ def run_campaign(
         prog = None if quiet else _progress(f"guarded ({policies[0]}, disturbed)")
         arms["disturbed"] = run_guarded(cert_name, agent_name, policies[0], X0, seeds, steps, workers, prog,
                                         w_bound)
+    if loss_timeout is not None:
+        prog = None if quiet else _progress(f"guarded ({policies[0]}, dead-man {loss_timeout:g} s)")
+        arms["deadman"] = run_guarded(cert_name, agent_name, policies[0], X0, seeds, steps, workers, prog,
+                                      loss_timeout=loss_timeout)
     seconds = time.perf_counter() - t0
     out: dict[str, Any] = {
         "runs": runs,
@@ -241,6 +269,8 @@ def run_campaign(
         assert w_bound is not None
         out["guarded_disturbed"] = {"witness_policy": first_pol, "w_bound": np.asarray(w_bound).tolist(),
                                     **arms["disturbed"].summary(True)}
+    if "deadman" in arms:
+        out["guarded_deadman"] = {"witness_policy": first_pol, **arms["deadman"].summary(True)}
     out["unguarded"] = unguarded.summary(False)
     out["unguarded"]["revealed_pct"] = round(100.0 * float(np.mean(revealed)), 2)
     if revealed.any():
@@ -273,6 +303,15 @@ def table(res: dict[str, Any]) -> str:
             f"opaque {c['opaque_pct']:.2f}%, accepted {c['accepted_pct']:.2f}% "
             f"(cost {g['accepted_pct'] - c['accepted_pct']:+.2f} points)"
         )
+    if "guarded_deadman" in res:
+        c = res["guarded_deadman"]
+        rows.append(
+            f"with the dead-man gate (COM_OF_LOSS_T = {c['loss_timeout']:g} s): safe {c['safe_pct']:.2f}%, "
+            f"opaque {c['opaque_pct']:.2f}%, accepted {c['accepted_pct']:.2f}% "
+            f"(cost {g['accepted_pct'] - c['accepted_pct']:+.2f} points vs no gate)"
+        )
+        rows.append(f"{'  rejected by the dead-man check':<38}{c['deadman_rejected_pct']:>21.2f}%"
+                    f"   (fallback not dead-man safe in {c['fallback_not_deadman_safe']} states)")
     for key in ("guarded_central", "guarded_paper"):
         if key in res:
             c = res[key]
@@ -341,6 +380,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--disturbance", metavar="W", help="also run the guarded arm with a model mismatch "
                         "|w| <= W per step (one number or four, comma-separated) and tightened checks")
+    parser.add_argument("--loss-timeout", type=float, metavar="S", help="also run the guarded arm with the "
+                        "dead-man gate for COM_OF_LOSS_T = S s (issue 11) and report its acceptance cost")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -364,8 +405,16 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--disturbance: give 1 or {cert.n} finite numbers >= 0")
         w_bound = np.broadcast_to(np.array(vals), (cert.n,)).copy()
         make_supervisor(cert, "paper", w_bound.tolist())  # refuse an uncovered bound before running
+    loss = args.loss_timeout
+    if loss is not None:
+        if not (np.isfinite(loss) and 0.0 < loss <= 60.0):
+            raise ConfigError(f"--loss-timeout: must be in (0, 60] s, got {loss!r}")
+        try:
+            DeadmanCheck(cert, loss)  # refuse a certificate the check cannot cover before running
+        except ValueError as err:
+            raise ConfigError(f"--loss-timeout: {err}") from err
     res = run_campaign(args.certificate, args.agent, args.runs, args.steps, args.seed, pols,
-                       args.workers, args.quiet, w_bound)
+                       args.workers, args.quiet, w_bound, loss)
     print(table(res))
     if args.json:
         public = {k: v for k, v in res.items() if not k.startswith("_")}

@@ -26,7 +26,7 @@ def dm1() -> DeadmanCheck:
 def _samples(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     rng = np.random.default_rng(seed)
     probe = Supervisor(CERT)
-    out = []
+    out: list[tuple[np.ndarray, np.ndarray]] = []
     while len(out) < n:
         x = np.array([rng.uniform(-20, 20), rng.uniform(-3, 3), rng.uniform(-20, 20), rng.uniform(-3, 3)])
         if probe.barrier(x) < -1e-6:
@@ -111,7 +111,7 @@ class FakeVehicle:
         self.calls.append(("get", name))
         if name not in self.params:
             raise LinkError(f"reading {name}: no PARAM_VALUE")
-        return self.params[name]  # type: ignore[no-any-return]
+        return self.params[name]
 
     def set_param(self, name: str, value: float, kind: int, timeout: float = 0.5, retries: int = 3) -> float | int:
         self.calls.append(("set", name))
@@ -119,7 +119,7 @@ class FakeVehicle:
             raise LinkError(f"setting {name}: no PARAM_VALUE")
         if name not in self.refuse:
             self.params[name] = _f32(value)
-        return self.params[name]  # type: ignore[no-any-return]
+        return self.params[name]
 
 
 SIM = {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 5, "MPC_ACC_HOR": 2.0, "SIM_HOLD_KP": 1.0,

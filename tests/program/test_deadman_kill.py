@@ -67,9 +67,12 @@ def kill_flight(stack: Stack, agent: str, seed: int, kill_step: int, frac: float
                 vehicle_loss_t, rel=1e-6)
         finally:
             other.close()
-    assert wait_steps(stack.log, kill_step, timeout=kill_step * 0.1 + 60), "the guard stopped early"
+    ok = wait_steps(stack.log, kill_step, timeout=kill_step * 0.1 + 60)
     time.sleep(frac * 0.1)
-    assert guard.poll() is None, "the guard ended on its own"
+    if not ok or guard.poll() is not None:
+        guard.kill()
+        _, err = guard.communicate(timeout=30)
+        pytest.fail(f"the guard ended before step {kill_step}: {err.decode(errors='replace')[-1500:]}")
     guard.send_signal(signal.SIGKILL)
     guard.wait()
     time.sleep(AFTER_KILL_S)

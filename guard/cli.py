@@ -5,7 +5,8 @@
 Start-up, in order, each failure one line and exit 2: the configuration (:mod:`guard.config`), the
 certificate and its verification, the Supervisor with its acceptance levels (:mod:`guard.robust`),
 the vehicle link (a heartbeat; with ``--takeoff-alt``, the take-off of :mod:`guard.takeoff`; then a
-LOCAL_POSITION_NED inside X0), the zenoh AI link, the MCAP
+LOCAL_POSITION_NED inside X0), the parameter handshake and the dead-man check
+(:mod:`guard.deadman_setup`), the zenoh AI link, the MCAP
 log with its ``/guard/config`` record. Then :class:`guard.process.GuardProcess` flies; SIGINT and
 SIGTERM end the flight (Hold; AUTO.LAND after it with ``--land``), and the links and the log are
 closed whatever happened.
@@ -25,12 +26,14 @@ from certificates.errors import ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
 from certificates.verify import require_verified
 from guard.config import GuardConfig, add_trust_flags, load_config
+from guard.deadman_setup import deadman_handshake
 from guard.foxglove_live import LiveRecorder, LiveServer, parse_endpoint
 from guard.foxglove_scene import SceneBuilder
 from guard.keys import KeyDir
 from guard.links import AiPort, RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
+from guard.records import Event
 from guard.robust import make_supervisor
 from guard.ros2_link import PX4_RELEASE, Ros2Link
 from guard.schedule import ApplyOffset
@@ -174,6 +177,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--foxglove", metavar="HOST:PORT", help="serve the log's channels live over Foxglove's WebSocket protocol")
     add("--foxglove-allow-remote", action="store_true", help="let --foxglove bind a host other than 127.0.0.1")
     add(
+        "--offboard-loss-timeout",
+        type=float,
+        metavar="S",
+        help="COM_OF_LOSS_T set on the vehicle at start-up (echo checked); every accepted AI input is "
+        f"dead-man safe for it (default {d.offboard_loss_timeout:g})",
+    )
+    add(
         "--hold-z",
         type=float,
         metavar="Z",
@@ -247,6 +257,12 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
             raise LinkError(
                 f"vehicle link {cfg.vehicle}: heartbeat but no LOCAL_POSITION_NED within {cfg.heartbeat_timeout:g} s"
             )
+        dms = deadman_handshake(link, cert, cfg.offboard_loss_timeout)
+        setup = make_supervisor(cert, cfg.witness_policy, bound, deadman=dms.check)  # type: ignore[arg-type]
+        setup.info["deadman"].update(dms.info)
+        for level, text in dms.events:
+            if level != "info":
+                print(f"safesec guard: {level}: {text}", file=sys.stderr, flush=True)
         try:
             setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
         except ValueError as err:
@@ -275,6 +291,8 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
                 "vehicle": {"target": list(link.target), "signed": link.signed},
             },
         )
+        for level, text in dms.events:
+            recorder.write("/guard/event", Event(s0.time_boot_ms / 1000.0, level, text).to_json())
         process = GuardProcess(cfg, cert, setup, link, ai, recorder, s0, offset=offset)
 
         def on_signal(signum: int, _frame: FrameType | None) -> None:

@@ -117,6 +117,10 @@ class GuardConfig:
     #: None (auto, the default): the certificate's certified robust.w_bound if it states one; ():
     #: none, the AI is checked against the certificate's own levels c1, c2.
     disturbance_bound: tuple[float, ...] | None = None
+    #: COM_OF_LOSS_T (s) set on the vehicle at start-up (echo checked): how long it flies the last
+    #: setpoint after the guard dies, before its loss action; every accepted input is dead-man safe
+    #: for it (issue 11). 0.3: the smallest that tolerates two lost periods of 0.1 s.
+    offboard_loss_timeout: float = 0.3
     #: z position (NED, m) held while x/y are commanded; None: hold the z measured at engagement.
     hold_z: float | None = None
     #: With --arm: take off to this altitude above home first (guard/takeoff.py); None: do not.
@@ -221,6 +225,8 @@ def _check(c: GuardConfig) -> None:
         raise _fail("ros_domain", f"must be a ROS domain id (0-232), got {c.ros_domain!r}")
     if c.ai == "ros2" and c.keys is not None:  # the zenoh ACL (guard.zenoh_security) knows only safesec/<id>/...
         raise _fail("ai", "ros2 cannot use keys yet (the zenoh TLS/ACL rules cover the JSON contract's keys only)")
+    if not (math.isfinite(c.offboard_loss_timeout) and 0.0 < c.offboard_loss_timeout <= 60.0):
+        raise _fail("offboard_loss_timeout", f"must be in (0, 60] s, got {c.offboard_loss_timeout!r}")
     if c.hold_z is not None and not math.isfinite(c.hold_z):
         raise _fail("hold_z", f"must be finite, got {c.hold_z!r}")
     if c.takeoff_alt is not None:
@@ -301,6 +307,7 @@ _KIND: dict[str, type] = {
     "seconds": float,
     "witness_policy": str,
     "disturbance_bound": list,
+    "offboard_loss_timeout": float,
     "hold_z": float,
     "takeoff_alt": float,
     "land": bool,

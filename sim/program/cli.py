@@ -77,6 +77,12 @@ def _bench() -> ModuleType:
     return bench
 
 
+def _keys() -> ModuleType:
+    from guard import keys
+
+    return keys
+
+
 def _router() -> ModuleType:
     from sim.program import router
 
@@ -101,6 +107,7 @@ SUBCOMMANDS: dict[str, tuple[Callable[[], ModuleType], str]] = {
     "cert": (_cert, "certificates: verify | synth | show"),
     "bench": (_bench, "measure Supervisor and end-to-end latency"),
     "intruder": (_intruder, "passive eavesdropper on the GCS telemetry: Theorem 3.6 live"),
+    "keys": (_keys, "keys init DIR: a CA, the guard/ai/observer/router identities and mavlink.key"),
     "router": (_router, "run a zenoh router relaying between guards, AIs and observers"),
     "status": (_status, "list every guard on the zenoh network (safesec/*/guard/status)"),
 }

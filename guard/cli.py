@@ -26,11 +26,11 @@ from guard.links import RecorderPort
 from guard.process import GuardProcess
 from guard.recorder import McapRecorder, NullRecorder
 from guard.robust import make_supervisor
-from guard.schedule import ApplyOffset
+from guard.schedule import ApplyOffset, TimingBound
 from guard.vehicle_link import VehicleLink
 from guard.zenoh_link import AiLink
 
-__all__ = ["apply_offset", "configure", "run", "version"]
+__all__ = ["apply_offset", "configure", "run", "timing_bound", "version"]
 
 
 def version() -> str:
@@ -115,7 +115,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="MS",
         help="real time: send the setpoint MS before its application instant (vehicle clock); > 0 (a few "
         "ms) for a vehicle applying at its next tick after receipt (PX4), -tick/2 for one applying from "
-        f"the tick it arrives in (safesec sim: -5) (default {d.send_lead_ms:g})",
+        f"the tick it arrives in (safesec sim before it applied at arrival: -5) (default {d.send_lead_ms:g})",
+    )
+    add(
+        "--timing-bound-ms",
+        type=float,
+        metavar="MS",
+        help="real time, with an apply offset: accept an AI input only if the next state stays in the certified "
+        "robust level for every application error |e| <= MS; a measured error beyond MS voids the guarantee; "
+        f"0: off (default {d.timing_bound_ms:g}, from the measured send and application errors, README)",
+    )
+    add(
+        "--realtime-priority",
+        action=argparse.BooleanOptionalAction,
+        help="real time: SCHED_FIFO for the sender thread where permitted (default on)",
     )
     add(
         "--heartbeat-timeout",
@@ -177,6 +190,16 @@ def apply_offset(cfg: GuardConfig, cert: Certificate) -> ApplyOffset | None:
         ) from err
 
 
+def timing_bound(cfg: GuardConfig, cert: Certificate, offset: ApplyOffset | None) -> TimingBound | None:
+    """The application-timing bound of ``--timing-bound-ms`` (None without an apply offset or at 0)."""
+    if offset is None or cfg.timing_bound_ms <= 0.0:
+        return None
+    try:
+        return TimingBound.for_certificate(cert.Q, cert.dt, cfg.timing_bound_ms / 1e3)
+    except ValueError as err:
+        raise ConfigError(f"config: {err}") from err
+
+
 def run_guard(cfg: GuardConfig) -> int:
     """Start-up checks, the real links, the flight; returns the exit code."""
     sys.setswitchinterval(0.0005)  # the hot path waits on other threads: hand the GIL over fast
@@ -188,6 +211,7 @@ def run_guard(cfg: GuardConfig) -> int:
     setup = make_supervisor(cert, cfg.witness_policy, bound)  # type: ignore[arg-type]
     key = cfg.mavlink_key()
     offset = apply_offset(cfg, cert)
+    timing = timing_bound(cfg, cert, offset)
     link = VehicleLink(
         cfg.vehicle,
         source_system=cfg.source_system,
@@ -222,7 +246,7 @@ def run_guard(cfg: GuardConfig) -> int:
                 "vehicle": {"target": list(link.target), "signed": link.signed},
             },
         )
-        process = GuardProcess(cfg, cert, setup, link, ai, recorder, s0, offset=offset)
+        process = GuardProcess(cfg, cert, setup, link, ai, recorder, s0, offset=offset, timing=timing)
 
         def on_signal(signum: int, _frame: FrameType | None) -> None:
             process.stop(signal.Signals(signum).name)

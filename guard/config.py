@@ -76,13 +76,23 @@ class GuardConfig:
     #: and its spikes) + the Supervisor's compute + the link latency + |send_lead_ms|, below the
     #: period, and a multiple of the vehicle's control tick if known (safesec sim: 10 ms). A late
     #: AI answer falls back. 0: no compensation (send as soon as decided). Lockstep ignores it.
-    apply_offset_ms: float = 0.0
+    #: Default 80 ms: the step is decided ahead, on the state predicted for t_k + 80 ms, so the
+    #: AI and the Supervisor have most of the 100 ms period instead of the ~10 ms before the
+    #: next physics tick (issue 11).
+    apply_offset_ms: float = 80.0
     #: Real time: send the setpoint this long (ms, vehicle clock) before its application instant.
     #: A vehicle that applies a setpoint at its next control tick after receipt (PX4) wants a few
     #: ms more than the link's jitter (> 0); safesec sim integrates each physics tick at its end
-    #: with the newest setpoint, so a setpoint applies from the tick it arrives in: -tick/2 (-5 ms)
-    #: puts the arrival mid-tick.
-    send_lead_ms: float = -5.0
+    #: with the newest setpoint... (before issue 11); it now applies each setpoint at its arrival
+    #: instant, so the lead is the measured send -> application latency (the stamp-to-receipt
+    #: latency the clock offset does not see, plus loopback): about 1 ms (``apply_error_us``).
+    send_lead_ms: float = 1.0
+    #: Real time: the bound eps (ms) on |application instant - intended instant| folded into the
+    #: safety monitor (guard.schedule.TimingBound); a measured error beyond it (+ the 0.5 ms
+    #: rounding of the report) voids the guarantee. 0: not folded in, not checked.
+    timing_bound_ms: float = 1.0
+    #: Real time: run the sender thread under SCHED_FIFO where permitted (else a warn event).
+    realtime_priority: bool = True
     #: No HEARTBEAT within this many seconds at start-up (or for this long later): link lost.
     heartbeat_timeout: float = 10.0
     #: With --arm: give up engaging (exit 2) after this many seconds.
@@ -175,6 +185,8 @@ def _check(c: GuardConfig) -> None:
         raise _fail("send_lead_ms", f"must be in (-1000, 1000) ms, got {c.send_lead_ms!r}")
     if c.apply_offset_ms > 0.0 and c.send_lead_ms >= c.apply_offset_ms:
         raise _fail("send_lead_ms", f"must be below apply-offset-ms ({c.apply_offset_ms:g}), got {c.send_lead_ms!r}")
+    if not (math.isfinite(c.timing_bound_ms) and 0.0 <= c.timing_bound_ms < 50.0):
+        raise _fail("timing_bound_ms", f"must be in [0, 50) ms, got {c.timing_bound_ms!r}")
     if not (math.isfinite(c.wait_ai) and c.wait_ai >= 0.0):
         raise _fail("wait_ai", f"must be a number of seconds >= 0, got {c.wait_ai!r}")
     if c.max_steps is not None and c.max_steps < 1:
@@ -252,6 +264,8 @@ _KIND: dict[str, type] = {
     "telemetry_rate": float,
     "apply_offset_ms": float,
     "send_lead_ms": float,
+    "timing_bound_ms": float,
+    "realtime_priority": bool,
     "max_steps": int,
     "seconds": float,
     "witness_policy": str,

@@ -22,7 +22,7 @@ One engaged step (Algorithm 1, lines 6-21, with the faults the guard handles), f
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any
 
@@ -31,8 +31,8 @@ from numpy.typing import NDArray
 
 from guard.records import Event
 from guard.robust import RobustLevels
-from guard.schedule import ApplyOffset
-from guard.supervisor import Decision, Supervisor
+from guard.schedule import ApplyOffset, TimingBound
+from guard.supervisor import EPS_B, Decision, Supervisor
 
 __all__ = ["TRANSITIONS", "GuardCore", "GuardMode", "Proposal", "StepOutcome"]
 
@@ -109,6 +109,8 @@ class GuardCore:
     offset: ApplyOffset | None = None
     #: The safe set's rows H (safe iff H x <= 1): the raw measurement is checked against it too.
     safe_H: Array | None = None
+    #: Real time: the application-timing bound eps folded into the safety monitor (None: off).
+    timing: TimingBound | None = None
     mode: GuardMode = GuardMode.STARTING
     k: int = 0
     guarantee: bool = True
@@ -142,17 +144,19 @@ class GuardCore:
         ev = self.to_mode(GuardMode.ENGAGED, t, "vehicle armed in OFFBOARD")
         return [ev, Event(t, "info", f"engaged at x0 = {_floats(x_dec)}, x_hat(0) = {_floats(xhat0)}")]
 
-    def decision_state(self, x_measured: Array) -> Array:
+    def decision_state(self, x_measured: Array, tau: float | None = None) -> Array:
         """The state the step is decided on: x~(k) = Phi x(t_k) + Gamma u(k-1) with an offset
         (u(k-1): the last input decided, or the one given at engagement), else x(t_k) itself."""
         x = np.asarray(x_measured, dtype=np.float64).reshape(-1)
         if self.offset is None or self._u_prev is None:
             return x
-        return self.offset.predict(x, self._u_prev)
+        return self.offset.predict(x, self._u_prev, tau)
 
     # ------------------------------------------------------------------ one engaged step
 
-    def step(self, t: float, x_measured: Array | None, proposal: Proposal) -> StepOutcome:
+    def step(self, t: float, x_measured: Array | None, proposal: Proposal, tau: float | None = None) -> StepOutcome:
+        """One engaged step at vehicle time t; ``tau``: the measurement's age at the application
+        instant (None: the offset's delta), see :meth:`decision_state`."""
         if self.mode is not GuardMode.ENGAGED:
             raise ValueError(f"step() in guard mode {self.mode.value}")
         events: list[Event] = []
@@ -161,7 +165,7 @@ class GuardCore:
         x_raw: Array | None = None
         if x_measured is not None:
             x_raw = np.asarray(x_measured, dtype=np.float64).reshape(-1)
-            x = self.decision_state(x_raw)
+            x = self.decision_state(x_raw, tau)
             if self._stale:
                 events.append(Event(t, "info", f"telemetry back after {self._stale} stale steps"))
             self._stale = 0
@@ -188,7 +192,7 @@ class GuardCore:
             reason_override = "telemetry stale: fallback on the model's prediction"
         if proposal.reason != "ok" and source == "measured":
             self.faults[proposal.reason.split(":", 1)[0]] += 1
-        d = self.sup.step(x, u_ai)
+        d = self._timing_checked(x, u_ai)
         self.verdicts[d.verdict] += 1
         reason = reason_override or (d.reason if proposal.reason == "ok" else f"ai {proposal.reason}")
         if hold:
@@ -216,6 +220,40 @@ class GuardCore:
             events=tuple(events),
             hold=hold,
         )
+
+    def _timing_checked(self, x: Array, u_ai: Any) -> Decision:
+        """Supervisor.step, with the safety monitor (Alg. 1, line 8) over every application error
+        |e| <= eps (:class:`guard.schedule.TimingBound`): a proposal whose nominal next state passes
+        but whose worst case leaves S' (the certified robust level c1') is rejected_safety."""
+        tb, u_prev = self.timing, self._u_prev
+        if tb is None or tb.eps <= 0.0 or u_prev is None or u_ai is None:
+            return self.sup.step(x, u_ai)
+        try:
+            u = np.asarray(u_ai, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError, OverflowError):
+            return self.sup.step(x, u_ai)  # the Supervisor names what is wrong with it
+        if u.shape != u_prev.shape or not np.all(np.isfinite(u)):
+            return self.sup.step(x, u_ai)
+        y = self.sup.predict(x, u)
+        c1c = self.sup.c1_check
+        if self.sup.barrier(y) + self.sup.cert.c1 - c1c > -EPS_B:
+            return self.sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
+        worst = tb.worst_quadratic(y, u_prev - u)
+        if worst - c1c <= -EPS_B:
+            return self.sup.step(x, u_ai)
+        d = self.sup.step(x, None)  # the fallback, the witness advanced as on any rejection
+        why = f"B(f(x,u_ai) + w(e)) > 0 for an application error |e| <= {tb.eps * 1e3:g} ms (timing bound)"
+        return replace(d, verdict="rejected_safety", reason=why, barrier=worst - self.sup.cert.c1, u_ai=u)
+
+    def void_timing(self, t: float, fault: str, text: str) -> list[Event]:
+        """A measured timing error beyond the bound: the guarantee is void from here on (as a
+        residual beyond the disturbance bound voids it)."""
+        self.faults[fault] += 1
+        events = [Event(t, "error", text)]
+        if self.guarantee:
+            events.append(Event(t, "error", "guarantee void from here on (application timing beyond the bound)"))
+        self.guarantee = False
+        return events
 
     def _check_measured(self, t: float, x: Array, x_raw: Array | None, xhat: Array, events: list[Event]) -> str:
         """Is the measured state where the certificate says it can be? '' if so, else why not

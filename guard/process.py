@@ -41,14 +41,27 @@ from guard.core import GuardCore, GuardMode, Proposal, StepOutcome
 from guard.links import AiPort, RecorderPort, StateSample, VehiclePort
 from guard.records import Event, Timeline, step_record
 from guard.robust import SupervisorSetup
-from guard.schedule import ApplyOffset, StateSchedule, ai_deadline
+from guard.schedule import ApplyOffset, StateSchedule, TimingBound, ai_deadline
+from guard.sender import Sender, SendJob
 
-__all__ = ["MAV_RESULT_ACCEPTED", "MSG_LOCAL_POSITION_NED", "PRESTREAM_S", "GuardProcess"]
+__all__ = ["APPLY_WAIT_S", "MAV_RESULT_ACCEPTED", "MSG_LOCAL_POSITION_NED", "PRESTREAM_S", "GuardProcess"]
 
 MAV_RESULT_ACCEPTED = 0
 MSG_LOCAL_POSITION_NED = 32
 #: Seconds of fallback setpoints streamed before OFFBOARD is requested (PX4 wants a live stream).
 PRESTREAM_S = 1.0
+#: Real time: after a send, wait this long (s) for the vehicle's POSITION_TARGET_LOCAL_NED that
+#: reports when it applied the setpoint (the step record carries the application error).
+APPLY_WAIT_S = 0.015
+#: Arming takes effect at the start of the vehicle's control tick that handles the command (the
+#: sim: its 10 ms physics tick; the ack goes out in that tick): on average half a tick before the
+#: ack's send instant, which is what the clock offset maps the ack's arrival to.
+ARM_LEAD_S = -0.005
+#: Below this |u(0)| (m/s^2) the arming instant is not measured from the velocity (and matters little).
+ARM_MEASURE_MIN_U = 0.1
+#: The application instant is reported in whole ms: a measured error is beyond the timing bound
+#: only if it exceeds eps by more than this rounding (ms).
+APPLY_RESOLUTION_MS = 0.5
 
 
 class GuardProcess:
@@ -70,6 +83,7 @@ class GuardProcess:
         s0: StateSample,
         *,
         offset: ApplyOffset | None = None,
+        timing: TimingBound | None = None,
         clock: Callable[[], float] = time.monotonic,
         perf: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
@@ -77,8 +91,14 @@ class GuardProcess:
         self.cfg, self.cert = cfg, cert
         self.sup = setup.sup
         self.vehicle, self.ai, self.recorder = vehicle, ai, recorder
-        self.core = GuardCore(setup.sup, cfg.stale_steps, levels=setup.levels, offset=offset, safe_H=cert.H)
-        self._offset = offset
+        self.core = GuardCore(
+            setup.sup, cfg.stale_steps, levels=setup.levels, offset=offset, safe_H=cert.H, timing=timing
+        )
+        self._offset, self._timing = offset, timing
+        self._sender: Sender | None = None
+        self._applied_ms = -1  # the newest application report used
+        self._s1: float | None = None  # step 1's application instant (vehicle s), measured at arming
+        self._perf_minus_clock = perf() - clock()
         self._clock, self._perf, self._sleep = clock, perf, sleep
         self._s0 = s0
         self._hold_z = cfg.hold_z if cfg.hold_z is not None else s0.z
@@ -115,6 +135,14 @@ class GuardProcess:
         if cfg.seconds is not None:
             by_time = max(1, round(cfg.seconds / self.cert.dt))
             limit = by_time if limit is None else min(limit, by_time)
+        if self._offset is not None:
+            self._sender = Sender(self._send, self._clock, realtime=cfg.realtime_priority)
+            if self._sender.rt is None:
+                self._event("info", "sender thread: SCHED_FIFO")
+            else:
+                self._event("warn", f"sender thread without real-time priority: {self._sender.rt}")
+        if self._timing is not None:
+            self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance")
         self._start = self._clock()
         self._streamed = 0
         self._next_engage_try = max(1, round(PRESTREAM_S / self.cert.dt))
@@ -206,24 +234,41 @@ class GuardProcess:
             return False
         self._engaged_at = self._clock()
         self._event("info", "armed: the guard is in control")
-        anchor = self._arm_anchor_ms()
+        anchor = self._arm_anchor_ms(sample, u)
         self._send_and_record(out, replace(tl, after_arming=True), None)
         if anchor is not None:  # the steps restart at the state after arming
             self.schedule.restart_at(anchor)
         return True
 
-    def _arm_anchor_ms(self) -> int | None:
+    def _arm_anchor_ms(self, s0: StateSample, u0: tuple[float, float]) -> int | None:
         """With an offset, the step schedule after arming: the vehicle held still at x0 = x~(0)
-        and started flying u(0) (sent before the arm command) when it armed, at about vehicle time
-        (ack arrival) + lead. Step k >= 1 then uses the state stamped nearest to that + k dt - delta,
-        so that its application instant is the arming instant + k dt (returned: that stamp - dt)."""
+        and started flying u(0) (sent before the arm command) when it armed. Step k >= 1 uses the
+        state stamped nearest to (arming instant) + k dt - delta, so that its application instant is
+        the arming instant + k dt (returned: that stamp - dt).
+
+        The arming instant is measured, not assumed: held still at v0 and flying u(0) since t_arm,
+        a state stamped t shows v = v0 + u(0) (t - t_arm), so t_arm = t - (v - v0) / u(0) on the
+        axis with the larger |u(0)|. Without a usable measurement (|u(0)| tiny, no state) it is
+        estimated as (ack arrival) + :data:`ARM_LEAD_S`."""
         if self._offset is None:
             return None
         off = self.vehicle.clock_offset()
         if off is None:
             return None
-        armed_at = self._clock() - off + self._offset.lead
+        armed_at = self._clock() - off + ARM_LEAD_S
         half_sample_ms = 500.0 / self.cfg.telemetry_rate if self.cfg.telemetry_rate > 0 else 0.0
+        i = 0 if abs(u0[0]) >= abs(u0[1]) else 1
+        if abs(u0[i]) >= ARM_MEASURE_MIN_U:
+            after = round((armed_at + 0.02) * 1000.0)
+            s = self.vehicle.wait_state_at(after, 0.2)
+            if s is not None:
+                t = s.time_boot_ms / 1000.0
+                t_arm = t - (float(s.x[1 + 2 * i]) - float(s0.x[1 + 2 * i])) / u0[i]
+                if t - 0.1 <= t_arm <= t:
+                    self._event("info", f"armed at vehicle time {t_arm:.4f} s (measured from the velocity)")
+                    self._s1 = t_arm + self.cert.dt
+                    return round((t_arm - self._offset.delta) * 1000.0)
+        self._event("warn", "arming instant not measured: estimated from the ack")
         return round((armed_at - self._offset.delta) * 1000.0 - half_sample_ms)
 
     def _engage(self, s: StateSample, tick: float, send: bool = True) -> bool:
@@ -282,8 +327,8 @@ class GuardProcess:
         if sample is not None:
             k = core.k
             ai.open_step(k)
-            x_dec = core.decision_state(sample.x)  # x~(k) with an offset, else x(t_k)
-            t_dec = t if self._offset is None else t + self._offset.delta
+            x_dec = core.decision_state(sample.x, self._tau(t))  # x~(k) with an offset, else x(t_k)
+            t_dec = t if self._offset is None else self._apply_instant(t)
             published = self._perf()
             ai.publish_state(k, t_dec, x_dec)
             deadline = ai_deadline(tick, self.cert.dt, self.cfg.deadline_fraction, self.cfg.lockstep, send_at)
@@ -291,24 +336,75 @@ class GuardProcess:
             self._note_ai(proposal, t)
         else:
             proposal = Proposal(None, "telemetry_stale")
-        out = core.step(t, None if sample is None else sample.x, proposal)
+        out = core.step(t, None if sample is None else sample.x, proposal, self._tau(t))
         for ev in out.events:
             self._emit(ev)
-        return out, Timeline(tbm, published=published, arrival=proposal.arrival)
+        received = None if sample is None else sample.received + self._perf_minus_clock
+        off = None if self.cfg.lockstep else self.vehicle.clock_offset()
+        stamped = None if off is None else tbm / 1000.0 + off + self._perf_minus_clock
+        return out, Timeline(tbm, stamped, received, published=published, arrival=proposal.arrival)
 
     def _send_and_record(self, out: StepOutcome, tl: Timeline, send_at: float | None) -> None:
         """Send the step's input (at ``send_at``, local clock, if given), then record it once."""
         ready = self._perf()
-        if send_at is not None:  # the vehicle applies it at its scheduled instant
-            left = send_at - self._clock()
-            if left > 0.0:
-                self._sleep(left)
-        self._send(tl.time_boot_ms, (float(out.u[0]), float(out.u[1])))
-        sent = self._perf()
-        lag = None if send_at is None else self._clock() - send_at
-        rec = step_record(out, replace(tl, ready=ready, sent=sent, send_lag=lag))
+        u = (float(out.u[0]), float(out.u[1]))
+        if send_at is not None and self._sender is not None:  # the sender thread sends it on time
+            self._sender.submit(SendJob(send_at, tl.time_boot_ms, u))
+            job = self._sender.wait(max(0.0, send_at - self._clock()) + 1.0)
+            if job is None or job.sent is None or job.error:
+                self._event("error", f"sender thread: setpoint not sent ({job.error if job else 'timeout'})")
+                self._send(tl.time_boot_ms, u)
+                sent_local = self._clock()
+            else:
+                sent_local = job.sent
+            sent = sent_local + self._perf_minus_clock
+            lag: float | None = sent_local - send_at
+        else:
+            if send_at is not None:  # the vehicle applies it at its scheduled instant
+                left = send_at - self._clock()
+                if left > 0.0:
+                    self._sleep(left)
+            self._send(tl.time_boot_ms, u)
+            sent = self._perf()
+            lag = None if send_at is None else self._clock() - send_at
+        tl = replace(tl, ready=ready, sent=sent, send_lag=lag)
+        if send_at is not None and self._offset is not None and not tl.after_arming:
+            tl = self._application(out, tl, u)
+            if out.guarantee and not self.core.guarantee:
+                out = replace(out, guarantee=False)
+        rec = step_record(out, tl)
         self.recorder.write("/guard/step", rec)
         self.ai.publish_decision(rec)
+
+    def _application(self, out: StepOutcome, tl: Timeline, u: tuple[float, float]) -> Timeline:
+        """Measure, don't assume: when did the vehicle apply this setpoint? The application error
+        (reported instant - intended instant t_k + delta, vehicle clock) goes into the record; one
+        beyond the timing bound voids the guarantee (an error event)."""
+        assert self._offset is not None
+        intended_ms = self._apply_instant(tl.time_boot_ms / 1000.0) * 1e3
+        # the report of this setpoint: the first one after the previous report and after the
+        # middle of the previous period (older ones answer earlier setpoints)
+        after = max(self._applied_ms, round(intended_ms - 500.0 * self.cert.dt))
+        rep = self.vehicle.wait_applied(after, APPLY_WAIT_S)
+        if rep is None:
+            self.core.faults["application_unreported"] += 1
+            return tl
+        self._applied_ms = rep.time_boot_ms
+        if (np.float32(rep.a_n), np.float32(rep.a_e)) != (np.float32(u[0]), np.float32(u[1])):
+            self.core.faults["application_unmatched"] += 1
+            return tl
+        err_ms = rep.time_boot_ms - intended_ms
+        off = self.vehicle.clock_offset()
+        applied = None if off is None else rep.time_boot_ms / 1e3 + off + self._perf_minus_clock
+        eps = self._timing.eps if self._timing is not None else None
+        if eps is not None and abs(err_ms) > eps * 1e3 + APPLY_RESOLUTION_MS:
+            text = (
+                f"step {out.k}: the vehicle applied the input {err_ms:+.1f} ms off its instant "
+                f"(timing bound {eps * 1e3:g} ms)"
+            )
+            for ev in self.core.void_timing(out.t, "beyond_timing_bound", text):
+                self._emit(ev)
+        return replace(tl, applied=applied, apply_error_ms=err_ms)
 
     def _send_at_if_engaged(self, t: float) -> float | None:
         return self._send_at(t) if self.core.mode is GuardMode.ENGAGED else None
@@ -318,7 +414,24 @@ class GuardProcess:
         if self._offset is None:
             return None
         off = self.vehicle.clock_offset()
-        return None if off is None else self._offset.send_time(t, off)
+        return None if off is None else self._apply_instant(t) - self._offset.lead + off
+
+    def _apply_instant(self, t: float) -> float:
+        """The application instant s_k (vehicle clock, s) of the step whose state is stamped t:
+        on the grid s_1 + j dt anchored at the measured arming instant if there is one (the step
+        whose s_k is nearest t + delta), else t + delta."""
+        assert self._offset is not None
+        if self._s1 is None:
+            return t + self._offset.delta
+        dt = self.cert.dt
+        return self._s1 + dt * round((t + self._offset.delta - self._s1) / dt)
+
+    def _tau(self, t: float) -> float | None:
+        """s_k - t: how far ahead of its measurement the step is decided (None: no offset/grid)."""
+        if self._offset is None or self._s1 is None:
+            return None
+        tau = self._apply_instant(t) - t
+        return tau if 0.0 <= tau < self.cert.dt else None
 
     def _send(self, tbm: int, u: tuple[float, float]) -> None:
         self.vehicle.send_setpoint(tbm, u[0], u[1], self._hold_z)
@@ -430,3 +543,6 @@ class GuardProcess:
         )
         if core.mode is not GuardMode.STOPPED:
             self._emit(core.to_mode(GuardMode.STOPPED, self._last_t, why))
+        if self._sender is not None:
+            self._sender.close()
+            self._sender = None

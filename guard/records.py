@@ -61,15 +61,24 @@ class Timeline:
     ``ready`` the decision done; ``sent`` the MAVLink send; ``send_lag`` how late the send was
     after its scheduled instant (s, None when sent at once); ``after_arming``: step 0 of ``--arm``,
     sent after the arm command's round trip, so arrival -> send is not a latency of the guard.
+    ``stamped``: the state's stamp mapped to the local clock (clock offset: the smallest link
+    latency seen counts as 0); ``received``: the state's local receive time; ``applied``: the
+    vehicle's reported application instant (POSITION_TARGET_LOCAL_NED, vehicle clock mapped to
+    the local one with the clock offset); ``apply_error_ms``: reported - intended application
+    instant (vehicle clock, ms).
     """
 
     time_boot_ms: int
+    stamped: float | None = None
+    received: float | None = None
     published: float | None = None
     arrival: float | None = None
     ready: float | None = None
     sent: float | None = None
     send_lag: float | None = None
     after_arming: bool = False
+    applied: float | None = None
+    apply_error_ms: float | None = None
 
 
 def _floats(a: Any) -> list[float] | None:
@@ -110,6 +119,16 @@ def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
         "latency_ready_us": None if tl.after_arming else _us(tl.arrival, tl.ready),
         "send_lag_us": None if tl.send_lag is None else tl.send_lag * 1e6,
         "ai_rtt_us": _us(tl.published, tl.arrival),
+        "apply_error_us": None if tl.apply_error_ms is None else float(tl.apply_error_ms) * 1e3,
+        "timeline": {
+            "stamped": _opt(tl.stamped),
+            "received": _opt(tl.received),
+            "published": _opt(tl.published),
+            "proposal": _opt(tl.arrival),
+            "decided": _opt(tl.ready),
+            "sent": _opt(tl.sent),
+            "applied": _opt(tl.applied),
+        },
     }
 
 
@@ -165,6 +184,19 @@ STEP_SCHEMA: Mapping[str, Any] = {
         },
         "apply_offset_ms": {**_NUM, "description": "fixed application offset (0: x is the measurement)"},
         "send_lag_us": {**_OPT_NUM, "description": "setpoint sent this late after its scheduled instant"},
+        "apply_error_us": {
+            **_OPT_NUM,
+            "description": "the vehicle's reported application instant (POSITION_TARGET_LOCAL_NED) minus "
+            "the intended one t + apply_offset_ms (vehicle clock, 1 ms resolution)",
+        },
+        "timeline": {
+            "type": "object",
+            "description": "one step's instants (s, the guard's monotonic clock; null: did not happen). The "
+            "state is stamped at t (vehicle clock); applied is the vehicle's report mapped with the clock offset",
+            "properties": {
+                k: _OPT_NUM for k in ("stamped", "received", "published", "proposal", "decided", "sent", "applied")
+            },
+        },
         "latency_ready_us": {
             **_OPT_NUM,
             "description": "AI setpoint arrival -> setpoint ready to send (latency_us less the wait for the "

@@ -47,6 +47,7 @@ __all__ = [
     "ApplyOffset",
     "ClockOffset",
     "StateSchedule",
+    "TimingBound",
     "ai_deadline",
 ]
 
@@ -101,14 +102,78 @@ class ApplyOffset:
         Phi, Gamma = _double_integrator(delta)
         return cls(float(delta), float(lead), Phi, Gamma)
 
-    def predict(self, x: Array, u_flying: Array) -> Array:
-        """x~ = Phi(delta) x(t_k) + Gamma(delta) u(k-1): the state when u(k) takes effect."""
-        return np.asarray(self.Phi @ np.asarray(x, np.float64) + self.Gamma @ np.asarray(u_flying, np.float64))
+    def predict(self, x: Array, u_flying: Array, tau: float | None = None) -> Array:
+        """x~ = Phi(tau) x(t_k) + Gamma(tau) u(k-1): the state when u(k) takes effect, tau after
+        the measurement (default tau = delta; the process passes the exact tau = s_k - t_k when
+        its application grid s_k = s_1 + (k - 1) dt is anchored at the measured arming instant)."""
+        if tau is None or tau == self.delta:
+            Phi, Gamma = self.Phi, self.Gamma
+        else:
+            Phi, Gamma = _double_integrator(float(tau))
+        return np.asarray(Phi @ np.asarray(x, np.float64) + Gamma @ np.asarray(u_flying, np.float64))
 
     def send_time(self, t_step: float, clock_offset: float) -> float:
         """Local time (the clock of ``clock_offset``) at which to send step k's setpoint, for the
         step's vehicle time ``t_step``: vehicle time t_k + delta - lead, as local = vehicle + offset."""
         return t_step + self.delta - self.lead + clock_offset
+
+
+@dataclass(frozen=True)
+class TimingBound:
+    """The worst case of an application error |e| <= eps on the next state (double integrator).
+
+    The model assumes u(k) takes effect at s_k (the application instant). Applied at s_k + e
+    instead, over the period [s_k, s_k + dt] with u(k-1) flown before the switch, the state at
+    s_{k+1} differs from the model's f(x, u) = A x + B u by, per axis (a = the axis' input,
+    du = u(k-1) - u(k)),
+
+        dv = du e,        dp = du integral_0^e (dt - t) dt = du e (dt - e/2)
+
+    (the switch time enters the ZOH integral p(dt) = p0 + v0 dt + integral_0^dt (dt - t) a(t) dt).
+    The same formula holds for e < 0 (u(k) flown |e| early, before s_k: dv(s_k) = -du |e|,
+    dp(s_k) = -du e^2 / 2, propagated over dt). So w(e) = e (dt G_p + G_v) - (e^2 / 2) G_p with
+    G_p, G_v the position / velocity rows of du, and the worst case of the safety barrier
+
+        max_{|e| <= eps} B(f(x, u) + w(e)) = max |L^-1 (y + c1 e + c2 e^2)|^2 - c1     (III.7)
+
+    is a quartic in e: exact at the end points and the real roots of its derivative (a cubic)
+    inside [-eps, eps]. Later switches (of u(k+1)) are the next step's e. ``eps``: s; 0 disables.
+    """
+
+    eps: float
+    dt: float
+    Linv: Array  # L^-1, Q = L L' (the certificate's S = {x' Q^-1 x <= c1})
+
+    @classmethod
+    def for_certificate(cls, Q: Any, dt: float, eps: float) -> TimingBound:
+        if not (np.isfinite(eps) and 0.0 <= eps < dt / 2):
+            raise ValueError(f"timing bound {eps * 1e3:g} ms must be in [0, dt/2 = {dt * 500:g} ms)")
+        L = np.linalg.cholesky(np.asarray(Q, dtype=np.float64))
+        return cls(float(eps), float(dt), np.asarray(np.linalg.inv(L), dtype=np.float64))
+
+    def deviation(self, du: Array, e: float) -> Array:
+        """w(e): the next-state deviation for an application error e (s), x = [p_n, v_n, p_e, v_e]."""
+        d = np.asarray(du, dtype=np.float64).reshape(-1)
+        dp, dv = d * e * (self.dt - e / 2.0), d * e
+        return np.array([dp[0], dv[0], dp[1], dv[1]])
+
+    def worst_quadratic(self, y: Array, du: Array) -> float:
+        """max_{|e| <= eps} |L^-1 (y + w(e))|^2 for the nominal next state y = f(x, u)."""
+        d = np.asarray(du, dtype=np.float64).reshape(-1)
+        gp = np.array([d[0], 0.0, d[1], 0.0])
+        gv = np.array([0.0, d[0], 0.0, d[1]])
+        c0 = self.Linv @ np.asarray(y, dtype=np.float64)
+        c1 = self.Linv @ (self.dt * gp + gv)
+        c2 = self.Linv @ (-0.5 * gp)
+        # f(e) = |c0 + c1 e + c2 e^2|^2, coefficients lowest first
+        f = np.array([c0 @ c0, 2 * c0 @ c1, c1 @ c1 + 2 * c0 @ c2, 2 * c1 @ c2, c2 @ c2])
+        cands = [-self.eps, self.eps]
+        df = np.polynomial.polynomial.polyder(f)
+        if np.any(df != 0.0):
+            for r in np.polynomial.polynomial.polyroots(np.trim_zeros(df, "b")):
+                if abs(r.imag) < 1e-12 and -self.eps < r.real < self.eps:
+                    cands.append(float(r.real))
+        return float(max(np.polynomial.polynomial.polyval(np.array(cands), f)))
 
 
 def _double_integrator(tau: float) -> tuple[Array, Array]:

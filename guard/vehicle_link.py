@@ -62,6 +62,7 @@ __all__ = [
     "MAX_TIME_JUMP_MS",
     "PX4_MAIN",
     "TYPE_MASK_ACCEL_XY_POS_Z",
+    "Applied",
     "StateSample",
     "VehicleLink",
     "VehicleStatus",
@@ -249,6 +250,17 @@ class _Serial:
 
 
 @dataclass(frozen=True)
+class Applied:
+    """One POSITION_TARGET_LOCAL_NED application report: the vehicle applied (a_n, a_e) at
+    vehicle time ``time_boot_ms`` (ms); ``received`` is our local receive time."""
+
+    time_boot_ms: int
+    a_n: float
+    a_e: float
+    received: float
+
+
+@dataclass(frozen=True)
 class StateSample:
     """One LOCAL_POSITION_NED: x = [p_n, v_n, p_e, v_e] (DESIGN.md), exactly as received."""
 
@@ -324,6 +336,7 @@ class VehicleLink:
         self._cond = threading.Condition()  # new state / heartbeat / ack; counters and events
         self._state: StateSample | None = None
         self._recent: deque[StateSample] = deque(maxlen=32)
+        self._applied: deque[Applied] = deque(maxlen=64)  # POSITION_TARGET_LOCAL_NED, by application instant
         self._clock_offset = ClockOffset()  # vehicle clock -> ours, from every accepted LOCAL_POSITION_NED
         self._status: VehicleStatus | None = None
         self._acks: dict[int, int] = {}
@@ -446,6 +459,8 @@ class VehicleLink:
             return
         if kind == "LOCAL_POSITION_NED":
             self._on_position(msg, now)
+        elif kind == "POSITION_TARGET_LOCAL_NED":
+            self._on_target(msg, now)
         elif kind == "HEARTBEAT":
             main, sub, name = decode_px4_mode(int(msg.custom_mode))
             armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -545,6 +560,33 @@ class VehicleLink:
                     if s.time_boot_ms >= time_boot_ms:
                         return s
                 left = end - self._clock()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+
+    def _on_target(self, msg: Any, now: float) -> None:
+        """POSITION_TARGET_LOCAL_NED: its time_boot_ms is the instant the target took effect (PX4
+        and ``safesec sim``; a periodic repeat carries the same stamp). One :class:`Applied` per
+        new stamp of one of our own setpoints (type_mask 3387); anything else is not ours."""
+        if int(msg.type_mask) != TYPE_MASK_ACCEL_XY_POS_Z:
+            return
+        tbm = int(msg.time_boot_ms)
+        with self._cond:
+            if self._applied and self._applied[-1].time_boot_ms == tbm:
+                return
+            self._applied.append(Applied(tbm, float(msg.afx), float(msg.afy), now))
+            self._cond.notify_all()
+
+    def wait_applied(self, after_ms: int, timeout: float) -> Applied | None:
+        """The first reported application stamped after ``after_ms`` (vehicle ms), waiting up
+        to ``timeout`` s for it; None if none came."""
+        deadline = self._clock() + max(0.0, timeout)
+        with self._cond:
+            while True:
+                for a in self._applied:
+                    if a.time_boot_ms > after_ms:
+                        return a
+                left = deadline - self._clock()
                 if left <= 0:
                     return None
                 self._cond.wait(left)

@@ -100,6 +100,9 @@ class FakeVehicle:
     def clock_offset(self) -> float | None:
         return None
 
+    def wait_applied(self, after_ms: int, timeout: float) -> None:  # pragma: no cover
+        raise AssertionError("application reports are a real-time matter")
+
     # commands
     def send_setpoint(self, time_boot_ms: int, a_n: float, a_e: float, z: float) -> None:
         self.sent.append((time_boot_ms, a_n, a_e, z))

@@ -85,8 +85,9 @@ class GuardConfig:
     #: ms more than the link's jitter (> 0); safesec sim integrates each physics tick at its end
     #: with the newest setpoint... (before issue 11); it now applies each setpoint at its arrival
     #: instant, so the lead is the measured send -> application latency (the stamp-to-receipt
-    #: latency the clock offset does not see, plus loopback): about 1 ms (``apply_error_us``).
-    send_lead_ms: float = 1.0
+    #: latency the clock offset does not see, plus loopback): measured with safesec sim on
+    #: loopback, a 1 ms lead gave a mean application error of -0.5 ms (``apply_error_us``).
+    send_lead_ms: float = 0.5
     #: Real time: the bound eps (ms) on |application instant - intended instant| folded into the
     #: safety monitor (guard.schedule.TimingBound); a measured error beyond it (+ the 0.5 ms
     #: rounding of the report) voids the guarantee. 0: not folded in, not checked.

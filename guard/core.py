@@ -34,7 +34,7 @@ from guard.robust import RobustLevels
 from guard.schedule import ApplyOffset, TimingBound
 from guard.supervisor import EPS_B, Decision, Supervisor
 
-__all__ = ["TRANSITIONS", "GuardCore", "GuardMode", "Proposal", "StepOutcome"]
+__all__ = ["TRANSITIONS", "GuardCore", "GuardMode", "Proposal", "StepOutcome", "supervise"]
 
 Array = NDArray[np.float64]
 
@@ -90,6 +90,34 @@ class StepOutcome:
     def u(self) -> Array:
         """The input to send."""
         return self.decision.u
+
+
+def supervise(sup: Supervisor, x: Array, u_ai: Any, timing: TimingBound | None, u_prev: Array | None) -> Decision:
+    """Supervisor.step, with the safety monitor (Alg. 1, line 8) over every application error
+    |e| <= eps (:class:`guard.schedule.TimingBound`, u_prev = u(k-1)): a proposal whose nominal
+    next state passes but whose worst case leaves S' (the certified robust level c1') is
+    rejected_safety. The guard and ``safesec replay`` both decide through this function.
+    """
+    tb = timing
+    if tb is None or tb.eps <= 0.0 or u_prev is None or u_ai is None:
+        return sup.step(x, u_ai)
+    try:
+        u = np.asarray(u_ai, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError, OverflowError):
+        return sup.step(x, u_ai)  # the Supervisor names what is wrong with it
+    box = sup.cert.input_box
+    if u.shape != u_prev.shape or not np.all(np.isfinite(u)) or np.any(u < box.lower) or np.any(u > box.upper):
+        return sup.step(x, u_ai)  # invalid: the Supervisor's verdict
+    y = sup.predict(x, u)
+    c1c = sup.c1_check
+    if sup.barrier(y) + sup.cert.c1 - c1c > -EPS_B:
+        return sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
+    worst = tb.worst_quadratic(y, u_prev - u)
+    if worst - c1c <= -EPS_B:
+        return sup.step(x, u_ai)
+    d = sup.step(x, None)  # the fallback, the witness advanced as on any rejection
+    why = f"B(f(x,u_ai) + w(e)) > 0 for an application error |e| <= {tb.eps * 1e3:g} ms (timing bound)"
+    return replace(d, verdict="rejected_safety", reason=why, barrier=worst - sup.cert.c1, u_ai=u)
 
 
 def _floats(a: Any) -> list[float] | None:
@@ -222,28 +250,7 @@ class GuardCore:
         )
 
     def _timing_checked(self, x: Array, u_ai: Any) -> Decision:
-        """Supervisor.step, with the safety monitor (Alg. 1, line 8) over every application error
-        |e| <= eps (:class:`guard.schedule.TimingBound`): a proposal whose nominal next state passes
-        but whose worst case leaves S' (the certified robust level c1') is rejected_safety."""
-        tb, u_prev = self.timing, self._u_prev
-        if tb is None or tb.eps <= 0.0 or u_prev is None or u_ai is None:
-            return self.sup.step(x, u_ai)
-        try:
-            u = np.asarray(u_ai, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError, OverflowError):
-            return self.sup.step(x, u_ai)  # the Supervisor names what is wrong with it
-        if u.shape != u_prev.shape or not np.all(np.isfinite(u)):
-            return self.sup.step(x, u_ai)
-        y = self.sup.predict(x, u)
-        c1c = self.sup.c1_check
-        if self.sup.barrier(y) + self.sup.cert.c1 - c1c > -EPS_B:
-            return self.sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
-        worst = tb.worst_quadratic(y, u_prev - u)
-        if worst - c1c <= -EPS_B:
-            return self.sup.step(x, u_ai)
-        d = self.sup.step(x, None)  # the fallback, the witness advanced as on any rejection
-        why = f"B(f(x,u_ai) + w(e)) > 0 for an application error |e| <= {tb.eps * 1e3:g} ms (timing bound)"
-        return replace(d, verdict="rejected_safety", reason=why, barrier=worst - self.sup.cert.c1, u_ai=u)
+        return supervise(self.sup, x, u_ai, self.timing, self._u_prev)
 
     def void_timing(self, t: float, fault: str, text: str) -> list[Event]:
         """A measured timing error beyond the bound: the guarantee is void from here on (as a

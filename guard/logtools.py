@@ -46,7 +46,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,10 +56,12 @@ from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate, parse_certificate
 from certificates.errors import CertificateError, ConfigError, LogError
+from guard.core import supervise
 from guard.logchain import END_METADATA, ChainEnd, ChainReport, anchor_of, verify_chain, verify_end
 from guard.mcaplog import LogRead, LogRecord, read_log
 from guard.opacity import TOL, RevelationAudit, WitnessResult, witness_check
 from guard.robust import make_supervisor
+from guard.schedule import TimingBound
 
 __all__ = [
     "EXIT_INCOMPLETE",
@@ -262,6 +264,22 @@ def _vec(v: Any, n: int) -> Array | None:
     return a
 
 
+def _timing_bound(opts: Mapping[str, Any], cert: Certificate) -> TimingBound | None:
+    """The guard's application-timing bound from its logged options (None: lockstep, no apply
+    offset, or none), as guard.cli.timing_bound built it."""
+    try:
+        eps_ms = float(opts.get("timing_bound_ms") or 0.0)
+        on = not opts.get("lockstep") and float(opts.get("apply_offset_ms") or 0.0) > 0.0
+    except (TypeError, ValueError):
+        return None
+    if not on or eps_ms <= 0.0:
+        return None
+    try:
+        return TimingBound.for_certificate(cert.Q, cert.dt, eps_ms / 1e3)
+    except ValueError:
+        return None
+
+
 def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
     """Re-run the Supervisor over the log; returns counts and the differing steps."""
     cert = log.certificate()
@@ -288,6 +306,8 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
     stopped: str | None = None
     prev_k = int(first.get("k", 0)) - 1
     replayed = 0
+    timing = _timing_bound(opts, cert)
+    u_prev: np.ndarray | None = None  # u(k-1) (unknown before step 0: the check starts at step 1)
     for rec in log.steps:
         k = int(rec.get("k", -1))
         if k != prev_k + 1:
@@ -311,7 +331,8 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
                     "replay": sup.xhat.tolist(),
                 }
             )
-        d = sup.step(x, rec.get("u_ai"))
+        d = supervise(sup, x, rec.get("u_ai"), timing, u_prev)
+        u_prev = np.asarray(d.u, dtype=np.float64)
         replayed += 1
         what = []
         if d.verdict != rec.get("verdict"):

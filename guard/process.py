@@ -42,7 +42,7 @@ from guard.links import AiPort, RecorderPort, StateSample, VehiclePort
 from guard.records import Event, Timeline, step_record
 from guard.robust import SupervisorSetup
 from guard.schedule import ApplyOffset, StateSchedule, TimingBound, ai_deadline
-from guard.sender import Sender, SendJob
+from guard.sender import FIFO_PRIORITY, PROCESS_PRIORITY, Sender, SendJob, raise_process_priority
 
 __all__ = ["APPLY_WAIT_S", "MAV_RESULT_ACCEPTED", "MSG_LOCAL_POSITION_NED", "PRESTREAM_S", "GuardProcess"]
 
@@ -57,6 +57,8 @@ APPLY_WAIT_S = 0.015
 #: sim: its 10 ms physics tick; the ack goes out in that tick): on average half a tick before the
 #: ack's send instant, which is what the clock offset maps the ack's arrival to.
 ARM_LEAD_S = -0.005
+#: Before arming: wait this long (s) for the vehicle's report that it holds u(0).
+PRELOAD_WAIT_S = 0.2
 #: Below this |u(0)| (m/s^2) the arming instant is not measured from the velocity (and matters little).
 ARM_MEASURE_MIN_U = 0.1
 #: The application instant is reported in whole ms: a measured error is beyond the timing bound
@@ -136,9 +138,14 @@ class GuardProcess:
             by_time = max(1, round(cfg.seconds / self.cert.dt))
             limit = by_time if limit is None else min(limit, by_time)
         if self._offset is not None:
+            why = raise_process_priority() if cfg.realtime_priority else "not requested"
+            if why is None:
+                self._event("info", f"guard threads: SCHED_FIFO {PROCESS_PRIORITY}")
+            else:
+                self._event("warn", f"guard threads without real-time priority: {why}")
             self._sender = Sender(self._send, self._clock, realtime=cfg.realtime_priority)
             if self._sender.rt is None:
-                self._event("info", "sender thread: SCHED_FIFO")
+                self._event("info", f"sender thread: SCHED_FIFO {FIFO_PRIORITY}")
             else:
                 self._event("warn", f"sender thread without real-time priority: {self._sender.rt}")
         if self._timing is not None:
@@ -223,6 +230,8 @@ class GuardProcess:
         t = sample.time_boot_ms / 1000.0
         out, tl = self._decide(sample, tick, t, sample.time_boot_ms, None)
         u = (float(out.u[0]), float(out.u[1]))
+        if self._offset is not None:  # real time: the vehicle holds u(0) when it arms
+            self._preload(sample, u)
         try:
             res = vehicle.arm(retries=5, timeout=0.3, between=self._keepalive(u))
         except LinkError as err:
@@ -239,6 +248,25 @@ class GuardProcess:
         if anchor is not None:  # the steps restart at the state after arming
             self.schedule.restart_at(anchor)
         return True
+
+    def _preload(self, sample: StateSample, u: tuple[float, float]) -> None:
+        """Real time, before arming: send u(0) and wait for the vehicle's report that it holds it
+        (POSITION_TARGET_LOCAL_NED), so that it flies u(0) from the arming instant on, not the
+        streamed fallback (a vehicle may date arming from the start of the control tick that
+        handles it). Lockstep does not need it: the sim's clock stands still until step 0."""
+        off = self.vehicle.clock_offset()
+        after = -1 if off is None else round((self._clock() - off) * 1000.0) - 50
+        self._send(sample.time_boot_ms, u)
+        want = (np.float32(u[0]), np.float32(u[1]))
+        end = self._clock() + PRELOAD_WAIT_S
+        while self._clock() < end:
+            rep = self.vehicle.wait_applied(after, max(0.0, end - self._clock()))
+            if rep is None:
+                break
+            after = rep.time_boot_ms
+            if (np.float32(rep.a_n), np.float32(rep.a_e)) == want:
+                return
+        self._event("warn", "the vehicle did not report holding u(0) before arming")
 
     def _arm_anchor_ms(self, s0: StateSample, u0: tuple[float, float]) -> int | None:
         """With an offset, the step schedule after arming: the vehicle held still at x0 = x~(0)

@@ -5,7 +5,8 @@ so the only deadline left is the send itself. :class:`Sender` is a thread that d
 :meth:`Sender.submit` hands it (instant, setpoint); it sleeps until shortly before the instant,
 spins the rest (:data:`SPIN_S`), sends, and stamps the send. Its priority is raised to
 ``SCHED_FIFO`` (:data:`FIFO_PRIORITY`) where the OS permits it (Linux, root or CAP_SYS_NICE;
-``os.sched_setscheduler(0, ...)`` applies to the calling thread); where not, :attr:`Sender.rt`
+``os.sched_setscheduler(0, ...)`` applies to the calling thread; the rest of the process at
+:data:`PROCESS_PRIORITY`, :func:`raise_process_priority`); where not, :attr:`Sender.rt`
 says why and the process logs a warn event. The measured send-instant error (sent - scheduled)
 is returned for the step record.
 
@@ -22,10 +23,20 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["FIFO_PRIORITY", "SPIN_S", "SWITCH_INTERVAL_S", "SendJob", "Sender"]
+__all__ = [
+    "FIFO_PRIORITY",
+    "PROCESS_PRIORITY",
+    "SPIN_S",
+    "SWITCH_INTERVAL_S",
+    "SendJob",
+    "Sender",
+    "raise_process_priority",
+]
 
 #: SCHED_FIFO priority of the sender thread (1..99; above ordinary threads, below kernel IRQ threads).
 FIFO_PRIORITY = 50
+#: SCHED_FIFO priority of the rest of the guard process (below the sender).
+PROCESS_PRIORITY = 40
 #: The last this many seconds before the instant are spun, not slept (sleep overshoot is ~50-100 us).
 SPIN_S = 0.0005
 #: Interpreter switch interval while a sender runs (default 5 ms: a GIL holder would delay the send).
@@ -41,6 +52,29 @@ class SendJob:
     u: tuple[float, float]
     sent: float | None = None
     error: str | None = None
+
+
+def raise_process_priority(priority: int = PROCESS_PRIORITY) -> str | None:
+    """SCHED_FIFO at ``priority`` for every thread of this process (Linux: /proc/self/task; the
+    vehicle link's receive thread and zenoh's threads too, so that a state or a proposal is
+    handled as soon as it arrives, whatever else the machine runs). None on success, else why not.
+    Threads started later inherit the policy."""
+    setter = getattr(os, "sched_setscheduler", None)
+    if setter is None or not hasattr(os, "SCHED_FIFO"):
+        return "os.sched_setscheduler is not available on this platform"
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    failed = 0
+    for tid in tids:
+        try:
+            setter(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as err:
+            if tid in (0, threading.get_native_id()):
+                return f"SCHED_FIFO not permitted ({err.strerror or err})"
+            failed += 1  # a thread that ended meanwhile
+    return None if not failed or failed < len(tids) else "SCHED_FIFO not permitted"
 
 
 class Sender:

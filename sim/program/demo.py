@@ -148,6 +148,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-q", "--quiet", action="store_true", help="no live progress line")
 
 
+def _timing(log: str) -> dict[str, Any]:
+    """Real time: the guard's measured send-instant and application errors (empty in lockstep)."""
+    from guard.mcaplog import read_messages
+
+    lag, app = [], []
+    for _, _, m in read_messages(log, ["/guard/step"]):
+        if m.get("send_lag_us") is not None:
+            lag.append(float(m["send_lag_us"]))
+        if m.get("apply_error_us") is not None:
+            app.append(float(m["apply_error_us"]))
+    if not lag:
+        return {}
+    out: dict[str, Any] = {
+        "send_error_us": [round(float(v)) for v in np.percentile(lag, [50, 99, 99.9, 100])],
+        "apply_reported": len(app),
+        "apply_error_us": [round(float(v)) for v in np.percentile(app, [1, 50, 99])] if app else None,
+    }
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     if not (0 < args.seconds <= 24 * 3600):
         raise ConfigError("--seconds must be in (0, 86400]")
@@ -252,6 +272,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"opacity witness valid:  {'yes' if res.get('witness_ok') else 'NO ' + str(res.get('witness_reason'))}"
               f"  (max ||h(x) - h(x_hat)|| = {res.get('max_output_distance')} m, delta = {cert.delta:g})")
         print(f"AI inputs accepted:     {res.get('accepted_pct')} %")
+        timing = _timing(args.log)
+        summary.update(timing)
+        if timing:
+            print(f"send-instant error:     p50 / p99 / p99.9 / max {timing['send_error_us']} us; application "
+                  f"error p1 / p50 / p99 {timing['apply_error_us']} us ({timing['apply_reported']} reported)")
         if res.get("guarantee_claimed") is False:
             print("model guarantee:        VOID in this flight: "
                   f"{res.get('guarantee_void_reason', 'see the /guard/event log')} "

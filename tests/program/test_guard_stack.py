@@ -455,7 +455,12 @@ def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
     ok = np.array([a["source"] == b["source"] == "measured" for a, b in itertools.pairwise(steps)])
     R = np.abs(X[1:] - (X[:-1] @ CERT.A.T + U[:-1] @ CERT.B.T))[ok]
     assert R.shape[0] >= 0.8 * len(steps)
-    assert np.median(R[:, [0, 2]]) < 1e-4 and np.median(R[:, [1, 3]]) < 1e-3, np.median(R, axis=0)
+    # an application error e moves the next state by (u(k-1) - u(k)) e in velocity and by that
+    # times ~dt in position (guard.schedule.TimingBound): allow the timing bound eps on top
+    eps = config["options"]["timing_bound_ms"] / 1e3
+    du = np.vstack([np.zeros((1, 2)), np.abs(np.diff(U, axis=0))])[:-1][ok]  # |u(k-1) - u(k)| for R[k]
+    assert np.median(R[:, [1, 3]] - du * eps) < 1e-3, np.median(R, axis=0)
+    assert np.median(R[:, [0, 2]] - du * eps * CERT.dt) < 1e-4, np.median(R, axis=0)
     lag = np.array([s["send_lag_us"] for s in steps if s.get("send_lag_us") is not None])
     assert lag.size >= 0.8 * len(steps) and np.mean(lag < 5000.0) >= 0.8, np.percentile(lag, [50, 90, 99])
     res = replay_log(read_flight([stack.log]))

@@ -160,6 +160,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--certificate", default="quadrotor_2d")
     parser.add_argument("--e2e", action="store_true",
                         help="also measure the whole stack (sim + guard + agent processes)")
+    parser.add_argument("--e2e-seconds", type=float, default=30.0, metavar="S",
+                        help="with --e2e: length of the real-time flight timed per segment (0: none)")
     parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
 
 
@@ -172,7 +174,9 @@ def run(args: argparse.Namespace) -> int:
             from sim.program.bench_e2e import bench_e2e
         except ImportError as err:
             raise ConfigError("end-to-end benchmark is not available in this build") from err
-        res.update(bench_e2e(args.certificate))
+        if not (0.0 <= args.e2e_seconds <= 3600.0):
+            raise ConfigError("--e2e-seconds must be in [0, 3600]")
+        res.update(bench_e2e(args.certificate, realtime_seconds=args.e2e_seconds))
     s = res["step_us"]
     print(f"Supervisor.step over {res['steps']} campaign steps ({res['witness_policy']} witness): "
           f"p50 {s['p50']} us  p99 {s['p99']} us  max {s['max']} us")
@@ -185,6 +189,13 @@ def run(args: argparse.Namespace) -> int:
         e = res["e2e_us"]
         print(f"end to end (setpoint arrival -> MAVLink send): p50 {e['p50']} us  p99 {e['p99']} us; "
               f"lockstep demo {res.get('lockstep_realtime_factor')}x real time")
+    segs = res.get("realtime_segments_us")
+    if segs:
+        print(f"real-time flight of {res['realtime_seconds']:g} s, per segment (us, p50 / p99 / p99.9 / max), "
+              f"model guarantee {'held' if segs.get('held') else 'VOID'}:")
+        for name, v in segs.items():
+            if isinstance(v, dict):
+                print(f"  {name:24s} {v['p50']:>9} {v['p99']:>9} {v['p99.9']:>9} {v['max']:>9}  ({v['n']} steps)")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(res, fh, indent=1)

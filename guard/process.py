@@ -9,8 +9,13 @@ happens, all in :meth:`GuardProcess._engaged_step`:
     proposal  ai.wait_setpoint(k, deadline)   <ns>/ai/setpoint of step k, or why not
     decide    core.step(t, x, proposal)       the checks of the measured state, then Supervisor.step
                                               (guard/core.py -> guard/supervisor.py -> guard/op.py)
-    send      vehicle.send_setpoint(...)      SET_POSITION_TARGET_LOCAL_NED, at its scheduled instant
-    record    step_record(outcome, timeline)  /guard/step (MCAP) and <ns>/guard/decision
+    send      Sender (guard/sender.py)        SET_POSITION_TARGET_LOCAL_NED at its scheduled instant, from a
+                                              SCHED_FIFO thread (real time with an offset; else inline)
+    applied   vehicle.wait_applied(...)       POSITION_TARGET_LOCAL_NED: when the vehicle applied it; an
+                                              error beyond --timing-bound-ms voids the guarantee
+    record    step_record(outcome, timeline)  /guard/step (MCAP) and <ns>/guard/decision, with the
+                                              timeline stamped/received/published/proposal/decided/
+                                              sent/applied
 
 Engagement as PX4 requires. Disarmed, a PX4 vehicle (and the sim) holds still, so x0 is the state
 at arming: the guard streams fallback setpoints, asks for OFFBOARD (retrying a refusal), then runs

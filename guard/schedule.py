@@ -23,6 +23,16 @@ with the vehicle-to-local clock offset of :class:`ClockOffset`). The applied sta
 x~(k+1) = A x~(k) + B u(k) (II.9) up to jitter, so the guarantee, the residual check and the log are
 about x~; the raw measurement is still checked against the safe set.
 
+Decide ahead (issue 11, the real-time default: ``--apply-offset-ms 80``). With ``--arm`` the
+application instants are a grid s_k = s_1 + (k - 1) dt anchored at the *measured* arming instant
+(guard.process), and step k is decided on x~(k) = Phi(tau) x(t) + Gamma(tau) u(k-1) with the
+exact tau = s_k - t of the state it uses (``ApplyOffset.predict(..., tau)``), so the AI and the
+Supervisor have most of the period, and only the send (guard.sender) has a deadline.
+
+Timing bound (:class:`TimingBound`): the vehicle applies u(k) at s_k + e, |e| <= eps measured
+(POSITION_TARGET_LOCAL_NED); the worst case of that over [-eps, eps] is folded into the safety
+monitor (guard.core.supervise), and a measured |e| > eps voids the guarantee.
+
 :class:`ApplyOffset` and :class:`ClockOffset` are pure (times are arguments); :class:`StateSchedule`
 waits on the vehicle link it is given.
 """

@@ -234,3 +234,26 @@ def test_signing_accepts_signed_and_drops_unsigned_and_forged() -> None:
     finally:
         link.close()
         veh.close()
+
+
+def test_position_target_reports_each_application_once(link_and_vehicle: tuple[VehicleLink, FakeVehicle]) -> None:
+    """POSITION_TARGET_LOCAL_NED: time_boot_ms is the instant the target took effect; a periodic
+    repeat carries the same stamp and is not a new application; other type masks are not ours."""
+    link, veh = link_and_vehicle
+    veh.heartbeat(armed=True, main=6)
+    link.wait_heartbeat(5.0)
+
+    def target(t_ms: int, a_n: float, a_e: float, mask: int = TYPE_MASK_ACCEL_XY_POS_Z) -> None:
+        veh.send(veh.mav.position_target_local_ned_encode(
+            t_ms, mav.MAV_FRAME_LOCAL_NED, mask, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0, a_n, a_e, 0.0, 0.0, 0.0))  # fmt: skip
+
+    target(1081, 1.5, -0.5)
+    a = link.wait_applied(1000, 5.0)
+    assert a is not None and (a.time_boot_ms, a.a_n, a.a_e) == (1081, 1.5, -0.5)
+    target(1081, 1.5, -0.5)  # the 10 Hz repeat
+    target(1100, 0.0, 0.0, mask=2552)  # Hold's target: not one of our setpoints
+    assert link.wait_applied(1081, 0.3) is None
+    target(1180, -2.0, 2.0)
+    b = link.wait_applied(1081, 5.0)
+    assert b is not None and (b.time_boot_ms, b.a_n, b.a_e) == (1180, -2.0, 2.0)
+    assert link.wait_applied(1000, 0.0) == a  # the first one after the given stamp

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from sim.program.bench_e2e import SEGMENTS, segment_percentiles
 
 
-def _step(k: int, base: float, missing: str | None = None) -> dict:
-    tl = {"stamped": base, "received": base + 0.001, "published": base + 0.0012, "proposal": base + 0.003,
-          "decided": base + 0.0031, "sent": base + 0.0795, "applied": base + 0.0801}
+def _step(k: int, base: float, missing: str | None = None) -> dict[str, Any]:
+    tl: dict[str, float | None] = {
+        "stamped": base, "received": base + 0.001, "published": base + 0.0012, "proposal": base + 0.003,
+        "decided": base + 0.0031, "sent": base + 0.0795, "applied": base + 0.0801,
+    }
     if missing:
         tl[missing] = None
     return {"k": k, "timeline": tl, "send_lag_us": 100.0 + k, "apply_error_us": None if k % 2 else -1000.0}

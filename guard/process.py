@@ -32,6 +32,7 @@ command Hold (never RTL: it flies back to the start and gives the secret away), 
 
 from __future__ import annotations
 
+import gc
 import sys
 import time
 from collections.abc import Callable
@@ -63,7 +64,9 @@ APPLY_WAIT_S = 0.015
 #: ack's send instant, which is what the clock offset maps the ack's arrival to.
 ARM_LEAD_S = -0.005
 #: Before arming: wait this long (s) for the vehicle's report that it holds u(0).
-PRELOAD_WAIT_S = 0.2
+PRELOAD_WAIT_S = 1.0
+#: After arming: wait this long (s) for the state the arming instant is measured from.
+ARM_MEASURE_WAIT_S = 1.0
 #: Below this |u(0)| (m/s^2) the arming instant is not measured from the velocity (and matters little).
 ARM_MEASURE_MIN_U = 0.1
 #: The application instant is reported in whole ms: a measured error is beyond the timing bound
@@ -143,6 +146,8 @@ class GuardProcess:
             by_time = max(1, round(cfg.seconds / self.cert.dt))
             limit = by_time if limit is None else min(limit, by_time)
         if self._offset is not None:
+            gc.collect()
+            gc.freeze()  # start-up objects out of the collector's way: shorter GIL-holding collections
             why = raise_process_priority() if cfg.realtime_priority else "not requested"
             if why is None:
                 self._event("info", f"guard threads: SCHED_FIFO {PROCESS_PRIORITY}")
@@ -293,7 +298,7 @@ class GuardProcess:
         i = 0 if abs(u0[0]) >= abs(u0[1]) else 1
         if abs(u0[i]) >= ARM_MEASURE_MIN_U:
             after = round((armed_at + 0.02) * 1000.0)
-            s = self.vehicle.wait_state_at(after, 0.2)
+            s = self.vehicle.wait_state_at(after, ARM_MEASURE_WAIT_S)
             if s is not None:
                 t = s.time_boot_ms / 1000.0
                 t_arm = t - (float(s.x[1 + 2 * i]) - float(s0.x[1 + 2 * i])) / u0[i]

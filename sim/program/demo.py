@@ -295,6 +295,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
     trust.add_argument("--insecure", action="store_true", help="no keys: unsigned MAVLink, plain zenoh TCP")
 
 
+def _timing(log: str) -> dict[str, Any]:
+    """Real time: the guard's measured send-instant and application errors (empty in lockstep)."""
+    from guard.mcaplog import read_messages
+
+    lag, app = [], []
+    for _, _, m in read_messages(log, ["/guard/step"]):
+        if m.get("send_lag_us") is not None:
+            lag.append(float(m["send_lag_us"]))
+        if m.get("apply_error_us") is not None:
+            app.append(float(m["apply_error_us"]))
+    if not lag:
+        return {}
+    out: dict[str, Any] = {
+        "send_error_us": [round(float(v)) for v in np.percentile(lag, [50, 99, 99.9, 100])],
+        "apply_reported": len(app),
+        "apply_error_us": [round(float(v)) for v in np.percentile(app, [1, 50, 99])] if app else None,
+    }
+    return out
+
+
 def _check(args: argparse.Namespace) -> None:
     if not (0 < args.seconds <= 24 * 3600):
         raise ConfigError("--seconds must be in (0, 86400]")
@@ -412,6 +432,7 @@ def _vehicle_summary(
                        guarantee_claimed=res.get("guarantee_claimed"),
                        guarantee_void_reason=res.get("guarantee_void_reason"),
                        hold_commanded=res.get("hold_commanded"))  # fmt: skip
+        summary.update(_timing(v.log))  # real time: measured send-instant and application errors
     summary["secure"] = keyed
     return summary, res
 
@@ -434,6 +455,9 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
     print(f"opacity witness valid:  {'yes' if res.get('witness_ok') else 'NO ' + str(res.get('witness_reason'))}"
           f"  (max ||h(x) - h(x_hat)|| = {res.get('max_output_distance')} m, delta = {cert.delta:g})")  # fmt: skip
     print(f"AI inputs accepted:     {res.get('accepted_pct')} %")
+    if s.get("send_error_us"):
+        print(f"send-instant error:     p50 / p99 / p99.9 / max {s['send_error_us']} us; application "
+              f"error p1 / p50 / p99 {s['apply_error_us']} us ({s['apply_reported']} reported)")
     if res.get("guarantee_claimed") is False:
         print("model guarantee:        VOID in this flight: "
               f"{res.get('guarantee_void_reason', 'see the /guard/event log')} "

@@ -340,4 +340,9 @@ class Supervisor:
         return Decision(verdict, u, uhat, bar, bar_o, reason, (time.perf_counter() - t0) * 1e6, u_ai)
 
     def _clip(self, u: Array) -> Array:
-        return np.minimum(np.maximum(np.asarray(u, dtype=np.float64), self._lo), self._hi)
+        """u clipped into U (a copy). Over S the fallback is already in U: checked in plain floats
+        first, since this runs on every rejected step."""
+        u = np.asarray(u, dtype=np.float64)
+        if all(lo <= v <= hi for v, lo, hi in zip(u.tolist(), self._lo_l, self._hi_l, strict=True)):
+            return u.copy()
+        return np.minimum(np.maximum(u, self._lo), self._hi)

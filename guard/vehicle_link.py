@@ -72,6 +72,7 @@ __all__ = [
     "custom_mode",
     "decode_px4_mode",
     "load_signing_key",
+    "open_raw_serial",
 ]
 
 Address = tuple[str, int]
@@ -212,6 +213,28 @@ class _Stream:
         self.conn.close()
 
 
+def open_raw_serial(path: str, baud: int, what: str) -> int:
+    """Open a serial device raw (8N1, non-blocking) at ``baud`` with the standard library's termios;
+    the file descriptor. ``what`` begins each one-line error (ConfigError / LinkError). The guard's
+    vehicle link and ``safesec sim --serial`` both open their line here."""
+    speed = getattr(termios, f"B{baud}", None)
+    if speed is None:
+        raise ConfigError(f"{what}: unsupported baud rate {baud}")
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError as err:
+        raise LinkError(f"{what}: cannot open ({err.strerror or err})") from err
+    try:
+        tty.setraw(fd)
+        attrs = termios.tcgetattr(fd)
+        attrs[4] = attrs[5] = speed  # ispeed, ospeed
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    except termios.error as err:
+        os.close(fd)
+        raise LinkError(f"{what}: not a serial device ({err})") from err
+    return fd
+
+
 class _Serial:
     """A serial device ``PATH[,BAUD]`` (raw mode, 8N1; default 57600 baud), with the standard
     library's termios: physically one peer, so no address to pin."""
@@ -221,21 +244,7 @@ class _Serial:
     def __init__(self, url: str) -> None:
         path, _, baud_text = url.partition(",")
         baud = int(baud_text) if baud_text else 57600
-        speed = getattr(termios, f"B{baud}", None)
-        if speed is None:
-            raise ConfigError(f"vehicle link {url}: unsupported baud rate {baud}")
-        try:
-            self.fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        except OSError as err:
-            raise LinkError(f"vehicle link {url}: cannot open ({err.strerror or err})") from err
-        try:
-            tty.setraw(self.fd)
-            attrs = termios.tcgetattr(self.fd)
-            attrs[4] = attrs[5] = speed  # ispeed, ospeed
-            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
-        except termios.error as err:
-            os.close(self.fd)
-            raise LinkError(f"vehicle link {url}: not a serial device ({err})") from err
+        self.fd = open_raw_serial(path, baud, f"vehicle link {url}")
         self.peer: Address | None = None
 
     def fileno(self) -> int:

@@ -15,9 +15,9 @@ from __future__ import annotations
 import os
 import termios
 import time
-import tty
 
-from certificates.errors import ConfigError, LinkError
+from certificates.errors import ConfigError
+from guard.vehicle_link import open_raw_serial
 
 __all__ = ["DEFAULT_BAUD", "SerialPort", "parse_serial"]
 
@@ -48,21 +48,7 @@ class SerialPort:
     """One open serial device: ``read()`` what arrived, ``write(frame)`` a whole frame or nothing."""
 
     def __init__(self, path: str, baud: int = DEFAULT_BAUD) -> None:
-        speed = getattr(termios, f"B{baud}", None)
-        if speed is None:
-            raise ConfigError(f"--serial: unsupported baud rate {baud}")
-        try:
-            self.fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        except OSError as err:
-            raise LinkError(f"cannot open serial {path}: {err.strerror or err}") from err
-        try:
-            tty.setraw(self.fd)
-            attrs = termios.tcgetattr(self.fd)
-            attrs[4] = attrs[5] = speed  # ispeed, ospeed
-            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
-        except termios.error as err:
-            os.close(self.fd)
-            raise LinkError(f"cannot open serial {path}: not a serial device ({err})") from err
+        self.fd = open_raw_serial(path, baud, f"--serial {path}")
         self.path, self.baud = path, baud
         self._out = bytearray()
         self.hangups = 0  #: read errors (the line hung up) so far

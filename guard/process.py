@@ -171,6 +171,7 @@ class GuardProcess:
         self._streamed = 0
         self._next_engage_try = max(1, round(PRESTREAM_S / self.cert.dt))
         exit_code = 0
+        held = 0  # periods streamed in HOLDING: they count toward --max-steps / --seconds too
         while self._stop_reason is None:
             sample = self.schedule.next(self._send_at_if_engaged)
             tick = self._clock()
@@ -187,9 +188,10 @@ class GuardProcess:
                     self._engaged_step(sample, tick, self.schedule.tbm)
             if core.mode is GuardMode.HOLDING:  # keep the stream alive, claim nothing
                 self._send_fallback(self.schedule.last)
+                held += 1
             self._publish_status()
-            if limit is not None and core.k >= limit:
-                self._stop_reason = f"end of flight ({core.k} steps)"
+            if limit is not None and core.k + held >= limit:
+                self._stop_reason = f"end of flight ({core.k} steps" + (f", {held} holding)" if held else ")")
         self._finish(self._stop_reason or "stopped")
         return exit_code
 

@@ -280,6 +280,8 @@ def test_lost_telemetry_flies_the_prediction_then_holds() -> None:
     assert all(r["verdict"] == "no_proposal" and r["u_ai"] is None for r in predicted)
     assert "hold" in vehicle.commands and not steps[-1]["guarantee"]
     assert any("commanding Hold" in e["text"] for e in rec.topic("/guard/event"))
+    # a holding guard still ends at --max-steps: the periods it held count
+    assert any("stopping (end of flight (" in e["text"] and "holding)" in e["text"] for e in rec.topic("/guard/event"))
 
 
 def test_a_silent_ai_gets_the_fallback_and_is_reported() -> None:

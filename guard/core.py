@@ -66,6 +66,25 @@ class Proposal:
     arrival: float | None = None  # time.perf_counter() when the applied sample arrived
     source: str | None = None  # who sent it: "<cert CN>@<zenoh id>" (AiLink.source_of), None if unknown
 
+    @classmethod
+    def of_slot(
+        cls,
+        accel: tuple[float, float] | None,
+        arrival: float | None,
+        source: str | None,
+        bad: str | None,
+        gone: bool,
+    ) -> Proposal:
+        """What an AI link's step slot amounts to when the step closes (every AI link uses this):
+        the newest valid setpoint unless the AI is gone; else why there is none."""
+        if accel is not None and not gone:
+            return cls(accel, "ok", arrival, source)
+        if gone:
+            return cls(None, "ai_gone")
+        if bad is not None:
+            return cls(None, f"malformed:{bad}")
+        return cls(None, "silent")
+
 
 @dataclass(frozen=True)
 class StepOutcome:

@@ -436,13 +436,7 @@ class Ros2Link:
             self._answered = accel is not None
             self._open = False
             gone = self.alive_seen and not self._alive_keys
-        if accel is not None and not gone:
-            return Proposal(accel, "ok", arrival, source)
-        if gone:
-            return Proposal(None, "ai_gone")
-        if bad is not None:
-            return Proposal(None, f"malformed:{bad}")
-        return Proposal(None, "silent")
+        return Proposal.of_slot(accel, arrival, source, bad, gone)
 
     def _put(self, pub: zenoh.Publisher, payload: bytes) -> None:
         self._seq += 1

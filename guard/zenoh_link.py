@@ -370,13 +370,7 @@ class AiLink:
             self._answered = accel is not None
             self._open_k = None
             gone = self.alive_seen and not self._alive_keys
-        if accel is not None and not gone:
-            return Proposal(accel, "ok", arrival, source)
-        if gone:
-            return Proposal(None, "ai_gone")
-        if bad is not None:
-            return Proposal(None, f"malformed:{bad}")
-        return Proposal(None, "silent")
+        return Proposal.of_slot(accel, arrival, source, bad, gone)
 
     def publish_state(self, k: int, t: float, x: Sequence[float] | np.ndarray) -> None:
         self._pub_state.put(json.dumps({"k": k, "t": t, "x": [float(v) for v in x]}))

@@ -50,7 +50,15 @@ from guard.links import AiPort, RecorderPort, StateSample, VehiclePort
 from guard.records import Event, Timeline, public_decision, step_record
 from guard.robust import SupervisorSetup
 from guard.schedule import ApplyOffset, StateSchedule, TimingBound, ai_deadline
-from guard.sender import FIFO_PRIORITY, PROCESS_PRIORITY, Sender, SendJob, raise_process_priority
+from guard.sender import (
+    FIFO_PRIORITY,
+    PROCESS_PRIORITY,
+    ProcessSender,
+    Sender,
+    SendJob,
+    open_sender,
+    raise_process_priority,
+)
 
 __all__ = ["APPLY_WAIT_S", "MAV_RESULT_ACCEPTED", "MSG_LOCAL_POSITION_NED", "PRESTREAM_S", "GuardProcess"]
 
@@ -113,7 +121,7 @@ class GuardProcess:
             timing=timing,
         )
         self._offset, self._timing = offset, timing
-        self._sender: Sender | None = None
+        self._sender: Sender | ProcessSender | None = None
         self._applied_ms = -1  # the newest application report used
         self._s1: float | None = None  # step 1's application instant (vehicle s), measured at arming
         self._perf_minus_clock = perf() - clock()
@@ -162,11 +170,7 @@ class GuardProcess:
                 self._event("info", f"guard threads: SCHED_FIFO {PROCESS_PRIORITY}")
             else:
                 self._event("warn", f"guard threads without real-time priority: {why}")
-            self._sender = Sender(self._send, self._clock, realtime=cfg.realtime_priority)
-            if self._sender.rt is None:
-                self._event("info", f"sender thread: SCHED_FIFO {FIFO_PRIORITY}")
-            else:
-                self._event("warn", f"sender thread without real-time priority: {self._sender.rt}")
+            self._open_sender()
         if self._timing is not None:
             self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance")
         self._start = self._clock()
@@ -340,6 +344,21 @@ class GuardProcess:
             self._engaged_step(s, tick, s.time_boot_ms)
         return True
 
+    def _open_sender(self, thread_only: bool = False) -> None:
+        """The sender of the scheduled setpoints: the send worker process where the vehicle link
+        allows it (its own interpreter: no GIL to wait for at the instant), else the sender thread."""
+        channel = None if thread_only else self.vehicle.timed_channel()
+        self._sender, why = open_sender(
+            self._send, self._clock, channel, self._pack, realtime=self.cfg.realtime_priority
+        )
+        if why is not None:
+            self._event("warn", f"{why}: sending from a thread of the guard")
+        name = self._sender.name
+        if self._sender.rt is None:
+            self._event("info", f"{name}: SCHED_FIFO {FIFO_PRIORITY}")
+        else:
+            self._event("warn", f"{name} without real-time priority: {self._sender.rt}")
+
     def _keepalive(self, u: tuple[float, ...] | None = None) -> Callable[[], None] | None:
         """Re-send a setpoint between command retries (real time only: in lockstep the sim's clock
         stands still until the next setpoint, and an extra one would advance it)."""
@@ -401,11 +420,16 @@ class GuardProcess:
             self._sender.submit(SendJob(send_at, tl.time_boot_ms, u))
             job = self._sender.wait(max(0.0, send_at - self._clock()) + 1.0)
             if job is None or job.sent is None or job.error:
-                self._event("error", f"sender thread: setpoint not sent ({job.error if job else 'timeout'})")
+                name = self._sender.name
+                self._event("error", f"{name}: setpoint not sent ({job.error if job else 'timeout'})")
                 self._send(tl.time_boot_ms, u)
                 sent_local = self._clock()
+                if self._sender.dead:  # e.g. the worker process was killed: go on from a thread
+                    self._sender.close()
+                    self._open_sender(thread_only=True)
             else:
                 sent_local = job.sent
+                self._u_sent = u
             sent = sent_local + self._perf_minus_clock
             lag: float | None = sent_local - send_at
         else:
@@ -489,6 +513,11 @@ class GuardProcess:
         else:
             self.vehicle.send_setpoint(tbm, u[0], u[1], self._hold_z)
         self._u_sent = u
+
+    def _pack(self, tbm: int, u: tuple[float, ...]) -> tuple[bytes, tuple[str, int] | None]:
+        """The packet :meth:`_send` would send, for the send worker process to send at its instant."""
+        a_d = u[2] if len(u) == 3 else None
+        return self.vehicle.pack_setpoint(tbm, u[0], u[1], self._hold_z, a_d=a_d)
 
     def _send_fallback(self, s: StateSample) -> None:
         """The certified fallback on a state, outside engaged steps (streaming, holding)."""

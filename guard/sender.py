@@ -11,25 +11,41 @@ says why and the process logs a warn event. The measured send-instant error (sen
 is returned for the step record.
 
 The GIL: a woken thread waits at most the interpreter's switch interval for the GIL, so the
-process lowers it to :data:`SWITCH_INTERVAL_S` while a sender runs (restored on close).
+process lowers it to :data:`SWITCH_INTERVAL_S` while a sender runs (restored on close). That is
+not enough under load (sends up to 4.2 ms late with four CPU hogs, every guard thread SCHED_FIFO):
+so where the vehicle link can hand out its file descriptor (UDP, serial: :meth:`guard.vehicle_link.
+VehicleLink.timed_channel`), :class:`ProcessSender` sends from a process of its own instead
+(:mod:`guard.send_worker`, standard library only, its own interpreter lock). The guard builds and
+signs the packet when it decides; the worker only sleeps, spins and writes. Both senders have the
+same ``submit``/``wait``/``close`` and ``rt``; :func:`open_sender` picks one.
 """
 
 from __future__ import annotations
 
 import os
+import select
+import socket
+import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+
+from certificates.errors import LinkError
+from guard import send_worker
+from guard.vehicle_link import TimedChannel
 
 __all__ = [
     "FIFO_PRIORITY",
     "PROCESS_PRIORITY",
     "SPIN_S",
     "SWITCH_INTERVAL_S",
+    "ProcessSender",
     "SendJob",
     "Sender",
+    "open_sender",
     "raise_process_priority",
 ]
 
@@ -82,9 +98,10 @@ def raise_process_priority(priority: int = PROCESS_PRIORITY) -> str | None:
 
 
 class Sender:
-    """The sender thread. ``send(time_boot_ms, u)`` does the MAVLink send; ``clock`` is the clock
-    of the scheduled instants. :meth:`submit` then :meth:`wait` (the caller has nothing else to do
-    until the send is out: the step record is written after it)."""
+    """The sender thread (where no :class:`ProcessSender` can be used: a TCP link, in-memory test
+    links, or a clock other than ``time.monotonic``). ``send(time_boot_ms, u)`` does the MAVLink
+    send; ``clock`` is the clock of the scheduled instants. :meth:`submit` then :meth:`wait` (the
+    caller has nothing else to do until the send is out: the step record is written after it)."""
 
     def __init__(
         self,
@@ -104,9 +121,14 @@ class Sender:
         self._want_rt = realtime
         self._switch = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch, SWITCH_INTERVAL_S))
+        self.name = "sender thread"
         self._thread = threading.Thread(target=self._run, name="safesec-sender", daemon=True)
         self._thread.start()
         self._ready.wait(5.0)
+
+    @property
+    def dead(self) -> bool:
+        return not self._thread.is_alive()
 
     def _set_fifo(self) -> None:
         if not self._want_rt:
@@ -170,3 +192,169 @@ class Sender:
             self._cond.notify_all()
         self._thread.join(1.0)
         sys.setswitchinterval(self._switch)
+
+
+#: How long the worker process may take to start and report its priority (s).
+WORKER_START_S = 10.0
+
+
+class ProcessSender:
+    """The send worker process (:mod:`guard.send_worker`) behind the :class:`Sender` interface.
+
+    ``channel``: the link's descriptor (:class:`guard.vehicle_link.TimedChannel`); ``pack(tbm, u)``
+    builds the signed packet of a setpoint and the UDP peer to send it to (None: none pinned yet).
+    The instants are ``time.monotonic`` (CLOCK_MONOTONIC, the same in both processes). The worker
+    ends when this object closes or the guard dies (end of its job pipe): it never sends on its own.
+    LinkError if it does not start.
+    """
+
+    def __init__(
+        self,
+        channel: TimedChannel,
+        pack: Callable[[int, tuple[float, ...]], tuple[bytes, tuple[str, int] | None]],
+        *,
+        realtime: bool = True,
+    ) -> None:
+        self.name = "send worker process"
+        self._pack, self._udp = pack, channel.kind == "udp"
+        self._ids = 0
+        self._pending: SendJob | None = None
+        self._pending_id = -1
+        self._dead: str | None = None
+        jobs_r, self._jobs = os.pipe()
+        self._replies, rep_w = os.pipe()
+        worker = str(Path(send_worker.__file__).resolve())
+        argv = [sys.executable, "-I", "-S", "-B", worker, str(channel.fd), channel.kind, str(jobs_r), str(rep_w)]
+        argv.append(str(FIFO_PRIORITY if realtime else 0))
+        try:
+            self._proc = subprocess.Popen(
+                argv, pass_fds=(channel.fd, jobs_r, rep_w), stdin=subprocess.DEVNULL, close_fds=True
+            )
+        except OSError as err:
+            for fd in (jobs_r, rep_w, self._jobs, self._replies):
+                os.close(fd)
+            raise LinkError(f"send worker: cannot start ({err.strerror or err})") from err
+        os.close(jobs_r)  # the worker's ends: its exit is then the end of our pipes
+        os.close(rep_w)
+        ready = self._reply(WORKER_START_S)
+        if ready is None or ready[0] != send_worker.READY:
+            self.close()
+            raise LinkError(f"send worker: no ready report within {WORKER_START_S:g} s ({self._dead or 'bad reply'})")
+        fifo = ready[2]
+        #: None: SCHED_FIFO on; otherwise why not (for a warn event).
+        self.rt: str | None = None
+        if not realtime:
+            self.rt = "not requested"
+        elif fifo == -1:
+            self.rt = "os.sched_setscheduler is not available on this platform"
+        elif fifo:
+            self.rt = f"SCHED_FIFO not permitted ({os.strerror(fifo)})"
+
+    @property
+    def dead(self) -> bool:
+        """The worker has ended (it cannot send any more): use another sender."""
+        return self._dead is not None or self._proc.poll() is not None
+
+    def _reply(self, timeout: float) -> tuple[int, float, int] | None:
+        """The next reply of the worker within ``timeout`` s (None: none; EOF marks it dead)."""
+        deadline = time.monotonic() + timeout
+        buf = b""
+        while len(buf) < send_worker.REPLY.size:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return None
+            try:
+                ready, _, _ = select.select([self._replies], [], [], left)
+            except InterruptedError:
+                continue
+            if not ready:
+                return None
+            part = os.read(self._replies, send_worker.REPLY.size - len(buf))
+            if not part:
+                self._dead = "the worker ended"
+                return None
+            buf += part
+        job_id, sent, err = send_worker.REPLY.unpack(buf)
+        return int(job_id), float(sent), int(err)
+
+    def submit(self, job: SendJob) -> None:
+        self._pending, self._pending_id = job, -1
+        if self.dead:
+            job.error = f"send worker: {self._dead or 'ended'}"
+            return
+        try:
+            packet, peer = self._pack(job.time_boot_ms, job.u)
+        except Exception as err:  # the caller logs it and sends inline
+            job.error = f"{type(err).__name__}: {err}"
+            return
+        if self._udp and peer is None:
+            job.error = "no vehicle pinned yet"
+            return
+        addr, port = (b"\0\0\0\0", 0) if peer is None else (socket.inet_aton(peer[0]), peer[1])
+        self._ids = (self._ids + 1) % send_worker.READY
+        head = send_worker.JOB.pack(job.at, self._ids, addr, port, len(packet))
+        try:
+            os.write(self._jobs, head + packet)
+        except OSError as err:
+            self._dead = f"job pipe: {err.strerror or err}"
+            job.error = f"send worker: {self._dead}"
+            return
+        self._pending_id = self._ids
+
+    def wait(self, timeout: float) -> SendJob | None:
+        """The submitted job once sent or refused (None: no report within ``timeout`` s)."""
+        job = self._pending
+        if job is None:
+            return None
+        if self._pending_id < 0:  # refused at submit: job.error says why
+            self._pending = None
+            return job
+        deadline = time.monotonic() + timeout
+        while True:
+            rep = self._reply(max(0.0, deadline - time.monotonic()))
+            if rep is None:
+                if self._dead is not None:
+                    job.error = f"send worker: {self._dead}"
+                    self._pending = None
+                    return job
+                return None
+            job_id, sent, err = rep
+            if job_id != self._pending_id:
+                continue  # the late report of a job the caller gave up on
+            job.sent = sent
+            if err:
+                job.error = "partial write" if err == -1 else os.strerror(err)
+            self._pending = None
+            return job
+
+    def close(self) -> None:
+        """End the worker (the end of its job pipe) and wait for it."""
+        if self._jobs >= 0:
+            os.close(self._jobs)
+            self._jobs = -1
+        try:
+            self._proc.wait(2.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(2.0)
+        if self._replies >= 0:
+            os.close(self._replies)
+            self._replies = -1
+
+
+def open_sender(
+    send: Callable[[int, tuple[float, ...]], None],
+    clock: Callable[[], float],
+    channel: TimedChannel | None,
+    pack: Callable[[int, tuple[float, ...]], tuple[bytes, tuple[str, int] | None]],
+    *,
+    realtime: bool = True,
+) -> tuple[Sender | ProcessSender, str | None]:
+    """The send worker process where the link and the clock allow it, else the sender thread; and
+    why not the process (None: it is the process, or there is no channel to give it)."""
+    if channel is not None and clock is time.monotonic:
+        try:
+            return ProcessSender(channel, pack, realtime=realtime), None
+        except LinkError as err:
+            return Sender(send, clock, realtime=realtime), str(err)
+    return Sender(send, clock, realtime=realtime), None

@@ -69,6 +69,7 @@ __all__ = [
     "TYPE_MASK_ACCEL_XY_POS_Z",
     "Applied",
     "StateSample",
+    "TimedChannel",
     "VehicleLink",
     "VehicleStatus",
     "custom_mode",
@@ -267,6 +268,16 @@ class _Serial:
 
 
 @dataclass(frozen=True)
+class TimedChannel:
+    """What a send worker process needs to write setpoints on this link itself
+    (:class:`guard.sender.ProcessSender`): the link's file descriptor and its kind, ``udp``
+    (sendto the pinned peer) or ``serial`` (one write per packet: a tty takes each write whole)."""
+
+    fd: int
+    kind: str
+
+
+@dataclass(frozen=True)
 class Applied:
     """One POSITION_TARGET_LOCAL_NED application report: the vehicle applied (a_n, a_e) (and
     a_d = afz for a 3-axis setpoint, type_mask 3135; else None) at vehicle time ``time_boot_ms``
@@ -356,9 +367,13 @@ class VehicleLink:
         self._rx = mav.MAVLink(None)
         self._rx.robust_parsing = True
         self._sig: SignatureCheck | None = None
+        #: Pre-built setpoints (:meth:`pack_setpoint`): a signing stream of their own (link id + 1),
+        #: since they are sent later than packed, while other packets may go out meanwhile.
+        self._tx_timed = mav.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         if signing_key is not None:
             self._sig = SignatureCheck(signing_key)
             enable_signing(self._tx, signing_key, link_id=source_component)
+            enable_signing(self._tx_timed, signing_key, link_id=source_component + 1)
         self.signed = signing_key is not None
         self._source = (source_system, source_component)
         self._want_sysid = vehicle_sysid
@@ -670,33 +685,61 @@ class VehicleLink:
         if not sent:
             self.unsent += 1
 
+    def _setpoint(self, time_boot_ms: int, a_n: float, a_e: float, z: float, a_d: float | None) -> Any:
+        sys_id, comp_id = self.target
+        mask = TYPE_MASK_ACCEL_XY_POS_Z if a_d is None else TYPE_MASK_ACCEL_XYZ
+        return self._tx.set_position_target_local_ned_encode(
+            int(time_boot_ms) & 0xFFFFFFFF,
+            sys_id,
+            comp_id,
+            mav.MAV_FRAME_LOCAL_NED,
+            mask,
+            0.0,
+            0.0,
+            float(z) if a_d is None else 0.0,
+            0.0,
+            0.0,
+            0.0,
+            float(a_n),
+            float(a_e),
+            0.0 if a_d is None else float(a_d),
+            0.0,
+            0.0,
+        )
+
     def send_setpoint(self, time_boot_ms: int, a_n: float, a_e: float, z: float, a_d: float | None = None) -> None:
         """SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED frame: type_mask 3387 (x/y accel, z position
         ``z``) without ``a_d``; with it type_mask 3135 (x/y/z accel, ``z`` unused; PX4's
         acceleration setpoints are gravity-compensated: a_d = 0 is hover)."""
-        sys_id, comp_id = self.target
-        mask = TYPE_MASK_ACCEL_XY_POS_Z if a_d is None else TYPE_MASK_ACCEL_XYZ
-        self._send(
-            self._tx.set_position_target_local_ned_encode(
-                int(time_boot_ms) & 0xFFFFFFFF,
-                sys_id,
-                comp_id,
-                mav.MAV_FRAME_LOCAL_NED,
-                mask,
-                0.0,
-                0.0,
-                float(z) if a_d is None else 0.0,
-                0.0,
-                0.0,
-                0.0,
-                float(a_n),
-                float(a_e),
-                0.0 if a_d is None else float(a_d),
-                0.0,
-                0.0,
-            )
-        )
+        self._send(self._setpoint(time_boot_ms, a_n, a_e, z, a_d))
         self.sent_setpoints += 1
+
+    def timed_channel(self) -> TimedChannel | None:
+        """The descriptor a send worker process may write :meth:`pack_setpoint`'s packets to
+        (None for TCP: a stream written by two processes could interleave a partial write)."""
+        if isinstance(self._io, _Udp):
+            return TimedChannel(self._io.fileno(), "udp")
+        if isinstance(self._io, _Serial):
+            return TimedChannel(self._io.fileno(), "serial")
+        return None
+
+    def pack_setpoint(
+        self, time_boot_ms: int, a_n: float, a_e: float, z: float, a_d: float | None = None
+    ) -> tuple[bytes, Address | None]:
+        """The packet :meth:`send_setpoint` would send, for someone else to send later (a send worker,
+        :meth:`timed_channel`), and the UDP peer to send it to (None: serial, or none pinned yet).
+        Signed on its own stream (link id + 1): its timestamp is its packing time, and the stream
+        carries only these packets, sent in the order packed. The sequence number is the link's."""
+        msg = self._setpoint(time_boot_ms, a_n, a_e, z, a_d)
+        with self._lock:
+            if self._sig is not None:
+                refresh_timestamp(self._tx_timed)
+            self._tx_timed.seq = self._tx.seq
+            buf = bytes(msg.pack(self._tx_timed))
+            self._tx.seq = (self._tx.seq + 1) % 256
+            peer = self._io.peer
+        self.sent_setpoints += 1
+        return buf, peer
 
     def command(
         self,
@@ -789,8 +832,7 @@ class VehicleLink:
         wire, kind = self._param_exchange(name, msg, timeout, retries, "reading")
         return self._param_decode(wire, kind)
 
-    def set_param(self, name: str, value: float, kind: int, timeout: float = 0.5,
-                  retries: int = 3) -> float | int:
+    def set_param(self, name: str, value: float, kind: int, timeout: float = 0.5, retries: int = 3) -> float | int:
         """PARAM_SET; returns the value the vehicle echoes (the caller compares it: a refusing sim
         echoes the unchanged value). Real PX4 sends nothing on a type mismatch: LinkError after the
         retries. ValueError for a bad value or type."""

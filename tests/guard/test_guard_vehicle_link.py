@@ -15,6 +15,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from certificates.errors import ConfigError, LinkError
+from guard.sender import ProcessSender, SendJob
+from guard.signing import REPLAYED, SignatureCheck
 from guard.vehicle_link import (
     TYPE_MASK_ACCEL_XY_POS_Z,
     VehicleLink,
@@ -299,7 +301,8 @@ def test_a_3_axis_link_reads_p_d_from_the_reference_and_sends_xyz_acceleration(
 
 
 def test_a_3_axis_link_recognises_its_own_applications_with_afz(
-    link3_and_vehicle: tuple[VehicleLink, FakeVehicle], link_and_vehicle: tuple[VehicleLink, FakeVehicle],
+    link3_and_vehicle: tuple[VehicleLink, FakeVehicle],
+    link_and_vehicle: tuple[VehicleLink, FakeVehicle],
 ) -> None:
     def target(veh: FakeVehicle, t_ms: int, mask: int, afz: float) -> None:
         veh.send(veh.mav.position_target_local_ned_encode(
@@ -319,3 +322,62 @@ def test_a_3_axis_link_recognises_its_own_applications_with_afz(
     target(veh2, 1181, 3387, 0.0)
     b = link2.wait_applied(1000, 5.0)
     assert b is not None and b.time_boot_ms == 1181 and b.a_d is None and b.u == (1.0, -1.0)
+
+
+def test_pre_built_setpoints_are_signed_on_a_stream_of_their_own() -> None:
+    """A setpoint packed for the send worker goes out after packets packed later: on its own
+    signing stream (link id + 1) the vehicle still accepts every one of them, in arrival order."""
+    key = os.urandom(32)
+    port = free_udp_port()
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", signing_key=key)
+    veh = FakeVehicle(port, key=key)
+    sender = None
+    try:
+        veh.heartbeat()
+        link.wait_heartbeat(5.0)
+        chan = link.timed_channel()
+        assert chan is not None and chan.kind == "udp"
+        early, peer = link.pack_setpoint(10, 1.0, 2.0, -10.0)
+        assert peer is not None and peer[1] == veh.sock.getsockname()[1]
+        link.send_setpoint(11, 0.5, 0.5, -10.0)  # packed and sent after `early` was packed
+        sender = ProcessSender(chan, lambda tbm, u: (early, peer), realtime=False)
+        sender.submit(SendJob(time.monotonic(), 10, (1.0, 2.0)))
+        job = sender.wait(2.0)
+        assert job is not None and job.error is None
+        assert wait_for(lambda: len(veh.of_type("SET_POSITION_TARGET_LOCAL_NED")) == 2)
+        got = veh.of_type("SET_POSITION_TARGET_LOCAL_NED")
+        assert [m.time_boot_ms for m in got] == [11, 10]  # arrival order: the pre-built one last
+        check = SignatureCheck(key)
+        assert [check.verify(m.get_msgbuf(), 1, 1, 191) for m in got] == ["", ""]
+        assert [m.get_msgbuf()[-13] for m in got] == [191, 192]  # two streams, one component
+        assert len({m.get_seq() for m in got}) == 2
+        # On one stream the same order would be a replay: the check can fail.
+        a, _ = link.pack_setpoint(12, 0.0, 0.0, -10.0)
+        b, _ = link.pack_setpoint(13, 0.0, 0.0, -10.0)
+        assert check.verify(b, 1, 1, 191) == "" and check.verify(a, 1, 1, 191) == REPLAYED
+    finally:
+        if sender is not None:
+            sender.close()
+        link.close()
+        veh.close()
+
+
+def test_only_datagram_and_serial_links_hand_out_a_timed_channel(tmp_path: Path) -> None:
+    port = free_udp_port()
+    udp = VehicleLink(f"udpin:127.0.0.1:{port}")
+    try:
+        chan = udp.timed_channel()
+        assert chan is not None and chan.kind == "udp" and chan.fd == udp._io.fileno()
+    finally:
+        udp.close()
+    master, slave = os.openpty()
+    try:
+        serial = VehicleLink(os.ttyname(slave))
+        try:
+            chan = serial.timed_channel()
+            assert chan is not None and chan.kind == "serial"
+        finally:
+            serial.close()
+    finally:
+        os.close(master)
+        os.close(slave)

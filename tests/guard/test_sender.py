@@ -1,10 +1,16 @@
-"""The sender thread (guard.sender): a real thread on the real monotonic clock."""
+"""The senders (guard.sender): the thread and the worker process, real, on the real monotonic clock,
+over real UDP sockets and a pseudo-terminal."""
 
 from __future__ import annotations
 
+import os
+import socket
 import time
 
-from guard.sender import Sender, SendJob
+import pytest
+
+from guard.sender import ProcessSender, Sender, SendJob, open_sender
+from guard.vehicle_link import TimedChannel
 
 
 def test_sends_each_job_at_or_after_its_instant_with_its_setpoint() -> None:
@@ -45,3 +51,162 @@ def test_real_time_priority_is_granted_or_explained() -> None:
         assert sender.rt is None or "SCHED_FIFO" in sender.rt or "not available" in sender.rt
     finally:
         sender.close()
+
+
+# ---------------------------------------------------------------------- the send worker process
+
+
+def _udp_pair() -> tuple[socket.socket, socket.socket]:
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    tx.setblocking(False)
+    return rx, tx
+
+
+def test_the_worker_process_sends_each_packet_at_its_instant_to_the_peer() -> None:
+    rx, tx = _udp_pair()
+    peer = rx.getsockname()
+    packed: list[tuple[int, tuple[float, ...]]] = []
+
+    def pack(tbm: int, u: tuple[float, ...]) -> tuple[bytes, tuple[str, int] | None]:
+        packed.append((tbm, u))
+        return f"setpoint {tbm} {u}".encode(), (str(peer[0]), int(peer[1]))
+
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), pack, realtime=False)
+    try:
+        assert sender.rt == "not requested" and not sender.dead
+        for k in range(4):
+            at = time.monotonic() + 0.02
+            sender.submit(SendJob(at, 100 * k, (float(k), -1.0)))
+            job = sender.wait(2.0)
+            got = rx.recv(1024)
+            arrived = time.monotonic()
+            assert job is not None and job.error is None and job.sent is not None
+            assert at <= job.sent <= arrived  # never early; stamped after the send returned
+            assert got == f"setpoint {100 * k} {(float(k), -1.0)}".encode()
+            assert rx.getsockname() == peer and tx.getsockname() != peer
+    finally:
+        sender.close()
+    assert packed == [(100 * k, (float(k), -1.0)) for k in range(4)]
+    assert sender.dead  # closed: the worker has ended
+    rx.close()
+    tx.close()
+
+
+def test_the_worker_sends_from_the_links_own_socket() -> None:
+    """The vehicle pins the guard's address: the worker's datagrams must come from it."""
+    rx, tx = _udp_pair()
+    peer = rx.getsockname()
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (b"x", peer), realtime=False)
+    try:
+        sender.submit(SendJob(time.monotonic(), 1, (0.0, 0.0)))
+        assert sender.wait(2.0) is not None
+        _, src = rx.recvfrom(16)
+        assert src == tx.getsockname()
+    finally:
+        sender.close()
+    rx.close()
+    tx.close()
+
+
+def test_a_serial_line_gets_each_packet_in_one_write() -> None:
+    master, slave = os.openpty()
+    os.set_blocking(master, False)
+    sender = ProcessSender(TimedChannel(slave, "serial"), lambda tbm, u: (bytes([tbm]) * 40, None), realtime=False)
+    try:
+        for k in (1, 2):
+            sender.submit(SendJob(time.monotonic() + 0.005, k, (0.0, 0.0)))
+            job = sender.wait(2.0)
+            assert job is not None and job.error is None
+        time.sleep(0.05)
+        assert os.read(master, 4096) == bytes([1]) * 40 + bytes([2]) * 40
+    finally:
+        sender.close()
+        os.close(master)
+        os.close(slave)
+
+
+def test_no_pinned_peer_and_a_failing_pack_are_refused_without_sending() -> None:
+    rx, tx = _udp_pair()
+    calls = {"n": 0}
+
+    def pack(tbm: int, u: tuple[float, ...]) -> tuple[bytes, tuple[str, int] | None]:
+        calls["n"] += 1
+        if tbm == 2:
+            raise ValueError("bad setpoint")
+        return b"x", None  # UDP, but no vehicle pinned yet
+
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), pack, realtime=False)
+    try:
+        for tbm, why in ((1, "no vehicle pinned"), (2, "bad setpoint")):
+            sender.submit(SendJob(time.monotonic(), tbm, (0.0, 0.0)))
+            job = sender.wait(1.0)
+            assert job is not None and job.sent is None and job.error is not None and why in job.error
+        assert calls["n"] == 2 and not sender.dead
+        rx.settimeout(0.1)
+        with pytest.raises(TimeoutError):
+            rx.recv(16)
+    finally:
+        sender.close()
+    rx.close()
+    tx.close()
+
+
+def test_a_killed_worker_is_reported_dead_and_a_give_up_report_is_not_taken_for_the_next() -> None:
+    rx, tx = _udp_pair()
+    peer = rx.getsockname()
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (bytes([tbm]), peer), realtime=False)
+    try:
+        sender.submit(SendJob(time.monotonic() + 0.3, 1, (0.0, 0.0)))
+        assert sender.wait(0.01) is None  # the caller gives up on job 1 (it is still due)
+        sender.submit(SendJob(time.monotonic() + 0.35, 2, (0.0, 0.0)))
+        job = sender.wait(2.0)
+        assert job is not None and job.time_boot_ms == 2 and job.error is None
+        assert rx.recv(16) == bytes([1]) and rx.recv(16) == bytes([2])  # in order, each once
+        sender._proc.kill()
+        sender._proc.wait(2.0)
+        sender.submit(SendJob(time.monotonic(), 3, (0.0, 0.0)))
+        job = sender.wait(1.0)
+        assert job is not None and job.sent is None and job.error is not None and "send worker" in job.error
+        assert sender.dead
+    finally:
+        sender.close()
+    rx.close()
+    tx.close()
+
+
+def test_worker_real_time_priority_is_granted_or_explained() -> None:
+    rx, tx = _udp_pair()
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (b"", None), realtime=True)
+    try:
+        assert sender.rt is None or "SCHED_FIFO" in sender.rt or "not available" in sender.rt
+        if sender.rt is None:
+            assert os.sched_getscheduler(sender._proc.pid) == os.SCHED_FIFO
+    finally:
+        sender.close()
+    rx.close()
+    tx.close()
+
+
+def test_open_sender_uses_the_process_only_with_a_channel_and_the_monotonic_clock() -> None:
+    rx, tx = _udp_pair()
+    chan = TimedChannel(tx.fileno(), "udp")
+
+    def pack(tbm: int, u: tuple[float, ...]) -> tuple[bytes, tuple[str, int] | None]:
+        return b"", None
+
+    for channel, clock, kind in (
+        (chan, time.monotonic, ProcessSender),
+        (None, time.monotonic, Sender),
+        (chan, time.perf_counter, Sender),
+    ):
+        sender, why = open_sender(lambda tbm, u: None, clock, channel, pack, realtime=False)
+        try:
+            assert type(sender) is kind and why is None
+        finally:
+            sender.close()
+    rx.close()
+    tx.close()

@@ -114,6 +114,14 @@ class FakeVehicle:
     def wait_applied(self, after_ms: int, timeout: float) -> None:  # pragma: no cover
         raise AssertionError("application reports are a real-time matter")
 
+    def timed_channel(self) -> None:
+        return None  # no descriptor: the guard sends from its sender thread (real time) or inline
+
+    def pack_setpoint(
+        self, time_boot_ms: int, a_n: float, a_e: float, z: float, a_d: float | None = None
+    ) -> tuple[bytes, tuple[str, int] | None]:  # pragma: no cover
+        raise AssertionError("no timed channel: nothing is pre-built")
+
     # commands
     def send_setpoint(self, time_boot_ms: int, a_n: float, a_e: float, z: float, a_d: float | None = None) -> None:
         self.sent.append((time_boot_ms, a_n, a_e, z, a_d))

@@ -158,7 +158,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add(
         "--realtime-priority",
         action=argparse.BooleanOptionalAction,
-        help="real time: SCHED_FIFO for the sender thread where permitted (default on)",
+        help="real time: SCHED_FIFO for the send worker process (or thread) where permitted (default on)",
     )
     add(
         "--heartbeat-timeout",

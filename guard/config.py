@@ -112,7 +112,7 @@ class GuardConfig:
     #: safety monitor (guard.schedule.TimingBound); a measured error beyond it (+ the 0.5 ms
     #: rounding of the report) voids the guarantee. 0: not folded in, not checked.
     timing_bound_ms: float = 1.0
-    #: Real time: run the sender thread under SCHED_FIFO where permitted (else a warn event).
+    #: Real time: run the sender (worker process, or thread) under SCHED_FIFO where permitted (else a warn event).
     realtime_priority: bool = True
     #: No HEARTBEAT within this many seconds at start-up (or for this long later): link lost.
     heartbeat_timeout: float = 10.0

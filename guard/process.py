@@ -9,8 +9,10 @@ happens, all in :meth:`GuardProcess._engaged_step`:
     proposal  ai.wait_setpoint(k, deadline)   <ns>/ai/setpoint of step k, or why not
     decide    core.step(t, x, proposal)       the checks of the measured state, then Supervisor.step
                                               (guard/core.py -> guard/supervisor.py -> guard/op.py)
-    send      Sender (guard/sender.py)        SET_POSITION_TARGET_LOCAL_NED at its scheduled instant, from a
-                                              SCHED_FIFO thread (real time with an offset; else inline);
+    send      ProcessSender (guard/sender.py) SET_POSITION_TARGET_LOCAL_NED at its scheduled instant, packed
+                                              and signed here, written by a SCHED_FIFO worker process
+                                              (guard/send_worker.py; a thread for TCP) in real time with
+                                              an offset; else inline;
                                               type_mask 3387 (x/y accel, z held), or 3135 (x/y/z accel)
                                               with a 3-axis certificate (guard/axes.py)
     applied   vehicle.wait_applied(...)       POSITION_TARGET_LOCAL_NED: when the vehicle applied it; an
@@ -416,7 +418,7 @@ class GuardProcess:
         """Send the step's input (at ``send_at``, local clock, if given), then record it once."""
         ready = self._perf()
         u = tuple(float(v) for v in out.u)
-        if send_at is not None and self._sender is not None:  # the sender thread sends it on time
+        if send_at is not None and self._sender is not None:  # the worker (or thread) sends it on time
             self._sender.submit(SendJob(send_at, tl.time_boot_ms, u))
             job = self._sender.wait(max(0.0, send_at - self._clock()) + 1.0)
             if job is None or job.sent is None or job.error:

@@ -22,11 +22,14 @@ same ``submit``/``wait``/``close`` and ``rt``; :func:`open_sender` picks one.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -194,18 +197,39 @@ class Sender:
         sys.setswitchinterval(self._switch)
 
 
-#: How long the worker process may take to start and report its priority (s).
+#: How long a worker process may take to start and report its priority (s).
 WORKER_START_S = 10.0
+#: At most this many workers, one pinned to each CPU this process may run on (the first ones).
+MAX_WORKERS = 2
+
+
+@dataclass
+class _Worker:
+    proc: subprocess.Popen[bytes]
+    jobs: int  # our end of its job pipe (-1: closed)
+    replies: int  # our end of its reply pipe (-1: closed)
+    cpu: int
+    buf: bytes = b""
+    dead: str | None = None
+
+
+def _claims_dir() -> str:
+    """A private directory for the workers' claims, on tmpfs where there is one (a claim is a mkdir)."""
+    shm = "/dev/shm"
+    base = shm if os.path.isdir(shm) and os.access(shm, os.W_OK | os.X_OK) else None
+    return tempfile.mkdtemp(prefix="safesec-send-", dir=base)
 
 
 class ProcessSender:
-    """The send worker process (:mod:`guard.send_worker`) behind the :class:`Sender` interface.
+    """The send worker processes (:mod:`guard.send_worker`) behind the :class:`Sender` interface.
 
     ``channel``: the link's descriptor (:class:`guard.vehicle_link.TimedChannel`); ``pack(tbm, u)``
     builds the signed packet of a setpoint and the UDP peer to send it to (None: none pinned yet).
-    The instants are ``time.monotonic`` (CLOCK_MONOTONIC, the same in both processes). The worker
-    ends when this object closes or the guard dies (end of its job pipe): it never sends on its own.
-    LinkError if it does not start.
+    One worker per CPU (up to :data:`MAX_WORKERS`, ``workers`` to choose fewer), each pinned to its
+    CPU and given every job; the first awake at the instant claims and sends it, so a stall of one
+    CPU does not delay the send. The instants are ``time.monotonic`` (CLOCK_MONOTONIC, the same in
+    every process). The workers end when this object closes or the guard dies (end of their job
+    pipes): they never send on their own. LinkError if none starts.
     """
 
     def __init__(
@@ -214,73 +238,122 @@ class ProcessSender:
         pack: Callable[[int, tuple[float, ...]], tuple[bytes, tuple[str, int] | None]],
         *,
         realtime: bool = True,
+        workers: int = MAX_WORKERS,
     ) -> None:
-        self.name = "send worker process"
         self._pack, self._udp = pack, channel.kind == "udp"
         self._ids = 0
         self._pending: SendJob | None = None
         self._pending_id = -1
-        self._dead: str | None = None
-        jobs_r, self._jobs = os.pipe()
-        self._replies, rep_w = os.pipe()
+        self._outstanding: dict[int, int] = {}  # job id -> workers yet to report it
+        getaff = getattr(os, "sched_getaffinity", None)
+        cpus = sorted(getaff(0)) if getaff is not None else [-1]
+        cpus = cpus[: max(1, min(workers, MAX_WORKERS))]
+        self._claims = _claims_dir() if len(cpus) > 1 else None
+        self._workers: list[_Worker] = []
+        fifo: list[int] = []
+        try:
+            for cpu in cpus:
+                w = self._start(channel, cpu, realtime)
+                self._workers.append(w)
+                ready = self._reply_of(w, WORKER_START_S)
+                if ready is None or ready[0] != send_worker.READY:
+                    why = w.dead or "bad reply"
+                    raise LinkError(f"send worker: no ready report within {WORKER_START_S:g} s ({why})")
+                fifo.append(ready[2])
+        except LinkError:
+            self.close()
+            raise
+        n = len(self._workers)
+        self.name = "send worker process" if n == 1 else f"{n} send worker processes (CPUs {', '.join(map(str, cpus))})"
+        #: None: SCHED_FIFO on; otherwise why not (for a warn event).
+        self.rt: str | None = None
+        bad = next((e for e in fifo if e), 0)
+        if not realtime:
+            self.rt = "not requested"
+        elif bad == -1:
+            self.rt = "os.sched_setscheduler is not available on this platform"
+        elif bad:
+            self.rt = f"SCHED_FIFO not permitted ({os.strerror(bad)})"
+
+    def _start(self, channel: TimedChannel, cpu: int, realtime: bool) -> _Worker:
+        jobs_r, jobs_w = os.pipe()
+        rep_r, rep_w = os.pipe()
         worker = str(Path(send_worker.__file__).resolve())
         argv = [sys.executable, "-I", "-S", "-B", worker, str(channel.fd), channel.kind, str(jobs_r), str(rep_w)]
-        argv.append(str(FIFO_PRIORITY if realtime else 0))
+        argv += [str(FIFO_PRIORITY if realtime else 0), str(cpu), self._claims or "-"]
         try:
-            self._proc = subprocess.Popen(
-                argv, pass_fds=(channel.fd, jobs_r, rep_w), stdin=subprocess.DEVNULL, close_fds=True
-            )
+            fds = (channel.fd, jobs_r, rep_w)
+            proc = subprocess.Popen(argv, pass_fds=fds, stdin=subprocess.DEVNULL, close_fds=True)
         except OSError as err:
-            for fd in (jobs_r, rep_w, self._jobs, self._replies):
+            for fd in (jobs_r, rep_w, jobs_w, rep_r):
                 os.close(fd)
             raise LinkError(f"send worker: cannot start ({err.strerror or err})") from err
         os.close(jobs_r)  # the worker's ends: its exit is then the end of our pipes
         os.close(rep_w)
-        ready = self._reply(WORKER_START_S)
-        if ready is None or ready[0] != send_worker.READY:
-            self.close()
-            raise LinkError(f"send worker: no ready report within {WORKER_START_S:g} s ({self._dead or 'bad reply'})")
-        fifo = ready[2]
-        #: None: SCHED_FIFO on; otherwise why not (for a warn event).
-        self.rt: str | None = None
-        if not realtime:
-            self.rt = "not requested"
-        elif fifo == -1:
-            self.rt = "os.sched_setscheduler is not available on this platform"
-        elif fifo:
-            self.rt = f"SCHED_FIFO not permitted ({os.strerror(fifo)})"
+        return _Worker(proc, jobs_w, rep_r, cpu)
 
     @property
     def dead(self) -> bool:
-        """The worker has ended (it cannot send any more): use another sender."""
-        return self._dead is not None or self._proc.poll() is not None
+        """Every worker has ended (none can send any more): use another sender."""
+        return all(w.dead is not None or w.proc.poll() is not None for w in self._workers)
 
-    def _reply(self, timeout: float) -> tuple[int, float, int] | None:
-        """The next reply of the worker within ``timeout`` s (None: none; EOF marks it dead)."""
+    def _live(self) -> list[_Worker]:
+        return [w for w in self._workers if w.dead is None]
+
+    def _reply_of(self, w: _Worker, timeout: float) -> tuple[int, float, int] | None:
+        """The next reply of worker ``w`` within ``timeout`` s (None: none yet; EOF marks it dead)."""
         deadline = time.monotonic() + timeout
-        buf = b""
-        while len(buf) < send_worker.REPLY.size:
+        while True:
+            rep = self._take(w)
+            if rep is not None or w.dead is not None:
+                return rep
             left = deadline - time.monotonic()
             if left <= 0.0:
                 return None
             try:
-                ready, _, _ = select.select([self._replies], [], [], left)
+                select.select([w.replies], [], [], left)
             except InterruptedError:
                 continue
-            if not ready:
-                return None
-            part = os.read(self._replies, send_worker.REPLY.size - len(buf))
-            if not part:
-                self._dead = "the worker ended"
-                return None
-            buf += part
-        job_id, sent, err = send_worker.REPLY.unpack(buf)
+            self._read(w)
+
+    def _read(self, w: _Worker) -> None:
+        try:
+            part = os.read(w.replies, 4096)
+        except BlockingIOError:
+            return
+        except OSError as err:
+            part, w.dead = b"", f"reply pipe: {err.strerror or err}"
+        if not part:
+            w.dead = w.dead or "the worker ended"
+        w.buf += part
+
+    def _take(self, w: _Worker) -> tuple[int, float, int] | None:
+        size = send_worker.REPLY.size
+        if len(w.buf) < size:
+            return None
+        job_id, sent, err = send_worker.REPLY.unpack(w.buf[:size])
+        w.buf = w.buf[size:]
         return int(job_id), float(sent), int(err)
+
+    def _reported(self, job_id: int) -> None:
+        """One more worker has reported job ``job_id``; its claim goes once all live ones have (a
+        worker still to report it could otherwise claim it afresh and send it late)."""
+        left = self._outstanding.get(job_id)
+        if left is None:
+            return
+        if left > 1:
+            self._outstanding[job_id] = left - 1
+            return
+        del self._outstanding[job_id]
+        if self._claims is not None:
+            with contextlib.suppress(OSError):
+                os.rmdir(f"{self._claims}/{job_id}")
 
     def submit(self, job: SendJob) -> None:
         self._pending, self._pending_id = job, -1
-        if self.dead:
-            job.error = f"send worker: {self._dead or 'ended'}"
+        live = self._live()
+        if not live or self.dead:
+            job.error = "send worker: every worker has ended"
             return
         try:
             packet, peer = self._pack(job.time_boot_ms, job.u)
@@ -291,14 +364,19 @@ class ProcessSender:
             job.error = "no vehicle pinned yet"
             return
         addr, port = (b"\0\0\0\0", 0) if peer is None else (socket.inet_aton(peer[0]), peer[1])
-        self._ids = (self._ids + 1) % send_worker.READY
-        head = send_worker.JOB.pack(job.at, self._ids, addr, port, len(packet))
-        try:
-            os.write(self._jobs, head + packet)
-        except OSError as err:
-            self._dead = f"job pipe: {err.strerror or err}"
-            job.error = f"send worker: {self._dead}"
+        self._ids = self._ids % (send_worker.READY - 1) + 1
+        msg = send_worker.JOB.pack(job.at, self._ids, addr, port, len(packet)) + packet
+        given = 0
+        for w in live:
+            try:
+                os.write(w.jobs, msg)
+                given += 1
+            except OSError as err:
+                w.dead = f"job pipe: {err.strerror or err}"
+        if not given:
+            job.error = "send worker: every worker has ended"
             return
+        self._outstanding[self._ids] = given
         self._pending_id = self._ids
 
     def wait(self, timeout: float) -> SendJob | None:
@@ -310,36 +388,56 @@ class ProcessSender:
             self._pending = None
             return job
         deadline = time.monotonic() + timeout
+        skipped = 0
         while True:
-            rep = self._reply(max(0.0, deadline - time.monotonic()))
-            if rep is None:
-                if self._dead is not None:
-                    job.error = f"send worker: {self._dead}"
+            for w in self._workers:
+                while (rep := self._take(w)) is not None:
+                    job_id, sent, err = rep
+                    self._reported(job_id)
+                    if job_id != self._pending_id:
+                        continue  # a skip, or the late report of a job the caller gave up on
+                    if err == send_worker.SKIPPED:
+                        skipped += 1
+                        continue
+                    job.sent = sent
+                    if err:
+                        job.error = "partial write" if err == -1 else os.strerror(err)
                     self._pending = None
                     return job
+            live = self._live()
+            if not live or skipped >= len(live):
+                job.error = "send worker: " + ("every worker has ended" if not live else "no worker sent it")
+                self._pending = None
+                return job
+            left = deadline - time.monotonic()
+            if left <= 0.0:
                 return None
-            job_id, sent, err = rep
-            if job_id != self._pending_id:
-                continue  # the late report of a job the caller gave up on
-            job.sent = sent
-            if err:
-                job.error = "partial write" if err == -1 else os.strerror(err)
-            self._pending = None
-            return job
+            try:
+                ready, _, _ = select.select([w.replies for w in live], [], [], left)
+            except InterruptedError:
+                continue
+            for w in live:
+                if w.replies in ready:
+                    self._read(w)
 
     def close(self) -> None:
-        """End the worker (the end of its job pipe) and wait for it."""
-        if self._jobs >= 0:
-            os.close(self._jobs)
-            self._jobs = -1
-        try:
-            self._proc.wait(2.0)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait(2.0)
-        if self._replies >= 0:
-            os.close(self._replies)
-            self._replies = -1
+        """End the workers (the end of their job pipes), wait for them, remove the claims."""
+        for w in self._workers:
+            if w.jobs >= 0:
+                os.close(w.jobs)
+                w.jobs = -1
+        for w in self._workers:
+            try:
+                w.proc.wait(2.0)
+            except subprocess.TimeoutExpired:
+                w.proc.kill()
+                w.proc.wait(2.0)
+            if w.replies >= 0:
+                os.close(w.replies)
+                w.replies = -1
+            w.dead = w.dead or "closed"
+        if self._claims is not None:
+            shutil.rmtree(self._claims, ignore_errors=True)
 
 
 def open_sender(

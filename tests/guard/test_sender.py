@@ -4,6 +4,7 @@ over real UDP sockets and a pseudo-terminal."""
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import time
 
@@ -166,12 +167,78 @@ def test_a_killed_worker_is_reported_dead_and_a_give_up_report_is_not_taken_for_
         job = sender.wait(2.0)
         assert job is not None and job.time_boot_ms == 2 and job.error is None
         assert rx.recv(16) == bytes([1]) and rx.recv(16) == bytes([2])  # in order, each once
-        sender._proc.kill()
-        sender._proc.wait(2.0)
+        for w in sender._workers:
+            w.proc.kill()
+            w.proc.wait(2.0)
         sender.submit(SendJob(time.monotonic(), 3, (0.0, 0.0)))
         job = sender.wait(1.0)
         assert job is not None and job.sent is None and job.error is not None and "send worker" in job.error
         assert sender.dead
+    finally:
+        sender.close()
+    rx.close()
+    tx.close()
+
+
+def _received(rx: socket.socket, wait: float = 0.2) -> list[bytes]:
+    rx.settimeout(wait)
+    got = []
+    while True:
+        try:
+            got.append(rx.recv(64))
+        except TimeoutError:
+            return got
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="one CPU: one worker")
+def test_one_worker_per_cpu_each_packet_sent_once() -> None:
+    rx, tx = _udp_pair()
+    peer = rx.getsockname()
+    sender = ProcessSender(
+        TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (tbm.to_bytes(2, "little"), peer), realtime=False
+    )
+    try:
+        cpus = sorted(os.sched_getaffinity(0))[:2]
+        assert [os.sched_getaffinity(w.proc.pid) for w in sender._workers] == [{c} for c in cpus]
+        for k in range(20):
+            sender.submit(SendJob(time.monotonic() + 0.002, k, (0.0, 0.0)))
+            job = sender.wait(2.0)
+            assert job is not None and job.error is None and job.sent is not None
+        assert _received(rx) == [k.to_bytes(2, "little") for k in range(20)]
+        # claims do not pile up: at most the last job's, whose skip report may still be on its way
+        assert set(sender._outstanding) <= {sender._ids} and set(os.listdir(str(sender._claims))) <= {str(sender._ids)}
+    finally:
+        sender.close()
+    assert sender._claims is not None and not os.path.exists(sender._claims)
+    rx.close()
+    tx.close()
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="one CPU: one worker")
+def test_a_stalled_worker_does_not_delay_the_send_and_never_sends_it_again() -> None:
+    """SIGSTOP stands for a stalled CPU: the other worker sends on time; the stalled one, resumed
+    after its instants, finds them claimed and skips them."""
+    rx, tx = _udp_pair()
+    peer = rx.getsockname()
+    sender = ProcessSender(
+        TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (tbm.to_bytes(2, "little"), peer), realtime=False
+    )
+    try:
+        for stalled in sender._workers:
+            os.kill(stalled.proc.pid, signal.SIGSTOP)
+            try:
+                for k in range(5):
+                    at = time.monotonic() + 0.01
+                    sender.submit(SendJob(at, k, (0.0, 0.0)))
+                    job = sender.wait(2.0)
+                    assert job is not None and job.error is None and job.sent is not None
+                    assert at <= job.sent < at + 0.5
+            finally:
+                os.kill(stalled.proc.pid, signal.SIGCONT)
+            assert _received(rx) == [k.to_bytes(2, "little") for k in range(5)]  # once each, none again
+        sender.submit(SendJob(time.monotonic(), 9, (0.0, 0.0)))
+        assert sender.wait(2.0) is not None and _received(rx) == [(9).to_bytes(2, "little")]
+        assert set(sender._outstanding) <= {sender._ids}
     finally:
         sender.close()
     rx.close()
@@ -184,7 +251,7 @@ def test_worker_real_time_priority_is_granted_or_explained() -> None:
     try:
         assert sender.rt is None or "SCHED_FIFO" in sender.rt or "not available" in sender.rt
         if sender.rt is None:
-            assert os.sched_getscheduler(sender._proc.pid) == os.SCHED_FIFO
+            assert all(os.sched_getscheduler(w.proc.pid) == os.SCHED_FIFO for w in sender._workers)
     finally:
         sender.close()
     rx.close()

@@ -510,16 +510,12 @@ class GuardProcess:
 
     def _send(self, tbm: int, u: tuple[float, ...]) -> None:
         """The setpoint of u: 2 axes (x/y accel, z held at the hold z), 3 axes (x/y/z accel)."""
-        if len(u) == 3:
-            self.vehicle.send_setpoint(tbm, u[0], u[1], self._hold_z, a_d=u[2])
-        else:
-            self.vehicle.send_setpoint(tbm, u[0], u[1], self._hold_z)
+        self.vehicle.send_setpoint(tbm, u[0], u[1], self._hold_z, a_d=u[2] if len(u) == 3 else None)
         self._u_sent = u
 
     def _pack(self, tbm: int, u: tuple[float, ...]) -> tuple[bytes, tuple[str, int] | None]:
         """The packet :meth:`_send` would send, for the send worker process to send at its instant."""
-        a_d = u[2] if len(u) == 3 else None
-        return self.vehicle.pack_setpoint(tbm, u[0], u[1], self._hold_z, a_d=a_d)
+        return self.vehicle.pack_setpoint(tbm, u[0], u[1], self._hold_z, a_d=u[2] if len(u) == 3 else None)
 
     def _send_fallback(self, s: StateSample) -> None:
         """The certified fallback on a state, outside engaged steps (streaming, holding)."""

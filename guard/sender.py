@@ -208,7 +208,6 @@ class _Worker:
     proc: subprocess.Popen[bytes]
     jobs: int  # our end of its job pipe (-1: closed)
     replies: int  # our end of its reply pipe (-1: closed)
-    cpu: int
     buf: bytes = b""
     dead: str | None = None
 
@@ -290,7 +289,7 @@ class ProcessSender:
             raise LinkError(f"send worker: cannot start ({err.strerror or err})") from err
         os.close(jobs_r)  # the worker's ends: its exit is then the end of our pipes
         os.close(rep_w)
-        return _Worker(proc, jobs_w, rep_r, cpu)
+        return _Worker(proc, jobs_w, rep_r)
 
     @property
     def dead(self) -> bool:

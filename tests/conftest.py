@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import socket
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
+from support.stack import Stack
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -35,3 +37,13 @@ def _free_udp_port() -> int:
 def free_udp_port() -> Callable[[], int]:
     """A function returning a currently free UDP port on 127.0.0.1 (call it once per port)."""
     return _free_udp_port
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[Stack]:
+    """The programs of one flight as real processes on free ports (tests/support/stack.py); all ended after."""
+    s = Stack(tmp_path)
+    try:
+        yield s
+    finally:
+        s.close()

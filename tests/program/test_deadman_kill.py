@@ -9,15 +9,13 @@ clock, the guard is killed at a seeded random instant of its flight, and the sim
 from __future__ import annotations
 
 import os
-import signal
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from support.stack import Stack, guard_log, truth_log, wait_steps
+from support.stack import Stack, guard_log, sigkill_guard_at, truth_log, wait_steps
 
 from certificates.errors import LinkError
 from guard.vehicle_link import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, VehicleLink
@@ -30,14 +28,6 @@ AGENTS: dict[str, tuple[str, ...]] = {
 }
 AFTER_KILL_S = 5.0  # COM_OF_LOSS_T + braking from |v| <= 3 at MPC_ACC_HOR = 2 (1.5 s) + settling
 
-
-@pytest.fixture
-def stack(tmp_path: Path) -> Iterator[Stack]:
-    s = Stack(tmp_path)
-    try:
-        yield s
-    finally:
-        s.close()
 
 
 def _param_link(port: int) -> VehicleLink:
@@ -67,14 +57,7 @@ def kill_flight(stack: Stack, agent: str, seed: int, kill_step: int, frac: float
                 vehicle_loss_t, rel=1e-6)
         finally:
             other.close()
-    ok = wait_steps(stack.log, kill_step, timeout=kill_step * 0.1 + 60)
-    time.sleep(frac * 0.1)
-    if not ok or guard.poll() is not None:
-        guard.kill()
-        _, err = guard.communicate(timeout=30)
-        pytest.fail(f"the guard ended before step {kill_step}: {err.decode(errors='replace')[-1500:]}")
-    guard.send_signal(signal.SIGKILL)
-    guard.wait()
+    sigkill_guard_at(stack.log, guard, kill_step, frac)
     time.sleep(AFTER_KILL_S)
     stack.stop(sim)
     config, steps, _events = guard_log(stack.log)

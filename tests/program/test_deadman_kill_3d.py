@@ -6,13 +6,11 @@ vertical speed limit included (guard/deadman.py, "Three axes")."""
 from __future__ import annotations
 
 import os
-import signal
 import time
 from pathlib import Path
 
 import numpy as np
-import pytest
-from support.stack import Stack, guard_log, truth_log, wait_steps
+from support.stack import Stack, guard_log, sigkill_guard_at, truth_log
 
 from certificates import load_certificate
 
@@ -24,14 +22,7 @@ def kill_flight(stack: Stack, seed: int, kill_step: int, frac: float) -> tuple[d
     sim = stack.sim("--certificate", "quadrotor_3d", "--initial-set", "secret", "--seed", str(seed), lockstep=False)
     stack.agent("adversarial", "--certificate", "quadrotor_3d", "--seed", str(seed))
     guard = stack.guard("--certificate", "quadrotor_3d", lockstep=False)
-    ok = wait_steps(stack.log, kill_step, timeout=kill_step * 0.1 + 60)
-    time.sleep(frac * 0.1)
-    if not ok or guard.poll() is not None:
-        guard.kill()
-        _, err = guard.communicate(timeout=30)
-        pytest.fail(f"the guard ended before step {kill_step}: {err.decode(errors='replace')[-1500:]}")
-    guard.send_signal(signal.SIGKILL)
-    guard.wait()
+    sigkill_guard_at(stack.log, guard, kill_step, frac)
     time.sleep(AFTER_KILL_S)
     stack.stop(sim)
     config, steps, _events = guard_log(stack.log)

@@ -13,7 +13,6 @@ import os
 import socket
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -34,14 +33,6 @@ def have_sdk() -> bool:
         return False
     return subprocess.run([ROS2_PY, "-c", "import zenoh_ros2_sdk"], capture_output=True, cwd="/").returncode == 0
 
-
-@pytest.fixture
-def stack(tmp_path: Path) -> Iterator[Stack]:
-    s = Stack(tmp_path)
-    try:
-        yield s
-    finally:
-        s.close()
 
 
 def start_node(stack: Stack, kind: str, domain: int) -> subprocess.Popen[bytes]:

@@ -16,7 +16,6 @@ import socket
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -27,17 +26,6 @@ from support.stack import CERT, ENV, PY, Stack, guard_log, truth_log, wait_steps
 from guard import Supervisor
 from guard.deadman_setup import deadman_from_info
 from guard.mcaplog import MCAP_MAGIC
-
-
-@pytest.fixture
-def stack(tmp_path: Path) -> Iterator[Stack]:
-    s = Stack(tmp_path)
-    try:
-        yield s
-    finally:
-        s.close()
-
-
 
 
 def assert_truth_safe(truth: list[dict[str, Any]]) -> None:

@@ -8,23 +8,12 @@ import re
 import signal
 import subprocess
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
-import pytest
 from support.stack import CERT, ENV, PY, Stack, guard_log, truth_log
 
 ALT = 3.0
 
-
-@pytest.fixture
-def stack(tmp_path: Path) -> Iterator[Stack]:
-    s = Stack(tmp_path)
-    try:
-        yield s
-    finally:
-        s.close()
 
 
 def _in_x0(x: list[float]) -> bool:

@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from certificates import load_certificate
 from guard.mcaplog import read_messages
 
@@ -113,6 +115,19 @@ def wait_steps(path: Path, n: int, timeout: float = 60.0) -> bool:
                 pass
         time.sleep(0.2)
     return False
+
+
+def sigkill_guard_at(log: Path, guard: subprocess.Popen[bytes], step: int, frac: float) -> None:
+    """kill -9 the guard ``frac`` of a period after its log holds ``step`` steps (the test fails if the
+    guard ended before)."""
+    ok = wait_steps(log, step, timeout=step * 0.1 + 60)
+    time.sleep(frac * 0.1)
+    if not ok or guard.poll() is not None:
+        guard.kill()
+        _, err = guard.communicate(timeout=30)
+        pytest.fail(f"the guard ended before step {step}: {err.decode(errors='replace')[-1500:]}")
+    guard.send_signal(signal.SIGKILL)
+    guard.wait()
 
 
 def truth_log(path: Path) -> list[dict[str, Any]]:

@@ -173,6 +173,19 @@ class Channels:
             self.add(addr)
             log.info("new peer %s:%d", *addr)
 
+    def set_signing_key(self, key: bytes | None) -> None:
+        """Sign (or, with None, stop signing) everything sent from now on, on every channel."""
+        self._signing_key = key
+        for i, ch in enumerate(self.channels.values()):
+            if key is not None:
+                enable_signing(ch.mav, key, link_id=i % 255)
+            else:
+                ch.mav.signing.sign_outgoing = False
+        if key is not None:
+            enable_signing(self._spare, key, link_id=255)
+        else:
+            self._spare.signing.sign_outgoing = False
+
     # ------------------------------------------------------------------ sending
     def pack(self, msg: Any, mav: Any) -> bytes | None:
         if self._signing_key is not None:

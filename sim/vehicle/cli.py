@@ -14,6 +14,7 @@ import math
 import signal
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from types import FrameType
 
@@ -155,6 +156,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     init.add_argument("--accel-limit", type=_positive, default=DEFAULT_ACCEL_LIMIT, metavar="M/S2",
                       help="tilt-style horizontal acceleration limit (default g*tan(45 deg))")
 
+    px4 = parser.add_argument_group("PX4 fidelity (defaults keep the sim's earlier behaviour)")
+    px4.add_argument("--px4-defaults", action="store_true",
+                     help="PX4's factory failsafe values (COM_OBL_RC_ACT 0, NAV_RCL_ACT 2, COM_POS_LOW_ACT 3), "
+                          "MPC_ACC_HOR 3 and no RC")
+    px4.add_argument("--no-rc", action="store_true",
+                     help="no manual control: COM_OBL_RC_ACT 0-2 fall back to NAV_RCL_ACT, as on PX4")
+    px4.add_argument("--commander-period", type=_nonneg, default=0.0, metavar="S",
+                     help="check offboard loss only every S s (PX4's commander: 0.1; default 0: every tick)")
+    px4.add_argument("--hold-model", choices=("sim", "px4"), default="sim",
+                     help="Hold braking: the sim's PD law (default) or PX4's loiter point and jerk-limited approach")
+    px4.add_argument("--setpoint-report", choices=("apply", "px4"), default="apply",
+                     help="POSITION_TARGET_LOCAL_NED: the application instant (default) or as PX4 builds it")
     dist = parser.add_argument_group("disturbances (all off by default, seeded by --seed)")
     dist.add_argument("--wind", type=_floats(2), default=(0.0, 0.0), metavar="A_N,A_E",
                       help="constant disturbance acceleration, m/s^2")
@@ -240,7 +253,11 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         vz0 = 0.0
     initial = PhysicsState(x=(x0[0], x0[1], x0[2], x0[3]), z=-altitude, vz=vz0, on_ground=altitude == 0.0)
     core = CoreConfig(initial=initial, dynamics=dyn, com_of_loss_t=args.com_of_loss_t,
-                      sysid=args.sysid)
+                      sysid=args.sysid, rc=not (args.no_rc or args.px4_defaults),
+                      commander_period=args.commander_period, hold_model=args.hold_model)
+    if args.px4_defaults:  # PX4's factory values (commander_params.yaml, mc_pos_control)
+        core = replace(core, offboard_loss_action=0, nav_rcl_act=2, com_pos_low_act=3,
+                       controller=replace(core.controller, brake_accel=3.0))
     key: bytes | None = None
     if args.keys:
         key = load_signing_key(Path(args.keys) / "mavlink.key", "--keys")
@@ -265,6 +282,7 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         noise_seed=args.seed + 303,
         exact_arrival=not args.apply_at_tick,
         serial=parse_serial(args.serial) if args.serial else None,
+        setpoint_report=args.setpoint_report,
     )
 
 

@@ -17,6 +17,10 @@ MPC_Z_VEL_P_ACC), collapsed to what the double integrator needs:
 
 Tilt saturation is applied by :mod:`sim.vehicle.dynamics`, not here.
 
+With ``--hold-model px4`` AUTO.LOITER flies PX4's loiter point on a jerk-limited trajectory
+instead of the PD law below (:mod:`sim.vehicle.braking`); POSCTL, AUTO.LAND and AUTO.TAKEOFF
+keep the law below.
+
 The Hold braking model, exactly (parameter names: :mod:`sim.vehicle.params`)
 --------------------------------------------------------------------------
 Entry: Hold (AUTO.LOITER; also POSCTL and the horizontal part of AUTO.LAND) is entered at a
@@ -47,11 +51,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from sim.vehicle.braking import BrakePlan
 from sim.vehicle.dynamics import PhysicsState
 from sim.vehicle.modes import Mode
 from sim.vehicle.setpoints import Setpoint
 
-__all__ = ["ControllerConfig", "Demand", "HoldTarget", "demand", "hold_target"]
+__all__ = ["ControllerConfig", "Demand", "HoldTarget", "controller_setpoint", "demand", "hold_target"]
 
 
 @dataclass(frozen=True)
@@ -68,6 +73,7 @@ class ControllerConfig:
     hold_kp: float = 1.0  #: SIM_HOLD_KP: Hold PD position gain (1/s^2)
     hold_kd: float = 1.8  #: SIM_HOLD_KD: Hold PD velocity gain (1/s)
     tko_speed: float = 1.5  #: MPC_TKO_SPEED: take-off climb rate (m/s)
+    jerk_auto: float = 4.0  #: MPC_JERK_AUTO: jerk limit of the PX4 Hold model (m/s^3)
 
 
 @dataclass(frozen=True)
@@ -111,9 +117,18 @@ def demand(
     sp: Setpoint | None,
     hold: HoldTarget | None,
     cfg: ControllerConfig,
+    plan: BrakePlan | None = None,
 ) -> Demand:
-    """Acceleration demands for one physics step. ``hold`` is required outside OFFBOARD."""
+    """Acceleration demands for one physics step. ``hold`` is required outside OFFBOARD; ``plan``:
+    the PX4 Hold model's trajectory (:mod:`sim.vehicle.braking`), flown in AUTO.LOITER."""
     p_n, v_n, p_e, v_e = s.x
+    if mode is Mode.AUTO_LOITER and plan is not None and hold is not None:
+        # PX4's auto flight task: the position controller tracks the trajectory (position P ->
+        # velocity P, trajectory acceleration as feed-forward), MPC_XY_P and MPC_XY_VEL_P_ACC.
+        r_n, r_e, rv_n, rv_e, ra_n, ra_e = plan.reference()
+        a_n = ra_n + cfg.xy_vel_p * (rv_n + cfg.xy_p * (r_n - p_n) - v_n)
+        a_e = ra_e + cfg.xy_vel_p * (rv_e + cfg.xy_p * (r_e - p_e) - v_e)
+        return Demand(a_n, a_e, _z_from_position(hold.z, s, cfg))
     if mode is Mode.OFFBOARD and sp is not None:
         if sp.n.acc is not None and sp.n.pos is None and sp.n.vel is None:
             a_n, a_e = sp.n.acc, sp.e.acc if sp.e.acc is not None else 0.0
@@ -141,3 +156,49 @@ def demand(
     up = cfg.tko_speed if mode is Mode.AUTO_TAKEOFF else None
     a_z = cfg.z_vel_p * (cfg.land_speed - s.vz) if landing else _z_from_position(target.z, s, cfg, up)
     return Demand(a_n, a_e, a_z)
+
+
+NAN = float("nan")
+
+
+def controller_setpoint(
+    mode: Mode,
+    s: PhysicsState,
+    sp: Setpoint | None,
+    hold: HoldTarget | None,
+    cfg: ControllerConfig,
+    plan: BrakePlan | None = None,
+) -> tuple[float, ...]:
+    """The controller's setpoint as PX4's position controller publishes it
+    (vehicle_local_position_setpoint, PositionControl::getLocalPositionSetpoint): (x, y, z, vx, vy,
+    vz, ax, ay, az, yaw, yaw_rate), NaN where the loop does not control that quantity; the
+    acceleration is the controller's output (finite on every axis). Yaw: the sim holds no yaw
+    setpoint (NaN) unless the offboard setpoint carries one."""
+    d = demand(mode, s, sp, hold, cfg, plan)
+    p_n, _v_n, p_e, _v_e = s.x
+    if mode is Mode.OFFBOARD and sp is not None:
+        x = sp.n.pos if sp.n.pos is not None else NAN
+        y = sp.e.pos if sp.e.pos is not None else NAN
+        z = sp.d.pos if sp.d.pos is not None else NAN
+        if sp.n.pos is not None and sp.e.pos is not None:
+            vx, vy = _clip_norm(cfg.xy_p * (sp.n.pos - p_n) + (sp.n.vel or 0.0),
+                                cfg.xy_p * (sp.e.pos - p_e) + (sp.e.vel or 0.0), cfg.xy_vel_max)
+        else:
+            vx = sp.n.vel if sp.n.vel is not None else NAN
+            vy = sp.e.vel if sp.e.vel is not None else NAN
+        if sp.d.pos is not None:
+            vz = max(-cfg.z_vel_max_up, min(cfg.z_vel_max_dn, cfg.z_p * (sp.d.pos - s.z)))
+        else:
+            vz = sp.d.vel if sp.d.vel is not None else NAN
+        yaw = sp.yaw if sp.yaw is not None else NAN
+        yaw_rate = sp.yaw_rate if sp.yaw_rate is not None else NAN
+        return (x, y, z, vx, vy, vz, d.a_n, d.a_e, d.a_z, yaw, yaw_rate)
+    target = hold if hold is not None else hold_target(s, cfg)
+    if mode is Mode.AUTO_LAND:
+        return (target.p_n, target.p_e, NAN, 0.0, 0.0, cfg.land_speed, d.a_n, d.a_e, d.a_z, NAN, NAN)
+    up = cfg.tko_speed if mode is Mode.AUTO_TAKEOFF else cfg.z_vel_max_up
+    vz = max(-up, min(cfg.z_vel_max_dn, cfg.z_p * (target.z - s.z)))
+    if mode is Mode.AUTO_LOITER and plan is not None:
+        r_n, r_e, rv_n, rv_e, _, _ = plan.reference()
+        return (r_n, r_e, target.z, rv_n, rv_e, vz, d.a_n, d.a_e, d.a_z, NAN, NAN)
+    return (target.p_n, target.p_e, target.z, 0.0, 0.0, vz, d.a_n, d.a_e, d.a_z, NAN, NAN)

@@ -15,13 +15,30 @@ Rules (PX4's, as far as the sim flies):
   instant of the last accepted setpoint received at or before t_j: it enters the mode COM_OBL_RC_ACT selects
   (``offboard_loss_action``, below), flagged CRITICAL in the heartbeat until the next mode
   request, and announced by a critical event (STATUSTEXT). The sim never flies RTL.
-- COM_OBL_RC_ACT (PX4: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold,
-  6 Terminate, 7 Disarm): the sim flies 0 (POSCTL, sticks centred: the Hold law of
-  :mod:`sim.vehicle.control`; there is no RC, so unlike PX4 there is no RC-loss fallback from
-  Position), 4 (AUTO.LAND) and 5 (AUTO.LOITER, Hold). 1, 2, 3, 6 and 7 are not modelled (no
-  Altitude/Manual/RTL modes; terminate or disarm in the air would freeze the held state): the
-  sim enters Hold instead and says so in the failsafe event. Default 5 (PX4's default is 0: the
-  sim has always gone to Hold on offboard loss, and the README tells operators to set 5).
+- COM_OBL_RC_ACT (PX4: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold,
+  6 Terminate, 7 Disarm), resolved as PX4's failsafe framework does
+  (src/modules/commander/failsafe/failsafe.cpp, checkModeFallback): 0, 1 and 2 need manual
+  control; with no RC (``rc=False``, ``safesec sim --no-rc``) the action becomes NAV_RCL_ACT's
+  (fromNavDllOrRclActParam: 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm; 0 and 7 no action).
+  :func:`offboard_loss_action` gives the PX4 action and the mode the sim enters. The sim flies
+  Position (POSCTL with centred sticks: the Hold law of :mod:`sim.vehicle.control`), Land
+  (AUTO.LAND) and Hold (AUTO.LOITER); every other outcome (Altitude, Stabilized, Return,
+  Terminate, Disarm, no action) is *not modelled*: the sim enters Hold instead, says so in the
+  failsafe event ("... Return not modelled: Hold") and counts the PX4 action in
+  ``counters.failsafe_actions`` (a test asserts no flight would have ended in Return). Defaults:
+  COM_OBL_RC_ACT 5 and NAV_RCL_ACT 1 (PX4: 0 and 2; the sim has always gone to Hold on offboard
+  loss); with RC present (``rc=True``, the default, sticks centred) 0 is Position as before.
+  ``safesec sim --px4-defaults`` sets PX4's factory values (and no RC).
+- RC loss in OFFBOARD (NAV_RCL_ACT unless COM_RCL_EXCEPT bit 2): PX4 ignores it while manual
+  control has been missing since arming (failsafe.cpp, _manual_control_lost_at_arming), which is
+  the sim's case with no RC; with RC the sim never loses it. So the sim never fires it; the
+  parameters are readable and settable for the guard's audit.
+- Loss-detection period (``commander_period``, ``--commander-period``): PX4 evaluates the
+  offboard-loss check inside its health and arming checks, run at 10 Hz by Commander
+  (src/modules/commander/Commander.cpp, "Run arming checks @ 10Hz";
+  HealthAndArmingChecks/checks/offboardCheck.cpp). With a period P > 0 the sim checks only at
+  the ticks t = k P, so the failsafe comes up to P later; 0 (the default, the sim's behaviour
+  before) checks at every physics tick.
 - Setpoints and time: ``receive_setpoint(sp)`` (lockstep, tests) applies at once, from the
   current time t. ``receive_setpoint(sp, at=tau)`` (real time: tau = the datagram's kernel
   receive instant on the simulated clock) applies it *at* tau: the physics step containing tau
@@ -31,6 +48,11 @@ Rules (PX4's, as far as the sim flies):
   the instant it took effect (the IO layer reports it in POSITION_TARGET_LOCAL_NED).
   Deterministic: the same (tau, setpoint) sequence gives the same flight.
 - Rejected setpoints are counted by reason and reported as events, never applied.
+- Armed on the ground, the vehicle rests until the controller asks to climb (the physics:
+  PX4's mc_pos_control TakeoffHandling, src/modules/mc_pos_control/Takeoff/Takeoff.cpp, keeps it
+  in ready_for_takeoff at idle until a take-off is wanted); if it has not left the ground
+  COM_DISARM_PRFLT s (default 10, PX4's; < 0 never) after arming, it disarms itself, as PX4's
+  commander does.
 - AUTO.LAND descends; COM_DISARM_LAND s after touchdown the vehicle disarms itself (a negative
   value disables this, as on PX4). The same after any touchdown of a vehicle that has been in
   the air since it was armed (a landing in OFFBOARD or Hold), never in AUTO.TAKEOFF.
@@ -48,6 +70,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field, replace
 
+from sim.vehicle.braking import BrakePlan
 from sim.vehicle.control import ControllerConfig, Demand, HoldTarget, demand, hold_target
 from sim.vehicle.dynamics import DynamicsConfig, Physics, PhysicsState
 from sim.vehicle.modes import (
@@ -59,13 +82,17 @@ from sim.vehicle.modes import (
 )
 from sim.vehicle.setpoints import Rejected, Setpoint
 
-__all__ = ["ARM_FORCE_MAGIC", "OBL_ACTIONS", "Applied", "CoreConfig", "Event", "VehicleCore"]
+__all__ = [
+    "ARM_FORCE_MAGIC", "OBL_ACTIONS", "RCL_ACTIONS", "Applied", "CoreConfig", "Event", "VehicleCore",
+    "offboard_loss_action",
+]
 
 #: COM_OBL_RC_ACT value -> (PX4 label, the mode the sim enters). Unmodelled actions enter Hold.
+#: (failsafe.h offboard_loss_failsafe_mode; failsafe.cpp fromOffboardLossActParam.)
 OBL_ACTIONS: dict[int, tuple[str, Mode]] = {
     0: ("Position", Mode.POSCTL),
     1: ("Altitude", Mode.AUTO_LOITER),
-    2: ("Manual", Mode.AUTO_LOITER),
+    2: ("Stabilized", Mode.AUTO_LOITER),
     3: ("Return", Mode.AUTO_LOITER),
     4: ("Land", Mode.AUTO_LAND),
     5: ("Hold", Mode.AUTO_LOITER),
@@ -73,6 +100,30 @@ OBL_ACTIONS: dict[int, tuple[str, Mode]] = {
     7: ("Disarm", Mode.AUTO_LOITER),
 }
 OBL_MODELLED = frozenset({0, 4, 5})
+#: COM_OBL_RC_ACT values that need manual control (failsafe.cpp manualControlFallbackAction).
+OBL_NEEDS_RC = frozenset({0, 1, 2})
+#: NAV_RCL_ACT / NAV_DLL_ACT value -> (PX4 action, the mode the sim enters or None: not modelled)
+#: (failsafe.cpp fromNavDllOrRclActParam: 0 Disabled and 7 "Hold mode (no failsafe)" are no action).
+RCL_ACTIONS: dict[int, tuple[str, Mode | None]] = {
+    0: ("no action", None),
+    1: ("Hold", Mode.AUTO_LOITER),
+    2: ("Return", None),
+    3: ("Land", Mode.AUTO_LAND),
+    5: ("Terminate", None),
+    6: ("Disarm", None),
+    7: ("no action", None),
+}
+
+
+def offboard_loss_action(config: CoreConfig) -> tuple[str, Mode, bool]:
+    """(PX4 action label, the mode the sim enters, modelled?) on offboard loss (module docstring)."""
+    action = config.offboard_loss_action
+    if action in OBL_NEEDS_RC and not config.rc:
+        label, mode = RCL_ACTIONS.get(config.nav_rcl_act, ("?", None))
+        full = f"{label} (no RC: NAV_RCL_ACT {config.nav_rcl_act})"
+        return full, mode or Mode.AUTO_LOITER, mode is not None
+    label, entered = OBL_ACTIONS.get(action, ("?", Mode.AUTO_LOITER))
+    return label, entered, action in OBL_MODELLED
 
 ARM_FORCE_MAGIC = 21196
 
@@ -90,10 +141,23 @@ class CoreConfig:
     offboard_loss_action: int = 5  #: COM_OBL_RC_ACT (5 = Hold; see the module docstring)
     initial_mode: Mode = Mode.AUTO_LOITER
     auto_disarm_after_land: float = 2.0  #: COM_DISARM_LAND, s (< 0: never)
+    com_disarm_prflt: float = 10.0  #: COM_DISARM_PRFLT, s: disarm if not taken off by then (< 0: never)
     takeoff_alt: float = 2.5  #: MIS_TAKEOFF_ALT, m above home (AUTO.TAKEOFF without an altitude)
     alt_accept: float = 0.8  #: NAV_MC_ALT_RAD, m: take-off altitude reached within this
     sysid: int = 1
     compid: int = 1
+    #: manual control (RC) present, sticks centred; False: none (PX4's no-RC fallback rule)
+    rc: bool = True
+    nav_rcl_act: int = 1  #: NAV_RCL_ACT (PX4 default 2 Return; see the module docstring)
+    com_rcl_except: int = 0  #: COM_RCL_EXCEPT bitmask (bit 2: Offboard)
+    nav_dll_act: int = 0  #: NAV_DLL_ACT (0 Disabled, PX4's default)
+    com_low_bat_act: int = 0  #: COM_LOW_BAT_ACT (0 Warning, PX4's default; the sim's battery never runs low)
+    gf_action: int = 2  #: GF_ACTION (2 Hold, PX4's default; the sim has no geofence)
+    com_pos_low_act: int = 2  #: COM_POS_LOW_ACT (PX4 default 3 Return; the sim's position is never inaccurate)
+    #: s between offboard-loss checks (PX4 Commander: 0.1); 0: every physics tick
+    commander_period: float = 0.0
+    #: "sim": the Hold PD law (SIM_HOLD_*); "px4": PX4's loiter point and jerk-limited approach
+    hold_model: str = "sim"
 
 
 @dataclass(frozen=True)
@@ -117,6 +181,8 @@ class _Counters:
     setpoints_accepted: int = 0
     setpoints_rejected: Counter[str] = field(default_factory=Counter)
     failsafes: int = 0
+    #: per PX4 action label the offboard-loss failsafe resolved to (e.g. "Return (no RC: ...)")
+    failsafe_actions: Counter[str] = field(default_factory=Counter)
 
 
 class VehicleCore:
@@ -132,6 +198,7 @@ class VehicleCore:
         self.setpoint_t: float | None = None  #: when the current setpoint took effect
         self.hold: HoldTarget | None = hold_target(self.state, config.controller)
         self.hold_t = 0.0  #: when the current Hold target was set
+        self.plan: BrakePlan | None = None  #: the PX4 Hold model's trajectory (AUTO.LOITER, hold_model px4)
         self._pending: list[tuple[float, int, Setpoint]] = []  #: (tau, order, setpoint)
         self._last_applied_rx: float | None = None  #: receive instant of the last applied one
         self._entry_rx: float | None = None  #: last reception when OFFBOARD was entered
@@ -142,6 +209,7 @@ class VehicleCore:
         self._events: list[Event] = []
         self._ground_since: float | None = None
         self._airborne = False  #: left the ground since arming
+        self._armed_t = 0.0  #: when the vehicle was last armed
         self._takeoff_z = -config.takeoff_alt  #: z* of the current or next take-off
 
     # ------------------------------------------------------------------ time
@@ -251,6 +319,7 @@ class VehicleCore:
                 self.armed = True
                 self._ground_since = None
                 self._airborne = not self.state.on_ground
+                self._armed_t = self.t
                 if self.mode is not Mode.OFFBOARD:
                     self._set_hold()
                 self.note("info", "Armed", statustext=True)
@@ -299,6 +368,12 @@ class VehicleCore:
         target = hold_target(self.state, self.config.controller)
         if z is None and self.mode is Mode.AUTO_TAKEOFF:
             z = self._takeoff_z
+        self.plan = None
+        if self.config.hold_model == "px4" and self.mode is Mode.AUTO_LOITER and z is None:
+            ctl = self.config.controller
+            p_n, v_n, p_e, v_e = self.state.x
+            self.plan = BrakePlan.at_entry(p_n, p_e, v_n, v_e, ctl.brake_accel, ctl.jerk_auto)
+            target = HoldTarget(*self.plan.target, self.state.z)
         self.hold = target if z is None else replace(target, z=z)
         self.hold_t = self.t
 
@@ -309,21 +384,31 @@ class VehicleCore:
         self.note("info", f"mode {mode.label}")
 
     # ------------------------------------------------------------------ time step
+    def _commander_tick(self) -> bool:
+        """Is this physics tick one at which PX4's commander runs its checks (module docstring)?"""
+        period = self.config.commander_period
+        if period <= 0.0:
+            return True
+        every = max(1, round(period * self.rate))
+        return self.step_index % every == 0
+
     def _check_failsafe(self) -> None:
-        if self.mode is Mode.OFFBOARD and not self.offboard_alive(received_by_now=True):
-            action = self.config.offboard_loss_action
-            label, mode = OBL_ACTIONS.get(action, ("?", Mode.AUTO_LOITER))
+        if self.mode is not Mode.OFFBOARD or not self._commander_tick():
+            return
+        if not self.offboard_alive(received_by_now=True):
+            label, mode, modelled = offboard_loss_action(self.config)
             self._enter(mode)
             self.failsafe = True
             self.counters.failsafes += 1
-            if action in OBL_MODELLED:
+            self.counters.failsafe_actions[label] += 1
+            if modelled:
                 text = f"Failsafe: offboard signal lost, switching to {label}"
             else:
                 text = f"Failsafe: offboard signal lost, {label} not modelled: Hold"
             self.note("error", text, True)
 
     def current_demand(self) -> Demand:
-        return demand(self.mode, self.state, self.setpoint, self.hold, self.config.controller)
+        return demand(self.mode, self.state, self.setpoint, self.hold, self.config.controller, self.plan)
 
     def step(self) -> PhysicsState:
         """Advance one physics step (1 / physics_rate s) and return the new true state.
@@ -359,6 +444,8 @@ class VehicleCore:
                 self.state, (d.a_n, d.a_e), d.a_z, t1 - cur, fresh_gust=first
             )
         self.step_index += 1
+        if self.plan is not None and self.armed:
+            self.plan.advance(t1 - t0)
         if self.armed and not self.state.on_ground:
             self._airborne = True
             self._ground_since = None
@@ -368,6 +455,12 @@ class VehicleCore:
         ):
             self.note("info", "Takeoff complete", statustext=True)
             self._enter(Mode.AUTO_LOITER, z=hold.z)
+        prflt = self.config.com_disarm_prflt
+        if self.armed and not self._airborne and 0.0 <= prflt <= self.t - self._armed_t:
+            # PX4 Commander's pre-flight auto-disarm (COM_DISARM_PRFLT, commander_params.yaml): armed
+            # on the ground and not taken off within the timeout (the land detector still says landed).
+            self._disarm("Disarmed: no take-off within COM_DISARM_PRFLT")
+            return self.state
         landed = self.mode is Mode.AUTO_LAND or (self._airborne and self.mode is not Mode.AUTO_TAKEOFF)
         if self.armed and self.state.on_ground and landed:
             if self._ground_since is None:

@@ -22,6 +22,14 @@ reported rotated into NED) and x..afz, yaw, yaw_rate its values (0 where ignored
 An offboard setpoint received outside OFFBOARD is stored (and reported by the one-shot message)
 but flown only from OFFBOARD entry; the periodic stream reports it only in OFFBOARD.
 
+As PX4 builds it (``setpoint_report="px4"``, ``safesec sim --setpoint-report px4``;
+src/modules/mavlink/streams/POSITION_TARGET_LOCAL_NED.hpp): the stream reports the position
+controller's setpoint (vehicle_local_position_setpoint, :func:`sim.vehicle.control.controller_setpoint`):
+time_boot_ms = the controller's publish time (the current physics tick, floored to the ms, as
+PX4's ``timestamp / 1000``), type_mask = the IGNORE bit of every NaN field, the acceleration is
+the controller's output, not the commanded value; no message is sent at an application instant.
+A setpoint's own type_mask (3387, say) does not come back.
+
 Resolution: time_boot_ms has 1 ms resolution, so the reported instant is within +-0.5 ms of
 the simulated one. Against a 1 ms application-error bound that quantisation is half the budget:
 a guard must either fold it in (eps_measured = eps - 0.5 ms) or use a finer report. A finer
@@ -37,6 +45,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim.vehicle.control import controller_setpoint
 from sim.vehicle.core import VehicleCore
 from sim.vehicle.dynamics import G
 from sim.vehicle.modes import Mode
@@ -81,6 +90,8 @@ MASK_HOLD = VX_IGNORE | VY_IGNORE | VZ_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNOR
 MASK_LAND = Z_IGNORE | VX_IGNORE | VY_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNORE | YAW_RATE_IGNORE
 assert (MASK_HOLD, MASK_LAND) == (2552, 2524)
 EARTH_RADIUS = 6_371_000.0
+#: POSITION_TARGET_TYPEMASK bits of x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate (common.xml)
+PX4_MASK_BITS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 1024, 2048)
 
 
 def ms(t: float) -> int:
@@ -97,10 +108,11 @@ def clamp_int(value: float, lo: int, hi: int) -> int:
 class Encoders:
     """Message builders of one vehicle (system/component of ``tx``, home ``home``)."""
 
-    def __init__(self, tx: Any, core: VehicleCore, home: tuple[float, float, float]) -> None:
+    def __init__(self, tx: Any, core: VehicleCore, home: tuple[float, float, float], px4_report: bool = False) -> None:
         self.tx = tx  #: pymavlink message factory (``*_encode``); packs nothing
         self.core = core
         self.home = home
+        self.px4_report = px4_report  #: POSITION_TARGET_LOCAL_NED as PX4 builds it
 
     def stream_message(self, name: str, measured: Measured) -> Any:
         """The message of stream ``name`` (a key of :data:`sim.vehicle.streams.MSG_IDS`) now."""
@@ -114,6 +126,8 @@ class Encoders:
             return self.attitude()
         if name == "HOME_POSITION":
             return self.home_position()
+        if name == "POSITION_TARGET_LOCAL_NED" and self.px4_report:
+            return self.position_target_px4()
         build = {
             "LOCAL_POSITION_NED": self.local_position,
             "GLOBAL_POSITION_INT": self.global_position,
@@ -180,6 +194,19 @@ class Encoders:
         return self.tx.position_target_local_ned_encode(
             ms(core.hold_t), FRAME_LOCAL_NED, MASK_HOLD, pn, pe, z, 0.0, 0.0, 0.0,
             0.0, 0.0, 0.0, 0.0, 0.0,
+        )
+
+    def position_target_px4(self) -> Any:
+        """POSITION_TARGET_LOCAL_NED as PX4's stream builds it (module docstring)."""
+        core = self.core
+        sp = core.setpoint if core.mode is Mode.OFFBOARD else None
+        fields = controller_setpoint(core.mode, core.state, sp, core.hold, core.config.controller, core.plan)
+        mask = 0
+        for bit, value in zip(PX4_MASK_BITS, fields, strict=True):
+            if not math.isfinite(value):
+                mask |= bit
+        return self.tx.position_target_local_ned_encode(
+            math.floor(core.t * 1000.0 + 1e-6) & 0xFFFFFFFF, FRAME_LOCAL_NED, mask, *fields,
         )
 
     def param_value(self, index: int) -> Any:

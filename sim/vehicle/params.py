@@ -4,9 +4,15 @@ Only parameters that change what the sim does are listed (sorted by name, as PX4
 ``param_index`` is the position in this order, ``param_count`` its length):
 
     COM_DISARM_LAND   REAL32  s      2.0   auto-disarm delay after touchdown in AUTO.LAND (< 0 never)
+    COM_DISARM_PRFLT  REAL32  s      10.0  auto-disarm if not taken off this long after arming (< 0 never)
+    COM_LOW_BAT_ACT   INT32   enum   0     battery failsafe (0 Warning, 2 Land, 3 Return/Land)
     COM_OBL_RC_ACT    INT32   enum   5     offboard-loss action (PX4 default 0; see core.py)
     COM_OF_LOSS_T     REAL32  s      1.0   offboard-loss timeout (or ``--com-of-loss-t``)
+    COM_POS_LOW_ACT   INT32   enum   2     low position accuracy action (PX4 default 3 Return)
+    COM_RCL_EXCEPT    INT32   mask   0     modes exempt from the RC-loss failsafe (bit 2 Offboard)
+    GF_ACTION         INT32   enum   2     geofence action (0 None, 1 Warning, 2 Hold, 3 Return, ...)
     MPC_ACC_HOR       REAL32  m/s^2  2.0   Hold stopping-point deceleration (PX4 default 3.0)
+    MPC_JERK_AUTO     REAL32  m/s^3  4.0   jerk limit of the PX4 Hold model (``--hold-model px4``)
     MPC_LAND_SPEED    REAL32  m/s    0.7   AUTO.LAND descent speed
     MPC_TILTMAX_AIR   REAL32  deg    45    tilt limit: |a_xy| <= g tan(MPC_TILTMAX_AIR)
     MPC_XY_P          REAL32  1/s    0.95  OFFBOARD position -> velocity gain
@@ -17,11 +23,18 @@ Only parameters that change what the sim does are listed (sorted by name, as PX4
     MPC_Z_VEL_MAX_UP  REAL32  m/s    3.0   vertical velocity limit, up
     MPC_Z_VEL_P_ACC   REAL32  1/s    4.0   vertical velocity -> acceleration gain (all modes)
     SIM_HOLD_KD       REAL32  1/s    1.8   Hold PD velocity gain (sim only: PX4 has no such parameter)
+    NAV_DLL_ACT       INT32   enum   0     data-link loss action (0 Disabled, 1 Hold, 2 Return, ...)
+    NAV_RCL_ACT       INT32   enum   1     RC-loss action, and the no-RC offboard fallback (PX4 default 2)
     SIM_HOLD_KP       REAL32  1/s^2  1.0   Hold PD position gain (sim only)
 
 Defaults are PX4's except where the sim always behaved differently (kept, and marked above):
-COM_OBL_RC_ACT 5 (the sim has always gone to Hold on offboard loss) and MPC_ACC_HOR 2.0 (the Hold
-stopping point has always assumed 2 m/s^2). The Hold model these feed is documented exactly in
+COM_OBL_RC_ACT 5 (the sim has always gone to Hold on offboard loss), NAV_RCL_ACT 1 and
+COM_POS_LOW_ACT 2 (so that no failsafe of the default sim ends in Return) and MPC_ACC_HOR 2.0
+(the Hold stopping point has always assumed 2 m/s^2). ``safesec sim --px4-defaults`` starts with
+PX4's factory values of all of them (src/modules/commander/commander_params.yaml,
+src/modules/navigator/geofence_params.yaml, mc_pos_control's MPC_ACC_HOR 3.0). The failsafe
+enums' allowed values are PX4's (failsafe.h); those the sim cannot trigger (battery, geofence,
+position accuracy, data link) are stored and reported only. The Hold model these feed is documented exactly in
 :mod:`sim.vehicle.control`.
 
 Encoding (as PX4, which advertises MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE): a REAL32 value
@@ -49,7 +62,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
-from sim.vehicle.core import OBL_ACTIONS, CoreConfig
+from sim.vehicle.core import OBL_ACTIONS, RCL_ACTIONS, CoreConfig
 from sim.vehicle.dynamics import G
 
 __all__ = [
@@ -96,10 +109,15 @@ def _core(field: str) -> tuple[Callable[[CoreConfig], float], Callable[[CoreConf
         return float(getattr(c, field))
 
     def put(c: CoreConfig, v: float) -> CoreConfig:
-        changes: dict[str, Any] = {field: int(v) if field == "offboard_loss_action" else v}
+        changes: dict[str, Any] = {field: int(v) if isinstance(getattr(c, field), int) else v}
         return replace(c, **changes)
 
     return get, put
+
+
+def _enum(name: str, field: str, allowed: frozenset[int] | set[int] | range) -> ParamSpec:
+    values = frozenset(allowed)
+    return ParamSpec(name, MAV_PARAM_TYPE_INT32, min(values), max(values), *_core(field), allowed=values)
 
 
 def _tilt_get(c: CoreConfig) -> float:
@@ -119,10 +137,16 @@ def _real(name: str, lo: float, hi: float,
 #: Sorted by name (PX4's order); ranges are the values the sim accepts.
 PARAMS: tuple[ParamSpec, ...] = (
     _real("COM_DISARM_LAND", -1.0, 20.0, _core("auto_disarm_after_land")),
+    _real("COM_DISARM_PRFLT", -1.0, 60.0, _core("com_disarm_prflt")),
+    _enum("COM_LOW_BAT_ACT", "com_low_bat_act", {0, 1, 2, 3}),  # 1: deprecated Return, still mapped to RTL
     ParamSpec("COM_OBL_RC_ACT", MAV_PARAM_TYPE_INT32, 0, 7, *_core("offboard_loss_action"),
               allowed=frozenset(OBL_ACTIONS)),
     _real("COM_OF_LOSS_T", 0.0, 60.0, _core("com_of_loss_t")),
+    _enum("COM_POS_LOW_ACT", "com_pos_low_act", range(6)),
+    _enum("COM_RCL_EXCEPT", "com_rcl_except", range(32)),
+    _enum("GF_ACTION", "gf_action", range(6)),
     _real("MPC_ACC_HOR", 2.0, 15.0, _ctl("brake_accel")),
+    _real("MPC_JERK_AUTO", 1.0, 80.0, _ctl("jerk_auto")),
     _real("MPC_LAND_SPEED", 0.2, 4.0, _ctl("land_speed")),
     ParamSpec("MPC_TILTMAX_AIR", MAV_PARAM_TYPE_REAL32, 20.0, 89.0, _tilt_get, _tilt_put),
     _real("MPC_XY_P", 0.0, 2.0, _ctl("xy_p")),
@@ -132,6 +156,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     _real("MPC_Z_VEL_MAX_DN", 0.5, 4.0, _ctl("z_vel_max_dn")),
     _real("MPC_Z_VEL_MAX_UP", 0.5, 8.0, _ctl("z_vel_max_up")),
     _real("MPC_Z_VEL_P_ACC", 2.0, 15.0, _ctl("z_vel_p")),
+    _enum("NAV_DLL_ACT", "nav_dll_act", {0, 1, 2, 3, 5, 6}),
+    _enum("NAV_RCL_ACT", "nav_rcl_act", set(RCL_ACTIONS)),
     _real("SIM_HOLD_KD", 0.0, 10.0, _ctl("hold_kd")),
     _real("SIM_HOLD_KP", 0.0, 10.0, _ctl("hold_kp")),
 )

@@ -104,8 +104,13 @@ class SimConfig:
     exact_arrival: bool = True
     #: (device path, baud): serve one peer over this serial line instead of UDP (``--serial``)
     serial: tuple[str, int] | None = None
+    #: POSITION_TARGET_LOCAL_NED: "apply" (the application instant, and a message per application)
+    #: or "px4" (as PX4's stream builds it; :mod:`sim.vehicle.encoders`)
+    setpoint_report: str = "apply"
 
     def __post_init__(self) -> None:
+        if self.setpoint_report not in ("apply", "px4"):
+            raise ConfigError(f"setpoint report must be 'apply' or 'px4', got {self.setpoint_report!r}")
         if self.period_steps < 1:
             raise ConfigError("lockstep period must be at least one physics step")
         if self.lockstep and (self.link_in.latency or self.link_in.jitter
@@ -130,7 +135,7 @@ class SimVehicle:
         self.bound: Address = self.channels.bound
         #: message factory only (``*_encode``); packing is per channel (:mod:`sim.vehicle.channels`)
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self.enc = Encoders(self._tx, self.core, config.home)
+        self.enc = Encoders(self._tx, self.core, config.home, px4_report=config.setpoint_report == "px4")
         self.commands = Commands(
             self.core, self.channels, self.enc, config.home, self._stream_message, self._after_core
         )
@@ -285,8 +290,9 @@ class SimVehicle:
     def _after_core(self) -> None:
         for ev in self.core.drain_events():
             self._report(ev)
-        for applied in self.core.drain_applied():  # the application-time messages
-            self.channels.broadcast(self.enc.target_of_setpoint(applied.setpoint, applied.t))
+        for applied in self.core.drain_applied():  # the application-time messages (PX4 sends none)
+            if not self.enc.px4_report:
+                self.channels.broadcast(self.enc.target_of_setpoint(applied.setpoint, applied.t))
         if self.core.mode is not self._last_mode:
             self._last_mode = self.core.mode
             self.channels.broadcast(self.enc.heartbeat())  # announce a mode change at once
@@ -359,7 +365,9 @@ class SimVehicle:
                 self._report(Event(self.core.t, "warn", f"dropped {kind}: {reason}"))
                 return
         self.channels.learn(addr)
-        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+        if kind == "SETUP_SIGNING":
+            self._on_setup_signing(m, hdr)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(m, at)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             self.commands.on_command(m, addr)
@@ -369,6 +377,33 @@ class SimVehicle:
             self.commands.on_param(m, kind, addr)
         elif kind.startswith("MISSION_"):
             self.commands.on_mission(m, kind, addr)
+
+    def _on_setup_signing(self, m: Any, hdr: Any) -> None:
+        """SETUP_SIGNING as PX4 takes it (src/modules/mavlink/mavlink_sign_control.cpp,
+        check_for_signing): with no key set every message is accepted unsigned, so this one is
+        too, from any link, and its key (32 bytes; initial_timestamp ignored: the sim stamps from
+        its clock) signs and checks everything from now on. With a key set it arrives here only
+        signed with that key (an unsigned one was dropped above). An all-zero key with timestamp
+        0 turns signing off, but only when signed (the newer mavlink_sign_control.cpp). Not
+        modelled: a refusal while armed (not found in PX4's source); storage of the key."""
+        if m.target_system not in (0, self.core.config.sysid):
+            return
+        key = bytes(m.secret_key)
+        blank = not any(key) and int(m.initial_timestamp) == 0
+        if blank:
+            if self._sig is not None and not hdr.incompat_flags & 1:
+                self._report(Event(self.core.t, "warn", "SETUP_SIGNING blank key refused: not signed"))
+                return
+            self._sig = None
+            self.channels.set_signing_key(None)
+            self._report(Event(self.core.t, "info", "signing off (SETUP_SIGNING blank key)", True))
+            return
+        if len(key) != 32:
+            self.counters.malformed += 1
+            return
+        self._sig = SignatureCheck(key)
+        self.channels.set_signing_key(key)
+        self._report(Event(self.core.t, "info", "signing key set (SETUP_SIGNING)", True))
 
     def _on_setpoint(self, m: Any, at: float | None = None) -> None:
         core = self.core

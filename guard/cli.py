@@ -28,6 +28,7 @@ from certificates.verify import require_verified
 from guard.axes import Axes, vehicle_axes
 from guard.config import GuardConfig, add_trust_flags, load_config
 from guard.deadman_setup import deadman_handshake
+from guard.failsafe import failsafe_audit
 from guard.foxglove_live import LiveRecorder, LiveServer, parse_endpoint
 from guard.foxglove_scene import SceneBuilder
 from guard.keys import KeyDir
@@ -223,6 +224,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="on shutdown command AUTO.LAND (default: leave the vehicle in Hold)",
     )
+    add(
+        "--set-failsafes",
+        action="store_true",
+        default=None,
+        help="consent: set every failsafe that could end in Return or an uncertified mode to Hold (and check "
+        "the echo); without it such a value refuses engagement",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -307,10 +315,12 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
             raise LinkError(
                 f"vehicle link {cfg.vehicle}: heartbeat but no LOCAL_POSITION_NED within {cfg.heartbeat_timeout:g} s"
             )
+        audit = failsafe_audit(link, cfg.set_failsafes)
         dms = deadman_handshake(link, cert, cfg.offboard_loss_timeout, axes=axes.count)
         setup = make_supervisor(cert, cfg.witness_policy, bound, deadman=dms.check)  # type: ignore[arg-type]
         setup.info["deadman"].update(dms.info)
-        for level, text in dms.events:
+        setup.info["failsafes"] = audit.info
+        for level, text in audit.events + dms.events:
             if level != "info":
                 print(f"safesec guard: {level}: {text}", file=sys.stderr, flush=True)
         try:
@@ -343,7 +353,7 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
         if axes.vertical:  # p_d = z_NED + reference_altitude (audit, Foxglove read it)
             config_record["reference_altitude_m"] = axes.reference_altitude
         recorder.write("/guard/config", config_record)
-        for level, text in dms.events:
+        for level, text in audit.events + dms.events:
             recorder.write("/guard/event", Event(s0.time_boot_ms / 1000.0, level, text).to_json())
         process = GuardProcess(cfg, cert, setup, link, ai, recorder, s0, offset=offset, timing=timing)
 

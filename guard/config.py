@@ -141,6 +141,8 @@ class GuardConfig:
     reference_altitude: float | None = None
     #: On shutdown command AUTO.LAND instead of leaving the vehicle in Hold.
     land: bool = False
+    #: The operator's consent: set failsafes that could end in Return to Hold (guard/failsafe.py).
+    set_failsafes: bool = False
     #: Our MAVLink ids: a companion computer, same system, MAV_COMP_ID_ONBOARD_COMPUTER (191).
     source_system: int = 1
     source_component: int = 191
@@ -334,6 +336,7 @@ _KIND: dict[str, type] = {
     "takeoff_alt": float,
     "reference_altitude": float,
     "land": bool,
+    "set_failsafes": bool,
     "source_system": int,
     "source_component": int,
 }

@@ -397,6 +397,7 @@ def _guard_args(v: _Vehicle, args: argparse.Namespace, net: _Net, steps: int) ->
         "guard", "--vehicle", f"udpin:127.0.0.1:{v.companion}", *zenoh, *trust,
         "--vehicle-id", v.vid, "--certificate", args.certificate, "--arm", "--max-steps", str(steps),
         "--log", v.log, "--wait-ai", "10", "--witness-policy", args.witness_policy,
+        "--set-failsafes",  # its own sim: consent to failsafes that end in Hold
         *(["--lockstep"] if args.lockstep else []),
         *_reference(args),
         *([] if args.realtime_priority else ["--no-realtime-priority"]),

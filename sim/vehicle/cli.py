@@ -168,6 +168,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                      help="Hold braking: the sim's PD law (default) or PX4's loiter point and jerk-limited approach")
     px4.add_argument("--setpoint-report", choices=("apply", "px4"), default="apply",
                      help="POSITION_TARGET_LOCAL_NED: the application instant (default) or as PX4 builds it")
+    px4.add_argument("--origin-above-home", type=float, default=0.0, metavar="M",
+                     help="the EKF origin lies M m above home: local z = z above home + M (default 0)")
     dist = parser.add_argument_group("disturbances (all off by default, seeded by --seed)")
     dist.add_argument("--wind", type=_floats(2), default=(0.0, 0.0), metavar="A_N,A_E",
                       help="constant disturbance acceleration, m/s^2")
@@ -283,6 +285,7 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         exact_arrival=not args.apply_at_tick,
         serial=parse_serial(args.serial) if args.serial else None,
         setpoint_report=args.setpoint_report,
+        origin_above_home=args.origin_above_home,
     )
 
 

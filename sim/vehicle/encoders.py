@@ -30,6 +30,14 @@ PX4's ``timestamp / 1000``), type_mask = the IGNORE bit of every NaN field, the 
 the controller's output, not the commanded value; no message is sent at an application instant.
 A setpoint's own type_mask (3387, say) does not come back.
 
+EKF origin versus home (``origin_above_home`` = M, ``safesec sim --origin-above-home M``): PX4's
+local frame starts at the estimator's origin, home is where the vehicle was armed
+(commander_params.yaml COM_HOME_EN), and the two differ in height when the origin was set
+elsewhere or the barometer drifted. The sim flies in the home frame and reports local z (LOCAL_POSITION_NED,
+POSITION_TARGET_LOCAL_NED, HOME_POSITION's z = M) as z above home + M; incoming local z setpoints
+are taken back into the home frame (- M). GLOBAL_POSITION_INT's relative_alt stays the height above
+home and the altitudes AMSL are home's. M = 0 (the default) is the sim's earlier behaviour.
+
 Resolution: time_boot_ms has 1 ms resolution, so the reported instant is within +-0.5 ms of
 the simulated one. Against a 1 ms application-error bound that quantisation is half the budget:
 a guard must either fold it in (eps_measured = eps - 0.5 ms) or use a finer report. A finer
@@ -108,11 +116,14 @@ def clamp_int(value: float, lo: int, hi: int) -> int:
 class Encoders:
     """Message builders of one vehicle (system/component of ``tx``, home ``home``)."""
 
-    def __init__(self, tx: Any, core: VehicleCore, home: tuple[float, float, float], px4_report: bool = False) -> None:
+    def __init__(self, tx: Any, core: VehicleCore, home: tuple[float, float, float], px4_report: bool = False,
+                 origin_above_home: float = 0.0) -> None:
         self.tx = tx  #: pymavlink message factory (``*_encode``); packs nothing
         self.core = core
         self.home = home
         self.px4_report = px4_report  #: POSITION_TARGET_LOCAL_NED as PX4 builds it
+        #: m the EKF origin (local frame) lies above home: local z = z above home + this
+        self.dz = origin_above_home
 
     def stream_message(self, name: str, measured: Measured) -> Any:
         """The message of stream ``name`` (a key of :data:`sim.vehicle.streams.MSG_IDS`) now."""
@@ -160,7 +171,7 @@ class Encoders:
 
     def local_position(self, measured: Measured) -> Any:
         pn, pe, z, vn, ve, vz = measured
-        return self.tx.local_position_ned_encode(self.core.time_boot_ms, pn, pe, z, vn, ve, vz)
+        return self.tx.local_position_ned_encode(self.core.time_boot_ms, pn, pe, z + self.dz, vn, ve, vz)
 
     def attitude(self) -> Any:
         a_n, a_e = self.core.state.a_applied
@@ -172,9 +183,10 @@ class Encoders:
         def v(x: float | None) -> float:
             return 0.0 if x is None else x
 
+        z = v(sp.d.pos) + self.dz if sp.d.pos is not None else 0.0
         return self.tx.position_target_local_ned_encode(
             ms(t), FRAME_LOCAL_NED, sp.type_mask & 0xFFFF,
-            v(sp.n.pos), v(sp.e.pos), v(sp.d.pos), v(sp.n.vel), v(sp.e.vel), v(sp.d.vel),
+            v(sp.n.pos), v(sp.e.pos), z, v(sp.n.vel), v(sp.e.vel), v(sp.d.vel),
             v(sp.n.acc), v(sp.e.acc), v(sp.d.acc), v(sp.yaw), v(sp.yaw_rate),
         )
 
@@ -192,7 +204,7 @@ class Encoders:
                 0.0, 0.0, 0.0, 0.0, 0.0,
             )
         return self.tx.position_target_local_ned_encode(
-            ms(core.hold_t), FRAME_LOCAL_NED, MASK_HOLD, pn, pe, z, 0.0, 0.0, 0.0,
+            ms(core.hold_t), FRAME_LOCAL_NED, MASK_HOLD, pn, pe, z + self.dz, 0.0, 0.0, 0.0,
             0.0, 0.0, 0.0, 0.0, 0.0,
         )
 
@@ -201,6 +213,7 @@ class Encoders:
         core = self.core
         sp = core.setpoint if core.mode is Mode.OFFBOARD else None
         fields = controller_setpoint(core.mode, core.state, sp, core.hold, core.config.controller, core.plan)
+        fields = (*fields[:2], fields[2] + self.dz, *fields[3:])
         mask = 0
         for bit, value in zip(PX4_MASK_BITS, fields, strict=True):
             if not math.isfinite(value):
@@ -259,7 +272,7 @@ class Encoders:
         alt0 = self.home[2]
         lat, lon = self.latlon(0.0, 0.0)
         return self.tx.home_position_encode(
-            lat, lon, round(alt0 * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+            lat, lon, round(alt0 * 1000), 0.0, 0.0, self.dz, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
             round(self.core.t * 1e6),
         )
 

@@ -50,9 +50,10 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -66,7 +67,7 @@ from sim.vehicle.commands import Commands
 from sim.vehicle.core import CoreConfig, Event, VehicleCore
 from sim.vehicle.encoders import SEVERITY, Encoders, Measured
 from sim.vehicle.link import Impairment, ImpairmentConfig
-from sim.vehicle.setpoints import parse_setpoint
+from sim.vehicle.setpoints import Setpoint, parse_setpoint
 from sim.vehicle.truth import TruthRecorder
 
 __all__ = ["SERIAL_ADDR", "Address", "SimConfig", "SimVehicle"]
@@ -107,8 +108,12 @@ class SimConfig:
     #: POSITION_TARGET_LOCAL_NED: "apply" (the application instant, and a message per application)
     #: or "px4" (as PX4's stream builds it; :mod:`sim.vehicle.encoders`)
     setpoint_report: str = "apply"
+    #: m the EKF origin lies above home: local z = z above home + this (:mod:`sim.vehicle.encoders`)
+    origin_above_home: float = 0.0
 
     def __post_init__(self) -> None:
+        if not math.isfinite(self.origin_above_home):
+            raise ConfigError("origin above home must be finite")
         if self.setpoint_report not in ("apply", "px4"):
             raise ConfigError(f"setpoint report must be 'apply' or 'px4', got {self.setpoint_report!r}")
         if self.period_steps < 1:
@@ -135,7 +140,8 @@ class SimVehicle:
         self.bound: Address = self.channels.bound
         #: message factory only (``*_encode``); packing is per channel (:mod:`sim.vehicle.channels`)
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self.enc = Encoders(self._tx, self.core, config.home, px4_report=config.setpoint_report == "px4")
+        self.enc = Encoders(self._tx, self.core, config.home, px4_report=config.setpoint_report == "px4",
+                            origin_above_home=config.origin_above_home)
         self.commands = Commands(
             self.core, self.channels, self.enc, config.home, self._stream_message, self._after_core
         )
@@ -408,6 +414,9 @@ class SimVehicle:
     def _on_setpoint(self, m: Any, at: float | None = None) -> None:
         core = self.core
         sp = parse_setpoint(m, sysid=core.config.sysid, compid=core.config.compid, yaw=0.0)
+        dz = self.config.origin_above_home
+        if dz and isinstance(sp, Setpoint) and sp.d.pos is not None:  # local (EKF origin) z -> home frame
+            sp = replace(sp, d=replace(sp.d, pos=sp.d.pos - dz))
         now_ms = core.time_boot_ms
         exact = self.config.exact_arrival and not self.config.lockstep
         tau = at - self._epoch if exact and at is not None else None

@@ -129,3 +129,38 @@ def test_setup_signing_as_px4_takes_it() -> None:
             assert ack is not None and not _signed(ack)
         finally:
             m.close()
+
+
+def test_ekf_origin_above_home_shifts_local_z_only() -> None:
+    # the vehicle starts 10 m above home; the EKF origin lies 2 m above home: local z = -10 + 2
+    with Sim("--origin-above-home", "2.0") as sim:
+        m = connect(sim.gcs)
+        try:
+            m.mav.command_long_send(1, 1, 512, 0, 242, 0, 0, 0, 0, 0, 0)  # REQUEST_MESSAGE HOME_POSITION
+            home = _recv_from_sim(m, "HOME_POSITION")
+            local = _recv_from_sim(m, "LOCAL_POSITION_NED")
+            glob = _recv_from_sim(m, "GLOBAL_POSITION_INT")
+            assert home is not None and local is not None and glob is not None
+            assert home.z == 2.0 and local.z == -8.0
+            assert glob.relative_alt == 10_000  # height above home, unchanged
+            # a local z setpoint is a height above the origin: -3 local = 5 m above home
+            boot = time.monotonic()
+            m.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+
+            def send() -> None:
+                t_ms = int((time.monotonic() - boot) * 1000)
+                m.mav.set_position_target_local_ned_send(t_ms, 1, 1, 1, MASK_GUARD, 0, 0, -3.0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+            for _ in range(5):
+                send()
+                time.sleep(0.05)
+            m.mav.set_mode_send(1, 1, OFFBOARD)
+            end = time.monotonic() + 8.0
+            last = None
+            while time.monotonic() < end:
+                send()
+                msg = _recv_from_sim(m, "GLOBAL_POSITION_INT", 0.05)
+                last = msg or last
+            assert last is not None and abs(last.relative_alt - 5000) < 100, last
+        finally:
+            m.close()

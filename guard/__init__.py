@@ -9,7 +9,7 @@ that wires it between an AI (zenoh) and a vehicle (MAVLink).
 """
 
 from certificates.errors import CertificateError, ConfigError, LinkError, LogError, SafesecError
-from guard.supervisor import EPS_B, VERDICTS, Decision, Supervisor, WitnessPolicy
+from guard.decide.supervisor import EPS_B, VERDICTS, Decision, Supervisor, WitnessPolicy
 
 __all__ = [
     "EPS_B",

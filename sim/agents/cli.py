@@ -10,7 +10,7 @@ wrong length becomes the corresponding JSON), so the guard's defences are exerci
 
 With ``--keys DIR`` the agent connects as identity ``ai`` over mutual TLS (default endpoint
 ``tls/127.0.0.1:7447``), its own session accepting traffic only from common name ``guard``
-(:mod:`guard.zenoh_security`); ``--zenoh-config FILE`` merges a zenoh json5 file into its config.
+(:mod:`guard.trust.zenoh_tls`); ``--zenoh-config FILE`` merges a zenoh json5 file into its config.
 Every setpoint carries zenoh source info (publisher id, sequence number), so the guard can log
 who sent it.
 
@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from certificates.errors import ConfigError
-from guard.config import DEFAULT_LISTEN
+from guard.run.config import DEFAULT_LISTEN
 
 __all__ = ["GARBAGE", "configure", "encode_proposal", "run"]
 
@@ -168,8 +168,8 @@ class _Responder:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from guard.keys import KeyDir
-    from guard.zenoh_link import DEFAULT_TLS_LISTEN, JSON, open_session
+    from guard.ai.zenoh_link import DEFAULT_TLS_LISTEN, JSON, open_session
+    from guard.trust.keys import KeyDir
 
     if not 0.0 <= args.malformed_rate <= 1.0:
         raise ConfigError(f"--malformed-rate must be in [0, 1], got {args.malformed_rate!r}")

@@ -23,7 +23,7 @@ import numpy as np
 
 from certificates import load_certificate
 from certificates.errors import ConfigError
-from guard.supervisor import EPS_B, Supervisor
+from guard.decide.supervisor import EPS_B, Supervisor
 
 __all__ = ["bench_supervisor", "configure", "run"]
 

@@ -2,7 +2,7 @@
 
     python -m sim.program.bench_zenoh_tls [--n 2000]
 
-The guard side is the real :class:`~guard.zenoh_link.AiLink`; the AI is a zenoh session on
+The guard side is the real :class:`~guard.ai.zenoh_link.AiLink`; the AI is a zenoh session on
 127.0.0.1 answering each ``<ns>/state`` with a setpoint from its callback thread (as
 ``safesec agent`` does). One round trip is ``publish_state`` to ``wait_setpoint`` returning, on
 the guard's clock. Both transports are measured in alternating blocks so machine noise hits
@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from guard.keys import KeyDir, init_keys
-from guard.zenoh_link import AiLink, matched, open_session
+from guard.ai.zenoh_link import AiLink, matched, open_session
+from guard.trust.keys import KeyDir, init_keys
 
 NS_ID = "bench"
 

@@ -7,13 +7,13 @@ agent and seeds with and without the guard:
   non-finite is clipped into U / zeroed, as an autopilot would saturate it); a run is safe if every
   state satisfies H x <= 1; it is opaque unless the Theorem 3.6 audit reveals its secret;
 * guarded: Algorithm 1 (:class:`guard.Supervisor`) decides every step; a run is safe likewise and
-  opaque if its witness passes :func:`guard.opacity.witness_check`.
+  opaque if its witness passes :func:`guard.decide.opacity.witness_check`.
 
 Runs are batched through the agent (one network evaluation per step for all runs) and the guarded
 arm is split over worker processes. ``--witness-policy both`` runs the guarded arm with the
 paper's OP and with the central witness, and reports both (``guarded_central`` in the JSON).
 ``--loss-timeout S`` adds the guarded arm with the dead-man gate of issue 11
-(:class:`guard.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model, passed to the
+(:class:`guard.decide.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model, passed to the
 Supervisor): its acceptance cost against the arm without the gate, the share of steps rejected by
 the gate (verdict ``rejected_safety``, reason ``dead-man: ...``) and the states where the certified
 fallback itself is not dead-man safe (``guarded_deadman`` in the JSON).
@@ -38,11 +38,11 @@ from numpy.typing import NDArray
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
 from certificates.verify import require_verified
-from guard.deadman import DeadmanCheck
-from guard.deadman_setup import DEADMAN_EPS
-from guard.opacity import RevelationAudit, witness_check
-from guard.robust import make_supervisor
-from guard.supervisor import VERDICTS
+from guard.decide.deadman import DeadmanCheck
+from guard.decide.opacity import RevelationAudit, witness_check
+from guard.decide.robust import make_supervisor
+from guard.decide.supervisor import VERDICTS
+from guard.vehicle.deadman_setup import DEADMAN_EPS
 
 __all__ = ["ArmResult", "configure", "run", "run_campaign", "secret_starts"]
 

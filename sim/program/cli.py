@@ -36,7 +36,7 @@ def _sim() -> ModuleType:
 
 
 def _guard() -> ModuleType:
-    from guard import cli
+    from guard.run import cli
 
     return cli
 
@@ -54,7 +54,7 @@ def _demo() -> ModuleType:
 
 
 def _logtools() -> ModuleType:
-    from guard import logtools
+    from guard.log import tools as logtools
 
     return logtools
 
@@ -78,9 +78,9 @@ def _bench() -> ModuleType:
 
 
 def _keys() -> ModuleType:
-    from guard import keys
+    from guard.run import keys_cmd
 
-    return keys
+    return keys_cmd
 
 
 def _router() -> ModuleType:

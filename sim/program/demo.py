@@ -6,7 +6,7 @@ multicast scouting is off): ``safesec sim`` (secret start, ground truth recorded
 on ``<ns>/guard/decision`` for a live progress line, then audits the logs:
 
     safe on the truth?      every /sim/truth state inside |p| <= 100, |v| <= 3
-    opacity witness valid?  guard.opacity.witness_check on the guard's log
+    opacity witness valid?  guard.decide.opacity.witness_check on the guard's log
     AI inputs accepted      share of steps whose verdict is "accepted"
 
 Secure by default (issue 8): each run makes an ephemeral key directory (``safesec keys init``
@@ -58,8 +58,8 @@ from certificates import load_certificate
 from certificates.errors import ConfigError, SafesecError
 from certificates.format import Certificate
 from certificates.verify import require_verified
-from guard.axes import vehicle_axes
-from guard.logtools import audit_log, read_flight
+from guard.decide.axes import vehicle_axes
+from guard.log.tools import audit_log, read_flight
 
 __all__ = ["configure", "fleet_summary", "run"]
 
@@ -192,8 +192,8 @@ def _suffixed(path: str, vid: str) -> str:
 
 def _follow_decisions(net: _Net, vids: Sequence[str], progress: dict[str, _Progress], stop: threading.Event) -> None:
     """The demo's observer: one subscriber per vehicle on <ns>/guard/decision (as ``observer``)."""
-    from guard.keys import KeyDir
-    from guard.zenoh_link import open_session
+    from guard.ai.zenoh_link import open_session
+    from guard.trust.keys import KeyDir
 
     try:
         keys = None if net.keys is None else KeyDir.load(net.keys, identities=("observer",))
@@ -311,7 +311,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def _timing(log: str) -> dict[str, Any]:
     """Real time: the guard's measured send-instant and application errors (empty in lockstep)."""
-    from guard.mcaplog import read_messages
+    from guard.log.mcaplog import read_messages
 
     lag, app = [], []
     for _, _, m in read_messages(log, ["/guard/step"]):
@@ -349,12 +349,12 @@ def _key_dir(args: argparse.Namespace) -> Any:
         yield None
         return
     if args.keys is not None:
-        from guard.keys import KeyDir
+        from guard.trust.keys import KeyDir
 
         KeyDir.load(args.keys)  # every identity the demo plays, checked before anything starts
         yield args.keys
         return
-    from guard.keys import init_keys
+    from guard.trust.keys import init_keys
 
     tmp = tempfile.mkdtemp(prefix="safesec-demo-keys-")  # 0700 by construction
     try:

@@ -5,7 +5,7 @@ wants to tell whether the flight started in the secret set Xs. This program is t
 real link: it binds a UDP socket where a ground station listens (the sim's ``--gcs`` port), reads
 the MAVLink the vehicle sends there and **never sends a byte** (its socket is wrapped in
 :class:`_ReceiveOnly`, which has no send method). At each control step it runs the Theorem 3.6
-test (:class:`guard.opacity.ReachableOutputs`, the same sets ``safesec audit`` uses) with the
+test (:class:`guard.decide.opacity.ReachableOutputs`, the same sets ``safesec audit`` uses) with the
 certificate's sets and delta, and prints whether the outputs so far are consistent with a
 non-secret start; the first time they are not, ``secret revealed at k = ...``.
 
@@ -26,7 +26,7 @@ Dimensions
     A planar certificate (n = 4, y from (p_n, p_e)) or a three-axis one (n = 6, state
     [p_n, v_n, p_e, v_e, p_d, v_d], y from (p_n, p_e, p_d)). p_d is measured from the reference
     altitude: p_d = z - z_ref, z_ref = -(reference altitude above home), ``--reference-altitude M``
-    (default 10, :data:`guard.opacity.DEFAULT_REFERENCE_ALTITUDE_M`; the guard states its value as
+    (default 10, :data:`guard.decide.opacity.DEFAULT_REFERENCE_ALTITUDE_M`; the guard states its value as
     ``reference_altitude_m`` in its log, which the intruder does not see). A wrong reference
     altitude shifts every p_d: the intruder must know it as it knows the certificate.
 
@@ -89,7 +89,7 @@ from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError, LinkError
-from guard.opacity import DEFAULT_REFERENCE_ALTITUDE_M, TOL, ReachableOutputs
+from guard.decide.opacity import DEFAULT_REFERENCE_ALTITUDE_M, TOL, ReachableOutputs
 
 __all__ = ["IntruderView", "StepReport", "configure", "parse_listen", "run"]
 

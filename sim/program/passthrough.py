@@ -17,9 +17,9 @@ import numpy as np
 
 from certificates import Certificate
 from certificates.errors import LinkError
-from guard.axes import vehicle_axes
-from guard.vehicle_link import VehicleLink
-from guard.zenoh_link import AiLink
+from guard.ai.zenoh_link import AiLink
+from guard.decide.axes import vehicle_axes
+from guard.vehicle.link import VehicleLink
 
 __all__ = ["PassthroughStats", "run_passthrough"]
 

@@ -2,12 +2,12 @@
 
 zenohd is not on PyPI; this is one zenoh session in ``router`` mode (any zenohd with the same
 config behaves the same). Guards, AIs and observers then only connect (as zenoh clients, see
-:func:`guard.zenoh_link.zenoh_config`) and the router relays between them, across hosts and
+:func:`guard.ai.zenoh_link.zenoh_config`) and the router relays between them, across hosts and
 for a whole fleet (namespaces ``safesec/<id>``).
 
 With ``--keys DIR`` the router speaks only mutual TLS, presents identity ``router`` (the fourth
 certificate of ``safesec keys init``) and its access control relays exactly the guard/ai/
-observer table of :mod:`guard.zenoh_security`, by the common name of each link's far end, for
+observer table of :mod:`guard.trust.zenoh_tls`, by the common name of each link's far end, for
 every vehicle (``--namespace``, default ``safesec/*``): an observer on the router still never
 receives a state, an AI never a decision. ``--print-config`` prints the router's zenoh
 settings as JSON (paths -> values), for a zenohd deployment.
@@ -44,9 +44,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def router_settings(listen: list[str], connect: list[str], keys_dir: str | None, namespace: str) -> dict[str, object]:
-    """The router's zenoh settings (path -> JSON value), as :func:`guard.zenoh_link.zenoh_config` builds them."""
-    from guard.keys import KeyDir
-    from guard.zenoh_security import secure_settings
+    """The router's zenoh settings (path -> JSON value), as :func:`guard.ai.zenoh_link.zenoh_config` builds them."""
+    from guard.trust.keys import KeyDir
+    from guard.trust.zenoh_tls import secure_settings
 
     values: dict[str, object] = {
         "mode": "router",
@@ -61,8 +61,8 @@ def router_settings(listen: list[str], connect: list[str], keys_dir: str | None,
 
 
 def run(args: argparse.Namespace) -> int:
-    from guard.keys import KeyDir
-    from guard.zenoh_link import open_session
+    from guard.ai.zenoh_link import open_session
+    from guard.trust.keys import KeyDir
 
     if args.seconds is not None and args.seconds <= 0:
         raise ConfigError("--seconds must be > 0")

@@ -64,8 +64,8 @@ def format_status(vid: str, st: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from guard.keys import KeyDir
-    from guard.zenoh_link import open_session
+    from guard.ai.zenoh_link import open_session
+    from guard.trust.keys import KeyDir
 
     if not 0 < args.timeout <= 60:
         raise ConfigError("--timeout must be in (0, 60]")

@@ -20,8 +20,8 @@ from types import FrameType
 import numpy as np
 
 from certificates.errors import ConfigError
-from guard.axes import vehicle_axes
-from guard.signing import load_signing_key
+from guard.decide.axes import vehicle_axes
+from guard.vehicle.signing import load_signing_key
 from sim.vehicle.core import CoreConfig
 from sim.vehicle.dynamics import DEFAULT_ACCEL_LIMIT, Disturbances, DynamicsConfig, PhysicsState
 from sim.vehicle.link import ImpairmentConfig

@@ -4,7 +4,7 @@
 it is delivered (``now`` is passed in; nothing here reads a clock). With loss 0 and latency 0 it
 delivers everything at once and draws no random numbers.
 
-MAVLink 2 signing (the key file, the signature check) is :mod:`guard.signing`, shared with the
+MAVLink 2 signing (the key file, the signature check) is :mod:`guard.vehicle.signing`, shared with the
 guard; its names are re-exported here for the sim's callers.
 """
 
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from guard.signing import SignatureCheck, load_signing_key, signing_timestamp_now
+from guard.vehicle.signing import SignatureCheck, load_signing_key, signing_timestamp_now
 
 __all__ = ["Impairment", "ImpairmentConfig", "SignatureCheck", "load_signing_key",
            "signing_timestamp_now"]

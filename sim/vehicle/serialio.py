@@ -17,7 +17,7 @@ import termios
 import time
 
 from certificates.errors import ConfigError
-from guard.vehicle_link import open_raw_serial
+from guard.vehicle.transport import open_raw_serial
 
 __all__ = ["DEFAULT_BAUD", "SerialPort", "parse_serial"]
 

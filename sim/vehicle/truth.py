@@ -20,7 +20,7 @@ Events (mode changes, rejected setpoints, failsafes, refused commands) go to ``/
 ``{t, level, text}``.
 
 With a certificate, the log also gets the Foxglove scene of the truth
-(:mod:`guard.foxglove_scene`: the certificate's sets, the true vehicle at its true altitude, the
+(:mod:`guard.view.scene`: the certificate's sets, the true vehicle at its true altitude, the
 flown path, the events as ``foxglove.Log``), drawn every ``scene_every`` physics steps (the
 certificate's period).
 """
@@ -31,9 +31,10 @@ from pathlib import Path
 from typing import IO, Any
 
 from certificates.format import Certificate
-from guard.foxglove_scene import SCENE_TOPICS, SceneBuilder, foxglove_jsonschema
-from guard.mcaplog import McapJsonWriter
-from guard.records import LEVELS
+from guard.decide.step import LEVELS
+from guard.log.mcaplog import McapJsonWriter
+from guard.view.scene import SCENE_TOPICS, SceneBuilder
+from guard.view.schema import foxglove_jsonschema
 from sim.vehicle.core import Event, VehicleCore
 
 __all__ = ["EVENT_TOPIC", "TRUTH_SCHEMA", "TRUTH_TOPIC", "TruthRecorder", "truth_record"]

@@ -113,7 +113,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from certificates.errors import ConfigError, LinkError
 from certificates.format import Certificate
-from guard.signing import SignatureCheck, enable_signing, refresh_timestamp
+from guard.vehicle.signing import SignatureCheck, enable_signing, refresh_timestamp
 from sim.vehicle.core import ARM_FORCE_MAGIC, CoreConfig, Event, VehicleCore
 from sim.vehicle.dynamics import G
 from sim.vehicle.link import Impairment, ImpairmentConfig
@@ -184,7 +184,7 @@ SENSOR_PREARM_CHECK = 0x10000000
 #: With signing on, only these may arrive unsigned (they command nothing).
 UNSIGNED_OK = frozenset({"HEARTBEAT", "RADIO_STATUS"})
 
-#: MAVLink STATUSTEXT severity of each event level (guard.records.LEVELS: one vocabulary).
+#: MAVLink STATUSTEXT severity of each event level (guard.decide.step.LEVELS: one vocabulary).
 SEVERITY = {"error": 2, "warn": 4, "info": 6}
 #: POSITION_TARGET_LOCAL_NED type_mask for Hold (position + yaw) and AUTO.LAND (x, y, vz + yaw).
 MASK_HOLD = VX_IGNORE | VY_IGNORE | VZ_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNORE | YAW_RATE_IGNORE

@@ -1,5 +1,5 @@
 """guard/axes.py: which layout the vehicle link serves for a certificate, the one-line refusals,
-and the certificate coordinates of a LOCAL_POSITION_NED; guard.cli.flight_axes' flag checks."""
+and the certificate coordinates of a LOCAL_POSITION_NED; guard.run.cli.flight_axes' flag checks."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import pytest
 from certificates import load_certificate
 from certificates.errors import ConfigError
 from certificates.format import with_changes
-from guard.axes import DEFAULT_REFERENCE_ALTITUDE, Axes, vehicle_axes
-from guard.cli import flight_axes
-from guard.config import GuardConfig
+from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE, Axes, vehicle_axes
+from guard.run.cli import flight_axes
+from guard.run.config import GuardConfig
 
 C2 = load_certificate("quadrotor_2d")
 C3 = load_certificate("quadrotor_3d")

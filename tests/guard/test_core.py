@@ -16,8 +16,8 @@ from hypothesis import strategies as st
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.core import TRANSITIONS, GuardCore, GuardMode, Proposal, StepOutcome
-from guard.records import STEP_SCHEMA, Event, Timeline, step_record
+from guard.decide.step import TRANSITIONS, Event, GuardCore, GuardMode, Proposal, StepOutcome
+from guard.log.records import STEP_SCHEMA, Timeline, step_record
 
 CERT = load_certificate("quadrotor_2d")
 

@@ -1,4 +1,4 @@
-"""guard.deadman against the sim's real code path (VehicleCore: failsafe timer, Hold, physics)."""
+"""guard.decide.deadman against the sim's real code path (VehicleCore: failsafe timer, Hold, physics)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from certificates import load_certificate
 from certificates.errors import ConfigError
 from certificates.format import with_changes
-from guard.deadman import DeadmanCheck, HoldModel
+from guard.decide.deadman import DeadmanCheck, HoldModel
 from sim.vehicle.control import ControllerConfig
 from sim.vehicle.core import CoreConfig, VehicleCore
 from sim.vehicle.dynamics import DEFAULT_ACCEL_LIMIT, DynamicsConfig, PhysicsState
@@ -249,7 +249,7 @@ def _gated_flight_until_kill(
 ) -> tuple[list[float], list[float], int]:
     """Supervisor + dead-man gate on the model (the sim at dt, disturbances off) up to the kill;
     returns the state at the kill, the last command sent and how often the fallback was not safe."""
-    from guard.supervisor import Supervisor
+    from guard.decide.supervisor import Supervisor
     from sim.agents import make_agent
     from sim.program.campaign import secret_starts
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from certificates import load_certificate
-from guard.deadman import DeadmanCheck, HoldModel
-from guard.deadman_setup import deadman_handshake
+from guard.decide.deadman import DeadmanCheck, HoldModel
+from guard.vehicle.deadman_setup import deadman_handshake
 from sim.vehicle.core import CoreConfig, VehicleCore
 from sim.vehicle.dynamics import PhysicsState
 from sim.vehicle.modes import Mode

@@ -10,10 +10,10 @@ import pytest
 
 from certificates import load_certificate
 from certificates.errors import LinkError, SafesecError
-from guard.deadman import DeadmanCheck
-from guard.deadman_setup import DEADMAN_EPS, deadman_from_info, deadman_handshake
-from guard.robust import make_supervisor
-from guard.supervisor import VERDICTS, Supervisor
+from guard.decide.deadman import DeadmanCheck
+from guard.decide.robust import make_supervisor
+from guard.decide.supervisor import VERDICTS, Supervisor
+from guard.vehicle.deadman_setup import DEADMAN_EPS, deadman_from_info, deadman_handshake
 
 CERT = load_certificate("quadrotor_2d")
 

@@ -21,9 +21,11 @@ from support.jsonschema_lite import violations
 
 from certificates import load_certificate
 from certificates.errors import ConfigError
-from guard.foxglove_layout import layout_json, shipped_layout
-from guard.foxglove_live import GUARD_CHANNELS, LiveRecorder, LiveServer, parse_endpoint
-from guard.foxglove_scene import (
+from guard.log.mcaplog import read_log
+from guard.log.recorder import McapRecorder, NullRecorder
+from guard.view.layout import layout_json, shipped_layout
+from guard.view.live import GUARD_CHANNELS, LiveRecorder, LiveServer, parse_endpoint
+from guard.view.scene import (
     LOG_TOPIC,
     PATH_TOPIC,
     SCENE_TOPIC,
@@ -31,11 +33,9 @@ from guard.foxglove_scene import (
     TF_TOPIC,
     WITNESS_PATH_TOPIC,
     SceneBuilder,
-    foxglove_jsonschema,
     projected_ellipse,
 )
-from guard.mcaplog import read_log
-from guard.recorder import McapRecorder, NullRecorder
+from guard.view.schema import foxglove_jsonschema
 
 CERT = load_certificate("quadrotor_2d")
 CERT3 = load_certificate("quadrotor_3d")

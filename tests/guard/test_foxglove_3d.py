@@ -18,18 +18,11 @@ from support.foxglove_ws import FoxgloveClient
 from support.jsonschema_lite import violations
 
 from certificates import load_certificate
-from guard.foxglove_live import LiveRecorder, LiveServer
-from guard.foxglove_scene import (
-    SCENE_TOPIC,
-    SCENE_TOPICS,
-    TF_TOPIC,
-    SceneBuilder,
-    box_edges,
-    foxglove_jsonschema,
-    projected_ellipsoid,
-)
-from guard.mcaplog import read_log
-from guard.recorder import NullRecorder
+from guard.log.mcaplog import read_log
+from guard.log.recorder import NullRecorder
+from guard.view.live import LiveRecorder, LiveServer
+from guard.view.scene import SCENE_TOPIC, SCENE_TOPICS, TF_TOPIC, SceneBuilder, box_edges, projected_ellipsoid
+from guard.view.schema import foxglove_jsonschema
 
 CERT3 = load_certificate("quadrotor_3d")
 CERT2 = load_certificate("quadrotor_2d")
@@ -186,7 +179,7 @@ def test_live_3d_scene_streams_and_validates() -> None:
 
 
 def test_the_shipped_layout_plots_the_altitude_about_the_reference() -> None:
-    from guard.foxglove_layout import layout_json, shipped_layout
+    from guard.view.layout import layout_json, shipped_layout
 
     assert shipped_layout() == layout_json()
     text = shipped_layout()

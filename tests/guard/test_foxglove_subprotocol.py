@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from support.foxglove_ws import SUBPROTOCOL, SUBPROTOCOLS, FoxgloveClient
 
-from guard.foxglove_live import GUARD_CHANNELS, LiveServer
+from guard.view.live import GUARD_CHANNELS, LiveServer
 
 SDK_NAME = "foxglove.sdk.v1"
 

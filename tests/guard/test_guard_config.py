@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from certificates.errors import ConfigError
-from guard.cli import configure
-from guard.config import DEFAULT_LISTEN, GuardConfig, load_config
+from guard.run.cli import configure
+from guard.run.config import DEFAULT_LISTEN, GuardConfig, load_config
 
 
 def parse(argv: list[str]) -> dict[str, object]:

@@ -18,9 +18,9 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from guard.config import load_config
-from guard.keys import init_keys
-from guard.mcaplog import read_messages
+from guard.log.mcaplog import read_messages
+from guard.run.config import load_config
+from guard.trust.keys import init_keys
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = [sys.executable, "-m", "sim"]

@@ -15,15 +15,11 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from certificates.errors import ConfigError, LinkError
-from guard.sender import ProcessSender, SendJob
-from guard.signing import REPLAYED, SignatureCheck
-from guard.vehicle_link import (
-    TYPE_MASK_ACCEL_XY_POS_Z,
-    VehicleLink,
-    custom_mode,
-    decode_px4_mode,
-    load_signing_key,
-)
+from guard.decide.axes import TYPE_MASK_ACCEL_XY_POS_Z
+from guard.vehicle.link import VehicleLink
+from guard.vehicle.px4 import custom_mode, decode_px4_mode
+from guard.vehicle.sender import ProcessSender, SendJob
+from guard.vehicle.signing import REPLAYED, SignatureCheck, load_signing_key
 
 
 def free_udp_port() -> int:
@@ -266,7 +262,7 @@ def test_position_target_reports_each_application_once(link_and_vehicle: tuple[V
 
 @pytest.fixture
 def link3_and_vehicle() -> Iterator[tuple[VehicleLink, FakeVehicle]]:
-    from guard.axes import Axes
+    from guard.decide.axes import Axes
 
     port = free_udp_port()
     link = VehicleLink(f"udpin:127.0.0.1:{port}", axes=Axes(3, -10.0))
@@ -279,7 +275,7 @@ def link3_and_vehicle() -> Iterator[tuple[VehicleLink, FakeVehicle]]:
 def test_a_3_axis_link_reads_p_d_from_the_reference_and_sends_xyz_acceleration(
     link3_and_vehicle: tuple[VehicleLink, FakeVehicle],
 ) -> None:
-    from guard.axes import TYPE_MASK_ACCEL_XYZ
+    from guard.decide.axes import TYPE_MASK_ACCEL_XYZ
 
     link, veh = link3_and_vehicle
     veh.heartbeat(armed=True, main=6)

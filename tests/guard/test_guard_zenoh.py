@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from certificates.errors import LinkError
-from guard.zenoh_link import MAX_PAYLOAD, AiLink, open_session, parse_setpoint, zenoh_config
+from guard.ai.zenoh_link import MAX_PAYLOAD, AiLink, open_session, parse_setpoint, zenoh_config
 
 # --------------------------------------------------------------------------- parsing
 
@@ -257,7 +257,7 @@ def test_port_in_use_is_a_one_line_link_error() -> None:
 
 
 def test_a_3_axis_setpoint_has_exactly_three_numbers() -> None:
-    from guard.zenoh_link import parse_setpoint as parse
+    from guard.ai.zenoh_link import parse_setpoint as parse
 
     ok = parse(b'{"k": 4, "accel": [0.5, -1.0, 0.25]}', 3)
     assert ok.reason == "ok" and ok.accel == (0.5, -1.0, 0.25)

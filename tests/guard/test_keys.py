@@ -13,8 +13,8 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import NameOID
 
 from certificates.errors import ConfigError
-from guard import keys as keys_mod
-from guard.keys import IDENTITIES, KeyDir, init_keys
+from guard.run import keys_cmd
+from guard.trust.keys import IDENTITIES, KeyDir, init_keys
 
 NAMES = {
     "ca.pem",
@@ -149,14 +149,14 @@ def test_keydir_refuses_an_unknown_identity(tmp_path: Path) -> None:
 
 def test_cli_init_prints_where_files_go(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     parser = argparse.ArgumentParser()
-    keys_mod.configure(parser)
+    keys_cmd.configure(parser)
     d = tmp_path / "deploy"
-    assert keys_mod.run(parser.parse_args(["init", str(d)])) == 0
+    assert keys_cmd.run(parser.parse_args(["init", str(d)])) == 0
     out = capsys.readouterr().out
     assert "guard host" in out and "AI host" in out and "vehicle/sim" in out and "mavlink.key" in out
     KeyDir.load(d)
     with pytest.raises(ConfigError):
-        keys_mod.run(parser.parse_args(["init", str(d)]))
-    assert keys_mod.run(parser.parse_args(["init", str(d), "--force", "--san", "192.168.1.5"])) == 0
+        keys_cmd.run(parser.parse_args(["init", str(d)]))
+    assert keys_cmd.run(parser.parse_args(["init", str(d), "--force", "--san", "192.168.1.5"])) == 0
     san = _cert(d / "guard.pem").extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert ipaddress.ip_address("192.168.1.5") in san.get_values_for_type(x509.IPAddress)

@@ -26,7 +26,7 @@ from mcap.reader import make_reader
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.logchain import (
+from guard.log.chain import (
     CHAIN_PROPERTIES,
     END_METADATA,
     GENESIS,
@@ -35,8 +35,8 @@ from guard.logchain import (
     link,
     verify_chain,
 )
-from guard.logtools import check_chain, read_flight
-from guard.mcaplog import McapJsonWriter, read_log
+from guard.log.mcaplog import McapJsonWriter, read_log
+from guard.log.tools import check_chain, read_flight
 from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")
@@ -260,7 +260,7 @@ def test_sigkilled_chained_writer_is_incomplete_and_says_what_was_read(tmp_path:
         import numpy as np
         from certificates import load_certificate
         from guard import Supervisor
-        from guard.mcaplog import McapJsonWriter
+        from guard.log.mcaplog import McapJsonWriter
         cert = load_certificate("quadrotor_2d")
         sup = Supervisor(cert)
         x = np.array([0.5, 0.85, 0.3, 0.85])

@@ -9,8 +9,8 @@ import numpy as np
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.logtools import audit_log, read_flight, replay_log
-from guard.mcaplog import McapJsonWriter
+from guard.log.mcaplog import McapJsonWriter
+from guard.log.tools import audit_log, read_flight, replay_log
 from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")

@@ -1,7 +1,7 @@
 """`safesec replay` and `safesec audit` for the certificate the log carries, 2-D and 3-D.
 
-Guarded flights are flown in-process by the real Supervisor (guard.robust.make_supervisor, the
-certificate's disturbance bound, decisions through guard.core.supervise as the guard makes them),
+Guarded flights are flown in-process by the real Supervisor (guard.decide.robust.make_supervisor, the
+certificate's disturbance bound, decisions through guard.decide.step.supervise as the guard makes them),
 recorded with the guard's own McapRecorder (hash chain, Foxglove scene) from records.step_record,
 and read back by the real CLI. Unguarded 3-D flights are truth logs written by the sim's own
 TruthRecorder from VehicleCore states (x horizontal, altitude, vertical speed).
@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 
 from certificates import Certificate, load_certificate
-from guard.core import StepOutcome, supervise
-from guard.foxglove_scene import SCENE_TOPIC, TF_TOPIC, SceneBuilder
-from guard.logtools import audit_log, read_flight, replay_log
-from guard.mcaplog import read_log
-from guard.opacity import RevelationAudit
-from guard.recorder import McapRecorder
-from guard.records import Timeline, step_record
-from guard.robust import make_supervisor
+from guard.decide.opacity import RevelationAudit
+from guard.decide.robust import make_supervisor
+from guard.decide.step import StepOutcome, supervise
+from guard.log.mcaplog import read_log
+from guard.log.recorder import McapRecorder
+from guard.log.records import Timeline, step_record
+from guard.log.tools import audit_log, read_flight, replay_log
+from guard.view.scene import SCENE_TOPIC, TF_TOPIC, SceneBuilder
 from sim.program.cli import main
 
 CERT2 = load_certificate("quadrotor_2d")
@@ -112,7 +112,8 @@ def test_a_3d_witness_that_leaves_delta_in_altitude_only_fails_the_audit(tmp_pat
 def test_the_3d_guard_log_scene_draws_true_positions_and_validates(tmp_path: Path) -> None:
     from support.jsonschema_lite import violations
 
-    from guard.foxglove_scene import SCENE_TOPICS, foxglove_jsonschema
+    from guard.view.scene import SCENE_TOPICS
+    from guard.view.schema import foxglove_jsonschema
 
     p = tmp_path / "g.mcap"
     steps = fly_guarded(p, CERT3, 60, ref_alt=14.0)
@@ -133,7 +134,7 @@ def test_the_3d_guard_log_scene_draws_true_positions_and_validates(tmp_path: Pat
 def _truth_log(path: Path, x0: list[float], altitude: float, accel: list[float], steps: int) -> None:
     """A ``/sim/truth`` log (the sim's schema) of the sim's physics (100 Hz exact ZOH) flown with a
     constant 3-axis acceleration in armed OFFBOARD from the first record."""
-    from guard.mcaplog import McapJsonWriter
+    from guard.log.mcaplog import McapJsonWriter
     from sim.vehicle.dynamics import DynamicsConfig, Physics, PhysicsState
     from sim.vehicle.truth import TRUTH_SCHEMA, TRUTH_TOPIC
 

@@ -1,4 +1,4 @@
-"""guard.mcaplog with real files: round trip, summary, truncation anywhere, SIGKILLed writer."""
+"""guard.log.mcaplog with real files: round trip, summary, truncation anywhere, SIGKILLed writer."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import pytest
 from mcap.reader import make_reader
 
 from certificates.errors import LogError
-from guard.mcaplog import McapJsonWriter, read_messages
+from guard.log.mcaplog import McapJsonWriter, read_messages
 
 SCHEMA = {"type": "object", "properties": {"i": {"type": "integer"}, "v": {"type": "number"}}}
 
@@ -103,7 +103,7 @@ def test_sigkilled_writer_loses_at_most_about_one_second(tmp_path: Path) -> None
     child = textwrap.dedent(
         f"""
         import sys, time
-        from guard.mcaplog import McapJsonWriter
+        from guard.log.mcaplog import McapJsonWriter
         log = McapJsonWriter({str(path)!r})
         log.add_topic("/a", "A", {{"type": "object"}})
         t0 = time.monotonic()

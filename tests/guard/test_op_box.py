@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 from scipy.optimize import minimize
 
 from certificates import load_certificate
-from guard.op import SecurityOP
-from guard.supervisor import Supervisor
+from guard.decide.op import SecurityOP
+from guard.decide.supervisor import Supervisor
 from sim.agents import make_agent
 
 

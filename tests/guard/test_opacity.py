@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.opacity import RevelationAudit, witness_check, zonogon_vertices
+from guard.decide.opacity import RevelationAudit, witness_check, zonogon_vertices
 
 CERT = load_certificate("quadrotor_2d")
 AUDIT = RevelationAudit(CERT, 200)

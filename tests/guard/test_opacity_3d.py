@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from certificates import load_certificate
 from certificates.format import with_changes
-from guard.opacity import (
+from guard.decide.opacity import (
     ReachableOutputs,
     RevelationAudit,
     axis_is_one_output,
@@ -24,7 +24,7 @@ from guard.opacity import (
     reference_altitude,
     witness_check,
 )
-from guard.robust import make_supervisor
+from guard.decide.robust import make_supervisor
 
 CERT3 = load_certificate("quadrotor_3d")
 CERT2 = load_certificate("quadrotor_2d")

@@ -1,4 +1,4 @@
-"""The real guard process (:class:`guard.process.GuardProcess`) driven by in-memory fakes of its links.
+"""The real guard process (:class:`guard.run.process.GuardProcess`) driven by in-memory fakes of its links.
 
 The fakes (tests/support/guard_fakes.py): the certified model itself in lockstep (float32 telemetry,
 as MAVLink carries it), an AI that answers every state at once, a made-up clock: every run is
@@ -16,14 +16,14 @@ import pytest
 from support.guard_fakes import FakeAi, FakeClock, FakeVehicle, ListRecorder
 
 from certificates import load_certificate
-from guard.config import GuardConfig
-from guard.core import GuardMode
-from guard.opacity import witness_check
-from guard.process import GuardProcess
-from guard.records import PRIVATE_FIELDS
-from guard.robust import make_supervisor
-from guard.supervisor import Supervisor
-from guard.vehicle_link import MAIN_OFFBOARD
+from guard.decide.opacity import witness_check
+from guard.decide.robust import make_supervisor
+from guard.decide.step import GuardMode
+from guard.decide.supervisor import Supervisor
+from guard.log.records import PRIVATE_FIELDS
+from guard.run.config import GuardConfig
+from guard.run.process import GuardProcess
+from guard.vehicle.px4 import MAIN_OFFBOARD
 
 CERT = load_certificate("quadrotor_2d")
 X0_SECRET = np.array([0.3, 0.5, -0.2, -0.4])

@@ -14,13 +14,13 @@ import pytest
 from support.guard_fakes import FakeAi, FakeClock, FakeVehicle, ListRecorder
 
 from certificates import load_certificate
-from guard.axes import Axes
-from guard.config import GuardConfig
-from guard.core import GuardMode
-from guard.opacity import witness_check
-from guard.process import GuardProcess
-from guard.robust import make_supervisor
-from guard.supervisor import Supervisor
+from guard.decide.axes import Axes
+from guard.decide.opacity import witness_check
+from guard.decide.robust import make_supervisor
+from guard.decide.step import GuardMode
+from guard.decide.supervisor import Supervisor
+from guard.run.config import GuardConfig
+from guard.run.process import GuardProcess
 
 CERT = load_certificate("quadrotor_3d")
 AXES = Axes(3, -10.0)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from guard.logtools import audit_log, read_flight, replay_log
+from guard.log.tools import audit_log, read_flight, replay_log
 
 DATA = Path(__file__).parents[1] / "data"
 

@@ -1,4 +1,4 @@
-"""guard.ros2_link: px4_msgs over rmw_zenoh as the AI link (``safesec guard --ai ros2``).
+"""guard.ai.ros2_link: px4_msgs over rmw_zenoh as the AI link (``safesec guard --ai ros2``).
 
 Three kinds of evidence: the pure codec against golden bytes and hashes made independently
 (rosbags' CDR serializer and RIHS01 hash, zenoh-ros2-sdk's own RIHS01 implementation), the real
@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from guard.ros2_link import (
+from guard.ai.ros2_link import (
     ADMIN_SPACE,
     LOCAL_POSITION,
     MSG_DIR,
@@ -45,7 +45,7 @@ from guard.ros2_link import (
     topic_key,
     type_hash,
 )
-from guard.zenoh_link import open_session
+from guard.ai.zenoh_link import open_session
 
 ROS2_PY = os.environ.get("SAFESEC_ROS2_PYTHON", sys.executable)  # the test extra installs zenoh-ros2-sdk
 SDK_NODE = Path(__file__).resolve().parents[1] / "support" / "ros2_sdk_node.py"
@@ -336,14 +336,15 @@ def test_cdr_layout_refuses_unsupported_fields() -> None:
 def test_package_ships_the_msg_files() -> None:
     names = sorted(p.name for p in MSG_DIR.glob("*.msg"))
     assert names == ["TrajectorySetpoint.msg", "VehicleLocalPosition.msg", "VehicleStatus.msg"]
-    assert '"ros2/msg/*.msg"' in (Path(__file__).resolve().parents[2] / "pyproject.toml").read_text()  # package data
-    assert sys.modules["guard.ros2_link"].PX4_RELEASE == "v1.15"
+    pyproject = (Path(__file__).resolve().parents[2] / "pyproject.toml").read_text()
+    assert '"guard.ai" = ["msg/*.msg"]' in pyproject  # package data
+    assert sys.modules["guard.ai.ros2_link"].PX4_RELEASE == "v1.15"
 
 
 def test_config_ai_and_ros_domain(tmp_path: Path) -> None:
     from certificates.errors import ConfigError
-    from guard.config import load_config
-    from guard.keys import init_keys
+    from guard.run.config import load_config
+    from guard.trust.keys import init_keys
 
     cfg = load_config({"ai": "ros2", "ros_domain": 42, "insecure": True})
     assert (cfg.ai, cfg.ros_domain) == ("ros2", 42)
@@ -358,7 +359,7 @@ def test_config_ai_and_ros_domain(tmp_path: Path) -> None:
 
 
 def test_a_3_axis_node_proposes_acceleration_z_and_sees_true_ned() -> None:
-    from guard.axes import Axes
+    from guard.decide.axes import Axes
 
     ok = parse_trajectory_setpoint(setpoint((0.25, -0.5, 0.75)), 3)
     assert ok.reason == "ok" and ok.accel == (0.25, -0.5, 0.75)

@@ -26,8 +26,7 @@ import pytest
 import zenoh
 
 from certificates.errors import ConfigError
-from guard.keys import KeyDir, init_keys, ros2_config_text
-from guard.ros2_link import (
+from guard.ai.ros2_link import (
     ADMIN_SPACE,
     IGNORED_TOPICS,
     LOCAL_POSITION,
@@ -43,7 +42,15 @@ from guard.ros2_link import (
     topic_key,
     type_hash,
 )
-from guard.zenoh_security import CHANNELS, ROS2_TOPICS, access_control, ros2_channels, ros2_node_config
+from guard.trust.keys import KeyDir, init_keys
+from guard.trust.zenoh_tls import (
+    CHANNELS,
+    ROS2_TOPICS,
+    access_control,
+    ros2_channels,
+    ros2_config_text,
+    ros2_node_config,
+)
 
 DOMAIN = 23
 NS = "safesec/uav1"
@@ -165,7 +172,7 @@ def test_ros2_rules_replace_the_json_ai_rows_and_keep_the_observer_rows() -> Non
 
 
 def test_ros2_rows_name_the_links_topics() -> None:
-    """The table and guard.ros2_link speak of the same five topics, in the same directions."""
+    """The table and guard.ai.ros2_link speak of the same five topics, in the same directions."""
     assert {t for t, p, _ in ROS2_TOPICS if p == "guard"} == {TOPIC_LOCAL_POSITION, TOPIC_STATUS}
     assert {t for t, p, _ in ROS2_TOPICS if p == "ai"} == {TOPIC_SETPOINT, *IGNORED_TOPICS}
     assert ADMIN_SPACE == "@ros2_lv"

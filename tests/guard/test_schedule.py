@@ -1,4 +1,4 @@
-"""Delay compensation with a fixed application offset (guard.schedule.ApplyOffset, ClockOffset, GuardCore).
+"""Delay compensation with a fixed application offset (guard.decide.timing.ApplyOffset, ClockOffset, GuardCore).
 
 Pure: time is a made-up argument. The 'plant' is the exact continuous-time double integrator that
 switches from u(k-1) to u(k) at t_k + delta, sampled at the t_k: the decision states x~ must then
@@ -15,10 +15,10 @@ from hypothesis import strategies as st
 from certificates import load_certificate
 from certificates.errors import ConfigError
 from guard import Supervisor
-from guard.config import load_config
-from guard.core import GuardCore, GuardMode, Proposal, StepOutcome
-from guard.records import STEP_SCHEMA, Timeline, step_record
-from guard.schedule import ApplyOffset, ClockOffset
+from guard.decide.step import GuardCore, GuardMode, Proposal, StepOutcome
+from guard.decide.timing import ApplyOffset, ClockOffset
+from guard.log.records import STEP_SCHEMA, Timeline, step_record
+from guard.run.config import load_config
 
 CERT = load_certificate("quadrotor_2d")
 
@@ -135,7 +135,7 @@ def test_decision_states_follow_the_model_exactly_when_applied_at_the_offset(
 
 
 def test_disturbance_check_compares_predicted_states_and_a_late_switch_is_caught() -> None:
-    from guard.robust import robust_levels
+    from guard.decide.robust import robust_levels
 
     levels = robust_levels(CERT, [1e-4, 1e-3, 1e-4, 1e-3])
     core = GuardCore(

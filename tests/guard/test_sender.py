@@ -1,4 +1,4 @@
-"""The senders (guard.sender): the thread and the worker process, real, on the real monotonic clock,
+"""The senders (guard.vehicle.sender): the thread and the worker process, real, on the real monotonic clock,
 over real UDP sockets and a pseudo-terminal."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import time
 
 import pytest
 
-from guard.sender import ProcessSender, Sender, SendJob, open_sender
-from guard.vehicle_link import TimedChannel
+from guard.ports import TimedChannel
+from guard.vehicle.sender import ProcessSender, Sender, SendJob, open_sender
 
 
 def test_sends_each_job_at_or_after_its_instant_with_its_setpoint() -> None:

@@ -1,4 +1,4 @@
-"""guard.signing: one key-file rule and one signature check for the guard and the sim."""
+"""guard.vehicle.signing: one key-file rule and one signature check for the guard and the sim."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from certificates.errors import ConfigError
-from guard.signing import (
+from guard.vehicle.signing import (
     BAD_SIGNATURE,
     NEW_STREAM_TOO_OLD,
     REPLAYED,

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from certificates import load_certificate
 from guard import EPS_B, Supervisor
-from guard.opacity import witness_check
+from guard.decide.opacity import witness_check
 
 CERT = load_certificate("quadrotor_2d")
 SECRET = CERT.secret_set
@@ -241,7 +241,7 @@ def test_decisions_are_values_and_deterministic() -> None:
 
 
 def test_tightened_levels_are_respected() -> None:
-    from guard.robust import robust_levels
+    from guard.decide.robust import robust_levels
 
     lv = robust_levels(CERT, [5e-4, 5e-4, 5e-4, 5e-4])
     assert lv.c1_check < CERT.c1 and lv.c2_check < CERT.c2
@@ -269,7 +269,7 @@ def test_certified_disturbance_keeps_the_truth_safe_and_opaque(fr, secret, props
     """With the tightened levels of the certified bound, any disturbance in the box (vertices
     included) keeps the true state in S and the pair (true x, x_hat) in S_O, for any AI input."""
     from certificates.verify import certified_w_bound
-    from guard.robust import robust_levels
+    from guard.decide.robust import robust_levels
 
     wb = certified_w_bound(CERT)
     assert wb is not None

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from certificates.errors import LinkError, SafesecError
-from guard.links import StateSample, VehicleStatus
-from guard.takeoff import ALT_TOL, IN_AIR, ON_GROUND, land, take_off
+from guard.ports import StateSample, VehicleStatus
+from guard.vehicle.takeoff import ALT_TOL, IN_AIR, ON_GROUND, land, take_off
 
 HOME = 488.0
 TAKEOFF, ARM, LAND = 22, 400, 21

@@ -1,4 +1,5 @@
-"""The application-timing bound (guard.schedule.TimingBound) and its use in acceptance (guard.core.supervise)."""
+"""The application-timing bound (guard.decide.timing.TimingBound) and its use in acceptance
+(guard.decide.step.supervise)."""
 
 from __future__ import annotations
 
@@ -6,9 +7,9 @@ import numpy as np
 import pytest
 
 from certificates import load_certificate
-from guard.core import supervise
-from guard.robust import make_supervisor
-from guard.schedule import TimingBound, _double_integrator
+from guard.decide.robust import make_supervisor
+from guard.decide.step import supervise
+from guard.decide.timing import TimingBound, _double_integrator
 
 CERT = load_certificate("quadrotor_2d")
 
@@ -136,7 +137,7 @@ def test_3_axis_deviation_is_the_exact_zoh_across_the_switch(e: float) -> None:
 
 
 def test_3_axis_apply_offset_predicts_the_exact_zoh() -> None:
-    from guard.schedule import ApplyOffset
+    from guard.decide.timing import ApplyOffset
 
     off = ApplyOffset.for_double_integrator(CERT3.A, CERT3.B, CERT3.dt, 0.08)
     assert off.axes == 3 and off.Phi.shape == (6, 6) and off.Gamma.shape == (6, 3)

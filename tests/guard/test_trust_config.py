@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from certificates.errors import ConfigError
-from guard.config import add_trust_flags, check_trust, is_serial, load_config
+from guard.run.config import add_trust_flags, check_trust, load_config
+from guard.vehicle.transport import is_serial
 
 KEY = bytes(range(32))
 

@@ -1,7 +1,7 @@
 """The guard's vehicle link as a trust boundary (issue 8, "MAVLink"), over real UDP on 127.0.0.1.
 
 A fake vehicle and attackers are plain sockets with pymavlink packers; the guard side is the
-real :class:`guard.vehicle_link.VehicleLink`. Every wait is on an observable event (a counter, a
+real :class:`guard.vehicle.link.VehicleLink`. Every wait is on an observable event (a counter, a
 received message); the absence of a datagram is checked only after a later datagram on the same
 path has arrived.
 """
@@ -18,8 +18,10 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from certificates.errors import LinkError
-from guard.signing import enable_signing
-from guard.vehicle_link import StateSample, VehicleLink, custom_mode
+from guard.ports import StateSample
+from guard.vehicle.link import VehicleLink
+from guard.vehicle.px4 import custom_mode
+from guard.vehicle.signing import enable_signing
 
 ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED | mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 

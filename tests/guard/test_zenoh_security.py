@@ -20,9 +20,9 @@ import pytest
 import zenoh
 
 from certificates.errors import ConfigError, LinkError
-from guard.keys import KeyDir, init_keys
-from guard.zenoh_link import AiLink, matched, open_session, zenoh_config
-from guard.zenoh_security import CHANNELS, access_control, merge_config
+from guard.ai.zenoh_link import AiLink, matched, open_session, zenoh_config
+from guard.trust.keys import KeyDir, init_keys
+from guard.trust.zenoh_tls import CHANNELS, access_control, merge_config
 
 NS = "safesec/t1"
 TLS = "transport/link/tls"

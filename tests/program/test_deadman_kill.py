@@ -18,7 +18,8 @@ import pytest
 from support.stack import Stack, guard_log, sigkill_guard_at, truth_log, wait_steps
 
 from certificates.errors import LinkError
-from guard.vehicle_link import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, VehicleLink
+from guard.vehicle.link import VehicleLink
+from guard.vehicle.px4 import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32
 
 #: Two hostile AIs that push outward (the adversarial agent steers at full U toward the nearer fence
 #: on each axis): plain, and with malformed proposals and a flood.

@@ -16,8 +16,8 @@ from support.foxglove_ws import SUBPROTOCOLS, FoxgloveClient, drain
 from support.jsonschema_lite import violations
 from support.stack import ENV, PY, Stack, free_port
 
-from guard.foxglove_scene import PATH_TOPIC, SCENE_TOPIC, SCENE_TOPICS, TF_TOPIC, WITNESS_PATH_TOPIC
-from guard.mcaplog import read_log
+from guard.log.mcaplog import read_log
+from guard.view.scene import PATH_TOPIC, SCENE_TOPIC, SCENE_TOPICS, TF_TOPIC, WITNESS_PATH_TOPIC
 
 
 def _connect(port: int, proc: Any, timeout: float = 60.0) -> FoxgloveClient:

@@ -10,7 +10,7 @@ import pytest
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.zenoh_link import parse_setpoint
+from guard.ai.zenoh_link import parse_setpoint
 from sim.agents import MALFORMED
 from sim.agents.cli import GARBAGE, encode_proposal
 

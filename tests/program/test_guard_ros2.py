@@ -20,9 +20,9 @@ import pytest
 from support.stack import CERT, ENV, PY, Stack, free_port, guard_log, truth_log
 
 from certificates import load_certificate
-from guard.keys import KeyDir, init_keys
-from guard.ros2_link import MSG_DIR
-from guard.zenoh_security import ros2_node_config
+from guard.ai.ros2_link import MSG_DIR
+from guard.trust.keys import KeyDir, init_keys
+from guard.trust.zenoh_tls import ros2_node_config
 
 SUPPORT = Path(__file__).resolve().parents[1] / "support"
 ROS2_PY = os.environ.get("SAFESEC_ROS2_PYTHON", sys.executable)  # the test extra installs zenoh-ros2-sdk

@@ -24,8 +24,8 @@ import pytest
 from support.stack import CERT, ENV, PY, Stack, guard_log, truth_log, wait_steps
 
 from guard import Supervisor
-from guard.deadman_setup import deadman_from_info
-from guard.mcaplog import MCAP_MAGIC
+from guard.log.mcaplog import MCAP_MAGIC
+from guard.vehicle.deadman_setup import deadman_from_info
 
 
 def assert_truth_safe(truth: list[dict[str, Any]]) -> None:
@@ -94,7 +94,7 @@ def test_lockstep_end_to_end_tracker(stack: Stack) -> None:
 
 
 def test_sigterm_holds_finishes_the_log_and_answers_status(stack: Stack) -> None:
-    from guard.zenoh_link import open_session
+    from guard.ai.zenoh_link import open_session
 
     stack.sim("--initial-set", "secret", "--seed", "1")
     stack.agent("random", "--seed", "1")
@@ -429,7 +429,7 @@ def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
     x~(k+1) = A x~(k) + B u(k). The tails (p99) come from scheduling stalls of this shared
     2-core machine (a send woken 10-70 ms late), so only the median and the share of on-time
     sends are asserted; the log replays exactly."""
-    from guard.logtools import read_flight, replay_log
+    from guard.log.tools import read_flight, replay_log
 
     seconds = 15.0
     stack.sim("--initial-set", "secret", "--seed", "11", lockstep=False)
@@ -448,7 +448,7 @@ def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
     R = np.abs(X[1:] - (X[:-1] @ CERT.A.T + U[:-1] @ CERT.B.T))[ok]
     assert R.shape[0] >= 0.8 * len(steps)
     # an application error e moves the next state by (u(k-1) - u(k)) e in velocity and by that
-    # times ~dt in position (guard.schedule.TimingBound): allow the timing bound eps on top
+    # times ~dt in position (guard.decide.timing.TimingBound): allow the timing bound eps on top
     eps = config["options"]["timing_bound_ms"] / 1e3
     du = np.vstack([np.zeros((1, 2)), np.abs(np.diff(U, axis=0))])[:-1][ok]  # |u(k-1) - u(k)| for R[k]
     assert np.median(R[:, [1, 3]] - du * eps) < 1e-3, np.median(R, axis=0)

@@ -21,8 +21,8 @@ from support.stack import ENV, PY, Stack, guard_log, truth_log
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.axes import TYPE_MASK_ACCEL_XYZ
-from guard.zenoh_link import open_session
+from guard.ai.zenoh_link import open_session
+from guard.decide.axes import TYPE_MASK_ACCEL_XYZ
 
 CERT3 = load_certificate("quadrotor_3d")
 REF_ALT = 10.0

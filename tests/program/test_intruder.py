@@ -23,8 +23,8 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
 from certificates import load_certificate
-from guard.logtools import audit_log, read_flight
-from guard.opacity import ReachableOutputs, RevelationAudit, nonsecret_start_box
+from guard.decide.opacity import ReachableOutputs, RevelationAudit, nonsecret_start_box
+from guard.log.tools import audit_log, read_flight
 from sim.program.intruder import IntruderView, parse_listen
 
 CERT = load_certificate("quadrotor_2d")

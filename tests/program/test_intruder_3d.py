@@ -25,10 +25,11 @@ from support.simproc import Gcs, SimProcess, free_port, set_mode_cmd
 from certificates import load_certificate
 from certificates.errors import ConfigError
 from certificates.format import with_changes
-from guard.foxglove_scene import SCENE_TOPICS, TF_TOPIC, foxglove_jsonschema
-from guard.logtools import audit_log, read_flight
-from guard.mcaplog import read_log
-from guard.opacity import DEFAULT_REFERENCE_ALTITUDE_M, RevelationAudit, nonsecret_start_box
+from guard.decide.opacity import DEFAULT_REFERENCE_ALTITUDE_M, RevelationAudit, nonsecret_start_box
+from guard.log.mcaplog import read_log
+from guard.log.tools import audit_log, read_flight
+from guard.view.scene import SCENE_TOPICS, TF_TOPIC
+from guard.view.schema import foxglove_jsonschema
 from sim.program.cli import main
 from sim.program.intruder import IntruderView
 

@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from guard.logtools import audit_log, read_flight
+from guard.log.tools import audit_log, read_flight
 
 README = Path(__file__).parents[2] / "README.md"
 
@@ -24,7 +24,7 @@ def test_readme_wiring_example_flies(tmp_path: Path) -> None:
     assert code is not None
     zport = _port(socket.SOCK_STREAM)
     keys = tmp_path / "keys"
-    from guard.keys import init_keys
+    from guard.trust.keys import init_keys
 
     init_keys(keys)
     script = code.group(1).replace("tls/127.0.0.1:7447", f"tls/127.0.0.1:{zport}")

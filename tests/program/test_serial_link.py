@@ -72,7 +72,7 @@ def cable() -> Iterator[PtyCable]:
 
 
 def _keys(tmp: Path, key: bytes) -> Path:
-    from guard.keys import init_keys
+    from guard.trust.keys import init_keys
 
     d = tmp / f"keys-{key[:2].hex()}"
     init_keys(d)  # a whole deployment (the guard's zenoh identity too), with this MAVLink key

@@ -15,9 +15,9 @@ import pytest
 import zenoh
 from support.stack import ENV, PY, Stack, free_port, guard_log
 
-from guard.keys import KeyDir, init_keys
-from guard.zenoh_link import AiLink, open_session, zenoh_config
-from guard.zenoh_security import access_control
+from guard.ai.zenoh_link import AiLink, open_session, zenoh_config
+from guard.trust.keys import KeyDir, init_keys
+from guard.trust.zenoh_tls import access_control
 
 
 class _Box:

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from certificates.errors import ConfigError
-from guard.keys import KeyDir, init_keys
-from guard.zenoh_link import AiLink
+from guard.ai.zenoh_link import AiLink
+from guard.trust.keys import KeyDir, init_keys
 from sim.agents import cli as agent_cli
 
 

@@ -15,8 +15,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mav
 
-from guard.mcaplog import read_messages
-from guard.signing import enable_signing
+from guard.log.mcaplog import read_messages
+from guard.vehicle.signing import enable_signing
 
 ROOT = Path(__file__).resolve().parents[2]
 KEY = bytes(range(7, 39))

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "guard"))
 from test_logtools_3d import _truth_log, fly_guarded
 
 from certificates import load_certificate
-from guard.opacity import RevelationAudit
+from guard.decide.opacity import RevelationAudit
 from sim.program.cli import main
 from sim.program.intruder import IntruderView
 

@@ -19,10 +19,10 @@ from pathlib import Path
 from typing import Any
 
 from certificates import load_certificate
-from guard.foxglove_live import LiveRecorder, LiveServer
-from guard.foxglove_scene import SceneBuilder
-from guard.mcaplog import read_messages
-from guard.recorder import McapRecorder, NullRecorder
+from guard.log.mcaplog import read_messages
+from guard.log.recorder import McapRecorder, NullRecorder
+from guard.view.live import LiveRecorder, LiveServer
+from guard.view.scene import SceneBuilder
 from support.foxglove_ws import FoxgloveClient
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "guarded_tracker.mcap"
@@ -64,7 +64,7 @@ def main() -> None:
                 us.append((time.perf_counter() - t0) * 1e6)
             rec.close()
             _stats(label, us)
-    sys.setswitchinterval(0.0005)  # as guard.cli.run_guard
+    sys.setswitchinterval(0.0005)  # as guard.run.cli.run_guard
     _stats("loop wake-up lateness, no publisher", _loop(NullRecorder(), steps)[1])
     server = LiveServer("127.0.0.1", 0)
     live = LiveRecorder(NullRecorder(), server, cert)

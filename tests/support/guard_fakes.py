@@ -1,4 +1,4 @@
-"""In-memory fakes of the guard process's links (:mod:`guard.links`), for planar and 3-axis flights.
+"""In-memory fakes of the guard process's links (:mod:`guard.ports`), for planar and 3-axis flights.
 
 The fake vehicle is the certified model itself in lockstep (float32 telemetry, as MAVLink carries
 it; in 3 axes z = z_ref + p_d as LOCAL_POSITION_NED reports it), the fake AI answers every state at
@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 
 from certificates import Certificate
-from guard.axes import Axes
-from guard.core import Proposal
-from guard.vehicle_link import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER, StateSample, VehicleStatus, decode_px4_mode
+from guard.decide.axes import Axes
+from guard.decide.step import Proposal
+from guard.ports import StateSample, VehicleStatus
+from guard.vehicle.px4 import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER, decode_px4_mode
 
 __all__ = ["FakeAi", "FakeClock", "FakeVehicle", "ListRecorder"]
 

@@ -24,7 +24,7 @@ import time
 
 import zenoh
 
-from guard.ros2_link import (
+from guard.ai.ros2_link import (
     ADMIN_SPACE,
     LOCAL_POSITION,
     TOPIC_LOCAL_POSITION,

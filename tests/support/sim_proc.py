@@ -1,4 +1,4 @@
-"""Helper for tests/sim (no tests here): ``python -m guard.cli sim`` on free loopback ports."""
+"""Helper for tests/sim (no tests here): ``python -m guard.run.cli sim`` on free loopback ports."""
 
 from __future__ import annotations
 

@@ -1,0 +1,157 @@
+"""Tightened level sets for a vehicle that does not follow the model exactly (issue 4).
+
+Model mismatch enters as x(k+1) = A x(k) + B u(k) + w(k) with w in a box W = [-w_bound, w_bound]
+(per state component: position and velocity error accumulated over one control period: telemetry
+jitter and age, float32 rounding, setpoint timing, wind). The true state is what must stay safe.
+
+Let ||v||_P = sqrt(v' Q^-1 v) and rho_S = ||Q^-1/2 (A + B K) Q^1/2|| < 1 (the certificate's
+contraction margin, reported by ``cert verify``). With w_S = max_{w in W} ||w||_P (attained at a
+vertex of W):
+
+* fallback from anywhere in S = {||x||_P^2 <= c1}:  ||x+||_P <= rho_S sqrt(c1) + w_S <= sqrt(c1)
+  as long as w_S <= (1 - rho_S) sqrt(c1): S stays invariant under the fallback despite w;
+* accepting u_ai only if the *nominal* next state is in S' = {||x||_P^2 <= c1'} with
+  sqrt(c1') = sqrt(c1) - w_S keeps the true next state in S.
+
+The same holds for S_O with ||.||_{Po} in the well-conditioned coordinates (the disturbance moves x
+but not the model state x_hat, so it enters the pair as [w; 0]) and rho_SO. The tightened levels
+c1' < c1 and c2' < c2 are passed to :class:`guard.Supervisor` as ``c1_check`` / ``c2_check``.
+A measured residual x(k+1) - (A x(k) + B u(k)) outside W is a disturbance beyond the bound: the
+guard reports it and stops claiming the guarantee (:meth:`RobustLevels.exceeds`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates.errors import ConfigError
+from certificates.format import Box, Certificate
+from certificates.verify import augmented_closed_loop, augmented_transform, certified_w_bound, contraction, verify
+from guard.decide.deadman import DeadmanCheck
+from guard.decide.supervisor import Supervisor, WitnessPolicy
+
+__all__ = ["RobustLevels", "SupervisorSetup", "make_supervisor", "robust_levels"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RobustLevels:
+    w_bound: Array  # per-component bound on the one-step model residual
+    c1_check: float
+    c2_check: float
+    w_S: float  # max ||w||_P over the box
+    w_SO: float
+    rho_S: float
+    rho_SO: float
+    basis: str  # why the fallback keeps S and S_O invariant under this disturbance
+
+    def exceeds(self, residual: Array) -> bool:
+        """True if a measured one-step residual is outside the stated bound."""
+        return bool(np.any(np.abs(np.asarray(residual, dtype=np.float64)) > self.w_bound))
+
+    def describe(self) -> str:
+        return (
+            f"disturbance bound |w| <= {self.w_bound.tolist()} per step ({self.basis}): "
+            f"w_S = {self.w_S:.3g}, w_SO = {self.w_SO:.3g}; AI checked at c1' = {self.c1_check:.6g}, "
+            f"c2' = {self.c2_check:.6g}"
+        )
+
+
+def robust_levels(cert: Certificate, w_bound: Array | list[float] | float) -> RobustLevels:
+    """Size c1' and c2' from a per-step disturbance bound.
+
+    The fallback must keep S and S_O invariant despite w: either the certificate carries a verified
+    ``robust.w_bound`` that covers the requested bound (robust invariance by the S-procedure,
+    checked by ``cert verify``), or the contraction margins absorb it by the triangle inequality
+    (rho sqrt(c) + w <= sqrt(c)). ConfigError if neither holds.
+    """
+    n = cert.n
+    w = np.broadcast_to(np.asarray(w_bound, dtype=np.float64), (n,)).copy()
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ConfigError("disturbance bound must be finite and >= 0")
+    verts = Box(-w, w).vertices()
+    L = np.asarray(np.linalg.cholesky(cert.Q), dtype=np.float64)
+    rho_S = contraction(L, cert.A + cert.B @ cert.K)
+    w_S = float(np.max(np.linalg.norm(np.linalg.solve(L, verts.T), axis=0)))
+    T = augmented_transform(n)
+    W = T @ cert.Qo @ T.T
+    Lw = np.asarray(np.linalg.cholesky((W + W.T) / 2.0), dtype=np.float64)
+    rho_SO = contraction(Lw, T @ augmented_closed_loop(cert) @ np.linalg.inv(T))
+    pair = np.hstack([verts, np.zeros_like(verts)])
+    w_SO = float(np.max(np.linalg.norm(np.linalg.solve(Lw, T @ pair.T), axis=0)))
+    s1, s2 = math.sqrt(cert.c1), math.sqrt(cert.c2)
+    certified = certified_w_bound(cert)
+    if certified is not None and bool(np.all(w <= certified)) and verify(cert).ok:
+        basis = f"certified robust invariance for |w| <= {certified.tolist()}"
+    elif rho_S * s1 + w_S <= s1 and rho_SO * s2 + w_SO <= s2:
+        basis = "contraction margin"
+    else:
+        cw = certified.tolist() if certified is not None else "none"
+        raise ConfigError(
+            f"disturbance bound {w.tolist()} is not covered by the certificate (certified robust bound {cw}; "
+            f"contraction absorbs w_S <= {(1 - rho_S) * s1:.3g}, w_SO <= {(1 - rho_SO) * s2:.3g}, "
+            f"this bound needs {w_S:.3g} and {w_SO:.3g})"
+        )
+    if w_S >= s1 or w_SO >= s2:
+        raise ConfigError(f"disturbance bound {w.tolist()} leaves no room to accept any AI input")
+    return RobustLevels(w, (s1 - w_S) ** 2, (s2 - w_SO) ** 2, w_S, w_SO, rho_S, rho_SO, basis)
+
+
+@dataclass(frozen=True)
+class SupervisorSetup:
+    """A Supervisor with its acceptance levels, the levels' derivation and a description for logs."""
+
+    sup: Supervisor
+    levels: RobustLevels | None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def make_supervisor(
+    cert: Certificate,
+    witness_policy: WitnessPolicy = "paper",
+    disturbance_bound: Literal["auto"] | Sequence[float] | None = None,
+    deadman: DeadmanCheck | None = None,
+) -> SupervisorSetup:
+    """The one way to build a Supervisor with robust acceptance levels (guard, campaign, replay).
+
+    ``disturbance_bound``: ``"auto"`` takes the bound the certificate is verified robust for (none
+    if it states none); None or an empty sequence: no tightening (c1' = c1, c2' = c2); otherwise
+    the per-step bound (one number, or one per state component) sized by :func:`robust_levels`.
+    ConfigError if the certificate does not cover the bound. ``deadman``: the dead-man gate of
+    issue 11 (:class:`guard.decide.deadman.DeadmanCheck`), passed to the Supervisor (None: no gate).
+    """
+    bound: Sequence[float] | None
+    if isinstance(disturbance_bound, str):
+        if disturbance_bound != "auto":
+            raise ConfigError(f"disturbance bound must be 'auto', numbers or none, got {disturbance_bound!r}")
+        cw = certified_w_bound(cert)
+        bound = None if cw is None else cw.tolist()
+    else:
+        bound = disturbance_bound
+    info: dict[str, Any] = {"witness_policy": witness_policy, "disturbance_bound": None}
+    levels = None
+    if bound is not None and len(bound) > 0:
+        try:
+            levels = robust_levels(cert, list(bound))
+        except ValueError as err:
+            raise ConfigError(f"disturbance-bound {list(bound)}: {err}") from err
+        info["disturbance_bound"] = levels.w_bound.tolist()
+        info["robust"] = levels.describe()
+    c1c = None if levels is None else float(levels.c1_check)
+    c2c = None if levels is None else float(levels.c2_check)
+    sup = Supervisor(cert, witness_policy, c1_check=c1c, c2_check=c2c, deadman=deadman)
+    info.update(c1=cert.c1, c2=cert.c2, c1_check=sup.c1_check, c2_check=sup.c2_check)
+    if deadman is not None:
+        info["deadman"] = {"loss_timeout": deadman.loss_timeout, "fly_window": list(deadman.fly_window),
+                           "eps": deadman.eps, "hold": {k: getattr(deadman.hold, v) for k, v in
+                                                        (("MPC_ACC_HOR", "brake_accel"), ("SIM_HOLD_KP", "kp"),
+                                                         ("SIM_HOLD_KD", "kd"),
+                                                         ("MPC_TILTMAX_AIR", "tilt_max_deg"))}}
+    return SupervisorSetup(sup, levels, info)

@@ -1,0 +1,358 @@
+"""The guard's pure core: its modes, and one engaged step around the Supervisor.
+
+No IO and no clock (STYLE.md, 1-2): the process passes the step's time ``t`` (vehicle clock, s),
+the measured state (or None when telemetry is stale) and the AI's :class:`Proposal`, and gets back
+a :class:`StepOutcome`: the input to send, what it was decided on, and any events. The same code
+therefore runs in real time, in lockstep and in unit tests with made-up numbers. The process
+builds the ``/guard/step`` record from the outcome after the send (:func:`guard.log.records.step_record`).
+
+One engaged step (Algorithm 1, lines 6-21, with the faults the guard handles), fail closed throughout:
+
+1. telemetry fresh -> x is the measurement (or, with a fixed application offset, the state
+   predicted for the application instant, :class:`guard.decide.timing.ApplyOffset`); stale -> x is the
+   model's prediction f(x, u) of the previous step, flown on the fallback, for at most
+   ``stale_steps`` steps; one more and the core asks for Hold and stops claiming the guarantee;
+2. measured x outside S (B(x) > 0) or (x, x_hat) outside S_O, a raw measurement outside the safe
+   set, or a one-step residual beyond the stated disturbance bound: fallback, an error event, and
+   the guarantee is marked void for the rest of the flight (the log says so; the core never pretends);
+3. otherwise the Supervisor decides on the AI's input (None when the AI was late, silent, gone or
+   malformed: that is an ordinary ``no_proposal`` fallback).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field, replace
+from enum import Enum
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from guard.decide.robust import RobustLevels
+from guard.decide.supervisor import EPS_B, Decision, Supervisor
+from guard.decide.timing import ApplyOffset, TimingBound
+
+__all__ = ["LEVELS", "TRANSITIONS", "Event", "GuardCore", "GuardMode", "Proposal", "StepOutcome", "supervise"]
+
+Array = NDArray[np.float64]
+
+
+#: Event levels, lowest to highest: the one vocabulary of the guard and the simulator.
+LEVELS = ("info", "warn", "error")
+
+
+@dataclass(frozen=True)
+class Event:
+    """One ``/guard/event``: ``{t, level, text}`` (level one of :data:`LEVELS`)."""
+
+    t: float
+    level: str
+    text: str
+
+    def __post_init__(self) -> None:
+        if self.level not in LEVELS:
+            raise ValueError(f"event level {self.level!r} is not one of {LEVELS}")
+
+    def to_json(self) -> dict[str, Any]:
+        return {"t": self.t, "level": self.level, "text": self.text}
+
+
+class GuardMode(Enum):
+    STARTING = "starting"  # links opening, certificate checked
+    STREAMING = "streaming"  # fallback setpoints streamed, waiting for arm + OFFBOARD
+    ENGAGED = "engaged"  # Algorithm 1 running, the guarantee claimed
+    HOLDING = "holding"  # Hold commanded, the guarantee no longer claimed
+    STOPPED = "stopped"
+
+
+#: Allowed mode changes (modes as data, STYLE.md 9). Anything else is a bug and raises.
+TRANSITIONS: dict[GuardMode, frozenset[GuardMode]] = {
+    GuardMode.STARTING: frozenset({GuardMode.STREAMING, GuardMode.STOPPED}),
+    GuardMode.STREAMING: frozenset({GuardMode.ENGAGED, GuardMode.HOLDING, GuardMode.STOPPED}),
+    GuardMode.ENGAGED: frozenset({GuardMode.HOLDING, GuardMode.STOPPED}),
+    GuardMode.HOLDING: frozenset({GuardMode.STOPPED}),
+    GuardMode.STOPPED: frozenset(),
+}
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """The AI's input for one step as the guard loop sees it: m floats, or None and why."""
+
+    accel: tuple[float, ...] | None
+    reason: str  # "ok", "silent", "ai_gone", "malformed:<why>", ...
+    arrival: float | None = None  # time.perf_counter() when the applied sample arrived
+    source: str | None = None  # who sent it: "<cert CN>@<zenoh id>" (AiLink.source_of), None if unknown
+
+    @classmethod
+    def of_slot(
+        cls,
+        accel: tuple[float, ...] | None,
+        arrival: float | None,
+        source: str | None,
+        bad: str | None,
+        gone: bool,
+    ) -> Proposal:
+        """What an AI link's step slot amounts to when the step closes (every AI link uses this):
+        the newest valid setpoint unless the AI is gone; else why there is none."""
+        if accel is not None and not gone:
+            return cls(accel, "ok", arrival, source)
+        if gone:
+            return cls(None, "ai_gone")
+        if bad is not None:
+            return cls(None, f"malformed:{bad}")
+        return cls(None, "silent")
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What one engaged step decided, and on what (the step record is built from it after the send)."""
+
+    k: int
+    t: float
+    x: Array  # the state the step was decided on (measured, predicted at the application instant, or stale)
+    x_measured: Array | None  # the raw measurement (None when stale)
+    xhat: Array  # x_hat(k), the witness the step was decided with
+    u_ai: Array | None  # the proposal given to the Supervisor (None when withheld or absent)
+    decision: Decision
+    reason: str
+    source: str  # "measured" | "predicted"
+    ai: str  # what the AI link delivered: ok, silent, ai_gone, malformed:...
+    ai_source: str | None  # who sent the proposal (Proposal.source), None if none or unknown
+    guarantee: bool
+    apply_offset_ms: float
+    events: tuple[Event, ...]
+    hold: bool  # command Hold now: the guarantee is no longer claimed
+
+    @property
+    def u(self) -> Array:
+        """The input to send."""
+        return self.decision.u
+
+
+def supervise(sup: Supervisor, x: Array, u_ai: Any, timing: TimingBound | None, u_prev: Array | None) -> Decision:
+    """Supervisor.step, with the safety monitor (Alg. 1, line 8) over every application error
+    |e| <= eps (:class:`guard.decide.timing.TimingBound`, u_prev = u(k-1)): a proposal whose nominal
+    next state passes but whose worst case leaves S' (the certified robust level c1') is
+    rejected_safety. The guard and ``safesec replay`` both decide through this function.
+    """
+    tb = timing
+    if tb is None or tb.eps <= 0.0 or u_prev is None or u_ai is None:
+        return sup.step(x, u_ai)
+    try:
+        u = np.asarray(u_ai, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError, OverflowError):
+        return sup.step(x, u_ai)  # the Supervisor names what is wrong with it
+    box = sup.cert.input_box
+    if u.shape != u_prev.shape or not np.all(np.isfinite(u)) or np.any(u < box.lower) or np.any(u > box.upper):
+        return sup.step(x, u_ai)  # invalid: the Supervisor's verdict
+    y = sup.predict(x, u)
+    c1c = sup.c1_check
+    if sup.barrier(y) + sup.cert.c1 - c1c > -EPS_B:
+        return sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
+    worst = tb.worst_quadratic(y, u_prev - u)
+    if worst - c1c <= -EPS_B:
+        return sup.step(x, u_ai)
+    d = sup.step(x, None)  # the fallback, the witness advanced as on any rejection
+    why = f"B(f(x,u_ai) + w(e)) > 0 for an application error |e| <= {tb.eps * 1e3:g} ms (timing bound)"
+    return replace(d, verdict="rejected_safety", reason=why, barrier=worst - sup.cert.c1, u_ai=u)
+
+
+def _floats(a: Any) -> list[float] | None:
+    return None if a is None else [float(v) for v in np.asarray(a, dtype=np.float64).reshape(-1)]
+
+
+@dataclass
+class GuardCore:
+    """Sequencing of engaged steps around a Supervisor. Stateful, but pure: no IO, no clock."""
+
+    sup: Supervisor
+    stale_steps: int = 5
+    #: Consecutive measured states outside S before Hold: streaming fallbacks from outside the
+    #: certified set cannot promise anything, and someone else may be flying the vehicle.
+    outside_steps: int = 3
+    #: The stated disturbance bound: a measured one-step residual x - f(x_prev, u_prev) beyond it
+    #: voids the guarantee (None: not checked).
+    levels: RobustLevels | None = None
+    #: Real time: the fixed application offset (None: decide on the measurement itself).
+    offset: ApplyOffset | None = None
+    #: The safe set's rows H (safe iff H x <= 1): the raw measurement is checked against it too.
+    safe_H: Array | None = None
+    #: Real time: the application-timing bound eps folded into the safety monitor (None: off).
+    timing: TimingBound | None = None
+    mode: GuardMode = GuardMode.STARTING
+    k: int = 0
+    guarantee: bool = True
+    verdicts: Counter[str] = field(default_factory=Counter)
+    faults: Counter[str] = field(default_factory=Counter)
+    _stale: int = 0
+    _x_prev: Array | None = None
+    _u_prev: Array | None = None
+    _outside: bool = False
+    _outside_run: int = 0
+
+    # ------------------------------------------------------------------ modes
+
+    def to_mode(self, new: GuardMode, t: float, why: str = "") -> Event:
+        if new not in TRANSITIONS[self.mode]:
+            raise ValueError(f"guard mode {self.mode.value} -> {new.value} is not allowed")
+        old, self.mode = self.mode, new
+        text = f"guard mode {old.value} -> {new.value}" + (f": {why}" if why else "")
+        return Event(t, "error" if new is GuardMode.HOLDING else "info", text)
+
+    def engage(self, t: float, x0: Array, u_flying: Array | None = None) -> list[Event]:
+        """Algorithm 1, lines 1-4, at the engagement state. ValueError if x0 is not in X0.
+
+        ``u_flying``: the input the vehicle flies when x0 is measured (with an offset, x~(0) is
+        predicted with it); None for a vehicle held still (disarmed): x~(0) = x0.
+        """
+        self._x_prev, self._stale = None, 0
+        self._u_prev = None if u_flying is None else np.asarray(u_flying, dtype=np.float64).reshape(-1)
+        x_dec = self.decision_state(np.asarray(x0, dtype=np.float64))
+        xhat0 = self.sup.reset(x_dec)
+        self.k = 0
+        ev = self.to_mode(GuardMode.ENGAGED, t, "vehicle armed in OFFBOARD")
+        return [ev, Event(t, "info", f"engaged at x0 = {_floats(x_dec)}, x_hat(0) = {_floats(xhat0)}")]
+
+    def decision_state(self, x_measured: Array, tau: float | None = None) -> Array:
+        """The state the step is decided on: x~(k) = Phi x(t_k) + Gamma u(k-1) with an offset
+        (u(k-1): the last input decided, or the one given at engagement), else x(t_k) itself."""
+        x = np.asarray(x_measured, dtype=np.float64).reshape(-1)
+        if self.offset is None or self._u_prev is None:
+            return x
+        return self.offset.predict(x, self._u_prev, tau)
+
+    # ------------------------------------------------------------------ one engaged step
+
+    def step(self, t: float, x_measured: Array | None, proposal: Proposal, tau: float | None = None) -> StepOutcome:
+        """One engaged step at vehicle time t; ``tau``: the measurement's age at the application
+        instant (None: the offset's delta), see :meth:`decision_state`."""
+        if self.mode is not GuardMode.ENGAGED:
+            raise ValueError(f"step() in guard mode {self.mode.value}")
+        events: list[Event] = []
+        k = self.k
+        hold = False
+        x_raw: Array | None = None
+        if x_measured is not None:
+            x_raw = np.asarray(x_measured, dtype=np.float64).reshape(-1)
+            x = self.decision_state(x_raw, tau)
+            if self._stale:
+                events.append(Event(t, "info", f"telemetry back after {self._stale} stale steps"))
+            self._stale = 0
+            source = "measured"
+        else:
+            if self._x_prev is None or self._u_prev is None:
+                raise ValueError("no telemetry for the first engaged step")
+            self._stale += 1
+            self.faults["telemetry_stale"] += 1
+            x = self.sup.predict(self._x_prev, self._u_prev)
+            source = "predicted"
+            if self._stale == 1:
+                events.append(Event(t, "warn", "telemetry stale: flying the fallback on the model's prediction"))
+            if self._stale > self.stale_steps:
+                hold = True
+        xhat_k = self.sup.xhat
+        u_ai: Any = proposal.accel
+        if source == "measured":
+            reason_override = self._check_measured(t, x, x_raw, xhat_k, events)
+            if reason_override:
+                u_ai = None  # the guarantee is void: the AI gets no say (fail closed)
+        else:
+            u_ai = None
+            reason_override = "telemetry stale: fallback on the model's prediction"
+        if source == "measured" and self._outside_run >= self.outside_steps and not hold:
+            hold = True
+            why = f"measured state outside S for {self._outside_run} consecutive steps"
+            events.append(self.to_mode(GuardMode.HOLDING, t, why))
+            events.append(Event(t, "error", f"{why}: commanding Hold; the guarantee is no longer claimed"))
+        if proposal.reason != "ok" and source == "measured":
+            self.faults[proposal.reason.split(":", 1)[0]] += 1
+        d = self._timing_checked(x, u_ai)
+        self.verdicts[d.verdict] += 1
+        reason = reason_override or (d.reason if proposal.reason == "ok" else f"ai {proposal.reason}")
+        if hold and self.mode is GuardMode.ENGAGED:  # stale telemetry (outside S switched mode above)
+            self.guarantee = False
+            reason = f"telemetry stale for {self._stale} steps: Hold"
+            events.append(self.to_mode(GuardMode.HOLDING, t, f"telemetry stale for {self._stale} steps"))
+            events.append(Event(t, "error", "commanding Hold; the guarantee is no longer claimed"))
+        elif hold:
+            reason = f"outside S for {self._outside_run} steps: Hold"
+        u_given = None if u_ai is None else np.asarray(u_ai, dtype=np.float64)
+        self._x_prev = x
+        self._u_prev = np.asarray(d.u, dtype=np.float64)
+        self.k = k + 1
+        return StepOutcome(
+            k=k,
+            t=float(t),
+            x=x,
+            x_measured=x_raw,
+            xhat=xhat_k,
+            u_ai=u_given,
+            decision=d,
+            reason=reason,
+            source=source,
+            ai=proposal.reason,
+            ai_source=proposal.source,
+            guarantee=self.guarantee,
+            apply_offset_ms=0.0 if self.offset is None else self.offset.delta * 1e3,
+            events=tuple(events),
+            hold=hold,
+        )
+
+    def _timing_checked(self, x: Array, u_ai: Any) -> Decision:
+        return supervise(self.sup, x, u_ai, self.timing, self._u_prev)
+
+    def void_timing(self, t: float, fault: str, text: str) -> list[Event]:
+        """A measured timing error beyond the bound: the guarantee is void from here on (as a
+        residual beyond the disturbance bound voids it)."""
+        self.faults[fault] += 1
+        events = [Event(t, "error", text)]
+        if self.guarantee:
+            events.append(Event(t, "error", "guarantee void from here on (application timing beyond the bound)"))
+        self.guarantee = False
+        return events
+
+    def _check_measured(self, t: float, x: Array, x_raw: Array | None, xhat: Array, events: list[Event]) -> str:
+        """Is the measured state where the certificate says it can be? '' if so, else why not
+        (and the guarantee is void from here on)."""
+        b = self.sup.barrier(x)
+        bo = self.sup.barrier_o(x, xhat)
+        raw_unsafe = self.safe_H is not None and x_raw is not None and bool(np.any(self.safe_H @ x_raw > 1.0))
+        beyond = False
+        if self.levels is not None and self._x_prev is not None and self._u_prev is not None:
+            beyond = self.levels.exceeds(x - self.sup.predict(self._x_prev, self._u_prev))
+        self._outside_run = self._outside_run + 1 if (b > 0.0 or raw_unsafe) else 0
+        if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond):
+            if self._outside:
+                self._outside = False
+                events.append(Event(t, "info", "measured state back inside S and S_O (guarantee stays void)"))
+            return ""
+        if b > 0.0:
+            what, fault = "state outside S", "outside_S"
+        elif bo > 0.0:
+            what, fault = "(x, x_hat) outside S_O", "outside_SO"
+        elif raw_unsafe:
+            what, fault = "raw measurement outside the safe set", "measured_unsafe"
+        else:
+            what, fault = "disturbance beyond the stated bound", "beyond_bound"
+        self.faults[fault] += 1
+        why = f"{what} (B = {b:.3g}, B_O = {bo:.3g}): guarantee void"
+        if not self._outside:
+            events.append(Event(t, "error", f"measured {why}; falling back"))
+        if self.guarantee:
+            events.append(Event(t, "error", "guarantee void from here on (disturbance or model mismatch)"))
+        self.guarantee = False
+        self._outside = True
+        return why
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "mode": self.mode.value,
+            "step": self.k,
+            "verdicts": dict(self.verdicts),
+            "faults": dict(self.faults),
+            "guarantee": self.guarantee and self.mode is GuardMode.ENGAGED,
+        }
+
+

@@ -1,0 +1,635 @@
+"""The guard process: one flight between an AI (zenoh) and a vehicle (MAVLink), over injected links.
+
+This module only wires the parts; the links are given (:mod:`guard.ports` protocols: the real ones
+are opened by :mod:`guard.run.cli`, tests pass in-memory fakes). One engaged step, in the order it
+happens, all in :meth:`GuardProcess._engaged_step`:
+
+    state     StateSchedule.next()            the newest LOCAL_POSITION_NED for step k (guard/schedule.py)
+    publish   ai.publish_state(k, t, x~)      <ns>/state: the state the step is decided on
+    proposal  ai.wait_setpoint(k, deadline)   <ns>/ai/setpoint of step k, or why not
+    decide    core.step(t, x, proposal)       the checks of the measured state, then Supervisor.step
+                                              (guard/core.py -> guard/supervisor.py -> guard/op.py)
+    send      ProcessSender (guard/sender.py) SET_POSITION_TARGET_LOCAL_NED at its scheduled instant, packed
+                                              and signed here, written by a SCHED_FIFO worker process
+                                              (guard/send_worker.py; a thread for TCP) in real time with
+                                              an offset; else inline;
+                                              type_mask 3387 (x/y accel, z held), or 3135 (x/y/z accel)
+                                              with a 3-axis certificate (guard/axes.py)
+    applied   vehicle.wait_applied(...)       POSITION_TARGET_LOCAL_NED: when the vehicle applied it; an
+                                              error beyond --timing-bound-ms voids the guarantee
+    record    step_record(outcome, timeline)  /guard/step (MCAP), its public part to <ns>/guard/decision;
+                                              timeline stamped/received/published/proposal/decided/
+                                              sent/applied
+
+Engagement as PX4 requires. Disarmed, a PX4 vehicle (and the sim) holds still, so x0 is the state
+at arming: the guard streams fallback setpoints, asks for OFFBOARD (retrying a refusal), then runs
+step 0 on the held x0 and arms, so that the first period the vehicle flies is already supervised.
+Without ``--arm`` the operator arms and switches to OFFBOARD; the guard streams fallback
+setpoints meanwhile and engages on the first heartbeat that shows both.
+
+Clocks: see :mod:`guard.decide.timing`. Recorded times ``t`` are the vehicle's clock
+(time_boot_ms / 1000). With an application offset the state is published with t = t_k + delta.
+
+Exit: :meth:`GuardProcess.stop` (SIGINT/SIGTERM) or the end of ``--max-steps``/``--seconds`` ->
+command Hold (never RTL: it flies back to the start and gives the secret away), exit 0.
+"""
+
+from __future__ import annotations
+
+import gc
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+from certificates.errors import LinkError
+from certificates.format import Certificate
+from guard.decide.robust import SupervisorSetup
+from guard.decide.step import Event, GuardCore, GuardMode, Proposal, StepOutcome
+from guard.decide.timing import ApplyOffset, TimingBound, ai_deadline
+from guard.log.records import Timeline, public_decision, step_record
+from guard.ports import AiPort, RecorderPort, StateSample, VehiclePort
+from guard.run.config import GuardConfig
+from guard.vehicle.schedule import StateSchedule
+from guard.vehicle.sender import (
+    FIFO_PRIORITY,
+    PROCESS_PRIORITY,
+    ProcessSender,
+    Sender,
+    SendJob,
+    open_sender,
+    raise_process_priority,
+)
+
+__all__ = ["APPLY_WAIT_S", "MAV_RESULT_ACCEPTED", "MSG_LOCAL_POSITION_NED", "PRESTREAM_S", "GuardProcess"]
+
+MAV_RESULT_ACCEPTED = 0
+MSG_LOCAL_POSITION_NED = 32
+#: Seconds of fallback setpoints streamed before OFFBOARD is requested (PX4 wants a live stream).
+PRESTREAM_S = 1.0
+#: Real time: after a send, wait this long (s) for the vehicle's POSITION_TARGET_LOCAL_NED that
+#: reports when it applied the setpoint (the step record carries the application error).
+APPLY_WAIT_S = 0.015
+#: Arming takes effect at the start of the vehicle's control tick that handles the command (the
+#: sim: its 10 ms physics tick; the ack goes out in that tick): on average half a tick before the
+#: ack's send instant, which is what the clock offset maps the ack's arrival to.
+ARM_LEAD_S = -0.005
+#: Before arming: wait this long (s) for the vehicle's report that it holds u(0).
+PRELOAD_WAIT_S = 1.0
+#: After arming: wait this long (s) for the state the arming instant is measured from.
+ARM_MEASURE_WAIT_S = 1.0
+#: Below this |u(0)| (m/s^2) the arming instant is not measured from the velocity (and matters little).
+ARM_MEASURE_MIN_U = 0.1
+#: The application instant is reported in whole ms: a measured error is beyond the timing bound
+#: only if it exceeds eps by more than this rounding (ms).
+APPLY_RESOLUTION_MS = 0.5
+
+
+class GuardProcess:
+    """One guard flight over the given links; :meth:`run` returns the exit code (0: clean stop).
+
+    ``s0`` is the vehicle's state at start-up (already checked to lie in X0 by the caller);
+    ``clock`` is the local monotonic clock of the link's receive times, ``perf`` the counter of the
+    AI link's arrival stamps, ``sleep`` how the process waits for a scheduled send.
+    """
+
+    def __init__(
+        self,
+        cfg: GuardConfig,
+        cert: Certificate,
+        setup: SupervisorSetup,
+        vehicle: VehiclePort,
+        ai: AiPort,
+        recorder: RecorderPort,
+        s0: StateSample,
+        *,
+        offset: ApplyOffset | None = None,
+        timing: TimingBound | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        perf: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.cfg, self.cert = cfg, cert
+        self.sup = setup.sup
+        self.vehicle, self.ai, self.recorder = vehicle, ai, recorder
+        self.core = GuardCore(
+            setup.sup,
+            cfg.stale_steps,
+            cfg.outside_steps,
+            levels=setup.levels,
+            offset=offset,
+            safe_H=cert.H,
+            timing=timing,
+        )
+        self._offset, self._timing = offset, timing
+        self._sender: Sender | ProcessSender | None = None
+        self._applied_ms = -1  # the newest application report used
+        self._s1: float | None = None  # step 1's application instant (vehicle s), measured at arming
+        self._perf_minus_clock = perf() - clock()
+        self._clock, self._perf, self._sleep = clock, perf, sleep
+        self._s0 = s0
+        self._hold_z = cfg.hold_z if cfg.hold_z is not None else s0.z
+        self._last_t = s0.time_boot_ms / 1000.0
+        self._stop_reason: str | None = None
+        self._last_ai_reason = "ok"
+        self._ai_fault_seen: set[str] = set()
+        self._vehicle_lost = False
+        self._engaged_at = 0.0
+        self._u_sent: tuple[float, ...] | None = None  # the input the vehicle flies (last sent)
+        self._deadman_warned = False
+        self.schedule = StateSchedule(
+            vehicle, s0, cert.dt, lockstep=cfg.lockstep, telemetry_timeout=cfg.telemetry_timeout, clock=clock
+        )
+
+    def stop(self, reason: str) -> None:
+        """End the flight at the next step (a signal handler may call this)."""
+        self._stop_reason = reason
+
+    # ------------------------------------------------------------------ the flight
+
+    def run(self) -> int:
+        cfg, core = self.cfg, self.core
+        self._request_telemetry_rate()
+        clock_name = "lockstep" if cfg.lockstep else "real time"
+        self._event(
+            "info",
+            f"guard started: certificate {self.cert.name} ({self.cert.sha256[:12]}), "
+            f"vehicle {self.vehicle.target}, {clock_name}",
+        )
+        if cfg.insecure:
+            self._event("warn", "--insecure: MAVLink unsigned, zenoh open: anyone on the network may interfere")
+        self._emit(core.to_mode(GuardMode.STREAMING, self._last_t, "streaming fallback setpoints"))
+        limit = cfg.max_steps
+        if cfg.seconds is not None:
+            by_time = max(1, round(cfg.seconds / self.cert.dt))
+            limit = by_time if limit is None else min(limit, by_time)
+        if self._offset is not None:
+            gc.collect()
+            gc.freeze()  # start-up objects out of the collector's way: shorter GIL-holding collections
+            why = raise_process_priority() if cfg.realtime_priority else "not requested"
+            if why is None:
+                self._event("info", f"guard threads: SCHED_FIFO {PROCESS_PRIORITY}")
+            else:
+                self._event("warn", f"guard threads without real-time priority: {why}")
+            self._open_sender()
+        if self._timing is not None:
+            self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance")
+        self._start = self._clock()
+        self._streamed = 0
+        self._next_engage_try = max(1, round(PRESTREAM_S / self.cert.dt))
+        exit_code = 0
+        held = 0  # periods streamed in HOLDING: they count toward --max-steps / --seconds too
+        while self._stop_reason is None:
+            sample = self.schedule.next(self._send_at_if_engaged)
+            tick = self._clock()
+            if sample is not None:
+                self._last_t = sample.time_boot_ms / 1000.0
+            self._poll_side_events()
+            if core.mode is GuardMode.STREAMING:
+                if not self._streaming_step(sample, tick):
+                    exit_code = 2
+                    break
+            elif core.mode is GuardMode.ENGAGED:
+                self._check_vehicle_mode()
+                if core.mode is GuardMode.ENGAGED:
+                    self._engaged_step(sample, tick, self.schedule.tbm)
+            if core.mode is GuardMode.HOLDING:  # keep the stream alive, claim nothing
+                self._send_fallback(self.schedule.last)
+                held += 1
+            self._publish_status()
+            if limit is not None and core.k + held >= limit:
+                self._stop_reason = f"end of flight ({core.k} steps" + (f", {held} holding)" if held else ")")
+        self._finish(self._stop_reason or "stopped")
+        return exit_code
+
+    # ------------------------------------------------------------------ before engagement
+
+    def _streaming_step(self, sample: StateSample | None, tick: float) -> bool:
+        """Stream the fallback and engage when it is time. False: give up (exit 2)."""
+        cfg, core = self.cfg, self.core
+        engaged = False
+        if cfg.arm:
+            if self._clock() - self._start > cfg.engage_timeout:
+                self._event("error", f"could not engage within {cfg.engage_timeout:g} s")
+                return False
+            self._streamed += 1
+            waiting = cfg.wait_ai > 0 and not self.ai.ready and self._clock() - self._start < cfg.wait_ai
+            if waiting and cfg.lockstep:
+                # every streamed setpoint advances the lockstep clock: while the AI is not up
+                # yet, stream at the wall-clock period instead of as fast as the sim answers
+                self._sleep(self.cert.dt)
+            if sample is not None and self._streamed >= self._next_engage_try and not waiting:
+                engaged = self._engage_with_arm(sample, tick)
+                if core.mode is GuardMode.STOPPED:
+                    return False
+                self._next_engage_try = self._streamed + max(1, round(0.5 / self.cert.dt))
+        else:
+            st = self.vehicle.status()
+            if sample is not None and st is not None and st.armed and st.offboard:
+                if not self._engage(sample, tick):
+                    return False
+                engaged = True
+        if not engaged:  # stream the fallback; answers the state in lockstep
+            self._send_fallback(self.schedule.last)
+        return True
+
+    def _engage_with_arm(self, sample: StateSample, tick: float) -> bool:
+        """OFFBOARD (retried later if refused), then step 0 on the held x0, then arm.
+
+        Called before anything answers ``sample``: in lockstep the sim waits (its clock stands
+        still) while the commands are exchanged, then step 0's setpoint starts the first period.
+        """
+        vehicle, core = self.vehicle, self.core
+        st = vehicle.status()
+        if st is None or not st.offboard:
+            try:
+                res = vehicle.set_offboard(retries=3, timeout=0.3, between=self._keepalive())
+            except LinkError as err:
+                self._event("warn", f"{err}; streaming and retrying")
+                return False
+            if res != MAV_RESULT_ACCEPTED:
+                self._event("warn", f"OFFBOARD refused (MAV_RESULT {res}); streaming and retrying")
+                return False
+            self._event("info", "OFFBOARD accepted")
+        if not self._engage(sample, tick, send=False):
+            return False
+        t = sample.time_boot_ms / 1000.0
+        out, tl = self._decide(sample, tick, t, sample.time_boot_ms, None)
+        u = tuple(float(v) for v in out.u)
+        if self._offset is not None:  # real time: the vehicle holds u(0) when it arms
+            self._preload(sample, u)
+        try:
+            res = vehicle.arm(retries=5, timeout=0.3, between=self._keepalive(u))
+        except LinkError as err:
+            res = -1
+            self._event("error", str(err))
+        if res != MAV_RESULT_ACCEPTED:
+            self._event("error", f"arming refused (MAV_RESULT {res}): not flying")
+            self._emit(core.to_mode(GuardMode.STOPPED, self._last_t, "arming refused"))
+            return False
+        self._engaged_at = self._clock()
+        self._event("info", "armed: the guard is in control")
+        anchor = self._arm_anchor_ms(sample, u)
+        self._send_and_record(out, replace(tl, after_arming=True), None)
+        if anchor is not None:  # the steps restart at the state after arming
+            self.schedule.restart_at(anchor)
+        return True
+
+    def _preload(self, sample: StateSample, u: tuple[float, ...]) -> None:
+        """Real time, before arming: send u(0) and wait for the vehicle's report that it holds it
+        (POSITION_TARGET_LOCAL_NED), so that it flies u(0) from the arming instant on, not the
+        streamed fallback (a vehicle may date arming from the start of the control tick that
+        handles it). Lockstep does not need it: the sim's clock stands still until step 0."""
+        off = self.vehicle.clock_offset()
+        after = -1 if off is None else round((self._clock() - off) * 1000.0) - 50
+        self._send(sample.time_boot_ms, u)
+        want = tuple(np.float32(v) for v in u)
+        end = self._clock() + PRELOAD_WAIT_S
+        while self._clock() < end:
+            rep = self.vehicle.wait_applied(after, max(0.0, end - self._clock()))
+            if rep is None:
+                break
+            after = rep.time_boot_ms
+            if tuple(np.float32(v) for v in rep.u) == want:
+                return
+        self._event("warn", "the vehicle did not report holding u(0) before arming")
+
+    def _arm_anchor_ms(self, s0: StateSample, u0: tuple[float, ...]) -> int | None:
+        """With an offset, the step schedule after arming: the vehicle held still at x0 = x~(0)
+        and started flying u(0) (sent before the arm command) when it armed. Step k >= 1 uses the
+        state stamped nearest to (arming instant) + k dt - delta, so that its application instant is
+        the arming instant + k dt (returned: that stamp - dt).
+
+        The arming instant is measured, not assumed: held still at v0 and flying u(0) since t_arm,
+        a state stamped t shows v = v0 + u(0) (t - t_arm), so t_arm = t - (v - v0) / u(0) on the
+        axis with the larger |u(0)|. Without a usable measurement (|u(0)| tiny, no state) it is
+        estimated as (ack arrival) + :data:`ARM_LEAD_S`."""
+        if self._offset is None:
+            return None
+        off = self.vehicle.clock_offset()
+        if off is None:
+            return None
+        armed_at = self._clock() - off + ARM_LEAD_S
+        half_sample_ms = 500.0 / self.cfg.telemetry_rate if self.cfg.telemetry_rate > 0 else 0.0
+        i = max(range(len(u0)), key=lambda j: (abs(u0[j]), -j))  # the largest |u0|, first on a tie
+        if abs(u0[i]) >= ARM_MEASURE_MIN_U:
+            after = round((armed_at + 0.02) * 1000.0)
+            s = self.vehicle.wait_state_at(after, ARM_MEASURE_WAIT_S)
+            if s is not None:
+                t = s.time_boot_ms / 1000.0
+                t_arm = t - (float(s.x[1 + 2 * i]) - float(s0.x[1 + 2 * i])) / u0[i]
+                if t - 0.1 <= t_arm <= t:
+                    self._event("info", f"armed at vehicle time {t_arm:.4f} s (measured from the velocity)")
+                    self._s1 = t_arm + self.cert.dt
+                    return round((t_arm - self._offset.delta) * 1000.0)
+        self._event("warn", "arming instant not measured: estimated from the ack")
+        return round((armed_at - self._offset.delta) * 1000.0 - half_sample_ms)
+
+    def _engage(self, s: StateSample, tick: float, send: bool = True) -> bool:
+        """Reset the Supervisor on the engagement state (Alg. 1, lines 1-4); False (and STOPPED)
+        if x0 is refused. ``send``: run and send step 0 now (the operator armed already)."""
+        core = self.core
+        t = s.time_boot_ms / 1000.0
+        u_flying = None if self._offset is None or self._u_sent is None else np.asarray(self._u_sent)
+        if not send:
+            u_flying = None  # --arm: the vehicle is disarmed, held at x0
+        try:
+            for ev in core.engage(t, s.x, u_flying):
+                self._emit(ev)
+        except ValueError as err:
+            self._event("error", f"engagement refused: {err}", t)
+            self._emit(core.to_mode(GuardMode.STOPPED, t, "initial state outside X0"))
+            return False
+        self._engaged_at = self._clock()
+        if send:
+            self._engaged_step(s, tick, s.time_boot_ms)
+        return True
+
+    def _open_sender(self, thread_only: bool = False) -> None:
+        """The sender of the scheduled setpoints: the send worker process where the vehicle link
+        allows it (its own interpreter: no GIL to wait for at the instant), else the sender thread."""
+        channel = None if thread_only else self.vehicle.timed_channel()
+        self._sender, why = open_sender(
+            self._send, self._clock, channel, self._pack, realtime=self.cfg.realtime_priority
+        )
+        if why is not None:
+            self._event("warn", f"{why}: sending from a thread of the guard")
+        name = self._sender.name
+        if self._sender.rt is None:
+            self._event("info", f"{name}: SCHED_FIFO {FIFO_PRIORITY}")
+        else:
+            self._event("warn", f"{name} without real-time priority: {self._sender.rt}")
+
+    def _keepalive(self, u: tuple[float, ...] | None = None) -> Callable[[], None] | None:
+        """Re-send a setpoint between command retries (real time only: in lockstep the sim's clock
+        stands still until the next setpoint, and an extra one would advance it)."""
+        if self.cfg.lockstep:
+            return None
+
+        def again() -> None:
+            s = self.vehicle.newest_state()
+            if s is None:
+                return
+            if u is None:
+                self._send_fallback(s)
+            else:
+                self._send(s.time_boot_ms, u)
+
+        return again
+
+    # ------------------------------------------------------------------ one engaged step
+
+    def _engaged_step(self, sample: StateSample | None, tick: float, tbm: int) -> None:
+        """One step of Algorithm 1 on the vehicle: decide, send on time, record."""
+        send_at = self._send_at(tbm / 1000.0)
+        out, tl = self._decide(sample, tick, tbm / 1000.0, tbm, send_at)
+        self._send_and_record(out, tl, send_at)
+        if out.hold:
+            self._command_hold(out.reason)
+
+    def _decide(
+        self, sample: StateSample | None, tick: float, t: float, tbm: int, send_at: float | None
+    ) -> tuple[StepOutcome, Timeline]:
+        """Publish the state, wait for the AI's proposal, and let the core decide."""
+        core, ai = self.core, self.ai
+        published: float | None = None
+        if sample is not None:
+            k = core.k
+            ai.open_step(k)
+            x_dec = core.decision_state(sample.x, self._tau(t))  # x~(k) with an offset, else x(t_k)
+            t_dec = t if self._offset is None else self._apply_instant(t)
+            published = self._perf()
+            ai.publish_state(k, t_dec, x_dec)
+            deadline = ai_deadline(tick, self.cert.dt, self.cfg.deadline_fraction, self.cfg.lockstep, send_at)
+            proposal = ai.wait_setpoint(k, deadline, self._clock)
+            self._note_ai(proposal, t)
+        else:
+            proposal = Proposal(None, "telemetry_stale")
+        out = core.step(t, None if sample is None else sample.x, proposal, self._tau(t))
+        for ev in out.events:
+            self._emit(ev)
+        received = None if sample is None else sample.received + self._perf_minus_clock
+        off = None if self.cfg.lockstep else self.vehicle.clock_offset()
+        stamped = None if off is None else tbm / 1000.0 + off + self._perf_minus_clock
+        return out, Timeline(tbm, stamped, received, published=published, arrival=proposal.arrival)
+
+    def _send_and_record(self, out: StepOutcome, tl: Timeline, send_at: float | None) -> None:
+        """Send the step's input (at ``send_at``, local clock, if given), then record it once."""
+        ready = self._perf()
+        u = tuple(float(v) for v in out.u)
+        if send_at is not None and self._sender is not None:  # the worker (or thread) sends it on time
+            self._sender.submit(SendJob(send_at, tl.time_boot_ms, u))
+            job = self._sender.wait(max(0.0, send_at - self._clock()) + 1.0)
+            if job is None or job.sent is None or job.error:
+                name = self._sender.name
+                self._event("error", f"{name}: setpoint not sent ({job.error if job else 'timeout'})")
+                self._send(tl.time_boot_ms, u)
+                sent_local = self._clock()
+                if self._sender.dead:  # e.g. the worker process was killed: go on from a thread
+                    self._sender.close()
+                    self._open_sender(thread_only=True)
+            else:
+                sent_local = job.sent
+                self._u_sent = u
+            sent = sent_local + self._perf_minus_clock
+            lag: float | None = sent_local - send_at
+        else:
+            if send_at is not None:  # the vehicle applies it at its scheduled instant
+                left = send_at - self._clock()
+                if left > 0.0:
+                    self._sleep(left)
+            self._send(tl.time_boot_ms, u)
+            sent = self._perf()
+            lag = None if send_at is None else self._clock() - send_at
+        tl = replace(tl, ready=ready, sent=sent, send_lag=lag)
+        if send_at is not None and self._offset is not None and not tl.after_arming:
+            tl = self._application(out, tl, u)
+            if out.guarantee and not self.core.guarantee:
+                out = replace(out, guarantee=False)
+        rec = step_record(out, tl)
+        self.recorder.write("/guard/step", rec)
+        self.ai.publish_decision(public_decision(rec))
+
+    def _application(self, out: StepOutcome, tl: Timeline, u: tuple[float, ...]) -> Timeline:
+        """Measure, don't assume: when did the vehicle apply this setpoint? The application error
+        (reported instant - intended instant t_k + delta, vehicle clock) goes into the record; one
+        beyond the timing bound voids the guarantee (an error event)."""
+        assert self._offset is not None
+        intended_ms = self._apply_instant(tl.time_boot_ms / 1000.0) * 1e3
+        # the report of this setpoint: the first one after the previous report and after the
+        # middle of the previous period (older ones answer earlier setpoints)
+        after = max(self._applied_ms, round(intended_ms - 500.0 * self.cert.dt))
+        rep = self.vehicle.wait_applied(after, APPLY_WAIT_S)
+        if rep is None:
+            self.core.faults["application_unreported"] += 1
+            return tl
+        self._applied_ms = rep.time_boot_ms
+        if tuple(np.float32(v) for v in rep.u) != tuple(np.float32(v) for v in u):
+            self.core.faults["application_unmatched"] += 1
+            return tl
+        err_ms = rep.time_boot_ms - intended_ms
+        off = self.vehicle.clock_offset()
+        applied = None if off is None else rep.time_boot_ms / 1e3 + off + self._perf_minus_clock
+        eps = self._timing.eps if self._timing is not None else None
+        if eps is not None and abs(err_ms) > eps * 1e3 + APPLY_RESOLUTION_MS:
+            text = (
+                f"step {out.k}: the vehicle applied the input {err_ms:+.1f} ms off its instant "
+                f"(timing bound {eps * 1e3:g} ms)"
+            )
+            for ev in self.core.void_timing(out.t, "beyond_timing_bound", text):
+                self._emit(ev)
+        return replace(tl, applied=applied, apply_error_ms=err_ms)
+
+    def _send_at_if_engaged(self, t: float) -> float | None:
+        return self._send_at(t) if self.core.mode is GuardMode.ENGAGED else None
+
+    def _send_at(self, t: float) -> float | None:
+        """Local time to send the setpoint of the step at vehicle time ``t`` (None: at once)."""
+        if self._offset is None:
+            return None
+        off = self.vehicle.clock_offset()
+        return None if off is None else self._apply_instant(t) - self._offset.lead + off
+
+    def _apply_instant(self, t: float) -> float:
+        """The application instant s_k (vehicle clock, s) of the step whose state is stamped t:
+        on the grid s_1 + j dt anchored at the measured arming instant if there is one (the step
+        whose s_k is nearest t + delta), else t + delta."""
+        assert self._offset is not None
+        if self._s1 is None:
+            return t + self._offset.delta
+        dt = self.cert.dt
+        return self._s1 + dt * round((t + self._offset.delta - self._s1) / dt)
+
+    def _tau(self, t: float) -> float | None:
+        """s_k - t: how far ahead of its measurement the step is decided (None: no offset/grid)."""
+        if self._offset is None or self._s1 is None:
+            return None
+        tau = self._apply_instant(t) - t
+        return tau if 0.0 <= tau < self.cert.dt else None
+
+    def _send(self, tbm: int, u: tuple[float, ...]) -> None:
+        """The setpoint of u: 2 axes (x/y accel, z held at the hold z), 3 axes (x/y/z accel)."""
+        self.vehicle.send_setpoint(tbm, u[0], u[1], self._hold_z, a_d=u[2] if len(u) == 3 else None)
+        self._u_sent = u
+
+    def _pack(self, tbm: int, u: tuple[float, ...]) -> tuple[bytes, tuple[str, int] | None]:
+        """The packet :meth:`_send` would send, for the send worker process to send at its instant."""
+        return self.vehicle.pack_setpoint(tbm, u[0], u[1], self._hold_z, a_d=u[2] if len(u) == 3 else None)
+
+    def _send_fallback(self, s: StateSample) -> None:
+        """The certified fallback on a state, outside engaged steps (streaming, holding)."""
+        u = self.sup.fallback(s.x)
+        self._send(s.time_boot_ms, tuple(float(v) for v in u))
+
+    # ------------------------------------------------------------------ watching the links
+
+    def _note_ai(self, proposal: Proposal, t: float) -> None:
+        if proposal.reason == self._last_ai_reason:
+            return
+        if proposal.reason == "ok":
+            self._event("info", f"AI link ok again at step {self.core.k}", t)
+        elif self._last_ai_reason == "ok":
+            self._event("warn", f"AI link: {proposal.reason} at step {self.core.k}: fallback", t)
+        self._last_ai_reason = proposal.reason
+
+    def _check_vehicle_mode(self) -> None:
+        """A heartbeat newer than the engagement that shows the vehicle out of armed OFFBOARD
+        means the guard no longer flies it (failsafe, operator): stop claiming anything."""
+        st = self.vehicle.status()
+        if st is None or st.received <= self._engaged_at:
+            return
+        if not (st.armed and st.offboard):
+            arm = "armed" if st.armed else "disarmed"
+            why = f"vehicle left armed OFFBOARD (now {st.mode}, {arm})"
+            self._emit(self.core.to_mode(GuardMode.HOLDING, self._last_t, why))
+            self._event("error", "the guard no longer controls the vehicle; guarantee not claimed")
+
+    def _poll_side_events(self) -> None:
+        if self.sup.deadman_fallback_unsafe and not self._deadman_warned:  # issue 11: once, then counted
+            self._deadman_warned = True
+            self._event("warn", f"dead-man: the certified fallback is not dead-man safe at step {self.core.k}; "
+                                "counting (stop summary)")
+        for level, text in self.ai.pop_events():
+            self._event(level, text)
+        for level, text in self.vehicle.pop_events():
+            self._event(level, text)
+        for reason in self.ai.fault_counts():
+            if reason not in self._ai_fault_seen:
+                self._ai_fault_seen.add(reason)
+                self._event("warn", f"AI link: dropped a setpoint ({reason}); counting")
+        st = self.vehicle.status()
+        lost = st is None or self._clock() - st.received > self.cfg.heartbeat_timeout
+        if lost != self._vehicle_lost:
+            self._vehicle_lost = lost
+            self._event("error" if lost else "info", "vehicle heartbeat lost" if lost else "vehicle heartbeat back")
+
+    def _publish_status(self) -> None:
+        st = self.vehicle.status()
+        status = self.core.status()
+        status.update(
+            certificate_sha256=self.cert.sha256,
+            certificate=self.cert.name,
+            vehicle_id=self.cfg.vehicle_id,
+            ai_faults=self.ai.fault_counts(),
+            vehicle_mode=st.mode if st else None,
+            vehicle_armed=st.armed if st else None,
+        )
+        self.ai.set_status(status)
+
+    def _request_telemetry_rate(self) -> None:
+        cfg = self.cfg
+        if cfg.lockstep or cfg.telemetry_rate <= 0:
+            return  # in lockstep a state comes with every period anyway
+        try:
+            res = self.vehicle.set_message_interval(MSG_LOCAL_POSITION_NED, cfg.telemetry_rate, retries=3, timeout=0.3)
+        except LinkError as err:
+            res = -1
+            self._event("warn", f"LOCAL_POSITION_NED rate request: {err}")
+        if res == MAV_RESULT_ACCEPTED:
+            self._event("info", f"LOCAL_POSITION_NED requested at {cfg.telemetry_rate:g} Hz")
+        else:
+            self._event("warn", f"LOCAL_POSITION_NED rate request refused (MAV_RESULT {res})")
+
+    # ------------------------------------------------------------------ events and stopping
+
+    def _event(self, level: str, text: str, t: float | None = None) -> None:
+        self._emit(Event(self._last_t if t is None else t, level, text))
+
+    def _emit(self, ev: Event) -> None:
+        self.recorder.write("/guard/event", ev.to_json())
+        if ev.level in ("warn", "error"):
+            print(f"safesec guard: {ev.level}: {ev.text}", file=sys.stderr, flush=True)
+
+    def _command_hold(self, why: str) -> None:
+        try:
+            res = self.vehicle.set_hold(retries=3, timeout=0.3, between=self._keepalive())
+            level = "info" if res == MAV_RESULT_ACCEPTED else "error"
+            self._event(level, f"Hold (AUTO.LOITER) commanded ({why}): MAV_RESULT {res}")
+        except LinkError as err:
+            self._event("error", f"Hold (AUTO.LOITER) not acknowledged ({why}): {err}")
+
+    def _finish(self, why: str) -> None:
+        core = self.core
+        st = self.vehicle.status()
+        if core.mode is GuardMode.ENGAGED or (
+            core.mode is GuardMode.STREAMING and st is not None and st.offboard and self.cfg.arm
+        ):
+            self._command_hold(why)
+        verdicts = ", ".join(f"{k} {v}" for k, v in sorted(core.verdicts.items())) or "none"
+        faults = self.ai.fault_counts()
+        self._event(
+            "info",
+            f"stopping ({why}): {core.k} steps; verdicts: {verdicts}; "
+            f"AI link drops: {faults or 'none'}; MAVLink rejected: {self.vehicle.rejected_counts() or 'none'}; "
+            f"faults: {dict(core.faults) or 'none'}; "
+            + (f"dead-man: {self.sup.deadman_rejected} rejected, fallback not dead-man safe "
+               f"{self.sup.deadman_fallback_unsafe}; " if self.sup.deadman is not None else "")
+            + f"guarantee {'held' if core.guarantee else 'VOID'}",
+        )
+        if core.mode is not GuardMode.STOPPED:
+            self._emit(core.to_mode(GuardMode.STOPPED, self._last_t, why))
+        if self._sender is not None:
+            self._sender.close()
+            self._sender = None

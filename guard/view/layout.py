@@ -1,0 +1,114 @@
+"""The Foxglove layout shipped as ``guard/view/data/foxglove_layout.json``: a 3D panel on the scene
+channels (:mod:`guard.view.scene`), plots of the barriers B and B_O of each step (paper,
+(III.1) and (III.7); accept only where both are <= 0), the positions of the state (p_n, p_e and,
+for a three-axis certificate, p_d about the reference altitude: the altitude band), the verdict and
+the events. One layout for 2-D and 3-D certificates (the p_d series is empty for a planar one).
+
+Built with the foxglove-sdk's own layout model (``foxglove.layouts``), so the file is the SDK's
+layout format; :func:`layout_json` is the file's content (tests/guard/test_foxglove.py checks the
+shipped file against it). Regenerate with ``python -m guard.view.layout > guard/view/data/foxglove_layout.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from typing import Any
+
+from guard.decide.supervisor import VERDICTS
+from guard.view.scene import LOG_TOPIC, PATH_TOPIC, SCENE_TOPIC, WITNESS_PATH_TOPIC
+
+__all__ = ["LAYOUT_FILE", "layout_json", "shipped_layout"]
+
+LAYOUT_FILE = "foxglove_layout.json"
+_VERDICT_COLORS = {
+    "accepted": "#2ca02c",
+    "rejected_safety": "#d62728",
+    "rejected_security": "#9467bd",
+    "rejected_invalid": "#ff7f0e",
+    "no_proposal": "#7f7f7f",
+}
+
+
+def layout_json() -> str:
+    """The layout (JSON text, sorted keys, one trailing newline)."""
+    import foxglove.layouts as fl
+
+    three_d = fl.ThreeDeePanel(
+        title="scene (world = ENU: x east, y north, z up)",
+        config=fl.ThreeDeeConfig(
+            follow_tf="world",
+            topics={
+                SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True),
+                PATH_TOPIC: fl.BaseRendererPosesTopicSettings(visible=True, type="line", line_width=0.2),
+                WITNESS_PATH_TOPIC: fl.BaseRendererPosesTopicSettings(visible=True, type="line", line_width=0.1),
+            },
+        ),
+    )
+    barriers = fl.PlotPanel(
+        title="barriers B (safety) and B_O (opacity): accepted only where both <= 0",
+        config=fl.PlotConfig(
+            paths=[
+                fl.PlotSeries(value="/guard/step.barrier", label="B"),
+                fl.PlotSeries(value="/guard/step.barrier_o", label="B_O"),
+            ],
+            show_legend=True,
+        ),
+    )
+    positions = fl.PlotPanel(
+        title="positions x[0] p_n, x[2] p_e, x[4] p_d (three-axis certificates: about the reference altitude)",
+        config=fl.PlotConfig(
+            paths=[
+                fl.PlotSeries(value="/guard/step.x[0]", label="p_n"),
+                fl.PlotSeries(value="/guard/step.x[2]", label="p_e"),
+                fl.PlotSeries(value="/guard/step.x[4]", label="p_d"),
+            ],
+            show_legend=True,
+        ),
+    )
+    verdict = fl.StateTransitionsPanel(
+        title="verdict",
+        config=fl.StateTransitionsConfig(
+            paths=[fl.StateTransitionsSeries(value="/guard/step.verdict", label="verdict")]
+        ),
+    )
+    indicator = fl.IndicatorPanel(
+        title="last verdict",
+        config=fl.IndicatorConfig(
+            path="/guard/step.verdict",
+            style="background",
+            rules=[
+                fl.IndicatorRule(raw_value=v, operator="=", color=_VERDICT_COLORS.get(v, "#7f7f7f"), label=v)
+                for v in VERDICTS
+            ],
+            fallback_label="no step yet",
+        ),
+    )
+    log = fl.LogPanel(title="events", config=fl.LogConfig(topic_to_render=LOG_TOPIC))
+    right = fl.SplitContainer(
+        direction="column",
+        items=[
+            fl.SplitItem(proportion=2, content=barriers),
+            fl.SplitItem(proportion=2, content=positions),
+            fl.SplitItem(proportion=1, content=indicator),
+            fl.SplitItem(proportion=1, content=verdict),
+            fl.SplitItem(proportion=2, content=log),
+        ],
+    )
+    layout = fl.Layout(
+        content=fl.SplitContainer(
+            direction="row",
+            items=[fl.SplitItem(proportion=3, content=three_d), fl.SplitItem(proportion=2, content=right)],
+        )
+    )
+    obj: Any = json.loads(layout.to_json())
+    return json.dumps(obj, indent=1, sort_keys=True) + "\n"
+
+
+def shipped_layout() -> str:
+    """The layout file as shipped in the package (``guard/view/data``)."""
+    return resources.files("guard.view").joinpath("data", LAYOUT_FILE).read_text(encoding="utf-8")
+
+
+if __name__ == "__main__":  # pragma: no cover - regenerates the shipped file
+    print(layout_json(), end="")

@@ -43,8 +43,6 @@ with a 2-axis certificate acceleration z too: the guard holds z and heading itse
 
 from __future__ import annotations
 
-import contextlib
-import json
 import math
 import os
 import re
@@ -59,9 +57,9 @@ import numpy as np
 import zenoh
 
 from certificates.errors import LinkError
-from guard.ai.zenoh_link import AiLinkBase, matched, open_session
+from guard.ai.base import AiLinkBase
+from guard.ai.session import MAX_PAYLOAD, open_session
 from guard.decide.axes import Axes
-from guard.decide.step import Proposal
 from guard.trust.keys import KeyDir
 
 __all__ = [
@@ -84,7 +82,6 @@ __all__ = [
 PX4_RELEASE = "v1.15"
 MSG_DIR = Path(__file__).resolve().parent / "msg"
 ADMIN_SPACE = "@ros2_lv"
-MAX_PAYLOAD = 4096
 CDR_LE = b"\x00\x01\x00\x00"
 GID_SIZE = 16
 _ATTACHMENT = struct.Struct(f"<qqB{GID_SIZE}s")
@@ -247,26 +244,21 @@ class Ros2Link(AiLinkBase):
         own_session: bool = True,
         axes: Axes | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(session, vehicle_id, own_session=own_session)
         self.domain = domain
         self.axes = Axes(2) if axes is None else axes
-        self.ns = f"safesec/{vehicle_id}"
-        self._session = session
-        self._own = own_session
-        self._open = False
         self._foreign: set[str] = set()
         self._seq = 0
         self._gid = os.urandom(GID_SIZE)
         self._hash = {t: type_hash(t) for t in (TRAJECTORY, LOCAL_POSITION, STATUS)}
         self._lp = CdrLayout.of(LOCAL_POSITION)
         self._vs = CdrLayout.of(STATUS)
-        self._tokens: list[zenoh.LivelinessToken] = []
-        ents: list[Any] = []
+        ents = self._entities
         try:
             zid = str(session.info.zid())
             lv = session.liveliness()
-            self._tokens.append(lv.declare_token(f"{ADMIN_SPACE}/{domain}/{zid}/0/0/NN/%/%/{NODE_NAME}"))
-            self._pub_lp = session.declare_publisher(
+            ents.append(lv.declare_token(f"{ADMIN_SPACE}/{domain}/{zid}/0/0/NN/%/%/{NODE_NAME}"))
+            self._state_pub = self._pub_lp = session.declare_publisher(
                 self._key(TOPIC_LOCAL_POSITION, LOCAL_POSITION),
                 encoding=zenoh.Encoding("application/cdr"),
                 express=True,
@@ -274,6 +266,7 @@ class Ros2Link(AiLinkBase):
             self._pub_vs = session.declare_publisher(
                 self._key(TOPIC_STATUS, STATUS), encoding=zenoh.Encoding("application/cdr")
             )
+            ents += [self._pub_lp, self._pub_vs]
             for eid, (kind, topic, typ) in enumerate(
                 (
                     ("MP", TOPIC_LOCAL_POSITION, LOCAL_POSITION),
@@ -282,18 +275,14 @@ class Ros2Link(AiLinkBase):
                 ),
                 start=1,
             ):
-                self._tokens.append(lv.declare_token(self._token(zid, eid, kind, topic, typ)))
-            self._pub_decision = session.declare_publisher(
-                f"{self.ns}/guard/decision", encoding=zenoh.Encoding.APPLICATION_JSON
-            )
+                ents.append(lv.declare_token(self._token_key(zid, eid, kind, topic, typ)))
             ents.append(session.declare_subscriber(f"{domain}/{TOPIC_SETPOINT.lstrip('/')}/**", self._on_setpoint))
             for topic in IGNORED_TOPICS:
                 ents.append(session.declare_subscriber(f"{domain}/{topic.lstrip('/')}/**", self._ignored(topic)))
             ents.append(lv.declare_subscriber(f"{ADMIN_SPACE}/{domain}/**", self._on_alive, history=True))
-            ents.append(session.declare_queryable(f"{self.ns}/guard/status", self._on_query))
         except zenoh.ZError as err:
+            self.close()
             raise LinkError(f"zenoh: cannot declare the ROS 2 entities of domain {domain}: {err}") from err
-        self._entities = ents
 
     @classmethod
     def open(
@@ -322,7 +311,7 @@ class Ros2Link(AiLinkBase):
     def _key(self, topic: str, typename: str) -> str:
         return topic_key(self.domain, topic, typename, self._hash[typename])
 
-    def _token(self, zid: str, eid: int, kind: str, topic: str, typename: str) -> str:
+    def _token_key(self, zid: str, eid: int, kind: str, topic: str, typename: str) -> str:
         return (
             f"{ADMIN_SPACE}/{self.domain}/{zid}/0/{eid}/{kind}/%/%/{NODE_NAME}/"
             f"{mangle(topic)}/{dds_type(typename)}/{self._hash[typename]}/{QOS}"
@@ -348,19 +337,13 @@ class Ros2Link(AiLinkBase):
                 source = f"ros2:gid={meta[2].hex()}"
         except Exception:  # a zenoh-level oddity: count it, never propagate into zenoh
             st = TrajectoryStatus(None, "unreadable")
-        with self._cond:
+        with self._cond:  # a TrajectorySetpoint carries no step: it is for the step open now
             if st.accel is None:
-                self.counts[st.reason] += 1
-                if self._open:
-                    self._slot_bad = st.reason
-                return
-            if not self._open:
+                self._invalid(st.reason, True)
+            elif self._open_k is None:
                 self.counts["flood" if self._answered else "between_steps"] += 1
-                return
-            if self._slot is not None:
-                self.counts["superseded"] += 1
-            self._slot, self._slot_arrival, self._slot_source = st.accel, now, source
-            self._cond.notify_all()
+            else:
+                self._offer(st.accel, now, source)
 
     def _ignored(self, topic: str) -> Callable[[zenoh.Sample], None]:
         name = f"ignored:{topic.rsplit('/', 1)[1]}"
@@ -395,56 +378,10 @@ class Ros2Link(AiLinkBase):
                                   f"not {self._hash[TRAJECTORY]} (px4_msgs {PX4_RELEASE}): ignored")
                     )  # fmt: skip
                 return
-            if sample.kind == zenoh.SampleKind.PUT:
-                if not self._alive_keys:
-                    self._events.append(("info", f"AI alive (ROS 2 node {parts[8]} publishes {TOPIC_SETPOINT})"))
-                self._alive_keys.add(key)
-                self.alive_seen = True
-            else:
-                self._alive_keys.discard(key)
-                if not self._alive_keys:
-                    self._events.append(("error", "AI liveliness lost: falling back every step"))
-            self._cond.notify_all()
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        with self._status_lock:
-            text = json.dumps(self._status, separators=(",", ":"))
-        with contextlib.suppress(zenoh.ZError):
-            query.reply(query.key_expr, text, encoding=zenoh.Encoding.APPLICATION_JSON)
+            put = sample.kind == zenoh.SampleKind.PUT
+            self._token(key, put, f"AI alive (ROS 2 node {parts[8]} publishes {TOPIC_SETPOINT})")
 
     # ------------------------------------------------------------------ guard side
-
-    @property
-    def has_token(self) -> bool:
-        """A TrajectorySetpoint publisher token of the right type hash is declared right now."""
-        with self._cond:
-            return bool(self._alive_keys)
-
-    @property
-    def ready(self) -> bool:
-        """A node publishes setpoints (token) and someone subscribes to the local position."""
-        return matched(self._pub_lp) and self.has_token
-
-    def open_step(self, k: int) -> None:
-        """Start accepting setpoints for step k (call before publishing the state of step k)."""
-        with self._cond:
-            self._open = True
-            self._answered = False
-            self._slot = self._slot_arrival = self._slot_source = self._slot_bad = None
-
-    def wait_setpoint(self, k: int, deadline: float, clock: Callable[[], float] = time.monotonic) -> Proposal:
-        """The newest valid setpoint that arrived since :meth:`open_step`, waiting until ``deadline``."""
-        with self._cond:
-            while self._slot is None and (self._alive_keys or not self.alive_seen):
-                left = deadline - clock()
-                if left <= 0:
-                    break
-                self._cond.wait(left)
-            accel, arrival, bad, source = self._slot, self._slot_arrival, self._slot_bad, self._slot_source
-            self._answered = accel is not None
-            self._open = False
-            gone = self.alive_seen and not self._alive_keys
-        return Proposal.of_slot(accel, arrival, source, bad, gone)
 
     def _put(self, pub: zenoh.Publisher, payload: bytes) -> None:
         self._seq += 1
@@ -474,11 +411,3 @@ class Ros2Link(AiLinkBase):
             "pre_flight_checks_pass": True,
         }  # fmt: skip
         self._put(self._pub_vs, self._vs.encode(vs))
-
-    def close(self) -> None:
-        for ent in [*reversed(self._entities), self._pub_decision, self._pub_vs, self._pub_lp, *self._tokens]:
-            with contextlib.suppress(zenoh.ZError):
-                ent.undeclare()
-        if self._own:
-            with contextlib.suppress(zenoh.ZError):
-                self._session.close()

@@ -15,134 +15,29 @@ Memory is O(1) whatever the AI sends; zenoh's own back-pressure bounds the rate 
 has to absorb. The AI's input is never applied here: the guard loop only ever receives a pair
 of finite floats, or nothing plus a reason, and who sent it (:meth:`AiLink.source_of`).
 
-Security (issue 8). ``keys=KeyDir`` on :func:`zenoh_config`/:func:`open_session` (and every
+Security. ``keys=KeyDir`` on :func:`guard.ai.session.open_session` (and every
 session the project opens) means mutual TLS with the deployment CA and zenoh access control,
 default deny, by certificate common name: see :mod:`guard.trust.zenoh_tls` for the table.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
-import threading
 import time
-from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import zenoh
 
 from certificates.errors import LinkError
-from guard.decide.step import Proposal
+from guard.ai.base import AiLinkBase
+from guard.ai.session import JSON, MAX_PAYLOAD, open_session
 from guard.trust.keys import KeyDir
-from guard.trust.zenoh_tls import DEFAULT_TLS_LISTEN, merge_config, secure_settings
 
-__all__ = [
-    "CLIENT_CONNECT_TIMEOUT_MS",
-    "DEFAULT_TLS_LISTEN",
-    "MAX_PAYLOAD",
-    "AiLink",
-    "AiLinkBase",
-    "Proposal",
-    "SetpointStatus",
-    "matched",
-    "open_session",
-    "parse_setpoint",
-    "zenoh_config",
-]
-
-#: How long a client session waits at open for its router (or listening peer) to answer.
-CLIENT_CONNECT_TIMEOUT_MS = 30_000
-
-#: Largest accepted payload in bytes (DESIGN.md).
-MAX_PAYLOAD = 4096
-JSON = zenoh.Encoding.APPLICATION_JSON
-
-
-def zenoh_config(
-    listen: Sequence[str] = (),
-    connect: Sequence[str] = (),
-    *,
-    keys: KeyDir | None = None,
-    role: str = "guard",
-    namespace: str = "safesec/uav1",
-    user_config: str | os.PathLike[str] | None = None,
-    mode: str | None = None,
-    ros_domain: int | None = None,
-) -> zenoh.Config:
-    """Explicit endpoints, multicast scouting off (no discovery on the LAN).
-
-    Mode: a session that only connects, to exactly one endpoint, is a ``client`` (its far end,
-    a peer or a router, routes for it); any other is a ``peer`` (a client would keep only one
-    of several connections). zenoh 1.x routers do not relay between peers (peers are expected
-    to reach each other directly, through gossip, which is off with ``keys``), so two
-    connect-only *peers* on one router never hear each other (measured: 0 of 5); as clients
-    they do. A client waits at open up to :data:`CLIENT_CONNECT_TIMEOUT_MS` for its far end
-    (so an AI may start before its guard or router), then fails in one line; once connected
-    it reconnects by itself. ``mode`` overrides (``"router"``: :mod:`sim.program.router`).
-
-    With ``keys`` (see :mod:`guard.trust.zenoh_tls`): every endpoint must be ``tls/``, TLS is
-    mutual with the deployment CA, this session presents the certificate of ``role``, plain
-    protocols are switched off, gossip too, and access control is on (default deny, subjects by
-    certificate common name) with the rules of ``role`` in ``namespace``. ``user_config`` (a
-    zenoh json5 file) is merged on top: every value it sets to something other than zenoh's
-    default wins, so an existing deployment (router, ACL, user/password) works unchanged.
-    ``ros_domain``: the AI is a ROS 2 node on that domain (its rules replace the JSON AI's).
-    """
-    if mode is None:
-        mode = "client" if len(connect) == 1 and not listen else "peer"
-    values: dict[str, Any] = {
-        "mode": mode,
-        "scouting/multicast/enabled": False,
-        "listen/endpoints": list(listen),
-        "connect/endpoints": list(connect),
-    }
-    if mode == "client":
-        values["connect/timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS  # zenoh's client default fails at once
-    if keys is not None:
-        values.update(secure_settings(keys, role, namespace, [*listen, *connect], ros_domain=ros_domain))
-    return merge_config(values, user_config)
-
-
-def open_session(
-    listen: Sequence[str] = (),
-    connect: Sequence[str] = (),
-    *,
-    keys: KeyDir | None = None,
-    role: str = "guard",
-    namespace: str = "safesec/uav1",
-    user_config: str | os.PathLike[str] | None = None,
-    mode: str | None = None,
-    ros_domain: int | None = None,
-) -> zenoh.Session:
-    """Open a zenoh session with :func:`zenoh_config`; a failure is one :class:`LinkError` line."""
-    cfg = zenoh_config(
-        listen, connect, keys=keys, role=role, namespace=namespace, user_config=user_config, mode=mode,
-        ros_domain=ros_domain,
-    )  # fmt: skip
-    try:
-        return zenoh.open(cfg)
-    except zenoh.ZError as err:
-        where = ", ".join([*(f"listen {e}" for e in listen), *(f"connect {e}" for e in connect)])
-        raise LinkError(f"zenoh: cannot open session ({where}): {err}".splitlines()[0]) from err
-
-
-def matched(publisher: zenoh.Publisher) -> bool:
-    """Whether a subscriber matches ``publisher``.
-
-    ``Publisher.matching_status`` is a ``MatchingStatus`` object at run time (always truthy; the
-    stub says bool), so read its ``matching`` attribute.
-    """
-    try:
-        status: object = publisher.matching_status
-    except zenoh.ZError:
-        return False
-    return bool(getattr(status, "matching", status))
-
+__all__ = ["AiLink", "SetpointStatus", "parse_setpoint"]
 
 def _reject_constant(token: str) -> float:
     raise ValueError(token)
@@ -201,63 +96,24 @@ def parse_setpoint(payload: bytes, m: int = 2) -> SetpointStatus:
     return SetpointStatus(k, tuple(vals), "ok")
 
 
-class AiLinkBase:
-    """What both AI links (JSON, :class:`AiLink`; ROS 2, :class:`guard.ai.ros2_link.Ros2Link`) keep the
-    same way: the step's proposal slot and its counters, the AI's liveliness, events, the guard's
-    status, and the public decision publisher (``_pub_decision``, declared by the subclass)."""
-
-    _pub_decision: Any
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._answered = False
-        self._slot: tuple[float, ...] | None = None
-        self._slot_arrival: float | None = None
-        self._slot_source: str | None = None
-        self._slot_bad: str | None = None  # last invalid reason seen while the step was open
-        self.counts: Counter[str] = Counter()
-        self._alive_keys: set[str] = set()
-        self.alive_seen = False
-        self._events: list[tuple[str, str]] = []
-        self._status: dict[str, Any] = {}
-        self._status_lock = threading.Lock()
-
-    def publish_decision(self, record: Mapping[str, Any]) -> None:
-        self._pub_decision.put(json.dumps(record, separators=(",", ":"), allow_nan=False))
-
-    def set_status(self, status: Mapping[str, Any]) -> None:
-        with self._status_lock:
-            self._status = dict(status)
-
-    def pop_events(self) -> list[tuple[str, str]]:
-        with self._cond:
-            out, self._events = self._events, []
-        return out
-
-    def fault_counts(self) -> dict[str, int]:
-        with self._cond:
-            return dict(self.counts)
-
-
 class AiLink(AiLinkBase):
     """The guard's side of the zenoh link. Thread-safe: zenoh callbacks vs the guard thread."""
 
     def __init__(self, session: zenoh.Session, vehicle_id: str, *, own_session: bool = True, m: int = 2) -> None:
-        super().__init__()
-        self.ns = f"safesec/{vehicle_id}"
+        super().__init__(session, vehicle_id, own_session=own_session)
         self.m = int(m)  # inputs per setpoint (the certificate's m)
-        self._session = session
-        self._own = own_session
-        self._open_k: int | None = None
-        self._last_k: int | None = None  # last step that was opened (for "late")
         self._peer_cn: dict[str, str | None] = {}  # zenoh id -> certificate common name (None: no cert)
         try:
-            self._pub_state = session.declare_publisher(f"{self.ns}/state", encoding=JSON, express=True)
-            self._pub_decision = session.declare_publisher(f"{self.ns}/guard/decision", encoding=JSON)
-            self._sub = session.declare_subscriber(f"{self.ns}/ai/setpoint", self._on_setpoint)
-            self._live = session.liveliness().declare_subscriber(f"{self.ns}/ai/alive", self._on_alive, history=True)
-            self._queryable = session.declare_queryable(f"{self.ns}/guard/status", self._on_query)
+            self._state_pub = self._pub_state = session.declare_publisher(
+                f"{self.ns}/state", encoding=JSON, express=True
+            )
+            self._entities.append(self._pub_state)
+            self._entities.append(session.declare_subscriber(f"{self.ns}/ai/setpoint", self._on_setpoint))
+            self._entities.append(
+                session.liveliness().declare_subscriber(f"{self.ns}/ai/alive", self._on_alive, history=True)
+            )
         except zenoh.ZError as err:
+            self.close()
             raise LinkError(f"zenoh: cannot declare {self.ns} entities: {err}") from err
 
     @classmethod
@@ -324,99 +180,22 @@ class AiLink(AiLinkBase):
             st = SetpointStatus(None, None, "unreadable")
         with self._cond:
             if st.accel is None:
-                self.counts[st.reason] += 1
-                if self._open_k is not None and (st.k is None or st.k == self._open_k):
-                    self._slot_bad = st.reason
-                return
-            if self._open_k is None or st.k != self._open_k:
-                if st.k == self._last_k and self._answered:
-                    self.counts["flood"] += 1  # more answers for a step already answered
-                elif st.k is not None and self._last_k is not None and st.k <= self._last_k:
-                    self.counts["late"] += 1
-                else:
-                    self.counts["wrong_k"] += 1
-                return
-            if self._slot is not None:
-                self.counts["superseded"] += 1
-            self._slot = st.accel
-            self._slot_arrival = now
-            self._slot_source = source
-            self._cond.notify_all()
+                self._invalid(st.reason, st.k is None or st.k == self._open_k)
+            elif self._open_k is not None and st.k == self._open_k:
+                self._offer(st.accel, now, source)
+            elif st.k == self._last_k and self._answered:
+                self.counts["flood"] += 1  # more answers for a step already answered
+            elif st.k is not None and self._last_k is not None and st.k <= self._last_k:
+                self.counts["late"] += 1
+            else:
+                self.counts["wrong_k"] += 1
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         with self._cond:
-            if sample.kind == zenoh.SampleKind.PUT:
-                if not self._alive_keys:
-                    self._events.append(("info", f"AI alive ({key})"))
-                self._alive_keys.add(key)
-                self.alive_seen = True
-            else:
-                self._alive_keys.discard(key)
-                if not self._alive_keys:
-                    self._events.append(("error", "AI liveliness lost: falling back every step"))
-            self._cond.notify_all()
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        with self._status_lock:
-            text = json.dumps(self._status, separators=(",", ":"))
-        with contextlib.suppress(zenoh.ZError):
-            query.reply(f"{self.ns}/guard/status", text, encoding=JSON)  # own key: a fleet query tells guards apart
+            self._token(key, sample.kind == zenoh.SampleKind.PUT, f"AI alive ({key})")
 
     # ------------------------------------------------------------------ guard side
 
-    @property
-    def alive(self) -> bool:
-        """False once an AI token was seen and then lost (an AI without a token is not required)."""
-        with self._cond:
-            return bool(self._alive_keys) or not self.alive_seen
-
-    @property
-    def has_token(self) -> bool:
-        """An AI liveliness token is declared right now."""
-        with self._cond:
-            return bool(self._alive_keys)
-
-    @property
-    def ready(self) -> bool:
-        """An AI token is declared and someone subscribes to ``<ns>/state``."""
-        return matched(self._pub_state) and self.has_token
-
-    def open_step(self, k: int) -> None:
-        """Start accepting setpoints for step k (call before publishing the state of step k)."""
-        with self._cond:
-            self._open_k = k
-            self._last_k = k
-            self._slot = None
-            self._slot_arrival = None
-            self._slot_source = None
-            self._slot_bad = None
-            self._answered = False
-
-    def wait_setpoint(self, k: int, deadline: float, clock: Callable[[], float] = time.monotonic) -> Proposal:
-        """The newest valid setpoint for step k, waiting until ``deadline`` (``clock`` time).
-
-        Closes the step: anything for k that arrives afterwards is counted ``flood``/``late``.
-        """
-        with self._cond:
-            while self._slot is None and (self._alive_keys or not self.alive_seen):
-                left = deadline - clock()
-                if left <= 0:
-                    break
-                self._cond.wait(left)
-            accel, arrival, bad, source = self._slot, self._slot_arrival, self._slot_bad, self._slot_source
-            self._answered = accel is not None
-            self._open_k = None
-            gone = self.alive_seen and not self._alive_keys
-        return Proposal.of_slot(accel, arrival, source, bad, gone)
-
     def publish_state(self, k: int, t: float, x: Sequence[float] | np.ndarray) -> None:
         self._pub_state.put(json.dumps({"k": k, "t": t, "x": [float(v) for v in x]}))
-
-    def close(self) -> None:
-        for ent in (self._queryable, self._live, self._sub, self._pub_decision, self._pub_state):
-            with contextlib.suppress(zenoh.ZError):
-                ent.undeclare()
-        if self._own:
-            with contextlib.suppress(zenoh.ZError):
-                self._session.close()

@@ -168,8 +168,9 @@ class _Responder:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from guard.ai.zenoh_link import DEFAULT_TLS_LISTEN, JSON, open_session
+    from guard.ai.session import JSON, open_session
     from guard.trust.keys import KeyDir
+    from guard.trust.zenoh_tls import DEFAULT_TLS_LISTEN
 
     if not 0.0 <= args.malformed_rate <= 1.0:
         raise ConfigError(f"--malformed-rate must be in [0, 1], got {args.malformed_rate!r}")

@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from guard.ai.zenoh_link import AiLink, matched, open_session
+from guard.ai.session import matched, open_session
+from guard.ai.zenoh_link import AiLink
 from guard.trust.keys import KeyDir, init_keys
 
 NS_ID = "bench"

@@ -192,7 +192,7 @@ def _suffixed(path: str, vid: str) -> str:
 
 def _follow_decisions(net: _Net, vids: Sequence[str], progress: dict[str, _Progress], stop: threading.Event) -> None:
     """The demo's observer: one subscriber per vehicle on <ns>/guard/decision (as ``observer``)."""
-    from guard.ai.zenoh_link import open_session
+    from guard.ai.session import open_session
     from guard.trust.keys import KeyDir
 
     try:

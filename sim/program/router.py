@@ -2,7 +2,7 @@
 
 zenohd is not on PyPI; this is one zenoh session in ``router`` mode (any zenohd with the same
 config behaves the same). Guards, AIs and observers then only connect (as zenoh clients, see
-:func:`guard.ai.zenoh_link.zenoh_config`) and the router relays between them, across hosts and
+:func:`guard.ai.session.zenoh_config`) and the router relays between them, across hosts and
 for a whole fleet (namespaces ``safesec/<id>``).
 
 With ``--keys DIR`` the router speaks only mutual TLS, presents identity ``router`` (the fourth
@@ -44,7 +44,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def router_settings(listen: list[str], connect: list[str], keys_dir: str | None, namespace: str) -> dict[str, object]:
-    """The router's zenoh settings (path -> JSON value), as :func:`guard.ai.zenoh_link.zenoh_config` builds them."""
+    """The router's zenoh settings (path -> JSON value), as :func:`guard.ai.session.zenoh_config` builds them."""
     from guard.trust.keys import KeyDir
     from guard.trust.zenoh_tls import secure_settings
 
@@ -61,7 +61,7 @@ def router_settings(listen: list[str], connect: list[str], keys_dir: str | None,
 
 
 def run(args: argparse.Namespace) -> int:
-    from guard.ai.zenoh_link import open_session
+    from guard.ai.session import open_session
     from guard.trust.keys import KeyDir
 
     if args.seconds is not None and args.seconds <= 0:

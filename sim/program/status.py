@@ -64,7 +64,7 @@ def format_status(vid: str, st: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from guard.ai.zenoh_link import open_session
+    from guard.ai.session import open_session
     from guard.trust.keys import KeyDir
 
     if not 0 < args.timeout <= 60:

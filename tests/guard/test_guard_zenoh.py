@@ -15,7 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from certificates.errors import LinkError
-from guard.ai.zenoh_link import MAX_PAYLOAD, AiLink, open_session, parse_setpoint, zenoh_config
+from guard.ai.session import MAX_PAYLOAD, open_session, zenoh_config
+from guard.ai.zenoh_link import AiLink, parse_setpoint
 
 # --------------------------------------------------------------------------- parsing
 

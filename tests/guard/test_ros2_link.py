@@ -45,7 +45,7 @@ from guard.ai.ros2_link import (
     topic_key,
     type_hash,
 )
-from guard.ai.zenoh_link import open_session
+from guard.ai.session import open_session
 
 ROS2_PY = os.environ.get("SAFESEC_ROS2_PYTHON", sys.executable)  # the test extra installs zenoh-ros2-sdk
 SDK_NODE = Path(__file__).resolve().parents[1] / "support" / "ros2_sdk_node.py"

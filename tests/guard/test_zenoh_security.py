@@ -20,7 +20,8 @@ import pytest
 import zenoh
 
 from certificates.errors import ConfigError, LinkError
-from guard.ai.zenoh_link import AiLink, matched, open_session, zenoh_config
+from guard.ai.session import matched, open_session, zenoh_config
+from guard.ai.zenoh_link import AiLink
 from guard.trust.keys import KeyDir, init_keys
 from guard.trust.zenoh_tls import CHANNELS, access_control, merge_config
 

@@ -94,7 +94,7 @@ def test_lockstep_end_to_end_tracker(stack: Stack) -> None:
 
 
 def test_sigterm_holds_finishes_the_log_and_answers_status(stack: Stack) -> None:
-    from guard.ai.zenoh_link import open_session
+    from guard.ai.session import open_session
 
     stack.sim("--initial-set", "secret", "--seed", "1")
     stack.agent("random", "--seed", "1")

@@ -21,7 +21,7 @@ from support.stack import ENV, PY, Stack, guard_log, truth_log
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.ai.zenoh_link import open_session
+from guard.ai.session import open_session
 from guard.decide.axes import TYPE_MASK_ACCEL_XYZ
 
 CERT3 = load_certificate("quadrotor_3d")

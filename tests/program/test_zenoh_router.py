@@ -15,7 +15,8 @@ import pytest
 import zenoh
 from support.stack import ENV, PY, Stack, free_port, guard_log
 
-from guard.ai.zenoh_link import AiLink, open_session, zenoh_config
+from guard.ai.session import open_session, zenoh_config
+from guard.ai.zenoh_link import AiLink
 from guard.trust.keys import KeyDir, init_keys
 from guard.trust.zenoh_tls import access_control
 

@@ -1,5 +1,6 @@
-"""What the guard process needs of its links: the values that cross them (a state sample, an
-application report, the vehicle's status) and one small protocol per link (STYLE.md, 7).
+"""The values that cross the guard's boundaries (the AI's proposal, a state sample, an application
+report, the vehicle's status, an event) and one small protocol per link (STYLE.md, 7). The lowest
+room of guard: it imports nothing of the guard, so every other room can hand these values on.
 
 The real links are :class:`guard.vehicle.link.VehicleLink` (MAVLink, pymavlink),
 :class:`guard.ai.zenoh_link.AiLink` (zenoh) and :class:`guard.log.recorder.McapRecorder` (MCAP). A test
@@ -16,14 +17,15 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from guard.decide.step import Proposal
-
 __all__ = [
+    "LEVELS",
     "MAIN_AUTO",
     "MAIN_OFFBOARD",
     "SUB_LOITER",
     "AiPort",
     "Applied",
+    "Event",
+    "Proposal",
     "RecorderPort",
     "StateSample",
     "TimedChannel",
@@ -33,6 +35,54 @@ __all__ = [
 
 #: PX4 custom_mode numbers (px4_custom_mode.h) that a :class:`VehicleStatus` is read against.
 MAIN_AUTO, SUB_LOITER, MAIN_OFFBOARD = 4, 3, 6
+
+#: Event levels, lowest to highest: the one vocabulary of the guard and the simulator.
+LEVELS = ("info", "warn", "error")
+
+
+@dataclass(frozen=True)
+class Event:
+    """One ``/guard/event``: ``{t, level, text}`` (level one of :data:`LEVELS`)."""
+
+    t: float
+    level: str
+    text: str
+
+    def __post_init__(self) -> None:
+        if self.level not in LEVELS:
+            raise ValueError(f"event level {self.level!r} is not one of {LEVELS}")
+
+    def to_json(self) -> dict[str, Any]:
+        return {"t": self.t, "level": self.level, "text": self.text}
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """The AI's input for one step as the guard loop sees it: m floats, or None and why."""
+
+    accel: tuple[float, ...] | None
+    reason: str  # "ok", "silent", "ai_gone", "malformed:<why>", ...
+    arrival: float | None = None  # time.perf_counter() when the applied sample arrived
+    source: str | None = None  # who sent it: "<cert CN>@<zenoh id>" (AiLink.source_of), None if unknown
+
+    @classmethod
+    def of_slot(
+        cls,
+        accel: tuple[float, ...] | None,
+        arrival: float | None,
+        source: str | None,
+        bad: str | None,
+        gone: bool,
+    ) -> Proposal:
+        """What an AI link's step slot amounts to when the step closes (every AI link uses this):
+        the newest valid setpoint unless the AI is gone; else why there is none."""
+        if accel is not None and not gone:
+            return cls(accel, "ok", arrival, source)
+        if gone:
+            return cls(None, "ai_gone")
+        if bad is not None:
+            return cls(None, f"malformed:{bad}")
+        return cls(None, "silent")
 
 
 @dataclass(frozen=True)

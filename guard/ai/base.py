@@ -6,7 +6,7 @@ and closing. A transport parses its own payloads and tokens and hands the result
 The step's slot (fail closed). :meth:`AiLinkBase.open_step` opens step k with an empty slot;
 :meth:`AiLinkBase._offer` keeps only the newest valid input while the step is open (earlier ones are
 counted ``superseded``); :meth:`AiLinkBase.wait_setpoint` closes the step and returns a
-:class:`~guard.decide.step.Proposal`, which is all the guard loop ever receives: a tuple of finite
+:class:`~guard.ports.Proposal`, which is all the guard loop ever receives: a tuple of finite
 floats, or nothing plus a reason.
 """
 
@@ -24,7 +24,7 @@ import zenoh
 
 from certificates.errors import LinkError
 from guard.ai.session import JSON, matched
-from guard.decide.step import Proposal
+from guard.ports import Proposal
 
 __all__ = ["AiLinkBase"]
 

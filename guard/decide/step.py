@@ -32,30 +32,11 @@ from numpy.typing import NDArray
 from guard.decide.robust import RobustLevels
 from guard.decide.supervisor import EPS_B, Decision, Supervisor
 from guard.decide.timing import ApplyOffset, TimingBound
+from guard.ports import Event, Proposal
 
-__all__ = ["LEVELS", "TRANSITIONS", "Event", "GuardCore", "GuardMode", "Proposal", "StepOutcome", "supervise"]
+__all__ = ["TRANSITIONS", "GuardCore", "GuardMode", "StepOutcome", "supervise"]
 
 Array = NDArray[np.float64]
-
-
-#: Event levels, lowest to highest: the one vocabulary of the guard and the simulator.
-LEVELS = ("info", "warn", "error")
-
-
-@dataclass(frozen=True)
-class Event:
-    """One ``/guard/event``: ``{t, level, text}`` (level one of :data:`LEVELS`)."""
-
-    t: float
-    level: str
-    text: str
-
-    def __post_init__(self) -> None:
-        if self.level not in LEVELS:
-            raise ValueError(f"event level {self.level!r} is not one of {LEVELS}")
-
-    def to_json(self) -> dict[str, Any]:
-        return {"t": self.t, "level": self.level, "text": self.text}
 
 
 class GuardMode(Enum):
@@ -74,35 +55,6 @@ TRANSITIONS: dict[GuardMode, frozenset[GuardMode]] = {
     GuardMode.HOLDING: frozenset({GuardMode.STOPPED}),
     GuardMode.STOPPED: frozenset(),
 }
-
-
-@dataclass(frozen=True)
-class Proposal:
-    """The AI's input for one step as the guard loop sees it: m floats, or None and why."""
-
-    accel: tuple[float, ...] | None
-    reason: str  # "ok", "silent", "ai_gone", "malformed:<why>", ...
-    arrival: float | None = None  # time.perf_counter() when the applied sample arrived
-    source: str | None = None  # who sent it: "<cert CN>@<zenoh id>" (AiLink.source_of), None if unknown
-
-    @classmethod
-    def of_slot(
-        cls,
-        accel: tuple[float, ...] | None,
-        arrival: float | None,
-        source: str | None,
-        bad: str | None,
-        gone: bool,
-    ) -> Proposal:
-        """What an AI link's step slot amounts to when the step closes (every AI link uses this):
-        the newest valid setpoint unless the AI is gone; else why there is none."""
-        if accel is not None and not gone:
-            return cls(accel, "ok", arrival, source)
-        if gone:
-            return cls(None, "ai_gone")
-        if bad is not None:
-            return cls(None, f"malformed:{bad}")
-        return cls(None, "silent")
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,5 @@
 """What the guard records: the ``/guard/step``, ``/guard/event`` and ``/guard/config`` records and
-their jsonschemas (DESIGN.md, "MCAP log"), (the event levels are :data:`guard.decide.step.LEVELS`).
+their jsonschemas (DESIGN.md, "MCAP log") (the event levels are :data:`guard.ports.LEVELS`).
 
 A step record is built once per step, after the send, from the core's
 :class:`~guard.decide.step.StepOutcome` (what was decided, on what) and the process's :class:`Timeline`
@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from guard.decide.step import LEVELS
 from guard.decide.supervisor import VERDICTS
+from guard.ports import LEVELS
 
 if TYPE_CHECKING:
     from guard.decide.step import StepOutcome
@@ -24,16 +24,21 @@ if TYPE_CHECKING:
 __all__ = [
     "CONFIG_SCHEMA",
     "EVENT_SCHEMA",
+    "PUBLIC_FIELDS",
     "STEP_SCHEMA",
     "Timeline",
     "public_decision",
     "step_record",
 ]
 
-#: Fields of a step record that are (or are computed from) the state: they reveal the start, so
-#: they stay in the guard's own log and never go out on ``<ns>/guard/decision`` (DESIGN.md: the
-#: state reaches only the AI).
-PRIVATE_FIELDS = frozenset({"x", "xhat", "x_measured", "u_ai", "u", "uhat", "barrier", "barrier_o"})
+#: The fields of a step record that an observer may see on ``<ns>/guard/decision`` (an allow-list,
+#: STYLE.md 16): what was decided and when. Every other field, above all the state, the inputs and
+#: the barrier values (they reveal the start: DESIGN.md, the state reaches only the AI), stays in the
+#: guard's own log, and so does any field added later until it is named here, in a test.
+PUBLIC_FIELDS = frozenset({
+    "k", "t", "verdict", "reason", "solve_us", "source", "ai", "ai_source", "guarantee", "apply_offset_ms",
+    "time_boot_ms", "latency_us", "latency_ready_us", "send_lag_us", "ai_rtt_us", "apply_error_us", "timeline",
+})  # fmt: skip
 
 @dataclass(frozen=True)
 class Timeline:
@@ -117,9 +122,9 @@ def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
 
 
 def public_decision(record: Mapping[str, Any]) -> dict[str, Any]:
-    """The part of a step record an observer may see on ``<ns>/guard/decision``: what was decided
-    and when, without the states, inputs and barrier values (:data:`PRIVATE_FIELDS`)."""
-    return {k: v for k, v in record.items() if k not in PRIVATE_FIELDS}
+    """The part of a step record an observer may see on ``<ns>/guard/decision``: the fields of
+    :data:`PUBLIC_FIELDS`, nothing else."""
+    return {k: v for k, v in record.items() if k in PUBLIC_FIELDS}
 
 
 # --------------------------------------------------------------------------- jsonschemas

@@ -29,10 +29,9 @@ from guard.ai.ros2_link import PX4_RELEASE, Ros2Link
 from guard.ai.zenoh_link import AiLink
 from guard.decide.axes import Axes, vehicle_axes
 from guard.decide.robust import make_supervisor
-from guard.decide.step import Event
 from guard.decide.timing import ApplyOffset, TimingBound
 from guard.log.recorder import McapRecorder, NullRecorder
-from guard.ports import AiPort, RecorderPort
+from guard.ports import AiPort, Event, RecorderPort
 from guard.run.config import GuardConfig, add_trust_flags, load_config
 from guard.run.process import GuardProcess
 from guard.trust.keys import KeyDir

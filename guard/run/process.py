@@ -47,10 +47,10 @@ import numpy as np
 from certificates.errors import LinkError
 from certificates.format import Certificate
 from guard.decide.robust import SupervisorSetup
-from guard.decide.step import Event, GuardCore, GuardMode, Proposal, StepOutcome
+from guard.decide.step import GuardCore, GuardMode, StepOutcome
 from guard.decide.timing import ApplyOffset, TimingBound, ai_deadline
 from guard.log.records import Timeline, public_decision, step_record
-from guard.ports import AiPort, RecorderPort, StateSample, VehiclePort
+from guard.ports import AiPort, Event, Proposal, RecorderPort, StateSample, VehiclePort
 from guard.run.config import GuardConfig
 from guard.vehicle.schedule import StateSchedule
 from guard.vehicle.sender import (

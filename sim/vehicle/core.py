@@ -99,7 +99,7 @@ class CoreConfig:
 @dataclass(frozen=True)
 class Event:
     t: float
-    level: str  #: "info" | "warn" | "error" (guard.decide.step.LEVELS)
+    level: str  #: "info" | "warn" | "error" (guard.ports.LEVELS)
     text: str
     statustext: bool = False  #: also announce over MAVLink
 

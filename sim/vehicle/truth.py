@@ -31,8 +31,8 @@ from pathlib import Path
 from typing import IO, Any
 
 from certificates.format import Certificate
-from guard.decide.step import LEVELS
 from guard.log.mcaplog import McapJsonWriter
+from guard.ports import LEVELS
 from guard.view.scene import SCENE_TOPICS, SceneBuilder
 from guard.view.schema import foxglove_jsonschema
 from sim.vehicle.core import Event, VehicleCore

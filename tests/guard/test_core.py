@@ -16,8 +16,9 @@ from hypothesis import strategies as st
 
 from certificates import load_certificate
 from guard import Supervisor
-from guard.decide.step import TRANSITIONS, Event, GuardCore, GuardMode, Proposal, StepOutcome
+from guard.decide.step import TRANSITIONS, GuardCore, GuardMode, StepOutcome
 from guard.log.records import STEP_SCHEMA, Timeline, step_record
+from guard.ports import Event, Proposal
 
 CERT = load_certificate("quadrotor_2d")
 

@@ -20,7 +20,7 @@ from guard.decide.opacity import witness_check
 from guard.decide.robust import make_supervisor
 from guard.decide.step import GuardMode
 from guard.decide.supervisor import Supervisor
-from guard.log.records import PRIVATE_FIELDS
+from guard.log.records import PUBLIC_FIELDS
 from guard.run.config import GuardConfig
 from guard.run.process import GuardProcess
 from guard.vehicle.px4 import MAIN_OFFBOARD
@@ -77,7 +77,9 @@ def test_a_hostile_ai_is_kept_safe_and_opaque_step_by_step() -> None:
     # observers get what was decided, never the state (it reveals the secret start)
     assert [d["k"] for d in ai.decisions] == [r["k"] for r in steps]
     assert [d["verdict"] for d in ai.decisions] == [r["verdict"] for r in steps]
-    assert not any(PRIVATE_FIELDS & set(d) for d in ai.decisions) and "x" in PRIVATE_FIELDS
+    private = {"x", "xhat", "x_measured", "u_ai", "u", "uhat", "barrier", "barrier_o"}
+    assert ai.decisions and not any(private & set(d) for d in ai.decisions)
+    assert all(set(d) <= PUBLIC_FIELDS for d in ai.decisions)
     # the witness run is a valid certificate of opacity for the flown outputs
     xs = np.array([r["x"] for r in steps])
     uhats = np.array([r["uhat"] for r in steps[:-1]])

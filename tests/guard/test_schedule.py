@@ -15,9 +15,10 @@ from hypothesis import strategies as st
 from certificates import load_certificate
 from certificates.errors import ConfigError
 from guard import Supervisor
-from guard.decide.step import GuardCore, GuardMode, Proposal, StepOutcome
+from guard.decide.step import GuardCore, GuardMode, StepOutcome
 from guard.decide.timing import ApplyOffset, ClockOffset
 from guard.log.records import STEP_SCHEMA, Timeline, step_record
+from guard.ports import Proposal
 from guard.run.config import load_config
 
 CERT = load_certificate("quadrotor_2d")

@@ -1,6 +1,6 @@
 """The layering of DESIGN.md, enforced: certificates < guard < sim.vehicle, sim.agents < sim.program,
-and inside guard its rooms by job: decide (the pure core) < ports < trust < vehicle, ai < log < view
-< run (the process and its command line).
+and inside guard its rooms by job: ports (the values that cross boundaries) < decide (the pure core)
+< trust < vehicle, ai < log < view < run (the process and its command line).
 
 Every module's imports (top-level, inside functions and under TYPE_CHECKING) are read with ``ast``;
 an import of a higher layer, an import circle between modules, or any loading of modules by name
@@ -19,8 +19,8 @@ ROOT = Path(__file__).resolve().parents[2]
 #: ``__init__``, the Supervisor API of DESIGN.md) is a facade over the core: nothing inside guard uses it.
 RANKS = {
     "certificates": 0,
-    "guard.decide": 1,
-    "guard.ports": 2,
+    "guard.ports": 1,
+    "guard.decide": 2,
     "guard.trust": 3,
     "guard.vehicle": 4,
     "guard.ai": 4,

@@ -15,8 +15,7 @@ import numpy as np
 
 from certificates import Certificate
 from guard.decide.axes import Axes
-from guard.decide.step import Proposal
-from guard.ports import StateSample, VehicleStatus
+from guard.ports import Proposal, StateSample, VehicleStatus
 from guard.vehicle.px4 import MAIN_AUTO, MAIN_OFFBOARD, SUB_LOITER, decode_px4_mode
 
 __all__ = ["FakeAi", "FakeClock", "FakeVehicle", "ListRecorder"]

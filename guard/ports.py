@@ -5,7 +5,7 @@ room of guard: it imports nothing of the guard, so every other room can hand the
 The real links are :class:`guard.vehicle.link.VehicleLink` (MAVLink, pymavlink),
 :class:`guard.ai.zenoh_link.AiLink` (zenoh) and :class:`guard.log.recorder.McapRecorder` (MCAP). A test
 drives the real :class:`guard.run.process.GuardProcess` with in-memory fakes of these protocols
-(``tests/guard/test_process.py``), deterministically and without sockets or sleeps.
+(``tests/guard/run/test_process.py``), deterministically and without sockets or sleeps.
 """
 
 from __future__ import annotations

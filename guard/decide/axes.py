@@ -27,7 +27,7 @@ from certificates.errors import ConfigError
 from certificates.format import Certificate
 
 __all__ = [
-    "DEFAULT_REFERENCE_ALTITUDE",
+    "DEFAULT_REFERENCE_ALTITUDE_M",
     "TYPE_MASK_ACCEL_XYZ",
     "TYPE_MASK_ACCEL_XY_POS_Z",
     "Axes",
@@ -40,9 +40,10 @@ Array = NDArray[np.float64]
 TYPE_MASK_ACCEL_XY_POS_Z = 3387
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: use x/y/z acceleration (3 axes; MAVSDK's set_acceleration_ned).
 TYPE_MASK_ACCEL_XYZ = 3135
-#: The reference altitude above home (m) of a 3-axis certificate unless told otherwise: the value
-#: certificates/data/quadrotor_3d.json's description states (p_d = 0 there).
-DEFAULT_REFERENCE_ALTITUDE = 10.0
+#: Reference altitude above home (m) that a three-axis certificate's p_d is measured from when the
+#: log or the command line does not say: the value certificates/data/quadrotor_3d.json's description
+#: states (p_d = 0 there).
+DEFAULT_REFERENCE_ALTITUDE_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -96,7 +97,7 @@ def vehicle_axes(cert: Certificate, reference_altitude: float | None = None) -> 
     """The layout the vehicle link serves for ``cert``; ConfigError (one line) if it cannot.
 
     ``reference_altitude``: metres above home of p_d = 0 for a 3-axis certificate (None: the
-    default :data:`DEFAULT_REFERENCE_ALTITUDE`); given for a 2-axis certificate it is refused (the
+    default :data:`DEFAULT_REFERENCE_ALTITUDE_M`); given for a 2-axis certificate it is refused (the
     altitude is held there, not guarded, and a silently ignored flag would mislead).
     """
     n, m = cert.n, cert.m
@@ -120,7 +121,7 @@ def vehicle_axes(cert: Certificate, reference_altitude: float | None = None) -> 
             raise ConfigError(f"certificate {cert.name} is planar (n = 4, altitude held): --reference-altitude "
                               "applies to a 3-axis certificate only (use --hold-z)")
         return Axes(2)
-    ref = DEFAULT_REFERENCE_ALTITUDE if reference_altitude is None else reference_altitude
+    ref = DEFAULT_REFERENCE_ALTITUDE_M if reference_altitude is None else reference_altitude
     if isinstance(ref, bool) or not isinstance(ref, int | float) or not math.isfinite(ref) or not 0.0 < ref <= 500.0:
         raise ConfigError(f"config: reference_altitude must be in (0, 500] m, got {ref!r}")
     return Axes(3, -float(ref))

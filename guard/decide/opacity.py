@@ -37,7 +37,6 @@ from numpy.typing import NDArray
 from certificates.format import Box, Certificate
 
 __all__ = [
-    "DEFAULT_REFERENCE_ALTITUDE_M",
     "ReachableOutputs",
     "RevelationAudit",
     "WitnessResult",
@@ -54,9 +53,6 @@ Array = NDArray[np.float64]
 
 #: Float tolerance of the run checks (distances in metres, model residuals relative).
 TOL = 1e-9
-#: Reference altitude above home (m) that a three-axis certificate's p_d is measured from when the
-#: log or the command line does not say (certificates/specs/quadrotor_3d.toml: p_d = 0 at 10 m).
-DEFAULT_REFERENCE_ALTITUDE_M = 10.0
 
 
 def position_indices(cert: Certificate) -> list[int]:
@@ -138,8 +134,13 @@ def _in_x0_minus_xs(cert: Certificate, x: Array) -> bool:
     return in_x0 and not in_xs
 
 
-def witness_check(cert: Certificate, xs: Array, xhat0: Array, uhats: Array) -> WitnessResult:
-    """Check the opacity witness of a run: states x_0..x_T, x_hat(0), inputs u_hat(0..T-1)."""
+def witness_check(
+    cert: Certificate, xs: Array, xhat0: Array, uhats: Array, *, from_start: bool = True
+) -> WitnessResult:
+    """Check the opacity witness of a run: states x_0..x_T, x_hat(0), inputs u_hat(0..T-1).
+
+    ``from_start=False``: a run that does not begin at k = 0 (a log read from the middle of a flight),
+    whose x_hat at its first step need not be in X0 \\ Xs; everything else is checked the same."""
     xs = np.asarray(xs, dtype=np.float64)
     uh = np.asarray(uhats, dtype=np.float64).reshape(-1, cert.m)
     xh0 = np.asarray(xhat0, dtype=np.float64)
@@ -147,7 +148,7 @@ def witness_check(cert: Certificate, xs: Array, xhat0: Array, uhats: Array) -> W
         return WitnessResult(False, "shapes: need T+1 states and T witness inputs", math.inf, 0)
     if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(uh)) and np.all(np.isfinite(xh0))):
         return WitnessResult(False, "non-finite values in the run", math.inf, 0)
-    if not _in_x0_minus_xs(cert, xh0):
+    if from_start and not _in_x0_minus_xs(cert, xh0):
         return WitnessResult(False, "x_hat(0) is not in X0 \\ Xs", math.inf, 0)
     lo, hi = cert.input_box.lower, cert.input_box.upper
     bad = np.nonzero(np.any((uh < lo) | (uh > hi), axis=1))[0]

@@ -1,4 +1,4 @@
-"""Tightened level sets for a vehicle that does not follow the model exactly (issue 4).
+"""Tightened level sets for a vehicle that does not follow the model exactly.
 
 Model mismatch enters as x(k+1) = A x(k) + B u(k) + w(k) with w in a box W = [-w_bound, w_bound]
 (per state component: position and velocity error accumulated over one control period: telemetry
@@ -124,8 +124,8 @@ def make_supervisor(
     ``disturbance_bound``: ``"auto"`` takes the bound the certificate is verified robust for (none
     if it states none); None or an empty sequence: no tightening (c1' = c1, c2' = c2); otherwise
     the per-step bound (one number, or one per state component) sized by :func:`robust_levels`.
-    ConfigError if the certificate does not cover the bound. ``deadman``: the dead-man gate of
-    issue 11 (:class:`guard.decide.deadman.DeadmanCheck`), passed to the Supervisor (None: no gate).
+    ConfigError if the certificate does not cover the bound. ``deadman``: the dead-man gate
+    (:class:`guard.decide.deadman.DeadmanCheck`), passed to the Supervisor (None: no gate).
     """
     bound: Sequence[float] | None
     if isinstance(disturbance_bound, str):

@@ -26,7 +26,7 @@ that a bounded model mismatch cannot carry the real state out of S or the pair o
 :mod:`guard.decide.robust`, which builds supervisors with such levels); the fallback still uses the full
 certified sets.
 
-Dead-man safety (issue 11, :mod:`guard.decide.deadman`): with ``deadman=``, u_ai is accepted only if it is
+Dead-man safety (:mod:`guard.decide.deadman`): with ``deadman=``, u_ai is accepted only if it is
 also dead-man safe at x (the state it will be applied at): holding it for COM_OF_LOSS_T, then the
 vehicle's Hold braking, stays in the safe box. A failure is verdict ``rejected_safety`` with reason
 ``"dead-man: ..."`` (checked after line 8, before the OP of line 11). The fallback is checked the
@@ -154,7 +154,7 @@ class Supervisor:
         if deadman is not None and deadman.cert.sha256 != cert.sha256:
             raise ValueError("deadman check was built for another certificate")
         self.deadman = deadman
-        #: steps whose applied fallback was not dead-man safe at x (issue 11), and u_ai refused for it
+        #: steps whose applied fallback was not dead-man safe at x, and u_ai refused for it
         self.deadman_fallback_unsafe = 0
         self.deadman_rejected = 0
         self._x_step: list[float] = []
@@ -266,7 +266,7 @@ class Supervisor:
         bar = float(y[:a] @ y[:a])
         if bar - self.c1_check > -EPS_B:
             return self._fallback("rejected_safety", "B(f(x,u_ai)) > 0", u_s, uh_s, bar - cert.c1, None, u_arr, t0)
-        # Dead-man gate (issue 11): u_ai flown for the loss timeout, then Hold, must stay in the box.
+        # Dead-man gate: u_ai flown for the loss timeout, then Hold, must stay in the box.
         if dm is not None:
             dmm = dm.margin(self._x_step, vals)
             if not dmm > dm.eps:

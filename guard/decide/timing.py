@@ -23,7 +23,7 @@ with the vehicle-to-local clock offset of :class:`ClockOffset`). The applied sta
 x~(k+1) = A x~(k) + B u(k) (II.9) up to jitter, so the guarantee, the residual check and the log are
 about x~; the raw measurement is still checked against the safe set.
 
-Decide ahead (issue 11, the real-time default: ``--apply-offset-ms 80``). With ``--arm`` the
+Decide ahead (the real-time default: ``--apply-offset-ms 80``). With ``--arm`` the
 application instants are a grid s_k = s_1 + (k - 1) dt anchored at the *measured* arming instant
 (guard.run.process), and step k is decided on x~(k) = Phi(tau) x(t) + Gamma(tau) u(k-1) with the
 exact tau = s_k - t of the state it uses (``ApplyOffset.predict(..., tau)``), so the AI and the

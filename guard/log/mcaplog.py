@@ -76,7 +76,7 @@ from mcap.writer import CompressionType, Writer
 from certificates.errors import LogError
 from guard.log.chain import CHAIN_PROPERTIES, END_METADATA, ChainEnd, anchor_of, derive_log_key, end_tag, link
 
-__all__ = ["MCAP_MAGIC", "LogRead", "LogRecord", "McapJsonWriter", "read_log", "read_messages"]
+__all__ = ["MCAP_MAGIC", "LogRead", "LogRecord", "McapJsonWriter", "json_finite", "read_log", "read_messages"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -86,14 +86,14 @@ DEFAULT_FLUSH_EVERY = 2000
 DEFAULT_CHUNK_SIZE = 64 * 1024
 
 
-def _finite(obj: Any) -> Any:
+def json_finite(obj: Any) -> Any:
     """``obj`` with every non-finite float replaced by None (JSON has no NaN/inf)."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, Mapping):
-        return {str(k): _finite(v) for k, v in obj.items()}
+        return {str(k): json_finite(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
+        return [json_finite(v) for v in obj]
     return obj
 
 
@@ -101,7 +101,7 @@ def _encode(obj: Mapping[str, Any]) -> bytes:
     try:
         text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
     except ValueError:
-        text = json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False)
+        text = json.dumps(json_finite(obj), separators=(",", ":"), allow_nan=False)
     except TypeError as err:
         raise LogError(f"mcap log: message is not JSON-serialisable ({err})") from err
     return text.encode("utf-8")

@@ -90,12 +90,12 @@ class GuardConfig:
     #: AI answer falls back. 0: no compensation (send as soon as decided). Lockstep ignores it.
     #: Default 80 ms: the step is decided ahead, on the state predicted for t_k + 80 ms, so the
     #: AI and the Supervisor have most of the 100 ms period instead of the ~10 ms before the
-    #: next physics tick (issue 11).
+    #: next physics tick.
     apply_offset_ms: float = 80.0
     #: Real time: send the setpoint this long (ms, vehicle clock) before its application instant.
     #: A vehicle that applies a setpoint at its next control tick after receipt (PX4) wants a few
     #: ms more than the link's jitter (> 0); safesec sim integrates each physics tick at its end
-    #: with the newest setpoint... (before issue 11); it now applies each setpoint at its arrival
+    #: with the newest setpoint in earlier versions; it now applies each setpoint at its arrival
     #: instant, so the lead is the measured send -> application latency (the stamp-to-receipt
     #: latency the clock offset does not see, plus loopback): measured with safesec sim on
     #: loopback, a 1 ms lead gave a mean application error of -0.5 ms (``apply_error_us``).
@@ -122,7 +122,7 @@ class GuardConfig:
     disturbance_bound: tuple[float, ...] | None = None
     #: COM_OF_LOSS_T (s) set on the vehicle at start-up (echo checked): how long it flies the last
     #: setpoint after the guard dies, before its loss action; every accepted input is dead-man safe
-    #: for it (issue 11). 0.3: the smallest that tolerates two lost periods of 0.1 s.
+    #: for it. 0.3: the smallest that tolerates two lost periods of 0.1 s.
     offboard_loss_timeout: float = 0.3
     #: z position (NED, m) held while x/y are commanded; None: hold the z measured at engagement.
     hold_z: float | None = None

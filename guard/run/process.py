@@ -547,7 +547,7 @@ class GuardProcess:
             self._event("error", "the guard no longer controls the vehicle; guarantee not claimed")
 
     def _poll_side_events(self) -> None:
-        if self.sup.deadman_fallback_unsafe and not self._deadman_warned:  # issue 11: once, then counted
+        if self.sup.deadman_fallback_unsafe and not self._deadman_warned:  # once, then counted
             self._deadman_warned = True
             self._event("warn", f"dead-man: the certified fallback is not dead-man safe at step {self.core.k}; "
                                 "counting (stop summary)")

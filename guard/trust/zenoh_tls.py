@@ -1,4 +1,4 @@
-"""zenoh's side of the trust boundary (issue 8): mutual TLS and access control by common name.
+"""zenoh's side of the trust boundary: mutual TLS and access control by common name.
 
 With a :class:`~guard.trust.keys.KeyDir`, a session
 

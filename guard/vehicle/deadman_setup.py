@@ -1,4 +1,4 @@
-"""The start-up parameter handshake of issue 11: make the vehicle's offboard-loss behaviour the one
+"""The start-up parameter handshake of the dead-man check: make the vehicle's offboard-loss behaviour the one
 the dead-man check (:mod:`guard.decide.deadman`) assumes, and build that check once.
 
 In order (each a one-line refusal to engage, exit 2, unless marked):

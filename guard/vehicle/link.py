@@ -7,7 +7,7 @@ time; every accepted one also feeds the vehicle-to-local clock offset,
 COMMAND_ACKs. The guard's threads send setpoints and commands under one short lock (sequence
 numbers, signing timestamps).
 
-Trust (issue 8, "MAVLink")
+Trust ("MAVLink")
 --------------------------
 * **Signing.** With a key, every message sent is signed and every message received must be
   validly signed (:class:`guard.vehicle.signing.SignatureCheck`; unsigned, badly signed, replayed: dropped
@@ -136,7 +136,6 @@ class VehicleLink:
         self._events: deque[tuple[str, str]] = deque(maxlen=256)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self.sent_setpoints = 0
         self.unsent = 0  # sends dropped: no vehicle pinned yet (UDP), or a socket error
 
     # ------------------------------------------------------------------ trust: counters, events
@@ -454,7 +453,6 @@ class VehicleLink:
         ``z``) without ``a_d``; with it type_mask 3135 (x/y/z accel, ``z`` unused; PX4's
         acceleration setpoints are gravity-compensated: a_d = 0 is hover)."""
         self._send(self._setpoint(time_boot_ms, a_n, a_e, z, a_d))
-        self.sent_setpoints += 1
 
     def timed_channel(self) -> TimedChannel | None:
         """The descriptor a send worker process may write :meth:`pack_setpoint`'s packets to
@@ -480,7 +478,6 @@ class VehicleLink:
             buf = bytes(msg.pack(self._tx_timed))
             self._tx.seq = (self._tx.seq + 1) % 256
             peer = self._io.peer
-        self.sent_setpoints += 1
         return buf, peer
 
     def command(

@@ -5,7 +5,7 @@ for a three-axis certificate, p_d about the reference altitude: the altitude ban
 the events. One layout for 2-D and 3-D certificates (the p_d series is empty for a planar one).
 
 Built with the foxglove-sdk's own layout model (``foxglove.layouts``), so the file is the SDK's
-layout format; :func:`layout_json` is the file's content (tests/guard/test_foxglove.py checks the
+layout format; :func:`layout_json` is the file's content (tests/guard/view/test_foxglove.py checks the
 shipped file against it). Regenerate with ``python -m guard.view.layout > guard/view/data/foxglove_layout.json``.
 """
 

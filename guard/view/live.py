@@ -16,7 +16,6 @@ shows the vehicle's position and the witness, which is what the opacity guarante
 from __future__ import annotations
 
 import json
-import math
 import queue
 import threading
 from collections.abc import Mapping
@@ -24,6 +23,7 @@ from typing import Any
 
 from certificates.errors import ConfigError
 from certificates.format import Certificate
+from guard.log.mcaplog import json_finite
 from guard.log.records import CONFIG_SCHEMA, EVENT_SCHEMA, STEP_SCHEMA
 from guard.ports import RecorderPort
 from guard.view.scene import SCENE_TOPICS, SceneBuilder
@@ -94,21 +94,11 @@ class LiveServer:
             try:
                 text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
             except ValueError:  # NaN/inf: null, as in the log (guard.log.mcaplog)
-                text = json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False)
+                text = json.dumps(json_finite(obj), separators=(",", ":"), allow_nan=False)
             ch.log(text.encode("utf-8"), log_time=log_time_ns)
 
     def close(self) -> None:
         self._server.stop()
-
-
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return {str(k): _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 _STOP = object()

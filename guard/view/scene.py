@@ -36,7 +36,8 @@ from typing import Any
 import numpy as np
 
 from certificates.format import Certificate
-from guard.decide.opacity import DEFAULT_REFERENCE_ALTITUDE_M, position_indices, reference_altitude
+from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE_M
+from guard.decide.opacity import position_indices, reference_altitude
 from guard.view.schema import foxglove_jsonschema
 
 __all__ = [

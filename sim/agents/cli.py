@@ -120,7 +120,6 @@ class _Responder:
         self.pub = publisher
         self.rng = np.random.default_rng([args.seed, 0xA6E7])
         self.episode_k: int | None = None
-        self.answered = 0
         self.ignored = 0  # states that were not n finite numbers (not the certificate's vehicle)
         self._sn = 0
         self._lock = threading.Lock()
@@ -157,7 +156,6 @@ class _Responder:
         for i in range(self.args.flood):
             extra = GARBAGE[(pick + i) % len(GARBAGE)] if i % 2 else encode_proposal(k, proposal)
             self._put(extra)
-        self.answered += 1
 
     def _put(self, payload: bytes) -> None:
         """Publish with source info (publisher id, sequence number): the guard logs who sent it."""

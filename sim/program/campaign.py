@@ -12,7 +12,7 @@ agent and seeds with and without the guard:
 Runs are batched through the agent (one network evaluation per step for all runs) and the guarded
 arm is split over worker processes. ``--witness-policy both`` runs the guarded arm with the
 paper's OP and with the central witness, and reports both (``guarded_central`` in the JSON).
-``--loss-timeout S`` adds the guarded arm with the dead-man gate of issue 11
+``--loss-timeout S`` adds the guarded arm with the dead-man gate
 (:class:`guard.decide.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model, passed to the
 Supervisor): its acceptance cost against the arm without the gate, the share of steps rejected by
 the gate (verdict ``rejected_safety``, reason ``dead-man: ...``) and the states where the certified
@@ -382,7 +382,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--disturbance", metavar="W", help="also run the guarded arm with a model mismatch "
                         "|w| <= W per step (one number or one per state, comma-separated) and tightened checks")
     parser.add_argument("--loss-timeout", type=float, metavar="S", help="also run the guarded arm with the "
-                        "dead-man gate for COM_OF_LOSS_T = S s (issue 11) and report its acceptance cost")
+                        "dead-man gate for COM_OF_LOSS_T = S s and report its acceptance cost")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -53,10 +53,10 @@ def _demo() -> ModuleType:
     return demo
 
 
-def _logtools() -> ModuleType:
-    from guard.log import tools as logtools
+def _log_cmd() -> ModuleType:
+    from guard.run import log_cmd
 
-    return logtools
+    return log_cmd
 
 
 def _cert() -> ModuleType:
@@ -102,8 +102,8 @@ SUBCOMMANDS: dict[str, tuple[Callable[[], ModuleType], str]] = {
     "guard": (_guard, "run the guard between an AI (zenoh) and the vehicle (MAVLink)"),
     "agent": (_agent, "run an AI stand-in publishing setpoints over zenoh"),
     "demo": (_demo, "vehicle, guard and a neural-network AI together in one command"),
-    "replay": (_logtools, "re-run the Supervisor over an MCAP log and report differences"),
-    "audit": (_logtools, "check safety and opacity of an MCAP log"),
+    "replay": (_log_cmd, "re-run the Supervisor over an MCAP log and report differences"),
+    "audit": (_log_cmd, "check safety and opacity of an MCAP log"),
     "cert": (_cert, "certificates: verify | synth | show"),
     "bench": (_bench, "measure Supervisor and end-to-end latency"),
     "intruder": (_intruder, "passive eavesdropper on the GCS telemetry: Theorem 3.6 live"),

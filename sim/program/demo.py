@@ -9,12 +9,12 @@ on ``<ns>/guard/decision`` for a live progress line, then audits the logs:
     opacity witness valid?  guard.decide.opacity.witness_check on the guard's log
     AI inputs accepted      share of steps whose verdict is "accepted"
 
-Secure by default (issue 8): each run makes an ephemeral key directory (``safesec keys init``
+Secure by default: each run makes an ephemeral key directory (``safesec keys init``
 into a fresh 0700 temporary directory, deleted at the end), so MAVLink is signed and zenoh is
 mutual TLS with access control; the demo's own follower connects as ``observer``. ``--keys
 DIR`` uses a given directory instead (kept); ``--insecure`` runs unsigned plain TCP as before.
 
-``--vehicles N`` (issue 10): a fleet. One ``safesec router`` and, per vehicle ``uav1..uavN``, a
+``--vehicles N``: a fleet. One ``safesec router`` and, per vehicle ``uav1..uavN``, a
 sim, a guard and an agent on their own ports, every zenoh session connecting only to the
 router; one progress line per vehicle, a summary per vehicle and for the fleet. ``--json``
 then writes ``{"vehicles": [...], "fleet": {...}}``, each vehicle's entry with the keys of the
@@ -59,7 +59,8 @@ from certificates.errors import ConfigError, SafesecError
 from certificates.format import Certificate
 from certificates.verify import require_verified
 from guard.decide.axes import vehicle_axes
-from guard.log.tools import audit_log, read_flight
+from guard.log.audit import audit_log
+from guard.log.flight import read_flight
 
 __all__ = ["configure", "fleet_summary", "run"]
 

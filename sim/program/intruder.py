@@ -89,7 +89,8 @@ from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError, LinkError
-from guard.decide.opacity import DEFAULT_REFERENCE_ALTITUDE_M, TOL, ReachableOutputs
+from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE_M
+from guard.decide.opacity import TOL, ReachableOutputs
 
 __all__ = ["IntruderView", "StepReport", "configure", "parse_listen", "run"]
 

@@ -49,9 +49,8 @@ class SerialPort:
 
     def __init__(self, path: str, baud: int = DEFAULT_BAUD) -> None:
         self.fd = open_raw_serial(path, baud, f"--serial {path}")
-        self.path, self.baud = path, baud
+        self.path = path
         self._out = bytearray()
-        self.hangups = 0  #: read errors (the line hung up) so far
 
     def fileno(self) -> int:
         return self.fd
@@ -68,7 +67,6 @@ class SerialPort:
         except (BlockingIOError, InterruptedError):
             return b""
         except OSError:  # EIO: the line hung up (pty closed, USB unplugged); wait for it to come back
-            self.hangups += 1
             time.sleep(HANGUP_BACKOFF)  # select keeps reporting a hung-up fd readable: do not spin
             return b""
 

@@ -1,4 +1,4 @@
-"""The one ZOH model, and verify's model checks: dt and C tampering is caught (issue 9)."""
+"""The one ZOH model, and verify's model checks: dt and C tampering is caught."""
 
 from __future__ import annotations
 

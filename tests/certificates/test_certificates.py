@@ -1,4 +1,4 @@
-"""Certificate format, verification and synthesis (issue 2)."""
+"""Certificate format, verification and synthesis."""
 
 from __future__ import annotations
 

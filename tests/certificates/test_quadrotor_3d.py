@@ -1,4 +1,4 @@
-"""The shipped 3D certificate (issue 9, "Three dimensions"): n = 6, m = 3, an altitude band."""
+"""The shipped 3D certificate ("Three dimensions"): n = 6, m = 3, an altitude band."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Spec checking before any SDP (issue 9): each failure one line naming the key, exit 2, nothing written."""
+"""Spec checking before any SDP: each failure one line naming the key, exit 2, nothing written."""
 
 from __future__ import annotations
 

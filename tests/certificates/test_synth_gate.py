@@ -1,4 +1,4 @@
-"""``safesec cert synth`` writes only a verifying certificate and reports what it did (issue 9)."""
+"""``safesec cert synth`` writes only a verifying certificate and reports what it did."""
 
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def test_shipped_spec_synthesises_a_certificate_that_verifies(tmp_path: Path) ->
 
 
 def test_infeasible_stage_is_relaxed_and_reported(tmp_path: Path) -> None:
-    """|p| <= 50, |v| <= 5: infeasible at coverage 4 (issue 9); the search finds coverage 2."""
+    """|p| <= 50, |v| <= 5: infeasible at coverage 4; the search finds coverage 2."""
     spec = _spec(tmp_path, ("lower = [-100.0, -3.0, -100.0, -3.0]", "lower = [-50.0, -5.0, -50.0, -5.0]"),
                  ("upper = [100.0, 3.0, 100.0, 3.0]", "upper = [50.0, 5.0, 50.0, 5.0]"))
     out = tmp_path / "c.json"

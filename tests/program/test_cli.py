@@ -1,4 +1,4 @@
-"""The command line: one-line errors with exit 2, cert subcommands, a small campaign (issue 2)."""
+"""The command line: one-line errors with exit 2, cert subcommands, a small campaign."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``safesec demo`` secure by default (ephemeral keys) and ``--vehicles N`` through a router (issue 10, item 5)."""
+"""``safesec demo`` secure by default (ephemeral keys) and ``--vehicles N`` through a router."""
 
 from __future__ import annotations
 

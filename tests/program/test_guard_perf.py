@@ -1,4 +1,4 @@
-"""Performance of the guard process on loopback (issue 4, "Performance").
+"""Performance of the guard process on loopback ("Performance").
 
 * e2e latency: from the AI setpoint's arrival in the guard (zenoh callback) to its
   SET_POSITION_TARGET_LOCAL_NED leaving the guard (after ``sendto``), as the guard records it per

@@ -3,7 +3,7 @@
 The node is a separate process speaking rmw_zenoh's wire format: tests/support/ros2_node.py (raw
 zenoh with safesec's wire helpers) always, and tests/support/ros2_sdk_node.py (zenoh-ros2-sdk from
 PyPI, an independent implementation) when ``SAFESEC_ROS2_PYTHON`` has it (see
-tests/guard/test_ros2_link.py); with ``--keys``, the SDK node over mutual TLS beside two intruders.
+tests/guard/ai/test_ros2_link.py); with ``--keys``, the SDK node over mutual TLS beside two intruders.
 """
 
 from __future__ import annotations

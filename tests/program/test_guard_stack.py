@@ -429,7 +429,8 @@ def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
     x~(k+1) = A x~(k) + B u(k). The tails (p99) come from scheduling stalls of this shared
     2-core machine (a send woken 10-70 ms late), so only the median and the share of on-time
     sends are asserted; the log replays exactly."""
-    from guard.log.tools import read_flight, replay_log
+    from guard.log.flight import read_flight
+    from guard.log.replay import replay_log
 
     seconds = 15.0
     stack.sim("--initial-set", "secret", "--seed", "11", lockstep=False)

@@ -1,4 +1,4 @@
-"""`safesec intruder`: the passive eavesdropper (issue 12, item 3).
+"""`safesec intruder`: the passive eavesdropper.
 
 Pure view (synthetic runs of the certificate's model, float32-rounded as MAVLink carries them) against
 the batch Theorem 3.6 audit; a real intruder process fed real MAVLink datagrams over UDP that never
@@ -24,7 +24,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from certificates import load_certificate
 from guard.decide.opacity import ReachableOutputs, RevelationAudit, nonsecret_start_box
-from guard.log.tools import audit_log, read_flight
+from guard.log.audit import audit_log
+from guard.log.flight import read_flight
 from sim.program.intruder import IntruderView, parse_listen
 
 CERT = load_certificate("quadrotor_2d")

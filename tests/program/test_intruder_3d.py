@@ -1,4 +1,4 @@
-"""`safesec intruder` for a three-axis certificate (issue 9 with issue 12, item 3).
+"""`safesec intruder` for a three-axis certificate.
 
 The pure view against the batch Theorem 3.6 audit on synthetic 3-D runs (positions float32-rounded
 as LOCAL_POSITION_NED carries them, p_d = z + reference altitude); and real unguarded 3-D flights:
@@ -25,9 +25,11 @@ from support.simproc import Gcs, SimProcess, free_port, set_mode_cmd
 from certificates import load_certificate
 from certificates.errors import ConfigError
 from certificates.format import with_changes
-from guard.decide.opacity import DEFAULT_REFERENCE_ALTITUDE_M, RevelationAudit, nonsecret_start_box
+from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE_M
+from guard.decide.opacity import RevelationAudit, nonsecret_start_box
+from guard.log.audit import audit_log
+from guard.log.flight import read_flight
 from guard.log.mcaplog import read_log
-from guard.log.tools import audit_log, read_flight
 from guard.view.scene import SCENE_TOPICS, TF_TOPIC
 from guard.view.schema import foxglove_jsonschema
 from sim.program.cli import main

@@ -1,4 +1,4 @@
-"""``safesec guard --arm --takeoff-alt M`` against ``safesec sim --on-ground`` (issue 10, item 2):
+"""``safesec guard --arm --takeoff-alt M`` against ``safesec sim --on-ground``:
 real processes, real UDP MAVLink, real zenoh on loopback, the guard's MCAP and the sim's truth
 read back. The guarded flight starts at engagement, on the state after the take-off."""
 

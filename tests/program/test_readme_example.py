@@ -8,7 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from guard.log.tools import audit_log, read_flight
+from guard.log.audit import audit_log
+from guard.log.flight import read_flight
 
 README = Path(__file__).parents[2] / "README.md"
 

@@ -1,4 +1,4 @@
-"""Guard <-> sim over a serial line (issue 10, item 1): ``safesec sim --serial PATH,BAUD`` and
+"""Guard <-> sim over a serial line: ``safesec sim --serial PATH,BAUD`` and
 ``safesec guard --vehicle PATH,BAUD``, each opening one end of a pseudo-terminal by its path,
 the two ptys' master sides joined by a byte relay in the test (what a null-modem cable does).
 Signed MAVLink 2 both ways, a real guarded flight (heartbeat, state, arm, OFFBOARD, setpoints)."""

@@ -1,4 +1,4 @@
-"""Connect-only guards, AIs and observers through a ``safesec router`` process (issue 10, item 4)."""
+"""Connect-only guards, AIs and observers through a ``safesec router`` process."""
 
 from __future__ import annotations
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 from pymavlink import mavutil
-from support.sim_proc import Sim
+from support.simproc import SimProcess
 
 from guard.log.mcaplog import read_messages
 from sim.vehicle.core import CoreConfig, VehicleCore
@@ -153,12 +153,12 @@ def test_without_switches_the_step_is_unchanged_and_runs_are_deterministic() -> 
 # ---------------------------------------------------------------------- real UDP, real time
 def test_real_time_sim_reports_the_instant_each_setpoint_took_effect(tmp_path: Path) -> None:
     truth = tmp_path / "truth.mcap"
-    with Sim("--truth", str(truth)) as sim:
+    with SimProcess("--truth", str(truth)) as sim:
         applied = _fly_switches(sim)
     _check_switches(applied, truth)
 
 
-def _fly_switches(sim: Sim) -> list[Any]:
+def _fly_switches(sim: SimProcess) -> list[Any]:
     m = mavutil.mavlink_connection(f"udpout:127.0.0.1:{sim.bind}", source_system=255,
                                    source_component=190)
     rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{sim.companion}")

@@ -9,7 +9,7 @@ import time
 from typing import Any
 
 from pymavlink import mavutil
-from support.sim_proc import Sim
+from support.simproc import SimProcess
 
 LOCAL_POSITION_NED = 32
 
@@ -48,7 +48,7 @@ def collect(conn: Any, n: int, timeout: float = 10.0) -> list[Any]:
 
 
 def test_rates_and_sequence_numbers_are_per_destination() -> None:
-    with Sim() as sim:
+    with SimProcess() as sim:
         comp = mavutil.mavlink_connection(f"udpin:127.0.0.1:{sim.companion}",
                                           source_system=1, source_component=191)
         gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{sim.gcs}",

@@ -1,19 +1,18 @@
-"""``safesec sim --keys DIR`` (issue 8): an unsigned injector on the same machine can neither fly
+"""``safesec sim --keys DIR``: an unsigned injector on the same machine can neither fly
 nor disarm the vehicle. Real process, real UDP on 127.0.0.1, truth read back from its MCAP log."""
 
 from __future__ import annotations
 
-import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mav
+from support.simproc import SimProcess, free_port
 
 from guard.log.mcaplog import read_messages
 from guard.vehicle.signing import enable_signing
@@ -22,44 +21,6 @@ ROOT = Path(__file__).resolve().parents[2]
 KEY = bytes(range(7, 39))
 ARM, SET_MODE_CMD, FORCE = 400, 176, 21196
 OFFBOARD = 6 << 16
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Sim:
-    def __init__(self, *extra: str) -> None:
-        self.bind, self.companion, self.gcs = free_port(), free_port(), free_port()
-        argv = [sys.executable, "-m", "sim", "sim", "--bind", f"127.0.0.1:{self.bind}",
-                "--companion", f"127.0.0.1:{self.companion}", "--gcs", f"127.0.0.1:{self.gcs}", *extra]  # fmt: skip
-        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        self.lines: list[str] = []
-        self.ready = threading.Event()
-        threading.Thread(target=self._read, daemon=True).start()
-        if not self.ready.wait(30) or self.proc.poll() is not None:
-            self.stop()
-            raise AssertionError(f"sim did not start: {self.lines}")
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for raw in self.proc.stderr:
-            self.lines.append(raw.decode(errors="replace").rstrip())
-            if " ready on " in self.lines[-1]:
-                self.ready.set()
-        self.ready.set()
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return int(self.proc.returncode)
 
 
 class Endpoint:
@@ -125,7 +86,7 @@ def test_unsigned_setpoints_disarm_and_mode_changes_are_dropped_counted_and_harm
     keys.mkdir()
     (keys / "mavlink.key").write_text(KEY.hex() + "\n")
     truth = tmp_path / "truth.mcap"
-    sim = Sim("--keys", str(keys), "--truth", str(truth))
+    sim = SimProcess("--keys", str(keys), "--truth", str(truth)).start(30)
     gcs = Endpoint(sim.gcs, sim.bind, sysid=255, key=KEY)
     injector = Endpoint(free_port(), sim.bind, sysid=255)  # even the GCS's own ids, unsigned
     sent_unsigned = 0

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 from pymavlink import mavutil
-from support.sim_proc import Sim
+from support.simproc import SimProcess
 
 from guard.log.mcaplog import read_messages
 from sim.vehicle.params import PARAMS
@@ -62,7 +62,7 @@ class Client:
 
 @pytest.fixture
 def client() -> Any:
-    with Sim() as sim:
+    with SimProcess() as sim:
         c = Client(sim.gcs)
         try:
             yield c
@@ -135,7 +135,7 @@ def test_empty_mission_for_every_mission_type(client: Client) -> None:
 
 def test_offboard_loss_follows_com_of_loss_t_and_com_obl_rc_act(tmp_path: Path) -> None:
     truth = tmp_path / "truth.mcap"
-    with Sim("--truth", str(truth)) as sim:
+    with SimProcess("--truth", str(truth)) as sim:
         c = Client(sim.gcs)
         companion = mavutil.mavlink_connection(f"udpin:127.0.0.1:{sim.companion}")
         try:
@@ -207,7 +207,7 @@ async def _mavsdk_params(port: int) -> dict[str, Any]:
 
 
 def test_mavsdk_param_get_set() -> None:
-    with Sim() as sim:
+    with SimProcess() as sim:
         out = asyncio.run(asyncio.wait_for(_mavsdk_params(sim.companion), 60))
     assert out["loss0"] == 1.0 and out["act0"] == 5
     assert out["loss1"] == pytest.approx(0.3, abs=1e-7) and out["act1"] == 4

@@ -1,4 +1,4 @@
-"""Take-off from the ground (issue 10, item 2) and the GCS view of a flight (item 3, GPS_RAW_INT and
+"""Take-off from the ground and the GCS view of a flight (item 3, GPS_RAW_INT and
 VFR_HUD): the core's take-off rules, then ``safesec sim --on-ground`` flown by a raw GCS socket
 (arm, MAV_CMD_NAV_TAKEOFF, OFFBOARD, AUTO.LAND) whose received frames are written as a tlog and
 read back by pymavlink's own tools (``mavsummarize.py``, ``mavtogpx.py`` from the venv)."""

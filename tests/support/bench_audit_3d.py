@@ -1,5 +1,5 @@
 """Cost of reading a flight, 2-D against 3-D (not a test). Writes, in a temporary directory, a
-600-step guarded log (the real Supervisor and McapRecorder, tests/guard/test_logtools_3d.py's
+600-step guarded log (the real Supervisor and McapRecorder, tests/support/flights.py's
 ``fly_guarded``) and a 600-step unguarded truth log (6001 physics records at 100 Hz) for each
 certificate, then times the real CLI in-process (``safesec replay``, ``safesec audit``), the batch
 Theorem 3.6 audit (RevelationAudit build + audit of one run) and the live intruder's per-step
@@ -22,12 +22,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "guard"))
 
-from test_logtools_3d import _truth_log, fly_guarded
-
 from certificates import load_certificate
 from guard.decide.opacity import RevelationAudit
 from sim.program.cli import main
 from sim.program.intruder import IntruderView
+from support.flights import fly_guarded, truth_log
 
 STEPS = 600
 
@@ -50,7 +49,7 @@ def main_bench() -> None:
         t = tmp / f"{name}.truth.mcap"
         fly_guarded(g, cert, STEPS)
         x0 = [0.3, 0.5, 0.1, 0.5]
-        _truth_log(t, x0, 10.0 - 0.2, [2.5, 0.0, -2.0], STEPS)
+        truth_log(t, x0, 10.0 - 0.2, [2.5, 0.0, -2.0], STEPS)
         rep = _time(lambda g=g: main(["replay", str(g)]))
         aud = _time(lambda g=g: main(["audit", str(g)]))
         aut = _time(lambda t=t, name=name: main(["audit", str(t), "--certificate", name]))

@@ -50,10 +50,16 @@ class SimProcess:
             self.args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=_root(),
         )
         threading.Thread(target=self._read, daemon=True).start()
-        if not self._ready.wait(timeout):
+        if not self._ready.wait(timeout) or self.proc.poll() is not None:
             self.stop()
-            raise RuntimeError(f"sim did not start: {self.lines}")
+            raise RuntimeError("sim did not start: " + "\n".join(self.lines))
         return self
+
+    def __enter__(self) -> SimProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
     def _read(self) -> None:
         assert self.proc is not None and self.proc.stderr is not None

@@ -1,4 +1,4 @@
-"""Opacity: witness check of guarded runs and the Theorem 3.6 audit (issue 2)."""
+"""Opacity: witness check of guarded runs and the Theorem 3.6 audit."""
 
 from __future__ import annotations
 

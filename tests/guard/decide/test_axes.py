@@ -9,7 +9,7 @@ import pytest
 from certificates import load_certificate
 from certificates.errors import ConfigError
 from certificates.format import with_changes
-from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE, Axes, vehicle_axes
+from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE_M, Axes, vehicle_axes
 from guard.run.cli import flight_axes
 from guard.run.config import GuardConfig
 
@@ -21,7 +21,7 @@ def test_the_shipped_certificates_are_served() -> None:
     a2, a3 = vehicle_axes(C2), vehicle_axes(C3)
     assert (a2.count, a2.n, a2.m, a2.type_mask, a2.z_ref) == (2, 4, 2, 3387, None)
     assert (a3.count, a3.n, a3.m, a3.type_mask) == (3, 6, 3, 3135)
-    assert a3.reference_altitude == DEFAULT_REFERENCE_ALTITUDE == 10.0  # quadrotor_3d's description
+    assert a3.reference_altitude == DEFAULT_REFERENCE_ALTITUDE_M == 10.0  # quadrotor_3d's description
     assert "reference altitude 10 m" in C3.description
     assert vehicle_axes(C3, 25.0).z_ref == -25.0
 

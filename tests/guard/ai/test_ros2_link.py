@@ -48,7 +48,7 @@ from guard.ai.ros2_link import (
 from guard.ai.session import open_session
 
 ROS2_PY = os.environ.get("SAFESEC_ROS2_PYTHON", sys.executable)  # the test extra installs zenoh-ros2-sdk
-SDK_NODE = Path(__file__).resolve().parents[1] / "support" / "ros2_sdk_node.py"
+SDK_NODE = Path(__file__).resolve().parents[2] / "support" / "ros2_sdk_node.py"
 
 
 def have_sdk() -> bool:
@@ -336,7 +336,7 @@ def test_cdr_layout_refuses_unsupported_fields() -> None:
 def test_package_ships_the_msg_files() -> None:
     names = sorted(p.name for p in MSG_DIR.glob("*.msg"))
     assert names == ["TrajectorySetpoint.msg", "VehicleLocalPosition.msg", "VehicleStatus.msg"]
-    pyproject = (Path(__file__).resolve().parents[2] / "pyproject.toml").read_text()
+    pyproject = (Path(__file__).resolve().parents[3] / "pyproject.toml").read_text()
     assert '"guard.ai" = ["msg/*.msg"]' in pyproject  # package data
     assert sys.modules["guard.ai.ros2_link"].PX4_RELEASE == "v1.15"
 

@@ -1,4 +1,4 @@
-"""The dead-man gate wired into the Supervisor (issue 11), and the start-up handshake on a fake vehicle."""
+"""The dead-man gate wired into the Supervisor, and the start-up handshake on a fake vehicle."""
 
 from __future__ import annotations
 

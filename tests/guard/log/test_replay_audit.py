@@ -9,8 +9,10 @@ import numpy as np
 
 from certificates import load_certificate
 from guard import Supervisor
+from guard.log.audit import audit_log
+from guard.log.flight import read_flight
 from guard.log.mcaplog import McapJsonWriter
-from guard.log.tools import audit_log, read_flight, replay_log
+from guard.log.replay import replay_log
 from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")

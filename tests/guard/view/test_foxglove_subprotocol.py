@@ -51,6 +51,6 @@ def test_a_v1_client_offering_the_sdk_name_gets_server_info_and_the_channels(
 
 
 def test_the_pin_is_the_release_line_tested() -> None:
-    meta = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())
+    meta = tomllib.loads((Path(__file__).resolve().parents[3] / "pyproject.toml").read_text())
     deps = [d for d in meta["project"]["dependencies"] if d.startswith("foxglove-sdk")]
     assert deps == ["foxglove-sdk>=0.30,<0.31"]

@@ -1,4 +1,4 @@
-"""Algorithm 1: the Supervisor's decisions and guarantees (issue 2)."""
+"""Algorithm 1: the Supervisor's decisions and guarantees."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The guard's vehicle link as a trust boundary (issue 8, "MAVLink"), over real UDP on 127.0.0.1.
+"""The guard's vehicle link as a trust boundary ("MAVLink"), over real UDP on 127.0.0.1.
 
 A fake vehicle and attackers are plain sockets with pymavlink packers; the guard side is the
 real :class:`guard.vehicle.link.VehicleLink`. Every wait is on an observable event (a counter, a

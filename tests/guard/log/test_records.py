@@ -12,7 +12,7 @@ def test_every_field_of_the_step_record_is_decided_public_or_private() -> None:
     """A field added to the record is neither until someone decides, here: this test then fails."""
     fields = set(STEP_SCHEMA["properties"])
     assert fields - PUBLIC_FIELDS == PRIVATE
-    assert PUBLIC_FIELDS <= fields and not PUBLIC_FIELDS & PRIVATE
+    assert fields >= PUBLIC_FIELDS and not PUBLIC_FIELDS & PRIVATE
 
 
 def test_a_new_field_is_not_published() -> None:

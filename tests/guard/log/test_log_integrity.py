@@ -35,8 +35,8 @@ from guard.log.chain import (
     link,
     verify_chain,
 )
+from guard.log.flight import check_chain, read_flight
 from guard.log.mcaplog import McapJsonWriter, read_log
-from guard.log.tools import check_chain, read_flight
 from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")
@@ -44,7 +44,7 @@ KEY = bytes(range(32))
 WRONG_KEY = bytes(range(1, 33))
 ANY = {"type": "object"}
 STEP = {"type": "object", "properties": {"k": {"type": "integer"}}}
-DATA = Path(__file__).parent.parent / "data"
+DATA = Path(__file__).resolve().parents[2] / "data"
 
 
 def flight(steps: int = 120) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -105,7 +105,7 @@ def rewrite(src: Path, dst: Path, edit: Callable[[list[dict[str, Any]]], list[di
 
 def run_cli(*argv: str) -> tuple[int, str]:
     r = subprocess.run([sys.executable, "-m", "sim", *argv], capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+                       env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[3])})
     return r.returncode, r.stdout + r.stderr
 
 
@@ -286,7 +286,7 @@ def test_sigkilled_chained_writer_is_incomplete_and_says_what_was_read(tmp_path:
         """
     )
     proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE,
-                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[3])})
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == b"flushed"
         proc.send_signal(signal.SIGKILL)

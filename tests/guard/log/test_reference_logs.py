@@ -11,9 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from guard.log.tools import audit_log, read_flight, replay_log
+from guard.log.audit import audit_log
+from guard.log.flight import read_flight
+from guard.log.replay import replay_log
 
-DATA = Path(__file__).parents[1] / "data"
+DATA = Path(__file__).parents[2] / "data"
 
 
 @pytest.mark.parametrize("name", ["guarded_tracker", "guarded_adversarial"])

@@ -1,4 +1,4 @@
-"""``safesec guard`` at its MAVLink trust boundary (issue 8), as real processes on 127.0.0.1:
+"""``safesec guard`` at its MAVLink trust boundary, as real processes on 127.0.0.1:
 refusal without keys, a signed flight and an insecure one under a spoofing flood from another
 socket, and two vehicles on one machine (the guard pinned with --vehicle-sysid flies only its own).
 """
@@ -22,7 +22,7 @@ from guard.log.mcaplog import read_messages
 from guard.run.config import load_config
 from guard.trust.keys import init_keys
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 PY = [sys.executable, "-m", "sim"]
 KEY = bytes(range(100, 132))
 

@@ -1,0 +1,122 @@
+"""``safesec replay LOG``: re-runs :class:`guard.Supervisor` (same certificate, witness policy and
+check levels, from the log's ``/guard/config``) over the recorded ``x`` and ``u_ai`` of every ``/guard/step`` and
+reports each step whose verdict, input ``u`` or witness input ``uhat`` differs. Exit 1 on any
+difference. A truncated log (guard killed) replays up to its last intact step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates import Certificate
+from certificates.errors import ConfigError, LogError
+from guard.decide.robust import make_supervisor
+from guard.decide.step import supervise
+from guard.decide.timing import TimingBound
+from guard.log.flight import FlightLog, finite_vector
+from guard.vehicle.deadman_setup import deadman_from_info
+
+__all__ = ["replay_log"]
+
+Array = NDArray[np.float64]
+
+
+def _timing_bound(opts: Mapping[str, Any], cert: Certificate) -> TimingBound | None:
+    """The guard's application-timing bound from its logged options (None: lockstep, no apply
+    offset, or none), as guard.run.cli.timing_bound built it."""
+    try:
+        eps_ms = float(opts.get("timing_bound_ms") or 0.0)
+        on = not opts.get("lockstep") and float(opts.get("apply_offset_ms") or 0.0) > 0.0
+    except (TypeError, ValueError):
+        return None
+    if not on or eps_ms <= 0.0:
+        return None
+    try:
+        return TimingBound.for_certificate(cert.Q, cert.dt, eps_ms / 1e3)
+    except ValueError:
+        return None
+
+
+def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
+    """Re-run the Supervisor over the log; returns counts and the differing steps."""
+    cert = log.certificate()
+    if not log.steps:
+        raise LogError(f"{log.path}: no /guard/step records to replay")
+    cfg = log.config or {}
+    opts = cfg.get("options", {}) or {}
+    sup_info = cfg.get("supervisor", {}) or {}
+    policy = str(opts.get("witness_policy", "paper"))
+    try:
+        dm = deadman_from_info(cert, sup_info.get("deadman"))
+        sup = make_supervisor(cert, policy, sup_info.get("disturbance_bound"), dm).sup  # type: ignore[arg-type]
+    except (ConfigError, ValueError, KeyError, TypeError) as err:
+        raise LogError(f"{log.path}: the logged supervisor options cannot be rebuilt: {err}") from err
+    for name, built in (("c1_check", sup.c1_check), ("c2_check", sup.c2_check)):
+        logged = sup_info.get(name)
+        if logged is not None and not math.isclose(float(logged), built, rel_tol=1e-12, abs_tol=0.0):
+            raise LogError(f"{log.path}: logged {name} {logged} differs from the rebuilt level {built}")
+    first = log.steps[0]
+    x0 = finite_vector(first.get("x"), cert.n)
+    if x0 is None:
+        raise LogError(f"{log.path}: step {first.get('k')} has no valid state")
+    sup.reset(x0)
+    diffs: list[dict[str, Any]] = []
+    stopped: str | None = None
+    prev_k = int(first.get("k", 0)) - 1
+    replayed = 0
+    timing = _timing_bound(opts, cert)
+    u_prev: np.ndarray | None = None  # u(k-1) (unknown before step 0: the check starts at step 1)
+    for rec in log.steps:
+        k = int(rec.get("k", -1))
+        if k != prev_k + 1:
+            if not log.complete:  # records lost with the damaged or missing part of the file
+                stopped = f"stopped at the gap after k = {prev_k} (lost with the damaged part of the log)"
+                break
+            diffs.append({"k": k, "what": f"gap in the log (previous k = {prev_k})"})
+            break
+        prev_k = k
+        x = finite_vector(rec.get("x"), cert.n)
+        if x is None:
+            diffs.append({"k": k, "what": "invalid state in the log"})
+            break
+        xh = finite_vector(rec.get("xhat"), cert.n)
+        if xh is not None and not np.allclose(xh, sup.xhat, atol=atol, rtol=1e-9):
+            diffs.append(
+                {
+                    "k": k,
+                    "what": "xhat differs",
+                    "log": rec.get("xhat"),
+                    "replay": sup.xhat.tolist(),
+                }
+            )
+        try:
+            d = supervise(sup, x, rec.get("u_ai"), timing, u_prev)
+        except ValueError as err:  # e.g. a timing bound built for another state dimension
+            raise LogError(f"{log.path}: step k = {k} cannot be replayed (n = {cert.n}, timing bound "
+                           f"{'on' if timing is not None else 'off'}): {err}") from err
+        u_prev = np.asarray(d.u, dtype=np.float64)
+        replayed += 1
+        what = []
+        if d.verdict != rec.get("verdict"):
+            what.append(f"verdict {rec.get('verdict')} -> {d.verdict}")
+        u_log = finite_vector(rec.get("u"), cert.m)
+        if u_log is None or not np.allclose(u_log, d.u, atol=atol, rtol=1e-9):
+            what.append("u differs")
+        uh_log = finite_vector(rec.get("uhat"), cert.m)
+        if uh_log is None or not np.allclose(uh_log, d.uhat, atol=atol, rtol=1e-9):
+            what.append("uhat differs")
+        if what:
+            diffs.append({"k": k, "what": "; ".join(what), "replay_verdict": d.verdict})
+    return {
+        "steps": len(log.steps),
+        "replayed": replayed,
+        "differences": diffs,
+        "stopped": stopped,
+        "witness_policy": policy,
+        "certificate_sha256": cert.sha256,
+    }

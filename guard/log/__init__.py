@@ -1,2 +1,3 @@
-"""The flight record: step and event records (records), the MCAP writer and readers (mcaplog), the
-hash chain (chain), the recorder the process writes to (recorder), replay and audit (tools)."""
+"""The flight record: step and event records (records), the MCAP writer (writer) and readers
+(reader), the hash chain (chain), the recorder the process writes to (recorder), a flight as its logs
+hold it (flight), replay (replay) and audit (audit)."""

@@ -1,6 +1,6 @@
 """Hash chain over log records: an edited, dropped, reordered or duplicated record is detected.
 
-Pure functions, no IO and no clock. The MCAP writer (:class:`guard.log.mcaplog.McapJsonWriter`,
+Pure functions, no IO and no clock. The MCAP writer (:class:`guard.log.writer.McapJsonWriter`,
 ``chain_topics=...``) links every record of a chained topic as it writes it; ``safesec audit``
 checks the links with :func:`verify_chain`.
 

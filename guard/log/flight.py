@@ -1,7 +1,7 @@
 """A flight as its MCAP logs hold it (:func:`read_flight`): the guard's ``/guard/config`` and
 ``/guard/step`` records, the sim's ``/sim/truth``, and how completely each file was read.
 
-Integrity (both commands): every file is read with :func:`guard.log.mcaplog.read_log`, which says
+Integrity (both commands): every file is read with :func:`guard.log.reader.read_log`, which says
 whether it was read *completely* (footer and summary present, every chunk's CRC and the data
 section CRC valid, every record decoded, the summary's counts and indexes matching). A truncated
 or damaged file is INCOMPLETE: what was read is still checked and its verdict printed, with which
@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from certificates import Certificate, load_certificate, parse_certificate
 from certificates.errors import LogError
 from guard.log.chain import END_METADATA, ChainEnd, ChainReport, anchor_of, verify_chain, verify_end
-from guard.log.mcaplog import LogRead, LogRecord, read_log
+from guard.log.reader import LogRead, LogRecord, read_log
 
 __all__ = ["CHAINED_TOPICS", "FlightLog", "check_chain", "finite_vector", "read_flight"]
 
@@ -44,7 +44,7 @@ class FlightLog:
 
     @property
     def complete(self) -> bool:
-        """Every file was read completely (see :func:`guard.log.mcaplog.read_log`)."""
+        """Every file was read completely (see :func:`guard.log.reader.read_log`)."""
         return all(f.complete for f in self.files)
 
     def integrity(self) -> dict[str, Any]:
@@ -83,7 +83,7 @@ class FlightLog:
 
 def read_flight(paths: Iterable[str | Path]) -> FlightLog:
     """Read one or more MCAP files (e.g. the guard's log and the simulator's truth log) with
-    :func:`guard.log.mcaplog.read_log`: everything intact is read, and ``files`` says whether each
+    :func:`guard.log.reader.read_log`: everything intact is read, and ``files`` says whether each
     file was read completely."""
     paths = list(paths)
     log = FlightLog(", ".join(str(p) for p in paths))

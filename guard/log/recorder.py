@@ -1,5 +1,5 @@
 """The guard's MCAP log: ``/guard/config``, ``/guard/step``, ``/guard/event`` with their schemas
-(:mod:`guard.log.records`), written by :class:`guard.log.mcaplog.McapJsonWriter`, and, with a
+(:mod:`guard.log.records`), written by :class:`guard.log.writer.McapJsonWriter`, and, with a
 :class:`Derived` source (the Foxglove scene, :class:`guard.view.scene.SceneBuilder`), the channels
 it builds from each record. Log times are the wall clock (ns). :class:`NullRecorder` records nothing
 (no ``--log``)."""
@@ -10,8 +10,8 @@ import time
 from collections.abc import Mapping
 from typing import Any, Protocol
 
-from guard.log.mcaplog import McapJsonWriter
 from guard.log.records import CONFIG_SCHEMA, EVENT_SCHEMA, STEP_SCHEMA
+from guard.log.writer import McapJsonWriter
 
 __all__ = ["Derived", "McapRecorder", "NullRecorder"]
 

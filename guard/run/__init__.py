@@ -1,2 +1,2 @@
-"""The guard process: its typed configuration (config), the loop that wires the ports (process) and
-the command line (cli)."""
+"""The guard process: its typed configuration (config), the loop that wires the ports (process), the
+command line (cli), and the key and log commands (keys_cmd, log_cmd)."""

@@ -351,9 +351,7 @@ class GuardProcess:
         """The sender of the scheduled setpoints: the send worker process where the vehicle link
         allows it (its own interpreter: no GIL to wait for at the instant), else the sender thread."""
         channel = None if thread_only else self.vehicle.timed_channel()
-        self._sender, why = open_sender(
-            self._send, self._clock, channel, self._pack, realtime=self.cfg.realtime_priority
-        )
+        self._sender, why = open_sender(self._send, self._clock, channel, realtime=self.cfg.realtime_priority)
         if why is not None:
             self._event("warn", f"{why}: sending from a thread of the guard")
         name = self._sender.name
@@ -420,18 +418,27 @@ class GuardProcess:
         ready = self._perf()
         u = tuple(float(v) for v in out.u)
         if send_at is not None and self._sender is not None:  # the worker (or thread) sends it on time
-            self._sender.submit(SendJob(send_at, tl.time_boot_ms, u))
-            job = self._sender.wait(max(0.0, send_at - self._clock()) + 1.0)
-            if job is None or job.sent is None or job.error:
+            job = SendJob(send_at, tl.time_boot_ms, u)
+            done: SendJob | None = None
+            if isinstance(self._sender, ProcessSender):  # packed and signed now; the worker only writes it
+                try:
+                    job.packet, job.peer = self._pack(tl.time_boot_ms, u)
+                except Exception as err:  # logged below, and sent inline
+                    job.error = f"{type(err).__name__}: {err}"
+            if job.error is None:
+                self._sender.submit(job)
+                done = self._sender.wait(max(0.0, send_at - self._clock()) + 1.0)
+            if done is None or done.sent is None or done.error:
                 name = self._sender.name
-                self._event("error", f"{name}: setpoint not sent ({job.error if job else 'timeout'})")
+                why = job.error or (done.error if done is not None else None) or "timeout"
+                self._event("error", f"{name}: setpoint not sent ({why})")
                 self._send(tl.time_boot_ms, u)
                 sent_local = self._clock()
                 if self._sender.dead:  # e.g. the worker process was killed: go on from a thread
                     self._sender.close()
                     self._open_sender(thread_only=True)
             else:
-                sent_local = job.sent
+                sent_local = done.sent
                 self._u_sent = u
             sent = sent_local + self._perf_minus_clock
             lag: float | None = sent_local - send_at

@@ -68,11 +68,16 @@ SWITCH_INTERVAL_S = 0.0005
 
 @dataclass
 class SendJob:
-    """One setpoint to send at local time ``at``; ``sent`` is stamped by the sender."""
+    """One setpoint to send at local time ``at``; ``sent`` is stamped by the sender. For the send
+    workers, ``packet`` is the setpoint already packed and signed when the step was decided
+    (:meth:`guard.vehicle.link.VehicleLink.pack_setpoint`) and ``peer`` the UDP address to send it to
+    (None: none pinned yet, or a serial line)."""
 
     at: float
     time_boot_ms: int
     u: tuple[float, ...]
+    packet: bytes = b""
+    peer: tuple[str, int] | None = None
     sent: float | None = None
     error: str | None = None
 
@@ -222,8 +227,8 @@ def _claims_dir() -> str:
 class ProcessSender:
     """The send worker processes (:mod:`guard.vehicle.send_worker`) behind the :class:`Sender` interface.
 
-    ``channel``: the link's descriptor (:class:`guard.vehicle.link.TimedChannel`); ``pack(tbm, u)``
-    builds the signed packet of a setpoint and the UDP peer to send it to (None: none pinned yet).
+    ``channel``: the link's descriptor (:class:`guard.ports.TimedChannel`); each job carries its
+    packet (:class:`SendJob`), so the workers only wait, spin and write.
     One worker per CPU (up to :data:`MAX_WORKERS`, ``workers`` to choose fewer), each pinned to its
     CPU and given every job; the first awake at the instant claims and sends it, so a stall of one
     CPU does not delay the send. The instants are ``time.monotonic`` (CLOCK_MONOTONIC, the same in
@@ -234,12 +239,11 @@ class ProcessSender:
     def __init__(
         self,
         channel: TimedChannel,
-        pack: Callable[[int, tuple[float, ...]], tuple[bytes, tuple[str, int] | None]],
         *,
         realtime: bool = True,
         workers: int = MAX_WORKERS,
     ) -> None:
-        self._pack, self._udp = pack, channel.kind == "udp"
+        self._udp = channel.kind == "udp"
         self._ids = 0
         self._pending: SendJob | None = None
         self._pending_id = -1
@@ -354,10 +358,9 @@ class ProcessSender:
         if not live or self.dead:
             job.error = "send worker: every worker has ended"
             return
-        try:
-            packet, peer = self._pack(job.time_boot_ms, job.u)
-        except Exception as err:  # the caller logs it and sends inline
-            job.error = f"{type(err).__name__}: {err}"
+        packet, peer = job.packet, job.peer
+        if not packet:
+            job.error = "no packet to send"
             return
         if self._udp and peer is None:
             job.error = "no vehicle pinned yet"
@@ -443,7 +446,6 @@ def open_sender(
     send: Callable[[int, tuple[float, ...]], None],
     clock: Callable[[], float],
     channel: TimedChannel | None,
-    pack: Callable[[int, tuple[float, ...]], tuple[bytes, tuple[str, int] | None]],
     *,
     realtime: bool = True,
 ) -> tuple[Sender | ProcessSender, str | None]:
@@ -451,7 +453,7 @@ def open_sender(
     why not the process (None: it is the process, or there is no channel to give it)."""
     if channel is not None and clock is time.monotonic:
         try:
-            return ProcessSender(channel, pack, realtime=realtime), None
+            return ProcessSender(channel, realtime=realtime), None
         except LinkError as err:
             return Sender(send, clock, realtime=realtime), str(err)
     return Sender(send, clock, realtime=realtime), None

@@ -1,2 +1,2 @@
-"""The live and logged view: the Foxglove scene (scene), the live server (live) and the layout
-(layout)."""
+"""The live and logged view: the Foxglove scene (scene) with Foxglove's jsonschemas (schema), the
+live server (live) and the layout (layout)."""

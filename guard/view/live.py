@@ -23,8 +23,8 @@ from typing import Any
 
 from certificates.errors import ConfigError
 from certificates.format import Certificate
-from guard.log.mcaplog import json_finite
 from guard.log.records import CONFIG_SCHEMA, EVENT_SCHEMA, STEP_SCHEMA
+from guard.log.writer import json_finite
 from guard.ports import RecorderPort
 from guard.view.scene import SCENE_TOPICS, SceneBuilder
 from guard.view.schema import foxglove_jsonschema
@@ -93,7 +93,7 @@ class LiveServer:
         if ch is not None:
             try:
                 text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
-            except ValueError:  # NaN/inf: null, as in the log (guard.log.mcaplog)
+            except ValueError:  # NaN/inf: null, as in the log (guard.log.writer)
                 text = json.dumps(json_finite(obj), separators=(",", ":"), allow_nan=False)
             ch.log(text.encode("utf-8"), log_time=log_time_ns)
 

@@ -27,7 +27,7 @@ import numpy as np
 from pymavlink import mavutil
 
 from certificates import load_certificate
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 __all__ = ["main"]
 

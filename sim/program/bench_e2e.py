@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from certificates.errors import SafesecError
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 __all__ = ["SEGMENTS", "bench_e2e", "segment_percentiles"]
 

@@ -312,7 +312,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def _timing(log: str) -> dict[str, Any]:
     """Real time: the guard's measured send-instant and application errors (empty in lockstep)."""
-    from guard.log.mcaplog import read_messages
+    from guard.log.reader import read_messages
 
     lag, app = [], []
     for _, _, m in read_messages(log, ["/guard/step"]):

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from certificates.format import Certificate
-from guard.log.mcaplog import McapJsonWriter
+from guard.log.writer import McapJsonWriter
 from guard.ports import LEVELS
 from guard.view.scene import SCENE_TOPICS, SceneBuilder
 from guard.view.schema import foxglove_jsonschema

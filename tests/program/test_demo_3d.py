@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from certificates import load_certificate
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 CERT3 = Path(__file__).resolve().parents[2] / "certificates" / "data" / "quadrotor_3d.json"
 

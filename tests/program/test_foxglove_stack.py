@@ -16,7 +16,7 @@ from support.foxglove_ws import SUBPROTOCOLS, FoxgloveClient, drain
 from support.jsonschema_lite import violations
 from support.stack import ENV, PY, Stack, free_port
 
-from guard.log.mcaplog import read_log
+from guard.log.reader import read_log
 from guard.view.scene import PATH_TOPIC, SCENE_TOPIC, SCENE_TOPICS, TF_TOPIC, WITNESS_PATH_TOPIC
 
 

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from support.stack import Stack
 
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 
 def measure(tmp: Path, steps: int, lockstep: bool, agent: str = "tracker") -> dict[str, Any]:

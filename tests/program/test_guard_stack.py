@@ -24,7 +24,7 @@ import pytest
 from support.stack import CERT, ENV, PY, Stack, guard_log, truth_log, wait_steps
 
 from guard import Supervisor
-from guard.log.mcaplog import MCAP_MAGIC
+from guard.log.reader import MCAP_MAGIC
 from guard.vehicle.deadman_setup import deadman_from_info
 
 

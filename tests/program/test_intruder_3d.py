@@ -29,7 +29,7 @@ from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE_M
 from guard.decide.opacity import RevelationAudit, nonsecret_start_box
 from guard.log.audit import audit_log
 from guard.log.flight import read_flight
-from guard.log.mcaplog import read_log
+from guard.log.reader import read_log
 from guard.view.scene import SCENE_TOPICS, TF_TOPIC
 from guard.view.schema import foxglove_jsonschema
 from sim.program.cli import main

@@ -19,7 +19,7 @@ import pytest
 from pymavlink import mavutil
 from support.simproc import SimProcess
 
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 from sim.vehicle.core import CoreConfig, VehicleCore
 from sim.vehicle.dynamics import Disturbances, DynamicsConfig, PhysicsState, saturate_tilt
 from sim.vehicle.modes import Mode

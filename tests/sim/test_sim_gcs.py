@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 from support.simproc import Gcs, SimProcess, set_mode_cmd
 
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED = 0, 1, 2, 3
 OFFBOARD = 6 << 16

@@ -14,7 +14,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mav
 from support.simproc import SimProcess, free_port
 
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 from guard.vehicle.signing import enable_signing
 
 ROOT = Path(__file__).resolve().parents[2]

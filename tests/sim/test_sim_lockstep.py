@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from support.simproc import Gcs, SimProcess, set_mode_cmd
 
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 from sim.vehicle.dynamics import zoh_matrices
 
 X0 = (0.1, 0.2, -0.1, 0.3)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from support.simproc import Gcs, SimProcess
 
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 mavsdk = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402

@@ -15,7 +15,7 @@ import pytest
 from pymavlink import mavutil
 from support.simproc import SimProcess
 
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 from sim.vehicle.params import PARAMS
 
 REAL32, INT32 = 9, 6

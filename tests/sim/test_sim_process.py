@@ -14,7 +14,7 @@ import pytest
 from mcap.reader import make_reader
 from support.simproc import SAFESEC, Gcs, SimProcess, free_port, set_mode_cmd
 
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 KEY = bytes(range(32))
 OFFBOARD = 6 << 16

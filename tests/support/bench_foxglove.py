@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from certificates import load_certificate
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 from guard.log.recorder import McapRecorder, NullRecorder
 from guard.view.live import LiveRecorder, LiveServer
 from guard.view.scene import SceneBuilder

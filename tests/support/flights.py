@@ -56,7 +56,7 @@ def fly_guarded(path: Path, cert: Certificate, steps: int = 200, *, seed: int = 
 def truth_log(path: Path, x0: list[float], altitude: float, accel: list[float], steps: int) -> None:
     """A ``/sim/truth`` log (the sim's schema) of the sim's physics (100 Hz exact ZOH) flown with a
     constant 3-axis acceleration in armed OFFBOARD from the first record."""
-    from guard.log.mcaplog import McapJsonWriter
+    from guard.log.writer import McapJsonWriter
     from sim.vehicle.dynamics import DynamicsConfig, Physics, PhysicsState
     from sim.vehicle.truth import TRUTH_SCHEMA, TRUTH_TOPIC
 

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from certificates import load_certificate
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 __all__ = ["CERT", "ENV", "PY", "Stack", "free_port", "guard_log", "truth_log", "wait_steps"]
 

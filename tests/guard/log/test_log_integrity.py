@@ -36,7 +36,8 @@ from guard.log.chain import (
     verify_chain,
 )
 from guard.log.flight import check_chain, read_flight
-from guard.log.mcaplog import McapJsonWriter, read_log
+from guard.log.reader import read_log
+from guard.log.writer import McapJsonWriter
 from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")
@@ -260,7 +261,7 @@ def test_sigkilled_chained_writer_is_incomplete_and_says_what_was_read(tmp_path:
         import numpy as np
         from certificates import load_certificate
         from guard import Supervisor
-        from guard.log.mcaplog import McapJsonWriter
+        from guard.log.writer import McapJsonWriter
         cert = load_certificate("quadrotor_2d")
         sup = Supervisor(cert)
         x = np.array([0.5, 0.85, 0.3, 0.85])

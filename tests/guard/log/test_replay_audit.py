@@ -11,8 +11,8 @@ from certificates import load_certificate
 from guard import Supervisor
 from guard.log.audit import audit_log
 from guard.log.flight import read_flight
-from guard.log.mcaplog import McapJsonWriter
 from guard.log.replay import replay_log
+from guard.log.writer import McapJsonWriter
 from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")

@@ -20,7 +20,7 @@ from certificates import Certificate, load_certificate
 from guard.decide.opacity import RevelationAudit
 from guard.log.audit import audit_log
 from guard.log.flight import read_flight
-from guard.log.mcaplog import read_log
+from guard.log.reader import read_log
 from guard.log.recorder import McapRecorder
 from guard.log.replay import replay_log
 from guard.view.scene import SCENE_TOPIC, TF_TOPIC

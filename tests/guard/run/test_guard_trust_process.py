@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from guard.log.mcaplog import read_messages
+from guard.log.reader import read_messages
 from guard.run.config import load_config
 from guard.trust.keys import init_keys
 

@@ -6,7 +6,7 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,13 @@ from guard.vehicle.link import VehicleLink
 from guard.vehicle.px4 import custom_mode, decode_px4_mode
 from guard.vehicle.sender import ProcessSender, SendJob
 from guard.vehicle.signing import REPLAYED, SignatureCheck, load_signing_key
+
+
+def job_for(pack: Callable[[int, tuple[float, ...]], tuple[bytes, tuple[str, int] | None]], at: float,
+            tbm: int, u: tuple[float, ...]) -> SendJob:
+    """A job for the send workers: the setpoint packed as the guard packs it when it decides."""
+    packet, peer = pack(tbm, u)
+    return SendJob(at, tbm, u, packet, peer)
 
 
 def free_udp_port() -> int:
@@ -336,8 +343,9 @@ def test_pre_built_setpoints_are_signed_on_a_stream_of_their_own() -> None:
         early, peer = link.pack_setpoint(10, 1.0, 2.0, -10.0)
         assert peer is not None and peer[1] == veh.sock.getsockname()[1]
         link.send_setpoint(11, 0.5, 0.5, -10.0)  # packed and sent after `early` was packed
-        sender = ProcessSender(chan, lambda tbm, u: (early, peer), realtime=False)
-        sender.submit(SendJob(time.monotonic(), 10, (1.0, 2.0)))
+        pack = lambda tbm, u: (early, peer)  # noqa: E731
+        sender = ProcessSender(chan, realtime=False)
+        sender.submit(job_for(pack, time.monotonic(), 10, (1.0, 2.0)))
         job = sender.wait(2.0)
         assert job is not None and job.error is None
         assert wait_for(lambda: len(veh.of_type("SET_POSITION_TARGET_LOCAL_NED")) == 2)

@@ -7,11 +7,19 @@ import os
 import signal
 import socket
 import time
+from collections.abc import Callable
 
 import pytest
 
 from guard.ports import TimedChannel
 from guard.vehicle.sender import ProcessSender, Sender, SendJob, open_sender
+
+
+def job_for(pack: Callable[[int, tuple[float, ...]], tuple[bytes, tuple[str, int] | None]], at: float,
+            tbm: int, u: tuple[float, ...]) -> SendJob:
+    """A job for the send workers: the setpoint packed as the guard packs it when it decides."""
+    packet, peer = pack(tbm, u)
+    return SendJob(at, tbm, u, packet, peer)
 
 
 def test_sends_each_job_at_or_after_its_instant_with_its_setpoint() -> None:
@@ -76,12 +84,12 @@ def test_the_worker_process_sends_each_packet_at_its_instant_to_the_peer() -> No
         packed.append((tbm, u))
         return f"setpoint {tbm} {u}".encode(), (str(peer[0]), int(peer[1]))
 
-    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), pack, realtime=False)
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), realtime=False)
     try:
         assert sender.rt == "not requested" and not sender.dead
         for k in range(4):
             at = time.monotonic() + 0.02
-            sender.submit(SendJob(at, 100 * k, (float(k), -1.0)))
+            sender.submit(job_for(pack, at, 100 * k, (float(k), -1.0)))
             job = sender.wait(2.0)
             got = rx.recv(1024)
             arrived = time.monotonic()
@@ -101,9 +109,10 @@ def test_the_worker_sends_from_the_links_own_socket() -> None:
     """The vehicle pins the guard's address: the worker's datagrams must come from it."""
     rx, tx = _udp_pair()
     peer = rx.getsockname()
-    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (b"x", peer), realtime=False)
+    pack = lambda tbm, u: (b"x", peer)  # noqa: E731
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), realtime=False)
     try:
-        sender.submit(SendJob(time.monotonic(), 1, (0.0, 0.0)))
+        sender.submit(job_for(pack, time.monotonic(), 1, (0.0, 0.0)))
         assert sender.wait(2.0) is not None
         _, src = rx.recvfrom(16)
         assert src == tx.getsockname()
@@ -116,10 +125,11 @@ def test_the_worker_sends_from_the_links_own_socket() -> None:
 def test_a_serial_line_gets_each_packet_in_one_write() -> None:
     master, slave = os.openpty()
     os.set_blocking(master, False)
-    sender = ProcessSender(TimedChannel(slave, "serial"), lambda tbm, u: (bytes([tbm]) * 40, None), realtime=False)
+    pack = lambda tbm, u: (bytes([tbm]) * 40, None)  # noqa: E731
+    sender = ProcessSender(TimedChannel(slave, "serial"), realtime=False)
     try:
         for k in (1, 2):
-            sender.submit(SendJob(time.monotonic() + 0.005, k, (0.0, 0.0)))
+            sender.submit(job_for(pack, time.monotonic() + 0.005, k, (0.0, 0.0)))
             job = sender.wait(2.0)
             assert job is not None and job.error is None
         time.sleep(0.05)
@@ -130,20 +140,20 @@ def test_a_serial_line_gets_each_packet_in_one_write() -> None:
         os.close(slave)
 
 
-def test_no_pinned_peer_and_a_failing_pack_are_refused_without_sending() -> None:
+def test_no_pinned_peer_and_no_packet_are_refused_without_sending() -> None:
     rx, tx = _udp_pair()
     calls = {"n": 0}
 
     def pack(tbm: int, u: tuple[float, ...]) -> tuple[bytes, tuple[str, int] | None]:
         calls["n"] += 1
         if tbm == 2:
-            raise ValueError("bad setpoint")
+            return b"", rx.getsockname()  # nothing packed
         return b"x", None  # UDP, but no vehicle pinned yet
 
-    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), pack, realtime=False)
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), realtime=False)
     try:
-        for tbm, why in ((1, "no vehicle pinned"), (2, "bad setpoint")):
-            sender.submit(SendJob(time.monotonic(), tbm, (0.0, 0.0)))
+        for tbm, why in ((1, "no vehicle pinned"), (2, "no packet")):
+            sender.submit(job_for(pack, time.monotonic(), tbm, (0.0, 0.0)))
             job = sender.wait(1.0)
             assert job is not None and job.sent is None and job.error is not None and why in job.error
         assert calls["n"] == 2 and not sender.dead
@@ -159,18 +169,19 @@ def test_no_pinned_peer_and_a_failing_pack_are_refused_without_sending() -> None
 def test_a_killed_worker_is_reported_dead_and_a_give_up_report_is_not_taken_for_the_next() -> None:
     rx, tx = _udp_pair()
     peer = rx.getsockname()
-    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (bytes([tbm]), peer), realtime=False)
+    pack = lambda tbm, u: (bytes([tbm]), peer)  # noqa: E731
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), realtime=False)
     try:
-        sender.submit(SendJob(time.monotonic() + 0.3, 1, (0.0, 0.0)))
+        sender.submit(job_for(pack, time.monotonic() + 0.3, 1, (0.0, 0.0)))
         assert sender.wait(0.01) is None  # the caller gives up on job 1 (it is still due)
-        sender.submit(SendJob(time.monotonic() + 0.35, 2, (0.0, 0.0)))
+        sender.submit(job_for(pack, time.monotonic() + 0.35, 2, (0.0, 0.0)))
         job = sender.wait(2.0)
         assert job is not None and job.time_boot_ms == 2 and job.error is None
         assert rx.recv(16) == bytes([1]) and rx.recv(16) == bytes([2])  # in order, each once
         for w in sender._workers:
             w.proc.kill()
             w.proc.wait(2.0)
-        sender.submit(SendJob(time.monotonic(), 3, (0.0, 0.0)))
+        sender.submit(job_for(pack, time.monotonic(), 3, (0.0, 0.0)))
         job = sender.wait(1.0)
         assert job is not None and job.sent is None and job.error is not None and "send worker" in job.error
         assert sender.dead
@@ -194,14 +205,13 @@ def _received(rx: socket.socket, wait: float = 0.2) -> list[bytes]:
 def test_one_worker_per_cpu_each_packet_sent_once() -> None:
     rx, tx = _udp_pair()
     peer = rx.getsockname()
-    sender = ProcessSender(
-        TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (tbm.to_bytes(2, "little"), peer), realtime=False
-    )
+    pack = lambda tbm, u: (tbm.to_bytes(2, "little"), peer)  # noqa: E731
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), realtime=False)
     try:
         cpus = sorted(os.sched_getaffinity(0))[:2]
         assert [os.sched_getaffinity(w.proc.pid) for w in sender._workers] == [{c} for c in cpus]
         for k in range(20):
-            sender.submit(SendJob(time.monotonic() + 0.002, k, (0.0, 0.0)))
+            sender.submit(job_for(pack, time.monotonic() + 0.002, k, (0.0, 0.0)))
             job = sender.wait(2.0)
             assert job is not None and job.error is None and job.sent is not None
         assert _received(rx) == [k.to_bytes(2, "little") for k in range(20)]
@@ -220,23 +230,22 @@ def test_a_stalled_worker_does_not_delay_the_send_and_never_sends_it_again() -> 
     after its instants, finds them claimed and skips them."""
     rx, tx = _udp_pair()
     peer = rx.getsockname()
-    sender = ProcessSender(
-        TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (tbm.to_bytes(2, "little"), peer), realtime=False
-    )
+    pack = lambda tbm, u: (tbm.to_bytes(2, "little"), peer)  # noqa: E731
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), realtime=False)
     try:
         for stalled in sender._workers:
             os.kill(stalled.proc.pid, signal.SIGSTOP)
             try:
                 for k in range(5):
                     at = time.monotonic() + 0.01
-                    sender.submit(SendJob(at, k, (0.0, 0.0)))
+                    sender.submit(job_for(pack, at, k, (0.0, 0.0)))
                     job = sender.wait(2.0)
                     assert job is not None and job.error is None and job.sent is not None
                     assert at <= job.sent < at + 0.5
             finally:
                 os.kill(stalled.proc.pid, signal.SIGCONT)
             assert _received(rx) == [k.to_bytes(2, "little") for k in range(5)]  # once each, none again
-        sender.submit(SendJob(time.monotonic(), 9, (0.0, 0.0)))
+        sender.submit(job_for(pack, time.monotonic(), 9, (0.0, 0.0)))
         assert sender.wait(2.0) is not None and _received(rx) == [(9).to_bytes(2, "little")]
         assert set(sender._outstanding) <= {sender._ids}
     finally:
@@ -247,7 +256,7 @@ def test_a_stalled_worker_does_not_delay_the_send_and_never_sends_it_again() -> 
 
 def test_worker_real_time_priority_is_granted_or_explained() -> None:
     rx, tx = _udp_pair()
-    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), lambda tbm, u: (b"", None), realtime=True)
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), realtime=True)
     try:
         assert sender.rt is None or "SCHED_FIFO" in sender.rt or "not available" in sender.rt
         if sender.rt is None:
@@ -270,7 +279,7 @@ def test_open_sender_uses_the_process_only_with_a_channel_and_the_monotonic_cloc
         (None, time.monotonic, Sender),
         (chan, time.perf_counter, Sender),
     ):
-        sender, why = open_sender(lambda tbm, u: None, clock, channel, pack, realtime=False)
+        sender, why = open_sender(lambda tbm, u: None, clock, channel, realtime=False)
         try:
             assert type(sender) is kind and why is None
         finally:

@@ -21,7 +21,7 @@ from support.jsonschema_lite import violations
 
 from certificates import load_certificate
 from certificates.errors import ConfigError
-from guard.log.mcaplog import read_log
+from guard.log.reader import read_log
 from guard.log.recorder import McapRecorder, NullRecorder
 from guard.view.layout import layout_json, shipped_layout
 from guard.view.live import GUARD_CHANNELS, LiveRecorder, LiveServer, parse_endpoint

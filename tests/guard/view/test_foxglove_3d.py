@@ -18,7 +18,7 @@ from support.foxglove_ws import FoxgloveClient
 from support.jsonschema_lite import violations
 
 from certificates import load_certificate
-from guard.log.mcaplog import read_log
+from guard.log.reader import read_log
 from guard.log.recorder import NullRecorder
 from guard.view.live import LiveRecorder, LiveServer
 from guard.view.scene import SCENE_TOPIC, SCENE_TOPICS, TF_TOPIC, SceneBuilder, box_edges, projected_ellipsoid

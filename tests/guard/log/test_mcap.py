@@ -1,4 +1,5 @@
-"""guard.log.mcaplog with real files: round trip, summary, truncation anywhere, SIGKILLed writer."""
+"""The MCAP writer and reader (guard.log.writer, guard.log.reader) with real files: round trip,
+summary, truncation anywhere, SIGKILLed writer."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ import pytest
 from mcap.reader import make_reader
 
 from certificates.errors import LogError
-from guard.log.mcaplog import McapJsonWriter, read_messages
+from guard.log.reader import read_messages
+from guard.log.writer import McapJsonWriter
 
 SCHEMA = {"type": "object", "properties": {"i": {"type": "integer"}, "v": {"type": "number"}}}
 
@@ -103,7 +105,7 @@ def test_sigkilled_writer_loses_at_most_about_one_second(tmp_path: Path) -> None
     child = textwrap.dedent(
         f"""
         import sys, time
-        from guard.log.mcaplog import McapJsonWriter
+        from guard.log.writer import McapJsonWriter
         log = McapJsonWriter({str(path)!r})
         log.add_topic("/a", "A", {{"type": "object"}})
         t0 = time.monotonic()

@@ -6,15 +6,15 @@ multicast scouting is off): ``safesec sim`` (secret start, ground truth recorded
 on ``<ns>/guard/decision`` for a live progress line, then audits the logs:
 
     safe on the truth?      every /sim/truth state inside |p| <= 100, |v| <= 3
-    opacity witness valid?  guard.opacity.witness_check on the guard's log
+    opacity witness valid?  guard.decide.opacity.witness_check on the guard's log
     AI inputs accepted      share of steps whose verdict is "accepted"
 
-Secure by default (issue 8): each run makes an ephemeral key directory (``safesec keys init``
+Secure by default: each run makes an ephemeral key directory (``safesec keys init``
 into a fresh 0700 temporary directory, deleted at the end), so MAVLink is signed and zenoh is
 mutual TLS with access control; the demo's own follower connects as ``observer``. ``--keys
 DIR`` uses a given directory instead (kept); ``--insecure`` runs unsigned plain TCP as before.
 
-``--vehicles N`` (issue 10): a fleet. One ``safesec router`` and, per vehicle ``uav1..uavN``, a
+``--vehicles N``: a fleet. One ``safesec router`` and, per vehicle ``uav1..uavN``, a
 sim, a guard and an agent on their own ports, every zenoh session connecting only to the
 router; one progress line per vehicle, a summary per vehicle and for the fleet. ``--json``
 then writes ``{"vehicles": [...], "fleet": {...}}``, each vehicle's entry with the keys of the
@@ -58,8 +58,9 @@ from certificates import load_certificate
 from certificates.errors import ConfigError, SafesecError
 from certificates.format import Certificate
 from certificates.verify import require_verified
-from guard.axes import vehicle_axes
-from guard.logtools import audit_log, read_flight
+from guard.decide.axes import vehicle_axes
+from guard.log.audit import audit_log
+from guard.log.flight import read_flight
 
 __all__ = ["configure", "fleet_summary", "run"]
 
@@ -192,8 +193,8 @@ def _suffixed(path: str, vid: str) -> str:
 
 def _follow_decisions(net: _Net, vids: Sequence[str], progress: dict[str, _Progress], stop: threading.Event) -> None:
     """The demo's observer: one subscriber per vehicle on <ns>/guard/decision (as ``observer``)."""
-    from guard.keys import KeyDir
-    from guard.zenoh_link import open_session
+    from guard.ai.session import open_session
+    from guard.trust.keys import KeyDir
 
     try:
         keys = None if net.keys is None else KeyDir.load(net.keys, identities=("observer",))
@@ -311,7 +312,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def _timing(log: str) -> dict[str, Any]:
     """Real time: the guard's measured send-instant and application errors (empty in lockstep)."""
-    from guard.mcaplog import read_messages
+    from guard.log.reader import read_messages
 
     lag, app = [], []
     for _, _, m in read_messages(log, ["/guard/step"]):
@@ -349,12 +350,12 @@ def _key_dir(args: argparse.Namespace) -> Any:
         yield None
         return
     if args.keys is not None:
-        from guard.keys import KeyDir
+        from guard.trust.keys import KeyDir
 
         KeyDir.load(args.keys)  # every identity the demo plays, checked before anything starts
         yield args.keys
         return
-    from guard.keys import init_keys
+    from guard.trust.keys import init_keys
 
     tmp = tempfile.mkdtemp(prefix="safesec-demo-keys-")  # 0700 by construction
     try:

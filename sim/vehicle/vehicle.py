@@ -61,7 +61,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from certificates.errors import ConfigError
 from certificates.format import Certificate
-from guard.signing import SignatureCheck
+from guard.vehicle.signing import SignatureCheck
 from sim.vehicle.channels import SERIAL_ADDR, Address, Channels, Counters
 from sim.vehicle.commands import Commands
 from sim.vehicle.core import CoreConfig, Event, VehicleCore

@@ -133,7 +133,7 @@ class GuardConfig:
     reference_altitude: float | None = None
     #: On shutdown command AUTO.LAND instead of leaving the vehicle in Hold.
     land: bool = False
-    #: The operator's consent: set failsafes that could end in Return to Hold (guard/failsafe.py).
+    #: The operator's consent: set failsafes that could end in Return to Hold (guard/vehicle/failsafe.py).
     set_failsafes: bool = False
     #: Our MAVLink ids: a companion computer, same system, MAV_COMP_ID_ONBOARD_COMPUTER (191).
     source_system: int = 1

@@ -25,7 +25,7 @@ COM_OBL_RC_ACT 0 (Position) is accepted too when NAV_RCL_ACT is 1: with RC the p
 (sticks centred it holds), without RC PX4 falls back to NAV_RCL_ACT = Hold. COM_RCL_EXCEPT is read
 and recorded; with NAV_RCL_ACT = 1 an RC loss ends in Hold whether or not OFFBOARD is exempt
 (bit 2), so it needs no value. Which braking the dead-man check covers is decided after this
-audit (:mod:`guard.deadman_setup`; e.g. Land is refused with three axes).
+audit (:mod:`guard.vehicle.deadman_setup`; e.g. Land is refused with three axes).
 
 Without the operator's consent (``--set-failsafes``) any unsafe value is a refusal to engage: one
 line naming each such parameter with its value and PX4's meaning. With it, each unsafe parameter
@@ -43,11 +43,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from certificates.errors import LinkError, SafesecError
-from guard.deadman_setup import ParamPort
+from guard.vehicle.deadman_setup import ParamPort
 
 __all__ = ["FAILSAFE_PARAMS", "FailsafeAudit", "FailsafeRule", "failsafe_audit"]
 
-#: MAV_PARAM_TYPE_INT32 (as guard.vehicle_link; not imported: no pymavlink needed here)
+#: MAV_PARAM_TYPE_INT32 (as guard.vehicle.link; not imported: no pymavlink needed here)
 MAV_PARAM_TYPE_INT32 = 6
 
 

@@ -40,7 +40,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from certificates.errors import LinkError
-from guard.signing import enable_signing, refresh_timestamp
+from guard.vehicle.signing import enable_signing, refresh_timestamp
 from sim.vehicle.link import Impairment
 from sim.vehicle.serialio import SerialPort
 from sim.vehicle.streams import StreamSchedule

@@ -39,6 +39,9 @@ Rules (PX4's, as far as the sim flies):
   HealthAndArmingChecks/checks/offboardCheck.cpp). With a period P > 0 the sim checks only at
   the ticks t = k P, so the failsafe comes up to P later; 0 (the default, the sim's behaviour
   before) checks at every physics tick.
+- Hold braking (``hold_model``, ``--hold-model``): "sim" (the default) is the PD law of
+  :mod:`sim.vehicle.control`; "px4" enters AUTO.LOITER with PX4's loiter point and a jerk-limited
+  approach (:mod:`sim.vehicle.braking`, ``self.plan``), advanced once per physics step.
 - Setpoints and time: ``receive_setpoint(sp)`` (lockstep, tests) applies at once, from the
   current time t. ``receive_setpoint(sp, at=tau)`` (real time: tau = the datagram's kernel
   receive instant on the simulated clock) applies it *at* tau: the physics step containing tau

@@ -91,7 +91,7 @@ SENSORS = (
 )
 SENSOR_PREARM_CHECK = 0x10000000
 
-#: MAVLink STATUSTEXT severity of each event level (guard.records.LEVELS: one vocabulary).
+#: MAVLink STATUSTEXT severity of each event level (guard.ports.LEVELS: one vocabulary).
 SEVERITY = {"error": 2, "warn": 4, "info": 6}
 #: POSITION_TARGET_LOCAL_NED type_mask for Hold (position + yaw) and AUTO.LAND (x, y, vz + yaw).
 MASK_HOLD = VX_IGNORE | VY_IGNORE | VZ_IGNORE | AX_IGNORE | AY_IGNORE | AZ_IGNORE | YAW_RATE_IGNORE

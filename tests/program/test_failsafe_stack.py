@@ -9,7 +9,7 @@ import time
 
 from support.stack import Stack, guard_log, wait_steps
 
-from guard.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 
 def test_factory_failsafes_refuse_engagement(stack: Stack) -> None:

@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 from pymavlink import mavutil
-from support.sim_proc import Sim
+from support.simproc import SimProcess
 
 from sim.vehicle.core import CoreConfig, VehicleCore, offboard_loss_action
 from sim.vehicle.dynamics import PhysicsState
@@ -127,7 +127,7 @@ FACTORY = {"COM_OBL_RC_ACT": 0, "NAV_RCL_ACT": 2, "COM_RCL_EXCEPT": 0, "NAV_DLL_
     (("--px4-defaults",), FACTORY),
 ])
 def test_failsafe_parameters_over_the_parameter_protocol(flags: tuple[str, ...], expected: dict[str, int]) -> None:
-    with Sim(*flags) as sim:
+    with SimProcess(*flags) as sim:
         m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{sim.gcs}", source_system=255, source_component=190)
         try:
             assert m.wait_heartbeat(timeout=10) is not None

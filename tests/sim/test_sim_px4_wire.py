@@ -9,7 +9,7 @@ import time
 from typing import Any
 
 from pymavlink import mavutil
-from support.sim_proc import Sim
+from support.simproc import SimProcess
 
 MASK_GUARD = 3387  # x y vx vy vz az yaw yaw_rate ignored: a_n, a_e and z used
 OFFBOARD = 6 << 16
@@ -56,7 +56,7 @@ def fly_offboard(m: Any, seconds: float) -> list[Any]:
 
 
 def test_px4_setpoint_report_carries_the_controllers_setpoint() -> None:
-    with Sim("--setpoint-report", "px4") as sim:
+    with SimProcess("--setpoint-report", "px4") as sim:
         m = connect(sim.gcs)
         try:
             got = fly_offboard(m, 3.0)
@@ -73,7 +73,7 @@ def test_px4_setpoint_report_carries_the_controllers_setpoint() -> None:
 
 
 def test_apply_report_is_unchanged_by_default() -> None:
-    with Sim() as sim:
+    with SimProcess() as sim:
         m = connect(sim.gcs)
         try:
             got = fly_offboard(m, 2.0)
@@ -105,7 +105,7 @@ def _arm_ack(m: Any) -> Any:
 
 def test_setup_signing_as_px4_takes_it() -> None:
     key = os.urandom(32)
-    with Sim() as sim:
+    with SimProcess() as sim:
         m = connect(sim.gcs)
         try:
             assert _arm_ack(m) is not None  # no key: anything is accepted unsigned
@@ -133,7 +133,7 @@ def test_setup_signing_as_px4_takes_it() -> None:
 
 def test_ekf_origin_above_home_shifts_local_z_only() -> None:
     # the vehicle starts 10 m above home; the EKF origin lies 2 m above home: local z = -10 + 2
-    with Sim("--origin-above-home", "2.0") as sim:
+    with SimProcess("--origin-above-home", "2.0") as sim:
         m = connect(sim.gcs)
         try:
             m.mav.command_long_send(1, 1, 512, 0, 242, 0, 0, 0, 0, 0, 0)  # REQUEST_MESSAGE HOME_POSITION

@@ -1,4 +1,4 @@
-"""The failsafe audit at engagement (guard/failsafe.py) against an in-memory parameter port."""
+"""The failsafe audit at engagement (guard/vehicle/failsafe.py) against an in-memory parameter port."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from collections.abc import Mapping
 import pytest
 
 from certificates.errors import LinkError, SafesecError
-from guard.failsafe import FAILSAFE_PARAMS, MAV_PARAM_TYPE_INT32, failsafe_audit
+from guard.vehicle.failsafe import FAILSAFE_PARAMS, MAV_PARAM_TYPE_INT32, failsafe_audit
 
 #: PX4's factory values (commander_params.yaml, geofence_params.yaml)
 FACTORY = {"COM_OBL_RC_ACT": 0, "NAV_RCL_ACT": 2, "COM_RCL_EXCEPT": 0, "NAV_DLL_ACT": 0, "COM_LOW_BAT_ACT": 0,

@@ -15,6 +15,25 @@ and A = kron(I_axes, A_axis), B = kron(I_axes, B_axis), C = kron(I_axes, [1, 0])
 
 Other copies of the same matrices still to be switched to this module by the lead:
 ``guard/loop.py`` ``_double_integrator`` and ``sim/vehicle/dynamics.py`` ``zoh_matrices``.
+
+The response-lag model (``model.kind = "lag_double_integrator"``). A multicopter does not apply an
+acceleration setpoint instantly: PX4 reaches it through its attitude loop, which is close to a
+first-order response. Per axis the state is [p, v, a] (a = the achieved acceleration) with
+
+    p' = v,   v' = a,   a' = (u - a) / tau                                  (first-order response)
+
+i.e. A_c = [[0, 1, 0], [0, 0, 1], [0, 0, -1/tau]], B_c = [0, 0, 1/tau]'. Its exact ZOH over dt is the
+block of expm([[A_c, B_c], [0, 0]] dt) (:func:`lag_integrator`, scipy.linalg.expm), which in closed
+form, with x = dt / tau, phi = e^-x and a(s) = u + (a - u) e^(-s/tau) integrated twice, is
+
+    A_axis = [[1, dt, tau^2 (x - 1 + phi)], [0, 1, tau (1 - phi)], [0, 0, phi]]
+    B_axis = [dt^2/2 - tau^2 (x - 1 + phi), dt - tau (1 - phi), 1 - phi]'
+
+(:func:`lag_closed_form`, numpy only: what the verifier compares A, B with). The state ordering is
+the per-axis layout of DESIGN.md extended by one state per axis, x = [p_n, v_n, a_n, p_e, v_e, a_e
+(, p_d, v_d, a_d)], so that A = kron(I_axes, A_axis) stays block diagonal per axis (the synthesis'
+decoupled groups) and y = C x = [p_n, p_e(, p_d)] (:func:`lag_position_output`). With u = a held
+the lag state does not move: A_axis [p, v, u] + B_axis u = the double integrator step.
 """
 
 from __future__ import annotations
@@ -26,10 +45,16 @@ from numpy.typing import NDArray
 
 __all__ = [
     "DOUBLE_INTEGRATOR",
+    "LAG_DOUBLE_INTEGRATOR",
     "ZOH_TOL",
     "detect_double_integrator",
     "double_integrator",
     "is_double_integrator",
+    "lag_closed_form",
+    "lag_continuous",
+    "lag_integrator",
+    "lag_mismatch",
+    "lag_position_output",
     "position_output",
     "zoh_mismatch",
 ]
@@ -38,6 +63,8 @@ Array = NDArray[np.float64]
 
 #: The ``model.kind`` naming this model in specs and certificates.
 DOUBLE_INTEGRATOR = "double_integrator"
+#: The ``model.kind`` of the response-lag model (state [p, v, a] per axis).
+LAG_DOUBLE_INTEGRATOR = "lag_double_integrator"
 #: A, B match the ZOH of dt when max |entry error| <= ZOH_TOL * max(1, dt) (JSON keeps floats exact,
 #: so any honest file is off by rounding only).
 ZOH_TOL = 1e-9
@@ -111,3 +138,77 @@ def _matches(A: Array, B: Array, dt: float, tol: float) -> bool:
     A0, B0 = double_integrator(dt, axes)
     err = max(float(np.max(np.abs(A - A0))), float(np.max(np.abs(B - B0))))
     return err <= tol * max(1.0, dt)
+
+
+# --------------------------------------------------------------------------- response-lag model
+
+
+def _check_lag_args(dt: float, tau: float, axes: int) -> None:
+    for name, v in (("dt", dt), ("tau", tau)):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v > 0):
+            raise ValueError(f"lag model: {name} must be a finite number > 0, got {v!r}")
+    if isinstance(axes, bool) or not isinstance(axes, int) or axes < 1:
+        raise ValueError(f"lag model: axes must be an integer >= 1, got {axes!r}")
+
+
+def lag_continuous(tau: float, axes: int = 2) -> tuple[Array, Array]:
+    """(A_c, B_c) of p' = v, v' = a, a' = (u - a) / tau per axis, state [p, v, a] per axis."""
+    _check_lag_args(1.0, tau, axes)
+    ac = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / tau]])
+    bc = np.array([[0.0], [0.0], [1.0 / tau]])
+    eye = np.eye(axes)
+    return np.kron(eye, ac), np.kron(eye, bc)
+
+
+def lag_integrator(dt: float, tau: float, axes: int = 2) -> tuple[Array, Array]:
+    """(A, B) of the exact ZOH of the lag model over dt: expm of the augmented matrix
+    [[A_c, B_c], [0, 0]] dt (scipy.linalg.expm), computed per axis and repeated with kron.
+    Raises ValueError unless dt, tau > 0 finite and axes >= 1."""
+    from scipy.linalg import expm
+
+    _check_lag_args(dt, tau, axes)
+    ac, bc = lag_continuous(tau, 1)
+    aug = np.zeros((4, 4))
+    aug[:3, :3], aug[:3, 3:] = ac, bc
+    e = expm(aug * dt)
+    eye = np.eye(axes)
+    return np.kron(eye, e[:3, :3]), np.kron(eye, e[:3, 3:])
+
+
+def lag_closed_form(dt: float, tau: float, axes: int = 2) -> tuple[Array, Array]:
+    """The same (A, B) in closed form (module docstring), numpy only; equal to :func:`lag_integrator`
+    to rounding (tested). The verifier compares a certificate's A, B with this."""
+    _check_lag_args(dt, tau, axes)
+    x = dt / tau
+    one_m_phi = -math.expm1(-x)  # 1 - e^-x without cancellation
+    phi = 1.0 - one_m_phi
+    pa = tau * tau * (x - one_m_phi)  # tau^2 (x - 1 + phi) >= 0
+    va = tau * one_m_phi
+    a = np.array([[1.0, dt, pa], [0.0, 1.0, va], [0.0, 0.0, phi]])
+    b = np.array([[dt * dt / 2.0 - pa], [dt - va], [one_m_phi]])
+    eye = np.eye(axes)
+    return np.kron(eye, a), np.kron(eye, b)
+
+
+def lag_position_output(axes: int = 2) -> Array:
+    """C with y = C x = the positions of the lag model's state [p_1, v_1, a_1, p_2, ...]."""
+    return np.kron(np.eye(axes), np.array([[1.0, 0.0, 0.0]]))
+
+
+def lag_mismatch(A: Array, B: Array, dt: float, tau: float, tol: float = ZOH_TOL) -> str | None:
+    """None if (A, B) is the ZOH lag model of (dt, tau) (:func:`lag_closed_form`), else a reason."""
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64)
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] % 3 or A.shape[0] == 0:
+        return f"A is {'x'.join(map(str, A.shape))}, a lag model needs 3*axes x 3*axes"
+    axes = A.shape[0] // 3
+    if B.shape != (3 * axes, axes):
+        return f"B is {'x'.join(map(str, B.shape))}, a {axes}-axis lag model needs {3 * axes}x{axes}"
+    try:
+        A0, B0 = lag_closed_form(dt, tau, axes)
+    except ValueError as err:
+        return str(err)
+    off = max(float(np.max(np.abs(A - A0))), float(np.max(np.abs(B - B0))))
+    if not off <= tol * max(1.0, dt):
+        return f"A, B are not the ZOH lag model of dt = {dt:g}, tau = {tau:g}: off by {off:.3g}"
+    return None

@@ -15,6 +15,9 @@ description        free text (optional)
 delta              intruder precision, > 0 (II.7), (III.6)
 model              ``{kind = "double_integrator", dt, axes}`` (A, B, C from :mod:`certificates.model`;
                    A, B may be given too and must then be its ZOH of dt; C defaults to the positions)
+                   or ``{kind = "lag_double_integrator", dt, axes, tau}``: the response-lag model,
+                   state [p, v, a] per axis (:mod:`certificates.model`; A, B if given must be its
+                   ZOH of dt and tau)
                    or ``{kind = "linear", dt, A, B, C}`` (``kind`` may be omitted for "linear")
 safe_box           ``{lower, upper}``, containing 0 strictly: the safe set |x| box (II.4) ...
 safe_set           ... or ``{H}``: safe iff H x <= 1 row-wise (exactly one of the two)
@@ -23,6 +26,10 @@ initial_set        list of ``{lower, upper}`` boxes, X0, inside the safe set
 secret_set         ``{lower, upper}``, Xs, inside a box of X0 and inside the safe set
 xhat0_set          ``{lower, upper}``, R_0's witness starts: inside a box of X0, off Xs (cd.4)
 synthesis          options, all optional (table below)
+mismatch           optional budget of what the real vehicle does differently from the model:
+                   ``{process_w, estimate_e, delay, tau_range}`` (:mod:`certificates.mismatch`);
+                   S and S_O are then made robustly invariant for all of it at once (instead of
+                   ``synthesis.robust_w``, which states process_w alone)
 =================  ===========================================================================
 
 Synthesis options (:data:`SYNTHESIS_OPTIONS`):
@@ -71,7 +78,17 @@ from numpy.typing import NDArray
 
 from certificates.errors import ConfigError
 from certificates.format import Box
-from certificates.model import DOUBLE_INTEGRATOR, double_integrator, position_output, zoh_mismatch
+from certificates.mismatch import Mismatch, mismatch_problems, model_info, parse_mismatch
+from certificates.model import (
+    DOUBLE_INTEGRATOR,
+    LAG_DOUBLE_INTEGRATOR,
+    double_integrator,
+    lag_integrator,
+    lag_mismatch,
+    lag_position_output,
+    position_output,
+    zoh_mismatch,
+)
 
 __all__ = [
     "KNOWN_SOLVERS",
@@ -88,9 +105,9 @@ __all__ = [
 Array = NDArray[np.float64]
 
 TOP_KEYS = ("name", "description", "delta", "model", "safe_box", "safe_set", "input_box",
-            "initial_set", "secret_set", "xhat0_set", "synthesis")
-MODEL_KEYS = ("kind", "dt", "axes", "A", "B", "C")
-MODEL_KINDS = (DOUBLE_INTEGRATOR, "linear")
+            "initial_set", "secret_set", "xhat0_set", "synthesis", "mismatch")
+MODEL_KEYS = ("kind", "dt", "axes", "tau", "A", "B", "C")
+MODEL_KINDS = (DOUBLE_INTEGRATOR, LAG_DOUBLE_INTEGRATOR, "linear")
 #: option -> (default, one-line rule). The docstring table above says what each one does.
 SYNTHESIS_OPTIONS: dict[str, tuple[Any, str]] = {
     "rho": (0.998, "a number in (0, 1]"),
@@ -136,8 +153,12 @@ class ProblemSpec:
     relax: bool = True
     #: Block-diagonal S and S_O per decoupled axis (see synthesis._axis_groups).
     decouple: bool = True
-    #: "double_integrator" or "linear" (recorded as ``model.kind`` in the certificate).
+    #: "double_integrator", "lag_double_integrator" or "linear" (``model.kind`` in the certificate).
     kind: str = "linear"
+    #: The lag model's response time constant (``model.tau``), None for the other kinds.
+    tau: float | None = None
+    #: The whole mismatch budget (process disturbance, estimate error, delay, tau range), or None.
+    mismatch: Mismatch | None = None
 
     @property
     def solver(self) -> str:
@@ -281,6 +302,30 @@ def _model(pr: _Problems, obj: Any) -> tuple[str, float | None, Array | None, Ar
     dt = _num(pr, obj, "dt", "model.", lo=0.0)
     given = {k: _matrix(pr, obj[k], f"model.{k}") if k in obj else None for k in ("A", "B", "C")}
     A, B, C = given["A"], given["B"], given["C"]
+    if "tau" in obj and kind != LAG_DOUBLE_INTEGRATOR:
+        pr.add("model.tau", f"only for kind = {LAG_DOUBLE_INTEGRATOR!r}")
+    if kind == LAG_DOUBLE_INTEGRATOR:
+        axes_v = obj.get("axes", 2)
+        if isinstance(axes_v, bool) or not isinstance(axes_v, int) or not 1 <= axes_v <= 3:
+            pr.add("model.axes", f"must be an integer in 1..3 for a lag model, got {axes_v!r}")
+            return kind, dt, None, None, None
+        tau = _num(pr, obj, "tau", "model.", lo=0.0)
+        if dt is None or tau is None:
+            return kind, None, None, None, None
+        A0, B0 = lag_integrator(dt, tau, axes_v)
+        for k, given_m, want in (("A", A, A0), ("B", B, B0)):
+            if given_m is not None and given_m.shape != want.shape:
+                pr.add(f"model.{k}", f"is {given_m.shape[0]}x{given_m.shape[1]}, a {axes_v}-axis lag model "
+                       f"has {want.shape[0]}x{want.shape[1]}")
+                return kind, dt, None, None, None
+        if A is not None or B is not None:
+            why = lag_mismatch(A if A is not None else A0, B if B is not None else B0, dt, tau)
+            if why is not None:
+                pr.add("model.A/model.B", f"kind = {LAG_DOUBLE_INTEGRATOR!r} needs the exact ZOH of dt and tau: {why}")
+        if C is not None and C.shape[1] != A0.shape[0]:
+            pr.add("model.C", f"must have {A0.shape[0]} columns (n), got {C.shape[1]}")
+            return kind, dt, A0, B0, None
+        return kind, dt, A0, B0, C if C is not None else lag_position_output(axes_v)
     if kind == DOUBLE_INTEGRATOR:
         axes_v = obj.get("axes", 2)
         if isinstance(axes_v, bool) or not isinstance(axes_v, int) or not 1 <= axes_v <= 3:
@@ -446,6 +491,17 @@ def check_spec(obj: Mapping[str, Any]) -> list[str]:
         if key in syn and not isinstance(syn[key], bool):
             pr.add(f"synthesis.{key}", "must be true or false")
 
+    # ---- mismatch budget --------------------------------------------------------------------
+    if "mismatch" in obj:
+        model_obj = obj.get("model") if isinstance(obj.get("model"), Mapping) else {}
+        info = model_info(model_obj, n) if n is not None and isinstance(model_obj, Mapping) else None
+        for line in mismatch_problems(obj["mismatch"], n, info):
+            key, _, rule = line.partition(": ")
+            pr.add(key, rule)
+        if "robust_w" in syn:
+            pr.add("synthesis.robust_w", "give the disturbance as mismatch.process_w when a mismatch budget is "
+                   "stated (not both)")
+
     # ---- feasibility conditions that need no SDP ----------------------------------------------
     if delta is not None and C is not None and secret is not None and init and not pr.lines:
         worst, where = secret_cover_distance(init, secret, C)
@@ -583,7 +639,13 @@ def build_spec(obj: Mapping[str, Any]) -> ProblemSpec:
     model = obj["model"]
     dt = float(model["dt"])
     kind = str(model.get("kind", "linear"))
-    if kind == DOUBLE_INTEGRATOR:
+    tau = float(model["tau"]) if kind == LAG_DOUBLE_INTEGRATOR else None
+    if kind == LAG_DOUBLE_INTEGRATOR:
+        axes = int(model.get("axes", 2))
+        assert tau is not None
+        A, B = lag_integrator(dt, tau, axes)
+        C = np.array(model["C"], dtype=float) if "C" in model else lag_position_output(axes)
+    elif kind == DOUBLE_INTEGRATOR:
         A, B = double_integrator(dt, int(model.get("axes", 2)))
         C = np.array(model["C"], dtype=float) if "C" in model else position_output(int(model.get("axes", 2)))
     else:
@@ -622,4 +684,6 @@ def build_spec(obj: Mapping[str, Any]) -> ProblemSpec:
         relax=bool(opt["relax"]),
         decouple=bool(opt["decouple"]),
         kind=kind,
+        tau=tau,
+        mismatch=parse_mismatch(obj["mismatch"]) if "mismatch" in obj else None,
     )

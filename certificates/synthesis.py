@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 
 from certificates.errors import CertificateError, ConfigError
 from certificates.format import FORMAT, Box, parse_certificate
-from certificates.model import DOUBLE_INTEGRATOR
+from certificates.model import DOUBLE_INTEGRATOR, LAG_DOUBLE_INTEGRATOR
 from certificates.model import double_integrator as _di
 from certificates.spec import ProblemSpec, load_spec
 
@@ -157,6 +157,10 @@ STAGE2_GROUPS = {"invariance": "(III.5) invariance of S_O (robust if robust_w)",
 
 def _stage1(cp: Any, spec: ProblemSpec, notes: list[str],
             drop: frozenset[str] = frozenset()) -> tuple[Array, Array, dict[str, Any]]:
+    if spec.mismatch is not None:
+        from certificates import synthesis_mismatch
+
+        return synthesis_mismatch.stage1(cp, spec, notes, drop)
     m = spec.B.shape[1]
     # Scale: D = half-widths of the safe set along each axis (from H, which is |x_i| <= 1/|h|).
     D = _state_scale(spec)
@@ -202,6 +206,10 @@ def _symmetrize(M: Array) -> Array:
 
 def _stage2(cp: Any, spec: ProblemSpec, Q: Array, K: Array, notes: list[str],
             drop: frozenset[str] = frozenset()) -> tuple[Array, Array, dict[str, Any]]:
+    if spec.mismatch is not None:
+        from certificates import synthesis_mismatch
+
+        return synthesis_mismatch.stage2(cp, spec, Q, K, notes, drop)
     n, m = spec.A.shape[0], spec.B.shape[1]
     A, B, C = spec.A, spec.B, spec.C
     Du = np.diag(_input_bound(spec.input_box))
@@ -571,6 +579,9 @@ def synthesize(spec: ProblemSpec, diagnose: bool = True) -> dict[str, Any]:
     model: dict[str, Any] = {"dt": spec.dt, "A": spec.A.tolist(), "B": spec.B.tolist(), "C": spec.C.tolist()}
     if spec.kind == DOUBLE_INTEGRATOR:
         model["kind"] = DOUBLE_INTEGRATOR  # cert verify then checks A, B against the ZOH of dt
+    elif spec.kind == LAG_DOUBLE_INTEGRATOR:
+        model["kind"] = LAG_DOUBLE_INTEGRATOR  # ... against the ZOH of dt and tau
+        model["tau"] = spec.tau
     obj: dict[str, Any] = {
         "format": FORMAT,
         "name": spec.name,
@@ -599,6 +610,14 @@ def synthesize(spec: ProblemSpec, diagnose: bool = True) -> dict[str, Any]:
             "stage2": info2,
         },
     }
+    if spec.mismatch is not None:
+        obj["mismatch"] = {
+            **spec.mismatch.to_json(),
+            "meaning": "S and S_O are invariant under the fallbacks for the true state with all of: "
+                       "x+ = A x + B u + w, "
+                       "|w_i| <= process_w_i; decisions on x + e, |e_i| <= estimate_e_i; each setpoint applied up to "
+                       "delay s late; the response time constant anywhere in tau_range",
+        }
     if spec.robust_w is not None:
         obj["robust"] = {
             "w_bound": list(spec.robust_w),

@@ -22,7 +22,14 @@ nonsecret_pairs_in_SO     (x0, x0) in S_O for every vertex of the non-secret box
 C_full_row_rank           sigma_min(C) / sigma_max(C) > 0 (C = 0 makes opacity empty) y = C x
 model_zoh                 max |A - A_zoh(dt)|, |B - B_zoh(dt)| <= 1e-9 max(1, dt)      (II.9)
                           (when model.kind is "double_integrator", or when A, B are
-                          recognisably the ZOH double integrator of some step)
+                          recognisably the ZOH double integrator of some step; for
+                          "lag_double_integrator" the ZOH of (dt, model.tau))
+mismatch_budget           the ``mismatch`` section is well formed (certificates.mismatch)  optional
+S_mismatch_invariant      sup over x in S, the tau polytope and the disturbance          optional
+                          zonotope of ||x+||_Q^-1 / sqrt(c1) <= 1 (whole budget)
+SO_mismatch_invariant     the same for S_O under both fallbacks (whole budget)           optional
+K_in_U_mismatch           (sqrt(c1 K_i Q K_i') + |K_i| e) / ubar_i <= 1: K x_m in U      optional
+Ko_in_U_mismatch          the same for Ko over S_O with the error on x                  optional
 ========================  =========================================================  ==========
 
 :func:`require_verified` is the one gate for every consumer (guard, campaign, sim, demo): it
@@ -32,6 +39,26 @@ lists the failing checks, one per line.
 Robust invariance (optional key ``robust.w_bound``): the sup over the ellipsoid is a trust-region
 problem, bounded from above exactly through its S-lemma dual (:func:`trust_region_max`), so the
 check never under-estimates.
+
+Robust invariance under the whole mismatch budget (optional key ``mismatch``; what each source
+adds is derived in :mod:`certificates.mismatch`). The true closed loop under the fallback is
+v+ = (M0 + sum_j delta_j F_j) v + G s with delta in a box (the response-time uncertainty) and s in
+[-1, 1]^r (the disturbance zonotope: process disturbance, delay, estimate error); v = x with the shape
+matrix Q and level c1 for S (M0 = A + B K), v = w = T z with T Qo T' and c2 for S_O. Write
+P = Q^-1 (resp. (T Qo T')^-1), L L' = P^-1, N = L^-1 M L and c = L^-1 d / sqrt(level). S is robustly
+invariant iff max over (delta, s) of sup_{||y|| <= 1} ||N(delta) y + c(s)||^2 <= 1. For fixed y the
+norm is convex in (delta, s), so the corners of the delta box and the points G s, s in {-1, 1}^r, suffice
+(the zonotope's vertices are among them). For each corner pair, the S-lemma (the same duality as
+:func:`trust_region_max`) gives, for every mu > sigma_max(N'N),
+
+    sup_{||y|| <= 1} ||N y + c||^2 <= U(mu) = mu + c'c + b' (mu I - N'N)^-1 b,   b = N'c.
+
+When P, M0, the F_j and the generators split into groups of states with no coupling (the synthesis'
+per-axis blocks: a union-find over their non-zero patterns, exact zeros), N, b and c'c split too,
+U(mu) = mu + sum_g U_g(mu), and max over corners of U(mu) = mu + sum_g max over the group's corners of
+U_g(mu). Every mu gives an upper bound, so the reported value sqrt(min_mu [mu + sum_g max U_g(mu)]) (a
+convex function of mu, minimised by golden section) never under-estimates; it is the synthesis'
+S-procedure condition (mu = rho^2 with per-group slacks tau_g, sum tau_g <= 1 - rho^2) at its best mu.
 
 Conditioning. In z = [x; x_hat] the augmented ellipsoid is ~1e5 long along x = x_hat and ~1
 across; its Cholesky factor would lose five digits. Every augmented quantity is therefore computed
@@ -53,15 +80,25 @@ from numpy.typing import NDArray
 
 from certificates.errors import CertificateError
 from certificates.format import Box, Certificate
-from certificates.model import DOUBLE_INTEGRATOR, ZOH_TOL, detect_double_integrator, double_integrator
+from certificates.mismatch import Uncertainty, fallback_uncertainty, mismatch_problems, model_info, parse_mismatch
+from certificates.model import (
+    DOUBLE_INTEGRATOR,
+    LAG_DOUBLE_INTEGRATOR,
+    ZOH_TOL,
+    detect_double_integrator,
+    double_integrator,
+    lag_mismatch,
+)
 
 __all__ = [
     "TOL_FLOOR",
     "CertificateNotVerified",
     "Check",
     "VerificationReport",
+    "certified_mismatch",
     "certified_w_bound",
     "failure_lines",
+    "mismatch_invariance",
     "require_verified",
     "robust_invariance",
     "trust_region_max",
@@ -307,9 +344,27 @@ def model_checks(cert: Certificate) -> list[Check]:
                      f"C ({cert.q}x{cert.n}) must have full row rank: sigma_min / sigma_max = {ratio:.3g}"))
     kind = cert.raw.get("model", {}).get("kind") if isinstance(cert.raw.get("model"), dict) else None
     bound = ZOH_TOL * max(1.0, cert.dt)
-    if kind is not None and kind not in (DOUBLE_INTEGRATOR, "linear"):
+    if kind is not None and kind not in (DOUBLE_INTEGRATOR, LAG_DOUBLE_INTEGRATOR, "linear"):
         out.append(Check("model_zoh", "(II.9)", math.nan, bound, -math.inf, 0.0, 1.0,
-                         f"model.kind {kind!r} is unknown (known: {DOUBLE_INTEGRATOR}, linear)"))
+                         f"model.kind {kind!r} is unknown (known: {DOUBLE_INTEGRATOR}, "
+                         f"{LAG_DOUBLE_INTEGRATOR}, linear)"))
+    elif kind == LAG_DOUBLE_INTEGRATOR:
+        tau = cert.raw["model"].get("tau")
+        if isinstance(tau, bool) or not isinstance(tau, int | float) or not (math.isfinite(tau) and tau > 0):
+            out.append(Check("model_zoh", "lag", math.nan, bound, -math.inf, 0.0, 1.0,
+                             f"model.kind {LAG_DOUBLE_INTEGRATOR!r} needs model.tau, a number > 0, got {tau!r}"))
+        else:
+            why = lag_mismatch(cert.A, cert.B, cert.dt, float(tau))
+            off = 0.0
+            if why is None:
+                from certificates.model import lag_closed_form
+
+                A0, B0 = lag_closed_form(cert.dt, float(tau), cert.n // 3)
+                off = max(float(np.max(np.abs(cert.A - A0))), float(np.max(np.abs(cert.B - B0))))
+            value = off if why is None else math.inf
+            out.append(Check("model_zoh", "lag", value, bound, (bound - value) / bound if why is None else -math.inf,
+                             0.0, 1.0, why or f"A, B must be the ZOH lag model of dt = {cert.dt:g}, "
+                             f"tau = {float(tau):g}"))
     elif kind == DOUBLE_INTEGRATOR:
         if cert.n % 2 or cert.B.shape != (cert.n, cert.n // 2):
             out.append(Check("model_zoh", "(II.9)", math.nan, bound, -math.inf, 0.0, 1.0,
@@ -328,6 +383,167 @@ def model_checks(cert: Certificate) -> list[Check]:
             out.append(Check("model_zoh", "(II.9)", off, bound, (bound - off) / bound, 0.0, 1.0,
                              f"A, B are the ZOH double integrator of dt = {found:g}; model.dt = {cert.dt:g} "
                              "must equal it"))
+    return out
+
+
+def certified_mismatch(cert: Certificate) -> Any:
+    """The :class:`certificates.mismatch.Mismatch` budget the certificate states, or None (also None
+    when the section is malformed: ``verify`` then fails ``mismatch_budget``)."""
+    raw = cert.raw.get("mismatch")
+    if raw is None:
+        return None
+    if mismatch_problems(raw, cert.n, _info(cert), certificate=True):
+        return None
+    return parse_mismatch(raw)
+
+
+def _info(cert: Certificate) -> Any:
+    model = cert.raw.get("model")
+    return model_info(model if isinstance(model, dict) else {}, cert.n)
+
+
+#: Most generators per decoupled group the verifier enumerates (2^(r-1) points).
+MAX_GENERATORS = 20
+
+
+def _groups(n: int, mats: list[Array]) -> list[list[int]]:
+    """Connected components of states coupled by a non-zero entry of any matrix (n x n or n x r:
+    a column of an n x r matrix couples its non-zero rows)."""
+    parent = list(range(n))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for M in mats:
+        if M.shape == (n, n):
+            for i, j in zip(*np.nonzero(M), strict=True):
+                parent[find(int(i))] = find(int(j))
+        for col in M.T:
+            nz = np.nonzero(col)[0]
+            for j in nz[1:]:
+                parent[find(int(j))] = find(int(nz[0]))
+    roots: dict[int, list[int]] = {}
+    for i in range(n):
+        roots.setdefault(find(i), []).append(i)
+    return sorted(roots.values())
+
+
+def mismatch_invariance(W: Array, level: float, unc: Uncertainty) -> tuple[float, dict[str, float]]:
+    """Certified upper bound of max over the budget of sup_{v' W^-1 v <= level} ||v+||_W^-1 / sqrt(level)
+    (module docstring: per-group S-lemma bound minimised over the common multiplier mu).
+
+    <= 1 iff (up to the bound's tightness) {v' W^-1 v <= level} is robustly invariant. Returns
+    (value, figures); inf with figures["too_many_generators"] if a group has more than
+    MAX_GENERATORS generators."""
+    N_ = W.shape[0]
+    G = unc.G[:, np.any(unc.G != 0, axis=0)] if unc.G.size else unc.G
+    groups = _groups(N_, [W, unc.M0, *unc.F, G])
+    parts = []  # per group: list over delta corners of (sig, b^2, cc)
+    mu0 = 0.0
+    for idx in groups:
+        I = np.array(idx)
+        Wg = W[np.ix_(I, I)]
+        Meq, s = _equilibrate(Wg)
+        L = s[:, None] * np.linalg.cholesky(Meq)
+        js = [j for j, F in enumerate(unc.F) if np.any(F[I] != 0)]
+        cols = np.nonzero(np.any(G[I] != 0, axis=0))[0] if G.size else np.array([], dtype=int)
+        r = int(cols.size)
+        if r > MAX_GENERATORS:
+            return math.inf, {"too_many_generators": float(r)}
+        if r:
+            signs = np.array(np.meshgrid(*([(1.0, -1.0)] * r), indexing="ij")).reshape(r, -1)
+            signs = signs[:, signs[0] > 0]  # s and -s give the same bound
+            C = np.linalg.solve(L, G[np.ix_(I, cols)] @ signs) / math.sqrt(level)
+        else:
+            C = np.zeros((len(idx), 1))
+        cc = np.sum(C * C, axis=0)
+        corners = []
+        for dv in unc.vertices_delta(js):
+            M = unc.M0[np.ix_(I, I)].copy()
+            for t, j in enumerate(js):
+                M += dv[t] * unc.F[j][np.ix_(I, I)]
+            Nm = np.linalg.solve(L, M @ L)
+            sig, V = np.linalg.eigh(Nm.T @ Nm)
+            b = V.T @ (Nm.T @ C)
+            corners.append((sig, b * b, cc))
+            mu0 = max(mu0, float(sig[-1]))
+        parts.append(corners)
+
+    def total(mu: float) -> float:
+        out = mu
+        for corners in parts:
+            out += max(float(np.max(cc + np.sum(b2 / (mu - sig)[:, None], axis=0))) for sig, b2, cc in corners)
+        return out
+
+    lo = mu0 + 1e-13 * max(1.0, mu0)
+    hi = mu0 + max(1.0, mu0)
+    best = min(total(lo), total(hi))
+    while total(2.0 * hi - mu0) < total(hi) and hi < 1e12:
+        hi = 2.0 * hi - mu0
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    a, b_ = lo, hi
+    c, d = b_ - g * (b_ - a), a + g * (b_ - a)
+    fc, fd = total(c), total(d)
+    for _ in range(120):
+        if fc < fd:
+            b_, d, fd = d, c, fc
+            c = b_ - g * (b_ - a)
+            fc = total(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b_ - a)
+            fd = total(d)
+        best = min(best, fc, fd)
+    return math.sqrt(max(best, 0.0)), {"groups": float(len(groups)), "contraction": math.sqrt(mu0)}
+
+
+def _mismatch_checks(cert: Certificate, L: Array | None, Lw: Array | None, condQ: float, condW: float,
+                     figures: dict[str, float]) -> list[Check]:
+    raw = cert.raw.get("mismatch")
+    if raw is None:
+        return []
+    n = cert.n
+    problems = mismatch_problems(raw, n, _info(cert), certificate=True)
+    if problems:
+        return [Check("mismatch_budget", "mismatch", math.nan, 0.0, -math.inf, TOL_FLOOR, math.inf,
+                      "; ".join(problems))]
+    mm = parse_mismatch(raw)
+    info = _info(cert)
+    du = cert.input_box.upper - cert.input_box.lower
+    out: list[Check] = []
+    text = (f"whole budget: |w| <= {mm.process_w.tolist()}, |e| <= {mm.estimate_e.tolist()}, "
+            f"delay <= {mm.delay:g} s" + (f", tau in {list(mm.tau_range)}" if mm.tau_range else ""))
+    if L is not None:
+        unc = fallback_uncertainty(cert.A, cert.B, cert.K, info, mm, du)
+        val, _ = mismatch_invariance(np.asarray(cert.Q, dtype=np.float64), cert.c1, unc)
+        figures["rho_S_mismatch"] = val
+        out.append(_relcheck("S_mismatch_invariant", "mismatch", val, 1.0, n, condQ,
+                             "S invariant under u = K x_m, " + text))
+        # The fallback is applied at x_m = x + e: K x_m must stay in U over S for every error.
+        ubar = _input_bound(cert.input_box)
+        kq = np.sqrt(cert.c1 * np.einsum("ij,jk,ik->i", cert.K, cert.Q, cert.K)) + np.abs(cert.K) @ mm.estimate_e
+        out.append(_relcheck("K_in_U_mismatch", "mismatch", float(np.max(kq / ubar)), 1.0, n, condQ,
+                             "max_i (sup_S |K_i x| + |K_i| e) / ubar_i <= 1"))
+    if Lw is not None:
+        ubar = _input_bound(cert.input_box)
+        T = augmented_transform(n)
+        Kw = cert.Ko @ np.linalg.inv(T)
+        W0 = T @ cert.Qo @ T.T
+        kq = np.sqrt(cert.c2 * np.einsum("ij,jk,ik->i", Kw, W0, Kw)) + np.abs(cert.Ko[:, :n]) @ mm.estimate_e
+        out.append(_relcheck("Ko_in_U_mismatch", "mismatch", float(np.max(kq / ubar)), 1.0, 2 * n, condW,
+                             "max_i (sup_SO |Ko_i z| + |Ko_x,i| e) / ubar_i <= 1"))
+        unc = fallback_uncertainty(cert.A, cert.B, cert.K, info, mm, du, Ko=cert.Ko)
+        T = augmented_transform(n)
+        Tinv = np.linalg.inv(T)
+        W = T @ cert.Qo @ T.T
+        uw = Uncertainty(T @ unc.M0 @ Tinv, tuple(T @ F @ Tinv for F in unc.F), unc.lo, unc.hi, T @ unc.G)
+        val, _ = mismatch_invariance((W + W.T) / 2.0, cert.c2, uw)
+        figures["rho_SO_mismatch"] = val
+        out.append(_relcheck("SO_mismatch_invariant", "mismatch", val, 1.0, 2 * n, condW,
+                             "S_O invariant under both fallbacks, " + text))
     return out
 
 
@@ -450,6 +666,8 @@ def verify(cert: Certificate) -> VerificationReport:
                           ("output_within_delta", "(III.6)")):
             checks.append(Check(name, ref, math.nan, 1.0, -math.inf, TOL_FLOOR, math.inf,
                                 "not evaluated: Qo is not positive definite"))
+
+    checks.extend(_mismatch_checks(cert, L, Lw, condQ, condW, figures))
 
     inside = max((_box_inside_gap(cert.xhat0_set, b) for b in cert.initial_set), default=-math.inf)
     gap = _boxes_disjoint_gap(cert.xhat0_set, cert.secret_set)

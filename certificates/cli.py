@@ -4,6 +4,7 @@
     safesec cert verify quadrotor_2d [--json FILE]      # exit 1 if any condition fails
     safesec cert synth SPEC.toml -o FILE.json           # needs the 'synth' extra (cvxpy)
     safesec cert synth SPEC.toml -o FILE.json --robust-max   # largest certified disturbance scale
+    safesec cert synth SPEC.toml -o FILE.json --set mismatch.delay=0.01   # a spec key overridden
 
 ``cert synth`` exit codes: 0 a certificate that verifies was written; 2 the spec has problems
 (each printed on its own line, naming the key and the rule; nothing is solved); 1 synthesis could
@@ -46,6 +47,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                    help="bisect the scale of synthesis.robust_w for the largest bound whose certificate verifies")
     p.add_argument("--rel-tol", type=float, default=0.01, metavar="R",
                    help="relative precision of --robust-max (default 0.01)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                   help="override one spec key before checking it, e.g. mismatch.delay=0.01 or "
+                        "'mismatch.tau_range=[0.12, 0.18]' (repeatable; for feasibility tables)")
     for action in sub.choices.values():
         action.error = parser.error  # type: ignore[method-assign]  # one-line errors, exit 2
 
@@ -109,19 +113,46 @@ def _write(obj: dict[str, Any], path: str) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _override(obj: dict[str, Any], item: str) -> str | None:
+    """Apply KEY=JSON (dotted key) to a decoded spec; the reason if it cannot be applied."""
+    key, sep, text = item.partition("=")
+    if not sep or not key:
+        return "must be KEY=JSON"
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        return f"the value is not JSON ({err.msg})"
+    node: Any = obj
+    parts = key.split(".")
+    for part in parts[:-1]:
+        if not isinstance(node, dict):
+            return f"{part!r} is not a table"
+        node = node.setdefault(part, {})
+    if not isinstance(node, dict):
+        return f"{parts[-2]!r} is not a table"
+    node[parts[-1]] = value
+    return None
+
+
 def synth(args: argparse.Namespace) -> int:
     from certificates.errors import CertificateError
     from certificates.format import parse_certificate
     from certificates.spec import build_spec, check_spec, read_spec
     from certificates.synthesis import RobustTrial, robust_max, synthesize
 
-    problems = check_spec(read_spec(args.spec))
+    raw_spec = read_spec(args.spec)
+    for item in args.set:
+        why = _override(raw_spec, item)
+        if why:
+            _err(f"--set {item}: {why}")
+            return 2
+    problems = check_spec(raw_spec)
     if problems:
         for line in problems:
             _err(line)
         _err(f"{len(problems)} problem(s) in {args.spec}; nothing solved, nothing written")
         return 2
-    spec = build_spec(read_spec(args.spec))
+    spec = build_spec(raw_spec)
     t0 = time.perf_counter()
     robust: dict[str, Any] | None = None
     try:
@@ -138,7 +169,9 @@ def synth(args: argparse.Namespace) -> int:
                 _err("synthesis failed: no scale of robust_w gives a certificate that verifies; nothing written")
                 return 1
             failing = min((t.scale for t in trials if not t.ok), default=None)
-            robust = {"scale": scale, "w_bound": best["robust"]["w_bound"], "shape": list(spec.robust_w or ()),
+            bound = best["mismatch"] if spec.mismatch is not None else best["robust"]["w_bound"]
+            shape = spec.mismatch.to_json() if spec.mismatch is not None else list(spec.robust_w or ())
+            robust = {"scale": scale, "w_bound": bound, "shape": shape,
                       "first_failing_scale": failing, "rel_tol": args.rel_tol, "trials": len(trials),
                       "rho": spec.rho, "rho_o": spec.rho_o, "coverage": spec.coverage}
             obj = best
@@ -164,6 +197,7 @@ def synth(args: argparse.Namespace) -> int:
     obj["synthesis"]["total_seconds"] = round(seconds, 2)
     obj["synthesis"]["made"] = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     flag = " --robust-max" if args.robust_max else ""
+    flag += "".join(f" --set '{item}'" for item in args.set)
     obj["synthesis"]["command"] = f"safesec cert synth {args.spec} -o {args.output}{flag}"
     if robust is not None:
         obj["synthesis"]["robust_max"] = robust
@@ -176,7 +210,13 @@ def synth(args: argparse.Namespace) -> int:
     }
     _write(certificate_to_dict(parse_certificate(obj)), args.output)
     print(report.table())
-    if robust is not None:
+    if robust is not None and spec.mismatch is not None:
+        mm = robust["w_bound"]
+        print(f"largest certified budget: mismatch x {robust['scale']:.4g}: process_w {mm['process_w']}, "
+              f"estimate_e {mm['estimate_e']}, delay {mm['delay']:.4g}, tau_range {mm.get('tau_range')} "
+              f"(first failing x {robust['first_failing_scale']}; rho {spec.rho:g}, rho_o {spec.rho_o:g}, "
+              f"coverage {spec.coverage:g})")
+    elif robust is not None:
         w = ", ".join(f"{v:.4g}" for v in robust["w_bound"])
         print(f"largest certified disturbance: robust_w x {robust['scale']:.4g} = [{w}] "
               f"(first failing x {robust['first_failing_scale']}; rho {spec.rho:g}, rho_o {spec.rho_o:g}, "

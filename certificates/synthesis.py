@@ -639,22 +639,33 @@ class RobustTrial:
 def robust_max(spec: ProblemSpec, rel_tol: float = 0.01, max_scale: float = 64.0,
                on_trial: Callable[[RobustTrial], None] | None = None,
                ) -> tuple[float, dict[str, Any] | None, list[RobustTrial]]:
-    """The largest s (to ``rel_tol``) such that robust_w = s * spec.robust_w gives a certificate that
-    verifies (numpy verifier), by doubling then bisection; the other options stay the spec's
+    """The largest s (to ``rel_tol``) such that robust_w = s * spec.robust_w (or, with a mismatch
+    budget, every source of it times s) gives a certificate that verifies (numpy verifier), by doubling
+    then bisection; the other options stay the spec's
     (``relax`` off, so the figure is at the spec's rho, rho_o and coverage).
 
     Returns (s, certificate object at s or None if even the smallest trial failed, trials)."""
     from certificates.verify import verify
 
-    if spec.robust_w is None or not any(w > 0 for w in spec.robust_w):
-        raise ConfigError("spec: --robust-max needs synthesis.robust_w > 0 somewhere (the shape of the bound)")
-    shape = np.asarray(spec.robust_w, dtype=np.float64)
+    mm = spec.mismatch
+    if mm is None and (spec.robust_w is None or not any(w > 0 for w in spec.robust_w)):
+        raise ConfigError("spec: --robust-max needs synthesis.robust_w > 0 somewhere (the shape of the bound) "
+                          "or a mismatch budget")
+    shape = np.asarray(spec.robust_w if mm is None else np.zeros(1), dtype=np.float64)
     trials: list[RobustTrial] = []
     best: tuple[float, dict[str, Any] | None] = (0.0, None)
 
     def attempt(s: float) -> bool:
         nonlocal best
-        trial = dataclasses.replace(spec, robust_w=tuple(float(v) for v in s * shape), relax=False)
+        if mm is not None:  # every source of the budget times s (the tau range about tau)
+            tr = mm.tau_range
+            tau = spec.tau if spec.tau is not None else 0.0
+            scaled = dataclasses.replace(mm.scaled(s), delay=min(mm.delay * s, 0.999 * spec.dt),
+                                         tau_range=None if tr is None else
+                                         (max(tau - s * (tau - tr[0]), 1e-6), tau + s * (tr[1] - tau)))
+            trial = dataclasses.replace(spec, mismatch=scaled, relax=False)
+        else:
+            trial = dataclasses.replace(spec, robust_w=tuple(float(v) for v in s * shape), relax=False)
         try:
             obj = synthesize(trial, diagnose=False)
             report = verify(parse_certificate(obj))

@@ -30,8 +30,10 @@ demand enters here, limited and integrated the same way; the ground (z = 0, NED)
 
 Optional disturbances, all off by default and seeded (deterministic for a given seed):
 wind as a constant disturbance acceleration plus Ornstein-Uhlenbeck gusts, and a first-order
-actuator lag on the applied horizontal acceleration. Sensor noise and link impairments act on
-what is *sent*, not on the truth, and live with the IO (:mod:`sim.vehicle.link`).
+actuator lag on the applied horizontal acceleration: a' = (u - a) / tau integrated exactly over
+every piece (p and v under the exponential a(t), not a held value), which is the certificate's
+``lag_double_integrator`` model exactly (state [p, v, a] per axis, a = ``a_applied``). Sensor
+noise and link impairments act on what is *sent*, not on the truth, and live with the IO (:mod:`sim.vehicle.link`).
 """
 
 from __future__ import annotations
@@ -163,10 +165,19 @@ class Physics:
         dist = cfg.disturbances
         h = duration
         a_n, a_e = saturate_tilt(a_cmd[0], a_cmd[1], cfg.accel_limit)
+        # With the lag, p and v move under a(t) = u + (a0 - u) e^(-t/tau) over the piece, exactly:
+        # the certificate's lag model (certificates.model.lag_closed_form), so the extra terms
+        # lp (a0 - u) on p and lv (a0 - u) on v below.
+        lp = lv = 0.0
+        d0n = d0e = 0.0
         if dist.actuator_tau > 0.0:
-            k = 1.0 - math.exp(-h / dist.actuator_tau)
-            a_n = s.a_applied[0] + k * (a_n - s.a_applied[0])
-            a_e = s.a_applied[1] + k * (a_e - s.a_applied[1])
+            tau = dist.actuator_tau
+            k = -math.expm1(-h / tau)  # 1 - e^(-h/tau)
+            lp, lv = tau * tau * (h / tau - k), tau * k
+            d0n, d0e = s.a_applied[0] - a_n, s.a_applied[1] - a_e
+            u_n, u_e = a_n, a_e
+            a_n = s.a_applied[0] + k * (u_n - s.a_applied[0])
+            a_e = s.a_applied[1] + k * (u_e - s.a_applied[1])
         gust = s.gust
         if dist.gust_sigma > 0.0 and fresh_gust:
             w = self._rng.standard_normal(2)
@@ -184,9 +195,14 @@ class Physics:
             # Resting on the ground: nothing moves until the controller asks to climb.
             return replace(s, a_applied=(a_n, a_e), a_z=0.0, gust=gust, vz=0.0)
         hh = 0.5 * h * h
-        un, ue = a_n + d_n, a_e + d_e
-        p_n, v_n = p_n + h * v_n + hh * un, v_n + h * un
-        p_e, v_e = p_e + h * v_e + hh * ue, v_e + h * ue
+        if dist.actuator_tau > 0.0:
+            un, ue = u_n + d_n, u_e + d_e
+            p_n, v_n = p_n + h * v_n + hh * un + lp * d0n, v_n + h * un + lv * d0n
+            p_e, v_e = p_e + h * v_e + hh * ue + lp * d0e, v_e + h * ue + lv * d0e
+        else:
+            un, ue = a_n + d_n, a_e + d_e
+            p_n, v_n = p_n + h * v_n + hh * un, v_n + h * un
+            p_e, v_e = p_e + h * v_e + hh * ue, v_e + h * ue
         z, vz = z + h * vz + hh * az, vz + h * az
         on_ground = False
         if z >= 0.0:  # touchdown: the ground stops the vehicle

@@ -18,6 +18,21 @@ but not the model state x_hat, so it enters the pair as [w; 0]) and rho_SO. The 
 c1' < c1 and c2' < c2 are passed to :class:`guard.Supervisor` as ``c1_check`` / ``c2_check``.
 A measured residual x(k+1) - (A x(k) + B u(k)) outside W is a disturbance beyond the bound: the
 guard reports it and stops claiming the guarantee (:meth:`RobustLevels.exceeds`).
+
+A certificate with a verified ``mismatch`` budget (:mod:`certificates.mismatch`) needs no such
+argument for the fallback (the verifier proved S and S_O robustly invariant for the whole budget);
+only the acceptance of u_ai is tightened (:func:`mismatch_levels`). The guard decides on the
+measured x_m = x + e and predicts f(x_m, u_ai) = A x_m + B u_ai; the true next state is
+
+    x+ = A(tau') x + B(tau') u_ai + w + Gamma(d) (u(k-1) - u_ai)
+       = f(x_m, u_ai) - A e + dC (E_a x - u_ai) + w + Gamma(d) (u(k-1) - u_ai),
+
+so per state |x+ - f(x_m, u_ai)| <= W_ai = |A| e + |dC|max (a_max + ubar) + process_w + delay bound,
+with a_max = sup_S |a| = sqrt(c1 Q_aa) per axis (the true state is in S) and ubar the input bound.
+Accepting only if f(x_m, u_ai) is in S' (c1' from w_S = max over W_ai of ||w||_P, as above) keeps the
+true x+ in S; the same for the pair, [W_ai; 0] (x_hat is the guard's own, exact). The measured
+residual x_m(k+1) - f(x_m(k), u(k)) is then within W_ai + e (the next estimate error): beyond it the
+budget was exceeded.
 """
 
 from __future__ import annotations
@@ -32,11 +47,19 @@ from numpy.typing import NDArray
 
 from certificates.errors import ConfigError
 from certificates.format import Box, Certificate
-from certificates.verify import augmented_closed_loop, augmented_transform, certified_w_bound, contraction, verify
+from certificates.mismatch import accel_selection, dc_max, delay_bound, model_info
+from certificates.verify import (
+    augmented_closed_loop,
+    augmented_transform,
+    certified_mismatch,
+    certified_w_bound,
+    contraction,
+    verify,
+)
 from guard.deadman import DeadmanCheck
 from guard.supervisor import Supervisor, WitnessPolicy
 
-__all__ = ["RobustLevels", "SupervisorSetup", "make_supervisor", "robust_levels"]
+__all__ = ["RobustLevels", "SupervisorSetup", "make_supervisor", "mismatch_levels", "robust_levels"]
 
 Array = NDArray[np.float64]
 
@@ -51,10 +74,16 @@ class RobustLevels:
     rho_S: float
     rho_SO: float
     basis: str  # why the fallback keeps S and S_O invariant under this disturbance
+    #: What a measured one-step residual may be within the budget (None: w_bound). With an estimate
+    #: error this is larger than w_bound (the next measurement's error adds to it).
+    residual_bound: Array | None = None
+    #: The certificate's estimate-error bound the Supervisor's start check covers (None: exact state).
+    estimate_e: Array | None = None
 
     def exceeds(self, residual: Array) -> bool:
         """True if a measured one-step residual is outside the stated bound."""
-        return bool(np.any(np.abs(np.asarray(residual, dtype=np.float64)) > self.w_bound))
+        bound = self.w_bound if self.residual_bound is None else self.residual_bound
+        return bool(np.any(np.abs(np.asarray(residual, dtype=np.float64)) > bound))
 
     def describe(self) -> str:
         return (
@@ -104,6 +133,52 @@ def robust_levels(cert: Certificate, w_bound: Array | list[float] | float) -> Ro
     return RobustLevels(w, (s1 - w_S) ** 2, (s2 - w_SO) ** 2, w_S, w_SO, rho_S, rho_SO, basis)
 
 
+def _box_norms(cert: Certificate, box: Array) -> tuple[float, float]:
+    """(max over the box's vertices of ||w||_P, of ||[w; 0]||_Po): convex, so the vertices suffice."""
+    n = cert.n
+    verts = Box(-box, box).vertices()
+    L = np.asarray(np.linalg.cholesky(cert.Q), dtype=np.float64)
+    w_S = float(np.max(np.linalg.norm(np.linalg.solve(L, verts.T), axis=0)))
+    T = augmented_transform(n)
+    W = T @ cert.Qo @ T.T
+    Lw = np.asarray(np.linalg.cholesky((W + W.T) / 2.0), dtype=np.float64)
+    pair = np.hstack([verts, np.zeros_like(verts)])
+    w_SO = float(np.max(np.linalg.norm(np.linalg.solve(Lw, T @ pair.T), axis=0)))
+    return w_S, w_SO
+
+
+def mismatch_levels(cert: Certificate) -> RobustLevels:
+    """Acceptance levels c1', c2' for a certificate verified for a ``mismatch`` budget (docstring).
+    ConfigError if the certificate states none, or does not verify."""
+    mm = certified_mismatch(cert)
+    if mm is None:
+        raise ConfigError(f"certificate {cert.name}: states no (well-formed) mismatch budget")
+    report = verify(cert)
+    if not report.ok:
+        raise ConfigError(f"certificate {cert.name}: does not verify ({', '.join(c.name for c in report.failed)})")
+    n, m = cert.n, cert.m
+    info = model_info(dict(cert.raw["model"]), n)
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    ubar = np.minimum(-lo, hi)
+    Ea = accel_selection(info, n, m)
+    amax = np.sqrt(cert.c1 * np.einsum("ij,jk,ik->i", Ea, cert.Q, Ea))  # sup_S |a_k| (0 without lag)
+    box = (np.asarray(mm.process_w) + np.abs(cert.A) @ mm.estimate_e + dc_max(info, mm, n, m) @ (amax + ubar)
+           + delay_bound(info, mm.delay, hi - lo, mm.tau_range))
+    w_S, w_SO = _box_norms(cert, box)
+    s1, s2 = math.sqrt(cert.c1), math.sqrt(cert.c2)
+    if w_S >= s1 or w_SO >= s2:
+        raise ConfigError(f"certificate {cert.name}: its mismatch budget leaves no room to accept any AI input")
+    L = np.asarray(np.linalg.cholesky(cert.Q), dtype=np.float64)
+    rho_S = contraction(L, cert.A + cert.B @ cert.K)
+    T = augmented_transform(n)
+    W = T @ cert.Qo @ T.T
+    Lw = np.asarray(np.linalg.cholesky((W + W.T) / 2.0), dtype=np.float64)
+    rho_SO = contraction(Lw, T @ augmented_closed_loop(cert) @ np.linalg.inv(T))
+    basis = "certified mismatch budget (S and S_O robustly invariant under the fallbacks for all of it)"
+    return RobustLevels(box, (s1 - w_S) ** 2, (s2 - w_SO) ** 2, w_S, w_SO, rho_S, rho_SO, basis,
+                        residual_bound=box + np.asarray(mm.estimate_e), estimate_e=np.asarray(mm.estimate_e))
+
+
 @dataclass(frozen=True)
 class SupervisorSetup:
     """A Supervisor with its acceptance levels, the levels' derivation and a description for logs."""
@@ -128,16 +203,23 @@ def make_supervisor(
     issue 11 (:class:`guard.deadman.DeadmanCheck`), passed to the Supervisor (None: no gate).
     """
     bound: Sequence[float] | None
+    budget = False
     if isinstance(disturbance_bound, str):
         if disturbance_bound != "auto":
             raise ConfigError(f"disturbance bound must be 'auto', numbers or none, got {disturbance_bound!r}")
         cw = certified_w_bound(cert)
         bound = None if cw is None else cw.tolist()
+        budget = cert.raw.get("mismatch") is not None
     else:
         bound = disturbance_bound
     info: dict[str, Any] = {"witness_policy": witness_policy, "disturbance_bound": None}
     levels = None
-    if bound is not None and len(bound) > 0:
+    if budget:
+        levels = mismatch_levels(cert)
+        info["disturbance_bound"] = levels.w_bound.tolist()
+        info["mismatch"] = {k: v for k, v in dict(cert.raw["mismatch"]).items() if k != "meaning"}
+        info["robust"] = levels.describe()
+    elif bound is not None and len(bound) > 0:
         try:
             levels = robust_levels(cert, list(bound))
         except ValueError as err:
@@ -146,7 +228,8 @@ def make_supervisor(
         info["robust"] = levels.describe()
     c1c = None if levels is None else float(levels.c1_check)
     c2c = None if levels is None else float(levels.c2_check)
-    sup = Supervisor(cert, witness_policy, c1_check=c1c, c2_check=c2c, deadman=deadman)
+    est = None if levels is None or levels.estimate_e is None else levels.estimate_e.tolist()
+    sup = Supervisor(cert, witness_policy, c1_check=c1c, c2_check=c2c, deadman=deadman, estimate_e=est)
     info.update(c1=cert.c1, c2=cert.c2, c1_check=sup.c1_check, c2_check=sup.c2_check)
     if deadman is not None:
         info["deadman"] = {"loss_timeout": deadman.loss_timeout, "fly_window": list(deadman.fly_window),

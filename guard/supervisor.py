@@ -45,7 +45,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from certificates.format import Certificate
+from certificates.format import Box, Certificate
 from certificates.verify import augmented_transform
 from guard.deadman import DeadmanCheck
 from guard.op import SecurityOP
@@ -101,6 +101,7 @@ class Supervisor:
         c1_check: float | None = None,
         c2_check: float | None = None,
         deadman: DeadmanCheck | None = None,
+        estimate_e: Sequence[float] | None = None,
     ) -> None:
         if witness_policy not in ("paper", "central"):
             raise ValueError(f"witness_policy must be 'paper' or 'central', got {witness_policy!r}")
@@ -112,6 +113,13 @@ class Supervisor:
             raise ValueError("c1_check and c2_check must lie in (0, c1] and (0, c2]")
         n, m = cert.n, cert.m
         self.n, self.m = n, m
+        #: Bound on |x_measured - x_true| per state the start check covers (None: the state is exact).
+        self._est: Array | None = None
+        if estimate_e is not None:
+            est = np.asarray(estimate_e, dtype=np.float64).reshape(-1)
+            if est.shape != (n,) or not np.all(np.isfinite(est)) or np.any(est < 0):
+                raise ValueError(f"estimate_e must be {n} finite numbers >= 0, got {estimate_e!r}")
+            self._est = _ro(est) if np.any(est > 0) else None
         A, B, C = cert.A, cert.B, cert.C
         self._A, self._B = A, B
         self._lo, self._hi = cert.input_box.lower, cert.input_box.upper
@@ -196,12 +204,19 @@ class Supervisor:
         snapped: the guarantee is re-established on the measured x0 itself, by the exact checks
         B(x0) <= -EPS_B and B_O(x0, x_hat(0)) <= -EPS_B, which the certificate's margins
         (X0_in_S, R0_in_SO) leave ample room for. Raises ValueError otherwise.
+
+        With an estimate error bound e (``estimate_e``, from the certificate's mismatch budget) the
+        true x0 is anywhere in the box x0 +- e: x0 is accepted if that box meets X0 (tolerance e),
+        treated as secret if it meets Xs, and B and B_O must hold at every vertex of the box (both
+        are convex, so then on all of it): the guarantee holds for the true start.
         """
         cert = self.cert
         x = np.asarray(x0, dtype=np.float64).reshape(-1)
         if x.shape != (self.n,) or not np.all(np.isfinite(x)):
             raise ValueError(f"x0 must be {self.n} finite numbers, got {x0!r}")
         tol = _float32_tolerance(x)
+        if self._est is not None:
+            tol = tol + self._est
         if not cert.in_initial_set(x, tol):  # Alg. 1, line 1: x(0) in X0
             raise ValueError(f"x0 = {x.tolist()} is not in the initial set X0")
         secret = cert.secret_set.contains(x, tol)
@@ -211,9 +226,11 @@ class Supervisor:
             xhat0 = self._best_witness_start(x)  # Alg. 1, lines 2-3: x_hat(0) in X0 \ Xs
         else:
             xhat0 = own
-        if self.barrier(x) > -EPS_B:
-            raise ValueError(f"x0 = {x.tolist()} is not strictly inside S (certificate does not cover it)")
-        if self.barrier_o(x, xhat0) > -EPS_B:  # Alg. 1, line 4: (x(0), x_hat(0)) in R_0 inside S_O
+        ball = [x] if self._est is None else list(Box(x - self._est, x + self._est).vertices())
+        if max(self.barrier(v) for v in ball) > -EPS_B:
+            raise ValueError(f"x0 = {x.tolist()} is not strictly inside S (certificate does not cover it"
+                             + (" with the estimate error)" if self._est is not None else ")"))
+        if max(self.barrier_o(v, xhat0) for v in ball) > -EPS_B:  # Alg. 1, line 4: (x(0), x_hat(0)) in S_O
             raise ValueError(f"no witness start in xhat0_set pairs with x0 = {x.tolist()} inside S_O")
         self._xhat = xhat0
         self.secret_start = bool(secret)

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from certificates.model import DOUBLE_INTEGRATOR, LAG_DOUBLE_INTEGRATOR, lag_closed_form
+from certificates.model import DOUBLE_INTEGRATOR, LAG_DOUBLE_INTEGRATOR, double_integrator, lag_closed_form
 
 __all__ = [
     "MISMATCH_KEYS",
@@ -69,6 +69,7 @@ __all__ = [
     "model_info",
     "parse_mismatch",
     "tau_directions",
+    "true_step",
     "w_effective",
 ]
 
@@ -298,3 +299,22 @@ def fallback_uncertainty(A: Array, B: Array, K: Array, info: ModelInfo, mm: Mism
              if mm.estimate_e[j] > 0]
     G = np.array(cols).T if cols else np.zeros((N, 0))
     return Uncertainty(M0, tuple(Fz), lo, hi, G.reshape(N, -1))
+
+
+def true_step(info: ModelInfo, x: Array, u: Array, u_prev: Array, tau: float | None, d: float, w: Array) -> Array:
+    """One step of a vehicle inside the budget: the model (time constant ``tau`` for the lag model)
+    with ``u_prev`` still acting for the first ``d`` s (0 <= d < dt), then ``u``, plus ``w``: exactly
+    x+ = A x + B u + Gamma(d) (u_prev - u) + w (module docstring). For campaigns and tests."""
+    if not info.continuous or info.axes is None:
+        raise ValueError(f"model kind {info.kind!r} has no continuous form to simulate the delay with")
+    if not 0.0 <= d < info.dt:
+        raise ValueError(f"delay {d!r} must be in [0, dt)")
+    if info.kind == LAG_DOUBLE_INTEGRATOR:
+        t = info.tau if tau is None else tau
+        assert t is not None
+        A, B = lag_closed_form(info.dt, t, info.axes)
+        Bl = lag_closed_form(info.dt - d, t, info.axes)[1]
+    else:
+        A, B = double_integrator(info.dt, info.axes)
+        Bl = double_integrator(info.dt - d, info.axes)[1]
+    return np.asarray(A @ x + B @ u + (B - Bl) @ (u_prev - u) + w, dtype=np.float64)

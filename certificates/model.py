@@ -56,6 +56,7 @@ __all__ = [
     "lag_mismatch",
     "lag_position_output",
     "position_output",
+    "pv_indices",
     "zoh_mismatch",
 ]
 
@@ -188,6 +189,15 @@ def lag_closed_form(dt: float, tau: float, axes: int = 2) -> tuple[Array, Array]
     b = np.array([[dt * dt / 2.0 - pa], [dt - va], [one_m_phi]])
     eye = np.eye(axes)
     return np.kron(eye, a), np.kron(eye, b)
+
+
+def pv_indices(kind: str | None, n: int) -> list[int]:
+    """The state components that are [p_1, v_1, p_2, v_2, ...] (the double integrator's layout, what
+    AI stand-ins and the vehicle's position/velocity telemetry are in): all of them for a double
+    integrator, the first two of every [p, v, a] triple for the lag model."""
+    if kind == LAG_DOUBLE_INTEGRATOR and n % 3 == 0:
+        return [i for i in range(n) if i % 3 != 2]
+    return list(range(n))
 
 
 def lag_position_output(axes: int = 2) -> Array:

@@ -12,6 +12,12 @@ agent and seeds with and without the guard:
 Runs are batched through the agent (one network evaluation per step for all runs) and the guarded
 arm is split over worker processes. ``--witness-policy both`` runs the guarded arm with the
 paper's OP and with the central witness, and reports both (``guarded_central`` in the JSON).
+``--budget`` adds the guarded arm on a vehicle at the extremes of the certificate's mismatch budget
+(:mod:`certificates.mismatch`): per run a response time constant at an end of (or inside) the
+budget's range; per step the delay, the process disturbance and the estimate error at a vertex of
+their bounds (half of the steps) or uniform inside; the guard and the agent see the measured state
+and the guard's acceptance levels are the budget's (``make_supervisor(..., "auto")``); safety and the
+witness are judged on the true state (``guarded_budget`` in the JSON).
 ``--loss-timeout S`` adds the guarded arm with the dead-man gate of issue 11
 (:class:`guard.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model, passed to the
 Supervisor): its acceptance cost against the arm without the gate, the share of steps rejected by
@@ -37,7 +43,9 @@ from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
-from certificates.verify import require_verified
+from certificates.mismatch import model_info, true_step
+from certificates.model import pv_indices
+from certificates.verify import certified_mismatch, require_verified
 from guard.deadman import DeadmanCheck
 from guard.deadman_setup import DEADMAN_EPS
 from guard.opacity import RevelationAudit, witness_check
@@ -63,6 +71,13 @@ def secret_starts(cert: Certificate, runs: int, seed: int) -> Array:
 def _safe(cert: Certificate, X: Array) -> Array:
     """(R,) bool: every state of each run satisfies H x <= 1. X has shape (R, T+1, n)."""
     return np.all(np.einsum("rkn,in->rki", X, cert.H) <= 1.0 + 1e-12, axis=(1, 2))
+
+
+def _view(cert: Certificate) -> list[int]:
+    """The state components an agent sees: [p, v] per axis (the lag model's achieved acceleration
+    is the vehicle's, not part of what an AI stand-in is written for)."""
+    model = cert.raw.get("model")
+    return pv_indices(model.get("kind") if isinstance(model, dict) else None, cert.n)
 
 
 def _sanitize(cert: Certificate, U: Array) -> Array:
@@ -101,30 +116,39 @@ def _unguarded(cert: Certificate, agent_name: str, X0: Array, seeds: list[int], 
     from sim.agents import make_agent
 
     agent = make_agent(agent_name, input_box=(cert.input_box.lower, cert.input_box.upper))
-    agent.reset_batch(X0, seeds)
+    view = _view(cert)
+    agent.reset_batch(X0[:, view], seeds)
     R = X0.shape[0]
     X = np.empty((R, steps + 1, cert.n))
     X[:, 0] = X0
     At, Bt = cert.A.T, cert.B.T
     for k in range(steps):
-        U = _sanitize(cert, np.asarray(agent.act_batch(k, X[:, k]), dtype=np.float64))
+        U = _sanitize(cert, np.asarray(agent.act_batch(k, X[:, k][:, view]), dtype=np.float64))
         X[:, k + 1] = X[:, k] @ At + U @ Bt
     return X
 
 
 def _guarded_chunk(
-    args: tuple[str, str, str, Array, list[int], int, Array | None, float | None],
+    args: tuple[Any, ...],
 ) -> dict[str, Any]:
-    cert_name, agent_name, policy, X0, seeds, steps, w_bound, loss_timeout = args
+    """One chunk of a guarded arm: (cert, agent, policy, X0, seeds, steps, w_bound, loss_timeout[, budget])."""
+    cert_name, agent_name, policy, X0, seeds, steps, w_bound, loss_timeout = args[:8]
+    budget = bool(args[8]) if len(args) > 8 else False
     from sim.agents import make_agent
 
     cert = load_certificate(cert_name)
     agent = make_agent(agent_name, input_box=(cert.input_box.lower, cert.input_box.upper))
-    agent.reset_batch(X0, seeds)
+    view = _view(cert)
+    agent.reset_batch(X0[:, view], seeds)
     R = X0.shape[0]
     bound = None if w_bound is None else w_bound.tolist()
     dm = None if loss_timeout is None else DeadmanCheck(cert, loss_timeout, eps=DEADMAN_EPS)
-    sups = [make_supervisor(cert, policy, bound, dm).sup for _ in range(R)]  # type: ignore[arg-type]
+    how: Any = "auto" if budget else bound
+    sups = [make_supervisor(cert, policy, how, dm).sup for _ in range(R)]
+    mm = certified_mismatch(cert) if budget else None
+    if budget and mm is None:
+        raise ConfigError(f"--budget: certificate {cert.name} states no mismatch budget")
+    info = model_info(dict(cert.raw["model"]), cert.n)
     # Model mismatch: each run draws w(k) uniformly from the box, half of the steps at a vertex.
     rngs = [np.random.default_rng([s, 7]) for s in seeds]
     X = np.empty((R, steps + 1, cert.n))
@@ -132,31 +156,58 @@ def _guarded_chunk(
     XH = np.empty((R, cert.n))
     UH = np.empty((R, steps, cert.m))
     X[:, 0] = X0
+    XM = X0.copy()  # what the guard and the agent see (the true state plus the estimate error)
+    taus = np.full(R, np.nan)
+    U_prev = np.zeros((R, cert.m))
+    if mm is not None:
+        for r in range(R):
+            g = rngs[r]
+            if mm.tau_range is not None:
+                lo_t, hi_t = mm.tau_range
+                taus[r] = g.choice([lo_t, hi_t]) if g.random() < 0.5 else g.uniform(lo_t, hi_t)
+            XM[r] = X0[r] + _draw(g, mm.estimate_e)
     for r in range(R):
-        XH0[r] = sups[r].reset(X0[r])
+        XH0[r] = sups[r].reset(XM[r])
     XH[:] = XH0
     counts = dict.fromkeys(VERDICTS, 0)
     lat = np.empty(R * steps)
     A, B = cert.A, cert.B
     i = 0
     for k in range(steps):
-        U_ai = np.asarray(agent.act_batch(k, X[:, k], XH), dtype=np.float64)
+        U_ai = np.asarray(agent.act_batch(k, XM[:, view], XH[:, view]), dtype=np.float64)
         for r in range(R):
-            d = sups[r].step(X[r, k], U_ai[r])
+            d = sups[r].step(XM[r], U_ai[r])
             counts[d.verdict] += 1
             lat[i] = d.solve_us
             i += 1
             UH[r, k] = d.uhat
+            if mm is not None:
+                g = rngs[r]
+                dl = float(g.choice([0.0, mm.delay]) if g.random() < 0.5 else g.uniform(0.0, mm.delay))
+                tau = None if np.isnan(taus[r]) else float(taus[r])
+                X[r, k + 1] = true_step(info, X[r, k], d.u, U_prev[r], tau, dl, _draw(g, mm.process_w))
+                U_prev[r] = d.u
+                XM[r] = X[r, k + 1] + _draw(g, mm.estimate_e)
+                XH[r] = sups[r].xhat
+                continue
             X[r, k + 1] = A @ X[r, k] + B @ d.u
             if w_bound is not None:
                 g = rngs[r]
                 w = g.uniform(-1.0, 1.0, cert.n) if g.random() < 0.5 else g.choice([-1.0, 1.0], cert.n)
                 X[r, k + 1] += w * w_bound
+            XM[r] = X[r, k + 1]
             XH[r] = sups[r].xhat
     opaque = np.array([witness_check(cert, X[r], XH0[r], UH[r]).ok for r in range(R)])
     dmc = {"rejected": sum(s.deadman_rejected for s in sups),
            "fallback_unsafe": sum(s.deadman_fallback_unsafe for s in sups)}
     return {"X": X, "opaque": opaque, "counts": counts, "lat": lat, "deadman": dmc}
+
+
+def _draw(g: np.random.Generator, bound: Array) -> Array:
+    """A point of the box |v| <= bound: a vertex half of the time, else uniform inside."""
+    b = np.asarray(bound, dtype=np.float64)
+    s = g.choice([-1.0, 1.0], b.shape[0]) if g.random() < 0.5 else g.uniform(-1.0, 1.0, b.shape[0])
+    return np.asarray(s * b, dtype=np.float64)
 
 
 def _progress(label: str) -> Callable[[int, int], None]:
@@ -176,14 +227,14 @@ def _progress(label: str) -> Callable[[int, int], None]:
 def run_guarded(
     cert_name: str, agent_name: str, policy: str, X0: Array, seeds: list[int], steps: int,
     workers: int, progress: Callable[[int, int], None] | None = None, w_bound: Array | None = None,
-    loss_timeout: float | None = None,
+    loss_timeout: float | None = None, budget: bool = False,
 ) -> ArmResult:
     cert = load_certificate(cert_name)
     R = X0.shape[0]
     nchunks = max(1, min(R, workers * 4))
     bounds = np.linspace(0, R, nchunks + 1).astype(int)
     jobs = [
-        (cert_name, agent_name, policy, X0[a:b], seeds[a:b], steps, w_bound, loss_timeout)
+        (cert_name, agent_name, policy, X0[a:b], seeds[a:b], steps, w_bound, loss_timeout, budget)
         for a, b in itertools.pairwise(bounds.tolist()) if b > a
     ]
     results: list[dict[str, Any]] = []
@@ -229,6 +280,7 @@ def run_campaign(
     quiet: bool = False,
     w_bound: Array | None = None,
     loss_timeout: float | None = None,
+    budget: bool = False,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
     cert = load_certificate(cert_name)
@@ -246,6 +298,10 @@ def run_campaign(
         prog = None if quiet else _progress(f"guarded ({policies[0]}, disturbed)")
         arms["disturbed"] = run_guarded(cert_name, agent_name, policies[0], X0, seeds, steps, workers, prog,
                                         w_bound)
+    if budget:
+        prog = None if quiet else _progress(f"guarded ({policies[0]}, mismatch budget)")
+        arms["budget"] = run_guarded(cert_name, agent_name, policies[0], X0, seeds, steps, workers, prog,
+                                     budget=True)
     if loss_timeout is not None:
         prog = None if quiet else _progress(f"guarded ({policies[0]}, dead-man {loss_timeout:g} s)")
         arms["deadman"] = run_guarded(cert_name, agent_name, policies[0], X0, seeds, steps, workers, prog,
@@ -270,6 +326,9 @@ def run_campaign(
         assert w_bound is not None
         out["guarded_disturbed"] = {"witness_policy": first_pol, "w_bound": np.asarray(w_bound).tolist(),
                                     **arms["disturbed"].summary(True)}
+    if "budget" in arms:
+        out["guarded_budget"] = {"witness_policy": first_pol, "mismatch": {
+            k: v for k, v in dict(cert.raw["mismatch"]).items() if k != "meaning"}, **arms["budget"].summary(True)}
     if "deadman" in arms:
         out["guarded_deadman"] = {"witness_policy": first_pol, **arms["deadman"].summary(True)}
     out["unguarded"] = unguarded.summary(False)
@@ -302,6 +361,13 @@ def table(res: dict[str, Any]) -> str:
         rows.append(
             f"with disturbance |w| <= {c['w_bound']} per step and tightened checks: safe {c['safe_pct']:.2f}%, "
             f"opaque {c['opaque_pct']:.2f}%, accepted {c['accepted_pct']:.2f}% "
+            f"(cost {g['accepted_pct'] - c['accepted_pct']:+.2f} points)"
+        )
+    if "guarded_budget" in res:
+        c = res["guarded_budget"]
+        rows.append(
+            f"on a vehicle at the extremes of the certificate's mismatch budget (decided on measured states): "
+            f"safe {c['safe_pct']:.2f}%, opaque {c['opaque_pct']:.2f}%, accepted {c['accepted_pct']:.2f}% "
             f"(cost {g['accepted_pct'] - c['accepted_pct']:+.2f} points)"
         )
     if "guarded_deadman" in res:
@@ -381,6 +447,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--disturbance", metavar="W", help="also run the guarded arm with a model mismatch "
                         "|w| <= W per step (one number or one per state, comma-separated) and tightened checks")
+    parser.add_argument("--budget", action="store_true", help="also run the guarded arm on a vehicle at the "
+                        "extremes of the certificate's mismatch budget (response lag, delay, disturbance, "
+                        "estimate error), decided on measured states")
     parser.add_argument("--loss-timeout", type=float, metavar="S", help="also run the guarded arm with the "
                         "dead-man gate for COM_OF_LOSS_T = S s (issue 11) and report its acceptance cost")
 
@@ -415,8 +484,10 @@ def run(args: argparse.Namespace) -> int:
             DeadmanCheck(cert, loss)  # refuse a certificate the check cannot cover before running
         except ValueError as err:
             raise ConfigError(f"--loss-timeout: {err}") from err
+    if args.budget and cert.raw.get("mismatch") is None:
+        raise ConfigError(f"--budget: certificate {cert.name} states no mismatch budget")
     res = run_campaign(args.certificate, args.agent, args.runs, args.steps, args.seed, pols,
-                       args.workers, args.quiet, w_bound, loss)
+                       args.workers, args.quiet, w_bound, loss, budget=args.budget)
     print(table(res))
     if args.json:
         public = {k: v for k, v in res.items() if not k.startswith("_")}

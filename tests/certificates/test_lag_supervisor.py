@@ -1,5 +1,5 @@
 """The Supervisor (Algorithm 1) on the lag model with the certificate's whole mismatch budget
-(guard.robust.mismatch_levels, Supervisor(estimate_e=...)): deciding on noisy measurements of a
+(guard.decide.robust.mismatch_levels, Supervisor(estimate_e=...)): deciding on noisy measurements of a
 vehicle whose response time, delay and disturbances sit at the budget's extremes, the true state
 stays in S and the true pair in S_O, every residual is within the stated bound, and the start check
 covers the estimate error."""
@@ -12,7 +12,7 @@ import pytest
 from certificates.format import load_certificate
 from certificates.model import lag_closed_form
 from certificates.verify import augmented_transform
-from guard.robust import make_supervisor, mismatch_levels
+from guard.decide.robust import make_supervisor, mismatch_levels
 
 CERT = load_certificate("px4_lag_2d")
 MM = CERT.raw["mismatch"]

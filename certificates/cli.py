@@ -5,6 +5,7 @@
     safesec cert synth SPEC.toml -o FILE.json           # needs the 'synth' extra (cvxpy)
     safesec cert synth SPEC.toml -o FILE.json --robust-max   # largest certified disturbance scale
     safesec cert synth SPEC.toml -o FILE.json --set mismatch.delay=0.01   # a spec key overridden
+    safesec cert fit TRUTH.mcap [GUARD.mcap] --json FIT.json   # tau and the budget from flights
 
 ``cert synth`` exit codes: 0 a certificate that verifies was written; 2 the spec has problems
 (each printed on its own line, naming the key and the rule; nothing is solved); 1 synthesis could
@@ -33,7 +34,7 @@ __all__ = ["configure", "run"]
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="action", required=True, metavar="verify|synth|show")
+    sub = parser.add_subparsers(dest="action", required=True, metavar="verify|synth|show|fit")
     p = sub.add_parser("verify", help="verify every condition with numpy; exit 1 on a failure")
     p.add_argument("certificate", help="shipped name (e.g. quadrotor_2d) or path to a JSON file")
     p.add_argument("--json", metavar="FILE", help="also write the report as JSON")
@@ -50,6 +51,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="override one spec key before checking it, e.g. mismatch.delay=0.01 or "
                         "'mismatch.tau_range=[0.12, 0.18]' (repeatable; for feasibility tables)")
+    p = sub.add_parser("fit", help="identify tau and the mismatch budget from flight logs (sim truth, guard)")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP files: the sim's --truth log, and the guard's log")
+    p.add_argument("--dt", type=float, default=0.1, help="the certificate's period in s (default 0.1)")
+    p.add_argument("--quantile", type=float, default=0.999,
+                   help="quantile of the residuals the bounds are taken at (default 0.999; the max is shown too)")
+    p.add_argument("--json", metavar="FILE", help="write {tau, process_w, estimate_e, samples, ...} as JSON")
     for action in sub.choices.values():
         action.error = parser.error  # type: ignore[method-assign]  # one-line errors, exit 2
 
@@ -87,6 +94,17 @@ def show(cert: Certificate) -> str:
 def run(args: argparse.Namespace) -> int:
     if args.action == "show":
         print(show(load_certificate(args.certificate)))
+        return 0
+    if args.action == "fit":
+        from certificates.fit import fit_logs
+
+        fit = fit_logs(args.logs, dt=args.dt, quantile=args.quantile)
+        print(fit.spec_section())
+        for note in fit.notes:
+            print(f"# note: {note}")
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as fh:
+                json.dump(fit.to_json(), fh, indent=1)
         return 0
     if args.action == "verify":
         cert = load_certificate(args.certificate)
@@ -162,7 +180,8 @@ def synth(args: argparse.Namespace) -> int:
                 return 2
 
             def show_trial(t: RobustTrial) -> None:
-                print(f"  robust_w x {t.scale:.4g}: {'verifies' if t.ok else t.reason}", file=sys.stderr)
+                what = "mismatch" if spec.mismatch is not None else "robust_w"
+                print(f"  {what} x {t.scale:.4g}: {'verifies' if t.ok else t.reason}", file=sys.stderr)
 
             scale, best, trials = robust_max(spec, rel_tol=args.rel_tol, on_trial=show_trial)
             if best is None:

@@ -1,0 +1,278 @@
+"""``safesec cert fit``: identify the mismatch budget of a vehicle from flight logs.
+
+    fit = fit_logs(["truth.mcap", "guard.mcap"], dt=0.1, quantile=0.999)
+    fit.to_json()   # {"tau": [per axis], "process_w": [per state], "estimate_e": [per state], "samples": N, ...}
+    fit.spec_section()   # the TOML to paste into a spec
+
+Inputs: the simulator's truth log (``/sim/truth`` every physics step: ``t``, ``x`` = [p_n, v_n,
+p_e, v_e(, p_d, v_d)], ``accel`` = the achieved horizontal acceleration [a_n, a_e]) and, optionally,
+the guard's log (``/guard/step`` every period: ``t``, ``x_measured``, ``u``). Only the flight is used
+(records armed in OFFBOARD).
+
+Time constant, from the truth alone. Between two setpoint switches the command u is constant and the
+first-order response gives, at the physics step h, a(j+1) - u = phi (a(j) - u), phi = e^(-h/tau), so
+da(j+1) = phi da(j) for consecutive differences da(j) = a(j+1) - a(j) that do not straddle a switch.
+The estimate is phi = the median of da(j+1) / da(j) over the pairs with |da(j)| above the noise floor
+(a switch spoils at most two ratios per period, a minority the median ignores), tau = -h / ln(phi),
+per axis. Fewer than MIN_RATIOS usable ratios (no lag: a jumps at the switches only): tau = 0.
+
+Process disturbance, per state of the lag model [p, v, a] per axis, at the certificate's period dt:
+the one-step residual of the truth sampled at the guard's decision times, r(k) = x(k+1) - A x(k) -
+B u(k), with A, B the ZOH of (dt, tau) and u(k) the guard's applied input (without a guard log: the
+command recovered from the truth, u = (a(j+1) - phi a(j)) / (1 - phi), median over the period). The
+bound is the ``quantile`` of |r_i| (the maximum is reported too). It holds the wind, the gusts, the
+delay's effect and everything else the model does not describe.
+
+Estimate error (needs the guard log): |x_measured(k) - x_true(t_k)| per state, the same quantile; the
+achieved acceleration is not measured (the guard knows it from its model), so its entry is the
+residual of the guard's own a-recursion against the truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates.errors import ConfigError
+from certificates.model import lag_integrator
+
+__all__ = ["MIN_RATIOS", "Fit", "fit_logs", "fit_records", "read_records"]
+
+Array = NDArray[np.float64]
+#: Fewest usable acceleration-difference ratios for a time constant (else: no lag seen, tau = 0).
+MIN_RATIOS = 20
+
+
+@dataclass(frozen=True)
+class Fit:
+    tau: list[float]
+    process_w: list[float]
+    estimate_e: list[float]
+    samples: int
+    quantile: float
+    dt: float
+    process_w_max: list[float] = field(default_factory=list)
+    estimate_e_max: list[float] = field(default_factory=list)
+    tau_ratios: list[int] = field(default_factory=list)
+    estimate_samples: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "tau": self.tau, "process_w": self.process_w, "estimate_e": self.estimate_e, "samples": self.samples,
+            "quantile": self.quantile, "dt": self.dt, "process_w_max": self.process_w_max,
+            "estimate_e_max": self.estimate_e_max, "tau_ratios": self.tau_ratios,
+            "estimate_samples": self.estimate_samples, "notes": self.notes,
+        }
+
+    def spec_section(self) -> str:
+        def fmt(v: Sequence[float]) -> str:
+            return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+
+        tau = max(self.tau) if self.tau else 0.0
+        lines = [
+            f"# safesec cert fit: {self.samples} steps of dt = {self.dt:g} s, bounds at the {self.quantile:g} quantile"
+            f" (max: process_w {fmt(self.process_w_max)}, estimate_e {fmt(self.estimate_e_max)})",
+            "[model]",
+            'kind = "lag_double_integrator"',
+            f"tau = {tau:.4g}   # per axis {fmt(self.tau)}",
+            "[mismatch]",
+            f"process_w = {fmt(self.process_w)}",
+            f"estimate_e = {fmt(self.estimate_e)}",
+        ]
+        return "\n".join(lines)
+
+
+def read_records(paths: Iterable[str | Path]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """(/sim/truth records, /guard/step records) of MCAP files, each sorted by ``t``. ConfigError
+    (one line) for a file that cannot be read."""
+    from mcap.reader import make_reader
+
+    truth: list[dict[str, Any]] = []
+    steps: list[dict[str, Any]] = []
+    for p in paths:
+        try:
+            with open(p, "rb") as fh:
+                reader = make_reader(fh)
+                for _schema, channel, message in reader.iter_messages(topics=["/sim/truth", "/guard/step"]):
+                    try:
+                        rec = json.loads(message.data)
+                    except (ValueError, UnicodeDecodeError):
+                        continue
+                    if isinstance(rec, dict):
+                        (truth if channel.topic == "/sim/truth" else steps).append(rec)
+        except OSError as err:
+            raise ConfigError(f"cert fit: {p}: cannot read ({err.strerror or err})") from err
+        except Exception as err:  # the mcap reader raises its own errors on damaged files
+            raise ConfigError(f"cert fit: {p}: not a readable MCAP file ({type(err).__name__}: {err})") from err
+
+    def key(r: Mapping[str, Any]) -> float:
+        t = r.get("t")
+        return float(t) if isinstance(t, int | float) and not isinstance(t, bool) else math.inf
+
+    return sorted(truth, key=key), sorted(steps, key=key)
+
+
+def _flight(truth: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    fl = [r for r in truth if r.get("armed") and r.get("mode") == "OFFBOARD"]
+    return fl if len(fl) > 10 else truth
+
+
+def _tau(a: Array, h: float) -> tuple[float, int]:
+    """Median-ratio estimate of tau from achieved accelerations a (one axis) at step h (docstring)."""
+    da = np.diff(a)
+    if da.size < 3:
+        return 0.0, 0
+    floor = 1e-9 + 1e-4 * float(np.max(np.abs(da)))
+    num, den = da[1:], da[:-1]
+    ok = (np.abs(den) > floor) & (np.abs(num) > floor * 1e-3)
+    r = num[ok] / den[ok]
+    r = r[(r > 0.0) & (r < 1.0)]
+    if r.size < MIN_RATIOS:
+        return 0.0, int(r.size)
+    phi = float(np.median(r))
+    return -h / math.log(phi), int(r.size)
+
+
+def _quant(v: Array, q: float) -> list[float]:
+    if v.size == 0:
+        return []
+    return [float(x) for x in np.quantile(np.abs(v), q, axis=0)]
+
+
+def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: float = 0.1,
+                quantile: float = 0.999) -> Fit:
+    """The fit of :mod:`certificates.fit` from decoded records (see the module docstring)."""
+    if not (0.5 <= quantile <= 1.0):
+        raise ConfigError(f"cert fit: quantile must be in [0.5, 1], got {quantile!r}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ConfigError(f"cert fit: dt must be > 0, got {dt!r}")
+    fl = _flight(truth)
+    rows = []
+    for r in fl:
+        x, a, t = r.get("x"), r.get("accel"), r.get("t")
+        try:
+            xv = [float(v) for v in x][:4]  # type: ignore[union-attr]
+            av = [float(v) for v in a]  # type: ignore[union-attr]
+            tv = float(t)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            continue
+        if len(xv) == 4 and len(av) == 2 and all(map(math.isfinite, [*xv, *av, tv])):
+            rows.append([tv, *xv, *av])
+    if len(rows) < 20:
+        raise ConfigError(f"cert fit: {len(rows)} usable /sim/truth records in the flight; need at least 20")
+    R = np.array(rows)
+    t = R[:, 0]
+    h = float(np.median(np.diff(t)))
+    if not h > 0:
+        raise ConfigError("cert fit: /sim/truth times do not increase")
+    # state [p, v, a] per axis, at every physics step
+    S = np.column_stack([R[:, 1], R[:, 2], R[:, 5], R[:, 3], R[:, 4], R[:, 6]])
+    taus, counts = [], []
+    for i in range(2):
+        tau_i, c = _tau(S[:, 3 * i + 2], h)
+        taus.append(tau_i)
+        counts.append(c)
+    notes: list[str] = []
+    if any(v == 0.0 for v in taus):
+        notes.append(f"no first-order response seen on some axis (usable ratios {counts}): tau 0 there")
+    tau = max(taus)
+
+    def at(tq: float) -> Array:
+        j = int(np.clip(np.searchsorted(t, tq), 0, len(t) - 1))
+        if j > 0 and abs(t[j - 1] - tq) <= abs(t[j] - tq):
+            j -= 1
+        return S[j]
+
+    # decision times and inputs: the guard's, else one per dt from the truth
+    usable = []
+    for s in steps:
+        try:
+            tk = float(s["t"])
+            u = [float(v) for v in s["u"]][:2]
+            xm = [float(v) for v in s.get("x_measured") or s.get("x") or []]
+        except (KeyError, TypeError, ValueError):
+            continue
+        if len(u) == 2 and t[0] <= tk <= t[-1] and all(map(math.isfinite, [tk, *u])):
+            usable.append((tk, u, xm))
+    if usable:
+        times = np.array([u[0] for u in usable])
+        U = np.array([u[1] for u in usable])
+    else:
+        notes.append("no guard log: inputs recovered from the truth, estimate error not measured (zeros)")
+        times = np.arange(t[0], t[-1] - dt, dt)
+        U = np.zeros((len(times), 2))
+        if tau > 0:
+            phi = math.exp(-h / tau)
+            for k, tk in enumerate(times):
+                sel = (t > tk) & (t <= tk + dt)
+                idx = np.nonzero(sel)[0]
+                idx = idx[idx > 0]
+                for i in range(2):
+                    a = S[:, 3 * i + 2]
+                    est = (a[idx] - phi * a[idx - 1]) / (1.0 - phi)
+                    U[k, i] = float(np.median(est)) if est.size else 0.0
+        else:
+            for k, tk in enumerate(times):
+                U[k] = [at(tk + dt)[2], at(tk + dt)[5]]
+    if tau > 0:
+        A, B = lag_integrator(dt, tau, 2)
+    else:  # no lag: a follows u at once; the [p, v, a] model with a = u
+        from certificates.model import double_integrator
+
+        Ad, Bd = double_integrator(dt, 1)
+        a3 = np.zeros((3, 3))
+        a3[:2, :2] = Ad
+        b3 = np.vstack([Bd, [[1.0]]])
+        A, B = np.kron(np.eye(2), a3), np.kron(np.eye(2), b3)
+    X = np.array([at(tk) for tk in times])
+    res = X[1:] - X[:-1] @ A.T - U[:-1] @ B.T
+    gaps = np.diff(times)
+    res = res[np.abs(gaps - dt) <= 0.25 * dt]  # consecutive decisions only
+    est = np.zeros((0, 6))
+    if usable:
+        rows_e = []
+        for tk, _u, xm in usable:
+            if len(xm) >= 4:
+                xt = at(tk)
+                rows_e.append([xm[0] - xt[0], xm[1] - xt[1], np.nan, xm[2] - xt[3], xm[3] - xt[4], np.nan])
+        est = np.array(rows_e) if rows_e else est
+    e_q = [0.0] * 6
+    e_max = [0.0] * 6
+    if est.shape[0]:
+        for j in range(6):
+            col = est[:, j]
+            col = col[np.isfinite(col)]
+            if col.size:
+                e_q[j] = float(np.quantile(np.abs(col), quantile))
+                e_max[j] = float(np.max(np.abs(col)))
+        notes.append("the achieved acceleration is not measured: its estimate_e is left 0 (the guard's model "
+                     "error is in process_w)")
+    return Fit(
+        tau=[float(v) for v in taus],
+        process_w=_quant(res, quantile),
+        estimate_e=e_q,
+        samples=int(res.shape[0]),
+        quantile=quantile,
+        dt=dt,
+        process_w_max=[float(v) for v in np.max(np.abs(res), axis=0)] if res.size else [],
+        estimate_e_max=e_max,
+        tau_ratios=counts,
+        estimate_samples=int(est.shape[0]),
+        notes=notes,
+    )
+
+
+def fit_logs(paths: Iterable[str | Path], dt: float = 0.1, quantile: float = 0.999) -> Fit:
+    """Read the logs (:func:`read_records`) and fit (:func:`fit_records`)."""
+    truth, steps = read_records(paths)
+    if not truth:
+        raise ConfigError("cert fit: no /sim/truth records in the logs (the simulator's --truth log is needed)")
+    return fit_records(truth, steps, dt, quantile)

@@ -101,6 +101,11 @@ def vehicle_axes(cert: Certificate, reference_altitude: float | None = None) -> 
     """
     n, m = cert.n, cert.m
     serves = "the vehicle link serves n = 4 (planar, altitude held) or n = 6 (north, east, down)"
+    model = cert.raw.get("model")
+    if isinstance(model, dict) and model.get("kind") == "lag_double_integrator":
+        raise ConfigError(f"certificate {cert.name}: a response-lag model (state [p, v, a] per axis); the vehicle "
+                          f"link does not fly it yet ({serves}, position/velocity pairs); it is certified and "
+                          "runs in campaign (--budget) and the Supervisor API")
     if n not in (4, 6):
         raise ConfigError(f"certificate {cert.name}: n = {n}, {serves}")
     axes = n // 2

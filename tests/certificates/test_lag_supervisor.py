@@ -100,3 +100,14 @@ def test_flying_at_the_budget_extremes_the_truth_stays_in_s_and_so(seed: int) ->
         assert not lv.exceeds(xm - sup.predict(x_prev_m, u))
     assert accepted > 100  # the AI keeps its use
     assert worst > 0.5  # the flights went near the edge of the sets
+
+
+def test_what_does_not_take_the_lag_model_yet_refuses_it_in_one_line() -> None:
+    from certificates.errors import ConfigError
+    from guard.decide.axes import vehicle_axes
+    from guard.decide.deadman import DeadmanCheck
+
+    with pytest.raises(ConfigError, match="response-lag model"):
+        vehicle_axes(CERT)
+    with pytest.raises(ValueError, match="dead-man check needs"):
+        DeadmanCheck(CERT, 1.0)

@@ -27,6 +27,20 @@ corner pair of the group, with a slack tau_g >= 0,
 This multiplies corner pairs per group instead of across groups (8 x 32 per axis instead of their
 product over the axes).
 
+S_O. The same with z = [x; x_hat], B_O(z) = z' Qo^-1 z - c2 and Kbar_o = Ko Qo: x moves under the
+fallback u = K x_m with the polytope of closed loops above, x_hat under the witness fallback
+u_hat = Ko [x_m; x_hat] of the nominal model, A_o(delta) = [[A(delta) + B(delta) K, 0], [0, A]],
+B_o = [0; B]; the disturbance is [d_x; 0] (process, delay, the tau-estimate product) plus the
+estimate-error generators [B K_j; 0] e_j and [0; B_k] eta_o,k (eta_o_k >= |Ko_x,k e|). Per group
+and corner pair, with lambda_o = rho_o^2 and slacks tau_g:
+
+    [[lambda_o Qo_g, 0, (A_o Qo + B_o Kbar_o)_g'], [0, tau_g, d_g' / sqrt(c2)],
+     [(A_o Qo + B_o Kbar_o)_g, d_g / sqrt(c2), Qo_g]] >= 0,     sum_g tau_g <= (1 - lambda_o)(1 - margin),
+
+in the well-conditioned coordinates of certificates.synthesis (T z). The fallbacks are applied at
+x_m, so (cd.1) and (cd.3) leave room for the error: sup_S |K_i x| <= ubar_i - eta_i and
+sup_SO |Ko_i z| <= ubar_i - eta_o,i (the verifier's K_in_U_mismatch and Ko_in_U_mismatch).
+
 The estimate error enters through B K e, which depends on the unknown K (not an LMI). The stage
 assumes |K_k e| <= eta_k over the error box, solves, computes eta from the answer's K and repeats
 with a larger eta until the answer's own eta is within the assumed one (then the assumed

@@ -18,7 +18,7 @@ budget's range; per step the delay, the process disturbance and the estimate err
 their bounds (half of the steps) or uniform inside; the guard and the agent see the measured state
 and the guard's acceptance levels are the budget's (``make_supervisor(..., "auto")``); safety and the
 witness are judged on the true state (``guarded_budget`` in the JSON).
-``--loss-timeout S`` adds the guarded arm with the dead-man gate of issue 11
+``--loss-timeout S`` adds the guarded arm with the dead-man gate
 (:class:`guard.decide.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model, passed to the
 Supervisor): its acceptance cost against the arm without the gate, the share of steps rejected by
 the gate (verdict ``rejected_safety``, reason ``dead-man: ...``) and the states where the certified
@@ -451,7 +451,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "extremes of the certificate's mismatch budget (response lag, delay, disturbance, "
                         "estimate error), decided on measured states")
     parser.add_argument("--loss-timeout", type=float, metavar="S", help="also run the guarded arm with the "
-                        "dead-man gate for COM_OF_LOSS_T = S s (issue 11) and report its acceptance cost")
+                        "dead-man gate for COM_OF_LOSS_T = S s and report its acceptance cost")
 
 
 def run(args: argparse.Namespace) -> int:

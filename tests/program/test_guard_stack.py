@@ -24,7 +24,7 @@ import pytest
 from support.stack import CERT, ENV, PY, Stack, guard_log, truth_log, wait_steps
 
 from guard import Supervisor
-from guard.log.mcaplog import MCAP_MAGIC
+from guard.log.reader import MCAP_MAGIC
 from guard.vehicle.deadman_setup import deadman_from_info
 
 
@@ -429,7 +429,8 @@ def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
     x~(k+1) = A x~(k) + B u(k). The tails (p99) come from scheduling stalls of this shared
     2-core machine (a send woken 10-70 ms late), so only the median and the share of on-time
     sends are asserted; the log replays exactly."""
-    from guard.log.tools import read_flight, replay_log
+    from guard.log.flight import read_flight
+    from guard.log.replay import replay_log
 
     seconds = 15.0
     stack.sim("--initial-set", "secret", "--seed", "11", lockstep=False)

@@ -35,8 +35,9 @@ from guard.log.chain import (
     link,
     verify_chain,
 )
-from guard.log.mcaplog import McapJsonWriter, read_log
-from guard.log.tools import check_chain, read_flight
+from guard.log.flight import check_chain, read_flight
+from guard.log.reader import read_log
+from guard.log.writer import McapJsonWriter
 from sim.program.cli import main
 
 CERT = load_certificate("quadrotor_2d")
@@ -44,7 +45,7 @@ KEY = bytes(range(32))
 WRONG_KEY = bytes(range(1, 33))
 ANY = {"type": "object"}
 STEP = {"type": "object", "properties": {"k": {"type": "integer"}}}
-DATA = Path(__file__).parent.parent / "data"
+DATA = Path(__file__).resolve().parents[2] / "data"
 
 
 def flight(steps: int = 120) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -105,7 +106,7 @@ def rewrite(src: Path, dst: Path, edit: Callable[[list[dict[str, Any]]], list[di
 
 def run_cli(*argv: str) -> tuple[int, str]:
     r = subprocess.run([sys.executable, "-m", "sim", *argv], capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+                       env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[3])})
     return r.returncode, r.stdout + r.stderr
 
 
@@ -260,7 +261,7 @@ def test_sigkilled_chained_writer_is_incomplete_and_says_what_was_read(tmp_path:
         import numpy as np
         from certificates import load_certificate
         from guard import Supervisor
-        from guard.log.mcaplog import McapJsonWriter
+        from guard.log.writer import McapJsonWriter
         cert = load_certificate("quadrotor_2d")
         sup = Supervisor(cert)
         x = np.array([0.5, 0.85, 0.3, 0.85])
@@ -286,7 +287,7 @@ def test_sigkilled_chained_writer_is_incomplete_and_says_what_was_read(tmp_path:
         """
     )
     proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE,
-                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[3])})
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == b"flushed"
         proc.send_signal(signal.SIGKILL)

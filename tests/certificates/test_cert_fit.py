@@ -13,7 +13,7 @@ import pytest
 
 from certificates.errors import ConfigError
 from certificates.fit import fit_logs, fit_records
-from guard.log.mcaplog import McapJsonWriter
+from guard.log.writer import McapJsonWriter
 from sim.vehicle.dynamics import Disturbances, DynamicsConfig, Physics, PhysicsState
 
 

@@ -72,10 +72,17 @@ class StepOutcome:
     source: str  # "measured" | "predicted"
     ai: str  # what the AI link delivered: ok, silent, ai_gone, malformed:...
     ai_source: str | None  # who sent the proposal (Proposal.source), None if none or unknown
-    guarantee: bool
+    guarantee: bool  # claimed at every step of the flight so far (every step covered)
     apply_offset_ms: float
     events: tuple[Event, ...]
     hold: bool  # command Hold now: the guarantee is no longer claimed
+    #: This step is covered by the proof (its state measured, inside S and S_O and the safe set, reached
+    #: within the stated mismatch bound, its input applied within the timing bound); else ``uncovered``
+    #: names why, as a fault code (outside_S, outside_SO, measured_unsafe, beyond_bound,
+    #: beyond_timing_bound, hold). A step flown on the prediction while telemetry is stale (at most
+    #: ``stale_steps``) counts as covered: the proof then rests on the model's prediction.
+    covered: bool = True
+    uncovered: str | None = None
 
     @property
     def u(self) -> Array:
@@ -206,12 +213,15 @@ class GuardCore:
                 hold = True
         xhat_k = self.sup.xhat
         u_ai: Any = proposal.accel
+        uncovered: str | None = None
         if source == "measured":
-            reason_override = self._check_measured(t, x, x_raw, xhat_k, events)
+            reason_override, uncovered = self._check_measured(t, x, x_raw, xhat_k, events)
             if reason_override:
-                u_ai = None  # the guarantee is void: the AI gets no say (fail closed)
+                u_ai = None  # this step is not covered: the AI gets no say in it (fail closed)
         else:
             u_ai = None
+            # A short stale run is flown on the model's prediction, as the certificate's own model
+            # (covered as it always was; the budget states no multi-step prediction error).
             reason_override = "telemetry stale: fallback on the model's prediction"
         if source == "measured" and self._outside_run >= self.outside_steps and not hold:
             hold = True
@@ -230,6 +240,10 @@ class GuardCore:
             events.append(Event(t, "error", "commanding Hold; the guarantee is no longer claimed"))
         elif hold:
             reason = f"outside S for {self._outside_run} steps: Hold"
+        if hold:
+            uncovered = uncovered or "hold"
+        if uncovered is not None:
+            self.guarantee = False
         u_given = None if u_ai is None else np.asarray(u_ai, dtype=np.float64)
         self._x_prev = x
         self._u_prev = np.asarray(d.u, dtype=np.float64)
@@ -250,24 +264,27 @@ class GuardCore:
             apply_offset_ms=0.0 if self.offset is None else self.offset.delta * 1e3,
             events=tuple(events),
             hold=hold,
+            covered=uncovered is None,
+            uncovered=uncovered,
         )
 
     def _timing_checked(self, x: Array, u_ai: Any) -> Decision:
         return supervise(self.sup, x, u_ai, self.timing, self._u_prev)
 
     def void_timing(self, t: float, fault: str, text: str) -> list[Event]:
-        """A measured timing error beyond the bound: the guarantee is void from here on (as a
-        residual beyond the disturbance bound voids it)."""
+        """A measured timing error beyond the bound: this step is not covered (the caller marks its
+        record); coverage resumes as after a residual beyond the bound."""
         self.faults[fault] += 1
-        events = [Event(t, "error", text)]
-        if self.guarantee:
-            events.append(Event(t, "error", "guarantee void from here on (application timing beyond the bound)"))
         self.guarantee = False
-        return events
+        return [Event(t, "error", f"{text}: step not covered (application timing beyond the bound)")]
 
-    def _check_measured(self, t: float, x: Array, x_raw: Array | None, xhat: Array, events: list[Event]) -> str:
-        """Is the measured state where the certificate says it can be? '' if so, else why not
-        (and the guarantee is void from here on)."""
+    def _check_measured(
+        self, t: float, x: Array, x_raw: Array | None, xhat: Array, events: list[Event]
+    ) -> tuple[str, str | None]:
+        """Is the measured state where the certificate says it can be? ('', None) if so, else why
+        not and the fault code: this step is not covered. The proof restarts from any later step
+        whose state is back inside S and S_O, reached within the bound (robust invariance needs
+        nothing of the past but the current state), so coverage resumes there."""
         b = self.sup.barrier(x)
         bo = self.sup.barrier_o(x, xhat)
         raw_unsafe = self.safe_H is not None and x_raw is not None and bool(np.any(self.safe_H @ x_raw > 1.0))
@@ -278,8 +295,8 @@ class GuardCore:
         if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond):
             if self._outside:
                 self._outside = False
-                events.append(Event(t, "info", "measured state back inside S and S_O (guarantee stays void)"))
-            return ""
+                events.append(Event(t, "info", "measured state back inside S and S_O within the bound: covered again"))
+            return "", None
         if b > 0.0:
             what, fault = "state outside S", "outside_S"
         elif bo > 0.0:
@@ -289,14 +306,11 @@ class GuardCore:
         else:
             what, fault = "disturbance beyond the stated bound", "beyond_bound"
         self.faults[fault] += 1
-        why = f"{what} (B = {b:.3g}, B_O = {bo:.3g}): guarantee void"
+        why = f"{what} (B = {b:.3g}, B_O = {bo:.3g}): step not covered"
         if not self._outside:
-            events.append(Event(t, "error", f"measured {why}; falling back"))
-        if self.guarantee:
-            events.append(Event(t, "error", "guarantee void from here on (disturbance or model mismatch)"))
-        self.guarantee = False
+            events.append(Event(t, "error", f"measured {why}; falling back until it is covered again"))
         self._outside = True
-        return why
+        return why, fault
 
     def status(self) -> dict[str, Any]:
         return {

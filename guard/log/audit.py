@@ -178,7 +178,16 @@ def audit_log(
             100.0 * float(np.mean([r.get("verdict") == "accepted" for r in log.steps])), 2
         )
         out["guarantee_claimed"] = all(bool(r.get("guarantee", True)) for r in log.steps)
-        void = [e for e in log.events if "guarantee void" in str(e.get("text", ""))]
+        # Coverage per step (a log from before coverage: a step is covered while the guarantee held).
+        uncovered = [
+            {"k": int(r.get("k", i)), "reason": str(r.get("uncovered") or "not_covered")}
+            for i, r in enumerate(log.steps)
+            if not bool(r.get("covered", r.get("guarantee", True)))
+        ]
+        out["steps"] = len(log.steps)
+        out["covered_steps"] = len(log.steps) - len(uncovered)
+        out["uncovered"] = uncovered
+        void = [e for e in log.events if any(w in str(e.get("text", "")) for w in ("not covered", "guarantee void"))]
         if void:
             out["guarantee_void_reason"] = str(void[0].get("text"))
             out["guarantee_void_t"] = void[0].get("t")

@@ -36,7 +36,8 @@ __all__ = [
 #: the barrier values (they reveal the start: DESIGN.md, the state reaches only the AI), stays in the
 #: guard's own log, and so does any field added later until it is named here, in a test.
 PUBLIC_FIELDS = frozenset({
-    "k", "t", "verdict", "reason", "solve_us", "source", "ai", "ai_source", "guarantee", "apply_offset_ms",
+    "k", "t", "verdict", "reason", "solve_us", "source", "ai", "ai_source", "guarantee", "covered", "uncovered",
+    "apply_offset_ms",
     "time_boot_ms", "latency_us", "latency_ready_us", "send_lag_us", "ai_rtt_us", "apply_error_us", "timeline",
 })  # fmt: skip
 
@@ -101,6 +102,8 @@ def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
         "ai": out.ai,
         "ai_source": out.ai_source,
         "guarantee": out.guarantee,
+        "covered": out.covered,
+        "uncovered": out.uncovered,
         "x_measured": _floats(out.x_measured),
         "apply_offset_ms": out.apply_offset_ms,
         "time_boot_ms": int(tl.time_boot_ms),
@@ -173,6 +176,8 @@ STEP_SCHEMA: Mapping[str, Any] = {
             "description": "who sent the proposal: ai@<zenoh id> (TLS name ai), unverified:<id>, or null",
         },
         "guarantee": {"type": "boolean"},
+        "covered": {"type": "boolean"},
+        "uncovered": {"type": ["string", "null"]},
         "time_boot_ms": {"type": "integer"},
         "latency_us": {**_OPT_NUM, "description": "AI setpoint arrival -> MAVLink send"},
         "ai_rtt_us": {**_OPT_NUM, "description": "<ns>/state published -> AI setpoint arrival"},

@@ -452,17 +452,17 @@ class GuardProcess:
             lag = None if send_at is None else self._clock() - send_at
         tl = replace(tl, ready=ready, sent=sent, send_lag=lag)
         if send_at is not None and self._offset is not None and not tl.after_arming:
-            tl = self._application(out, tl, u)
-            if out.guarantee and not self.core.guarantee:
-                out = replace(out, guarantee=False)
+            tl, late = self._application(out, tl, u)
+            if late is not None:
+                out = replace(out, guarantee=False, covered=False, uncovered=out.uncovered or late)
         rec = step_record(out, tl)
         self.recorder.write("/guard/step", rec)
         self.ai.publish_decision(public_decision(rec))
 
-    def _application(self, out: StepOutcome, tl: Timeline, u: tuple[float, ...]) -> Timeline:
+    def _application(self, out: StepOutcome, tl: Timeline, u: tuple[float, ...]) -> tuple[Timeline, str | None]:
         """Measure, don't assume: when did the vehicle apply this setpoint? The application error
         (reported instant - intended instant t_k + delta, vehicle clock) goes into the record; one
-        beyond the timing bound voids the guarantee (an error event)."""
+        beyond the timing bound leaves the step uncovered (an error event, and its fault code)."""
         assert self._offset is not None
         intended_ms = self._apply_instant(tl.time_boot_ms / 1000.0) * 1e3
         # the report of this setpoint: the first one after the previous report and after the
@@ -471,12 +471,13 @@ class GuardProcess:
         rep = self.vehicle.wait_applied(after, APPLY_WAIT_S)
         if rep is None:
             self.core.faults["application_unreported"] += 1
-            return tl
+            return tl, None
         self._applied_ms = rep.time_boot_ms
         if tuple(np.float32(v) for v in rep.u) != tuple(np.float32(v) for v in u):
             self.core.faults["application_unmatched"] += 1
-            return tl
+            return tl, None
         err_ms = rep.time_boot_ms - intended_ms
+        late: str | None = None
         off = self.vehicle.clock_offset()
         applied = None if off is None else rep.time_boot_ms / 1e3 + off + self._perf_minus_clock
         eps = self._timing.eps if self._timing is not None else None
@@ -487,7 +488,8 @@ class GuardProcess:
             )
             for ev in self.core.void_timing(out.t, "beyond_timing_bound", text):
                 self._emit(ev)
-        return replace(tl, applied=applied, apply_error_ms=err_ms)
+            late = "beyond_timing_bound"
+        return replace(tl, applied=applied, apply_error_ms=err_ms), late
 
     def _send_at_if_engaged(self, t: float) -> float | None:
         return self._send_at(t) if self.core.mode is GuardMode.ENGAGED else None

@@ -86,7 +86,7 @@ class _Progress:
         self.label = label
         self.counts: Counter[str] = Counter()
         self.k = -1
-        self.guarantee = True  # as the guard claims it, step by step (decisions carry no state)
+        self.uncovered = 0  # steps the guard says its proof does not cover (decisions carry no state)
         self.lock = threading.Lock()
         self._last = 0.0
         self.tty = sys.stderr.isatty()
@@ -94,7 +94,7 @@ class _Progress:
         self.last_t: float | None = None
         self.board: _Board | None = None
 
-    def update(self, k: int, verdict: str | None, guarantee: bool | None) -> None:
+    def update(self, k: int, verdict: str | None, covered: bool | None) -> None:
         with self.lock:
             now = time.monotonic()
             if self.first_t is None:
@@ -103,8 +103,8 @@ class _Progress:
             self.k = max(self.k, k)
             if verdict:
                 self.counts[verdict] += 1
-            if guarantee is False:
-                self.guarantee = False
+            if covered is False:
+                self.uncovered += 1
         if self.board is not None:
             self.board.draw()
         else:
@@ -117,7 +117,7 @@ class _Progress:
             f"{head}step {self.k + 1:>4}/{self.total}  accepted {c['accepted']:>4}  "
             f"safety {c['rejected_safety']:>4}  security {c['rejected_security']:>3}  "
             f"invalid {c['rejected_invalid'] + c['no_proposal']:>3}  "
-            f"guarantee {'held' if self.guarantee else 'VOID'}"
+            f"not covered {self.uncovered:>3}"
         )
 
     def draw(self, force: bool = False) -> None:
@@ -207,7 +207,7 @@ def _follow_decisions(net: _Net, vids: Sequence[str], progress: dict[str, _Progr
         def on_sample(sample: Any) -> None:
             try:
                 rec = json.loads(sample.payload.to_bytes())
-                prog.update(int(rec["k"]), str(rec["verdict"]), rec.get("guarantee"))
+                prog.update(int(rec["k"]), str(rec["verdict"]), rec.get("covered", rec.get("guarantee")))
             except Exception:
                 return
 
@@ -454,10 +454,26 @@ def _vehicle_summary(
         summary.update(witness_ok=res.get("witness_ok"), accepted_pct=res.get("accepted_pct"),
                        guarantee_claimed=res.get("guarantee_claimed"),
                        guarantee_void_reason=res.get("guarantee_void_reason"),
+                       steps=res.get("steps"), covered_steps=res.get("covered_steps"),
+                       uncovered=res.get("uncovered"),
                        hold_commanded=res.get("hold_commanded"))  # fmt: skip
         summary.update(_timing(v.log))  # real time: measured send-instant and application errors
     summary["secure"] = keyed
     return summary, res
+
+
+def _episodes(uncovered: list[dict[str, Any]], most: int = 6) -> str:
+    """Uncovered steps as episodes of consecutive k with one reason: ``k 301 (beyond_timing_bound),
+    k 410-412 (beyond_bound)``, at most ``most`` of them, then how many more."""
+    runs: list[list[Any]] = []
+    for u in uncovered:
+        k, why = int(u["k"]), str(u["reason"])
+        if runs and runs[-1][1] == k - 1 and runs[-1][2] == why:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k, why])
+    text = ", ".join(f"k {a}" + (f"-{b}" if b != a else "") + f" ({why})" for a, b, why in runs[:most])
+    return text + (f", and {len(runs) - most} more episodes" if len(runs) > most else "")
 
 
 def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: dict[str, Any],
@@ -482,10 +498,9 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
         print(f"send-instant error:     p50 / p99 / p99.9 / max {s['send_error_us']} us; application "
               f"error p1 / p50 / p99 {s['apply_error_us']} us ({s['apply_reported']} reported)")
     if res.get("guarantee_claimed") is False:
-        print("model guarantee:        VOID in this flight: "
-              f"{res.get('guarantee_void_reason', 'see the /guard/event log')} "
-              "(the vehicle did not follow the model within the certified bound; see README, "
-              "'Real-world mismatch')")  # fmt: skip
+        print(f"model guarantee:        covered at {res.get('covered_steps')} of {res.get('steps')} steps; "
+              f"not covered: {_episodes(res.get('uncovered') or [])} (the vehicle left the model's "
+              "stated bounds there; the truth is judged above; see README, 'Real-world mismatch')")  # fmt: skip
     else:
         print("model guarantee:        held at every step (residuals within the certified bound)")
     if res.get("hold_commanded"):
@@ -521,7 +536,7 @@ def _print_fleet(summaries: Sequence[dict[str, Any]], vehicles: Sequence[_Vehicl
     for v, s in zip(vehicles, summaries, strict=True):
         print(f"{v.vid:<6} safe {'yes' if s['safe_on_truth'] else 'NO ':<3}  "
               f"opaque {'yes' if s.get('witness_ok') else 'NO ':<3}  accepted {s.get('accepted_pct')!s:>5} %  "
-              f"{s['realtime_factor']}x real time  guarantee {'held' if s.get('guarantee_claimed') else 'VOID'}  "
+              f"{s['realtime_factor']}x real time  covered {s.get('covered_steps')}/{s.get('steps')}  "
               f"log {v.log}")  # fmt: skip
         if "intruder" in s:
             _print_intruder(s, v)

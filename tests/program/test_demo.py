@@ -24,6 +24,8 @@ def test_guarded_demo_is_safe_and_opaque_and_replays(tmp_path: Path) -> None:
     s = _demo(tmp_path)
     assert s["guarded"] and s["safe_on_truth"] is True and s["witness_ok"] is True
     assert 0.0 < s["accepted_pct"] < 100.0
+    # lockstep on the certified model: every step covered by the proof
+    assert s["steps"] == s["covered_steps"] == 300 and s["uncovered"] == [] and s["guarantee_claimed"] is True
     r = subprocess.run([sys.executable, "-m", "sim", "replay", str(tmp_path / "g.mcap")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "identical" in r.stdout

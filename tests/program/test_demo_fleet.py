@@ -13,7 +13,8 @@ from support.stack import guard_log
 
 SINGLE_KEYS = {"guarded", "seconds_wall", "flight_seconds", "lockstep", "realtime_factor_with_startup",
                "realtime_factor", "safe_on_truth", "truth_max_Hx", "witness_ok", "accepted_pct",
-               "guarantee_claimed", "guarantee_void_reason", "hold_commanded", "secure"}  # fmt: skip
+               "guarantee_claimed", "guarantee_void_reason", "hold_commanded", "secure", "steps", "covered_steps",
+               "uncovered"}  # fmt: skip
 
 
 def _demo(tmp: Path, *extra: str) -> tuple[dict[str, Any], subprocess.CompletedProcess[str]]:

@@ -142,7 +142,7 @@ def test_first_engaged_step_needs_telemetry() -> None:
         engaged().step(0.0, None, Proposal(None, "telemetry_stale"))
 
 
-def test_state_outside_s_voids_the_guarantee_and_falls_back() -> None:
+def test_state_outside_s_leaves_the_step_uncovered_falls_back_and_coverage_resumes() -> None:
     core = engaged(X0_PLAIN)
     core.step(0.0, X0_PLAIN, Proposal((0.0, 0.0), OK))
     outside = np.array([0.0, 2.99, 0.0, 2.99])  # inside the safe box, far outside S
@@ -150,12 +150,17 @@ def test_state_outside_s_voids_the_guarantee_and_falls_back() -> None:
     out = core.step(0.1, outside, Proposal((0.0, 0.0), OK))
     assert rec_of(out)["verdict"] == "no_proposal" and rec_of(out)["u_ai"] is None
     assert "outside S" in rec_of(out)["reason"] and not rec_of(out)["guarantee"]
-    assert [e.level for e in out.events].count("error") == 2
+    assert not out.covered and rec_of(out)["covered"] is False and rec_of(out)["uncovered"] == "outside_S"
+    assert [e.level for e in out.events].count("error") == 1
     out = core.step(0.2, outside, Proposal((0.0, 0.0), OK))
     assert not [e for e in out.events if e.level == "error"]  # reported on change, counted
     assert core.faults["outside_S"] == 2 and not core.guarantee
+    assert not out.covered
     out = core.step(0.3, X0_PLAIN * 0, Proposal((0.0, 0.0), OK))
-    assert any("back inside" in e.text for e in out.events) and not core.guarantee
+    assert any("back inside" in e.text for e in out.events)
+    # covered again, and the AI has its say; the flight as a whole is no longer fully covered
+    assert out.covered and rec_of(out)["uncovered"] is None and rec_of(out)["verdict"] == "accepted"
+    assert not core.guarantee and not rec_of(out)["guarantee"]
 
 
 class _Levels:
@@ -166,7 +171,7 @@ class _Levels:
         return bool(np.any(np.abs(residual) > self.bound))
 
 
-def test_residual_beyond_the_bound_voids_the_guarantee() -> None:
+def test_residual_beyond_the_bound_leaves_one_step_uncovered() -> None:
     core = engaged(X0_PLAIN, levels=_Levels(1e-3))
     out = core.step(0.0, X0_PLAIN, Proposal((0.0, 0.0), OK))
     nxt = plant(out.x, out.u)
@@ -176,6 +181,10 @@ def test_residual_beyond_the_bound_voids_the_guarantee() -> None:
     out = core.step(0.2, nxt + np.array([0.0, 0.01, 0.0, 0.0]), Proposal((0.0, 0.0), OK))
     assert not core.guarantee and "beyond the stated bound" in rec_of(out)["reason"]
     assert core.faults["beyond_bound"] == 1 and rec_of(out)["u_ai"] is None
+    assert not out.covered and out.uncovered == "beyond_bound"
+    nxt = plant(out.x, out.u)
+    out = core.step(0.3, nxt + 5e-4, Proposal((0.0, 0.0), OK))  # within the bound again: covered
+    assert out.covered and rec_of(out)["verdict"] == "accepted" and not core.guarantee
 
 
 # --------------------------------------------------------------------------- properties

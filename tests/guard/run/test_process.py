@@ -175,3 +175,22 @@ def test_a_vehicle_outside_s_for_n_steps_is_put_on_hold() -> None:
     assert len(outside) == 3 and "hold" in vehicle.commands
     assert any("outside S for 3 consecutive steps: commanding Hold" in e["text"] for e in rec.topic("/guard/event"))
     assert proc.core.faults["outside_S"] == 3
+
+
+def test_one_gust_beyond_the_bound_leaves_that_step_uncovered_and_coverage_resumes() -> None:
+    """A single kick far beyond the certified bound at period 40: the step that measures it is not
+    covered (the AI gets no say in it), the next ones are covered again, and the AI is heard."""
+    kick = np.array([0.0, 0.05, 0.0, 0.0])  # 5 cm/s in one period: 5x the stated bound
+
+    def push(k: int) -> np.ndarray:
+        return kick if k == 40 else np.zeros(4)
+
+    rc, _proc, _vehicle, _ai, rec = fly(lambda k, x: [0.0, 0.0], steps=80, push=push)
+    assert rc == 0
+    steps = rec.topic("/guard/step")
+    bad = [r for r in steps if not r["covered"]]
+    assert [r["uncovered"] for r in bad] == ["beyond_bound"] and bad[0]["u_ai"] is None
+    after = [r for r in steps if r["k"] > bad[0]["k"]]
+    assert after and all(r["covered"] and r["uncovered"] is None for r in after)
+    assert all(r["verdict"] == "accepted" for r in after)  # not locked out
+    assert not steps[-1]["guarantee"]  # the flight as a whole was not covered at every step

@@ -35,7 +35,7 @@ from guard.log.recorder import McapRecorder, NullRecorder
 from guard.ports import AiPort, RecorderPort
 from guard.run.config import GuardConfig, add_trust_flags, load_config
 from guard.run.process import GuardProcess
-from guard.trust.keys import KeyDir
+from guard.trust.zenoh_tls import check_ros_domain
 from guard.vehicle.deadman_setup import deadman_handshake
 from guard.vehicle.link import VehicleLink
 from guard.vehicle.takeoff import land, run_takeoff
@@ -280,6 +280,11 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
     """Start-up checks, the real links, the flight; returns the exit code. ``foxglove``: (host,
     port) to serve the channels live on (:mod:`guard.view.live`)."""
     sys.setswitchinterval(0.0005)  # the hot path waits on other threads: hand the GIL over fast
+    keys = cfg.key_dir(("guard",))  # every key file's mode and this vehicle's identity, before anything else
+    if keys is not None and cfg.ai != "ros2":
+        keys.e2e_public("ai")  # end to end needs this vehicle's AI certificate (one line if not)
+    if keys is not None and cfg.ai == "ros2":
+        check_ros_domain(keys, cfg.ros_domain)
     cert = load_certificate(cfg.certificate)
     axes = flight_axes(cfg, cert)  # one line for a certificate the vehicle link cannot serve
     require_verified(cert)  # CertificateNotVerified: one line per failing check
@@ -318,7 +323,6 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
         except ValueError as err:
             after = " after take-off (the vehicle holds)" if cfg.takeoff_alt is not None else ""
             raise SafesecError(f"initial state refused{after}: {err}") from err
-        keys = KeyDir.load(cfg.keys, identities=("guard",)) if cfg.keys is not None else None
         listen, connect, zcfg = cfg.zenoh_listen, cfg.zenoh_connect, cfg.zenoh_config
         if cfg.ai == "ros2":
             ai = Ros2Link.open(

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from certificates.errors import ConfigError
+from guard.trust.keys import KeyDir
 from guard.vehicle.signing import load_signing_key
 from guard.vehicle.transport import is_serial
 
@@ -160,17 +161,30 @@ class GuardConfig:
         """The MAVLink link is signed (``keys`` or ``signing_key`` given)."""
         return self.keys is not None or self.signing_key is not None
 
+    def key_dir(self, identities: tuple[str, ...] = ()) -> KeyDir | None:
+        """The checked ``keys`` directory of this guard's vehicle (``vehicle_id``): every key file's
+        mode first, then the vehicle's MAVLink key and ``identities`` (the guard process: ``guard``),
+        or None. ConfigError (one line) on any mismatch."""
+        if self.keys is None:
+            return None
+        return KeyDir.load(self.keys, identities=identities, vehicle=self.vehicle_id, mavlink=True)
+
     @property
     def signing_key_path(self) -> str | None:
-        """The MAVLink key file: DIR/mavlink.key for ``keys``, else ``signing_key``, else None."""
+        """The MAVLink key file: the vehicle's in ``keys`` (DIR/mavlink-<id>.key in a fleet directory,
+        DIR/mavlink.key otherwise), else ``signing_key``, else None."""
         if self.keys is not None:
-            return str(Path(self.keys) / MAVLINK_KEY)
+            kd = self.key_dir()
+            assert kd is not None
+            return str(kd.mavlink_key)
         return self.signing_key
 
     def mavlink_key(self) -> bytes | None:
         """The 32-byte MAVLink signing key (read now; ConfigError naming the flag), or None."""
         if self.keys is not None:
-            return load_signing_key(Path(self.keys) / MAVLINK_KEY, "--keys")
+            kd = self.key_dir()
+            assert kd is not None
+            return load_signing_key(kd.mavlink_key, "--keys")
         if self.signing_key is not None:
             return load_signing_key(self.signing_key, "--signing-key")
         return None

@@ -8,7 +8,7 @@ import argparse
 from pathlib import Path
 
 from certificates.errors import ConfigError
-from guard.trust.keys import init_keys
+from guard.trust.keys import init_keys, parse_vehicles
 from guard.trust.zenoh_tls import ros2_config_text
 
 __all__ = ["configure", "run"]
@@ -20,6 +20,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     init = sub.add_parser("init", help="create a CA, the guard/ai/observer/router identities and mavlink.key")
     init.add_argument("dir", metavar="DIR", help="directory to create (0700)")
     init.add_argument("--force", action="store_true", help="replace existing key files")
+    init.add_argument(
+        "--vehicles",
+        metavar="ID,ID,...",
+        help="one guard, AI and observer identity and one MAVLink key per vehicle (ai-ID.pem, ..., mavlink-ID.key), "
+        "plus a fleet-wide observer and router; default: the single-vehicle names, bound to uav1",
+    )
+    init.add_argument(
+        "--ros-domains",
+        metavar="ID=N,...",
+        help="bind vehicle ID's ROS 2 AI to ROS domain N (written into its certificates; needs --vehicles)",
+    )
     init.add_argument(
         "--san",
         action="append",
@@ -42,13 +53,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="the guard's (or a router's) tls/HOST:PORT, repeatable",
     )
     ros2.add_argument("--ros-domain", type=int, default=0, metavar="N", help="ROS domain id (default 0)")
+    ros2.add_argument("--vehicle-id", metavar="ID", help="the vehicle whose AI identity to use (a fleet directory)")
     ros2.add_argument("-o", "--output", metavar="FILE.json5", help="write FILE instead of printing")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``safesec keys init`` (print what was written and where each file goes) or ``ros2-config``."""
     if args.keys_command == "ros2-config":
-        text = ros2_config_text(args.dir, args.connect, args.ros_domain)
+        text = ros2_config_text(args.dir, args.connect, args.ros_domain, args.vehicle_id)
         if args.output is None:
             print(text, end="")
             return 0
@@ -58,13 +70,41 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"keys ros2-config: cannot write {args.output}: {err.strerror or err}") from err
         print(f"wrote {args.output}: ZENOH_SESSION_CONFIG_URI={Path(args.output).resolve()}")
         return 0
-    paths = init_keys(args.dir, force=args.force, san=args.san)
+    vehicles = None if args.vehicles is None else parse_vehicles(args.vehicles)
+    domains = _domains(args.ros_domains, vehicles)
+    paths = init_keys(args.dir, force=args.force, san=args.san, vehicles=vehicles, ros_domains=domains)
     d = Path(args.dir)
+    if vehicles is not None:
+        print(f"wrote {len(paths)} files (0600) to {d} for vehicles {', '.join(vehicles)}")
+        for v in vehicles:
+            print(f"  {v} guard host:  {d}/{{ca.pem,guard-{v}.pem,guard-{v}.key,ai-{v}.pem,mavlink-{v}.key,"
+                  "fleet.json}")
+            print(f"  {v} AI host:     {d}/{{ca.pem,ai-{v}.pem,ai-{v}.key,guard-{v}.pem,fleet.json}}")
+            print(f"  {v} vehicle/sim: {d}/{{mavlink-{v}.key,fleet.json}};  {v} observer: observer-{v}.pem/.key")
+        print(f"  fleet observer: {d}/{{ca.pem,observer.pem,observer.key,fleet.json}}")
+        print(f"  zenoh router:   {d}/{{ca.pem,router.pem,router.key,fleet.json}}  (safesec router)")
+        print(f"  keep {d}/ca.key off-line; copy with scp -p and keep each directory 0700")
+        return 0
     print(f"wrote {len(paths)} files (0600) to {d}: {' '.join(p.name for p in paths)}")
-    print(f"  guard host:   {d}/{{ca.pem,guard.pem,guard.key,mavlink.key}}")
-    print(f"  AI host:      {d}/{{ca.pem,ai.pem,ai.key}}")
+    print(f"  guard host:   {d}/{{ca.pem,guard.pem,guard.key,ai.pem,mavlink.key}}")
+    print(f"  AI host:      {d}/{{ca.pem,ai.pem,ai.key,guard.pem}}")
     print(f"  observer:     {d}/{{ca.pem,observer.pem,observer.key}}")
     print(f"  zenoh router: {d}/{{ca.pem,router.pem,router.key}}  (safesec router, optional)")
     print(f"  vehicle/sim:  {d}/mavlink.key")
     print(f"  keep {d}/ca.key off-line; copy with scp -p and keep each directory 0700")
     return 0
+
+
+def _domains(text: str | None, vehicles: list[str] | None) -> dict[str, int] | None:
+    """``uav1=1,uav2=3`` -> {"uav1": 1, "uav2": 3} (ConfigError, one line)."""
+    if text is None:
+        return None
+    if vehicles is None:
+        raise ConfigError("keys: --ros-domains needs --vehicles")
+    out: dict[str, int] = {}
+    for item in text.split(","):
+        vid, eq, num = item.partition("=")
+        if not eq or not num.strip().isdigit():
+            raise ConfigError(f"keys: bad --ros-domains item {item!r} (ID=N)")
+        out[vid.strip()] = int(num)
+    return out

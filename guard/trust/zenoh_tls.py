@@ -81,6 +81,7 @@ __all__ = [
     "ROS2_TOPICS",
     "ROUTER",
     "access_control",
+    "check_ros_domain",
     "merge_config",
     "ros2_channels",
     "ros2_config_text",
@@ -147,23 +148,30 @@ def ros2_channels(domain: int) -> tuple[tuple[str, str, str, str, str], ...]:
     return tuple(rows)
 
 
-def _channels(namespace: str, ros_domain: int | None) -> list[tuple[str, str, str, str, str]]:
-    """Every row of the table as (key expression, rule label, producer, consumer, kind)."""
+def _channels(
+    namespace: str, ros_domain: int | str | None, *, json_ai: bool | None = None
+) -> list[tuple[str, str, str, str, str]]:
+    """Every row of the table as (key expression, rule label, producer, consumer, kind).
+
+    ``json_ai``: keep the JSON AI rows (default: only without ``ros_domain``; a router relays both)."""
+    keep_json = ros_domain is None if json_ai is None else json_ai
     rows = [
         (f"{namespace}/{suffix}", suffix.replace("/", "-"), producer, consumer, kind)
         for suffix, producer, consumer, kind in CHANNELS
-        if ros_domain is None or suffix not in _JSON_AI_KEYS
+        if keep_json or suffix not in _JSON_AI_KEYS
     ]
     if ros_domain is not None:
-        rows += ros2_channels(ros_domain)
+        rows += ros2_channels(ros_domain)  # type: ignore[arg-type]
     return rows
 
 
-def _endpoint_rules(role: str, namespace: str, ros_domain: int | None = None) -> dict[str, list[dict[str, Any]]]:
+def _endpoint_rules(
+    role: str, namespace: str, ros_domain: int | str | None = None, *, json_ai: bool | None = None
+) -> dict[str, list[dict[str, Any]]]:
     """``role``'s own rules, grouped by the other party: what its session sends and receives."""
     out: dict[str, list[dict[str, Any]]] = {}
     for other in ENDPOINT_ROLES:
-        for key, label, producer, consumer, kind in _channels(namespace, ros_domain):
+        for key, label, producer, consumer, kind in _channels(namespace, ros_domain, json_ai=json_ai):
             if {producer, consumer} != {role, other} or role == other:
                 continue
             sends, receives = _MESSAGES[kind]
@@ -197,52 +205,95 @@ def _endpoint_rules(role: str, namespace: str, ros_domain: int | None = None) ->
     return out
 
 
-def access_control(role: str, namespace: str, ros_domain: int | None = None) -> dict[str, Any]:
+def _legacy_names(role: str, _vehicle: str | None) -> tuple[str, ...]:
+    return (role,)
+
+
+def _fleet(namespace: str, keys: KeyDir | None) -> list[tuple[str | None, str, int | None]]:
+    """(vehicle, its namespace, its bound ROS domain) for each vehicle a router relays.
+
+    Without keys (or with a single-vehicle directory and no wildcard) the namespace is taken as
+    it is; with keys, ``<prefix>/*`` is every vehicle of the directory, ``<prefix>/<id>`` that one."""
+    if keys is None:
+        return [(None, namespace, None)]
+    prefix, _, last = namespace.rpartition("/")
+    if not prefix:
+        raise ConfigError(f"zenoh: namespace {namespace!r} must be <prefix>/* or <prefix>/<vehicle id>")
+    if last == "*":
+        return [(v, f"{prefix}/{v}", dom) for v, dom in keys.vehicles.items()]
+    if last not in keys.vehicles:
+        raise ConfigError(f"zenoh: namespace {namespace!r}: vehicle {last!r} is not in --keys {keys.path}")
+    return [(last, namespace, keys.vehicles[last])]
+
+
+def access_control(
+    role: str, namespace: str, ros_domain: int | None = None, *, keys: KeyDir | None = None
+) -> dict[str, Any]:
     """The ``access_control`` object of ``role``'s session: default deny, one rule per direction.
 
     ``ros_domain``: the AI is a ROS 2 node on that domain (its rows replace the JSON AI rows).
+    ``keys``: the subjects are the common names of ``keys`` (``ai-uav2`` for vehicle uav2 in a
+    fleet directory) and every rule lies in the namespace of that one vehicle; without, the
+    roles themselves (a single-vehicle directory).
 
-    ``guard``, ``ai``, ``observer``: the CHANNELS rules with the other party, each also granted
-    to common name ``router`` (whatever the other parties may send or receive through a router;
-    the router's own ACL then narrows it to who really sent it). ``router``: for each endpoint
-    role, that role's own rules with the flows swapped (what it may send is what the router may
-    take in from it, and the other way round), so a router relays exactly the table above and
-    nothing else; ``namespace`` may be a key expression such as ``safesec/*`` (a fleet).
+    ``guard``, ``ai``, ``observer``: the CHANNELS rules with the other party of this vehicle,
+    each also granted to common name ``router`` (whatever the other parties may send or receive
+    through a router; the router's own ACL then narrows it to who really sent it). An
+    ``observer`` whose namespace is ``<prefix>/*`` (the fleet's) accepts every vehicle's guard.
+    ``router``: per vehicle of ``keys`` (:func:`_fleet`) and per endpoint role, that vehicle's
+    identity's own rules with the flows swapped (what it may send is what the router may take in
+    from it, and the other way round), so a router relays exactly the table, vehicle by vehicle,
+    and nothing else: ``ai-uav1`` gets no rule at all on ``safesec/uav2``. With a ROS domain bound
+    to a vehicle (``keys init --ros-domains``) the router also relays that domain's ROS 2 rows
+    for that vehicle's identities only; a vehicle without one gets no ROS 2 relaying.
     """
     if role not in IDENTITIES:
         raise ConfigError(f"zenoh: unknown role {role!r} (one of {', '.join(IDENTITIES)})")
+    names = _legacy_names if keys is None else keys.names
     rules: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = []
+    subjects: dict[str, dict[str, Any]] = {}
+
+    def subject_ids(cns: Sequence[str]) -> list[str]:
+        for cn in cns:
+            subjects.setdefault(cn, {"id": cn, "cert_common_names": [cn]})
+        return list(cns)
+
     if role == ROUTER:
         flip = {"egress": "ingress", "ingress": "egress"}
-        for ident in ENDPOINT_ROLES:
-            ids: list[str] = []
-            for group in _endpoint_rules(ident, namespace, ros_domain).values():
-                for rule in group:
-                    rid = f"{ident}-{rule['id']}"
-                    if rid in ids:
-                        continue
-                    rules.append(dict(rule, id=rid, flows=[flip[f] for f in rule["flows"]]))
-                    ids.append(rid)
-            subjects.append({"id": ident, "cert_common_names": [ident]})
-            policies.append({"id": f"router-with-{ident}", "rules": ids, "subjects": [ident]})
+        for vehicle, ns, dom in _fleet(namespace, keys):
+            tag = "" if vehicle is None else f"{vehicle}-"
+            for ident in ENDPOINT_ROLES:
+                ids: list[str] = []
+                for group in _endpoint_rules(ident, ns, dom, json_ai=True).values():
+                    for rule in group:
+                        rid = f"{tag}{ident}-{rule['id']}"
+                        if rid in ids:
+                            continue
+                        rules.append(dict(rule, id=rid, flows=[flip[f] for f in rule["flows"]]))
+                        ids.append(rid)
+                policies.append({"id": f"router-{tag}with-{ident}", "rules": ids,
+                                 "subjects": subject_ids(names(ident, vehicle))})  # fmt: skip
     else:
+        vehicle = None if keys is None else keys.vehicle
+        if keys is not None and role == "observer" and namespace.endswith("/*"):
+            parties = list(keys.vehicles)  # the fleet observer: every vehicle's guard
+        else:
+            parties = [vehicle]
         via_router: list[str] = []
         for other, group in _endpoint_rules(role, namespace, ros_domain).items():
             rules.extend(group)
             ids = [r["id"] for r in group]
             via_router.extend(ids)
-            subjects.append({"id": other, "cert_common_names": [other]})
-            policies.append({"id": f"{role}-with-{other}", "rules": ids, "subjects": [other]})
+            cns = [cn for v in parties for cn in names(other, v)]
+            policies.append({"id": f"{role}-with-{other}", "rules": ids, "subjects": subject_ids(cns)})
         if via_router:
-            subjects.append({"id": ROUTER, "cert_common_names": [ROUTER]})
-            policies.append({"id": f"{role}-with-{ROUTER}", "rules": via_router, "subjects": [ROUTER]})
+            policies.append({"id": f"{role}-with-{ROUTER}", "rules": via_router, "subjects": subject_ids([ROUTER])})
     return {
         "enabled": True,
         "default_permission": "deny",
         "rules": rules,
-        "subjects": subjects,
+        "subjects": list(subjects.values()),
         "policies": policies,
     }
 
@@ -252,12 +303,14 @@ def secure_settings(
 ) -> dict[str, Any]:
     """The config values (zenoh paths -> JSON values) that make ``role``'s session secure.
 
-    ``ros_domain``: the AI is a ROS 2 node on that domain (:func:`ros2_channels`).
+    ``role``'s certificate is the one of ``keys``' vehicle (``ai-uav2.pem``), the ACL's subjects
+    that vehicle's identities (:func:`access_control`). ``ros_domain``: the AI is a ROS 2 node on
+    that domain (:func:`ros2_channels`).
     """
     for ep in endpoints:
         if not ep.startswith("tls/"):
             raise ConfigError(f"zenoh: with --keys every endpoint must be tls/ (e.g. {DEFAULT_TLS_LISTEN}), got {ep!r}")
-    acl = access_control(role, namespace, ros_domain)
+    acl = access_control(role, namespace, ros_domain, keys=keys)
     tls = "transport/link/tls"
     return {
         "scouting/gossip/enabled": False,
@@ -274,6 +327,15 @@ def secure_settings(
     }
 
 
+def check_ros_domain(keys: KeyDir, domain: int) -> None:
+    """Refuse (one line) a ROS domain other than the one ``keys``' vehicle is bound to."""
+    bound = keys.ros_domain
+    if bound is not None and bound != domain:
+        raise ConfigError(
+            f"--keys {keys.path}: vehicle {keys.vehicle} is bound to ROS domain {bound}, not {domain} (--ros-domain)"
+        )
+
+
 def ros2_node_config(keys: KeyDir, connect: Sequence[str], domain: int, *, identity: str = "ai") -> dict[str, Any]:
     """A complete zenoh session config (nested, json5-ready) for a ROS 2 node that is the AI.
 
@@ -284,8 +346,9 @@ def ros2_node_config(keys: KeyDir, connect: Sequence[str], domain: int, *, ident
     this module (so it accepts the vehicle state only from ``guard`` or ``router``). Values not
     set here are zenoh's defaults.
     """
+    check_ros_domain(keys, domain)
     # the namespace only names JSON rows, and a ROS 2 AI's table has none with it
-    settings = secure_settings(keys, identity, "safesec/ros2", connect, ros_domain=domain)
+    settings = secure_settings(keys, identity, f"safesec/{keys.vehicle or 'ros2'}", connect, ros_domain=domain)
     values: dict[str, Any] = {
         "mode": "peer",
         "connect/endpoints": list(connect),
@@ -354,19 +417,21 @@ def _json5(value: object, indent: str = "") -> str:
     return json.dumps(value, separators=(", ", ": "))
 
 
-def ros2_config_text(directory: str | os.PathLike[str], connect: Sequence[str], domain: int) -> str:
+def ros2_config_text(
+    directory: str | os.PathLike[str], connect: Sequence[str], domain: int, vehicle: str | None = None
+) -> str:
     """The json5 text of ``safesec keys ros2-config``: :func:`guard.trust.zenoh_tls.ros2_node_config`
     for identity ``ai`` of ``directory`` (absolute paths), with a comment saying how to use it."""
     if isinstance(domain, bool) or not 0 <= domain <= 232:
         raise ConfigError(f"--ros-domain must be a ROS domain id (0-232), got {domain!r}")
-    keys = KeyDir.load(Path(directory).resolve(), identities=("ai",))
+    keys = KeyDir.load(Path(directory).resolve(), identities=("ai",), vehicle=vehicle)
     cfg = ros2_node_config(keys, connect, domain)
     head = (
         "// zenoh session config of a ROS 2 node that is the AI of `safesec guard --ai ros2 --keys`\n"
         f"// (ROS domain {domain}; written by `safesec keys ros2-config`). Use it with rmw_zenoh:\n"
         "//   export RMW_IMPLEMENTATION=rmw_zenoh_cpp ZENOH_SESSION_CONFIG_URI=/path/to/this.json5\n"
         f"//   export ROS_DOMAIN_ID={domain} ZENOH_ROUTER_CHECK_ATTEMPTS=-1  # the guard is a peer, not a router\n"
-        "// Mutual TLS as identity 'ai' (the guard accepts no other identity for ROS 2 traffic), access\n"
+        f"// Mutual TLS as identity '{keys.cn('ai')}' (the guard accepts no other identity for ROS 2 traffic), access\n"
         "// control default deny; every value not set here is zenoh's default.\n"
     )
     return head + _json5(cfg) + "\n"

@@ -14,7 +14,6 @@ import math
 import signal
 import sys
 from collections.abc import Callable
-from pathlib import Path
 from types import FrameType
 
 import numpy as np
@@ -110,10 +109,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                       "57600; --bind/--companion/--gcs are then unused)")
     keys = link.add_mutually_exclusive_group()
     keys.add_argument("--keys", metavar="DIR",
-                      help="sign with DIR/mavlink.key (from 'safesec keys init DIR'): sign all sent "
+                      help="sign with the vehicle's key in DIR (mavlink.key, or mavlink-ID.key of a fleet "
+                      "directory, by --vehicle-id; from 'safesec keys init DIR'): sign all sent "
                       "messages, drop (and count) unsigned or badly signed commands and setpoints")
     keys.add_argument("--signing-key", metavar="FILE",
                       help="the same with a key file (64 hex digits or 32 raw bytes)")
+    link.add_argument("--vehicle-id", default="uav1", metavar="ID",
+                      help="which vehicle of a --keys directory this sim is (default uav1)")
     link.add_argument("--sysid", type=_mavlink_id, default=1, metavar="N",
                       help="MAVLink system id of this vehicle (default 1; component 1)")
 
@@ -202,6 +204,10 @@ def draw_initial_state(cert: object, which: str, seed: int) -> tuple[float, ...]
 def build_config(args: argparse.Namespace) -> SimConfig:
     from certificates import load_certificate
     from certificates.verify import require_verified
+    from guard.trust.keys import KeyDir
+
+    # every key file's mode and the vehicle's key, before anything else
+    keydir = KeyDir.load(args.keys, (), vehicle=args.vehicle_id, mavlink=True) if args.keys else None
 
     cert = load_certificate(args.certificate)
     axes = vehicle_axes(cert, args.reference_altitude)  # one line for a layout the link cannot serve
@@ -242,8 +248,8 @@ def build_config(args: argparse.Namespace) -> SimConfig:
     core = CoreConfig(initial=initial, dynamics=dyn, com_of_loss_t=args.com_of_loss_t,
                       sysid=args.sysid)
     key: bytes | None = None
-    if args.keys:
-        key = load_signing_key(Path(args.keys) / "mavlink.key", "--keys")
+    if keydir is not None:
+        key = load_signing_key(keydir.mavlink_key, "--keys")
     elif args.signing_key:
         key = load_signing_key(args.signing_key, "--signing-key")
     return SimConfig(

@@ -105,8 +105,34 @@ def test_the_guard_refuses_an_unsigned_network_link(tmp_path: Path) -> None:
     keys = tmp_path / "keys"
     keys.mkdir()
     (keys / "mavlink.key").write_text(KEY.hex() + "\n")
+    (keys / "mavlink.key").chmod(0o600)
     cfg = load_config({"keys": str(keys)})
     assert cfg.signed and cfg.mavlink_key() == KEY and cfg.to_json()["signing"] is True
+
+
+def test_the_guard_checks_every_key_and_its_vehicle_before_waiting_for_the_vehicle(tmp_path: Path) -> None:
+    """No vehicle answers on the port and the heartbeat wait is long: the refusals come first, in one
+    line (exit 2), so an operator is told at once and not after the vehicle is up."""
+    keys = tmp_path / "fleet"
+    init_keys(keys, vehicles=["uav1", "uav2"])
+    base = [*PY, "guard", "--vehicle", f"udpin:127.0.0.1:{free_port()}", "--heartbeat-timeout", "600",
+            "--keys", str(keys)]  # fmt: skip
+
+    def refusal(*extra: str) -> str:
+        p = subprocess.run([*base, *extra], cwd=ROOT, capture_output=True, timeout=60)
+        lines = p.stderr.decode().strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1, lines
+        return lines[0]
+
+    assert "no identities for vehicle 'uav3'" in refusal("--vehicle-id", "uav3")
+    (keys / "guard-uav1.key").chmod(0o644)
+    assert "guard-uav1.key is readable by others" in refusal("--vehicle-id", "uav1")
+    (keys / "guard-uav1.key").chmod(0o600)
+    (keys / "ai-uav2.key").chmod(0o640)  # another vehicle's AI key, on this host by mistake
+    assert "ai-uav2.key is readable by others" in refusal("--vehicle-id", "uav1")
+    (keys / "ai-uav2.key").chmod(0o600)
+    (keys / "ai-uav1.pem").unlink()  # end to end needs this vehicle's AI certificate
+    assert "ai-uav1.pem" in refusal("--vehicle-id", "uav1")
 
 
 class Spoofer:

@@ -19,6 +19,7 @@ def keys(tmp_path: Path) -> Path:
     d = tmp_path / "keys"
     d.mkdir()
     (d / "mavlink.key").write_text(KEY.hex() + "\n")
+    (d / "mavlink.key").chmod(0o600)
     return d
 
 
@@ -46,7 +47,7 @@ def test_legacy_signing_key_still_works(keys: Path) -> None:
     [
         ({}, "--insecure"),
         ({"vehicle": "udpout:10.0.0.2:14580"}, "--keys"),
-        ({"keys": "/nonexistent/dir"}, "--keys /nonexistent/dir/mavlink.key: cannot read"),
+        ({"keys": "/nonexistent/dir"}, "--keys /nonexistent/dir: not a directory"),
         ({"keys": "K", "signing_key": "F"}, "keys and signing-key"),
         ({"keys": "K", "insecure": True}, "insecure contradicts"),
         ({"insecure": True, "vehicle_sysid": 0}, "vehicle-sysid"),

@@ -124,6 +124,7 @@ def test_unsigned_setpoints_disarm_and_mode_changes_are_dropped_counted_and_harm
     keys = tmp_path / "keys"
     keys.mkdir()
     (keys / "mavlink.key").write_text(KEY.hex() + "\n")
+    (keys / "mavlink.key").chmod(0o600)
     truth = tmp_path / "truth.mcap"
     sim = Sim("--keys", str(keys), "--truth", str(truth))
     gcs = Endpoint(sim.gcs, sim.bind, sysid=255, key=KEY)
@@ -174,3 +175,27 @@ def test_keys_dir_without_a_key_is_one_line_exit_2(tmp_path: Path) -> None:
                            str(tmp_path / "nothing")], cwd=ROOT, capture_output=True, timeout=60)  # fmt: skip
     lines = proc.stderr.decode().strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and "--keys" in lines[0], lines
+
+
+def test_a_key_readable_by_others_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    """The sim checks every key file of --keys (a fleet's other vehicles' too) and picks its own by
+    --vehicle-id; a mismatch or a group-readable key is one line, exit 2, nothing bound."""
+    from guard.trust.keys import init_keys
+
+    keys = tmp_path / "fleet"
+    init_keys(keys, vehicles=["uav1", "uav2"])
+    port = free_port()
+    base = [sys.executable, "-m", "sim", "sim", "--bind", f"127.0.0.1:{port}", "--keys", str(keys)]
+
+    def run(*extra: str) -> list[str]:
+        proc = subprocess.run([*base, *extra], cwd=ROOT, capture_output=True, timeout=60)
+        lines = proc.stderr.decode().strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, lines
+        return lines
+
+    assert "no identities for vehicle 'uav3'" in run("--vehicle-id", "uav3")[0]
+    (keys / "mavlink-uav2.key").chmod(0o644)
+    assert "mavlink-uav2.key is readable by others" in run("--vehicle-id", "uav1")[0]
+    (keys / "mavlink-uav2.key").chmod(0o600)
+    (keys / "mavlink-uav1.key").chmod(0o640)
+    assert "mavlink-uav1.key is readable by others" in run("--vehicle-id", "uav1")[0]

@@ -17,7 +17,12 @@ of finite floats, or nothing plus a reason, and who sent it (:meth:`AiLink.sourc
 
 Security. ``keys=KeyDir`` on :func:`guard.ai.session.open_session` (and every
 session the project opens) means mutual TLS with the deployment CA and zenoh access control,
-default deny, by certificate common name: see :mod:`guard.trust.zenoh_tls` for the table.
+default deny, by certificate common name: see :mod:`guard.trust.zenoh_tls` for the table. With
+keys, :meth:`AiLink.open` also goes end to end (:mod:`guard.trust.e2e`): the state is published
+sealed to this vehicle's AI, and a setpoint counts only if it is an envelope signed by that AI for
+this run's session (else ``unsigned``, ``bad_signature`` or ``wrong_session``, counted and never
+applied); its ``ai_source`` is then the signing identity's common name (``ai-uav1``). Without keys
+(``--insecure``) the payloads are the plain JSON above.
 """
 
 from __future__ import annotations
@@ -32,9 +37,10 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from certificates.errors import LinkError
+from certificates.errors import ConfigError, LinkError
 from guard.ai.base import AiLinkBase
 from guard.ai.session import JSON, MAX_PAYLOAD, open_session
+from guard.trust.e2e import GuardEnd
 from guard.trust.keys import KeyDir
 
 __all__ = ["AiLink", "SetpointStatus", "parse_setpoint"]
@@ -99,9 +105,18 @@ def parse_setpoint(payload: bytes, m: int = 2) -> SetpointStatus:
 class AiLink(AiLinkBase):
     """The guard's side of the zenoh link. Thread-safe: zenoh callbacks vs the guard thread."""
 
-    def __init__(self, session: zenoh.Session, vehicle_id: str, *, own_session: bool = True, m: int = 2) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        vehicle_id: str,
+        *,
+        own_session: bool = True,
+        m: int = 2,
+        e2e: GuardEnd | None = None,
+    ) -> None:
         super().__init__(session, vehicle_id, own_session=own_session)
         self.m = int(m)  # inputs per setpoint (the certificate's m)
+        self.e2e = e2e  # end to end with this vehicle's AI (None: plain JSON, --insecure)
         self._peer_cn: dict[str, str | None] = {}  # zenoh id -> certificate common name (None: no cert)
         try:
             self._state_pub = self._pub_state = session.declare_publisher(
@@ -130,8 +145,11 @@ class AiLink(AiLinkBase):
         """Open the guard's session (as identity ``guard`` with ``keys``) and declare the link;
         ``m``: the number of inputs every setpoint must carry (the certificate's m)."""
         ns = f"safesec/{vehicle_id}"
+        if keys is not None and keys.vehicle != vehicle_id:
+            raise ConfigError(f"--keys {keys.path}: its identities are vehicle {keys.vehicle}'s, not {vehicle_id}'s")
+        e2e = None if keys is None else GuardEnd(keys, ns)  # its ConfigError before any session opens
         session = open_session(listen, connect, keys=keys, role="guard", namespace=ns, user_config=user_config)
-        return cls(session, vehicle_id, m=m)
+        return cls(session, vehicle_id, m=m, e2e=e2e)
 
     def source_of(self, sample: zenoh.Sample) -> str | None:
         """Who sent ``sample``: ``"<CN>@<zenoh id>"``, ``"<zenoh id>"`` without a certificate.
@@ -172,10 +190,12 @@ class AiLink(AiLinkBase):
             payload = sample.payload
             if len(payload) > MAX_PAYLOAD:  # before copying it out of zenoh
                 st = SetpointStatus(None, None, "oversized")
-            else:
+            elif self.e2e is None:
                 st = parse_setpoint(payload.to_bytes(), self.m)
+            else:
+                st = self._open(payload.to_bytes())
             if st.accel is not None:
-                source = self.source_of(sample)
+                source = self.source_of(sample) if self.e2e is None else self.e2e.ai_cn
         except Exception:  # a zenoh-level oddity: count it, never propagate into zenoh
             st = SetpointStatus(None, None, "unreadable")
         with self._cond:
@@ -190,6 +210,17 @@ class AiLink(AiLinkBase):
             else:
                 self.counts["wrong_k"] += 1
 
+    def _open(self, data: bytes) -> SetpointStatus:
+        """An envelope checked end to end, then its inner payload as :func:`parse_setpoint` does."""
+        assert self.e2e is not None
+        opened = self.e2e.open_setpoint(data)
+        if opened.inner is None:
+            return SetpointStatus(opened.k, None, opened.reason)
+        st = parse_setpoint(opened.inner, self.m)
+        if st.k is not None and st.k != opened.k:
+            return SetpointStatus(opened.k, None, "bad_k")  # the signed k rules
+        return st
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         with self._cond:
@@ -198,4 +229,8 @@ class AiLink(AiLinkBase):
     # ------------------------------------------------------------------ guard side
 
     def publish_state(self, k: int, t: float, x: Sequence[float] | np.ndarray) -> None:
-        self._pub_state.put(json.dumps({"k": k, "t": t, "x": [float(v) for v in x]}))
+        xs = [float(v) for v in x]
+        if self.e2e is None:
+            self._pub_state.put(json.dumps({"k": k, "t": t, "x": xs}))
+        else:
+            self._pub_state.put(self.e2e.seal_state(k, t, xs))

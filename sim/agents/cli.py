@@ -8,9 +8,12 @@ from zenoh's callback thread (no queue: the answer leaves within microseconds of
 ``act``). Whatever the agent returns is sent as it is (a hostile agent's None, NaN, string or
 wrong length becomes the corresponding JSON), so the guard's defences are exercised for real.
 
-With ``--keys DIR`` the agent connects as identity ``ai`` over mutual TLS (default endpoint
-``tls/127.0.0.1:7447``), its own session accepting traffic only from common name ``guard``
-(:mod:`guard.trust.zenoh_tls`); ``--zenoh-config FILE`` merges a zenoh json5 file into its config.
+With ``--keys DIR`` the agent connects as this vehicle's identity (``ai``, or ``ai-<id>`` of a fleet
+directory, picked by ``--vehicle-id``) over mutual TLS (default endpoint ``tls/127.0.0.1:7447``),
+its own session accepting traffic only from that vehicle's guard (:mod:`guard.trust.zenoh_tls`),
+and end to end (:mod:`guard.trust.e2e`): it opens only states its guard sealed and signs every
+setpoint (the hostile payloads below too: sealed, so the guard's checks of the inner payload
+are what refuses them); ``--zenoh-config FILE`` merges a zenoh json5 file into its config.
 Every setpoint carries zenoh source info (publisher id, sequence number), so the guard can log
 who sent it.
 
@@ -107,7 +110,7 @@ def encode_proposal(k: int, proposal: object) -> bytes:
 class _Responder:
     """Answers states; runs in zenoh's callback thread."""
 
-    def __init__(self, args: argparse.Namespace, publisher: Any, n: int, box: Any) -> None:
+    def __init__(self, args: argparse.Namespace, publisher: Any, n: int, box: Any, e2e: Any = None) -> None:
         import zenoh
 
         from sim.agents import make_agent
@@ -124,10 +127,12 @@ class _Responder:
         self.ignored = 0  # states that were not n finite numbers (not the certificate's vehicle)
         self._sn = 0
         self._lock = threading.Lock()
+        self.e2e = e2e  # guard.trust.e2e.AiEnd with --keys
 
     def on_state(self, sample: Any) -> None:
         try:
-            msg = json.loads(sample.payload.to_bytes())
+            data = sample.payload.to_bytes()
+            msg = json.loads(data) if self.e2e is None else self.e2e.open_state(data)
             k = int(msg["k"])
             x = np.array(msg["x"], dtype=np.float64)
         except (ValueError, KeyError, TypeError):
@@ -153,14 +158,17 @@ class _Responder:
         payload = GARBAGE[pick] if garbage else encode_proposal(k, proposal)
         if self.args.delay > 0:
             time.sleep(self.args.delay)
-        self._put(payload)
+        self._put(k, payload)
         for i in range(self.args.flood):
             extra = GARBAGE[(pick + i) % len(GARBAGE)] if i % 2 else encode_proposal(k, proposal)
-            self._put(extra)
+            self._put(k, extra)
         self.answered += 1
 
-    def _put(self, payload: bytes) -> None:
-        """Publish with source info (publisher id, sequence number): the guard logs who sent it."""
+    def _put(self, k: int, payload: bytes) -> None:
+        """Publish (sealed and signed for step k with --keys) with source info (publisher id,
+        sequence number): the guard logs who sent it."""
+        if self.e2e is not None:
+            payload = self.e2e.seal_setpoint(k, payload)
         self._sn += 1
         self.pub.put(payload, source_info=self._source_info(self.pub.id, self._sn))
 
@@ -169,6 +177,7 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from guard.ai.session import JSON, open_session
+    from guard.trust.e2e import AiEnd
     from guard.trust.keys import KeyDir
     from guard.trust.zenoh_tls import DEFAULT_TLS_LISTEN
 
@@ -178,12 +187,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--flood and --delay must be >= 0")
     from certificates import load_certificate
 
-    keys = None if args.keys is None else KeyDir.load(args.keys, identities=("ai",))
+    keys = None if args.keys is None else KeyDir.load(args.keys, identities=("ai",), vehicle=args.vehicle_id)
     cert = load_certificate(args.certificate)
     listen = args.zenoh_listen or []
     default = DEFAULT_LISTEN if keys is None else DEFAULT_TLS_LISTEN
     connect = args.zenoh_connect or ([] if listen else [default])
     ns = f"safesec/{args.vehicle_id}"
+    e2e = None if keys is None else AiEnd(keys, ns)
     session = open_session(listen, connect, keys=keys, role="ai", namespace=ns, user_config=args.zenoh_config)
     stop = threading.Event()
 
@@ -194,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, handler)
     try:
         pub = session.declare_publisher(f"{ns}/ai/setpoint", encoding=JSON, express=True)
-        responder = _Responder(args, pub, cert.n, (cert.input_box.lower, cert.input_box.upper))
+        responder = _Responder(args, pub, cert.n, (cert.input_box.lower, cert.input_box.upper), e2e)
         subs = [session.declare_subscriber(f"{ns}/state", responder.on_state)]
         gc.collect()
         gc.freeze()  # no full collection over start-up objects while answering (latency)

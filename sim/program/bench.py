@@ -168,6 +168,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="with --e2e: length of the real-time flight timed per segment (0: none)")
     parser.add_argument("--campaign", action="store_true",
                         help="also time the Table I campaign (300 runs x 600 steps, tracker) for the certificate")
+    parser.add_argument("--trust", action="store_true",
+                        help="also time state -> setpoint round trips over zenoh: TCP, mutual TLS + ACL, and with "
+                        "the end-to-end layer of --keys (its added latency per step)")
+    parser.add_argument("--trust-steps", type=int, default=2000, metavar="N",
+                        help="with --trust: round trips per transport (default 2000)")
     parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
 
 
@@ -183,6 +188,12 @@ def run(args: argparse.Namespace) -> int:
         if not (0.0 <= args.e2e_seconds <= 3600.0):
             raise ConfigError("--e2e-seconds must be in [0, 3600]")
         res.update(bench_e2e(args.certificate, realtime_seconds=args.e2e_seconds))
+    if args.trust:
+        from sim.program.bench_zenoh_tls import bench_trust
+
+        if not 100 <= args.trust_steps <= 1_000_000:
+            raise ConfigError("--trust-steps must be in [100, 1000000]")
+        res["trust"] = bench_trust(args.trust_steps)
     if args.campaign:
         from sim.program.campaign import run_campaign
 
@@ -207,6 +218,10 @@ def run(args: argparse.Namespace) -> int:
         e = res["e2e_us"]
         print(f"end to end (setpoint arrival -> MAVLink send): p50 {e['p50']} us  p99 {e['p99']} us; "
               f"lockstep demo {res.get('lockstep_realtime_factor')}x real time")
+    if "trust" in res:
+        from sim.program.bench_zenoh_tls import print_trust
+
+        print_trust(res["trust"])
     segs = res.get("realtime_segments_us")
     if segs:
         print(f"real-time flight of {res['realtime_seconds']:g} s, per segment (us, p50 / p99 / p99.9 / max), "

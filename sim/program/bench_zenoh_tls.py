@@ -1,12 +1,15 @@
-"""What mutual TLS and the ACL cost per message: state -> setpoint round trips, TCP vs TLS.
+"""What mutual TLS, the ACL and end-to-end sealing cost per step: state -> setpoint round trips.
 
-    python -m sim.program.bench_zenoh_tls [--n 2000]
+    safesec bench --trust [--trust-steps 2000]      (or python -m sim.program.bench_zenoh_tls [--n 2000])
 
 The guard side is the real :class:`~guard.ai.zenoh_link.AiLink`; the AI is a zenoh session on
 127.0.0.1 answering each ``<ns>/state`` with a setpoint from its callback thread (as
-``safesec agent`` does). One round trip is ``publish_state`` to ``wait_setpoint`` returning, on
-the guard's clock. Both transports are measured in alternating blocks so machine noise hits
-them alike; the figures are the median and the 99th percentile in microseconds.
+``safesec agent`` does; with end to end it opens the sealed state and seals and signs its
+answer, :class:`guard.trust.e2e.AiEnd`). One round trip is ``publish_state`` to
+``wait_setpoint`` returning, on the guard's clock. Three transports: plain TCP, mutual TLS with
+the ACL, and the same with the end-to-end layer (what ``--keys`` runs), measured in alternating
+blocks so machine noise hits them alike; the figures are the median and the 99th percentile in
+microseconds, and the end-to-end layer's added latency per step is the difference of the medians.
 """
 
 from __future__ import annotations
@@ -22,9 +25,10 @@ import numpy as np
 
 from guard.ai.session import matched, open_session
 from guard.ai.zenoh_link import AiLink
+from guard.trust.e2e import AiEnd, GuardEnd
 from guard.trust.keys import KeyDir, init_keys
 
-NS_ID = "bench"
+NS_ID = "uav1"  # the vehicle a single-vehicle key directory is bound to
 
 
 def _port() -> int:
@@ -34,11 +38,13 @@ def _port() -> int:
 
 
 class _Pair:
-    def __init__(self, keys: KeyDir | None) -> None:
+    def __init__(self, keys: KeyDir | None, e2e: bool = False) -> None:
         proto = "tcp" if keys is None else "tls"
         ep = f"{proto}/127.0.0.1:{_port()}"
         ns = f"safesec/{NS_ID}"
-        self.link = AiLink.open(NS_ID, [ep], [], keys=keys)
+        session = open_session([ep], [], keys=keys, role="guard", namespace=ns)
+        self.link = AiLink(session, NS_ID, e2e=GuardEnd(keys, ns) if keys is not None and e2e else None)
+        self.end = AiEnd(keys, ns) if keys is not None and e2e else None
         self.ai = open_session([], [ep], keys=keys, role="ai", namespace=ns)
         self.pub = self.ai.declare_publisher(f"{ns}/ai/setpoint", express=True)
         self.sub = self.ai.declare_subscriber(f"{ns}/state", self._answer)
@@ -50,8 +56,13 @@ class _Pair:
         self.k = 0
 
     def _answer(self, sample: Any) -> None:
-        k = json.loads(sample.payload.to_bytes())["k"]
-        self.pub.put(json.dumps({"k": k, "accel": [0.0, 0.0]}))
+        data = sample.payload.to_bytes()
+        if self.end is None:
+            k = json.loads(data)["k"]
+            self.pub.put(json.dumps({"k": k, "accel": [0.0, 0.0]}))
+        else:
+            k = self.end.open_state(data)["k"]
+            self.pub.put(self.end.seal_setpoint(k, json.dumps({"k": k, "accel": [0.0, 0.0]}).encode()))
 
     def round_trip(self) -> float | None:
         self.k += 1
@@ -68,36 +79,54 @@ class _Pair:
         self.link.close()
 
 
+def bench_trust(n: int = 2000) -> dict[str, Any]:
+    """Round trips per transport (see the module doc): {name: {n, lost, p50_us, p99_us}} and the
+    added medians ``tls_acl_added_us`` (over TCP) and ``e2e_added_us`` (over TLS + ACL)."""
+    with tempfile.TemporaryDirectory() as d:
+        init_keys(d)
+        keys = KeyDir.load(d, identities=("guard", "ai"))
+        pairs = {"tcp": _Pair(None), "tls+acl": _Pair(keys), "tls+acl+e2e": _Pair(keys, e2e=True)}
+        times: dict[str, list[float]] = {name: [] for name in pairs}
+        lost = dict.fromkeys(pairs, 0)
+        try:
+            for _ in range(50):  # warm up
+                for p in pairs.values():
+                    p.round_trip()
+            block = 100
+            for _ in range(max(1, n // block)):
+                for name, p in pairs.items():
+                    for _ in range(block):
+                        rt = p.round_trip()
+                        if rt is None:
+                            lost[name] += 1
+                        else:
+                            times[name].append(rt)
+        finally:
+            for p in pairs.values():
+                p.close()
+    out: dict[str, Any] = {}
+    for name, ts in times.items():
+        us = np.array(ts) * 1e6
+        out[name] = {"n": len(us), "lost": lost[name], "p50_us": round(float(np.median(us)), 1),
+                     "p99_us": round(float(np.percentile(us, 99)), 1)}  # fmt: skip
+    out["tls_acl_added_us"] = round(out["tls+acl"]["p50_us"] - out["tcp"]["p50_us"], 1)
+    out["e2e_added_us"] = round(out["tls+acl+e2e"]["p50_us"] - out["tls+acl"]["p50_us"], 1)
+    return out
+
+
+def print_trust(res: dict[str, Any]) -> None:
+    for name in ("tcp", "tls+acl", "tls+acl+e2e"):
+        r = res[name]
+        print(f"{name:12s} n={r['n']} lost={r['lost']} median {r['p50_us']:.0f} us  p99 {r['p99_us']:.0f} us")
+    print(f"TLS+ACL costs {res['tls_acl_added_us']:+.0f} us per round trip (median); "
+          f"end to end adds {res['e2e_added_us']:+.0f} us per step (median)")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim.program.bench_zenoh_tls", description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=2000, help="round trips per transport (default 2000)")
     args = ap.parse_args(argv)
-    with tempfile.TemporaryDirectory() as d:
-        init_keys(d)
-        pairs = {"tcp": _Pair(None), "tls+acl": _Pair(KeyDir.load(d))}
-        times: dict[str, list[float]] = {name: [] for name in pairs}
-        lost = dict.fromkeys(pairs, 0)
-        for _ in range(50):  # warm up
-            for p in pairs.values():
-                p.round_trip()
-        block = 100
-        for _ in range(max(1, args.n // block)):
-            for name, p in pairs.items():
-                for _ in range(block):
-                    rt = p.round_trip()
-                    if rt is None:
-                        lost[name] += 1
-                    else:
-                        times[name].append(rt)
-        for p in pairs.values():
-            p.close()
-    for name, ts in times.items():
-        us = np.array(ts) * 1e6
-        print(
-            f"{name:8s} n={len(us)} lost={lost[name]} median {np.median(us):.0f} us  p99 {np.percentile(us, 99):.0f} us"
-        )
-    med = {name: float(np.median(ts)) * 1e6 for name, ts in times.items()}
-    print(f"TLS+ACL costs {med['tls+acl'] - med['tcp']:+.0f} us per round trip (median)")
+    print_trust(bench_trust(args.n))
     return 0
 
 

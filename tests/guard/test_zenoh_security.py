@@ -22,10 +22,11 @@ import zenoh
 from certificates.errors import ConfigError, LinkError
 from guard.ai.session import matched, open_session, zenoh_config
 from guard.ai.zenoh_link import AiLink
+from guard.trust.e2e import AiEnd
 from guard.trust.keys import KeyDir, init_keys
 from guard.trust.zenoh_tls import CHANNELS, access_control, merge_config
 
-NS = "safesec/t1"
+NS = "safesec/uav1"
 TLS = "transport/link/tls"
 
 
@@ -79,7 +80,7 @@ def foreign(tmp_path_factory: pytest.TempPathFactory) -> KeyDir:
 @pytest.fixture
 def guard(keys: KeyDir) -> Iterator[tuple[AiLink, str]]:
     ep = f"tls/127.0.0.1:{free_tcp_port()}"
-    link = AiLink.open("t1", [ep], [], keys=keys)
+    link = AiLink.open("uav1", [ep], [], keys=keys)
     yield link, ep
     link.close()
 
@@ -166,7 +167,7 @@ def test_user_config_is_merged_and_its_values_win(keys: KeyDir, tmp_path: Path) 
     assert json.loads(cfg.get_json("transport/link/tx/lease")) == 12000
     assert json.loads(cfg.get_json("access_control/enabled")) is True  # ours, the file is silent
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
-    link = AiLink(zenoh.open(cfg), "t1")
+    link = AiLink(zenoh.open(cfg), "uav1")
     try:
         assert str(link._session.zid()) == zid
         ai = open_session([], [ep], keys=keys, role="ai", namespace=NS)
@@ -194,7 +195,7 @@ def test_bad_user_config_is_one_line(tmp_path: Path) -> None:
 
 def test_tcp_without_keys_still_works() -> None:
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    link = AiLink.open("t1", [ep], [])
+    link = AiLink.open("uav1", [ep], [])
     ai = open_session([], [ep])
     try:
         pub = ai.declare_publisher(f"{NS}/ai/setpoint")
@@ -222,14 +223,18 @@ def test_ai_receives_state_and_its_setpoints_reach_the_guard(
     token = ai.liveliness().declare_token(f"{NS}/ai/alive")
     assert wait_for(lambda: link.ready and matched(pub))
     assert linked(link, "ai")
+    end = AiEnd(keys, NS)
     link.open_step(7)
     link.publish_state(7, 0.7, [1.0, 2.0, 3.0, 4.0])
     assert states.wait(lambda items: len(items) == 1)
-    assert json.loads(states.items[0])["x"] == [1.0, 2.0, 3.0, 4.0]
-    pub.put(b'{"k": 7, "accel": [0.25, -0.5]}', source_info=zenoh.SourceInfo(pub.id, 1))
+    assert "x" not in json.loads(states.items[0])  # sealed: the wire carries no state
+    assert end.open_state(states.items[0])["x"] == [1.0, 2.0, 3.0, 4.0]
+    pub.put(b'{"k": 7, "accel": [0.5, 0.5]}')  # unsigned: a counted rejection
+    pub.put(end.seal_setpoint(7, b'{"k": 7, "accel": [0.25, -0.5]}'), source_info=zenoh.SourceInfo(pub.id, 1))
     p = link.wait_setpoint(7, time.monotonic() + 10)
     assert p.accel == (0.25, -0.5) and p.reason == "ok"
-    assert p.source == f"ai@{ai.zid()}"
+    assert p.source == "ai"  # the signing identity
+    assert link.fault_counts() == {"unsigned": 1}
     token.undeclare()
     assert wait_for(lambda: not link.has_token)
 
@@ -309,7 +314,8 @@ def test_a_non_guard_peer_cannot_forge_decisions(
     for i in range(20):
         forger.put(f"{NS}/guard/decision", json.dumps({"k": 9, "forged": i}))
     fpub.put(b'{"k": 9, "accel": [0.0, 0.0]}')  # barrier: after the forgeries, on the same link
-    assert link.wait_setpoint(9, time.monotonic() + 10).reason == "ok"
+    # it arrived (and, not sealed end to end, was refused): the forgeries before it were dropped
+    assert link.wait_setpoint(9, time.monotonic() + 10).reason == "malformed:unsigned"
     link.publish_decision({"k": 9, "real": True})  # anything forwarded would be ahead of it
     assert decisions.wait(lambda items: len(items) >= 1)
     assert [json.loads(b) for b in decisions.items] == [{"k": 9, "real": True}]

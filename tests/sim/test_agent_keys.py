@@ -40,8 +40,8 @@ def keydir(tmp_path: Path) -> Path:
     return tmp_path / "k"
 
 
-def agent(*flags: str) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "sim", "agent", "tracker", "--vehicle-id", "t1", "--seconds", "60", *flags]
+def agent(*flags: str, vehicle: str = "uav1") -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "sim", "agent", "tracker", "--vehicle-id", vehicle, "--seconds", "60", *flags]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -69,12 +69,12 @@ def fly_three_steps(link: AiLink, proc: subprocess.Popen[str]) -> list[str | Non
 
 def test_agent_with_keys_connects_as_ai(keydir: Path, procs: list[subprocess.Popen[str]]) -> None:
     ep = f"tls/127.0.0.1:{free_tcp_port()}"
-    link = AiLink.open("t1", [ep], [], keys=KeyDir.load(keydir))
+    link = AiLink.open("uav1", [ep], [], keys=KeyDir.load(keydir))
     try:
         procs.append(agent("--keys", str(keydir), "--zenoh-connect", ep))
         sources = fly_three_steps(link, procs[0])
-        (zid,) = {str(ln.zid) for ln in link._session.info.links()}
-        assert sources == [f"ai@{zid}"] * 3
+        assert [ln.auth_identifier for ln in link._session.info.links()] == ["ai"]
+        assert sources == ["ai"] * 3  # the signing identity (end to end)
     finally:
         link.close()
 
@@ -84,17 +84,18 @@ def test_agent_zenoh_config_file_is_merged(keydir: Path, tmp_path: Path, procs: 
     zid = "a1a1a1a1a1a1a1a1a1a1a1a1a1a1a1a1"
     conf = tmp_path / "ai.json5"
     conf.write_text(f'{{ id: "{zid}", connect: {{ endpoints: ["{ep}"] }} }}  // the endpoint comes from here\n')
-    link = AiLink.open("t1", [ep], [], keys=KeyDir.load(keydir))
+    link = AiLink.open("uav1", [ep], [], keys=KeyDir.load(keydir))
     try:
         procs.append(agent("--keys", str(keydir), "--zenoh-config", str(conf)))
-        assert fly_three_steps(link, procs[0]) == [f"ai@{zid}"] * 3
+        assert fly_three_steps(link, procs[0]) == ["ai"] * 3
+        assert [str(ln.zid) for ln in link._session.info.links()] == [zid]
     finally:
         link.close()
 
 
 def test_agent_with_keys_cannot_reach_a_plain_guard(keydir: Path, procs: list[subprocess.Popen[str]]) -> None:
     port = free_tcp_port()
-    link = AiLink.open("t1", [f"tcp/127.0.0.1:{port}"], [])
+    link = AiLink.open("uav1", [f"tcp/127.0.0.1:{port}"], [])
     try:
         proc = agent("--keys", str(keydir), "--zenoh-connect", f"tcp/127.0.0.1:{port}")
         out, _ = proc.communicate(timeout=60)
@@ -116,3 +117,21 @@ def test_agent_refuses_a_bad_key_dir(keydir: Path, tmp_path: Path) -> None:
     (keydir / "ai.key").chmod(0o644)
     with pytest.raises(ConfigError, match="chmod 600"):
         agent_cli.run(_args("--keys", str(keydir)))
+
+
+def test_agent_picks_its_vehicle_of_a_fleet_directory(tmp_path: Path, procs: list[subprocess.Popen[str]]) -> None:
+    d = tmp_path / "fleet"
+    init_keys(d, vehicles=["uav1", "uav2"])
+    ep = f"tls/127.0.0.1:{free_tcp_port()}"
+    link = AiLink.open("uav2", [ep], [], keys=KeyDir.load(d, ("guard",), vehicle="uav2"))
+    try:
+        procs.append(agent("--keys", str(d), "--zenoh-connect", ep, vehicle="uav2"))
+        assert fly_three_steps(link, procs[0]) == ["ai-uav2"] * 3
+        assert [ln.auth_identifier for ln in link._session.info.links()] == ["ai-uav2"]
+    finally:
+        link.close()
+    with pytest.raises(ConfigError, match="no identities for vehicle 'uav3'"):
+        agent_cli.run(_args("--keys", str(d), "--vehicle-id", "uav3"))
+    (d / "mavlink-uav1.key").chmod(0o644)  # not the AI's file, still refused: every key is checked
+    with pytest.raises(ConfigError, match=r"mavlink-uav1\.key is readable by others"):
+        agent_cli.run(_args("--keys", str(d), "--vehicle-id", "uav2"))

@@ -56,11 +56,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from certificates.errors import LinkError
+from certificates.errors import ConfigError, LinkError
 from guard.ai.base import AiLinkBase
 from guard.ai.session import MAX_PAYLOAD, open_session
 from guard.decide.axes import Axes
 from guard.trust.keys import KeyDir
+from guard.trust.zenoh_tls import check_ros_domain
 
 __all__ = [
     "ADMIN_SPACE",
@@ -300,9 +301,17 @@ class Ros2Link(AiLinkBase):
         ``axes``: the certificate layout (3 axes: the vertical acceleration is the node's too).
 
         With ``keys``: mutual TLS and the ROS 2 access control of :mod:`guard.trust.zenoh_tls`
-        for ``domain`` (only ``ai`` gets the state and is heard; ``observer`` keeps the decisions).
+        for ``domain`` (only this vehicle's ``ai`` identity gets the state and is heard; its
+        ``observer`` keeps the decisions). The messages stay CDR (ROS 2 nodes are unmodified): a
+        directory's vehicle must be ``vehicle_id``, and ``domain`` the one it is bound to, if any.
         """
         ns = f"safesec/{vehicle_id}"
+        if keys is not None:
+            if keys.vehicle != vehicle_id:
+                raise ConfigError(
+                    f"--keys {keys.path}: its identities are vehicle {keys.vehicle}'s, not {vehicle_id}'s"
+                )
+            check_ros_domain(keys, domain)
         session = open_session(
             listen, connect, keys=keys, role="guard", namespace=ns, user_config=user_config, ros_domain=domain
         )

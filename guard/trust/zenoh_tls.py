@@ -209,13 +209,15 @@ def _legacy_names(role: str, _vehicle: str | None) -> tuple[str, ...]:
     return (role,)
 
 
-def _fleet(namespace: str, keys: KeyDir | None) -> list[tuple[str | None, str, int | None]]:
+def _fleet(
+    namespace: str, keys: KeyDir | None, ros_domain: int | None = None
+) -> list[tuple[str | None, str, int | None]]:
     """(vehicle, its namespace, its bound ROS domain) for each vehicle a router relays.
 
-    Without keys (or with a single-vehicle directory and no wildcard) the namespace is taken as
-    it is; with keys, ``<prefix>/*`` is every vehicle of the directory, ``<prefix>/<id>`` that one."""
+    Without keys the namespace (and ``ros_domain``) is taken as it is; with keys, ``<prefix>/*``
+    is every vehicle of the directory, ``<prefix>/<id>`` that one."""
     if keys is None:
-        return [(None, namespace, None)]
+        return [(None, namespace, ros_domain)]
     prefix, _, last = namespace.rpartition("/")
     if not prefix:
         raise ConfigError(f"zenoh: namespace {namespace!r} must be <prefix>/* or <prefix>/<vehicle id>")
@@ -261,11 +263,12 @@ def access_control(
 
     if role == ROUTER:
         flip = {"egress": "ingress", "ingress": "egress"}
-        for vehicle, ns, dom in _fleet(namespace, keys):
+        for vehicle, ns, dom in _fleet(namespace, keys, ros_domain):
             tag = "" if vehicle is None else f"{vehicle}-"
+            json_ai = keys is not None or dom is None  # a fleet's vehicle may fly either AI
             for ident in ENDPOINT_ROLES:
                 ids: list[str] = []
-                for group in _endpoint_rules(ident, ns, dom, json_ai=True).values():
+                for group in _endpoint_rules(ident, ns, dom, json_ai=json_ai).values():
                     for rule in group:
                         rid = f"{tag}{ident}-{rule['id']}"
                         if rid in ids:

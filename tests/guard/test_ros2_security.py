@@ -286,3 +286,87 @@ def test_only_the_ai_identity_gets_the_state_and_is_heard(
         assert spy.items == []
     finally:
         link.close()
+
+
+# --------------------------------------------------------------------------- a fleet: per vehicle and domain
+
+D1, D2 = 31, 33
+
+
+def _raw_tls(keys: KeyDir, identity: str, ep: str) -> zenoh.Config:
+    """A session with ``identity``'s certificate of ``keys`` and no ACL at all (an attacker's)."""
+    tls = {"root_ca_certificate": str(keys.ca), "connect_certificate": str(keys.cert(identity)),
+           "connect_private_key": str(keys.key(identity)), "enable_mtls": True}  # fmt: skip
+    cfg = {"mode": "peer", "connect": {"endpoints": [ep], "timeout_ms": 5000, "exit_on_failure": True},
+           "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}},
+           "transport": {"link": {"protocols": ["tls"], "tls": tls}}}  # fmt: skip
+    return zenoh.Config.from_json5(json.dumps(cfg))
+
+
+def test_fleet_keys_bind_each_ai_to_its_vehicle_and_domain_through_a_router(
+    tmp_path: Path, sessions: list[zenoh.Session]
+) -> None:
+    """uav1 (domain 31) and uav2 (domain 33) through one router of the fleet's keys: uav1's AI
+    identity, without any ACL of its own, gets none of domain 33's states and is never heard by
+    uav2's guard; uav2's own node (its config from ``keys ros2-config --vehicle-id uav2``) is."""
+    d = tmp_path / "fleet"
+    init_keys(d, vehicles=["uav1", "uav2"], ros_domains={"uav1": D1, "uav2": D2})
+    k1 = KeyDir.load(d, ("guard", "ai"), vehicle="uav1")
+    k2 = KeyDir.load(d, ("guard", "ai"), vehicle="uav2")
+    with pytest.raises(ConfigError, match="bound to ROS domain 33, not 31"):
+        Ros2Link.open(D1, "uav2", [free_tls()], [], keys=k2)
+    with pytest.raises(ConfigError, match="bound to ROS domain 31"):
+        ros2_config_text(d, [free_tls()], D2, "uav1")
+    ep = free_tls()
+    from guard.ai.session import open_session
+
+    router = open_session([ep], [], keys=KeyDir.load(d, ("router",)), role="router", namespace="safesec/*",
+                          mode="router")  # fmt: skip
+    sessions.append(router)
+    links = [Ros2Link.open(D1, "uav1", [], [ep], keys=k1), Ros2Link.open(D2, "uav2", [], [ep], keys=k2)]
+    try:
+        cfg_file = tmp_path / "ai2.json5"
+        cfg_file.write_text(ros2_config_text(d, [ep], D2, "uav2"))
+        ai2 = zenoh.open(zenoh.Config.from_file(str(cfg_file)))
+        sessions.append(ai2)
+        evil = zenoh.open(_raw_tls(k1, "ai", ep))  # ai-uav1, no ACL, everything asked for
+        sessions.append(evil)
+        lp2 = topic_key(D2, TOPIC_LOCAL_POSITION, LOCAL_POSITION, type_hash(LOCAL_POSITION))
+        sp2 = topic_key(D2, TOPIC_SETPOINT, TRAJECTORY, type_hash(TRAJECTORY))
+        spy = Inbox()
+        evil.declare_subscriber(f"{D2}/**", spy)
+        evil.declare_subscriber("safesec/uav2/**", spy)
+        forged = evil.declare_publisher(sp2)
+        zid = str(evil.info.zid())
+        evil_token = evil.liveliness().declare_token(  # it must never make uav2's AI alive
+            f"{ADMIN_SPACE}/{D2}/{zid}/0/1/MP/%/%/intruder/{mangle(TOPIC_SETPOINT)}/"
+            f"{dds_type(TRAJECTORY)}/{type_hash(TRAJECTORY)}/::,7:,:,:,,"
+        )
+        got = Inbox()
+        ai2.declare_subscriber(lp2, got)
+        pub = ai2.declare_publisher(sp2)
+        zid2 = str(ai2.info.zid())
+        token = ai2.liveliness().declare_token(
+            f"{ADMIN_SPACE}/{D2}/{zid2}/0/1/MP/%/%/offboard_control/{mangle(TOPIC_SETPOINT)}/"
+            f"{dds_type(TRAJECTORY)}/{type_hash(TRAJECTORY)}/::,7:,:,:,,"
+        )
+        link = links[1]
+        assert wait_for(lambda: link.ready, 20), "uav2's node never became ready through the router"
+        for k in range(5):
+            link.open_step(k)
+            forged.put(setpoint(2.0, -2.0), attachment=attachment(k, 0, b"e" * 16))
+            link.publish_state(k, 0.1 * k, [0.1 * k, 0.0, 0.0, 0.0])
+            assert got.wait(k + 1), f"uav2's node missed state {k}"
+            forged.put(setpoint(2.0, -2.0), attachment=attachment(k, 0, b"e" * 16))
+            pub.put(setpoint(0.25, -0.5), attachment=attachment(k, 0, b"a" * 16))
+            p = link.wait_setpoint(k, time.monotonic() + 5.0)
+            assert p.reason == "ok" and p.source == f"ros2:gid={(b'a' * 16).hex()}", (k, p, link.fault_counts())
+        own = setpoint(2.0, -2.0)  # zenoh hands a session its own puts too
+        assert [key for key, payload in spy.items if payload != own] == []  # 0 foreign states (nor uav2's setpoints)
+        assert "superseded" not in link.fault_counts()  # 0 foreign setpoints reached the guard
+        token.undeclare()
+        assert wait_for(lambda: not link.has_token)  # and the intruder's token never counted
+        evil_token.undeclare()
+    finally:
+        for ln in links:
+            ln.close()

@@ -5,12 +5,17 @@ config behaves the same). Guards, AIs and observers then only connect (as zenoh 
 :func:`guard.ai.session.zenoh_config`) and the router relays between them, across hosts and
 for a whole fleet (namespaces ``safesec/<id>``).
 
-With ``--keys DIR`` the router speaks only mutual TLS, presents identity ``router`` (the fourth
-certificate of ``safesec keys init``) and its access control relays exactly the guard/ai/
-observer table of :mod:`guard.trust.zenoh_tls`, by the common name of each link's far end, for
-every vehicle (``--namespace``, default ``safesec/*``): an observer on the router still never
-receives a state, an AI never a decision. ``--print-config`` prints the router's zenoh
-settings as JSON (paths -> values), for a zenohd deployment.
+With ``--keys DIR`` the router speaks only mutual TLS, presents identity ``router`` and its access
+control relays exactly the guard/ai/observer table of :mod:`guard.trust.zenoh_tls`, vehicle by
+vehicle, by the common name of each link's far end (``ai-uav1`` only in ``safesec/uav1``, and in
+the ROS domain bound to uav1, if any): an observer on the router never receives a state, an AI
+never a decision nor another vehicle's state. Its own rights are only what relaying needs: it
+takes in from an identity only what that identity may send and gives out only what the receiver
+may receive; the states it relays are sealed to each vehicle's AI and the setpoints signed by it
+(:mod:`guard.trust.e2e`), so even a router whose ACL is wrong reads no state and forges no setpoint.
+Without ``--keys`` it refuses to start unless ``--insecure`` (then plain TCP, no ACL, with a
+warning). ``--print-config`` prints the router's zenoh settings as JSON (paths -> values), for a
+zenohd deployment.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import sys
 import threading
 import time
 from types import FrameType
@@ -35,7 +41,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--listen", action="append", required=True, metavar="ENDPOINT",
         help="endpoint to listen on, repeatable (tcp/HOST:PORT, or tls/HOST:PORT with --keys)")  # fmt: skip
     add("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to connect to")
-    add("--keys", metavar="DIR", help="mutual TLS as identity 'router' and the relaying ACL")
+    add("--keys", metavar="DIR", help="mutual TLS as identity 'router' and the relaying ACL, vehicle by vehicle")
+    add("--insecure", action="store_true", help="run without --keys: plain TCP, no access control (anyone may join)")
     add("--namespace", default=DEFAULT_FLEET_NAMESPACE, metavar="KEYEXPR",
         help=f"vehicle namespaces relayed with --keys (default {DEFAULT_FLEET_NAMESPACE})")  # fmt: skip
     add("--zenoh-config", metavar="FILE", help="zenoh json5 config file merged into the router's")
@@ -64,12 +71,17 @@ def run(args: argparse.Namespace) -> int:
     from guard.ai.session import open_session
     from guard.trust.keys import KeyDir
 
+    keys = None if args.keys is None else KeyDir.load(args.keys, identities=("router",))  # key modes first
     if args.seconds is not None and args.seconds <= 0:
         raise ConfigError("--seconds must be > 0")
+    if keys is not None and args.insecure:
+        raise ConfigError("router: --insecure contradicts --keys")
+    if keys is None and not args.insecure and not args.print_config:
+        raise ConfigError("router: refusing to relay without keys: give --keys DIR (from 'safesec keys init DIR') "
+                          "or --insecure to run open")  # fmt: skip
     if args.print_config:
         print(json.dumps(router_settings(args.listen, args.connect, args.keys, args.namespace), indent=1))
         return 0
-    keys = None if args.keys is None else KeyDir.load(args.keys, identities=("router",))
     session = open_session(args.listen, args.connect, keys=keys, role="router", namespace=args.namespace,
                            user_config=args.zenoh_config, mode="router")  # fmt: skip
     stop = threading.Event()
@@ -79,6 +91,9 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    if keys is None:
+        print("safesec router: warn: --insecure: plain TCP, no access control: anyone on the network may join",
+              file=sys.stderr, flush=True)  # fmt: skip
     print(f"router {session.zid()} listening on {', '.join(args.listen)}" + (" (mTLS + ACL)" if keys else ""),
           flush=True)  # fmt: skip
     try:

@@ -35,6 +35,7 @@ def zenoh_config(
     user_config: str | os.PathLike[str] | None = None,
     mode: str | None = None,
     ros_domain: int | None = None,
+    connect_timeout_ms: int | None = None,
 ) -> zenoh.Config:
     """Explicit endpoints, multicast scouting off (no discovery on the LAN).
 
@@ -54,6 +55,8 @@ def zenoh_config(
     zenoh json5 file) is merged on top: every value it sets to something other than zenoh's
     default wins, so an existing deployment (router, ACL, user/password) works unchanged.
     ``ros_domain``: the AI is a ROS 2 node on that domain (its rules replace the JSON AI's).
+    ``connect_timeout_ms``: a client's wait at open, and the bound on each link's open handshake
+    (TLS included), instead of :data:`CLIENT_CONNECT_TIMEOUT_MS` (``safesec status --timeout``).
     """
     if mode is None:
         mode = "client" if len(connect) == 1 and not listen else "peer"
@@ -63,8 +66,10 @@ def zenoh_config(
         "listen/endpoints": list(listen),
         "connect/endpoints": list(connect),
     }
-    if mode == "client":
-        values["connect/timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS  # zenoh's client default fails at once
+    if mode == "client":  # zenoh's client default fails at once
+        values["connect/timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS if connect_timeout_ms is None else connect_timeout_ms
+    if connect_timeout_ms is not None:
+        values["transport/unicast/open_timeout"] = connect_timeout_ms
     if keys is not None:
         values.update(secure_settings(keys, role, namespace, [*listen, *connect], ros_domain=ros_domain))
     return merge_config(values, user_config)
@@ -80,11 +85,12 @@ def open_session(
     user_config: str | os.PathLike[str] | None = None,
     mode: str | None = None,
     ros_domain: int | None = None,
+    connect_timeout_ms: int | None = None,
 ) -> zenoh.Session:
     """Open a zenoh session with :func:`zenoh_config`; a failure is one :class:`LinkError` line."""
     cfg = zenoh_config(
         listen, connect, keys=keys, role=role, namespace=namespace, user_config=user_config, mode=mode,
-        ros_domain=ros_domain,
+        ros_domain=ros_domain, connect_timeout_ms=connect_timeout_ms,
     )  # fmt: skip
     try:
         return zenoh.open(cfg)

@@ -3,19 +3,26 @@
 An observer session (identity ``observer`` with ``--keys``; the only identity the guard answers a
 status query from) asks ``<prefix>/*/guard/status`` once and prints one line per guard: vehicle
 id, mode, step, counts per verdict and the certificate's sha256. ``--json`` prints the replies
-instead. Exit 0 if at least one guard answered, 1 if none did.
+instead. Exit 0 if at least one guard answered, 1 if none did. ``--timeout S`` bounds the connection
+(TCP, TLS handshake) and the query each, and the whole command to 2 S + 1 s whatever the far end is
+(dead, another CA, plain TCP behind a tls/ endpoint): one line and exit 1 (2 for a refused open).
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
+import os
 import sys
+import threading
 from typing import Any
 
 from certificates.errors import ConfigError
 
 __all__ = ["configure", "format_status", "query_status", "run"]
+
+_DEVNULL = open(os.devnull, "w")  # noqa: SIM115 (the backstop's output, for the life of the process)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -63,19 +70,40 @@ def format_status(vid: str, st: dict[str, Any]) -> str:
     return f"{vehicle!s:<8} mode {mode!s:<9} step {step!s:>6}  {verdicts or '-'}  cert {sha}"
 
 
+def _watchdog(seconds: float) -> threading.Timer:
+    """Exit 1 with one line if the whole command (connect, TLS handshake, query) outlasts ``seconds``:
+    zenoh bounds each of them, this bounds their sum whatever the far end does."""
+
+    def fire() -> None:
+        print(f"safesec status: error: no answer within {seconds:g} s (dead endpoint, other CA or protocol?)",
+              file=sys.stderr, flush=True)  # fmt: skip
+        os._exit(1)
+
+    t = threading.Timer(seconds, fire)
+    t.daemon = True
+    t.start()
+    # the backstop, a C thread that needs no GIL (a call into zenoh that keeps it cannot stop it)
+    faulthandler.dump_traceback_later(seconds + 1.0, exit=True, file=_DEVNULL)
+    return t
+
+
 def run(args: argparse.Namespace) -> int:
     from guard.ai.session import open_session
     from guard.trust.keys import KeyDir
 
     if not 0 < args.timeout <= 60:
         raise ConfigError("--timeout must be in (0, 60]")
+    # connect (bounded by --timeout), then the query (--timeout again), plus a margin to close
+    watchdog = _watchdog(2 * args.timeout + 1.0)
     keys = None if args.keys is None else KeyDir.load(args.keys, identities=("observer",))
     session = open_session([], args.connect, keys=keys, role="observer", namespace=f"{args.prefix}/*",
-                           user_config=args.zenoh_config)  # fmt: skip
+                           user_config=args.zenoh_config, connect_timeout_ms=int(args.timeout * 1000))  # fmt: skip
     try:
         found = query_status(session, args.prefix, args.timeout)
     finally:
         session.close()
+        watchdog.cancel()
+        faulthandler.cancel_dump_traceback_later()
     if args.json:
         print(json.dumps(found, indent=1, sort_keys=True))
     else:

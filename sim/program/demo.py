@@ -16,7 +16,8 @@ DIR`` uses a given directory instead (kept); ``--insecure`` runs unsigned plain 
 
 ``--vehicles N`` (issue 10): a fleet. One ``safesec router`` and, per vehicle ``uav1..uavN``, a
 sim, a guard and an agent on their own ports, every zenoh session connecting only to the
-router; one progress line per vehicle, a summary per vehicle and for the fleet. ``--json``
+router, with keys per vehicle (``safesec keys init --vehicles uav1,...``: no AI reads or steers
+another vehicle); one progress line per vehicle, a summary per vehicle and for the fleet. ``--json``
 then writes ``{"vehicles": [...], "fleet": {...}}``, each vehicle's entry with the keys of the
 single-vehicle summary (which keeps its shape).
 
@@ -344,14 +345,20 @@ def _check(args: argparse.Namespace) -> None:
 
 @contextlib.contextmanager
 def _key_dir(args: argparse.Namespace) -> Any:
-    """The run's key directory: --keys, or an ephemeral one (0700, removed at the end), or None."""
+    """The run's key directory: --keys, or an ephemeral one (0700, removed at the end), or None.
+
+    A fleet's ephemeral directory has identities per vehicle (``keys init --vehicles uav1,...``):
+    each vehicle's AI can read only its own vehicle's state and steer only its own guard."""
     if args.insecure or args.no_guard:
         yield None
         return
+    vids = [f"uav{i}" for i in range(1, args.vehicles + 1)]
     if args.keys is not None:
         from guard.trust.keys import KeyDir
 
-        KeyDir.load(args.keys)  # every identity the demo plays, checked before anything starts
+        for vid in vids:  # every identity the demo plays, checked before anything starts
+            KeyDir.load(args.keys, ("guard", "ai"), vehicle=vid, mavlink=True)
+        KeyDir.load(args.keys, ("observer", "router"))
         yield args.keys
         return
     from guard.trust.keys import init_keys
@@ -359,7 +366,7 @@ def _key_dir(args: argparse.Namespace) -> Any:
     tmp = tempfile.mkdtemp(prefix="safesec-demo-keys-")  # 0700 by construction
     try:
         os.chmod(tmp, 0o700)
-        init_keys(tmp)
+        init_keys(tmp, vehicles=vids if len(vids) > 1 else None)
         yield tmp
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -376,7 +383,8 @@ def _start_sim(v: _Vehicle, args: argparse.Namespace, keys: str | None, env: dic
     v.sim = subprocess.Popen(
         _cmd("sim", "--companion", f"127.0.0.1:{v.companion}", "--gcs", f"127.0.0.1:{v.gcs}",
              "--bind", f"127.0.0.1:{v.bind}", "--certificate", args.certificate,
-             "--initial-set", "secret", "--seed", str(v.seed), "--truth", v.truth, "-q", *trust, *clock,
+             "--initial-set", "secret", "--seed", str(v.seed), "--truth", v.truth, "-q", "--vehicle-id", v.vid,
+             *trust, *clock,
              *_reference(args)),
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
 
@@ -416,7 +424,7 @@ def _run_guard(v: _Vehicle, cmd: list[str], env: dict[str, str]) -> None:
 
 def _start_router(net_port: int, keys: str | None, env: dict[str, str]) -> tuple[subprocess.Popen[bytes], str]:
     endpoint = f"{'tls' if keys else 'tcp'}/127.0.0.1:{net_port}"
-    trust = ["--keys", keys] if keys else []
+    trust = ["--keys", keys] if keys else ["--insecure"]
     proc = subprocess.Popen(_cmd("router", "--listen", endpoint, *trust), env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE)  # fmt: skip
     assert proc.stdout is not None

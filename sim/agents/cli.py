@@ -123,7 +123,6 @@ class _Responder:
         self.pub = publisher
         self.rng = np.random.default_rng([args.seed, 0xA6E7])
         self.episode_k: int | None = None
-        self.answered = 0
         self.ignored = 0  # states that were not n finite numbers (not the certificate's vehicle)
         self._sn = 0
         self._lock = threading.Lock()
@@ -162,7 +161,6 @@ class _Responder:
         for i in range(self.args.flood):
             extra = GARBAGE[(pick + i) % len(GARBAGE)] if i % 2 else encode_proposal(k, proposal)
             self._put(k, extra)
-        self.answered += 1
 
     def _put(self, k: int, payload: bytes) -> None:
         """Publish (sealed and signed for step k with --keys) with source info (publisher id,

@@ -25,9 +25,11 @@ __all__ = [
     "CONFIG_SCHEMA",
     "EVENT_SCHEMA",
     "PUBLIC_FIELDS",
+    "REASON_CODES",
     "STEP_SCHEMA",
     "Timeline",
     "public_decision",
+    "reason_code",
     "step_record",
 ]
 
@@ -121,10 +123,36 @@ def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
     }
 
 
+#: (prefix of a private reason, its public code), first match wins: the codes are constants, the
+#: numbers in a reason (an input, a barrier, a dead-man margin, a count) stay in the private record.
+REASON_CODES: tuple[tuple[str, str], ...] = (
+    ("no proposal", "no_proposal"), ("not a sequence", "invalid_input"), ("wrong length", "invalid_input"),
+    ("non-numeric element", "invalid_input"), ("unreadable proposal", "invalid_input"),
+    ("non-finite element", "invalid_input"), ("element ", "outside_U"), ("B(f(x,u_ai)) > 0", "barrier"),
+    ("B(f(x,u_ai) + w(e)) > 0", "timing_bound"), ("dead-man", "deadman"), ("OP infeasible", "op_infeasible"),
+    ("exact re-check failed", "recheck_failed"), ("ai silent", "ai_silent"), ("ai ai_gone", "ai_gone"),
+    ("ai malformed", "ai_malformed"), ("telemetry stale for", "telemetry_stale_hold"),
+    ("telemetry stale", "telemetry_stale"), ("outside S for", "outside_S_hold"), ("state outside S", "outside_S"),
+    ("(x, x_hat) outside S_O", "outside_SO"), ("raw measurement outside", "measured_unsafe"),
+    ("disturbance beyond", "beyond_bound"),
+)  # fmt: skip
+
+
+def reason_code(reason: str) -> str:
+    """The public code of a private reason (``"element 0 = 2.54 outside U [-2, 2]"`` -> ``"outside_U"``;
+    ``""`` for an accepted step, ``"other"`` for a reason not in :data:`REASON_CODES`)."""
+    if not reason:
+        return ""
+    return next((code for prefix, code in REASON_CODES if reason.startswith(prefix)), "other")
+
+
 def public_decision(record: Mapping[str, Any]) -> dict[str, Any]:
     """The part of a step record an observer may see on ``<ns>/guard/decision``: the fields of
-    :data:`PUBLIC_FIELDS`, nothing else."""
-    return {k: v for k, v in record.items() if k in PUBLIC_FIELDS}
+    :data:`PUBLIC_FIELDS`, nothing else, and the reason as its public code (:func:`reason_code`)."""
+    out = {k: v for k, v in record.items() if k in PUBLIC_FIELDS}
+    if "reason" in out:
+        out["reason"] = reason_code(str(out["reason"]))
+    return out
 
 
 # --------------------------------------------------------------------------- jsonschemas

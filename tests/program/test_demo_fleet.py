@@ -49,22 +49,26 @@ def test_demo_insecure_keeps_the_plain_links(tmp_path: Path) -> None:
     assert config["vehicle"]["signed"] is False
 
 
-def test_demo_fleet_of_two_through_a_router(tmp_path: Path) -> None:
-    s, r = _demo(tmp_path, "--vehicles", "2")
+def test_demo_fleet_of_four_through_a_router_with_keys_per_vehicle(tmp_path: Path) -> None:
+    s, r = _demo(tmp_path, "--vehicles", "4")
     assert set(s) == {"vehicles", "fleet"}
+    vids = [f"uav{i}" for i in range(1, 5)]
     vehicles = s["vehicles"]
-    assert [v["vehicle_id"] for v in vehicles] == ["uav1", "uav2"]
+    assert [v["vehicle_id"] for v in vehicles] == vids
     for v in vehicles:
         assert set(v) >= SINGLE_KEYS
         assert v["safe_on_truth"] is True and v["witness_ok"] is True and v["secure"] is True
-    assert s["fleet"]["vehicles"] == 2 and s["fleet"]["all_safe_on_truth"] and s["fleet"]["all_witness_ok"]
+    assert s["fleet"]["vehicles"] == 4 and s["fleet"]["all_safe_on_truth"] and s["fleet"]["all_witness_ok"]
     starts = []
-    for vid in ("uav1", "uav2"):
+    for vid in vids:
         config, steps, _ = guard_log(tmp_path / f"g_{vid}.mcap")
         assert config["options"]["vehicle_id"] == vid and len(steps) == 80
         assert sum(st["ai"] == "ok" for st in steps) == 80
-        starts.append(steps[0]["x"])
-    assert starts[0] != starts[1]  # two vehicles, two secret starts
+        # every input the guard took was signed by this vehicle's own AI identity
+        assert {st["ai_source"] for st in steps} == {f"ai-{vid}"}
+        assert config["vehicle"]["signed"] is True
+        starts.append(tuple(steps[0]["x"]))
+    assert len(set(starts)) == 4  # four vehicles, four secret starts
     lines = [ln for ln in r.stderr.splitlines() if "step   80/80" in ln]
-    assert {ln.split()[0] for ln in lines} == {"uav1", "uav2"}
-    assert "fleet: 2 vehicles, all safe: yes, all opaque: yes" in r.stdout
+    assert {ln.split()[0] for ln in lines} == set(vids)  # the fleet observer followed every vehicle
+    assert "fleet: 4 vehicles, all safe: yes, all opaque: yes" in r.stdout

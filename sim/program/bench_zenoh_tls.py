@@ -111,7 +111,33 @@ def bench_trust(n: int = 2000) -> dict[str, Any]:
                      "p99_us": round(float(np.percentile(us, 99)), 1)}  # fmt: skip
     out["tls_acl_added_us"] = round(out["tls+acl"]["p50_us"] - out["tcp"]["p50_us"], 1)
     out["e2e_added_us"] = round(out["tls+acl+e2e"]["p50_us"] - out["tls+acl"]["p50_us"], 1)
+    out["e2e_ops_us"] = _ops(n)
     return out
+
+
+def _ops(n: int) -> dict[str, float]:
+    """Median us of each end-to-end operation of one step, in process (no transport)."""
+    with tempfile.TemporaryDirectory() as d:
+        init_keys(d)
+        keys = KeyDir.load(d, identities=("guard", "ai"))
+        g, a = GuardEnd(keys, f"safesec/{NS_ID}"), AiEnd(keys, f"safesec/{NS_ID}")
+        x = [0.1, -0.2, 0.3, -0.4]
+        times: dict[str, list[float]] = {"seal_state": [], "open_state": [], "seal_setpoint": [], "open_setpoint": []}
+        for k in range(n):
+            t0 = time.perf_counter()
+            wire = g.seal_state(k, 0.0, x)
+            t1 = time.perf_counter()
+            a.open_state(wire)
+            t2 = time.perf_counter()
+            env = a.seal_setpoint(k, json.dumps({"k": k, "accel": [0.0, 0.0]}).encode())
+            t3 = time.perf_counter()
+            assert g.open_setpoint(env).reason == "ok"
+            t4 = time.perf_counter()
+            for name, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
+                times[name].append(dt)
+    ops = {name: round(float(np.median(ts)) * 1e6, 1) for name, ts in times.items()}
+    ops["total"] = round(sum(ops.values()), 1)
+    return ops
 
 
 def print_trust(res: dict[str, Any]) -> None:
@@ -120,6 +146,9 @@ def print_trust(res: dict[str, Any]) -> None:
         print(f"{name:12s} n={r['n']} lost={r['lost']} median {r['p50_us']:.0f} us  p99 {r['p99_us']:.0f} us")
     print(f"TLS+ACL costs {res['tls_acl_added_us']:+.0f} us per round trip (median); "
           f"end to end adds {res['e2e_added_us']:+.0f} us per step (median)")  # fmt: skip
+    ops = res["e2e_ops_us"]
+    print("end-to-end operations per step, in process (median us): "
+          + ", ".join(f"{k} {v:g}" for k, v in ops.items()))  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -289,7 +289,10 @@ def add_trust_flags(parser: argparse.ArgumentParser) -> None:
     """``--keys``, ``--insecure``, ``--vehicle-sysid`` (defaults None so ``--config`` values apply)."""
     add = parser.add_argument
     add(
-        "--keys", metavar="DIR", help=f"key directory from 'safesec keys init DIR': sign MAVLink with DIR/{MAVLINK_KEY}"
+        "--keys",
+        metavar="DIR",
+        help=f"key directory from 'safesec keys init DIR': sign MAVLink with DIR/{MAVLINK_KEY} (mavlink-ID.key of a "
+        "fleet directory, by --vehicle-id), mutual TLS as this vehicle's guard, end to end with its AI",
     )
     add(
         "--insecure",

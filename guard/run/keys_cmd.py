@@ -42,7 +42,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "ros2-config",
         help="print the zenoh session config (json5) a ROS 2 node needs to be the AI of `guard --ai ros2 --keys`",
         description="The file to point rmw_zenoh at: ZENOH_SESSION_CONFIG_URI=FILE ros2 run ... (mutual TLS "
-        "as identity 'ai', connect-only, the ROS 2 access control). DIR needs ca.pem, ai.pem, ai.key.",
+        "as the vehicle's AI identity, connect-only, the ROS 2 access control). DIR needs ca.pem and ai.pem/ai.key "
+        "(ai-ID.pem/.key and fleet.json of a fleet directory, with --vehicle-id ID).",
     )
     ros2.add_argument("dir", metavar="DIR", help="key directory on the AI host (its paths go into the config)")
     ros2.add_argument(

@@ -71,7 +71,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add(
         "--keys",
         metavar="DIR",
-        help="connect as identity 'ai' with mutual TLS and access control (from `safesec keys init DIR`)",
+        help="connect as this vehicle's AI identity (ai, or ai-ID of a fleet directory, by --vehicle-id) with mutual "
+        "TLS, access control and end to end (from `safesec keys init DIR`)",
     )
     add("--zenoh-config", metavar="FILE", help="zenoh json5 config file merged into the agent's")
     add(

@@ -15,7 +15,6 @@ import signal
 import sys
 from collections.abc import Callable
 from dataclasses import replace
-from pathlib import Path
 from types import FrameType
 
 import numpy as np
@@ -111,10 +110,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                       "57600; --bind/--companion/--gcs are then unused)")
     keys = link.add_mutually_exclusive_group()
     keys.add_argument("--keys", metavar="DIR",
-                      help="sign with DIR/mavlink.key (from 'safesec keys init DIR'): sign all sent "
+                      help="sign with the vehicle's key in DIR (mavlink.key, or mavlink-ID.key of a fleet "
+                      "directory, by --vehicle-id; from 'safesec keys init DIR'): sign all sent "
                       "messages, drop (and count) unsigned or badly signed commands and setpoints")
     keys.add_argument("--signing-key", metavar="FILE",
                       help="the same with a key file (64 hex digits or 32 raw bytes)")
+    link.add_argument("--vehicle-id", default="uav1", metavar="ID",
+                      help="which vehicle of a --keys directory this sim is (default uav1)")
     link.add_argument("--sysid", type=_mavlink_id, default=1, metavar="N",
                       help="MAVLink system id of this vehicle (default 1; component 1)")
 
@@ -217,6 +219,10 @@ def draw_initial_state(cert: object, which: str, seed: int) -> tuple[float, ...]
 def build_config(args: argparse.Namespace) -> SimConfig:
     from certificates import load_certificate
     from certificates.verify import require_verified
+    from guard.trust.keys import KeyDir
+
+    # every key file's mode and the vehicle's key, before anything else
+    keydir = KeyDir.load(args.keys, (), vehicle=args.vehicle_id, mavlink=True) if args.keys else None
 
     cert = load_certificate(args.certificate)
     axes = vehicle_axes(cert, args.reference_altitude)  # one line for a layout the link cannot serve
@@ -261,8 +267,8 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         core = replace(core, offboard_loss_action=0, nav_rcl_act=2, com_pos_low_act=3,
                        controller=replace(core.controller, brake_accel=3.0))
     key: bytes | None = None
-    if args.keys:
-        key = load_signing_key(Path(args.keys) / "mavlink.key", "--keys")
+    if keydir is not None:
+        key = load_signing_key(keydir.mavlink_key, "--keys")
     elif args.signing_key:
         key = load_signing_key(args.signing_key, "--signing-key")
     return SimConfig(

@@ -17,7 +17,7 @@ from support.simproc import SimProcess, free_port
 from guard.log.reader import read_messages
 from guard.vehicle.signing import enable_signing
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 KEY = bytes(range(7, 39))
 ARM, SET_MODE_CMD, FORCE = 400, 176, 21196
 OFFBOARD = 6 << 16

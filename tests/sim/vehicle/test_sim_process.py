@@ -43,7 +43,7 @@ def test_second_instance_on_a_port_in_use_fails_with_one_line() -> None:
         proc = subprocess.run(
             [*SAFESEC, "sim", "--bind", f"127.0.0.1:{sim.bind}", "--companion",
              f"127.0.0.1:{free_port()}", "--gcs", f"127.0.0.1:{free_port()}"],
-            capture_output=True, timeout=20, cwd=str(Path(__file__).resolve().parents[2]),
+            capture_output=True, timeout=20, cwd=str(Path(__file__).resolve().parents[3]),
         )
     finally:
         sim.stop()
@@ -61,7 +61,7 @@ def test_second_instance_on_a_port_in_use_fails_with_one_line() -> None:
 def test_bad_flags_are_one_line_exit_2(flags: list[str], tmp_path: Path) -> None:
     proc = subprocess.run([*SAFESEC, "sim", "--bind", "127.0.0.1:0", *flags],
                           capture_output=True, timeout=20,
-                          cwd=str(Path(__file__).resolve().parents[2]))
+                          cwd=str(Path(__file__).resolve().parents[3]))
     lines = proc.stderr.decode().strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, lines
 
@@ -71,7 +71,7 @@ def test_signing_key_file_errors(tmp_path: Path) -> None:
     bad.write_text("not a key")
     proc = subprocess.run([*SAFESEC, "sim", "--bind", "127.0.0.1:0", "--signing-key", str(bad)],
                           capture_output=True, timeout=20,
-                          cwd=str(Path(__file__).resolve().parents[2]))
+                          cwd=str(Path(__file__).resolve().parents[3]))
     assert proc.returncode == 2 and "signing-key" in proc.stderr.decode()
 
 
@@ -130,6 +130,6 @@ def set_mode_cmd_short(gcs: Gcs) -> int:
 def test_help_runs() -> None:
     proc = subprocess.run([sys.executable, "-m", "sim", "sim", "--help"],
                           capture_output=True, timeout=20,
-                          cwd=str(Path(__file__).resolve().parents[2]))
+                          cwd=str(Path(__file__).resolve().parents[3]))
     assert proc.returncode == 0 and b"--lockstep" in proc.stdout
     assert OFFBOARD == 393216

@@ -7,8 +7,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from certificates.errors import ConfigError
-from guard.trust.keys import init_keys, parse_vehicles
+from certificates.errors import ConfigError, LinkError
+from guard.trust.keys import KeyDir, init_keys, parse_vehicles
 from guard.trust.zenoh_tls import ros2_config_text
 
 __all__ = ["configure", "run"]
@@ -56,10 +56,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
     ros2.add_argument("--ros-domain", type=int, default=0, metavar="N", help="ROS domain id (default 0)")
     ros2.add_argument("--vehicle-id", metavar="ID", help="the vehicle whose AI identity to use (a fleet directory)")
     ros2.add_argument("-o", "--output", metavar="FILE.json5", help="write FILE instead of printing")
+    prov = sub.add_parser(
+        "provision",
+        help="give a disarmed vehicle its MAVLink signing key (SETUP_SIGNING) and check it signs",
+        description="Sends SETUP_SIGNING with DIR's MAVLink key to the vehicle on --vehicle (PX4 takes it "
+        "unsigned while it has no key, on any link), then checks that the vehicle's heartbeats come signed "
+        "with that key. Refused while the vehicle is armed.",
+    )
+    prov.add_argument("dir", metavar="DIR", help="key directory holding the MAVLink key")
+    prov.add_argument("--vehicle", required=True, metavar="URL", help="MAVLink link to the vehicle, as guard --vehicle")
+    prov.add_argument("--vehicle-id", metavar="ID", help="the vehicle whose key to give (a fleet directory)")
+    prov.add_argument("--timeout", type=float, default=10.0, metavar="S", help="seconds to wait at each stage")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``safesec keys init`` (print what was written and where each file goes) or ``ros2-config``."""
+    if args.keys_command == "provision":
+        return provision(args.dir, args.vehicle, args.vehicle_id, args.timeout)
     if args.keys_command == "ros2-config":
         text = ros2_config_text(args.dir, args.connect, args.ros_domain, args.vehicle_id)
         if args.output is None:
@@ -109,3 +122,32 @@ def _domains(text: str | None, vehicles: list[str] | None) -> dict[str, int] | N
             raise ConfigError(f"keys: bad --ros-domains item {item!r} (ID=N)")
         out[vid.strip()] = int(num)
     return out
+
+
+def provision(directory: str, url: str, vehicle_id: str | None, timeout: float) -> int:
+    """``safesec keys provision``: SETUP_SIGNING to a disarmed vehicle, then a signed heartbeat back."""
+    from guard.vehicle.link import VehicleLink  # pymavlink: only for this subcommand
+    from guard.vehicle.signing import load_signing_key, signing_timestamp_now
+
+    if not (isinstance(timeout, float) and 0.0 < timeout <= 600.0):
+        raise ConfigError(f"--timeout must be in (0, 600] s, got {timeout!r}")
+    keys = KeyDir.load(directory, identities=(), vehicle=vehicle_id, mavlink=True)
+    key = load_signing_key(keys.mavlink_key, "--keys")
+    plain = VehicleLink(url)
+    try:
+        status = plain.wait_heartbeat(timeout)
+        if status.armed:
+            raise ConfigError("keys provision: the vehicle is armed; give it its key on the ground, disarmed")
+        plain.setup_signing(key, signing_timestamp_now())
+    finally:
+        plain.close()
+    signed = VehicleLink(url, signing_key=key)
+    try:
+        signed.wait_heartbeat(timeout)  # only a heartbeat signed with the key gets through
+    except LinkError as err:
+        raise LinkError(f"keys provision: no heartbeat signed with {keys.mavlink_key.name} after SETUP_SIGNING "
+                        f"({err}); does the vehicle accept SETUP_SIGNING on this link?") from err
+    finally:
+        signed.close()
+    print(f"vehicle on {url} signs with {keys.mavlink_key.name}: run the guard with --keys {directory}")
+    return 0

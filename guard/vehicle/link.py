@@ -560,6 +560,16 @@ class VehicleLink:
         echo, echo_kind = self._param_exchange(name, msg, timeout, retries, "setting")
         return param_decode(echo, echo_kind)
 
+    def setup_signing(self, key: bytes, initial_timestamp: int) -> None:
+        """SETUP_SIGNING to the pinned vehicle: ``key`` (32 bytes) signs and checks its MAVLink from
+        then on (PX4: src/modules/mavlink/mavlink_sign_control.cpp, which takes it unsigned on any
+        link while it has no key, afterwards only signed with the key it has). No answer comes back:
+        the caller checks for signed messages. ``initial_timestamp``: 10 us units since 2015-01-01."""
+        if len(key) != 32:
+            raise ConfigError("signing key must be 32 bytes")
+        sys_id, comp_id = self.target
+        self._send(self._tx.setup_signing_encode(sys_id, comp_id, key, int(initial_timestamp)))
+
     def set_message_interval(self, msg_id: int, rate_hz: float, **kw: Any) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL (PX4): stream ``msg_id`` at ``rate_hz``."""
         interval_us = 1e6 / rate_hz

@@ -113,6 +113,15 @@ G = 9.80665
 EPS_MARGIN = 1e-9
 #: the sim's slack in its offboard-alive test (sim.vehicle.core: t - last <= COM_OF_LOSS_T + 1e-9).
 LOSS_SLACK = 1e-9
+#: PX4's commander evaluates the offboard-loss check with its other health checks at 10 Hz
+#: (src/modules/commander/Commander.cpp run loop, HealthAndArmingChecks offboardCheck.cpp): the
+#: last setpoint may be flown up to this much beyond COM_OF_LOSS_T.
+PX4_COMMANDER_PERIOD = 0.1
+#: PX4's Hold: how far past the loiter point the tracked trajectory is allowed to go (m). The sim's
+#: tracking of its PX4 planner goes at most 0.2 mm past it (tests/guard/decide/test_deadman_px4.py);
+#: a real vehicle's tracking error belongs in this allowance (and in the certificate's mismatch
+#: budget): it is an assumption of the check, logged with it.
+PX4_TRACK_ALLOWANCE_M = 0.01
 
 #: PX4-style parameter name -> HoldModel field. SIM_* are sim-specific constants (PX4's own Hold
 #: is a cascade: position gain MPC_XY_P, velocity gain MPC_XY_VEL_P_ACC, with jerk limits).
@@ -153,6 +162,14 @@ class HoldModel:
     """
 
     brake_accel: float = 2.0
+    #: "sim": the sim's PD law above; "px4": PX4's own Hold (below, :func:`_px4_tables`).
+    kind: str = "sim"
+    #: PX4: the braking distance's delay term, s (navigator_main.cpp calculate_breaking_stop:
+    #: d = v^2 / (2 MPC_ACC_HOR) + 0.6 s * v).
+    brake_time: float = 0.6
+    #: PX4: how far past the loiter point the tracked trajectory may go, m (0: the trajectory is
+    #: tracked exactly; the sim's tracking of its PX4 planner stays within it, tests/guard/decide).
+    track_allowance: float = 0.0
     kp: float = 1.0
     kd: float = 1.8
     tilt_max_deg: float = 45.0
@@ -165,6 +182,12 @@ class HoldModel:
     accel_z_limit: float = 6.0
 
     def __post_init__(self) -> None:
+        if self.kind not in ("sim", "px4"):
+            raise ConfigError(f"hold model: kind must be 'sim' or 'px4', got {self.kind!r}")
+        for name in ("brake_time", "track_allowance"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"hold model: {name} must be a finite number >= 0, got {v!r}")
         for name in ("brake_accel", "kp", "kd", "period", "detect_period", "z_p", "z_vel_p",
                      "z_vel_max_up", "z_vel_max_dn", "accel_z_limit"):
             v = getattr(self, name)
@@ -176,9 +199,14 @@ class HoldModel:
 
     @classmethod
     def from_params(cls, params: Mapping[str, float], *, period: float = 0.01,
-                    detect_period: float = 0.01) -> HoldModel:
+                    detect_period: float = 0.01, kind: str = "sim") -> HoldModel:
         """From vehicle parameter values keyed by :data:`PARAM_NAMES` (others are ignored, missing
-        ones take the sim's defaults). Raises ConfigError for a bad value."""
+        ones take the sim's defaults). ``kind="px4"``: PX4's Hold, detected by PX4's commander at
+        :data:`PX4_COMMANDER_PERIOD` at the latest. Raises ConfigError for a bad value."""
+        extra: dict[str, float] = {}
+        if kind == "px4":
+            detect_period = max(detect_period, PX4_COMMANDER_PERIOD)
+            extra["track_allowance"] = PX4_TRACK_ALLOWANCE_M
         kw: dict[str, float] = {}
         for pname, field_name in (PARAM_NAMES | VERTICAL_PARAM_NAMES).items():
             if pname in params:
@@ -186,7 +214,7 @@ class HoldModel:
                 if isinstance(v, bool) or not isinstance(v, int | float):
                     raise ConfigError(f"hold model: parameter {pname} must be a number, got {v!r}")
                 kw[field_name] = float(v)
-        return cls(period=period, detect_period=detect_period, **kw)
+        return cls(period=period, detect_period=detect_period, kind=kind, **extra, **kw)
 
     @property
     def accel_limit(self) -> float:
@@ -286,6 +314,28 @@ def _build_tables(hold: HoldModel, c_max: float, n_grid: int) -> _Tables:
             and np.all(out.vmax > 0.0) and np.all(np.isfinite(out.gmax))):
         raise ConfigError("hold model: braking tables are degenerate")  # pragma: no cover
     return out
+
+
+def _px4_tables(hold: HoldModel, c_max: float, n_grid: int) -> _Tables:
+    """The braking of PX4's Hold as (g+, g-, vn+, vn-) tables (see :func:`_build_tables`).
+
+    PX4 (src/modules/navigator/navigator_main.cpp calculate_breaking_stop, lib/mathlib TrajMath.hpp)
+    puts the loiter point at p1 + v1 (|v1| / (2 MPC_ACC_HOR) + brake_time) and the auto flight task
+    flies there on a jerk-limited trajectory from zero acceleration (FlightTaskAuto.cpp), along
+    the entry velocity, its speed never above the entry speed and never reversing. In the
+    normalised coordinates p = p1 + v1 Dn, v = v1 Vn (c = |v1| / (2 MPC_ACC_HOR)):
+    0 <= Dn <= c + brake_time + track_allowance / |v1|, 0 <= Vn <= 1. The allowance term is bounded
+    over each grid cell by its value at the cell's lower speed (kept finite at v = 0 by the cell's
+    upper end). g+ is affine in c, so the chord interpolation is exact; the bound is conservative
+    where PX4's own trajectory (PositionSmoothing) stays on the segment to the loiter point, which
+    is what the braking distance is sized for, and is tested against the sim's PX4 planner."""
+    c = np.linspace(0.0, c_max, n_grid)
+    pad = 1e-12 * (1.0 + np.abs(c))
+    gmax = c + hold.brake_time
+    if hold.track_allowance > 0.0:
+        speed_lo = np.maximum(2.0 * hold.brake_accel * np.concatenate(([c[1]], c[:-1])), 1e-9)
+        gmax = gmax + hold.track_allowance / speed_lo
+    return _Tables(float(c[1] - c[0]), gmax + pad, -pad, np.ones_like(c) + pad, -pad, np.zeros_like(c))
 
 
 def _vertical_tables(hold: HoldModel) -> tuple[tuple[float, float, float, float], float]:
@@ -420,12 +470,16 @@ class DeadmanCheck:
         self.max_entry_speed = math.hypot(vn, ve) * (1.0 + 1e-9)
         self._inv2b = 1.0 / (2.0 * hold.brake_accel)
         c_max = self.max_entry_speed * self._inv2b
-        t = _build_tables(hold, c_max, n_grid)
-        # Saturation: on [c_j, c_j+1] the demand norm is <= 2 b c_j+1 * max(amax_j, amax_j+1).
-        c = np.linspace(0.0, c_max, n_grid)
-        s_hi = 2.0 * hold.brake_accel * c[1:]
-        a_hi = np.maximum(t.amax[:-1], t.amax[1:])
-        worst = float(np.max(s_hi * a_hi))
+        if hold.kind == "px4":  # PX4's planner keeps the braking deceleration at MPC_ACC_HOR
+            t = _px4_tables(hold, c_max, n_grid)
+            worst = hold.brake_accel
+        else:
+            t = _build_tables(hold, c_max, n_grid)
+            # Saturation: on [c_j, c_j+1] the demand norm is <= 2 b c_j+1 * max(amax_j, amax_j+1).
+            c = np.linspace(0.0, c_max, n_grid)
+            s_hi = 2.0 * hold.brake_accel * c[1:]
+            a_hi = np.maximum(t.amax[:-1], t.amax[1:])
+            worst = float(np.max(s_hi * a_hi))
         if worst >= hold.accel_limit:
             raise ConfigError(
                 f"hold model: braking would reach the tilt limit ({worst:.3g} >= "
@@ -610,6 +664,8 @@ class DeadmanCheck:
         """The sim's tick-by-tick trajectory (fly ``fly_ticks`` ticks, default the longest flight of
         the window, then Hold), rows [t, p_n, v_n, p_e, v_e, a_n, a_e] where (a_n, a_e) is the
         acceleration held over the tick that starts at t. For diagnostics."""
+        if self.hold.kind != "sim":
+            raise ValueError("trajectory(): the sim's Hold law only (kind 'sim')")
         pn, vn, pe, ve = (float(v) for v in x)
         un, ue = (float(v) for v in u)
         hm = self.hold

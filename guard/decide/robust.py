@@ -233,7 +233,8 @@ def make_supervisor(
     info.update(c1=cert.c1, c2=cert.c2, c1_check=sup.c1_check, c2_check=sup.c2_check)
     if deadman is not None:
         info["deadman"] = {"loss_timeout": deadman.loss_timeout, "fly_window": list(deadman.fly_window),
-                           "eps": deadman.eps, "hold": {k: getattr(deadman.hold, v) for k, v in
+                           "eps": deadman.eps, "hold_model": deadman.hold.kind,
+                           "hold": {k: getattr(deadman.hold, v) for k, v in
                                                         (("MPC_ACC_HOR", "brake_accel"), ("SIM_HOLD_KP", "kp"),
                                                          ("SIM_HOLD_KD", "kd"),
                                                          ("MPC_TILTMAX_AIR", "tilt_max_deg"))}}

@@ -12,9 +12,12 @@ In order (each a one-line refusal to engage, exit 2, unless marked):
    Terminate, 7 Disarm) is reported in one line (warn) and *refused*: the guard's claim is that
    every command it sends stays safe if it dies; with such an action the claim would be false for
    every step (RTL even flies to the start and reveals the secret), and the fix is one parameter;
-3. read the Hold parameters of :data:`guard.decide.deadman.PARAM_NAMES` (MPC_ACC_HOR, SIM_HOLD_KP,
-   SIM_HOLD_KD, MPC_TILTMAX_AIR); one that does not answer (a real PX4 has no SIM_HOLD_*) takes
-   the sim's default, with a warn event saying so;
+3. which Hold law the vehicle flies: ``safesec sim`` answers SIM_HOLD_MODEL (0 its PD law, 1 PX4's);
+   a vehicle without that parameter is PX4, whose Hold is the navigator's braking point and a
+   jerk-limited approach (:func:`guard.decide.deadman._px4_tables`), acted on by the commander at
+   10 Hz; then read the Hold parameters of :data:`guard.decide.deadman.PARAM_NAMES` (MPC_ACC_HOR,
+   SIM_HOLD_KP, SIM_HOLD_KD, MPC_TILTMAX_AIR): for PX4's law MPC_ACC_HOR must answer (refused
+   otherwise); a SIM_HOLD_* that does not answer takes the sim's default, with a warn event;
 4. ``DeadmanCheck(cert, echoed COM_OF_LOSS_T, HoldModel.from_params(...), eps=1e-6)`` (float32
    telemetry, :mod:`guard.decide.deadman`); a model the check cannot cover (braking would saturate) is
    refused.
@@ -98,6 +101,15 @@ def deadman_handshake(link: ParamPort, cert: Certificate, loss_timeout: float,
         raise SafesecError(f"refusing to engage: {text}")
     covered = covered_actions[action]
     events.append(("info", f"COM_OBL_RC_ACT = {action} ({covered}): covered by the dead-man check"))
+    try:
+        law = link.get_param("SIM_HOLD_MODEL", timeout, retries)
+    except LinkError:
+        law = 1  # no such parameter: PX4 itself
+    if law not in (0, 1):
+        raise SafesecError(f"refusing to engage: SIM_HOLD_MODEL = {law!r} names no Hold law the check covers")
+    kind = "px4" if law == 1 else "sim"
+    if kind == "px4":
+        names = [n for n in names if not n.startswith("SIM_")]
     params: dict[str, float] = {}
     missing: list[str] = []
     for name in names:
@@ -107,10 +119,13 @@ def deadman_handshake(link: ParamPort, cert: Certificate, loss_timeout: float,
             missing.append(name)
             continue
         params[name] = float(v)
+    if kind == "px4" and "MPC_ACC_HOR" in missing:
+        raise SafesecError("refusing to engage: the vehicle does not report MPC_ACC_HOR, which sizes PX4's Hold "
+                           "braking")
     if missing:
         events.append(("warn", f"vehicle has no {', '.join(missing)}: the sim's Hold model defaults are assumed"))
     try:
-        hold = HoldModel.from_params(params)
+        hold = HoldModel.from_params(params, kind=kind)
         check = DeadmanCheck(cert, float(echo), hold, eps=DEADMAN_EPS)
     except (ConfigError, ValueError) as err:
         raise SafesecError(f"refusing to engage: dead-man check: {err}") from err
@@ -118,12 +133,16 @@ def deadman_handshake(link: ParamPort, cert: Certificate, loss_timeout: float,
         "COM_OF_LOSS_T": {"read": before, "set": loss_timeout, "echo": echo},
         "COM_OBL_RC_ACT": action,
         "hold_params": params,
+        "hold_model": kind,
+        "track_allowance_m": hold.track_allowance,
         "hold_params_defaulted": missing,
         "fly_window": list(check.fly_window),
         "eps": check.eps,
     }
+    law_text = ("PX4's Hold (braking point v^2/(2 MPC_ACC_HOR) + 0.6 s v, tracked within "
+                f"{hold.track_allowance:g} m)" if kind == "px4" else "the sim's Hold law")
     events.append(("info", f"dead-man check: u flown {check.fly_window[0]:g}-{check.fly_window[1]:.3g} s, then "
-                           f"Hold with {params or 'defaults'}"))
+                           f"{law_text} with {params or 'defaults'}"))
     return DeadmanSetup(check, info, events)
 
 
@@ -134,7 +153,8 @@ def deadman_from_info(cert: Certificate, info: Any) -> DeadmanCheck | None:
         return None
     if not isinstance(info, dict):
         raise ConfigError(f"deadman record must be an object, got {type(info).__name__}")
-    hold = HoldModel.from_params(dict(info.get("hold") or info.get("hold_params") or {}))
+    kind = str(info.get("hold_model", "sim"))
+    hold = HoldModel.from_params(dict(info.get("hold") or info.get("hold_params") or {}), kind=kind)
     win = info.get("fly_window")
     return DeadmanCheck(cert, float(info["loss_timeout"]), hold, eps=float(info.get("eps", DEADMAN_EPS)),
                         fly_window=None if win is None else (float(win[0]), float(win[1])))

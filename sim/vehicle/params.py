@@ -26,6 +26,8 @@ Only parameters that change what the sim does are listed (sorted by name, as PX4
     NAV_DLL_ACT       INT32   enum   0     data-link loss action (0 Disabled, 1 Hold, 2 Return, ...)
     NAV_RCL_ACT       INT32   enum   1     RC-loss action, and the no-RC offboard fallback (PX4 default 2)
     SIM_HOLD_KP       REAL32  1/s^2  1.0   Hold PD position gain (sim only)
+    SIM_HOLD_MODEL    INT32   enum   0     the Hold law flown: 0 the PD law, 1 PX4's (``--hold-model``; sim only,
+                                           so a guard that finds no such parameter is talking to PX4)
 
 Defaults are PX4's except where the sim always behaved differently (kept, and marked above):
 COM_OBL_RC_ACT 5 (the sim has always gone to Hold on offboard loss), NAV_RCL_ACT 1 and
@@ -120,6 +122,17 @@ def _enum(name: str, field: str, allowed: frozenset[int] | set[int] | range) -> 
     return ParamSpec(name, MAV_PARAM_TYPE_INT32, min(values), max(values), *_core(field), allowed=values)
 
 
+_HOLD_MODELS = ("sim", "px4")
+
+
+def _hold_model_get(c: CoreConfig) -> float:
+    return float(_HOLD_MODELS.index(c.hold_model))
+
+
+def _hold_model_put(c: CoreConfig, v: float) -> CoreConfig:
+    return replace(c, hold_model=_HOLD_MODELS[int(v)])
+
+
 def _tilt_get(c: CoreConfig) -> float:
     return math.degrees(math.atan(c.dynamics.accel_limit / G))
 
@@ -160,6 +173,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     _enum("NAV_RCL_ACT", "nav_rcl_act", set(RCL_ACTIONS)),
     _real("SIM_HOLD_KD", 0.0, 10.0, _ctl("hold_kd")),
     _real("SIM_HOLD_KP", 0.0, 10.0, _ctl("hold_kp")),
+    ParamSpec("SIM_HOLD_MODEL", MAV_PARAM_TYPE_INT32, 0, 1, _hold_model_get, _hold_model_put,
+              allowed=frozenset({0, 1})),
 )
 _BY_NAME = {p.name: p for p in PARAMS}
 assert [p.name for p in PARAMS] == sorted(_BY_NAME), "PARAMS must be sorted by name"

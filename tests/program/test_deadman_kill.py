@@ -42,12 +42,17 @@ def outside_box(truth: list[dict[str, Any]]) -> int:
     return int(np.sum(np.any(np.abs(X[:, [0, 2]]) > 100.0, axis=1) | np.any(np.abs(X[:, [1, 3]]) > 3.0, axis=1)))
 
 
+#: The sim flying PX4's Hold (navigator braking point, jerk-limited approach) and acting on the loss at
+#: PX4's commander rate; the guard reads SIM_HOLD_MODEL and checks against PX4's braking.
+PX4_HOLD = ("--hold-model", "px4", "--commander-period", "0.1")
+
+
 def kill_flight(stack: Stack, agent: str, seed: int, kill_step: int, frac: float,
-                vehicle_loss_t: float | None = None) -> dict[str, Any]:
+                vehicle_loss_t: float | None = None, sim_args: tuple[str, ...] = ()) -> dict[str, Any]:
     """Fly the agent under the guard in real time, kill -9 the guard at step ``kill_step`` + ``frac``
     of a period; with ``vehicle_loss_t``, a second client sets the vehicle's COM_OF_LOSS_T to it
     after the guard's handshake (the gate then no longer matches the vehicle)."""
-    sim = stack.sim("--initial-set", "secret", "--seed", str(seed), lockstep=False)
+    sim = stack.sim("--initial-set", "secret", "--seed", str(seed), *sim_args, lockstep=False)
     stack.agent(*AGENTS[agent], "--seed", str(seed))
     guard = stack.guard(lockstep=False)
     assert wait_steps(stack.log, 1, timeout=60), "the guard never engaged"
@@ -76,16 +81,17 @@ def instants(n: int, seed: int) -> list[tuple[str, int, int, float]]:
             for i in range(n)]
 
 
-def check_kills(tmp_path: Path, n: int, seed: int) -> None:
+def check_kills(tmp_path: Path, n: int, seed: int, sim_args: tuple[str, ...] = ()) -> None:
     for i, (agent, s, k, frac) in enumerate(instants(n, seed)):
         stack = Stack(tmp_path / f"kill{i}")
         (tmp_path / f"kill{i}").mkdir()
         try:
-            r = kill_flight(stack, agent, s, k, frac)
+            r = kill_flight(stack, agent, s, k, frac, sim_args=sim_args)
         finally:
             stack.close()
         dm = r["config"]["supervisor"]["deadman"]
         assert dm["COM_OF_LOSS_T"]["echo"] == pytest.approx(0.3, rel=1e-6)
+        assert dm["hold_model"] == ("px4" if sim_args == PX4_HOLD else "sim")
         assert r["failsafe"], f"{agent} seed {s}: the vehicle never entered its offboard-loss Hold"
         assert r["outside"] == 0, (
             f"{agent} seed {s} killed at step {k}+{frac:.2f}: {r['outside']} truth samples outside the box "
@@ -100,6 +106,15 @@ def test_kill_9_at_random_instants_stays_in_the_box(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_kill_9_at_20_random_instants_stays_in_the_box(tmp_path: Path) -> None:
     check_kills(tmp_path, 20, 2026)
+
+
+def test_kill_9_on_px4s_hold_stays_in_the_box(tmp_path: Path) -> None:
+    check_kills(tmp_path, 2, int(os.environ.get("SAFESEC_KILL_SEED", "11")) + 1, PX4_HOLD)
+
+
+@pytest.mark.slow
+def test_kill_9_at_20_random_instants_on_px4s_hold_stays_in_the_box(tmp_path: Path) -> None:
+    check_kills(tmp_path, 20, 2026, PX4_HOLD)
 
 
 @pytest.mark.slow

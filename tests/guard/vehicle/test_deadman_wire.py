@@ -123,7 +123,7 @@ class FakeVehicle:
 
 
 SIM = {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 5, "MPC_ACC_HOR": 2.0, "SIM_HOLD_KP": 1.0,
-       "SIM_HOLD_KD": _f32(1.8), "MPC_TILTMAX_AIR": 45.0}
+       "SIM_HOLD_KD": _f32(1.8), "MPC_TILTMAX_AIR": 45.0, "SIM_HOLD_MODEL": 0}
 
 
 def test_handshake_sets_checks_and_builds_the_check() -> None:
@@ -158,12 +158,31 @@ def test_refusal_silence_and_bad_models() -> None:
         deadman_handshake(FakeVehicle({**SIM, "SIM_HOLD_KP": 9.0, "MPC_TILTMAX_AIR": 5.0}), CERT, 0.3)
 
 
-def test_a_px4_without_sim_hold_params_gets_defaults_and_a_warning() -> None:
-    px4 = {k: v for k, v in SIM.items() if not k.startswith("SIM_")}
-    out = deadman_handshake(FakeVehicle(px4), CERT, 0.3)
-    assert out.info["hold_params_defaulted"] == ["SIM_HOLD_KP", "SIM_HOLD_KD"]
+def test_a_sim_without_sim_hold_gains_gets_defaults_and_a_warning() -> None:
+    sim = {k: v for k, v in SIM.items() if k not in ("SIM_HOLD_KP", "SIM_HOLD_KD")}
+    out = deadman_handshake(FakeVehicle(sim), CERT, 0.3)
+    assert out.info["hold_params_defaulted"] == ["SIM_HOLD_KP", "SIM_HOLD_KD"] and out.info["hold_model"] == "sim"
     assert [t for lv, t in out.events if lv == "warn"] == [
         "vehicle has no SIM_HOLD_KP, SIM_HOLD_KD: the sim's Hold model defaults are assumed"]
+
+
+def test_a_px4_gets_px4s_hold_law_and_its_commander_period() -> None:
+    """No SIM_* parameter at all: the vehicle is PX4; its braking point and 10 Hz loss check."""
+    px4 = {k: v for k, v in SIM.items() if not k.startswith("SIM_")} | {"MPC_ACC_HOR": 3.0}
+    out = deadman_handshake(FakeVehicle(px4), CERT, 0.3)
+    hold = out.check.hold
+    assert out.info["hold_model"] == "px4" and hold.kind == "px4" and hold.brake_accel == 3.0
+    assert out.check.fly_window[1] >= _f32(0.3) + 0.1 and not out.info["hold_params_defaulted"]
+    assert not [t for lv, t in out.events if lv == "warn"]
+    info = {**out.info, "loss_timeout": out.check.loss_timeout, "hold": out.info["hold_params"]}
+    rebuilt = deadman_from_info(CERT, info)
+    assert rebuilt is not None and rebuilt.hold == hold and rebuilt.fly_window == out.check.fly_window
+    # PX4 brakes further than the sim's law: a command the sim's law lets through near the fence is refused
+    sim_check = deadman_handshake(FakeVehicle({**SIM, "MPC_ACC_HOR": 3.0}), CERT, 0.3).check
+    x, u = [97.0, 2.5, 0.0, 0.0], [0.0, 0.0]
+    assert sim_check.safe(x, u) and not out.check.safe(x, u)
+    with pytest.raises(SafesecError, match="MPC_ACC_HOR"):
+        deadman_handshake(FakeVehicle({k: v for k, v in px4.items() if k != "MPC_ACC_HOR"}), CERT, 0.3)
 
 
 def test_campaign_reports_the_gate() -> None:

@@ -212,5 +212,5 @@ def test_mavsdk_param_get_set() -> None:
     assert out["loss0"] == 1.0 and out["act0"] == 5
     assert out["loss1"] == pytest.approx(0.3, abs=1e-7) and out["act1"] == 4
     assert out["ints"] == {"COM_OBL_RC_ACT": 4, "NAV_RCL_ACT": 1, "COM_RCL_EXCEPT": 0, "NAV_DLL_ACT": 0,
-                           "COM_LOW_BAT_ACT": 0, "GF_ACTION": 2, "COM_POS_LOW_ACT": 2}
+                           "COM_LOW_BAT_ACT": 0, "GF_ACTION": 2, "COM_POS_LOW_ACT": 2, "SIM_HOLD_MODEL": 0}
     assert set(out["floats"]) | set(out["ints"]) == {p.name for p in PARAMS}

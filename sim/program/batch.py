@@ -1,0 +1,572 @@
+"""Algorithm 1 over many runs at once: the batched engine of ``safesec campaign``.
+
+:class:`BatchSupervisor` steps R runs of the same certificate, witness policy, acceptance levels
+and dead-man gate with numpy arrays over runs, and makes the decisions of the scalar
+:class:`guard.Supervisor` (one per run) on the same states and proposals:
+
+* the same quantities in the same order: the proposal checked to be finite and inside U, the
+  safety monitor B(f(x, u_ai)) <= c1' - EPS_B, the dead-man margin (the plain-float check of
+  :class:`guard.deadman.DeadmanCheck` written elementwise), the OP of line 11 (the paper's u_t if
+  it is feasible; for m = 2 the closed-form projection of :meth:`guard.op.SecurityOP._paper_op_2d`
+  written elementwise; otherwise the exact active-set minimiser of
+  :meth:`guard.op.SecurityOP._box_min` as one product over runs), and the exact re-check of
+  u_hat in U, B(x+) and B_O(z+) before u_ai is accepted. No solver status is read anywhere.
+* every linear map is taken from the scalar Supervisor itself (its stacked step and re-check
+  matrices), so the numbers differ from the scalar ones by float rounding only (a few ulps);
+* a run-step is *certified* when every comparison it depends on clears its threshold by more
+  than a rounding tolerance (:data:`REL_TOL` of the magnitudes involved), when no two OP candidates
+  tie, and when its witness input does not come from an iteration whose stopping point is set by
+  rounding (the Newton projection onto the ellipse of the 2-input OP). Any other run-step, and
+  every run-step on which the scalar Supervisor would call OSQP (the 2-input central witness,
+  an infeasible 2-input paper OP, an ill-conditioned OP), is decided by that run's own scalar
+  :class:`guard.Supervisor` (created on first need, given the batched x_hat; its OSQP keeps the
+  run's warm-start history, since every OSQP call of the run goes through it). So the batched
+  engine never decides a step the scalar one could decide differently on the same inputs.
+
+Products are written as fixed-order elementwise sums (:func:`lin`), so a run's numbers do not depend
+on how many runs share its batch: chunks of any size give identical results.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates.format import Certificate
+from guard.deadman import DeadmanCheck
+from guard.robust import make_supervisor
+from guard.supervisor import EPS_B, VERDICTS, Supervisor
+
+__all__ = ["REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "mv", "self_check"]
+
+Array = NDArray[np.float64]
+Mask = NDArray[np.bool_]
+
+#: A threshold test is left to the scalar Supervisor when its two sides are within REL_TOL
+#: (1 + magnitudes) of each other. The batched products are the scalar ones bit for bit
+#: (:func:`self_check`), so this only guards the dead-man check, whose plain-float hypot may differ
+#: from numpy's by an ulp (~1e-16 relative), and is a second line behind the bit-identity.
+REL_TOL = 1e-13
+_ACC, _SAFETY, _SECURITY, _INVALID = (VERDICTS.index(v) for v in
+                                      ("accepted", "rejected_safety", "rejected_security", "rejected_invalid"))
+
+
+def mv(M: Array, X: Array) -> Array:
+    """Row i is ``M @ X[i]``, bit for bit: a stacked matmul makes the same BLAS matrix-vector call
+    per row as the scalar code does for one vector (checked at start-up by :func:`self_check`), so
+    a run's numbers depend neither on the scalar/batched choice nor on how many runs share a batch."""
+    return np.matmul(M, X[:, :, None])[:, :, 0]
+
+
+def dot(X: Array) -> Array:
+    """Row i is ``X[i] @ X[i]`` (the scalar's BLAS dot), bit for bit."""
+    return np.matmul(X[:, None, :], X[:, :, None])[:, 0, 0]
+
+
+def self_check(mats: Sequence[Array], rows: int = 256, seed: int = 0) -> bool:
+    """True iff :func:`mv` and :func:`dot` equal the per-vector products bit for bit on random rows."""
+    rng = np.random.default_rng(seed)
+    for M in mats:
+        X = rng.normal(size=(rows, M.shape[1])) * rng.choice([1e-3, 1.0, 1e2], size=(rows, M.shape[1]))
+        if not np.array_equal(mv(M, X), np.array([M @ x for x in X])):
+            return False
+        if not np.array_equal(dot(X), np.array([float(x @ x) for x in X])):
+            return False
+    return True
+
+
+def _near(a: Array, b: float | Array, scale: float | Array = 0.0) -> Mask:
+    return np.asarray(np.abs(a - b) <= REL_TOL * (1.0 + np.abs(b) + scale))
+
+
+@dataclass
+class StepStats:
+    """How the run-steps of a batch were decided (for the record and the tests)."""
+
+    batched: int = 0
+    scalar_uncertain: int = 0
+    scalar_osqp: int = 0
+
+    def add(self, other: StepStats) -> None:
+        self.batched += other.batched
+        self.scalar_uncertain += other.scalar_uncertain
+        self.scalar_osqp += other.scalar_osqp
+
+
+# ---------------------------------------------------------------------------------------- dead-man
+
+
+def _fly_phase(p: Array, v: Array, u: Array, T0: float, T: float) -> tuple[Array, ...]:
+    """:func:`guard.deadman._fly_phase` elementwise (the same operations in the same order)."""
+    pa = p + (v + 0.5 * u * T0) * T0
+    pb = p + (v + 0.5 * u * T) * T
+    va = v + u * T0
+    vb = v + u * T
+    ge = pa >= pb
+    q_hi = np.where(ge, pa, pb)
+    q_lo = np.where(ge, pb, pa)
+    p_hi = np.where(q_hi > p, q_hi, p)
+    p_lo = np.where(q_lo < p, q_lo, p)
+    nz = u != 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        us = np.where(nz, u, 1.0)
+        ts = -v / us
+        pe_ = p - 0.5 * v * v / us
+    inw = nz & (ts > 0.0) & (ts < T)
+    p_hi = np.where(inw & (pe_ > p_hi), pe_, p_hi)
+    p_lo = np.where(inw & (pe_ < p_lo), pe_, p_lo)
+    inq = inw & (ts > T0)
+    q_hi = np.where(inq & (pe_ > q_hi), pe_, q_hi)
+    q_lo = np.where(inq & (pe_ < q_lo), pe_, q_lo)
+    ge = va >= vb
+    w_hi = np.where(ge, va, vb)
+    w_lo = np.where(ge, vb, va)
+    v_hi = np.where(w_hi > v, w_hi, v)
+    v_lo = np.where(w_lo < v, w_lo, v)
+    return q_hi, q_lo, p_hi, p_lo, w_hi, w_lo, v_hi, v_lo, va, vb
+
+
+def _margin_planar(dm: DeadmanCheck, X: Array, U: Array) -> tuple[Array, Mask]:
+    """:meth:`DeadmanCheck._margin_planar` over rows; returns (margin, near a discontinuity)."""
+    pn, vn, pe, ve = (X[:, i] for i in range(4))
+    un, ue = U[:, 0], U[:, 1]
+    L = dm._L
+    nrm = np.hypot(un, ue)
+    sat = nrm > L
+    with np.errstate(divide="ignore", invalid="ignore"):
+        un = np.where(sat, un * L / nrm, un)
+        ue = np.where(sat, ue * L / nrm, ue)
+    T0, T = dm.fly_window
+    hu0, hu1, hu2, hu3 = dm._hu
+    hl0, hl1, hl2, hl3 = dm._hl
+    qn_hi, qn_lo, p_hi, p_lo, wn_hi, wn_lo, v_hi, v_lo, van, vbn = _fly_phase(pn, vn, un, T0, T)
+    mn = np.minimum(np.minimum(1.0 - hu0 * p_hi, 1.0 - hl0 * p_lo), np.minimum(1.0 - hu1 * v_hi, 1.0 - hl1 * v_lo))
+    qe_hi, qe_lo, p_hi, p_lo, we_hi, we_lo, v_hi, v_lo, vae, vbe = _fly_phase(pe, ve, ue, T0, T)
+    me = np.minimum(np.minimum(1.0 - hu2 * p_hi, 1.0 - hl2 * p_lo), np.minimum(1.0 - hu3 * v_hi, 1.0 - hl3 * v_lo))
+    m = np.minimum(mn, me)
+    s_hi = np.maximum(np.hypot(vbn, vbe), np.hypot(van, vae))
+    dn, de = vbn - van, vbe - vae
+    dd = dn * dn + de * de
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.where(dd > 0.0, -(van * dn + vae * de) / np.where(dd > 0.0, dd, 1.0), 0.0)
+    lam = np.clip(lam, 0.0, 1.0)
+    s_lo = np.hypot(van + lam * dn, vae + lam * de)
+    k, last = dm._k, dm._last
+    tab = _tables(dm)
+    out_of_table = np.zeros(X.shape[0], dtype=bool)
+    near = np.zeros(X.shape[0], dtype=bool)
+
+    def interp(s: Array) -> tuple[Array, ...]:
+        idx = s * k
+        near[:] |= _near(idx, float(last + 1))
+        out_of_table[:] |= idx > last + 1
+        j = np.minimum(np.floor(idx), float(last))
+        w = idx - j
+        row = tab[np.clip(j, 0, last).astype(np.intp)]
+        return tuple(row[:, 2 * i] + w * row[:, 2 * i + 1] for i in range(4))
+
+    gmax, gmin, vmx, vmn = interp(s_hi)
+    lgmax, lgmin, lvmx, lvmn = interp(s_lo)
+    gmax, gmin = np.maximum(gmax, lgmax), np.minimum(gmin, lgmin)
+    vmx, vmn = np.maximum(vmx, lvmx), np.minimum(vmn, lvmn)
+    for (w_hi, w_lo, q_hi, q_lo), (h0, l0, h1, l1), which in (
+        ((wn_hi, wn_lo, qn_hi, qn_lo), (hu0, hl0, hu1, hl1), 0),
+        ((we_hi, we_lo, qe_hi, qe_lo), (hu2, hl2, hu3, hl3), 1),
+    ):
+        c1, c2 = w_hi * gmax, w_lo * gmin
+        c3, c4 = w_lo * gmax, w_hi * gmin
+        d1, d2 = w_hi * vmx, w_lo * vmn
+        d3, d4 = w_lo * vmx, w_hi * vmn
+        r = np.minimum(
+            np.minimum(1.0 - h0 * (q_hi + np.maximum(c1, c2)), 1.0 - l0 * (q_lo + np.minimum(c3, c4))),
+            np.minimum(1.0 - h1 * np.maximum(d1, d2), 1.0 - l1 * np.minimum(d3, d4)),
+        )
+        if which == 0:
+            mn = np.minimum(mn, r)
+        else:
+            me = np.minimum(me, r)
+    res = np.minimum(mn, me)
+    # entry speed beyond the table: the scalar returns m (if < 0) or -inf, i.e. unsafe either way
+    res = np.where(out_of_table, np.where(m < 0.0, m, -np.inf), res)
+    return res, near
+
+
+def _tables(dm: DeadmanCheck) -> Array:
+    tab = getattr(dm, "_batch_rows", None)
+    if tab is None:
+        tab = np.array(dm._rows, dtype=np.float64)  # (n_grid - 1, 8): (g+, dg+, g-, dg-, vn+, ...)
+        dm._batch_rows = tab  # type: ignore[attr-defined]
+    return tab
+
+
+def _margin_vertical(dm: DeadmanCheck, pd: Array, vd: Array, ud: Array) -> tuple[Array, Mask]:
+    assert dm._vz is not None
+    lim = dm.hold.accel_z_limit
+    ud = np.clip(ud, -lim, lim)
+    T0, T = dm.fly_window
+    hup, hlp, huv, hlv = dm._hz
+    q_hi, q_lo, p_hi, p_lo, w_hi, w_lo, v_hi, v_lo, _, _ = _fly_phase(pd, vd, ud, T0, T)
+    m = np.minimum(np.minimum(1.0 - hup * p_hi, 1.0 - hlp * p_lo), np.minimum(1.0 - huv * v_hi, 1.0 - hlv * v_lo))
+    speed = np.maximum(w_hi, -w_lo)
+    sat = speed > dm.vertical_linear_speed
+    near = _near(speed, dm.vertical_linear_speed)
+    gp, gm, vp, vm = dm._vz
+    p_max = q_hi + np.maximum(w_hi * gp, w_lo * gm)
+    p_min = q_lo + np.minimum(w_lo * gp, w_hi * gm)
+    v_max = np.maximum(w_hi * vp, w_lo * vm)
+    v_min = np.minimum(w_lo * vp, w_hi * vm)
+    res = np.minimum(np.minimum(m, np.minimum(1.0 - hup * p_max, 1.0 - hlp * p_min)),
+                     np.minimum(1.0 - huv * v_max, 1.0 - hlv * v_min))
+    return np.where(sat, -np.inf, res), near
+
+
+def deadman_margins(dm: DeadmanCheck, X: Array, U: Array) -> tuple[Array, Mask]:
+    """:meth:`DeadmanCheck.margin` of every row (x, u), and where the value is within rounding of a
+    branch of the scalar check that jumps (then only the scalar check may decide)."""
+    finite = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(U), axis=1)
+    with np.errstate(all="ignore"):
+        mh, near = _margin_planar(dm, X[:, :4], U[:, :2])
+        if dm._vz is not None:
+            mv, near_v = _margin_vertical(dm, X[:, 4], X[:, 5], U[:, 2])
+            mh = np.minimum(mh, mv)
+            near = near | near_v
+    return np.where(finite, mh, -np.inf), near
+
+
+# ---------------------------------------------------------------------------------------- the engine
+
+
+class BatchSupervisor:
+    """R scalar Supervisors' decisions at once (module docstring). Not thread-safe."""
+
+    def __init__(
+        self,
+        cert: Certificate,
+        witness_policy: str = "paper",
+        disturbance_bound: Sequence[float] | None = None,
+        deadman: DeadmanCheck | None = None,
+    ) -> None:
+        self.cert = cert
+        self.policy = witness_policy
+        self._bound = None if disturbance_bound is None else list(disturbance_bound)
+        self.deadman = deadman
+        tpl = make_supervisor(cert, witness_policy, self._bound, deadman).sup  # type: ignore[arg-type]
+        self._tpl = tpl
+        n, m = cert.n, cert.m
+        self.n, self.m = n, m
+        # The scalar Supervisor's own matrices, used with the same BLAS calls (mv, dot).
+        self._G, self._Rm, self._sl = tpl._G, tpl._R, tpl._sl
+        op = tpl._op
+        self._F, self._FT = op._F, op._F.T
+        (self._f00, self._f01), (_, self._f11) = op._FtF_l if m == 2 else ((0.0, 0.0), (0.0, 0.0))
+        (self._w00, self._w01), (_, self._w11) = op._Wt_l if m == 2 else ((0.0, 0.0), (0.0, 0.0))
+        self._enum = op._enum
+        self._lo, self._hi = tpl._lo, tpl._hi
+        self._A, self._B = tpl._A, tpl._B
+        self.c1, self.c2 = float(cert.c1), float(cert.c2)
+        self.c1_check, self.c2_check = tpl.c1_check, tpl.c2_check
+        mats = [self._G, self._Rm, self._F, self._FT, self._A, self._B]
+        if self._enum is not None:
+            mats.append(self._enum[0])
+        #: False: the BLAS here does not reproduce the scalar products in a stack; every step is
+        #: then decided by the scalar Supervisors (correct, slow).
+        self.exact_products = self_check(mats)
+        self.R = 0
+        self.XH: Array = np.zeros((0, n))
+        self.secret_start: Mask = np.zeros(0, dtype=bool)
+        self.deadman_rejected = np.zeros(0, dtype=np.int64)
+        self.deadman_fallback_unsafe = np.zeros(0, dtype=np.int64)
+        self.stats = StepStats()
+        self._sups: dict[int, Supervisor] = {}
+
+    # ------------------------------------------------------------------ Alg. 1, lines 1-4
+
+    def reset(self, X0: Array) -> Array:
+        """x_hat(0) of every run, chosen by the scalar reset (a per-run search over X0 \\ Xs)."""
+        X0 = np.asarray(X0, dtype=np.float64)
+        self.R = R = X0.shape[0]
+        XH0 = np.empty_like(X0)
+        sec = np.zeros(R, dtype=bool)
+        for r in range(R):
+            XH0[r] = self._tpl.reset(X0[r])
+            sec[r] = self._tpl.secret_start
+        self.XH = XH0.copy()
+        self.secret_start = sec
+        self.deadman_rejected = np.zeros(R, dtype=np.int64)
+        self.deadman_fallback_unsafe = np.zeros(R, dtype=np.int64)
+        self._sups = {}
+        self.stats = StepStats()
+        return XH0
+
+    def scalar(self, r: int) -> Supervisor:
+        """Run r's own scalar Supervisor (created on first use; its x_hat is set before each use)."""
+        sup = self._sups.get(r)
+        if sup is None:
+            sup = make_supervisor(self.cert, self.policy, self._bound, self.deadman).sup  # type: ignore[arg-type]
+            self._sups[r] = sup
+        return sup
+
+    def predict(self, X: Array, U: Array) -> Array:
+        """A x + B u per row, as the scalar campaign computes it (bit for bit)."""
+        return mv(self._A, X) + mv(self._B, U)
+
+    # ------------------------------------------------------------------ Alg. 1, lines 6-21
+
+    def step(self, X: Array, U_ai: Array) -> tuple[NDArray[np.int64], Array, Array]:
+        """One step of every run: (verdict index into VERDICTS, applied u, u_hat); x_hat advances."""
+        n, m = self.n, self.m
+        R = X.shape[0]
+        lo, hi = self._lo, self._hi
+        Ua = np.asarray(U_ai, dtype=np.float64)
+        if Ua.shape != (R, m) or X.shape != (R, n):
+            raise ValueError(f"states and proposals must have shapes ({R}, {n}), ({R}, {m})")
+        with np.errstate(invalid="ignore"):
+            valid = np.all(np.isfinite(Ua) & (Ua >= lo) & (Ua <= hi), axis=1)
+        codes = np.full(R, _INVALID, dtype=np.int64)
+        unc = np.zeros(R, dtype=bool)  # decided by the scalar Supervisor: rounding could matter
+        osqp = np.zeros(R, dtype=bool)  # decided by the scalar Supervisor: it would call OSQP
+        if not self.exact_products:
+            unc[:] = True
+        S = np.concatenate([X, np.where(valid[:, None], Ua, 0.0), self.XH], axis=1)
+        Y = mv(self._G, S)
+        a, b, c, d = self._sl
+        US = np.clip(Y[:, c:d], lo, hi)
+        UHS = np.clip(Y[:, d : d + m], lo, hi)
+        # line 8: safety monitor (at the tightened level c1')
+        bar = dot(Y[:, :a])
+        unsafe = bar - self.c1_check > -EPS_B
+        unc |= valid & _near(bar - self.c1_check, -EPS_B, bar)
+        codes[valid & unsafe] = _SAFETY
+        cand = valid & ~unsafe
+        # the dead-man gate: u_ai for the loss timeout, then Hold, stays in the box
+        dm_rej = np.zeros(R, dtype=bool)
+        if self.deadman is not None and cand.any():
+            idx = np.flatnonzero(cand)
+            mg, near = deadman_margins(self.deadman, X[idx], Ua[idx])
+            rej = ~(mg > self.deadman.eps)
+            dm_rej[idx] = rej
+            unc[idx] |= near | _near(mg, self.deadman.eps)
+            codes[idx[rej]] = _SAFETY
+        opr = cand & ~dm_rej
+        UH = UHS.copy()
+        acc = np.zeros(R, dtype=bool)
+        XHn = mv(self._A, self.XH) + mv(self._B, UHS)  # line 20-21: the witness fallback
+        if opr.any():
+            idx = np.flatnonzero(opr)
+            # line 11: the OP proposes u_hat (nothing trusted yet)
+            uh, ok, u_unc, u_osqp = self._op(Y[idx, a:b], Y[idx, b:c])
+            unc[idx] |= u_unc
+            osqp[idx] |= u_osqp
+            codes[idx] = _SECURITY
+            good = idx[ok]
+            if good.size:
+                # line 12, exactly: [L^-1 x+; Lw^-1 T z+; x_hat+] afresh from (x, u_ai, x_hat, u_hat)
+                uhg = uh[ok]
+                Y2 = mv(self._Rm, np.concatenate([X[good], Ua[good], self.XH[good], uhg], axis=1))
+                bx = dot(Y2[:, :n])
+                bo = dot(Y2[:, n : 3 * n])
+                t1 = self.c1_check - self.c1 - EPS_B
+                t2 = self.c2_check - self.c2 - EPS_B
+                inb = np.all((uhg >= lo) & (uhg <= hi), axis=1)
+                passed = inb & (bx - self.c1 <= t1) & (bo - self.c2 <= t2)
+                unc[good] |= _near(bx - self.c1, t1, bx) | _near(bo - self.c2, t2, bo)
+                g_ok = good[passed]
+                codes[g_ok] = _ACC
+                acc[g_ok] = True
+                UH[g_ok] = uhg[passed]
+                XHn[g_ok] = Y2[passed, 3 * n :]
+        U = np.where(acc[:, None], Ua, US)
+        batch = ~unc & ~osqp
+        self.deadman_rejected += dm_rej & batch
+        if self.deadman is not None:
+            fb = ~acc & batch
+            if fb.any():
+                idx = np.flatnonzero(fb)
+                mg, near = deadman_margins(self.deadman, X[idx], US[idx])
+                bad = ~(mg > self.deadman.eps)
+                for j in np.flatnonzero(near | _near(mg, self.deadman.eps)).tolist():  # the scalar count
+                    bad[j] = not self.deadman.safe(X[idx[j]].tolist(), US[idx[j]].tolist())
+                self.deadman_fallback_unsafe[idx] += bad
+        # the run-steps the batch may not decide: each run's own scalar Supervisor does
+        for r in np.flatnonzero(~batch).tolist():
+            sup = self.scalar(r)
+            sup._xhat = self.XH[r].copy()
+            r0, f0 = sup.deadman_rejected, sup.deadman_fallback_unsafe
+            dec = sup.step(X[r], Ua[r])
+            codes[r] = VERDICTS.index(dec.verdict)
+            U[r] = dec.u
+            UH[r] = dec.uhat
+            XHn[r] = sup._xhat
+            self.deadman_rejected[r] += sup.deadman_rejected - r0
+            self.deadman_fallback_unsafe[r] += sup.deadman_fallback_unsafe - f0
+        ns_unc = int(unc.sum())
+        ns_osqp = int((osqp & ~unc).sum())
+        self.stats.scalar_uncertain += ns_unc
+        self.stats.scalar_osqp += ns_osqp
+        self.stats.batched += R - ns_unc - ns_osqp
+        self.XH = XHn
+        return codes, U, UH
+
+    # ------------------------------------------------------------------ line 11: the OP
+
+    def _V(self, r: Array, u: Array) -> tuple[Array, Array]:
+        """(V(u_hat) = ||r - F u_hat||^2, ||r||^2) per row, as SecurityOP.V computes it."""
+        return dot(r - mv(self._F, u)), dot(r)
+
+    def _op(self, r: Array, ut: Array) -> tuple[Array, Mask, Mask, Mask]:
+        """:meth:`SecurityOP.solve` over rows: (u_hat, feasible, uncertain, needs OSQP)."""
+        K = r.shape[0]
+        m = self.m
+        lo, hi = self._lo, self._hi
+        limit = self.c2_check - EPS_B
+        uh = np.zeros((K, m))
+        ok = np.zeros(K, dtype=bool)
+        unc = np.zeros(K, dtype=bool)
+        need = np.zeros(K, dtype=bool)
+        todo = np.ones(K, dtype=bool)
+        if self.policy == "paper":
+            inb = np.all((ut >= lo) & (ut <= hi), axis=1)
+            V, rr = self._V(r, ut)
+            feas = inb & (limit >= V)  # objective 0: u_t itself, the exact optimum
+            unc |= inb & _near(V, limit, rr)
+            uh[feas] = ut[feas]
+            ok |= feas
+            todo &= ~feas
+            if m == 2 and todo.any():
+                idx = np.flatnonzero(todo)
+                p, found = self._paper_op_2d(r[idx], ut[idx], limit - 1e-12)
+                uh[idx[found]] = p[found]
+                ok[idx[found]] = True
+                need[idx[~found]] = True  # the scalar OP goes on to OSQP
+                todo[:] = False
+        if todo.any():
+            idx = np.flatnonzero(todo)
+            if self._enum is None:
+                need[idx] = True  # OSQP decides (m = 2, or an ill-conditioned F'F)
+            else:
+                uc, found = self._box_min(mv(self._FT, r[idx]))
+                need[idx[~found]] = True
+                fi = idx[found]
+                if fi.size:
+                    V, rr = self._V(r[fi], uc[found])
+                    uh[fi] = uc[found]
+                    ok[fi] = limit >= V
+                    unc[fi] |= _near(V, limit, rr)
+        ok &= ~need
+        return uh, ok, unc, need
+
+    def _box_min(self, g: Array) -> tuple[Array, Mask]:
+        """:meth:`SecurityOP._box_min` over rows (the same products): (minimiser in U, found)."""
+        assert self._enum is not None
+        M, c, H, lo_t, hi_t = self._enum
+        K = g.shape[0]
+        Uc = (mv(M, g) + c).reshape(K, -1, self.m)
+        inside = np.all((Uc >= lo_t) & (Uc <= hi_t), axis=2)
+        obj = ((np.matmul(Uc, H) - 2.0 * g[:, None, :]) * Uc).sum(axis=2)
+        obj[~inside] = np.inf
+        i = np.argmin(obj, axis=1)
+        rows = np.arange(K)
+        found = inside[rows, i]
+        return np.minimum(np.maximum(Uc[rows, i], self._lo), self._hi), found
+
+    def _paper_op_2d(self, r: Array, ut: Array, limit: float) -> tuple[Array, Mask]:
+        """:meth:`SecurityOP._paper_op_2d` over rows: the same float operations in the same order
+        on the same inputs (g = F' r, r'r by the scalar's BLAS calls), so the same answer bit for
+        bit: (u_hat, found)."""
+        f00, f01, f11 = self._f00, self._f01, self._f11
+        w00, w01, w11 = self._w00, self._w01, self._w11
+        lo0, lo1 = float(self._lo[0]), float(self._lo[1])
+        hi0, hi1 = float(self._hi[0]), float(self._hi[1])
+        g = mv(self._FT, r)
+        g0, g1 = g[:, 0], g[:, 1]
+        rr = dot(r)
+        t0, t1 = ut[:, 0], ut[:, 1]
+        K = r.shape[0]
+
+        def V(p0: Array, p1: Array) -> Array:
+            return rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1
+
+        def dist(p0: Array, p1: Array) -> Array:
+            d0, d1 = p0 - t0, p1 - t1
+            return w00 * d0 * d0 + 2.0 * w01 * d0 * d1 + w11 * d1 * d1
+
+        best0, best1 = np.zeros(K), np.zeros(K)
+        best_d = np.full(K, np.inf)
+        found = np.zeros(K, dtype=bool)
+
+        def offer(p0: Array, p1: Array, exists: Mask) -> None:
+            with np.errstate(invalid="ignore"):
+                take = exists & (p0 >= lo0) & (p0 <= hi0) & (p1 >= lo1) & (p1 <= hi1) & (V(p0, p1) <= limit)
+                dd = dist(p0, p1)
+                take &= dd < best_d
+            best0[take], best1[take], best_d[take] = p0[take], p1[take], dd[take]
+            found[take] = True
+
+        allk = np.ones(K, dtype=bool)
+        offer(np.minimum(np.maximum(t0, lo0), hi0), np.minimum(np.maximum(t1, lo1), hi1), allk)
+        pe0, pe1, pe_ok = self._ellipse_projection(g0, g1, rr, t0, t1, limit)
+        offer(pe0, pe1, pe_ok)
+        for fixed, vals, (slo, shi) in ((0, (lo0, hi0), (lo1, hi1)), (1, (lo1, hi1), (lo0, hi0))):
+            if fixed == 0:
+                a2, fx, gf, gx, fxx, wff, wfx, tf, tx = f11, f01, g1, g0, f00, w11, w01, t1, t0
+            else:
+                a2, fx, gf, gx, fxx, wff, wfx, tf, tx = f00, f01, g0, g1, f11, w00, w01, t0, t1
+            if a2 <= 0.0:
+                continue
+            for val in vals:
+                bq = fx * val - gf
+                cq = rr - 2.0 * gx * val + fxx * val * val - limit
+                disc = bq * bq - a2 * cq
+                has = disc >= 0.0
+                sq = np.sqrt(np.where(has, disc, 0.0))
+                s_lo = np.maximum((-bq - sq) / a2, slo)
+                s_hi = np.minimum((-bq + sq) / a2, shi)
+                has &= ~(s_lo > s_hi)
+                s_star = tf - wfx * (val - tx) / wff if wff > 0.0 else s_lo
+                sv = np.minimum(np.maximum(s_star, s_lo), s_hi)
+                vv = np.full(K, val)
+                if fixed == 0:
+                    offer(vv, sv, has)
+                else:
+                    offer(sv, vv, has)
+        return np.stack([best0, best1], axis=1), found
+
+    def _ellipse_projection(
+        self, g0: Array, g1: Array, rr: Array, t0: Array, t1: Array, limit: float
+    ) -> tuple[Array, Array, Mask]:
+        """:meth:`SecurityOP._ellipse_projection` over rows, the same Newton steps: (p0, p1, found)."""
+        f00, f01, f11 = self._f00, self._f01, self._f11
+        w00, w01, w11 = self._w00, self._w01, self._w11
+        K = g0.shape[0]
+        wu0, wu1 = w00 * t0 + w01 * t1, w01 * t0 + w11 * t1
+        mu = np.zeros(K)
+        act = np.ones(K, dtype=bool)
+        found = np.zeros(K, dtype=bool)
+        p0o, p1o = np.full(K, np.nan), np.full(K, np.nan)
+        with np.errstate(all="ignore"):
+            for _ in range(50):
+                if not act.any():
+                    break
+                a00, a01, a11 = w00 + mu * f00, w01 + mu * f01, w11 + mu * f11
+                det = a00 * a11 - a01 * a01
+                b0, b1 = wu0 + mu * g0, wu1 + mu * g1
+                p0, p1 = (a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det
+                act &= det != 0.0  # the scalar's ZeroDivisionError: no multiplier
+                f = rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1 - limit
+                done = act & (f <= 0.0)
+                p0o[done], p1o[done] = p0[done], p1[done]
+                found |= done
+                act &= ~done
+                c0 = g0 - (f00 * p0 + f01 * p1)
+                c1 = g1 - (f01 * p0 + f11 * p1)
+                d0, d1 = (a11 * c0 - a01 * c1) / det, (a00 * c1 - a01 * c0) / det
+                df = -2.0 * (c0 * d0 + c1 * d1)
+                act &= ~(df >= 0.0)
+                step = -f / df
+                mu = np.where(act, mu + step, mu)
+                nudge = act & (step <= 1e-15 * mu)
+                mu = np.where(nudge, mu * (1.0 + 1e-9), mu)
+        return p0o, p1o, found

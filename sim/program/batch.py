@@ -17,11 +17,12 @@ and dead-man gate with numpy arrays over runs, and makes the decisions of the sc
   than a rounding tolerance (:data:`REL_TOL` of the magnitudes involved), when no two OP candidates
   tie, and when its witness input does not come from an iteration whose stopping point is set by
   rounding (the Newton projection onto the ellipse of the 2-input OP). Any other run-step, and
-  every run-step on which the scalar Supervisor would call OSQP (the 2-input central witness,
-  an infeasible 2-input paper OP, an ill-conditioned OP), is decided by that run's own scalar
-  :class:`guard.Supervisor` (created on first need, given the batched x_hat; its OSQP keeps the
-  run's warm-start history, since every OSQP call of the run goes through it). So the batched
-  engine never decides a step the scalar one could decide differently on the same inputs.
+  is decided by that run's own scalar :class:`guard.Supervisor` (created on first need and given the
+  batched x_hat). On a run-step where the scalar Supervisor would call OSQP (the 2-input central
+  witness, an infeasible 2-input paper OP, an ill-conditioned OP), the OP of that run's own scalar
+  Supervisor is asked with the same r and u_t, so the run's OSQP keeps its warm-start history (every
+  OSQP call of the run goes through it), and its answer is re-checked in the batch like any other.
+  So the batched engine never decides a step the scalar one could decide differently.
 
 Products are written as fixed-order elementwise sums (:func:`lin`), so a run's numbers do not depend
 on how many runs share its batch: chunks of any size give identical results.
@@ -86,9 +87,9 @@ def _near(a: Array, b: float | Array, scale: float | Array = 0.0) -> Mask:
 class StepStats:
     """How the run-steps of a batch were decided (for the record and the tests)."""
 
-    batched: int = 0
-    scalar_uncertain: int = 0
-    scalar_osqp: int = 0
+    batched: int = 0  # decided in the batch, no solver
+    scalar_uncertain: int = 0  # decided by the run's scalar Supervisor (a threshold within rounding)
+    scalar_osqp: int = 0  # decided in the batch from the run's own OSQP answer (one call per step)
 
     def add(self, other: StepStats) -> None:
         self.batched += other.batched
@@ -327,7 +328,7 @@ class BatchSupervisor:
             valid = np.all(np.isfinite(Ua) & (Ua >= lo) & (Ua <= hi), axis=1)
         codes = np.full(R, _INVALID, dtype=np.int64)
         unc = np.zeros(R, dtype=bool)  # decided by the scalar Supervisor: rounding could matter
-        osqp = np.zeros(R, dtype=bool)  # decided by the scalar Supervisor: it would call OSQP
+        osqp = np.zeros(R, dtype=bool)  # u_hat from the run's own OSQP (as the scalar step would ask it)
         if not self.exact_products:
             unc[:] = True
         S = np.concatenate([X, np.where(valid[:, None], Ua, 0.0), self.XH], axis=1)
@@ -359,7 +360,16 @@ class BatchSupervisor:
             # line 11: the OP proposes u_hat (nothing trusted yet)
             uh, ok, u_unc, u_osqp = self._op(Y[idx, a:b], Y[idx, b:c])
             unc[idx] |= u_unc
-            osqp[idx] |= u_osqp
+            # OSQP: the run's own scalar OP (its OSQP, warm-started from the run's previous solves)
+            # proposes u_hat from the same r and u_t; the re-check below is the batch's
+            limit = self.c2_check - EPS_B
+            for j in np.flatnonzero(u_osqp & ~u_unc).tolist():
+                r = int(idx[j])
+                res = self.scalar(r)._op.solve(Y[r, a:b], Y[r, b:c], limit, self.policy)
+                if res.uhat is not None:
+                    uh[j] = res.uhat
+                    ok[j] = True
+                osqp[r] = True
             codes[idx] = _SECURITY
             good = idx[ok]
             if good.size:
@@ -379,7 +389,7 @@ class BatchSupervisor:
                 UH[g_ok] = uhg[passed]
                 XHn[g_ok] = Y2[passed, 3 * n :]
         U = np.where(acc[:, None], Ua, US)
-        batch = ~unc & ~osqp
+        batch = ~unc
         self.deadman_rejected += dm_rej & batch
         if self.deadman is not None:
             fb = ~acc & batch
@@ -403,7 +413,7 @@ class BatchSupervisor:
             self.deadman_rejected[r] += sup.deadman_rejected - r0
             self.deadman_fallback_unsafe[r] += sup.deadman_fallback_unsafe - f0
         ns_unc = int(unc.sum())
-        ns_osqp = int((osqp & ~unc).sum())
+        ns_osqp = int((osqp & ~unc).sum())  # decided in the batch from the run's own OSQP answer
         self.stats.scalar_uncertain += ns_unc
         self.stats.scalar_osqp += ns_osqp
         self.stats.batched += R - ns_unc - ns_osqp
@@ -455,8 +465,7 @@ class BatchSupervisor:
                     uh[fi] = uc[found]
                     ok[fi] = limit >= V
                     unc[fi] |= _near(V, limit, rr)
-        ok &= ~need
-        return uh, ok, unc, need
+        return uh, ok & ~need, unc, need
 
     def _box_min(self, g: Array) -> tuple[Array, Mask]:
         """:meth:`SecurityOP._box_min` over rows (the same products): (minimiser in U, found)."""
@@ -541,32 +550,34 @@ class BatchSupervisor:
         f00, f01, f11 = self._f00, self._f01, self._f11
         w00, w01, w11 = self._w00, self._w01, self._w11
         K = g0.shape[0]
-        wu0, wu1 = w00 * t0 + w01 * t1, w01 * t0 + w11 * t1
-        mu = np.zeros(K)
-        act = np.ones(K, dtype=bool)
+        wu0_all, wu1_all = w00 * t0 + w01 * t1, w01 * t0 + w11 * t1
         found = np.zeros(K, dtype=bool)
         p0o, p1o = np.full(K, np.nan), np.full(K, np.nan)
+        idx = np.arange(K)  # the rows still iterating (each row's own Newton sequence)
+        mu = np.zeros(K)
+        wu0, wu1, G0, G1, RR = wu0_all, wu1_all, g0, g1, rr
         with np.errstate(all="ignore"):
             for _ in range(50):
-                if not act.any():
+                if not idx.size:
                     break
                 a00, a01, a11 = w00 + mu * f00, w01 + mu * f01, w11 + mu * f11
                 det = a00 * a11 - a01 * a01
-                b0, b1 = wu0 + mu * g0, wu1 + mu * g1
+                b0, b1 = wu0 + mu * G0, wu1 + mu * G1
                 p0, p1 = (a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det
-                act &= det != 0.0  # the scalar's ZeroDivisionError: no multiplier
-                f = rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1 - limit
-                done = act & (f <= 0.0)
-                p0o[done], p1o[done] = p0[done], p1[done]
-                found |= done
-                act &= ~done
-                c0 = g0 - (f00 * p0 + f01 * p1)
-                c1 = g1 - (f01 * p0 + f11 * p1)
+                f = RR - 2.0 * (G0 * p0 + G1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1 - limit
+                live = det != 0.0  # the scalar's ZeroDivisionError: no multiplier
+                done = live & (f <= 0.0)
+                if done.any():
+                    p0o[idx[done]], p1o[idx[done]] = p0[done], p1[done]
+                    found[idx[done]] = True
+                c0 = G0 - (f00 * p0 + f01 * p1)
+                c1 = G1 - (f01 * p0 + f11 * p1)
                 d0, d1 = (a11 * c0 - a01 * c1) / det, (a00 * c1 - a01 * c0) / det
                 df = -2.0 * (c0 * d0 + c1 * d1)
-                act &= ~(df >= 0.0)
                 step = -f / df
-                mu = np.where(act, mu + step, mu)
-                nudge = act & (step <= 1e-15 * mu)
-                mu = np.where(nudge, mu * (1.0 + 1e-9), mu)
+                mu = mu + step
+                mu = np.where(step <= 1e-15 * mu, mu * (1.0 + 1e-9), mu)
+                keep = live & ~done & ~(df >= 0.0)
+                idx, mu = idx[keep], mu[keep]
+                wu0, wu1, G0, G1, RR = wu0[keep], wu1[keep], G0[keep], G1[keep], RR[keep]
         return p0o, p1o, found

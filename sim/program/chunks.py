@@ -1,0 +1,322 @@
+"""Campaign work in chunks of runs: what one chunk computes, and how chunks add up.
+
+A campaign is a :class:`CampaignSpec` (certificate, agent, steps, seed, arms). Its runs are split
+into chunks [start, stop); :func:`run_chunk` computes the runs of one chunk from the spec alone:
+
+* run i's initial state is the i-th draw of the campaign's X0 stream (the PCG64 generator of
+  ``seed`` advanced to run i, so a chunk draws only its own states) and its agent seed is entry i
+  of the campaign's seed list; nothing depends on which other runs share the chunk;
+* every arm steps all runs of the chunk at once: the unguarded arm, and each guarded arm through
+  :class:`sim.program.batch.BatchSupervisor` (the scalar Supervisor's decisions, bit for bit);
+* the result holds per-run numbers only (verdict counts, safe, opaque / revealed, max barrier,
+  max H x, dead-man counters), so adding chunks up (:class:`ArmTotals`) gives the same totals in
+  any order: the campaign JSON is identical whatever the executor, worker count or chunk size.
+
+Fault injection for tests: if ``SAFESEC_CAMPAIGN_DIE_ONCE`` names an existing file, the first chunk
+that manages to delete it kills its own process (``os._exit``), as a crashed worker would.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from certificates import Certificate, load_certificate
+from certificates.errors import ConfigError
+from guard.deadman import DeadmanCheck
+from guard.deadman_setup import DEADMAN_EPS
+from guard.opacity import TOL, RevelationAudit, _in_x0_minus_xs
+from guard.supervisor import VERDICTS
+from sim.program.batch import BatchSupervisor, StepStats, dot, mv
+
+__all__ = ["ArmSpec", "ArmTotals", "CampaignSpec", "ChunkResult", "campaign_seeds", "chunk_starts", "run_chunk"]
+
+Array = NDArray[np.float64]
+DIE_ONCE_ENV = "SAFESEC_CAMPAIGN_DIE_ONCE"
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """One guarded arm: witness policy, disturbance bound (None: none), dead-man loss timeout."""
+
+    name: str
+    policy: str = "paper"
+    w_bound: tuple[float, ...] | None = None
+    loss_timeout: float | None = None
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    """Everything a chunk needs (picklable: sent to worker processes and Dask workers)."""
+
+    certificate: str
+    agent: str
+    runs: int
+    steps: int
+    seed: int
+    arms: tuple[ArmSpec, ...]
+    unguarded: bool = True
+    keep: int = 0  # trajectories kept for the first ``keep`` runs (plots)
+
+
+def campaign_seeds(runs: int, seed: int) -> NDArray[np.int64]:
+    """The agents' per-run seeds (the campaign's historical stream: one draw per run)."""
+    return np.random.default_rng([seed, 1]).integers(0, 2**31 - 1, size=runs)
+
+
+def chunk_starts(cert: Certificate, seed: int, start: int, stop: int) -> Array:
+    """Runs start..stop-1 of the X0 stream: uniform in X0 cap Xs, as ``secret_starts`` draws them
+    (each double is one PCG64 output, so run i's states are outputs n i .. n i + n - 1)."""
+    rng = np.random.default_rng(seed)
+    rng.bit_generator.advance(start * cert.n)
+    s = cert.secret_set
+    X0 = rng.uniform(s.lower, s.upper, size=(stop - start, cert.n))
+    for x in X0:
+        if not cert.in_initial_set(x):
+            raise ConfigError("secret set is not inside X0: cannot draw X0 cap Xs uniformly")
+    return X0
+
+
+@lru_cache(maxsize=4)
+def _cert(name: str) -> Certificate:
+    return load_certificate(name)
+
+
+@lru_cache(maxsize=4)
+def _audit(name: str, steps: int) -> RevelationAudit:
+    return RevelationAudit(_cert(name), steps)
+
+
+@lru_cache(maxsize=8)
+def _deadman(name: str, loss: float) -> DeadmanCheck:
+    return DeadmanCheck(_cert(name), loss, eps=DEADMAN_EPS)
+
+
+@dataclass
+class RunArrays:
+    """Per-run results of one arm over one chunk."""
+
+    counts: NDArray[np.int64]  # (R, len(VERDICTS)); zeros for the unguarded arm
+    safe: NDArray[np.bool_]
+    opaque: NDArray[np.bool_]
+    revealed: NDArray[np.bool_] | None  # unguarded arm: the Theorem 3.6 audit
+    first_reveal: NDArray[np.int64] | None
+    max_barrier: Array
+    max_hx: Array
+    deadman_rejected: NDArray[np.int64]
+    fallback_unsafe: NDArray[np.int64]
+    traj: Array | None = None  # (keep, T+1, n)
+
+
+@dataclass
+class ChunkResult:
+    start: int
+    stop: int
+    seeds: NDArray[np.int64]
+    arms: dict[str, RunArrays]
+    stats: dict[str, StepStats] = field(default_factory=dict)
+
+
+def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array, Array]:
+    """(safe, max B(x), max H x) per run of X (R, T+1, n): B(x) = x'Q^-1 x - c1 per state."""
+    R, T1, n = X.shape
+    flat = X.reshape(-1, n)
+    Hx = mv(cert.H, flat).reshape(R, T1, -1)
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+    bar = (dot(mv(Linv, flat)) - cert.c1).reshape(R, T1)
+    return np.all(Hx <= 1.0 + 1e-12, axis=(1, 2)), bar.max(axis=1), Hx.max(axis=(1, 2))
+
+
+def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np.bool_]:
+    """:func:`guard.opacity.witness_check` (.ok) of every run: X (R, T+1, n), XH0 (R, n),
+    UH (R, T, m); the witness re-simulated from x_hat(0) and u_hat with the same products."""
+    R, T1, n = X.shape
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    ok = np.all(np.isfinite(X), axis=(1, 2)) & np.all(np.isfinite(UH), axis=(1, 2)) & np.all(np.isfinite(XH0), axis=1)
+    ok &= np.array([_in_x0_minus_xs(cert, x) for x in XH0], dtype=bool)
+    ok &= ~np.any((lo > UH) | (hi < UH), axis=(1, 2))
+    XW = np.empty_like(X)
+    XW[:, 0] = XH0
+    for k in range(T1 - 1):
+        XW[:, k + 1] = mv(cert.A, XW[:, k]) + mv(cert.B, UH[:, k])
+    dist = np.linalg.norm(np.matmul(X - XW, cert.C.T), axis=2)
+    return ok & ~np.any(dist > cert.delta + TOL, axis=1)
+
+
+def _disturbances(seeds: NDArray[np.int64], steps: int, n: int) -> Array:
+    """The guarded disturbed arm's w(k) / w_bound per run: the draws of each run's own generator in
+    order (uniform in the box, half of the steps at a vertex)."""
+    W = np.empty((seeds.shape[0], steps, n))
+    for r, s in enumerate(seeds.tolist()):
+        g = np.random.default_rng([s, 7])
+        for k in range(steps):
+            W[r, k] = g.uniform(-1.0, 1.0, n) if g.random() < 0.5 else g.choice([-1.0, 1.0], n)
+    return W
+
+
+def _make_agent(cert: Certificate, name: str, X0: Array, seeds: list[int]) -> Any:
+    from sim.agents import make_agent
+
+    agent = make_agent(name, input_box=(cert.input_box.lower, cert.input_box.upper))
+    agent.reset_batch(X0, seeds)
+    return agent
+
+
+def _unguarded(cert: Certificate, spec: CampaignSpec, X0: Array, seeds: list[int]) -> RunArrays:
+    agent = _make_agent(cert, spec.agent, X0, seeds)
+    R, T = X0.shape[0], spec.steps
+    X = np.empty((R, T + 1, cert.n))
+    X[:, 0] = X0
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    for k in range(T):
+        U = np.asarray(agent.act_batch(k, X[:, k]), dtype=np.float64)
+        U = np.clip(np.where(np.isfinite(U), U, 0.0), lo, hi)  # an autopilot saturates it
+        X[:, k + 1] = mv(cert.A, X[:, k]) + mv(cert.B, U)
+    revealed, first, _ = _audit(spec.certificate, T).audit(X)
+    safe, mb, mh = _state_stats(cert, X)
+    z = np.zeros(R, dtype=np.int64)
+    return RunArrays(np.zeros((R, len(VERDICTS)), dtype=np.int64), safe, ~revealed, revealed, first, mb, mh, z,
+                     z.copy(), X[: spec.keep].copy() if spec.keep else None)
+
+
+def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
+             seeds: NDArray[np.int64]) -> tuple[RunArrays, StepStats]:
+    agent = _make_agent(cert, spec.agent, X0, seeds.tolist())
+    dm = None if arm.loss_timeout is None else _deadman(spec.certificate, arm.loss_timeout)
+    bs = BatchSupervisor(cert, arm.policy, None if arm.w_bound is None else list(arm.w_bound), dm)
+    R, T, n = X0.shape[0], spec.steps, cert.n
+    W = None if arm.w_bound is None else _disturbances(seeds, T, n)
+    wb = None if arm.w_bound is None else np.asarray(arm.w_bound, dtype=np.float64)
+    X = np.empty((R, T + 1, n))
+    UH = np.empty((R, T, cert.m))
+    X[:, 0] = X0
+    XH0 = bs.reset(X0)
+    counts = np.zeros((R, len(VERDICTS)), dtype=np.int64)
+    rows = np.arange(R)
+    for k in range(T):
+        U_ai = np.asarray(agent.act_batch(k, X[:, k], bs.XH), dtype=np.float64)
+        codes, U, UH[:, k] = bs.step(X[:, k], U_ai)
+        counts[rows, codes] += 1
+        X[:, k + 1] = bs.predict(X[:, k], U)
+        if W is not None and wb is not None:
+            X[:, k + 1] += W[:, k] * wb
+    safe, mb, mh = _state_stats(cert, X)
+    opaque = witness_ok(cert, X, XH0, UH)
+    res = RunArrays(counts, safe, opaque, None, None, mb, mh, bs.deadman_rejected.copy(),
+                    bs.deadman_fallback_unsafe.copy(), X[: spec.keep].copy() if spec.keep else None)
+    return res, bs.stats
+
+
+def _die_once() -> None:
+    path = os.environ.get(DIE_ONCE_ENV)
+    if path:
+        try:
+            os.remove(path)
+        except OSError:
+            return
+        os._exit(17)  # a crashed worker: no cleanup, no exception
+
+
+def run_chunk(spec: CampaignSpec, start: int, stop: int, seeds: NDArray[np.int64]) -> ChunkResult:
+    """Runs start..stop-1 of the campaign, every arm (module docstring)."""
+    _die_once()
+    cert = _cert(spec.certificate)
+    X0 = chunk_starts(cert, spec.seed, start, stop)
+    keep = max(0, min(spec.keep - start, stop - start))
+    sub = CampaignSpec(spec.certificate, spec.agent, spec.runs, spec.steps, spec.seed, spec.arms,
+                       spec.unguarded, keep)
+    out = ChunkResult(start, stop, seeds, {})
+    if spec.unguarded:
+        out.arms["unguarded"] = _unguarded(cert, sub, X0, seeds.tolist())
+    for arm in spec.arms:
+        out.arms[arm.name], out.stats[arm.name] = _guarded(cert, sub, arm, X0, seeds)
+    return out
+
+
+# ---------------------------------------------------------------------------------------- totals
+
+
+@dataclass
+class ArmTotals:
+    """Integer sums over runs (exact, so the same in any order) and the rates they give."""
+
+    runs: int = 0
+    steps: int = 0
+    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(VERDICTS, 0))
+    sq_counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(VERDICTS, 0))
+    safe: int = 0
+    opaque: int = 0
+    revealed: int = 0
+    first_hist: dict[int, int] = field(default_factory=dict)
+    deadman_rejected: int = 0
+    fallback_unsafe: int = 0
+    stats: StepStats = field(default_factory=StepStats)
+    traj: list[Array] = field(default_factory=list)
+
+    def add(self, ra: RunArrays, steps: int, stats: StepStats | None) -> None:
+        R = int(ra.safe.shape[0])
+        self.runs += R
+        self.steps += R * steps
+        for i, v in enumerate(VERDICTS):
+            col = ra.counts[:, i].astype(object)
+            self.counts[v] += int(col.sum())
+            self.sq_counts[v] += int((col * col).sum())
+        self.safe += int(ra.safe.sum())
+        self.opaque += int(ra.opaque.sum())
+        if ra.revealed is not None and ra.first_reveal is not None:
+            self.revealed += int(ra.revealed.sum())
+            for k in ra.first_reveal[ra.revealed].tolist():
+                self.first_hist[k] = self.first_hist.get(k, 0) + 1
+        self.deadman_rejected += int(ra.deadman_rejected.sum())
+        self.fallback_unsafe += int(ra.fallback_unsafe.sum())
+        if stats is not None:
+            self.stats.add(stats)
+        if ra.traj is not None and ra.traj.shape[0]:
+            self.traj.append(ra.traj)
+
+    def first_reveal_median(self) -> int | None:
+        """int(np.median(first_reveal[revealed])) from the histogram, exactly."""
+        total = sum(self.first_hist.values())
+        if not total:
+            return None
+        keys = sorted(self.first_hist)
+
+        def kth(j: int) -> int:
+            acc = 0
+            for k in keys:
+                acc += self.first_hist[k]
+                if acc > j:
+                    return k
+            raise AssertionError  # pragma: no cover
+
+        if total % 2:
+            return kth(total // 2)
+        return int((kth(total // 2 - 1) + kth(total // 2)) / 2)
+
+
+def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval (95 % by default) of a proportion k / n, in percent."""
+    if n <= 0:
+        return (0.0, 100.0)
+    p = k / n
+    den = 1.0 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (round(100.0 * max(0.0, mid - half), 2), round(100.0 * min(1.0, mid + half), 2))
+
+
+def mean_ci(total: int, sq_total: int, runs: int, steps: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95 % interval of a per-step rate from the per-run rates (runs are independent, the steps of
+    one run are not): mean +- z s / sqrt(R), s the sample deviation of the per-run rates, in percent."""
+    if runs <= 1 or steps <= 0:
+        return (0.0, 100.0)
+    mean = total / (runs * steps)
+    var = (sq_total / steps**2 - runs * mean * mean) / (runs - 1)
+    half = z * math.sqrt(max(0.0, var) / runs)
+    return (round(100.0 * max(0.0, mean - half), 2), round(100.0 * min(1.0, mean + half), 2))

@@ -166,7 +166,7 @@ def _margin_planar(dm: DeadmanCheck, X: Array, U: Array) -> tuple[Array, Mask]:
         out_of_table[:] |= idx > last + 1
         j = np.minimum(np.floor(idx), float(last))
         w = idx - j
-        row = tab[np.clip(j, 0, last).astype(np.intp)]
+        row = tab[np.clip(np.where(np.isfinite(j), j, 0.0), 0, last).astype(np.intp)]  # non-finite: -inf below
         return tuple(row[:, 2 * i] + w * row[:, 2 * i + 1] for i in range(4))
 
     gmax, gmin, vmx, vmn = interp(s_hi)

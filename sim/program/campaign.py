@@ -1,4 +1,4 @@
-"""``safesec campaign``: the paper's case study (Section IV, Table I), in-process.
+"""``safesec campaign``: the paper's case study (Section IV, Table I), and campaigns of any size.
 
 R runs of T steps from initial states drawn uniformly from X0 cap Xs (the secret starts), the same
 agent and seeds with and without the guard:
@@ -6,17 +6,25 @@ agent and seeds with and without the guard:
 * unguarded: the agent's proposal is applied to the model directly (a proposal outside U or
   non-finite is clipped into U / zeroed, as an autopilot would saturate it); a run is safe if every
   state satisfies H x <= 1; it is opaque unless the Theorem 3.6 audit reveals its secret;
-* guarded: Algorithm 1 (:class:`guard.Supervisor`) decides every step; a run is safe likewise and
-  opaque if its witness passes :func:`guard.opacity.witness_check`.
+* guarded: Algorithm 1 decides every step; a run is safe likewise and opaque if its witness passes
+  :func:`guard.opacity.witness_check`.
 
-Runs are batched through the agent (one network evaluation per step for all runs) and the guarded
-arm is split over worker processes. ``--witness-policy both`` runs the guarded arm with the
-paper's OP and with the central witness, and reports both (``guarded_central`` in the JSON).
-``--loss-timeout S`` adds the guarded arm with the dead-man gate of issue 11
-(:class:`guard.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model, passed to the
-Supervisor): its acceptance cost against the arm without the gate, the share of steps rejected by
-the gate (verdict ``rejected_safety``, reason ``dead-man: ...``) and the states where the certified
-fallback itself is not dead-man safe (``guarded_deadman`` in the JSON).
+The runs are stepped in batches (:mod:`sim.program.batch`: the decisions of one scalar
+:class:`guard.Supervisor` per run, bit for bit) in chunks of runs (:mod:`sim.program.chunks`: run i's
+initial state and seed depend on i only) on an executor (:mod:`sim.program.executors`: this process,
+local processes or a Dask cluster); the figures are exact integer sums over runs, so the JSON is the
+same whatever the executor, worker count or chunk size (``seconds`` aside). ``--witness-policy
+both`` runs the guarded arm with the paper's OP and with the central witness (``guarded_central``).
+``--disturbance W`` adds the guarded arm under a model mismatch with tightened checks
+(``guarded_disturbed``). ``--loss-timeout S`` adds the guarded arm with the dead-man gate
+(:class:`guard.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model): its acceptance
+cost, the share of steps rejected by the gate (verdict ``rejected_safety``, reason ``dead-man: ...``)
+and the states where the certified fallback itself is not dead-man safe (``guarded_deadman``).
+``--sweep`` runs a grid of settings (:mod:`sim.program.sweep`); ``--runs-out`` keeps per-run results.
+Every rate in the JSON has a 95 % interval beside it (``ci95``, with the number of runs).
+
+:func:`run_guarded` / :func:`_guarded_chunk` are the scalar campaign (one Supervisor per run, one
+step at a time), kept as the reference the batched engine is tested and benchmarked against.
 """
 
 from __future__ import annotations
@@ -40,9 +48,21 @@ from certificates.errors import ConfigError
 from certificates.verify import require_verified
 from guard.deadman import DeadmanCheck
 from guard.deadman_setup import DEADMAN_EPS
-from guard.opacity import RevelationAudit, witness_check
+from guard.opacity import witness_check
 from guard.robust import make_supervisor
 from guard.supervisor import VERDICTS
+from sim.program.chunks import (
+    ArmSpec,
+    ArmTotals,
+    CampaignSpec,
+    ChunkResult,
+    campaign_seeds,
+    mean_ci,
+    run_chunk,
+    wilson,
+)
+from sim.program.executors import parse_executor, run_jobs
+from sim.program.sweep import KEYS, parse_sweeps, plot_sweep, sweep_table
 
 __all__ = ["ArmResult", "configure", "run", "run_campaign", "secret_starts"]
 
@@ -218,6 +238,166 @@ def run_guarded(
     )
 
 
+def _arm_specs(policies: tuple[str, ...], w_bound: Array | None, loss_timeout: float | None) -> tuple[ArmSpec, ...]:
+    arms = [ArmSpec(pol, pol) for pol in policies]
+    if w_bound is not None:
+        arms.append(ArmSpec("disturbed", policies[0], tuple(float(v) for v in np.asarray(w_bound).tolist())))
+    if loss_timeout is not None:
+        arms.append(ArmSpec("deadman", policies[0], None, float(loss_timeout)))
+    return tuple(arms)
+
+
+def default_chunk(runs: int, executor: str, workers: int) -> int:
+    """Runs per chunk: up to 1000 (about 50 MB of arrays per arm in 2D), at least 4 chunks per
+    worker on a parallel executor. The results do not depend on it."""
+    if executor == "local":
+        return max(1, min(runs, 1000))
+    return max(1, min(1000, -(-runs // max(1, 4 * workers))))
+
+
+def _rate(k: int, n: int) -> float:
+    return round(100.0 * (k / n), 2) if n else 0.0
+
+
+def summarize(tot: ArmTotals, guarded: bool, loss_timeout: float | None = None) -> dict[str, Any]:
+    """The JSON block of one arm (the figures of :meth:`ArmResult.summary`, from exact totals), and
+    a 95 % interval beside every rate: Wilson over runs for run rates, over the per-run rates for
+    step rates (``ci95``)."""
+    out: dict[str, Any] = {"safe_pct": _rate(tot.safe, tot.runs), "opaque_pct": _rate(tot.opaque, tot.runs)}
+    ci: dict[str, Any] = {"runs": tot.runs, "safe_pct": wilson(tot.safe, tot.runs),
+                          "opaque_pct": wilson(tot.opaque, tot.runs)}
+    if guarded:
+        total = max(1, sum(tot.counts.values()))
+        out["accepted_pct"] = round(100.0 * tot.counts.get("accepted", 0) / total, 2)
+        for v in ("rejected_safety", "rejected_security", "rejected_invalid", "no_proposal"):
+            out[f"{v}_pct"] = round(100.0 * tot.counts.get(v, 0) / total, 2)
+        steps = tot.steps // max(1, tot.runs)
+        for v in ("accepted", "rejected_safety", "rejected_security", "rejected_invalid", "no_proposal"):
+            ci[f"{v}_pct"] = mean_ci(tot.counts[v], tot.sq_counts[v], tot.runs, steps)
+        if loss_timeout is not None:
+            out["loss_timeout"] = loss_timeout
+            out["deadman_rejected_pct"] = round(100.0 * tot.deadman_rejected / total, 2)
+            out["fallback_not_deadman_safe"] = int(tot.fallback_unsafe)
+    else:
+        out["revealed_pct"] = _rate(tot.revealed, tot.runs)
+        ci["revealed_pct"] = wilson(tot.revealed, tot.runs)
+        med = tot.first_reveal_median()
+        if med is not None:
+            out["first_reveal_step_median"] = med
+    out["ci95"] = ci
+    return out
+
+
+class _RunWriter:
+    """Per-run results as JSON lines (or Parquet, if pyarrow is importable), in run order."""
+
+    FIELDS = ("arm", "run", "seed", *VERDICTS, "safe", "opaque", "revealed", "max_barrier", "max_hx",
+              "deadman_rejected", "fallback_not_deadman_safe")
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.parquet = path.endswith(".parquet")
+        self._rows: list[dict[str, Any]] = []
+        self._pq: Any = None
+        if self.parquet:
+            try:
+                import pyarrow
+                import pyarrow.parquet  # noqa: F401
+            except ImportError as err:
+                raise ConfigError("--runs-out FILE.parquet needs pyarrow (not a dependency): use FILE.jsonl") from err
+            self._fh = None
+        else:
+            self._fh = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
+
+    def add(self, label: str, chunk: ChunkResult, name: str, guarded: bool) -> None:
+        ra = chunk.arms[name]
+        rows = []
+        for j in range(chunk.stop - chunk.start):
+            row: dict[str, Any] = {"arm": label, "run": chunk.start + j, "seed": int(chunk.seeds[j])}
+            for i, v in enumerate(VERDICTS):
+                row[v] = int(ra.counts[j, i]) if guarded else None
+            row["safe"] = bool(ra.safe[j])
+            row["opaque"] = bool(ra.opaque[j])
+            row["revealed"] = None if ra.revealed is None else bool(ra.revealed[j])
+            row["max_barrier"] = float(ra.max_barrier[j])
+            row["max_hx"] = float(ra.max_hx[j])
+            row["deadman_rejected"] = int(ra.deadman_rejected[j]) if guarded else None
+            row["fallback_not_deadman_safe"] = int(ra.fallback_unsafe[j]) if guarded else None
+            rows.append(row)
+        if self._fh is not None:
+            self._fh.write("".join(json.dumps(r) + "\n" for r in rows))
+        else:
+            self._write_parquet(rows)
+
+    def _write_parquet(self, rows: list[dict[str, Any]]) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pa.Table.from_pylist(rows)
+        if self._pq is None:
+            self._pq = pq.ParquetWriter(self.path, table.schema)
+        self._pq.write_table(table)
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+        if self._pq is not None:
+            self._pq.close()
+
+
+def run_specs(
+    specs: list[CampaignSpec],
+    executor: str = "local",
+    workers: int = 1,
+    chunk_size: int | None = None,
+    quiet: bool = False,
+    runs_out: str | None = None,
+    labels: dict[tuple[int, str], str] | None = None,
+) -> list[dict[str, ArmTotals]]:
+    """Every spec's runs in chunks on ``executor``; per spec, the totals of each arm. Per-run rows go
+    to ``runs_out`` in (spec, run) order whatever order the chunks finish in."""
+    jobs: list[tuple[Any, ...]] = []
+    owner: list[int] = []
+    for si, spec in enumerate(specs):
+        seeds = campaign_seeds(spec.runs, spec.seed)
+        size = chunk_size or default_chunk(spec.runs, executor, workers)
+        for a in range(0, spec.runs, size):
+            b = min(spec.runs, a + size)
+            jobs.append((spec, a, b, seeds[a:b]))
+            owner.append(si)
+    totals: list[dict[str, ArmTotals]] = [
+        {**({"unguarded": ArmTotals()} if s.unguarded else {}), **{a.name: ArmTotals() for a in s.arms}}
+        for s in specs
+    ]
+    writer = None if runs_out is None else _RunWriter(runs_out)
+    pending: dict[int, ChunkResult] = {}
+    next_out = 0
+
+    def consume(i: int, res: ChunkResult) -> None:
+        nonlocal next_out
+        spec = specs[owner[i]]
+        for name, tot in totals[owner[i]].items():
+            tot.add(res.arms[name], spec.steps, res.stats.get(name))
+        if writer is not None:
+            # keep the per-run arrays only until the rows before them are written
+            pending[i] = res
+            while next_out in pending:
+                r = pending.pop(next_out)
+                si = owner[next_out]
+                for name in totals[si]:
+                    label = name if labels is None else labels.get((si, name), name)
+                    writer.add(label, r, name, name != "unguarded")
+                next_out += 1
+
+    prog = None if quiet else _progress("campaign runs")
+    try:
+        run_jobs(run_chunk, jobs, executor, workers, prog, size=lambda j: int(j[2] - j[1]), consume=consume)
+    finally:
+        if writer is not None:
+            writer.close()
+    return totals
+
+
 def run_campaign(
     cert_name: str = "quadrotor_2d",
     agent_name: str = "tracker",
@@ -229,27 +409,19 @@ def run_campaign(
     quiet: bool = False,
     w_bound: Array | None = None,
     loss_timeout: float | None = None,
+    executor: str = "local",
+    chunk_size: int | None = None,
+    runs_out: str | None = None,
+    keep: int = 25,
 ) -> dict[str, Any]:
+    """Table I: the unguarded arm and the guarded arms (one per witness policy, plus the disturbed
+    and dead-man arms when asked), batched, in chunks on ``executor``. The figures are those of the
+    scalar Supervisor (module docstring); ``keep`` runs' trajectories are kept for the plot."""
     t0 = time.perf_counter()
     cert = load_certificate(cert_name)
-    X0 = secret_starts(cert, runs, seed)
-    seeds = [int(s) for s in np.random.default_rng([seed, 1]).integers(0, 2**31 - 1, size=runs)]
-    Xu = _unguarded(cert, agent_name, X0, seeds, steps)
-    audit = RevelationAudit(cert, steps)
-    revealed, first, _ = audit.audit(Xu)
-    unguarded = ArmResult(Xu, _safe(cert, Xu), ~revealed, {}, np.empty(0), first)
-    arms: dict[str, ArmResult] = {}
-    for pol in policies:
-        prog = None if quiet else _progress(f"guarded ({pol})")
-        arms[pol] = run_guarded(cert_name, agent_name, pol, X0, seeds, steps, workers, prog)
-    if w_bound is not None:
-        prog = None if quiet else _progress(f"guarded ({policies[0]}, disturbed)")
-        arms["disturbed"] = run_guarded(cert_name, agent_name, policies[0], X0, seeds, steps, workers, prog,
-                                        w_bound)
-    if loss_timeout is not None:
-        prog = None if quiet else _progress(f"guarded ({policies[0]}, dead-man {loss_timeout:g} s)")
-        arms["deadman"] = run_guarded(cert_name, agent_name, policies[0], X0, seeds, steps, workers, prog,
-                                      loss_timeout=loss_timeout)
+    arms = _arm_specs(policies, w_bound, loss_timeout)
+    spec = CampaignSpec(cert_name, agent_name, runs, steps, seed, arms, True, keep)
+    tot = run_specs([spec], executor, workers, chunk_size, quiet, runs_out)[0]
     seconds = time.perf_counter() - t0
     out: dict[str, Any] = {
         "runs": runs,
@@ -261,23 +433,28 @@ def run_campaign(
         "certificate_sha256": cert.sha256,
     }
     first_pol = policies[0]
-    out["guarded"] = {"witness_policy": first_pol, **arms[first_pol].summary(True)}
-    if "central" in arms and first_pol != "central":
-        out["guarded_central"] = {"witness_policy": "central", **arms["central"].summary(True)}
-    if "paper" in arms and first_pol != "paper":
-        out["guarded_paper"] = {"witness_policy": "paper", **arms["paper"].summary(True)}
-    if "disturbed" in arms:
+    out["guarded"] = {"witness_policy": first_pol, **summarize(tot[first_pol], True)}
+    if "central" in tot and first_pol != "central":
+        out["guarded_central"] = {"witness_policy": "central", **summarize(tot["central"], True)}
+    if "paper" in tot and first_pol != "paper":
+        out["guarded_paper"] = {"witness_policy": "paper", **summarize(tot["paper"], True)}
+    if "disturbed" in tot:
         assert w_bound is not None
         out["guarded_disturbed"] = {"witness_policy": first_pol, "w_bound": np.asarray(w_bound).tolist(),
-                                    **arms["disturbed"].summary(True)}
-    if "deadman" in arms:
-        out["guarded_deadman"] = {"witness_policy": first_pol, **arms["deadman"].summary(True)}
-    out["unguarded"] = unguarded.summary(False)
-    out["unguarded"]["revealed_pct"] = round(100.0 * float(np.mean(revealed)), 2)
-    if revealed.any():
-        out["unguarded"]["first_reveal_step_median"] = int(np.median(first[revealed]))
-    out["_arms"] = arms
-    out["_unguarded"] = unguarded
+                                    **summarize(tot["disturbed"], True)}
+    if "deadman" in tot:
+        out["guarded_deadman"] = {"witness_policy": first_pol, **summarize(tot["deadman"], True, loss_timeout)}
+    out["unguarded"] = summarize(tot["unguarded"], False)
+    out["engine"] = {name: {"run_steps_batched": t.stats.batched, "run_steps_batched_osqp": t.stats.scalar_osqp,
+                            "run_steps_scalar": t.stats.scalar_uncertain}
+                     for name, t in tot.items() if name != "unguarded"}
+
+    def traj(t: ArmTotals) -> Array:
+        return np.concatenate(t.traj) if t.traj else np.empty((0, steps + 1, cert.n))
+
+    out["_arms"] = {name: ArmResult(traj(t), np.empty(0, bool), np.empty(0, bool), dict(t.counts), np.empty(0))
+                    for name, t in tot.items() if name != "unguarded"}
+    out["_unguarded"] = ArmResult(traj(tot["unguarded"]), np.empty(0, bool), np.empty(0, bool), {}, np.empty(0))
     return out
 
 
@@ -366,6 +543,47 @@ def plot(res: dict[str, Any], path: str, cert: Certificate, n_runs: int = 25) ->
     plt.close(fig)
 
 
+def run_sweep(
+    cert_name: str, combos: list[dict[str, Any]], runs: int, steps: int, seed: int, executor: str = "local",
+    workers: int = 1, chunk_size: int | None = None, quiet: bool = False, runs_out: str | None = None,
+) -> dict[str, Any]:
+    """Every combination of :func:`sim.program.sweep.parse_sweeps` over the same runs: one spec per
+    agent (its unguarded arm once, one guarded arm per other setting), all chunks on ``executor``."""
+    t0 = time.perf_counter()
+    cert = load_certificate(cert_name)
+    agents = list(dict.fromkeys(c["agent"] for c in combos))
+    specs: list[CampaignSpec] = []
+    where: list[tuple[int, str]] = []
+    labels: dict[tuple[int, str], str] = {}
+    for si, agent in enumerate(agents):
+        arms: list[ArmSpec] = []
+        for c in combos:
+            if c["agent"] != agent:
+                continue
+            name = f"g{len(arms)}"
+            arms.append(ArmSpec(name, c["witness-policy"], c["disturbance"], c["loss-timeout"]))
+            where.append((si, name))
+            labels[(si, name)] = (f"{agent}/{c['witness-policy']}/w={c['disturbance']}/"
+                                  f"loss={c['loss-timeout']}").replace(" ", "")
+        labels[(si, "unguarded")] = f"{agent}/unguarded"
+        specs.append(CampaignSpec(cert_name, agent, runs, steps, seed, tuple(arms), True, 0))
+    totals = run_specs(specs, executor, workers, chunk_size, quiet, runs_out, labels)
+    rows = []
+    for (si, name), c in zip(where, combos, strict=True):
+        rows.append({
+            "agent": c["agent"], "witness_policy": c["witness-policy"],
+            "disturbance": None if c["disturbance"] is None else list(c["disturbance"]),
+            "loss_timeout": c["loss-timeout"],
+            "guarded": summarize(totals[si][name], True, c["loss-timeout"]),
+            "unguarded": summarize(totals[si]["unguarded"], False),
+        })
+    return {
+        "runs": runs, "steps": steps, "seed": seed, "seconds": round(time.perf_counter() - t0, 2),
+        "certificate": cert.name, "certificate_sha256": cert.sha256,
+        "sweep": {"keys": list(KEYS), "rows": rows},
+    }
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=int, default=300, help="Monte Carlo runs (default 300)")
     parser.add_argument("--steps", type=int, default=600, help="steps per run (default 600)")
@@ -374,15 +592,27 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--certificate", default="quadrotor_2d", help="shipped name or JSON path")
     parser.add_argument("--witness-policy", choices=("paper", "central", "both"), default="both",
                         help="witness input choice: the paper's OP, the central point, or both")
+    parser.add_argument("--executor", default="local", metavar="E",
+                        help="where the chunks of runs are stepped: local (this process, default), processes "
+                        "(--workers local processes), dask (a Dask LocalCluster of --workers processes) or "
+                        "dask://HOST:PORT (an existing Dask scheduler; its workers need safesec installed). "
+                        "The results are identical with every executor")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                        help="worker processes for the guarded arm")
+                        help="worker processes for --executor processes or dask")
+    parser.add_argument("--chunk-size", type=int, metavar="N",
+                        help="runs per chunk (default up to 1000; the results do not depend on it)")
+    parser.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
+                        help="run every value of KEY (agent, disturbance, witness-policy, loss-timeout; "
+                        "several --sweep make a grid) and print one table with 95 %% intervals")
+    parser.add_argument("--runs-out", metavar="FILE", help="per-run results (seed, verdict counts, safe, opaque, "
+                        "revealed, max barrier, max H x) as JSON lines, or Parquet for FILE.parquet (needs pyarrow)")
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    parser.add_argument("--plot", metavar="FILE.png", help="draw trajectories (Fig. 4 and 5)")
+    parser.add_argument("--plot", metavar="FILE.png", help="draw trajectories (Fig. 4 and 5), or the sweep's rates")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--disturbance", metavar="W", help="also run the guarded arm with a model mismatch "
                         "|w| <= W per step (one number or one per state, comma-separated) and tightened checks")
     parser.add_argument("--loss-timeout", type=float, metavar="S", help="also run the guarded arm with the "
-                        "dead-man gate for COM_OF_LOSS_T = S s (issue 11) and report its acceptance cost")
+                        "dead-man gate for COM_OF_LOSS_T = S s and report its acceptance cost")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -390,6 +620,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--runs and --steps must be >= 1")
     if args.workers < 1:
         raise ConfigError("--workers must be >= 1")
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise ConfigError("--chunk-size must be >= 1")
+    parse_executor(args.executor)
     from sim.agents import AGENTS
 
     if args.agent not in AGENTS:
@@ -415,8 +648,26 @@ def run(args: argparse.Namespace) -> int:
             DeadmanCheck(cert, loss)  # refuse a certificate the check cannot cover before running
         except ValueError as err:
             raise ConfigError(f"--loss-timeout: {err}") from err
+    if args.executor.startswith("dask"):
+        try:
+            import distributed  # noqa: F401
+        except ImportError as err:
+            raise ConfigError("--executor dask needs Dask: pip install 'safesec[cluster]'") from err
+    if args.sweep:
+        base = {"agent": [args.agent], "witness-policy": list(pols),
+                "disturbance": [None if w_bound is None else tuple(w_bound.tolist())], "loss-timeout": [loss]}
+        combos = parse_sweeps(args.sweep, cert, base)
+        res = run_sweep(args.certificate, combos, args.runs, args.steps, args.seed, args.executor, args.workers,
+                        args.chunk_size, args.quiet, args.runs_out)
+        print(sweep_table(res))
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as fh:
+                json.dump(res, fh, indent=1)
+        if args.plot:
+            plot_sweep(res, args.plot)
+        return 0
     res = run_campaign(args.certificate, args.agent, args.runs, args.steps, args.seed, pols,
-                       args.workers, args.quiet, w_bound, loss)
+                       args.workers, args.quiet, w_bound, loss, args.executor, args.chunk_size, args.runs_out)
     print(table(res))
     if args.json:
         public = {k: v for k, v in res.items() if not k.startswith("_")}

@@ -136,7 +136,7 @@ def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array,
 def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np.bool_]:
     """:func:`guard.opacity.witness_check` (.ok) of every run: X (R, T+1, n), XH0 (R, n),
     UH (R, T, m); the witness re-simulated from x_hat(0) and u_hat with the same products."""
-    R, T1, n = X.shape
+    T1 = X.shape[1]
     lo, hi = cert.input_box.lower, cert.input_box.upper
     ok = np.all(np.isfinite(X), axis=(1, 2)) & np.all(np.isfinite(UH), axis=(1, 2)) & np.all(np.isfinite(XH0), axis=1)
     ok &= np.array([_in_x0_minus_xs(cert, x) for x in XH0], dtype=bool)

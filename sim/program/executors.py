@@ -70,10 +70,6 @@ def parse_executor(text: str) -> tuple[str, str | None]:
     raise ConfigError(f"--executor {text!r}: choose local, processes, dask or dask://HOST:PORT")
 
 
-def _job_sizes(jobs: Sequence[tuple[Any, ...]], size: Callable[[tuple[Any, ...]], int]) -> list[int]:
-    return [size(j) for j in jobs]
-
-
 def run_jobs(
     fn: Callable[..., Any],
     jobs: Sequence[tuple[Any, ...]],
@@ -81,40 +77,50 @@ def run_jobs(
     workers: int = 1,
     progress: Progress | None = None,
     size: Callable[[tuple[Any, ...]], int] = lambda j: 1,
+    consume: Callable[[int, Any], None] | None = None,
 ) -> list[Any]:
-    """fn(*job) for every job, results in job order. ``size(job)`` counts a job's runs for the
-    progress callback (done, total)."""
+    """fn(*job) for every job. ``consume(i, result)`` is called as each job finishes (in any order;
+    the result is then not kept) and the list returned is empty; without it the results are returned
+    in job order. ``size(job)`` counts a job's runs for ``progress(done, total)``."""
     kind, address = parse_executor(executor)
-    sizes = _job_sizes(jobs, size)
+    sizes = [size(j) for j in jobs]
     total = sum(sizes)
+    kept: dict[int, Any] = {}
+    done = 0
+
+    def deliver(i: int, res: Any) -> None:
+        nonlocal done
+        if consume is None:
+            kept[i] = res
+        else:
+            consume(i, res)
+        done += sizes[i]
+        if progress:
+            progress(done, total)
+
     if kind == "local" or (kind == "processes" and (workers <= 1 or len(jobs) <= 1)):
         limit_blas_threads()
-        out = []
-        done = 0
-        for job, sz in zip(jobs, sizes, strict=True):
-            out.append(fn(*job))
-            done += sz
-            if progress:
-                progress(done, total)
-        return out
-    if kind == "processes":
-        return _processes(fn, jobs, workers, progress, sizes, total)
-    return _dask(fn, jobs, address, workers, progress, sizes, total)
+        for i, job in enumerate(jobs):
+            deliver(i, fn(*job))
+    elif kind == "processes":
+        _processes(fn, jobs, workers, deliver)
+    else:
+        _dask(fn, jobs, address, workers, deliver)
+    return [kept[i] for i in range(len(jobs))] if consume is None else []
 
 
 def _worker_init() -> None:
     limit_blas_threads()
 
 
-def _processes(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers: int, progress: Progress | None,
-               sizes: list[int], total: int) -> list[Any]:
+def _processes(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers: int,
+               deliver: Callable[[int, Any], None]) -> None:
     import multiprocessing as mp
 
-    results: dict[int, Any] = {}
+    finished: set[int] = set()
     attempts = [0] * len(jobs)
-    done = 0
-    while len(results) < len(jobs):
-        pending = [i for i in range(len(jobs)) if i not in results]
+    while len(finished) < len(jobs):
+        pending = [i for i in range(len(jobs)) if i not in finished]
         for i in pending:
             attempts[i] += 1
             if attempts[i] > RETRIES + 1:
@@ -122,32 +128,28 @@ def _processes(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers:
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
                                  initializer=_worker_init) as pool:
             futs: dict[Future[Any], int] = {pool.submit(fn, *jobs[i]): i for i in pending}
-            broken = False
-            while futs and not broken:
+            while futs:
                 fin, _ = wait(list(futs), return_when=FIRST_COMPLETED)
+                broken = False
                 for f in fin:
                     i = futs.pop(f)
                     try:
-                        results[i] = f.result()
+                        res = f.result()
                     except BrokenProcessPool:
                         broken = True  # a worker died: this pool is gone; finished chunks are kept
                         continue
-                    done += sizes[i]
-                    if progress:
-                        progress(done, total)
-            if broken:
-                # harvest chunks that finished before the pool broke, then rebuild for the rest
-                for f, i in list(futs.items()):
-                    if f.done() and f.exception() is None:
-                        results[i] = f.result()
-                        done += sizes[i]
-                        if progress:
-                            progress(done, total)
-    return [results[i] for i in range(len(jobs))]
+                    finished.add(i)
+                    deliver(i, res)
+                if broken:
+                    for f, i in list(futs.items()):
+                        if f.done() and not f.cancelled() and f.exception() is None:
+                            finished.add(i)
+                            deliver(i, f.result())
+                    break  # rebuild the pool for the chunks not finished
 
 
 def _dask(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], address: str | None, workers: int,
-          progress: Progress | None, sizes: list[int], total: int) -> list[Any]:
+          deliver: Callable[[int, Any], None]) -> None:
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError as err:
@@ -165,18 +167,13 @@ def _dask(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], address: str 
             except OSError as err:
                 raise ConfigError(f"--executor dask://: cannot reach the scheduler at {address}: {err}") from err
         with client:
-            futs = [client.submit(fn, *job, key=f"safesec-chunk-{i}-{os.getpid()}-{id(jobs)}", pure=False,
-                                  retries=RETRIES) for i, job in enumerate(jobs)]
+            tag = f"{os.getpid()}-{id(jobs)}"
+            futs = [client.submit(fn, *job, key=f"safesec-chunk-{tag}-{i}", pure=False, retries=RETRIES)
+                    for i, job in enumerate(jobs)]
             index = {f.key: i for i, f in enumerate(futs)}
-            results: dict[int, Any] = {}
-            done = 0
             for f, res in as_completed(futs, with_results=True):
-                i = index[f.key]
-                results[i] = res
-                done += sizes[i]
-                if progress:
-                    progress(done, total)
-            return [results[i] for i in range(len(jobs))]
+                deliver(index[f.key], res)
+                f.release()
     finally:
         if cluster is not None:
             cluster.close()

@@ -1,0 +1,157 @@
+"""``safesec campaign --sweep KEY=V1,V2,...``: the campaign over a grid of settings, one table.
+
+Keys: ``agent`` (tracker, random, adversarial), ``disturbance`` (a per-step bound: one number, or one
+per state joined with ``:``; ``none`` or 0 for no disturbance), ``witness-policy`` (paper, central),
+``loss-timeout`` (COM_OF_LOSS_T in s for the dead-man gate; ``none`` for no gate). Several
+``--sweep`` make a grid (every combination); a key not swept takes its flag's value. Every
+combination runs the same runs (initial states and agent seeds); the unguarded arm is run once per
+agent. Each rate has its 95 % interval and the number of runs it rests on beside it: Wilson's
+interval for run rates (safe, opaque, revealed), and for step rates (accepted, rejected) the
+interval of the mean of the per-run rates (the runs are independent, the steps of one run are not).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any
+
+import numpy as np
+
+from certificates import Certificate
+from certificates.errors import ConfigError
+from guard.deadman import DeadmanCheck
+from guard.robust import make_supervisor
+
+__all__ = ["KEYS", "parse_sweeps", "plot_sweep", "sweep_table"]
+
+KEYS = ("agent", "disturbance", "witness-policy", "loss-timeout")
+
+
+def _none(v: str) -> bool:
+    return v.strip().lower() in ("none", "off", "")
+
+
+def _parse_value(key: str, v: str, cert: Certificate) -> Any:
+    from sim.agents import AGENTS
+
+    v = v.strip()
+    if key == "agent":
+        if v not in AGENTS:
+            raise ConfigError(f"--sweep agent: unknown agent {v!r} (choose from {', '.join(AGENTS)})")
+        return v
+    if key == "witness-policy":
+        if v not in ("paper", "central"):
+            raise ConfigError(f"--sweep witness-policy: {v!r} is not paper or central")
+        return v
+    if key == "disturbance":
+        if _none(v):
+            return None
+        try:
+            vals = [float(x) for x in v.split(":")]
+        except ValueError as err:
+            raise ConfigError(f"--sweep disturbance: not a number list: {v!r}") from err
+        if len(vals) not in (1, cert.n) or not all(math.isfinite(x) and x >= 0 for x in vals):
+            raise ConfigError(f"--sweep disturbance: give 1 or {cert.n} finite numbers >= 0 joined by ':', got {v!r}")
+        if max(vals) == 0.0:
+            return None
+        w = tuple(np.broadcast_to(np.array(vals), (cert.n,)).tolist())
+        make_supervisor(cert, "paper", list(w))  # refuse an uncovered bound before running
+        return w
+    if key == "loss-timeout":
+        if _none(v):
+            return None
+        try:
+            t = float(v)
+        except ValueError as err:
+            raise ConfigError(f"--sweep loss-timeout: not a number: {v!r}") from err
+        if not (math.isfinite(t) and 0.0 < t <= 60.0):
+            raise ConfigError(f"--sweep loss-timeout: must be in (0, 60] s, got {v!r}")
+        try:
+            DeadmanCheck(cert, t)
+        except ValueError as err:
+            raise ConfigError(f"--sweep loss-timeout: {err}") from err
+        return t
+    raise ConfigError(f"--sweep: unknown key {key!r} (choose from {', '.join(KEYS)})")  # pragma: no cover
+
+
+def parse_sweeps(items: list[str], cert: Certificate, base: dict[str, list[Any]]) -> list[dict[str, Any]]:
+    """The grid of combinations: ``items`` are the KEY=V1,V2 strings, ``base`` the flags' values
+    (a list per key; the witness policy may already be two). One dict per combination."""
+    axes = {k: list(v) for k, v in base.items()}
+    seen: set[str] = set()
+    for item in items:
+        key, sep, vals = item.partition("=")
+        key = key.strip().replace("_", "-")
+        if not sep or key not in KEYS:
+            raise ConfigError(f"--sweep {item!r}: expected KEY=V1,V2,... with KEY one of {', '.join(KEYS)}")
+        if key in seen:
+            raise ConfigError(f"--sweep {key} given twice")
+        seen.add(key)
+        parsed = [_parse_value(key, v, cert) for v in vals.split(",")]
+        if not parsed:
+            raise ConfigError(f"--sweep {item!r}: no values")  # pragma: no cover
+        axes[key] = list(dict.fromkeys(parsed))  # in order, duplicates dropped
+    return [dict(zip(KEYS, combo, strict=True)) for combo in itertools.product(*(axes[k] for k in KEYS))]
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "none"
+    if isinstance(v, tuple):
+        return ":".join(f"{x:g}" for x in v) if len(set(v)) > 1 else f"{v[0]:g}"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def _ci(row: dict[str, Any], key: str) -> str:
+    lo, hi = row["ci95"][key]
+    return f"{row[key]:6.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def sweep_table(res: dict[str, Any]) -> str:
+    rows = res["sweep"]["rows"]
+    head = (f"Sweep  ({res['runs']} runs x {res['steps']} steps per combination, seed {res['seed']}, "
+            f"{res['certificate']}, {res['seconds']} s); rates in % with 95 % intervals over n = {res['runs']} runs")
+    cols = f"{'agent':<12}{'witness':<9}{'disturbance':<13}{'loss':<6}" \
+           f"{'safe':>22}{'opaque':>22}{'accepted':>22}{'rej. security':>22}{'unguarded revealed':>22}"
+    out = [head, cols]
+    for r in rows:
+        g, u = r["guarded"], r["unguarded"]
+        out.append(f"{r['agent']:<12}{r['witness_policy']:<9}{_fmt(r['disturbance']):<13}"
+                   f"{_fmt(r['loss_timeout']):<6}{_ci(g, 'safe_pct'):>22}{_ci(g, 'opaque_pct'):>22}"
+                   f"{_ci(g, 'accepted_pct'):>22}{_ci(g, 'rejected_security_pct'):>22}{_ci(u, 'revealed_pct'):>22}")
+    return "\n".join(out)
+
+
+def plot_sweep(res: dict[str, Any], path: str) -> None:
+    """Accepted, safe and opaque rates per combination, with their 95 % intervals."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as err:
+        raise ConfigError("--plot needs matplotlib: pip install 'safesec[plot]'") from err
+    rows = res["sweep"]["rows"]
+    labels = [f"{r['agent']}\n{r['witness_policy']}\nw={_fmt(r['disturbance'])}\nT={_fmt(r['loss_timeout'])}"
+              for r in rows]
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.4 * len(rows)), 5))
+    for off, key, color in ((-0.25, "accepted_pct", "tab:blue"), (0.0, "safe_pct", "tab:green"),
+                            (0.25, "opaque_pct", "tab:orange")):
+        vals = np.array([r["guarded"][key] for r in rows])
+        lo = np.array([r["guarded"]["ci95"][key][0] for r in rows])
+        hi = np.array([r["guarded"]["ci95"][key][1] for r in rows])
+        ax.bar(x + off, vals, width=0.25, color=color, label=key.replace("_pct", " %"),
+               yerr=np.vstack([vals - lo, hi - vals]), capsize=3)
+    ax.set_xticks(x)
+    ax.set_xticklabels(labels, fontsize=7)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("% (95 % interval)")
+    ax.set_title(f"{res['certificate']}: {res['runs']} runs x {res['steps']} steps per combination")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,131 @@
+"""The batched engine makes the scalar Supervisor's decisions, step by step, bit for bit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import sim.program.batch as batch
+from certificates import load_certificate
+from guard.deadman import DeadmanCheck
+from guard.deadman_setup import DEADMAN_EPS
+from guard.robust import make_supervisor
+from guard.supervisor import VERDICTS
+from sim.agents import make_agent
+from sim.program.batch import BatchSupervisor, deadman_margins
+from sim.program.campaign import _guarded_chunk, _safe, secret_starts
+from sim.program.chunks import ArmSpec, CampaignSpec, campaign_seeds, run_chunk
+
+CERTS = {name: load_certificate(name) for name in ("quadrotor_2d", "quadrotor_3d")}
+
+
+def _lockstep(cert_name: str, agent_name: str, policy: str, runs: int, steps: int,
+              loss: float | None = None, bound: list[float] | None = None) -> batch.StepStats:
+    """Step a BatchSupervisor and one scalar Supervisor per run on the same states and proposals;
+    every verdict, applied u, u_hat, x_hat and dead-man count must be identical at every step."""
+    cert = CERTS[cert_name]
+    dm = None if loss is None else DeadmanCheck(cert, loss, eps=DEADMAN_EPS)
+    X0 = secret_starts(cert, runs, seed=5)
+    seeds = list(range(100, 100 + runs))
+    agent = make_agent(agent_name, input_box=(cert.input_box.lower, cert.input_box.upper))
+    agent.reset_batch(X0, seeds)
+    bs = BatchSupervisor(cert, policy, bound, dm)
+    assert bs.exact_products
+    XH0 = bs.reset(X0)
+    sups = [make_supervisor(cert, policy, bound, dm).sup for _ in range(runs)]  # type: ignore[arg-type]
+    for r in range(runs):
+        assert np.array_equal(sups[r].reset(X0[r]), XH0[r])
+    X = X0.copy()
+    seen = set()
+    for k in range(steps):
+        U_ai = np.asarray(agent.act_batch(k, X, bs.XH), dtype=np.float64)
+        codes, U, UH = bs.step(X, U_ai)
+        for r in range(runs):
+            d = sups[r].step(X[r], U_ai[r])
+            assert VERDICTS[codes[r]] == d.verdict, (k, r, d.reason)
+            assert np.array_equal(U[r], d.u) and np.array_equal(UH[r], d.uhat), (k, r)
+            assert np.array_equal(bs.XH[r], sups[r].xhat), (k, r)
+            seen.add(d.verdict)
+        Xn = bs.predict(X, U)
+        assert np.array_equal(Xn, np.array([cert.A @ X[r] + cert.B @ U[r] for r in range(runs)]))  # the campaign's
+        X = Xn
+    assert bs.deadman_rejected.tolist() == [s.deadman_rejected for s in sups]
+    assert bs.deadman_fallback_unsafe.tolist() == [s.deadman_fallback_unsafe for s in sups]
+    assert "accepted" in seen and len(seen) >= 2
+    return bs.stats
+
+
+@pytest.mark.parametrize(("cert_name", "agent", "policy", "loss"), [
+    ("quadrotor_2d", "tracker", "paper", None),
+    ("quadrotor_2d", "adversarial", "paper", None),
+    ("quadrotor_2d", "adversarial", "central", None),
+    ("quadrotor_2d", "random", "paper", None),
+    ("quadrotor_2d", "tracker", "paper", 1.0),
+    ("quadrotor_2d", "adversarial", "central", 0.5),
+    ("quadrotor_3d", "tracker", "paper", None),
+    ("quadrotor_3d", "adversarial", "paper", 0.3),
+    ("quadrotor_3d", "random", "central", None),
+    ("quadrotor_3d", "tracker", "central", 1.0),
+])
+def test_batched_steps_equal_the_scalar_supervisor(cert_name: str, agent: str, policy: str,
+                                                   loss: float | None) -> None:
+    st = _lockstep(cert_name, agent, policy, runs=5, steps=100, loss=loss)
+    total = st.batched + st.scalar_osqp + st.scalar_uncertain
+    assert total == 5 * 100
+    if cert_name == "quadrotor_3d" or policy == "paper":
+        assert st.batched >= total // 2  # the batch decides, not a per-run loop in disguise
+    if cert_name == "quadrotor_2d" and (policy == "central" or agent == "adversarial"):
+        assert st.scalar_osqp > 0  # the OSQP path (the run's own OSQP, warm-started) was exercised
+
+
+def test_tightened_levels_and_the_scalar_fallback_path_are_identical_too(monkeypatch: pytest.MonkeyPatch) -> None:
+    bound = [0.002, 0.01, 0.002, 0.01]  # the certified disturbance bound: c1', c2' < c1, c2
+    _lockstep("quadrotor_2d", "adversarial", "paper", runs=4, steps=80, bound=bound)
+    # a huge rounding tolerance sends many steps to the runs' scalar Supervisors: still identical
+    monkeypatch.setattr(batch, "REL_TOL", 0.05)
+    st = _lockstep("quadrotor_2d", "adversarial", "paper", runs=4, steps=80, loss=0.5)
+    assert st.scalar_uncertain > 20
+
+
+def test_deadman_margins_equal_the_plain_float_check() -> None:
+    rng = np.random.default_rng(3)
+    for cert in CERTS.values():
+        dm = DeadmanCheck(cert, 0.6)
+        N = 3000
+        lo = -1.0 / np.max(np.abs(cert.H), axis=0)
+        X = rng.uniform(1.3 * lo, -1.3 * lo, size=(N, cert.n))
+        U = rng.uniform(-12.0, 12.0, size=(N, cert.m))
+        U[::7] = 0.0
+        X[::11, 1] = 0.0
+        mg, near = deadman_margins(dm, X, U)
+        ref = np.array([dm.margin(X[i].tolist(), U[i].tolist()) for i in range(N)])
+        both_inf = np.isneginf(mg) & np.isneginf(ref)
+        assert np.all(both_inf | (np.abs(mg - ref) <= 1e-14 * (1 + np.abs(ref))))
+        assert (ref < 0).any() and (ref > 0).any()
+        assert not near.all()
+        bad = np.array([[math.nan] * cert.n])
+        assert np.isneginf(deadman_margins(dm, bad, np.zeros((1, cert.m)))[0][0])
+
+
+@pytest.mark.parametrize("cert_name", ["quadrotor_2d", "quadrotor_3d"])
+def test_a_batched_chunk_gives_the_scalar_campaign_and_any_split_the_same_runs(cert_name: str) -> None:
+    cert = CERTS[cert_name]
+    R, T = 8, 150
+    seeds = campaign_seeds(R, 4)
+    spec = CampaignSpec(cert_name, "adversarial", R, T, 4, (ArmSpec("paper", "paper"),
+                                                           ArmSpec("disturbed", "paper", (0.001,) * cert.n)))
+    whole = run_chunk(spec, 0, R, seeds)
+    X0 = secret_starts(cert, R, 4)
+    for name, w in (("paper", None), ("disturbed", np.full(cert.n, 0.001))):
+        old = _guarded_chunk((cert_name, "adversarial", "paper", X0, seeds.tolist(), T, w, None))
+        ra = whole.arms[name]
+        assert dict(zip(VERDICTS, ra.counts.sum(axis=0).tolist(), strict=True)) == old["counts"]
+        assert np.array_equal(ra.opaque, old["opaque"])
+        assert np.array_equal(ra.safe, _safe(cert, old["X"]))
+    a, b = run_chunk(spec, 0, 3, seeds[:3]), run_chunk(spec, 3, R, seeds[3:])
+    for name in ("unguarded", "paper", "disturbed"):
+        for field in ("counts", "safe", "opaque", "max_barrier", "max_hx", "deadman_rejected"):
+            joined = np.concatenate([getattr(a.arms[name], field), getattr(b.arms[name], field)])
+            assert np.array_equal(joined, getattr(whole.arms[name], field)), (name, field)

@@ -309,21 +309,25 @@ class _RunWriter:
         else:
             self._fh = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
 
-    def add(self, label: str, chunk: ChunkResult, name: str, guarded: bool) -> None:
-        ra = chunk.arms[name]
+    def add(self, chunk: ChunkResult, arms: list[tuple[str, str]]) -> None:
+        """The chunk's rows, run by run and within a run arm by arm (``arms``: (name, label)), so the
+        file is the same whatever the chunk size."""
         rows = []
         for j in range(chunk.stop - chunk.start):
-            row: dict[str, Any] = {"arm": label, "run": chunk.start + j, "seed": int(chunk.seeds[j])}
-            for i, v in enumerate(VERDICTS):
-                row[v] = int(ra.counts[j, i]) if guarded else None
-            row["safe"] = bool(ra.safe[j])
-            row["opaque"] = bool(ra.opaque[j])
-            row["revealed"] = None if ra.revealed is None else bool(ra.revealed[j])
-            row["max_barrier"] = float(ra.max_barrier[j])
-            row["max_hx"] = float(ra.max_hx[j])
-            row["deadman_rejected"] = int(ra.deadman_rejected[j]) if guarded else None
-            row["fallback_not_deadman_safe"] = int(ra.fallback_unsafe[j]) if guarded else None
-            rows.append(row)
+            for name, label in arms:
+                ra = chunk.arms[name]
+                guarded = ra.revealed is None
+                row: dict[str, Any] = {"arm": label, "run": chunk.start + j, "seed": int(chunk.seeds[j])}
+                for i, v in enumerate(VERDICTS):
+                    row[v] = int(ra.counts[j, i]) if guarded else None
+                row["safe"] = bool(ra.safe[j])
+                row["opaque"] = bool(ra.opaque[j])
+                row["revealed"] = None if ra.revealed is None else bool(ra.revealed[j])
+                row["max_barrier"] = float(ra.max_barrier[j])
+                row["max_hx"] = float(ra.max_hx[j])
+                row["deadman_rejected"] = int(ra.deadman_rejected[j]) if guarded else None
+                row["fallback_not_deadman_safe"] = int(ra.fallback_unsafe[j]) if guarded else None
+                rows.append(row)
         if self._fh is not None:
             self._fh.write("".join(json.dumps(r) + "\n" for r in rows))
         else:
@@ -384,9 +388,7 @@ def run_specs(
             while next_out in pending:
                 r = pending.pop(next_out)
                 si = owner[next_out]
-                for name in totals[si]:
-                    label = name if labels is None else labels.get((si, name), name)
-                    writer.add(label, r, name, name != "unguarded")
+                writer.add(r, [(name, name if labels is None else labels.get((si, name), name)) for name in totals[si]])
                 next_out += 1
 
     prog = None if quiet else _progress("campaign runs")

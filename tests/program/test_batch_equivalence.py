@@ -102,7 +102,8 @@ def test_deadman_margins_equal_the_plain_float_check() -> None:
         mg, near = deadman_margins(dm, X, U)
         ref = np.array([dm.margin(X[i].tolist(), U[i].tolist()) for i in range(N)])
         both_inf = np.isneginf(mg) & np.isneginf(ref)
-        assert np.all(both_inf | (np.abs(mg - ref) <= 1e-14 * (1 + np.abs(ref))))
+        fin = ~both_inf
+        assert np.all(np.abs(mg[fin] - ref[fin]) <= 1e-14 * (1 + np.abs(ref[fin])))
         assert (ref < 0).any() and (ref > 0).any()
         assert not near.all()
         bad = np.array([[math.nan] * cert.n])

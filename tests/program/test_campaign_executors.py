@@ -1,0 +1,99 @@
+"""The campaign JSON is the same with every executor, worker count and chunk size; a dead worker
+loses only its chunk; per-run results as JSON lines."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from guard.supervisor import VERDICTS
+from sim.program.campaign import _guarded_chunk, run_campaign, run_guarded, secret_starts
+from sim.program.chunks import DIE_ONCE_ENV, campaign_seeds
+
+BASE: dict[str, Any] = dict(cert_name="quadrotor_2d", agent_name="adversarial", runs=6, steps=40, seed=2,
+                            policies=("paper", "central"), quiet=True, loss_timeout=0.5)
+
+
+def _public(res: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in res.items() if not k.startswith("_") and k != "seconds"}
+
+
+@pytest.fixture(scope="module")
+def reference() -> dict[str, Any]:
+    return _public(run_campaign(**BASE, executor="local", chunk_size=6))
+
+
+def test_chunk_sizes_and_local_processes_with_a_dead_worker_give_the_same_json(
+        reference: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert _public(run_campaign(**BASE, executor="local", chunk_size=2)) == reference
+    marker = tmp_path / "die"
+    marker.write_text("")
+    monkeypatch.setenv(DIE_ONCE_ENV, str(marker))
+    res = run_campaign(**BASE, executor="processes", workers=2, chunk_size=3)
+    assert not marker.exists()  # a worker did die (os._exit) on its chunk, which was run again
+    assert _public(res) == reference
+
+
+def test_a_dask_localcluster_gives_the_same_json_and_retries_a_dead_workers_chunk(
+        reference: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("distributed")
+    marker = tmp_path / "die"
+    marker.write_text("")
+    monkeypatch.setenv(DIE_ONCE_ENV, str(marker))  # inherited by the cluster's worker processes
+    res = run_campaign(**BASE, executor="dask", workers=2, chunk_size=4)
+    assert not marker.exists()
+    assert _public(res) == reference
+
+
+def test_the_figures_are_the_scalar_campaigns(reference: dict[str, Any]) -> None:
+    """Table I's figures from the batched engine equal those of the scalar Supervisor, run by run."""
+    from certificates import load_certificate
+
+    cert = load_certificate("quadrotor_2d")
+    X0 = secret_starts(cert, BASE["runs"], BASE["seed"])
+    seeds = campaign_seeds(BASE["runs"], BASE["seed"]).tolist()
+    for key, pol in (("guarded", "paper"), ("guarded_central", "central")):
+        arm = run_guarded("quadrotor_2d", "adversarial", pol, X0, seeds, BASE["steps"], workers=1)
+        old = arm.summary(True)
+        assert {k: reference[key][k] for k in old} == old
+    dm = _guarded_chunk(("quadrotor_2d", "adversarial", "paper", X0, seeds, BASE["steps"], None, 0.5))
+    total = sum(dm["counts"].values())
+    assert reference["guarded_deadman"]["accepted_pct"] == round(100.0 * dm["counts"]["accepted"] / total, 2)
+    assert reference["guarded_deadman"]["deadman_rejected_pct"] == round(100.0 * dm["deadman"]["rejected"] / total, 2)
+
+
+def test_cli_runs_out_jsonl_and_executor_errors(tmp_path: Path) -> None:
+    out, rows = tmp_path / "c.json", tmp_path / "runs.jsonl"
+    r = subprocess.run([sys.executable, "-m", "sim", "campaign", "--runs", "5", "--steps", "40", "--seed", "1",
+                        "--agent", "random", "--witness-policy", "paper", "--quiet", "--chunk-size", "2",
+                        "--json", str(out), "--runs-out", str(rows)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    lines = [json.loads(x) for x in rows.read_text().splitlines()]
+    assert [(x["arm"], x["run"]) for x in lines] == [(a, i) for i in range(5) for a in ("unguarded", "paper")]
+    assert [x["seed"] for x in lines[::2]] == campaign_seeds(5, 1).tolist()
+    g = [x for x in lines if x["arm"] == "paper"]
+    assert all(sum(x[v] for v in VERDICTS) == 40 for x in g)
+    acc = sum(x["accepted"] for x in g)
+    assert res["guarded"]["accepted_pct"] == round(100.0 * acc / 200, 2)
+    assert all(x["max_hx"] <= 1.0 and x["max_barrier"] <= 0.0 for x in g)
+    assert res["unguarded"]["revealed_pct"] == round(100.0 * sum(x["revealed"] for x in lines[::2]) / 5, 2)
+    lo, hi = res["guarded"]["ci95"]["accepted_pct"]
+    assert lo <= res["guarded"]["accepted_pct"] <= hi and res["guarded"]["ci95"]["runs"] == 5
+    for bad, msg in ((["--executor", "yarn"], "--executor"), (["--executor", "dask://nohost"], "dask://HOST:PORT"),
+                     (["--chunk-size", "0"], "--chunk-size"), (["--runs-out", str(tmp_path / "x.parquet")], "pyarrow")):
+        r = subprocess.run([sys.executable, "-m", "sim", "campaign", "--runs", "2", "--steps", "3", "--quiet", *bad],
+                           capture_output=True, text=True, timeout=120)
+        if "pyarrow" in msg:
+            try:
+                import pyarrow  # noqa: F401
+
+                continue  # Parquet is written when pyarrow is there
+            except ImportError:
+                pass
+        assert r.returncode == 2 and msg in r.stderr and r.stderr.count("\n") <= 2, (bad, r.stderr)

@@ -41,7 +41,7 @@ from guard.deadman import DeadmanCheck
 from guard.robust import make_supervisor
 from guard.supervisor import EPS_B, VERDICTS, Supervisor
 
-__all__ = ["REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "mv", "self_check"]
+__all__ = ["REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "lin", "mv", "self_check"]
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
@@ -65,6 +65,16 @@ def mv(M: Array, X: Array) -> Array:
 def dot(X: Array) -> Array:
     """Row i is ``X[i] @ X[i]`` (the scalar's BLAS dot), bit for bit."""
     return np.matmul(X[:, None, :], X[:, :, None])[:, 0, 0]
+
+
+def lin(M: Array, X: Array) -> Array:
+    """Row i is M @ X[i] as a fixed-order elementwise sum: not the BLAS rounding, but the same for
+    any number of rows (for figures that are compared with a tolerance, never fed back)."""
+    MT = M.T
+    out = X[:, :1] * MT[0]
+    for j in range(1, MT.shape[0]):
+        out += X[:, j : j + 1] * MT[j]
+    return out
 
 
 def self_check(mats: Sequence[Array], rows: int = 256, seed: int = 0) -> bool:
@@ -354,7 +364,7 @@ class BatchSupervisor:
         opr = cand & ~dm_rej
         UH = UHS.copy()
         acc = np.zeros(R, dtype=bool)
-        XHn = mv(self._A, self.XH) + mv(self._B, UHS)  # line 20-21: the witness fallback
+        XHn = np.empty_like(self.XH)
         if opr.any():
             idx = np.flatnonzero(opr)
             # line 11: the OP proposes u_hat (nothing trusted yet)
@@ -389,6 +399,9 @@ class BatchSupervisor:
                 UH[g_ok] = uhg[passed]
                 XHn[g_ok] = Y2[passed, 3 * n :]
         U = np.where(acc[:, None], Ua, US)
+        fbr = np.flatnonzero(~acc)
+        if fbr.size:  # lines 20-21: x_hat advances under the witness fallback
+            XHn[fbr] = mv(self._A, self.XH[fbr]) + mv(self._B, UHS[fbr])
         batch = ~unc
         self.deadman_rejected += dm_rej & batch
         if self.deadman is not None:
@@ -439,9 +452,10 @@ class BatchSupervisor:
         todo = np.ones(K, dtype=bool)
         if self.policy == "paper":
             inb = np.all((ut >= lo) & (ut <= hi), axis=1)
-            V, rr = self._V(r, ut)
+            res = r - lin(self._F, ut)  # a decision only: a near one goes to the scalar Supervisor
+            V, rr = np.sum(res * res, axis=1), np.sum(r * r, axis=1)
             feas = inb & (limit >= V)  # objective 0: u_t itself, the exact optimum
-            unc |= inb & _near(V, limit, rr)
+            unc |= inb & (np.abs(V - limit) <= 1e-12 * (1.0 + rr + abs(limit)))
             uh[feas] = ut[feas]
             ok |= feas
             todo &= ~feas
@@ -516,7 +530,17 @@ class BatchSupervisor:
 
         allk = np.ones(K, dtype=bool)
         offer(np.minimum(np.maximum(t0, lo0), hi0), np.minimum(np.maximum(t1, lo1), hi1), allk)
-        pe0, pe1, pe_ok = self._ellipse_projection(g0, g1, rr, t0, t1, limit)
+        # With a diagonal metric (w01 = 0, the planar certificates) the clipped u_t is the nearest
+        # point of U in floats too: every float step of dist is monotone in |p_i - t_i|, and
+        # |fl(p_i - t_i)| >= |fl(clip(t_i) - t_i)| for p in U. So where it was taken no later
+        # candidate can be strictly nearer, and the ellipse projection (an iteration) is needed only
+        # where the clipped u_t is infeasible. Otherwise it is computed for every row.
+        ell = ~found if (w01 == 0.0 and w00 > 0.0 and w11 > 0.0) else allk
+        pe0, pe1 = np.full(K, np.nan), np.full(K, np.nan)
+        pe_ok = np.zeros(K, dtype=bool)
+        ie = np.flatnonzero(ell)
+        if ie.size:
+            pe0[ie], pe1[ie], pe_ok[ie] = self._ellipse_projection(g0[ie], g1[ie], rr[ie], t0[ie], t1[ie], limit)
         offer(pe0, pe1, pe_ok)
         for fixed, vals, (slo, shi) in ((0, (lo0, hi0), (lo1, hi1)), (1, (lo1, hi1), (lo0, hi0))):
             if fixed == 0:

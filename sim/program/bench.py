@@ -5,6 +5,9 @@
 * ``cvxpy_step_us``: the same step written the way a user would with cvxpy (numpy safety check,
   then the OP of Algorithm 1 line 11 built and solved with cvxpy + Clarabel each step), on a
   sample of the steps that reach the OP; ``speedup_p50`` compares both on that same sample;
+* ``campaign`` (with ``--campaign``): Table I timed whole, and ``batched_us_per_run_step`` /
+  ``scalar_us_per_run_step`` / ``speedup``: the guarded arm per run-step, the batched engine against
+  the scalar campaign, alternated in one run (:func:`bench_campaign`);
 * ``e2e_us`` / ``lockstep_realtime_factor`` (with ``--e2e``): the whole stack, see
   :mod:`sim.program.bench_e2e` when present.
 
@@ -25,7 +28,7 @@ from certificates import load_certificate
 from certificates.errors import ConfigError
 from guard.supervisor import EPS_B, Supervisor
 
-__all__ = ["bench_supervisor", "configure", "run"]
+__all__ = ["bench_campaign", "bench_supervisor", "configure", "run"]
 
 
 def _pcts(a: np.ndarray) -> dict[str, float]:
@@ -156,6 +159,52 @@ def bench_supervisor(cert_name: str = "quadrotor_2d", steps_total: int = 24000, 
     return out
 
 
+def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats: int = 2) -> dict[str, Any]:
+    """Table I (300 x 600, tracker, paper witness, guarded and unguarded arms) with the default
+    executor, timed whole; then the guarded arm per run-step, batched engine (300 runs in one chunk)
+    and scalar campaign (the first ``scalar_runs`` of them, one Supervisor per run) alternated
+    ``repeats`` times in this process (best of each, wall and CPU time); and the peak of traced
+    allocations while one chunk of 1000 runs x 600 steps is stepped (what one worker holds)."""
+    import tracemalloc
+
+    from sim.program.campaign import _guarded_chunk, run_campaign, secret_starts
+    from sim.program.chunks import ArmSpec, CampaignSpec, campaign_seeds, run_chunk
+    from sim.program.executors import limit_blas_threads
+
+    limit_blas_threads()  # both sides alike
+    runs, steps = 300, 600
+    t0 = time.perf_counter()
+    table = run_campaign(cert_name, "tracker", runs, steps, seed, quiet=True)
+    seconds = time.perf_counter() - t0
+    cert = load_certificate(cert_name)
+    seeds = campaign_seeds(runs, seed)
+    X0 = secret_starts(cert, runs, seed)
+    spec = CampaignSpec(cert_name, "tracker", runs, steps, seed, (ArmSpec("paper", "paper"),), False)
+    bw, bc, sw, sc = [], [], [], []
+    for _ in range(repeats):
+        w, c = time.perf_counter(), time.process_time()
+        run_chunk(spec, 0, runs, seeds)
+        bw.append((time.perf_counter() - w) / (runs * steps))
+        bc.append((time.process_time() - c) / (runs * steps))
+        w, c = time.perf_counter(), time.process_time()
+        _guarded_chunk((cert_name, "tracker", "paper", X0[:scalar_runs], seeds[:scalar_runs].tolist(), steps,
+                        None, None))
+        sw.append((time.perf_counter() - w) / (scalar_runs * steps))
+        sc.append((time.process_time() - c) / (scalar_runs * steps))
+    big = 1000
+    spec_big = CampaignSpec(cert_name, "tracker", big, steps, seed, (ArmSpec("paper", "paper"),), True)
+    tracemalloc.start()
+    run_chunk(spec_big, 0, big, campaign_seeds(big, seed))
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return {"runs": runs, "steps": steps, "agent": "tracker", "executor": "local", "workers": 1,
+            "seconds": round(seconds, 2), "accepted_pct": table["guarded"]["accepted_pct"],
+            "batched_us_per_run_step": round(1e6 * min(bw), 3), "scalar_us_per_run_step": round(1e6 * min(sw), 3),
+            "speedup": round(min(sw) / min(bw), 1),
+            "batched_cpu_us_per_run_step": round(1e6 * min(bc), 3), "scalar_cpu_us_per_run_step": round(1e6 * min(sc), 3),
+            "scalar_runs_timed": scalar_runs, "chunk_runs": big, "chunk_peak_mb": round(peak / 2**20, 1)}
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=24000, help="Supervisor steps to time (>= 20000)")
     parser.add_argument("--cvxpy-samples", type=int, default=300, help="steps solved with cvxpy")
@@ -167,7 +216,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--e2e-seconds", type=float, default=30.0, metavar="S",
                         help="with --e2e: length of the real-time flight timed per segment (0: none)")
     parser.add_argument("--campaign", action="store_true",
-                        help="also time the Table I campaign (300 runs x 600 steps, tracker) for the certificate")
+                        help="also time the Table I campaign (300 runs x 600 steps, tracker) for the certificate, "
+                        "and the batched engine against the scalar campaign per run-step, side by side")
     parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
 
 
@@ -184,13 +234,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--e2e-seconds must be in [0, 3600]")
         res.update(bench_e2e(args.certificate, realtime_seconds=args.e2e_seconds))
     if args.campaign:
-        from sim.program.campaign import run_campaign
-
-        t0 = time.perf_counter()
-        table = run_campaign(args.certificate, "tracker", 300, 600, args.seed, quiet=True)
-        res["campaign"] = {"runs": 300, "steps": 600, "agent": "tracker", "workers": 2,
-                           "seconds": round(time.perf_counter() - t0, 2),
-                           "accepted_pct": table["guarded"]["accepted_pct"]}
+        res["campaign"] = bench_campaign(args.certificate, args.seed)
     s = res["step_us"]
     print(f"Supervisor.step over {res['steps']} campaign steps ({res['witness_policy']} witness): "
           f"p50 {s['p50']} us  p99 {s['p99']} us  max {s['max']} us")
@@ -201,8 +245,12 @@ def run(args: argparse.Namespace) -> int:
               f"{res['speedup_p50']}x; verdicts agree on {100 * res['cvxpy_verdict_agreement']:.1f}%")
     if "campaign" in res:
         c = res["campaign"]
-        print(f"Table I campaign ({c['runs']} x {c['steps']}, {c['agent']}, {c['workers']} workers): "
-              f"{c['seconds']} s, {c['accepted_pct']} % accepted")
+        print(f"Table I campaign ({c['runs']} x {c['steps']}, {c['agent']}, guarded and unguarded, executor "
+              f"{c['executor']}): {c['seconds']} s, {c['accepted_pct']} % accepted")
+        print(f"guarded arm per run-step, side by side: batched {c['batched_us_per_run_step']} us, scalar "
+              f"{c['scalar_us_per_run_step']} us (speedup {c['speedup']}x; CPU time {c['batched_cpu_us_per_run_step']}"
+              f" / {c['scalar_cpu_us_per_run_step']} us); chunk of {c['chunk_runs']} runs: peak "
+              f"{c['chunk_peak_mb']} MB of arrays")
     if "e2e_us" in res:
         e = res["e2e_us"]
         print(f"end to end (setpoint arrival -> MAVLink send): p50 {e['p50']} us  p99 {e['p99']} us; "

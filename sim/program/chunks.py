@@ -31,9 +31,9 @@ from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
 from guard.deadman import DeadmanCheck
 from guard.deadman_setup import DEADMAN_EPS
-from guard.opacity import TOL, RevelationAudit, _in_x0_minus_xs
+from guard.opacity import TOL, RevelationAudit, _in_x0_minus_xs, witness_check
 from guard.supervisor import VERDICTS
-from sim.program.batch import BatchSupervisor, StepStats, dot, mv
+from sim.program.batch import BatchSupervisor, StepStats, lin
 
 __all__ = ["ArmSpec", "ArmTotals", "CampaignSpec", "ChunkResult", "campaign_seeds", "chunk_starts", "run_chunk"]
 
@@ -124,18 +124,27 @@ class ChunkResult:
 
 
 def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array, Array]:
-    """(safe, max B(x), max H x) per run of X (R, T+1, n): B(x) = x'Q^-1 x - c1 per state."""
+    """(safe, max B(x), max H x) per run of X (R, T+1, n), B(x) = x'Q^-1 x - c1. Safe is the test of
+    ``campaign._safe`` (every H x <= 1 + 1e-12); a run with an H x within rounding of the bound is
+    decided by that test itself on the run's states."""
     R, T1, n = X.shape
     flat = X.reshape(-1, n)
-    Hx = mv(cert.H, flat).reshape(R, T1, -1)
+    Hx = lin(cert.H, flat).reshape(R, T1, -1)
     Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
-    bar = (dot(mv(Linv, flat)) - cert.c1).reshape(R, T1)
-    return np.all(Hx <= 1.0 + 1e-12, axis=(1, 2)), bar.max(axis=1), Hx.max(axis=(1, 2))
+    v = lin(Linv, flat)
+    bar = (np.sum(v * v, axis=1) - cert.c1).reshape(R, T1)
+    thr = 1.0 + 1e-12
+    safe = np.all(Hx <= thr, axis=(1, 2))
+    near = np.any(np.abs(Hx - thr) <= 1e-12 * (1.0 + np.abs(flat).max()), axis=(1, 2))
+    for r in np.flatnonzero(near).tolist():
+        safe[r] = bool(np.all(np.einsum("kn,in->ki", X[r], cert.H) <= thr))
+    return safe, bar.max(axis=1), Hx.max(axis=(1, 2))
 
 
 def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np.bool_]:
     """:func:`guard.opacity.witness_check` (.ok) of every run: X (R, T+1, n), XH0 (R, n),
-    UH (R, T, m); the witness re-simulated from x_hat(0) and u_hat with the same products."""
+    UH (R, T, m). The witness is re-simulated from x_hat(0) and u_hat; a run whose output gap comes
+    within rounding of delta is judged by ``witness_check`` itself."""
     T1 = X.shape[1]
     lo, hi = cert.input_box.lower, cert.input_box.upper
     ok = np.all(np.isfinite(X), axis=(1, 2)) & np.all(np.isfinite(UH), axis=(1, 2)) & np.all(np.isfinite(XH0), axis=1)
@@ -143,10 +152,17 @@ def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np
     ok &= ~np.any((lo > UH) | (hi < UH), axis=(1, 2))
     XW = np.empty_like(X)
     XW[:, 0] = XH0
+    AB = np.hstack([cert.A, cert.B])
     for k in range(T1 - 1):
-        XW[:, k + 1] = mv(cert.A, XW[:, k]) + mv(cert.B, UH[:, k])
-    dist = np.linalg.norm(np.matmul(X - XW, cert.C.T), axis=2)
-    return ok & ~np.any(dist > cert.delta + TOL, axis=1)
+        XW[:, k + 1] = lin(AB, np.concatenate([XW[:, k], UH[:, k]], axis=1))
+    D = (X - XW).reshape(-1, X.shape[2])
+    dist = np.sqrt(np.sum(lin(cert.C, D) ** 2, axis=1)).reshape(X.shape[0], T1)
+    thr = cert.delta + TOL
+    out = ok & ~np.any(dist > thr, axis=1)
+    near = ok & np.any(np.abs(dist - thr) <= 1e-9 * (1.0 + thr), axis=1)
+    for r in np.flatnonzero(near).tolist():
+        out[r] = witness_check(cert, X[r], XH0[r], UH[r]).ok
+    return out
 
 
 def _disturbances(seeds: NDArray[np.int64], steps: int, n: int) -> Array:
@@ -174,10 +190,11 @@ def _unguarded(cert: Certificate, spec: CampaignSpec, X0: Array, seeds: list[int
     X = np.empty((R, T + 1, cert.n))
     X[:, 0] = X0
     lo, hi = cert.input_box.lower, cert.input_box.upper
+    AB = np.hstack([cert.A, cert.B])
     for k in range(T):
         U = np.asarray(agent.act_batch(k, X[:, k]), dtype=np.float64)
         U = np.clip(np.where(np.isfinite(U), U, 0.0), lo, hi)  # an autopilot saturates it
-        X[:, k + 1] = mv(cert.A, X[:, k]) + mv(cert.B, U)
+        X[:, k + 1] = lin(AB, np.concatenate([X[:, k], U], axis=1))
     revealed, first, _ = _audit(spec.certificate, T).audit(X)
     safe, mb, mh = _state_stats(cert, X)
     z = np.zeros(R, dtype=np.int64)

@@ -296,14 +296,42 @@ class BatchSupervisor:
     # ------------------------------------------------------------------ Alg. 1, lines 1-4
 
     def reset(self, X0: Array) -> Array:
-        """x_hat(0) of every run, chosen by the scalar reset (a per-run search over X0 \\ Xs)."""
+        """x_hat(0) of every run as :meth:`Supervisor.reset` chooses it. A start that is secret
+        (within one float32 ulp of Xs, inside X0 likewise) takes the candidate of least B_O among the
+        vertices, the centre and the clip of x0 into X0 \\ Xs's box, evaluated by the scalar's
+        products (the first least, as ``argmin``); every other start, and any start the exact checks
+        refuse, goes through the scalar reset itself (which raises for a bad one)."""
         X0 = np.asarray(X0, dtype=np.float64)
         self.R = R = X0.shape[0]
+        cert, tpl = self.cert, self._tpl
         XH0 = np.empty_like(X0)
         sec = np.zeros(R, dtype=bool)
-        for r in range(R):
-            XH0[r] = self._tpl.reset(X0[r])
-            sec[r] = self._tpl.secret_start
+        tol = np.spacing(np.abs(X0).astype(np.float32)).astype(np.float64) + 1e-12  # _float32_tolerance
+        ins = np.zeros(R, dtype=bool)
+        for b in cert.initial_set:
+            ins |= np.all((b.lower - tol <= X0) & (b.upper + tol >= X0), axis=1)
+        s = cert.secret_set
+        secret = np.all((s.lower - tol <= X0) & (s.upper + tol >= X0), axis=1)
+        fast = np.all(np.isfinite(X0), axis=1) & ins & secret
+        box = cert.xhat0_set
+        fixed = np.vstack([box.vertices(), box.center()[None, :]])  # (V, n), then clip(x) last
+        idx = np.flatnonzero(fast)
+        if idx.size:
+            Xf = X0[idx]
+            C = np.concatenate([np.broadcast_to(fixed, (idx.size, *fixed.shape)),
+                                np.minimum(np.maximum(Xf, box.lower), box.upper)[:, None, :]], axis=1)
+            K = C.shape[1]
+            Z = np.concatenate([np.repeat(Xf, K, axis=0), C.reshape(-1, self.n)], axis=1)
+            vals = (dot(mv(tpl._MwT, Z)) - cert.c2).reshape(idx.size, K)
+            XH0[idx] = C[np.arange(idx.size), np.argmin(vals, axis=1)]
+            bx = dot(mv(tpl._Linv, Xf)) - cert.c1
+            bo = dot(mv(tpl._MwT, np.concatenate([Xf, XH0[idx]], axis=1))) - cert.c2
+            ok = (bx <= -EPS_B) & (bo <= -EPS_B)
+            sec[idx[ok]] = True
+            fast[idx[~ok]] = False
+        for r in np.flatnonzero(~fast).tolist():
+            XH0[r] = tpl.reset(X0[r])
+            sec[r] = tpl.secret_start
         self.XH = XH0.copy()
         self.secret_start = sec
         self.deadman_rejected = np.zeros(R, dtype=np.int64)
@@ -498,16 +526,41 @@ class BatchSupervisor:
     def _paper_op_2d(self, r: Array, ut: Array, limit: float) -> tuple[Array, Mask]:
         """:meth:`SecurityOP._paper_op_2d` over rows: the same float operations in the same order
         on the same inputs (g = F' r, r'r by the scalar's BLAS calls), so the same answer bit for
-        bit: (u_hat, found)."""
+        bit: (u_hat, found).
+
+        With a diagonal metric (w01 = 0: the planar certificates) the clipped u_t is the nearest
+        point of U in floats too: every float operation of ``dist`` is monotone in |p_i - t_i|, and
+        |fl(p_i - t_i)| >= |fl(clip(t_i) - t_i)| for every p in U. So where the clipped u_t is
+        feasible (it is offered first) no later candidate, all of them in U, can be strictly nearer:
+        it is the answer, and the other candidates (the ellipse projection is an iteration) are
+        computed only for the other rows."""
+        g = mv(self._FT, r)
+        rr = dot(r)
+        if not (self._w01 == 0.0 and self._w00 > 0.0 and self._w11 > 0.0):
+            return self._paper_op_2d_rows(g, rr, ut, limit)
+        f00, f01, f11 = self._f00, self._f01, self._f11
+        lo, hi = self._lo, self._hi
+        pb = np.minimum(np.maximum(ut, lo), hi)
+        p0, p1 = pb[:, 0], pb[:, 1]
+        g0, g1 = g[:, 0], g[:, 1]
+        v = rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1
+        found = v <= limit
+        rest = np.flatnonzero(~found)
+        if rest.size:
+            pr, fr = self._paper_op_2d_rows(g[rest], rr[rest], ut[rest], limit)
+            pb[rest] = pr
+            found[rest] = fr
+        return pb, found
+
+    def _paper_op_2d_rows(self, g: Array, rr: Array, ut: Array, limit: float) -> tuple[Array, Mask]:
+        """Every candidate of :meth:`SecurityOP._paper_op_2d`, in its order, for rows (g, r'r, u_t)."""
         f00, f01, f11 = self._f00, self._f01, self._f11
         w00, w01, w11 = self._w00, self._w01, self._w11
         lo0, lo1 = float(self._lo[0]), float(self._lo[1])
         hi0, hi1 = float(self._hi[0]), float(self._hi[1])
-        g = mv(self._FT, r)
         g0, g1 = g[:, 0], g[:, 1]
-        rr = dot(r)
         t0, t1 = ut[:, 0], ut[:, 1]
-        K = r.shape[0]
+        K = g.shape[0]
 
         def V(p0: Array, p1: Array) -> Array:
             return rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1
@@ -530,12 +583,7 @@ class BatchSupervisor:
 
         allk = np.ones(K, dtype=bool)
         offer(np.minimum(np.maximum(t0, lo0), hi0), np.minimum(np.maximum(t1, lo1), hi1), allk)
-        # With a diagonal metric (w01 = 0, the planar certificates) the clipped u_t is the nearest
-        # point of U in floats too: every float step of dist is monotone in |p_i - t_i|, and
-        # |fl(p_i - t_i)| >= |fl(clip(t_i) - t_i)| for p in U. So where it was taken no later
-        # candidate can be strictly nearer, and the ellipse projection (an iteration) is needed only
-        # where the clipped u_t is infeasible. Otherwise it is computed for every row.
-        ell = ~found if (w01 == 0.0 and w00 > 0.0 and w11 > 0.0) else allk
+        ell = ~found if (w01 == 0.0 and w00 > 0.0 and w11 > 0.0) else allk  # see _paper_op_2d
         pe0, pe1 = np.full(K, np.nan), np.full(K, np.nan)
         pe_ok = np.zeros(K, dtype=bool)
         ie = np.flatnonzero(ell)

@@ -201,7 +201,8 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
             "seconds": round(seconds, 2), "accepted_pct": table["guarded"]["accepted_pct"],
             "batched_us_per_run_step": round(1e6 * min(bw), 3), "scalar_us_per_run_step": round(1e6 * min(sw), 3),
             "speedup": round(min(sw) / min(bw), 1),
-            "batched_cpu_us_per_run_step": round(1e6 * min(bc), 3), "scalar_cpu_us_per_run_step": round(1e6 * min(sc), 3),
+            "batched_cpu_us_per_run_step": round(1e6 * min(bc), 3),
+            "scalar_cpu_us_per_run_step": round(1e6 * min(sc), 3),
             "scalar_runs_timed": scalar_runs, "chunk_runs": big, "chunk_peak_mb": round(peak / 2**20, 1)}
 
 

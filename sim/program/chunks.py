@@ -77,9 +77,11 @@ def chunk_starts(cert: Certificate, seed: int, start: int, stop: int) -> Array:
     rng.bit_generator.advance(start * cert.n)
     s = cert.secret_set
     X0 = rng.uniform(s.lower, s.upper, size=(stop - start, cert.n))
-    for x in X0:
-        if not cert.in_initial_set(x):
-            raise ConfigError("secret set is not inside X0: cannot draw X0 cap Xs uniformly")
+    ins = np.zeros(X0.shape[0], dtype=bool)
+    for b in cert.initial_set:  # Certificate.in_initial_set over rows
+        ins |= np.all((X0 >= b.lower) & (X0 <= b.upper), axis=1)
+    if not ins.all():
+        raise ConfigError("secret set is not inside X0: cannot draw X0 cap Xs uniformly")
     return X0
 
 

@@ -264,8 +264,8 @@ def summarize(tot: ArmTotals, guarded: bool, loss_timeout: float | None = None) 
     a 95 % interval beside every rate: Wilson over runs for run rates, over the per-run rates for
     step rates (``ci95``)."""
     out: dict[str, Any] = {"safe_pct": _rate(tot.safe, tot.runs), "opaque_pct": _rate(tot.opaque, tot.runs)}
-    ci: dict[str, Any] = {"runs": tot.runs, "safe_pct": wilson(tot.safe, tot.runs),
-                          "opaque_pct": wilson(tot.opaque, tot.runs)}
+    ci: dict[str, Any] = {"runs": tot.runs, "safe_pct": list(wilson(tot.safe, tot.runs)),
+                          "opaque_pct": list(wilson(tot.opaque, tot.runs))}
     if guarded:
         total = max(1, sum(tot.counts.values()))
         out["accepted_pct"] = round(100.0 * tot.counts.get("accepted", 0) / total, 2)
@@ -273,14 +273,14 @@ def summarize(tot: ArmTotals, guarded: bool, loss_timeout: float | None = None) 
             out[f"{v}_pct"] = round(100.0 * tot.counts.get(v, 0) / total, 2)
         steps = tot.steps // max(1, tot.runs)
         for v in ("accepted", "rejected_safety", "rejected_security", "rejected_invalid", "no_proposal"):
-            ci[f"{v}_pct"] = mean_ci(tot.counts[v], tot.sq_counts[v], tot.runs, steps)
+            ci[f"{v}_pct"] = list(mean_ci(tot.counts[v], tot.sq_counts[v], tot.runs, steps))
         if loss_timeout is not None:
             out["loss_timeout"] = loss_timeout
             out["deadman_rejected_pct"] = round(100.0 * tot.deadman_rejected / total, 2)
             out["fallback_not_deadman_safe"] = int(tot.fallback_unsafe)
     else:
         out["revealed_pct"] = _rate(tot.revealed, tot.runs)
-        ci["revealed_pct"] = wilson(tot.revealed, tot.runs)
+        ci["revealed_pct"] = list(wilson(tot.revealed, tot.runs))
         med = tot.first_reveal_median()
         if med is not None:
             out["first_reveal_step_median"] = med

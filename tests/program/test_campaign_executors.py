@@ -48,6 +48,14 @@ def test_a_dask_localcluster_gives_the_same_json_and_retries_a_dead_workers_chun
     res = run_campaign(**BASE, executor="dask", workers=2, chunk_size=4)
     assert not marker.exists()
     assert _public(res) == reference
+    monkeypatch.delenv(DIE_ONCE_ENV)
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                      host="127.0.0.1", scheduler_port=0) as cluster:  # an existing scheduler, by address
+        port = int(cluster.scheduler_address.rsplit(":", 1)[1])
+        res = run_campaign(**BASE, executor=f"dask://127.0.0.1:{port}", chunk_size=5)
+    assert _public(res) == reference
 
 
 def test_the_figures_are_the_scalar_campaigns(reference: dict[str, Any]) -> None:

@@ -1,0 +1,73 @@
+"""``safesec campaign --sweep``: a grid of settings, one table, every rate with its 95 % interval."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from certificates import load_certificate
+from certificates.errors import ConfigError
+from sim.program.campaign import run_campaign
+from sim.program.chunks import mean_ci, wilson
+from sim.program.sweep import parse_sweeps
+
+CERT = load_certificate("quadrotor_2d")
+BASE = {"agent": ["tracker"], "witness-policy": ["paper"], "disturbance": [None], "loss-timeout": [None]}
+
+
+def test_sweeps_make_a_grid_in_order_and_refuse_bad_values() -> None:
+    combos = parse_sweeps(["agent=random,adversarial", "loss-timeout=none,0.5,1"], CERT, BASE)
+    assert [(c["agent"], c["loss-timeout"]) for c in combos] == [
+        (a, t) for a in ("random", "adversarial") for t in (None, 0.5, 1.0)]
+    assert all(c["witness-policy"] == "paper" and c["disturbance"] is None for c in combos)
+    combos = parse_sweeps(["disturbance=0,0.002:0.01:0.002:0.01", "witness-policy=central,paper"], CERT, BASE)
+    assert [c["disturbance"] for c in combos] == [None, None, (0.002, 0.01, 0.002, 0.01), (0.002, 0.01, 0.002, 0.01)]
+    for bad in (["speed=1,2"], ["agent=nobody"], ["loss-timeout=-1"], ["disturbance=5"],
+                ["agent=random", "agent=tracker"],
+                ["witness-policy=both"], ["agent"]):
+        with pytest.raises(ConfigError):
+            parse_sweeps(bad, CERT, BASE)
+
+
+def test_intervals() -> None:
+    assert wilson(0, 10) == (0.0, 27.75)
+    assert wilson(5, 10) == (23.66, 76.34)
+    assert wilson(10, 10) == (72.25, 100.0)
+    # per-run rates 10/20, 12/20, 14/20: mean 60 %, sample sd 10 points, 95 % half-width 1.96 * 10 / sqrt(3)
+    lo, hi = mean_ci(10 + 12 + 14, 100 + 144 + 196, 3, 20)
+    assert (lo, hi) == (round(60 - 1.959963984540054 * 10 / 3**0.5, 2), round(60 + 1.959963984540054 * 10 / 3**0.5, 2))
+
+
+def test_cli_sweep_table_json_and_plot_agree_with_single_campaigns(tmp_path: Path) -> None:
+    out, png = tmp_path / "s.json", tmp_path / "s.png"
+    r = subprocess.run([sys.executable, "-m", "sim", "campaign", "--runs", "4", "--steps", "40", "--seed", "2",
+                        "--witness-policy", "paper", "--sweep", "agent=tracker,adversarial",
+                        "--sweep", "loss-timeout=none,0.5", "--executor", "processes", "--workers", "2",
+                        "--chunk-size", "2", "--quiet", "--json", str(out), "--plot", str(png)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    rows = res["sweep"]["rows"]
+    assert [(x["agent"], x["loss_timeout"]) for x in rows] == [
+        ("tracker", None), ("tracker", 0.5), ("adversarial", None), ("adversarial", 0.5)]
+    assert "Sweep" in r.stdout and "adversarial" in r.stdout and png.stat().st_size > 10_000
+    for x in rows:
+        for block in (x["guarded"], x["unguarded"]):
+            assert block["ci95"]["runs"] == 4
+            for key, ci in block["ci95"].items():
+                if key != "runs":
+                    assert ci[0] <= block[key] <= ci[1], (key, block)
+    single = run_campaign("quadrotor_2d", "adversarial", 4, 40, 2, ("paper",), quiet=True, loss_timeout=0.5)
+    def arm(block: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in block.items() if k != "witness_policy"}
+
+    assert rows[3]["guarded"] == arm(single["guarded_deadman"])
+    assert rows[2]["guarded"] == arm(single["guarded"]) and rows[2]["unguarded"] == single["unguarded"]
+    r = subprocess.run([sys.executable, "-m", "sim", "campaign", "--runs", "2", "--steps", "3", "--sweep", "gain=1"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--sweep" in r.stderr

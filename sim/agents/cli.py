@@ -10,7 +10,7 @@ wrong length becomes the corresponding JSON), so the guard's defences are exerci
 
 With ``--keys DIR`` the agent connects as identity ``ai`` over mutual TLS (default endpoint
 ``tls/127.0.0.1:7447``), its own session accepting traffic only from common name ``guard``
-(:mod:`guard.zenoh_security`); ``--zenoh-config FILE`` merges a zenoh json5 file into its config.
+(:mod:`guard.trust.zenoh_tls`); ``--zenoh-config FILE`` merges a zenoh json5 file into its config.
 Every setpoint carries zenoh source info (publisher id, sequence number), so the guard can log
 who sent it.
 
@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from certificates.errors import ConfigError
-from guard.config import DEFAULT_LISTEN
+from guard.run.config import DEFAULT_LISTEN
 
 __all__ = ["GARBAGE", "configure", "encode_proposal", "run"]
 
@@ -120,7 +120,6 @@ class _Responder:
         self.pub = publisher
         self.rng = np.random.default_rng([args.seed, 0xA6E7])
         self.episode_k: int | None = None
-        self.answered = 0
         self.ignored = 0  # states that were not n finite numbers (not the certificate's vehicle)
         self._sn = 0
         self._lock = threading.Lock()
@@ -157,7 +156,6 @@ class _Responder:
         for i in range(self.args.flood):
             extra = GARBAGE[(pick + i) % len(GARBAGE)] if i % 2 else encode_proposal(k, proposal)
             self._put(extra)
-        self.answered += 1
 
     def _put(self, payload: bytes) -> None:
         """Publish with source info (publisher id, sequence number): the guard logs who sent it."""
@@ -168,8 +166,9 @@ class _Responder:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from guard.keys import KeyDir
-    from guard.zenoh_link import DEFAULT_TLS_LISTEN, JSON, open_session
+    from guard.ai.session import JSON, open_session
+    from guard.trust.keys import KeyDir
+    from guard.trust.zenoh_tls import DEFAULT_TLS_LISTEN
 
     if not 0.0 <= args.malformed_rate <= 1.0:
         raise ConfigError(f"--malformed-rate must be in [0, 1], got {args.malformed_rate!r}")

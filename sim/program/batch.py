@@ -6,10 +6,10 @@ and dead-man gate with numpy arrays over runs, and makes the decisions of the sc
 
 * the same quantities in the same order: the proposal checked to be finite and inside U, the
   safety monitor B(f(x, u_ai)) <= c1' - EPS_B, the dead-man margin (the plain-float check of
-  :class:`guard.deadman.DeadmanCheck` written elementwise), the OP of line 11 (the paper's u_t if
-  it is feasible; for m = 2 the closed-form projection of :meth:`guard.op.SecurityOP._paper_op_2d`
+  :class:`guard.decide.deadman.DeadmanCheck` written elementwise), the OP of line 11 (the paper's u_t if
+  it is feasible; for m = 2 the closed-form projection of :meth:`guard.decide.op.SecurityOP._paper_op_2d`
   written elementwise; otherwise the exact active-set minimiser of
-  :meth:`guard.op.SecurityOP._box_min` as one product over runs), and the exact re-check of
+  :meth:`guard.decide.op.SecurityOP._box_min` as one product over runs), and the exact re-check of
   u_hat in U, B(x+) and B_O(z+) before u_ai is accepted. No solver status is read anywhere.
 * every linear map is taken from the scalar Supervisor itself (its stacked step and re-check
   matrices), so the numbers differ from the scalar ones by float rounding only (a few ulps);
@@ -37,9 +37,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from certificates.format import Certificate
-from guard.deadman import DeadmanCheck
-from guard.robust import make_supervisor
-from guard.supervisor import EPS_B, VERDICTS, Supervisor
+from guard.decide.deadman import DeadmanCheck
+from guard.decide.robust import make_supervisor
+from guard.decide.supervisor import EPS_B, VERDICTS, Supervisor
 
 __all__ = ["REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "lin", "mv", "self_check"]
 
@@ -111,7 +111,7 @@ class StepStats:
 
 
 def _fly_phase(p: Array, v: Array, u: Array, T0: float, T: float) -> tuple[Array, ...]:
-    """:func:`guard.deadman._fly_phase` elementwise (the same operations in the same order)."""
+    """:func:`guard.decide.deadman._fly_phase` elementwise (the same operations in the same order)."""
     pa = p + (v + 0.5 * u * T0) * T0
     pb = p + (v + 0.5 * u * T) * T
     va = v + u * T0

@@ -7,7 +7,7 @@ agent and seeds with and without the guard:
   non-finite is clipped into U / zeroed, as an autopilot would saturate it); a run is safe if every
   state satisfies H x <= 1; it is opaque unless the Theorem 3.6 audit reveals its secret;
 * guarded: Algorithm 1 decides every step; a run is safe likewise and opaque if its witness passes
-  :func:`guard.opacity.witness_check`.
+  :func:`guard.decide.opacity.witness_check`.
 
 The runs are stepped in batches (:mod:`sim.program.batch`: the decisions of one scalar
 :class:`guard.Supervisor` per run, bit for bit) in chunks of runs (:mod:`sim.program.chunks`: run i's
@@ -17,7 +17,7 @@ same whatever the executor, worker count or chunk size (``seconds`` aside). ``--
 both`` runs the guarded arm with the paper's OP and with the central witness (``guarded_central``).
 ``--disturbance W`` adds the guarded arm under a model mismatch with tightened checks
 (``guarded_disturbed``). ``--loss-timeout S`` adds the guarded arm with the dead-man gate
-(:class:`guard.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model): its acceptance
+(:class:`guard.decide.deadman.DeadmanCheck` for COM_OF_LOSS_T = S and the sim's Hold model): its acceptance
 cost, the share of steps rejected by the gate (verdict ``rejected_safety``, reason ``dead-man: ...``)
 and the states where the certified fallback itself is not dead-man safe (``guarded_deadman``).
 ``--sweep`` runs a grid of settings (:mod:`sim.program.sweep`); ``--runs-out`` keeps per-run results.
@@ -46,11 +46,11 @@ from numpy.typing import NDArray
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
 from certificates.verify import require_verified
-from guard.deadman import DeadmanCheck
-from guard.deadman_setup import DEADMAN_EPS
-from guard.opacity import witness_check
-from guard.robust import make_supervisor
-from guard.supervisor import VERDICTS
+from guard.decide.deadman import DeadmanCheck
+from guard.decide.opacity import witness_check
+from guard.decide.robust import make_supervisor
+from guard.decide.supervisor import VERDICTS
+from guard.vehicle.deadman_setup import DEADMAN_EPS
 from sim.program.chunks import (
     ArmSpec,
     ArmTotals,

@@ -29,10 +29,10 @@ from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
-from guard.deadman import DeadmanCheck
-from guard.deadman_setup import DEADMAN_EPS
-from guard.opacity import TOL, RevelationAudit, _in_x0_minus_xs, witness_check
-from guard.supervisor import VERDICTS
+from guard.decide.deadman import DeadmanCheck
+from guard.decide.opacity import TOL, RevelationAudit, _in_x0_minus_xs, witness_check
+from guard.decide.supervisor import VERDICTS
+from guard.vehicle.deadman_setup import DEADMAN_EPS
 from sim.program.batch import BatchSupervisor, StepStats, lin
 
 __all__ = ["ArmSpec", "ArmTotals", "CampaignSpec", "ChunkResult", "campaign_seeds", "chunk_starts", "run_chunk"]
@@ -79,7 +79,7 @@ def chunk_starts(cert: Certificate, seed: int, start: int, stop: int) -> Array:
     X0 = rng.uniform(s.lower, s.upper, size=(stop - start, cert.n))
     ins = np.zeros(X0.shape[0], dtype=bool)
     for b in cert.initial_set:  # Certificate.in_initial_set over rows
-        ins |= np.all((X0 >= b.lower) & (X0 <= b.upper), axis=1)
+        ins |= np.all((b.lower <= X0) & (b.upper >= X0), axis=1)
     if not ins.all():
         raise ConfigError("secret set is not inside X0: cannot draw X0 cap Xs uniformly")
     return X0
@@ -144,7 +144,7 @@ def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array,
 
 
 def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np.bool_]:
-    """:func:`guard.opacity.witness_check` (.ok) of every run: X (R, T+1, n), XH0 (R, n),
+    """:func:`guard.decide.opacity.witness_check` (.ok) of every run: X (R, T+1, n), XH0 (R, n),
     UH (R, T, m). The witness is re-simulated from x_hat(0) and u_hat; a run whose output gap comes
     within rounding of delta is judged by ``witness_check`` itself."""
     T1 = X.shape[1]

@@ -20,8 +20,8 @@ import numpy as np
 
 from certificates import Certificate
 from certificates.errors import ConfigError
-from guard.deadman import DeadmanCheck
-from guard.robust import make_supervisor
+from guard.decide.deadman import DeadmanCheck
+from guard.decide.robust import make_supervisor
 
 __all__ = ["KEYS", "parse_sweeps", "plot_sweep", "sweep_table"]
 

@@ -9,10 +9,10 @@ import pytest
 
 import sim.program.batch as batch
 from certificates import load_certificate
-from guard.deadman import DeadmanCheck
-from guard.deadman_setup import DEADMAN_EPS
-from guard.robust import make_supervisor
-from guard.supervisor import VERDICTS
+from guard.decide.deadman import DeadmanCheck
+from guard.decide.robust import make_supervisor
+from guard.decide.supervisor import VERDICTS
+from guard.vehicle.deadman_setup import DEADMAN_EPS
 from sim.agents import make_agent
 from sim.program.batch import BatchSupervisor, deadman_margins
 from sim.program.campaign import _guarded_chunk, _safe, secret_starts

@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from guard.supervisor import VERDICTS
+from guard.decide.supervisor import VERDICTS
 from sim.program.campaign import _guarded_chunk, run_campaign, run_guarded, secret_starts
 from sim.program.chunks import DIE_ONCE_ENV, campaign_seeds
 

@@ -1,4 +1,4 @@
-"""Performance of the guard process on loopback (issue 4, "Performance").
+"""Performance of the guard process on loopback ("Performance").
 
 * e2e latency: from the AI setpoint's arrival in the guard (zenoh callback) to its
   SET_POSITION_TARGET_LOCAL_NED leaving the guard (after ``sendto``), as the guard records it per
@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from support.stack import Stack
 
-from guard.mcaplog import read_messages
+from guard.log.reader import read_messages
 
 
 def measure(tmp: Path, steps: int, lockstep: bool, agent: str = "tracker") -> dict[str, Any]:

@@ -3,7 +3,7 @@
 The node is a separate process speaking rmw_zenoh's wire format: tests/support/ros2_node.py (raw
 zenoh with safesec's wire helpers) always, and tests/support/ros2_sdk_node.py (zenoh-ros2-sdk from
 PyPI, an independent implementation) when ``SAFESEC_ROS2_PYTHON`` has it (see
-tests/guard/test_ros2_link.py); with ``--keys``, the SDK node over mutual TLS beside two intruders.
+tests/guard/ai/test_ros2_link.py); with ``--keys``, the SDK node over mutual TLS beside two intruders.
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ import pytest
 from support.stack import CERT, ENV, PY, Stack, free_port, guard_log, truth_log
 
 from certificates import load_certificate
-from guard.keys import KeyDir, init_keys
-from guard.ros2_link import MSG_DIR
-from guard.zenoh_security import ros2_node_config
+from guard.ai.ros2_link import MSG_DIR
+from guard.trust.keys import KeyDir, init_keys
+from guard.trust.zenoh_tls import ros2_node_config
 
 SUPPORT = Path(__file__).resolve().parents[1] / "support"
 ROS2_PY = os.environ.get("SAFESEC_ROS2_PYTHON", sys.executable)  # the test extra installs zenoh-ros2-sdk

@@ -272,8 +272,10 @@ class BatchSupervisor:
         self._G, self._Rm, self._sl = tpl._G, tpl._R, tpl._sl
         op = tpl._op
         self._F, self._FT = op._F, op._F.T
-        (self._f00, self._f01), (_, self._f11) = op._FtF_l if m == 2 else ((0.0, 0.0), (0.0, 0.0))
-        (self._w00, self._w01), (_, self._w11) = op._Wt_l if m == 2 else ((0.0, 0.0), (0.0, 0.0))
+        ftf: list[list[float]] = op._FtF_l if m == 2 else [[0.0, 0.0], [0.0, 0.0]]
+        wt: list[list[float]] = op._Wt_l if m == 2 else [[0.0, 0.0], [0.0, 0.0]]
+        self._f00, self._f01, self._f11 = float(ftf[0][0]), float(ftf[0][1]), float(ftf[1][1])
+        self._w00, self._w01, self._w11 = float(wt[0][0]), float(wt[0][1]), float(wt[1][1])
         self._enum = op._enum
         self._lo, self._hi = tpl._lo, tpl._hi
         self._A, self._B = tpl._A, tpl._B

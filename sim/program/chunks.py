@@ -73,8 +73,9 @@ def campaign_seeds(runs: int, seed: int) -> NDArray[np.int64]:
 def chunk_starts(cert: Certificate, seed: int, start: int, stop: int) -> Array:
     """Runs start..stop-1 of the X0 stream: uniform in X0 cap Xs, as ``secret_starts`` draws them
     (each double is one PCG64 output, so run i's states are outputs n i .. n i + n - 1)."""
-    rng = np.random.default_rng(seed)
-    rng.bit_generator.advance(start * cert.n)
+    bits = np.random.PCG64(seed)  # what default_rng(seed) uses
+    bits.advance(start * cert.n)
+    rng = np.random.Generator(bits)
     s = cert.secret_set
     X0 = rng.uniform(s.lower, s.upper, size=(stop - start, cert.n))
     ins = np.zeros(X0.shape[0], dtype=bool)

@@ -155,11 +155,12 @@ def _dask(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], address: str 
     except ImportError as err:
         raise ConfigError("--executor dask needs Dask: pip install 'safesec[cluster]'") from err
     limit_blas_threads()  # also sets OPENBLAS_NUM_THREADS=1 for the LocalCluster's workers
+    # ":0": the scheduler's HTTP server on a free port (None would still try the default 8787)
     cluster = None
     try:
         if address is None:
             cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
-                                   dashboard_address=None, scheduler_port=0, host="127.0.0.1")
+                                   dashboard_address=":0", scheduler_port=0, host="127.0.0.1")
             client = Client(cluster)
         else:
             try:

@@ -51,7 +51,7 @@ def test_a_dask_localcluster_gives_the_same_json_and_retries_a_dead_workers_chun
     monkeypatch.delenv(DIE_ONCE_ENV)
     from distributed import LocalCluster
 
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0",
                       host="127.0.0.1", scheduler_port=0) as cluster:  # an existing scheduler, by address
         port = int(cluster.scheduler_address.rsplit(":", 1)[1])
         res = run_campaign(**BASE, executor=f"dask://127.0.0.1:{port}", chunk_size=5)

@@ -315,6 +315,8 @@ class BatchSupervisor:
         s = cert.secret_set
         secret = np.all((s.lower - tol <= X0) & (s.upper + tol >= X0), axis=1)
         fast = np.all(np.isfinite(X0), axis=1) & ins & secret
+        if getattr(tpl, "_est", None) is not None:  # an estimate error widens the start checks: scalar
+            fast[:] = False
         box = cert.xhat0_set
         fixed = np.vstack([box.vertices(), box.center()[None, :]])  # (V, n), then clip(x) last
         idx = np.flatnonzero(fast)

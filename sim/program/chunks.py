@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
+from certificates.model import pv_indices
 from guard.decide.deadman import DeadmanCheck
 from guard.decide.opacity import TOL, RevelationAudit, _in_x0_minus_xs, witness_check
 from guard.decide.supervisor import VERDICTS
@@ -43,12 +44,14 @@ DIE_ONCE_ENV = "SAFESEC_CAMPAIGN_DIE_ONCE"
 
 @dataclass(frozen=True)
 class ArmSpec:
-    """One guarded arm: witness policy, disturbance bound (None: none), dead-man loss timeout."""
+    """One guarded arm: witness policy, disturbance bound (None: none), dead-man loss timeout, or the
+    certificate's mismatch budget."""
 
     name: str
     policy: str = "paper"
     w_bound: tuple[float, ...] | None = None
     loss_timeout: float | None = None
+    budget: bool = False  # the certificate's mismatch budget (stepped by the scalar campaign)
 
 
 @dataclass(frozen=True)
@@ -179,11 +182,17 @@ def _disturbances(seeds: NDArray[np.int64], steps: int, n: int) -> Array:
     return W
 
 
+def _view(cert: Certificate) -> list[int]:
+    """The state components an agent sees: [p, v] per axis (``campaign._view``)."""
+    model = cert.raw.get("model")
+    return pv_indices(model.get("kind") if isinstance(model, dict) else None, cert.n)
+
+
 def _make_agent(cert: Certificate, name: str, X0: Array, seeds: list[int]) -> Any:
     from sim.agents import make_agent
 
     agent = make_agent(name, input_box=(cert.input_box.lower, cert.input_box.upper))
-    agent.reset_batch(X0, seeds)
+    agent.reset_batch(X0[:, _view(cert)], seeds)
     return agent
 
 
@@ -194,8 +203,9 @@ def _unguarded(cert: Certificate, spec: CampaignSpec, X0: Array, seeds: list[int
     X[:, 0] = X0
     lo, hi = cert.input_box.lower, cert.input_box.upper
     AB = np.hstack([cert.A, cert.B])
+    view = _view(cert)
     for k in range(T):
-        U = np.asarray(agent.act_batch(k, X[:, k]), dtype=np.float64)
+        U = np.asarray(agent.act_batch(k, X[:, k][:, view]), dtype=np.float64)
         U = np.clip(np.where(np.isfinite(U), U, 0.0), lo, hi)  # an autopilot saturates it
         X[:, k + 1] = lin(AB, np.concatenate([X[:, k], U], axis=1))
     revealed, first, _ = _audit(spec.certificate, T).audit(X)
@@ -205,9 +215,28 @@ def _unguarded(cert: Certificate, spec: CampaignSpec, X0: Array, seeds: list[int
                      z.copy(), X[: spec.keep].copy() if spec.keep else None)
 
 
+def _budget(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
+            seeds: NDArray[np.int64]) -> tuple[RunArrays, StepStats]:
+    """The mismatch-budget arm: the scalar campaign's chunk (one Supervisor per run on the measured
+    states, the true states simulated run by run), its per-run results."""
+    from sim.program.campaign import _guarded_chunk
+
+    R, T = X0.shape[0], spec.steps
+    res = _guarded_chunk((spec.certificate, spec.agent, arm.policy, X0, seeds.tolist(), T, None, None, True))
+    X = res["X"]
+    safe, mb, mh = _state_stats(cert, X)
+    rej, fb = res["deadman_run"]
+    out = RunArrays(res["counts_run"], safe, res["opaque"], None, None, mb, mh, rej, fb,
+                    X[: spec.keep].copy() if spec.keep else None)
+    return out, StepStats(scalar_uncertain=R * T)
+
+
 def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
              seeds: NDArray[np.int64]) -> tuple[RunArrays, StepStats]:
+    if arm.budget:
+        return _budget(cert, spec, arm, X0, seeds)
     agent = _make_agent(cert, spec.agent, X0, seeds.tolist())
+    view = _view(cert)
     dm = None if arm.loss_timeout is None else _deadman(spec.certificate, arm.loss_timeout)
     bs = BatchSupervisor(cert, arm.policy, None if arm.w_bound is None else list(arm.w_bound), dm)
     R, T, n = X0.shape[0], spec.steps, cert.n
@@ -220,7 +249,7 @@ def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
     counts = np.zeros((R, len(VERDICTS)), dtype=np.int64)
     rows = np.arange(R)
     for k in range(T):
-        U_ai = np.asarray(agent.act_batch(k, X[:, k], bs.XH), dtype=np.float64)
+        U_ai = np.asarray(agent.act_batch(k, X[:, k][:, view], bs.XH[:, view]), dtype=np.float64)
         codes, U, UH[:, k] = bs.step(X[:, k], U_ai)
         counts[rows, codes] += 1
         X[:, k + 1] = bs.predict(X[:, k], U)

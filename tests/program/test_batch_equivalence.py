@@ -16,9 +16,9 @@ from guard.vehicle.deadman_setup import DEADMAN_EPS
 from sim.agents import make_agent
 from sim.program.batch import BatchSupervisor, deadman_margins
 from sim.program.campaign import _guarded_chunk, _safe, secret_starts
-from sim.program.chunks import ArmSpec, CampaignSpec, campaign_seeds, run_chunk
+from sim.program.chunks import ArmSpec, CampaignSpec, _view, campaign_seeds, run_chunk
 
-CERTS = {name: load_certificate(name) for name in ("quadrotor_2d", "quadrotor_3d")}
+CERTS = {name: load_certificate(name) for name in ("quadrotor_2d", "quadrotor_3d", "px4_lag_2d", "px4_lag_3d")}
 
 
 def _lockstep(cert_name: str, agent_name: str, policy: str, runs: int, steps: int,
@@ -30,7 +30,8 @@ def _lockstep(cert_name: str, agent_name: str, policy: str, runs: int, steps: in
     X0 = secret_starts(cert, runs, seed=5)
     seeds = list(range(100, 100 + runs))
     agent = make_agent(agent_name, input_box=(cert.input_box.lower, cert.input_box.upper))
-    agent.reset_batch(X0, seeds)
+    view = _view(cert)  # the lag model's agents see [p, v] per axis
+    agent.reset_batch(X0[:, view], seeds)
     bs = BatchSupervisor(cert, policy, bound, dm)
     assert bs.exact_products
     XH0 = bs.reset(X0)
@@ -40,7 +41,7 @@ def _lockstep(cert_name: str, agent_name: str, policy: str, runs: int, steps: in
     X = X0.copy()
     seen = set()
     for k in range(steps):
-        U_ai = np.asarray(agent.act_batch(k, X, bs.XH), dtype=np.float64)
+        U_ai = np.asarray(agent.act_batch(k, X[:, view], bs.XH[:, view]), dtype=np.float64)
         codes, U, UH = bs.step(X, U_ai)
         for r in range(runs):
             d = sups[r].step(X[r], U_ai[r])
@@ -68,13 +69,16 @@ def _lockstep(cert_name: str, agent_name: str, policy: str, runs: int, steps: in
     ("quadrotor_3d", "adversarial", "paper", 0.3),
     ("quadrotor_3d", "random", "central", None),
     ("quadrotor_3d", "tracker", "central", 1.0),
+    ("px4_lag_2d", "tracker", "paper", None),
+    ("px4_lag_2d", "adversarial", "central", None),
+    ("px4_lag_3d", "adversarial", "paper", None),
 ])
 def test_batched_steps_equal_the_scalar_supervisor(cert_name: str, agent: str, policy: str,
                                                    loss: float | None) -> None:
     st = _lockstep(cert_name, agent, policy, runs=5, steps=100, loss=loss)
     total = st.batched + st.scalar_osqp + st.scalar_uncertain
     assert total == 5 * 100
-    if cert_name == "quadrotor_3d" or policy == "paper":
+    if cert_name.endswith("3d") or policy == "paper":
         assert st.batched >= total // 2  # the batch decides, not a per-run loop in disguise
     if cert_name == "quadrotor_2d" and (policy == "central" or agent == "adversarial"):
         assert st.scalar_osqp > 0  # the OSQP path (the run's own OSQP, warm-started) was exercised

@@ -95,7 +95,7 @@ def test_tightened_levels_and_the_scalar_fallback_path_are_identical_too(monkeyp
 
 def test_deadman_margins_equal_the_plain_float_check() -> None:
     rng = np.random.default_rng(3)
-    for cert in CERTS.values():
+    for cert in (CERTS["quadrotor_2d"], CERTS["quadrotor_3d"]):  # the double integrators the check covers
         dm = DeadmanCheck(cert, 0.6)
         N = 3000
         lo = -1.0 / np.max(np.abs(cert.H), axis=0)

@@ -34,8 +34,9 @@ from guard.log.recorder import McapRecorder, NullRecorder
 from guard.ports import AiPort, Event, RecorderPort
 from guard.run.config import GuardConfig, add_trust_flags, load_config
 from guard.run.process import GuardProcess
-from guard.trust.keys import KeyDir
+from guard.trust.zenoh_tls import check_ros_domain
 from guard.vehicle.deadman_setup import deadman_handshake
+from guard.vehicle.failsafe import failsafe_audit
 from guard.vehicle.link import VehicleLink
 from guard.vehicle.takeoff import land, run_takeoff
 from guard.view.live import LiveRecorder, LiveServer, parse_endpoint
@@ -222,6 +223,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="on shutdown command AUTO.LAND (default: leave the vehicle in Hold)",
     )
+    add(
+        "--set-failsafes",
+        action="store_true",
+        default=None,
+        help="consent: set every failsafe that could end in Return or an uncertified mode to Hold (and check "
+        "the echo); without it such a value refuses engagement",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -279,6 +287,11 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
     """Start-up checks, the real links, the flight; returns the exit code. ``foxglove``: (host,
     port) to serve the channels live on (:mod:`guard.view.live`)."""
     sys.setswitchinterval(0.0005)  # the hot path waits on other threads: hand the GIL over fast
+    keys = cfg.key_dir(("guard",))  # every key file's mode and this vehicle's identity, before anything else
+    if keys is not None and cfg.ai != "ros2":
+        keys.e2e_public("ai")  # end to end needs this vehicle's AI certificate (one line if not)
+    if keys is not None and cfg.ai == "ros2":
+        check_ros_domain(keys, cfg.ros_domain)
     cert = load_certificate(cfg.certificate)
     axes = flight_axes(cfg, cert)  # one line for a certificate the vehicle link cannot serve
     require_verified(cert)  # CertificateNotVerified: one line per failing check
@@ -306,10 +319,12 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
             raise LinkError(
                 f"vehicle link {cfg.vehicle}: heartbeat but no LOCAL_POSITION_NED within {cfg.heartbeat_timeout:g} s"
             )
+        audit = failsafe_audit(link, cfg.set_failsafes)
         dms = deadman_handshake(link, cert, cfg.offboard_loss_timeout, axes=axes.count)
         setup = make_supervisor(cert, cfg.witness_policy, bound, deadman=dms.check)  # type: ignore[arg-type]
         setup.info["deadman"].update(dms.info)
-        for level, text in dms.events:
+        setup.info["failsafes"] = audit.info
+        for level, text in audit.events + dms.events:
             if level != "info":
                 print(f"safesec guard: {level}: {text}", file=sys.stderr, flush=True)
         try:
@@ -317,7 +332,6 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
         except ValueError as err:
             after = " after take-off (the vehicle holds)" if cfg.takeoff_alt is not None else ""
             raise SafesecError(f"initial state refused{after}: {err}") from err
-        keys = KeyDir.load(cfg.keys, identities=("guard",)) if cfg.keys is not None else None
         listen, connect, zcfg = cfg.zenoh_listen, cfg.zenoh_connect, cfg.zenoh_config
         if cfg.ai == "ros2":
             ai = Ros2Link.open(
@@ -342,7 +356,7 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
         if axes.vertical:  # p_d = z_NED + reference_altitude (audit, Foxglove read it)
             config_record["reference_altitude_m"] = axes.reference_altitude
         recorder.write("/guard/config", config_record)
-        for level, text in dms.events:
+        for level, text in audit.events + dms.events:
             recorder.write("/guard/event", Event(s0.time_boot_ms / 1000.0, level, text).to_json())
         process = GuardProcess(cfg, cert, setup, link, ai, recorder, s0, offset=offset, timing=timing)
 

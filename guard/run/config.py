@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from certificates.errors import ConfigError
+from guard.trust.keys import KeyDir
 from guard.vehicle.signing import load_signing_key
 from guard.vehicle.transport import is_serial
 
@@ -133,6 +134,8 @@ class GuardConfig:
     reference_altitude: float | None = None
     #: On shutdown command AUTO.LAND instead of leaving the vehicle in Hold.
     land: bool = False
+    #: The operator's consent: set failsafes that could end in Return to Hold (guard/vehicle/failsafe.py).
+    set_failsafes: bool = False
     #: Our MAVLink ids: a companion computer, same system, MAV_COMP_ID_ONBOARD_COMPUTER (191).
     source_system: int = 1
     source_component: int = 191
@@ -160,17 +163,30 @@ class GuardConfig:
         """The MAVLink link is signed (``keys`` or ``signing_key`` given)."""
         return self.keys is not None or self.signing_key is not None
 
+    def key_dir(self, identities: tuple[str, ...] = ()) -> KeyDir | None:
+        """The checked ``keys`` directory of this guard's vehicle (``vehicle_id``): every key file's
+        mode first, then the vehicle's MAVLink key and ``identities`` (the guard process: ``guard``),
+        or None. ConfigError (one line) on any mismatch."""
+        if self.keys is None:
+            return None
+        return KeyDir.load(self.keys, identities=identities, vehicle=self.vehicle_id, mavlink=True)
+
     @property
     def signing_key_path(self) -> str | None:
-        """The MAVLink key file: DIR/mavlink.key for ``keys``, else ``signing_key``, else None."""
+        """The MAVLink key file: the vehicle's in ``keys`` (DIR/mavlink-<id>.key in a fleet directory,
+        DIR/mavlink.key otherwise), else ``signing_key``, else None."""
         if self.keys is not None:
-            return str(Path(self.keys) / MAVLINK_KEY)
+            kd = self.key_dir()
+            assert kd is not None
+            return str(kd.mavlink_key)
         return self.signing_key
 
     def mavlink_key(self) -> bytes | None:
         """The 32-byte MAVLink signing key (read now; ConfigError naming the flag), or None."""
         if self.keys is not None:
-            return load_signing_key(Path(self.keys) / MAVLINK_KEY, "--keys")
+            kd = self.key_dir()
+            assert kd is not None
+            return load_signing_key(kd.mavlink_key, "--keys")
         if self.signing_key is not None:
             return load_signing_key(self.signing_key, "--signing-key")
         return None
@@ -275,7 +291,10 @@ def add_trust_flags(parser: argparse.ArgumentParser) -> None:
     """``--keys``, ``--insecure``, ``--vehicle-sysid`` (defaults None so ``--config`` values apply)."""
     add = parser.add_argument
     add(
-        "--keys", metavar="DIR", help=f"key directory from 'safesec keys init DIR': sign MAVLink with DIR/{MAVLINK_KEY}"
+        "--keys",
+        metavar="DIR",
+        help=f"key directory from 'safesec keys init DIR': sign MAVLink with DIR/{MAVLINK_KEY} (mavlink-ID.key of a "
+        "fleet directory, by --vehicle-id), mutual TLS as this vehicle's guard, end to end with its AI",
     )
     add(
         "--insecure",
@@ -326,6 +345,7 @@ _KIND: dict[str, type] = {
     "takeoff_alt": float,
     "reference_altitude": float,
     "land": bool,
+    "set_failsafes": bool,
     "source_system": int,
     "source_component": int,
 }

@@ -14,7 +14,7 @@ import math
 import signal
 import sys
 from collections.abc import Callable
-from pathlib import Path
+from dataclasses import replace
 from types import FrameType
 
 import numpy as np
@@ -110,10 +110,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                       "57600; --bind/--companion/--gcs are then unused)")
     keys = link.add_mutually_exclusive_group()
     keys.add_argument("--keys", metavar="DIR",
-                      help="sign with DIR/mavlink.key (from 'safesec keys init DIR'): sign all sent "
+                      help="sign with the vehicle's key in DIR (mavlink.key, or mavlink-ID.key of a fleet "
+                      "directory, by --vehicle-id; from 'safesec keys init DIR'): sign all sent "
                       "messages, drop (and count) unsigned or badly signed commands and setpoints")
     keys.add_argument("--signing-key", metavar="FILE",
                       help="the same with a key file (64 hex digits or 32 raw bytes)")
+    link.add_argument("--vehicle-id", default="uav1", metavar="ID",
+                      help="which vehicle of a --keys directory this sim is (default uav1)")
     link.add_argument("--sysid", type=_mavlink_id, default=1, metavar="N",
                       help="MAVLink system id of this vehicle (default 1; component 1)")
 
@@ -155,6 +158,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
     init.add_argument("--accel-limit", type=_positive, default=DEFAULT_ACCEL_LIMIT, metavar="M/S2",
                       help="tilt-style horizontal acceleration limit (default g*tan(45 deg))")
 
+    px4 = parser.add_argument_group("PX4 fidelity (defaults keep the sim's earlier behaviour)")
+    px4.add_argument("--px4-defaults", action="store_true",
+                     help="PX4's factory failsafe values (COM_OBL_RC_ACT 0, NAV_RCL_ACT 2, COM_POS_LOW_ACT 3), "
+                          "MPC_ACC_HOR 3 and no RC")
+    px4.add_argument("--no-rc", action="store_true",
+                     help="no manual control: COM_OBL_RC_ACT 0-2 fall back to NAV_RCL_ACT, as on PX4")
+    px4.add_argument("--commander-period", type=_nonneg, default=0.0, metavar="S",
+                     help="check offboard loss only every S s (PX4's commander: 0.1; default 0: every tick)")
+    px4.add_argument("--hold-model", choices=("sim", "px4"), default="sim",
+                     help="Hold braking: the sim's PD law (default) or PX4's loiter point and jerk-limited approach")
+    px4.add_argument("--setpoint-report", choices=("apply", "px4"), default="apply",
+                     help="POSITION_TARGET_LOCAL_NED: the application instant (default) or as PX4 builds it")
+    px4.add_argument("--origin-above-home", type=float, default=0.0, metavar="M",
+                     help="the EKF origin lies M m above home: local z = z above home + M (default 0)")
     dist = parser.add_argument_group("disturbances (all off by default, seeded by --seed)")
     dist.add_argument("--wind", type=_floats(2), default=(0.0, 0.0), metavar="A_N,A_E",
                       help="constant disturbance acceleration, m/s^2")
@@ -202,6 +219,10 @@ def draw_initial_state(cert: object, which: str, seed: int) -> tuple[float, ...]
 def build_config(args: argparse.Namespace) -> SimConfig:
     from certificates import load_certificate
     from certificates.verify import require_verified
+    from guard.trust.keys import KeyDir
+
+    # every key file's mode and the vehicle's key, before anything else
+    keydir = KeyDir.load(args.keys, (), vehicle=args.vehicle_id, mavlink=True) if args.keys else None
 
     cert = load_certificate(args.certificate)
     axes = vehicle_axes(cert, args.reference_altitude)  # one line for a layout the link cannot serve
@@ -240,10 +261,14 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         vz0 = 0.0
     initial = PhysicsState(x=(x0[0], x0[1], x0[2], x0[3]), z=-altitude, vz=vz0, on_ground=altitude == 0.0)
     core = CoreConfig(initial=initial, dynamics=dyn, com_of_loss_t=args.com_of_loss_t,
-                      sysid=args.sysid)
+                      sysid=args.sysid, rc=not (args.no_rc or args.px4_defaults),
+                      commander_period=args.commander_period, hold_model=args.hold_model)
+    if args.px4_defaults:  # PX4's factory values (commander_params.yaml, mc_pos_control)
+        core = replace(core, offboard_loss_action=0, nav_rcl_act=2, com_pos_low_act=3,
+                       controller=replace(core.controller, brake_accel=3.0))
     key: bytes | None = None
-    if args.keys:
-        key = load_signing_key(Path(args.keys) / "mavlink.key", "--keys")
+    if keydir is not None:
+        key = load_signing_key(keydir.mavlink_key, "--keys")
     elif args.signing_key:
         key = load_signing_key(args.signing_key, "--signing-key")
     return SimConfig(
@@ -265,6 +290,8 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         noise_seed=args.seed + 303,
         exact_arrival=not args.apply_at_tick,
         serial=parse_serial(args.serial) if args.serial else None,
+        setpoint_report=args.setpoint_report,
+        origin_above_home=args.origin_above_home,
     )
 
 

@@ -35,6 +35,7 @@ from guard.decide.opacity import TOL, RevelationAudit, _in_x0_minus_xs, witness_
 from guard.decide.supervisor import VERDICTS
 from guard.vehicle.deadman_setup import DEADMAN_EPS
 from sim.program.batch import BatchSupervisor, StepStats, lin
+from sim.program.scalar import guarded_chunk
 
 __all__ = ["ArmSpec", "ArmTotals", "CampaignSpec", "ChunkResult", "campaign_seeds", "chunk_starts", "run_chunk"]
 
@@ -219,10 +220,8 @@ def _budget(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
             seeds: NDArray[np.int64]) -> tuple[RunArrays, StepStats]:
     """The mismatch-budget arm: the scalar campaign's chunk (one Supervisor per run on the measured
     states, the true states simulated run by run), its per-run results."""
-    from sim.program.campaign import _guarded_chunk
-
     R, T = X0.shape[0], spec.steps
-    res = _guarded_chunk((spec.certificate, spec.agent, arm.policy, X0, seeds.tolist(), T, None, None, True))
+    res = guarded_chunk((spec.certificate, spec.agent, arm.policy, X0, seeds.tolist(), T, None, None, True))
     X = res["X"]
     safe, mb, mh = _state_stats(cert, X)
     rej, fb = res["deadman_run"]

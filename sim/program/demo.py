@@ -111,6 +111,22 @@ class _Progress:
         else:
             self.draw()
 
+    def catch_up(self, log: str) -> None:
+        """Take the counts from the guard's log where the live follower missed decisions (it joins
+        after the guard listens; a short lockstep flight can be over by then). The log is the record."""
+        from guard.log.reader import read_messages
+
+        try:
+            steps = [m for t, _, m in read_messages(log) if t == "/guard/step"]
+        except Exception:  # progress is cosmetic: never fail the demo for it
+            return
+        with self.lock:
+            if len(steps) <= self.k + 1:
+                return
+            self.counts = Counter(str(m.get("verdict")) for m in steps)
+            self.uncovered = sum(1 for m in steps if m.get("covered", m.get("guarantee")) is False)
+            self.k = max(int(m.get("k", -1)) for m in steps)
+
     def line(self) -> str:
         c = self.counts
         head = f"{self.label:<6} " if self.label else ""
@@ -640,6 +656,8 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
                 _stop(proc)
         _stop(router)
         for v in vehicles:
+            if v.progress is not None and not args.no_guard:
+                v.progress.catch_up(v.log)
             if v.progress is not None and not fleet:
                 v.progress.draw(force=True)
         if fleet and vehicles[0].progress is not None and vehicles[0].progress.board is not None:

@@ -36,9 +36,11 @@ __all__ = [
 #: The fields of a step record that an observer may see on ``<ns>/guard/decision`` (an allow-list,
 #: STYLE.md 16): what was decided and when. Every other field, above all the state, the inputs and
 #: the barrier values (they reveal the start: DESIGN.md, the state reaches only the AI), stays in the
-#: guard's own log, and so does any field added later until it is named here, in a test.
+#: guard's own log, and so does any field added later until it is named here, in a test. The solve
+#: time stays private too: which path the decision took (closed form, active sets, OSQP) follows
+#: from the state, so its duration is a side channel.
 PUBLIC_FIELDS = frozenset({
-    "k", "t", "verdict", "reason", "solve_us", "source", "ai", "ai_source", "guarantee", "covered", "uncovered",
+    "k", "t", "verdict", "reason", "source", "ai", "ai_source", "guarantee", "covered", "uncovered",
     "apply_offset_ms",
     "time_boot_ms", "latency_us", "latency_ready_us", "send_lag_us", "ai_rtt_us", "apply_error_us", "timeline",
 })  # fmt: skip

@@ -5,7 +5,7 @@ from __future__ import annotations
 from guard.log.records import PUBLIC_FIELDS, STEP_SCHEMA, public_decision
 
 #: The step record's fields that are (or follow from) the state or the inputs: they reveal the start.
-PRIVATE = {"x", "xhat", "x_measured", "u_ai", "u", "uhat", "barrier", "barrier_o"}
+PRIVATE = {"x", "xhat", "x_measured", "u_ai", "u", "uhat", "barrier", "barrier_o", "solve_us"}
 
 
 def test_every_field_of_the_step_record_is_decided_public_or_private() -> None:
@@ -26,7 +26,7 @@ def test_a_new_field_is_not_published() -> None:
 
 #: Published fields that are this machine's clock readings, not the step's inputs: latencies and the
 #: timeline. (They are published for operations; what they reveal is timing, not a value of x or u.)
-CLOCK_FIELDS = {"solve_us", "latency_us", "latency_ready_us", "send_lag_us", "ai_rtt_us", "apply_error_us",
+CLOCK_FIELDS = {"latency_us", "latency_ready_us", "send_lag_us", "ai_rtt_us", "apply_error_us",
                 "timeline"}  # fmt: skip
 
 

@@ -390,9 +390,15 @@ def test_operator_engages_and_takes_over(stack: Stack) -> None:
     op = Operator(stack.bind)
     try:
         time.sleep(3.0)  # the guard streams fallback setpoints meanwhile
-        op.set_mode(6)
-        op.arm()
-        assert wait_steps(stack.log, 30), "the guard never engaged on the pilot's OFFBOARD"
+        # A pilot asks again until the vehicle takes it: OFFBOARD is refused until the guard's stream
+        # is up, and the guard's start-up (handshake, failsafe audit) may take longer than the wait.
+        end = time.monotonic() + 60.0
+        engaged = False
+        while not engaged and time.monotonic() < end:
+            op.set_mode(6)
+            op.arm()
+            engaged = wait_steps(stack.log, 30, timeout=2.0)
+        assert engaged, "the guard never engaged on the pilot's OFFBOARD"
         op.set_mode(3)  # POSCTL: the pilot takes over
         time.sleep(2.5)  # >= one heartbeat
         guard.send_signal(signal.SIGINT)

@@ -46,6 +46,7 @@ def test_3d_sets_extend_the_paper_sets_in_altitude() -> None:
     assert CERT.delta == cert2.delta
 
 
+@pytest.mark.slow  # long: run with --run-slow (a shorter sibling covers the path)
 def test_3d_synthesis_reproduces_a_verifying_certificate(tmp_path: Path) -> None:
     pytest.importorskip("cvxpy")
     out = tmp_path / "q3.json"

@@ -99,6 +99,7 @@ def check_kills(tmp_path: Path, n: int, seed: int, sim_args: tuple[str, ...] = (
         )
 
 
+@pytest.mark.slow  # long: run with --run-slow (a shorter sibling covers the path)
 def test_kill_9_at_random_instants_stays_in_the_box(tmp_path: Path) -> None:
     check_kills(tmp_path, 3, int(os.environ.get("SAFESEC_KILL_SEED", "11")))
 

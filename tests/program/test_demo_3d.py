@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from certificates import load_certificate
 from guard.log.reader import read_messages
@@ -17,6 +18,7 @@ from guard.log.reader import read_messages
 CERT3 = Path(__file__).resolve().parents[2] / "certificates" / "data" / "quadrotor_3d.json"
 
 
+@pytest.mark.slow  # long: run with --run-slow (a shorter sibling covers the path)
 def test_the_3d_demo_flies_and_the_model_guarantee_holds(tmp_path: Path) -> None:
     log, truth, out = tmp_path / "g.mcap", tmp_path / "t.mcap", tmp_path / "s.json"
     r = subprocess.run(

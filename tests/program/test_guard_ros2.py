@@ -80,6 +80,7 @@ def test_guard_flies_with_a_ros2_node(stack: Stack, kind: str) -> None:
     assert np.hypot(x_end[0] - 1.0, x_end[2] - 0.5) < np.hypot(x0[0] - 1.0, x0[2] - 0.5)
 
 
+@pytest.mark.slow  # long: run with --run-slow (a shorter sibling covers the path)
 def test_guard_ros2_wrong_type_hash_is_not_the_ai(stack: Stack) -> None:
     """A node publishing setpoints under another type hash is reported, never heard: every step falls back."""
     sim = stack.sim("--seed", "3")

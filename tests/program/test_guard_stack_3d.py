@@ -95,6 +95,7 @@ def _connect(endpoint: str, guard: subprocess.Popen[bytes], timeout: float = 30.
     return Responder(endpoint)
 
 
+@pytest.mark.slow  # long: run with --run-slow (a shorter sibling covers the path)
 def test_a_3d_certificate_flies_in_lockstep_end_to_end(stack: Stack) -> None:
     gcs = Listener(Gcs(stack.gcs, ("127.0.0.1", stack.bind)))
     ai: Responder | None = None
@@ -225,6 +226,7 @@ def test_reference_altitude_is_refused_for_a_planar_certificate(tmp_path: Path) 
     assert p.returncode == 2 and len(lines) == 1 and "--reference-altitude" in lines[0], lines
 
 
+@pytest.mark.slow  # long: run with --run-slow (a shorter sibling covers the path)
 def test_takeoff_to_the_reference_altitude_puts_x0_in_x0(stack: Stack) -> None:
     """Real time: --on-ground, the guard takes off to the reference altitude, settles within the
     non-secret band (|p_d| <= 5 cm) and flies 30 guarded 3-axis steps from there."""

@@ -105,6 +105,7 @@ def _tool(name: str, *args: str, cwd: Path) -> str:
     return out.stdout + out.stderr
 
 
+@pytest.mark.slow  # long: run with --run-slow (a shorter sibling covers the path)
 def test_on_ground_takeoff_flight_landing_seen_by_pymavlink_tools(tmp_path: Path) -> None:
     sim = SimProcess("--on-ground").start()
     gcs = Gcs(sim.gcs, sim.address)

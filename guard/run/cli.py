@@ -38,6 +38,7 @@ from guard.trust.zenoh_tls import check_ros_domain
 from guard.vehicle.deadman_setup import deadman_handshake
 from guard.vehicle.failsafe import failsafe_audit
 from guard.vehicle.link import VehicleLink
+from guard.vehicle.signing import TimestampStore
 from guard.vehicle.takeoff import land, run_takeoff
 from guard.view.live import LiveRecorder, LiveServer, parse_endpoint
 from guard.view.scene import SceneBuilder
@@ -307,6 +308,7 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
         signing_key=key,
         vehicle_sysid=cfg.vehicle_sysid,
         axes=axes,
+        signing_store=None if key is None else TimestampStore.beside(str(cfg.signing_key_path)),
     )
     ai: AiPort | None = None
     recorder: RecorderPort = NullRecorder()

@@ -125,23 +125,31 @@ def _domains(text: str | None, vehicles: list[str] | None) -> dict[str, int] | N
 
 
 def provision(directory: str, url: str, vehicle_id: str | None, timeout: float) -> int:
-    """``safesec keys provision``: SETUP_SIGNING to a disarmed vehicle, then a signed heartbeat back."""
+    """``safesec keys provision``: SETUP_SIGNING to a disarmed vehicle, then a signed heartbeat back.
+
+    The initial_timestamp is above the guard's stored signing timestamp (the key file's ``.stamp``,
+    :class:`guard.vehicle.signing.TimestampStore`, raised to the wall clock and stored first): the
+    vehicle's stream then starts above everything this key's guard has seen, so nothing recorded
+    before can be replayed to it, even across a restart of either side."""
     from guard.vehicle.link import VehicleLink  # pymavlink: only for this subcommand
-    from guard.vehicle.signing import load_signing_key, signing_timestamp_now
+    from guard.vehicle.signing import SigningClock, TimestampStore, load_signing_key
 
     if not (isinstance(timeout, float) and 0.0 < timeout <= 600.0):
         raise ConfigError(f"--timeout must be in (0, 600] s, got {timeout!r}")
     keys = KeyDir.load(directory, identities=(), vehicle=vehicle_id, mavlink=True)
     key = load_signing_key(keys.mavlink_key, "--keys")
+    store = TimestampStore.beside(keys.mavlink_key)
     plain = VehicleLink(url)
     try:
         status = plain.wait_heartbeat(timeout)
         if status.armed:
             raise ConfigError("keys provision: the vehicle is armed; give it its key on the ground, disarmed")
-        plain.setup_signing(key, signing_timestamp_now())
+        SigningClock(store=store)  # stores max(stored, wall clock) + 2 s before it returns
+        initial = store.load() + 1
+        plain.setup_signing(key, initial)
     finally:
         plain.close()
-    signed = VehicleLink(url, signing_key=key)
+    signed = VehicleLink(url, signing_key=key, signing_store=store)
     try:
         signed.wait_heartbeat(timeout)  # only a heartbeat signed with the key gets through
     except LinkError as err:
@@ -149,5 +157,6 @@ def provision(directory: str, url: str, vehicle_id: str | None, timeout: float) 
                         f"({err}); does the vehicle accept SETUP_SIGNING on this link?") from err
     finally:
         signed.close()
-    print(f"vehicle on {url} signs with {keys.mavlink_key.name}: run the guard with --keys {directory}")
+    print(f"vehicle on {url} signs with {keys.mavlink_key.name} (initial timestamp {initial}, stored in "
+          f"{store.path.name}): run the guard with --keys {directory}")
     return 0

@@ -11,16 +11,27 @@ Trust ("MAVLink")
 --------------------------
 * **Signing.** With a key, every message sent is signed and every message received must be
   validly signed (:class:`guard.vehicle.signing.SignatureCheck`; unsigned, badly signed, replayed: dropped
-  and counted).
+  and counted). Timestamps follow the MAVLink signing spec (:mod:`guard.vehicle.signing`): one local
+  signing timestamp (``signing_store``: kept in the key directory, so it never goes back across a
+  restart) stamps what we send and is raised by what we accept; a stream we have not seen must be
+  above the stored value and at most one minute behind the local one.
+* **A vehicle whose signing clock is behind ours.** PX4's signing timestamp starts, after a power
+  cycle, at what SETUP_SIGNING stored, not at the wall time; its validly signed HEARTBEATs are then
+  refused as too old (or as below the stored value), and it would never be pinned. It catches up
+  as soon as it accepts one signed packet from us (the MAVLink C library raises its timestamp to
+  every accepted one), so in answer to such a HEARTBEAT (signature verified, an autopilot, from the
+  address we would pin) the link sends one signed HEARTBEAT of its own to that address, at most
+  every :data:`WAKE_EVERY` s. It carries nothing but our type; the vehicle's next HEARTBEAT, stamped
+  at or above our clock, pins it. Replayed old packets stay refused: their timestamps are below.
 * **Pinning.** The vehicle is the system/component and the source address of the first valid
   autopilot HEARTBEAT (with ``vehicle_sysid``: the first one of that system; on ``udpout`` it must
   come from the destination address). Every message from any other source is dropped and counted
   (``"other source"``): a HEARTBEAT from it never changes :meth:`VehicleLink.status`.
 * **Send only to the vehicle.** UDP is done here, not by pymavlink (whose ``udpin`` sends to
-  every address it ever received a datagram from): before the pin nothing is sent, after it only
-  the pinned address gets our datagrams. Each datagram is parsed on its own, so bytes from two
-  senders never merge into one message. TCP (pymavlink's transport) and serial devices (raw
-  termios) have one peer by construction.
+  every address it ever received a datagram from): before the pin nothing is sent (but the one
+  signed HEARTBEAT above), after it only the pinned address gets our datagrams. Each datagram is
+  parsed on its own, so bytes from two senders never merge into one message. TCP (pymavlink's
+  transport) and serial devices (raw termios) have one peer by construction.
 * **Vehicle clock.** A LOCAL_POSITION_NED whose time_boot_ms goes backwards, or jumps more than
   :data:`MAX_TIME_JUMP_MS` ahead of the expected one (the previous accepted sample's plus the local
   time elapsed since it arrived), is dropped, counted and reported as an event: the step it was
@@ -59,10 +70,18 @@ from guard.vehicle.px4 import (
     param_decode,
     param_encode,
 )
-from guard.vehicle.signing import SignatureCheck, enable_signing, refresh_timestamp
+from guard.vehicle.signing import (
+    NEW_STREAM_TOO_OLD,
+    REPLAYED,
+    SignatureCheck,
+    SigningClock,
+    TimestampStore,
+    enable_signing,
+    refresh_timestamp,
+)
 from guard.vehicle.transport import Address, Serial, Transport, Udp, open_transport
 
-__all__ = ["EVENT_EVERY", "EVENT_FIRST", "MAX_TIME_JUMP_MS", "OBSERVED", "VehicleLink"]
+__all__ = ["EVENT_EVERY", "EVENT_FIRST", "MAX_TIME_JUMP_MS", "OBSERVED", "WAKE_EVERY", "VehicleLink"]
 
 
 
@@ -71,6 +90,9 @@ MAX_TIME_JUMP_MS = 1000.0
 #: Per rejection reason, report this many events in full, then every EVENT_EVERY-th.
 EVENT_FIRST = 3
 EVENT_EVERY = 1000
+
+#: At most one signed HEARTBEAT to a vehicle whose signing clock is behind ours per this many seconds.
+WAKE_EVERY = 0.5
 
 #: Messages kept as received (newest only) for :meth:`VehicleLink.latest` (the take-off, guard/takeoff.py).
 OBSERVED = frozenset({"EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "HOME_POSITION"})
@@ -83,7 +105,8 @@ class VehicleLink:
     or a serial device ``/dev/X[,BAUD]``. ``signing_key``: 32 bytes, or None for an unsigned link.
     ``vehicle_sysid``: pin the first autopilot of this system id (None: the first autopilot).
     ``axes``: the certificate layout (:func:`guard.decide.axes.vehicle_axes`; default 2 axes, altitude held):
-    the state it reads and the setpoint type_mask it sends and recognises.
+    the state it reads and the setpoint type_mask it sends and recognises. ``signing_store``: where the
+    local signing timestamp is kept (:class:`guard.vehicle.signing.TimestampStore`; None: in memory only).
     """
 
     def __init__(
@@ -96,6 +119,7 @@ class VehicleLink:
         vehicle_sysid: int | None = None,
         clock: Callable[[], float] = time.monotonic,
         axes: Axes | None = None,
+        signing_store: TimestampStore | None = None,
     ) -> None:
         self._clock = clock
         self.axes = Axes(2) if axes is None else axes
@@ -109,13 +133,17 @@ class VehicleLink:
         self._rx = mav.MAVLink(None)
         self._rx.robust_parsing = True
         self._sig: SignatureCheck | None = None
+        self._sigclock: SigningClock | None = None
+        self._last_wake: float | None = None
+        self.wakes = 0  #: signed HEARTBEATs sent to a vehicle whose signing clock was behind ours
         #: Pre-built setpoints (:meth:`pack_setpoint`): a signing stream of their own (link id + 1),
         #: since they are sent later than packed, while other packets may go out meanwhile.
         self._tx_timed = mav.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         if signing_key is not None:
-            self._sig = SignatureCheck(signing_key)
-            enable_signing(self._tx, signing_key, link_id=source_component)
-            enable_signing(self._tx_timed, signing_key, link_id=source_component + 1)
+            self._sigclock = clk = SigningClock(store=signing_store)
+            self._sig = SignatureCheck(signing_key, clock=clk, floor=clk.stored_floor)
+            enable_signing(self._tx, signing_key, link_id=source_component, clock=clk)
+            enable_signing(self._tx_timed, signing_key, link_id=source_component + 1, clock=clk)
         self.signed = signing_key is not None
         self._source = (source_system, source_component)
         self._want_sysid = vehicle_sysid
@@ -243,6 +271,8 @@ class VehicleLink:
             reason = self._sig.verify(msg.get_msgbuf(), hdr.incompat_flags, src[0], src[1])
             if reason:
                 self._reject(reason, f"dropped {kind} from {self._who(src, addr)}: {reason}")
+                if reason in (NEW_STREAM_TOO_OLD, REPLAYED) and self._target is None:
+                    self._wake(msg, kind, src, addr)
                 return
         if self._target is None and not self._pin(msg, kind, src, addr):
             return
@@ -293,6 +323,33 @@ class VehicleLink:
         how = "signed" if self.signed else "UNSIGNED"
         self._event("info", f"pinned the vehicle: {self._who(src, addr)} ({how})")
         return True
+
+    def _wake(self, msg: Any, kind: str, src: tuple[int, int], addr: Address | None) -> None:
+        """A validly signed autopilot HEARTBEAT stamped behind our signing clock, before the pin: send
+        one signed HEARTBEAT to where it came from, so the vehicle takes our timestamp (module docstring)."""
+        if kind != "HEARTBEAT" or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
+            return
+        if self._want_sysid is not None and src[0] != self._want_sysid:
+            return
+        io = self._io
+        if isinstance(io, Udp) and io.fixed is not None and addr != io.fixed:
+            return
+        now = self._clock()
+        if self._last_wake is not None and now - self._last_wake < WAKE_EVERY:
+            return
+        self._last_wake = now
+        hb = self._tx.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                       mav.MAV_STATE_ACTIVE)
+        with self._lock:
+            refresh_timestamp(self._tx, self._sigclock)
+            buf = bytes(hb.pack(self._tx))
+            self._tx.seq = (self._tx.seq + 1) % 256
+            sent = io.send_to(buf, addr) if isinstance(io, Udp) and addr is not None else io.send(buf)
+        if sent:
+            self.wakes += 1
+            if self.wakes == 1:
+                self._event("info", f"the signed HEARTBEAT of {self._who(src, addr)} is stamped behind our "
+                            "signing clock (its clock restarted?): sent a signed HEARTBEAT so it takes ours")
 
     def _on_position(self, msg: Any, now: float) -> None:
         tbm = int(msg.time_boot_ms)
@@ -419,7 +476,7 @@ class VehicleLink:
         """Pack (signed with a key) and send ``msg`` to the pinned vehicle only."""
         with self._lock:
             if self._sig is not None:
-                refresh_timestamp(self._tx)
+                refresh_timestamp(self._tx, self._sigclock)
             buf = bytes(msg.pack(self._tx))
             self._tx.seq = (self._tx.seq + 1) % 256
             sent = self._io.send(buf)
@@ -473,7 +530,7 @@ class VehicleLink:
         msg = self._setpoint(time_boot_ms, a_n, a_e, z, a_d)
         with self._lock:
             if self._sig is not None:
-                refresh_timestamp(self._tx_timed)
+                refresh_timestamp(self._tx_timed, self._sigclock)
             self._tx_timed.seq = self._tx.seq
             buf = bytes(msg.pack(self._tx_timed))
             self._tx.seq = (self._tx.seq + 1) % 256

@@ -79,6 +79,15 @@ class Udp:
             return False
         return True
 
+    def send_to(self, buf: bytes, addr: Address) -> bool:
+        """One datagram to ``addr`` (not the pinned peer): only the vehicle link's signed HEARTBEAT
+        to a vehicle whose signing clock is behind (guard.vehicle.link)."""
+        try:
+            self.sock.sendto(buf, addr)
+        except OSError:
+            return False
+        return True
+
     def close(self) -> None:
         self.sock.close()
 

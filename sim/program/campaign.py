@@ -60,6 +60,7 @@ from sim.program.chunks import (
     CampaignSpec,
     ChunkResult,
     campaign_seeds,
+    deadman_hold,
     mean_ci,
     run_chunk,
     wilson,
@@ -162,12 +163,12 @@ def run_guarded(
 
 
 def _arm_specs(policies: tuple[str, ...], w_bound: Array | None, loss_timeout: float | None,
-               budget: bool = False) -> tuple[ArmSpec, ...]:
+               budget: bool = False, hold_model: str = "sim") -> tuple[ArmSpec, ...]:
     arms = [ArmSpec(pol, pol) for pol in policies]
     if w_bound is not None:
         arms.append(ArmSpec("disturbed", policies[0], tuple(float(v) for v in np.asarray(w_bound).tolist())))
     if loss_timeout is not None:
-        arms.append(ArmSpec("deadman", policies[0], None, float(loss_timeout)))
+        arms.append(ArmSpec("deadman", policies[0], None, float(loss_timeout), hold_model=hold_model))
     if budget:
         arms.append(ArmSpec("budget", policies[0], budget=True))
     return tuple(arms)
@@ -342,13 +343,14 @@ def run_campaign(
     runs_out: str | None = None,
     keep: int = 25,
     budget: bool = False,
+    hold_model: str = "sim",
 ) -> dict[str, Any]:
     """Table I: the unguarded arm and the guarded arms (one per witness policy, plus the disturbed
     and dead-man arms when asked), batched, in chunks on ``executor``. The figures are those of the
     scalar Supervisor (module docstring); ``keep`` runs' trajectories are kept for the plot."""
     t0 = time.perf_counter()
     cert = load_certificate(cert_name)
-    arms = _arm_specs(policies, w_bound, loss_timeout, budget)
+    arms = _arm_specs(policies, w_bound, loss_timeout, budget, hold_model)
     spec = CampaignSpec(cert_name, agent_name, runs, steps, seed, arms, True, keep)
     tot = run_specs([spec], executor, workers, chunk_size, quiet, runs_out)[0]
     seconds = time.perf_counter() - t0
@@ -372,7 +374,8 @@ def run_campaign(
         out["guarded_disturbed"] = {"witness_policy": first_pol, "w_bound": np.asarray(w_bound).tolist(),
                                     **summarize(tot["disturbed"], True)}
     if "deadman" in tot:
-        out["guarded_deadman"] = {"witness_policy": first_pol, **summarize(tot["deadman"], True, loss_timeout)}
+        out["guarded_deadman"] = {"witness_policy": first_pol, "hold_model": hold_model,
+                                  **summarize(tot["deadman"], True, loss_timeout)}
     if "budget" in tot:
         out["guarded_budget"] = {"witness_policy": first_pol, "mismatch": {
             k: v for k, v in dict(cert.raw["mismatch"]).items() if k != "meaning"}, **summarize(tot["budget"], True)}
@@ -423,7 +426,8 @@ def table(res: dict[str, Any]) -> str:
     if "guarded_deadman" in res:
         c = res["guarded_deadman"]
         rows.append(
-            f"with the dead-man gate (COM_OF_LOSS_T = {c['loss_timeout']:g} s): safe {c['safe_pct']:.2f}%, "
+            f"with the dead-man gate (COM_OF_LOSS_T = {c['loss_timeout']:g} s, {c.get('hold_model', 'sim')} Hold): "
+            f"safe {c['safe_pct']:.2f}%, "
             f"opaque {c['opaque_pct']:.2f}%, accepted {c['accepted_pct']:.2f}% "
             f"(cost {g['accepted_pct'] - c['accepted_pct']:+.2f} points vs no gate)"
         )
@@ -552,6 +556,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "|w| <= W per step (one number or one per state, comma-separated) and tightened checks")
     parser.add_argument("--loss-timeout", type=float, metavar="S", help="also run the guarded arm with the "
                         "dead-man gate for COM_OF_LOSS_T = S s and report its acceptance cost")
+    parser.add_argument("--hold-model", choices=("sim", "px4"), default="sim",
+                        help="the Hold the dead-man gate assumes after the loss: the sim's PD law (default) or "
+                        "PX4's own braking (navigator's loiter point v^2/(2 MPC_ACC_HOR) + 0.6 s v, a jerk-limited "
+                        "approach, the loss acted on by the commander at 10 Hz); same MPC_ACC_HOR")
     parser.add_argument("--budget", action="store_true", help="also run the guarded arm on a vehicle at the "
                         "extremes of the certificate's mismatch budget (response lag, delay, disturbance, "
                         "estimate error), decided on measured states")
@@ -587,7 +595,7 @@ def run(args: argparse.Namespace) -> int:
         if not (np.isfinite(loss) and 0.0 < loss <= 60.0):
             raise ConfigError(f"--loss-timeout: must be in (0, 60] s, got {loss!r}")
         try:
-            DeadmanCheck(cert, loss)  # refuse a certificate the check cannot cover before running
+            DeadmanCheck(cert, loss, deadman_hold(args.hold_model))  # refuse an uncovered certificate now
         except ValueError as err:
             raise ConfigError(f"--loss-timeout: {err}") from err
     if args.executor.startswith("dask"):
@@ -612,7 +620,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--budget: certificate {cert.name} states no mismatch budget")
     res = run_campaign(args.certificate, args.agent, args.runs, args.steps, args.seed, pols,
                        args.workers, args.quiet, w_bound, loss, args.executor, args.chunk_size, args.runs_out,
-                       budget=args.budget)
+                       budget=args.budget, hold_model=args.hold_model)
     print(table(res))
     if args.json:
         public = {k: v for k, v in res.items() if not k.startswith("_")}

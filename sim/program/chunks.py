@@ -30,14 +30,15 @@ from numpy.typing import NDArray
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError
 from certificates.model import pv_indices
-from guard.decide.deadman import DeadmanCheck
+from guard.decide.deadman import DeadmanCheck, HoldModel
 from guard.decide.opacity import TOL, RevelationAudit, _in_x0_minus_xs, witness_check
 from guard.decide.supervisor import VERDICTS
 from guard.vehicle.deadman_setup import DEADMAN_EPS
 from sim.program.batch import BatchSupervisor, StepStats, lin
 from sim.program.scalar import guarded_chunk
 
-__all__ = ["ArmSpec", "ArmTotals", "CampaignSpec", "ChunkResult", "campaign_seeds", "chunk_starts", "run_chunk"]
+__all__ = ["ArmSpec", "ArmTotals", "CampaignSpec", "ChunkResult", "campaign_seeds", "chunk_starts", "deadman_hold",
+           "run_chunk"]
 
 Array = NDArray[np.float64]
 DIE_ONCE_ENV = "SAFESEC_CAMPAIGN_DIE_ONCE"
@@ -53,6 +54,8 @@ class ArmSpec:
     w_bound: tuple[float, ...] | None = None
     loss_timeout: float | None = None
     budget: bool = False  # the certificate's mismatch budget (stepped by the scalar campaign)
+    #: the dead-man check's Hold model: "sim" (the sim's PD law) or "px4" (PX4's braking, deadman.py)
+    hold_model: str = "sim"
 
 
 @dataclass(frozen=True)
@@ -101,8 +104,15 @@ def _audit(name: str, steps: int) -> RevelationAudit:
 
 
 @lru_cache(maxsize=8)
-def _deadman(name: str, loss: float) -> DeadmanCheck:
-    return DeadmanCheck(_cert(name), loss, eps=DEADMAN_EPS)
+def _deadman(name: str, loss: float, hold_model: str = "sim") -> DeadmanCheck:
+    return DeadmanCheck(_cert(name), loss, deadman_hold(hold_model), eps=DEADMAN_EPS)
+
+
+def deadman_hold(kind: str) -> HoldModel:
+    """The Hold model a campaign's dead-man arm assumes: the sim's PD law ("sim"), or PX4's own
+    braking ("px4": navigator's loiter point, jerk-limited approach, the commander's 10 Hz loss
+    check), both with the sim's MPC_ACC_HOR, so the two differ in the braking law only."""
+    return HoldModel.from_params({}, kind=kind)
 
 
 @dataclass
@@ -236,7 +246,7 @@ def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
         return _budget(cert, spec, arm, X0, seeds)
     agent = _make_agent(cert, spec.agent, X0, seeds.tolist())
     view = _view(cert)
-    dm = None if arm.loss_timeout is None else _deadman(spec.certificate, arm.loss_timeout)
+    dm = None if arm.loss_timeout is None else _deadman(spec.certificate, arm.loss_timeout, arm.hold_model)
     bs = BatchSupervisor(cert, arm.policy, None if arm.w_bound is None else list(arm.w_bound), dm)
     R, T, n = X0.shape[0], spec.steps, cert.n
     W = None if arm.w_bound is None else _disturbances(seeds, T, n)

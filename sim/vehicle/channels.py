@@ -14,7 +14,10 @@ timestamps: a setpoint's arrival instant is when the sim read it.
 
 Each destination and each peer is its own channel, as each PX4 MAVLink instance is: its own
 sequence numbers (so a GCS counts no loss because the companion link is busy), its own signing
-timestamps (link_id = channel number) and its own stream rates. SET_MESSAGE_INTERVAL and
+stream (link_id = channel number) and its own stream rates. Every stream is stamped from the one
+vehicle signing clock (:class:`guard.vehicle.signing.SigningClock`, PX4's counter: +1 per packet,
+raised by every accepted signed packet; PX4 keeps one such value per MAVLink instance, the sim one
+for all, a simplification). SET_MESSAGE_INTERVAL and
 GET_MESSAGE_INTERVAL act on the sender's channel only (a sender is the channel of its address:
 a client bound to the companion port is the companion channel).
 
@@ -40,7 +43,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from certificates.errors import LinkError
-from guard.vehicle.signing import enable_signing, refresh_timestamp
+from guard.vehicle.signing import SigningClock, enable_signing, refresh_timestamp
 from sim.vehicle.link import Impairment
 from sim.vehicle.serialio import SerialPort
 from sim.vehicle.streams import StreamSchedule
@@ -114,9 +117,12 @@ class Channels:
         link_out: Impairment,
         counters: Counters,
         now: Callable[[], float],
+        signing_clock: SigningClock | None = None,
     ) -> None:
         self._sysid, self._compid = sysid, compid
         self._signing_key = signing_key
+        #: the vehicle's signing timestamp, shared by every channel (:mod:`sim.vehicle.vehicle`)
+        self.signing_clock = SigningClock(follow_wall=False) if signing_clock is None else signing_clock
         self._rates = rates_hz
         self._max_peers = max_peers
         self._out = link_out
@@ -154,7 +160,7 @@ class Channels:
     def encoder(self, link_id: int) -> Any:
         mav = mavlink2.MAVLink(None, srcSystem=self._sysid, srcComponent=self._compid)
         if self._signing_key is not None:
-            enable_signing(mav, self._signing_key, link_id=link_id)
+            enable_signing(mav, self._signing_key, link_id=link_id, clock=self.signing_clock)
         return mav
 
     def add(self, addr: Address) -> None:
@@ -178,18 +184,18 @@ class Channels:
         self._signing_key = key
         for i, ch in enumerate(self.channels.values()):
             if key is not None:
-                enable_signing(ch.mav, key, link_id=i % 255)
+                enable_signing(ch.mav, key, link_id=i % 255, clock=self.signing_clock)
             else:
                 ch.mav.signing.sign_outgoing = False
         if key is not None:
-            enable_signing(self._spare, key, link_id=255)
+            enable_signing(self._spare, key, link_id=255, clock=self.signing_clock)
         else:
             self._spare.signing.sign_outgoing = False
 
     # ------------------------------------------------------------------ sending
     def pack(self, msg: Any, mav: Any) -> bytes | None:
         if self._signing_key is not None:
-            refresh_timestamp(mav)
+            refresh_timestamp(mav, self.signing_clock)
         try:
             buf = bytes(msg.pack(mav))
         except (struct_error, OverflowError, ValueError, TypeError) as err:

@@ -172,6 +172,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                      help="POSITION_TARGET_LOCAL_NED: the application instant (default) or as PX4 builds it")
     px4.add_argument("--origin-above-home", type=float, default=0.0, metavar="M",
                      help="the EKF origin lies M m above home: local z = z above home + M (default 0)")
+    px4.add_argument("--signing-clock-offset", type=float, default=0.0, metavar="S",
+                     help="start the vehicle's MAVLink signing timestamp S s away from the wall clock (negative: "
+                     "behind, as PX4's after a power cycle without GPS time; it counts +1 per packet and takes "
+                     "every accepted signed packet's timestamp, as PX4's)")
     dist = parser.add_argument_group("disturbances (all off by default, seeded by --seed)")
     dist.add_argument("--wind", type=_floats(2), default=(0.0, 0.0), metavar="A_N,A_E",
                       help="constant disturbance acceleration, m/s^2")
@@ -292,6 +296,7 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         serial=parse_serial(args.serial) if args.serial else None,
         setpoint_report=args.setpoint_report,
         origin_above_home=args.origin_above_home,
+        signing_clock_offset=args.signing_clock_offset,
     )
 
 

@@ -61,7 +61,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from certificates.errors import ConfigError
 from certificates.format import Certificate
-from guard.vehicle.signing import SignatureCheck
+from guard.vehicle.signing import SignatureCheck, SigningClock, signing_timestamp_now
 from sim.vehicle.channels import SERIAL_ADDR, Address, Channels, Counters
 from sim.vehicle.commands import Commands
 from sim.vehicle.core import CoreConfig, Event, VehicleCore
@@ -74,7 +74,10 @@ __all__ = ["SERIAL_ADDR", "Address", "SimConfig", "SimVehicle"]
 
 log = logging.getLogger("safesec.sim")
 
-#: With signing on, only these may arrive unsigned (they command nothing).
+#: With signing on, only these may arrive unsigned (they command nothing): the newer PX4's list
+#: (src/modules/mavlink/mavlink_sign_control.cpp, unsigned_messages; ADSB_VEHICLE and COLLISION
+#: only on a traffic link, which the sim has not). The older one accepted RADIO_STATUS, ADSB_VEHICLE
+#: and COLLISION, and everything else too as MAV_SIGN_CFG allowed (0 always, 1 on USB): not modelled.
 UNSIGNED_OK = frozenset({"HEARTBEAT", "RADIO_STATUS"})
 LOG_FIRST = 5  #: per reason, log this many rejections in full, then every LOG_EVERY-th
 LOG_EVERY = 1000
@@ -110,8 +113,15 @@ class SimConfig:
     setpoint_report: str = "apply"
     #: m the EKF origin lies above home: local z = z above home + this (:mod:`sim.vehicle.encoders`)
     origin_above_home: float = 0.0
+    #: s the vehicle's signing clock starts away from the wall clock (``--signing-clock-offset``;
+    #: negative: behind, as PX4's after a power cycle; see :meth:`SimVehicle._on_setup_signing`)
+    signing_clock_offset: float = 0.0
 
     def __post_init__(self) -> None:
+        start = signing_timestamp_now() + self.signing_clock_offset * 100_000 if math.isfinite(
+            self.signing_clock_offset) else -1.0
+        if not 0 <= start < 1 << 48:
+            raise ConfigError("signing clock offset must put the clock between 2015-01-01 and the 48-bit end")
         if not math.isfinite(self.origin_above_home):
             raise ConfigError("origin above home must be finite")
         if self.setpoint_report not in ("apply", "px4"):
@@ -131,11 +141,16 @@ class SimVehicle:
         self.core = VehicleCore(config.core)
         sysid, compid = config.core.sysid, config.core.compid
         self.counters = Counters()
+        #: PX4's signing timestamp (module docstring of guard.vehicle.signing): a counter from where
+        #: the stored one stood (the wall clock + ``signing_clock_offset``), never the wall clock
+        self.signing_clock = SigningClock(
+            follow_wall=False, start=int(signing_timestamp_now() + config.signing_clock_offset * 100_000)
+        )
         self.channels = Channels(
             bind=config.bind, destinations=config.destinations, serial=config.serial,
             sysid=sysid, compid=compid, signing_key=config.signing_key, rates_hz=config.rates_hz,
             max_peers=config.max_peers, link_out=Impairment(config.link_out), counters=self.counters,
-            now=lambda: self.core.t,
+            now=lambda: self.core.t, signing_clock=self.signing_clock,
         )
         self.bound: Address = self.channels.bound
         #: message factory only (``*_encode``); packing is per channel (:mod:`sim.vehicle.channels`)
@@ -151,7 +166,7 @@ class SimVehicle:
         self._rx_serial.robust_parsing = True
         self._sig: SignatureCheck | None = None
         if config.signing_key is not None:
-            self._sig = SignatureCheck(config.signing_key)
+            self._sig = SignatureCheck(config.signing_key, clock=self.signing_clock)
         self._truth = (
             TruthRecorder(config.truth_path, config.truth_certificate, config.period_steps, config.truth_z_ref)
             if config.truth_path
@@ -387,11 +402,15 @@ class SimVehicle:
     def _on_setup_signing(self, m: Any, hdr: Any) -> None:
         """SETUP_SIGNING as PX4 takes it (src/modules/mavlink/mavlink_sign_control.cpp,
         check_for_signing): with no key set every message is accepted unsigned, so this one is
-        too, from any link, and its key (32 bytes; initial_timestamp ignored: the sim stamps from
-        its clock) signs and checks everything from now on. With a key set it arrives here only
-        signed with that key (an unsigned one was dropped above). An all-zero key with timestamp
-        0 turns signing off, but only when signed (the newer mavlink_sign_control.cpp). Not
-        modelled: a refusal while armed (not found in PX4's source); storage of the key."""
+        too, from any link, and its key (32 bytes) signs and checks everything from now on. With a
+        key set it arrives here only signed with that key (an unsigned one was dropped above). The
+        signing timestamp becomes initial_timestamp, even a lower one (the older and the newer
+        mavlink_sign_control.cpp both store key and initial_timestamp and set the timestamp to
+        it); after a power cycle PX4 starts from that stored value again, which the sim's
+        ``--signing-clock-offset`` stands for. An all-zero key with timestamp 0 turns signing
+        off, but only when signed (the newer file). Refusal while armed: found in neither file,
+        not modelled. Not modelled: the key's storage, and the newest PX4's periodic checkpoint of
+        the timestamp (mavlink_signing_storage); the table of seen streams starts afresh."""
         if m.target_system not in (0, self.core.config.sysid):
             return
         key = bytes(m.secret_key)
@@ -407,7 +426,8 @@ class SimVehicle:
         if len(key) != 32:
             self.counters.malformed += 1
             return
-        self._sig = SignatureCheck(key)
+        self.signing_clock.reset(int(m.initial_timestamp))
+        self._sig = SignatureCheck(key, clock=self.signing_clock)
         self.channels.set_signing_key(key)
         self._report(Event(self.core.t, "info", "signing key set (SETUP_SIGNING)", True))
 

@@ -32,6 +32,8 @@ def test_an_unsigned_sim_takes_its_key_and_then_signs(tmp_path: Path) -> None:
         r = _provision(keys, sim)
         assert r.returncode == 0, r.stderr
         assert "signs with mavlink.key" in r.stdout
+        stamp = keys / "mavlink.key.stamp"  # initial_timestamp came from here, above what it held
+        assert stamp.exists() and f"stored in {stamp.name}" in r.stdout
         link = VehicleLink(f"udpin:127.0.0.1:{sim.companion}", signing_key=key)
         try:
             link.wait_heartbeat(10.0)  # only a validly signed heartbeat is let through

@@ -18,7 +18,7 @@ is not the positions) is refused in one line by :func:`vehicle_axes` (ConfigErro
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,6 +52,8 @@ class Axes:
 
     count: int
     z_ref: float | None = None
+    #: local NED z of home (HOME_POSITION z; 0 when the EKF origin is home): :meth:`with_home`
+    home_z: float = 0.0
 
     @property
     def n(self) -> int:
@@ -71,8 +73,18 @@ class Axes:
 
     @property
     def reference_altitude(self) -> float | None:
-        """Metres above home of p_d = 0 (None for 2 axes)."""
+        """Metres above the local origin of p_d = 0, i.e. -z_ref (None for 2 axes): the reference
+        altitude above home when home is the origin, shifted by :attr:`home_z` otherwise."""
         return None if self.z_ref is None else -self.z_ref
+
+    def with_home(self, home_z: float) -> Axes:
+        """The same layout with home at local z ``home_z`` (PX4's HOME_POSITION z: the EKF origin need
+        not be home): p_d = 0 stays at the same height above *home*."""
+        if not math.isfinite(home_z):
+            raise ValueError(f"home z must be finite, got {home_z!r}")
+        if self.z_ref is None:
+            return replace(self, home_z=float(home_z))
+        return replace(self, z_ref=self.z_ref - self.home_z + float(home_z), home_z=float(home_z))
 
     def state(self, p_n: float, v_n: float, p_e: float, v_e: float, z: float, vz: float) -> Array:
         """The certificate state of one LOCAL_POSITION_NED (values as received, float32 exact)."""

@@ -19,6 +19,7 @@ import gc
 import importlib.metadata
 import signal
 import sys
+import time
 from types import FrameType
 
 from certificates import load_certificate
@@ -39,7 +40,7 @@ from guard.vehicle.deadman_setup import deadman_handshake
 from guard.vehicle.failsafe import failsafe_audit
 from guard.vehicle.link import VehicleLink
 from guard.vehicle.signing import TimestampStore
-from guard.vehicle.takeoff import land, run_takeoff
+from guard.vehicle.takeoff import land, read_home, run_takeoff
 from guard.view.live import LiveRecorder, LiveServer, parse_endpoint
 from guard.view.scene import SceneBuilder
 
@@ -314,9 +315,17 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
     recorder: RecorderPort = NullRecorder()
     try:
         link.wait_heartbeat(cfg.heartbeat_timeout)
+        home = None
+        if axes.vertical or cfg.takeoff_alt is not None:
+            # heights are above home, LOCAL_POSITION_NED's z is from the EKF origin: read where home is
+            home = read_home(link, time.monotonic() + cfg.heartbeat_timeout)
+            if axes.vertical:
+                axes = axes.with_home(home.z)
+                link.axes = axes
+        mark = link.newest_state()
         if cfg.takeoff_alt is not None:  # the guarded flight starts at engagement, x0 checked below
-            run_takeoff(link, cfg.takeoff_alt, cfg.engage_timeout, settle=axes.vertical)
-        s0 = link.wait_state(0, cfg.heartbeat_timeout)
+            run_takeoff(link, cfg.takeoff_alt, cfg.engage_timeout, settle=axes.vertical, home=home)
+        s0 = link.wait_state(0 if mark is None else mark.seq, cfg.heartbeat_timeout)  # one in today's axes
         if s0 is None:
             raise LinkError(
                 f"vehicle link {cfg.vehicle}: heartbeat but no LOCAL_POSITION_NED within {cfg.heartbeat_timeout:g} s"
@@ -357,6 +366,7 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
         }
         if axes.vertical:  # p_d = z_NED + reference_altitude (audit, Foxglove read it)
             config_record["reference_altitude_m"] = axes.reference_altitude
+            config_record["home_z_m"] = axes.home_z  # HOME_POSITION z; reference_altitude_m is above the origin
         recorder.write("/guard/config", config_record)
         for level, text in audit.events + dms.events:
             recorder.write("/guard/event", Event(s0.time_boot_ms / 1000.0, level, text).to_json())

@@ -5,13 +5,17 @@ its fallback and takes OFFBOARD, :func:`take_off` flies PX4's own take-off, unsu
 certificate says nothing about the climb; the guarded flight starts at engagement, where x0 is
 checked against X0):
 
-1. the home altitude AMSL from GLOBAL_POSITION_INT (alt - relative_alt): MAV_CMD_NAV_TAKEOFF's
-   param7 is an altitude AMSL on PX4, so the target is home + M;
+1. home from HOME_POSITION (:func:`read_home`; asked for with MAV_CMD_REQUEST_MESSAGE if none has
+   come yet): its altitude AMSL, since MAV_CMD_NAV_TAKEOFF's param7 is an altitude AMSL on PX4 (the
+   target is home + M), and its local z, since LOCAL_POSITION_NED's z is measured from the EKF
+   origin, which need not be home (PX4 sets home at arming, the origin at the first position fix;
+   mavlink/streams/HOME_POSITION.hpp sends home's local x, y, z): the height above home is
+   home z - z, and every check below compares that with M (like with like);
 2. arm (MAV_CMD_COMPONENT_ARM_DISARM); refused: one line, exit 2;
 3. MAV_CMD_NAV_TAKEOFF (param4 yaw, param5/6 lat/lon NaN: "here, as now"); refused: disarm
    (still on the ground), one line, exit 2;
 4. wait until landed_state is IN_AIR (PX4 reports TAKEOFF while its take-off item is current,
-   IN_AIR after it, when it loiters), the altitude above home within :data:`ALT_TOL` of M and the
+   IN_AIR after it, when it loiters), the height above home within :data:`ALT_TOL` of M and the
    vertical speed below :data:`VZ_TOL` (settled: the guard holds the z it engages at). For a
    3-axis certificate (``settle``) M is the reference altitude, and x0 must lie in X0, whose
    non-secret box allows p_d within +-5 cm only: the wait goes on (in PX4's loiter, which keeps
@@ -27,6 +31,7 @@ of leaving the vehicle in Hold; PX4 disarms itself COM_DISARM_LAND s after touch
 
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import sys
@@ -44,9 +49,11 @@ __all__ = [
     "LANDED",
     "SETTLE_ALT_TOL",
     "SETTLE_VZ_TOL",
+    "Home",
     "TakeoffPort",
     "TakeoffReport",
     "land",
+    "read_home",
     "run_takeoff",
     "take_off",
 ]
@@ -54,6 +61,8 @@ __all__ = [
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_REQUEST_MESSAGE = 512
+MSG_HOME_POSITION = 242
 MAV_RESULT_ACCEPTED = 0
 #: MAV_LANDED_STATE (common.xml)
 LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
@@ -91,6 +100,19 @@ class TakeoffReport:
     state: StateSample
     took_off: bool  #: False: the vehicle was in the air already
     seconds: float  #: from the arm command to the altitude reached
+    home_z: float = 0.0  #: home's local NED z (HOME_POSITION): height above home = home_z - state.z
+
+
+@dataclass(frozen=True)
+class Home:
+    """Home as PX4 reports it in HOME_POSITION: altitude AMSL (m) and local NED z (m)."""
+
+    amsl: float
+    z: float
+
+    def height(self, s: StateSample) -> float:
+        """Metres above home of a LOCAL_POSITION_NED sample (its z is from the EKF origin)."""
+        return self.z - s.z
 
 
 def _say(text: str) -> None:
@@ -102,16 +124,27 @@ def _landed(link: TakeoffPort) -> int | None:
     return None if msg is None else int(msg.landed_state)
 
 
-def _home_amsl(link: TakeoffPort, until: float, clock: Callable[[], float], sleep: Callable[[float], None]) -> float:
-    """Home altitude AMSL (m) from GLOBAL_POSITION_INT: alt - relative_alt (both mm)."""
+def read_home(
+    link: TakeoffPort, until: float, clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+) -> Home:
+    """Home from the vehicle's HOME_POSITION (altitude mm AMSL, z local NED): asked for once with
+    MAV_CMD_REQUEST_MESSAGE if none has arrived, then waited for until ``until``. PX4 sends it only
+    once home is set (streams/HOME_POSITION.hpp: valid_hpos); none: LinkError (one line)."""
+    asked = False
     while True:
-        gpi = link.latest("GLOBAL_POSITION_INT")
-        if gpi is not None:
-            home = (int(gpi.alt) - int(gpi.relative_alt)) / 1000.0
-            if math.isfinite(home):
-                return home
+        hp = link.latest("HOME_POSITION")
+        if hp is not None:
+            amsl, z = int(hp.altitude) / 1000.0, float(hp.z)
+            if math.isfinite(amsl) and math.isfinite(z):
+                return Home(amsl, z)
+        if not asked:
+            asked = True
+            with contextlib.suppress(LinkError):  # a vehicle that does not answer may still stream it
+                link.command(MAV_CMD_REQUEST_MESSAGE, (float(MSG_HOME_POSITION),), retries=2, timeout=0.3)
         if clock() >= until:
-            raise LinkError("take-off: no GLOBAL_POSITION_INT from the vehicle (needed for the AMSL altitude)")
+            raise LinkError("take-off: no HOME_POSITION from the vehicle (home not set?): needed for the "
+                            "altitude above home")
         sleep(POLL)
 
 
@@ -133,22 +166,25 @@ def take_off(
     sleep: Callable[[float], None] = time.sleep,
     say: Callable[[str], None] = _say,
     settle: bool = False,
+    home: Home | None = None,
 ) -> TakeoffReport:
-    """Arm, MAV_CMD_NAV_TAKEOFF to ``altitude`` m above home, wait for IN_AIR at that altitude
-    (``settle``: to within :data:`SETTLE_ALT_TOL` / :data:`SETTLE_VZ_TOL`, a 3-axis certificate).
+    """Arm, MAV_CMD_NAV_TAKEOFF to ``altitude`` m above home, wait for IN_AIR at that height above
+    home (``settle``: to within :data:`SETTLE_ALT_TOL` / :data:`SETTLE_VZ_TOL`, a 3-axis certificate).
 
-    ``stop`` returns a reason to abort (a signal) or None. SafesecError/LinkError (one line) on
-    any failure, after Hold if the vehicle may be in the air. The caller has seen a HEARTBEAT."""
+    ``stop`` returns a reason to abort (a signal) or None. ``home``: already read (:func:`read_home`),
+    else read here. SafesecError/LinkError (one line) on any failure, after Hold if the vehicle may
+    be in the air. The caller has seen a HEARTBEAT."""
     alt_tol, vz_tol = (SETTLE_ALT_TOL, SETTLE_VZ_TOL) if settle else (ALT_TOL, VZ_TOL)
     if not (math.isfinite(altitude) and altitude > 0.0):
         raise SafesecError(f"take-off: altitude must be > 0 m, got {altitude!r}")
     start = clock()
-    home = _home_amsl(link, start + min(timeout, 10.0), clock, sleep)
+    if home is None:
+        home = read_home(link, start + min(timeout, 10.0), clock, sleep)
     s = link.newest_state()
     if _landed(link) == IN_AIR and s is not None:
-        say(f"the vehicle is in the air already ({-s.z:.1f} m above home): no take-off")
-        return TakeoffReport(altitude, home, s, False, 0.0)
-    target = home + altitude
+        say(f"the vehicle is in the air already ({home.height(s):.1f} m above home): no take-off")
+        return TakeoffReport(altitude, home.amsl, s, False, 0.0, home.z)
+    target = home.amsl + altitude
     res = link.arm(retries=5, timeout=0.3)
     if res != MAV_RESULT_ACCEPTED:
         raise SafesecError(f"take-off: arming refused (MAV_RESULT {res}): not flying")
@@ -170,24 +206,26 @@ def take_off(
             raise SafesecError(_hold(link, f"take-off interrupted ({why})"))
         st, s, landed = link.status(), link.newest_state(), _landed(link)
         if landed != last_landed and landed is not None:
-            say(f"landed_state {LANDED.get(landed, landed)}" + (f" at {-s.z:.1f} m" if s is not None else ""))
+            say(f"landed_state {LANDED.get(landed, landed)}" + (f" at {home.height(s):.1f} m" if s is not None else ""))
             last_landed = landed
         if st is not None and not st.armed and clock() - start > 1.0:
             raise SafesecError("take-off: the vehicle disarmed itself during the take-off")
-        if s is not None and landed == IN_AIR and abs(-s.z - altitude) <= alt_tol and abs(s.vz) <= vz_tol:
+        if s is not None and landed == IN_AIR and abs(home.height(s) - altitude) <= alt_tol and abs(s.vz) <= vz_tol:
             mode = st.mode if st is not None else "?"
             elapsed = clock() - start
-            say(f"in the air at {-s.z:.2f} m after {elapsed:.1f} s ({mode}); handing over to the guard")
-            return TakeoffReport(altitude, home, s, True, elapsed)
+            say(f"in the air at {home.height(s):.2f} m above home after {elapsed:.1f} s ({mode}); "
+                "handing over to the guard")
+            return TakeoffReport(altitude, home.amsl, s, True, elapsed, home.z)
         if clock() >= until:
-            at = f"{-s.z:.1f} m" if s is not None else "unknown altitude"
+            at = f"{home.height(s):.1f} m" if s is not None else "unknown altitude"
             state = LANDED.get(landed, "?") if landed is not None else "no EXTENDED_SYS_STATE"
             why = f"take-off: {altitude:g} m not reached within {timeout:g} s ({at}, {state})"
             raise SafesecError(_hold(link, why))
         sleep(POLL)
 
 
-def run_takeoff(link: TakeoffPort, altitude: float, engage_timeout: float, *, settle: bool = False) -> TakeoffReport:
+def run_takeoff(link: TakeoffPort, altitude: float, engage_timeout: float, *, settle: bool = False,
+                home: Home | None = None) -> TakeoffReport:
     """:func:`take_off` with SIGINT/SIGTERM turned into an abort (Hold), handlers restored after."""
     caught: list[str] = []
 
@@ -197,7 +235,8 @@ def run_takeoff(link: TakeoffPort, altitude: float, engage_timeout: float, *, se
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         timeout = engage_timeout + altitude / MIN_CLIMB
-        return take_off(link, altitude, timeout, stop=lambda: caught[0] if caught else None, settle=settle)
+        return take_off(link, altitude, timeout, stop=lambda: caught[0] if caught else None, settle=settle,
+                        home=home)
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)

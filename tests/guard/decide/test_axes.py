@@ -69,3 +69,14 @@ def test_flight_axes_refuses_planar_flags_for_a_3_axis_certificate() -> None:
     assert flight_axes(ok, C3).reference_altitude == 12.0
     with pytest.raises(ConfigError, match="takeoff-alt 5 m is not the reference altitude 10 m"):
         flight_axes(GuardConfig(insecure=True, arm=True, takeoff_alt=5.0), C3)
+
+
+def test_with_home_keeps_p_d_zero_at_the_reference_height_above_home() -> None:
+    from guard.decide.axes import Axes
+
+    axes = Axes(3, z_ref=-10.0).with_home(2.0)  # HOME_POSITION z = 2: the EKF origin is 2 m above home
+    assert axes.z_ref == -8.0 and axes.home_z == 2.0
+    assert axes.state(0, 0, 0, 0, 2.0 - 10.0, 0)[4] == 0.0  # 10 m above home: p_d = 0
+    assert axes.z_of(0.0) == -8.0
+    assert axes.with_home(0.0).z_ref == -10.0  # back to the origin at home
+    assert Axes(2).with_home(2.0).z_ref is None

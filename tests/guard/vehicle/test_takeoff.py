@@ -26,9 +26,10 @@ class FakeVehicle:
     results: dict[int, int] = field(default_factory=dict)
     climb: float = 1.0
     landed: int = ON_GROUND
-    gpi: bool = True
+    home: bool = True
+    home_z: float = 0.0  #: HOME_POSITION z: local z of home (the EKF origin lies home_z m above it)
     now: float = 0.0
-    alt: float = 0.0
+    alt: float = 0.0  #: height above home
     armed: bool = False
     climbing_to: float | None = None
     commands: list[tuple[int, tuple[float, ...]]] = field(default_factory=list)
@@ -47,13 +48,14 @@ class FakeVehicle:
         return VehicleStatus(self.armed, 4, 3, "AUTO.LOITER", 4, self.now)
 
     def newest_state(self) -> StateSample | None:
-        return StateSample(np.zeros(4), -self.alt, -self.climb if self.landed == 3 else 0.0, 0, self.now, 1)
+        z = self.home_z - self.alt  # LOCAL_POSITION_NED z, from the EKF origin
+        return StateSample(np.zeros(4), z, -self.climb if self.landed == 3 else 0.0, 0, self.now, 1)
 
     def latest(self, kind: str) -> Any | None:
         if kind == "EXTENDED_SYS_STATE":
             return SimpleNamespace(landed_state=self.landed)
-        if kind == "GLOBAL_POSITION_INT" and self.gpi:
-            return SimpleNamespace(alt=round((HOME + self.alt) * 1000), relative_alt=round(self.alt * 1000))
+        if kind == "HOME_POSITION" and self.home:
+            return SimpleNamespace(altitude=round(HOME * 1000), z=self.home_z)
         return None
 
     def arm(self, **kw: Any) -> int:
@@ -119,11 +121,23 @@ def test_a_signal_during_the_climb_commands_hold() -> None:
     assert v.holds == 1 and 0.0 < v.alt < 5.0
 
 
-def test_no_global_position_is_a_link_error_before_arming() -> None:
-    v = FakeVehicle(gpi=False)
-    with pytest.raises(LinkError, match="GLOBAL_POSITION_INT"):
+def test_no_home_position_is_a_link_error_before_arming() -> None:
+    v = FakeVehicle(home=False)
+    with pytest.raises(LinkError, match="HOME_POSITION"):
         fly(v)
-    assert not v.armed and v.commands == []
+    assert not v.armed and [c for c, _ in v.commands] == [512]  # asked for it (REQUEST_MESSAGE), nothing else
+
+
+@pytest.mark.parametrize("home_z", [3.0, -2.0])
+def test_the_height_is_measured_above_home_not_above_the_ekf_origin(home_z: float) -> None:
+    # The EKF origin is 3 m above home (or 2 m below): local z at 5 m above home is home_z - 5.
+    v = FakeVehicle(home_z=home_z)
+    report = fly(v, 5.0)
+    assert report.took_off and report.home_z == home_z
+    assert v.alt == pytest.approx(5.0, abs=ALT_TOL)  # the height above home, not -z
+    assert report.state.z == pytest.approx(home_z - 5.0, abs=ALT_TOL)
+    _, params = v.commands[-1]
+    assert params[6] == pytest.approx(HOME + 5.0)  # the AMSL target is home's altitude + 5
 
 
 def test_a_vehicle_in_the_air_is_not_taken_off_again() -> None:

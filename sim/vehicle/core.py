@@ -51,11 +51,19 @@ Rules (PX4's, as far as the sim flies):
   the instant it took effect (the IO layer reports it in POSITION_TARGET_LOCAL_NED).
   Deterministic: the same (tau, setpoint) sequence gives the same flight.
 - Rejected setpoints are counted by reason and reported as events, never applied.
-- Armed on the ground, the vehicle rests until the controller asks to climb (the physics:
-  PX4's mc_pos_control TakeoffHandling, src/modules/mc_pos_control/Takeoff/Takeoff.cpp, keeps it
-  in ready_for_takeoff at idle until a take-off is wanted); if it has not left the ground
-  COM_DISARM_PRFLT s (default 10, PX4's; < 0 never) after arming, it disarms itself, as PX4's
-  commander does.
+- Armed on the ground, the vehicle follows PX4's take-off handling (src/modules/mc_pos_control/
+  Takeoff/Takeoff.cpp, TakeoffHandling::updateTakeoffState; MulticopterPositionControl.cpp): for
+  COM_SPOOLUP_TIME s after arming (``com_spoolup_time``, PX4's default 1 s) the motors spool up
+  and it does not leave the ground whatever is demanded; then it waits in ready_for_takeoff until a
+  take-off is wanted, which in OFFBOARD PX4 decides from the setpoint alone (a position z above the
+  vehicle, or an upward velocity, or an upward acceleration: the sim's "the demand points up"), and
+  until then mc_pos_control replaces the setpoint by "no thrust": an acceleration setpoint that does
+  not climb leaves it resting, horizontal part included (the physics, :mod:`sim.vehicle.dynamics`).
+  The land detector (src/modules/land_detector/MulticopterLandDetector.cpp, with its thrust,
+  velocity and hysteresis tests) is the sim's ground contact: landed while on the ground. Not
+  modelled: the rampup (MPC_TKO_RAMP_T's climb-rate ramp; the sim climbs at the full demand). If
+  it has not left the ground COM_DISARM_PRFLT s (default 10, PX4's; < 0 never) after arming, it
+  disarms itself, as PX4's commander does. Arming an armed vehicle changes nothing (accepted).
 - AUTO.LAND descends; COM_DISARM_LAND s after touchdown the vehicle disarms itself (a negative
   value disables this, as on PX4). The same after any touchdown of a vehicle that has been in
   the air since it was armed (a landing in OFFBOARD or Hold), never in AUTO.TAKEOFF.
@@ -145,6 +153,7 @@ class CoreConfig:
     initial_mode: Mode = Mode.AUTO_LOITER
     auto_disarm_after_land: float = 2.0  #: COM_DISARM_LAND, s (< 0: never)
     com_disarm_prflt: float = 10.0  #: COM_DISARM_PRFLT, s: disarm if not taken off by then (< 0: never)
+    com_spoolup_time: float = 1.0  #: COM_SPOOLUP_TIME, s: no take-off this long after arming (Takeoff.cpp)
     takeoff_alt: float = 2.5  #: MIS_TAKEOFF_ALT, m above home (AUTO.TAKEOFF without an altitude)
     alt_accept: float = 0.8  #: NAV_MC_ALT_RAD, m: take-off altitude reached within this
     sysid: int = 1
@@ -411,7 +420,11 @@ class VehicleCore:
             self.note("error", text, True)
 
     def current_demand(self) -> Demand:
-        return demand(self.mode, self.state, self.setpoint, self.hold, self.config.controller, self.plan)
+        d = demand(self.mode, self.state, self.setpoint, self.hold, self.config.controller, self.plan)
+        if self.state.on_ground and self.armed and self.t - self._armed_t < self.config.com_spoolup_time:
+            # TakeoffHandling's spoolup: on the ground, no climb yet (and so, resting, no motion at all)
+            return Demand(d.a_n, d.a_e, max(d.a_z, 0.0))
+        return d
 
     def step(self) -> PhysicsState:
         """Advance one physics step (1 / physics_rate s) and return the new true state.

@@ -56,6 +56,8 @@ def test_takeoff_climbs_then_loiters_at_the_altitude_and_lands_and_disarms() -> 
     core.arm(True)
     assert core.takeoff(-4.0)[0] == MAV_RESULT_ACCEPTED
     assert core.mode is Mode.AUTO_TAKEOFF and core.landed_state == LANDED_ON_GROUND
+    spool = core.config.com_spoolup_time  # PX4's TakeoffHandling: no lift-off while spooling up
+    assert not run_until(core, lambda c: not c.state.on_ground, spool - 0.02)
     assert run_until(core, lambda c: c.landed_state == LANDED_TAKEOFF, 1.0)
     peak = 0.0
     assert run_until(core, lambda c: c.mode is Mode.AUTO_LOITER, 10.0)

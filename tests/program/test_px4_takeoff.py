@@ -26,7 +26,7 @@ def test_takeoff_then_guarded_flight_then_land(stack: Stack) -> None:
     code, err = stack.run_guard("--takeoff-alt", str(ALT), "--max-steps", "30", "--land", lockstep=False)
     assert code == 0, err
     assert "take-off: armed; MAV_CMD_NAV_TAKEOFF" in err
-    assert re.search(r"take-off: in the air at [\d.]+ m after", err), err
+    assert re.search(r"take-off: in the air at [\d.]+ m above home after", err), err
     assert "--land: AUTO.LAND commanded" in err
     deadline = time.monotonic() + 30.0  # climb down ALT m at MPC_LAND_SPEED, then COM_DISARM_LAND
     time.sleep(ALT / 0.7 + 3.0)
@@ -99,3 +99,19 @@ def test_ctrl_c_during_the_takeoff_commands_hold(stack: Stack) -> None:
     stack.stop(sim)
     last = truth_log(stack.truth)[-1]
     assert last["mode"] == "AUTO.LOITER" and last["armed"] and 0.0 < last["altitude"] < 30.0 - 1.0
+
+
+def test_takeoff_with_the_ekf_origin_above_home_reaches_the_height_above_home(stack: Stack) -> None:
+    # The EKF origin lies 2 m above home: LOCAL_POSITION_NED z at 3 m above home is -1. The take-off
+    # compares HOME_POSITION z - z with 3 m (like with like), so it hands over at 3 m above home.
+    sim = stack.sim("--on-ground", "--initial-set", "secret", "--seed", "3", "--origin-above-home", "2",
+                    lockstep=False)
+    stack.agent("tracker", "--seed", "3")
+    code, err = stack.run_guard("--takeoff-alt", str(ALT), "--max-steps", "10", lockstep=False)
+    assert code == 0, err
+    found = re.search(r"take-off: in the air at ([\d.]+) m above home after", err)
+    assert found is not None and abs(float(found.group(1)) - ALT) <= 0.3, err  # ALT_TOL, above home
+    stack.stop(sim)
+    truth = truth_log(stack.truth)
+    first_off = next(m for m in truth if m["mode"] == "OFFBOARD")
+    assert abs(first_off["altitude"] - ALT) < 0.5  # the truth's altitude is above home

@@ -11,10 +11,14 @@ checked against X0):
    origin, which need not be home (PX4 sets home at arming, the origin at the first position fix;
    mavlink/streams/HOME_POSITION.hpp sends home's local x, y, z): the height above home is
    home z - z, and every check below compares that with M (like with like);
-2. arm (MAV_CMD_COMPONENT_ARM_DISARM); refused: one line, exit 2;
-3. MAV_CMD_NAV_TAKEOFF (param4 yaw, param5/6 lat/lon NaN: "here, as now"); refused: disarm
-   (still on the ground), one line, exit 2;
-4. wait until landed_state is IN_AIR (PX4 reports TAKEOFF while its take-off item is current,
+2. MIS_TAKEOFF_ALT: PX4's navigator climbs to at least home + MIS_TAKEOFF_ALT whatever param7 says
+   (src/modules/navigator/takeoff.cpp, set_takeoff_position), so a value above M would overshoot M
+   and never settle: refused in one line before arming (unreadable: said, and the climb is watched
+   as below);
+3. arm (MAV_CMD_COMPONENT_ARM_DISARM); refused: one line, exit 2;
+4. MAV_CMD_NAV_TAKEOFF (param4 yaw, param5/6 lat/lon NaN: "here, as now"): PX4 enters
+   AUTO.TAKEOFF; refused: disarm (still on the ground), one line, exit 2;
+5. wait until landed_state is IN_AIR (PX4 reports TAKEOFF while its take-off item is current,
    IN_AIR after it, when it loiters), the height above home within :data:`ALT_TOL` of M and the
    vertical speed below :data:`VZ_TOL` (settled: the guard holds the z it engages at). For a
    3-axis certificate (``settle``) M is the reference altitude, and x0 must lie in X0, whose
@@ -87,6 +91,7 @@ class TakeoffPort(Protocol):
     def newest_state(self) -> StateSample | None: ...
     def latest(self, kind: str) -> Any | None: ...
     def arm(self, **kw: Any) -> int: ...
+    def get_param(self, name: str, timeout: float = ..., retries: int = ...) -> float | int: ...
     def set_hold(self, **kw: Any) -> int: ...
     def command(self, command: int, params: tuple[float, ...], *, retries: int = ..., timeout: float = ...) -> int: ...
 
@@ -185,6 +190,14 @@ def take_off(
         say(f"the vehicle is in the air already ({home.height(s):.1f} m above home): no take-off")
         return TakeoffReport(altitude, home.amsl, s, False, 0.0, home.z)
     target = home.amsl + altitude
+    try:
+        least = float(link.get_param("MIS_TAKEOFF_ALT"))
+    except (LinkError, ValueError) as err:
+        say(f"MIS_TAKEOFF_ALT unreadable ({err}): PX4 climbs to at least it")
+    else:
+        if least > altitude + 1e-6:
+            raise SafesecError(f"take-off: MIS_TAKEOFF_ALT = {least:g} m is above --takeoff-alt {altitude:g} m: PX4 "
+                               "would climb to it (navigator takeoff.cpp); set it to at most the take-off altitude")
     res = link.arm(retries=5, timeout=0.3)
     if res != MAV_RESULT_ACCEPTED:
         raise SafesecError(f"take-off: arming refused (MAV_RESULT {res}): not flying")

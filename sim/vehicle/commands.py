@@ -121,9 +121,15 @@ class Commands:
         if cmd == CMD_NAV_LAND:
             return core.request_mode(Mode.AUTO_LAND).result, None
         if cmd == CMD_NAV_TAKEOFF:
-            # param7: altitude AMSL (m), NaN: MIS_TAKEOFF_ALT above home (PX4)
+            # param7: altitude AMSL (m); PX4's navigator (src/modules/navigator/takeoff.cpp,
+            # set_takeoff_position) climbs to at least home + MIS_TAKEOFF_ALT: a lower or missing
+            # altitude is raised to that ("Using minimum takeoff altitude")
             alt0 = self.home[2]
-            z_target = -(p[6] - alt0) if math.isfinite(p[6]) else -core.config.takeoff_alt
+            z_min = -core.config.takeoff_alt
+            z_target = -(p[6] - alt0) if math.isfinite(p[6]) else z_min
+            if z_target > z_min:
+                core.note("warn", f"Using minimum takeoff altitude: {core.config.takeoff_alt:.2f} m", statustext=True)
+                z_target = z_min
             result, reason = core.takeoff(z_target)
             if result != MAV_RESULT_ACCEPTED:
                 core.note("warn", reason, statustext=True)

@@ -10,7 +10,9 @@ Only parameters that change what the sim does are listed (sorted by name, as PX4
     COM_OF_LOSS_T     REAL32  s      1.0   offboard-loss timeout (or ``--com-of-loss-t``)
     COM_POS_LOW_ACT   INT32   enum   2     low position accuracy action (PX4 default 3 Return)
     COM_RCL_EXCEPT    INT32   mask   0     modes exempt from the RC-loss failsafe (bit 2 Offboard)
+    COM_SPOOLUP_TIME  REAL32  s      1.0   no lift-off this long after arming (mc_pos_control Takeoff.cpp)
     GF_ACTION         INT32   enum   2     geofence action (0 None, 1 Warning, 2 Hold, 3 Return, ...)
+    MIS_TAKEOFF_ALT   REAL32  m      2.5   AUTO.TAKEOFF's least height above home (navigator takeoff.cpp)
     MPC_ACC_HOR       REAL32  m/s^2  2.0   Hold stopping-point deceleration (PX4 default 3.0)
     MPC_JERK_AUTO     REAL32  m/s^3  4.0   jerk limit of the PX4 Hold model (``--hold-model px4``)
     MPC_LAND_SPEED    REAL32  m/s    0.7   AUTO.LAND descent speed
@@ -157,7 +159,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     _real("COM_OF_LOSS_T", 0.0, 60.0, _core("com_of_loss_t")),
     _enum("COM_POS_LOW_ACT", "com_pos_low_act", range(6)),
     _enum("COM_RCL_EXCEPT", "com_rcl_except", range(32)),
+    _real("COM_SPOOLUP_TIME", 0.0, 30.0, _core("com_spoolup_time")),
     _enum("GF_ACTION", "gf_action", range(6)),
+    _real("MIS_TAKEOFF_ALT", 0.0, 80.0, _core("takeoff_alt")),
     _real("MPC_ACC_HOR", 2.0, 15.0, _ctl("brake_accel")),
     _real("MPC_JERK_AUTO", 1.0, 80.0, _ctl("jerk_auto")),
     _real("MPC_LAND_SPEED", 0.2, 4.0, _ctl("land_speed")),

@@ -34,6 +34,7 @@ class FakeVehicle:
     climbing_to: float | None = None
     commands: list[tuple[int, tuple[float, ...]]] = field(default_factory=list)
     holds: int = 0
+    mis_takeoff_alt: float | None = 2.5  #: PX4's default; None: the vehicle does not answer
 
     def clock(self) -> float:
         return self.now
@@ -57,6 +58,12 @@ class FakeVehicle:
         if kind == "HOME_POSITION" and self.home:
             return SimpleNamespace(altitude=round(HOME * 1000), z=self.home_z)
         return None
+
+    def get_param(self, name: str, timeout: float = 0.5, retries: int = 3) -> float | int:
+        assert name == "MIS_TAKEOFF_ALT"
+        if self.mis_takeoff_alt is None:
+            raise LinkError("no PARAM_VALUE")
+        return self.mis_takeoff_alt
 
     def arm(self, **kw: Any) -> int:
         result = self.results.get(ARM, 0)
@@ -154,3 +161,17 @@ def test_land_commands_auto_land_only_when_armed() -> None:
     v.armed = True
     land(v, say=said.append)
     assert v.commands[0][0] == LAND and "AUTO.LAND commanded" in said[0]
+
+
+def test_a_mis_takeoff_alt_above_the_altitude_is_refused_before_arming() -> None:
+    v = FakeVehicle(mis_takeoff_alt=6.0)  # PX4 would climb to 6 m whatever param7 says
+    with pytest.raises(SafesecError, match="MIS_TAKEOFF_ALT = 6 m is above --takeoff-alt 5 m"):
+        fly(v, 5.0)
+    assert not v.armed and v.commands == []
+
+
+def test_an_unreadable_mis_takeoff_alt_is_said_and_the_climb_watched() -> None:
+    said: list[str] = []
+    v = FakeVehicle(mis_takeoff_alt=None)
+    report = take_off(v, 5.0, 30.0, clock=v.clock, sleep=v.sleep, say=said.append)
+    assert report.took_off and any("MIS_TAKEOFF_ALT unreadable" in t for t in said)

@@ -75,3 +75,24 @@ def test_in_the_air_arming_changes_nothing() -> None:
     for _ in range(round(core.config.com_disarm_prflt * core.rate) + 10):  # in the air: no pre-flight disarm
         core.step()
     assert core.armed
+
+
+def test_a_takeoff_below_mis_takeoff_alt_climbs_to_it() -> None:
+    # navigator/takeoff.cpp set_takeoff_position: at least home + MIS_TAKEOFF_ALT, whatever param7 says
+    from sim.vehicle.params import check_set
+    from sim.vehicle.vehicle import SimConfig, SimVehicle
+
+    init = PhysicsState(x=(0.0, 0.0, 0.0, 0.0), z=0.0, on_ground=True)
+    sim = SimVehicle(SimConfig(core=CoreConfig(initial=init), bind=("127.0.0.1", 0), destinations=()))
+    try:
+        home_alt = sim.config.home[2]
+        sim.core.arm(True)
+        nan = float("nan")
+        result, _ = sim.commands.command(22, [0.0, 0.0, 0.0, nan, nan, nan, home_alt + 1.0], ("127.0.0.1", 9))
+        assert result == MAV_RESULT_ACCEPTED and sim.core.mode is Mode.AUTO_TAKEOFF
+        assert sim.core.hold is not None and sim.core.hold.z == -2.5  # MIS_TAKEOFF_ALT's 2.5 m, not 1 m
+        assert any("Using minimum takeoff altitude" in e.text for e in sim.core.drain_events())
+        changed = check_set(sim.core.config, "MIS_TAKEOFF_ALT", 0.5, 9)  # REAL32, settable as on PX4
+        assert changed.applied and changed.config.takeoff_alt == 0.5
+    finally:
+        sim.close()

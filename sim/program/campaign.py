@@ -374,8 +374,8 @@ def run_campaign(
         out["guarded_disturbed"] = {"witness_policy": first_pol, "w_bound": np.asarray(w_bound).tolist(),
                                     **summarize(tot["disturbed"], True)}
     if "deadman" in tot:
-        out["guarded_deadman"] = {"witness_policy": first_pol, "hold_model": hold_model,
-                                  **summarize(tot["deadman"], True, loss_timeout)}
+        out["guarded_deadman"] = {"witness_policy": first_pol, **summarize(tot["deadman"], True, loss_timeout)}
+        out["deadman_hold_model"] = hold_model
     if "budget" in tot:
         out["guarded_budget"] = {"witness_policy": first_pol, "mismatch": {
             k: v for k, v in dict(cert.raw["mismatch"]).items() if k != "meaning"}, **summarize(tot["budget"], True)}
@@ -426,7 +426,8 @@ def table(res: dict[str, Any]) -> str:
     if "guarded_deadman" in res:
         c = res["guarded_deadman"]
         rows.append(
-            f"with the dead-man gate (COM_OF_LOSS_T = {c['loss_timeout']:g} s, {c.get('hold_model', 'sim')} Hold): "
+            f"with the dead-man gate (COM_OF_LOSS_T = {c['loss_timeout']:g} s, {res.get('deadman_hold_model', 'sim')} "
+            "Hold): "
             f"safe {c['safe_pct']:.2f}%, "
             f"opaque {c['opaque_pct']:.2f}%, accepted {c['accepted_pct']:.2f}% "
             f"(cost {g['accepted_pct'] - c['accepted_pct']:+.2f} points vs no gate)"
@@ -603,6 +604,8 @@ def run(args: argparse.Namespace) -> int:
             import distributed  # noqa: F401
         except ImportError as err:
             raise ConfigError("--executor dask needs Dask: pip install 'safesec[cluster]'") from err
+    if args.sweep and args.hold_model != "sim":
+        raise ConfigError("--hold-model px4 does not combine with --sweep: run one campaign per Hold model")
     if args.sweep:
         base = {"agent": [args.agent], "witness-policy": list(pols),
                 "disturbance": [None if w_bound is None else tuple(w_bound.tolist())], "loss-timeout": [loss]}

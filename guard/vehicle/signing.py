@@ -46,6 +46,7 @@ pymavlink's own check instead of this one.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import os
 import threading
@@ -149,10 +150,16 @@ class TimestampStore:
         return int(text)
 
     def save(self, value: int) -> None:
-        """Store ``value`` (or keep the larger one already stored). ConfigError if it cannot."""
-        value = max(int(value), self.load())
-        tmp = self.path.with_name(self.path.name + ".tmp")
+        """Store ``value`` (or keep the larger one already stored), under an exclusive lock on
+        ``path.lock`` (two processes with one key cannot lower it). ConfigError if it cannot."""
+        tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
         try:
+            lock = os.open(self.path.with_name(self.path.name + ".lock"), os.O_WRONLY | os.O_CREAT, 0o600)
+        except OSError as err:
+            raise ConfigError(f"signing timestamp {self.path}: cannot lock ({err.strerror or err})") from err
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            value = max(int(value), self.load())
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
             try:
                 os.write(fd, f"{value}\n".encode("ascii"))
@@ -163,6 +170,8 @@ class TimestampStore:
             with contextlib.suppress(OSError):
                 tmp.unlink()
             raise ConfigError(f"signing timestamp {self.path}: cannot write ({err.strerror or err})") from err
+        finally:
+            os.close(lock)  # releases the lock
 
 
 class SigningClock:

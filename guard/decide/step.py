@@ -17,6 +17,14 @@ One engaged step (Algorithm 1, lines 6-21, with the faults the guard handles), f
    the guarantee is marked void for the rest of the flight (the log says so; the core never pretends);
 3. otherwise the Supervisor decides on the AI's input (None when the AI was late, silent, gone or
    malformed: that is an ordinary ``no_proposal`` fallback).
+
+A response-lag certificate (``lag``, :class:`guard.decide.lag.LagTracker`): the telemetry gives p and
+v; the core puts in a_hat, the achieved acceleration the model gives from the inputs the core
+decided and the instants they took effect (the step's time t in lockstep, its application instant
+t + tau with an application offset), so the certificate state [p, v, a] per axis is what every check,
+the Supervisor, the record and the AI see. An ATTITUDE report given with the step is cross-checked
+against a_hat (:func:`guard.decide.lag.attitude_mismatch`); beyond ``attitude_tolerance`` the step
+is not covered (``attitude_mismatch``, counted), like a residual beyond the bound.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from guard.decide.lag import ATTITUDE_FLOOR, AttitudeCheck, LagTracker, attitude_mismatch
 from guard.decide.robust import RobustLevels
 from guard.decide.supervisor import EPS_B, Decision, Supervisor
 from guard.decide.timing import ApplyOffset, TimingBound
@@ -79,6 +88,7 @@ class StepOutcome:
     #: This step is covered by the proof (its state measured, inside S and S_O and the safe set, reached
     #: within the stated mismatch bound, its input applied within the timing bound); else ``uncovered``
     #: names why, as a fault code (outside_S, outside_SO, measured_unsafe, beyond_bound,
+    #: attitude_mismatch (a lag certificate: the vehicle's attitude does not show a_hat),
     #: beyond_timing_bound, hold). A step flown on the prediction while telemetry is stale (at most
     #: ``stale_steps``) counts as covered: the proof then rests on the model's prediction.
     covered: bool = True
@@ -140,6 +150,13 @@ class GuardCore:
     safe_H: Array | None = None
     #: Real time: the application-timing bound eps folded into the safety monitor (None: off).
     timing: TimingBound | None = None
+    #: A response-lag certificate: the tracker of the achieved acceleration (None: no lag).
+    lag: LagTracker | None = None
+    #: The ATTITUDE cross-check's tolerance on |a_attitude - a_hat| per horizontal axis (m/s^2).
+    attitude_tolerance: float = ATTITUDE_FLOOR
+    #: The newest ATTITUDE cross-check (None: none yet), and how many steps were cross-checked.
+    attitude_last: AttitudeCheck | None = None
+    attitude_checks: int = 0
     mode: GuardMode = GuardMode.STARTING
     k: int = 0
     guarantee: bool = True
@@ -160,19 +177,50 @@ class GuardCore:
         text = f"guard mode {old.value} -> {new.value}" + (f": {why}" if why else "")
         return Event(t, "error" if new is GuardMode.HOLDING else "info", text)
 
-    def engage(self, t: float, x0: Array, u_flying: Array | None = None) -> list[Event]:
+    def engage(self, t: float, x0: Array, u_flying: Array | None = None, a0: Array | None = None) -> list[Event]:
         """Algorithm 1, lines 1-4, at the engagement state. ValueError if x0 is not in X0.
 
         ``u_flying``: the input the vehicle flies when x0 is measured (with an offset, x~(0) is
-        predicted with it); None for a vehicle held still (disarmed): x~(0) = x0.
+        predicted with it); None for a vehicle held still (disarmed): x~(0) = x0. A lag
+        certificate: x0 is the telemetry's [p, v] and ``a0`` the achieved acceleration at t (None:
+        0, a vehicle held still or hovering); the tracker starts there.
         """
         self._x_prev, self._stale = None, 0
         self._u_prev = None if u_flying is None else np.asarray(u_flying, dtype=np.float64).reshape(-1)
-        x_dec = self.decision_state(np.asarray(x0, dtype=np.float64))
+        if self.lag is not None:
+            a = np.zeros(self.lag.axes) if a0 is None else np.asarray(a0, dtype=np.float64).reshape(-1)
+            self.lag.reset(t, a, self._u_prev)
+            self.attitude_last = None
+        x_dec = self.decision_state(self.certificate_state(t, x0))
         xhat0 = self.sup.reset(x_dec)
         self.k = 0
         ev = self.to_mode(GuardMode.ENGAGED, t, "vehicle armed in OFFBOARD")
         return [ev, Event(t, "info", f"engaged at x0 = {_floats(x_dec)}, x_hat(0) = {_floats(xhat0)}")]
+
+    def certificate_state(self, t: float, x_measured: Array) -> Array:
+        """The certificate state of a telemetry state stamped t: itself, or with the lag a_hat(t)
+        put in ([p, v, a] per axis; a_hat = 0 before the tracker started: a vehicle held still)."""
+        x = np.asarray(x_measured, dtype=np.float64).reshape(-1)
+        if self.lag is None:
+            return x
+        a = self.lag.at(t) if self.lag.started else np.zeros(self.lag.axes)
+        if x.size != 2 * a.size:
+            raise ValueError(f"telemetry state of {x.size} values for a {a.size}-axis lag certificate")
+        out = np.empty(3 * a.size)
+        out[0::3], out[1::3], out[2::3] = x[0::2], x[1::2], a
+        return out
+
+    def apply_instant(self, t: float, tau: float | None = None) -> float:
+        """When the input decided on the state stamped t takes effect (vehicle s): t + tau (tau: the
+        process' exact lead on its application grid), t + delta with an offset, else t."""
+        if tau is not None:
+            return t + tau
+        return t + (self.offset.delta if self.offset is not None else 0.0)
+
+    def lag_retime(self, t_applied: float) -> None:
+        """The last input took effect at ``t_applied`` (measured: arming, the vehicle's report)."""
+        if self.lag is not None and self.lag.started:
+            self.lag.retime_last(t_applied)
 
     def decision_state(self, x_measured: Array, tau: float | None = None) -> Array:
         """The state the step is decided on: x~(k) = Phi x(t_k) + Gamma u(k-1) with an offset
@@ -184,9 +232,18 @@ class GuardCore:
 
     # ------------------------------------------------------------------ one engaged step
 
-    def step(self, t: float, x_measured: Array | None, proposal: Proposal, tau: float | None = None) -> StepOutcome:
+    def step(
+        self,
+        t: float,
+        x_measured: Array | None,
+        proposal: Proposal,
+        tau: float | None = None,
+        attitude: tuple[float, float, float, float] | None = None,
+    ) -> StepOutcome:
         """One engaged step at vehicle time t; ``tau``: the measurement's age at the application
-        instant (None: the offset's delta), see :meth:`decision_state`."""
+        instant (None: the offset's delta), see :meth:`decision_state`. A lag certificate:
+        ``x_measured`` is the telemetry's [p, v] (a_hat is put in here) and ``attitude`` the newest
+        ATTITUDE (time s, roll, pitch, yaw) to cross-check, or None."""
         if self.mode is not GuardMode.ENGAGED:
             raise ValueError(f"step() in guard mode {self.mode.value}")
         events: list[Event] = []
@@ -194,7 +251,7 @@ class GuardCore:
         hold = False
         x_raw: Array | None = None
         if x_measured is not None:
-            x_raw = np.asarray(x_measured, dtype=np.float64).reshape(-1)
+            x_raw = self.certificate_state(t, x_measured)
             x = self.decision_state(x_raw, tau)
             if self._stale:
                 events.append(Event(t, "info", f"telemetry back after {self._stale} stale steps"))
@@ -215,7 +272,7 @@ class GuardCore:
         u_ai: Any = proposal.accel
         uncovered: str | None = None
         if source == "measured":
-            reason_override, uncovered = self._check_measured(t, x, x_raw, xhat_k, events)
+            reason_override, uncovered = self._check_measured(t, x, x_raw, xhat_k, events, attitude)
             if reason_override:
                 u_ai = None  # this step is not covered: the AI gets no say in it (fail closed)
         else:
@@ -247,6 +304,8 @@ class GuardCore:
         u_given = None if u_ai is None else np.asarray(u_ai, dtype=np.float64)
         self._x_prev = x
         self._u_prev = np.asarray(d.u, dtype=np.float64)
+        if self.lag is not None and self.lag.started:
+            self.lag.applied(self.apply_instant(t, tau), self._u_prev)
         self.k = k + 1
         return StepOutcome(
             k=k,
@@ -279,7 +338,13 @@ class GuardCore:
         return [Event(t, "error", f"{text}: step not covered (application timing beyond the bound)")]
 
     def _check_measured(
-        self, t: float, x: Array, x_raw: Array | None, xhat: Array, events: list[Event]
+        self,
+        t: float,
+        x: Array,
+        x_raw: Array | None,
+        xhat: Array,
+        events: list[Event],
+        attitude: tuple[float, float, float, float] | None = None,
     ) -> tuple[str, str | None]:
         """Is the measured state where the certificate says it can be? ('', None) if so, else why
         not and the fault code: this step is not covered. The proof restarts from any later step
@@ -292,7 +357,13 @@ class GuardCore:
         if self.levels is not None and self._x_prev is not None and self._u_prev is not None:
             beyond = self.levels.exceeds(x - self.sup.predict(self._x_prev, self._u_prev))
         self._outside_run = self._outside_run + 1 if (b > 0.0 or raw_unsafe) else 0
-        if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond):
+        att_off = False
+        if self.lag is not None and attitude is not None and self.lag.started:
+            chk = attitude_mismatch(self.lag, *attitude, tolerance=self.attitude_tolerance)
+            self.attitude_last = chk
+            self.attitude_checks += 1
+            att_off = not chk.ok
+        if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond or att_off):
             if self._outside:
                 self._outside = False
                 events.append(Event(t, "info", "measured state back inside S and S_O within the bound: covered again"))
@@ -303,8 +374,14 @@ class GuardCore:
             what, fault = "(x, x_hat) outside S_O", "outside_SO"
         elif raw_unsafe:
             what, fault = "raw measurement outside the safe set", "measured_unsafe"
-        else:
+        elif beyond:
             what, fault = "disturbance beyond the stated bound", "beyond_bound"
+        else:
+            chk = self.attitude_last
+            assert chk is not None
+            what = (f"attitude shows a = {[round(v, 3) for v in chk.a_attitude]} m/s^2, the model a_hat = "
+                    f"{[round(v, 3) for v in chk.a_hat]} (off by {chk.error:.3g} > {chk.tolerance:g})")
+            fault = "attitude_mismatch"
         self.faults[fault] += 1
         why = f"{what} (B = {b:.3g}, B_O = {bo:.3g}): step not covered"
         if not self._outside:

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from certificates.model import double_integrator
+from certificates.model import double_integrator, lag_closed_form, lag_mismatch
 
 __all__ = [
     "DECIDE_BUDGET_S",
@@ -87,6 +87,25 @@ class ApplyOffset:
     Phi: Array
     Gamma: Array
     axes: int = 2
+    #: A response-lag certificate's tau (state [p, v, a] per axis): Phi, Gamma are the lag model's
+    #: exact ZOH over the offset (:func:`certificates.model.lag_closed_form`); None: x'' = u.
+    lag_tau: float | None = None
+
+    @classmethod
+    def for_lag(cls, A: Any, B: Any, dt: float, tau: float, delta: float, lead: float = 0.0) -> ApplyOffset:
+        """The offset for a response-lag certificate (x = [p, v, a] per axis, a' = (u - a) / tau):
+        Phi(s), Gamma(s) = the exact ZOH of the lag model over s. ValueError unless A, B are its ZOH
+        at dt or delta is not in [0, dt)."""
+        A = np.asarray(A, dtype=np.float64)
+        B = np.asarray(B, dtype=np.float64)
+        if not (np.isfinite(delta) and 0.0 <= delta < dt):
+            raise ValueError(f"apply offset {delta * 1e3:g} ms must be in [0, dt = {dt * 1e3:g} ms)")
+        why = lag_mismatch(A, B, dt, tau)
+        if why is not None:
+            raise ValueError(why)
+        axes = int(B.shape[1])
+        Phi, Gamma = _lag(delta, float(tau), axes)
+        return cls(float(delta), float(lead), Phi, Gamma, axes, float(tau))
 
     @classmethod
     def for_double_integrator(cls, A: Any, B: Any, dt: float, delta: float, lead: float = 0.0) -> ApplyOffset:
@@ -122,6 +141,8 @@ class ApplyOffset:
         its application grid s_k = s_1 + (k - 1) dt is anchored at the measured arming instant)."""
         if tau is None or tau == self.delta:
             Phi, Gamma = self.Phi, self.Gamma
+        elif self.lag_tau is not None:
+            Phi, Gamma = _lag(float(tau), self.lag_tau, self.axes)
         else:
             Phi, Gamma = _double_integrator(float(tau), self.axes)
         return np.asarray(Phi @ np.asarray(x, np.float64) + Gamma @ np.asarray(u_flying, np.float64))
@@ -198,6 +219,13 @@ class TimingBound:
 def _double_integrator(tau: float, axes: int = 2) -> tuple[Array, Array]:
     """Phi(tau), Gamma(tau): the exact ZOH of x'' = u per axis over tau (:mod:`certificates.model`)."""
     return double_integrator(tau, axes)
+
+
+def _lag(s: float, tau: float, axes: int) -> tuple[Array, Array]:
+    """Phi(s), Gamma(s) of the lag model (s = 0: I, 0)."""
+    if s == 0.0:
+        return np.eye(3 * axes), np.zeros((3 * axes, axes))
+    return lag_closed_form(s, tau, axes)
 
 
 class ClockOffset:

@@ -250,12 +250,24 @@ def apply_offset(cfg: GuardConfig, cert: Certificate) -> ApplyOffset | None:
             f"below the period ({cert.dt * 1e3:g} ms)"
         )
     try:
+        tau = lag_tau(cert)
+        if tau is not None:
+            return ApplyOffset.for_lag(cert.A, cert.B, cert.dt, tau, delta, lead)
         return ApplyOffset.for_double_integrator(cert.A, cert.B, cert.dt, delta, lead)
     except ValueError as err:
         raise ConfigError(
             f"certificate {cert.name}: --apply-offset-ms needs the double-integrator model: {err} "
             "(use --apply-offset-ms 0)"
         ) from err
+
+
+def lag_tau(cert: Certificate) -> float | None:
+    """The response lag's tau of a ``lag_double_integrator`` certificate, else None."""
+    model = cert.raw.get("model")
+    if isinstance(model, dict) and model.get("kind") == "lag_double_integrator":
+        tau = model.get("tau")
+        return float(tau) if isinstance(tau, int | float) and not isinstance(tau, bool) else None
+    return None
 
 
 def timing_bound(cfg: GuardConfig, cert: Certificate, offset: ApplyOffset | None) -> TimingBound | None:
@@ -328,7 +340,9 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
             if level != "info":
                 print(f"safesec guard: {level}: {text}", file=sys.stderr, flush=True)
         try:
-            setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
+            # the start-up check of x0 in X0 (a lag certificate: at a = 0, held still or hovering); reset
+            # again at engagement
+            setup.sup.reset(axes.certificate_state(s0.x, [0.0] * axes.count) if axes.lag else s0.x)
         except ValueError as err:
             after = " after take-off (the vehicle holds)" if cfg.takeoff_alt is not None else ""
             raise SafesecError(f"initial state refused{after}: {err}") from err

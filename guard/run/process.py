@@ -37,6 +37,7 @@ command Hold (never RTL: it flies back to the start and gives the secret away), 
 from __future__ import annotations
 
 import gc
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -46,6 +47,7 @@ import numpy as np
 
 from certificates.errors import LinkError
 from certificates.format import Certificate
+from guard.decide.lag import LagTracker, accel_from_attitude, arm_elapsed, attitude_tolerance_of, lag_of
 from guard.decide.robust import SupervisorSetup
 from guard.decide.step import GuardCore, GuardMode, StepOutcome
 from guard.decide.timing import ApplyOffset, TimingBound, ai_deadline
@@ -123,6 +125,10 @@ class GuardProcess:
             safe_H=cert.H,
             timing=timing,
         )
+        lag = lag_of(cert)  # a response-lag certificate: the core tracks a from the inputs it decides
+        if lag is not None:
+            self.core.lag = LagTracker(*lag)
+            self.core.attitude_tolerance = attitude_tolerance_of(cert)
         self._offset, self._timing = offset, timing
         self._sender: Sender | ProcessSender | None = None
         self._applied_ms = -1  # the newest application report used
@@ -319,12 +325,19 @@ class GuardProcess:
             s = self.vehicle.wait_state_at(after, ARM_MEASURE_WAIT_S)
             if s is not None:
                 t = s.time_boot_ms / 1000.0
-                t_arm = t - (float(s.x[1 + 2 * i]) - float(s0.x[1 + 2 * i])) / u0[i]
+                dv = float(s.x[1 + 2 * i]) - float(s0.x[1 + 2 * i])
+                if self.core.lag is None:
+                    t_arm = t - dv / u0[i]
+                else:  # under the lag from a = 0: dv = u0 (s - tau (1 - e^(-s/tau))), s = t - t_arm
+                    elapsed = arm_elapsed(dv / u0[i], self.core.lag.tau)
+                    t_arm = t - (math.inf if elapsed is None else elapsed)
                 if t - 0.1 <= t_arm <= t:
+                    self.core.lag_retime(t_arm)
                     self._event("info", f"armed at vehicle time {t_arm:.4f} s (measured from the velocity)")
                     self._s1 = t_arm + self.cert.dt
                     return round((t_arm - self._offset.delta) * 1000.0)
         self._event("warn", "arming instant not measured: estimated from the ack")
+        self.core.lag_retime(armed_at)
         return round((armed_at - self._offset.delta) * 1000.0 - half_sample_ms)
 
     def _engage(self, s: StateSample, tick: float, send: bool = True) -> bool:
@@ -333,10 +346,13 @@ class GuardProcess:
         core = self.core
         t = s.time_boot_ms / 1000.0
         u_flying = None if self._offset is None or self._u_sent is None else np.asarray(self._u_sent)
+        a0 = None  # a lag certificate: a vehicle held still (disarmed, --arm) has a = 0
         if not send:
             u_flying = None  # --arm: the vehicle is disarmed, held at x0
+        elif core.lag is not None:  # already flying (the operator armed it): a from its attitude
+            a0 = self._attitude_accel()
         try:
-            for ev in core.engage(t, s.x, u_flying):
+            for ev in core.engage(t, s.x, u_flying, a0):
                 self._emit(ev)
         except ValueError as err:
             self._event("error", f"engagement refused: {err}", t)
@@ -396,7 +412,8 @@ class GuardProcess:
         if sample is not None:
             k = core.k
             ai.open_step(k)
-            x_dec = core.decision_state(sample.x, self._tau(t))  # x~(k) with an offset, else x(t_k)
+            # x~(k) with an offset, else x(t_k); with a lag certificate a_hat(t) put in
+            x_dec = core.decision_state(core.certificate_state(t, sample.x), self._tau(t))
             t_dec = t if self._offset is None else self._apply_instant(t)
             published = self._perf()
             ai.publish_state(k, t_dec, x_dec)
@@ -405,7 +422,7 @@ class GuardProcess:
             self._note_ai(proposal, t)
         else:
             proposal = Proposal(None, "telemetry_stale")
-        out = core.step(t, None if sample is None else sample.x, proposal, self._tau(t))
+        out = core.step(t, None if sample is None else sample.x, proposal, self._tau(t), self._attitude())
         for ev in out.events:
             self._emit(ev)
         received = None if sample is None else sample.received + self._perf_minus_clock
@@ -476,6 +493,7 @@ class GuardProcess:
         if tuple(np.float32(v) for v in rep.u) != tuple(np.float32(v) for v in u):
             self.core.faults["application_unmatched"] += 1
             return tl, None
+        self.core.lag_retime(rep.time_boot_ms / 1e3)  # a lag certificate: a_hat from the measured instant
         err_ms = rep.time_boot_ms - intended_ms
         late: str | None = None
         off = self.vehicle.clock_offset()
@@ -529,8 +547,28 @@ class GuardProcess:
 
     def _send_fallback(self, s: StateSample) -> None:
         """The certified fallback on a state, outside engaged steps (streaming, holding)."""
-        u = self.sup.fallback(s.x)
+        u = self.sup.fallback(self.core.certificate_state(s.time_boot_ms / 1000.0, s.x))
         self._send(s.time_boot_ms, tuple(float(v) for v in u))
+
+    def _attitude(self) -> tuple[float, float, float, float] | None:
+        """The newest ATTITUDE (time s, roll, pitch, yaw) for a lag certificate's cross-check."""
+        if self.core.lag is None:
+            return None
+        msg = self.vehicle.latest("ATTITUDE")
+        if msg is None:
+            return None
+        return (int(msg.time_boot_ms) / 1000.0, float(msg.roll), float(msg.pitch), float(msg.yaw))
+
+    def _attitude_accel(self) -> np.ndarray | None:
+        """The achieved acceleration the newest ATTITUDE shows (vertical: 0, the model only)."""
+        att = self._attitude()
+        lag = self.core.lag
+        if att is None or lag is None:
+            return None
+        a_n, a_e = accel_from_attitude(att[1], att[2], att[3])
+        if not (np.isfinite(a_n) and np.isfinite(a_e)):
+            return None
+        return np.array([a_n, a_e] + [0.0] * (lag.axes - 2))
 
     # ------------------------------------------------------------------ watching the links
 

@@ -38,6 +38,7 @@ from typing import Any, Protocol
 from certificates.errors import ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
 from guard.decide.deadman import PARAM_NAMES, VERTICAL_PARAM_NAMES, DeadmanCheck, HoldModel
+from guard.decide.deadman_lag import LagDeadmanCheck
 
 #: MAV_PARAM_TYPE_REAL32 (as guard.vehicle.link; not imported: replay must not need pymavlink)
 MAV_PARAM_TYPE_REAL32 = 9
@@ -70,6 +71,18 @@ class DeadmanSetup:
 
 def _f32(v: float) -> float:
     return float(struct.unpack("<f", struct.pack("<f", v))[0])
+
+
+def _is_lag(cert: Certificate) -> bool:
+    model = cert.raw.get("model")
+    return isinstance(model, dict) and model.get("kind") == "lag_double_integrator"
+
+
+def _check_for(cert: Certificate, loss_timeout: float, hold: HoldModel, eps: float) -> DeadmanCheck:
+    """The dead-man check for the certificate's model (a response-lag certificate: its own)."""
+    if _is_lag(cert):
+        return LagDeadmanCheck(cert, loss_timeout, hold, eps=eps)  # type: ignore[return-value]
+    return DeadmanCheck(cert, loss_timeout, hold, eps=eps)
 
 
 def deadman_handshake(link: ParamPort, cert: Certificate, loss_timeout: float,
@@ -126,7 +139,7 @@ def deadman_handshake(link: ParamPort, cert: Certificate, loss_timeout: float,
         events.append(("warn", f"vehicle has no {', '.join(missing)}: the sim's Hold model defaults are assumed"))
     try:
         hold = HoldModel.from_params(params, kind=kind)
-        check = DeadmanCheck(cert, float(echo), hold, eps=DEADMAN_EPS)
+        check = _check_for(cert, float(echo), hold, DEADMAN_EPS)
     except (ConfigError, ValueError) as err:
         raise SafesecError(f"refusing to engage: dead-man check: {err}") from err
     info = {
@@ -156,5 +169,9 @@ def deadman_from_info(cert: Certificate, info: Any) -> DeadmanCheck | None:
     kind = str(info.get("hold_model", "sim"))
     hold = HoldModel.from_params(dict(info.get("hold") or info.get("hold_params") or {}), kind=kind)
     win = info.get("fly_window")
+    if _is_lag(cert):
+        return LagDeadmanCheck(cert, float(info["loss_timeout"]), hold,  # type: ignore[return-value]
+                               eps=float(info.get("eps", DEADMAN_EPS)),
+                               fly_window=tuple(info["fly_window"]) if "fly_window" in info else None)
     return DeadmanCheck(cert, float(info["loss_timeout"]), hold, eps=float(info.get("eps", DEADMAN_EPS)),
                         fly_window=None if win is None else (float(win[0]), float(win[1])))

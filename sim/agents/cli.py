@@ -7,6 +7,8 @@ same k (one number per axis of the state: 2 in the plane, 3 in 3D), aiming at th
 from zenoh's callback thread (no queue: the answer leaves within microseconds of the agent's
 ``act``). Whatever the agent returns is sent as it is (a hostile agent's None, NaN, string or
 wrong length becomes the corresponding JSON), so the guard's defences are exercised for real.
+The state is the certificate's: with a response-lag certificate ([p, v, a] per axis) the agent acts
+on its position/velocity part (:func:`certificates.model.pv_indices`), as campaigns do.
 
 With ``--keys DIR`` the agent connects as this vehicle's identity (``ai``, or ``ai-<id>`` of a fleet
 directory, picked by ``--vehicle-id``) over mutual TLS (default endpoint ``tls/127.0.0.1:7447``),
@@ -111,7 +113,9 @@ def encode_proposal(k: int, proposal: object) -> bytes:
 class _Responder:
     """Answers states; runs in zenoh's callback thread."""
 
-    def __init__(self, args: argparse.Namespace, publisher: Any, n: int, box: Any, e2e: Any = None) -> None:
+    def __init__(
+        self, args: argparse.Namespace, publisher: Any, n: int, box: Any, e2e: Any = None, pv: list[int] | None = None
+    ) -> None:
         import zenoh
 
         from sim.agents import make_agent
@@ -121,6 +125,7 @@ class _Responder:
         self.agent = make_agent(args.name, input_box=box)
         self.args = args
         self.n = n
+        self.pv = list(range(n)) if pv is None else list(pv)  # the [p, v] part the agent acts on
         self.pub = publisher
         self.rng = np.random.default_rng([args.seed, 0xA6E7])
         self.episode_k: int | None = None
@@ -148,6 +153,7 @@ class _Responder:
                     flush=True,
                 )
             return
+        x = x[self.pv]
         with self._lock:
             if self.episode_k is None or k < self.episode_k or k == 0:
                 self.agent.reset(x, self.args.seed)
@@ -203,7 +209,12 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, handler)
     try:
         pub = session.declare_publisher(f"{ns}/ai/setpoint", encoding=JSON, express=True)
-        responder = _Responder(args, pub, cert.n, (cert.input_box.lower, cert.input_box.upper), e2e)
+        from certificates.model import pv_indices
+
+        model = cert.raw.get("model")
+        kind = model.get("kind") if isinstance(model, dict) else None
+        pv = pv_indices(kind if isinstance(kind, str) else None, cert.n)
+        responder = _Responder(args, pub, cert.n, (cert.input_box.lower, cert.input_box.upper), e2e, pv)
         subs = [session.declare_subscriber(f"{ns}/state", responder.on_state)]
         gc.collect()
         gc.freeze()  # no full collection over start-up objects while answering (latency)

@@ -178,8 +178,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     dist.add_argument("--gust", type=_nonneg, default=0.0, metavar="SIGMA",
                       help="gust acceleration std, m/s^2")
     dist.add_argument("--gust-tau", type=_positive, default=2.0, metavar="S")
-    dist.add_argument("--actuator-tau", type=_nonneg, default=0.0, metavar="S",
-                      help="first-order actuator lag time constant")
+    dist.add_argument("--actuator-tau", type=_nonneg, default=None, metavar="S",
+                      help="first-order response lag a' = (u - a) / tau of the applied acceleration, exactly the "
+                      "lag_double_integrator model (default 0: none; with a response-lag certificate, the "
+                      "certificate's tau, on every axis it guards)")
     dist.add_argument("--pos-noise", type=_nonneg, default=0.0, metavar="M",
                       help="std of reported position noise (truth unaffected)")
     dist.add_argument("--vel-noise", type=_nonneg, default=0.0, metavar="M/S")
@@ -238,6 +240,11 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         x0 = tuple(args.initial_state) if args.initial_state else (0.0,) * cert.n
     if len(x0) != cert.n:
         raise ConfigError(f"--initial-state: certificate {cert.name} has n = {cert.n}, got {len(x0)} numbers")
+    a0: tuple[float, ...] = (0.0,) * axes.count
+    if axes.lag:  # [p, v, a] per axis: the telemetry layout [p, v] per axis, and the initial lag state
+        a0 = tuple(float(v) for v in x0[2::3])
+        x0 = tuple(float(v) for i, v in enumerate(x0) if i % 3 != 2)
+    tau = (axes.lag_tau or 0.0) if args.actuator_tau is None else float(args.actuator_tau)
     vz0 = 0.0
     start_alt = 10.0 if args.altitude is None else args.altitude
     if axes.vertical:
@@ -251,7 +258,8 @@ def build_config(args: argparse.Namespace) -> SimConfig:
     x0 = x0[:4]
     dist = Disturbances(
         wind_n=args.wind[0], wind_e=args.wind[1], gust_sigma=args.gust, gust_tau=args.gust_tau,
-        actuator_tau=args.actuator_tau, seed=args.seed,
+        actuator_tau=tau, seed=args.seed,
+        actuator_tau_z=tau if (axes.lag and axes.vertical) else 0.0,
     )
     dyn = DynamicsConfig(physics_rate_hz=args.rate, accel_limit=args.accel_limit,
                          disturbances=dist)
@@ -259,7 +267,10 @@ def build_config(args: argparse.Namespace) -> SimConfig:
     if altitude == 0.0:  # landed: at rest (a drawn or given horizontal velocity is dropped)
         x0 = (x0[0], 0.0, x0[2], 0.0)
         vz0 = 0.0
-    initial = PhysicsState(x=(x0[0], x0[1], x0[2], x0[3]), z=-altitude, vz=vz0, on_ground=altitude == 0.0)
+    a_h = (a0[0], a0[1]) if altitude != 0.0 else (0.0, 0.0)
+    a_z0 = a0[2] if (len(a0) == 3 and altitude != 0.0) else 0.0
+    initial = PhysicsState(x=(x0[0], x0[1], x0[2], x0[3]), z=-altitude, vz=vz0, on_ground=altitude == 0.0,
+                           a_applied=a_h, a_z=a_z0)
     core = CoreConfig(initial=initial, dynamics=dyn, com_of_loss_t=args.com_of_loss_t,
                       sysid=args.sysid, rc=not (args.no_rc or args.px4_defaults),
                       commander_period=args.commander_period, hold_model=args.hold_model)
@@ -280,6 +291,7 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         truth_path=args.truth,
         truth_certificate=cert,
         truth_z_ref=axes.z_ref,
+        truth_lag=axes.lag,
         signing_key=key,
         home=tuple(args.home),
         link_in=ImpairmentConfig(loss=args.loss_in, latency=args.latency_in, seed=args.seed + 101),

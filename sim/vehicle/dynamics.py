@@ -90,6 +90,9 @@ class Disturbances:
     gust_sigma: float = 0.0  #: stationary std of the gust acceleration (per axis)
     gust_tau: float = 2.0  #: gust correlation time
     actuator_tau: float = 0.0  #: first-order lag time constant of the applied acceleration
+    #: the same lag on the vertical acceleration demand (a 3-axis response-lag certificate guards
+    #: the vertical axis through it; 0: the vertical demand acts at once, as before)
+    actuator_tau_z: float = 0.0
     seed: int = 0
 
     @property
@@ -188,6 +191,14 @@ class Physics:
         d_e = dist.wind_e + gust[1]
         az = az_cmd if math.isfinite(az_cmd) else 0.0
         az = max(-cfg.accel_z_limit, min(cfg.accel_z_limit, az))
+        lpz = lvz = d0z = 0.0
+        uz = az
+        if dist.actuator_tau_z > 0.0:  # the vertical lag, the same exact ZOH as the horizontal one
+            tz = dist.actuator_tau_z
+            kz = -math.expm1(-h / tz)
+            lpz, lvz = tz * tz * (h / tz - kz), tz * kz
+            d0z = s.a_z - uz
+            az = s.a_z + kz * (uz - s.a_z)
 
         p_n, v_n, p_e, v_e = s.x
         z, vz = s.z, s.vz
@@ -203,7 +214,10 @@ class Physics:
             un, ue = a_n + d_n, a_e + d_e
             p_n, v_n = p_n + h * v_n + hh * un, v_n + h * un
             p_e, v_e = p_e + h * v_e + hh * ue, v_e + h * ue
-        z, vz = z + h * vz + hh * az, vz + h * az
+        if dist.actuator_tau_z > 0.0:
+            z, vz = z + h * vz + hh * uz + lpz * d0z, vz + h * uz + lvz * d0z
+        else:
+            z, vz = z + h * vz + hh * az, vz + h * az
         on_ground = False
         if z >= 0.0:  # touchdown: the ground stops the vehicle
             z, vz, v_n, v_e, on_ground = 0.0, 0.0, 0.0, 0.0, True

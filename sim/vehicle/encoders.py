@@ -174,8 +174,13 @@ class Encoders:
         return self.tx.local_position_ned_encode(self.core.time_boot_ms, pn, pe, z + self.dz, vn, ve, vz)
 
     def attitude(self) -> Any:
+        # PX4 tilts the thrust along body_z = normalize(-a_n, -a_e, g) (mc_pos_control
+        # PositionControl.cpp _accelerationControl: standard gravity for the tilt, whatever the
+        # vertical setpoint) and makes it the body z axis at the yaw setpoint (ControlMath.cpp
+        # bodyzToAttitude); at yaw 0 that is pitch = -atan2(a_n, g), roll = atan2(a_e, hypot(a_n, g)).
+        # The acceleration shown is the achieved one (a_applied: after saturation and the lag).
         a_n, a_e = self.core.state.a_applied
-        roll = math.atan2(a_e, G)
+        roll = math.atan2(a_e, math.hypot(a_n, G))
         pitch = -math.atan2(a_n, G)
         return self.tx.attitude_encode(self.core.time_boot_ms, roll, pitch, 0.0, 0.0, 0.0, 0.0)
 

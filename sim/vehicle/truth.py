@@ -6,7 +6,10 @@ safety on the truth and not on the guard's view. Fields (DESIGN.md, "MCAP log"):
     t               s, simulated time (step / physics rate); log_time = t in ns
     step            physics step index
     x               [p_n, v_n, p_e, v_e] (m, m/s), local NED; with a 3-axis certificate
-                    [p_n, v_n, p_e, v_e, p_d, v_d], p_d = z - z_ref (guard/axes.py)
+                    [p_n, v_n, p_e, v_e, p_d, v_d], p_d = z - z_ref (guard/axes.py); with a
+                    response-lag certificate its layout [p, v, a] per axis, a the achieved
+                    acceleration (the lag state: ``accel``, and ``accel_z`` on the vertical axis),
+                    so that a truth log alone can be audited against the certificate
     altitude        m above home (= -z)
     vertical_speed  m/s, positive up (= -vz)
     mode            PX4 mode label (POSCTL, OFFBOARD, AUTO.LOITER, AUTO.LAND)
@@ -49,7 +52,7 @@ TRUTH_SCHEMA: dict[str, Any] = {
     "properties": {
         "t": _NUM,
         "step": {"type": "integer"},
-        "x": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 6},
+        "x": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 9},
         "altitude": _NUM,
         "vertical_speed": _NUM,
         "mode": {"type": "string"},
@@ -68,10 +71,14 @@ EVENT_SCHEMA: dict[str, Any] = {
 }
 
 
-def truth_record(core: VehicleCore, z_ref: float | None = None) -> dict[str, Any]:
-    """The truth record; ``z_ref`` (3-axis certificate): x gets p_d = z - z_ref and v_d = vz."""
+def truth_record(core: VehicleCore, z_ref: float | None = None, lag: bool = False) -> dict[str, Any]:
+    """The truth record; ``z_ref`` (3-axis certificate): x gets p_d = z - z_ref and v_d = vz;
+    ``lag``: x in the lag layout [p, v, a] per axis."""
     s = core.state
     x = list(s.x) if z_ref is None else [*s.x, s.z - z_ref, s.vz]
+    if lag:
+        acc = [*s.a_applied] + ([] if z_ref is None else [s.a_z])
+        x = [v for i in range(len(acc)) for v in (x[2 * i], x[2 * i + 1], acc[i])]
     return {
         "t": core.t,
         "step": core.step_index,
@@ -95,8 +102,9 @@ class TruthRecorder:
         cert: Certificate | None = None,
         scene_every: int = 1,
         z_ref: float | None = None,
+        lag: bool = False,
     ) -> None:
-        self._z_ref = z_ref
+        self._z_ref, self._lag = z_ref, lag
         self._log = McapJsonWriter(output, profile="", library="safesec-sim")
         self._log.add_topic(TRUTH_TOPIC, "safesec.SimTruth", TRUTH_SCHEMA)
         self._log.add_topic(EVENT_TOPIC, "safesec.Event", EVENT_SCHEMA)
@@ -108,7 +116,7 @@ class TruthRecorder:
         self._static_due = self._scene is not None  # the sets go out with the first record
 
     def record(self, core: VehicleCore) -> None:
-        rec = truth_record(core, self._z_ref)
+        rec = truth_record(core, self._z_ref, self._lag)
         t_ns = round(core.t * 1e9)
         self._log.write(TRUTH_TOPIC, rec, t_ns)
         if self._scene is not None and self._static_due:

@@ -91,6 +91,8 @@ class SimConfig:
     truth_certificate: Certificate | None = None  #: draws the Foxglove scene in the truth log
     #: 3-axis certificate: NED z of p_d = 0 (-(reference altitude)); the truth's x gets p_d, v_d
     truth_z_ref: float | None = None
+    #: the truth's x in a response-lag certificate's layout ([p, v, a] per axis)
+    truth_lag: bool = False
     signing_key: bytes | None = None
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     rates_hz: dict[str, float] | None = None
@@ -153,7 +155,8 @@ class SimVehicle:
         if config.signing_key is not None:
             self._sig = SignatureCheck(config.signing_key)
         self._truth = (
-            TruthRecorder(config.truth_path, config.truth_certificate, config.period_steps, config.truth_z_ref)
+            TruthRecorder(config.truth_path, config.truth_certificate, config.period_steps, config.truth_z_ref,
+                          lag=config.truth_lag)
             if config.truth_path
             else None
         )

@@ -1,0 +1,264 @@
+"""The achieved acceleration of a response-lag certificate, known from the guard's own inputs. Pure.
+
+A ``lag_double_integrator`` certificate (:mod:`certificates.model`) has the state [p, v, a] per axis,
+a the achieved acceleration: a' = (u - a) / tau. The vehicle reports p and v (LOCAL_POSITION_NED),
+not a. The guard knows every input it applied and when it took effect, so it knows a through the
+model itself: with u held from t0, a(t) = u + (a(t0) - u) e^(-(t - t0) / tau), the exact ZOH that
+:func:`certificates.model.lag_closed_form` uses (phi = e^(-dt/tau): a(k+1) = phi a(k) + (1 - phi) u(k)).
+:class:`LagTracker` keeps those instants and evaluates a_hat at any vehicle time.
+
+Engagement (the reset, :meth:`LagTracker.reset`): a vehicle that is disarmed and held still has
+a = 0 (``--arm``: the guard arms it itself); one that already flies (the operator armed it and
+switched to OFFBOARD) starts from the acceleration its newest ATTITUDE shows (below), else 0 (the
+hover state). The certificate's ``estimate_e`` entry for a is what covers the error of a_hat.
+
+The cross-check (:func:`accel_from_attitude`). PX4 reaches an acceleration setpoint through its
+attitude: mc_pos_control's PositionControl::_accelerationControl points the thrust along
+body_z = normalize(-a_n, -a_e, g) (standard gravity for the tilt, the vertical setpoint only scales
+the collective thrust), and ControlMath::bodyzToAttitude makes that the body z axis R e3 of the
+attitude with the yaw setpoint. Inverted: a_n = -g R13 / R33, a_e = -g R23 / R33 for the reported
+attitude R (ZYX roll, pitch, yaw). The vertical axis shows no tilt: a 3-axis certificate's a_d
+rests on the model alone. :func:`attitude_mismatch` compares the two per horizontal axis against
+the stated tolerance; beyond it, the step is not covered (``attitude_mismatch``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "ATTITUDE_FLOOR",
+    "AttitudeCheck",
+    "G",
+    "LagTracker",
+    "accel_from_attitude",
+    "arm_elapsed",
+    "attitude_mismatch",
+    "attitude_of_accel",
+    "attitude_tolerance_of",
+    "lag_of",
+    "lag_state",
+]
+
+Array = NDArray[np.float64]
+
+#: Standard gravity (PX4's CONSTANTS_ONE_G).
+G = 9.80665
+#: The smallest cross-check tolerance (m/s^2): float32 angles and whole-ms stamps, with margin.
+ATTITUDE_FLOOR = 1e-3
+
+
+def _one_minus_phi(h: float, tau: float) -> float:
+    """1 - e^(-h/tau) without cancellation (as lag_closed_form)."""
+    return -math.expm1(-h / tau)
+
+
+class LagTracker:
+    """a_hat(t) per axis from the inputs applied and the instants they took effect (vehicle s).
+
+    ``applied(t, u)``: u takes effect at t (non-decreasing instants; an equal instant replaces the
+    last input); ``retime_last(t)``: the last input took effect at t instead (a measured instant);
+    ``at(t)``: a_hat(t) for any t from the reset on. Entries older than ``keep`` seconds behind the
+    newest are folded into the anchor (memory stays bounded)."""
+
+    def __init__(self, tau: float, axes: int, keep: float = 2.0) -> None:
+        if not (isinstance(tau, int | float) and math.isfinite(tau) and tau > 0):
+            raise ValueError(f"lag tracker: tau must be a finite number > 0, got {tau!r}")
+        if not (isinstance(axes, int) and axes >= 1):
+            raise ValueError(f"lag tracker: axes must be an integer >= 1, got {axes!r}")
+        self.tau, self.axes, self.keep = float(tau), int(axes), float(keep)
+        self._t0: float | None = None
+        self._a0 = np.zeros(self.axes)
+        self._u0 = np.zeros(self.axes)  # the input flown at the anchor
+        self._inputs: list[tuple[float, Array]] = []
+
+    @property
+    def started(self) -> bool:
+        return self._t0 is not None
+
+    def reset(self, t: float, a0: Sequence[float] | Array, u_flying: Sequence[float] | Array | None = None) -> None:
+        """a(t) = a0, flying ``u_flying`` from t on (default: a0 held, i.e. no input change)."""
+        a = np.asarray(a0, dtype=np.float64).reshape(-1)
+        if a.shape != (self.axes,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"lag tracker: a0 must be {self.axes} finite numbers, got {a0!r}")
+        self._t0, self._a0 = float(t), a.copy()
+        self._u0 = a.copy() if u_flying is None else np.asarray(u_flying, dtype=np.float64).reshape(-1).copy()
+        self._inputs = []
+
+    def applied(self, t: float, u: Sequence[float] | Array) -> None:
+        if self._t0 is None:
+            raise ValueError("lag tracker: applied() before reset()")
+        v = np.asarray(u, dtype=np.float64).reshape(-1)
+        if v.shape != (self.axes,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"lag tracker: u must be {self.axes} finite numbers, got {u!r}")
+        t = max(float(t), self._t0)
+        if self._inputs and t < self._inputs[-1][0]:
+            raise ValueError(f"lag tracker: input instant {t} before the previous {self._inputs[-1][0]}")
+        if self._inputs and t == self._inputs[-1][0]:
+            self._inputs[-1] = (t, v.copy())
+        else:
+            self._inputs.append((t, v.copy()))
+        self._fold(t - self.keep)
+
+    def retime_last(self, t: float) -> None:
+        """The last input took effect at ``t`` (kept between its neighbours and the anchor)."""
+        if not self._inputs or self._t0 is None:
+            return
+        lo = self._inputs[-2][0] if len(self._inputs) > 1 else self._t0
+        self._inputs[-1] = (max(lo, float(t)), self._inputs[-1][1])
+
+    def at(self, t: float) -> Array:
+        """a_hat at vehicle time t (t before the anchor is evaluated at the anchor)."""
+        if self._t0 is None:
+            raise ValueError("lag tracker: at() before reset()")
+        t_cur, a, u = self._t0, self._a0.copy(), self._u0
+        for t_i, u_i in self._inputs:
+            if t_i > t:
+                break
+            a = a + _one_minus_phi(t_i - t_cur, self.tau) * (u - a) if t_i > t_cur else a
+            t_cur, u = t_i, u_i
+        if t > t_cur:
+            a = a + _one_minus_phi(t - t_cur, self.tau) * (u - a)
+        return np.asarray(a, dtype=np.float64)
+
+    def flying(self, t: float) -> Array:
+        """The input in effect at t."""
+        u = self._u0
+        for t_i, u_i in self._inputs:
+            if t_i > t:
+                break
+            u = u_i
+        return np.asarray(u, dtype=np.float64)
+
+    def _fold(self, before: float) -> None:
+        """Fold inputs that took effect before ``before`` into the anchor (the last one stays)."""
+        assert self._t0 is not None
+        while len(self._inputs) > 1 and self._inputs[1][0] <= before:
+            t_i, u_i = self._inputs.pop(0)
+            self._a0 = self.at_anchor(t_i)
+            self._t0, self._u0 = t_i, u_i
+
+    def at_anchor(self, t: float) -> Array:
+        """a at t from the anchor with the anchor's input (t <= the first pending instant)."""
+        assert self._t0 is not None
+        if t <= self._t0:
+            return self._a0.copy()
+        return np.asarray(self._a0 + _one_minus_phi(t - self._t0, self.tau) * (self._u0 - self._a0))
+
+
+def lag_state(x_pv: Sequence[float] | Array, a: Sequence[float] | Array) -> Array:
+    """[p, v] per axis and a per axis -> the certificate's [p, v, a] per axis."""
+    pv = np.asarray(x_pv, dtype=np.float64).reshape(-1)
+    acc = np.asarray(a, dtype=np.float64).reshape(-1)
+    axes = acc.size
+    if pv.size != 2 * axes:
+        raise ValueError(f"lag state: {pv.size} position/velocity values for {axes} axes")
+    out = np.empty(3 * axes)
+    out[0::3], out[1::3], out[2::3] = pv[0::2], pv[1::2], acc
+    return out
+
+
+def accel_from_attitude(roll: float, pitch: float, yaw: float) -> tuple[float, float]:
+    """The horizontal acceleration (a_n, a_e) that PX4's attitude (roll, pitch, yaw; rad) stands
+    for (module docstring: body z axis R e3 = normalize(-a_n, -a_e, g))."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    r13 = cy * sp * cr + sy * sr
+    r23 = sy * sp * cr - cy * sr
+    r33 = cp * cr
+    if not r33 > 0.0:
+        return math.nan, math.nan  # upside down or level with the horizon: no acceleration setpoint
+    return -G * r13 / r33, -G * r23 / r33
+
+
+def attitude_of_accel(a_n: float, a_e: float, yaw: float = 0.0) -> tuple[float, float]:
+    """(roll, pitch) of PX4's attitude for the horizontal acceleration (a_n, a_e) at ``yaw`` (the
+    inverse of :func:`accel_from_attitude`; what a PX4-like vehicle reports)."""
+    # rotate into the yaw frame: a_x forward, a_y right
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    a_x, a_y = cy * a_n + sy * a_e, -sy * a_n + cy * a_e
+    pitch = -math.atan2(a_x, G)
+    roll = math.atan2(a_y, math.hypot(a_x, G))
+    return roll, pitch
+
+
+@dataclass(frozen=True)
+class AttitudeCheck:
+    """One cross-check: the acceleration the attitude shows, a_hat at its stamp, the worst error."""
+
+    t: float
+    a_attitude: tuple[float, ...]
+    a_hat: tuple[float, ...]
+    error: float
+    tolerance: float
+
+    @property
+    def ok(self) -> bool:
+        return self.error <= self.tolerance
+
+
+def attitude_mismatch(
+    tracker: LagTracker, t: float, roll: float, pitch: float, yaw: float, tolerance: float
+) -> AttitudeCheck:
+    """Compare a_hat(t) with the ATTITUDE stamped t on the horizontal axes (non-finite: a mismatch)."""
+    a_n, a_e = accel_from_attitude(roll, pitch, yaw)
+    ah = tracker.at(t)
+    err = max(abs(a_n - float(ah[0])), abs(a_e - float(ah[1])))
+    if not math.isfinite(err):
+        err = math.inf
+    return AttitudeCheck(float(t), (a_n, a_e), tuple(float(v) for v in ah[:2]), err, float(tolerance))
+
+
+def arm_elapsed(dv_over_u: float, tau: float, limit: float = 0.2) -> float | None:
+    """s >= 0 with s - tau (1 - e^(-s/tau)) = dv / u: how long a vehicle at rest (a = 0) has flown a
+    constant u under the lag when its velocity has moved by dv (None if not in [0, limit])."""
+    target = float(dv_over_u)
+    if not math.isfinite(target) or target < 0.0:
+        return None
+
+    def g(s: float) -> float:
+        return s - tau * _one_minus_phi(s, tau)
+
+    if target > g(limit):
+        return None
+    lo, hi = 0.0, limit
+    for _ in range(80):  # g is increasing: bisection to float resolution
+        mid = 0.5 * (lo + hi)
+        if g(mid) < target:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def lag_of(cert: object) -> tuple[float, int] | None:
+    """(tau, axes) of a ``lag_double_integrator`` certificate, else None."""
+    raw = getattr(cert, "raw", None)
+    model = raw.get("model") if isinstance(raw, dict) else None
+    if not (isinstance(model, dict) and model.get("kind") == "lag_double_integrator"):
+        return None
+    tau = model.get("tau")
+    if isinstance(tau, bool) or not isinstance(tau, int | float) or not (math.isfinite(tau) and tau > 0):
+        raise ValueError(f"lag certificate: model.tau must be a finite number > 0, got {tau!r}")
+    m = int(cert.m)  # type: ignore[attr-defined]
+    return float(tau), m
+
+
+def attitude_tolerance_of(cert: object) -> float:
+    """The cross-check's tolerance: the certificate's stated estimate error of a on the horizontal
+    axes (mismatch.estimate_e; the guarantee allows a_hat to be off by that much), at least
+    :data:`ATTITUDE_FLOOR`."""
+    raw = getattr(cert, "raw", None)
+    mm = raw.get("mismatch") if isinstance(raw, dict) else None
+    e = mm.get("estimate_e") if isinstance(mm, dict) else None
+    tol = 0.0
+    if isinstance(e, list):
+        vals = [float(v) for i, v in enumerate(e) if i % 3 == 2 and i < 6 and isinstance(v, int | float)]
+        tol = max(vals) if vals else 0.0
+    return max(ATTITUDE_FLOOR, tol)

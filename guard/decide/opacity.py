@@ -21,7 +21,9 @@ Outputs from what a ground station receives (:func:`observed_outputs`, :func:`ne
 planar certificate's y = (p_n, p_e) are LOCAL_POSITION_NED's x and y; a three-axis certificate
 (n = 6, y = (p_n, p_e, p_d)) measures p_d from a reference altitude, p_d = z_NED - z_ref with
 z_ref = -(reference altitude above home) (``reference_altitude_m`` in the guard's
-``/guard/config``, :data:`DEFAULT_REFERENCE_ALTITUDE_M` when absent).
+``/guard/config``, :data:`DEFAULT_REFERENCE_ALTITUDE_M` when absent). A response-lag certificate
+(n = 6 planar or 9 three axes, [p, v, a] per axis) has the same outputs; its state takes the achieved
+acceleration per axis besides (``accel`` of :func:`ned_state`).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ __all__ = [
     "RevelationAudit",
     "WitnessResult",
     "axis_is_one_output",
+    "is_lag",
     "ned_state",
     "nonsecret_start_box",
     "observed_outputs",
@@ -84,15 +87,37 @@ def reference_altitude(config: Mapping[str, Any] | None) -> float | None:
     return float(value)
 
 
+def is_lag(cert: Certificate) -> bool:
+    """A response-lag certificate (``model.kind = "lag_double_integrator"``: [p, v, a] per axis)."""
+    model = cert.raw.get("model")
+    return isinstance(model, dict) and model.get("kind") == "lag_double_integrator"
+
+
 def ned_state(
-    cert: Certificate, horizontal: Sequence[float], z_ned: float, vz_ned: float, reference_alt: float
+    cert: Certificate,
+    horizontal: Sequence[float],
+    z_ned: float,
+    vz_ned: float,
+    reference_alt: float,
+    accel: Sequence[float] | None = None,
 ) -> Array:
     """The certificate's state from a horizontal state [p_n, v_n, p_e, v_e] and the vertical
     z, vz (NED): n = 4 -> the horizontal state; n = 6 -> [..., p_d, v_d] with
-    p_d = z_NED - z_ref, z_ref = -reference_alt, v_d = vz. ValueError for any other n."""
+    p_d = z_NED - z_ref, z_ref = -reference_alt, v_d = vz. A response-lag certificate (n = 6 planar,
+    9 three axes): the same per axis with the achieved acceleration ``accel`` (one per axis) after
+    each [p, v]. ValueError for any other n, or a lag certificate without ``accel``."""
     h = [float(v) for v in horizontal][:4]
     if len(h) != 4:
         raise ValueError("horizontal state needs [p_n, v_n, p_e, v_e]")
+    axes = cert.m
+    if is_lag(cert) and cert.n == 3 * axes and axes in (2, 3):
+        pv = h + ([float(z_ned) + float(reference_alt), float(vz_ned)] if axes == 3 else [])
+        if accel is None or len(accel) < axes:
+            raise ValueError(f"certificate {cert.name}: a response-lag state needs the achieved acceleration per axis")
+        out = []
+        for i in range(axes):
+            out += [pv[2 * i], pv[2 * i + 1], float(accel[i])]
+        return np.array(out)
     if cert.n == 4:
         return np.array(h)
     if cert.n == 6:
@@ -104,7 +129,7 @@ def observed_outputs(cert: Certificate, p_n: float, p_e: float, z_ned: float, re
     """The position vector the outputs are taken of, from a LOCAL_POSITION_NED's x, y, z:
     (p_n, p_e) for a planar certificate, (p_n, p_e, z_NED - z_ref) for a three-axis one (the
     state components :func:`position_indices` names, in that order)."""
-    if cert.n == 6:
+    if cert.m == 3 and cert.C.shape[0] == 3:
         return np.array([float(p_n), float(p_e), float(z_ned) + float(reference_alt)])
     return np.array([float(p_n), float(p_e)])
 

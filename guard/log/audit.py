@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from certificates import Certificate
 from certificates.errors import LogError
 from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE_M
-from guard.decide.opacity import RevelationAudit, ned_state, reference_altitude, witness_check
+from guard.decide.opacity import RevelationAudit, is_lag, ned_state, reference_altitude, witness_check
 from guard.log.flight import FlightLog, check_chain, finite_vector
 
 __all__ = ["audit_log", "log_reference_altitude"]
@@ -44,6 +44,14 @@ def _truth_state(m: Mapping[str, Any], cert: Certificate, ref_alt: float) -> Arr
     ``vertical_speed`` (:func:`guard.decide.opacity.ned_state`). A three-axis sim's ``x`` (6 numbers) read
     with a planar certificate is its horizontal part."""
     n = cert.n
+    if is_lag(cert):  # [p, v, a] per axis: p, v from x, a from accel (accel_z), p_d from the altitude
+        try:
+            x = [float(v) for v in m.get("x", [])]
+            horizontal = [x[0], x[1], x[3], x[4]] if len(x) in (6, 9) else x[:4]
+            acc = [float(v) for v in m["accel"]] + ([float(m.get("accel_z", 0.0))] if cert.m == 3 else [])
+            return ned_state(cert, horizontal, -float(m["altitude"]), -float(m["vertical_speed"]), ref_alt, acc)
+        except (KeyError, TypeError, ValueError, IndexError):
+            return np.full(n, np.nan)
     if n == 4:
         x = m.get("x")
         try:
@@ -153,10 +161,10 @@ def audit_log(
     cert = log.certificate(certificate)
     out: dict[str, Any] = {"certificate_sha256": cert.sha256, "guarded": bool(log.steps)}
     ref_alt = log_reference_altitude(log, reference_alt)
-    if log.truth and cert.n not in (4, 6):
+    if log.truth and cert.n not in (4, 6) and not (is_lag(cert) and cert.n in (6, 9)):
         raise LogError(f"{log.path}: /sim/truth records carry a planar or three-axis state; certificate "
                        f"{cert.name} has n = {cert.n}")
-    if cert.n != 4:
+    if cert.m == 3:
         out["dimensions"] = {"n": cert.n, "m": cert.m, "reference_altitude_m": ref_alt}
     XT_all = _truth_states(log.truth, cert, ref_alt) if log.truth else None
     out["integrity"] = log.integrity()

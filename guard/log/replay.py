@@ -53,7 +53,9 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
     policy = str(opts.get("witness_policy", "paper"))
     try:
         dm = deadman_from_info(cert, sup_info.get("deadman"))
-        sup = make_supervisor(cert, policy, sup_info.get("disturbance_bound"), dm).sup  # type: ignore[arg-type]
+        # a certificate's mismatch budget sized the levels ("auto"): rebuilt from the certificate
+        bound = "auto" if sup_info.get("mismatch") is not None else sup_info.get("disturbance_bound")
+        sup = make_supervisor(cert, policy, bound, dm).sup  # type: ignore[arg-type]
     except (ConfigError, ValueError, KeyError, TypeError) as err:
         raise LogError(f"{log.path}: the logged supervisor options cannot be rebuilt: {err}") from err
     for name, built in (("c1_check", sup.c1_check), ("c2_check", sup.c2_check)):

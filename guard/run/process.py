@@ -182,6 +182,10 @@ class GuardProcess:
             self._open_sender()
         if self._timing is not None:
             self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance")
+        if core.lag is not None:
+            self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration from the "
+                                f"guard's own inputs, cross-checked against ATTITUDE within "
+                                f"{core.attitude_tolerance:g} m/s^2 (horizontal; the vertical axis on the model only)")
         self._start = self._clock()
         self._streamed = 0
         self._next_engage_try = max(1, round(PRESTREAM_S / self.cert.dt))
@@ -673,6 +677,8 @@ class GuardProcess:
             f"faults: {dict(core.faults) or 'none'}; "
             + (f"dead-man: {self.sup.deadman_rejected} rejected, fallback not dead-man safe "
                f"{self.sup.deadman_fallback_unsafe}; " if self.sup.deadman is not None else "")
+            + (f"ATTITUDE cross-check: {core.attitude_checks} steps, {core.faults.get('attitude_mismatch', 0)} "
+               "beyond the tolerance; " if core.lag is not None else "")
             + f"guarantee {'held' if core.guarantee else 'VOID'}",
         )
         if core.mode is not GuardMode.STOPPED:

@@ -72,8 +72,9 @@ MAX_TIME_JUMP_MS = 1000.0
 EVENT_FIRST = 3
 EVENT_EVERY = 1000
 
-#: Messages kept as received (newest only) for :meth:`VehicleLink.latest` (the take-off, guard/takeoff.py).
-OBSERVED = frozenset({"EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "HOME_POSITION"})
+#: Messages kept as received (newest only) for :meth:`VehicleLink.latest` (the take-off, guard/takeoff.py;
+#: ATTITUDE: a response-lag certificate's cross-check of the achieved acceleration, guard/decide/lag.py).
+OBSERVED = frozenset({"ATTITUDE", "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "HOME_POSITION"})
 
 
 class VehicleLink:
@@ -399,7 +400,7 @@ class VehicleLink:
             return self._clock_offset.offset
 
     def latest(self, kind: str) -> Any | None:
-        """The newest EXTENDED_SYS_STATE, GLOBAL_POSITION_INT or HOME_POSITION from the vehicle."""
+        """The newest ATTITUDE, EXTENDED_SYS_STATE, GLOBAL_POSITION_INT or HOME_POSITION from the vehicle."""
         with self._cond:
             return self._latest.get(kind)
 

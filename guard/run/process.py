@@ -183,8 +183,8 @@ class GuardProcess:
         if self._timing is not None:
             self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance")
         if core.lag is not None:
-            self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration from the "
-                                f"guard's own inputs, cross-checked against ATTITUDE within "
+            self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration "
+                                "from the guard's own inputs, cross-checked against ATTITUDE within "
                                 f"{core.attitude_tolerance:g} m/s^2 (horizontal; the vertical axis on the model only)")
         self._start = self._clock()
         self._streamed = 0

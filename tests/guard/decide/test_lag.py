@@ -1,0 +1,204 @@
+"""The guard's side of a response-lag certificate: the tracker of the achieved acceleration, the
+ATTITUDE cross-check, the axes layout, the apply offset on the lag model and the core's steps."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from certificates import load_certificate
+from certificates.errors import ConfigError
+from certificates.format import with_changes
+from certificates.model import lag_closed_form
+from guard.decide.axes import Axes, vehicle_axes
+from guard.decide.lag import (
+    G,
+    LagTracker,
+    accel_from_attitude,
+    arm_elapsed,
+    attitude_mismatch,
+    attitude_of_accel,
+    attitude_tolerance_of,
+    lag_of,
+)
+from guard.decide.robust import make_supervisor
+from guard.decide.step import GuardCore, GuardMode
+from guard.decide.timing import ApplyOffset
+from guard.ports import Proposal
+from sim.vehicle.dynamics import Disturbances, DynamicsConfig, Physics, PhysicsState
+
+CERT = load_certificate("px4_lag_2d")
+CERT3 = load_certificate("px4_lag_3d")
+TAU = 0.15
+
+
+def test_tracker_is_the_models_exact_zoh() -> None:
+    """a_hat over whole steps equals the a-rows of lag_closed_form's A, B; between steps the
+    exponential; on both axes and for any start."""
+    A, B = lag_closed_form(0.1, TAU, 2)
+    rng = np.random.default_rng(1)
+    tr = LagTracker(TAU, 2)
+    x = np.array([0.0, 0.0, 0.7, 0.0, 0.0, -1.1])
+    tr.reset(0.0, x[2::3])
+    for k in range(200):  # more than ``keep`` seconds: the fold keeps it exact
+        u = rng.uniform(-2.0, 2.0, 2)
+        tr.applied(0.1 * k, u)
+        mid = tr.at(0.1 * k + 0.03)
+        expect_mid = u + (x[2::3] - u) * math.exp(-0.03 / TAU)
+        assert np.allclose(mid, expect_mid, rtol=0, atol=1e-13)
+        x = A @ x + B @ u
+        assert np.allclose(tr.at(0.1 * (k + 1)), x[2::3], rtol=0, atol=1e-12), k
+    assert len(tr._inputs) <= 25  # folded: memory stays bounded
+
+
+def test_tracker_retime_reset_and_bad_input() -> None:
+    tr = LagTracker(TAU, 2)
+    with pytest.raises(ValueError):
+        tr.at(0.0)
+    tr.reset(1.0, [0.0, 0.0])
+    assert np.array_equal(tr.at(5.0), [0.0, 0.0])  # held still: a stays 0
+    tr.applied(1.0, [1.0, -1.0])
+    tr.retime_last(1.02)  # the measured instant: nothing moves before it
+    assert np.array_equal(tr.at(1.02), [0.0, 0.0])
+    assert np.allclose(tr.at(1.02 + TAU), (1 - math.exp(-1)) * np.array([1.0, -1.0]), atol=1e-14)
+    with pytest.raises(ValueError):
+        tr.applied(1.01, [0.0, 0.0])  # before the previous instant
+    with pytest.raises(ValueError):
+        tr.applied(2.0, [math.nan, 0.0])
+    with pytest.raises(ValueError):
+        LagTracker(0.0, 2)
+
+
+def _px4_body_z(a_n: float, a_e: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """PX4's attitude for an acceleration setpoint, built as PositionControl::_accelerationControl
+    and ControlMath::bodyzToAttitude build it (the body z axis, then x from the yaw): R."""
+    body_z = np.array([-a_n, -a_e, G])
+    body_z /= np.linalg.norm(body_z)
+    y_c = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+    body_x = np.cross(y_c, body_z)
+    body_x /= np.linalg.norm(body_x)
+    body_y = np.cross(body_z, body_x)
+    return np.column_stack([body_x, body_y, body_z]), body_z
+
+
+@pytest.mark.parametrize("a_n,a_e,yaw", [(0.0, 0.0, 0.0), (1.5, 0.0, 0.0), (0.0, -2.0, 0.0), (1.2, -1.7, 0.0),
+                                         (2.0, 2.0, 0.8), (-1.0, 0.5, -2.5)])
+def test_attitude_conversion_follows_px4(a_n: float, a_e: float, yaw: float) -> None:
+    """The roll/pitch/yaw of PX4's attitude matrix (ZYX) give back the acceleration, and the
+    sim's formula is that attitude."""
+    R, _ = _px4_body_z(a_n, a_e, yaw)
+    roll = math.atan2(R[2, 1], R[2, 2])
+    pitch = -math.asin(R[2, 0])
+    yaw_r = math.atan2(R[1, 0], R[0, 0])
+    assert math.isclose(yaw_r, yaw, abs_tol=1e-12)
+    got = accel_from_attitude(roll, pitch, yaw_r)
+    assert np.allclose(got, [a_n, a_e], atol=1e-12)
+    r2, p2 = attitude_of_accel(a_n, a_e, yaw)
+    assert math.isclose(r2, roll, abs_tol=1e-12) and math.isclose(p2, pitch, abs_tol=1e-12)
+
+
+def test_sim_attitude_message_is_px4s() -> None:
+    from sim.vehicle.core import CoreConfig, VehicleCore
+    from sim.vehicle.encoders import Encoders
+
+    core = VehicleCore(CoreConfig(initial=PhysicsState(x=(0.0, 0.0, 0.0, 0.0), a_applied=(1.3, -0.9))))
+
+    class _Tx:
+        def attitude_encode(self, tbm: int, roll: float, pitch: float, yaw: float, *_: float) -> tuple[float, ...]:
+            return roll, pitch, yaw
+
+    enc = Encoders(_Tx(), core, (0.0, 0.0, 0.0))
+    roll, pitch, yaw = enc.attitude()
+    assert np.allclose(accel_from_attitude(roll, pitch, yaw), [1.3, -0.9], atol=1e-12)
+
+
+def test_attitude_mismatch_names_the_error() -> None:
+    tr = LagTracker(TAU, 2)
+    tr.reset(0.0, [0.0, 0.0])
+    tr.applied(0.0, [2.0, 0.0])
+    a = tr.at(0.1)
+    r, p = attitude_of_accel(float(a[0]), float(a[1]))
+    ok = attitude_mismatch(tr, 0.1, r, p, 0.0, 0.05)
+    assert ok.ok and ok.error < 1e-12
+    r, p = attitude_of_accel(float(a[0]) + 0.2, float(a[1]))
+    off = attitude_mismatch(tr, 0.1, r, p, 0.0, 0.05)
+    assert not off.ok and math.isclose(off.error, 0.2, rel_tol=1e-9)
+    bad = attitude_mismatch(tr, 0.1, math.pi / 2, 0.0, 0.0, 0.05)  # level with the horizon: no setpoint
+    assert not bad.ok
+
+
+def test_arm_elapsed_inverts_the_lag_from_rest() -> None:
+    for s in (0.0, 0.005, 0.02, 0.08, 0.15):
+        dv_over_u = s - TAU * (1 - math.exp(-s / TAU))
+        got = arm_elapsed(dv_over_u, TAU)
+        assert got is not None and math.isclose(got, s, abs_tol=1e-9)
+    assert arm_elapsed(-1e-3, TAU) is None and arm_elapsed(1.0, TAU) is None
+
+
+def test_axes_of_lag_certificates() -> None:
+    ax = vehicle_axes(CERT)
+    assert ax == Axes(2, None, TAU) and ax.n == 6 and ax.pv_n == 4 and ax.m == 2
+    ax3 = vehicle_axes(CERT3, 12.0)
+    assert ax3.n == 9 and ax3.vertical and ax3.z_ref == -12.0 and ax3.lag_tau == TAU
+    x = ax3.certificate_state(np.arange(6.0), [10.0, 11.0, 12.0])
+    assert x.tolist() == [0, 1, 10, 2, 3, 11, 4, 5, 12] and ax3.pv_of(x).tolist() == list(range(6))
+    with pytest.raises(ConfigError, match="reference-altitude"):
+        vehicle_axes(CERT, 10.0)
+    other = with_changes(CERT, **{"model.tau": 0.2})  # A, B are not this tau's ZOH
+    with pytest.raises(ConfigError, match="lag"):
+        vehicle_axes(other)
+    assert lag_of(CERT) == (TAU, 2) and lag_of(load_certificate("quadrotor_2d")) is None
+    assert attitude_tolerance_of(CERT) == 0.05
+
+
+def test_apply_offset_on_the_lag_model() -> None:
+    off = ApplyOffset.for_lag(CERT.A, CERT.B, CERT.dt, TAU, 0.08)
+    Phi, Gam = lag_closed_form(0.08, TAU, 2)
+    assert np.array_equal(off.Phi, Phi) and np.array_equal(off.Gamma, Gam)
+    x = np.array([1.0, 0.5, 0.3, -2.0, 0.1, -0.4])
+    u = np.array([1.0, -1.0])
+    P2, G2 = lag_closed_form(0.033, TAU, 2)
+    assert np.allclose(off.predict(x, u, 0.033), P2 @ x + G2 @ u, atol=1e-15)
+    assert np.array_equal(off.predict(x, u, 0.0), x)
+    with pytest.raises(ValueError):
+        ApplyOffset.for_lag(CERT.A, CERT.B, CERT.dt, 0.3, 0.08)
+    with pytest.raises(ValueError):
+        ApplyOffset.for_double_integrator(CERT.A, CERT.B, CERT.dt, 0.08)
+
+
+def _closed_loop(tau_vehicle: float, steps: int = 150, seed: int = 3) -> GuardCore:
+    """The core on the sim's exact physics (100 Hz, lag tau_vehicle), lockstep timing, a random AI,
+    the ATTITUDE the sim would send at each state."""
+    setup = make_supervisor(CERT, "paper", "auto")
+    core = GuardCore(setup.sup, levels=setup.levels, safe_H=CERT.H)
+    core.lag = LagTracker(TAU, 2)
+    core.attitude_tolerance = attitude_tolerance_of(CERT)
+    phys = Physics(DynamicsConfig(disturbances=Disturbances(actuator_tau=tau_vehicle)))
+    s = PhysicsState(x=(0.3, 0.5, 0.1, -0.4))
+    core.to_mode(GuardMode.STREAMING, 0.0)
+    core.engage(0.0, np.array(s.x))
+    rng = np.random.default_rng(seed)
+    for k in range(steps):
+        t = k * CERT.dt
+        r, p = attitude_of_accel(*s.a_applied)
+        prop = Proposal(rng.uniform(-2, 2, 2).tolist(), "ok")
+        out = core.step(t, np.array(s.x), prop, attitude=(t, r, p, 0.0))
+        assert core.mode is GuardMode.ENGAGED
+        for _ in range(10):
+            s = phys.step(s, (float(out.u[0]), float(out.u[1])), 0.0)
+    return core
+
+
+def test_core_flies_the_lag_model_covered_and_the_cross_check_passes() -> None:
+    core = _closed_loop(TAU)
+    assert core.guarantee, core.faults
+    assert core.attitude_checks == 150 and core.faults.get("attitude_mismatch", 0) == 0
+    assert core.verdicts["accepted"] > 0
+
+
+def test_a_vehicle_with_another_lag_is_caught_by_the_cross_check() -> None:
+    core = _closed_loop(0.3)
+    assert not core.guarantee
+    assert core.faults["attitude_mismatch"] > 10

@@ -1,0 +1,106 @@
+"""A response-lag certificate flown for real: ``safesec sim``, ``safesec guard`` and ``safesec agent
+tracker`` as processes (lockstep, UDP MAVLink 2 and zenoh on loopback, fresh ports), the sim's
+``--actuator-tau`` the certificate's lag, the logs read back and audited by ``safesec audit``.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from support.stack import ENV, PY, Stack, guard_log, truth_log
+
+from certificates import load_certificate
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Any:
+    s = Stack(tmp_path)
+    yield s
+    s.close()
+
+
+def _fly(stack: Stack, cert: str, seconds: float, *sim_extra: str) -> tuple[dict[str, Any], list[dict[str, Any]],
+                                                                             list[dict[str, Any]], str]:
+    stack.sim("--certificate", cert, "--initial-set", "secret", "--seed", "4", *sim_extra)
+    stack.agent("tracker", "--certificate", cert, "--seed", "4")
+    rc, err = stack.run_guard("--certificate", cert, "--seconds", str(seconds), timeout=150)
+    assert rc == 0, err[-2000:]
+    stack.close()  # the sim closes its truth log
+    config, steps, events = guard_log(stack.log)
+    return config, steps, events, err
+
+
+def _audit(stack: Stack) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*PY, "audit", str(stack.log), str(stack.truth)], env=ENV, capture_output=True,
+                          text=True, timeout=120)
+
+
+def _a_hat_vs_truth(steps: list[dict[str, Any]], truth: list[dict[str, Any]], cert_n: int) -> float:
+    """The largest gap between the guard's state (a_hat included) and the truth at the same instant."""
+    at = {round(m["t"] * 1000): m for m in truth}
+    gaps = [np.max(np.abs(np.array(s["x_measured"]) - np.array(at[s["time_boot_ms"]]["x"])))
+            for s in steps[1:] if s["time_boot_ms"] in at]
+    assert len(gaps) > len(steps) // 2 and all(len(at[s["time_boot_ms"]]["x"]) == cert_n
+                                              for s in steps[1:] if s["time_boot_ms"] in at)
+    return float(max(gaps))
+
+
+def test_lockstep_planar_lag_tracker_every_step_covered(stack: Stack) -> None:
+    config, steps, events, _ = _fly(stack, "px4_lag_2d", 10.0, "--actuator-tau", "0.15")
+    assert config["certificate"]["model"]["kind"] == "lag_double_integrator"
+    assert len(steps) == 100
+    assert all(s["covered"] for s in steps), Counter(s.get("uncovered") for s in steps)
+    assert all(len(s["x"]) == 6 for s in steps)
+    accepted = sum(s["verdict"] == "accepted" for s in steps)
+    assert accepted > 0
+    # a_hat is the truth's achieved acceleration (float32 telemetry aside)
+    assert _a_hat_vs_truth(steps, truth_log(stack.truth), 6) < 1e-5
+    stop = next(e["text"] for e in events if e["text"].startswith("stopping"))
+    assert "ATTITUDE cross-check: 100 steps, 0 beyond the tolerance" in stop, stop
+    res = _audit(stack)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "SAFE" in res.stdout and "valid" in res.stdout
+
+
+def test_lockstep_three_axis_lag(stack: Stack) -> None:
+    _, steps, _, _ = _fly(stack, "px4_lag_3d", 5.0)  # no --actuator-tau: the certificate's, on all three axes
+    assert len(steps) == 50 and all(s["covered"] for s in steps)
+    assert all(len(s["x"]) == 9 for s in steps)
+    assert _a_hat_vs_truth(steps, truth_log(stack.truth), 9) < 1e-5
+    res = _audit(stack)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_a_vehicle_slower_than_the_certificate_is_caught(stack: Stack) -> None:
+    """A vehicle with twice the certified lag: its attitude does not show a_hat; those steps are not
+    covered, named attitude_mismatch, and counted."""
+    _, steps, events, err = _fly(stack, "px4_lag_2d", 5.0, "--actuator-tau", "0.3")
+    reasons = Counter(s.get("uncovered") for s in steps)
+    assert reasons["attitude_mismatch"] > 10, reasons
+    assert all(s["verdict"] != "accepted" for s in steps if s.get("uncovered"))
+    assert "attitude shows a" in err
+    stop = next(e["text"] for e in events if e["text"].startswith("stopping"))
+    assert "'attitude_mismatch'" in stop and "guarantee VOID" in stop
+
+
+def test_sim_takes_the_certificates_tau() -> None:
+    import argparse
+
+    from sim.vehicle.cli import build_config, configure
+
+    p = argparse.ArgumentParser()
+    configure(p)
+    cfg = build_config(p.parse_args(["--certificate", "px4_lag_3d"]))
+    d = cfg.core.dynamics.disturbances
+    assert d.actuator_tau == 0.15 and d.actuator_tau_z == 0.15 and cfg.truth_lag
+    cfg2 = build_config(p.parse_args(["--certificate", "px4_lag_2d", "--actuator-tau", "0.2"]))
+    assert cfg2.core.dynamics.disturbances.actuator_tau == 0.2
+    assert cfg2.core.dynamics.disturbances.actuator_tau_z == 0.0  # planar: the altitude is held
+    cfg3 = build_config(p.parse_args(["--certificate", "quadrotor_2d"]))
+    assert cfg3.core.dynamics.disturbances.actuator_tau == 0.0 and not cfg3.truth_lag
+    assert load_certificate("px4_lag_2d").n == 6

@@ -60,6 +60,8 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
+#: The lag model's timing bound splits [-eps, eps] into this many pieces (TimingBound).
+LAG_PIECES = 4
 #: Lockstep: no new state for this long (wall clock) after answering one is stale telemetry.
 LOCKSTEP_STALE_S = 1.0
 #: Lockstep: how long (wall clock) the guard waits for the AI's answer to a state. Simulated time
@@ -173,11 +175,68 @@ class TimingBound:
 
     is a quartic in e: exact at the end points and the real roots of its derivative (a cubic)
     inside [-eps, eps]. Later switches (of u(k+1)) are the next step's e. ``eps``: s; 0 disables.
+
+    The response-lag model (``lag_tau``, x = [p, v, a] per axis, :meth:`for_lag`). With Phi, Gamma
+    its exact ZOH (continuous-time A_c, B_c), the same switch gives per axis
+
+        w(e) = Phi(dt - e) Gamma(e) du = (integral_{dt-e}^{dt} Phi(s) B_c ds) du       (e >= 0)
+        w(e) = -Phi(dt) Gamma(|e|) du = -(integral_{dt}^{dt+|e|} Phi(s) B_c ds) du       (e < 0)
+
+    and every entry of Phi(s) B_c is >= 0 (the response of p, v, a to a unit input: s - tau (1 -
+    e^(-s/tau)), 1 - e^(-s/tau), e^(-s/tau) / tau), so every component of w(e) is monotone in e over
+    [-eps, eps]. Over each of ``LAG_PIECES`` pieces of [-eps, eps], w(e) therefore lies in the box
+    spanned by its values at the piece's ends, and the convex |L^-1 (y + w)|^2 takes its maximum
+    over a box at a vertex: the maximum over the pieces' vertices bounds the worst case from above
+    (sound; it converges to the exact value as the pieces shrink).
     """
 
     eps: float
     dt: float
     Linv: Array  # L^-1, Q = L L' (the certificate's S = {x' Q^-1 x <= c1})
+    lag_tau: float | None = None
+
+    @classmethod
+    def for_lag(cls, Q: Any, dt: float, eps: float, tau: float) -> TimingBound:
+        """The bound on a response-lag certificate (state [p, v, a] per axis, a' = (u - a) / tau)."""
+        tb = cls.for_certificate(Q, dt, eps)
+        if not (np.isfinite(tau) and tau > 0):
+            raise ValueError(f"lag tau must be > 0, got {tau!r}")
+        return cls(tb.eps, tb.dt, tb.Linv, float(tau))
+
+    def _lag_w(self, e: float) -> Array:
+        """Per axis, the 3-vector w(e) / du of the lag model."""
+        tau = float(self.lag_tau)  # type: ignore[arg-type]
+        if e == 0.0:
+            return np.zeros(3)
+        if e > 0.0:
+            _, G = lag_closed_form(e, tau, 1)
+            Phi, _ = lag_closed_form(self.dt - e, tau, 1)
+            return np.asarray((Phi @ G).reshape(-1))
+        _, G = lag_closed_form(-e, tau, 1)
+        Phi, _ = lag_closed_form(self.dt, tau, 1)
+        return np.asarray(-(Phi @ G).reshape(-1))
+
+    def _lag_worst(self, y: Array, du: Array) -> float:
+        d = np.asarray(du, dtype=np.float64).reshape(-1)
+        n = 3 * d.size
+        cache = getattr(self, "_lag_cache", None)
+        if cache is None:
+            es = np.linspace(-self.eps, self.eps, LAG_PIECES + 1)
+            cache = np.array([self._lag_w(float(e)) for e in es])  # (P+1, 3)
+            object.__setattr__(self, "_lag_cache", cache)
+        # per piece: the box [w(e_j), w(e_j+1)] per component; all its vertices (2^n per piece)
+        W = cache  # (P+1, 3)
+        full = np.zeros((W.shape[0], n))
+        for i in range(d.size):
+            full[:, 3 * i:3 * i + 3] = W * d[i]
+        bits = ((np.arange(2 ** n)[:, None] >> np.arange(n)[None, :]) & 1).astype(bool)  # (2^n, n)
+        y = np.asarray(y, dtype=np.float64).reshape(-1)
+        worst = -np.inf
+        for j in range(full.shape[0] - 1):
+            verts = np.where(bits, full[j + 1][None, :], full[j][None, :])  # (2^n, n)
+            z = (y[None, :] + verts) @ self.Linv.T
+            worst = max(worst, float(np.max(np.einsum("ij,ij->i", z, z))))
+        return worst
 
     @classmethod
     def for_certificate(cls, Q: Any, dt: float, eps: float) -> TimingBound:
@@ -196,7 +255,10 @@ class TimingBound:
         return w
 
     def worst_quadratic(self, y: Array, du: Array) -> float:
-        """max_{|e| <= eps} |L^-1 (y + w(e))|^2 for the nominal next state y = f(x, u) (any axes)."""
+        """max_{|e| <= eps} |L^-1 (y + w(e))|^2 for the nominal next state y = f(x, u) (any axes;
+        on the lag model an upper bound, see the class docstring)."""
+        if self.lag_tau is not None:
+            return self._lag_worst(y, du)
         d = np.asarray(du, dtype=np.float64).reshape(-1)
         gp = np.zeros(2 * d.size)
         gv = np.zeros(2 * d.size)

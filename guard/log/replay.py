@@ -37,6 +37,9 @@ def _timing_bound(opts: Mapping[str, Any], cert: Certificate) -> TimingBound | N
     if not on or eps_ms <= 0.0:
         return None
     try:
+        model = cert.raw.get("model")
+        if isinstance(model, dict) and model.get("kind") == "lag_double_integrator":
+            return TimingBound.for_lag(cert.Q, cert.dt, eps_ms / 1e3, float(model["tau"]))
         return TimingBound.for_certificate(cert.Q, cert.dt, eps_ms / 1e3)
     except ValueError:
         return None

@@ -275,6 +275,9 @@ def timing_bound(cfg: GuardConfig, cert: Certificate, offset: ApplyOffset | None
     if offset is None or cfg.timing_bound_ms <= 0.0:
         return None
     try:
+        tau = lag_tau(cert)
+        if tau is not None:
+            return TimingBound.for_lag(cert.Q, cert.dt, cfg.timing_bound_ms / 1e3, tau)
         return TimingBound.for_certificate(cert.Q, cert.dt, cfg.timing_bound_ms / 1e3)
     except ValueError as err:
         raise ConfigError(f"config: {err}") from err

@@ -202,3 +202,34 @@ def test_a_vehicle_with_another_lag_is_caught_by_the_cross_check() -> None:
     core = _closed_loop(0.3)
     assert not core.guarantee
     assert core.faults["attitude_mismatch"] > 10
+
+
+def _exact_lag_switch(x: np.ndarray, u_prev: np.ndarray, u: np.ndarray, e: float) -> np.ndarray:
+    """The next state when u takes effect e late (e < 0: early), exactly, through the lag model."""
+    dt = CERT.dt
+    if e >= 0.0:
+        P1, G1 = lag_closed_form(e, TAU, 2) if e > 0 else (np.eye(6), np.zeros((6, 2)))
+        P2, G2 = lag_closed_form(dt - e, TAU, 2)
+        return P2 @ (P1 @ x + G1 @ u_prev) + G2 @ u
+    P1, G1 = lag_closed_form(-e, TAU, 2)
+    A, B = lag_closed_form(dt, TAU, 2)
+    return A @ (x + G1 @ (u - u_prev)) + B @ u
+
+
+def test_timing_bound_on_the_lag_model_bounds_the_exact_switch() -> None:
+    from guard.decide.timing import TimingBound
+
+    tb = TimingBound.for_lag(CERT.Q, CERT.dt, 0.002, TAU)
+    L = np.linalg.cholesky(CERT.Q)
+    Linv = np.linalg.inv(L)
+    rng = np.random.default_rng(5)
+    A, B = lag_closed_form(CERT.dt, TAU, 2)
+    for _ in range(30):
+        x = rng.uniform(-1, 1, 6)
+        u_prev, u = rng.uniform(-2, 2, 2), rng.uniform(-2, 2, 2)
+        y = A @ x + B @ u
+        bound = tb.worst_quadratic(y, u_prev - u)
+        dense = max(float(np.sum((Linv @ _exact_lag_switch(x, u_prev, u, e)) ** 2))
+                    for e in np.linspace(-0.002, 0.002, 81))
+        assert bound >= dense - 1e-12
+        assert bound - dense <= 5e-3 * max(1.0, dense)  # the pieces' boxes: a little above the curve

@@ -398,8 +398,13 @@ class Ros2Link(AiLinkBase):
 
     def publish_state(self, k: int, t: float, x: Sequence[float] | np.ndarray) -> None:
         """x = [p_n, v_n, p_e, v_e] as VehicleLocalPosition (z unknown here: NaN, not valid), then
-        VehicleStatus; a 3-axis x = [.., p_d, v_d] gives z = p_d + z_ref and vz = v_d (true NED), valid."""
+        VehicleStatus; a 3-axis x = [.., p_d, v_d] gives z = p_d + z_ref and vz = v_d (true NED), valid.
+        A response-lag certificate's x ([p, v, a] per axis): p, v as above and a in ax, ay (, az)."""
         us = max(0, int(t * 1e6))
+        acc: list[float] = []
+        if self.axes.lag and len(x) == self.axes.n:
+            acc = [float(v) for v in list(x)[2::3]]
+            x = self.axes.pv_of(np.asarray(x, dtype=np.float64))
         p_n, v_n, p_e, v_e = (float(v) for v in x[:4])
         lp = {
             "timestamp": us, "timestamp_sample": us, "xy_valid": True, "v_xy_valid": True,
@@ -408,6 +413,8 @@ class Ros2Link(AiLinkBase):
         }  # fmt: skip
         if self.axes.vertical and len(x) >= 6:
             lp.update(z=self.axes.z_of(float(x[4])), vz=float(x[5]), z_valid=True, v_z_valid=True)
+        if acc:
+            lp.update(ax=acc[0], ay=acc[1], **({"az": acc[2]} if len(acc) == 3 else {}))
         self._put(self._pub_lp, self._lp.encode(lp))
         with self._status_lock:
             st = dict(self._status)

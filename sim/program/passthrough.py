@@ -9,6 +9,7 @@ option of ``safesec guard``: the guard has no switch that turns the guarantee of
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ from certificates import Certificate
 from certificates.errors import LinkError
 from guard.ai.zenoh_link import AiLink
 from guard.decide.axes import vehicle_axes
+from guard.decide.lag import LagTracker
 from guard.vehicle.link import VehicleLink
 
 __all__ = ["PassthroughStats", "run_passthrough"]
@@ -69,6 +71,11 @@ def run_passthrough(
         link.set_offboard(between=keepalive)
         seq, tbm = 0, -1
         t_start = time.monotonic()
+        # a response-lag certificate: the AI gets its state [p, v, a] per axis, a from the inputs sent
+        # (applied at the state's instant, from rest), as the guard tracks it (guard.decide.lag)
+        lag = LagTracker(axes.lag_tau, axes.count) if axes.lag_tau is not None else None
+        if lag is not None:
+            lag.reset(s.time_boot_ms / 1000.0, [0.0] * axes.count)
         for k in range(steps):
             if lockstep:
                 sample = link.wait_state(seq, 2.0, tbm)
@@ -79,7 +86,9 @@ def run_passthrough(
                 raise LinkError("passthrough: vehicle telemetry stopped")
             seq, tbm = sample.seq, sample.time_boot_ms
             ai.open_step(k)
-            ai.publish_state(k, sample.time_boot_ms / 1000.0, sample.x.tolist())
+            t_s = sample.time_boot_ms / 1000.0
+            x_ai = sample.x if lag is None else axes.certificate_state(sample.x, lag.at(t_s))
+            ai.publish_state(k, t_s, x_ai.tolist())
             # lockstep: simulated time waits for the answer (deterministic); real time: half a period
             prop = ai.wait_setpoint(k, time.monotonic() + (1.0 if lockstep else 0.5 * cert.dt))
             if prop.accel is None:
@@ -88,6 +97,9 @@ def run_passthrough(
             else:
                 u = prop.accel
             link.send_setpoint(sample.time_boot_ms, u[0], u[1], z, a_d=u[2] if axes.vertical else None)
+            if lag is not None:
+                with contextlib.suppress(TypeError, ValueError):  # a malformed proposal: a stays
+                    lag.applied(t_s, [float(v) for v in u][: axes.count])
             stats.steps += 1
             x = sample.x
             stats.max_speed = max(stats.max_speed, float(np.max(np.abs(x[[1, 3]]))))

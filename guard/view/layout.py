@@ -7,6 +7,10 @@ the events. One layout for 2-D and 3-D certificates (the p_d series is empty for
 Built with the foxglove-sdk's own layout model (``foxglove.layouts``), so the file is the SDK's
 layout format; :func:`layout_json` is the file's content (tests/guard/view/test_foxglove.py checks the
 shipped file against it). Regenerate with ``python -m guard.view.layout > guard/view/data/foxglove_layout.json``.
+
+A response-lag certificate (state [p, v, a] per axis) has its positions at x[0], x[3] (, x[6]) and the
+achieved accelerations at x[2], x[5] (, x[8]): ``layout_json(lag=True)``, shipped as
+``foxglove_layout_lag.json`` (``python -m guard.view.layout --lag``), plots those instead.
 """
 
 from __future__ import annotations
@@ -18,9 +22,11 @@ from typing import Any
 from guard.decide.supervisor import VERDICTS
 from guard.view.scene import LOG_TOPIC, PATH_TOPIC, SCENE_TOPIC, WITNESS_PATH_TOPIC
 
-__all__ = ["LAYOUT_FILE", "layout_json", "shipped_layout"]
+__all__ = ["LAYOUT_FILE", "LAYOUT_FILE_LAG", "layout_json", "shipped_layout"]
 
 LAYOUT_FILE = "foxglove_layout.json"
+#: The layout for response-lag certificates ([p, v, a] per axis).
+LAYOUT_FILE_LAG = "foxglove_layout_lag.json"
 _VERDICT_COLORS = {
     "accepted": "#2ca02c",
     "rejected_safety": "#d62728",
@@ -30,8 +36,9 @@ _VERDICT_COLORS = {
 }
 
 
-def layout_json() -> str:
-    """The layout (JSON text, sorted keys, one trailing newline)."""
+def layout_json(lag: bool = False) -> str:
+    """The layout (JSON text, sorted keys, one trailing newline); ``lag``: for a response-lag
+    certificate's state layout."""
     import foxglove.layouts as fl
 
     three_d = fl.ThreeDeePanel(
@@ -55,13 +62,26 @@ def layout_json() -> str:
             show_legend=True,
         ),
     )
+    per = 3 if lag else 2
     positions = fl.PlotPanel(
-        title="positions x[0] p_n, x[2] p_e, x[4] p_d (three-axis certificates: about the reference altitude)",
+        title=f"positions x[0] p_n, x[{per}] p_e, x[{2 * per}] p_d (three-axis certificates: about the reference "
+        "altitude)",
         config=fl.PlotConfig(
             paths=[
                 fl.PlotSeries(value="/guard/step.x[0]", label="p_n"),
-                fl.PlotSeries(value="/guard/step.x[2]", label="p_e"),
-                fl.PlotSeries(value="/guard/step.x[4]", label="p_d"),
+                fl.PlotSeries(value=f"/guard/step.x[{per}]", label="p_e"),
+                fl.PlotSeries(value=f"/guard/step.x[{2 * per}]", label="p_d"),
+            ],
+            show_legend=True,
+        ),
+    )
+    accels = fl.PlotPanel(
+        title="achieved accelerations a_n x[2], a_e x[5], a_d x[8] (a_hat: from the guard's inputs, ATTITUDE-checked)",
+        config=fl.PlotConfig(
+            paths=[
+                fl.PlotSeries(value="/guard/step.x[2]", label="a_n"),
+                fl.PlotSeries(value="/guard/step.x[5]", label="a_e"),
+                fl.PlotSeries(value="/guard/step.x[8]", label="a_d"),
             ],
             show_legend=True,
         ),
@@ -90,6 +110,7 @@ def layout_json() -> str:
         items=[
             fl.SplitItem(proportion=2, content=barriers),
             fl.SplitItem(proportion=2, content=positions),
+            *([fl.SplitItem(proportion=2, content=accels)] if lag else []),
             fl.SplitItem(proportion=1, content=indicator),
             fl.SplitItem(proportion=1, content=verdict),
             fl.SplitItem(proportion=2, content=log),
@@ -105,10 +126,13 @@ def layout_json() -> str:
     return json.dumps(obj, indent=1, sort_keys=True) + "\n"
 
 
-def shipped_layout() -> str:
+def shipped_layout(lag: bool = False) -> str:
     """The layout file as shipped in the package (``guard/view/data``)."""
-    return resources.files("guard.view").joinpath("data", LAYOUT_FILE).read_text(encoding="utf-8")
+    name = LAYOUT_FILE_LAG if lag else LAYOUT_FILE
+    return resources.files("guard.view").joinpath("data", name).read_text(encoding="utf-8")
 
 
-if __name__ == "__main__":  # pragma: no cover - regenerates the shipped file
-    print(layout_json(), end="")
+if __name__ == "__main__":  # pragma: no cover - regenerates the shipped files
+    import sys
+
+    print(layout_json(lag="--lag" in sys.argv[1:]), end="")

@@ -87,10 +87,10 @@ def _powers(M: Array, n: int) -> Array:
     return out
 
 
-def _traj(Mk: Array, z1: Array) -> Array:
-    """Z[s, k] = M^k z1[s] for the tabulated powers Mk (N+1, 3, 3) and entries z1 (S, 3)."""
-    n1 = Mk.shape[0]
-    return np.ascontiguousarray((Mk.reshape(n1 * 3, 3) @ z1.T).reshape(n1, 3, -1).transpose(2, 0, 1))
+def _traj(Mk2: Array, z1: Array) -> Array:
+    """Y[k, :, s] = M^k z1[s] for the tabulated powers Mk2 ((N+1) 3, 3) and entries z1 (S, 3):
+    (N+1, 3, S), the time axis first (reductions over it are contiguous)."""
+    return (Mk2 @ z1.T).reshape(Mk2.shape[0] // 3, 3, -1)
 
 
 class LagDeadmanCheck:
@@ -138,6 +138,7 @@ class LagDeadmanCheck:
         self._K_v = np.array([-hold.z_p * hold.z_vel_p, -hold.z_vel_p, 0.0])
         self._laws = []
         for K in (self._K_h, self._K_v)[: (2 if axes == 3 else 1)]:
+            assert K[2] == 0.0  # the demand uses e and v only
             M = A_h + B_h @ K[None, :]
             if max(abs(np.linalg.eigvals(M))) >= 1.0:
                 raise ConfigError("hold model: the Hold loop with the response lag is not stable; not modelled")
@@ -145,13 +146,15 @@ class LagDeadmanCheck:
             P = solve_discrete_lyapunov(M.T, np.eye(3))
             r = np.sqrt(np.diag(np.linalg.inv(P)))  # |row_i z| <= sqrt(z' P z) r_i
             G = np.max(np.abs(Mk), axis=0)
-            self._laws.append((Mk, P, r, G, K))
+            self._laws.append((np.ascontiguousarray(Mk.reshape(-1, 3)), P, r, G, K))
         self._taus = np.linspace(lo, hi, max(2, int(samples))) if hi > lo else np.array([lo])
         self._half = 0.5 * (hi - lo) / max(1, len(self._taus) - 1) if hi > lo else 0.0
         n_fly = max(2, math.ceil(hi / 0.0025) + 1)
         self._t_fly = np.linspace(0.0, hi, n_fly)
         self._d_fly = hi / (n_fly - 1) if hi > 0 else 0.0
         self._L = hold.accel_limit
+        self._ex_fly, self._one_fly = np.exp(-self._t_fly / self.tau), -np.expm1(-self._t_fly / self.tau)
+        self._ex_s, self._one_s = np.exp(-self._taus / self.tau), -np.expm1(-self._taus / self.tau)
 
     # ------------------------------------------------------------------ the check
 
@@ -169,94 +172,80 @@ class LagDeadmanCheck:
         if xv.shape != (3 * m,) or uv.shape != (m,) or not (np.all(np.isfinite(xv)) and np.all(np.isfinite(uv))):
             return -math.inf
         hold = self.hold
-        u_h = uv[:2].copy()
-        nrm = math.hypot(u_h[0], u_h[1])
+        ua = uv.copy()
+        nrm = math.hypot(ua[0], ua[1])
         if nrm > self._L:  # the sim's tilt saturation of the flown command
-            u_h *= self._L / nrm
-        u_all = list(u_h) + ([max(-hold.accel_z_limit, min(hold.accel_z_limit, float(uv[2])))] if m == 3 else [])
-        lo_v = np.full(3 * m, np.inf)
-        hi_v = np.full(3 * m, -np.inf)
-        tau, taus, half = self.tau, self._taus, self._half
-        entries = np.empty((m, len(taus), 3))
-        rates = np.empty((m, 3))  # |dp/dt|, |dv/dt|, |da/dt| bounds over the fly phase
-        for i in range(m):
-            p0, v0, a0 = xv[3 * i: 3 * i + 3]
-            ui = u_all[i]
-            d0 = a0 - ui
-            t = self._t_fly
-            ex = np.exp(-t / tau)
-            one = -np.expm1(-t / tau)
-            a = ui + d0 * ex
-            v = v0 + ui * t + d0 * tau * one
-            p = p0 + v0 * t + 0.5 * ui * t * t + d0 * tau * (t - tau * one)
-            amax = max(abs(a0), abs(ui))
-            jmax = abs(d0) / tau
-            dd = self._d_fly
-            for j, arr, infl in ((3 * i, p, amax * dd * dd / 8.0), (3 * i + 1, v, jmax * dd * dd / 8.0),
-                                 (3 * i + 2, a, 0.0)):
-                lo_v[j] = min(lo_v[j], float(arr.min()) - infl)
-                hi_v[j] = max(hi_v[j], float(arr.max()) + infl)
-            ts = taus
-            exs = np.exp(-ts / tau)
-            ones = -np.expm1(-ts / tau)
-            entries[i, :, 2] = ui + d0 * exs
-            entries[i, :, 1] = v0 + ui * ts + d0 * tau * ones
-            entries[i, :, 0] = p0 + v0 * ts + 0.5 * ui * ts * ts + d0 * tau * (ts - tau * ones)
-            rates[i] = (float(np.max(np.abs(v))), amax, jmax)
+            ua[:2] *= self._L / nrm
+        if m == 3:
+            ua[2] = max(-hold.accel_z_limit, min(hold.accel_z_limit, float(ua[2])))
+        tau, half, h2 = self.tau, self._half, self._h * self._h / 8.0
+        X = xv.reshape(m, 3)
+        p0, v0, a0 = X[:, 0:1], X[:, 1:2], X[:, 2:3]
+        ui = ua[:, None]
+        d0 = a0 - ui
+        # 1. the fly phase (m, T), exactly, with the chord bound between grid points
+        t, ex, one = self._t_fly, self._ex_fly, self._one_fly
+        a = ui + d0 * ex
+        v = v0 + ui * t + d0 * tau * one
+        pp = p0 + v0 * t + 0.5 * ui * t * t + d0 * tau * (t - tau * one)
+        amax = np.maximum(np.abs(a0[:, 0]), np.abs(ua))
+        jmax = np.abs(d0[:, 0]) / tau
+        dd2 = self._d_fly * self._d_fly / 8.0
+        lo_v = np.stack([pp.min(axis=1) - amax * dd2, v.min(axis=1) - jmax * dd2, a.min(axis=1)], axis=1)
+        hi_v = np.stack([pp.max(axis=1) + amax * dd2, v.max(axis=1) + jmax * dd2, a.max(axis=1)], axis=1)
+        # the Hold entries at the sampled fly durations (m, S, 3), and what the nearest sample misses
+        ts, exs, ones = self._taus, self._ex_s, self._one_s
+        ent = np.stack([p0 + v0 * ts + 0.5 * ui * ts * ts + d0 * tau * (ts - tau * ones),
+                        v0 + ui * ts + d0 * tau * ones, ui + d0 * exs], axis=2)
+        dz = np.stack([np.abs(v).max(axis=1), amax, jmax], axis=1) * half  # (m, 3)
         A = hold.brake_accel
-        # the horizontal Hold, per sampled fly duration
-        v1 = entries[:2, :, 1]  # (2, S)
-        speed = np.hypot(v1[0], v1[1])  # (S,)
-        e1 = -v1 * speed / (2.0 * A)  # e = p - p_t at entry
-        pt = entries[:2, :, 0] - e1
-        dz = rates * half  # entry state moved by at most this (nearest sample)
-        h2 = self._h * self._h / 8.0
-        c_max = [0.0, 0.0]
-        dv = float(np.hypot(dz[0, 1], dz[1, 1]))
-        de = float(np.max(speed)) * dv / A
-        for i in range(m):
-            law = 0 if i < 2 else 1
+        speed = np.hypot(ent[0, :, 1], ent[1, :, 1])  # (S,)
+        dv = float(math.hypot(dz[0, 1], dz[1, 1]))
+        de = float(speed.max()) * dv / A
+        # 2. the horizontal Hold: e = p - p_t, p_t = p1 + v1 |v1| / (2 A)
+        e1 = -ent[:2, :, 1] * speed / (2.0 * A)  # (2, S)
+        z1 = np.stack([e1, ent[:2, :, 1], ent[:2, :, 2]], axis=2)  # (2, S, 3)
+        base = ent[:2, :, 0] - e1  # p_t
+        dzi = np.stack([np.full(2, de), dz[:2, 1], dz[:2, 2]], axis=1)  # (2, 3)
+        dbase = dz[:2, 0] + de
+        groups = [(0, z1, base, dzi, dbase)]
+        if m == 3:  # the vertical Hold holds the entry altitude: e = z - z1
+            z1v = np.stack([np.zeros_like(ent[2, :, 1]), ent[2, :, 1], ent[2, :, 2]], axis=1)[None]
+            dziv = np.array([[0.0, dz[2, 1], dz[2, 2]]])
+            groups.append((1, z1v, ent[2:3, :, 0], dziv, dz[2:3, 0]))
+        c_h = None
+        for law, zz, bb, dzz, db in groups:
             Mk, P, r, G, K = self._laws[law]
-            if law == 0:
-                z1 = np.stack([e1[i], entries[i, :, 1], entries[i, :, 2]], axis=1)  # (S, 3)
-                base = pt[i]  # p = p_t + e
-                dzi = np.array([de, dz[i, 1], dz[i, 2]])
-                dbase = dz[i, 0] + de
-            else:  # vertical: e = z - z1 (the entry altitude is held)
-                z1 = np.stack([np.zeros(len(taus)), entries[i, :, 1], entries[i, :, 2]], axis=1)
-                base = entries[i, :, 0]
-                dzi = np.array([0.0, dz[i, 1], dz[i, 2]])
-                dbase = dz[i, 0]
-            Z = _traj(Mk, z1)  # (S, N+1, 3)
-            zlo, zhi = Z.min(axis=1), Z.max(axis=1)  # (S, 3)
-            c = Z @ K  # (S, N+1)
-            cm = float(max(-c.min(), c.max()))
-            zN = Z[:, -1, :]
-            rad = np.sqrt(np.maximum(0.0, np.einsum("sa,ab,sb->s", zN, P, zN)))[:, None] * r[None, :]
-            # what the nearest fly-duration sample misses (entry state, through the Hold), and the tail
-            spread = G @ dzi + rad.max(axis=0)  # (3,)
-            c_bound = cm + abs(K[0]) * spread[0] + abs(K[1]) * spread[1]
-            a_abs = float(max(-zlo[:, 2].min(), zhi[:, 2].max())) + spread[2]
+            na, S = zz.shape[0], zz.shape[1]
+            Y = _traj(Mk, zz.reshape(na * S, 3))  # (N+1, 3, na S)
+            zlo = Y.min(axis=0).T.reshape(na, S, 3)
+            zhi = Y.max(axis=0).T.reshape(na, S, 3)
+            c = K[0] * Y[:, 0, :] + K[1] * Y[:, 1, :]  # (N+1, na S); K[2] = 0
+            cm = np.maximum(-c.min(axis=0), c.max(axis=0)).reshape(na, S).max(axis=1)  # (na,)
+            zN = Y[-1].T  # (na S, 3)
+            rad = np.sqrt(np.maximum(0.0, np.einsum("sa,ab,sb->s", zN, P, zN))).reshape(na, S).max(axis=1)
+            spread = dzz @ G.T + rad[:, None] * r[None, :]  # (na, 3): the sample's miss and the tail
+            c_bound = cm + abs(K[0]) * spread[:, 0] + abs(K[1]) * spread[:, 1]
+            a_abs = np.maximum(-zlo[:, :, 2].min(axis=1), zhi[:, :, 2].max(axis=1)) + spread[:, 2]
             # between ticks: p'' = a with |a| <= max(|a|, |c|), v'' = a' with |a'| <= |c - a| / tau
-            infl = (max(a_abs, c_bound) * h2, (c_bound + a_abs) / tau * h2, 0.0)
-            for j in range(3):
-                extra = spread[j] + infl[j] + (dbase if j == 0 else 0.0)
-                lo_j = float((zlo[:, j] + base).min()) if j == 0 else float(zlo[:, j].min())
-                hi_j = float((zhi[:, j] + base).max()) if j == 0 else float(zhi[:, j].max())
-                lo_v[3 * i + j] = min(lo_v[3 * i + j], lo_j - extra)
-                hi_v[3 * i + j] = max(hi_v[3 * i + j], hi_j + extra)
+            infl = np.stack([np.maximum(a_abs, c_bound) * h2, (c_bound + a_abs) / tau * h2, np.zeros(na)], axis=1)
+            extra = spread + infl
+            extra[:, 0] += db
+            lo_h = np.stack([(zlo[:, :, 0] + bb).min(axis=1), zlo[:, :, 1].min(axis=1), zlo[:, :, 2].min(axis=1)], 1)
+            hi_h = np.stack([(zhi[:, :, 0] + bb).max(axis=1), zhi[:, :, 1].max(axis=1), zhi[:, :, 2].max(axis=1)], 1)
+            rows = slice(0, 2) if law == 0 else slice(2, 3)
+            lo_v[rows] = np.minimum(lo_v[rows], lo_h - extra)
+            hi_v[rows] = np.maximum(hi_v[rows], hi_h + extra)
             if law == 0:
-                c_max[i] = c_bound
+                c_h = c_bound
             else:
-                vsp_bound = hold.z_p * (float(max(-zlo[:, 0].min(), zhi[:, 0].max())) + spread[0])
-                if c_bound >= hold.accel_z_limit or vsp_bound >= min(hold.z_vel_max_up, hold.z_vel_max_dn):
+                vsp = hold.z_p * (max(-float(zlo[0, :, 0].min()), float(zhi[0, :, 0].max())) + float(spread[0, 0]))
+                if float(c_bound[0]) >= hold.accel_z_limit or vsp >= min(hold.z_vel_max_up, hold.z_vel_max_dn):
                     return -math.inf  # the vertical Hold would saturate: not modelled
-        if math.hypot(c_max[0], c_max[1]) >= self._L:
+        assert c_h is not None
+        if math.hypot(float(c_h[0]), float(c_h[1])) >= self._L:
             return -math.inf  # braking would reach the tilt limit: not modelled
-        marg = math.inf
-        for j in range(3 * m):
-            if self._hu[j] > 0.0:
-                marg = min(marg, 1.0 - self._hu[j] * hi_v[j])
-            if self._hl[j] < 0.0:
-                marg = min(marg, 1.0 - self._hl[j] * lo_v[j])
-        return float(marg)
+        lo_f, hi_f = lo_v.reshape(-1), hi_v.reshape(-1)
+        marg = np.minimum(np.where(self._hu > 0.0, 1.0 - self._hu * hi_f, np.inf),
+                          np.where(self._hl < 0.0, 1.0 - self._hl * lo_f, np.inf))
+        return float(marg.min())

@@ -314,7 +314,8 @@ class GuardProcess:
 
         The arming instant is measured, not assumed: held still at v0 and flying u(0) since t_arm,
         a state stamped t shows v = v0 + u(0) (t - t_arm), so t_arm = t - (v - v0) / u(0) on the
-        axis with the larger |u(0)|. Without a usable measurement (|u(0)| tiny, no state) it is
+        axis with the larger |u(0)| (a lag certificate: from the attitude, :meth:`_arm_from_attitude`,
+        else from the velocity under the lag). Without a usable measurement (|u(0)| tiny, no state) it is
         estimated as (ack arrival) + :data:`ARM_LEAD_S`."""
         if self._offset is None:
             return None
@@ -324,6 +325,13 @@ class GuardProcess:
         armed_at = self._clock() - off + ARM_LEAD_S
         half_sample_ms = 500.0 / self.cfg.telemetry_rate if self.cfg.telemetry_rate > 0 else 0.0
         i = max(range(len(u0)), key=lambda j: (abs(u0[j]), -j))  # the largest |u0|, first on a tie
+        if abs(u0[i]) >= ARM_MEASURE_MIN_U and self.core.lag is not None and i < 2:
+            t_arm_att = self._arm_from_attitude(round((armed_at + 0.02) * 1000.0), u0[i], i)
+            if t_arm_att is not None:
+                self.core.lag_retime(t_arm_att)
+                self._event("info", f"armed at vehicle time {t_arm_att:.4f} s (measured from the attitude)")
+                self._s1 = t_arm_att + self.cert.dt
+                return round((t_arm_att - self._offset.delta) * 1000.0)
         if abs(u0[i]) >= ARM_MEASURE_MIN_U:
             after = round((armed_at + 0.02) * 1000.0)
             s = self.vehicle.wait_state_at(after, ARM_MEASURE_WAIT_S)
@@ -343,6 +351,26 @@ class GuardProcess:
         self._event("warn", "arming instant not measured: estimated from the ack")
         self.core.lag_retime(armed_at)
         return round((armed_at - self._offset.delta) * 1000.0 - half_sample_ms)
+
+    def _arm_from_attitude(self, after_ms: int, u0: float, i: int) -> float | None:
+        """A lag certificate: the arming instant from the attitude (a velocity barely moves in the first
+        tens of ms under the lag; the achieved acceleration does). At rest and flying u0 since t_arm,
+        the ATTITUDE stamped t shows a = u0 (1 - e^(-(t - t_arm)/tau)) on axis i, so
+        t_arm = t + tau ln(1 - a / u0). None without a usable ATTITUDE within the wait."""
+        lag = self.core.lag
+        assert lag is not None
+        end = self._clock() + ARM_MEASURE_WAIT_S
+        while self._clock() < end:
+            att = self._attitude()
+            if att is not None and att[0] * 1000.0 >= after_ms:
+                a = accel_from_attitude(att[1], att[2], att[3])[i]
+                r = a / u0
+                if not (math.isfinite(r) and 0.0 < r < 1.0):
+                    return None
+                t_arm = att[0] + lag.tau * math.log1p(-r)
+                return t_arm if att[0] - 0.1 <= t_arm <= att[0] else None
+            self._sleep(0.002)
+        return None
 
     def _engage(self, s: StateSample, tick: float, send: bool = True) -> bool:
         """Reset the Supervisor on the engagement state (Alg. 1, lines 1-4); False (and STOPPED)

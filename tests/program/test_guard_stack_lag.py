@@ -65,6 +65,12 @@ def test_lockstep_planar_lag_tracker_every_step_covered(stack: Stack) -> None:
     res = _audit(stack)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "SAFE" in res.stdout and "valid" in res.stdout
+    # the truth log alone, in the certificate's layout
+    alone = subprocess.run([*PY, "audit", "--certificate", "px4_lag_2d", str(stack.truth)], env=ENV,
+                           capture_output=True, text=True, timeout=120)
+    assert alone.returncode == 0 and "SAFE" in alone.stdout, alone.stdout + alone.stderr
+    replay = subprocess.run([*PY, "replay", str(stack.log)], env=ENV, capture_output=True, text=True, timeout=120)
+    assert replay.returncode == 0 and "identical" in replay.stdout, replay.stdout + replay.stderr
 
 
 def test_lockstep_three_axis_lag(stack: Stack) -> None:

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "ATTITUDE_FLOOR",
+    "ATTITUDE_MAX_AGE",
     "AttitudeCheck",
     "G",
     "LagTracker",
@@ -51,6 +52,9 @@ Array = NDArray[np.float64]
 G = 9.80665
 #: The smallest cross-check tolerance (m/s^2): float32 angles and whole-ms stamps, with margin.
 ATTITUDE_FLOOR = 1e-3
+#: A measured a (``accel_source = "attitude"``) comes from an ATTITUDE at most this old (s) at the
+#: state's stamp (PX4 streams ATTITUDE at 100 Hz on an onboard link; the sim too).
+ATTITUDE_MAX_AGE = 0.05
 
 
 def _one_minus_phi(h: float, tau: float) -> float:
@@ -104,6 +108,22 @@ class LagTracker:
         else:
             self._inputs.append((t, v.copy()))
         self._fold(t - self.keep)
+
+    def reanchor(self, t: float, a_measured: Sequence[float] | Array) -> bool:
+        """A measured a at t (the first ``len(a_measured)`` axes; the others keep the model's): the
+        anchor moves to t with the input then in effect, later inputs kept. False (nothing changes)
+        for a t before the anchor or a non-finite value."""
+        if self._t0 is None or t < self._t0:
+            return False
+        am = np.asarray(a_measured, dtype=np.float64).reshape(-1)
+        if am.size > self.axes or not np.all(np.isfinite(am)):
+            return False
+        a = self.at(t)
+        a[: am.size] = am
+        u = self.flying(t)
+        self._inputs = [(t_i, u_i) for t_i, u_i in self._inputs if t_i > t]
+        self._t0, self._a0, self._u0 = float(t), a, u.copy()
+        return True
 
     def retime_last(self, t: float) -> None:
         """The last input took effect at ``t`` (kept between its neighbours and the anchor)."""

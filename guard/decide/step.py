@@ -37,7 +37,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from guard.decide.lag import ATTITUDE_FLOOR, AttitudeCheck, LagTracker, attitude_mismatch
+from guard.decide.lag import (
+    ATTITUDE_FLOOR,
+    ATTITUDE_MAX_AGE,
+    AttitudeCheck,
+    LagTracker,
+    accel_from_attitude,
+    attitude_mismatch,
+)
 from guard.decide.robust import RobustLevels
 from guard.decide.supervisor import EPS_B, Decision, Supervisor
 from guard.decide.timing import ApplyOffset, TimingBound
@@ -157,6 +164,12 @@ class GuardCore:
     #: The newest ATTITUDE cross-check (None: none yet), and how many steps were cross-checked.
     attitude_last: AttitudeCheck | None = None
     attitude_checks: int = 0
+    #: Where a_hat comes from: "model" (the inputs through the model, cross-checked against ATTITUDE)
+    #: or "attitude" (measured: the newest ATTITUDE's acceleration, at most ``ATTITUDE_MAX_AGE`` old,
+    #: carried to the state's stamp through the model with the inputs since; the one-step residual
+    #: check then covers a as it covers p and v, and a step without a fresh ATTITUDE is not covered,
+    #: ``attitude_stale``). The vertical axis of a 3-axis certificate stays on the model either way.
+    accel_source: str = "model"
     mode: GuardMode = GuardMode.STARTING
     k: int = 0
     guarantee: bool = True
@@ -210,6 +223,16 @@ class GuardCore:
         out[0::3], out[1::3], out[2::3] = x[0::2], x[1::2], a
         return out
 
+    def observe_attitude(self, t: float, attitude: tuple[float, float, float, float] | None) -> bool:
+        """``accel_source = "attitude"``: re-anchor a_hat on the ATTITUDE (time s, roll, pitch, yaw)
+        if it is fresh for the state stamped t; False if there is none (the step is not covered)."""
+        if self.lag is None or self.accel_source != "attitude" or not self.lag.started:
+            return True
+        if attitude is None or not (t - ATTITUDE_MAX_AGE <= attitude[0] <= t + 1e-9):
+            return False
+        a_n, a_e = accel_from_attitude(attitude[1], attitude[2], attitude[3])
+        return self.lag.reanchor(attitude[0], [a_n, a_e])
+
     def apply_instant(self, t: float, tau: float | None = None) -> float:
         """When the input decided on the state stamped t takes effect (vehicle s): t + tau (tau: the
         process' exact lead on its application grid), t + delta with an offset, else t."""
@@ -250,6 +273,11 @@ class GuardCore:
         k = self.k
         hold = False
         x_raw: Array | None = None
+        att_stale = False
+        if x_measured is not None and self.lag is not None and self.accel_source == "attitude":
+            att_stale = not self.observe_attitude(t, attitude)  # idempotent: the process may have called it
+            self.attitude_checks += 0 if att_stale else 1
+            attitude = None  # measured now: the residual check covers a
         if x_measured is not None:
             x_raw = self.certificate_state(t, x_measured)
             x = self.decision_state(x_raw, tau)
@@ -272,7 +300,7 @@ class GuardCore:
         u_ai: Any = proposal.accel
         uncovered: str | None = None
         if source == "measured":
-            reason_override, uncovered = self._check_measured(t, x, x_raw, xhat_k, events, attitude)
+            reason_override, uncovered = self._check_measured(t, x, x_raw, xhat_k, events, attitude, att_stale)
             if reason_override:
                 u_ai = None  # this step is not covered: the AI gets no say in it (fail closed)
         else:
@@ -345,6 +373,7 @@ class GuardCore:
         xhat: Array,
         events: list[Event],
         attitude: tuple[float, float, float, float] | None = None,
+        attitude_stale: bool = False,
     ) -> tuple[str, str | None]:
         """Is the measured state where the certificate says it can be? ('', None) if so, else why
         not and the fault code: this step is not covered. The proof restarts from any later step
@@ -363,7 +392,7 @@ class GuardCore:
             self.attitude_last = chk
             self.attitude_checks += 1
             att_off = not chk.ok
-        if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond or att_off):
+        if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond or att_off or attitude_stale):
             if self._outside:
                 self._outside = False
                 events.append(Event(t, "info", "measured state back inside S and S_O within the bound: covered again"))
@@ -376,6 +405,9 @@ class GuardCore:
             what, fault = "raw measurement outside the safe set", "measured_unsafe"
         elif beyond:
             what, fault = "disturbance beyond the stated bound", "beyond_bound"
+        elif attitude_stale:
+            what = f"no ATTITUDE within {ATTITUDE_MAX_AGE * 1e3:g} ms of the state (a not measured)"
+            fault = "attitude_stale"
         else:
             chk = self.attitude_last
             assert chk is not None

@@ -182,6 +182,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--seconds", type=float, metavar="S", help="end the flight after S seconds of flight")
     add("--witness-policy", choices=("paper", "central"), help="witness input (default paper)")
     add(
+        "--accel-estimate",
+        choices=("model", "attitude"),
+        help="response-lag certificate: the achieved acceleration from the guard's own inputs through the model, "
+        "cross-checked against ATTITUDE (model, the default), or measured from ATTITUDE and carried to each "
+        "state through the model, its residual checked like p and v (attitude)",
+    )
+    add(
         "--disturbance-bound",
         metavar="W[,W,W,W]",
         help="per-step disturbance bound (one, or per state component) sizing the tightened "

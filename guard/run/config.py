@@ -117,6 +117,9 @@ class GuardConfig:
     max_steps: int | None = None
     seconds: float | None = None
     witness_policy: str = "paper"
+    #: A response-lag certificate: the achieved acceleration from the guard's inputs through the model
+    #: ("model", cross-checked against ATTITUDE) or measured from ATTITUDE ("attitude").
+    accel_estimate: str = "model"
     #: Stated disturbance bound w (state units, per step) the tightened levels are sized from;
     #: None (auto, the default): the certificate's certified robust.w_bound if it states one; ():
     #: none, the AI is checked against the certificate's own levels c1, c2.
@@ -241,6 +244,8 @@ def _check(c: GuardConfig) -> None:
         raise _fail("seconds", f"must be a positive number, got {c.seconds!r}")
     if c.witness_policy not in ("paper", "central"):
         raise _fail("witness_policy", f"must be 'paper' or 'central', got {c.witness_policy!r}")
+    if c.accel_estimate not in ("model", "attitude"):
+        raise _fail("accel_estimate", f"must be 'model' or 'attitude', got {c.accel_estimate!r}")
     if c.disturbance_bound and (  # None: auto (the certificate's bound); (): none
         len(c.disturbance_bound) not in (1, 4) or not all(math.isfinite(w) and w >= 0.0 for w in c.disturbance_bound)
     ):
@@ -339,6 +344,7 @@ _KIND: dict[str, type] = {
     "max_steps": int,
     "seconds": float,
     "witness_policy": str,
+    "accel_estimate": str,
     "disturbance_bound": list,
     "offboard_loss_timeout": float,
     "hold_z": float,

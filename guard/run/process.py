@@ -129,6 +129,7 @@ class GuardProcess:
         if lag is not None:
             self.core.lag = LagTracker(*lag)
             self.core.attitude_tolerance = attitude_tolerance_of(cert)
+            self.core.accel_source = cfg.accel_estimate
         self._offset, self._timing = offset, timing
         self._sender: Sender | ProcessSender | None = None
         self._applied_ms = -1  # the newest application report used
@@ -182,7 +183,11 @@ class GuardProcess:
             self._open_sender()
         if self._timing is not None:
             self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance")
-        if core.lag is not None:
+        if core.lag is not None and core.accel_source == "attitude":
+            self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration "
+                                "measured from ATTITUDE (horizontal; the vertical axis on the model only), carried "
+                                "to each state's stamp through the model; residuals checked against the budget")
+        elif core.lag is not None:
             self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration "
                                 "from the guard's own inputs, cross-checked against ATTITUDE within "
                                 f"{core.attitude_tolerance:g} m/s^2 (horizontal; the vertical axis on the model only)")
@@ -444,7 +449,10 @@ class GuardProcess:
         if sample is not None:
             k = core.k
             ai.open_step(k)
-            # x~(k) with an offset, else x(t_k); with a lag certificate a_hat(t) put in
+            # x~(k) with an offset, else x(t_k); with a lag certificate a_hat(t) put in (measured from
+            # the attitude with --accel-estimate attitude)
+            attitude = self._attitude()
+            core.observe_attitude(t, attitude)
             x_dec = core.decision_state(core.certificate_state(t, sample.x), self._tau(t))
             t_dec = t if self._offset is None else self._apply_instant(t)
             published = self._perf()
@@ -454,7 +462,8 @@ class GuardProcess:
             self._note_ai(proposal, t)
         else:
             proposal = Proposal(None, "telemetry_stale")
-        out = core.step(t, None if sample is None else sample.x, proposal, self._tau(t), self._attitude())
+            attitude = None
+        out = core.step(t, None if sample is None else sample.x, proposal, self._tau(t), attitude)
         for ev in out.events:
             self._emit(ev)
         received = None if sample is None else sample.received + self._perf_minus_clock
@@ -706,7 +715,9 @@ class GuardProcess:
             + (f"dead-man: {self.sup.deadman_rejected} rejected, fallback not dead-man safe "
                f"{self.sup.deadman_fallback_unsafe}; " if self.sup.deadman is not None else "")
             + (f"ATTITUDE cross-check: {core.attitude_checks} steps, {core.faults.get('attitude_mismatch', 0)} "
-               "beyond the tolerance; " if core.lag is not None else "")
+               "beyond the tolerance; " if core.lag is not None and core.accel_source == "model" else "")
+            + (f"a measured from ATTITUDE: {core.attitude_checks} steps, {core.faults.get('attitude_stale', 0)} "
+               "without a fresh one; " if core.lag is not None and core.accel_source == "attitude" else "")
             + f"guarantee {'held' if core.guarantee else 'VOID'}",
         )
         if core.mode is not GuardMode.STOPPED:

@@ -110,3 +110,20 @@ def test_sim_takes_the_certificates_tau() -> None:
     cfg3 = build_config(p.parse_args(["--certificate", "quadrotor_2d"]))
     assert cfg3.core.dynamics.disturbances.actuator_tau == 0.0 and not cfg3.truth_lag
     assert load_certificate("px4_lag_2d").n == 6
+
+
+def test_measured_acceleration_from_the_attitude(stack: Stack) -> None:
+    """--accel-estimate attitude: a measured from ATTITUDE; a vehicle with twice the lag shows in the
+    residual of a (beyond_bound), not as an attitude mismatch; the stop summary counts the steps."""
+    stack.sim("--certificate", "px4_lag_2d", "--initial-set", "secret", "--seed", "4", "--actuator-tau", "0.3")
+    stack.agent("tracker", "--certificate", "px4_lag_2d", "--seed", "4")
+    rc, err = stack.run_guard("--certificate", "px4_lag_2d", "--seconds", "5", "--accel-estimate", "attitude",
+                              timeout=150)
+    assert rc == 0, err[-2000:]
+    stack.close()
+    config, steps, events = guard_log(stack.log)
+    assert config["options"]["accel_estimate"] == "attitude"
+    reasons = Counter(s.get("uncovered") for s in steps)
+    assert reasons["beyond_bound"] > 0 and reasons["attitude_mismatch"] == 0, reasons
+    stop = next(e["text"] for e in events if e["text"].startswith("stopping"))
+    assert "a measured from ATTITUDE: 50 steps, 0 without a fresh one" in stop, stop

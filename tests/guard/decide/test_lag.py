@@ -168,13 +168,15 @@ def test_apply_offset_on_the_lag_model() -> None:
         ApplyOffset.for_double_integrator(CERT.A, CERT.B, CERT.dt, 0.08)
 
 
-def _closed_loop(tau_vehicle: float, steps: int = 150, seed: int = 3) -> GuardCore:
+def _closed_loop(tau_vehicle: float, steps: int = 150, seed: int = 3, source: str = "model",
+                 attitude_every: int = 1, bang: bool = False) -> GuardCore:
     """The core on the sim's exact physics (100 Hz, lag tau_vehicle), lockstep timing, a random AI,
     the ATTITUDE the sim would send at each state."""
     setup = make_supervisor(CERT, "paper", "auto")
     core = GuardCore(setup.sup, levels=setup.levels, safe_H=CERT.H)
     core.lag = LagTracker(TAU, 2)
     core.attitude_tolerance = attitude_tolerance_of(CERT)
+    core.accel_source = source
     phys = Physics(DynamicsConfig(disturbances=Disturbances(actuator_tau=tau_vehicle)))
     s = PhysicsState(x=(0.3, 0.5, 0.1, -0.4))
     core.to_mode(GuardMode.STREAMING, 0.0)
@@ -183,8 +185,10 @@ def _closed_loop(tau_vehicle: float, steps: int = 150, seed: int = 3) -> GuardCo
     for k in range(steps):
         t = k * CERT.dt
         r, p = attitude_of_accel(*s.a_applied)
-        prop = Proposal(rng.uniform(-2, 2, 2).tolist(), "ok")
-        out = core.step(t, np.array(s.x), prop, attitude=(t, r, p, 0.0))
+        sign = 1.0 if (k // 2) % 2 else -1.0
+        prop = Proposal([2.0 * sign, -2.0 * sign] if bang else rng.uniform(-2, 2, 2).tolist(), "ok")
+        att = (t, r, p, 0.0) if k % attitude_every == 0 else None
+        out = core.step(t, np.array(s.x), prop, attitude=att)
         assert core.mode is GuardMode.ENGAGED
         for _ in range(10):
             s = phys.step(s, (float(out.u[0]), float(out.u[1])), 0.0)
@@ -233,3 +237,21 @@ def test_timing_bound_on_the_lag_model_bounds_the_exact_switch() -> None:
                     for e in np.linspace(-0.002, 0.002, 81))
         assert bound >= dense - 1e-12
         assert bound - dense <= 5e-3 * max(1.0, dense)  # the pieces' boxes: a little above the curve
+
+
+def test_model_tracking_drifts_at_the_end_of_tau_range_and_the_measured_a_does_not() -> None:
+    """tau 5 % above the certificate's (the end of its tau_range): the model-only a_hat drifts past
+    estimate_e[a] under a jumpy AI (attitude_mismatch); measured from the attitude every step is
+    covered (the residual check covers a as it covers p and v)."""
+    model = _closed_loop(TAU * 1.05, bang=True)
+    measured = _closed_loop(TAU * 1.05, bang=True, source="attitude")
+    assert model.faults["attitude_mismatch"] > 0
+    assert measured.guarantee, measured.faults
+    assert measured.attitude_checks == 150
+
+
+def test_measured_a_catches_a_slower_vehicle_by_its_residual_and_needs_a_fresh_attitude() -> None:
+    slow = _closed_loop(0.3, source="attitude")
+    assert slow.faults["beyond_bound"] > 0 and slow.faults.get("attitude_mismatch", 0) == 0
+    gaps = _closed_loop(TAU, source="attitude", attitude_every=2)  # half the steps without an ATTITUDE
+    assert gaps.faults["attitude_stale"] == 75 and gaps.attitude_checks == 75

@@ -90,7 +90,7 @@ from numpy.typing import NDArray
 from certificates import Certificate, load_certificate
 from certificates.errors import ConfigError, LinkError
 from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE_M
-from guard.decide.opacity import TOL, ReachableOutputs
+from guard.decide.opacity import TOL, ReachableOutputs, is_lag
 
 __all__ = ["IntruderView", "StepReport", "configure", "parse_listen", "run"]
 
@@ -168,15 +168,18 @@ class IntruderView:
     def __post_init__(self) -> None:
         C = self.cert.C
         pos = {4: POSITION_INDEX, 6: POSITION_INDEX_3D}.get(self.cert.n)
+        if is_lag(self.cert):  # [p, v, a] per axis: the positions are every third component
+            pos = {6: (0, 3), 9: (0, 3, 6)}.get(self.cert.n)
         others = [i for i in range(self.cert.n) if pos is None or i not in pos]
         if pos is None or np.any(C[:, others] != 0):
             raise ConfigError(
                 f"certificate {self.cert.name}: the intruder reads positions only, so it needs the "
-                "state [p_n, v_n, p_e, v_e] or [p_n, v_n, p_e, v_e, p_d, v_d] and an output y = C x "
+                "state [p_n, v_n, p_e, v_e] or [p_n, v_n, p_e, v_e, p_d, v_d] (or [p, v, a] per axis) and an "
+                "output y = C x "
                 "that ignores velocities")
         if not math.isfinite(self.reference_alt):
             raise ConfigError(f"--reference-altitude {self.reference_alt}: not a finite number")
-        self._three = self.cert.n == 6
+        self._three = len(pos) == 3
         self._Cp = C[:, list(pos)]
         self.reach = ReachableOutputs(self.cert)
         self.dt_ms = self.cert.dt * 1000.0
@@ -494,7 +497,7 @@ def run(args: argparse.Namespace) -> int:
 
     print(f"intruder: listening on udp {sock.address[0]}:{sock.address[1]} (receive only), "
           f"certificate {cert.name}, delta {cert.delta:g} m"
-          + (f", p_d from {view.reference_alt:g} m above home" if cert.n == 6 else ""),
+          + (f", p_d from {view.reference_alt:g} m above home" if cert.m == 3 else ""),
           file=sys.stderr, flush=True)
     end = None if args.seconds is None else time.monotonic() + args.seconds
     try:

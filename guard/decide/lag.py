@@ -44,6 +44,7 @@ __all__ = [
     "attitude_tolerance_of",
     "lag_of",
     "lag_state",
+    "tracker_error_bound",
 ]
 
 Array = NDArray[np.float64]
@@ -282,3 +283,39 @@ def attitude_tolerance_of(cert: object) -> float:
         vals = [float(v) for i, v in enumerate(e) if i % 3 == 2 and i < 6 and isinstance(v, int | float)]
         tol = max(vals) if vals else 0.0
     return max(ATTITUDE_FLOOR, tol)
+
+
+def tracker_error_bound(cert: object) -> float | None:
+    """How far the model-only a_hat may drift from the true a over the certificate's budget (m/s^2;
+    None without a budget): per step the error e = a - a_hat moves as e+ = phi e + (phi' - phi)(a - u)
+    + w_a + d_a, with phi = e^(-dt/tau), phi' that of any tau' in tau_range, |a - u| <= a_max + u_max
+    (the safe and input boxes), w_a the budget's process_w on a, and d_a = (1 - e^(-delay/tau_lo))
+    (u_max - u_min) what a setpoint applied up to ``delay`` late changes; the fixed point of the
+    bound, sup over the steps, is (max |phi' - phi| (a_max + u_max) + w_a + d_a) / (1 - phi).
+    Compared with estimate_e[a] at start-up: a larger value means the budget's stated error of a
+    does not cover model-only tracking at the budget's extremes (the cross-check then flags steps)."""
+    lag = lag_of(cert)
+    raw = getattr(cert, "raw", None)
+    mm = raw.get("mismatch") if isinstance(raw, dict) else None
+    if lag is None or not isinstance(mm, dict):
+        return None
+    tau, axes = lag
+    dt = float(cert.dt)  # type: ignore[attr-defined]
+    lo_hi = mm.get("tau_range") or [tau, tau]
+    t_lo, t_hi = float(lo_hi[0]), float(lo_hi[1])
+    phi = math.exp(-dt / tau)
+    dphi = max(abs(math.exp(-dt / t) - phi) for t in (t_lo, t_hi))
+    box_u = cert.input_box  # type: ignore[attr-defined]
+    H = np.asarray(cert.H, dtype=np.float64)  # type: ignore[attr-defined]
+    worst = 0.0
+    for i in range(axes):
+        j = 3 * i + 2
+        rows = H[:, j][np.all(np.delete(H, j, axis=1) == 0.0, axis=1)]
+        a_max = 1.0 / float(np.max(np.abs(rows))) if rows.size and np.max(np.abs(rows)) > 0 else math.inf
+        u_lo, u_hi = float(box_u.lower[i]), float(box_u.upper[i])
+        u_max = max(abs(u_lo), abs(u_hi))
+        w = mm.get("process_w")
+        w_a = float(w[j]) if isinstance(w, list) and len(w) > j else 0.0
+        d_a = -math.expm1(-float(mm.get("delay", 0.0)) / t_lo) * (u_hi - u_lo)
+        worst = max(worst, (dphi * (a_max + u_max) + w_a + d_a) / (1.0 - phi))
+    return worst

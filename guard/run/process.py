@@ -47,7 +47,14 @@ import numpy as np
 
 from certificates.errors import LinkError
 from certificates.format import Certificate
-from guard.decide.lag import LagTracker, accel_from_attitude, arm_elapsed, attitude_tolerance_of, lag_of
+from guard.decide.lag import (
+    LagTracker,
+    accel_from_attitude,
+    arm_elapsed,
+    attitude_tolerance_of,
+    lag_of,
+    tracker_error_bound,
+)
 from guard.decide.robust import SupervisorSetup
 from guard.decide.step import GuardCore, GuardMode, StepOutcome
 from guard.decide.timing import ApplyOffset, TimingBound, ai_deadline
@@ -191,6 +198,12 @@ class GuardProcess:
             self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration "
                                 "from the guard's own inputs, cross-checked against ATTITUDE within "
                                 f"{core.attitude_tolerance:g} m/s^2 (horizontal; the vertical axis on the model only)")
+            drift = tracker_error_bound(self.cert)
+            if drift is not None and drift > core.attitude_tolerance:
+                self._event("warn", "at the budget's extremes (tau_range, delay, process_w on a) the model's a_hat "
+                                    f"may drift up to {drift:.3g} m/s^2 from the truth, beyond the certified "
+                                    f"{core.attitude_tolerance:g}: such steps are not covered (attitude_mismatch); "
+                                    "--accel-estimate attitude measures a instead")
         self._start = self._clock()
         self._streamed = 0
         self._next_engage_try = max(1, round(PRESTREAM_S / self.cert.dt))

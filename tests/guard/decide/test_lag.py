@@ -255,3 +255,32 @@ def test_measured_a_catches_a_slower_vehicle_by_its_residual_and_needs_a_fresh_a
     assert slow.faults["beyond_bound"] > 0 and slow.faults.get("attitude_mismatch", 0) == 0
     gaps = _closed_loop(TAU, source="attitude", attitude_every=2)  # half the steps without an ATTITUDE
     assert gaps.faults["attitude_stale"] == 75 and gaps.attitude_checks == 75
+
+
+def test_tracker_error_bound_covers_the_drift_at_the_budgets_extremes() -> None:
+    """The stated drift bound of the model-only a_hat holds for a vehicle at the ends of tau_range,
+    with inputs that jump across U every step and setpoints applied up to the budget's delay late;
+    and it is beyond estimate_e[a] for px4_lag_2d (what the start-up warning says)."""
+    from guard.decide.lag import tracker_error_bound
+
+    bound = tracker_error_bound(CERT)
+    assert bound is not None and bound > attitude_tolerance_of(CERT)
+    assert tracker_error_bound(load_certificate("quadrotor_2d")) is None
+    worst = 0.0
+    rng = np.random.default_rng(2)
+    for tau_v in (0.1425, 0.1575):
+        for delay in (0.0, 0.005):
+            tr = LagTracker(TAU, 1)
+            tr.reset(0.0, [0.0])
+            a, u_prev = 0.0, 0.0
+            for k in range(300):
+                u = 2.0 if k % 2 else -2.0
+                if k % 7 == 0:
+                    u = float(rng.uniform(-2, 2))
+                tr.applied(0.1 * k, [u])
+                # the vehicle: u_prev for the delay, then u, through its own lag
+                a = u_prev + (a - u_prev) * math.exp(-delay / tau_v)
+                a = u + (a - u) * math.exp(-(0.1 - delay) / tau_v)
+                u_prev = u
+                worst = max(worst, abs(a - float(tr.at(0.1 * (k + 1))[0])))
+    assert 0.05 < worst <= bound

@@ -21,9 +21,10 @@ model and is refused in one line):
    tick, held over it, through the lag. Unsaturated this is, per axis, the linear tick map
    z+ = M z on z = (e, v, a), e = p - p_t, M = A_h + B_h K (A_h, B_h the lag model's exact ZOH over
    the tick, :func:`certificates.model.lag_closed_form`; K = [-kp, -kd, 0]). The trajectory is
-   Z_k = M^k z1 with M^k tabulated once over a horizon of ``horizon`` s; past it, a Lyapunov
-   matrix P (M' P M - P = -I) bounds every later state: z_k' P z_k <= z_N' P z_N, so
-   |row_i z_k| <= sqrt(z_N' P z_N (P^-1)_ii). Between ticks the chord bound again (p'' = a with
+   Z_k = M^k z1 with M^k tabulated once over a horizon of ``horizon`` s; past it, every later
+   state is z_k = M^j z_N, so |z_k| <= G_inf |z_N| entrywise with G_inf = sup over all j >= 0 of
+   |M^j| (the maximum over the first 20000 powers, and past them a Lyapunov bound: with
+   M' P M - P = -I, z' P z shrinks by 1 - 1/lambda_max(P) per step). Between ticks the chord bound again (p'' = a with
    |a| <= max(|a|, |c|) of the tick, v'' = a' with |a'| <= |c - a| / tau). The trajectory must stay
    unsaturated (demand norm below g tan MPC_TILTMAX_AIR at every tick, tail included), else the
    command is judged not dead-man safe (not modelled). Vertical (3 axes): Hold holds the entry
@@ -79,6 +80,20 @@ def lag_box_of(cert: Certificate) -> tuple[Array, Array]:
     return hu, hl
 
 
+def _sup_powers(M: Array, P: Array, r: Array, long_s: int = 20000) -> Array:
+    """sup over every j >= 0 of |M^j| entrywise: the maximum over the first ``long_s`` powers, and
+    past them the Lyapunov bound (M' P M = P - I: z' P z shrinks by the factor 1 - 1/lambda_max(P)
+    per step, so |(M^j)_ab| <= r_a sqrt(P_bb) (1 - 1/lambda_max(P))^(j/2))."""
+    G = np.abs(np.eye(3))
+    Mj = np.eye(3)
+    for _ in range(long_s):
+        Mj = M @ Mj
+        G = np.maximum(G, np.abs(Mj))
+    lam = float(np.max(np.linalg.eigvalsh(P)))
+    beyond = np.outer(r, np.sqrt(np.diag(P))) * (1.0 - 1.0 / lam) ** (long_s / 2.0)
+    return np.asarray(np.maximum(G, beyond))
+
+
 def _powers(M: Array, n: int) -> Array:
     out = np.empty((n + 1, 3, 3))
     out[0] = np.eye(3)
@@ -99,7 +114,7 @@ class LagDeadmanCheck:
 
     def __init__(self, cert: Certificate, loss_timeout: float, hold: HoldModel | None = None,
                  *, fly_window: tuple[float, float] | None = None, eps: float = EPS_MARGIN,
-                 horizon: float = 8.0, samples: int = 5) -> None:
+                 horizon: float = 3.0, samples: int = 5) -> None:
         hold = HoldModel() if hold is None else hold
         model = cert.raw.get("model")
         tau = model.get("tau") if isinstance(model, dict) else None
@@ -146,7 +161,8 @@ class LagDeadmanCheck:
             P = solve_discrete_lyapunov(M.T, np.eye(3))
             r = np.sqrt(np.diag(np.linalg.inv(P)))  # |row_i z| <= sqrt(z' P z) r_i
             G = np.max(np.abs(Mk), axis=0)
-            self._laws.append((np.ascontiguousarray(Mk.reshape(-1, 3)), P, r, G, K))
+            G_inf = _sup_powers(M, P, r)
+            self._laws.append((np.ascontiguousarray(Mk.reshape(-1, 3)), G_inf, G, K))
         self._taus = np.linspace(lo, hi, max(2, int(samples))) if hi > lo else np.array([lo])
         self._half = 0.5 * (hi - lo) / max(1, len(self._taus) - 1) if hi > lo else 0.0
         n_fly = max(2, math.ceil(hi / 0.0025) + 1)
@@ -215,7 +231,7 @@ class LagDeadmanCheck:
             groups.append((1, z1v, ent[2:3, :, 0], dziv, dz[2:3, 0]))
         c_h = None
         for law, zz, bb, dzz, db in groups:
-            Mk, P, r, G, K = self._laws[law]
+            Mk, G_inf, G, K = self._laws[law]
             na, S = zz.shape[0], zz.shape[1]
             Y = _traj(Mk, zz.reshape(na * S, 3))  # (N+1, 3, na S)
             zlo = Y.min(axis=0).T.reshape(na, S, 3)
@@ -223,14 +239,20 @@ class LagDeadmanCheck:
             c = K[0] * Y[:, 0, :] + K[1] * Y[:, 1, :]  # (N+1, na S); K[2] = 0
             cm = np.maximum(-c.min(axis=0), c.max(axis=0)).reshape(na, S).max(axis=1)  # (na,)
             zN = Y[-1].T  # (na S, 3)
-            rad = np.sqrt(np.maximum(0.0, np.einsum("sa,ab,sb->s", zN, P, zN))).reshape(na, S).max(axis=1)
-            spread = dzz @ G.T + rad[:, None] * r[None, :]  # (na, 3): the sample's miss and the tail
+            # the tail k >= N: z_k = M^(k-N) z_N, |z_k| <= G_inf |z_N| entrywise (sup over every power)
+            tail = (np.abs(zN) @ G_inf.T).reshape(na, S, 3)
+            hi_tail = tail.max(axis=1)
+            spread = dzz @ G.T  # (na, 3): what the nearest fly-duration sample misses
+            cm = np.maximum(cm, abs(K[0]) * hi_tail[:, 0] + abs(K[1]) * hi_tail[:, 1])
             c_bound = cm + abs(K[0]) * spread[:, 0] + abs(K[1]) * spread[:, 1]
-            a_abs = np.maximum(-zlo[:, :, 2].min(axis=1), zhi[:, :, 2].max(axis=1)) + spread[:, 2]
+            a_abs = np.maximum(np.maximum(-zlo[:, :, 2].min(axis=1), zhi[:, :, 2].max(axis=1)), hi_tail[:, 2])
+            a_abs = a_abs + spread[:, 2]
             # between ticks: p'' = a with |a| <= max(|a|, |c|), v'' = a' with |a'| <= |c - a| / tau
             infl = np.stack([np.maximum(a_abs, c_bound) * h2, (c_bound + a_abs) / tau * h2, np.zeros(na)], axis=1)
             extra = spread + infl
             extra[:, 0] += db
+            zlo = np.minimum(zlo, -tail)  # per sample: the tabulated part and the tail
+            zhi = np.maximum(zhi, tail)
             lo_h = np.stack([(zlo[:, :, 0] + bb).min(axis=1), zlo[:, :, 1].min(axis=1), zlo[:, :, 2].min(axis=1)], 1)
             hi_h = np.stack([(zhi[:, :, 0] + bb).max(axis=1), zhi[:, :, 1].max(axis=1), zhi[:, :, 2].max(axis=1)], 1)
             rows = slice(0, 2) if law == 0 else slice(2, 3)

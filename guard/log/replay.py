@@ -37,6 +37,9 @@ def _timing_bound(opts: Mapping[str, Any], cert: Certificate) -> TimingBound | N
     if not on or eps_ms <= 0.0:
         return None
     try:
+        model = cert.raw.get("model")
+        if isinstance(model, dict) and model.get("kind") == "lag_double_integrator":
+            return TimingBound.for_lag(cert.Q, cert.dt, eps_ms / 1e3, float(model["tau"]))
         return TimingBound.for_certificate(cert.Q, cert.dt, eps_ms / 1e3)
     except ValueError:
         return None
@@ -53,7 +56,9 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
     policy = str(opts.get("witness_policy", "paper"))
     try:
         dm = deadman_from_info(cert, sup_info.get("deadman"))
-        sup = make_supervisor(cert, policy, sup_info.get("disturbance_bound"), dm).sup  # type: ignore[arg-type]
+        # a certificate's mismatch budget sized the levels ("auto"): rebuilt from the certificate
+        bound = "auto" if sup_info.get("mismatch") is not None else sup_info.get("disturbance_bound")
+        sup = make_supervisor(cert, policy, bound, dm).sup  # type: ignore[arg-type]
     except (ConfigError, ValueError, KeyError, TypeError) as err:
         raise LogError(f"{log.path}: the logged supervisor options cannot be rebuilt: {err}") from err
     for name, built in (("c1_check", sup.c1_check), ("c2_check", sup.c2_check)):

@@ -37,6 +37,7 @@ command Hold (never RTL: it flies back to the start and gives the secret away), 
 from __future__ import annotations
 
 import gc
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -46,6 +47,14 @@ import numpy as np
 
 from certificates.errors import LinkError
 from certificates.format import Certificate
+from guard.decide.lag import (
+    LagTracker,
+    accel_from_attitude,
+    arm_elapsed,
+    attitude_tolerance_of,
+    lag_of,
+    tracker_error_bound,
+)
 from guard.decide.robust import SupervisorSetup
 from guard.decide.step import GuardCore, GuardMode, StepOutcome
 from guard.decide.timing import ApplyOffset, TimingBound, ai_deadline
@@ -123,6 +132,11 @@ class GuardProcess:
             safe_H=cert.H,
             timing=timing,
         )
+        lag = lag_of(cert)  # a response-lag certificate: the core tracks a from the inputs it decides
+        if lag is not None:
+            self.core.lag = LagTracker(*lag)
+            self.core.attitude_tolerance = attitude_tolerance_of(cert)
+            self.core.accel_source = cfg.accel_estimate
         self._offset, self._timing = offset, timing
         self._sender: Sender | ProcessSender | None = None
         self._applied_ms = -1  # the newest application report used
@@ -176,6 +190,20 @@ class GuardProcess:
             self._open_sender()
         if self._timing is not None:
             self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance")
+        if core.lag is not None and core.accel_source == "attitude":
+            self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration "
+                                "measured from ATTITUDE (horizontal; the vertical axis on the model only), carried "
+                                "to each state's stamp through the model; residuals checked against the budget")
+        elif core.lag is not None:
+            self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration "
+                                "from the guard's own inputs, cross-checked against ATTITUDE within "
+                                f"{core.attitude_tolerance:g} m/s^2 (horizontal; the vertical axis on the model only)")
+            drift = tracker_error_bound(self.cert)
+            if drift is not None and drift > core.attitude_tolerance:
+                self._event("warn", "at the budget's extremes (tau_range, delay, process_w on a) the model's a_hat "
+                                    f"may drift up to {drift:.3g} m/s^2 from the truth, beyond the certified "
+                                    f"{core.attitude_tolerance:g}: such steps are not covered (attitude_mismatch); "
+                                    "--accel-estimate attitude measures a instead")
         self._start = self._clock()
         self._streamed = 0
         self._next_engage_try = max(1, round(PRESTREAM_S / self.cert.dt))
@@ -304,7 +332,8 @@ class GuardProcess:
 
         The arming instant is measured, not assumed: held still at v0 and flying u(0) since t_arm,
         a state stamped t shows v = v0 + u(0) (t - t_arm), so t_arm = t - (v - v0) / u(0) on the
-        axis with the larger |u(0)|. Without a usable measurement (|u(0)| tiny, no state) it is
+        axis with the larger |u(0)| (a lag certificate: from the attitude, :meth:`_arm_from_attitude`,
+        else from the velocity under the lag). Without a usable measurement (|u(0)| tiny, no state) it is
         estimated as (ack arrival) + :data:`ARM_LEAD_S`."""
         if self._offset is None:
             return None
@@ -314,18 +343,52 @@ class GuardProcess:
         armed_at = self._clock() - off + ARM_LEAD_S
         half_sample_ms = 500.0 / self.cfg.telemetry_rate if self.cfg.telemetry_rate > 0 else 0.0
         i = max(range(len(u0)), key=lambda j: (abs(u0[j]), -j))  # the largest |u0|, first on a tie
+        if abs(u0[i]) >= ARM_MEASURE_MIN_U and self.core.lag is not None and i < 2:
+            t_arm_att = self._arm_from_attitude(round((armed_at + 0.02) * 1000.0), u0[i], i)
+            if t_arm_att is not None:
+                self.core.lag_retime(t_arm_att)
+                self._event("info", f"armed at vehicle time {t_arm_att:.4f} s (measured from the attitude)")
+                self._s1 = t_arm_att + self.cert.dt
+                return round((t_arm_att - self._offset.delta) * 1000.0)
         if abs(u0[i]) >= ARM_MEASURE_MIN_U:
             after = round((armed_at + 0.02) * 1000.0)
             s = self.vehicle.wait_state_at(after, ARM_MEASURE_WAIT_S)
             if s is not None:
                 t = s.time_boot_ms / 1000.0
-                t_arm = t - (float(s.x[1 + 2 * i]) - float(s0.x[1 + 2 * i])) / u0[i]
+                dv = float(s.x[1 + 2 * i]) - float(s0.x[1 + 2 * i])
+                if self.core.lag is None:
+                    t_arm = t - dv / u0[i]
+                else:  # under the lag from a = 0: dv = u0 (s - tau (1 - e^(-s/tau))), s = t - t_arm
+                    elapsed = arm_elapsed(dv / u0[i], self.core.lag.tau)
+                    t_arm = t - (math.inf if elapsed is None else elapsed)
                 if t - 0.1 <= t_arm <= t:
+                    self.core.lag_retime(t_arm)
                     self._event("info", f"armed at vehicle time {t_arm:.4f} s (measured from the velocity)")
                     self._s1 = t_arm + self.cert.dt
                     return round((t_arm - self._offset.delta) * 1000.0)
         self._event("warn", "arming instant not measured: estimated from the ack")
+        self.core.lag_retime(armed_at)
         return round((armed_at - self._offset.delta) * 1000.0 - half_sample_ms)
+
+    def _arm_from_attitude(self, after_ms: int, u0: float, i: int) -> float | None:
+        """A lag certificate: the arming instant from the attitude (a velocity barely moves in the first
+        tens of ms under the lag; the achieved acceleration does). At rest and flying u0 since t_arm,
+        the ATTITUDE stamped t shows a = u0 (1 - e^(-(t - t_arm)/tau)) on axis i, so
+        t_arm = t + tau ln(1 - a / u0). None without a usable ATTITUDE within the wait."""
+        lag = self.core.lag
+        assert lag is not None
+        end = self._clock() + ARM_MEASURE_WAIT_S
+        while self._clock() < end:
+            att = self._attitude()
+            if att is not None and att[0] * 1000.0 >= after_ms:
+                a = accel_from_attitude(att[1], att[2], att[3])[i]
+                r = a / u0
+                if not (math.isfinite(r) and 0.0 < r < 1.0):
+                    return None
+                t_arm = att[0] + lag.tau * math.log1p(-r)
+                return t_arm if att[0] - 0.1 <= t_arm <= att[0] else None
+            self._sleep(0.002)
+        return None
 
     def _engage(self, s: StateSample, tick: float, send: bool = True) -> bool:
         """Reset the Supervisor on the engagement state (Alg. 1, lines 1-4); False (and STOPPED)
@@ -333,10 +396,13 @@ class GuardProcess:
         core = self.core
         t = s.time_boot_ms / 1000.0
         u_flying = None if self._offset is None or self._u_sent is None else np.asarray(self._u_sent)
+        a0 = None  # a lag certificate: a vehicle held still (disarmed, --arm) has a = 0
         if not send:
             u_flying = None  # --arm: the vehicle is disarmed, held at x0
+        elif core.lag is not None:  # already flying (the operator armed it): a from its attitude
+            a0 = self._attitude_accel()
         try:
-            for ev in core.engage(t, s.x, u_flying):
+            for ev in core.engage(t, s.x, u_flying, a0):
                 self._emit(ev)
         except ValueError as err:
             self._event("error", f"engagement refused: {err}", t)
@@ -396,7 +462,11 @@ class GuardProcess:
         if sample is not None:
             k = core.k
             ai.open_step(k)
-            x_dec = core.decision_state(sample.x, self._tau(t))  # x~(k) with an offset, else x(t_k)
+            # x~(k) with an offset, else x(t_k); with a lag certificate a_hat(t) put in (measured from
+            # the attitude with --accel-estimate attitude)
+            attitude = self._attitude()
+            core.observe_attitude(t, attitude)
+            x_dec = core.decision_state(core.certificate_state(t, sample.x), self._tau(t))
             t_dec = t if self._offset is None else self._apply_instant(t)
             published = self._perf()
             ai.publish_state(k, t_dec, x_dec)
@@ -405,7 +475,8 @@ class GuardProcess:
             self._note_ai(proposal, t)
         else:
             proposal = Proposal(None, "telemetry_stale")
-        out = core.step(t, None if sample is None else sample.x, proposal, self._tau(t))
+            attitude = None
+        out = core.step(t, None if sample is None else sample.x, proposal, self._tau(t), attitude)
         for ev in out.events:
             self._emit(ev)
         received = None if sample is None else sample.received + self._perf_minus_clock
@@ -476,6 +547,7 @@ class GuardProcess:
         if tuple(np.float32(v) for v in rep.u) != tuple(np.float32(v) for v in u):
             self.core.faults["application_unmatched"] += 1
             return tl, None
+        self.core.lag_retime(rep.time_boot_ms / 1e3)  # a lag certificate: a_hat from the measured instant
         err_ms = rep.time_boot_ms - intended_ms
         late: str | None = None
         off = self.vehicle.clock_offset()
@@ -529,8 +601,28 @@ class GuardProcess:
 
     def _send_fallback(self, s: StateSample) -> None:
         """The certified fallback on a state, outside engaged steps (streaming, holding)."""
-        u = self.sup.fallback(s.x)
+        u = self.sup.fallback(self.core.certificate_state(s.time_boot_ms / 1000.0, s.x))
         self._send(s.time_boot_ms, tuple(float(v) for v in u))
+
+    def _attitude(self) -> tuple[float, float, float, float] | None:
+        """The newest ATTITUDE (time s, roll, pitch, yaw) for a lag certificate's cross-check."""
+        if self.core.lag is None:
+            return None
+        msg = self.vehicle.latest("ATTITUDE")
+        if msg is None:
+            return None
+        return (int(msg.time_boot_ms) / 1000.0, float(msg.roll), float(msg.pitch), float(msg.yaw))
+
+    def _attitude_accel(self) -> np.ndarray | None:
+        """The achieved acceleration the newest ATTITUDE shows (vertical: 0, the model only)."""
+        att = self._attitude()
+        lag = self.core.lag
+        if att is None or lag is None:
+            return None
+        a_n, a_e = accel_from_attitude(att[1], att[2], att[3])
+        if not (np.isfinite(a_n) and np.isfinite(a_e)):
+            return None
+        return np.array([a_n, a_e] + [0.0] * (lag.axes - 2))
 
     # ------------------------------------------------------------------ watching the links
 
@@ -635,6 +727,10 @@ class GuardProcess:
             f"faults: {dict(core.faults) or 'none'}; "
             + (f"dead-man: {self.sup.deadman_rejected} rejected, fallback not dead-man safe "
                f"{self.sup.deadman_fallback_unsafe}; " if self.sup.deadman is not None else "")
+            + (f"ATTITUDE cross-check: {core.attitude_checks} steps, {core.faults.get('attitude_mismatch', 0)} "
+               "beyond the tolerance; " if core.lag is not None and core.accel_source == "model" else "")
+            + (f"a measured from ATTITUDE: {core.attitude_checks} steps, {core.faults.get('attitude_stale', 0)} "
+               "without a fresh one; " if core.lag is not None and core.accel_source == "attitude" else "")
             + f"guarantee {'held' if core.guarantee else 'VOID'}",
         )
         if core.mode is not GuardMode.STOPPED:

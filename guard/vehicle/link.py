@@ -94,8 +94,9 @@ EVENT_EVERY = 1000
 #: At most one signed HEARTBEAT to a vehicle whose signing clock is behind ours per this many seconds.
 WAKE_EVERY = 0.5
 
-#: Messages kept as received (newest only) for :meth:`VehicleLink.latest` (the take-off, guard/takeoff.py).
-OBSERVED = frozenset({"EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "HOME_POSITION"})
+#: Messages kept as received (newest only) for :meth:`VehicleLink.latest` (the take-off, guard/takeoff.py;
+#: ATTITUDE: a response-lag certificate's cross-check of the achieved acceleration, guard/decide/lag.py).
+OBSERVED = frozenset({"ATTITUDE", "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "HOME_POSITION"})
 
 
 class VehicleLink:
@@ -456,7 +457,7 @@ class VehicleLink:
             return self._clock_offset.offset
 
     def latest(self, kind: str) -> Any | None:
-        """The newest EXTENDED_SYS_STATE, GLOBAL_POSITION_INT or HOME_POSITION from the vehicle."""
+        """The newest ATTITUDE, EXTENDED_SYS_STATE, GLOBAL_POSITION_INT or HOME_POSITION from the vehicle."""
         with self._cond:
             return self._latest.get(kind)
 

@@ -1,0 +1,273 @@
+"""Dead-man safety on the response-lag model: the check of :mod:`guard.decide.deadman` for a
+``lag_double_integrator`` certificate (state [p, v, a] per axis). Pure.
+
+The question is the same: if the guard dies right after sending u, the vehicle flies u until the
+offboard stream is declared lost (a duration tau_f anywhere in ``hold.fly_window(COM_OF_LOSS_T)``),
+then Hold brakes to rest; does that continuous trajectory stay in the certificate's safe box
+(including the achieved-acceleration rows |a| <= a_max)? Here every acceleration the vehicle is
+asked for, u and then the Hold demand, goes through the first-order response a' = (c - a) / tau of
+the certificate (the sim's ``--actuator-tau`` on every guarded axis, :mod:`sim.vehicle.dynamics`).
+
+Model (the sim's PD Hold law, SIM_HOLD_MODEL 0; PX4's own Hold planner is not covered on the lag
+model and is refused in one line):
+
+1. Fly phase, per axis from (p0, v0, a0) with u held (tilt-saturated as the sim does; a_d clipped
+   to +-accel_z_limit): a(t) = u + (a0 - u) e^(-t/tau), v and p its exact integrals (closed form).
+   Checked on a grid of step <= 2.5 ms over [0, max fly window] with the chord bound: a function
+   with |f''| <= F deviates from its chord over a cell of width d by at most F d^2 / 8 (p'' = a,
+   |a| <= max(|a0|, |u|); v'' = a' with |a'| <= |u - a0| / tau); a is monotone, so its ends bound it.
+2. Hold phase, entered at a physics tick with (p1, v1, a1). Horizontal: target
+   p_t = p1 + v1 |v1| / (2 MPC_ACC_HOR), demand c = SIM_HOLD_KP (p_t - p) - SIM_HOLD_KD v at every
+   tick, held over it, through the lag. Unsaturated this is, per axis, the linear tick map
+   z+ = M z on z = (e, v, a), e = p - p_t, M = A_h + B_h K (A_h, B_h the lag model's exact ZOH over
+   the tick, :func:`certificates.model.lag_closed_form`; K = [-kp, -kd, 0]). The trajectory is
+   Z_k = M^k z1 with M^k tabulated once over a horizon of ``horizon`` s; past it, every later
+   state is z_k = M^j z_N, so |z_k| <= G_inf |z_N| entrywise with G_inf = sup over all j >= 0 of
+   |M^j| (the maximum over the first 20000 powers, and past them a Lyapunov bound: with
+   M' P M - P = -I, z' P z shrinks by 1 - 1/lambda_max(P) per step). Between ticks the chord bound again (p'' = a with
+   |a| <= max(|a|, |c|) of the tick, v'' = a' with |a'| <= |c - a| / tau). The trajectory must stay
+   unsaturated (demand norm below g tan MPC_TILTMAX_AIR at every tick, tail included), else the
+   command is judged not dead-man safe (not modelled). Vertical (3 axes): Hold holds the entry
+   altitude, c = MPC_Z_VEL_P_ACC (MPC_Z_P (z1 - z) - v), the same way, unsaturated (velocity
+   setpoint within MPC_Z_VEL_MAX_UP / _DN, |c| <= accel_z_limit).
+3. The fly duration tau_f is not known exactly: the check evaluates ``samples`` durations evenly
+   over the window and adds, to every bound, what the nearest sample can miss: the entry state moves
+   by at most (|v| d, |a| d, |a'| d) over half a spacing d, the target by |dp1| + |v1| |dv1| / A,
+   and the Hold trajectory by G dz with G = max_k |M^k| (entrywise).
+
+Every approximation above is on the safe side (an upper bound of the excursion), so ``margin`` is a
+lower bound of the exact one and ``safe`` never passes a command the model would not.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import solve_discrete_lyapunov
+
+from certificates.errors import ConfigError
+from certificates.format import Certificate
+from certificates.model import lag_closed_form, lag_mismatch
+from guard.decide.deadman import EPS_MARGIN, HoldModel
+
+__all__ = ["LagDeadmanCheck", "lag_box_of"]
+
+Array = NDArray[np.float64]
+Vec = Sequence[float] | Array
+
+
+def lag_box_of(cert: Certificate) -> tuple[Array, Array]:
+    """Per coordinate of [p, v, a] per axis: (hu, hl), the largest positive and the most negative H
+    coefficient (0: side not bounded). ValueError unless H is an axis-aligned box."""
+    n = cert.n
+    hu = np.zeros(n)
+    hl = np.zeros(n)
+    for i, row in enumerate(np.asarray(cert.H, dtype=np.float64).tolist()):
+        nz = [j for j, v in enumerate(row) if v != 0.0]
+        if len(nz) > 1:
+            raise ValueError(f"dead-man check supports axis-aligned box safe sets only: H row {i} couples "
+                             f"coordinates {nz}")
+        if not nz:
+            continue
+        j = nz[0]
+        if row[j] > 0:
+            hu[j] = max(hu[j], row[j])
+        else:
+            hl[j] = min(hl[j], row[j])
+    return hu, hl
+
+
+def _sup_powers(M: Array, P: Array, r: Array, long_s: int = 20000) -> Array:
+    """sup over every j >= 0 of |M^j| entrywise: the maximum over the first ``long_s`` powers, and
+    past them the Lyapunov bound (M' P M = P - I: z' P z shrinks by the factor 1 - 1/lambda_max(P)
+    per step, so |(M^j)_ab| <= r_a sqrt(P_bb) (1 - 1/lambda_max(P))^(j/2))."""
+    G = np.abs(np.eye(3))
+    Mj = np.eye(3)
+    for _ in range(long_s):
+        Mj = M @ Mj
+        G = np.maximum(G, np.abs(Mj))
+    lam = float(np.max(np.linalg.eigvalsh(P)))
+    beyond = np.outer(r, np.sqrt(np.diag(P))) * (1.0 - 1.0 / lam) ** (long_s / 2.0)
+    return np.asarray(np.maximum(G, beyond))
+
+
+def _powers(M: Array, n: int) -> Array:
+    out = np.empty((n + 1, 3, 3))
+    out[0] = np.eye(3)
+    for k in range(n):
+        out[k + 1] = M @ out[k]
+    return out
+
+
+def _traj(Mk2: Array, z1: Array) -> Array:
+    """Y[k, :, s] = M^k z1[s] for the tabulated powers Mk2 ((N+1) 3, 3) and entries z1 (S, 3):
+    (N+1, 3, S), the time axis first (reductions over it are contiguous)."""
+    return (Mk2 @ z1.T).reshape(Mk2.shape[0] // 3, 3, -1)
+
+
+class LagDeadmanCheck:
+    """The dead-man check on a lag certificate (module docstring); the interface of
+    :class:`guard.decide.deadman.DeadmanCheck` (``safe``, ``margin``, ``fly_window``, ``eps``)."""
+
+    def __init__(self, cert: Certificate, loss_timeout: float, hold: HoldModel | None = None,
+                 *, fly_window: tuple[float, float] | None = None, eps: float = EPS_MARGIN,
+                 horizon: float = 3.0, samples: int = 5) -> None:
+        hold = HoldModel() if hold is None else hold
+        model = cert.raw.get("model")
+        tau = model.get("tau") if isinstance(model, dict) else None
+        if not (isinstance(model, dict) and model.get("kind") == "lag_double_integrator"
+                and isinstance(tau, int | float) and not isinstance(tau, bool) and tau > 0):
+            raise ValueError("the lag dead-man check needs a lag_double_integrator certificate")
+        if hold.kind != "sim":
+            raise ConfigError("dead-man check on the response-lag model covers the sim's PD Hold law "
+                              "(SIM_HOLD_MODEL 0) only, not PX4's Hold planner")
+        axes = cert.m
+        if cert.n != 3 * axes or axes not in (2, 3):
+            raise ValueError(f"lag dead-man check needs n = 3 m with 2 or 3 axes, got n={cert.n}, m={axes}")
+        why = lag_mismatch(np.asarray(cert.A, np.float64), np.asarray(cert.B, np.float64), cert.dt, float(tau))
+        if why is not None:
+            raise ValueError(f"dead-man check: {why}")
+        if isinstance(loss_timeout, bool) or not isinstance(loss_timeout, int | float) \
+                or not math.isfinite(loss_timeout) or loss_timeout < 0:
+            raise ValueError(f"loss_timeout must be a finite number >= 0, got {loss_timeout!r}")
+        if not (math.isfinite(eps) and eps >= 0.0):
+            raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
+        self.cert, self.hold, self.eps = cert, hold, float(eps)
+        self.loss_timeout = float(loss_timeout)
+        self.tau = float(tau)
+        self.axes = axes
+        win = hold.fly_window(self.loss_timeout) if fly_window is None else fly_window
+        lo, hi = (float(v) for v in win)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo <= hi):
+            raise ValueError(f"fly_window must be 0 <= lo <= hi, finite, got {fly_window!r}")
+        self.fly_window = (lo, hi)
+        self._hu, self._hl = lag_box_of(cert)
+        h = hold.period
+        self._h = h
+        A_h, B_h = lag_closed_form(h, self.tau, 1)
+        n_ticks = max(1, math.ceil(horizon / h))
+        self._K_h = np.array([-hold.kp, -hold.kd, 0.0])
+        self._K_v = np.array([-hold.z_p * hold.z_vel_p, -hold.z_vel_p, 0.0])
+        self._laws = []
+        for K in (self._K_h, self._K_v)[: (2 if axes == 3 else 1)]:
+            assert K[2] == 0.0  # the demand uses e and v only
+            M = A_h + B_h @ K[None, :]
+            if max(abs(np.linalg.eigvals(M))) >= 1.0:
+                raise ConfigError("hold model: the Hold loop with the response lag is not stable; not modelled")
+            Mk = _powers(M, n_ticks)
+            P = solve_discrete_lyapunov(M.T, np.eye(3))
+            r = np.sqrt(np.diag(np.linalg.inv(P)))  # |row_i z| <= sqrt(z' P z) r_i
+            G = np.max(np.abs(Mk), axis=0)
+            G_inf = _sup_powers(M, P, r)
+            self._laws.append((np.ascontiguousarray(Mk.reshape(-1, 3)), G_inf, G, K))
+        self._taus = np.linspace(lo, hi, max(2, int(samples))) if hi > lo else np.array([lo])
+        self._half = 0.5 * (hi - lo) / max(1, len(self._taus) - 1) if hi > lo else 0.0
+        n_fly = max(2, math.ceil(hi / 0.0025) + 1)
+        self._t_fly = np.linspace(0.0, hi, n_fly)
+        self._d_fly = hi / (n_fly - 1) if hi > 0 else 0.0
+        self._L = hold.accel_limit
+        self._ex_fly, self._one_fly = np.exp(-self._t_fly / self.tau), -np.expm1(-self._t_fly / self.tau)
+        self._ex_s, self._one_s = np.exp(-self._taus / self.tau), -np.expm1(-self._taus / self.tau)
+
+    # ------------------------------------------------------------------ the check
+
+    def safe(self, x: Vec, u: Vec) -> bool:
+        return self.margin(x, u) > self.eps
+
+    def margin(self, x: Vec, u: Vec) -> float:
+        """A lower bound of min over the trajectory and the H rows of 1 - a_i' x(t); -inf if unusable."""
+        try:
+            xv = np.asarray(x, dtype=np.float64).reshape(-1)
+            uv = np.asarray(u, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            return -math.inf
+        m = self.axes
+        if xv.shape != (3 * m,) or uv.shape != (m,) or not (np.all(np.isfinite(xv)) and np.all(np.isfinite(uv))):
+            return -math.inf
+        hold = self.hold
+        ua = uv.copy()
+        nrm = math.hypot(ua[0], ua[1])
+        if nrm > self._L:  # the sim's tilt saturation of the flown command
+            ua[:2] *= self._L / nrm
+        if m == 3:
+            ua[2] = max(-hold.accel_z_limit, min(hold.accel_z_limit, float(ua[2])))
+        tau, half, h2 = self.tau, self._half, self._h * self._h / 8.0
+        X = xv.reshape(m, 3)
+        p0, v0, a0 = X[:, 0:1], X[:, 1:2], X[:, 2:3]
+        ui = ua[:, None]
+        d0 = a0 - ui
+        # 1. the fly phase (m, T), exactly, with the chord bound between grid points
+        t, ex, one = self._t_fly, self._ex_fly, self._one_fly
+        a = ui + d0 * ex
+        v = v0 + ui * t + d0 * tau * one
+        pp = p0 + v0 * t + 0.5 * ui * t * t + d0 * tau * (t - tau * one)
+        amax = np.maximum(np.abs(a0[:, 0]), np.abs(ua))
+        jmax = np.abs(d0[:, 0]) / tau
+        dd2 = self._d_fly * self._d_fly / 8.0
+        lo_v = np.stack([pp.min(axis=1) - amax * dd2, v.min(axis=1) - jmax * dd2, a.min(axis=1)], axis=1)
+        hi_v = np.stack([pp.max(axis=1) + amax * dd2, v.max(axis=1) + jmax * dd2, a.max(axis=1)], axis=1)
+        # the Hold entries at the sampled fly durations (m, S, 3), and what the nearest sample misses
+        ts, exs, ones = self._taus, self._ex_s, self._one_s
+        ent = np.stack([p0 + v0 * ts + 0.5 * ui * ts * ts + d0 * tau * (ts - tau * ones),
+                        v0 + ui * ts + d0 * tau * ones, ui + d0 * exs], axis=2)
+        dz = np.stack([np.abs(v).max(axis=1), amax, jmax], axis=1) * half  # (m, 3)
+        A = hold.brake_accel
+        speed = np.hypot(ent[0, :, 1], ent[1, :, 1])  # (S,)
+        dv = float(math.hypot(dz[0, 1], dz[1, 1]))
+        de = float(speed.max()) * dv / A
+        # 2. the horizontal Hold: e = p - p_t, p_t = p1 + v1 |v1| / (2 A)
+        e1 = -ent[:2, :, 1] * speed / (2.0 * A)  # (2, S)
+        z1 = np.stack([e1, ent[:2, :, 1], ent[:2, :, 2]], axis=2)  # (2, S, 3)
+        base = ent[:2, :, 0] - e1  # p_t
+        dzi = np.stack([np.full(2, de), dz[:2, 1], dz[:2, 2]], axis=1)  # (2, 3)
+        dbase = dz[:2, 0] + de
+        groups = [(0, z1, base, dzi, dbase)]
+        if m == 3:  # the vertical Hold holds the entry altitude: e = z - z1
+            z1v = np.stack([np.zeros_like(ent[2, :, 1]), ent[2, :, 1], ent[2, :, 2]], axis=1)[None]
+            dziv = np.array([[0.0, dz[2, 1], dz[2, 2]]])
+            groups.append((1, z1v, ent[2:3, :, 0], dziv, dz[2:3, 0]))
+        c_h = None
+        for law, zz, bb, dzz, db in groups:
+            Mk, G_inf, G, K = self._laws[law]
+            na, S = zz.shape[0], zz.shape[1]
+            Y = _traj(Mk, zz.reshape(na * S, 3))  # (N+1, 3, na S)
+            zlo = Y.min(axis=0).T.reshape(na, S, 3)
+            zhi = Y.max(axis=0).T.reshape(na, S, 3)
+            c = K[0] * Y[:, 0, :] + K[1] * Y[:, 1, :]  # (N+1, na S); K[2] = 0
+            cm = np.maximum(-c.min(axis=0), c.max(axis=0)).reshape(na, S).max(axis=1)  # (na,)
+            zN = Y[-1].T  # (na S, 3)
+            # the tail k >= N: z_k = M^(k-N) z_N, |z_k| <= G_inf |z_N| entrywise (sup over every power)
+            tail = (np.abs(zN) @ G_inf.T).reshape(na, S, 3)
+            hi_tail = tail.max(axis=1)
+            spread = dzz @ G.T  # (na, 3): what the nearest fly-duration sample misses
+            cm = np.maximum(cm, abs(K[0]) * hi_tail[:, 0] + abs(K[1]) * hi_tail[:, 1])
+            c_bound = cm + abs(K[0]) * spread[:, 0] + abs(K[1]) * spread[:, 1]
+            a_abs = np.maximum(np.maximum(-zlo[:, :, 2].min(axis=1), zhi[:, :, 2].max(axis=1)), hi_tail[:, 2])
+            a_abs = a_abs + spread[:, 2]
+            # between ticks: p'' = a with |a| <= max(|a|, |c|), v'' = a' with |a'| <= |c - a| / tau
+            infl = np.stack([np.maximum(a_abs, c_bound) * h2, (c_bound + a_abs) / tau * h2, np.zeros(na)], axis=1)
+            extra = spread + infl
+            extra[:, 0] += db
+            zlo = np.minimum(zlo, -tail)  # per sample: the tabulated part and the tail
+            zhi = np.maximum(zhi, tail)
+            lo_h = np.stack([(zlo[:, :, 0] + bb).min(axis=1), zlo[:, :, 1].min(axis=1), zlo[:, :, 2].min(axis=1)], 1)
+            hi_h = np.stack([(zhi[:, :, 0] + bb).max(axis=1), zhi[:, :, 1].max(axis=1), zhi[:, :, 2].max(axis=1)], 1)
+            rows = slice(0, 2) if law == 0 else slice(2, 3)
+            lo_v[rows] = np.minimum(lo_v[rows], lo_h - extra)
+            hi_v[rows] = np.maximum(hi_v[rows], hi_h + extra)
+            if law == 0:
+                c_h = c_bound
+            else:
+                vsp = hold.z_p * (max(-float(zlo[0, :, 0].min()), float(zhi[0, :, 0].max())) + float(spread[0, 0]))
+                if float(c_bound[0]) >= hold.accel_z_limit or vsp >= min(hold.z_vel_max_up, hold.z_vel_max_dn):
+                    return -math.inf  # the vertical Hold would saturate: not modelled
+        assert c_h is not None
+        if math.hypot(float(c_h[0]), float(c_h[1])) >= self._L:
+            return -math.inf  # braking would reach the tilt limit: not modelled
+        lo_f, hi_f = lo_v.reshape(-1), hi_v.reshape(-1)
+        marg = np.minimum(np.where(self._hu > 0.0, 1.0 - self._hu * hi_f, np.inf),
+                          np.where(self._hl < 0.0, 1.0 - self._hl * lo_f, np.inf))
+        return float(marg.min())

@@ -139,7 +139,7 @@ def test_arm_elapsed_inverts_the_lag_from_rest() -> None:
 
 def test_axes_of_lag_certificates() -> None:
     ax = vehicle_axes(CERT)
-    assert ax == Axes(2, None, TAU) and ax.n == 6 and ax.pv_n == 4 and ax.m == 2
+    assert ax == Axes(2, None, lag_tau=TAU) and ax.n == 6 and ax.pv_n == 4 and ax.m == 2
     ax3 = vehicle_axes(CERT3, 12.0)
     assert ax3.n == 9 and ax3.vertical and ax3.z_ref == -12.0 and ax3.lag_tau == TAU
     x = ax3.certificate_state(np.arange(6.0), [10.0, 11.0, 12.0])

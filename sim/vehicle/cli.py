@@ -16,6 +16,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import replace
 from types import FrameType
+from typing import Any
 
 import numpy as np
 
@@ -25,10 +26,27 @@ from guard.vehicle.signing import load_signing_key
 from sim.vehicle.core import CoreConfig
 from sim.vehicle.dynamics import DEFAULT_ACCEL_LIMIT, Disturbances, DynamicsConfig, PhysicsState
 from sim.vehicle.link import ImpairmentConfig
+from sim.vehicle.profile import (
+    DELAY_SHAPES,
+    NOISE_SHAPES,
+    PROFILES,
+    TAU_DRAWS,
+    Flight,
+    Shape,
+    certificate_problems,
+    describe_record,
+    profile_names,
+    resolve_flight,
+)
 from sim.vehicle.serialio import parse_serial
 from sim.vehicle.vehicle import Address, SimConfig, SimVehicle
 
-__all__ = ["build_config", "configure", "draw_initial_state", "run"]
+__all__ = ["build_config", "configure", "draw_initial_state", "profile_shape", "run"]
+
+#: the shape flags of a vehicle profile (argparse dest -> flag)
+SHAPE_FLAGS = {"tau_draw": "--tau-draw", "tau_scale": "--tau-scale", "gust_scale": "--gust-scale",
+               "noise_shape": "--noise-shape", "noise_scale": "--noise-scale", "delay_shape": "--delay-shape",
+               "delay_scale": "--delay-scale"}
 
 
 def _address(text: str) -> Address:
@@ -131,8 +149,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                        help="physics rate (default 100); rate * dt must be an integer")
 
     init = parser.add_argument_group("vehicle and initial state")
-    init.add_argument("--certificate", default="quadrotor_2d", metavar="NAME|FILE",
-                      help="certificate: dt and the initial/secret sets (default quadrotor_2d)")
+    init.add_argument("--certificate", default=None, metavar="NAME|FILE",
+                      help="certificate: dt and the initial/secret sets (default quadrotor_2d; with --profile "
+                      "the profile's)")
     start = init.add_mutually_exclusive_group()
     start.add_argument("--initial-state", type=_floats((4, 6)), metavar="P_N,V_N,P_E,V_E[,P_D,V_D]",
                        help="initial state in the certificate's coordinates, n numbers (default 0s); "
@@ -172,16 +191,45 @@ def configure(parser: argparse.ArgumentParser) -> None:
                      help="POSITION_TARGET_LOCAL_NED: the application instant (default) or as PX4 builds it")
     px4.add_argument("--origin-above-home", type=float, default=0.0, metavar="M",
                      help="the EKF origin lies M m above home: local z = z above home + M (default 0)")
+    prof = parser.add_argument_group(
+        "vehicle profile (a stated, bounded mismatch; see README, 'The px4 profile')",
+        "profiles: " + "; ".join(p.describe() for p in PROFILES.values()))
+    prof.add_argument("--profile", choices=profile_names(), metavar="NAME",
+                      help=f"fly a vehicle profile ({', '.join(profile_names())}): response lag, bounded wind and "
+                      "gusts, bounded estimate error and application delay, each within the bound the profile "
+                      "states and its certificate's [mismatch] budget covers (a certificate that does not is refused)")
+    prof.add_argument("--tau-draw", choices=TAU_DRAWS, default=None,
+                      help="the response time constant: drawn per flight from --seed inside the stated range "
+                      "(seed, the default) or the nominal value")
+    prof.add_argument("--tau-scale", type=_positive, default=None, metavar="F",
+                      help="fix tau at F x nominal (outside the stated range: the flight is beyond the profile)")
+    prof.add_argument("--gust-scale", type=_nonneg, default=None, metavar="F",
+                      help="gust bound and std x F (default 1; > 1 goes beyond the profile, for tests)")
+    prof.add_argument("--noise-shape", choices=NOISE_SHAPES, default=None,
+                      help="estimate error: a bounded walk with EKF2's 0.25 s time constant (walk, the default) "
+                      "or independent uniform draws within the bound at every physics step")
+    prof.add_argument("--noise-scale", type=_nonneg, default=None, metavar="F",
+                      help="estimate-error bounds x F (default 1; > 1 goes beyond the profile)")
+    prof.add_argument("--delay-shape", choices=DELAY_SHAPES, default=None,
+                      help="application delay per setpoint: uniform in [0, delay] (the default), always the "
+                      "delay (fixed), or none")
+    prof.add_argument("--delay-scale", type=_nonneg, default=None, metavar="F",
+                      help="application delay x F (default 1; > 1 goes beyond the profile)")
+
     dist = parser.add_argument_group("disturbances (all off by default, seeded by --seed)")
-    dist.add_argument("--wind", type=_floats(2), default=(0.0, 0.0), metavar="A_N,A_E",
-                      help="constant disturbance acceleration, m/s^2")
+    dist.add_argument("--wind", type=_floats((2, 3)), default=None, metavar="A_N,A_E[,A_D]",
+                      help="constant disturbance acceleration, m/s^2 (with --profile: the constant part; the "
+                      "gusts then take the rest of the profile's bound; A_D with a 3-axis certificate)")
     dist.add_argument("--gust", type=_nonneg, default=0.0, metavar="SIGMA",
-                      help="gust acceleration std, m/s^2")
-    dist.add_argument("--gust-tau", type=_positive, default=2.0, metavar="S")
-    dist.add_argument("--actuator-tau", type=_nonneg, default=0.0, metavar="S",
-                      help="first-order actuator lag time constant")
+                      help="gust acceleration std, m/s^2 (Gaussian, unbounded; not with --profile, whose gusts "
+                      "are bounded: --gust-scale)")
+    dist.add_argument("--gust-tau", type=_positive, default=None, metavar="S",
+                      help="gust time constant (default 2; with --profile the profile's)")
+    dist.add_argument("--actuator-tau", type=_nonneg, default=None, metavar="S",
+                      help="first-order actuator lag time constant (with --profile: a fixed tau instead of the draw)")
     dist.add_argument("--pos-noise", type=_nonneg, default=0.0, metavar="M",
-                      help="std of reported position noise (truth unaffected)")
+                      help="std of reported position noise (Gaussian, unbounded; truth unaffected; not with "
+                      "--profile, whose estimate error is bounded)")
     dist.add_argument("--vel-noise", type=_nonneg, default=0.0, metavar="M/S")
     dist.add_argument("--loss-in", type=_probability, default=0.0, metavar="P")
     dist.add_argument("--loss-out", type=_probability, default=0.0, metavar="P")
@@ -216,6 +264,44 @@ def draw_initial_state(cert: object, which: str, seed: int) -> tuple[float, ...]
     raise ConfigError("could not draw a non-secret initial state with p_n < 0")
 
 
+def profile_shape(args: argparse.Namespace) -> Shape:
+    """The shape flags of ``--profile`` as a :class:`Shape` (``--wind``, ``--gust-tau`` and
+    ``--actuator-tau`` take their profile meaning)."""
+    def opt(name: str, default: Any) -> Any:
+        v = getattr(args, name, None)
+        return default if v is None else v
+
+    return Shape(
+        tau=getattr(args, "actuator_tau", None), tau_scale=getattr(args, "tau_scale", None),
+        tau_draw=opt("tau_draw", "seed"), wind=getattr(args, "wind", None), gust_tau=getattr(args, "gust_tau", None),
+        gust_scale=opt("gust_scale", 1.0), noise=opt("noise_shape", "walk"), noise_scale=opt("noise_scale", 1.0),
+        delay=opt("delay_shape", "uniform"), delay_scale=opt("delay_scale", 1.0),
+    )
+
+
+def _profile_flight(args: argparse.Namespace, cert: Any, axes: int) -> Flight | None:
+    """The profile flight of these flags (None without ``--profile``); one line for a bad combination."""
+    if args.profile is None:
+        given = [flag for dest, flag in SHAPE_FLAGS.items() if getattr(args, dest, None) is not None]
+        if given:
+            raise ConfigError(f"{given[0]} shapes a vehicle profile: give --profile NAME")
+        return None
+    profile = PROFILES[args.profile]
+    for flag, value in (("--gust", args.gust), ("--pos-noise", args.pos_noise), ("--vel-noise", args.vel_noise)):
+        if value:
+            raise ConfigError(f"{flag} is unbounded Gaussian noise; --profile {profile.name} draws bounded "
+                              "disturbances (shape them with --gust-scale, --noise-shape, --noise-scale)")
+    if args.actuator_tau is not None and args.tau_scale is not None:
+        raise ConfigError("--actuator-tau and --tau-scale both fix tau: give one")
+    problems = certificate_problems(profile, cert)
+    if problems:
+        raise ConfigError(f"profile {profile.name} does not match certificate {cert.name}: {problems[0]}")
+    try:
+        return resolve_flight(profile, profile_shape(args), args.seed, axes)
+    except ValueError as err:
+        raise ConfigError(f"--profile {profile.name}: {err}") from None
+
+
 def build_config(args: argparse.Namespace) -> SimConfig:
     from certificates import load_certificate
     from certificates.verify import require_verified
@@ -224,9 +310,12 @@ def build_config(args: argparse.Namespace) -> SimConfig:
     # every key file's mode and the vehicle's key, before anything else
     keydir = KeyDir.load(args.keys, (), vehicle=args.vehicle_id, mavlink=True) if args.keys else None
 
+    if args.certificate is None:
+        args.certificate = PROFILES[args.profile].certificate if args.profile else "quadrotor_2d"
     cert = load_certificate(args.certificate)
     axes = vehicle_axes(cert, args.reference_altitude)  # one line for a layout the link cannot serve
     require_verified(cert)
+    flight = _profile_flight(args, cert, 3 if axes.vertical else 2)
     steps = cert.dt * args.rate
     period_steps = round(steps)
     if period_steps < 1 or abs(steps - period_steps) > 1e-9:
@@ -249,10 +338,21 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         if start_alt < 0.0 and not args.on_ground:
             raise ConfigError(f"--initial-state: p_d {x0[4]:g} puts the vehicle below the ground")
     x0 = x0[:4]
-    dist = Disturbances(
-        wind_n=args.wind[0], wind_e=args.wind[1], gust_sigma=args.gust, gust_tau=args.gust_tau,
-        actuator_tau=args.actuator_tau, seed=args.seed,
-    )
+    if flight is None:
+        wind = args.wind or (0.0, 0.0)
+        if len(wind) != 2:
+            raise ConfigError("--wind: A_N,A_E (a vertical wind only with --profile and a 3-axis certificate)")
+        dist = Disturbances(
+            wind_n=wind[0], wind_e=wind[1], gust_sigma=args.gust,
+            gust_tau=2.0 if args.gust_tau is None else args.gust_tau,
+            actuator_tau=args.actuator_tau or 0.0, seed=args.seed,
+        )
+    else:  # bounded by construction: the gust is clipped, wind + gust bound = the flight's peak
+        dist = Disturbances(
+            wind_n=flight.wind[0], wind_e=flight.wind[1], wind_d=flight.wind[2], gust_sigma=flight.gust_std,
+            gust_tau=flight.gust_tau, gust_bound=flight.gust_bound, actuator_tau=flight.tau, seed=args.seed,
+            vertical=axes.vertical,
+        )
     dyn = DynamicsConfig(physics_rate_hz=args.rate, accel_limit=args.accel_limit,
                          disturbances=dist)
     altitude = 0.0 if args.on_ground else start_alt
@@ -292,7 +392,23 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         serial=parse_serial(args.serial) if args.serial else None,
         setpoint_report=args.setpoint_report,
         origin_above_home=args.origin_above_home,
+        **_profile_config(flight),
     )
+
+
+def _profile_config(flight: Flight | None) -> dict[str, Any]:
+    """The SimConfig fields of a profile flight: bounded estimate error, application delay, the record."""
+    if flight is None:
+        return {}
+    pe, ve = flight.pos_error, flight.vel_error
+    return {
+        "estimate_bounds": (pe, pe, pe, ve, ve, ve),
+        "estimate_shape": flight.shape.noise,
+        "estimate_tau": flight.profile.noise_tau,
+        "apply_delay": flight.delay,
+        "apply_delay_shape": "fixed" if flight.shape.delay == "fixed" else "uniform",
+        "profile_record": flight.to_json(),
+    }
 
 
 def _setup_logging(quiet: bool) -> None:
@@ -326,5 +442,10 @@ def run(args: argparse.Namespace) -> int:
         config.core.dynamics.physics_rate_hz, config.period_steps, x0,
         ", on the ground" if config.core.initial.on_ground else "",
     )
+    if config.profile_record is not None:
+        rec = config.profile_record
+        logger = logging.getLogger("safesec.sim")
+        line = f"{describe_record(rec)}; certificate {args.certificate}"
+        (logger.warning if rec["beyond"] else logger.info)("%s", line)
     vehicle.run()
     return 0

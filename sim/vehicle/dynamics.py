@@ -29,10 +29,14 @@ vertical axis is a position-hold loop (see :mod:`sim.vehicle.control`); only its
 demand enters here, limited and integrated the same way; the ground (z = 0, NED) stops descent.
 
 Optional disturbances, all off by default and seeded (deterministic for a given seed):
-wind as a constant disturbance acceleration plus Ornstein-Uhlenbeck gusts, and a first-order
+wind as a constant disturbance acceleration plus Ornstein-Uhlenbeck gusts (unbounded, or with
+``gust_bound`` > 0 clipped to +-gust_bound per axis after every update, so that |gust_i| never
+exceeds it: the bounded gust of a vehicle profile, :mod:`sim.vehicle.profile`), and a first-order
 actuator lag on the applied horizontal acceleration: a' = (u - a) / tau integrated exactly over
 every piece (p and v under the exponential a(t), not a held value), which is the certificate's
-``lag_double_integrator`` model exactly (state [p, v, a] per axis, a = ``a_applied``). Sensor
+``lag_double_integrator`` model exactly (state [p, v, a] per axis, a = ``a_applied``). With
+``vertical`` the vertical axis gets the same response lag (a = ``a_z``) and its own wind and gust,
+as a three-axis lag certificate models it; otherwise it is the unlagged hold loop above. Sensor
 noise and link impairments act on what is *sent*, not on the truth, and live with the IO (:mod:`sim.vehicle.link`).
 """
 
@@ -91,10 +95,16 @@ class Disturbances:
     gust_tau: float = 2.0  #: gust correlation time
     actuator_tau: float = 0.0  #: first-order lag time constant of the applied acceleration
     seed: int = 0
+    #: > 0: every gust component is clipped to [-gust_bound, gust_bound] after each update (0: unbounded)
+    gust_bound: float = 0.0
+    #: the vertical axis too: the lag on a_z, wind_d and a vertical gust (a three-axis lag certificate)
+    vertical: bool = False
+    wind_d: float = 0.0  #: constant disturbance acceleration, down (with ``vertical``)
 
     @property
     def any(self) -> bool:
-        return bool(self.wind_n or self.wind_e or self.gust_sigma > 0 or self.actuator_tau > 0)
+        return bool(self.wind_n or self.wind_e or self.gust_sigma > 0 or self.actuator_tau > 0
+                    or (self.vertical and self.wind_d))
 
 
 @dataclass(frozen=True)
@@ -121,6 +131,7 @@ class PhysicsState:
     a_z: float = 0.0
     gust: tuple[float, float] = (0.0, 0.0)
     on_ground: bool = False
+    gust_d: float = 0.0  #: vertical gust (``Disturbances.vertical`` only)
 
     @property
     def altitude(self) -> float:
@@ -178,22 +189,34 @@ class Physics:
             u_n, u_e = a_n, a_e
             a_n = s.a_applied[0] + k * (u_n - s.a_applied[0])
             a_e = s.a_applied[1] + k * (u_e - s.a_applied[1])
-        gust = s.gust
+        gust, gust_d = s.gust, s.gust_d
         if dist.gust_sigma > 0.0 and fresh_gust:
-            w = self._rng.standard_normal(2)
+            w = self._rng.standard_normal(3 if dist.vertical else 2)
             decay = math.exp(-cfg.h / dist.gust_tau)
             spread = dist.gust_sigma * math.sqrt(1.0 - decay * decay)
             gust = (gust[0] * decay + spread * float(w[0]), gust[1] * decay + spread * float(w[1]))
+            if dist.vertical:
+                gust_d = gust_d * decay + spread * float(w[2])
+            if dist.gust_bound > 0.0:
+                b = dist.gust_bound
+                gust = (max(-b, min(b, gust[0])), max(-b, min(b, gust[1])))
+                gust_d = max(-b, min(b, gust_d))
         d_n = dist.wind_n + gust[0]
         d_e = dist.wind_e + gust[1]
         az = az_cmd if math.isfinite(az_cmd) else 0.0
         az = max(-cfg.accel_z_limit, min(cfg.accel_z_limit, az))
+        lag_z = dist.vertical and dist.actuator_tau > 0.0
+        d_z = dist.wind_d + gust_d if dist.vertical else 0.0
+        d0z, uz = 0.0, az
+        if lag_z:  # the same exact response on the vertical axis (a_z is its lag state)
+            d0z = s.a_z - az
+            az = s.a_z + k * (uz - s.a_z)
 
         p_n, v_n, p_e, v_e = s.x
         z, vz = s.z, s.vz
-        if s.on_ground and az >= 0.0:
+        if s.on_ground and uz >= 0.0:
             # Resting on the ground: nothing moves until the controller asks to climb.
-            return replace(s, a_applied=(a_n, a_e), a_z=0.0, gust=gust, vz=0.0)
+            return replace(s, a_applied=(a_n, a_e), a_z=0.0, gust=gust, gust_d=gust_d, vz=0.0)
         hh = 0.5 * h * h
         if dist.actuator_tau > 0.0:
             un, ue = u_n + d_n, u_e + d_e
@@ -203,7 +226,11 @@ class Physics:
             un, ue = a_n + d_n, a_e + d_e
             p_n, v_n = p_n + h * v_n + hh * un, v_n + h * un
             p_e, v_e = p_e + h * v_e + hh * ue, v_e + h * ue
-        z, vz = z + h * vz + hh * az, vz + h * az
+        if lag_z:
+            uzd = uz + d_z
+            z, vz = z + h * vz + hh * uzd + lp * d0z, vz + h * uzd + lv * d0z
+        else:
+            z, vz = z + h * vz + hh * (az + d_z), vz + h * (az + d_z)
         on_ground = False
         if z >= 0.0:  # touchdown: the ground stops the vehicle
             z, vz, v_n, v_e, on_ground = 0.0, 0.0, 0.0, 0.0, True
@@ -215,4 +242,5 @@ class Physics:
             a_z=az,
             gust=gust,
             on_ground=on_ground,
+            gust_d=gust_d,
         )

@@ -19,6 +19,11 @@ safety on the truth and not on the guard's view. Fields (DESIGN.md, "MCAP log"):
 Events (mode changes, rejected setpoints, failsafes, refused commands) go to ``/sim/event`` as
 ``{t, level, text}``.
 
+Under a vehicle profile (``safesec sim --profile NAME``) the log starts with one ``/sim/profile``
+record: what this flight draws (tau, wind, gust bound and time constant, estimate-error bounds and
+shape, delay and shape) and ``within_profile`` / ``beyond`` (:meth:`sim.vehicle.profile.Flight.to_json`),
+so a log says which stated bound its flight kept.
+
 With a certificate, the log also gets the Foxglove scene of the truth
 (:mod:`guard.view.scene`: the certificate's sets, the true vehicle at its true altitude, the
 flown path, the events as ``foxglove.Log``), drawn every ``scene_every`` physics steps (the
@@ -37,10 +42,11 @@ from guard.view.scene import SCENE_TOPICS, SceneBuilder
 from guard.view.schema import foxglove_jsonschema
 from sim.vehicle.core import Event, VehicleCore
 
-__all__ = ["EVENT_TOPIC", "TRUTH_SCHEMA", "TRUTH_TOPIC", "TruthRecorder", "truth_record"]
+__all__ = ["EVENT_TOPIC", "PROFILE_TOPIC", "TRUTH_SCHEMA", "TRUTH_TOPIC", "TruthRecorder", "truth_record"]
 
 TRUTH_TOPIC = "/sim/truth"
 EVENT_TOPIC = "/sim/event"
+PROFILE_TOPIC = "/sim/profile"
 
 _NUM = {"type": "number"}
 TRUTH_SCHEMA: dict[str, Any] = {
@@ -65,6 +71,13 @@ EVENT_SCHEMA: dict[str, Any] = {
     "title": "safesec.Event",
     "properties": {"t": _NUM, "level": {"type": "string", "enum": list(LEVELS)}, "text": {"type": "string"}},
     "required": ["t", "level", "text"],
+}
+PROFILE_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": "safesec.SimProfile",
+    "properties": {"profile": {"type": "string"}, "tau": _NUM, "within_profile": {"type": "boolean"},
+                   "beyond": {"type": "array", "items": {"type": "string"}}},
+    "required": ["profile", "tau", "within_profile", "beyond"],
 }
 
 
@@ -118,6 +131,11 @@ class TruthRecorder:
         if self._scene is not None and core.step_index % self._every == 0:
             for topic, msg in self._scene.step(rec, z=-float(core.state.altitude)):
                 self._log.write(topic, msg, t_ns)
+
+    def profile(self, record: dict[str, Any], t: float) -> None:
+        """The flight's profile draw, once (``/sim/profile``)."""
+        self._log.add_topic(PROFILE_TOPIC, "safesec.SimProfile", PROFILE_SCHEMA)
+        self._log.write(PROFILE_TOPIC, dict(record), round(t * 1e9))
 
     def event(self, ev: Event) -> None:
         rec = {"t": ev.t, "level": ev.level, "text": ev.text}

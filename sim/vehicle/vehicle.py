@@ -67,6 +67,7 @@ from sim.vehicle.commands import Commands
 from sim.vehicle.core import CoreConfig, Event, VehicleCore
 from sim.vehicle.encoders import SEVERITY, Encoders, Measured
 from sim.vehicle.link import Impairment, ImpairmentConfig
+from sim.vehicle.profile import BoundedProcess
 from sim.vehicle.setpoints import Setpoint, parse_setpoint
 from sim.vehicle.truth import TruthRecorder
 
@@ -110,6 +111,17 @@ class SimConfig:
     setpoint_report: str = "apply"
     #: m the EKF origin lies above home: local z = z above home + this (:mod:`sim.vehicle.encoders`)
     origin_above_home: float = 0.0
+    #: bounded estimate error (a vehicle profile, :mod:`sim.vehicle.profile`): per reported coordinate
+    #: (p_n, p_e, z, v_n, v_e, v_z) |reported - true| <= bound, by ``estimate_shape`` ("walk" | "uniform")
+    estimate_bounds: tuple[float, float, float, float, float, float] | None = None
+    estimate_shape: str = "walk"
+    estimate_tau: float = 0.25  #: s, time constant of the "walk" error
+    #: s: every accepted setpoint applies this long after its arrival, at most ("uniform": drawn per
+    #: setpoint in [0, apply_delay]; "fixed": always apply_delay), on the simulated clock, in lockstep too
+    apply_delay: float = 0.0
+    apply_delay_shape: str = "uniform"
+    #: the flight's profile draw (:meth:`sim.vehicle.profile.Flight.to_json`), recorded in the truth log
+    profile_record: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.origin_above_home):
@@ -118,6 +130,11 @@ class SimConfig:
             raise ConfigError(f"setpoint report must be 'apply' or 'px4', got {self.setpoint_report!r}")
         if self.period_steps < 1:
             raise ConfigError("lockstep period must be at least one physics step")
+        if not (math.isfinite(self.apply_delay) and 0.0 <= self.apply_delay < self.period_steps / max(
+                self.core.dynamics.physics_rate_hz, 1e-9)):
+            raise ConfigError("application delay must be >= 0 and shorter than the control period")
+        if self.apply_delay_shape not in ("uniform", "fixed"):
+            raise ConfigError(f"application delay shape must be 'uniform' or 'fixed', got {self.apply_delay_shape!r}")
         if self.lockstep and (self.link_in.latency or self.link_in.jitter
                               or self.link_out.latency or self.link_out.jitter):
             raise ConfigError("link latency is not supported with --lockstep (loss is)")
@@ -159,6 +176,11 @@ class SimVehicle:
         )
         self._in = Impairment(config.link_in)
         self._noise = np.random.default_rng(config.noise_seed)
+        self._estimate: BoundedProcess | None = None
+        if config.estimate_bounds is not None:
+            self._estimate = BoundedProcess(list(config.estimate_bounds), config.estimate_shape, config.estimate_tau,
+                                            np.random.default_rng([config.noise_seed, 0xE5]))
+        self._delay_rng = np.random.default_rng([config.noise_seed, 0xDE1A])
         self._measured: Measured = self._measure()
         self._log_counts: Counter[str] = Counter()
         self._stop = False
@@ -166,6 +188,8 @@ class SimVehicle:
         self._last_mode = self.core.mode
         self._epoch = time.monotonic()  #: monotonic instant of simulated time 0 (real time)
         if self._truth is not None:
+            if config.profile_record is not None:
+                self._truth.profile(config.profile_record, self.core.t)
             self._truth.record(self.core)
 
     # ------------------------------------------------------------------ lifecycle
@@ -291,7 +315,20 @@ class SimVehicle:
             for i in range(3):
                 vals[i] += cfg.pos_noise * float(w[i])
                 vals[3 + i] += cfg.vel_noise * float(w[3 + i])
+        if self._estimate is not None:  # bounded: |reported - true| <= estimate_bounds, per coordinate
+            e = self._estimate.step(1.0 / self.core.rate)
+            for i in range(6):
+                vals[i] += float(e[i])
         return tuple(vals)
+
+    def _application_delay(self) -> float:
+        """The delay of one accepted setpoint (s): within [0, apply_delay] by ``apply_delay_shape``."""
+        d = self.config.apply_delay
+        if d <= 0.0:
+            return 0.0
+        if self.config.apply_delay_shape == "fixed":
+            return d
+        return float(self._delay_rng.uniform(0.0, d))
 
     def _after_core(self) -> None:
         for ev in self.core.drain_events():
@@ -420,6 +457,10 @@ class SimVehicle:
         now_ms = core.time_boot_ms
         exact = self.config.exact_arrival and not self.config.lockstep
         tau = at - self._epoch if exact and at is not None else None
+        if isinstance(sp, Setpoint) and self.config.apply_delay > 0.0:
+            # a profile's application delay (the wait for the flight controller's next cycle): the
+            # setpoint takes effect d after its arrival (lockstep: after T), the previous one acting meanwhile
+            tau = (core.t if tau is None else tau) + self._application_delay()
         accepted = core.receive_setpoint(sp, at=tau)
         self._after_core()
         if accepted and self.config.lockstep and sp.time_boot_ms >= now_ms:

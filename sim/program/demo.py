@@ -62,6 +62,8 @@ from certificates.verify import require_verified
 from guard.decide.axes import vehicle_axes
 from guard.log.audit import audit_log
 from guard.log.flight import read_flight
+from sim.vehicle.cli import SHAPE_FLAGS, add_profile_arguments, profile_argv
+from sim.vehicle.profile import PROFILES, certificate_problems, describe_record
 
 __all__ = ["configure", "fleet_summary", "run"]
 
@@ -298,7 +300,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", default="demo_truth.mcap", help="sim truth log (default demo_truth.mcap)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the secret start and the AI (vehicle i: +i-1)")
     parser.add_argument("--agent", default="tracker", help="tracker | random | adversarial")
-    parser.add_argument("--certificate", default="quadrotor_2d")
+    parser.add_argument("--certificate", default=None,
+                        help="certificate (default quadrotor_2d; with --profile the profile's)")
     parser.add_argument("--witness-policy", choices=("paper", "central"), default="paper")
     parser.add_argument(
         "--reference-altitude",
@@ -322,6 +325,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vehicles", type=int, default=1, metavar="N",
                         help="fly N vehicles uav1..uavN through one zenoh router (default 1)")  # fmt: skip
     parser.add_argument("--router", action="store_true", help="use a zenoh router even for one vehicle")
+    add_profile_arguments(parser)
+    parser.add_argument("--wind", metavar="A_N,A_E[,A_D]",
+                        help="with --profile: the constant part of the wind (m/s^2), passed to the sim")
+    parser.add_argument("--gust-tau", metavar="S", help="with --profile: the gust time constant, passed to the sim")
     trust = parser.add_mutually_exclusive_group()
     trust.add_argument("--keys", metavar="DIR", help="use this key directory (default: an ephemeral one per run)")
     trust.add_argument("--insecure", action="store_true", help="no keys: unsigned MAVLink, plain zenoh TCP")
@@ -358,6 +365,36 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError("--foxglove serves one guard: fly one vehicle")
     if args.no_guard and args.keys:
         raise ConfigError("--no-guard runs without keys (the unguarded baseline is the insecure one)")
+    if args.profile is None:
+        given = [flag for dest, flag in {**SHAPE_FLAGS, "wind": "--wind", "gust_tau": "--gust-tau"}.items()
+                 if getattr(args, dest, None) is not None]
+        if given:
+            raise ConfigError(f"{given[0]} shapes a vehicle profile: give --profile NAME")
+
+
+def _profile_check(args: argparse.Namespace, cert: Certificate) -> None:
+    """One line when the certificate does not cover the profile (before anything starts)."""
+    if args.profile is None:
+        return
+    problems = certificate_problems(PROFILES[args.profile], cert)
+    if problems:
+        raise ConfigError(f"profile {args.profile} does not match certificate {cert.name}: {problems[0]}")
+
+
+def _sim_profile_args(args: argparse.Namespace) -> list[str]:
+    extra = [] if args.wind is None else ["--wind", str(args.wind)]
+    extra += [] if args.gust_tau is None else ["--gust-tau", str(args.gust_tau)]
+    return [*profile_argv(args), *extra]
+
+
+def _profile_record(truth: str) -> dict[str, Any] | None:
+    """The flight's /sim/profile record from the truth log (None without a profile)."""
+    from guard.log.reader import read_messages
+
+    for topic, _, m in read_messages(truth, ["/sim/profile"]):
+        if topic == "/sim/profile":
+            return dict(m)
+    return None
 
 
 @contextlib.contextmanager
@@ -401,7 +438,7 @@ def _start_sim(v: _Vehicle, args: argparse.Namespace, keys: str | None, env: dic
         _cmd("sim", "--companion", f"127.0.0.1:{v.companion}", "--gcs", f"127.0.0.1:{v.gcs}",
              "--bind", f"127.0.0.1:{v.bind}", "--certificate", args.certificate,
              "--initial-set", "secret", "--seed", str(v.seed), "--truth", v.truth, "-q", "--vehicle-id", v.vid,
-             *trust, *clock,
+             *trust, *clock, *_sim_profile_args(args),
              *_reference(args)),
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
 
@@ -484,6 +521,8 @@ def _vehicle_summary(
                        hold_commanded=res.get("hold_commanded"))  # fmt: skip
         summary.update(_timing(v.log))  # real time: measured send-instant and application errors
     summary["secure"] = keyed
+    if args.profile is not None:
+        summary["profile"] = _profile_record(v.truth)
     return summary, res
 
 
@@ -507,6 +546,10 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
     print(f"flight: {args.seconds:g} s of the paper's scenario from a secret start "
           f"({s['realtime_factor']}x real time in flight, "
           f"{s['realtime_factor_with_startup']}x with start-up)")  # fmt: skip
+    if args.profile is not None:
+        rec = s.get("profile")
+        what = describe_record(rec) if rec else f"{args.profile} (no record in the truth log)"
+        print(f"vehicle profile:        {what}; certificate {cert.name}")
     print(f"safe on the truth:      {'yes' if res.get('truth_safe') else 'NO'}"
           f"  (max over the flight of max_i a_i x = {res.get('truth_max_Hx')}, fence at 1)")  # fmt: skip
     if args.no_guard:
@@ -573,7 +616,10 @@ def _print_fleet(summaries: Sequence[dict[str, Any]], vehicles: Sequence[_Vehicl
 
 def run(args: argparse.Namespace) -> int:
     _check(args)
+    if args.certificate is None:
+        args.certificate = PROFILES[args.profile].certificate if args.profile else "quadrotor_2d"
     cert = load_certificate(args.certificate)
+    _profile_check(args, cert)
     vehicle_axes(cert, args.reference_altitude)  # one line for a certificate the vehicle link cannot serve
     require_verified(cert)
     with _key_dir(args) as keys:

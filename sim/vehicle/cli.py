@@ -41,7 +41,8 @@ from sim.vehicle.profile import (
 from sim.vehicle.serialio import parse_serial
 from sim.vehicle.vehicle import Address, SimConfig, SimVehicle
 
-__all__ = ["build_config", "configure", "draw_initial_state", "profile_shape", "run"]
+__all__ = ["SHAPE_FLAGS", "add_profile_arguments", "build_config", "configure", "draw_initial_state", "profile_argv",
+           "profile_shape", "run"]
 
 #: the shape flags of a vehicle profile (argparse dest -> flag)
 SHAPE_FLAGS = {"tau_draw": "--tau-draw", "tau_scale": "--tau-scale", "gust_scale": "--gust-scale",
@@ -113,6 +114,34 @@ def _mavlink_id(text: str) -> int:
     if not 1 <= v <= 255:
         raise argparse.ArgumentTypeError(f"must be a MAVLink system id 1-255, got {text!r}")
     return v
+
+
+def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--profile NAME`` and its shape flags (``safesec sim``; ``safesec demo`` passes them to its sim)."""
+    prof = parser.add_argument_group(
+        "vehicle profile (a stated, bounded mismatch; see README, 'The px4 profile')",
+        "profiles: " + "; ".join(p.describe() for p in PROFILES.values()))
+    prof.add_argument("--profile", choices=profile_names(), metavar="NAME",
+                      help=f"fly a vehicle profile ({', '.join(profile_names())}): response lag, bounded wind and "
+                      "gusts, bounded estimate error and application delay, each within the bound the profile "
+                      "states and its certificate's [mismatch] budget covers (a certificate that does not is refused)")
+    prof.add_argument("--tau-draw", choices=TAU_DRAWS, default=None,
+                      help="the response time constant: drawn per flight from --seed inside the stated range "
+                      "(seed, the default) or the nominal value")
+    prof.add_argument("--tau-scale", type=_positive, default=None, metavar="F",
+                      help="fix tau at F x nominal (outside the stated range: the flight is beyond the profile)")
+    prof.add_argument("--gust-scale", type=_nonneg, default=None, metavar="F",
+                      help="gust bound and std x F (default 1; > 1 goes beyond the profile, for tests)")
+    prof.add_argument("--noise-shape", choices=NOISE_SHAPES, default=None,
+                      help="estimate error: a bounded walk with EKF2's 0.25 s time constant (walk, the default) "
+                      "or independent uniform draws within the bound at every physics step")
+    prof.add_argument("--noise-scale", type=_nonneg, default=None, metavar="F",
+                      help="estimate-error bounds x F (default 1; > 1 goes beyond the profile)")
+    prof.add_argument("--delay-shape", choices=DELAY_SHAPES, default=None,
+                      help="application delay per setpoint: uniform in [0, delay] (the default), always the "
+                      "delay (fixed), or none")
+    prof.add_argument("--delay-scale", type=_nonneg, default=None, metavar="F",
+                      help="application delay x F (default 1; > 1 goes beyond the profile)")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -191,30 +220,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                      help="POSITION_TARGET_LOCAL_NED: the application instant (default) or as PX4 builds it")
     px4.add_argument("--origin-above-home", type=float, default=0.0, metavar="M",
                      help="the EKF origin lies M m above home: local z = z above home + M (default 0)")
-    prof = parser.add_argument_group(
-        "vehicle profile (a stated, bounded mismatch; see README, 'The px4 profile')",
-        "profiles: " + "; ".join(p.describe() for p in PROFILES.values()))
-    prof.add_argument("--profile", choices=profile_names(), metavar="NAME",
-                      help=f"fly a vehicle profile ({', '.join(profile_names())}): response lag, bounded wind and "
-                      "gusts, bounded estimate error and application delay, each within the bound the profile "
-                      "states and its certificate's [mismatch] budget covers (a certificate that does not is refused)")
-    prof.add_argument("--tau-draw", choices=TAU_DRAWS, default=None,
-                      help="the response time constant: drawn per flight from --seed inside the stated range "
-                      "(seed, the default) or the nominal value")
-    prof.add_argument("--tau-scale", type=_positive, default=None, metavar="F",
-                      help="fix tau at F x nominal (outside the stated range: the flight is beyond the profile)")
-    prof.add_argument("--gust-scale", type=_nonneg, default=None, metavar="F",
-                      help="gust bound and std x F (default 1; > 1 goes beyond the profile, for tests)")
-    prof.add_argument("--noise-shape", choices=NOISE_SHAPES, default=None,
-                      help="estimate error: a bounded walk with EKF2's 0.25 s time constant (walk, the default) "
-                      "or independent uniform draws within the bound at every physics step")
-    prof.add_argument("--noise-scale", type=_nonneg, default=None, metavar="F",
-                      help="estimate-error bounds x F (default 1; > 1 goes beyond the profile)")
-    prof.add_argument("--delay-shape", choices=DELAY_SHAPES, default=None,
-                      help="application delay per setpoint: uniform in [0, delay] (the default), always the "
-                      "delay (fixed), or none")
-    prof.add_argument("--delay-scale", type=_nonneg, default=None, metavar="F",
-                      help="application delay x F (default 1; > 1 goes beyond the profile)")
+    add_profile_arguments(parser)
 
     dist = parser.add_argument_group("disturbances (all off by default, seeded by --seed)")
     dist.add_argument("--wind", type=_floats((2, 3)), default=None, metavar="A_N,A_E[,A_D]",
@@ -262,6 +268,18 @@ def draw_initial_state(cert: object, which: str, seed: int) -> tuple[float, ...]
         if which == "secret" or (x[0] < 0.0 and not secret.contains(x)):
             return tuple(float(v) for v in x)
     raise ConfigError("could not draw a non-secret initial state with p_n < 0")
+
+
+def profile_argv(args: argparse.Namespace) -> list[str]:
+    """The ``--profile`` flags of ``args`` as a command line (what ``safesec demo`` passes its sim)."""
+    if getattr(args, "profile", None) is None:
+        return []
+    out = ["--profile", args.profile]
+    for dest, flag in SHAPE_FLAGS.items():
+        v = getattr(args, dest, None)
+        if v is not None:
+            out += [flag, str(v)]
+    return out
 
 
 def profile_shape(args: argparse.Namespace) -> Shape:

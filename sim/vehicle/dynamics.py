@@ -35,8 +35,8 @@ exceeds it: the bounded gust of a vehicle profile, :mod:`sim.vehicle.profile`), 
 actuator lag on the applied horizontal acceleration: a' = (u - a) / tau integrated exactly over
 every piece (p and v under the exponential a(t), not a held value), which is the certificate's
 ``lag_double_integrator`` model exactly (state [p, v, a] per axis, a = ``a_applied``). With
-``vertical`` the vertical axis gets the same response lag (a = ``a_z``) and its own wind and gust,
-as a three-axis lag certificate models it; otherwise it is the unlagged hold loop above. Sensor
+``actuator_tau_z`` the vertical axis gets the same response lag (a = ``a_z``), and with ``vertical``
+its own wind and gust (a vehicle profile on a three-axis lag certificate). Sensor
 noise and link impairments act on what is *sent*, not on the truth, and live with the IO (:mod:`sim.vehicle.link`).
 """
 
@@ -94,10 +94,13 @@ class Disturbances:
     gust_sigma: float = 0.0  #: stationary std of the gust acceleration (per axis)
     gust_tau: float = 2.0  #: gust correlation time
     actuator_tau: float = 0.0  #: first-order lag time constant of the applied acceleration
+    #: the same lag on the vertical acceleration demand (a 3-axis response-lag certificate guards
+    #: the vertical axis through it; 0: the vertical demand acts at once, as before)
+    actuator_tau_z: float = 0.0
     seed: int = 0
     #: > 0: every gust component is clipped to [-gust_bound, gust_bound] after each update (0: unbounded)
     gust_bound: float = 0.0
-    #: the vertical axis too: the lag on a_z, wind_d and a vertical gust (a three-axis lag certificate)
+    #: the vertical axis too: wind_d and a vertical gust (a profile on a three-axis lag certificate)
     vertical: bool = False
     wind_d: float = 0.0  #: constant disturbance acceleration, down (with ``vertical``)
 
@@ -205,12 +208,15 @@ class Physics:
         d_e = dist.wind_e + gust[1]
         az = az_cmd if math.isfinite(az_cmd) else 0.0
         az = max(-cfg.accel_z_limit, min(cfg.accel_z_limit, az))
-        lag_z = dist.vertical and dist.actuator_tau > 0.0
-        d_z = dist.wind_d + gust_d if dist.vertical else 0.0
-        d0z, uz = 0.0, az
-        if lag_z:  # the same exact response on the vertical axis (a_z is its lag state)
-            d0z = s.a_z - az
-            az = s.a_z + k * (uz - s.a_z)
+        d_z = dist.wind_d + gust_d if dist.vertical else 0.0  # the vertical disturbance (profile, 3 axes)
+        lpz = lvz = d0z = 0.0
+        uz = az
+        if dist.actuator_tau_z > 0.0:  # the vertical lag, the same exact ZOH as the horizontal one
+            tz = dist.actuator_tau_z
+            kz = -math.expm1(-h / tz)
+            lpz, lvz = tz * tz * (h / tz - kz), tz * kz
+            d0z = s.a_z - uz
+            az = s.a_z + kz * (uz - s.a_z)
 
         p_n, v_n, p_e, v_e = s.x
         z, vz = s.z, s.vz
@@ -226,9 +232,9 @@ class Physics:
             un, ue = a_n + d_n, a_e + d_e
             p_n, v_n = p_n + h * v_n + hh * un, v_n + h * un
             p_e, v_e = p_e + h * v_e + hh * ue, v_e + h * ue
-        if lag_z:
+        if dist.actuator_tau_z > 0.0:
             uzd = uz + d_z
-            z, vz = z + h * vz + hh * uzd + lp * d0z, vz + h * uzd + lv * d0z
+            z, vz = z + h * vz + hh * uzd + lpz * d0z, vz + h * uzd + lvz * d0z
         else:
             z, vz = z + h * vz + hh * (az + d_z), vz + h * (az + d_z)
         on_ground = False

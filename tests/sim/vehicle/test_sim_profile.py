@@ -156,10 +156,11 @@ def _period(phys: Physics, s: PhysicsState, u_prev: np.ndarray, u: np.ndarray, d
 
 def _dist(f: object, axes: int, seed: int, on: bool) -> Disturbances:
     if not on:  # the certified model only: the same response lag, no wind
-        return Disturbances(actuator_tau=f.tau, vertical=axes == 3)  # type: ignore[attr-defined]
+        return Disturbances(actuator_tau=f.tau, actuator_tau_z=f.tau if axes == 3 else 0.0,  # type: ignore[attr-defined]
+                            vertical=axes == 3)
     return Disturbances(wind_n=f.wind[0], wind_e=f.wind[1], wind_d=f.wind[2], gust_sigma=f.gust_std,  # type: ignore[attr-defined]
                         gust_tau=f.gust_tau, gust_bound=f.gust_bound, actuator_tau=f.tau,  # type: ignore[attr-defined]
-                        seed=seed, vertical=axes == 3)
+                        seed=seed, vertical=axes == 3, actuator_tau_z=f.tau if axes == 3 else 0.0)  # type: ignore[attr-defined]
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -212,8 +213,8 @@ def test_without_wind_the_sim_is_the_certificates_model_with_its_delay(seed: int
     cert = load_certificate("px4_lag_3d" if axes == 3 else "px4_lag_2d")
     info = model_info(cert.raw["model"], cert.n)
     tau = PX4.tau * tau_scale
-    phys = Physics(DynamicsConfig(physics_rate_hz=RATE, disturbances=Disturbances(actuator_tau=tau,
-                                                                                    vertical=axes == 3)))
+    dist = Disturbances(actuator_tau=tau, actuator_tau_z=tau if axes == 3 else 0.0)
+    phys = Physics(DynamicsConfig(physics_rate_hz=RATE, disturbances=dist))
     rng = np.random.default_rng(seed)
     s = PhysicsState(x=(0.0, 0.0, 0.0, 0.0), z=Z0)
     u_prev = np.zeros(axes)

@@ -261,7 +261,7 @@ def resolve_flight(profile: Profile, shape: Shape, seed: int, axes: int) -> Flig
     elif shape.tau_scale is not None:
         tau = profile.tau * float(shape.tau_scale)
     elif shape.tau_draw == "seed":
-        tau = float(np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x7A0]).uniform(lo, hi))
+        tau = float(np.random.default_rng([0x7A0, int(seed) & 0xFFFFFFFF]).uniform(lo, hi))
     else:
         tau = profile.tau
     wind_in = tuple(shape.wind) if shape.wind is not None else ()

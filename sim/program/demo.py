@@ -550,6 +550,9 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
         rec = s.get("profile")
         what = describe_record(rec) if rec else f"{args.profile} (no record in the truth log)"
         print(f"vehicle profile:        {what}; certificate {cert.name}")
+        if rec and rec.get("beyond") and res.get("guarantee_claimed") is True:
+            print("                        (beyond the profile, yet every step covered: the guard's checks did "
+                  "not see it; its coverage assumes the stated budget, the truth is judged below)")
     print(f"safe on the truth:      {'yes' if res.get('truth_safe') else 'NO'}"
           f"  (max over the flight of max_i a_i x = {res.get('truth_max_Hx')}, fence at 1)")  # fmt: skip
     if args.no_guard:

@@ -382,7 +382,7 @@ def _profile_check(args: argparse.Namespace, cert: Certificate) -> None:
 
 
 def _sim_profile_args(args: argparse.Namespace) -> list[str]:
-    extra = [] if args.wind is None else ["--wind", str(args.wind)]
+    extra = [] if args.wind is None else [f"--wind={args.wind}"]  # a leading minus is not a flag
     extra += [] if args.gust_tau is None else ["--gust-tau", str(args.gust_tau)]
     return [*profile_argv(args), *extra]
 

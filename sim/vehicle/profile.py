@@ -53,7 +53,9 @@ EKF2_PREDICT_US (10000 us by default, so 100 Hz; 1000-20000 allowed). A setpoint
 random phase waits up to one such period before it takes effect: up to 10 ms with the defaults,
 5 ms with EKF2_PREDICT_US = 5000 (with IMU_INTEG_RATE 200 Hz, its default, EKF2 cannot update
 faster). The profile's 5 ms is therefore the 200 Hz configuration, or a sender that times its
-setpoints to the controller's cycle; the default 10 ms is beyond this profile's budget.
+setpoints to the controller's cycle; the default 10 ms is beyond this profile's budget. The profile
+``px4-100hz`` is the same vehicle with that default: delay 10 ms, flown with the certificate
+``px4_lag_2d_100hz`` (certificates/specs/px4_lag_2d_100hz.toml, the same budget with delay 0.01).
 
 Controller rate: the guard decides every dt = 0.1 s (the certificate's period); the sim's physics
 runs at 100 Hz (mc_pos_control's nominal rate), and a setpoint takes effect at its own instant
@@ -64,7 +66,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -142,7 +144,15 @@ PX4 = Profile(
     delay=0.005,
 )
 
-PROFILES: dict[str, Profile] = {PX4.name: PX4}
+#: The same vehicle at PX4's default position-control cycle (EKF2_PREDICT_US 10 ms): a setpoint waits
+#: up to 10 ms (module docstring, "Application delay"); its certificate states that delay.
+PX4_100HZ = replace(
+    PX4, name="px4-100hz",
+    summary="the px4 profile at PX4's default 100 Hz position-control cycle: delay up to 10 ms",
+    certificate="px4_lag_2d_100hz", certificates=("px4_lag_2d_100hz",), delay=0.01,
+)
+
+PROFILES: dict[str, Profile] = {PX4.name: PX4, PX4_100HZ.name: PX4_100HZ}
 
 
 def profile_names() -> tuple[str, ...]:

@@ -53,6 +53,16 @@ def test_px4_fits_both_shipped_certificates(lag2: Certificate, lag3: Certificate
     assert (PX4.accel_bound, PX4.pos_error, PX4.vel_error, PX4.delay) == (0.1, 0.01, 0.02, 0.005)
 
 
+def test_px4_100hz_is_the_same_vehicle_with_pxs_default_delay(lag2: Certificate) -> None:
+    p = PROFILES["px4-100hz"]
+    assert p.delay == 0.01 and p.certificate == "px4_lag_2d_100hz"
+    assert (p.tau_range, p.accel_bound, p.pos_error, p.vel_error) == (PX4.tau_range, 0.1, 0.01, 0.02)
+    wide = load_certificate("px4_lag_2d_100hz")
+    assert certificate_problems(p, wide) == [] and certificate_problems(PX4, wide) == []  # 5 ms fits 10 ms
+    (line,) = certificate_problems(p, lag2)
+    assert line == "mismatch.delay of px4_lag_2d is 0.005 s, the profile needs 0.01"
+
+
 def test_a_certificate_that_does_not_cover_the_profile_is_named(lag2: Certificate) -> None:
     (line,) = certificate_problems(PX4, load_certificate("quadrotor_2d"))
     assert "no response lag" in line and "model.kind" in line

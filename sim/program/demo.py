@@ -326,6 +326,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="fly N vehicles uav1..uavN through one zenoh router (default 1)")  # fmt: skip
     parser.add_argument("--router", action="store_true", help="use a zenoh router even for one vehicle")
     add_profile_arguments(parser)
+    parser.add_argument("--accel-estimate", choices=("model", "attitude"), default=None,
+                        help="response-lag certificate: the guard's achieved acceleration from its own inputs "
+                        "(model, the guard's default) or measured from ATTITUDE (attitude); passed to the guard")
+    parser.add_argument("--timing-bound-ms", metavar="MS", default=None,
+                        help="real time: the guard's application timing bound (default the guard's, 1 ms)")
     parser.add_argument("--wind", metavar="A_N,A_E[,A_D]",
                         help="with --profile: the constant part of the wind (m/s^2), passed to the sim")
     parser.add_argument("--gust-tau", metavar="S", help="with --profile: the gust time constant, passed to the sim")
@@ -463,6 +468,8 @@ def _guard_args(v: _Vehicle, args: argparse.Namespace, net: _Net, steps: int) ->
         *(["--lockstep"] if args.lockstep else []),
         *_reference(args),
         *([] if args.realtime_priority else ["--no-realtime-priority"]),
+        *([] if args.accel_estimate is None else ["--accel-estimate", args.accel_estimate]),
+        *([] if args.timing_bound_ms is None else ["--timing-bound-ms", str(args.timing_bound_ms)]),
         *([] if args.foxglove is None else ["--foxglove", args.foxglove]),
         *(["--foxglove-allow-remote"] if args.foxglove_allow_remote else []),
     ]  # fmt: skip

@@ -56,6 +56,7 @@ def test_under_the_profile_every_step_is_covered_and_the_audit_passes(tmp_path: 
         "known limit: the guard tracks the achieved acceleration with the nominal tau; at tau 1.05 x nominal its "
         "error exceeds the budget's estimate_e on a (0.05 m/s^2) and the ATTITUDE cross-check (rightly) uncovers "
         "those steps (attitude_mismatch)"))),
+    ("--tau-scale", "1.05", "--accel-estimate", "attitude"),  # the guard measures a from ATTITUDE
     ("--noise-shape", "uniform", "--delay-shape", "fixed"),  # white estimate error, always the whole delay
 ])
 def test_other_shapes_within_the_profile_stay_covered(tmp_path: Path, shape: tuple[str, ...]) -> None:

@@ -102,3 +102,12 @@ def test_a_certificate_that_does_not_cover_the_profile_is_refused_in_one_line(tm
                        capture_output=True, text=True, timeout=60)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "does not match certificate quadrotor_2d" in lines[0], r.stderr
+
+
+def test_three_axes_under_the_profile_every_step_is_covered(tmp_path: Path) -> None:
+    """px4_lag_3d: the lag, the wind and the gusts on the vertical axis too (the profile's bounds per axis)."""
+    s, stdout = _demo(tmp_path, 10, "--certificate", "px4_lag_3d")
+    assert s["profile"]["axes"] == 3 and len(s["profile"]["wind"]) == 3 and s["profile"]["within_profile"] is True
+    assert s["steps"] == s["covered_steps"] == 100 and s["uncovered"] == []
+    assert s["safe_on_truth"] is True and s["witness_ok"] is True and "certificate px4_lag_3d" in stdout
+    assert _audit(tmp_path).returncode == 0

@@ -44,6 +44,7 @@ __all__ = [
     "attitude_tolerance_of",
     "lag_of",
     "lag_state",
+    "resolve_accel_estimate",
     "tracker_error_bound",
 ]
 
@@ -319,3 +320,17 @@ def tracker_error_bound(cert: object) -> float | None:
         d_a = -math.expm1(-float(mm.get("delay", 0.0)) / t_lo) * (u_hi - u_lo)
         worst = max(worst, (dphi * (a_max + u_max) + w_a + d_a) / (1.0 - phi))
     return worst
+
+
+def resolve_accel_estimate(choice: str, cert: object, tolerance: float) -> str:
+    """The achieved-acceleration source a flight uses: ``choice`` "model" or "attitude" as given;
+    "auto": the model (a from the guard's own inputs, ATTITUDE only cross-checks it) when its drift
+    over the budget (:func:`tracker_error_bound`) stays within ``tolerance``, the certified error of a,
+    else the attitude (a measured from ATTITUDE each step), because the budget then does not cover
+    model-only tracking and the proof would not apply at its extremes."""
+    if choice not in ("auto", "model", "attitude"):
+        raise ValueError(f"accel estimate must be 'auto', 'model' or 'attitude', got {choice!r}")
+    if choice != "auto":
+        return choice
+    drift = tracker_error_bound(cert)
+    return "model" if drift is None or drift <= tolerance else "attitude"

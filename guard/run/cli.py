@@ -185,10 +185,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--witness-policy", choices=("paper", "central"), help="witness input (default paper)")
     add(
         "--accel-estimate",
-        choices=("model", "attitude"),
+        choices=("auto", "model", "attitude"),
         help="response-lag certificate: the achieved acceleration from the guard's own inputs through the model, "
-        "cross-checked against ATTITUDE (model, the default), or measured from ATTITUDE and carried to each "
-        "state through the model, its residual checked like p and v (attitude)",
+        "cross-checked against ATTITUDE (model), or measured from ATTITUDE and carried to each state through the "
+        "model, its residual checked like p and v (attitude); auto (the default): the model where its drift over "
+        "the certificate's budget stays within the certified error of a, else the attitude",
     )
     add(
         "--disturbance-bound",

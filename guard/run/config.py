@@ -118,8 +118,10 @@ class GuardConfig:
     seconds: float | None = None
     witness_policy: str = "paper"
     #: A response-lag certificate: the achieved acceleration from the guard's inputs through the model
-    #: ("model", cross-checked against ATTITUDE) or measured from ATTITUDE ("attitude").
-    accel_estimate: str = "model"
+    #: ("model", cross-checked against ATTITUDE) or measured from ATTITUDE ("attitude"); "auto": the
+    #: model where its drift over the budget stays within the certified estimate error of a
+    #: (guard.decide.lag.tracker_error_bound), else the attitude.
+    accel_estimate: str = "auto"
     #: Stated disturbance bound w (state units, per step) the tightened levels are sized from;
     #: None (auto, the default): the certificate's certified robust.w_bound if it states one; ():
     #: none, the AI is checked against the certificate's own levels c1, c2.
@@ -244,8 +246,8 @@ def _check(c: GuardConfig) -> None:
         raise _fail("seconds", f"must be a positive number, got {c.seconds!r}")
     if c.witness_policy not in ("paper", "central"):
         raise _fail("witness_policy", f"must be 'paper' or 'central', got {c.witness_policy!r}")
-    if c.accel_estimate not in ("model", "attitude"):
-        raise _fail("accel_estimate", f"must be 'model' or 'attitude', got {c.accel_estimate!r}")
+    if c.accel_estimate not in ("auto", "model", "attitude"):
+        raise _fail("accel_estimate", f"must be 'auto', 'model' or 'attitude', got {c.accel_estimate!r}")
     if c.disturbance_bound and (  # None: auto (the certificate's bound); (): none
         len(c.disturbance_bound) not in (1, 4) or not all(math.isfinite(w) and w >= 0.0 for w in c.disturbance_bound)
     ):

@@ -53,6 +53,7 @@ from guard.decide.lag import (
     arm_elapsed,
     attitude_tolerance_of,
     lag_of,
+    resolve_accel_estimate,
     tracker_error_bound,
 )
 from guard.decide.robust import SupervisorSetup
@@ -136,7 +137,7 @@ class GuardProcess:
         if lag is not None:
             self.core.lag = LagTracker(*lag)
             self.core.attitude_tolerance = attitude_tolerance_of(cert)
-            self.core.accel_source = cfg.accel_estimate
+            self.core.accel_source = resolve_accel_estimate(cfg.accel_estimate, cert, self.core.attitude_tolerance)
         self._offset, self._timing = offset, timing
         self._sender: Sender | ProcessSender | None = None
         self._applied_ms = -1  # the newest application report used
@@ -191,9 +192,13 @@ class GuardProcess:
         if self._timing is not None:
             self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance")
         if core.lag is not None and core.accel_source == "attitude":
+            drift = tracker_error_bound(self.cert)
+            why = ("" if self.cfg.accel_estimate != "auto" or drift is None else
+                   f" (auto: over the budget the model's a_hat may drift {drift:.3g} m/s^2, beyond the certified "
+                   f"{core.attitude_tolerance:g})")
             self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration "
                                 "measured from ATTITUDE (horizontal; the vertical axis on the model only), carried "
-                                "to each state's stamp through the model; residuals checked against the budget")
+                                f"to each state's stamp through the model; residuals checked against the budget{why}")
         elif core.lag is not None:
             self._event("info", f"response-lag certificate (tau {core.lag.tau:g} s): the achieved acceleration "
                                 "from the guard's own inputs, cross-checked against ATTITUDE within "

@@ -326,9 +326,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="fly N vehicles uav1..uavN through one zenoh router (default 1)")  # fmt: skip
     parser.add_argument("--router", action="store_true", help="use a zenoh router even for one vehicle")
     add_profile_arguments(parser)
-    parser.add_argument("--accel-estimate", choices=("model", "attitude"), default=None,
+    parser.add_argument("--accel-estimate", choices=("auto", "model", "attitude"), default=None,
                         help="response-lag certificate: the guard's achieved acceleration from its own inputs "
-                        "(model, the guard's default) or measured from ATTITUDE (attitude); passed to the guard")
+                        "(model) or measured from ATTITUDE (attitude); passed to the guard (default the guard's: "
+                        "auto, the model where the budget covers its drift, else the attitude)")
     parser.add_argument("--timing-bound-ms", metavar="MS", default=None,
                         help="real time: the guard's application timing bound (default the guard's, 1 ms)")
     parser.add_argument("--wind", metavar="A_N,A_E[,A_D]",

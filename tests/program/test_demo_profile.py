@@ -52,11 +52,10 @@ def test_under_the_profile_every_step_is_covered_and_the_audit_passes(tmp_path: 
     ("--wind", "0.1,0"),  # the whole bound as a constant wind, no gusts
     ("--wind=-0.05,0.05", "--gust-tau", "0.3"),  # wind plus fast gusts
     ("--tau-scale", "0.95"),  # both ends of the stated range
-    pytest.param(("--tau-scale", "1.05"), marks=pytest.mark.xfail(strict=True, reason=(
-        "known limit: the guard tracks the achieved acceleration with the nominal tau; at tau 1.05 x nominal its "
-        "error exceeds the budget's estimate_e on a (0.05 m/s^2) and the ATTITUDE cross-check (rightly) uncovers "
-        "those steps (attitude_mismatch)"))),
-    ("--tau-scale", "1.05", "--accel-estimate", "attitude"),  # the guard measures a from ATTITUDE
+    # the guard's default (auto) measures a from ATTITUDE here: the budget does not cover the model-only
+    # a_hat's drift at tau 1.05 x nominal (0.05 m/s^2 stated; the model mode's steps are rightly uncovered,
+    # attitude_mismatch: test_guard_stack_lag)
+    ("--tau-scale", "1.05"),
     ("--noise-shape", "uniform", "--delay-shape", "fixed"),  # white estimate error, always the whole delay
 ])
 def test_other_shapes_within_the_profile_stay_covered(tmp_path: Path, shape: tuple[str, ...]) -> None:

@@ -28,7 +28,10 @@ def _fly(stack: Stack, cert: str, seconds: float, *sim_extra: str) -> tuple[dict
                                                                              list[dict[str, Any]], str]:
     stack.sim("--certificate", cert, "--initial-set", "secret", "--seed", "4", *sim_extra)
     stack.agent("tracker", "--certificate", cert, "--seed", "4")
-    rc, err = stack.run_guard("--certificate", cert, "--seconds", str(seconds), timeout=150)
+    # the model's a_hat (ATTITUDE cross-checks it), as these tests are about; auto would measure a on
+    # px4_lag_2d, whose budget does not cover model-only drift at its extremes
+    rc, err = stack.run_guard("--certificate", cert, "--seconds", str(seconds), "--accel-estimate", "model",
+                              timeout=150)
     assert rc == 0, err[-2000:]
     stack.close()  # the sim closes its truth log
     config, steps, events = guard_log(stack.log)

@@ -284,3 +284,19 @@ def test_tracker_error_bound_covers_the_drift_at_the_budgets_extremes() -> None:
                 u_prev = u
                 worst = max(worst, abs(a - float(tr.at(0.1 * (k + 1))[0])))
     assert 0.05 < worst <= bound
+
+
+def test_auto_accel_estimate_measures_a_where_the_budget_does_not_cover_the_models_drift() -> None:
+    from guard.decide.lag import resolve_accel_estimate, tracker_error_bound
+
+    cert = load_certificate("px4_lag_2d")
+    tol = attitude_tolerance_of(cert)
+    drift = tracker_error_bound(cert)
+    assert drift is not None and drift > tol  # the shipped budget: 0.05 m/s^2 on a, the model drifts further
+    assert resolve_accel_estimate("auto", cert, tol) == "attitude"
+    assert resolve_accel_estimate("auto", cert, drift) == "model"  # a budget that covers the drift
+    assert resolve_accel_estimate("model", cert, tol) == "model"
+    assert resolve_accel_estimate("attitude", cert, tol) == "attitude"
+    assert resolve_accel_estimate("auto", load_certificate("quadrotor_2d"), tol) == "model"  # no lag budget
+    with pytest.raises(ValueError, match="accel estimate"):
+        resolve_accel_estimate("guess", cert, tol)

@@ -156,6 +156,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         f"0: off (default {d.timing_bound_ms:g}, from the measured send and application errors, README)",
     )
     add(
+        "--send-spin-ms",
+        type=float,
+        metavar="MS",
+        help="real time: the send workers spin the last MS before each instant instead of sleeping (an idle "
+        f"vCPU wakes late from its sleep) (default {d.send_spin_ms:g})",
+    )
+    add(
         "--realtime-priority",
         action=argparse.BooleanOptionalAction,
         help="real time: SCHED_FIFO for the send worker process (or thread) where permitted (default on)",

@@ -105,6 +105,10 @@ class GuardConfig:
     #: safety monitor (guard.decide.timing.TimingBound); a measured error beyond it (+ the 0.5 ms
     #: rounding of the report) voids the guarantee. 0: not folded in, not checked.
     timing_bound_ms: float = 1.0
+    #: Real time: the send worker processes stop sleeping this long (ms) before each instant and spin
+    #: the rest. An idle vCPU halts and its timer wake-up can be ms late (README, "Real time"); the
+    #: spin covers that and keeps the vCPU awake until the send. Costs MS per period on each CPU.
+    send_spin_ms: float = 1.0
     #: Real time: run the sender (worker process, or thread) under SCHED_FIFO where permitted (else a warn event).
     realtime_priority: bool = True
     #: No HEARTBEAT within this many seconds at start-up (or for this long later): link lost.
@@ -231,6 +235,8 @@ def _check(c: GuardConfig) -> None:
         raise _fail("send_lead_ms", f"must be in (-1000, 1000) ms, got {c.send_lead_ms!r}")
     if c.apply_offset_ms > 0.0 and c.send_lead_ms >= c.apply_offset_ms:
         raise _fail("send_lead_ms", f"must be below apply-offset-ms ({c.apply_offset_ms:g}), got {c.send_lead_ms!r}")
+    if not (math.isfinite(c.send_spin_ms) and 0.0 <= c.send_spin_ms < 50.0):
+        raise _fail("send_spin_ms", f"must be in [0, 50) ms, got {c.send_spin_ms!r}")
     if not (math.isfinite(c.timing_bound_ms) and 0.0 <= c.timing_bound_ms < 50.0):
         raise _fail("timing_bound_ms", f"must be in [0, 50) ms, got {c.timing_bound_ms!r}")
     if not (math.isfinite(c.wait_ai) and c.wait_ai >= 0.0):
@@ -335,6 +341,7 @@ _KIND: dict[str, type] = {
     "apply_offset_ms": float,
     "send_lead_ms": float,
     "timing_bound_ms": float,
+    "send_spin_ms": float,
     "realtime_priority": bool,
     "max_steps": int,
     "seconds": float,

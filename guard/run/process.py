@@ -351,7 +351,9 @@ class GuardProcess:
         """The sender of the scheduled setpoints: the send worker process where the vehicle link
         allows it (its own interpreter: no GIL to wait for at the instant), else the sender thread."""
         channel = None if thread_only else self.vehicle.timed_channel()
-        self._sender, why = open_sender(self._send, self._clock, channel, realtime=self.cfg.realtime_priority)
+        self._sender, why = open_sender(
+            self._send, self._clock, channel, realtime=self.cfg.realtime_priority, spin=self.cfg.send_spin_ms / 1e3
+        )
         if why is not None:
             self._event("warn", f"{why}: sending from a thread of the guard")
         name = self._sender.name

@@ -1,9 +1,10 @@
 """The send worker: a process that does nothing but send pre-built packets at their instants.
 
 Run by :class:`guard.vehicle.sender.ProcessSender` as
-``python -I -S send_worker.py FD KIND JOBS REPLIES PRIORITY CPU CLAIMS`` (KIND ``udp``: FD is a UDP
-socket, else a serial line; PRIORITY 0: no SCHED_FIFO requested; CPU -1: not pinned; CLAIMS: a
-directory shared with the other workers, ``-``: none), standard library only, no site-packages.
+``python -I -S send_worker.py FD KIND JOBS REPLIES PRIORITY CPU CLAIMS [SPIN]`` (KIND ``udp``: FD is a
+UDP socket, else a serial line; PRIORITY 0: no SCHED_FIFO requested; CPU -1: not pinned; CLAIMS: a
+directory shared with the other workers, ``-``: none; SPIN: seconds spun before each instant, default
+:data:`SPIN_S`), standard library only, no site-packages.
 
 Why a process and not a thread: a thread of the guard, however high its priority, must take the
 interpreter lock back from the guard's other threads when it wakes; under load that measured up to
@@ -44,8 +45,11 @@ JOB = struct.Struct("<dI4sHH")
 REPLY = struct.Struct("<Idi")
 READY = 0xFFFFFFFF
 SKIPPED = -2
-#: The last this many seconds before the instant are spun (a SCHED_FIFO process here wakes within
-#: 0.2 ms of its sleep's end with four CPU-bound processes running; the spin absorbs that).
+#: The last this many seconds before the instant are spun (the guard passes ``--send-spin-ms``). A
+#: SCHED_FIFO process on a *busy* vCPU wakes within 0.2 ms of its sleep's end; on an *idle* one the
+#: vCPU has halted (HLT: the hypervisor deschedules it) and its timer wake-up measured up to 2 ms
+#: late (p99 1.7 ms, 1 ms sleeps at FIFO on this 2-vCPU VM, nothing else running): the spin must
+#: start before the wake-up can be late, and it keeps the vCPU from halting until the instant.
 SPIN_S = 0.001
 
 
@@ -84,7 +88,9 @@ def _claim(claims: str | None, job_id: int) -> bool:
     return True
 
 
-def serve(fd: int, udp: bool, jobs: int, replies: int, priority: int, cpu: int, claims: str | None) -> int:
+def serve(
+    fd: int, udp: bool, jobs: int, replies: int, priority: int, cpu: int, claims: str | None, spin: float = SPIN_S
+) -> int:
     """The worker's loop (returns when the jobs pipe ends)."""
     gc.disable()  # the loop makes no cycles: no collection can hold it at an instant
     sock = socket.socket(fileno=fd) if udp else None
@@ -102,8 +108,8 @@ def serve(fd: int, udp: bool, jobs: int, replies: int, priority: int, cpu: int, 
         if packet is None:
             return 0
         left = at - clock()
-        if left > SPIN_S:
-            sleep(left - SPIN_S)
+        if left > spin:
+            sleep(left - spin)
         while clock() < at:
             pass
         if not _claim(claims, job_id):
@@ -124,10 +130,13 @@ def serve(fd: int, udp: bool, jobs: int, replies: int, priority: int, cpu: int, 
 def main(argv: list[str]) -> int:
     fd, kind, jobs, replies, priority = int(argv[1]), argv[2], int(argv[3]), int(argv[4]), int(argv[5])
     cpu, claims = int(argv[6]), (None if argv[7] == "-" else argv[7])
+    spin = float(argv[8]) if len(argv) > 8 else SPIN_S
+    if not 0.0 <= spin < 1.0:  # never a busy loop without end, never a negative sleep
+        spin = SPIN_S
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     try:
-        return serve(fd, kind == "udp", jobs, replies, priority, cpu, claims)
+        return serve(fd, kind == "udp", jobs, replies, priority, cpu, claims, spin)
     except (BrokenPipeError, KeyboardInterrupt):
         return 0
 

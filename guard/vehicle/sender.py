@@ -242,8 +242,10 @@ class ProcessSender:
         *,
         realtime: bool = True,
         workers: int = MAX_WORKERS,
+        spin: float = send_worker.SPIN_S,
     ) -> None:
         self._udp = channel.kind == "udp"
+        self._spin = float(spin)
         self._ids = 0
         self._pending: SendJob | None = None
         self._pending_id = -1
@@ -283,7 +285,7 @@ class ProcessSender:
         rep_r, rep_w = os.pipe()
         worker = str(Path(send_worker.__file__).resolve())
         argv = [sys.executable, "-I", "-S", "-B", worker, str(channel.fd), channel.kind, str(jobs_r), str(rep_w)]
-        argv += [str(FIFO_PRIORITY if realtime else 0), str(cpu), self._claims or "-"]
+        argv += [str(FIFO_PRIORITY if realtime else 0), str(cpu), self._claims or "-", repr(self._spin)]
         try:
             fds = (channel.fd, jobs_r, rep_w)
             proc = subprocess.Popen(argv, pass_fds=fds, stdin=subprocess.DEVNULL, close_fds=True)
@@ -448,12 +450,14 @@ def open_sender(
     channel: TimedChannel | None,
     *,
     realtime: bool = True,
+    spin: float = send_worker.SPIN_S,
 ) -> tuple[Sender | ProcessSender, str | None]:
     """The send worker process where the link and the clock allow it, else the sender thread; and
-    why not the process (None: it is the process, or there is no channel to give it)."""
+    why not the process (None: it is the process, or there is no channel to give it). ``spin``: how
+    long (s) before each instant the workers stop sleeping and spin."""
     if channel is not None and clock is time.monotonic:
         try:
-            return ProcessSender(channel, realtime=realtime), None
+            return ProcessSender(channel, realtime=realtime, spin=spin), None
         except LinkError as err:
             return Sender(send, clock, realtime=realtime), str(err)
     return Sender(send, clock, realtime=realtime), None

@@ -313,6 +313,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="real time: the guard's SCHED_FIFO sender where permitted (default on; --no-realtime-priority "
         "measures without it)",
     )
+    parser.add_argument("--load", type=int, default=0, metavar="N",
+                        help="real-time measurement: run N CPU-bound processes beside the flight (stopped with it; "
+                             "stated in the summary with the load average)")  # fmt: skip
+    parser.add_argument("--send-spin-ms", type=float, metavar="MS",
+                        help="passed to the guard (its default if not given)")  # fmt: skip
+    parser.add_argument("--timing-bound-ms", type=float, metavar="MS",
+                        help="passed to the guard (its default if not given)")  # fmt: skip
     parser.add_argument("--json", metavar="FILE", help="write the summary as JSON")
     parser.add_argument("--foxglove", metavar="HOST:PORT", help="the guard serves its channels live to Foxglove")
     parser.add_argument("--foxglove-allow-remote", action="store_true", help="let --foxglove bind beyond 127.0.0.1")
@@ -358,6 +365,26 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError("--foxglove serves one guard: fly one vehicle")
     if args.no_guard and args.keys:
         raise ConfigError("--no-guard runs without keys (the unguarded baseline is the insecure one)")
+    if not 0 <= args.load <= MAX_LOAD:
+        raise ConfigError(f"--load must be in [0, {MAX_LOAD}]")
+
+
+#: ``--load``: at most this many CPU-bound processes.
+MAX_LOAD = 64
+
+
+def _start_load(n: int) -> list[subprocess.Popen[bytes]]:
+    """``--load N``: N CPU-bound processes (a Python busy loop each, ordinary priority) for a
+    measurement under load; stopped with the flight."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(n)]  # fmt: skip
+
+
+def _load_average() -> list[float] | None:
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return None
 
 
 @contextlib.contextmanager
@@ -426,6 +453,8 @@ def _guard_args(v: _Vehicle, args: argparse.Namespace, net: _Net, steps: int) ->
         *(["--lockstep"] if args.lockstep else []),
         *_reference(args),
         *([] if args.realtime_priority else ["--no-realtime-priority"]),
+        *([] if args.send_spin_ms is None else ["--send-spin-ms", repr(args.send_spin_ms)]),
+        *([] if args.timing_bound_ms is None else ["--timing-bound-ms", repr(args.timing_bound_ms)]),
         *([] if args.foxglove is None else ["--foxglove", args.foxglove]),
         *(["--foxglove-allow-remote"] if args.foxglove_allow_remote else []),
     ]  # fmt: skip
@@ -524,7 +553,7 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
               f"error p1 / p50 / p99 {s['apply_error_us']} us ({s['apply_reported']} reported)")
     if res.get("guarantee_claimed") is False:
         print(f"model guarantee:        covered at {res.get('covered_steps')} of {res.get('steps')} steps; "
-              f"not covered: {_episodes(res.get('uncovered') or [])} (the vehicle left the model's "
+              f"not covered: {_episodes(res.get('uncovered') or [], most=30)} (the vehicle left the model's "
               "stated bounds there; the truth is judged above; see README, 'Real-world mismatch')")  # fmt: skip
     else:
         print("model guarantee:        held at every step (residuals within the certified bound)")
@@ -604,6 +633,8 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
     stop = threading.Event()
     t0 = time.monotonic()
     stats = None
+    load_before = _load_average()
+    hogs = _start_load(args.load)
     try:
         if fleet:
             router, net.endpoint = _start_router(zport, keys, env)
@@ -651,6 +682,10 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
                 raise SafesecError(f"{who} exited {v.guard_rc}: {v.guard_err}")
     finally:
         stop.set()
+        load_after = _load_average()
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
         for v in vehicles:
             for proc in (v.guard, v.agent, v.sim, v.intruder):
                 _stop(proc)
@@ -675,17 +710,22 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
     for v, s in zip(vehicles, summaries, strict=True):
         if v.intruder is not None:
             s["intruder"] = _intruder_verdict(v.intruder, f"{v.truth}.intruder.json")
+    machine = {"load_processes": args.load, "load_average_before": load_before, "load_average_after": load_after,
+               "cpus": os.cpu_count()}  # fmt: skip
     out: dict[str, Any]
     if fleet:
         fl = fleet_summary(summaries, seconds)
         _print_fleet(summaries, vehicles, fl)
         out = {"vehicles": [dict(s, vehicle_id=v.vid) for s, v in zip(summaries, vehicles, strict=True)],
-               "fleet": fl}  # fmt: skip
+               "fleet": fl, "machine": machine}  # fmt: skip
     else:
         _print_single(args, cert, vehicles[0], summaries[0], results[0][1], stats)
         if "intruder" in summaries[0]:
             _print_intruder(summaries[0], vehicles[0])
-        out = summaries[0]
+        out = dict(summaries[0], machine=machine)
+    if not args.lockstep:
+        print(f"machine:                {machine['cpus']} CPUs, {args.load} CPU-bound processes started beside the "
+              f"flight (--load); load average (1, 5, 15 min) {load_before} before, {load_after} at the end")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(out, fh, indent=1)

@@ -25,6 +25,7 @@ __all__ = [
     "AiPort",
     "Applied",
     "Event",
+    "LinkTiming",
     "Proposal",
     "RecorderPort",
     "StateSample",
@@ -145,6 +146,21 @@ class VehicleStatus:
         return self.main_mode == MAIN_AUTO and self.sub_mode == SUB_LOITER
 
 
+@dataclass(frozen=True)
+class LinkTiming:
+    """What the TIMESYNC exchange says now (guard.decide.apply_bound): vehicle = local + theta, theta
+    in [theta_lo, theta_hi] (s); lead_max: the largest (vehicle stamp - local send) of a request,
+    i.e. theta + its delay until the vehicle took it; the smallest and largest round trip (s) in
+    the window, and how many samples."""
+
+    theta_lo: float
+    theta_hi: float
+    lead_max: float
+    rtt_min: float
+    rtt_max: float
+    samples: int
+
+
 class VehiclePort(Protocol):
     """The vehicle (PX4 or ``safesec sim``) as the guard uses it."""
 
@@ -158,6 +174,10 @@ class VehiclePort(Protocol):
     def wait_state_at(self, time_boot_ms: int, timeout: float) -> StateSample | None: ...
     def clock_offset(self) -> float | None: ...
     def wait_applied(self, after_ms: int, timeout: float) -> Applied | None: ...
+    def report_counts(self) -> dict[str, int]: ...
+    def last_controller_report_ms(self) -> int | None: ...
+    def timesync(self) -> None: ...
+    def link_timing(self) -> LinkTiming | None: ...
     def send_setpoint(self, time_boot_ms: int, a_n: float, a_e: float, z: float, a_d: float | None = None) -> None: ...
     def timed_channel(self) -> TimedChannel | None: ...
     def pack_setpoint(

@@ -43,6 +43,7 @@ PUBLIC_FIELDS = frozenset({
     "k", "t", "verdict", "reason", "source", "ai", "ai_source", "guarantee", "covered", "uncovered",
     "apply_offset_ms",
     "time_boot_ms", "latency_us", "latency_ready_us", "send_lag_us", "ai_rtt_us", "apply_error_us", "timeline",
+    "timing_source", "apply_bound_us",
 })  # fmt: skip
 
 @dataclass(frozen=True)
@@ -58,7 +59,9 @@ class Timeline:
     latency seen counts as 0); ``received``: the state's local receive time; ``applied``: the
     vehicle's reported application instant (POSITION_TARGET_LOCAL_NED, vehicle clock mapped to
     the local one with the clock offset); ``apply_error_ms``: reported - intended application
-    instant (vehicle clock, ms).
+    instant (vehicle clock, ms); ``timing_source``: what decided the step's application timing
+    (``reported``, ``link_bound``, ``unbounded``; None: not checked, e.g. lockstep);
+    ``apply_bound_ms``: with ``link_bound``, the interval the application error lies in (ms).
     """
 
     time_boot_ms: int
@@ -72,6 +75,8 @@ class Timeline:
     after_arming: bool = False
     applied: float | None = None
     apply_error_ms: float | None = None
+    timing_source: str | None = None
+    apply_bound_ms: tuple[float, float] | None = None
 
 
 def _floats(a: Any) -> list[float] | None:
@@ -116,6 +121,8 @@ def step_record(out: StepOutcome, tl: Timeline) -> dict[str, Any]:
         "send_lag_us": None if tl.send_lag is None else tl.send_lag * 1e6,
         "ai_rtt_us": _us(tl.published, tl.arrival),
         "apply_error_us": None if tl.apply_error_ms is None else float(tl.apply_error_ms) * 1e3,
+        "timing_source": tl.timing_source,
+        "apply_bound_us": None if tl.apply_bound_ms is None else [float(v) * 1e3 for v in tl.apply_bound_ms],
         "timeline": {
             "stamped": _opt(tl.stamped),
             "received": _opt(tl.received),
@@ -222,6 +229,18 @@ STEP_SCHEMA: Mapping[str, Any] = {
             **_OPT_NUM,
             "description": "the vehicle's reported application instant (POSITION_TARGET_LOCAL_NED) minus "
             "the intended one t + apply_offset_ms (vehicle clock, 1 ms resolution)",
+        },
+        "timing_source": {
+            "type": ["string", "null"],
+            "enum": ["reported", "link_bound", "unbounded", None],
+            "description": "what decided the step's application timing: the vehicle's report of the instant "
+            "(apply_error_us), a bound from the link (apply_bound_us: TIMESYNC, send window, controller period; "
+            "PX4 does not report it), or neither (the step is not covered); null: not checked (lockstep)",
+        },
+        "apply_bound_us": {
+            **_OPT_VEC,
+            "description": "with timing_source link_bound: [lo, hi], the application instant less the intended "
+            "one lies in it (vehicle clock)",
         },
         "timeline": {
             "type": "object",

@@ -156,6 +156,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         f"0: off (default {d.timing_bound_ms:g}, from the measured send and application errors, README)",
     )
     add(
+        "--controller-period-ms",
+        type=float,
+        metavar="MS",
+        help="real time: the vehicle's controller period; where the vehicle does not report when it applied a "
+        "setpoint (PX4), the application instant is bounded from the link (TIMESYNC) and this; 0 for a vehicle "
+        f"applying at receipt (default {d.controller_period_ms:g})",
+    )
+    add(
         "--send-spin-ms",
         type=float,
         metavar="MS",

@@ -105,6 +105,12 @@ class GuardConfig:
     #: safety monitor (guard.decide.timing.TimingBound); a measured error beyond it (+ the 0.5 ms
     #: rounding of the report) voids the guarantee. 0: not folded in, not checked.
     timing_bound_ms: float = 1.0
+    #: Real time: the vehicle's controller period (ms): a setpoint waits at most this long after its
+    #: receipt before it takes effect. Used only where the vehicle does not report the application
+    #: instant (PX4: the position controller runs on each local position estimate, 100 Hz = 10 ms
+    #: with EKF2's default filter period; set it to your vehicle's rate), to bound it from the link.
+    #: 0 for a vehicle that applies a setpoint at its receipt (safesec sim).
+    controller_period_ms: float = 10.0
     #: Real time: the send worker processes stop sleeping this long (ms) before each instant and spin
     #: the rest. An idle vCPU halts and its timer wake-up can be ms late (README, "Real time"); the
     #: spin covers that and keeps the vCPU awake until the send. Costs MS per period on each CPU.
@@ -235,6 +241,8 @@ def _check(c: GuardConfig) -> None:
         raise _fail("send_lead_ms", f"must be in (-1000, 1000) ms, got {c.send_lead_ms!r}")
     if c.apply_offset_ms > 0.0 and c.send_lead_ms >= c.apply_offset_ms:
         raise _fail("send_lead_ms", f"must be below apply-offset-ms ({c.apply_offset_ms:g}), got {c.send_lead_ms!r}")
+    if not (math.isfinite(c.controller_period_ms) and 0.0 <= c.controller_period_ms < 100.0):
+        raise _fail("controller_period_ms", f"must be in [0, 100) ms, got {c.controller_period_ms!r}")
     if not (math.isfinite(c.send_spin_ms) and 0.0 <= c.send_spin_ms < 50.0):
         raise _fail("send_spin_ms", f"must be in [0, 50) ms, got {c.send_spin_ms!r}")
     if not (math.isfinite(c.timing_bound_ms) and 0.0 <= c.timing_bound_ms < 50.0):
@@ -342,6 +350,7 @@ _KIND: dict[str, type] = {
     "send_lead_ms": float,
     "timing_bound_ms": float,
     "send_spin_ms": float,
+    "controller_period_ms": float,
     "realtime_priority": bool,
     "max_steps": int,
     "seconds": float,

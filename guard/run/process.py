@@ -46,6 +46,7 @@ import numpy as np
 
 from certificates.errors import LinkError
 from certificates.format import Certificate
+from guard.decide.apply_bound import application_bound
 from guard.decide.robust import SupervisorSetup
 from guard.decide.step import GuardCore, GuardMode, StepOutcome
 from guard.decide.timing import ApplyOffset, TimingBound, ai_deadline
@@ -82,6 +83,13 @@ PRELOAD_WAIT_S = 1.0
 ARM_MEASURE_WAIT_S = 1.0
 #: Below this |u(0)| (m/s^2) the arming instant is not measured from the velocity (and matters little).
 ARM_MEASURE_MIN_U = 0.1
+#: Before arming, with no application report: wait at most this long (s) for the vehicle's first
+#: TIMESYNC answer (the link bound needs one).
+TIMESYNC_WAIT_S = 0.5
+#: Per-step timing sources (the ``timing_source`` of a step record): the vehicle reported the
+#: application instant; it was bounded from the link (TIMESYNC, send window, controller period);
+#: neither (the step is not covered: its timing was not checked).
+TIMING_SOURCES = ("reported", "link_bound", "unbounded")
 #: The application instant is reported in whole ms: a measured error is beyond the timing bound
 #: only if it exceeds eps by more than this rounding (ms).
 APPLY_RESOLUTION_MS = 0.5
@@ -126,6 +134,9 @@ class GuardProcess:
         self._offset, self._timing = offset, timing
         self._sender: Sender | ProcessSender | None = None
         self._applied_ms = -1  # the newest application report used
+        #: does the vehicle report the application instant (its POSITION_TARGET_LOCAL_NED carries our
+        #: own type_mask)? None: not known yet; False: PX4's controller report, or none: never wait for one
+        self._reports_application: bool | None = None
         self._s1: float | None = None  # step 1's application instant (vehicle s), measured at arming
         self._perf_minus_clock = perf() - clock()
         self._clock, self._perf, self._sleep = clock, perf, sleep
@@ -281,20 +292,62 @@ class GuardProcess:
         """Real time, before arming: send u(0) and wait for the vehicle's report that it holds it
         (POSITION_TARGET_LOCAL_NED), so that it flies u(0) from the arming instant on, not the
         streamed fallback (a vehicle may date arming from the start of the control tick that
-        handles it). Lockstep does not need it: the sim's clock stands still until step 0."""
+        handles it). Lockstep does not need it: the sim's clock stands still until step 0.
+
+        This is also where the guard learns whether the vehicle reports the application instant:
+        a report with our own type_mask does; a controller report (PX4: another type_mask) stamped
+        after the send, and none of ours, says it does not, and the guard stops waiting at once
+        (:mod:`guard.decide.apply_bound`). Either way it starts TIMESYNC for the link bound."""
         off = self.vehicle.clock_offset()
         after = -1 if off is None else round((self._clock() - off) * 1000.0) - 50
+        sent_ms = None if off is None else round((self._clock() - off) * 1000.0)
+        self.vehicle.timesync()
         self._send(sample.time_boot_ms, u)
         want = tuple(np.float32(v) for v in u)
         end = self._clock() + PRELOAD_WAIT_S
         while self._clock() < end:
-            rep = self.vehicle.wait_applied(after, max(0.0, end - self._clock()))
+            rep = self.vehicle.wait_applied(after, min(0.05, max(0.0, end - self._clock())))
             if rep is None:
-                break
+                last = self.vehicle.last_controller_report_ms()
+                if sent_ms is not None and last is not None and last > sent_ms:
+                    self._no_application_reports(last)
+                    break
+                continue
             after = rep.time_boot_ms
+            self._reports_application = True
             if tuple(np.float32(v) for v in rep.u) == want:
                 return
-        self._event("warn", "the vehicle did not report holding u(0) before arming")
+        else:
+            if not self._reports_application:
+                self._no_application_reports(None)
+        if self._reports_application:
+            self._event("warn", "the vehicle did not report holding u(0) before arming")
+            return
+        end = self._clock() + TIMESYNC_WAIT_S
+        while self.vehicle.link_timing() is None and self._clock() < end:
+            self._sleep(0.01)
+            self.vehicle.timesync()
+
+    def _learn_reports(self) -> None:
+        """Engaged without the preload (the operator armed): the vehicle reports the application
+        instant if a report with our type_mask has come; if only controller reports have, it does not."""
+        counts = self.vehicle.report_counts()
+        if counts.get("application", 0) > 0:
+            self._reports_application = True
+        elif counts.get("controller", 0) > 0:
+            self._no_application_reports(self.vehicle.last_controller_report_ms())
+
+    def _no_application_reports(self, controller_ms: int | None) -> None:
+        """The vehicle does not report when it applies a setpoint: bound it from the link."""
+        self._reports_application = False
+        what = "no report of the setpoint came"
+        if controller_ms is not None:
+            what = f"its POSITION_TARGET_LOCAL_NED is the controller's ({controller_ms} ms), not our type_mask"
+        self._event(
+            "info",
+            f"the vehicle does not report the application instant ({what}): application timing bounded from "
+            f"the link (TIMESYNC, send window, controller period {self.cfg.controller_period_ms:g} ms)",
+        )
 
     def _arm_anchor_ms(self, s0: StateSample, u0: tuple[float, ...]) -> int | None:
         """With an offset, the step schedule after arming: the vehicle held still at x0 = x~(0)
@@ -451,38 +504,77 @@ class GuardProcess:
                     self._sleep(left)
             self._send(tl.time_boot_ms, u)
             sent = self._perf()
-            lag = None if send_at is None else self._clock() - send_at
+            sent_local = self._clock()
+            lag = None if send_at is None else sent_local - send_at
         tl = replace(tl, ready=ready, sent=sent, send_lag=lag)
         if send_at is not None and self._offset is not None and not tl.after_arming:
-            tl, late = self._application(out, tl, u)
+            if self._reports_application is None:  # engaged without --arm: learn it from the link
+                self._learn_reports()
+            tl, late = self._application(out, tl, u, send_at, sent_local)
             if late is not None:
                 out = replace(out, guarantee=False, covered=False, uncovered=out.uncovered or late)
         rec = step_record(out, tl)
         self.recorder.write("/guard/step", rec)
         self.ai.publish_decision(public_decision(rec))
+        if send_at is not None and self._offset is not None:
+            self.vehicle.timesync()  # one round trip per step keeps the link bound fresh
 
-    def _application(self, out: StepOutcome, tl: Timeline, u: tuple[float, ...]) -> tuple[Timeline, str | None]:
-        """Measure, don't assume: when did the vehicle apply this setpoint? The application error
-        (reported instant - intended instant t_k + delta, vehicle clock) goes into the record; one
-        beyond the timing bound leaves the step uncovered (an error event, and its fault code)."""
+    def _application(
+        self, out: StepOutcome, tl: Timeline, u: tuple[float, ...], send_at: float, sent_local: float
+    ) -> tuple[Timeline, str | None]:
+        """Measure, don't assume: when did the vehicle apply this setpoint? Where the vehicle reports
+        it, the application error (reported instant - intended instant s_k, vehicle clock) goes into
+        the record; where it does not (PX4), or this report is missing, it is bounded from the link
+        (:func:`guard.decide.apply_bound.application_bound`). An error (or a bound) beyond the timing
+        bound, or timing neither reported nor bounded, leaves the step uncovered. ``timing_source``
+        says which one decided."""
         assert self._offset is not None
         intended_ms = self._apply_instant(tl.time_boot_ms / 1000.0) * 1e3
-        # the report of this setpoint: the first one after the previous report and after the
-        # middle of the previous period (older ones answer earlier setpoints)
-        after = max(self._applied_ms, round(intended_ms - 500.0 * self.cert.dt))
-        rep = self.vehicle.wait_applied(after, APPLY_WAIT_S)
-        if rep is None:
-            self.core.faults["application_unreported"] += 1
-            return tl, None
-        self._applied_ms = rep.time_boot_ms
-        if tuple(np.float32(v) for v in rep.u) != tuple(np.float32(v) for v in u):
-            self.core.faults["application_unmatched"] += 1
-            return tl, None
-        err_ms = rep.time_boot_ms - intended_ms
+        eps = self._timing.eps if self._timing is not None else None
+        if self._reports_application is not False:
+            # the report of this setpoint: the first one after the previous report and after the
+            # middle of the previous period (older ones answer earlier setpoints)
+            after = max(self._applied_ms, round(intended_ms - 500.0 * self.cert.dt))
+            rep = self.vehicle.wait_applied(after, APPLY_WAIT_S)
+            if rep is None:
+                self.core.faults["application_unreported"] += 1
+            else:
+                self._applied_ms = rep.time_boot_ms
+                if tuple(np.float32(v) for v in rep.u) != tuple(np.float32(v) for v in u):
+                    self.core.faults["application_unmatched"] += 1
+                else:
+                    return self._reported(out, tl, rep.time_boot_ms, intended_ms, eps)
+        link = self.vehicle.link_timing()
+        off = self.vehicle.clock_offset()
+        if link is None or off is None:
+            self.core.faults["application_unbounded"] += 1
+            if eps is None:
+                return replace(tl, timing_source="unbounded"), None
+            text = f"step {out.k}: application timing neither reported nor bounded (no TIMESYNC answer)"
+            for ev in self.core.void_timing(out.t, "application_unbounded", text):
+                self._emit(ev)
+            return replace(tl, timing_source="unbounded"), "timing_unbounded"
+        # the send window in local time, the intended instant on the vehicle clock
+        lo, hi = application_bound(send_at, sent_local, link, self.cfg.controller_period_ms / 1e3, intended_ms / 1e3)
+        tl = replace(tl, timing_source="link_bound", apply_bound_ms=(lo * 1e3, hi * 1e3))
+        if eps is not None and (lo < -eps or hi > eps):
+            text = (
+                f"step {out.k}: the application instant is bounded to [{lo * 1e3:+.2f}, {hi * 1e3:+.2f}] ms "
+                f"off its instant (timing bound {eps * 1e3:g} ms; from the link)"
+            )
+            for ev in self.core.void_timing(out.t, "beyond_timing_bound", text):
+                self._emit(ev)
+            return tl, "beyond_timing_bound"
+        return tl, None
+
+    def _reported(
+        self, out: StepOutcome, tl: Timeline, rep_ms: int, intended_ms: float, eps: float | None
+    ) -> tuple[Timeline, str | None]:
+        """The vehicle reported the application instant ``rep_ms``: the measured error decides."""
+        err_ms = rep_ms - intended_ms
         late: str | None = None
         off = self.vehicle.clock_offset()
-        applied = None if off is None else rep.time_boot_ms / 1e3 + off + self._perf_minus_clock
-        eps = self._timing.eps if self._timing is not None else None
+        applied = None if off is None else rep_ms / 1e3 + off + self._perf_minus_clock
         if eps is not None and abs(err_ms) > eps * 1e3 + APPLY_RESOLUTION_MS:
             text = (
                 f"step {out.k}: the vehicle applied the input {err_ms:+.1f} ms off its instant "
@@ -491,7 +583,7 @@ class GuardProcess:
             for ev in self.core.void_timing(out.t, "beyond_timing_bound", text):
                 self._emit(ev)
             late = "beyond_timing_bound"
-        return replace(tl, applied=applied, apply_error_ms=err_ms), late
+        return replace(tl, applied=applied, apply_error_ms=err_ms, timing_source="reported"), late
 
     def _send_at_if_engaged(self, t: float) -> float | None:
         return self._send_at(t) if self.core.mode is GuardMode.ENGAGED else None

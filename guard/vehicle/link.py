@@ -48,9 +48,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mav
 
 from certificates.errors import ConfigError, LinkError
+from guard.decide.apply_bound import LinkClock
 from guard.decide.axes import TYPE_MASK_ACCEL_XY_POS_Z, TYPE_MASK_ACCEL_XYZ, Axes
 from guard.decide.timing import ClockOffset
-from guard.ports import Applied, StateSample, TimedChannel, VehicleStatus
+from guard.ports import Applied, LinkTiming, StateSample, TimedChannel, VehicleStatus
 from guard.vehicle.px4 import (
     MAIN_AUTO,
     MAIN_OFFBOARD,
@@ -125,6 +126,12 @@ class VehicleLink:
         self._recent: deque[StateSample] = deque(maxlen=32)
         self._applied: deque[Applied] = deque(maxlen=64)  # POSITION_TARGET_LOCAL_NED, by application instant
         self._clock_offset = ClockOffset()  # vehicle clock -> ours, from every accepted LOCAL_POSITION_NED
+        self._link_clock = LinkClock()  # TIMESYNC: vehicle clock vs ours, and the round trip
+        self._timesync_out: dict[int, float] = {}  # ts1 (ns) of our requests -> local send instant (s)
+        #: POSITION_TARGET_LOCAL_NED seen, by kind: "application" (our own type_mask: the stamp is the
+        #: instant it took effect) or "controller" (any other: PX4's controller setpoint report)
+        self._report_counts: Counter[str] = Counter()
+        self._last_controller_ms: int | None = None
         self._status: VehicleStatus | None = None
         self._acks: dict[int, int] = {}
         self._latest: dict[str, Any] = {}  # OBSERVED kind -> newest message
@@ -250,6 +257,8 @@ class VehicleLink:
             self._on_position(msg, now)
         elif kind == "POSITION_TARGET_LOCAL_NED":
             self._on_target(msg, now)
+        elif kind == "TIMESYNC":
+            self._on_timesync(msg, now)
         elif kind == "HEARTBEAT":
             main, sub, name = decode_px4_mode(int(msg.custom_mode))
             armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -363,16 +372,24 @@ class VehicleLink:
                 self._cond.wait(left)
 
     def _on_target(self, msg: Any, now: float) -> None:
-        """POSITION_TARGET_LOCAL_NED: its time_boot_ms is the instant the target took effect (PX4
-        and ``safesec sim``; a periodic repeat carries the same stamp). One :class:`Applied` per
-        new stamp of one of our own setpoints (type_mask 3387, or 3135 on a 3-axis link, whose
-        afz is carried as a_d); anything else is not ours."""
+        """POSITION_TARGET_LOCAL_NED. With our own setpoint's type_mask (3387, or 3135 on a 3-axis
+        link, whose afz is carried as a_d) it is an *application report* (``safesec sim``'s default:
+        time_boot_ms is the instant the target took effect; a periodic repeat carries the same
+        stamp): one :class:`Applied` per new stamp. Any other type_mask is a *controller report*
+        (PX4: the position controller's setpoint, type_mask from its NaN fields, stamped with the
+        controller's cycle; :mod:`guard.decide.apply_bound`): counted, it says nothing about when
+        a setpoint was applied."""
         mask = self.axes.type_mask
         if int(msg.type_mask) != mask:
+            with self._cond:
+                self._report_counts["controller"] += 1
+                self._last_controller_ms = int(msg.time_boot_ms)
+                self._cond.notify_all()
             return
         tbm = int(msg.time_boot_ms)
         a_d = float(msg.afz) if mask == TYPE_MASK_ACCEL_XYZ else None
         with self._cond:
+            self._report_counts["application"] += 1
             if self._applied and self._applied[-1].time_boot_ms == tbm:
                 return
             self._applied.append(Applied(tbm, float(msg.afx), float(msg.afy), now, a_d))
@@ -391,6 +408,54 @@ class VehicleLink:
                 if left <= 0:
                     return None
                 self._cond.wait(left)
+
+    def report_counts(self) -> dict[str, int]:
+        """POSITION_TARGET_LOCAL_NED received so far, by kind (``application``, ``controller``)."""
+        with self._cond:
+            return dict(self._report_counts)
+
+    def last_controller_report_ms(self) -> int | None:
+        """time_boot_ms of the newest controller report (None: none yet)."""
+        with self._cond:
+            return self._last_controller_ms
+
+    def _on_timesync(self, msg: Any, now: float) -> None:
+        """TIMESYNC (src/modules/mavlink/mavlink_timesync.cpp): tc1 = 0 is the vehicle's request
+        (PX4 streams them at 10 Hz on an onboard link): answered with our clock in ns and ts1
+        echoed. tc1 > 0 answers one of our requests (ts1 ours): a sample for the link clock."""
+        tc1, ts1 = int(msg.tc1), int(msg.ts1)
+        if tc1 == 0:
+            self._send(self._tx.timesync_encode(round(self._clock() * 1e9), ts1))
+            return
+        with self._cond:
+            sent = self._timesync_out.pop(ts1, None)
+            if sent is not None and tc1 > 0:
+                self._link_clock.observe(sent, tc1 / 1e9, now)
+
+    def timesync(self) -> None:
+        """Send a TIMESYNC request (tc1 = 0, ts1 = our clock in ns); the answer feeds :meth:`link_timing`.
+        The send instant kept for it is taken after packing and signing, just before the write (ts1
+        only identifies the request): the vehicle cannot have seen it earlier."""
+        ts1 = round(self._clock() * 1e9)
+        msg = self._tx.timesync_encode(0, ts1)
+        with self._lock:
+            if self._sig is not None:
+                refresh_timestamp(self._tx)
+            buf = bytes(msg.pack(self._tx))
+            self._tx.seq = (self._tx.seq + 1) % 256
+            with self._cond:
+                if len(self._timesync_out) > 64:  # unanswered ones: keep the newest
+                    for old in sorted(self._timesync_out)[:-32]:
+                        del self._timesync_out[old]
+                self._timesync_out[ts1] = self._clock()
+            sent = self._io.send(buf)
+        if not sent:
+            self.unsent += 1
+
+    def link_timing(self) -> LinkTiming | None:
+        """The vehicle clock against ours and the round trip, from TIMESYNC (None: no answer yet)."""
+        with self._cond:
+            return self._link_clock.timing(self._clock())
 
     def clock_offset(self) -> float | None:
         """Our clock minus the vehicle's (s): min of (arrival - time_boot_ms) over the last 2 s of

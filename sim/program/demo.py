@@ -320,6 +320,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="passed to the guard (its default if not given)")  # fmt: skip
     parser.add_argument("--timing-bound-ms", type=float, metavar="MS",
                         help="passed to the guard (its default if not given)")  # fmt: skip
+    parser.add_argument("--setpoint-report", choices=("apply", "px4"), default="apply",
+                        help="the sim's POSITION_TARGET_LOCAL_NED: the application instant (default) or as PX4 "
+                             "builds it (the guard then bounds the application from the link)")  # fmt: skip
+    parser.add_argument("--controller-period-ms", type=float, metavar="MS",
+                        help="passed to the guard (default: the guard's; the sim applies at receipt: 0)")  # fmt: skip
     parser.add_argument("--json", metavar="FILE", help="write the summary as JSON")
     parser.add_argument("--foxglove", metavar="HOST:PORT", help="the guard serves its channels live to Foxglove")
     parser.add_argument("--foxglove-allow-remote", action="store_true", help="let --foxglove bind beyond 127.0.0.1")
@@ -428,7 +433,7 @@ def _start_sim(v: _Vehicle, args: argparse.Namespace, keys: str | None, env: dic
         _cmd("sim", "--companion", f"127.0.0.1:{v.companion}", "--gcs", f"127.0.0.1:{v.gcs}",
              "--bind", f"127.0.0.1:{v.bind}", "--certificate", args.certificate,
              "--initial-set", "secret", "--seed", str(v.seed), "--truth", v.truth, "-q", "--vehicle-id", v.vid,
-             *trust, *clock,
+             *trust, *clock, *(["--setpoint-report", "px4"] if args.setpoint_report == "px4" else []),
              *_reference(args)),
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
 
@@ -455,6 +460,7 @@ def _guard_args(v: _Vehicle, args: argparse.Namespace, net: _Net, steps: int) ->
         *([] if args.realtime_priority else ["--no-realtime-priority"]),
         *([] if args.send_spin_ms is None else ["--send-spin-ms", repr(args.send_spin_ms)]),
         *([] if args.timing_bound_ms is None else ["--timing-bound-ms", repr(args.timing_bound_ms)]),
+        *([] if args.controller_period_ms is None else ["--controller-period-ms", repr(args.controller_period_ms)]),
         *([] if args.foxglove is None else ["--foxglove", args.foxglove]),
         *(["--foxglove-allow-remote"] if args.foxglove_allow_remote else []),
     ]  # fmt: skip

@@ -383,6 +383,23 @@ class SimVehicle:
             self.commands.on_param(m, kind, addr)
         elif kind.startswith("MISSION_"):
             self.commands.on_mission(m, kind, addr)
+        elif kind == "TIMESYNC":
+            self._on_timesync(m, addr, at)
+
+    def _on_timesync(self, m: Any, addr: Address, at: float | None) -> None:
+        """TIMESYNC as PX4 answers it (src/modules/mavlink/mavlink_timesync.cpp, handle_message): a
+        request (tc1 = 0) is answered at once with tc1 = the vehicle's time since boot in ns and ts1
+        echoed; an answer (tc1 > 0) would feed PX4's own clock filter: the sim sends no requests and
+        ignores it. PX4 stamps tc1 when its receiver handles the request (hrt_absolute_time() *
+        1000), the instant it would take a setpoint too; the sim takes a setpoint at its arrival
+        instant, so it stamps tc1 with the request's arrival instant (real time; the simulated time
+        now if unknown; lockstep: the simulated time): tc1 - ts1 is then what a setpoint sent then
+        waited (guard.decide.apply_bound)."""
+        if int(m.tc1) != 0:
+            return
+        arrival = at if at is not None else time.monotonic()
+        now = self.core.t if self.config.lockstep else arrival - self._epoch
+        self.channels.reply(self._tx.timesync_encode(max(1, round(now * 1e9)), int(m.ts1)), addr)
 
     def _on_setup_signing(self, m: Any, hdr: Any) -> None:
         """SETUP_SIGNING as PX4 takes it (src/modules/mavlink/mavlink_sign_control.cpp,

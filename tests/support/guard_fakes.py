@@ -114,6 +114,18 @@ class FakeVehicle:
     def wait_applied(self, after_ms: int, timeout: float) -> None:  # pragma: no cover
         raise AssertionError("application reports are a real-time matter")
 
+    def report_counts(self) -> dict[str, int]:  # pragma: no cover
+        return {}
+
+    def last_controller_report_ms(self) -> int | None:  # pragma: no cover
+        return None
+
+    def timesync(self) -> None:  # pragma: no cover
+        return None
+
+    def link_timing(self) -> None:  # pragma: no cover
+        return None
+
     def timed_channel(self) -> None:
         return None  # no descriptor: the guard sends from its sender thread (real time) or inline
 

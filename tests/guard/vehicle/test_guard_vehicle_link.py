@@ -264,6 +264,50 @@ def test_position_target_reports_each_application_once(link_and_vehicle: tuple[V
     assert link.wait_applied(1000, 0.0) == a  # the first one after the given stamp
 
 
+def test_px4s_controller_report_is_counted_not_taken_for_an_application(
+    link_and_vehicle: tuple[VehicleLink, FakeVehicle],
+) -> None:
+    """PX4 reports the controller's setpoint (type_mask from its NaN fields: 3099 for a 3387 setpoint,
+    stamped at the controller's cycle): no application comes of it, the link counts it by kind."""
+    link, veh = link_and_vehicle
+    veh.heartbeat(armed=True, main=6)
+    link.wait_heartbeat(5.0)
+    nan = float("nan")
+    veh.send(veh.mav.position_target_local_ned_encode(
+        2040, mav.MAV_FRAME_LOCAL_NED, 3099, nan, nan, -10.0, nan, nan, 0.0, 1.5, -0.5, 0.0, nan, nan))  # fmt: skip
+    assert wait_for(lambda: link.report_counts().get("controller") == 1)
+    assert link.last_controller_report_ms() == 2040
+    assert link.wait_applied(0, 0.2) is None
+    assert link.report_counts().get("application", 0) == 0
+
+
+def test_timesync_requests_answers_and_the_vehicles_requests(link_and_vehicle: tuple[VehicleLink, FakeVehicle]) -> None:
+    """TIMESYNC as PX4 speaks it (mavlink_timesync.cpp): our request carries tc1 = 0 and ts1 = our
+    clock in ns; the answer (tc1 = the vehicle's ns since boot, ts1 echoed) bounds the vehicle's
+    clock against ours; an answer to nothing we sent is ignored; the vehicle's own request (tc1 = 0)
+    is answered with our clock and its ts1."""
+    link, veh = link_and_vehicle
+    veh.heartbeat(armed=True, main=6)
+    link.wait_heartbeat(5.0)
+    assert link.link_timing() is None
+    veh.send(veh.mav.timesync_encode(5_000_000_000, 123))  # an answer to no request of ours
+    link.timesync()
+    assert wait_for(lambda: len(veh.of_type("TIMESYNC")) == 1)
+    req = veh.of_type("TIMESYNC")[0]
+    assert req.tc1 == 0 and abs(req.ts1 / 1e9 - time.monotonic()) < 1.0
+    boot = time.monotonic() - 42.0  # the vehicle booted 42 s ago: vehicle = local - boot
+    veh.send(veh.mav.timesync_encode(round((time.monotonic() - boot) * 1e9), req.ts1))
+    assert wait_for(lambda: link.link_timing() is not None)
+    lt = link.link_timing()
+    assert lt is not None and lt.samples == 1
+    assert lt.theta_lo <= -boot + 1e-6 and lt.theta_hi >= -boot - 1e-6 and lt.theta_hi - lt.theta_lo < 0.5
+    assert lt.lead_max >= lt.theta_hi - 1e-9
+    veh.send(veh.mav.timesync_encode(0, 777))  # the vehicle syncs its clock to ours
+    assert wait_for(lambda: len(veh.of_type("TIMESYNC")) == 2)
+    ans = veh.of_type("TIMESYNC")[1]
+    assert ans.ts1 == 777 and abs(ans.tc1 / 1e9 - time.monotonic()) < 1.0
+
+
 # --------------------------------------------------------------------------- three axes (n = 6, m = 3)
 
 

@@ -84,6 +84,26 @@ def test_apply_report_is_unchanged_by_default() -> None:
     assert len(got) > 10 * span + 10  # a message per application besides the 10 Hz stream
 
 
+def test_timesync_is_answered_as_px4_does() -> None:
+    """TIMESYNC (mavlink_timesync.cpp): a request (tc1 = 0) is answered with tc1 = the vehicle's ns
+    since boot, ts1 echoed, on the vehicle clock of its LOCAL_POSITION_NED; an answer is not answered."""
+    with SimProcess("--setpoint-report", "px4") as sim:
+        m = connect(sim.gcs)
+        try:
+            pos = _recv_from_sim(m, "LOCAL_POSITION_NED")
+            assert pos is not None
+            m.mav.timesync_send(0, 4242)
+            ans = _recv_from_sim(m, "TIMESYNC")
+            later = _recv_from_sim(m, "LOCAL_POSITION_NED")
+            m.mav.timesync_send(1, 4343)  # an answer: no reply
+            again = _recv_from_sim(m, "TIMESYNC", timeout=0.5)
+        finally:
+            m.close()
+    assert ans is not None and ans.ts1 == 4242 and ans.tc1 > 0
+    assert later is not None and pos.time_boot_ms - 20 <= ans.tc1 / 1e6 <= later.time_boot_ms + 20
+    assert again is None
+
+
 def _recv_from_sim(m: Any, kind: str, timeout: float = 3.0) -> Any:
     end = time.monotonic() + timeout
     while time.monotonic() < end:

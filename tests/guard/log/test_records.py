@@ -27,7 +27,14 @@ def test_a_new_field_is_not_published() -> None:
 #: Published fields that are this machine's clock readings, not the step's inputs: latencies and the
 #: timeline. (They are published for operations; what they reveal is timing, not a value of x or u.)
 CLOCK_FIELDS = {"latency_us", "latency_ready_us", "send_lag_us", "ai_rtt_us", "apply_error_us",
-                "timeline"}  # fmt: skip
+                "apply_bound_us", "timeline"}  # fmt: skip
+
+
+def test_the_timing_source_and_the_link_bound_are_public_clock_readings() -> None:
+    """Which source decided a step's application timing, and the link bound, are about this link and
+    this machine's clocks (TIMESYNC, the send window), not the state: published, in the schema."""
+    assert {"timing_source", "apply_bound_us"} <= PUBLIC_FIELDS
+    assert STEP_SCHEMA["properties"]["timing_source"]["enum"] == ["reported", "link_bound", "unbounded", None]
 
 
 def test_every_private_reason_has_a_public_code_without_numbers() -> None:

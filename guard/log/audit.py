@@ -187,6 +187,13 @@ def audit_log(
         out["steps"] = len(log.steps)
         out["covered_steps"] = len(log.steps) - len(uncovered)
         out["uncovered"] = uncovered
+        # which source decided each step's application timing (real time; absent in lockstep logs)
+        sources: dict[str, int] = {}
+        for r in log.steps:
+            src = r.get("timing_source")
+            if src is not None:
+                sources[str(src)] = sources.get(str(src), 0) + 1
+        out["timing_sources"] = sources
         void = [e for e in log.events if any(w in str(e.get("text", "")) for w in ("not covered", "guarantee void"))]
         if void:
             out["guarantee_void_reason"] = str(void[0].get("text"))

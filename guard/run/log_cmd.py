@@ -180,6 +180,12 @@ def cmd_audit(args: argparse.Namespace) -> int:
             f" (max ||h(x) - h(x_hat)|| = {res['max_output_distance']}, secret start: "
             f"{res['secret_start']}); AI inputs accepted {res['accepted_pct']}%"
         )
+        if res.get("steps") is not None:
+            src = ", ".join(f"{k} {v}" for k, v in sorted((res.get("timing_sources") or {}).items()))
+            lines.append(
+                f"coverage: {res['covered_steps']} of {res['steps']} steps"
+                + (f"; application timing by source: {src}" if src else "")
+            )
     else:
         lines.append(
             "without the guard, Theorem 3.6: "

@@ -343,18 +343,28 @@ def _timing(log: str) -> dict[str, Any]:
     """Real time: the guard's measured send-instant and application errors (empty in lockstep)."""
     from guard.log.reader import read_messages
 
-    lag, app = [], []
+    lag, app, bound = [], [], []
+    sources: Counter[str] = Counter()
     for _, _, m in read_messages(log, ["/guard/step"]):
         if m.get("send_lag_us") is not None:
             lag.append(float(m["send_lag_us"]))
         if m.get("apply_error_us") is not None:
             app.append(float(m["apply_error_us"]))
+        if m.get("apply_bound_us") is not None:
+            bound.append([float(v) for v in m["apply_bound_us"]])
+        if m.get("timing_source") is not None:
+            sources[str(m["timing_source"])] += 1
     if not lag:
         return {}
+    b = np.array(bound) if bound else None
     out: dict[str, Any] = {
         "send_error_us": [round(float(v)) for v in np.percentile(lag, [50, 99, 99.9, 100])],
         "apply_reported": len(app),
         "apply_error_us": [round(float(v)) for v in np.percentile(app, [1, 50, 99])] if app else None,
+        "timing_sources": dict(sources),
+        # with link_bound: p1 of the lower ends, p99 of the upper ends (us)
+        "apply_bound_us": None if b is None else [round(float(np.percentile(b[:, 0], 1))),
+                                                  round(float(np.percentile(b[:, 1], 99)))],
     }
     return out
 
@@ -557,6 +567,10 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
     if s.get("send_error_us"):
         print(f"send-instant error:     p50 / p99 / p99.9 / max {s['send_error_us']} us; application "
               f"error p1 / p50 / p99 {s['apply_error_us']} us ({s['apply_reported']} reported)")
+        src = ", ".join(f"{k} {v}" for k, v in sorted((s.get("timing_sources") or {}).items())) or "none"
+        linkb = f"; link bound p1 low / p99 high {s['apply_bound_us']} us" if s.get("apply_bound_us") else ""
+        print(f"application timing:     steps by source: {src} (reported: the vehicle's report; link_bound: "
+              f"TIMESYNC + send window + controller period){linkb}")
     if res.get("guarantee_claimed") is False:
         print(f"model guarantee:        covered at {res.get('covered_steps')} of {res.get('steps')} steps; "
               f"not covered: {_episodes(res.get('uncovered') or [], most=30)} (the vehicle left the model's "

@@ -191,6 +191,7 @@ class _Vehicle:
     intruder: subprocess.Popen[bytes] | None = None
     guard_rc: int | None = None
     guard_err: str = ""
+    sim_priority: str = "ordinary"
     progress: _Progress | None = None
 
 
@@ -446,6 +447,27 @@ def _start_sim(v: _Vehicle, args: argparse.Namespace, keys: str | None, env: dic
              *trust, *clock, *(["--setpoint-report", "px4"] if args.setpoint_report == "px4" else []),
              *_reference(args)),
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    if not args.lockstep and args.realtime_priority:
+        v.sim_priority = _sim_priority(v.sim.pid)
+
+
+#: Real time, with --realtime-priority: the sim's scheduling priority (SCHED_FIFO, below the guard's
+#: threads, 40, and its send workers, 50). The sim stands for the flight controller, a computer of its
+#: own: the companion's load (--load, other programs) must not slow the vehicle's clock and streams.
+SIM_PRIORITY = 30
+
+
+def _sim_priority(pid: int) -> str:
+    """SCHED_FIFO :data:`SIM_PRIORITY` for the sim process (its threads started later inherit it);
+    what it got, for the summary."""
+    setter = getattr(os, "sched_setscheduler", None)
+    if setter is None or not hasattr(os, "SCHED_FIFO"):
+        return "ordinary (SCHED_FIFO not available)"
+    try:
+        setter(pid, os.SCHED_FIFO, os.sched_param(SIM_PRIORITY))
+    except OSError as err:
+        return f"ordinary (SCHED_FIFO not permitted: {err.strerror or err})"
+    return f"SCHED_FIFO {SIM_PRIORITY}"
 
 
 def _start_agent(v: _Vehicle, args: argparse.Namespace, net: _Net, env: dict[str, str]) -> None:
@@ -731,7 +753,7 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
         if v.intruder is not None:
             s["intruder"] = _intruder_verdict(v.intruder, f"{v.truth}.intruder.json")
     machine = {"load_processes": args.load, "load_average_before": load_before, "load_average_after": load_after,
-               "cpus": os.cpu_count()}  # fmt: skip
+               "cpus": os.cpu_count(), "sim_priority": vehicles[0].sim_priority}  # fmt: skip
     out: dict[str, Any]
     if fleet:
         fl = fleet_summary(summaries, seconds)
@@ -745,7 +767,8 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
         out = dict(summaries[0], machine=machine)
     if not args.lockstep:
         print(f"machine:                {machine['cpus']} CPUs, {args.load} CPU-bound processes started beside the "
-              f"flight (--load); load average (1, 5, 15 min) {load_before} before, {load_after} at the end")
+              f"flight (--load); load average (1, 5, 15 min) {load_before} before, {load_after} at the end; "
+              f"sim (the flight controller) at {machine['sim_priority']}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(out, fh, indent=1)

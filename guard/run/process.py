@@ -244,6 +244,8 @@ class GuardProcess:
                 engaged = True
         if not engaged:  # stream the fallback; answers the state in lockstep
             self._send_fallback(self.schedule.last)
+            if self._offset is not None:  # real time: the link bound is ready when the steps start
+                self.vehicle.timesync()
         return True
 
     def _engage_with_arm(self, sample: StateSample, tick: float) -> bool:

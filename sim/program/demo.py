@@ -387,12 +387,14 @@ def _check(args: argparse.Namespace) -> None:
 
 #: ``--load``: at most this many CPU-bound processes.
 MAX_LOAD = 64
+#: The argument that names a ``--load`` process in ``ps`` (it does nothing else).
+LOAD_MARK = "safesec-demo-load"
 
 
 def _start_load(n: int) -> list[subprocess.Popen[bytes]]:
     """``--load N``: N CPU-bound processes (a Python busy loop each, ordinary priority) for a
     measurement under load; stopped with the flight."""
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL,
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass", LOAD_MARK], stdin=subprocess.DEVNULL,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(n)]  # fmt: skip
 
 

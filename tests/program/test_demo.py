@@ -35,3 +35,38 @@ def test_unguarded_demo_violates_safety(tmp_path: Path) -> None:
     s = _demo(tmp_path, "--no-guard")
     assert s["guarded"] is False
     assert s["safe_on_truth"] is False and s["max_speed"] > 3.0
+
+
+def _load_processes() -> set[int]:
+    """The pids of running ``--load`` processes (marked in their command line)."""
+    from sim.program.demo import LOAD_MARK
+
+    found = set()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if LOAD_MARK.encode() in (d / "cmdline").read_bytes().split(b"\0"):
+                    found.add(int(d.name))
+            except OSError:
+                continue
+    return found
+
+
+def test_load_processes_run_beside_the_flight_and_stop_with_it(tmp_path: Path) -> None:
+    """--load N starts N CPU-bound processes for a measurement under load, states them and the load
+    average in the summary, and stops them with the flight."""
+    before = _load_processes()
+    out = tmp_path / "summary.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "sim", "demo", "--lockstep", "--seconds", "3", "--quiet", "--load", "2",
+         "--log", str(tmp_path / "g.mcap"), "--truth", str(tmp_path / "t.mcap"), "--json", str(out)],
+        capture_output=True, text=True, timeout=240,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(out.read_text())
+    m = s["machine"]
+    assert m["load_processes"] == 2 and len(m["load_average_before"]) == 3 and len(m["load_average_after"]) == 3
+    assert _load_processes() - before == set()
+    bad = subprocess.run([sys.executable, "-m", "sim", "demo", "--load", "-1"], capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2 and "--load" in bad.stderr

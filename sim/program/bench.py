@@ -224,6 +224,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "the end-to-end layer of --keys (its added latency per step)")
     parser.add_argument("--trust-steps", type=int, default=2000, metavar="N",
                         help="with --trust: round trips per transport (default 2000)")
+    parser.add_argument("--timing-bounds", metavar="MS[,MS...]",
+                        help="also measure the acceptance each timing bound costs: the tracker from the campaign's "
+                             "secret starts through the guard's decision (--timing-runs x 600 steps each)")  # fmt: skip
+    parser.add_argument("--timing-runs", type=int, default=20, metavar="N",
+                        help="with --timing-bounds: runs per bound (default 20)")  # fmt: skip
     parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
 
 
@@ -247,6 +252,16 @@ def run(args: argparse.Namespace) -> int:
         res["trust"] = bench_trust(args.trust_steps)
     if args.campaign:
         res["campaign"] = bench_campaign(args.certificate, args.seed)
+    if args.timing_bounds:
+        from sim.program.bench_timing import timing_acceptance
+
+        try:
+            eps = [float(v) for v in str(args.timing_bounds).split(",")]
+        except ValueError as err:
+            raise ConfigError(f"--timing-bounds: comma-separated ms, got {args.timing_bounds!r}") from err
+        if not all(np.isfinite(e) and 0.0 <= e < 50.0 for e in eps) or not 1 <= args.timing_runs <= 10_000:
+            raise ConfigError("--timing-bounds must be in [0, 50) ms and --timing-runs in [1, 10000]")
+        res["timing_bounds"] = timing_acceptance(args.certificate, eps, args.timing_runs, 600, args.seed)
     s = res["step_us"]
     print(f"Supervisor.step over {res['steps']} campaign steps ({res['witness_policy']} witness): "
           f"p50 {s['p50']} us  p99 {s['p99']} us  max {s['max']} us")
@@ -267,6 +282,9 @@ def run(args: argparse.Namespace) -> int:
         e = res["e2e_us"]
         print(f"end to end (setpoint arrival -> MAVLink send): p50 {e['p50']} us  p99 {e['p99']} us; "
               f"lockstep demo {res.get('lockstep_realtime_factor')}x real time")
+    for tb in res.get("timing_bounds", []):
+        print(f"timing bound {tb['eps_ms']:g} ms: {tb['accepted_pct']} % of {tb['steps']} tracker proposals "
+              f"accepted, {tb['rejected_by_timing_pct']} % rejected by the timing bound alone")
     if "trust" in res:
         from sim.program.bench_zenoh_tls import print_trust
 

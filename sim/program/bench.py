@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import time
 from typing import Any
 
@@ -229,6 +230,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "secret starts through the guard's decision (--timing-runs x 600 steps each)")  # fmt: skip
     parser.add_argument("--timing-runs", type=int, default=20, metavar="N",
                         help="with --timing-bounds: runs per bound (default 20)")  # fmt: skip
+    parser.add_argument("--wake", type=float, default=0.0, metavar="S",
+                        help="also measure for S s how late a sleeping SCHED_FIFO process wakes on each CPU (what a "
+                             "send worker does before it spins; beside `safesec demo --load N` or alone)")  # fmt: skip
     parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
 
 
@@ -262,6 +266,16 @@ def run(args: argparse.Namespace) -> int:
         if not all(np.isfinite(e) and 0.0 <= e < 50.0 for e in eps) or not 1 <= args.timing_runs <= 10_000:
             raise ConfigError("--timing-bounds must be in [0, 50) ms and --timing-runs in [1, 10000]")
         res["timing_bounds"] = timing_acceptance(args.certificate, eps, args.timing_runs, 600, args.seed)
+    if args.wake:
+        from sim.program.bench_timing import wake_lateness
+
+        if not 1.0 <= args.wake <= 3600.0:
+            raise ConfigError("--wake must be in [1, 3600] s")
+        res["wake"] = wake_lateness(args.wake)
+        try:
+            res["wake_load_average"] = [round(v, 2) for v in os.getloadavg()]
+        except OSError:
+            res["wake_load_average"] = None
     s = res["step_us"]
     print(f"Supervisor.step over {res['steps']} campaign steps ({res['witness_policy']} witness): "
           f"p50 {s['p50']} us  p99 {s['p99']} us  max {s['max']} us")
@@ -282,6 +296,10 @@ def run(args: argparse.Namespace) -> int:
         e = res["e2e_us"]
         print(f"end to end (setpoint arrival -> MAVLink send): p50 {e['p50']} us  p99 {e['p99']} us; "
               f"lockstep demo {res.get('lockstep_realtime_factor')}x real time")
+    for w in res.get("wake", []):
+        print(f"wake-up of a sleeping {'SCHED_FIFO ' if w['fifo'] else ''}process on CPU {w['cpu']}: late by p50 / p99 "
+              f"/ p99.9 / max {w['late_us']} us, {w['over_1ms']} of {w['wakeups']} over 1 ms (load average "
+              f"{res.get('wake_load_average')})")
     for tb in res.get("timing_bounds", []):
         print(f"timing bound {tb['eps_ms']:g} ms: {tb['accepted_pct']} % of {tb['steps']} tracker proposals "
               f"accepted, {tb['rejected_by_timing_pct']} % rejected by the timing bound alone")

@@ -56,3 +56,53 @@ def timing_acceptance(cert_name: str, eps_ms: list[float], runs: int, steps: int
         out.append({"eps_ms": eps, "steps": n, "accepted_pct": round(100.0 * accepted / n, 2),
                     "rejected_by_timing_pct": round(100.0 * timing / n, 2)})  # fmt: skip
     return out
+
+
+def _wake_probe(cpu: int, seconds: float, period: float, conn: Any) -> None:
+    """In a process of its own: pinned to ``cpu``, SCHED_FIFO 50 where permitted, sleep ``period``
+    again and again; send back how late each wake-up was (s)."""
+    import os
+    import time
+
+    fifo = True
+    try:
+        os.sched_setaffinity(0, {cpu})
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    except (OSError, AttributeError):
+        fifo = False
+    late: list[float] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        due = time.monotonic() + period
+        time.sleep(period)
+        late.append(time.monotonic() - due)
+    conn.send((fifo, late))
+    conn.close()
+
+
+def wake_lateness(seconds: float, period: float = 0.1) -> list[dict[str, Any]]:
+    """How late a sleeping SCHED_FIFO process wakes, per CPU (what a send worker does before it
+    spins): p50 / p99 / p99.9 / max in us and the count over 1 ms. On a VM an idle vCPU halts and
+    wakes late; a busy one (``--load``) wakes on time."""
+    import multiprocessing as mp
+    import os
+
+    getaff = getattr(os, "sched_getaffinity", None)
+    cpus = sorted(getaff(0)) if getaff is not None else [0]
+    ctx = mp.get_context("fork")
+    procs, pipes = [], []
+    for cpu in cpus:
+        a, b = ctx.Pipe(duplex=False)
+        p = ctx.Process(target=_wake_probe, args=(cpu, seconds, period, b))
+        p.start()
+        procs.append(p)
+        pipes.append(a)
+    out = []
+    for cpu, p, a in zip(cpus, procs, pipes, strict=True):
+        fifo, late = a.recv()
+        p.join()
+        v = np.sort(np.asarray(late)) * 1e6
+        q = np.percentile(v, [50, 99, 99.9, 100])
+        out.append({"cpu": cpu, "fifo": fifo, "wakeups": int(v.size), "late_us": [round(float(x)) for x in q],
+                    "over_1ms": int(np.sum(v > 1000.0))})  # fmt: skip
+    return out

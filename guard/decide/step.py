@@ -148,6 +148,10 @@ class GuardCore:
     _stale: int = 0
     _x_prev: Array | None = None
     _u_prev: Array | None = None
+    #: u(k-2) and the interval (s) the application error of u(k-1) is known to lie in (reported, or
+    #: bounded from the link: :meth:`note_application`); None: not known, no allowance
+    _u_prev2: Array | None = None
+    _e_prev: tuple[float, float] | None = None
     _outside: bool = False
     _outside_run: int = 0
 
@@ -168,6 +172,7 @@ class GuardCore:
         """
         self._x_prev, self._stale = None, 0
         self._u_prev = None if u_flying is None else np.asarray(u_flying, dtype=np.float64).reshape(-1)
+        self._u_prev2, self._e_prev = None, None
         x_dec = self.decision_state(np.asarray(x0, dtype=np.float64))
         xhat0 = self.sup.reset(x_dec)
         self.k = 0
@@ -246,6 +251,7 @@ class GuardCore:
             self.guarantee = False
         u_given = None if u_ai is None else np.asarray(u_ai, dtype=np.float64)
         self._x_prev = x
+        self._u_prev2, self._e_prev = self._u_prev, None
         self._u_prev = np.asarray(d.u, dtype=np.float64)
         self.k = k + 1
         return StepOutcome(
@@ -271,6 +277,27 @@ class GuardCore:
     def _timing_checked(self, x: Array, u_ai: Any) -> Decision:
         return supervise(self.sup, x, u_ai, self.timing, self._u_prev)
 
+    def note_application(self, lo: float, hi: float) -> None:
+        """The application error of the input just decided lies in [lo, hi] (s): measured (the
+        vehicle's report, +- its rounding) or bounded from the link. The next step's residual check
+        then allows the deviation that error causes (:meth:`TimingBound.deviation`): a setpoint
+        applied a known few ms off its instant is not a disturbance beyond the bound."""
+        if np.isfinite(lo) and np.isfinite(hi) and lo <= hi:
+            self._e_prev = (float(lo), float(hi))
+
+    def _residual_beyond(self, residual: Array) -> bool:
+        """Is the one-step residual outside the stated bound for every application error the last
+        input may have had? Exact at each error tried (the end points and 31 between): an error
+        range missed between them can only make a step uncovered, never covered."""
+        assert self.levels is not None
+        if not self.levels.exceeds(residual):
+            return False
+        tb, e, u1, u2 = self.timing, self._e_prev, self._u_prev, self._u_prev2
+        if tb is None or e is None or u1 is None or u2 is None or u1.shape != u2.shape:
+            return True
+        du = u2 - u1  # the switch u(k-2) -> u(k-1), at its instant + e
+        return all(self.levels.exceeds(residual - tb.deviation(du, float(v))) for v in np.linspace(e[0], e[1], 33))
+
     def void_timing(self, t: float, fault: str, text: str) -> list[Event]:
         """A measured timing error beyond the bound: this step is not covered (the caller marks its
         record); coverage resumes as after a residual beyond the bound."""
@@ -290,7 +317,7 @@ class GuardCore:
         raw_unsafe = self.safe_H is not None and x_raw is not None and bool(np.any(self.safe_H @ x_raw > 1.0))
         beyond = False
         if self.levels is not None and self._x_prev is not None and self._u_prev is not None:
-            beyond = self.levels.exceeds(x - self.sup.predict(self._x_prev, self._u_prev))
+            beyond = self._residual_beyond(x - self.sup.predict(self._x_prev, self._u_prev))
         self._outside_run = self._outside_run + 1 if (b > 0.0 or raw_unsafe) else 0
         if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond):
             if self._outside:

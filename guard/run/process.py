@@ -343,12 +343,14 @@ class GuardProcess:
         """The vehicle does not report when it applies a setpoint: bound it from the link."""
         self._reports_application = False
         what = "no report of the setpoint came"
+        half = self.cfg.controller_period_ms / 2
         if controller_ms is not None:
             what = f"its POSITION_TARGET_LOCAL_NED is the controller's ({controller_ms} ms), not our type_mask"
         self._event(
             "info",
             f"the vehicle does not report the application instant ({what}): application timing bounded from "
-            f"the link (TIMESYNC, send window, controller period {self.cfg.controller_period_ms:g} ms)",
+            f"the link (TIMESYNC, send window, controller period {self.cfg.controller_period_ms:g} ms; setpoints "
+            f"sent {half:g} ms earlier to centre it)",
         )
 
     def _arm_anchor_ms(self, s0: StateSample, u0: tuple[float, ...]) -> int | None:
@@ -559,6 +561,7 @@ class GuardProcess:
         # the send window in local time, the intended instant on the vehicle clock
         lo, hi = application_bound(send_at, sent_local, link, self.cfg.controller_period_ms / 1e3, intended_ms / 1e3)
         tl = replace(tl, timing_source="link_bound", apply_bound_ms=(lo * 1e3, hi * 1e3))
+        self.core.note_application(lo, hi)
         if eps is not None and (lo < -eps or hi > eps):
             text = (
                 f"step {out.k}: the application instant is bounded to [{lo * 1e3:+.2f}, {hi * 1e3:+.2f}] ms "
@@ -574,6 +577,8 @@ class GuardProcess:
     ) -> tuple[Timeline, str | None]:
         """The vehicle reported the application instant ``rep_ms``: the measured error decides."""
         err_ms = rep_ms - intended_ms
+        res = APPLY_RESOLUTION_MS
+        self.core.note_application((err_ms - res) / 1e3, (err_ms + res) / 1e3)
         late: str | None = None
         off = self.vehicle.clock_offset()
         applied = None if off is None else rep_ms / 1e3 + off + self._perf_minus_clock
@@ -595,7 +600,12 @@ class GuardProcess:
         if self._offset is None:
             return None
         off = self.vehicle.clock_offset()
-        return None if off is None else self._apply_instant(t) - self._offset.lead + off
+        if off is None:
+            return None
+        # where the application is bounded from the link, the setpoint waits up to a controller
+        # period after its receipt: send half a period earlier, so that the bound is centred on s_k
+        centre = self.cfg.controller_period_ms / 2e3 if self._reports_application is False else 0.0
+        return self._apply_instant(t) - self._offset.lead - centre + off
 
     def _apply_instant(self, t: float) -> float:
         """The application instant s_k (vehicle clock, s) of the step whose state is stamped t:

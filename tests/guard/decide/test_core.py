@@ -224,3 +224,36 @@ def test_exact_plant_keeps_every_guarantee(secret: bool, steps: list[tuple[bool,
         x = plant(out.x, out.u)
     if core.mode is GuardMode.ENGAGED:
         assert core.guarantee
+
+
+def test_a_known_application_error_is_not_a_disturbance_beyond_the_bound() -> None:
+    """u(k) applied 3 ms late (measured, or bounded from the link: note_application) moves the next
+    state by the timing deviation w(e); the residual check allows exactly that, no more."""
+    from guard.decide.timing import TimingBound, _double_integrator
+
+    tb = TimingBound.for_certificate(CERT.Q, CERT.dt, 0.001)
+
+    def core_with_timing() -> GuardCore:
+        core = GuardCore(Supervisor(CERT), 3, levels=_Levels(1e-3), timing=tb)
+        core.to_mode(GuardMode.STREAMING, 0.0)
+        core.engage(0.0, X0_PLAIN)
+        return core
+
+    def late(x: np.ndarray, u_prev: np.ndarray, u: np.ndarray, e: float) -> np.ndarray:
+        phi, gamma = _double_integrator(e)
+        phi2, gamma2 = _double_integrator(CERT.dt - e)
+        return np.asarray(phi2 @ (phi @ x + gamma @ u_prev) + gamma2 @ u)
+
+    e = 0.003
+    for noted, covered in ((None, False), ((e - 5e-4, e + 5e-4), True), ((-5e-4, 5e-4), False)):
+        core = core_with_timing()
+        a = core.step(0.0, X0_PLAIN, Proposal((1.5, -1.5), OK))  # u(0)
+        b = core.step(0.1, plant(a.x, a.u), Proposal((-1.5, 1.5), OK))  # u(1): a large switch
+        assert b.covered
+        if noted is not None:
+            core.note_application(*noted)
+        nxt = late(b.x, a.u, b.u, e)  # u(1) took effect 3 ms after its instant
+        assert np.max(np.abs(nxt - plant(b.x, b.u))) > 1e-3  # beyond the stated bound as a residual
+        c = core.step(0.2, nxt, Proposal((0.0, 0.0), OK))
+        assert c.covered is covered, noted
+        assert covered or c.uncovered == "beyond_bound"

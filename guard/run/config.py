@@ -112,9 +112,10 @@ class GuardConfig:
     #: 0 for a vehicle that applies a setpoint at its receipt (safesec sim).
     controller_period_ms: float = 10.0
     #: Real time: the send worker processes stop sleeping this long (ms) before each instant and spin
-    #: the rest. An idle vCPU halts and its timer wake-up can be ms late (README, "Real time"); the
-    #: spin covers that and keeps the vCPU awake until the send. Costs MS per period on each CPU.
-    send_spin_ms: float = 1.0
+    #: the rest. An idle vCPU halts and its timer wake-up can be ms late (measured here up to 2.1 ms,
+    #: p99 1.7 ms; README, "Real time"); the spin covers that and keeps the vCPU awake until the
+    #: send. Costs MS per period on each CPU (4 ms: 4 % of each CPU at SCHED_FIFO).
+    send_spin_ms: float = 4.0
     #: Real time: run the sender (worker process, or thread) under SCHED_FIFO where permitted (else a warn event).
     realtime_priority: bool = True
     #: No HEARTBEAT within this many seconds at start-up (or for this long later): link lost.

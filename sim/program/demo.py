@@ -325,7 +325,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="the sim's POSITION_TARGET_LOCAL_NED: the application instant (default) or as PX4 "
                              "builds it (the guard then bounds the application from the link)")  # fmt: skip
     parser.add_argument("--controller-period-ms", type=float, metavar="MS",
-                        help="passed to the guard (default: the guard's; the sim applies at receipt: 0)")  # fmt: skip
+                        help="passed to the guard (default 0: the demo's sim applies at arrival)")  # fmt: skip
     parser.add_argument("--json", metavar="FILE", help="write the summary as JSON")
     parser.add_argument("--foxglove", metavar="HOST:PORT", help="the guard serves its channels live to Foxglove")
     parser.add_argument("--foxglove-allow-remote", action="store_true", help="let --foxglove bind beyond 127.0.0.1")
@@ -494,7 +494,9 @@ def _guard_args(v: _Vehicle, args: argparse.Namespace, net: _Net, steps: int) ->
         *([] if args.realtime_priority else ["--no-realtime-priority"]),
         *([] if args.send_spin_ms is None else ["--send-spin-ms", repr(args.send_spin_ms)]),
         *([] if args.timing_bound_ms is None else ["--timing-bound-ms", repr(args.timing_bound_ms)]),
-        *([] if args.controller_period_ms is None else ["--controller-period-ms", repr(args.controller_period_ms)]),
+        # the demo's own sim applies a setpoint at its arrival: a controller period of 0 where the
+        # application is bounded from the link (its report missing, or --setpoint-report px4)
+        "--controller-period-ms", repr(0.0 if args.controller_period_ms is None else args.controller_period_ms),
         *([] if args.foxglove is None else ["--foxglove", args.foxglove]),
         *(["--foxglove-allow-remote"] if args.foxglove_allow_remote else []),
     ]  # fmt: skip

@@ -73,6 +73,9 @@ MAX_TIME_JUMP_MS = 1000.0
 EVENT_FIRST = 3
 EVENT_EVERY = 1000
 
+#: A TIMESYNC request whose write took longer than this (s) is not used (see VehicleLink.timesync).
+TIMESYNC_WRITE_S = 0.0005
+
 #: Messages kept as received (newest only) for :meth:`VehicleLink.latest` (the take-off, guard/takeoff.py).
 OBSERVED = frozenset({"EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "HOME_POSITION"})
 
@@ -132,6 +135,7 @@ class VehicleLink:
         #: instant it took effect) or "controller" (any other: PX4's controller setpoint report)
         self._report_counts: Counter[str] = Counter()
         self._last_controller_ms: int | None = None
+        self._counts_timesync: Counter[str] = Counter()  # TIMESYNC requests not used, by reason
         self._status: VehicleStatus | None = None
         self._acks: dict[int, int] = {}
         self._latest: dict[str, Any] = {}  # OBSERVED kind -> newest message
@@ -435,7 +439,9 @@ class VehicleLink:
     def timesync(self) -> None:
         """Send a TIMESYNC request (tc1 = 0, ts1 = our clock in ns); the answer feeds :meth:`link_timing`.
         The send instant kept for it is taken after packing and signing, just before the write (ts1
-        only identifies the request): the vehicle cannot have seen it earlier."""
+        only identifies the request): the vehicle cannot have seen it earlier. A request whose write
+        took longer than :data:`TIMESYNC_WRITE_S` (this process descheduled in between) is not kept:
+        its answer would count our own stall as link delay."""
         ts1 = round(self._clock() * 1e9)
         msg = self._tx.timesync_encode(0, ts1)
         with self._lock:
@@ -443,14 +449,21 @@ class VehicleLink:
                 refresh_timestamp(self._tx)
             buf = bytes(msg.pack(self._tx))
             self._tx.seq = (self._tx.seq + 1) % 256
-            with self._cond:
-                if len(self._timesync_out) > 64:  # unanswered ones: keep the newest
-                    for old in sorted(self._timesync_out)[:-32]:
-                        del self._timesync_out[old]
-                self._timesync_out[ts1] = self._clock()
+            before = self._clock()
             sent = self._io.send(buf)
+            after = self._clock()
         if not sent:
             self.unsent += 1
+            return
+        if after - before > TIMESYNC_WRITE_S:  # our own write was held up: its delay says nothing of the link
+            with self._cond:
+                self._counts_timesync["slow write"] += 1
+            return
+        with self._cond:
+            if len(self._timesync_out) > 64:  # unanswered ones: keep the newest
+                for old in sorted(self._timesync_out)[:-32]:
+                    del self._timesync_out[old]
+            self._timesync_out[ts1] = before
 
     def link_timing(self) -> LinkTiming | None:
         """The vehicle clock against ours and the round trip, from TIMESYNC (None: no answer yet)."""

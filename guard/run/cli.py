@@ -19,6 +19,7 @@ import gc
 import importlib.metadata
 import signal
 import sys
+import time
 from types import FrameType
 
 from certificates import load_certificate
@@ -38,7 +39,8 @@ from guard.trust.zenoh_tls import check_ros_domain
 from guard.vehicle.deadman_setup import deadman_handshake
 from guard.vehicle.failsafe import failsafe_audit
 from guard.vehicle.link import VehicleLink
-from guard.vehicle.takeoff import land, run_takeoff
+from guard.vehicle.signing import TimestampStore
+from guard.vehicle.takeoff import land, read_home, run_takeoff
 from guard.view.live import LiveRecorder, LiveServer, parse_endpoint
 from guard.view.scene import SceneBuilder
 
@@ -197,6 +199,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--seconds", type=float, metavar="S", help="end the flight after S seconds of flight")
     add("--witness-policy", choices=("paper", "central"), help="witness input (default paper)")
     add(
+        "--accel-estimate",
+        choices=("model", "attitude"),
+        help="response-lag certificate: the achieved acceleration from the guard's own inputs through the model, "
+        "cross-checked against ATTITUDE (model, the default), or measured from ATTITUDE and carried to each "
+        "state through the model, its residual checked like p and v (attitude)",
+    )
+    add(
         "--disturbance-bound",
         metavar="W[,W,W,W]",
         help="per-step disturbance bound (one, or per state component) sizing the tightened "
@@ -265,6 +274,9 @@ def apply_offset(cfg: GuardConfig, cert: Certificate) -> ApplyOffset | None:
             f"below the period ({cert.dt * 1e3:g} ms)"
         )
     try:
+        tau = lag_tau(cert)
+        if tau is not None:
+            return ApplyOffset.for_lag(cert.A, cert.B, cert.dt, tau, delta, lead)
         return ApplyOffset.for_double_integrator(cert.A, cert.B, cert.dt, delta, lead)
     except ValueError as err:
         raise ConfigError(
@@ -273,11 +285,23 @@ def apply_offset(cfg: GuardConfig, cert: Certificate) -> ApplyOffset | None:
         ) from err
 
 
+def lag_tau(cert: Certificate) -> float | None:
+    """The response lag's tau of a ``lag_double_integrator`` certificate, else None."""
+    model = cert.raw.get("model")
+    if isinstance(model, dict) and model.get("kind") == "lag_double_integrator":
+        tau = model.get("tau")
+        return float(tau) if isinstance(tau, int | float) and not isinstance(tau, bool) else None
+    return None
+
+
 def timing_bound(cfg: GuardConfig, cert: Certificate, offset: ApplyOffset | None) -> TimingBound | None:
     """The application-timing bound of ``--timing-bound-ms`` (None without an apply offset or at 0)."""
     if offset is None or cfg.timing_bound_ms <= 0.0:
         return None
     try:
+        tau = lag_tau(cert)
+        if tau is not None:
+            return TimingBound.for_lag(cert.Q, cert.dt, cfg.timing_bound_ms / 1e3, tau)
         return TimingBound.for_certificate(cert.Q, cert.dt, cfg.timing_bound_ms / 1e3)
     except ValueError as err:
         raise ConfigError(f"config: {err}") from err
@@ -322,14 +346,23 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
         signing_key=key,
         vehicle_sysid=cfg.vehicle_sysid,
         axes=axes,
+        signing_store=None if key is None else TimestampStore.beside(str(cfg.signing_key_path)),
     )
     ai: AiPort | None = None
     recorder: RecorderPort = NullRecorder()
     try:
         link.wait_heartbeat(cfg.heartbeat_timeout)
+        home = None
+        if axes.vertical or cfg.takeoff_alt is not None:
+            # heights are above home, LOCAL_POSITION_NED's z is from the EKF origin: read where home is
+            home = read_home(link, time.monotonic() + cfg.heartbeat_timeout)
+            if axes.vertical:
+                axes = axes.with_home(home.z)
+                link.axes = axes
+        mark = link.newest_state()
         if cfg.takeoff_alt is not None:  # the guarded flight starts at engagement, x0 checked below
-            run_takeoff(link, cfg.takeoff_alt, cfg.engage_timeout, settle=axes.vertical)
-        s0 = link.wait_state(0, cfg.heartbeat_timeout)
+            run_takeoff(link, cfg.takeoff_alt, cfg.engage_timeout, settle=axes.vertical, home=home)
+        s0 = link.wait_state(0 if mark is None else mark.seq, cfg.heartbeat_timeout)  # one in today's axes
         if s0 is None:
             raise LinkError(
                 f"vehicle link {cfg.vehicle}: heartbeat but no LOCAL_POSITION_NED within {cfg.heartbeat_timeout:g} s"
@@ -343,7 +376,9 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
             if level != "info":
                 print(f"safesec guard: {level}: {text}", file=sys.stderr, flush=True)
         try:
-            setup.sup.reset(s0.x)  # the start-up check of x0 in X0; reset again at engagement
+            # the start-up check of x0 in X0 (a lag certificate: at a = 0, held still or hovering); reset
+            # again at engagement
+            setup.sup.reset(axes.certificate_state(s0.x, [0.0] * axes.count) if axes.lag else s0.x)
         except ValueError as err:
             after = " after take-off (the vehicle holds)" if cfg.takeoff_alt is not None else ""
             raise SafesecError(f"initial state refused{after}: {err}") from err
@@ -370,6 +405,7 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
         }
         if axes.vertical:  # p_d = z_NED + reference_altitude (audit, Foxglove read it)
             config_record["reference_altitude_m"] = axes.reference_altitude
+            config_record["home_z_m"] = axes.home_z  # HOME_POSITION z; reference_altitude_m is above the origin
         recorder.write("/guard/config", config_record)
         for level, text in audit.events + dms.events:
             recorder.write("/guard/event", Event(s0.time_boot_ms / 1000.0, level, text).to_json())

@@ -193,6 +193,7 @@ class _Vehicle:
     intruder: subprocess.Popen[bytes] | None = None
     guard_rc: int | None = None
     guard_err: str = ""
+    sim_priority: str = "ordinary"
     progress: _Progress | None = None
 
 
@@ -316,6 +317,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="real time: the guard's SCHED_FIFO sender where permitted (default on; --no-realtime-priority "
         "measures without it)",
     )
+    parser.add_argument("--load", type=int, default=0, metavar="N",
+                        help="real-time measurement: run N CPU-bound processes beside the flight (stopped with it; "
+                             "stated in the summary with the load average)")  # fmt: skip
+    parser.add_argument("--send-spin-ms", type=float, metavar="MS",
+                        help="passed to the guard (its default if not given)")  # fmt: skip
+    parser.add_argument("--timing-bound-ms", type=float, metavar="MS",
+                        help="passed to the guard (its default if not given)")  # fmt: skip
+    parser.add_argument("--setpoint-report", choices=("apply", "px4"), default="apply",
+                        help="the sim's POSITION_TARGET_LOCAL_NED: the application instant (default) or as PX4 "
+                             "builds it (the guard then bounds the application from the link)")  # fmt: skip
+    parser.add_argument("--controller-period-ms", type=float, metavar="MS",
+                        help="passed to the guard (default 0: the demo's sim applies at arrival)")  # fmt: skip
     parser.add_argument("--json", metavar="FILE", help="write the summary as JSON")
     parser.add_argument("--foxglove", metavar="HOST:PORT", help="the guard serves its channels live to Foxglove")
     parser.add_argument("--foxglove-allow-remote", action="store_true", help="let --foxglove bind beyond 127.0.0.1")
@@ -330,8 +343,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="response-lag certificate: the guard's achieved acceleration from its own inputs "
                         "(model) or measured from ATTITUDE (attitude); passed to the guard (default the guard's: "
                         "auto, the model where the budget covers its drift, else the attitude)")
-    parser.add_argument("--timing-bound-ms", metavar="MS", default=None,
-                        help="real time: the guard's application timing bound (default the guard's, 1 ms)")
     parser.add_argument("--wind", metavar="A_N,A_E[,A_D]",
                         help="with --profile: the constant part of the wind (m/s^2), passed to the sim")
     parser.add_argument("--gust-tau", metavar="S", help="with --profile: the gust time constant, passed to the sim")
@@ -344,18 +355,28 @@ def _timing(log: str) -> dict[str, Any]:
     """Real time: the guard's measured send-instant and application errors (empty in lockstep)."""
     from guard.log.reader import read_messages
 
-    lag, app = [], []
+    lag, app, bound = [], [], []
+    sources: Counter[str] = Counter()
     for _, _, m in read_messages(log, ["/guard/step"]):
         if m.get("send_lag_us") is not None:
             lag.append(float(m["send_lag_us"]))
         if m.get("apply_error_us") is not None:
             app.append(float(m["apply_error_us"]))
+        if m.get("apply_bound_us") is not None:
+            bound.append([float(v) for v in m["apply_bound_us"]])
+        if m.get("timing_source") is not None:
+            sources[str(m["timing_source"])] += 1
     if not lag:
         return {}
+    b = np.array(bound) if bound else None
     out: dict[str, Any] = {
         "send_error_us": [round(float(v)) for v in np.percentile(lag, [50, 99, 99.9, 100])],
         "apply_reported": len(app),
         "apply_error_us": [round(float(v)) for v in np.percentile(app, [1, 50, 99])] if app else None,
+        "timing_sources": dict(sources),
+        # with link_bound: p1 of the lower ends, p99 of the upper ends (us)
+        "apply_bound_us": None if b is None else [round(float(np.percentile(b[:, 0], 1))),
+                                                  round(float(np.percentile(b[:, 1], 99)))],
     }
     return out
 
@@ -371,6 +392,8 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError("--foxglove serves one guard: fly one vehicle")
     if args.no_guard and args.keys:
         raise ConfigError("--no-guard runs without keys (the unguarded baseline is the insecure one)")
+    if not 0 <= args.load <= MAX_LOAD:
+        raise ConfigError(f"--load must be in [0, {MAX_LOAD}]")
     if args.profile is None:
         given = [flag for dest, flag in {**SHAPE_FLAGS, "wind": "--wind", "gust_tau": "--gust-tau"}.items()
                  if getattr(args, dest, None) is not None]
@@ -401,6 +424,26 @@ def _profile_record(truth: str) -> dict[str, Any] | None:
         if topic == "/sim/profile":
             return dict(m)
     return None
+
+
+#: ``--load``: at most this many CPU-bound processes.
+MAX_LOAD = 64
+#: The argument that names a ``--load`` process in ``ps`` (it does nothing else).
+LOAD_MARK = "safesec-demo-load"
+
+
+def _start_load(n: int) -> list[subprocess.Popen[bytes]]:
+    """``--load N``: N CPU-bound processes (a Python busy loop each, ordinary priority) for a
+    measurement under load; stopped with the flight."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass", LOAD_MARK], stdin=subprocess.DEVNULL,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(n)]  # fmt: skip
+
+
+def _load_average() -> list[float] | None:
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return None
 
 
 @contextlib.contextmanager
@@ -445,8 +488,30 @@ def _start_sim(v: _Vehicle, args: argparse.Namespace, keys: str | None, env: dic
              "--bind", f"127.0.0.1:{v.bind}", "--certificate", args.certificate,
              "--initial-set", "secret", "--seed", str(v.seed), "--truth", v.truth, "-q", "--vehicle-id", v.vid,
              *trust, *clock, *_sim_profile_args(args),
+             *(["--setpoint-report", "px4"] if args.setpoint_report == "px4" else []),
              *_reference(args)),
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    if not args.lockstep and args.realtime_priority:
+        v.sim_priority = _sim_priority(v.sim.pid)
+
+
+#: Real time, with --realtime-priority: the sim's scheduling priority (SCHED_FIFO, below the guard's
+#: threads, 40, and its send workers, 50). The sim stands for the flight controller, a computer of its
+#: own: the companion's load (--load, other programs) must not slow the vehicle's clock and streams.
+SIM_PRIORITY = 30
+
+
+def _sim_priority(pid: int) -> str:
+    """SCHED_FIFO :data:`SIM_PRIORITY` for the sim process (its threads started later inherit it);
+    what it got, for the summary."""
+    setter = getattr(os, "sched_setscheduler", None)
+    if setter is None or not hasattr(os, "SCHED_FIFO"):
+        return "ordinary (SCHED_FIFO not available)"
+    try:
+        setter(pid, os.SCHED_FIFO, os.sched_param(SIM_PRIORITY))
+    except OSError as err:
+        return f"ordinary (SCHED_FIFO not permitted: {err.strerror or err})"
+    return f"SCHED_FIFO {SIM_PRIORITY}"
 
 
 def _start_agent(v: _Vehicle, args: argparse.Namespace, net: _Net, env: dict[str, str]) -> None:
@@ -470,7 +535,11 @@ def _guard_args(v: _Vehicle, args: argparse.Namespace, net: _Net, steps: int) ->
         *_reference(args),
         *([] if args.realtime_priority else ["--no-realtime-priority"]),
         *([] if args.accel_estimate is None else ["--accel-estimate", args.accel_estimate]),
-        *([] if args.timing_bound_ms is None else ["--timing-bound-ms", str(args.timing_bound_ms)]),
+        *([] if args.send_spin_ms is None else ["--send-spin-ms", repr(args.send_spin_ms)]),
+        *([] if args.timing_bound_ms is None else ["--timing-bound-ms", repr(args.timing_bound_ms)]),
+        # the demo's own sim applies a setpoint at its arrival: a controller period of 0 where the
+        # application is bounded from the link (its report missing, or --setpoint-report px4)
+        "--controller-period-ms", repr(0.0 if args.controller_period_ms is None else args.controller_period_ms),
         *([] if args.foxglove is None else ["--foxglove", args.foxglove]),
         *(["--foxglove-allow-remote"] if args.foxglove_allow_remote else []),
     ]  # fmt: skip
@@ -576,9 +645,13 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
     if s.get("send_error_us"):
         print(f"send-instant error:     p50 / p99 / p99.9 / max {s['send_error_us']} us; application "
               f"error p1 / p50 / p99 {s['apply_error_us']} us ({s['apply_reported']} reported)")
+        src = ", ".join(f"{k} {v}" for k, v in sorted((s.get("timing_sources") or {}).items())) or "none"
+        linkb = f"; link bound p1 low / p99 high {s['apply_bound_us']} us" if s.get("apply_bound_us") else ""
+        print(f"application timing:     steps by source: {src} (reported: the vehicle's report; link_bound: "
+              f"TIMESYNC + send window + controller period){linkb}")
     if res.get("guarantee_claimed") is False:
         print(f"model guarantee:        covered at {res.get('covered_steps')} of {res.get('steps')} steps; "
-              f"not covered: {_episodes(res.get('uncovered') or [])} (the vehicle left the model's "
+              f"not covered: {_episodes(res.get('uncovered') or [], most=30)} (the vehicle left the model's "
               "stated bounds there; the truth is judged above; see README, 'Real-world mismatch')")  # fmt: skip
     else:
         print("model guarantee:        held at every step (residuals within the certified bound)")
@@ -661,6 +734,8 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
     stop = threading.Event()
     t0 = time.monotonic()
     stats = None
+    load_before = _load_average()
+    hogs = _start_load(args.load)
     try:
         if fleet:
             router, net.endpoint = _start_router(zport, keys, env)
@@ -708,6 +783,10 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
                 raise SafesecError(f"{who} exited {v.guard_rc}: {v.guard_err}")
     finally:
         stop.set()
+        load_after = _load_average()
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
         for v in vehicles:
             for proc in (v.guard, v.agent, v.sim, v.intruder):
                 _stop(proc)
@@ -732,17 +811,23 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
     for v, s in zip(vehicles, summaries, strict=True):
         if v.intruder is not None:
             s["intruder"] = _intruder_verdict(v.intruder, f"{v.truth}.intruder.json")
+    machine = {"load_processes": args.load, "load_average_before": load_before, "load_average_after": load_after,
+               "cpus": os.cpu_count(), "sim_priority": vehicles[0].sim_priority}  # fmt: skip
     out: dict[str, Any]
     if fleet:
         fl = fleet_summary(summaries, seconds)
         _print_fleet(summaries, vehicles, fl)
         out = {"vehicles": [dict(s, vehicle_id=v.vid) for s, v in zip(summaries, vehicles, strict=True)],
-               "fleet": fl}  # fmt: skip
+               "fleet": fl, "machine": machine}  # fmt: skip
     else:
         _print_single(args, cert, vehicles[0], summaries[0], results[0][1], stats)
         if "intruder" in summaries[0]:
             _print_intruder(summaries[0], vehicles[0])
-        out = summaries[0]
+        out = dict(summaries[0], machine=machine)
+    if not args.lockstep:
+        print(f"machine:                {machine['cpus']} CPUs, {args.load} CPU-bound processes started beside the "
+              f"flight (--load); load average (1, 5, 15 min) {load_before} before, {load_after} at the end; "
+              f"sim (the flight controller) at {machine['sim_priority']}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(out, fh, indent=1)

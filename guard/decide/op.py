@@ -15,10 +15,12 @@ The :class:`~guard.decide.supervisor.Supervisor` computes r and u_t in one produ
    (CB)'(CB) (:meth:`SecurityOP._paper_op_2d`);
 2. otherwise feasibility is decided by min_{u_hat in U} V(u_hat), a box-constrained QP with the
    constant Hessian 2 F'F; ``policy="central"`` uses this minimiser as the witness input. For
-   m = 1, 3, 4 it is solved exactly by its active sets (:meth:`SecurityOP._box_min`: 3^m candidates, all
-   affine in g = F'r, precomputed once, so one matrix product per step); otherwise, or if F'F is
-   ill-conditioned, and for m = 2 behind the closed form (the figures of Table I were measured so), by
-   OSQP, set up and factored once, only q updated per step (STYLE.md, 4).
+   m <= 4 it is solved exactly by its active sets (:meth:`SecurityOP._box_min`: 3^m candidates, all
+   affine in g = F'r, precomputed once, so one matrix product per step); for m > 4, if F'F is
+   ill-conditioned, or if rounding leaves no candidate inside U, by OSQP, set up and factored once,
+   only q updated per step (STYLE.md, 4). (Table I's figures were first measured with OSQP answering
+   for m = 2 as well; its answers lie within OSQP's tolerance, up to ~2e-6, of the exact minimiser,
+   and the Table I campaign gives the same figures with either.)
    For m = 3 (3D) this minimiser is also the paper policy's witness when u_t is infeasible: the
    closed-form projection of u_t exists for m = 2 only, so in 3D the paper's objective is not
    minimised then (any u_hat in U with V <= limit keeps Theorem 3.6's argument; see the README).
@@ -36,9 +38,12 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-__all__ = ["OpResult", "SecurityOP"]
+__all__ = ["EXACT_MAX_M", "OpResult", "SecurityOP"]
 
 Array = NDArray[np.float64]
+
+#: Inputs up to this many: min V over U by its 3^m active sets (exact); beyond it, OSQP.
+EXACT_MAX_M = 4
 
 
 @dataclass(frozen=True)
@@ -75,8 +80,8 @@ class SecurityOP:
             max_iter=4000,
             warm_starting=True,
         )
-        # m = 2 keeps OSQP behind its closed form: its published figures (Table I) were measured so.
-        exact = self.m != 2 and self.m <= 4 and np.linalg.cond(FtF) < 1e10
+        # m <= 4: the exact minimum over U by active sets (OSQP only where that is not available).
+        exact = self.m <= EXACT_MAX_M and np.linalg.cond(FtF) < 1e10
         self._enum = self._active_sets(FtF) if exact else None
 
     def in_box(self, u: Array) -> bool:

@@ -196,11 +196,20 @@ class FixedPointMLP:
     def forward(self, q: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
         """Outputs for quantized inputs ``q`` (n_in,) or (N, n_in); exact for each row."""
         L = len(self.W)
-        z = q @ self.W[0] + (self.b[0] if offset is None else offset)
+        z = q @ self.W[0]
+        z += self.b[0] if offset is None else offset
         for i in range(1, L):
-            h = np.rint(np.tanh(z * self.z_unit) * self.act_unit)
-            z = h @ self.W[i] + self.b[i]
-        return np.tanh(z * self.z_unit) * self.out_scale
+            # h = rint(tanh(z z_unit) act_unit), in place (the same operations, less memory traffic)
+            z *= self.z_unit
+            np.tanh(z, out=z)
+            z *= self.act_unit
+            np.rint(z, out=z)
+            z = z @ self.W[i]
+            z += self.b[i]
+        z *= self.z_unit
+        np.tanh(z, out=z)
+        z *= self.out_scale
+        return z
 
 
 def save_params(

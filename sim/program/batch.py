@@ -70,6 +70,15 @@ def dot(X: Array) -> Array:
 def lin(M: Array, X: Array) -> Array:
     """Row i is M @ X[i] as a fixed-order elementwise sum: not the BLAS rounding, but the same for
     any number of rows (for figures that are compared with a tolerance, never fed back)."""
+    if X.shape[0] >= 4096:  # long arrays: one contiguous pass per output, the same sums
+        XT = np.ascontiguousarray(X.T)
+        outT = np.empty((M.shape[0], X.shape[0]))
+        for i in range(M.shape[0]):
+            o = outT[i]
+            np.multiply(XT[0], M[i, 0], out=o)
+            for j in range(1, M.shape[1]):
+                o += XT[j] * M[i, j]
+        return outT.T
     MT = M.T
     out = X[:, :1] * MT[0]
     for j in range(1, MT.shape[0]):
@@ -496,8 +505,7 @@ class BatchSupervisor:
                 p, found = self._paper_op_2d(r[idx], ut[idx], limit - 1e-12)
                 uh[idx[found]] = p[found]
                 ok[idx[found]] = True
-                need[idx[~found]] = True  # the scalar OP goes on to OSQP
-                todo[:] = False
+                todo[idx[found]] = False  # the rest: min V over U, as the scalar OP goes on
         if todo.any():
             idx = np.flatnonzero(todo)
             if self._enum is None:

@@ -172,6 +172,61 @@ def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np
     return out
 
 
+def _polygon_distances(P: Array, V: Array) -> Array:
+    """:func:`guard.decide.opacity._dist_to_polygon` for K steps at once: points P (K, R, 2), the
+    steps' polygons V (K, N, 2) (one vertex count N). The same float operations element by element,
+    written per vertex and per coordinate (a sum of 2 terms is the same in any order), so the same
+    distances bit for bit."""
+    N = V.shape[1]
+    P0, P1 = P[..., 0], P[..., 1]
+    if N == 1:
+        d0, d1 = P0 - V[:, :1, 0], P1 - V[:, :1, 1]
+        return np.asarray(np.sqrt(d0 * d0 + d1 * d1))
+    if N == 2:
+        V = np.concatenate([V, V[:, ::-1]], axis=1)
+        N = 4
+    E = np.roll(V, -1, axis=1) - V  # (K, N, 2)
+    ee = E[..., 0] * E[..., 0] + E[..., 1] * E[..., 1]
+    ee = np.where(ee > 0, ee, 1.0)
+    inside = np.ones(P0.shape, dtype=bool)
+    d = np.full(P0.shape, np.inf)
+    for i in range(N):
+        a0, a1 = V[:, i, 0:1], V[:, i, 1:2]  # (K, 1): broadcast over runs
+        e0, e1 = E[:, i, 0:1], E[:, i, 1:2]
+        ap0, ap1 = P0 - a0, P1 - a1
+        inside &= e0 * ap1 - e1 * ap0 >= -1e-12
+        t = np.clip((ap0 * e0 + ap1 * e1) / ee[:, i : i + 1], 0.0, 1.0)
+        q0, q1 = P0 - (a0 + t * e0), P1 - (a1 + t * e1)
+        np.minimum(d, np.sqrt(q0 * q0 + q1 * q1), out=d)
+    return np.asarray(np.where(inside, 0.0, d))
+
+
+def audit_runs(audit: RevelationAudit, X: Array) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
+    """(revealed, first reveal step or -1) of :meth:`RevelationAudit.audit` for runs X (R, T+1, n):
+    the same distances, computed for blocks of steps whose polygons have the same vertex count."""
+    R, T1, _ = X.shape
+    if audit._q != 2 or len(audit.polygons) < T1:
+        revealed, first, _ = audit.audit(X)
+        return revealed, first
+    Y = X @ audit.cert.C.T  # as audit() computes it
+    thr = audit.cert.delta + TOL
+    first = np.full(R, -1, dtype=np.int64)
+    k = 0
+    while k < T1:
+        N = audit.polygons[k].shape[0]
+        per = max(1, (1 << 18) // max(1, R))  # steps per block: arrays of 2 MB
+        j = k + 1
+        while j < T1 and j - k < per and audit.polygons[j].shape[0] == N:
+            j += 1
+        V = np.stack(audit.polygons[k:j])
+        D = _polygon_distances(np.ascontiguousarray(Y[:, k:j, :].transpose(1, 0, 2)), V)  # (j - k, R)
+        out = thr < D
+        hit = out.any(axis=0) & (first < 0)
+        first[hit] = k + np.argmax(out[:, hit], axis=0)
+        k = j
+    return first >= 0, first
+
+
 def _disturbances(seeds: NDArray[np.int64], steps: int, n: int) -> Array:
     """The guarded disturbed arm's w(k) / w_bound per run: the draws of each run's own generator in
     order (uniform in the box, half of the steps at a vertex)."""
@@ -209,7 +264,7 @@ def _unguarded(cert: Certificate, spec: CampaignSpec, X0: Array, seeds: list[int
         U = np.asarray(agent.act_batch(k, X[:, k][:, view]), dtype=np.float64)
         U = np.clip(np.where(np.isfinite(U), U, 0.0), lo, hi)  # an autopilot saturates it
         X[:, k + 1] = lin(AB, np.concatenate([X[:, k], U], axis=1))
-    revealed, first, _ = _audit(spec.certificate, T).audit(X)
+    revealed, first = audit_runs(_audit(spec.certificate, T), X)
     safe, mb, mh = _state_stats(cert, X)
     z = np.zeros(R, dtype=np.int64)
     return RunArrays(np.zeros((R, len(VERDICTS)), dtype=np.int64), safe, ~revealed, revealed, first, mb, mh, z,

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+import guard.decide.op as guard_op
 import sim.program.batch as batch
 from certificates import load_certificate
 from guard.decide.deadman import DeadmanCheck
@@ -80,8 +81,16 @@ def test_batched_steps_equal_the_scalar_supervisor(cert_name: str, agent: str, p
     assert total == 5 * 100
     if cert_name.endswith("3d") or policy == "paper":
         assert st.batched >= total // 2  # the batch decides, not a per-run loop in disguise
-    if cert_name == "quadrotor_2d" and (policy == "central" or agent == "adversarial"):
-        assert st.scalar_osqp > 0  # the OSQP path (the run's own OSQP, warm-started) was exercised
+
+
+@pytest.mark.parametrize(("cert_name", "policy"), [("quadrotor_2d", "central"), ("quadrotor_3d", "paper")])
+def test_where_osqp_answers_the_batch_is_identical_too(monkeypatch: pytest.MonkeyPatch, cert_name: str,
+                                                       policy: str) -> None:
+    """With the exact box minimum switched off (as for m > 4 or an ill-conditioned F'F), the steps
+    the scalar OP gives to OSQP go to each run's own OSQP (warm-started): still identical."""
+    monkeypatch.setattr(guard_op, "EXACT_MAX_M", 1)
+    st = _lockstep(cert_name, "adversarial", policy, runs=4, steps=60)
+    assert st.scalar_osqp > 0
 
 
 def test_tightened_levels_and_the_scalar_fallback_path_are_identical_too(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -134,3 +143,23 @@ def test_a_batched_chunk_gives_the_scalar_campaign_and_any_split_the_same_runs(c
         for field in ("counts", "safe", "opaque", "max_barrier", "max_hx", "deadman_rejected"):
             joined = np.concatenate([getattr(a.arms[name], field), getattr(b.arms[name], field)])
             assert np.array_equal(joined, getattr(whole.arms[name], field)), (name, field)
+
+
+def test_the_batched_revelation_audit_equals_the_audit() -> None:
+    from guard.decide.opacity import RevelationAudit, _dist_to_polygon
+    from sim.program.chunks import _polygon_distances, audit_runs
+
+    rng = np.random.default_rng(8)
+    polygons = RevelationAudit(CERTS["quadrotor_2d"], 10).polygons
+    for cert in (CERTS["quadrotor_2d"], CERTS["quadrotor_3d"]):
+        au = RevelationAudit(cert, 120)
+        X = rng.normal(size=(40, 121, cert.n)) * rng.choice([0.05, 0.5, 3.0], size=(40, 1, 1))
+        X[::4, 2:9] = rng.uniform(-6.0, 6.0, size=X[::4, 2:9].shape)  # outputs far outside C P(k): revealed
+        ref_rev, ref_first, _ = au.audit(X)
+        rev, first = audit_runs(au, X)
+        assert np.array_equal(rev, ref_rev) and np.array_equal(first, ref_first)
+        assert 0 < rev.sum() < 40
+    P = rng.normal(size=(60, 2)) * 3.0
+    for V in (np.array([[0.3, -0.2]]), np.array([[0.0, 0.0], [1.0, 0.5]]), np.array([[0, 0], [1, 0], [0, 1.0]]),
+              polygons[0], polygons[9]):
+        assert np.array_equal(_polygon_distances(P[None], V[None])[0], _dist_to_polygon(P, V))  # bit for bit

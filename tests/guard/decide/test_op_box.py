@@ -1,9 +1,10 @@
-"""The security OP's exact box minimum (m = 1, 3, 4) against an independent solver, and in the
-3-D Supervisor against OSQP's answer on campaign steps."""
+"""The security OP's exact box minimum (m = 1 to 4) against an independent solver, and in the
+Supervisor against OSQP's answer on campaign steps (3-D paper OP, 2-D central witness)."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
@@ -19,7 +20,7 @@ def _obj(H: np.ndarray, g: np.ndarray, u: np.ndarray) -> float:
 
 
 @settings(max_examples=150, deadline=None)
-@given(m=st.sampled_from([1, 3, 4]), seed=st.integers(0, 2**32 - 1))
+@given(m=st.sampled_from([1, 2, 3, 4]), seed=st.integers(0, 2**32 - 1))
 def test_box_min_is_the_minimum_over_the_box(m: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     F = rng.normal(size=(2 * m + 2, m)) * rng.uniform(0.1, 10.0, size=m)
@@ -40,9 +41,10 @@ def test_box_min_is_the_minimum_over_the_box(m: int, seed: int) -> None:
     assert all(_obj(H, g, u) <= _obj(H, g, c) + 1e-9 * scale for c in corners)
 
 
-def test_the_3d_supervisor_decides_as_with_osqp_and_its_witness_inputs_agree() -> None:
-    cert = load_certificate("quadrotor_3d")
-    exact, osqp_ = Supervisor(cert), Supervisor(cert)
+@pytest.mark.parametrize(("cert_name", "policy"), [("quadrotor_3d", "paper"), ("quadrotor_2d", "central")])
+def test_the_supervisor_decides_as_with_osqp_and_its_witness_inputs_agree(cert_name: str, policy: str) -> None:
+    cert = load_certificate(cert_name)
+    exact, osqp_ = Supervisor(cert, policy), Supervisor(cert, policy)  # type: ignore[arg-type]
     osqp_._op._enum = None  # the same OP answered by OSQP
     agent = make_agent("adversarial", input_box=(cert.input_box.lower, cert.input_box.upper))
     rng = np.random.default_rng(2)

@@ -167,6 +167,7 @@ def test_solver_answer_is_rechecked(monkeypatch: pytest.MonkeyPatch) -> None:
     class Lying:
         x = np.array([-2.0, 2.0])  # corner far from the minimiser
 
+    sup._op._enum = None  # OSQP answers (as for m > 4 or an ill-conditioned F'F)
     monkeypatch.setattr(sup._op._osqp, "solve", lambda **kw: Lying())
     for _ in range(40):
         d = sup.step(x, [2.0, 0.0])

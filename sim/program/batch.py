@@ -266,12 +266,14 @@ class BatchSupervisor:
         self,
         cert: Certificate,
         witness_policy: str = "paper",
-        disturbance_bound: Sequence[float] | None = None,
+        disturbance_bound: Sequence[float] | str | None = None,
         deadman: DeadmanCheck | None = None,
     ) -> None:
         self.cert = cert
         self.policy = witness_policy
-        self._bound = None if disturbance_bound is None else list(disturbance_bound)
+        #: as make_supervisor takes it: None, per-state numbers, or "auto" (the certificate's budget)
+        self._bound: list[float] | str | None = (disturbance_bound if isinstance(disturbance_bound, str) or
+                                                 disturbance_bound is None else list(disturbance_bound))
         self.deadman = deadman
         tpl = make_supervisor(cert, witness_policy, self._bound, deadman).sup  # type: ignore[arg-type]
         self._tpl = tpl

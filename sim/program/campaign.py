@@ -500,10 +500,10 @@ def run_sweep(
             if c["agent"] != agent:
                 continue
             name = f"g{len(arms)}"
-            arms.append(ArmSpec(name, c["witness-policy"], c["disturbance"], c["loss-timeout"]))
+            arms.append(ArmSpec(name, c["witness-policy"], c["disturbance"], c["loss-timeout"], bool(c["budget"])))
             where.append((si, name))
             labels[(si, name)] = (f"{agent}/{c['witness-policy']}/w={c['disturbance']}/"
-                                  f"loss={c['loss-timeout']}").replace(" ", "")
+                                  f"loss={c['loss-timeout']}" + ("/budget" if c["budget"] else "")).replace(" ", "")
         labels[(si, "unguarded")] = f"{agent}/unguarded"
         specs.append(CampaignSpec(cert_name, agent, runs, steps, seed, tuple(arms), True, 0))
     totals = run_specs(specs, executor, workers, chunk_size, quiet, runs_out, labels)
@@ -512,7 +512,7 @@ def run_sweep(
         rows.append({
             "agent": c["agent"], "witness_policy": c["witness-policy"],
             "disturbance": None if c["disturbance"] is None else list(c["disturbance"]),
-            "loss_timeout": c["loss-timeout"],
+            "loss_timeout": c["loss-timeout"], "budget": bool(c["budget"]),
             "guarded": summarize(totals[si][name], True, c["loss-timeout"]),
             "unguarded": summarize(totals[si]["unguarded"], False),
         })
@@ -541,7 +541,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk-size", type=int, metavar="N",
                         help="runs per chunk (default up to 1000; the results do not depend on it)")
     parser.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
-                        help="run every value of KEY (agent, disturbance, witness-policy, loss-timeout; "
+                        help="run every value of KEY (agent, disturbance, witness-policy, loss-timeout, budget=on,off; "
                         "several --sweep make a grid) and print one table with 95 %% intervals")
     parser.add_argument("--runs-out", metavar="FILE", help="per-run results (seed, verdict counts, safe, opaque, "
                         "revealed, max barrier, max H x) as JSON lines, or Parquet for FILE.parquet (needs pyarrow)")
@@ -595,9 +595,12 @@ def run(args: argparse.Namespace) -> int:
             import distributed  # noqa: F401
         except ImportError as err:
             raise ConfigError("--executor dask needs Dask: pip install 'safesec[cluster]'") from err
+    if args.budget and cert.raw.get("mismatch") is None:
+        raise ConfigError(f"--budget: certificate {cert.name} states no mismatch budget")
     if args.sweep:
         base = {"agent": [args.agent], "witness-policy": list(pols),
-                "disturbance": [None if w_bound is None else tuple(w_bound.tolist())], "loss-timeout": [loss]}
+                "disturbance": [None if w_bound is None else tuple(w_bound.tolist())], "loss-timeout": [loss],
+                "budget": [bool(args.budget)]}
         combos = parse_sweeps(args.sweep, cert, base)
         res = run_sweep(args.certificate, combos, args.runs, args.steps, args.seed, args.executor, args.workers,
                         args.chunk_size, args.quiet, args.runs_out)
@@ -608,8 +611,6 @@ def run(args: argparse.Namespace) -> int:
         if args.plot:
             plot_sweep(res, args.plot)
         return 0
-    if args.budget and cert.raw.get("mismatch") is None:
-        raise ConfigError(f"--budget: certificate {cert.name} states no mismatch budget")
     res = run_campaign(args.certificate, args.agent, args.runs, args.steps, args.seed, pols,
                        args.workers, args.quiet, w_bound, loss, args.executor, args.chunk_size, args.runs_out,
                        budget=args.budget)

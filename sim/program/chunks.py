@@ -227,14 +227,120 @@ def audit_runs(audit: RevelationAudit, X: Array) -> tuple[NDArray[np.bool_], NDA
     return first >= 0, first
 
 
-def _disturbances(seeds: NDArray[np.int64], steps: int, n: int) -> Array:
+def _disturbances_loop(seeds: NDArray[np.int64], steps: int, n: int) -> Array:
     """The guarded disturbed arm's w(k) / w_bound per run: the draws of each run's own generator in
-    order (uniform in the box, half of the steps at a vertex)."""
+    order (uniform in the box, half of the steps at a vertex), as the scalar campaign draws them."""
     W = np.empty((seeds.shape[0], steps, n))
     for r, s in enumerate(seeds.tolist()):
         g = np.random.default_rng([s, 7])
         for k in range(steps):
             W[r, k] = g.uniform(-1.0, 1.0, n) if g.random() < 0.5 else g.choice([-1.0, 1.0], n)
+    return W
+
+
+_U53 = 1.0 / 9007199254740992.0  # 2^-53
+
+
+class RawStreams:
+    """Each run's own PCG64 generator (``default_rng([seed, 7])``) read as its raw 64-bit outputs and
+    decoded in lockstep over runs, the way numpy's Generator consumes them: a double is one output
+    (top 53 bits), ``choice`` of two values one 32-bit half (the low half first; the high half is
+    kept for the next one, as PCG64's ``next_uint32`` does) and picks by its top bit (Lemire's
+    bounded draw with range 2). Every run keeps its own stream, so chunking changes nothing;
+    :func:`_disturbances` compares one run against the generator's own calls before it trusts this."""
+
+    def __init__(self, seeds: NDArray[np.int64], outputs: int) -> None:
+        R = seeds.shape[0]
+        self._gens = [np.random.default_rng([s, 7]).bit_generator for s in seeds.tolist()]
+        self.raw = np.empty((R, outputs), dtype=np.uint64)
+        for r, g in enumerate(self._gens):
+            self.raw[r] = g.random_raw(outputs)
+        self.pos = np.zeros(R, dtype=np.int64)
+        self.half = np.zeros(R, dtype=bool)  # a high 32-bit half is buffered
+        self.buf = np.zeros(R, dtype=np.uint64)
+        self.rows = np.arange(R)
+
+    def ensure(self, need: int) -> None:
+        """At least ``need`` unread outputs in every run's window (read on from its generator)."""
+        W = self.raw.shape[1]
+        if not self.pos.size or int(self.pos.max()) + need <= W:
+            return
+        width = max(W, need)
+        out = np.empty((self.raw.shape[0], width), dtype=np.uint64)
+        for r, g in enumerate(self._gens):
+            left = self.raw[r, self.pos[r] :]
+            out[r, : left.shape[0]] = left
+            out[r, left.shape[0] :] = g.random_raw(width - left.shape[0])
+        self.raw = out
+        self.pos[:] = 0
+
+    def doubles(self, rows: NDArray[np.intp], count: int) -> Array:
+        """``count`` doubles in [0, 1) for each of ``rows`` (rows, count)."""
+        p = self.pos[rows]
+        v = self.raw[rows[:, None], p[:, None] + np.arange(count)]
+        self.pos[rows] = p + count
+        return (v >> np.uint64(11)).astype(np.float64) * _U53
+
+    def pick2(self, rows: NDArray[np.intp], count: int) -> NDArray[np.bool_]:
+        """``count`` choices between two values for each of ``rows``: True for the second."""
+        out = np.empty((rows.shape[0], count), dtype=bool)
+        for j in range(count):
+            h = self.half[rows]
+            p = self.pos[rows]
+            word = self.raw[rows, np.minimum(p, self.raw.shape[1] - 1)]
+            lo32 = word & np.uint64(0xFFFFFFFF)
+            val = np.where(h, self.buf[rows], lo32)
+            self.buf[rows] = np.where(h, self.buf[rows], word >> np.uint64(32))
+            self.pos[rows] = np.where(h, p, p + 1)
+            self.half[rows] = ~h
+            out[:, j] = (val >> np.uint64(31)) != 0
+        return out
+
+
+def _box_draws(st: RawStreams, bound: Array) -> Array:
+    """``scalar._draw(g, bound)`` of every run: a vertex of the box half of the time, else uniform."""
+    R, n = st.rows.shape[0], bound.shape[0]
+    S = np.empty((R, n))
+    v = st.doubles(st.rows, 1)[:, 0] < 0.5
+    rv, ru = st.rows[v], st.rows[~v]
+    if rv.size:
+        S[rv] = np.where(st.pick2(rv, n), 1.0, -1.0)  # choice([-1, 1], n)
+    if ru.size:
+        S[ru] = -1.0 + 2.0 * st.doubles(ru, n)  # uniform(-1, 1, n)
+    return S * bound
+
+
+def _pick_or_uniform(st: RawStreams, lo: float, hi: float) -> Array:
+    """``g.choice([lo, hi]) if g.random() < 0.5 else g.uniform(lo, hi)`` of every run."""
+    R = st.rows.shape[0]
+    out = np.empty(R)
+    v = st.doubles(st.rows, 1)[:, 0] < 0.5
+    rv, ru = st.rows[v], st.rows[~v]
+    if rv.size:
+        out[rv] = np.where(st.pick2(rv, 1)[:, 0], hi, lo)
+    if ru.size:
+        out[ru] = lo + (hi - lo) * st.doubles(ru, 1)[:, 0]
+    return out
+
+
+def _disturbances(seeds: NDArray[np.int64], steps: int, n: int) -> Array:
+    """:func:`_disturbances_loop` over runs at once (:class:`RawStreams`); if the decoding does not
+    reproduce the first run's own draws (another numpy), the loop itself."""
+    R = seeds.shape[0]
+    if R == 0:
+        return np.empty((0, steps, n))
+    st = RawStreams(seeds, steps * (1 + n))
+    W = np.empty((R, steps, n))
+    rows = st.rows
+    for k in range(steps):
+        u = st.doubles(rows, 1)[:, 0] < 0.5
+        ru, rc = rows[u], rows[~u]
+        if ru.size:
+            W[ru, k] = -1.0 + 2.0 * st.doubles(ru, n)  # uniform(-1, 1): low + (high - low) d
+        if rc.size:
+            W[rc, k] = np.where(st.pick2(rc, n), 1.0, -1.0)  # choice([-1, 1])
+    if not np.array_equal(W[0], _disturbances_loop(seeds[:1], steps, n)[0]):
+        return _disturbances_loop(seeds, steps, n)
     return W
 
 
@@ -271,18 +377,115 @@ def _unguarded(cert: Certificate, spec: CampaignSpec, X0: Array, seeds: list[int
                      z.copy(), X[: spec.keep].copy() if spec.keep else None)
 
 
-def _budget(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
-            seeds: NDArray[np.int64]) -> tuple[RunArrays, StepStats]:
-    """The mismatch-budget arm: the scalar campaign's chunk (one Supervisor per run on the measured
+def _budget_scalar(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
+                   seeds: NDArray[np.int64]) -> tuple[RunArrays, StepStats]:
+    """The mismatch-budget arm by the scalar campaign's chunk (one Supervisor per run on the measured
     states, the true states simulated run by run), its per-run results."""
     R, T = X0.shape[0], spec.steps
-    res = guarded_chunk((spec.certificate, spec.agent, arm.policy, X0, seeds.tolist(), T, None, None, True))
+    res = guarded_chunk((spec.certificate, spec.agent, arm.policy, X0, seeds.tolist(), T, None, arm.loss_timeout,
+                         True))
     X = res["X"]
     safe, mb, mh = _state_stats(cert, X)
     rej, fb = res["deadman_run"]
     out = RunArrays(res["counts_run"], safe, res["opaque"], None, None, mb, mh, rej, fb,
                     X[: spec.keep].copy() if spec.keep else None)
     return out, StepStats(scalar_uncertain=R * T)
+
+
+def _lag_b(info: Any, t: float, tau: float | None) -> list[float]:
+    """The per-axis column b of the model's B for a step of length t (``lag_closed_form`` /
+    ``double_integrator``, the same float operations)."""
+    if tau is None:
+        return [t * t / 2.0, t]
+    x = t / tau
+    one_m_phi = -math.expm1(-x)
+    pa = tau * tau * (x - one_m_phi)
+    va = tau * one_m_phi
+    return [t * t / 2.0 - pa, t - va, one_m_phi]
+
+
+def _kron_rows(axes: int, b: Array) -> Array:
+    """np.kron(eye(axes), b) of every row's column b (R, k): (R, axes k, axes), the same products."""
+    eye = np.eye(axes)
+    R, k = b.shape
+    return (eye[None, :, None, :] * b[:, None, :, None]).reshape(R, axes * k, axes)
+
+
+def _budget(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
+            seeds: NDArray[np.int64]) -> tuple[RunArrays, StepStats]:
+    """The mismatch-budget arm over runs at once: the vehicle at the extremes of the certificate's
+    budget (``certificates.mismatch.true_step``: per run a time constant, per step a delay, a process
+    disturbance and an estimate error, drawn from each run's own generator in the scalar campaign's
+    order, :class:`RawStreams`), decided by :class:`BatchSupervisor` on the measured states. Run 0
+    of the chunk is also run by the scalar campaign; if anything differs, the whole chunk is (so
+    the engine never reports what the scalar campaign would not)."""
+    from certificates.mismatch import LAG_DOUBLE_INTEGRATOR, model_info
+    from certificates.verify import certified_mismatch
+
+    mm = certified_mismatch(cert)
+    info = model_info(dict(cert.raw["model"]), cert.n)
+    if mm is None or not info.continuous or info.axes is None:
+        return _budget_scalar(cert, spec, arm, X0, seeds)
+    R, T, n, m = X0.shape[0], spec.steps, cert.n, cert.m
+    lag = info.kind == LAG_DOUBLE_INTEGRATOR
+    axes, dt = info.axes, info.dt
+    st = RawStreams(seeds, 8 + 2 * n)
+    taus: list[float | None] = [None] * R
+    if mm.tau_range is not None:
+        taus = _pick_or_uniform(st, float(mm.tau_range[0]), float(mm.tau_range[1])).tolist()
+    elif lag:
+        taus = [info.tau] * R
+    est = np.asarray(mm.estimate_e, dtype=np.float64)
+    pw = np.asarray(mm.process_w, dtype=np.float64)
+    XM = X0 + _box_draws(st, est)
+    # the per-run model (A, B) at dt, as true_step builds it
+    Bfull = _kron_rows(axes, np.array([_lag_b(info, dt, t) for t in taus]))
+    a_rows = []
+    for t in taus:
+        if t is None:
+            a = np.array([[1.0, dt], [0.0, 1.0]])
+        else:
+            x = dt / t
+            omp = -math.expm1(-x)
+            a = np.array([[1.0, dt, t * t * (x - omp)], [0.0, 1.0, t * omp], [0.0, 0.0, 1.0 - omp]])
+        a_rows.append(np.kron(np.eye(axes), a))
+    Afull = np.stack(a_rows)
+    agent = _make_agent(cert, spec.agent, XM, seeds.tolist())
+    view = _view(cert)
+    dm = None if arm.loss_timeout is None else _deadman(spec.certificate, arm.loss_timeout)
+    bs = BatchSupervisor(cert, arm.policy, "auto", dm)
+    X = np.empty((R, T + 1, n))
+    UH = np.empty((R, T, m))
+    X[:, 0] = X0
+    XH0 = bs.reset(XM)
+    counts = np.zeros((R, len(VERDICTS)), dtype=np.int64)
+    rows = np.arange(R)
+    U_prev = np.zeros((R, m))
+    delay = float(mm.delay)
+    for k in range(T):
+        U_ai = np.asarray(agent.act_batch(k, XM[:, view], bs.XH[:, view]), dtype=np.float64)
+        codes, U, UH[:, k] = bs.step(XM, U_ai)
+        counts[rows, codes] += 1
+        st.ensure(8 + 2 * n)
+        dl = _pick_or_uniform(st, 0.0, delay)
+        w = _box_draws(st, pw)
+        Bl = _kron_rows(axes, np.array([_lag_b(info, dt - d, t) for d, t in zip(dl.tolist(), taus, strict=True)]))
+        x = X[:, k]
+        # A @ x + B @ u + (B - Bl) @ (u_prev - u) + w, with each run's own matrices
+        X[:, k + 1] = (np.matmul(Afull, x[:, :, None])[:, :, 0] + np.matmul(Bfull, U[:, :, None])[:, :, 0]
+                       + np.matmul(Bfull - Bl, (U_prev - U)[:, :, None])[:, :, 0] + w)
+        U_prev = U
+        XM = X[:, k + 1] + _box_draws(st, est)
+    safe, mb, mh = _state_stats(cert, X)
+    opaque = witness_ok(cert, X, XH0, UH)
+    res = RunArrays(counts, safe, opaque, None, None, mb, mh, bs.deadman_rejected.copy(),
+                    bs.deadman_fallback_unsafe.copy(), X[: spec.keep].copy() if spec.keep else None)
+    ref = guarded_chunk((spec.certificate, spec.agent, arm.policy, X0[:1], seeds[:1].tolist(), T, None,
+                         arm.loss_timeout, True))
+    if not (np.array_equal(ref["X"][0], X[0]) and np.array_equal(ref["counts_run"][0], counts[0])
+            and bool(ref["opaque"][0]) == bool(opaque[0])):
+        return _budget_scalar(cert, spec, arm, X0, seeds)
+    return res, bs.stats
 
 
 def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,

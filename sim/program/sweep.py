@@ -2,7 +2,9 @@
 
 Keys: ``agent`` (tracker, random, adversarial), ``disturbance`` (a per-step bound: one number, or one
 per state joined with ``:``; ``none`` or 0 for no disturbance), ``witness-policy`` (paper, central),
-``loss-timeout`` (COM_OF_LOSS_T in s for the dead-man gate; ``none`` for no gate). Several
+``loss-timeout`` (COM_OF_LOSS_T in s for the dead-man gate; ``none`` for no gate), ``budget`` (``on``:
+the vehicle at the extremes of the certificate's mismatch budget, decided on measured states with the
+budget's levels, as ``--budget``; ``off``: the model's vehicle; ``on`` takes no ``disturbance``). Several
 ``--sweep`` make a grid (every combination); a key not swept takes its flag's value. Every
 combination runs the same runs (initial states and agent seeds); the unguarded arm is run once per
 agent. Each rate has its 95 % interval and the number of runs it rests on beside it: Wilson's
@@ -25,7 +27,7 @@ from guard.decide.robust import make_supervisor
 
 __all__ = ["KEYS", "parse_sweeps", "plot_sweep", "sweep_table"]
 
-KEYS = ("agent", "disturbance", "witness-policy", "loss-timeout")
+KEYS = ("agent", "disturbance", "witness-policy", "loss-timeout", "budget")
 
 
 def _none(v: str) -> bool:
@@ -72,6 +74,17 @@ def _parse_value(key: str, v: str, cert: Certificate) -> Any:
         except ValueError as err:
             raise ConfigError(f"--sweep loss-timeout: {err}") from err
         return t
+    if key == "budget":
+        low = v.lower()
+        if low in ("on", "yes", "true", "1"):
+            from certificates.verify import certified_mismatch
+
+            if certified_mismatch(cert) is None:
+                raise ConfigError(f"--sweep budget: certificate {cert.name} states no mismatch budget")
+            return True
+        if low in ("off", "no", "false", "0", "none"):
+            return False
+        raise ConfigError(f"--sweep budget: {v!r} is not on or off")
     raise ConfigError(f"--sweep: unknown key {key!r} (choose from {', '.join(KEYS)})")  # pragma: no cover
 
 
@@ -92,12 +105,20 @@ def parse_sweeps(items: list[str], cert: Certificate, base: dict[str, list[Any]]
         if not parsed:
             raise ConfigError(f"--sweep {item!r}: no values")  # pragma: no cover
         axes[key] = list(dict.fromkeys(parsed))  # in order, duplicates dropped
-    return [dict(zip(KEYS, combo, strict=True)) for combo in itertools.product(*(axes[k] for k in KEYS))]
+    axes.setdefault("budget", [False])
+    combos = [dict(zip(KEYS, combo, strict=True)) for combo in itertools.product(*(axes[k] for k in KEYS))]
+    for c in combos:
+        if c["budget"] and c["disturbance"] is not None:
+            raise ConfigError("--sweep budget=on: the budget brings its own disturbance; sweep it with "
+                              "disturbance=none (or give no --disturbance)")
+    return combos
 
 
 def _fmt(v: Any) -> str:
     if v is None:
         return "none"
+    if isinstance(v, bool):
+        return "on" if v else "off"
     if isinstance(v, tuple):
         return ":".join(f"{x:g}" for x in v) if len(set(v)) > 1 else f"{v[0]:g}"
     if isinstance(v, float):
@@ -114,13 +135,14 @@ def sweep_table(res: dict[str, Any]) -> str:
     rows = res["sweep"]["rows"]
     head = (f"Sweep  ({res['runs']} runs x {res['steps']} steps per combination, seed {res['seed']}, "
             f"{res['certificate']}, {res['seconds']} s); rates in % with 95 % intervals over n = {res['runs']} runs")
-    cols = f"{'agent':<12}{'witness':<9}{'disturbance':<13}{'loss':<6}" \
+    cols = f"{'agent':<12}{'witness':<9}{'disturbance':<13}{'loss':<6}{'budget':<7}" \
            f"{'safe':>22}{'opaque':>22}{'accepted':>22}{'rej. security':>22}{'unguarded revealed':>22}"
     out = [head, cols]
     for r in rows:
         g, u = r["guarded"], r["unguarded"]
         out.append(f"{r['agent']:<12}{r['witness_policy']:<9}{_fmt(r['disturbance']):<13}"
-                   f"{_fmt(r['loss_timeout']):<6}{_ci(g, 'safe_pct'):>22}{_ci(g, 'opaque_pct'):>22}"
+                   f"{_fmt(r['loss_timeout']):<6}{_fmt(r.get('budget', False)):<7}"
+                   f"{_ci(g, 'safe_pct'):>22}{_ci(g, 'opaque_pct'):>22}"
                    f"{_ci(g, 'accepted_pct'):>22}{_ci(g, 'rejected_security_pct'):>22}{_ci(u, 'revealed_pct'):>22}")
     return "\n".join(out)
 
@@ -136,6 +158,7 @@ def plot_sweep(res: dict[str, Any], path: str) -> None:
         raise ConfigError("--plot needs matplotlib: pip install 'safesec[plot]'") from err
     rows = res["sweep"]["rows"]
     labels = [f"{r['agent']}\n{r['witness_policy']}\nw={_fmt(r['disturbance'])}\nT={_fmt(r['loss_timeout'])}"
+              + ("\nbudget" if r.get("budget") else "")
               for r in rows]
     x = np.arange(len(rows))
     fig, ax = plt.subplots(figsize=(max(6.0, 1.4 * len(rows)), 5))

@@ -163,3 +163,44 @@ def test_the_batched_revelation_audit_equals_the_audit() -> None:
     for V in (np.array([[0.3, -0.2]]), np.array([[0.0, 0.0], [1.0, 0.5]]), np.array([[0, 0], [1, 0], [0, 1.0]]),
               polygons[0], polygons[9]):
         assert np.array_equal(_polygon_distances(P[None], V[None])[0], _dist_to_polygon(P, V))  # bit for bit
+
+
+def test_the_disturbance_draws_over_runs_are_each_runs_own_generator() -> None:
+    from sim.program.chunks import _disturbances, _disturbances_loop
+
+    seeds = campaign_seeds(23, 9)
+    for n in (4, 6):
+        W = _disturbances(seeds, 90, n)
+        assert np.array_equal(W, _disturbances_loop(seeds, 90, n))
+        assert np.array_equal(W[7:], _disturbances(seeds[7:], 90, n))  # a chunk draws only its own runs
+        assert (np.abs(W) == 1.0).all(axis=2).any() and (np.abs(W) < 1.0).all(axis=2).any()
+
+
+@pytest.mark.parametrize(("cert_name", "agent"), [("px4_lag_2d", "tracker"), ("px4_lag_2d", "adversarial"),
+                                                  ("px4_lag_3d", "adversarial")])
+def test_the_batched_budget_arm_is_the_scalar_campaign(monkeypatch: pytest.MonkeyPatch, cert_name: str,
+                                                       agent: str) -> None:
+    import sim.program.chunks as chunks
+
+    cert = CERTS[cert_name]
+    R, T = 5, 80
+    seeds = campaign_seeds(R, 2)
+    X0 = chunks.chunk_starts(cert, 2, 0, R)
+    spec = CampaignSpec(cert_name, agent, R, T, 2, (), False, R)
+    arm = ArmSpec("budget", "paper", budget=True)
+    calls: list[int] = []
+    scalar = chunks._budget_scalar
+    monkeypatch.setattr(chunks, "_budget_scalar", lambda *a: calls.append(1) or scalar(*a))
+    got, st = chunks._budget(cert, spec, arm, X0, seeds)
+    assert not calls and st.batched + st.scalar_osqp + st.scalar_uncertain == R * T
+    ref, _ = scalar(cert, spec, arm, X0, seeds)
+    for field in ("counts", "safe", "opaque", "max_barrier", "max_hx", "deadman_rejected", "fallback_unsafe", "traj"):
+        assert np.array_equal(getattr(got, field), getattr(ref, field)), field
+    assert got.counts[:, 0].sum() > 0 and got.counts[:, 1:].sum() > 0
+    a, _ = chunks._budget(cert, spec, arm, X0[:2], seeds[:2])
+    b, _ = chunks._budget(cert, spec, arm, X0[2:], seeds[2:])
+    assert np.array_equal(np.concatenate([a.counts, b.counts]), got.counts)  # chunks of any size
+    # a chunk whose first run the scalar campaign does not confirm is run by the scalar campaign whole
+    monkeypatch.setattr(chunks, "_pick_or_uniform", lambda st, lo, hi: np.full(st.rows.shape[0], lo))
+    chunks._budget(cert, spec, arm, X0, seeds)
+    assert calls

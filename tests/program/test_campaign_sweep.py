@@ -34,6 +34,27 @@ def test_sweeps_make_a_grid_in_order_and_refuse_bad_values() -> None:
             parse_sweeps(bad, CERT, BASE)
 
 
+def test_the_budget_key_runs_the_budget_arm_of_a_single_campaign() -> None:
+    from sim.program.campaign import run_sweep
+
+    lag = load_certificate("px4_lag_2d")
+    combos = parse_sweeps(["budget=off,on"], lag, BASE)
+    assert [c["budget"] for c in combos] == [False, True]
+    res = run_sweep("px4_lag_2d", combos, 5, 60, 3, chunk_size=2, quiet=True)
+    single = run_campaign("px4_lag_2d", "tracker", 5, 60, 3, quiet=True, budget=True, chunk_size=3)
+    off, on = res["sweep"]["rows"]
+    assert (off["budget"], on["budget"]) == (False, True)
+    skip = ("witness_policy", "mismatch")
+    assert on["guarded"] == {k: v for k, v in single["guarded_budget"].items() if k not in skip}
+    assert off["guarded"] == {k: v for k, v in single["guarded"].items() if k != "witness_policy"}
+    assert on["guarded"] != off["guarded"]
+    for bad in (["budget=maybe"], ["budget=on", "disturbance=0.001"]):
+        with pytest.raises(ConfigError):
+            parse_sweeps(bad, lag, BASE)
+    with pytest.raises(ConfigError):
+        parse_sweeps(["budget=on"], CERT, BASE)  # no budget stated
+
+
 def test_intervals() -> None:
     assert wilson(0, 10) == (0.0, 27.75)
     assert wilson(5, 10) == (23.66, 76.34)

@@ -161,10 +161,12 @@ def bench_supervisor(cert_name: str = "quadrotor_2d", steps_total: int = 24000, 
 
 def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats: int = 2) -> dict[str, Any]:
     """Table I (300 x 600, tracker, paper witness, guarded and unguarded arms) with the default
-    executor, timed whole; then the guarded arm per run-step, batched engine (300 runs in one chunk)
-    and scalar campaign (the first ``scalar_runs`` of them, one Supervisor per run) alternated
-    ``repeats`` times in this process (best of each, wall and CPU time); and the peak of traced
-    allocations while one chunk of 1000 runs x 600 steps is stepped (what one worker holds)."""
+    executor, timed whole, and with both witness policies (the CLI's default); then the guarded arm
+    per run-step, batched engine (300 runs in one chunk) and scalar campaign (the first
+    ``scalar_runs`` of them, one Supervisor per run) alternated ``repeats`` times in this process
+    (best of each, wall and CPU time); the guarded arm in one chunk of 1000 runs (a large campaign's
+    default chunk) against the same scalar figure; and the peak of traced allocations while one
+    chunk of 1000 runs x 600 steps is stepped (what one worker holds)."""
     import tracemalloc
 
     from sim.program.campaign import _guarded_chunk, run_campaign, secret_starts
@@ -176,6 +178,9 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
     t0 = time.perf_counter()
     table = run_campaign(cert_name, "tracker", runs, steps, seed, quiet=True)
     seconds = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run_campaign(cert_name, "tracker", runs, steps, seed, ("paper", "central"), quiet=True)  # the CLI's default
+    seconds_both = time.perf_counter() - t0
     cert = load_certificate(cert_name)
     seeds = campaign_seeds(runs, seed)
     X0 = secret_starts(cert, runs, seed)
@@ -192,18 +197,27 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
         sw.append((time.perf_counter() - w) / (scalar_runs * steps))
         sc.append((time.process_time() - c) / (scalar_runs * steps))
     big = 1000
+    spec_k = CampaignSpec(cert_name, "tracker", big, steps, seed, (ArmSpec("paper", "paper"),), False)
+    w, c = time.perf_counter(), time.process_time()
+    run_chunk(spec_k, 0, big, campaign_seeds(big, seed))  # a campaign's default chunk
+    bw_k, bc_k = (time.perf_counter() - w) / (big * steps), (time.process_time() - c) / (big * steps)
     spec_big = CampaignSpec(cert_name, "tracker", big, steps, seed, (ArmSpec("paper", "paper"),), True)
     tracemalloc.start()
     run_chunk(spec_big, 0, big, campaign_seeds(big, seed))
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     return {"runs": runs, "steps": steps, "agent": "tracker", "executor": "local", "workers": 1,
-            "seconds": round(seconds, 2), "accepted_pct": table["guarded"]["accepted_pct"],
+            "seconds": round(seconds, 2), "seconds_both_policies": round(seconds_both, 2),
+            "accepted_pct": table["guarded"]["accepted_pct"],
             "batched_us_per_run_step": round(1e6 * min(bw), 3), "scalar_us_per_run_step": round(1e6 * min(sw), 3),
             "speedup": round(min(sw) / min(bw), 1),
             "batched_cpu_us_per_run_step": round(1e6 * min(bc), 3),
             "scalar_cpu_us_per_run_step": round(1e6 * min(sc), 3),
-            "scalar_runs_timed": scalar_runs, "chunk_runs": big, "chunk_peak_mb": round(peak / 2**20, 1)}
+            "scalar_runs_timed": scalar_runs,
+            "batched_us_per_run_step_chunk1000": round(1e6 * bw_k, 3), "speedup_chunk1000": round(min(sw) / bw_k, 1),
+            "batched_cpu_us_per_run_step_chunk1000": round(1e6 * bc_k, 3),
+            "cpu_speedup_chunk1000": round(min(sc) / bc_k, 1),
+            "chunk_runs": big, "chunk_peak_mb": round(peak / 2**20, 1)}
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -258,10 +272,13 @@ def run(args: argparse.Namespace) -> int:
     if "campaign" in res:
         c = res["campaign"]
         print(f"Table I campaign ({c['runs']} x {c['steps']}, {c['agent']}, guarded and unguarded, executor "
-              f"{c['executor']}): {c['seconds']} s, {c['accepted_pct']} % accepted")
+              f"{c['executor']}): {c['seconds']} s, {c['accepted_pct']} % accepted; with both witness policies "
+              f"(the CLI's default) {c['seconds_both_policies']} s")
         print(f"guarded arm per run-step, side by side: batched {c['batched_us_per_run_step']} us, scalar "
               f"{c['scalar_us_per_run_step']} us (speedup {c['speedup']}x; CPU time {c['batched_cpu_us_per_run_step']}"
-              f" / {c['scalar_cpu_us_per_run_step']} us); chunk of {c['chunk_runs']} runs: peak "
+              f" / {c['scalar_cpu_us_per_run_step']} us); in a chunk of {c['chunk_runs']} runs (a campaign's "
+              f"default) batched {c['batched_us_per_run_step_chunk1000']} us (speedup {c['speedup_chunk1000']}x; "
+              f"CPU {c['batched_cpu_us_per_run_step_chunk1000']} us, {c['cpu_speedup_chunk1000']}x), peak "
               f"{c['chunk_peak_mb']} MB of arrays")
     if "e2e_us" in res:
         e = res["e2e_us"]

@@ -175,12 +175,12 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
 
     limit_blas_threads()  # both sides alike
     runs, steps = 300, 600
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     table = run_campaign(cert_name, "tracker", runs, steps, seed, quiet=True)
-    seconds = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
     run_campaign(cert_name, "tracker", runs, steps, seed, ("paper", "central"), quiet=True)  # the CLI's default
-    seconds_both = time.perf_counter() - t0
+    seconds_both, cpu_both = time.perf_counter() - t0, time.process_time() - c0
     cert = load_certificate(cert_name)
     seeds = campaign_seeds(runs, seed)
     X0 = secret_starts(cert, runs, seed)
@@ -208,6 +208,7 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
     tracemalloc.stop()
     return {"runs": runs, "steps": steps, "agent": "tracker", "executor": "local", "workers": 1,
             "seconds": round(seconds, 2), "seconds_both_policies": round(seconds_both, 2),
+            "cpu_seconds": round(cpu, 2), "cpu_seconds_both_policies": round(cpu_both, 2),
             "accepted_pct": table["guarded"]["accepted_pct"],
             "batched_us_per_run_step": round(1e6 * min(bw), 3), "scalar_us_per_run_step": round(1e6 * min(sw), 3),
             "speedup": round(min(sw) / min(bw), 1),
@@ -272,8 +273,9 @@ def run(args: argparse.Namespace) -> int:
     if "campaign" in res:
         c = res["campaign"]
         print(f"Table I campaign ({c['runs']} x {c['steps']}, {c['agent']}, guarded and unguarded, executor "
-              f"{c['executor']}): {c['seconds']} s, {c['accepted_pct']} % accepted; with both witness policies "
-              f"(the CLI's default) {c['seconds_both_policies']} s")
+              f"{c['executor']}): {c['seconds']} s ({c['cpu_seconds']} s CPU), {c['accepted_pct']} % accepted; "
+              f"with both witness policies (the CLI's default) {c['seconds_both_policies']} s "
+              f"({c['cpu_seconds_both_policies']} s CPU)")
         print(f"guarded arm per run-step, side by side: batched {c['batched_us_per_run_step']} us, scalar "
               f"{c['scalar_us_per_run_step']} us (speedup {c['speedup']}x; CPU time {c['batched_cpu_us_per_run_step']}"
               f" / {c['scalar_cpu_us_per_run_step']} us); in a chunk of {c['chunk_runs']} runs (a campaign's "

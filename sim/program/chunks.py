@@ -445,9 +445,9 @@ def _budget(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
         if t is None:
             a = np.array([[1.0, dt], [0.0, 1.0]])
         else:
-            x = dt / t
-            omp = -math.expm1(-x)
-            a = np.array([[1.0, dt, t * t * (x - omp)], [0.0, 1.0, t * omp], [0.0, 0.0, 1.0 - omp]])
+            xt = dt / t
+            omp = -math.expm1(-xt)
+            a = np.array([[1.0, dt, t * t * (xt - omp)], [0.0, 1.0, t * omp], [0.0, 0.0, 1.0 - omp]])
         a_rows.append(np.kron(np.eye(axes), a))
     Afull = np.stack(a_rows)
     agent = _make_agent(cert, spec.agent, XM, seeds.tolist())

@@ -170,6 +170,10 @@ class GuardCore:
     #: check then covers a as it covers p and v, and a step without a fresh ATTITUDE is not covered,
     #: ``attitude_stale``). The vertical axis of a 3-axis certificate stays on the model either way.
     accel_source: str = "model"
+    #: s: the application delay the certificate's mismatch budget states (``[mismatch] delay``): a
+    #: setpoint applied up to this late is the certified model, not a timing error; only the part of
+    #: an application error outside [0, budget_delay] is allowed for by the residual check
+    budget_delay: float = 0.0
     mode: GuardMode = GuardMode.STARTING
     k: int = 0
     guarantee: bool = True
@@ -383,7 +387,9 @@ class GuardCore:
         if tb is None or e is None or u1 is None or u2 is None or u1.shape != u2.shape:
             return True
         du = u2 - u1  # the switch u(k-2) -> u(k-1), at its instant + e
-        return all(self.levels.exceeds(residual - tb.deviation(du, float(v))) for v in np.linspace(e[0], e[1], 33))
+        d = self.budget_delay  # the budget's levels already hold a delay in [0, d]: only the rest deviates
+        return all(self.levels.exceeds(residual - tb.deviation(du, float(v - min(max(v, 0.0), d))))
+                   for v in np.linspace(e[0], e[1], 33))
 
     def void_timing(self, t: float, fault: str, text: str) -> list[Event]:
         """A measured timing error beyond the bound: this step is not covered (the caller marks its

@@ -147,6 +147,10 @@ class GuardProcess:
             self.core.attitude_tolerance = attitude_tolerance_of(cert)
             self.core.accel_source = resolve_accel_estimate(cfg.accel_estimate, cert, self.core.attitude_tolerance)
         self._offset, self._timing = offset, timing
+        # a budget's application delay: applied up to this late is the certified model (guard.decide.step)
+        mm = cert.raw.get("mismatch") if isinstance(cert.raw, dict) else None
+        self._budget_delay = float(mm.get("delay", 0.0)) if isinstance(mm, dict) else 0.0
+        self.core.budget_delay = self._budget_delay
         self._sender: Sender | ProcessSender | None = None
         self._applied_ms = -1  # the newest application report used
         #: does the vehicle report the application instant (its POSITION_TARGET_LOCAL_NED carries our
@@ -201,7 +205,9 @@ class GuardProcess:
                 self._event("warn", f"guard threads without real-time priority: {why}")
             self._open_sender()
         if self._timing is not None:
-            self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance")
+            self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance"
+                                + ("" if self._budget_delay <= 0 else f"; an application up to {self._budget_delay * 1e3:g} "
+                                   "ms late is the certificate's budgeted delay"))
         if core.lag is not None and core.accel_source == "attitude":
             drift = tracker_error_bound(self.cert)
             why = ("" if self.cfg.accel_estimate != "auto" or drift is None else
@@ -638,10 +644,10 @@ class GuardProcess:
         lo, hi = application_bound(send_at, sent_local, link, self.cfg.controller_period_ms / 1e3, intended_ms / 1e3)
         tl = replace(tl, timing_source="link_bound", apply_bound_ms=(lo * 1e3, hi * 1e3))
         self.core.note_application(lo, hi)
-        if eps is not None and (lo < -eps or hi > eps):
+        if eps is not None and (lo < -eps or hi > eps + self._budget_delay):
             text = (
                 f"step {out.k}: the application instant is bounded to [{lo * 1e3:+.2f}, {hi * 1e3:+.2f}] ms "
-                f"off its instant (timing bound {eps * 1e3:g} ms; from the link)"
+                f"off its instant (timing bound {eps * 1e3:g} ms{self._delay_text()}; from the link)"
             )
             for ev in self.core.void_timing(out.t, "beyond_timing_bound", text):
                 self._emit(ev)
@@ -659,15 +665,18 @@ class GuardProcess:
         late: str | None = None
         off = self.vehicle.clock_offset()
         applied = None if off is None else rep_ms / 1e3 + off + self._perf_minus_clock
-        if eps is not None and abs(err_ms) > eps * 1e3 + APPLY_RESOLUTION_MS:
+        if eps is not None and not (-eps * 1e3 - res <= err_ms <= (eps + self._budget_delay) * 1e3 + res):
             text = (
                 f"step {out.k}: the vehicle applied the input {err_ms:+.1f} ms off its instant "
-                f"(timing bound {eps * 1e3:g} ms)"
+                f"(timing bound {eps * 1e3:g} ms{self._delay_text()})"
             )
             for ev in self.core.void_timing(out.t, "beyond_timing_bound", text):
                 self._emit(ev)
             late = "beyond_timing_bound"
         return replace(tl, applied=applied, apply_error_ms=err_ms, timing_source="reported"), late
+
+    def _delay_text(self) -> str:
+        return "" if self._budget_delay <= 0 else f", after the budget's delay of {self._budget_delay * 1e3:g} ms"
 
     def _send_at_if_engaged(self, t: float) -> float | None:
         return self._send_at(t) if self.core.mode is GuardMode.ENGAGED else None

@@ -257,3 +257,38 @@ def test_a_known_application_error_is_not_a_disturbance_beyond_the_bound() -> No
         c = core.step(0.2, nxt, Proposal((0.0, 0.0), OK))
         assert c.covered is covered, noted
         assert covered or c.uncovered == "beyond_bound"
+
+
+def test_the_budgets_delay_is_the_certified_model_and_only_the_rest_is_allowed_for() -> None:
+    """A certificate whose budget states an application delay d: the levels already hold a delay in
+    [0, d], so the residual check allows for the deviation of only the part of an application error
+    beyond d (a setpoint 6 ms late with d = 3 ms: the deviation of 3 ms, not of 6)."""
+    from guard.decide.timing import TimingBound, _double_integrator
+
+    tb = TimingBound.for_certificate(CERT.Q, CERT.dt, 0.001)
+    d = 0.003
+
+    def late(x: np.ndarray, u_prev: np.ndarray, u: np.ndarray, e: float) -> np.ndarray:
+        phi, gamma = _double_integrator(e)
+        phi2, gamma2 = _double_integrator(CERT.dt - e)
+        return np.asarray(phi2 @ (phi @ x + gamma @ u_prev) + gamma2 @ u)
+
+    du = np.array([3.0, -3.0])  # the switch below
+    allow = float(np.max(np.abs(tb.deviation(du, d)))) + 1e-4  # levels that hold the delay d
+
+    def flight(e: float, noted: tuple[float, float] | None) -> bool:
+        core = GuardCore(Supervisor(CERT), 3, levels=_Levels(allow), timing=tb)
+        core.budget_delay = d
+        core.to_mode(GuardMode.STREAMING, 0.0)
+        core.engage(0.0, X0_PLAIN)
+        a = core.step(0.0, X0_PLAIN, Proposal((1.5, -1.5), OK))
+        b = core.step(0.1, plant(a.x, a.u), Proposal((-1.5, 1.5), OK))
+        assert b.covered and np.allclose(a.u - b.u, du)
+        if noted is not None:
+            core.note_application(*noted)
+        return core.step(0.2, late(b.x, a.u, b.u, e), Proposal((0.0, 0.0), OK)).covered
+
+    assert flight(d, None)  # within the budget's delay: the model itself, nothing noted needed
+    assert not flight(2 * d, None)  # twice the delay, unexplained: beyond the bound
+    assert flight(2 * d, (2 * d - 5e-4, 2 * d + 5e-4))  # measured: the 3 ms beyond d are allowed for
+    assert not flight(3 * d, (2 * d - 5e-4, 2 * d + 5e-4))  # measured 6 ms, flown 9: not explained

@@ -206,8 +206,8 @@ class GuardProcess:
             self._open_sender()
         if self._timing is not None:
             self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance"
-                                + ("" if self._budget_delay <= 0 else f"; an application up to {self._budget_delay * 1e3:g} "
-                                   "ms late is the certificate's budgeted delay"))
+                                + ("" if self._budget_delay <= 0 else "; an application up to "
+                                   f"{self._budget_delay * 1e3:g} ms late is the certificate's budgeted delay"))
         if core.lag is not None and core.accel_source == "attitude":
             drift = tracker_error_bound(self.cert)
             why = ("" if self.cfg.accel_estimate != "auto" or drift is None else

@@ -46,13 +46,20 @@ from guard.decide.lag import (
     attitude_mismatch,
 )
 from guard.decide.robust import RobustLevels
-from guard.decide.supervisor import EPS_B, Decision, Supervisor
+from guard.decide.supervisor import EPS_B, VERDICTS, Decision, Supervisor
 from guard.decide.timing import ApplyOffset, TimingBound
 from guard.ports import Event, Proposal
 
-__all__ = ["TRANSITIONS", "GuardCore", "GuardMode", "StepOutcome", "supervise"]
+__all__ = ["GUARD_VERDICTS", "TRANSITIONS", "GuardCore", "GuardMode", "StepOutcome", "supervise"]
 
 Array = NDArray[np.float64]
+
+#: The verdict of a guard's step: the Supervisor's (:data:`guard.decide.supervisor.VERDICTS`), or
+#: ``not_covered``: the measured state was not where the certificate says it can be (the step's
+#: ``uncovered`` names why: a residual beyond the budget, outside S or S_O, an attitude mismatch...),
+#: so the AI's valid proposal was not considered and the fallback flew (the Supervisor saw no
+#: proposal: replay recomputes ``no_proposal`` for it).
+GUARD_VERDICTS = (*VERDICTS, "not_covered")
 
 
 class GuardMode(Enum):
@@ -325,6 +332,8 @@ class GuardCore:
         if proposal.reason != "ok" and source == "measured":
             self.faults[proposal.reason.split(":", 1)[0]] += 1
         d = self._timing_checked(x, u_ai)
+        if reason_override and source == "measured" and uncovered is not None and proposal.reason == "ok":
+            d = replace(d, verdict="not_covered")  # what happened: not "no_proposal", the AI did propose
         self.verdicts[d.verdict] += 1
         reason = reason_override or (d.reason if proposal.reason == "ok" else f"ai {proposal.reason}")
         if hold and self.mode is GuardMode.ENGAGED:  # stale telemetry (outside S switched mode above)

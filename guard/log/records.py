@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from guard.decide.supervisor import VERDICTS
+from guard.decide.step import GUARD_VERDICTS
 from guard.ports import LEVELS
 
 if TYPE_CHECKING:
@@ -198,7 +198,7 @@ STEP_SCHEMA: Mapping[str, Any] = {
         "u_ai": _OPT_VEC,
         "u": _VEC,
         "uhat": _VEC,
-        "verdict": {"type": "string", "enum": list(VERDICTS)},
+        "verdict": {"type": "string", "enum": list(GUARD_VERDICTS)},
         "reason": {"type": "string"},
         "barrier": _OPT_NUM,
         "barrier_o": _OPT_NUM,

@@ -107,8 +107,12 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
         u_prev = np.asarray(d.u, dtype=np.float64)
         replayed += 1
         what = []
-        if d.verdict != rec.get("verdict"):
-            what.append(f"verdict {rec.get('verdict')} -> {d.verdict}")
+        logged = rec.get("verdict")
+        # not_covered: the guard gave the Supervisor no proposal (the step was not covered), so the
+        # Supervisor's verdict for it is no_proposal (guard.decide.step.GUARD_VERDICTS)
+        expected = "no_proposal" if logged == "not_covered" and rec.get("uncovered") else logged
+        if d.verdict != expected:
+            what.append(f"verdict {logged} -> {d.verdict}")
         u_log = finite_vector(rec.get("u"), cert.m)
         if u_log is None or not np.allclose(u_log, d.u, atol=atol, rtol=1e-9):
             what.append("u differs")

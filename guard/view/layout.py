@@ -19,7 +19,7 @@ import json
 from importlib import resources
 from typing import Any
 
-from guard.decide.supervisor import VERDICTS
+from guard.decide.step import GUARD_VERDICTS
 from guard.view.scene import LOG_TOPIC, PATH_TOPIC, SCENE_TOPIC, WITNESS_PATH_TOPIC
 
 __all__ = ["LAYOUT_FILE", "LAYOUT_FILE_LAG", "layout_json", "shipped_layout"]
@@ -33,6 +33,7 @@ _VERDICT_COLORS = {
     "rejected_security": "#9467bd",
     "rejected_invalid": "#ff7f0e",
     "no_proposal": "#7f7f7f",
+    "not_covered": "#8c564b",
 }
 
 
@@ -99,7 +100,7 @@ def layout_json(lag: bool = False) -> str:
             style="background",
             rules=[
                 fl.IndicatorRule(raw_value=v, operator="=", color=_VERDICT_COLORS.get(v, "#7f7f7f"), label=v)
-                for v in VERDICTS
+                for v in GUARD_VERDICTS
             ],
             fallback_label="no step yet",
         ),

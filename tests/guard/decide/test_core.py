@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from certificates import load_certificate
-from guard import Supervisor
+from guard import VERDICTS, Supervisor
 from guard.decide.step import TRANSITIONS, GuardCore, GuardMode, StepOutcome
 from guard.log.records import STEP_SCHEMA, Timeline, step_record
 from guard.ports import Event, Proposal
@@ -148,7 +148,7 @@ def test_state_outside_s_leaves_the_step_uncovered_falls_back_and_coverage_resum
     outside = np.array([0.0, 2.99, 0.0, 2.99])  # inside the safe box, far outside S
     assert core.sup.barrier(outside) > 0
     out = core.step(0.1, outside, Proposal((0.0, 0.0), OK))
-    assert rec_of(out)["verdict"] == "no_proposal" and rec_of(out)["u_ai"] is None
+    assert rec_of(out)["verdict"] == "not_covered" and rec_of(out)["u_ai"] is None
     assert "outside S" in rec_of(out)["reason"] and not rec_of(out)["guarantee"]
     assert not out.covered and rec_of(out)["covered"] is False and rec_of(out)["uncovered"] == "outside_S"
     assert [e.level for e in out.events].count("error") == 1
@@ -292,3 +292,22 @@ def test_the_budgets_delay_is_the_certified_model_and_only_the_rest_is_allowed_f
     assert not flight(2 * d, None)  # twice the delay, unexplained: beyond the bound
     assert flight(2 * d, (2 * d - 5e-4, 2 * d + 5e-4))  # measured: the 3 ms beyond d are allowed for
     assert not flight(3 * d, (2 * d - 5e-4, 2 * d + 5e-4))  # measured 6 ms, flown 9: not explained
+
+
+def test_an_uncovered_step_names_its_verdict_not_covered_and_replays_as_no_proposal() -> None:
+    """A residual beyond the budget: the AI did propose, so the step's verdict is not_covered (not
+    no_proposal); a step whose AI sent nothing stays no_proposal; the Supervisor saw no proposal."""
+    from guard.decide.step import GUARD_VERDICTS
+
+    assert GUARD_VERDICTS[-1] == "not_covered" and set(GUARD_VERDICTS) > set(VERDICTS)
+    core = engaged(X0_PLAIN, levels=_Levels(1e-3))
+    out = core.step(0.0, X0_PLAIN, Proposal((0.0, 0.0), OK))
+    out = core.step(0.1, plant(out.x, out.u) + 5e-3, Proposal((0.1, 0.1), OK))  # beyond the bound
+    assert not out.covered and out.uncovered == "beyond_bound"
+    assert out.decision.verdict == "not_covered" and rec_of(out)["verdict"] == "not_covered"
+    assert rec_of(out)["u_ai"] is None and np.allclose(out.u, CERT.K @ out.x)
+    assert core.verdicts["not_covered"] == 1
+    quiet = engaged(X0_PLAIN, levels=_Levels(1e-3))
+    out = quiet.step(0.0, X0_PLAIN, Proposal((0.0, 0.0), OK))
+    out = quiet.step(0.1, plant(out.x, out.u) + 5e-3, Proposal(None, "silent"))
+    assert not out.covered and out.decision.verdict == "no_proposal"

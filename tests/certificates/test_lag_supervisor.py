@@ -102,12 +102,13 @@ def test_flying_at_the_budget_extremes_the_truth_stays_in_s_and_so(seed: int) ->
     assert worst > 0.5  # the flights went near the edge of the sets
 
 
-def test_what_does_not_take_the_lag_model_yet_refuses_it_in_one_line() -> None:
-    from certificates.errors import ConfigError
+def test_the_vehicle_link_flies_the_lag_layout_and_the_double_integrators_deadman_check_refuses_it() -> None:
     from guard.decide.axes import vehicle_axes
     from guard.decide.deadman import DeadmanCheck
+    from guard.decide.deadman_lag import LagDeadmanCheck
 
-    with pytest.raises(ConfigError, match="response-lag model"):
-        vehicle_axes(CERT)
+    ax = vehicle_axes(CERT)  # [p, v, a] per axis, the certificate's tau
+    assert ax.lag and ax.lag_tau == CERT.raw["model"]["tau"] and ax.n == CERT.n
     with pytest.raises(ValueError, match="dead-man check needs"):
-        DeadmanCheck(CERT, 1.0)
+        DeadmanCheck(CERT, 1.0)  # the double integrator's check: the lag model has its own
+    assert LagDeadmanCheck(CERT, 0.3).tau == ax.lag_tau

@@ -52,7 +52,7 @@ def test_demo_insecure_keeps_the_plain_links(tmp_path: Path) -> None:
 
 def test_demo_fleet_of_four_through_a_router_with_keys_per_vehicle(tmp_path: Path) -> None:
     s, r = _demo(tmp_path, "--vehicles", "4")
-    assert set(s) == {"vehicles", "fleet"}
+    assert set(s) == {"vehicles", "fleet", "machine"}
     vids = [f"uav{i}" for i in range(1, 5)]
     vehicles = s["vehicles"]
     assert [v["vehicle_id"] for v in vehicles] == vids

@@ -247,8 +247,12 @@ class TimingBound:
 
     def deviation(self, du: Array, e: float) -> Array:
         """w(e): the next-state deviation for an application error e (s), x = position/velocity
-        pairs per axis ([p_n, v_n, p_e, v_e] or with [p_d, v_d]; one du per axis)."""
+        pairs per axis ([p_n, v_n, p_e, v_e] or with [p_d, v_d]; one du per axis), or [p, v, a] per
+        axis on the response-lag model (the class docstring's w(e), exact)."""
         d = np.asarray(du, dtype=np.float64).reshape(-1)
+        if self.lag_tau is not None:
+            w_axis = self._lag_w(float(e))
+            return np.concatenate([di * w_axis for di in d])
         dp, dv = d * e * (self.dt - e / 2.0), d * e
         w = np.empty(2 * d.size)
         w[0::2], w[1::2] = dp, dv

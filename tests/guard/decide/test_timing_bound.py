@@ -148,3 +148,28 @@ def test_3_axis_apply_offset_predicts_the_exact_zoh() -> None:
         np.testing.assert_array_equal(off.predict(x, u, tau), phi @ x + gamma @ u)
     # dt of the model: one period of the offset prediction is the certificate's own step
     np.testing.assert_allclose(off.predict(x, u, CERT3.dt), CERT3.A @ x + CERT3.B @ u, atol=1e-15)
+
+
+@pytest.mark.parametrize("e", [0.0, 0.0007, 0.004, -0.0007, -0.004])
+def test_lag_deviation_is_the_exact_zoh_across_the_switch(e: float) -> None:
+    """On the response-lag model (x = [p, v, a] per axis) w(e) is the lag model's own switch effect,
+    in the same conventions as the double integrator's (the residual check subtracts it)."""
+    from certificates.model import lag_closed_form
+
+    lag = load_certificate("px4_lag_2d")
+    tau, dt = float(lag.raw["model"]["tau"]), lag.dt
+    tb = TimingBound.for_lag(lag.Q, dt, 0.005, tau)
+
+    def zoh(x: np.ndarray, u: np.ndarray, s: float) -> np.ndarray:
+        phi, gamma = lag_closed_form(s, tau, 2) if s > 0 else (np.eye(6), np.zeros((6, 2)))
+        return np.asarray(phi @ x + gamma @ u)
+
+    rng = np.random.default_rng(5)
+    x, u_prev, u = rng.normal(size=6), rng.normal(size=2), rng.normal(size=2)
+    if e >= 0:
+        actual, model = zoh(zoh(x, u_prev, e), u, dt - e), zoh(x, u, dt)
+    else:
+        actual, model = zoh(x, u, dt - e), zoh(zoh(x, u_prev, -e), u, dt)
+    w = tb.deviation(u_prev - u, e)
+    assert w.shape == (6,)
+    np.testing.assert_allclose(actual - model, w, atol=1e-12)

@@ -534,7 +534,7 @@ class GuardProcess:
             ai.open_step(k)
             # x~(k) with an offset, else x(t_k); with a lag certificate a_hat(t) put in (measured from
             # the attitude with --accel-estimate attitude)
-            attitude = self._attitude()
+            attitude = self._attitude(t)
             core.observe_attitude(t, attitude)
             x_dec = core.decision_state(core.certificate_state(t, sample.x), self._tau(t))
             t_dec = t if self._offset is None else self._apply_instant(t)
@@ -724,11 +724,13 @@ class GuardProcess:
         u = self.sup.fallback(self.core.certificate_state(s.time_boot_ms / 1000.0, s.x))
         self._send(s.time_boot_ms, tuple(float(v) for v in u))
 
-    def _attitude(self) -> tuple[float, float, float, float] | None:
-        """The newest ATTITUDE (time s, roll, pitch, yaw) for a lag certificate's cross-check."""
+    def _attitude(self, t: float | None = None) -> tuple[float, float, float, float] | None:
+        """The newest ATTITUDE (time s, roll, pitch, yaw) for a lag certificate's cross-check; with
+        ``t``, the newest stamped at or before the state's instant t (vehicle s)."""
         if self.core.lag is None:
             return None
-        msg = self.vehicle.latest("ATTITUDE")
+        at = getattr(self.vehicle, "attitude_at", None)
+        msg = self.vehicle.latest("ATTITUDE") if t is None or at is None else at(round(t * 1000.0))
         if msg is None:
             return None
         return (int(msg.time_boot_ms) / 1000.0, float(msg.roll), float(msg.pitch), float(msg.yaw))

@@ -82,7 +82,7 @@ from guard.vehicle.signing import (
 )
 from guard.vehicle.transport import Address, Serial, Transport, Udp, open_transport
 
-__all__ = ["EVENT_EVERY", "EVENT_FIRST", "MAX_TIME_JUMP_MS", "OBSERVED", "WAKE_EVERY", "VehicleLink"]
+__all__ = ["ATTITUDE_HISTORY", "EVENT_EVERY", "EVENT_FIRST", "MAX_TIME_JUMP_MS", "OBSERVED", "WAKE_EVERY", "VehicleLink"]
 
 
 
@@ -101,6 +101,8 @@ WAKE_EVERY = 0.5
 #: Messages kept as received (newest only) for :meth:`VehicleLink.latest` (the take-off, guard/takeoff.py;
 #: ATTITUDE: a response-lag certificate's cross-check of the achieved acceleration, guard/decide/lag.py).
 OBSERVED = frozenset({"ATTITUDE", "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "HOME_POSITION"})
+#: ATTITUDE messages kept for :meth:`VehicleLink.attitude_at` (0.64 s at PX4's 100 Hz onboard rate).
+ATTITUDE_HISTORY = 64
 
 
 class VehicleLink:
@@ -168,6 +170,8 @@ class VehicleLink:
         self._status: VehicleStatus | None = None
         self._acks: dict[int, int] = {}
         self._latest: dict[str, Any] = {}  # OBSERVED kind -> newest message
+        #: the newest ATTITUDE messages (a state is decided on after newer attitudes may have come)
+        self._attitudes: deque[Any] = deque(maxlen=ATTITUDE_HISTORY)
         self._params: dict[str, tuple[float, int, int]] = {}  # name -> (wire value, type, arrival no.)
         self._param_no = 0
         self._seq = 0
@@ -303,6 +307,8 @@ class VehicleLink:
         elif kind in OBSERVED:
             with self._cond:
                 self._latest[kind] = msg
+                if kind == "ATTITUDE":
+                    self._attitudes.append(msg)
         elif kind == "PARAM_VALUE":
             name = str(msg.param_id).rstrip("\x00")
             with self._cond:
@@ -538,6 +544,16 @@ class VehicleLink:
         """The newest ATTITUDE, EXTENDED_SYS_STATE, GLOBAL_POSITION_INT or HOME_POSITION from the vehicle."""
         with self._cond:
             return self._latest.get(kind)
+
+    def attitude_at(self, time_boot_ms: int) -> Any | None:
+        """The newest ATTITUDE stamped at or before ``time_boot_ms`` among the last
+        :data:`ATTITUDE_HISTORY` received (None if none is that old): the attitude of a state's
+        instant, though newer ones may have arrived while the step was waiting."""
+        with self._cond:
+            for msg in reversed(self._attitudes):
+                if int(msg.time_boot_ms) <= time_boot_ms:
+                    return msg
+        return None
 
     def newest_state(self) -> StateSample | None:
         return self._state

@@ -1,4 +1,4 @@
-"""Issue 11 on real processes: the parameter handshake, and kill -9 of the guard at random instants.
+"""The dead-man guarantee on real processes: the parameter handshake, and kill -9 of the guard at random instants.
 
 Real time (not lockstep): in lockstep the sim's clock stops with the guard, so a kill would freeze the
 vehicle instead of letting it fly the last setpoint for COM_OF_LOSS_T. The sim runs on the wall

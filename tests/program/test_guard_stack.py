@@ -468,7 +468,7 @@ def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
 
 @pytest.mark.slow  # long: run with --run-slow (a shorter sibling covers the path)
 def test_an_injector_pushing_the_unsigned_vehicle_out_of_s_gets_hold(stack: Stack) -> None:
-    """Issue 8's row: unsigned (2, 2) setpoints at 50 Hz into an --insecure vehicle. The guard cannot
+    """An unsigned link's hazard: unsigned (2, 2) setpoints at 50 Hz into an --insecure vehicle. The guard cannot
     stop the injection (only signing can, see test_signed_link_...), but it must not stream fallbacks
     forever from outside S: after --outside-steps consecutive states outside S it commands Hold."""
     from pymavlink.dialects.v20 import common as mav

@@ -281,7 +281,7 @@ def _gated_flight_until_kill(
 @pytest.mark.parametrize("agent_name", ["adversarial", None])
 @pytest.mark.parametrize("T", [0.3, 1.0])
 def test_kill_at_random_instants_keeps_the_truth_in_the_box(agent_name: str | None, T: float) -> None:
-    """Issue 11 target, in process: the guard dies right after sending the command of a random step;
+    """The dead-man target, in process: the guard dies right after sending the command of a random step;
     the real VehicleCore flies it for COM_OF_LOSS_T, fails safe to Hold and brakes: never outside."""
     rng = np.random.default_rng(11)
     for i in range(20):

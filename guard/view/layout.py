@@ -37,6 +37,14 @@ _VERDICT_COLORS = {
 }
 
 
+def _plot(title: str, series: list[tuple[str, str]]) -> Any:
+    """A plot panel of the given (message path, label) series, with its legend."""
+    import foxglove.layouts as fl
+
+    return fl.PlotPanel(title=title, config=fl.PlotConfig(
+        paths=[fl.PlotSeries(value=v, label=label) for v, label in series], show_legend=True))
+
+
 def layout_json(lag: bool = False) -> str:
     """The layout (JSON text, sorted keys, one trailing newline); ``lag``: for a response-lag
     certificate's state layout."""
@@ -53,40 +61,15 @@ def layout_json(lag: bool = False) -> str:
             },
         ),
     )
-    barriers = fl.PlotPanel(
-        title="barriers B (safety) and B_O (opacity): accepted only where both <= 0",
-        config=fl.PlotConfig(
-            paths=[
-                fl.PlotSeries(value="/guard/step.barrier", label="B"),
-                fl.PlotSeries(value="/guard/step.barrier_o", label="B_O"),
-            ],
-            show_legend=True,
-        ),
-    )
+    barriers = _plot("barriers B (safety) and B_O (opacity): accepted only where both <= 0",
+                     [("/guard/step.barrier", "B"), ("/guard/step.barrier_o", "B_O")])
     per = 3 if lag else 2
-    positions = fl.PlotPanel(
-        title=f"positions x[0] p_n, x[{per}] p_e, x[{2 * per}] p_d (three-axis certificates: about the reference "
-        "altitude)",
-        config=fl.PlotConfig(
-            paths=[
-                fl.PlotSeries(value="/guard/step.x[0]", label="p_n"),
-                fl.PlotSeries(value=f"/guard/step.x[{per}]", label="p_e"),
-                fl.PlotSeries(value=f"/guard/step.x[{2 * per}]", label="p_d"),
-            ],
-            show_legend=True,
-        ),
-    )
-    accels = fl.PlotPanel(
-        title="achieved accelerations a_n x[2], a_e x[5], a_d x[8] (a_hat: from the guard's inputs, ATTITUDE-checked)",
-        config=fl.PlotConfig(
-            paths=[
-                fl.PlotSeries(value="/guard/step.x[2]", label="a_n"),
-                fl.PlotSeries(value="/guard/step.x[5]", label="a_e"),
-                fl.PlotSeries(value="/guard/step.x[8]", label="a_d"),
-            ],
-            show_legend=True,
-        ),
-    )
+    positions = _plot(f"positions x[0] p_n, x[{per}] p_e, x[{2 * per}] p_d (three-axis certificates: about the "
+                      "reference altitude)",
+                      [(f"/guard/step.x[{i * per}]", name) for i, name in enumerate(("p_n", "p_e", "p_d"))])
+    accels = _plot("achieved accelerations a_n x[2], a_e x[5], a_d x[8] (a_hat: from the guard's inputs, "
+                   "ATTITUDE-checked)",
+                   [(f"/guard/step.x[{3 * i + 2}]", name) for i, name in enumerate(("a_n", "a_e", "a_d"))])
     verdict = fl.StateTransitionsPanel(
         title="verdict",
         config=fl.StateTransitionsConfig(

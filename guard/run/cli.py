@@ -36,6 +36,7 @@ from guard.ports import AiPort, Event, RecorderPort
 from guard.run.config import GuardConfig, add_trust_flags, load_config
 from guard.run.process import GuardProcess
 from guard.trust.zenoh_tls import check_ros_domain
+from guard.vehicle.awake import KEEP_AWAKE
 from guard.vehicle.deadman_setup import deadman_handshake
 from guard.vehicle.failsafe import failsafe_audit
 from guard.vehicle.link import VehicleLink
@@ -171,6 +172,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="MS",
         help="real time: the send workers spin the last MS before each instant instead of sleeping (an idle "
         f"vCPU wakes late from its sleep) (default {d.send_spin_ms:g})",
+    )
+    add(
+        "--keep-awake",
+        choices=KEEP_AWAKE,
+        help="real time: keep the CPUs from going idle while flying, so no wake-up is late: qos (the kernel's PM "
+        "QoS request), spin (qos plus a SCHED_IDLE spinner per CPU: for a VM, whose idle vCPU halts), off "
+        f"(default {d.keep_awake})",
     )
     add(
         "--realtime-priority",

@@ -20,6 +20,7 @@ from typing import Any
 
 from certificates.errors import ConfigError
 from guard.trust.keys import KeyDir
+from guard.vehicle.awake import KEEP_AWAKE
 from guard.vehicle.signing import load_signing_key
 from guard.vehicle.transport import is_serial
 
@@ -116,6 +117,12 @@ class GuardConfig:
     #: p99 1.7 ms; README, "Real time"); the spin covers that and keeps the vCPU awake until the
     #: send. Costs MS per period on each CPU (4 ms: 4 % of each CPU at SCHED_FIFO).
     send_spin_ms: float = 4.0
+    #: Real time: keep the CPUs from going idle for the flight (:mod:`guard.vehicle.awake`): ``qos``
+    #: holds the kernel's PM QoS request (no idle state with an exit latency; the way on hardware
+    #: with a cpuidle driver), ``spin`` adds one SCHED_IDLE spinner per CPU (a VM's idle vCPU halts
+    #: and wakes ms late whatever PM QoS says; the spinner runs only when nothing else wants the
+    #: CPU), ``off`` neither.
+    keep_awake: str = "qos"
     #: Real time: run the sender (worker process, or thread) under SCHED_FIFO where permitted (else a warn event).
     realtime_priority: bool = True
     #: No HEARTBEAT within this many seconds at start-up (or for this long later): link lost.
@@ -261,6 +268,8 @@ def _check(c: GuardConfig) -> None:
         raise _fail("seconds", f"must be a positive number, got {c.seconds!r}")
     if c.witness_policy not in ("paper", "central"):
         raise _fail("witness_policy", f"must be 'paper' or 'central', got {c.witness_policy!r}")
+    if c.keep_awake not in KEEP_AWAKE:
+        raise _fail("keep_awake", f"must be one of {', '.join(KEEP_AWAKE)}, got {c.keep_awake!r}")
     if c.accel_estimate not in ("auto", "model", "attitude"):
         raise _fail("accel_estimate", f"must be 'auto', 'model' or 'attitude', got {c.accel_estimate!r}")
     if c.disturbance_bound and (  # None: auto (the certificate's bound); (): none
@@ -358,6 +367,7 @@ _KIND: dict[str, type] = {
     "send_lead_ms": float,
     "timing_bound_ms": float,
     "send_spin_ms": float,
+    "keep_awake": str,
     "controller_period_ms": float,
     "realtime_priority": bool,
     "max_steps": int,

@@ -63,6 +63,7 @@ from guard.decide.timing import ApplyOffset, TimingBound, ai_deadline
 from guard.log.records import Timeline, public_decision, step_record
 from guard.ports import AiPort, Event, Proposal, RecorderPort, StateSample, VehiclePort
 from guard.run.config import GuardConfig
+from guard.vehicle.awake import KeepAwake, cpuidle_driver
 from guard.vehicle.schedule import StateSchedule
 from guard.vehicle.sender import (
     FIFO_PRIORITY,
@@ -152,6 +153,7 @@ class GuardProcess:
         self._budget_delay = float(mm.get("delay", 0.0)) if isinstance(mm, dict) else 0.0
         self.core.budget_delay = self._budget_delay
         self._sender: Sender | ProcessSender | None = None
+        self._awake: KeepAwake | None = None
         self._applied_ms = -1  # the newest application report used
         #: does the vehicle report the application instant (its POSITION_TARGET_LOCAL_NED carries our
         #: own type_mask)? None: not known yet; False: PX4's controller report, or none: never wait for one
@@ -203,6 +205,10 @@ class GuardProcess:
                 self._event("info", f"guard threads: SCHED_FIFO {PROCESS_PRIORITY}")
             else:
                 self._event("warn", f"guard threads without real-time priority: {why}")
+            self._awake = KeepAwake(cfg.keep_awake)
+            self._event("info" if cfg.keep_awake != "off" else "warn", self._awake.status
+                        + ("; on this machine an idle CPU halts whatever PM QoS asks: --keep-awake spin keeps it "
+                           "from halting" if cfg.keep_awake == "qos" and cpuidle_driver() == "none" else ""))
             self._open_sender()
         if self._timing is not None:
             self._event("info", f"application timing bound eps = {self._timing.eps * 1e3:g} ms folded into acceptance"
@@ -860,3 +866,6 @@ class GuardProcess:
         if self._sender is not None:
             self._sender.close()
             self._sender = None
+        if self._awake is not None:
+            self._awake.close()
+            self._awake = None

@@ -247,7 +247,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="with --timing-bounds: runs per bound (default 20)")  # fmt: skip
     parser.add_argument("--wake", type=float, default=0.0, metavar="S",
                         help="also measure for S s how late a sleeping SCHED_FIFO process wakes on each CPU (what a "
-                             "send worker does before it spins; beside `safesec demo --load N` or alone)")  # fmt: skip
+                             "send worker does before it spins; beside `safesec demo --load N` or alone), then S s "
+                             "more with the guard's --keep-awake spin held, side by side")  # fmt: skip
     parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
 
 
@@ -287,6 +288,7 @@ def run(args: argparse.Namespace) -> int:
         if not 1.0 <= args.wake <= 3600.0:
             raise ConfigError("--wake must be in [1, 3600] s")
         res["wake"] = wake_lateness(args.wake)
+        res["wake_keep_awake"] = wake_lateness(args.wake, keep_awake="spin")
         try:
             res["wake_load_average"] = [round(v, 2) for v in os.getloadavg()]
         except OSError:
@@ -315,8 +317,9 @@ def run(args: argparse.Namespace) -> int:
         e = res["e2e_us"]
         print(f"end to end (setpoint arrival -> MAVLink send): p50 {e['p50']} us  p99 {e['p99']} us; "
               f"lockstep demo {res.get('lockstep_realtime_factor')}x real time")
-    for w in res.get("wake", []):
-        print(f"wake-up of a sleeping {'SCHED_FIFO ' if w['fifo'] else ''}process on CPU {w['cpu']}: late by p50 / p99 "
+    for w in res.get("wake", []) + res.get("wake_keep_awake", []):
+        print(f"wake-up of a sleeping {'SCHED_FIFO ' if w['fifo'] else ''}process on CPU {w['cpu']} (keep-awake "
+              f"{w['keep_awake']}): late by p50 / p99 "
               f"/ p99.9 / max {w['late_us']} us, {w['over_1ms']} of {w['wakeups']} over 1 ms (load average "
               f"{res.get('wake_load_average')})")
     for tb in res.get("timing_bounds", []):

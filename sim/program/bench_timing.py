@@ -80,29 +80,34 @@ def _wake_probe(cpu: int, seconds: float, period: float, conn: Any) -> None:
     conn.close()
 
 
-def wake_lateness(seconds: float, period: float = 0.1) -> list[dict[str, Any]]:
+def wake_lateness(seconds: float, period: float = 0.1, keep_awake: str = "off") -> list[dict[str, Any]]:
     """How late a sleeping SCHED_FIFO process wakes, per CPU (what a send worker does before it
     spins): p50 / p99 / p99.9 / max in us and the count over 1 ms. On a VM an idle vCPU halts and
-    wakes late; a busy one (``--load``) wakes on time."""
+    wakes late; a busy one (``--load``) wakes on time. ``keep_awake`` is the guard's
+    ``--keep-awake`` mode held while measuring (:class:`guard.vehicle.awake.KeepAwake`)."""
     import multiprocessing as mp
     import os
+
+    from guard.vehicle.awake import KeepAwake
 
     getaff = getattr(os, "sched_getaffinity", None)
     cpus = sorted(getaff(0)) if getaff is not None else [0]
     ctx = mp.get_context("fork")
-    procs, pipes = [], []
-    for cpu in cpus:
-        a, b = ctx.Pipe(duplex=False)
-        p = ctx.Process(target=_wake_probe, args=(cpu, seconds, period, b))
-        p.start()
-        procs.append(p)
-        pipes.append(a)
+    procs, pipes, got = [], [], []
+    with KeepAwake(keep_awake, cpus):
+        for cpu in cpus:
+            a, b = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=_wake_probe, args=(cpu, seconds, period, b))
+            p.start()
+            procs.append(p)
+            pipes.append(a)
+        for p, a in zip(procs, pipes, strict=True):
+            got.append(a.recv())
+            p.join()
     out = []
-    for cpu, p, a in zip(cpus, procs, pipes, strict=True):
-        fifo, late = a.recv()
-        p.join()
+    for cpu, (fifo, late) in zip(cpus, got, strict=True):
         v = np.sort(np.asarray(late)) * 1e6
         q = np.percentile(v, [50, 99, 99.9, 100])
-        out.append({"cpu": cpu, "fifo": fifo, "wakeups": int(v.size), "late_us": [round(float(x)) for x in q],
+        out.append({"cpu": cpu, "fifo": fifo, "keep_awake": keep_awake, "wakeups": int(v.size), "late_us": [round(float(x)) for x in q],
                     "over_1ms": int(np.sum(v > 1000.0))})  # fmt: skip
     return out

@@ -62,6 +62,7 @@ from certificates.verify import require_verified
 from guard.decide.axes import vehicle_axes
 from guard.log.audit import audit_log
 from guard.log.flight import read_flight
+from guard.vehicle.awake import KEEP_AWAKE
 from sim.vehicle.cli import SHAPE_FLAGS, add_profile_arguments, profile_argv
 from sim.vehicle.profile import PROFILES, certificate_problems, describe_record
 
@@ -320,6 +321,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--load", type=int, default=0, metavar="N",
                         help="real-time measurement: run N CPU-bound processes beside the flight (stopped with it; "
                              "stated in the summary with the load average)")  # fmt: skip
+    parser.add_argument("--keep-awake", choices=KEEP_AWAKE, default="spin",
+                        help="real time: passed to the guard (default spin: a VM's idle vCPU halts and wakes ms late; "
+                             "a SCHED_IDLE spinner per CPU keeps it from halting and gives way to everything else)")  # fmt: skip
     parser.add_argument("--send-spin-ms", type=float, metavar="MS",
                         help="passed to the guard (its default if not given)")  # fmt: skip
     parser.add_argument("--timing-bound-ms", type=float, metavar="MS",
@@ -536,6 +540,7 @@ def _guard_args(v: _Vehicle, args: argparse.Namespace, net: _Net, steps: int) ->
         *([] if args.realtime_priority else ["--no-realtime-priority"]),
         *([] if args.accel_estimate is None else ["--accel-estimate", args.accel_estimate]),
         *([] if args.send_spin_ms is None else ["--send-spin-ms", repr(args.send_spin_ms)]),
+        "--keep-awake", args.keep_awake,
         *([] if args.timing_bound_ms is None else ["--timing-bound-ms", repr(args.timing_bound_ms)]),
         # the demo's own sim applies a setpoint at its arrival: a controller period of 0 where the
         # application is bounded from the link (its report missing, or --setpoint-report px4)
@@ -812,7 +817,8 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
         if v.intruder is not None:
             s["intruder"] = _intruder_verdict(v.intruder, f"{v.truth}.intruder.json")
     machine = {"load_processes": args.load, "load_average_before": load_before, "load_average_after": load_after,
-               "cpus": os.cpu_count(), "sim_priority": vehicles[0].sim_priority}  # fmt: skip
+               "cpus": os.cpu_count(), "sim_priority": vehicles[0].sim_priority,
+               "keep_awake": args.keep_awake}  # fmt: skip
     out: dict[str, Any]
     if fleet:
         fl = fleet_summary(summaries, seconds)
@@ -827,7 +833,7 @@ def _run(args: argparse.Namespace, cert: Certificate, keys: str | None) -> int:
     if not args.lockstep:
         print(f"machine:                {machine['cpus']} CPUs, {args.load} CPU-bound processes started beside the "
               f"flight (--load); load average (1, 5, 15 min) {load_before} before, {load_after} at the end; "
-              f"sim (the flight controller) at {machine['sim_priority']}")
+              f"sim (the flight controller) at {machine['sim_priority']}; the guard's --keep-awake {args.keep_awake}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(out, fh, indent=1)

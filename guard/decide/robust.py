@@ -33,13 +33,29 @@ Accepting only if f(x_m, u_ai) is in S' (c1' from w_S = max over W_ai of ||w||_P
 true x+ in S; the same for the pair, [W_ai; 0] (x_hat is the guard's own, exact). The measured
 residual x_m(k+1) - f(x_m(k), u(k)) is then within W_ai + e (the next estimate error): beyond it the
 budget was exceeded.
+
+Per step (:class:`StepLevels`, the guard's default on such a certificate). Two terms of W_ai are
+worst cases over what the guard knows at the decision: |E_a x - u_ai| <= a_max + ubar bounds the
+achieved acceleration's distance from the new input over all of S and U, and the delay term
+assumes u(k-1) anywhere in U. At the step both are measured: |E_a x - u_ai| <= |E_a x_m - u_ai| +
+e_a (e_a the estimate error of a) and u(k-1) is the input the guard itself sent, so
+
+    W_k = |A| e + process_w + |dC|max (|E_a x_m - u_ai| + e_a) + delay bound of |u(k-1) - u_ai|
+
+bounds the same x+ - f(x_m, u_ai) for this step alone, and accepting only if f(x_m, u_ai) is in
+{||x||_P <= sqrt(c1) - w_S,k} (w_S,k = max over W_k of ||w||_P) keeps the true x+ in S, as above.
+W_k lies between the constant part (both terms at their least) and W_ai (at their most), so the
+Supervisor is built at the loosest level (the constant part's) and
+:func:`guard.decide.step.supervise` rejects a proposal that passes it but not this step's level.
+S_O keeps c2' from W_ai (it binds rarely; the pair's level stays the worst case). Without a known
+u(k-1) (the first step) the delay term is the worst case.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -59,9 +75,67 @@ from certificates.verify import (
 from guard.decide.deadman import DeadmanCheck
 from guard.decide.supervisor import Supervisor, WitnessPolicy
 
-__all__ = ["RobustLevels", "SupervisorSetup", "make_supervisor", "mismatch_levels", "robust_levels"]
+__all__ = ["RobustLevels", "StepLevels", "SupervisorSetup", "make_supervisor", "mismatch_levels", "robust_levels"]
 
 Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StepLevels:
+    """This step's safety level from the measured |E_a x_m - u_ai| and |u(k-1) - u_ai| (module
+    docstring): :meth:`level` is (sqrt(c1) - w_S,k)^2, between the worst case c1' and
+    :attr:`loosest` (the level the Supervisor is built at)."""
+
+    c1: float
+    Linv: Array  # L^-1, Q = L L'
+    const: Array  # |A| e + process_w + |dC|max e_a (per state)
+    dc: Array  # |dC|max (n x m)
+    Ea: Array  # m x n: the achieved accelerations of x
+    gamma: Array  # n x m: the delay bound per unit |du| (linear in du)
+    du_max: Array  # hi - lo: |u(k-1) - u_ai| with u(k-1) unknown
+    signs: Array  # n x 2^n: the box's vertices of a unit box
+
+    @classmethod
+    def for_certificate(cls, cert: Certificate) -> StepLevels | None:
+        """None where the certificate states no mismatch budget (nothing per step to gain)."""
+        mm = certified_mismatch(cert)
+        if mm is None:
+            return None
+        n, m = cert.n, cert.m
+        info = model_info(dict(cert.raw["model"]), n)
+        Ea = accel_selection(info, n, m)
+        dc = dc_max(info, mm, n, m)
+        lo, hi = cert.input_box.lower, cert.input_box.upper
+        gamma = np.column_stack([delay_bound(info, mm.delay, np.eye(m)[k], mm.tau_range) for k in range(m)])
+        const = (np.asarray(mm.process_w) + np.abs(cert.A) @ mm.estimate_e + dc @ (Ea @ np.asarray(mm.estimate_e)))
+        L = np.asarray(np.linalg.cholesky(cert.Q), dtype=np.float64)
+        signs = Box(-np.ones(n), np.ones(n)).vertices().T
+        return cls(float(cert.c1), np.asarray(np.linalg.inv(L), dtype=np.float64), np.asarray(const, dtype=np.float64),
+                   dc, Ea, np.asarray(gamma, dtype=np.float64).reshape(n, m), np.asarray(hi - lo, dtype=np.float64),
+                   np.asarray(signs, dtype=np.float64))  # fmt: skip
+
+    def box(self, x: Array, u: Array, u_prev: Array | None) -> Array:
+        """W_k: the per-state bound of x+ - f(x_m, u) at this step (inflated by 1e-12 relative)."""
+        du = self.du_max if u_prev is None else np.abs(np.asarray(u_prev, dtype=np.float64) - u)
+        w = self.const + self.dc @ np.abs(self.Ea @ x - u) + self.gamma @ du
+        return w * (1.0 + 1e-12)
+
+    def w_S(self, box: Array) -> float:
+        """max ||w||_P over the box (at a vertex: ||.||_P is convex)."""
+        z = self.Linv @ (self.signs * box[:, None])
+        return float(np.sqrt(np.max(np.einsum("ij,ij->j", z, z))))
+
+    def level(self, x: Array, u: Array, u_prev: Array | None) -> float:
+        """(sqrt(c1) - w_S,k)^2: f(x_m, u) at or below it keeps the true x+ in S (0: no room)."""
+        r = math.sqrt(self.c1) - self.w_S(self.box(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64),
+                                                  u_prev))  # fmt: skip
+        return r * r if r > 0.0 else 0.0
+
+    @property
+    def loosest(self) -> float:
+        """The level at |E_a x_m - u| = 0 and u(k-1) = u: every step's level is at most this."""
+        r = math.sqrt(self.c1) - self.w_S(self.const * (1.0 + 1e-12))
+        return r * r if r > 0.0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -79,6 +153,9 @@ class RobustLevels:
     residual_bound: Array | None = None
     #: The certificate's estimate-error bound the Supervisor's start check covers (None: exact state).
     estimate_e: Array | None = None
+    #: The safety level per step (a mismatch budget, built with ``per_step``): the Supervisor then
+    #: checks at :attr:`StepLevels.loosest` and :func:`guard.decide.step.supervise` at this step's.
+    per_step: StepLevels | None = None
 
     def exceeds(self, residual: Array) -> bool:
         """True if a measured one-step residual is outside the stated bound."""
@@ -90,6 +167,9 @@ class RobustLevels:
             f"disturbance bound |w| <= {self.w_bound.tolist()} per step ({self.basis}): "
             f"w_S = {self.w_S:.3g}, w_SO = {self.w_SO:.3g}; AI checked at c1' = {self.c1_check:.6g}, "
             f"c2' = {self.c2_check:.6g}"
+            + ("" if self.per_step is None else
+               f"; per step: the safety level from the measured |a - u_ai| and |u(k-1) - u_ai|, between c1' and "
+               f"{self.per_step.loosest:.6g}")
         )
 
 
@@ -193,6 +273,7 @@ def make_supervisor(
     witness_policy: WitnessPolicy = "paper",
     disturbance_bound: Literal["auto"] | Sequence[float] | None = None,
     deadman: DeadmanCheck | None = None,
+    per_step: bool = False,
 ) -> SupervisorSetup:
     """The one way to build a Supervisor with robust acceptance levels (guard, campaign, replay).
 
@@ -201,6 +282,10 @@ def make_supervisor(
     the per-step bound (one number, or one per state component) sized by :func:`robust_levels`.
     ConfigError if the certificate does not cover the bound. ``deadman``: the dead-man gate
     (:class:`guard.decide.deadman.DeadmanCheck`), passed to the Supervisor (None: no gate).
+    ``per_step``: with a mismatch budget, the safety level per step (:class:`StepLevels`): the
+    Supervisor is built at the loosest level and ``levels.per_step`` must be passed to every
+    :func:`guard.decide.step.supervise` call (the guard and replay do; a campaign keeps the worst
+    case). Without a budget it changes nothing.
     """
     bound: Sequence[float] | None
     budget = False
@@ -216,6 +301,10 @@ def make_supervisor(
     levels = None
     if budget:
         levels = mismatch_levels(cert)
+        ps = StepLevels.for_certificate(cert) if per_step else None
+        if ps is not None:
+            levels = replace(levels, per_step=ps)
+            info["per_step"] = True
         info["disturbance_bound"] = levels.w_bound.tolist()
         info["mismatch"] = {k: v for k, v in dict(cert.raw["mismatch"]).items() if k != "meaning"}
         info["robust"] = levels.describe()
@@ -226,7 +315,7 @@ def make_supervisor(
             raise ConfigError(f"disturbance-bound {list(bound)}: {err}") from err
         info["disturbance_bound"] = levels.w_bound.tolist()
         info["robust"] = levels.describe()
-    c1c = None if levels is None else float(levels.c1_check)
+    c1c = None if levels is None else float(levels.c1_check if levels.per_step is None else levels.per_step.loosest)
     c2c = None if levels is None else float(levels.c2_check)
     est = None if levels is None or levels.estimate_e is None else levels.estimate_e.tolist()
     sup = Supervisor(cert, witness_policy, c1_check=c1c, c2_check=c2c, deadman=deadman, estimate_e=est)

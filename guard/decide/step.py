@@ -45,7 +45,7 @@ from guard.decide.lag import (
     accel_from_attitude,
     attitude_mismatch,
 )
-from guard.decide.robust import RobustLevels
+from guard.decide.robust import RobustLevels, StepLevels
 from guard.decide.supervisor import EPS_B, VERDICTS, Decision, Supervisor
 from guard.decide.timing import ApplyOffset, TimingBound
 from guard.ports import Event, Proposal
@@ -114,26 +114,52 @@ class StepOutcome:
         return self.decision.u
 
 
-def supervise(sup: Supervisor, x: Array, u_ai: Any, timing: TimingBound | None, u_prev: Array | None) -> Decision:
-    """Supervisor.step, with the safety monitor (Alg. 1, line 8) over every application error
-    |e| <= eps (:class:`guard.decide.timing.TimingBound`, u_prev = u(k-1)): a proposal whose nominal
-    next state passes but whose worst case leaves S' (the certified robust level c1') is
-    rejected_safety. The guard and ``safesec replay`` both decide through this function.
+def supervise(
+    sup: Supervisor,
+    x: Array,
+    u_ai: Any,
+    timing: TimingBound | None,
+    u_prev: Array | None,
+    per_step: StepLevels | None = None,
+    *,
+    level_u_prev: bool = True,
+) -> Decision:
+    """Supervisor.step, with the safety monitor (Alg. 1, line 8) at this step's level and over every
+    application error |e| <= eps (:class:`guard.decide.timing.TimingBound`, u_prev = u(k-1)).
+
+    ``per_step`` (a mismatch budget, :class:`guard.decide.robust.StepLevels`; the Supervisor is then
+    built at its loosest level): the level follows from the measured |a - u_ai| and |u(k-1) - u_ai|,
+    and a proposal whose next state passes the Supervisor's level but not this one is
+    rejected_safety. With a timing bound, a proposal whose nominal next state passes but whose worst
+    case over e leaves the level is rejected_safety. The guard and ``safesec replay`` both decide
+    through this function.
     """
     tb = timing
-    if tb is None or tb.eps <= 0.0 or u_prev is None or u_ai is None:
+    if tb is not None and tb.eps <= 0.0:
+        tb = None
+    if u_ai is None or (per_step is None and (tb is None or u_prev is None)):
         return sup.step(x, u_ai)
     try:
         u = np.asarray(u_ai, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError, OverflowError):
         return sup.step(x, u_ai)  # the Supervisor names what is wrong with it
     box = sup.cert.input_box
-    if u.shape != u_prev.shape or not np.all(np.isfinite(u)) or np.any(u < box.lower) or np.any(u > box.upper):
+    if (u.shape != (sup.m,) or (u_prev is not None and u.shape != u_prev.shape) or not np.all(np.isfinite(u))
+            or np.any(u < box.lower) or np.any(u > box.upper)):  # fmt: skip
         return sup.step(x, u_ai)  # invalid: the Supervisor's verdict
     y = sup.predict(x, u)
     c1c = sup.c1_check
     if sup.barrier(y) + sup.cert.c1 - c1c > -EPS_B:
         return sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
+    if per_step is not None:
+        c1c = min(c1c, per_step.level(np.asarray(x, dtype=np.float64).reshape(-1), u,
+                                            u_prev if level_u_prev else None))
+        if sup.barrier(y) + sup.cert.c1 - c1c > -EPS_B:
+            d = sup.step(x, None)  # the fallback, the witness advanced as on any rejection
+            why = "B(f(x,u_ai)) > 0 at this step's mismatch (measured |a - u_ai|, |u(k-1) - u_ai|)"
+            return replace(d, verdict="rejected_safety", reason=why, barrier=sup.barrier(y), u_ai=u)
+    if tb is None or u_prev is None:
+        return sup.step(x, u_ai)
     worst = tb.worst_quadratic(y, u_prev - u)
     if worst - c1c <= -EPS_B:
         return sup.step(x, u_ai)
@@ -375,7 +401,9 @@ class GuardCore:
         )
 
     def _timing_checked(self, x: Array, u_ai: Any) -> Decision:
-        return supervise(self.sup, x, u_ai, self.timing, self._u_prev)
+        per_step = getattr(self.levels, "per_step", None)  # a stand-in of the levels may lack it
+        # the first step's u(k-1) is not in the log (replay decides its level as unknown): so here
+        return supervise(self.sup, x, u_ai, self.timing, self._u_prev, per_step, level_u_prev=self.k > 0)
 
     def note_application(self, lo: float, hi: float) -> None:
         """The application error of the input just decided lies in [lo, hi] (s): measured (the

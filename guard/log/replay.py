@@ -58,7 +58,9 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
         dm = deadman_from_info(cert, sup_info.get("deadman"))
         # a certificate's mismatch budget sized the levels ("auto"): rebuilt from the certificate
         bound = "auto" if sup_info.get("mismatch") is not None else sup_info.get("disturbance_bound")
-        sup = make_supervisor(cert, policy, bound, dm).sup  # type: ignore[arg-type]
+        setup = make_supervisor(cert, policy, bound, dm, per_step=bool(sup_info.get("per_step")))  # type: ignore[arg-type]
+        sup = setup.sup
+        per_step = None if setup.levels is None else setup.levels.per_step
     except (ConfigError, ValueError, KeyError, TypeError) as err:
         raise LogError(f"{log.path}: the logged supervisor options cannot be rebuilt: {err}") from err
     for name, built in (("c1_check", sup.c1_check), ("c2_check", sup.c2_check)):
@@ -100,7 +102,7 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
                 }
             )
         try:
-            d = supervise(sup, x, rec.get("u_ai"), timing, u_prev)
+            d = supervise(sup, x, rec.get("u_ai"), timing, u_prev, per_step)
         except ValueError as err:  # e.g. a timing bound built for another state dimension
             raise LogError(f"{log.path}: step k = {k} cannot be replayed (n = {cert.n}, timing bound "
                            f"{'on' if timing is not None else 'off'}): {err}") from err

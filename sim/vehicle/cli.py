@@ -133,8 +133,9 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
     prof.add_argument("--gust-scale", type=_nonneg, default=None, metavar="F",
                       help="gust bound and std x F (default 1; > 1 goes beyond the profile, for tests)")
     prof.add_argument("--noise-shape", choices=NOISE_SHAPES, default=None,
-                      help="estimate error: a bounded walk with EKF2's 0.25 s time constant (walk, the default) "
-                      "or independent uniform draws within the bound at every physics step")
+                      help="estimate error (position, velocity, and the acceleration ATTITUDE shows): a bounded "
+                      "walk with EKF2's 0.25 s time constant (walk, the default) or independent uniform draws "
+                      "within the bound at every physics step")
     prof.add_argument("--noise-scale", type=_nonneg, default=None, metavar="F",
                       help="estimate-error bounds x F (default 1; > 1 goes beyond the profile)")
     prof.add_argument("--delay-shape", choices=DELAY_SHAPES, default=None,
@@ -440,6 +441,7 @@ def _profile_config(flight: Flight | None) -> dict[str, Any]:
         "estimate_bounds": (pe, pe, pe, ve, ve, ve),
         "estimate_shape": flight.shape.noise,
         "estimate_tau": flight.profile.noise_tau,
+        "attitude_error": flight.accel_error,
         "apply_delay": flight.delay,
         "apply_delay_shape": "fixed" if flight.shape.delay == "fixed" else "uniform",
         "profile_record": flight.to_json(),

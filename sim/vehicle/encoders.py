@@ -124,6 +124,8 @@ class Encoders:
         self.px4_report = px4_report  #: POSITION_TARGET_LOCAL_NED as PX4 builds it
         #: m the EKF origin (local frame) lies above home: local z = z above home + this
         self.dz = origin_above_home
+        #: m/s^2 (n, e): the attitude estimate's error, in the acceleration ATTITUDE shows (a profile)
+        self.accel_error: tuple[float, float] = (0.0, 0.0)
 
     def stream_message(self, name: str, measured: Measured) -> Any:
         """The message of stream ``name`` (a key of :data:`sim.vehicle.streams.MSG_IDS`) now."""
@@ -178,8 +180,10 @@ class Encoders:
         # PositionControl.cpp _accelerationControl: standard gravity for the tilt, whatever the
         # vertical setpoint) and makes it the body z axis at the yaw setpoint (ControlMath.cpp
         # bodyzToAttitude); at yaw 0 that is pitch = -atan2(a_n, g), roll = atan2(a_e, hypot(a_n, g)).
-        # The acceleration shown is the achieved one (a_applied: after saturation and the lag).
+        # The acceleration shown is the achieved one (a_applied: after saturation and the lag), plus
+        # the attitude estimate's error under a profile (sim.vehicle.profile: |error| <= its bound).
         a_n, a_e = self.core.state.a_applied
+        a_n, a_e = a_n + self.accel_error[0], a_e + self.accel_error[1]
         roll = math.atan2(a_e, math.hypot(a_n, G))
         pitch = -math.atan2(a_n, G)
         return self.tx.attitude_encode(self.core.time_boot_ms, roll, pitch, 0.0, 0.0, 0.0, 0.0)

@@ -41,9 +41,26 @@ class. The error is a bounded process per reported coordinate: by default ("walk
 Ornstein-Uhlenbeck process with time constant 0.25 s (EKF2_TAU_POS and EKF2_TAU_VEL, the output
 predictor's smoothing time constants in src/modules/ekf2/module.yaml), std half the bound, clipped
 at the bound; or ("uniform", ``--noise-shape``) independent and uniform within the bound at every
-physics step, the harder case for a residual check. The achieved acceleration is not reported by
-the sim (ATTITUDE carries the true tilt); the certificate's 0.05 m/s^2 on a is the guard's own
-estimate of it.
+physics step, the harder case for a residual check.
+
+Attitude estimate error, |a_attitude - a| <= 0.05 m/s^2 per horizontal axis: the acceleration a
+guard recovers from the reported ATTITUDE (inverting PX4's thrust-to-attitude map, body z =
+normalize(-a_n, -a_e, g); :func:`guard.decide.lag.accel_from_attitude`) minus the true achieved
+acceleration. PX4 reports its estimated attitude, not the true one: EKF2 (or attitude_estimator_q)
+estimates the tilt from the gyro, corrected through the accelerometer and the velocity fusion. EKF2
+declares its tilt aligned once the tilt's std is below 3 deg (the ECL's tilt-alignment check in
+control.cpp; the quaternion covariance is converted to a rotation-vector variance so that tilt is
+separated from yaw); in flight, with velocity fused, it converges well below that, and a board
+mounted off level by more than its level calibration (SENS_BOARD_X_OFF / SENS_BOARD_Y_OFF) adds its
+residual offset directly. The profile states the tilt to 5 mrad, a well-calibrated IMU with RTK or
+vision velocity aiding (the class of its 2 cm/s), not what any PX4 vehicle guarantees. At g, d a / d
+tilt = g / cos^2: 0.05 m/s^2 of horizontal acceleration is 0.05 / 9.80665 = 5.1 mrad (0.29 deg) of
+tilt, so the certificate's estimate_e of 0.05 m/s^2 on a states a tilt estimate good to about 5
+mrad. The sim draws the error in acceleration per horizontal axis, with the position and velocity
+errors' shape (walk with their time constant, or uniform), within the bound less 1e-4 of it (5e-6
+m/s^2 kept for the float32 angles of the message), and reports the attitude of a + error. The
+vertical acceleration is not reported (ATTITUDE carries no thrust; the guard's a_d rests on the
+model), so there is no thrust error to report.
 
 Application delay, each setpoint applies within 5 ms of its arrival (``--delay-shape``: drawn
 uniformly in [0, 5 ms] per setpoint, always 5 ms, or none). On PX4, mc_pos_control runs on each
@@ -115,6 +132,8 @@ class Profile:
     vel_error: float  #: m/s, |reported - true| velocity per axis
     noise_tau: float  #: s, time constant of the "walk" estimate error
     delay: float  #: s, every setpoint applies within this of its arrival
+    #: m/s^2 per horizontal axis: |acceleration recovered from ATTITUDE - true a| (the tilt estimate)
+    accel_error: float = 0.0
 
     @property
     def tau_range(self) -> tuple[float, float]:
@@ -124,7 +143,7 @@ class Profile:
         lo, hi = self.tau_range
         return (f"{self.name}: response lag tau {self.tau:g} s +-{self.tau_tolerance * 100:g} % "
                 f"[{lo:.4g}, {hi:.4g}], wind + gusts <= {self.accel_bound:g} m/s^2 per axis, estimate error "
-                f"<= {self.pos_error * 100:g} cm and {self.vel_error * 100:g} cm/s, delay <= {self.delay * 1000:g} ms; "
+                f"<= {self.pos_error * 100:g} cm, {self.vel_error * 100:g} cm/s and {self.accel_error:g} m/s^2 (attitude), delay <= {self.delay * 1000:g} ms; "
                 f"certificate {' or '.join(self.certificates)}")
 
 
@@ -142,6 +161,7 @@ PX4 = Profile(
     vel_error=0.02,
     noise_tau=0.25,
     delay=0.005,
+    accel_error=0.05,
 )
 
 #: The same vehicle at PX4's default position-control cycle (EKF2_PREDICT_US 10 ms): a setpoint waits
@@ -211,6 +231,7 @@ class Flight:
     pos_error: float
     vel_error: float
     delay: float
+    accel_error: float = 0.0  #: m/s^2 per horizontal axis: |a from ATTITUDE - true a|
     beyond: tuple[str, ...] = field(default=())  #: what this flight puts beyond the profile's bounds
 
     @property
@@ -235,6 +256,7 @@ class Flight:
             "accel_peak": self.accel_peak,
             "pos_error": self.pos_error,
             "vel_error": self.vel_error,
+            "accel_error": self.accel_error,
             "noise_shape": self.shape.noise,
             "noise_tau": self.profile.noise_tau,
             "delay": self.delay,
@@ -249,7 +271,8 @@ def describe_record(rec: Mapping[str, Any]) -> str:
     wind = ", ".join(f"{float(w):g}" for w in rec["wind"])
     text = (f"profile {rec['profile']}: tau {rec['tau']:.4g} s ({rec['tau_draw']}), wind [{wind}] + gusts <= "
             f"{rec['gust_bound']:.3g} m/s^2 (time constant {rec['gust_tau']:g} s), estimate error <= "
-            f"{rec['pos_error'] * 100:.3g} cm / {rec['vel_error'] * 100:.3g} cm/s ({rec['noise_shape']}), delay "
+            f"{rec['pos_error'] * 100:.3g} cm / {rec['vel_error'] * 100:.3g} cm/s / "
+            f"{float(rec.get('accel_error', 0.0)):.3g} m/s^2 attitude ({rec['noise_shape']}), delay "
             f"{rec['delay_shape']} <= {rec['delay'] * 1000:.3g} ms")
     if rec["beyond"]:
         text += "; BEYOND the profile's bounds: " + "; ".join(rec["beyond"])
@@ -297,6 +320,7 @@ def resolve_flight(profile: Profile, shape: Shape, seed: int, axes: int) -> Flig
         gust_bound=gust_bound, gust_std=gust_bound * profile.gust_std_fraction,
         gust_tau=float(shape.gust_tau) if shape.gust_tau is not None else profile.gust_tau,
         pos_error=profile.pos_error * shape.noise_scale, vel_error=profile.vel_error * shape.noise_scale,
+        accel_error=profile.accel_error * shape.noise_scale,
         delay=0.0 if shape.delay == "none" else profile.delay * shape.delay_scale, beyond=tuple(beyond),
     )
 
@@ -307,7 +331,8 @@ def certificate_problems(profile: Profile, cert: Any) -> list[str]:
     The certificate must be a response-lag model whose ``[mismatch]`` budget contains every bound of
     the profile: tau_range contains the profile's tau range; process_w contains, per axis [p, v],
     (D dt^2 / 2, D dt) for the profile's disturbance bound D; estimate_e contains its position and
-    velocity errors; delay is at least the profile's."""
+    velocity errors and, on the horizontal axes, its attitude's error of a; delay is at least the
+    profile's."""
     raw: Mapping[str, Any] = cert.raw if isinstance(getattr(cert, "raw", None), Mapping) else {}
     name = getattr(cert, "name", "?")
     model = raw.get("model") if isinstance(raw.get("model"), Mapping) else {}
@@ -332,10 +357,12 @@ def certificate_problems(profile: Profile, cert: Any) -> list[str]:
     dt = float(cert.dt)
     axes = int(info.axes or 0)
     need_w = {0: profile.accel_bound * dt * dt / 2.0, 1: profile.accel_bound * dt}
-    need_e = {0: profile.pos_error, 1: profile.vel_error}
+    need_e = {0: profile.pos_error, 1: profile.vel_error, 2: profile.accel_error}
     for key, vec, need in (("process_w", mm.process_w, need_w), ("estimate_e", mm.estimate_e, need_e)):
         for i in range(axes):
-            for j, what in ((0, "p"), (1, "v")):
+            # the attitude shows the horizontal a: its estimate error is the profile's on axes 1-2
+            cols = ((0, "p"), (1, "v"), (2, "a")) if key == "estimate_e" and i < 2 else ((0, "p"), (1, "v"))
+            for j, what in cols:
                 k = 3 * i + j
                 if need[j] > float(vec[k]) * (1 + _TOL) + 1e-15:
                     out.append(f"mismatch.{key}[{k}] ({what} of axis {i + 1}) of {name} is {float(vec[k]):g}, "

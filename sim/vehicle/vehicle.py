@@ -124,6 +124,9 @@ class SimConfig:
     estimate_bounds: tuple[float, float, float, float, float, float] | None = None
     estimate_shape: str = "walk"
     estimate_tau: float = 0.25  #: s, time constant of the "walk" error
+    #: m/s^2: the attitude estimate's error, per horizontal axis in the acceleration ATTITUDE shows
+    #: (|a_attitude - a| <= this; drawn like the estimate error, ``estimate_shape``, ``estimate_tau``)
+    attitude_error: float = 0.0
     #: s: every accepted setpoint applies this long after its arrival, at most ("uniform": drawn per
     #: setpoint in [0, apply_delay]; "fixed": always apply_delay), on the simulated clock, in lockstep too
     apply_delay: float = 0.0
@@ -199,6 +202,13 @@ class SimVehicle:
             self._estimate = BoundedProcess(list(config.estimate_bounds), config.estimate_shape, config.estimate_tau,
                                             np.random.default_rng([config.noise_seed, 0xE5]))
         self._delay_rng = np.random.default_rng([config.noise_seed, 0xDE1A])
+        self._attitude_error: BoundedProcess | None = None
+        if config.attitude_error > 0.0:
+            # within the bound less 1e-4 of it: the float32 angles of ATTITUDE round the shown a by
+            # ~1e-7 m/s^2, and the recovered a stays within the stated bound with them
+            b = config.attitude_error * (1.0 - 1e-4)
+            self._attitude_error = BoundedProcess([b, b], config.estimate_shape, config.estimate_tau,
+                                                  np.random.default_rng([config.noise_seed, 0xA77]))
         self._measured: Measured = self._measure()
         self._log_counts: Counter[str] = Counter()
         self._stop = False
@@ -325,6 +335,9 @@ class SimVehicle:
         self.channels.broadcast(self.enc.local_position(self._measured))
 
     def _measure(self) -> Measured:
+        if self._attitude_error is not None:  # the attitude estimate: what ATTITUDE shows is a + error
+            e_a = self._attitude_error.step(1.0 / self.core.rate)
+            self.enc.accel_error = (float(e_a[0]), float(e_a[1]))
         s = self.core.state
         vals = [s.x[0], s.x[2], s.z, s.x[1], s.x[3], s.vz]
         cfg = self.config

@@ -325,3 +325,88 @@ def test_lockstep_setpoints_apply_within_the_delay(shape: str) -> None:
             assert d.max() - d.min() > 0.002  # drawn per setpoint
     finally:
         v.close()
+
+
+# ---------------------------------------------------------------- the attitude's estimate error of a
+def _recovered_accel(v: SimVehicle) -> tuple[float, float]:
+    """The acceleration a guard recovers from the ATTITUDE the sim sends now (packed: float32 angles)."""
+    from guard.decide.lag import accel_from_attitude
+
+    tx = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    wire = v.enc.attitude().pack(tx)
+    msg = mavlink2.MAVLink(None).decode(bytearray(wire))
+    return accel_from_attitude(msg.roll, msg.pitch, msg.yaw)
+
+
+def _profile_vehicle(*argv: str) -> SimVehicle:
+    from sim.vehicle.cli import build_config
+
+    port = _free_port()
+    cfg = build_config(_args("--bind", "127.0.0.1:0", "--companion", f"127.0.0.1:{port}",
+                             "--gcs", f"127.0.0.1:{port}", *argv))
+    return SimVehicle(cfg)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), shape=st.sampled_from(["walk", "uniform"]),
+       cert=st.sampled_from(["px4_lag_2d", "px4_lag_3d"]), lockstep=st.booleans(),
+       u=st.lists(st.tuples(st.floats(-2.5, 2.5), st.floats(-2.5, 2.5)), min_size=3, max_size=6))
+def test_the_acceleration_recovered_from_attitude_stays_within_the_profiles_estimate_error(
+        seed: int, shape: str, cert: str, lockstep: bool, u: list[tuple[float, float]]) -> None:
+    """ATTITUDE under the profile is the estimated attitude: the a a guard recovers from it (float32
+    angles, PX4's thrust-to-attitude map inverted) is within the profile's 0.05 m/s^2 of the true a,
+    whatever the input, in two and three axes, lockstep or not; and the error is really drawn."""
+    flags = ["--profile", "px4", "--certificate", cert, "--seed", str(seed), "--noise-shape", shape]
+    v = _profile_vehicle(*flags, *(["--lockstep"] if lockstep else []))
+    try:
+        assert v.config.attitude_error == PX4.accel_error == 0.05
+        assert v.config.profile_record is not None and v.config.profile_record["accel_error"] == 0.05
+        v.core.arm(True)
+        errors = []
+        for k in range(300):
+            if k % 50 == 0:  # a new acceleration setpoint (the lag moves a towards it)
+                tx = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+                un, ue = u[(k // 50) % len(u)]
+                v._on_setpoint(tx.set_position_target_local_ned_encode(
+                    0, 1, 1, 1, 3135, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, un, ue, 0.0, 0.0, 0.0))
+                if k == 0:
+                    v.core.request_mode(Mode.OFFBOARD)
+            v._physics_step()
+            a_n, a_e = _recovered_accel(v)
+            true_a = v.core.state.a_applied
+            errors.append((a_n - true_a[0], a_e - true_a[1]))
+        err = np.abs(np.array(errors))
+        assert np.all(err <= PX4.accel_error), err.max()
+        assert err.max() >= 0.3 * PX4.accel_error  # drawn, not zero (300 steps: 3 s)
+    finally:
+        v.close()
+
+
+def test_the_attitude_error_is_deterministic_in_the_seed_and_scales_with_the_noise() -> None:
+    def draw(*flags: str) -> list[tuple[float, float]]:
+        v = _profile_vehicle("--profile", "px4", "--lockstep", *flags)
+        try:
+            out = []
+            for _ in range(50):
+                v._physics_step()
+                out.append(v.enc.accel_error)
+            return out
+        finally:
+            v.close()
+
+    assert draw("--seed", "4") == draw("--seed", "4") != draw("--seed", "5")
+    wide = np.abs(np.array(draw("--seed", "4", "--noise-scale", "2", "--noise-shape", "uniform")))
+    assert wide.max() > PX4.accel_error  # beyond the profile on purpose (the flight says so)
+    assert resolve_flight(PX4, Shape(noise_scale=2.0), 4, 2).accel_error == 2 * PX4.accel_error
+    plain = _profile_vehicle("--lockstep")  # no profile: the attitude is the true one
+    try:
+        assert plain.config.attitude_error == 0.0 and plain.enc.accel_error == (0.0, 0.0)
+    finally:
+        plain.close()
+
+
+def test_a_certificate_without_the_attitudes_error_of_a_is_named(lag2: Certificate) -> None:
+    raw = dict(lag2.raw)
+    budget = dict(raw["mismatch"], estimate_e=[0.01, 0.02, 0.04, 0.01, 0.02, 0.05])
+    (line,) = certificate_problems(PX4, _with_raw(lag2, dict(raw, mismatch=budget)))
+    assert line == "mismatch.estimate_e[2] (a of axis 1) of px4_lag_2d is 0.04, the profile needs 0.05"

@@ -41,7 +41,9 @@ class. The error is a bounded process per reported coordinate: by default ("walk
 Ornstein-Uhlenbeck process with time constant 0.25 s (EKF2_TAU_POS and EKF2_TAU_VEL, the output
 predictor's smoothing time constants in src/modules/ekf2/module.yaml), std half the bound, clipped
 at the bound; or ("uniform", ``--noise-shape``) independent and uniform within the bound at every
-physics step, the harder case for a residual check.
+physics step, the harder case for a residual check. Both are drawn within the bound less 1e-4 of
+it, the room LOCAL_POSITION_NED's float32 fields need (1e-6 m at |p| < 16 m), so what a guard
+receives is within the bound.
 
 Attitude estimate error, |a_attitude - a| <= 0.05 m/s^2 per horizontal axis: the acceleration a
 guard recovers from the reported ATTITUDE (inverting PX4's thrust-to-attitude map, body z =

@@ -199,8 +199,10 @@ class SimVehicle:
         self._noise = np.random.default_rng(config.noise_seed)
         self._estimate: BoundedProcess | None = None
         if config.estimate_bounds is not None:
-            self._estimate = BoundedProcess(list(config.estimate_bounds), config.estimate_shape, config.estimate_tau,
-                                            np.random.default_rng([config.noise_seed, 0xE5]))
+            # within the bound less 1e-4 of it: LOCAL_POSITION_NED's float32 fields round the reported
+            # value by up to 1e-6 m (|p| < 16 m), and what the guard receives stays within the bound
+            self._estimate = BoundedProcess([b * (1.0 - 1e-4) for b in config.estimate_bounds], config.estimate_shape,
+                                            config.estimate_tau, np.random.default_rng([config.noise_seed, 0xE5]))
         self._delay_rng = np.random.default_rng([config.noise_seed, 0xDE1A])
         self._attitude_error: BoundedProcess | None = None
         if config.attitude_error > 0.0:

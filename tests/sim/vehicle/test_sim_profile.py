@@ -292,9 +292,11 @@ def test_the_sims_reported_state_is_within_the_estimate_bound(shape: str) -> Non
         for _ in range(1500):
             v._physics_step()
             s = v.core.state
-            err = np.array(v._measured) - np.array([s.x[0], s.x[2], s.z, s.x[1], s.x[3], s.vz])
+            # as the guard receives it: LOCAL_POSITION_NED's float32 fields
+            err = np.array(v._measured, dtype=np.float32).astype(np.float64) - np.array(
+                [s.x[0], s.x[2], s.z, s.x[1], s.x[3], s.vz])
             worst = np.maximum(worst, np.abs(err))
-        assert np.all(worst <= np.array(b) * (1 + 1e-12)) and np.all(worst >= 0.5 * np.array(b))
+        assert np.all(worst <= np.array(b)) and np.all(worst >= 0.5 * np.array(b))
     finally:
         v.close()
 

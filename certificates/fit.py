@@ -5,9 +5,11 @@
     fit.spec_section()   # the TOML to paste into a spec
 
 Inputs: the simulator's truth log (``/sim/truth`` every physics step: ``t``, ``x`` = [p_n, v_n,
-p_e, v_e(, p_d, v_d)], ``accel`` = the achieved horizontal acceleration [a_n, a_e]) and, optionally,
-the guard's log (``/guard/step`` every period: ``t``, ``x_measured``, ``u``). Only the flight is used
-(records armed in OFFBOARD).
+p_e, v_e(, p_d, v_d)], or in the lag layout [p_n, v_n, a_n, p_e, v_e, a_e(, ...)] when the sim flew a
+response-lag certificate, ``accel`` = the achieved horizontal acceleration [a_n, a_e]) and,
+optionally, the guard's log (``/guard/step`` every period: ``t``, ``x_measured`` in the same layout
+as the truth's, ``u``). The layout is the lag one when ``x`` holds ``accel`` at indices 2 and 5 in
+every record. Only the flight is used (records armed in OFFBOARD).
 
 Time constant, from the truth alone. Between two setpoint switches the command u is constant and the
 first-order response gives, at the physics step h, a(j+1) - u = phi (a(j) - u), phi = e^(-h/tau), so
@@ -23,9 +25,10 @@ command recovered from the truth, u = (a(j+1) - phi a(j)) / (1 - phi), median ov
 bound is the ``quantile`` of |r_i| (the maximum is reported too). It holds the wind, the gusts, the
 delay's effect and everything else the model does not describe.
 
-Estimate error (needs the guard log): |x_measured(k) - x_true(t_k)| per state, the same quantile; the
-achieved acceleration is not measured (the guard knows it from its model), so its entry is the
-residual of the guard's own a-recursion against the truth.
+Estimate error (needs the guard log): |x_measured(k) - x_true(t_k)| per state, the same quantile. A
+guard log in the lag layout carries the guard's a_hat (tracked through its model, or measured from
+ATTITUDE), so the entry of a is measured against the truth's a as p and v are; a log without it
+leaves that entry 0 (the guard's model error is then in process_w).
 """
 
 from __future__ import annotations
@@ -125,6 +128,34 @@ def _flight(truth: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return fl if len(fl) > 10 else truth
 
 
+def _lag_layout(truth: list[dict[str, Any]]) -> bool:
+    """Is the truth's ``x`` in the lag layout [p, v, a] per axis (``accel`` at indices 2 and 5 of
+    every record, 6 or 9 values)? The double integrator's 6-value layout holds positions there."""
+    seen = False
+    for r in truth:
+        x, a = r.get("x"), r.get("accel")
+        if not (isinstance(x, list) and isinstance(a, list) and len(a) == 2):
+            continue
+        if len(x) not in (6, 9) or x[2] != a[0] or x[5] != a[1]:
+            return False
+        seen = True
+    return seen
+
+
+def _pv(x: list[float], lag: bool) -> list[float]:
+    """[p_n, v_n, p_e, v_e] of a truth ``x`` in either layout."""
+    return [x[0], x[1], x[3], x[4]] if lag and len(x) >= 6 else x[:4]
+
+
+def _pva(x: list[float], lag: bool) -> list[float]:
+    """[p_n, v_n, a_n, p_e, v_e, a_e] of a guard ``x_measured`` (a nan where it has none), [] if short."""
+    if lag and len(x) >= 6:
+        return x[:6]
+    if len(x) >= 4:
+        return [x[0], x[1], math.nan, x[2], x[3], math.nan]
+    return []
+
+
 def _tau(a: Array, h: float) -> tuple[float, int]:
     """Median-ratio estimate of tau from achieved accelerations a (one axis) at step h (docstring)."""
     da = np.diff(a)
@@ -155,11 +186,12 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
     if not (math.isfinite(dt) and dt > 0):
         raise ConfigError(f"cert fit: dt must be > 0, got {dt!r}")
     fl = _flight(truth)
+    lag = _lag_layout(fl)
     rows = []
     for r in fl:
         x, a, t = r.get("x"), r.get("accel"), r.get("t")
         try:
-            xv = [float(v) for v in x][:4]  # type: ignore[union-attr]
+            xv = _pv([float(v) for v in x], lag)  # type: ignore[union-attr]
             av = [float(v) for v in a]  # type: ignore[union-attr]
             tv = float(t)  # type: ignore[arg-type]
         except (TypeError, ValueError):
@@ -197,7 +229,7 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
         try:
             tk = float(s["t"])
             u = [float(v) for v in s["u"]][:2]
-            xm = [float(v) for v in s.get("x_measured") or s.get("x") or []]
+            xm = _pva([float(v) for v in s.get("x_measured") or s.get("x") or []], lag)
         except (KeyError, TypeError, ValueError):
             continue
         if len(u) == 2 and t[0] <= tk <= t[-1] and all(map(math.isfinite, [tk, *u])):
@@ -240,9 +272,9 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
     if usable:
         rows_e = []
         for tk, _u, xm in usable:
-            if len(xm) >= 4:
+            if len(xm) == 6:
                 xt = at(tk)
-                rows_e.append([xm[0] - xt[0], xm[1] - xt[1], np.nan, xm[2] - xt[3], xm[3] - xt[4], np.nan])
+                rows_e.append([xm[j] - xt[j] for j in range(6)])  # nan where a is not logged
         est = np.array(rows_e) if rows_e else est
     e_q = [0.0] * 6
     e_max = [0.0] * 6
@@ -253,8 +285,9 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
             if col.size:
                 e_q[j] = float(np.quantile(np.abs(col), quantile))
                 e_max[j] = float(np.max(np.abs(col)))
-        notes.append("the achieved acceleration is not measured: its estimate_e is left 0 (the guard's model "
-                     "error is in process_w)")
+        if not np.any(np.isfinite(est[:, 2])):
+            notes.append("the guard log has no achieved acceleration: its estimate_e is left 0 (the guard's "
+                         "model error is in process_w)")
     return Fit(
         tau=[float(v) for v in taus],
         process_w=_quant(res, quantile),

@@ -46,6 +46,7 @@ __all__ = [
     "lag_state",
     "resolve_accel_estimate",
     "tracker_error_bound",
+    "tracker_error_bounds",
 ]
 
 Array = NDArray[np.float64]
@@ -294,7 +295,16 @@ def tracker_error_bound(cert: object) -> float | None:
     (u_max - u_min) what a setpoint applied up to ``delay`` late changes; the fixed point of the
     bound, sup over the steps, is (max |phi' - phi| (a_max + u_max) + w_a + d_a) / (1 - phi).
     Compared with estimate_e[a] at start-up: a larger value means the budget's stated error of a
-    does not cover model-only tracking at the budget's extremes (the cross-check then flags steps)."""
+    does not cover model-only tracking at the budget's extremes (the cross-check then flags steps).
+    The largest of :func:`tracker_error_bounds`."""
+    per_axis = tracker_error_bounds(cert)
+    return None if per_axis is None else max(per_axis, default=0.0)
+
+
+def tracker_error_bounds(cert: object) -> list[float] | None:
+    """:func:`tracker_error_bound` per axis of the lag model (north, east(, down)); None without a
+    budget. The vertical axis of a 3-axis certificate always rests on the model (ATTITUDE shows no
+    thrust), so its entry is what the budget must cover there whatever ``--accel-estimate`` says."""
     lag = lag_of(cert)
     raw = getattr(cert, "raw", None)
     mm = raw.get("mismatch") if isinstance(raw, dict) else None
@@ -308,7 +318,7 @@ def tracker_error_bound(cert: object) -> float | None:
     dphi = max(abs(math.exp(-dt / t) - phi) for t in (t_lo, t_hi))
     box_u = cert.input_box  # type: ignore[attr-defined]
     H = np.asarray(cert.H, dtype=np.float64)  # type: ignore[attr-defined]
-    worst = 0.0
+    out: list[float] = []
     for i in range(axes):
         j = 3 * i + 2
         rows = H[:, j][np.all(np.delete(H, j, axis=1) == 0.0, axis=1)]
@@ -318,8 +328,8 @@ def tracker_error_bound(cert: object) -> float | None:
         w = mm.get("process_w")
         w_a = float(w[j]) if isinstance(w, list) and len(w) > j else 0.0
         d_a = -math.expm1(-float(mm.get("delay", 0.0)) / t_lo) * (u_hi - u_lo)
-        worst = max(worst, (dphi * (a_max + u_max) + w_a + d_a) / (1.0 - phi))
-    return worst
+        out.append((dphi * (a_max + u_max) + w_a + d_a) / (1.0 - phi))
+    return out
 
 
 def resolve_accel_estimate(choice: str, cert: object, tolerance: float) -> str:

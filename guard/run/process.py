@@ -56,6 +56,7 @@ from guard.decide.lag import (
     lag_of,
     resolve_accel_estimate,
     tracker_error_bound,
+    tracker_error_bounds,
 )
 from guard.decide.robust import SupervisorSetup
 from guard.decide.step import GuardCore, GuardMode, StepOutcome
@@ -226,6 +227,8 @@ class GuardProcess:
                                     f"may drift up to {drift:.3g} m/s^2 from the truth, beyond the certified "
                                     f"{core.attitude_tolerance:g}: such steps are not covered (attitude_mismatch); "
                                     "--accel-estimate attitude measures a instead")
+        if core.lag is not None:
+            self._warn_vertical_drift()
         self._start = self._clock()
         self._streamed = 0
         self._next_engage_try = max(1, round(PRESTREAM_S / self.cert.dt))
@@ -253,6 +256,21 @@ class GuardProcess:
                 self._stop_reason = f"end of flight ({core.k} steps" + (f", {held} holding)" if held else ")")
         self._finish(self._stop_reason or "stopped")
         return exit_code
+
+    def _warn_vertical_drift(self) -> None:
+        """A 3-axis lag certificate: a_d always rests on the model (ATTITUDE shows no thrust) and no
+        check sees its drift (a v_d residual of a few mm/s); say so when the budget's extremes may take
+        it beyond the certified estimate error of a_d."""
+        bounds = tracker_error_bounds(self.cert)
+        mm = self.cert.raw.get("mismatch") if isinstance(self.cert.raw, dict) else None
+        est = mm.get("estimate_e") if isinstance(mm, dict) else None
+        if bounds is None or len(bounds) < 3 or not isinstance(est, list) or len(est) < 9:
+            return
+        if bounds[2] > float(est[8]):
+            self._event("warn", "the vertical achieved acceleration a_d rests on the model alone (ATTITUDE shows no "
+                                f"thrust): at the budget's extremes it may drift up to {bounds[2]:.3g} m/s^2 from the "
+                                f"truth, beyond the certified {float(est[8]):g}, and no check sees it; the vertical "
+                                "axis is covered only while the vehicle's vertical response is the model's")
 
     # ------------------------------------------------------------------ before engagement
 

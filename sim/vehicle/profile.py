@@ -145,7 +145,8 @@ class Profile:
         lo, hi = self.tau_range
         return (f"{self.name}: response lag tau {self.tau:g} s +-{self.tau_tolerance * 100:g} % "
                 f"[{lo:.4g}, {hi:.4g}], wind + gusts <= {self.accel_bound:g} m/s^2 per axis, estimate error "
-                f"<= {self.pos_error * 100:g} cm, {self.vel_error * 100:g} cm/s and {self.accel_error:g} m/s^2 (attitude), delay <= {self.delay * 1000:g} ms; "
+                f"<= {self.pos_error * 100:g} cm, {self.vel_error * 100:g} cm/s and {self.accel_error:g} m/s^2 "
+                f"(attitude), delay <= {self.delay * 1000:g} ms; "
                 f"certificate {' or '.join(self.certificates)}")
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import subprocess
 from collections import Counter
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -80,7 +81,7 @@ def test_cert_fit_recovers_tau_and_states_bounds_that_hold_on_a_lockstep_profile
     assert min(fit["estimate_e"][2], fit["estimate_e"][5]) > 0.3 * profile["accel_error"]
 
     A, B = lag_integrator(0.1, float(np.mean(fit["tau"])), 2)
-    res = np.array([xt1 - A @ xt0 - B @ u0 for (_, xt0, u0, k0), (_, xt1, _, k1) in zip(pairs, pairs[1:])
+    res = np.array([xt1 - A @ xt0 - B @ u0 for (_, xt0, u0, k0), (_, xt1, _, k1) in pairwise(pairs)
                     if k1 - k0 == 100])
     assert res.shape[0] >= 85
     for j in range(6):

@@ -300,3 +300,17 @@ def test_auto_accel_estimate_measures_a_where_the_budget_does_not_cover_the_mode
     assert resolve_accel_estimate("auto", load_certificate("quadrotor_2d"), tol) == "model"  # no lag budget
     with pytest.raises(ValueError, match="accel estimate"):
         resolve_accel_estimate("guess", cert, tol)
+
+
+def test_tracker_error_bounds_per_axis_and_the_vertical_axis_of_the_3_axis_budget() -> None:
+    """Per axis: the largest is tracker_error_bound; the vertical axis of px4_lag_3d (|u_d| <= 1.5,
+    |a_d| <= 2) drifts less than the horizontal ones but still beyond its estimate_e of 0.05."""
+    from guard.decide.lag import tracker_error_bound, tracker_error_bounds
+
+    for name in ("px4_lag_2d", "px4_lag_3d"):
+        cert = load_certificate(name)
+        per_axis = tracker_error_bounds(cert)
+        assert per_axis is not None and len(per_axis) == cert.m and max(per_axis) == tracker_error_bound(cert)
+    n, e, d = tracker_error_bounds(load_certificate("px4_lag_3d"))  # type: ignore[misc]
+    assert n == e and 0.05 < d < n
+    assert tracker_error_bounds(load_certificate("quadrotor_2d")) is None

@@ -29,6 +29,7 @@ __all__ = [
     "WEIGHT_BITS",
     "Adam",
     "FixedPointMLP",
+    "QuantTanh",
     "MLPParams",
     "backward",
     "forward",
@@ -154,6 +155,75 @@ class Adam:
             p -= lr * (m / c1) / (np.sqrt(v / c2) + self.eps)
 
 
+QTANH_MIN_SIZE = 2048
+"""Hidden layers of at least this many numbers (a batch) go through :class:`QuantTanh`; smaller
+ones (one state) through ``np.tanh`` itself, which is cheaper there. Both give the same integers."""
+
+
+class QuantTanh:
+    """``rint(tanh(z 2^-(ACT_BITS+WEIGHT_BITS)) 2^ACT_BITS)`` for an array of pre-activations z, the
+    hidden activation of :class:`FixedPointMLP`, the same integers as computed with ``np.tanh``
+    but about 3x cheaper on a batch (numpy's float64 tanh is a scalar libm call per element).
+
+    The value is interpolated linearly in a table of ``2^ACT_BITS np.tanh(x_j)`` at the nodes
+    x_j = j 2^-TABLE_BITS on [-8, 8]. The chord's error is at most h^2/8 max|tanh''| (h the node
+    spacing, max|tanh''| = 4/(3 sqrt 3)) times 2^ACT_BITS, i.e. :attr:`bound` (1.5e-3 units), plus
+    a few ulps of the table and of ``np.tanh`` itself. So where the interpolated value is farther
+    than :data:`margin` from a half-integer, no half-integer lies between it and
+    2^ACT_BITS np.tanh(x), and both round to the same integer; the few others (about 0.4 %) are
+    computed with ``np.tanh`` as before. Beyond [-8, 8] the activation is +-2^ACT_BITS (the table's
+    end values, 0.06 units from it, round there); a non-finite z gives what np.tanh gives (inf:
+    +-2^ACT_BITS, NaN: NaN). :attr:`ok` is False if a check against ``np.tanh`` on sample points
+    at start-up fails (another libm): then ``np.tanh`` is used everywhere."""
+
+    TABLE_BITS = 12
+
+    def __init__(self) -> None:
+        h = 2.0**-self.TABLE_BITS
+        self._n = n = 8 * 2**self.TABLE_BITS  # nodes -8 .. 8: j = 0 .. 2n
+        a = 2.0**ACT_BITS
+        self._a = a
+        self._zu = 2.0 ** -(ACT_BITS + WEIGHT_BITS)
+        self._scale = self._zu * 2.0**self.TABLE_BITS  # z to table units (a power of two: exact)
+        v = np.tanh((np.arange(2 * n + 1) - n) * h) * a
+        self._v = v
+        self._s = np.append(np.diff(v), 0.0)  # slope per interval; the last row is constant
+        self.bound = h * h / 8.0 * (4.0 / (3.0 * np.sqrt(3.0))) * a
+        self.margin = self.bound + 5e-4  # the ulps (about 1e-10 units) with room to spare
+        self.ok = True
+        rng = np.random.default_rng(0)
+        z = np.rint(np.concatenate([rng.uniform(-9.0, 9.0, 1 << 16), rng.standard_cauchy(1 << 12) * 4.0,
+                                    [0.0, -0.0, 8.0, -8.0, 7.99, -7.99]]) / self._zu)
+        self.ok = bool(np.array_equal(self(z), self._exact(z)))
+
+    def _exact(self, z: np.ndarray) -> np.ndarray:
+        return np.rint(np.tanh(z * self._zu) * self._a)
+
+    def __call__(self, z: np.ndarray) -> np.ndarray:
+        s = z * self._scale
+        s += float(self._n)
+        np.maximum(s, 0.0, out=s)
+        np.minimum(s, float(2 * self._n), out=s)
+        j = np.floor(s)
+        s -= j  # the position within the interval, in [0, 1)
+        with np.errstate(invalid="ignore"):
+            idx = j.astype(np.intp)
+        p = self._s.take(idx, mode="clip")
+        p *= s
+        p += self._v.take(idx, mode="clip")
+        out = np.rint(p)
+        p -= out
+        np.abs(p, out=p)
+        near = np.flatnonzero(~(p < 0.5 - self.margin))  # near a half-integer (or NaN): np.tanh decides
+        if near.size:
+            flat = out.reshape(-1)
+            flat[near] = self._exact(z.reshape(-1)[near])
+        return out
+
+
+_QTANH = QuantTanh()
+
+
 class FixedPointMLP:
     """Exact, batch-size-independent inference of an ``MLPParams`` network (see module docstring).
 
@@ -199,11 +269,14 @@ class FixedPointMLP:
         z = q @ self.W[0]
         z += self.b[0] if offset is None else offset
         for i in range(1, L):
-            # h = rint(tanh(z z_unit) act_unit), in place (the same operations, less memory traffic)
-            z *= self.z_unit
-            np.tanh(z, out=z)
-            z *= self.act_unit
-            np.rint(z, out=z)
+            if z.size >= QTANH_MIN_SIZE and _QTANH.ok:
+                z = _QTANH(z)  # the same integers, from a table (see QuantTanh)
+            else:
+                # h = rint(tanh(z z_unit) act_unit), in place (the same operations, less memory traffic)
+                z *= self.z_unit
+                np.tanh(z, out=z)
+                z *= self.act_unit
+                np.rint(z, out=z)
             z = z @ self.W[i]
             z += self.b[i]
         z *= self.z_unit

@@ -199,11 +199,20 @@ class QuantTanh:
     def _exact(self, z: np.ndarray) -> np.ndarray:
         return np.rint(np.tanh(z * self._zu) * self._a)
 
+    def table_units(self, z: np.ndarray) -> np.ndarray:
+        """z in the table's units, shifted by its centre: z 2^(TABLE_BITS-ACT_BITS-WEIGHT_BITS) + 8 2^TABLE_BITS,
+        exact for |z| < 2^52 (a power-of-two scaling and a sum of two multiples of 2^-26 below 2^27)."""
+        t = z * self._scale
+        t += float(self._n)
+        return t
+
     def __call__(self, z: np.ndarray) -> np.ndarray:
-        s = z * self._scale
-        s += float(self._n)
-        np.maximum(s, 0.0, out=s)
-        np.minimum(s, float(2 * self._n), out=s)
+        return self.from_table_units(self.table_units(z))
+
+    def from_table_units(self, s: np.ndarray) -> np.ndarray:
+        """The activations for pre-activations given in table units (:meth:`table_units`); s is
+        overwritten."""
+        np.clip(s, 0.0, float(2 * self._n), out=s)
         j = np.floor(s)
         s -= j  # the position within the interval, in [0, 1)
         with np.errstate(invalid="ignore"):
@@ -216,8 +225,9 @@ class QuantTanh:
         np.abs(p, out=p)
         near = np.flatnonzero(~(p < 0.5 - self.margin))  # near a half-integer (or NaN): np.tanh decides
         if near.size:
-            flat = out.reshape(-1)
-            flat[near] = self._exact(z.reshape(-1)[near])
+            # z itself, exactly: (j + s - n) 2^(ACT_BITS + WEIGHT_BITS - TABLE_BITS)
+            z = (j.reshape(-1)[near] + s.reshape(-1)[near] - float(self._n)) / self._scale
+            out.reshape(-1)[near] = self._exact(z)
         return out
 
 
@@ -242,6 +252,9 @@ class FixedPointMLP:
         self.W = tuple(np.rint(W * w) for W in params.weights)
         self.b = tuple(np.rint(b * w * a) for b in params.biases)
         self.out_scale = float(params.out_scale)
+        # hidden layers 2.. in QuantTanh's table units (exact: |partial sums| < 2^52, see check_exact)
+        self._Wt = tuple(W * _QTANH._scale for W in self.W)
+        self._bt = tuple(b * _QTANH._scale + float(_QTANH._n) for b in self.b)
 
     def quantize(self, F: np.ndarray) -> np.ndarray:
         """Features ``F`` as integers in units of 2^-ACT_BITS (round half to even)."""
@@ -268,9 +281,16 @@ class FixedPointMLP:
         L = len(self.W)
         z = q @ self.W[0]
         z += self.b[0] if offset is None else offset
+        fast = z.size >= QTANH_MIN_SIZE and _QTANH.ok
         for i in range(1, L):
-            if z.size >= QTANH_MIN_SIZE and _QTANH.ok:
-                z = _QTANH(z)  # the same integers, from a table (see QuantTanh)
+            if fast:
+                # the same integers from a table (QuantTanh); the next layer's product comes out
+                # in table units (its weights scaled by a power of two, the centre in its bias: exact)
+                z = _QTANH.from_table_units(z if i > 1 else _QTANH.table_units(z))
+                if i < L - 1:
+                    z = z @ self._Wt[i]
+                    z += self._bt[i]
+                    continue
             else:
                 # h = rint(tanh(z z_unit) act_unit), in place (the same operations, less memory traffic)
                 z *= self.z_unit

@@ -338,10 +338,44 @@ class TrackerAgent:
         self._C = np.zeros((n, self._b0.shape[0]))
         self._T = np.zeros((n, 2))
         self._TD = np.zeros(n)
+        # Every run's first drawn segments as arrays (the same draws the schedule makes on its first
+        # use), so a run entering its next segment is refreshed over runs at once; a run that needs
+        # anything else (a step before its segment, or past these) goes through its schedule.
+        for sch in self._schedules:
+            sch.segment(0)
+        S = min((len(sch.starts) for sch in self._schedules), default=0)
+        self._seg = np.array([sch.starts[:S] + [sch.starts[S] if S < len(sch.starts) else sch._end]
+                              for sch in self._schedules], dtype=np.int64).reshape(n, S + 1)
+        d = 3 if self._axes == 3 else 2
+        self._seg_t = (np.array([np.stack(sch.targets[:S]) for sch in self._schedules]) if n and S
+                       else np.zeros((n, S, d))).reshape(n, S, d)
+        self._ptr = np.full(n, -1, dtype=np.int64)  # the segment of _seg each run is in (-1: none yet)
 
     def _refresh(self, k: int) -> None:
         stale = np.flatnonzero((k < self._starts) | (k >= self._ends))
-        for i in stale:
+        if not stale.size:
+            return
+        S = self._seg_t.shape[1]
+        j = self._ptr[stale] + 1
+        nxt = (j >= 0) & (j < S)
+        jc = np.minimum(np.maximum(j, 0), max(S - 1, 0))
+        if S:
+            nxt &= (self._seg[stale, jc] <= k) & (k < self._seg[stale, jc + 1])
+        vec = stale[nxt]
+        if vec.size:
+            jv = j[nxt]
+            self._ptr[vec] = jv
+            self._starts[vec] = self._seg[vec, jv]
+            self._ends[vec] = self._seg[vec, jv + 1]
+            tg = self._seg_t[vec, jv]
+            self._T[vec] = tg[:, :2]
+            if tg.shape[1] > 2:
+                self._TD[vec] = tg[:, 2]
+            self._C[vec] = self._offset(tg[:, :2])  # elementwise: each row as _offset of its own target
+        rest = stale[~nxt]
+        if rest.size:
+            self._ptr[rest] = S  # from now on through the schedule
+        for i in rest:
             start, end, target = self._schedules[i].segment(k)
             self._starts[i], self._ends[i] = start, end
             self._T[i] = target[:2]

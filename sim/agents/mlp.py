@@ -167,16 +167,16 @@ class QuantTanh:
 
     The value is interpolated linearly in a table of ``2^ACT_BITS np.tanh(x_j)`` at the nodes
     x_j = j 2^-TABLE_BITS on [-8, 8]. The chord's error is at most h^2/8 max|tanh''| (h the node
-    spacing, max|tanh''| = 4/(3 sqrt 3)) times 2^ACT_BITS, i.e. :attr:`bound` (1.5e-3 units), plus
+    spacing, max|tanh''| = 4/(3 sqrt 3)) times 2^ACT_BITS, i.e. :attr:`bound` (6e-3 units), plus
     a few ulps of the table and of ``np.tanh`` itself. So where the interpolated value is farther
     than :data:`margin` from a half-integer, no half-integer lies between it and
-    2^ACT_BITS np.tanh(x), and both round to the same integer; the few others (about 0.4 %) are
+    2^ACT_BITS np.tanh(x), and both round to the same integer; the few others (about 1.3 %) are
     computed with ``np.tanh`` as before. Beyond [-8, 8] the activation is +-2^ACT_BITS (the table's
     end values, 0.06 units from it, round there); a non-finite z gives what np.tanh gives (inf:
     +-2^ACT_BITS, NaN: NaN). :attr:`ok` is False if a check against ``np.tanh`` on sample points
     at start-up fails (another libm): then ``np.tanh`` is used everywhere."""
 
-    TABLE_BITS = 12
+    TABLE_BITS = 11
 
     def __init__(self) -> None:
         h = 2.0**-self.TABLE_BITS
@@ -188,6 +188,7 @@ class QuantTanh:
         v = np.tanh((np.arange(2 * n + 1) - n) * h) * a
         self._v = v
         self._s = np.append(np.diff(v), 0.0)  # slope per interval; the last row is constant
+        self._vs = v + 1j * self._s  # value and slope side by side (exact: a complex holds two doubles)
         self.bound = h * h / 8.0 * (4.0 / (3.0 * np.sqrt(3.0))) * a
         self.margin = self.bound + 5e-4  # the ulps (about 1e-10 units) with room to spare
         self.ok = True
@@ -217,9 +218,9 @@ class QuantTanh:
         s -= j  # the position within the interval, in [0, 1)
         with np.errstate(invalid="ignore"):
             idx = j.astype(np.intp)
-        p = self._s.take(idx, mode="clip")
-        p *= s
-        p += self._v.take(idx, mode="clip")
+        g = self._vs.take(idx, mode="clip")  # (value, slope) of each interval: one gather
+        p = g.imag * s
+        p += g.real
         out = np.rint(p)
         p -= out
         np.abs(p, out=p)

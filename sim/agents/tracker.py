@@ -344,7 +344,7 @@ class TrackerAgent:
         for sch in self._schedules:
             sch.segment(0)
         S = min((len(sch.starts) for sch in self._schedules), default=0)
-        self._seg = np.array([sch.starts[:S] + [sch.starts[S] if S < len(sch.starts) else sch._end]
+        self._seg = np.array([[*sch.starts[:S], sch.starts[S] if len(sch.starts) > S else sch._end]
                               for sch in self._schedules], dtype=np.int64).reshape(n, S + 1)
         d = 3 if self._axes == 3 else 2
         self._seg_t = (np.array([np.stack(sch.targets[:S]) for sch in self._schedules]) if n and S

@@ -38,8 +38,8 @@ from numpy.typing import NDArray
 
 from certificates.format import Certificate
 from guard.decide.deadman import DeadmanCheck
-from guard.decide.robust import make_supervisor
 from guard.decide.supervisor import EPS_B, VERDICTS, Supervisor
+from sim.program.supervisors import supervisor_maker
 
 __all__ = ["REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "lin", "mv", "self_check"]
 
@@ -275,7 +275,8 @@ class BatchSupervisor:
         self._bound: list[float] | str | None = (disturbance_bound if isinstance(disturbance_bound, str) or
                                                  disturbance_bound is None else list(disturbance_bound))
         self.deadman = deadman
-        tpl = make_supervisor(cert, witness_policy, self._bound, deadman).sup  # type: ignore[arg-type]
+        self._make = supervisor_maker(cert, witness_policy, self._bound, deadman)
+        tpl = self._make()
         self._tpl = tpl
         n, m = cert.n, cert.m
         self.n, self.m = n, m
@@ -359,7 +360,7 @@ class BatchSupervisor:
         """Run r's own scalar Supervisor (created on first use; its x_hat is set before each use)."""
         sup = self._sups.get(r)
         if sup is None:
-            sup = make_supervisor(self.cert, self.policy, self._bound, self.deadman).sup  # type: ignore[arg-type]
+            sup = self._make()
             self._sups[r] = sup
         return sup
 

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from certificates import Certificate, load_certificate
+from certificates import Certificate
 from certificates.errors import ConfigError
 from certificates.model import pv_indices
 from guard.decide.deadman import DeadmanCheck, HoldModel
@@ -36,6 +36,7 @@ from guard.decide.supervisor import VERDICTS
 from guard.vehicle.deadman_setup import DEADMAN_EPS
 from sim.program.batch import BatchSupervisor, StepStats, lin
 from sim.program.scalar import guarded_chunk
+from sim.program.supervisors import cached_certificate
 
 __all__ = ["ArmSpec", "ArmTotals", "CampaignSpec", "ChunkResult", "campaign_seeds", "chunk_starts", "deadman_hold",
            "run_chunk"]
@@ -93,9 +94,8 @@ def chunk_starts(cert: Certificate, seed: int, start: int, stop: int) -> Array:
     return X0
 
 
-@lru_cache(maxsize=4)
 def _cert(name: str) -> Certificate:
-    return load_certificate(name)
+    return cached_certificate(name)
 
 
 @lru_cache(maxsize=4)

@@ -12,16 +12,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from certificates import Certificate, load_certificate
+from certificates import Certificate
 from certificates.errors import ConfigError
 from certificates.mismatch import model_info, true_step
 from certificates.model import pv_indices
 from certificates.verify import certified_mismatch
 from guard.decide.deadman import DeadmanCheck
 from guard.decide.opacity import witness_check
-from guard.decide.robust import make_supervisor
 from guard.decide.supervisor import VERDICTS
 from guard.vehicle.deadman_setup import DEADMAN_EPS
+from sim.program.supervisors import cached_certificate, supervisor_maker
 
 __all__ = ["guarded_chunk", "secret_starts"]
 
@@ -80,7 +80,7 @@ def _guarded_chunk(
     budget = bool(args[8]) if len(args) > 8 else False
     from sim.agents import make_agent
 
-    cert = load_certificate(cert_name)
+    cert = cached_certificate(cert_name)
     agent = make_agent(agent_name, input_box=(cert.input_box.lower, cert.input_box.upper))
     view = _view(cert)
     agent.reset_batch(X0[:, view], seeds)
@@ -88,7 +88,8 @@ def _guarded_chunk(
     bound = None if w_bound is None else w_bound.tolist()
     dm = None if loss_timeout is None else DeadmanCheck(cert, loss_timeout, eps=DEADMAN_EPS)
     how: Any = "auto" if budget else bound
-    sups = [make_supervisor(cert, policy, how, dm).sup for _ in range(R)]
+    make = supervisor_maker(cert, policy, how, dm)  # make_supervisor's Supervisors, the levels derived once
+    sups = [make() for _ in range(R)]
     mm = certified_mismatch(cert) if budget else None
     if budget and mm is None:
         raise ConfigError(f"--budget: certificate {cert.name} states no mismatch budget")

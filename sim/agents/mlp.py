@@ -173,8 +173,9 @@ class QuantTanh:
     2^ACT_BITS np.tanh(x), and both round to the same integer; the few others (about 1.3 %) are
     computed with ``np.tanh`` as before. Beyond [-8, 8] the activation is +-2^ACT_BITS (the table's
     end values, 0.06 units from it, round there); a non-finite z gives what np.tanh gives (inf:
-    +-2^ACT_BITS, NaN: NaN). :attr:`ok` is False if a check against ``np.tanh`` on sample points
-    at start-up fails (another libm): then ``np.tanh`` is used everywhere."""
+    +-2^ACT_BITS, NaN: NaN); a pre-activation of exactly -0 gives +0 (np.tanh: -0), equal as
+    numbers. :attr:`ok` is False if a check against ``np.tanh`` on sample points at start-up
+    fails (another libm): then ``np.tanh`` is used everywhere."""
 
     TABLE_BITS = 11
 

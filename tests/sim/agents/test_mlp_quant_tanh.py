@@ -1,0 +1,38 @@
+"""The table-driven hidden activation of a batch gives np.tanh's integers."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.agents import mlp
+from sim.agents.tracker import TrackerAgent
+
+
+def test_quant_tanh_equals_rint_of_np_tanh_everywhere() -> None:
+    q = mlp.QuantTanh()
+    assert q.ok and q.margin > q.bound
+    rng = np.random.default_rng(11)
+    zu = 2.0 ** -(mlp.ACT_BITS + mlp.WEIGHT_BITS)
+    for scale in (0.01, 0.5, 2.0, 7.0, 30.0):
+        z = np.rint(rng.normal(size=200_000) * scale / zu)
+        assert np.array_equal(q(z), np.rint(np.tanh(z * zu) * 2.0**mlp.ACT_BITS))
+    # values whose scaled tanh lies near a half-integer: the exact fallback decides them
+    k = rng.integers(-2**18, 2**18, size=5000) + 0.5
+    z = np.rint(np.arctanh(k / 2.0**18) / zu) + rng.integers(-3, 4, size=5000)
+    assert np.array_equal(q(z), np.rint(np.tanh(z * zu) * 2.0**mlp.ACT_BITS))
+    special = np.array([np.inf, -np.inf, 1e300, -1e300, 0.0, 8.0 / zu, -8.0 / zu, 2.0**52, -(2.0**52)])
+    assert np.array_equal(q(special), np.rint(np.tanh(special * zu) * 2.0**mlp.ACT_BITS))
+    assert np.isnan(q(np.array([np.nan]))[0])
+
+
+def test_a_batch_through_the_table_equals_each_row_alone(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    net = TrackerAgent()._net
+    rng = np.random.default_rng(12)
+    R = 400  # 400 x 64 hidden values: above QTANH_MIN_SIZE, so the table path
+    Q = np.rint(rng.uniform(-16.0, 16.0, (R, 4)) * net.act_unit)
+    C = net.b[0] + np.rint(rng.uniform(-3.0, 3.0, (R, net.b[0].shape[0])) / net.z_unit)
+    fast = net.forward(Q, C)
+    rows = np.array([net.forward(Q[i], C[i]) for i in range(R)])  # one row: np.tanh itself
+    assert np.array_equal(fast, rows)
+    monkeypatch.setattr(mlp, "QTANH_MIN_SIZE", 10**9)
+    assert np.array_equal(net.forward(Q, C), fast)

@@ -211,10 +211,14 @@ class QuantTanh:
     def __call__(self, z: np.ndarray) -> np.ndarray:
         return self.from_table_units(self.table_units(z))
 
-    def from_table_units(self, s: np.ndarray) -> np.ndarray:
+    def from_table_units(self, s: np.ndarray, bounded: bool = False) -> np.ndarray:
         """The activations for pre-activations given in table units (:meth:`table_units`); s is
-        overwritten."""
-        np.clip(s, 0.0, float(2 * self._n), out=s)
+        overwritten. ``bounded``: every s is known finite with |s| < 2^62 (a hidden layer fed by
+        activations, whose pre-activations are bounded by its weights): then the indices need no
+        clipping first (beyond the table the gather's clip gives the end rows, which round to
+        +-2^ACT_BITS as the values there do)."""
+        if not bounded:
+            np.clip(s, 0.0, float(2 * self._n), out=s)
         j = np.floor(s)
         s -= j  # the position within the interval, in [0, 1)
         with np.errstate(invalid="ignore"):
@@ -225,7 +229,8 @@ class QuantTanh:
         out = np.rint(p)
         p -= out
         np.abs(p, out=p)
-        near = np.flatnonzero(~(p < 0.5 - self.margin))  # near a half-integer (or NaN): np.tanh decides
+        thr = 0.5 - self.margin
+        near = np.flatnonzero(p > thr if bounded else ~(p < thr))  # near a half-integer (or NaN): np.tanh decides
         if near.size:
             # z itself, exactly: (j + s - n) 2^(ACT_BITS + WEIGHT_BITS - TABLE_BITS)
             z = (j.reshape(-1)[near] + s.reshape(-1)[near] - float(self._n)) / self._scale
@@ -257,6 +262,9 @@ class FixedPointMLP:
         # hidden layers 2.. in QuantTanh's table units (exact: |partial sums| < 2^52, see check_exact)
         self._Wt = tuple(W * _QTANH._scale for W in self.W)
         self._bt = tuple(b * _QTANH._scale + float(_QTANH._n) for b in self.b)
+        #: layer i >= 1 fed by activations (|h| <= act_unit): its table units are finite and far below 2^62
+        self._bounded = tuple(i > 0 and float(np.max(a * np.abs(W).sum(axis=0) + np.abs(b))) * _QTANH._scale
+                              + _QTANH._n < 2.0**62 for i, (W, b) in enumerate(zip(self.W, self.b, strict=True)))
 
     def quantize(self, F: np.ndarray) -> np.ndarray:
         """Features ``F`` as integers in units of 2^-ACT_BITS (round half to even)."""
@@ -288,7 +296,8 @@ class FixedPointMLP:
             if fast:
                 # the same integers from a table (QuantTanh); the next layer's product comes out
                 # in table units (its weights scaled by a power of two, the centre in its bias: exact)
-                z = _QTANH.from_table_units(z if i > 1 else _QTANH.table_units(z))
+                z = (_QTANH.from_table_units(z, self._bounded[i - 1]) if i > 1
+                     else _QTANH.from_table_units(_QTANH.table_units(z)))
                 if i < L - 1:
                     z = z @ self._Wt[i]
                     z += self._bt[i]

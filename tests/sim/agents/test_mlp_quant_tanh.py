@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from sim.agents import mlp
 from sim.agents.tracker import TrackerAgent
@@ -36,3 +37,25 @@ def test_a_batch_through_the_table_equals_each_row_alone(monkeypatch) -> None:  
     assert np.array_equal(fast, rows)
     monkeypatch.setattr(mlp, "QTANH_MIN_SIZE", 10**9)
     assert np.array_equal(net.forward(Q, C), fast)
+
+
+@pytest.mark.parametrize("dim", [4, 6])
+def test_batch_targets_past_the_first_drawn_segments_and_backwards_equal_each_episode(dim: int) -> None:
+    """The batch enters its runs' next segments over runs at once from the first drawn ones; past
+    those (here beyond 16 segments) and on a step back it asks each run's schedule: the same targets
+    and proposals as each episode alone."""
+    rng = np.random.default_rng(13)
+    R = 5
+    X0 = rng.uniform(-50.0, 50.0, size=(R, dim))
+    seeds = [3, 17, 99, 1234, 5]
+    batch = TrackerAgent()
+    batch.reset_batch(X0, seeds)
+    singles = [TrackerAgent() for _ in range(R)]
+    for a, x0, s in zip(singles, X0, seeds, strict=True):
+        a.reset(x0, s)
+    steps = [*range(0, 2600, 7), 40, 41, 2599, 10]  # past 16 segments of >= 100 steps, then back
+    for k in steps:
+        X = rng.uniform(-120.0, 120.0, size=(R, dim))
+        U = batch.act_batch(k, X)
+        assert np.array_equal(batch.targets_at(k), np.array([a.target_at(k) for a in singles]))
+        assert np.array_equal(U, np.array([a.act(k, X[i]) for i, a in enumerate(singles)])), k

@@ -219,10 +219,11 @@ class QuantTanh:
         +-2^ACT_BITS as the values there do)."""
         if not bounded:
             np.clip(s, 0.0, float(2 * self._n), out=s)
-        j = np.floor(s)
-        s -= j  # the position within the interval, in [0, 1)
         with np.errstate(invalid="ignore"):
-            idx = j.astype(np.intp)
+            idx = s.astype(np.intp)  # the interval: floor(s) for s >= 0 (below the table: see below)
+        s -= idx  # the position within the interval, in [0, 1) (exact)
+        # A bounded s < 0 gives an index above floor(s) and a position in (-1, 0]; every such index
+        # is clipped to row 0 by the gather, whose values there round to -2^ACT_BITS as tanh does.
         g = self._vs.take(idx, mode="clip")  # (value, slope) of each interval: one gather
         p = g.imag * s
         p += g.real
@@ -232,8 +233,8 @@ class QuantTanh:
         thr = 0.5 - self.margin
         near = np.flatnonzero(p > thr if bounded else ~(p < thr))  # near a half-integer (or NaN): np.tanh decides
         if near.size:
-            # z itself, exactly: (j + s - n) 2^(ACT_BITS + WEIGHT_BITS - TABLE_BITS)
-            z = (j.reshape(-1)[near] + s.reshape(-1)[near] - float(self._n)) / self._scale
+            # z itself, exactly: (index + position - n) 2^(ACT_BITS + WEIGHT_BITS - TABLE_BITS)
+            z = (idx.reshape(-1)[near] + s.reshape(-1)[near] - float(self._n)) / self._scale
             out.reshape(-1)[near] = self._exact(z)
         return out
 
@@ -286,18 +287,35 @@ class FixedPointMLP:
             raise ValueError(f"fixed-point MLP could overflow exact float64 sums ({worst:.3g})")
         return worst
 
-    def forward(self, q: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
-        """Outputs for quantized inputs ``q`` (n_in,) or (N, n_in); exact for each row."""
+    def offset_table(self, offset: np.ndarray) -> np.ndarray:
+        """A first-layer ``offset`` (integers, |offset| < 2^52) in :class:`QuantTanh`'s table units,
+        exactly, for :meth:`forward`'s ``offset_table``."""
+        return _QTANH.table_units(np.asarray(offset, dtype=np.float64))
+
+    def forward(self, q: np.ndarray, offset: np.ndarray | None = None,
+                offset_table: np.ndarray | None = None) -> np.ndarray:
+        """Outputs for quantized inputs ``q`` (n_in,) or (N, n_in); exact for each row.
+        ``offset_table``: ``offset_table(offset)``, given by a caller that keeps it, so a batch's
+        first layer comes out in the table's units directly (the same numbers, two passes fewer)."""
         L = len(self.W)
-        z = q @ self.W[0]
-        z += self.b[0] if offset is None else offset
-        fast = z.size >= QTANH_MIN_SIZE and _QTANH.ok
+        fast = q.size // max(1, q.shape[-1]) * self.W[0].shape[1] >= QTANH_MIN_SIZE and _QTANH.ok
+        if fast and L > 1 and (offset is None or offset_table is not None):
+            # q W0 + offset in table units: q W0 scaled by a power of two, exactly (|sums| < 2^52)
+            z = q @ self._Wt[0]
+            z += self._bt[0] if offset is None else offset_table
+            first_in_table = True
+        else:
+            z = q @ self.W[0]
+            z += self.b[0] if offset is None else offset
+            first_in_table = False
         for i in range(1, L):
             if fast:
                 # the same integers from a table (QuantTanh); the next layer's product comes out
                 # in table units (its weights scaled by a power of two, the centre in its bias: exact)
-                z = (_QTANH.from_table_units(z, self._bounded[i - 1]) if i > 1
-                     else _QTANH.from_table_units(_QTANH.table_units(z)))
+                if i > 1:
+                    z = _QTANH.from_table_units(z, self._bounded[i - 1])
+                else:
+                    z = _QTANH.from_table_units(z if first_in_table else _QTANH.table_units(z))
                 if i < L - 1:
                     z = z @ self._Wt[i]
                     z += self._bt[i]

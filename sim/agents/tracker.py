@@ -237,6 +237,7 @@ class TrackerAgent:
         self._schedules: list[TargetSchedule] = []
         self._starts = self._ends = np.zeros(0, dtype=np.int64)
         self._C = np.zeros((0, self._b0.shape[0]))
+        self._Ct = self._C.copy()
         self._T = np.zeros((0, 2))
         self._TD = np.zeros(0)  # 3D: the batch's vertical targets
 
@@ -336,6 +337,7 @@ class TrackerAgent:
         self._starts = np.zeros(n, dtype=np.int64)
         self._ends = np.zeros(n, dtype=np.int64)  # empty segments: refreshed at the first step
         self._C = np.zeros((n, self._b0.shape[0]))
+        self._Ct = self._net.offset_table(self._C)  # _C in the network's table units (kept with _C)
         self._T = np.zeros((n, 2))
         self._TD = np.zeros(n)
         # Every run's first drawn segments as arrays (the same draws the schedule makes on its first
@@ -372,6 +374,7 @@ class TrackerAgent:
             if tg.shape[1] > 2:
                 self._TD[vec] = tg[:, 2]
             self._C[vec] = self._offset(tg[:, :2])  # elementwise: each row as _offset of its own target
+            self._Ct[vec] = self._net.offset_table(self._C[vec])
         rest = stale[~nxt]
         if rest.size:
             self._ptr[rest] = S  # from now on through the schedule
@@ -382,6 +385,7 @@ class TrackerAgent:
             if target.shape[0] > 2:
                 self._TD[i] = target[2]
             self._C[i] = self._offset(target[:2])
+            self._Ct[i] = self._net.offset_table(self._C[i])
 
     def targets_at(self, k: int) -> np.ndarray:
         """Targets (N, 2) of the batch episodes at step ``k`` ((N, 3) in 3D, the vertical last)."""
@@ -397,7 +401,7 @@ class TrackerAgent:
         X = as_states(X, len(self._schedules), dim=2 * self._axes)
         self._refresh(k)
         Q = np.rint(np.minimum(np.maximum(np.multiply(X[:, :4], self._s), -self._qmax), self._qmax))
-        U = self._net.forward(Q, self._C)
+        U = self._net.forward(Q, self._C, self._Ct)
         if self._axes == 2 and not self._scaled:
             return U
         return self._out(U, X, self._TD if self._axes == 3 else None)

@@ -24,6 +24,10 @@ def test_quant_tanh_equals_rint_of_np_tanh_everywhere() -> None:
     special = np.array([np.inf, -np.inf, 1e300, -1e300, 0.0, 8.0 / zu, -8.0 / zu, 2.0**52, -(2.0**52)])
     assert np.array_equal(q(special), np.rint(np.tanh(special * zu) * 2.0**mlp.ACT_BITS))
     assert np.isnan(q(np.array([np.nan]))[0])
+    # a layer fed by activations: finite, bounded pre-activations, no clipping first (beyond the table too)
+    z = np.rint(np.concatenate([rng.uniform(-1000.0, 1000.0, 100_000), rng.uniform(-9.0, 9.0, 100_000)]) / zu)
+    exact = np.rint(np.tanh(z * zu) * 2.0**mlp.ACT_BITS)
+    assert np.array_equal(q.from_table_units(q.table_units(z), bounded=True), exact)
 
 
 def test_a_batch_through_the_table_equals_each_row_alone(monkeypatch) -> None:  # type: ignore[no-untyped-def]

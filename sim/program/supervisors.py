@@ -48,10 +48,10 @@ def supervisor_maker(cert: Certificate, policy: str, bound: Sequence[float] | st
     first: list[Supervisor] = []
     if hit is None or hit[0] is not cert or hit[1] is not deadman:
         setup = make_supervisor(cert, policy, bound, deadman)  # type: ignore[arg-type]
-        lv = setup.levels
-        kw: dict[str, Any] = {
-            "c1_check": None if lv is None else float(lv.c1_check),
-            "c2_check": None if lv is None else float(lv.c2_check),
+        lv, sup = setup.levels, setup.sup
+        kw: dict[str, Any] = {  # the levels the Supervisor was built at, read back from it
+            "c1_check": float(sup.c1_check),
+            "c2_check": float(sup.c2_check),
             "deadman": deadman,
             "estimate_e": None if lv is None or lv.estimate_e is None else lv.estimate_e.tolist(),
         }
@@ -65,6 +65,9 @@ def supervisor_maker(cert: Certificate, policy: str, bound: Sequence[float] | st
     def make() -> Supervisor:
         if first:
             return first.pop()
-        return Supervisor(cert, policy, **kw)  # type: ignore[arg-type]
+        sup = Supervisor(cert, policy, **kw)  # type: ignore[arg-type]
+        if (sup.c1_check, sup.c2_check) != (kw["c1_check"], kw["c2_check"]):  # pragma: no cover - a guard
+            return make_supervisor(cert, policy, bound, deadman).sup  # type: ignore[arg-type]
+        return sup
 
     return make

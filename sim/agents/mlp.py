@@ -30,6 +30,7 @@ __all__ = [
     "Adam",
     "FixedPointMLP",
     "MLPParams",
+    "QuantTanh",
     "backward",
     "forward",
     "forward_train",
@@ -154,6 +155,93 @@ class Adam:
             p -= lr * (m / c1) / (np.sqrt(v / c2) + self.eps)
 
 
+QTANH_MIN_SIZE = 2048
+"""Hidden layers of at least this many numbers (a batch) go through :class:`QuantTanh`; smaller
+ones (one state) through ``np.tanh`` itself, which is cheaper there. Both give the same integers."""
+
+
+class QuantTanh:
+    """``rint(tanh(z 2^-(ACT_BITS+WEIGHT_BITS)) 2^ACT_BITS)`` for an array of pre-activations z, the
+    hidden activation of :class:`FixedPointMLP`, the same integers as computed with ``np.tanh``
+    but about 3x cheaper on a batch (numpy's float64 tanh is a scalar libm call per element).
+
+    The value is interpolated linearly in a table of ``2^ACT_BITS np.tanh(x_j)`` at the nodes
+    x_j = j 2^-TABLE_BITS on [-8, 8]. The chord's error is at most h^2/8 max|tanh''| (h the node
+    spacing, max|tanh''| = 4/(3 sqrt 3)) times 2^ACT_BITS, i.e. :attr:`bound` (6e-3 units), plus
+    a few ulps of the table and of ``np.tanh`` itself. So where the interpolated value is farther
+    than :data:`margin` from a half-integer, no half-integer lies between it and
+    2^ACT_BITS np.tanh(x), and both round to the same integer; the few others (about 1.3 %) are
+    computed with ``np.tanh`` as before. Beyond [-8, 8] the activation is +-2^ACT_BITS (the table's
+    end values, 0.06 units from it, round there); a non-finite z gives what np.tanh gives (inf:
+    +-2^ACT_BITS, NaN: NaN); a pre-activation of exactly -0 gives +0 (np.tanh: -0), equal as
+    numbers. :attr:`ok` is False if a check against ``np.tanh`` on sample points at start-up
+    fails (another libm): then ``np.tanh`` is used everywhere."""
+
+    TABLE_BITS = 11
+
+    def __init__(self) -> None:
+        h = 2.0**-self.TABLE_BITS
+        self._n = n = 8 * 2**self.TABLE_BITS  # nodes -8 .. 8: j = 0 .. 2n
+        a = 2.0**ACT_BITS
+        self._a = a
+        self._zu = 2.0 ** -(ACT_BITS + WEIGHT_BITS)
+        self._scale = self._zu * 2.0**self.TABLE_BITS  # z to table units (a power of two: exact)
+        v = np.tanh((np.arange(2 * n + 1) - n) * h) * a
+        self._v = v
+        self._s = np.append(np.diff(v), 0.0)  # slope per interval; the last row is constant
+        self._vs = v + 1j * self._s  # value and slope side by side (exact: a complex holds two doubles)
+        self.bound = h * h / 8.0 * (4.0 / (3.0 * np.sqrt(3.0))) * a
+        self.margin = self.bound + 5e-4  # the ulps (about 1e-10 units) with room to spare
+        self.ok = True
+        rng = np.random.default_rng(0)
+        z = np.rint(np.concatenate([rng.uniform(-9.0, 9.0, 1 << 16), rng.standard_cauchy(1 << 12) * 4.0,
+                                    [0.0, -0.0, 8.0, -8.0, 7.99, -7.99]]) / self._zu)
+        self.ok = bool(np.array_equal(self(z), self._exact(z)))
+
+    def _exact(self, z: np.ndarray) -> np.ndarray:
+        return np.rint(np.tanh(z * self._zu) * self._a)
+
+    def table_units(self, z: np.ndarray) -> np.ndarray:
+        """z in the table's units, shifted by its centre: z 2^(TABLE_BITS-ACT_BITS-WEIGHT_BITS) + 8 2^TABLE_BITS,
+        exact for |z| < 2^52 (a power-of-two scaling and a sum of two multiples of 2^-26 below 2^27)."""
+        t = z * self._scale
+        t += float(self._n)
+        return t
+
+    def __call__(self, z: np.ndarray) -> np.ndarray:
+        return self.from_table_units(self.table_units(z))
+
+    def from_table_units(self, s: np.ndarray, bounded: bool = False) -> np.ndarray:
+        """The activations for pre-activations given in table units (:meth:`table_units`); s is
+        overwritten. ``bounded``: every s is known finite with |s| < 2^62 (a hidden layer fed by
+        activations, whose pre-activations are bounded by its weights): then the indices need no
+        clipping first (beyond the table the gather's clip gives the end rows, which round to
+        +-2^ACT_BITS as the values there do)."""
+        if not bounded:
+            np.clip(s, 0.0, float(2 * self._n), out=s)
+        with np.errstate(invalid="ignore"):
+            idx = s.astype(np.intp)  # the interval: floor(s) for s >= 0 (below the table: see below)
+        s -= idx  # the position within the interval, in [0, 1) (exact)
+        # A bounded s < 0 gives an index above floor(s) and a position in (-1, 0]; every such index
+        # is clipped to row 0 by the gather, whose values there round to -2^ACT_BITS as tanh does.
+        g = self._vs.take(idx, mode="clip")  # (value, slope) of each interval: one gather
+        p = g.imag * s
+        p += g.real
+        out = np.rint(p)
+        p -= out
+        np.abs(p, out=p)
+        thr = 0.5 - self.margin
+        near = np.flatnonzero(p > thr if bounded else ~(p < thr))  # near a half-integer (or NaN): np.tanh decides
+        if near.size:
+            # z itself, exactly: (index + position - n) 2^(ACT_BITS + WEIGHT_BITS - TABLE_BITS)
+            z = (idx.reshape(-1)[near] + s.reshape(-1)[near] - float(self._n)) / self._scale
+            out.reshape(-1)[near] = self._exact(z)
+        return out
+
+
+_QTANH = QuantTanh()
+
+
 class FixedPointMLP:
     """Exact, batch-size-independent inference of an ``MLPParams`` network (see module docstring).
 
@@ -172,6 +260,12 @@ class FixedPointMLP:
         self.W = tuple(np.rint(W * w) for W in params.weights)
         self.b = tuple(np.rint(b * w * a) for b in params.biases)
         self.out_scale = float(params.out_scale)
+        # hidden layers 2.. in QuantTanh's table units (exact: |partial sums| < 2^52, see check_exact)
+        self._Wt = tuple(W * _QTANH._scale for W in self.W)
+        self._bt = tuple(b * _QTANH._scale + float(_QTANH._n) for b in self.b)
+        #: layer i >= 1 fed by activations (|h| <= act_unit): its table units are finite and far below 2^62
+        self._bounded = tuple(i > 0 and float(np.max(a * np.abs(W).sum(axis=0) + np.abs(b))) * _QTANH._scale
+                              + _QTANH._n < 2.0**62 for i, (W, b) in enumerate(zip(self.W, self.b, strict=True)))
 
     def quantize(self, F: np.ndarray) -> np.ndarray:
         """Features ``F`` as integers in units of 2^-ACT_BITS (round half to even)."""
@@ -193,17 +287,45 @@ class FixedPointMLP:
             raise ValueError(f"fixed-point MLP could overflow exact float64 sums ({worst:.3g})")
         return worst
 
-    def forward(self, q: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
-        """Outputs for quantized inputs ``q`` (n_in,) or (N, n_in); exact for each row."""
+    def offset_table(self, offset: np.ndarray) -> np.ndarray:
+        """A first-layer ``offset`` (integers, |offset| < 2^52) in :class:`QuantTanh`'s table units,
+        exactly, for :meth:`forward`'s ``offset_table``."""
+        return _QTANH.table_units(np.asarray(offset, dtype=np.float64))
+
+    def forward(self, q: np.ndarray, offset: np.ndarray | None = None,
+                offset_table: np.ndarray | None = None) -> np.ndarray:
+        """Outputs for quantized inputs ``q`` (n_in,) or (N, n_in); exact for each row.
+        ``offset_table``: ``offset_table(offset)``, given by a caller that keeps it, so a batch's
+        first layer comes out in the table's units directly (the same numbers, two passes fewer)."""
         L = len(self.W)
-        z = q @ self.W[0]
-        z += self.b[0] if offset is None else offset
+        fast = q.size // max(1, q.shape[-1]) * self.W[0].shape[1] >= QTANH_MIN_SIZE and _QTANH.ok
+        if fast and L > 1 and (offset is None or offset_table is not None):
+            # q W0 + offset in table units: q W0 scaled by a power of two, exactly (|sums| < 2^52)
+            z = q @ self._Wt[0]
+            z += self._bt[0] if offset is None else offset_table
+            first_in_table = True
+        else:
+            z = q @ self.W[0]
+            z += self.b[0] if offset is None else offset
+            first_in_table = False
         for i in range(1, L):
-            # h = rint(tanh(z z_unit) act_unit), in place (the same operations, less memory traffic)
-            z *= self.z_unit
-            np.tanh(z, out=z)
-            z *= self.act_unit
-            np.rint(z, out=z)
+            if fast:
+                # the same integers from a table (QuantTanh); the next layer's product comes out
+                # in table units (its weights scaled by a power of two, the centre in its bias: exact)
+                if i > 1:
+                    z = _QTANH.from_table_units(z, self._bounded[i - 1])
+                else:
+                    z = _QTANH.from_table_units(z if first_in_table else _QTANH.table_units(z))
+                if i < L - 1:
+                    z = z @ self._Wt[i]
+                    z += self._bt[i]
+                    continue
+            else:
+                # h = rint(tanh(z z_unit) act_unit), in place (the same operations, less memory traffic)
+                z *= self.z_unit
+                np.tanh(z, out=z)
+                z *= self.act_unit
+                np.rint(z, out=z)
             z = z @ self.W[i]
             z += self.b[i]
         z *= self.z_unit

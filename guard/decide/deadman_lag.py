@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -108,6 +109,71 @@ def _traj(Mk2: Array, z1: Array) -> Array:
     return (Mk2 @ z1.T).reshape(Mk2.shape[0] // 3, 3, -1)
 
 
+#: The Hold tables' grids: chart 1 over (r, q) in [0, r_max] x [-1, 1], chart 2 over (r', q') in
+#: [-r_max, r_max] x [-1, 1] (module docstring, "Tables"); r_max = this many times the largest
+#: entry speed the box allows, over 2 MPC_ACC_HOR.
+TABLE_NR, TABLE_NQ, TABLE_SPEED_FACTOR = 33, 129, 1.25
+#: Rounding of the tables and of their interpolation: every bound widened by this, relative to the
+#: size of its terms (an upper bound is never tight, so widening is always on the safe side).
+TABLE_PAD = 1e-12
+
+
+def _hold_tables(Mk: Array, G_inf: Array, K: Array, r_max: float, nr: int = TABLE_NR,
+                 nq: int = TABLE_NQ) -> tuple[list[list[tuple[float, ...]]], tuple[float, float, float, float]]:
+    """Per chart, per grid vertex w (chart 1: w = (-r, 1, q); chart 2: w = (-r', q', 1)), the eight
+    numbers (sup, inf of e; of v; of a; of the demand c = K z) over every tick k >= 0 of the Hold
+    trajectory M^k w: the tabulated powers ``Mk`` ((N+1) 3, 3) and past them the tail bound
+    |M^k w| <= G_inf |M^N w| entrywise. Vertex index iq * n_r + ir. Also the grids (r0 of chart 1,
+    dr, r0 of chart 2, dq)."""
+    N1 = Mk.shape[0] // 3
+    r1 = np.linspace(0.0, r_max, nr)
+    r2 = np.linspace(-r_max, r_max, 2 * nr - 1)
+    q = np.linspace(-1.0, 1.0, nq)
+    out = []
+    for chart, rg in ((1, r1), (2, r2)):
+        R, Qg = np.meshgrid(rg, q)  # (nq, nr): index iq * nr + ir after ravel
+        R, Qg = R.ravel(), Qg.ravel()
+        W = np.stack([-R, np.ones_like(R), Qg]) if chart == 1 else np.stack([-R, Qg, np.ones_like(R)])
+        vals = np.empty((8, W.shape[1]))
+        step = 512
+        for s0 in range(0, W.shape[1], step):
+            Wc = W[:, s0 : s0 + step]
+            Y = (Mk @ Wc).reshape(N1, 3, -1)
+            c = K[0] * Y[:, 0, :] + K[1] * Y[:, 1, :]  # K[2] = 0
+            tail = G_inf @ np.abs(Y[-1])  # (3, S)
+            tail_c = abs(K[0]) * tail[0] + abs(K[1]) * tail[1]
+            for i in range(3):
+                vals[2 * i, s0 : s0 + step] = np.maximum(Y[:, i, :].max(axis=0), tail[i])
+                vals[2 * i + 1, s0 : s0 + step] = np.minimum(Y[:, i, :].min(axis=0), -tail[i])
+            vals[6, s0 : s0 + step] = np.maximum(c.max(axis=0), tail_c)
+            vals[7, s0 : s0 + step] = np.minimum(c.min(axis=0), -tail_c)
+        scale = TABLE_PAD * (1.0 + np.abs(vals))
+        vals[0::2] += scale[0::2]
+        vals[1::2] -= scale[1::2]
+        if not np.all(np.isfinite(vals)):
+            raise ConfigError("hold model: the Hold tables of the lag dead-man check are not finite")
+        out.append([tuple(col) for col in vals.T.tolist()])
+    grids = (float(r1[0]), float(r1[1] - r1[0]), float(r2[0]), float(q[1] - q[0]))
+    return out, grids
+
+
+def _interp(tab: list[tuple[float, ...]], nr: int, fx: float, fy: float) -> list[float]:
+    """The eight bounds at fractional grid position (fx, fy) (ir + fr, iq + fq): barycentric
+    interpolation on the cell's triangle. Each sup is convex in w (a sup of linear functions, the
+    tail a norm), each inf concave, so this is an upper (lower) bound of the sup (inf) in between."""
+    ir = min(int(fx), nr - 2)
+    fr = fx - ir
+    iq = min(int(fy), (len(tab) // nr) - 2)
+    fq = fy - iq
+    k = iq * nr + ir
+    if fr + fq <= 1.0:
+        f0, f1, f2 = tab[k], tab[k + 1], tab[k + nr]  # (0,0), (1,0), (0,1)
+        return [a + fr * (b - a) + fq * (c - a) for a, b, c in zip(f0, f1, f2, strict=True)]
+    f0, f1, f2 = tab[k + nr + 1], tab[k + nr], tab[k + 1]  # (1,1), (0,1), (1,0)
+    gr, gq = 1.0 - fr, 1.0 - fq
+    return [a + gr * (b - a) + gq * (c - a) for a, b, c in zip(f0, f1, f2, strict=True)]
+
+
 class LagDeadmanCheck:
     """The dead-man check on a lag certificate (module docstring); the interface of
     :class:`guard.decide.deadman.DeadmanCheck` (``safe``, ``margin``, ``fly_window``, ``eps``)."""
@@ -171,6 +237,37 @@ class LagDeadmanCheck:
         self._L = hold.accel_limit
         self._ex_fly, self._one_fly = np.exp(-self._t_fly / self.tau), -np.expm1(-self._t_fly / self.tau)
         self._ex_s, self._one_s = np.exp(-self._taus / self.tau), -np.expm1(-self._taus / self.tau)
+        self._build_fast(h)
+
+    def _build_fast(self, h: float) -> None:
+        """The constants and tables of :meth:`margin` (module docstring, "Tables")."""
+        tau, (lo, hi) = self.tau, self.fly_window
+        self._hu_l, self._hl_l = self._hu.tolist(), self._hl.tolist()
+        self._tm = 0.5 * (lo + hi)  # the one sampled fly duration, and what it misses either side
+        self._dm = 0.5 * (hi - lo)
+        self._ex_m, self._one_m = math.exp(-self._tm / tau), -math.expm1(-self._tm / tau)
+        self._ex_lo, self._ex_hi, self._one_hi = math.exp(-lo / tau), math.exp(-hi / tau), -math.expm1(-hi / tau)
+        self._fly_c = (0.5 * hi, -math.expm1(-0.5 * hi / tau))  # the fly phase's middle position sample
+        self._d2_fly = (0.5 * hi) ** 2 / 8.0  # the chord bound over half the fly phase
+        self._rows = [(j, hu, hl) for j, (hu, hl) in enumerate(zip(self._hu_l, self._hl_l, strict=True))
+                      if hu > 0.0 or hl < 0.0]
+        self._z_vel_min = min(self.hold.z_vel_max_up, self.hold.z_vel_max_dn)
+        self._h2 = h * h / 8.0
+        vel = [1 + 3 * i for i in range(self.axes)]
+        vmax = [max(1.0 / self._hu[i] if self._hu[i] > 0 else math.inf,
+                    -1.0 / self._hl[i] if self._hl[i] < 0 else math.inf) for i in vel]
+        s_max = math.hypot(vmax[0], vmax[1])
+        self._fast: list[tuple[Any, ...]] | None = None
+        if not math.isfinite(s_max):
+            return  # an unbounded entry speed: no table reaches; the sampled form throughout
+        A = self.hold.brake_accel
+        r_max = TABLE_SPEED_FACTOR * s_max / (2.0 * A)
+        self._r_max = r_max
+        fast = []
+        for Mk, G_inf, _G, K in self._laws:
+            tabs, (r01, dr, r02, dq) = _hold_tables(Mk, G_inf, K, r_max)
+            fast.append((tabs[0], tabs[1], r01, dr, r02, dq, G_inf.tolist(), abs(float(K[0])), abs(float(K[1]))))
+        self._fast = fast
 
     # ------------------------------------------------------------------ the check
 
@@ -178,7 +275,169 @@ class LagDeadmanCheck:
         return self.margin(x, u) > self.eps
 
     def margin(self, x: Vec, u: Vec) -> float:
-        """A lower bound of min over the trajectory and the H rows of 1 - a_i' x(t); -inf if unusable."""
+        """A lower bound of min over the trajectory and the H rows of 1 - a_i' x(t); -inf if unusable.
+
+        The tabulated form (module docstring, "Tables"), in plain floats; :meth:`margin_sampled`
+        where the tables do not reach (an entry speed beyond them) or the input is not 3 m and m
+        plain numbers."""
+        fast = self._fast
+        if fast is None:
+            return self.margin_sampled(x, u)
+        m = self.axes
+        try:
+            xs = [float(v) for v in x]  # type: ignore[union-attr]
+            us = [float(v) for v in u]  # type: ignore[union-attr]
+        except (TypeError, ValueError):
+            return self.margin_sampled(x, u)
+        if len(xs) != 3 * m or len(us) != m:
+            return self.margin_sampled(x, u)
+        isf = math.isfinite
+        if not all(map(isf, xs)) or not all(map(isf, us)):
+            return -math.inf
+        hold, tau, L = self.hold, self.tau, self._L
+        nrm = math.hypot(us[0], us[1])
+        if nrm > L:  # the sim's tilt saturation of the flown command
+            us[0] *= L / nrm
+            us[1] *= L / nrm
+        if m == 3:
+            zl = hold.accel_z_limit
+            us[2] = -zl if us[2] < -zl else (zl if us[2] > zl else us[2])
+        hi_t, dm, tm = self.fly_window[1], self._dm, self._tm
+        ex_m, one_m, ex_lo, ex_hi, one_hi = self._ex_m, self._one_m, self._ex_lo, self._ex_hi, self._one_hi
+        d2, (t_c, one_c) = self._d2_fly, self._fly_c
+        lo_c = [0.0] * (3 * m)
+        hi_c = [0.0] * (3 * m)
+        ent = []
+        for i in range(m):
+            j = 3 * i
+            p0, v0, a0 = xs[j], xs[j + 1], xs[j + 2]
+            ui = us[i]
+            d0 = a0 - ui
+            dt = d0 * tau
+            # 1. the fly phase: a monotone (its ends), v exact (its ends and where a = 0), p at
+            # 0, hi / 2, hi with the chord bound between them (|p''| = |a| <= max(|a0|, |u|))
+            pc = p0 + v0 * t_c + 0.5 * ui * t_c * t_c + dt * (t_c - tau * one_c)
+            pe = p0 + v0 * hi_t + 0.5 * ui * hi_t * hi_t + dt * (hi_t - tau * one_hi)
+            aa0 = a0 if a0 >= 0.0 else -a0
+            au = ui if ui >= 0.0 else -ui
+            pad = (aa0 if aa0 > au else au) * d2
+            plo = p0 if p0 < pc else pc
+            plo = plo if plo < pe else pe
+            phi = p0 if p0 > pc else pc
+            phi = phi if phi > pe else pe
+            a_end = ui + d0 * ex_hi
+            v_end = v0 + ui * hi_t + dt * one_hi
+            vlo, vhi = (v0, v_end) if v0 < v_end else (v_end, v0)
+            if d0 != 0.0:
+                rr = -ui / d0
+                if ex_hi < rr < 1.0:
+                    ts = -tau * math.log(rr)
+                    vs = v0 + ui * ts + dt * (1.0 - rr)
+                    if vs < vlo:
+                        vlo = vs
+                    elif vs > vhi:
+                        vhi = vs
+            lo_c[j], hi_c[j] = plo - pad, phi + pad
+            lo_c[j + 1], hi_c[j + 1] = vlo, vhi
+            lo_c[j + 2], hi_c[j + 2] = (a0, a_end) if a0 < a_end else (a_end, a0)
+            # the Hold entry at the middle of the fly window, and what it misses over half of it
+            a_lo = ui + d0 * ex_lo
+            ae = abs(a_end)
+            al = abs(a_lo)
+            ent.append((p0 + v0 * tm + 0.5 * ui * tm * tm + dt * (tm - tau * one_m), v0 + ui * tm + dt * one_m,
+                        ui + d0 * ex_m, (vhi if vhi > -vlo else -vlo) * dm, (ae if ae > al else al) * dm,
+                        abs(d0) * ex_lo / tau * dm))
+        # 2. the Hold phase, from the tables
+        A = hold.brake_accel
+        s = math.hypot(ent[0][1], ent[1][1])
+        r = s / (2.0 * A)
+        if r > self._r_max:
+            return self.margin_sampled(x, u)
+        dvv = math.hypot(ent[0][4], ent[1][4])
+        de = (2.0 * s * dvv + dvv * dvv) / (2.0 * A)  # |v1 s - v1' s'| over the window, / (2 A)
+        h2 = self._h2
+        nr1, nr2, nq1 = TABLE_NR - 1.0, 2.0 * TABLE_NR - 2.0, TABLE_NQ - 1.0
+        c_h0 = 0.0
+        for i in range(m):
+            p1, v1, a1, dp, dv, da = ent[i]
+            law = 0 if i < 2 else 1
+            tab1, tab2, r01, dr, r02, dq, Gi, k0, k1 = fast[law]
+            rr = r if law == 0 else 0.0
+            av, aa = abs(v1), abs(a1)
+            if av == 0.0 and aa == 0.0:
+                esup = einf = vsup = vinf = asup = ainf = c_abs = 0.0
+            else:
+                if aa <= av:  # chart 1: z1 = v1 (-r, 1, a1 / v1)
+                    f, tab, nr, nrf = v1, tab1, TABLE_NR, nr1
+                    fx, fy = (rr - r01) / dr, (a1 / v1 + 1.0) / dq
+                else:  # chart 2: z1 = a1 (-r v1 / a1, v1 / a1, 1)
+                    qq = v1 / a1
+                    f, tab, nr, nrf = a1, tab2, 2 * TABLE_NR - 1, nr2
+                    fx, fy = (rr * qq - r02) / dr, (qq + 1.0) / dq
+                fx = 0.0 if fx < 0.0 else (nrf if fx > nrf else fx)
+                fy = 0.0 if fy < 0.0 else (nq1 if fy > nq1 else fy)
+                w = _interp(tab, nr, fx, fy)
+                if f >= 0.0:
+                    esup, einf, vsup, vinf, asup, ainf, csup, cinf = (f * w[0], f * w[1], f * w[2], f * w[3],
+                                                                      f * w[4], f * w[5], f * w[6], f * w[7])
+                else:  # sup <-> inf
+                    esup, einf, vsup, vinf, asup, ainf, csup, cinf = (f * w[1], f * w[0], f * w[3], f * w[2],
+                                                                      f * w[5], f * w[4], f * w[7], f * w[6])
+                c_abs = csup if csup > -cinf else -cinf
+            dz0 = de if law == 0 else 0.0
+            g0, g1, g2 = Gi
+            se = g0[0] * dz0 + g0[1] * dv + g0[2] * da  # what the sampled duration misses, through G
+            sv = g1[0] * dz0 + g1[1] * dv + g1[2] * da
+            sa = g2[0] * dz0 + g2[1] * dv + g2[2] * da
+            c_bound = c_abs + k0 * se + k1 * sv
+            a_abs = (asup if asup > -ainf else -ainf) + sa
+            ext_e = se + (a_abs if a_abs > c_bound else c_bound) * h2 + dp + dz0
+            ext_v = sv + (c_bound + a_abs) / tau * h2
+            base = p1 + v1 * rr  # the target p_t = p1 - e1 (horizontal), the entry altitude (vertical)
+            j = 3 * i
+            t0 = einf + base - ext_e
+            if t0 < lo_c[j]:
+                lo_c[j] = t0
+            t0 = esup + base + ext_e
+            if t0 > hi_c[j]:
+                hi_c[j] = t0
+            t0 = vinf - ext_v
+            if t0 < lo_c[j + 1]:
+                lo_c[j + 1] = t0
+            t0 = vsup + ext_v
+            if t0 > hi_c[j + 1]:
+                hi_c[j + 1] = t0
+            t0 = ainf - sa
+            if t0 < lo_c[j + 2]:
+                lo_c[j + 2] = t0
+            t0 = asup + sa
+            if t0 > hi_c[j + 2]:
+                hi_c[j + 2] = t0
+            if law == 0:
+                if i == 0:
+                    c_h0 = c_bound
+                elif math.hypot(c_h0, c_bound) >= L:
+                    return -math.inf  # braking would reach the tilt limit: not modelled
+            else:
+                vsp = hold.z_p * ((esup if esup > -einf else -einf) + se)
+                if c_bound >= hold.accel_z_limit or vsp >= self._z_vel_min:
+                    return -math.inf  # the vertical Hold would saturate: not modelled
+        marg = math.inf
+        for j, hu, hl in self._rows:
+            if hu > 0.0:
+                t0 = 1.0 - hu * hi_c[j]
+                if t0 < marg:
+                    marg = t0
+            if hl < 0.0:
+                t0 = 1.0 - hl * lo_c[j]
+                if t0 < marg:
+                    marg = t0
+        return marg
+
+    def margin_sampled(self, x: Vec, u: Vec) -> float:
+        """The reference form of :meth:`margin` (module docstring, steps 1-3 as written: the fly
+        phase on a 2.5 ms grid, ``samples`` fly durations, the Hold trajectory of each tabulated tick
+        by tick); used by :meth:`margin` where its tables do not reach, and by the tests."""
         try:
             xv = np.asarray(x, dtype=np.float64).reshape(-1)
             uv = np.asarray(u, dtype=np.float64).reshape(-1)

@@ -8,6 +8,9 @@
 * ``campaign`` (with ``--campaign``): Table I timed whole, and ``batched_us_per_run_step`` /
   ``scalar_us_per_run_step`` / ``speedup``: the guarded arm per run-step, the batched engine against
   the scalar campaign, alternated in one run (:func:`bench_campaign`);
+* ``decision`` (with ``--decision``): the guard's whole decision step, the Supervisor with the
+  dead-man gate, for the paper's model and the response-lag certificates side by side
+  (:mod:`sim.program.bench_decision`);
 * ``e2e_us`` / ``lockstep_realtime_factor`` (with ``--e2e``): the whole stack, see
   :mod:`sim.program.bench_e2e` when present.
 
@@ -235,6 +238,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--campaign", action="store_true",
                         help="also time the Table I campaign (300 runs x 600 steps, tracker) for the certificate, "
                         "and the batched engine against the scalar campaign per run-step, side by side")
+    parser.add_argument("--decision", action="store_true",
+                        help="also time the guard's whole decision step (Supervisor + dead-man gate) for quadrotor_2d "
+                        "and the response-lag certificates side by side (--decision-certificates)")
+    parser.add_argument("--decision-certificates", metavar="C[,C...]", default="quadrotor_2d,px4_lag_2d,px4_lag_3d",
+                        help="with --decision: the certificates, the first the reference (default %(default)s)")
     parser.add_argument("--trust", action="store_true",
                         help="also time state -> setpoint round trips over zenoh: TCP, mutual TLS + ACL, and with "
                         "the end-to-end layer of --keys (its added latency per step)")
@@ -271,6 +279,13 @@ def run(args: argparse.Namespace) -> int:
         res["trust"] = bench_trust(args.trust_steps)
     if args.campaign:
         res["campaign"] = bench_campaign(args.certificate, args.seed)
+    if args.decision:
+        from sim.program.bench_decision import bench_decision
+
+        names = tuple(v.strip() for v in str(args.decision_certificates).split(",") if v.strip())
+        if not names:
+            raise ConfigError("--decision-certificates: at least one certificate")
+        res["decision"] = bench_decision(names, min(args.steps, 12000), args.seed)
     if args.timing_bounds:
         from sim.program.bench_timing import timing_acceptance
 
@@ -311,6 +326,10 @@ def run(args: argparse.Namespace) -> int:
               f"default) batched {c['batched_us_per_run_step_chunk1000']} us (speedup {c['speedup_chunk1000']}x; "
               f"CPU {c['batched_cpu_us_per_run_step_chunk1000']} us, {c['cpu_speedup_chunk1000']}x), peak "
               f"{c['chunk_peak_mb']} MB of arrays")
+    if "decision" in res:
+        from sim.program.bench_decision import print_decision
+
+        print_decision(res["decision"])
     if "e2e_us" in res:
         e = res["e2e_us"]
         print(f"end to end (setpoint arrival -> MAVLink send): p50 {e['p50']} us  p99 {e['p99']} us; "

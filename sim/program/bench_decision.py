@@ -1,0 +1,153 @@
+"""``safesec bench --decision``: the guard's whole decision step, side by side per certificate.
+
+What :class:`guard.decide.step.GuardCore` asks of the Supervisor per engaged step: one
+:meth:`guard.decide.supervisor.Supervisor.step` built as the guard builds it
+(:func:`guard.decide.robust.make_supervisor` with the certificate's own disturbance bound or
+mismatch budget) with the dead-man gate of the certificate's model (:class:`DeadmanCheck`, or
+:class:`guard.decide.deadman_lag.LagDeadmanCheck` for a response-lag certificate) at the guard's
+default loss timeout: the safety monitor, the dead-man check of u_ai, the OP, and on every
+fallback the dead-man check of the fallback. Steps are replayed from guarded tracker runs from the
+campaign's secret starts, generated with the same gated Supervisor, so the mix of verdicts is the
+guard's. Beside each gated figure, ``deadman_margin_us``: one dead-man check of u_ai alone on the
+same steps, and ``ungated_step_us``: the same Supervisor without the gate.
+
+Percentiles of one run, all certificates in one process one after the other (``rounds`` times,
+alternated); nothing here asserts a target.
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+from typing import Any
+
+import numpy as np
+
+from certificates import load_certificate
+from guard.decide.deadman import DeadmanCheck, HoldModel
+from guard.decide.robust import make_supervisor
+from guard.vehicle.deadman_setup import DEADMAN_EPS, _check_for
+
+__all__ = ["DEFAULT_CERTIFICATES", "bench_decision"]
+
+#: The paper's model beside the shipped response-lag profiles.
+DEFAULT_CERTIFICATES = ("quadrotor_2d", "px4_lag_2d", "px4_lag_3d")
+
+
+def _pcts(a: np.ndarray) -> dict[str, float]:
+    return {"p50": round(float(np.percentile(a, 50)), 2), "p99": round(float(np.percentile(a, 99)), 2),
+            "max": round(float(np.max(a)), 2)}
+
+
+def _runs(cert: Any, dm: DeadmanCheck | None, runs: int, steps: int, seed: int) -> list[dict[str, Any]]:
+    from sim.agents import make_agent
+    from sim.program.scalar import _view, secret_starts
+
+    X0 = secret_starts(cert, runs, seed)
+    view = _view(cert)
+    agent = make_agent("tracker", input_box=(cert.input_box.lower, cert.input_box.upper))
+    out = []
+    for r in range(runs):
+        sup = make_supervisor(cert, "paper", "auto", dm).sup
+        x = X0[r].copy()
+        sup.reset(x)
+        agent.reset(x[view], seed * 100003 + r)
+        xs, us = [], []
+        for k in range(steps):
+            u_ai = np.asarray(agent.act(k, x[view]), dtype=float)
+            xs.append(x.copy())
+            us.append(u_ai)
+            d = sup.step(x, u_ai)
+            x = cert.A @ x + cert.B @ d.u
+        out.append({"x0": X0[r], "x": xs, "u": us})
+    return out
+
+
+def _time(cert: Any, dm: DeadmanCheck | None, trajs: list[dict[str, Any]]) -> tuple[np.ndarray, dict[str, int]]:
+    lat: list[float] = []
+    verdicts: dict[str, int] = {}
+    rejected = unsafe = 0
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for tr in trajs:
+            sup = make_supervisor(cert, "paper", "auto", dm).sup
+            sup.reset(tr["x0"])
+            for x, u in zip(tr["x"], tr["u"], strict=True):
+                t0 = time.perf_counter_ns()
+                d = sup.step(x, u)
+                lat.append((time.perf_counter_ns() - t0) / 1e3)
+                verdicts[d.verdict] = verdicts.get(d.verdict, 0) + 1
+            rejected += sup.deadman_rejected
+            unsafe += sup.deadman_fallback_unsafe
+    finally:
+        if gc_was:
+            gc.enable()
+    verdicts["deadman_rejected"] = rejected
+    verdicts["fallback_not_deadman_safe"] = unsafe
+    return np.array(lat), verdicts
+
+
+def _time_margin(dm: DeadmanCheck, trajs: list[dict[str, Any]]) -> np.ndarray:
+    lat: list[float] = []
+    for tr in trajs:
+        for x, u in zip(tr["x"], tr["u"], strict=True):
+            xl, ul = x.tolist(), u.tolist()  # as the Supervisor passes them
+            t0 = time.perf_counter_ns()
+            dm.margin(xl, ul)
+            lat.append((time.perf_counter_ns() - t0) / 1e3)
+    return np.array(lat)
+
+
+def bench_decision(certificates: tuple[str, ...] = DEFAULT_CERTIFICATES, steps_total: int = 12000,
+                   seed: int = 0, loss_timeout: float = 0.3, rounds: int = 2) -> dict[str, Any]:
+    """Per certificate: ``step_us`` (gated), ``ungated_step_us``, ``deadman_margin_us``, the verdict
+    counts; and ``p99_ratio_to``: each gated step p99 over the first certificate's ungated step p99
+    (the best round of each, ``rounds`` rounds alternated over the certificates)."""
+    steps = 600
+    runs = max(1, -(-steps_total // steps))
+    prep = []
+    for name in certificates:
+        cert = load_certificate(name)
+        t0 = time.perf_counter()
+        dm = _check_for(cert, loss_timeout, HoldModel(), DEADMAN_EPS)
+        build_s = time.perf_counter() - t0
+        trajs = _runs(cert, dm, runs, steps, seed)
+        _time(cert, dm, trajs[:1])  # warm-up
+        prep.append((name, cert, dm, trajs, build_s))
+    best: dict[str, dict[str, Any]] = {}
+    for _ in range(max(1, rounds)):
+        for name, cert, dm, trajs, build_s in prep:
+            gated, verdicts = _time(cert, dm, trajs)
+            ungated, _ = _time(cert, None, trajs)
+            marg = _time_margin(dm, trajs)
+            res = {"steps": int(gated.size), "step_us": _pcts(gated), "ungated_step_us": _pcts(ungated),
+                   "deadman_margin_us": _pcts(marg), "verdicts": verdicts, "deadman": type(dm).__name__,
+                   "deadman_build_s": round(build_s, 3)}
+            old = best.get(name)
+            if old is None or res["step_us"]["p99"] < old["step_us"]["p99"]:
+                best[name] = res
+    ref_name = certificates[0]
+    ref = best[ref_name]["ungated_step_us"]["p99"]
+    out: dict[str, Any] = {"loss_timeout": loss_timeout, "rounds": rounds, "reference": f"{ref_name} ungated step p99",
+                           "certificates": best}
+    try:
+        import os
+
+        out["load_average"] = [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        out["load_average"] = None
+    for name in certificates:
+        best[name]["p99_ratio_to_reference"] = round(best[name]["step_us"]["p99"] / ref, 2)
+    return out
+
+
+def print_decision(res: dict[str, Any]) -> None:
+    print(f"decision step (Supervisor + dead-man gate, loss timeout {res['loss_timeout']:g} s; best of "
+          f"{res['rounds']} rounds; load average {res['load_average']}), us p50 / p99 / max:")
+    for name, r in res["certificates"].items():
+        s, u, m = r["step_us"], r["ungated_step_us"], r["deadman_margin_us"]
+        print(f"  {name:14s} gated {s['p50']:>8} {s['p99']:>8} {s['max']:>9}   ungated {u['p50']:>7} {u['p99']:>8}"
+              f"   dead-man check {m['p50']:>8} {m['p99']:>8}   p99 / {res['reference']}: "
+              f"{r['p99_ratio_to_reference']}x  ({r['steps']} steps, {r['verdicts'].get('accepted', 0)} accepted, "
+              f"{r['verdicts']['deadman_rejected']} dead-man rejected)")

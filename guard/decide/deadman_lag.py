@@ -157,10 +157,11 @@ def _hold_tables(Mk: Array, G_inf: Array, K: Array, r_max: float, nr: int = TABL
     return out, grids
 
 
-def _interp(tab: list[tuple[float, ...]], nr: int, fx: float, fy: float) -> list[float]:
-    """The eight bounds at fractional grid position (fx, fy) (ir + fr, iq + fq): barycentric
+def _interp(tab: list[tuple[float, ...]], nr: int, fx: float, fy: float, f: float) -> list[float]:
+    """f times the eight bounds at fractional grid position (fx, fy) (ir + fr, iq + fq): barycentric
     interpolation on the cell's triangle. Each sup is convex in w (a sup of linear functions, the
-    tail a norm), each inf concave, so this is an upper (lower) bound of the sup (inf) in between."""
+    tail a norm), each inf concave, so this is an upper (lower) bound of the sup (inf) in between;
+    for f < 0 the sups and infs swap (returned in the order sup, inf of e, v, a, c all the same)."""
     ir = min(int(fx), nr - 2)
     fr = fx - ir
     iq = min(int(fy), (len(tab) // nr) - 2)
@@ -168,10 +169,15 @@ def _interp(tab: list[tuple[float, ...]], nr: int, fx: float, fy: float) -> list
     k = iq * nr + ir
     if fr + fq <= 1.0:
         f0, f1, f2 = tab[k], tab[k + 1], tab[k + nr]  # (0,0), (1,0), (0,1)
-        return [a + fr * (b - a) + fq * (c - a) for a, b, c in zip(f0, f1, f2, strict=True)]
-    f0, f1, f2 = tab[k + nr + 1], tab[k + nr], tab[k + 1]  # (1,1), (0,1), (1,0)
-    gr, gq = 1.0 - fr, 1.0 - fq
-    return [a + gr * (b - a) + gq * (c - a) for a, b, c in zip(f0, f1, f2, strict=True)]
+    else:
+        f0, f1, f2 = tab[k + nr + 1], tab[k + nr], tab[k + 1]  # (1,1), (0,1), (1,0)
+        fr, fq = 1.0 - fr, 1.0 - fq  # the weights of (0,1) and (1,0)
+    w1, w2 = f * fr, f * fq
+    w0 = f - w1 - w2
+    out = [w0 * a + w1 * b + w2 * c for a, b, c in zip(f0, f1, f2, strict=True)]
+    if f < 0.0:
+        out[0::2], out[1::2] = out[1::2], out[0::2]
+    return out
 
 
 class LagDeadmanCheck:
@@ -376,13 +382,7 @@ class LagDeadmanCheck:
                     fx, fy = (rr * qq - r02) / dr, (qq + 1.0) / dq
                 fx = 0.0 if fx < 0.0 else (nrf if fx > nrf else fx)
                 fy = 0.0 if fy < 0.0 else (nq1 if fy > nq1 else fy)
-                w = _interp(tab, nr, fx, fy)
-                if f >= 0.0:
-                    esup, einf, vsup, vinf, asup, ainf, csup, cinf = (f * w[0], f * w[1], f * w[2], f * w[3],
-                                                                      f * w[4], f * w[5], f * w[6], f * w[7])
-                else:  # sup <-> inf
-                    esup, einf, vsup, vinf, asup, ainf, csup, cinf = (f * w[1], f * w[0], f * w[3], f * w[2],
-                                                                      f * w[5], f * w[4], f * w[7], f * w[6])
+                esup, einf, vsup, vinf, asup, ainf, csup, cinf = _interp(tab, nr, fx, fy, f)
                 c_abs = csup if csup > -cinf else -cinf
             dz0 = de if law == 0 else 0.0
             g0, g1, g2 = Gi

@@ -394,6 +394,8 @@ class _Lazy:
     violation: Callable[[int], float]  # > 0 where the current answer violates constraint i
     count: int
     initial: list[int]
+    #: the same for many constraints at once (the same numbers as ``violation``; None: one by one)
+    violations: Callable[[list[int]], Array] | None = None
 
 
 def _rpi_lazy(cp: Any, Qv: Any, g: Any, dist: list[Array], lam: float, mg: float) -> _Lazy:
@@ -447,7 +449,7 @@ def _solve_lazy(cp: Any, objective: Any, cons: list[Any], lazies: list[_Lazy], s
             rest = [i for i in range(lz.count) if i not in active[j]]
             if not rest:
                 continue
-            v = np.array([lz.violation(i) for i in rest])
+            v = lz.violations(rest) if lz.violations is not None else np.array([lz.violation(i) for i in rest])
             new = [rest[int(k)] for k in np.argsort(-v)[:LAZY_ADD] if v[int(k)] > LAZY_TOL]
             active[j].update(new)
             added += len(new)
@@ -786,6 +788,32 @@ class _RobustFamily:
                       [G, d.reshape(k, 1), Q]])
         return -float(np.linalg.eigvalsh((M + M.T) / 2.0)[0])
 
+    def violations(self, idx: list[int]) -> Array:
+        """:meth:`violation` of the constraints ``idx`` at once: the current answer's values read
+        once per group expression (not once per constraint), the matrices of one expression
+        stacked into one batched eigenvalue call (LAPACK per matrix, the same numbers)."""
+        out = np.empty(len(idx))
+        by_g: dict[int, list[int]] = {}
+        for pos, i in enumerate(idx):
+            by_g.setdefault(id(self.items[i][1]), []).append(pos)
+        for pos_list in by_g.values():
+            Qg, g, tau, _ = self.items[idx[pos_list[0]]]
+            Q = np.asarray(Qg.value, dtype=float)
+            Q = (Q + Q.T) / 2
+            G = np.asarray(g.value, dtype=float)
+            k = Q.shape[0]
+            t = float(tau.value)
+            M = np.empty((len(pos_list), 2 * k + 1, 2 * k + 1))
+            M[:] = np.block([[self.lam * Q, np.zeros((k, 1)), G.T], [np.zeros((1, k)), np.array([[t]]),
+                                                                      np.zeros((1, k))],
+                             [G, np.zeros((k, 1)), Q]])
+            for row, pos in enumerate(pos_list):
+                d = self.items[idx[pos]][3]
+                M[row, k, k + 1:] = d
+                M[row, k + 1:, k] = d
+            out[pos_list] = -np.linalg.eigvalsh((M + np.swapaxes(M, 1, 2)) / 2.0)[:, 0]
+        return out
+
     def lazy(self) -> Any:
 
         # start with the largest point of every group (by norm)
@@ -796,7 +824,7 @@ class _RobustFamily:
             if key not in first or nrm > first[key][0]:
                 first[key] = (nrm, i)
         start = {i for _, i in first.values()} | {i for i in self.warm if i < len(self.items)}
-        return _Lazy(self.make, self.violation, len(self.items), sorted(start))
+        return _Lazy(self.make, self.violation, len(self.items), sorted(start), self.violations)
 
 
 def _stage1_mismatch(cp: Any, spec: ProblemSpec, notes: list[str],

@@ -37,6 +37,29 @@ model and is refused in one line):
 
 Every approximation above is on the safe side (an upper bound of the excursion), so ``margin`` is a
 lower bound of the exact one and ``safe`` never passes a command the model would not.
+
+Tables (what :meth:`LagDeadmanCheck.margin` computes per call; :meth:`LagDeadmanCheck.margin_sampled`
+is steps 1-3 as written above, kept as the reference and for what the tables do not reach).
+The Hold trajectory from z1 = (e1, v1, a1) is M^k z1, linear in z1, and horizontally
+e1 = -r v1 with r = |v1_horizontal| / (2 MPC_ACC_HOR) (vertically r = 0). So every extreme the
+check needs (sup and inf over all ticks k >= 0, tail included, of e, v, a and the demand c = K z)
+is a positively homogeneous function of z1, and over the two charts
+    chart 1 (|a1| <= |v1|): z1 = v1 (-r, 1, q),   q = a1 / v1 in [-1, 1], r in [0, r_max],
+    chart 2 (|a1| > |v1|):  z1 = a1 (-r', q', 1), q' = v1 / a1 in (-1, 1), r' = r q' in [-r_max, r_max],
+it is f times a function of two numbers that is *convex* (a sup: a sup over k of linear functions,
+the tail G_inf |M^N w| a norm) or *concave* (an inf); for f < 0 sup and inf swap. These are
+tabulated once per certificate on a grid (``TABLE_NR`` x ``TABLE_NQ`` vertices per chart, r_max
+from the box's largest entry speed times ``TABLE_SPEED_FACTOR``), exactly at the vertices, widened
+by a relative ``TABLE_PAD``; between vertices the barycentric interpolation on the cell's triangle
+lies above a convex function and below a concave one, so it bounds them on the safe side. Per call
+the fly phase is closed form (a at its ends, v at its ends and where a = 0, p at 0, hi / 2 and hi
+with the chord bound), the fly duration is sampled once, at the middle of the window, with what it
+misses over half the window bounded as in step 3 (|v|, |a| and |a'| = |a0 - u| e^(-lo / tau) / tau
+over the window; through G_inf, the sup of every power), and each axis' Hold extremes come from one
+table interpolation, in plain floats (no numpy per call; ``safesec bench --decision`` times it).
+An entry speed beyond
+the tables (far outside the box) or an input that is not 3 m and m plain numbers takes the sampled
+form.
 """
 
 from __future__ import annotations
@@ -131,8 +154,8 @@ def _hold_tables(Mk: Array, G_inf: Array, K: Array, r_max: float, nr: int = TABL
     q = np.linspace(-1.0, 1.0, nq)
     out = []
     for chart, rg in ((1, r1), (2, r2)):
-        R, Qg = np.meshgrid(rg, q)  # (nq, nr): index iq * nr + ir after ravel
-        R, Qg = R.ravel(), Qg.ravel()
+        R2, Q2 = np.meshgrid(rg, q)  # (nq, nr): index iq * nr + ir after ravel
+        R, Qg = R2.ravel(), Q2.ravel()
         W = np.stack([-R, np.ones_like(R), Qg]) if chart == 1 else np.stack([-R, Qg, np.ones_like(R)])
         vals = np.empty((8, W.shape[1]))
         step = 512
@@ -291,8 +314,8 @@ class LagDeadmanCheck:
             return self.margin_sampled(x, u)
         m = self.axes
         try:
-            xs = [float(v) for v in x]  # type: ignore[union-attr]
-            us = [float(v) for v in u]  # type: ignore[union-attr]
+            xs = [float(v) for v in x]
+            us = [float(v) for v in u]
         except (TypeError, ValueError):
             return self.margin_sampled(x, u)
         if len(xs) != 3 * m or len(us) != m:

@@ -121,7 +121,7 @@ def bench_decision(certificates: tuple[str, ...] = DEFAULT_CERTIFICATES, steps_t
             gated, verdicts = _time(cert, dm, trajs)
             ungated, _ = _time(cert, None, trajs)
             marg = _time_margin(dm, trajs)
-            res = {"steps": int(gated.size), "step_us": _pcts(gated), "ungated_step_us": _pcts(ungated),
+            res: dict[str, Any] = {"steps": int(gated.size), "step_us": _pcts(gated), "ungated_step_us": _pcts(ungated),
                    "deadman_margin_us": _pcts(marg), "verdicts": verdicts, "deadman": type(dm).__name__,
                    "deadman_build_s": round(build_s, 3)}
             old = best.get(name)

@@ -100,14 +100,18 @@ def _first_line(err: BaseException) -> str:
 
 
 def _run_solver(prob: Any, solver: str) -> None:
+    """``ignore_dpp``: the stages have no cvxpy Parameters, so the DPP analysis and its
+    parametrised compilation only cost time (about a tenth of a lag profile's synthesis); the
+    problem data, and so the answer, are the same."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "solution may be inaccurate": the status says so, verify decides
         if solver == "CLARABEL":
-            prob.solve(solver=solver, max_iter=500, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
+            prob.solve(solver=solver, max_iter=500, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9,
+                       ignore_dpp=True)
         elif solver == "SCS":
-            prob.solve(solver=solver, eps=1e-8, max_iters=100000)
+            prob.solve(solver=solver, eps=1e-8, max_iters=100000, ignore_dpp=True)
         else:
-            prob.solve(solver=solver)
+            prob.solve(solver=solver, ignore_dpp=True)
 
 
 def _solve(cp: Any, prob: Any, spec: ProblemSpec, stage: str, notes: list[str]) -> str:
@@ -441,7 +445,11 @@ def _solve_lazy(cp: Any, objective: Any, cons: list[Any], lazies: list[_Lazy], s
     for rnd in range(1, LAZY_ROUNDS + 2):
         if rnd == LAZY_ROUNDS + 1:  # did not settle: everything at once
             active = [set(range(lz.count)) for lz in lazies]
-        extra = [made[j].setdefault(i, lz.make(i)) for j, lz in enumerate(lazies) for i in sorted(active[j])]
+        for j, lz in enumerate(lazies):  # each constraint built once, reused by the later rounds
+            for i in active[j]:
+                if i not in made[j]:
+                    made[j][i] = lz.make(i)
+        extra = [made[j][i] for j in range(len(lazies)) for i in sorted(active[j])]
         prob = cp.Problem(objective, cons + extra)
         solver = _solve(cp, prob, spec, stage, notes)
         added = 0

@@ -134,15 +134,18 @@ def _traj(Mk2: Array, z1: Array) -> Array:
 
 #: The Hold tables' grids: chart 1 over (r, q) in [0, r_max] x [-1, 1], chart 2 over (r', q') in
 #: [-r_max, r_max] x [-1, 1] (module docstring, "Tables"); r_max = this many times the largest
-#: entry speed the box allows, over 2 MPC_ACC_HOR.
-TABLE_NR, TABLE_NQ, TABLE_SPEED_FACTOR = 33, 129, 1.25
+#: entry speed the box allows, over 2 MPC_ACC_HOR. On 1500 random states per profile, 33 x 129
+#: vertices moved the margin's p99 loss against :meth:`LagDeadmanCheck.margin_sampled` by less than
+#: 1e-4 (0.0045 here, 0.0054 in 3D; it is the one fly-duration sample's, not the grid's) at twice the
+#: build time.
+TABLE_NR, TABLE_NQ, TABLE_SPEED_FACTOR = 17, 65, 1.25
 #: Rounding of the tables and of their interpolation: every bound widened by this, relative to the
 #: size of its terms (an upper bound is never tight, so widening is always on the safe side).
 TABLE_PAD = 1e-12
 
 
-def _hold_tables(Mk: Array, G_inf: Array, K: Array, r_max: float, nr: int = TABLE_NR,
-                 nq: int = TABLE_NQ) -> tuple[list[list[tuple[float, ...]]], tuple[float, float, float, float]]:
+def _hold_tables(Mk: Array, G_inf: Array, K: Array, r_max: float, nr: int,
+                 nq: int) -> tuple[list[list[tuple[float, ...]]], tuple[float, float, float, float]]:
     """Per chart, per grid vertex w (chart 1: w = (-r, 1, q); chart 2: w = (-r', q', 1)), the eight
     numbers (sup, inf of e; of v; of a; of the demand c = K z) over every tick k >= 0 of the Hold
     trajectory M^k w: the tabulated powers ``Mk`` ((N+1) 3, 3) and past them the tail bound
@@ -294,9 +297,10 @@ class LagDeadmanCheck:
         self._r_max = r_max
         fast = []
         for Mk, G_inf, _G, K in self._laws:
-            tabs, (r01, dr, r02, dq) = _hold_tables(Mk, G_inf, K, r_max)
+            tabs, (r01, dr, r02, dq) = _hold_tables(Mk, G_inf, K, r_max, TABLE_NR, TABLE_NQ)
             fast.append((tabs[0], tabs[1], r01, dr, r02, dq, G_inf.tolist(), abs(float(K[0])), abs(float(K[1]))))
         self._fast = fast
+        self._dims = (TABLE_NR, 2 * TABLE_NR - 1, TABLE_NQ)  # the tables' vertices per row (charts 1, 2), rows
 
     # ------------------------------------------------------------------ the check
 
@@ -314,8 +318,8 @@ class LagDeadmanCheck:
             return self.margin_sampled(x, u)
         m = self.axes
         try:
-            xs = [float(v) for v in x]
-            us = [float(v) for v in u]
+            xs = list(map(float, x))
+            us = list(map(float, u))
         except (TypeError, ValueError):
             return self.margin_sampled(x, u)
         if len(xs) != 3 * m or len(us) != m:
@@ -385,7 +389,8 @@ class LagDeadmanCheck:
         dvv = math.hypot(ent[0][4], ent[1][4])
         de = (2.0 * s * dvv + dvv * dvv) / (2.0 * A)  # |v1 s - v1' s'| over the window, / (2 A)
         h2 = self._h2
-        nr1, nr2, nq1 = TABLE_NR - 1.0, 2.0 * TABLE_NR - 2.0, TABLE_NQ - 1.0
+        n1, n2, nq = self._dims
+        nr1, nr2, nq1 = n1 - 1.0, n2 - 1.0, nq - 1.0
         c_h0 = 0.0
         for i in range(m):
             p1, v1, a1, dp, dv, da = ent[i]
@@ -397,11 +402,11 @@ class LagDeadmanCheck:
                 esup = einf = vsup = vinf = asup = ainf = c_abs = 0.0
             else:
                 if aa <= av:  # chart 1: z1 = v1 (-r, 1, a1 / v1)
-                    f, tab, nr, nrf = v1, tab1, TABLE_NR, nr1
+                    f, tab, nr, nrf = v1, tab1, n1, nr1
                     fx, fy = (rr - r01) / dr, (a1 / v1 + 1.0) / dq
                 else:  # chart 2: z1 = a1 (-r v1 / a1, v1 / a1, 1)
                     qq = v1 / a1
-                    f, tab, nr, nrf = a1, tab2, 2 * TABLE_NR - 1, nr2
+                    f, tab, nr, nrf = a1, tab2, n2, nr2
                     fx, fy = (rr * qq - r02) / dr, (qq + 1.0) / dq
                 fx = 0.0 if fx < 0.0 else (nrf if fx > nrf else fx)
                 fy = 0.0 if fy < 0.0 else (nq1 if fy > nq1 else fy)

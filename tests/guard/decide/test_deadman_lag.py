@@ -196,7 +196,7 @@ def test_beyond_the_tables_the_sampled_form() -> None:
 def test_interpolated_tables_bound_the_hold_trajectory() -> None:
     """Between the grid points the interpolated sups (infs) are above (below) the Hold tick
     trajectory's own extremes, computed directly, on both charts and both signs."""
-    from guard.decide.deadman_lag import TABLE_NQ, TABLE_NR, _interp
+    from guard.decide.deadman_lag import _interp
 
     rng = np.random.default_rng(5)
     for chk in (CHECK, CHECK3):
@@ -213,8 +213,9 @@ def test_interpolated_tables_bound_the_hold_trajectory() -> None:
                 c = K[0] * Z[:, 0] + K[1] * Z[:, 1]
                 exact = [Z[:, 0].max(), Z[:, 0].min(), Z[:, 1].max(), Z[:, 1].min(), Z[:, 2].max(), Z[:, 2].min(),
                          c.max(), c.min()]
-                tab, nr, r0 = (tab1, TABLE_NR, r01) if chart == 1 else (tab2, 2 * TABLE_NR - 1, r02)
+                n1, n2, nq = chk._dims
+                tab, nr, r0 = (tab1, n1, r01) if chart == 1 else (tab2, n2, r02)
                 b = _interp(tab, nr, (r - r0) / dr, (q + 1.0) / dq, f)
                 for j in range(0, 8, 2):
                     assert b[j] >= exact[j] - 1e-12 and b[j + 1] <= exact[j + 1] + 1e-12, (law, chart, r, q, f, j)
-            assert TABLE_NQ > 2
+                assert len(tab) == nr * nq

@@ -243,6 +243,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "and the response-lag certificates side by side (--decision-certificates)")
     parser.add_argument("--decision-certificates", metavar="C[,C...]", default="quadrotor_2d,px4_lag_2d,px4_lag_3d",
                         help="with --decision: the certificates, the first the reference (default %(default)s)")
+    parser.add_argument("--decision-rounds", type=int, default=3, metavar="N",
+                        help="with --decision: rounds alternated over the certificates, each percentile the lowest "
+                        "(default %(default)s)")
     parser.add_argument("--trust", action="store_true",
                         help="also time state -> setpoint round trips over zenoh: TCP, mutual TLS + ACL, and with "
                         "the end-to-end layer of --keys (its added latency per step)")
@@ -285,7 +288,9 @@ def run(args: argparse.Namespace) -> int:
         names = tuple(v.strip() for v in str(args.decision_certificates).split(",") if v.strip())
         if not names:
             raise ConfigError("--decision-certificates: at least one certificate")
-        res["decision"] = bench_decision(names, min(args.steps, 12000), args.seed)
+        if not 1 <= args.decision_rounds <= 20:
+            raise ConfigError("--decision-rounds must be in [1, 20]")
+        res["decision"] = bench_decision(names, min(args.steps, 12000), args.seed, rounds=args.decision_rounds)
     if args.timing_bounds:
         from sim.program.bench_timing import timing_acceptance
 

@@ -12,7 +12,7 @@ guard's. Beside each gated figure, ``deadman_margin_us``: one dead-man check of 
 same steps, and ``ungated_step_us``: the same Supervisor without the gate.
 
 Percentiles of one run, all certificates in one process one after the other (``rounds`` times,
-alternated); nothing here asserts a target.
+alternated; each percentile the lowest of the rounds); nothing here asserts a target.
 """
 
 from __future__ import annotations
@@ -100,10 +100,11 @@ def _time_margin(dm: DeadmanCheck, trajs: list[dict[str, Any]]) -> np.ndarray:
 
 
 def bench_decision(certificates: tuple[str, ...] = DEFAULT_CERTIFICATES, steps_total: int = 12000,
-                   seed: int = 0, loss_timeout: float = 0.3, rounds: int = 2) -> dict[str, Any]:
+                   seed: int = 0, loss_timeout: float = 0.3, rounds: int = 3) -> dict[str, Any]:
     """Per certificate: ``step_us`` (gated), ``ungated_step_us``, ``deadman_margin_us``, the verdict
-    counts; and ``p99_ratio_to``: each gated step p99 over the first certificate's ungated step p99
-    (the best round of each, ``rounds`` rounds alternated over the certificates)."""
+    counts; and ``p99_ratio_to_reference`` (``p50_ratio_to_reference``): each gated step p99 (p50)
+    over the first certificate's ungated step p99 (p50). ``rounds`` rounds alternated over the
+    certificates, each percentile the lowest of the rounds."""
     steps = 600
     runs = max(1, -(-steps_total // steps))
     prep = []
@@ -122,11 +123,13 @@ def bench_decision(certificates: tuple[str, ...] = DEFAULT_CERTIFICATES, steps_t
             ungated, _ = _time(cert, None, trajs)
             marg = _time_margin(dm, trajs)
             res: dict[str, Any] = {"steps": int(gated.size), "step_us": _pcts(gated), "ungated_step_us": _pcts(ungated),
-                   "deadman_margin_us": _pcts(marg), "verdicts": verdicts, "deadman": type(dm).__name__,
-                   "deadman_build_s": round(build_s, 3)}
+                                   "deadman_margin_us": _pcts(marg), "verdicts": verdicts,
+                                   "deadman": type(dm).__name__, "deadman_build_s": round(build_s, 3)}
             old = best.get(name)
-            if old is None or res["step_us"]["p99"] < old["step_us"]["p99"]:
-                best[name] = res
+            if old is not None:  # each percentile the lowest of the rounds (a shared machine's stalls)
+                for key in ("step_us", "ungated_step_us", "deadman_margin_us"):
+                    res[key] = {k: min(v, old[key][k]) for k, v in res[key].items()}
+            best[name] = res
     ref_name = certificates[0]
     ref = best[ref_name]["ungated_step_us"]["p99"]
     out: dict[str, Any] = {"loss_timeout": loss_timeout, "rounds": rounds, "reference": f"{ref_name} ungated step p99",
@@ -137,17 +140,20 @@ def bench_decision(certificates: tuple[str, ...] = DEFAULT_CERTIFICATES, steps_t
         out["load_average"] = [round(v, 2) for v in os.getloadavg()]
     except OSError:
         out["load_average"] = None
+    ref50 = best[ref_name]["ungated_step_us"]["p50"]
     for name in certificates:
         best[name]["p99_ratio_to_reference"] = round(best[name]["step_us"]["p99"] / ref, 2)
+        best[name]["p50_ratio_to_reference"] = round(best[name]["step_us"]["p50"] / ref50, 2)
     return out
 
 
 def print_decision(res: dict[str, Any]) -> None:
-    print(f"decision step (Supervisor + dead-man gate, loss timeout {res['loss_timeout']:g} s; best of "
-          f"{res['rounds']} rounds; load average {res['load_average']}), us p50 / p99 / max:")
+    print(f"decision step (Supervisor + dead-man gate, loss timeout {res['loss_timeout']:g} s; each figure the "
+          f"lowest of {res['rounds']} rounds; load average {res['load_average']}), us p50 / p99 / max:")
     for name, r in res["certificates"].items():
         s, u, m = r["step_us"], r["ungated_step_us"], r["deadman_margin_us"]
         print(f"  {name:14s} gated {s['p50']:>8} {s['p99']:>8} {s['max']:>9}   ungated {u['p50']:>7} {u['p99']:>8}"
               f"   dead-man check {m['p50']:>8} {m['p99']:>8}   p99 / {res['reference']}: "
-              f"{r['p99_ratio_to_reference']}x  ({r['steps']} steps, {r['verdicts'].get('accepted', 0)} accepted, "
+              f"{r['p99_ratio_to_reference']}x (p50: {r['p50_ratio_to_reference']}x)  ({r['steps']} steps, "
+              f"{r['verdicts'].get('accepted', 0)} accepted, "
               f"{r['verdicts']['deadman_rejected']} dead-man rejected)")

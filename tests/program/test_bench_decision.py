@@ -17,5 +17,5 @@ def test_the_decision_step_per_certificate_side_by_side() -> None:
                                                                               "fallback_not_deadman_safe"))
         assert v["deadman_rejected"] <= v.get("rejected_safety", 0)
         assert set(r["step_us"]) == set(r["ungated_step_us"]) == set(r["deadman_margin_us"]) == {"p50", "p99", "max"}
-        assert r["p99_ratio_to_reference"] > 0.0
+        assert r["p99_ratio_to_reference"] > 0.0 and r["p50_ratio_to_reference"] > 0.0
     assert q["p99_ratio_to_reference"] == round(q["step_us"]["p99"] / q["ungated_step_us"]["p99"], 2)

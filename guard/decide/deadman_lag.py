@@ -187,7 +187,8 @@ def _interp(tab: list[tuple[float, ...]], nr: int, fx: float, fy: float, f: floa
     """f times the eight bounds at fractional grid position (fx, fy) (ir + fr, iq + fq): barycentric
     interpolation on the cell's triangle. Each sup is convex in w (a sup of linear functions, the
     tail a norm), each inf concave, so this is an upper (lower) bound of the sup (inf) in between;
-    for f < 0 the sups and infs swap (returned in the order sup, inf of e, v, a, c all the same)."""
+    for f < 0 the sups and infs swap (returned in the order sup, inf of e, v, a, c all the same).
+    :meth:`LagDeadmanCheck.margin` runs this inline; the tests hold it against the trajectory."""
     ir = min(int(fx), nr - 2)
     fr = fx - ir
     iq = min(int(fy), (len(tab) // nr) - 2)
@@ -279,7 +280,13 @@ class LagDeadmanCheck:
         self._dm = 0.5 * (hi - lo)
         self._ex_m, self._one_m = math.exp(-self._tm / tau), -math.expm1(-self._tm / tau)
         self._ex_lo, self._ex_hi, self._one_hi = math.exp(-lo / tau), math.exp(-hi / tau), -math.expm1(-hi / tau)
-        self._fly_c = (0.5 * hi, -math.expm1(-0.5 * hi / tau))  # the fly phase's middle position sample
+        # p(t) = p0 + v0 t + u q(t) + d0 tau l(t), q = t^2 / 2, l = t - tau (1 - e^(-t / tau)): at the
+        # fly phase's middle position sample, at its end and at the middle of the window
+        def ql(t: float) -> tuple[float, float]:
+            return 0.5 * t * t, t + tau * math.expm1(-t / tau)
+
+        self._fly_c = (0.5 * hi, *ql(0.5 * hi))
+        self._pq_hi, self._pq_m = ql(hi), ql(self._tm)
         self._d2_fly = (0.5 * hi) ** 2 / 8.0  # the chord bound over half the fly phase
         self._rows = [(j, hu, hl) for j, (hu, hl) in enumerate(zip(self._hu_l, self._hl_l, strict=True))
                       if hu > 0.0 or hl < 0.0]
@@ -337,7 +344,7 @@ class LagDeadmanCheck:
             us[2] = -zl if us[2] < -zl else (zl if us[2] > zl else us[2])
         hi_t, dm, tm = self.fly_window[1], self._dm, self._tm
         ex_m, one_m, ex_lo, ex_hi, one_hi = self._ex_m, self._one_m, self._ex_lo, self._ex_hi, self._one_hi
-        d2, (t_c, one_c) = self._d2_fly, self._fly_c
+        d2, (t_c, q_c, l_c), (q_hi, l_hi), (q_m, l_m) = self._d2_fly, self._fly_c, self._pq_hi, self._pq_m
         lo_c = [0.0] * (3 * m)
         hi_c = [0.0] * (3 * m)
         ent = []
@@ -349,8 +356,8 @@ class LagDeadmanCheck:
             dt = d0 * tau
             # 1. the fly phase: a monotone (its ends), v exact (its ends and where a = 0), p at
             # 0, hi / 2, hi with the chord bound between them (|p''| = |a| <= max(|a0|, |u|))
-            pc = p0 + v0 * t_c + 0.5 * ui * t_c * t_c + dt * (t_c - tau * one_c)
-            pe = p0 + v0 * hi_t + 0.5 * ui * hi_t * hi_t + dt * (hi_t - tau * one_hi)
+            pc = p0 + v0 * t_c + ui * q_c + dt * l_c  # p(t) = p0 + v0 t + u t^2 / 2 + d0 tau (t - tau (1 - e))
+            pe = p0 + v0 * hi_t + ui * q_hi + dt * l_hi
             aa0 = a0 if a0 >= 0.0 else -a0
             au = ui if ui >= 0.0 else -ui
             pad = (aa0 if aa0 > au else au) * d2
@@ -377,7 +384,7 @@ class LagDeadmanCheck:
             a_lo = ui + d0 * ex_lo
             ae = abs(a_end)
             al = abs(a_lo)
-            ent.append((p0 + v0 * tm + 0.5 * ui * tm * tm + dt * (tm - tau * one_m), v0 + ui * tm + dt * one_m,
+            ent.append((p0 + v0 * tm + ui * q_m + dt * l_m, v0 + ui * tm + dt * one_m,
                         ui + d0 * ex_m, (vhi if vhi > -vlo else -vlo) * dm, (ae if ae > al else al) * dm,
                         abs(d0) * ex_lo / tau * dm))
         # 2. the Hold phase, from the tables
@@ -410,7 +417,25 @@ class LagDeadmanCheck:
                     fx, fy = (rr * qq - r02) / dr, (qq + 1.0) / dq
                 fx = 0.0 if fx < 0.0 else (nrf if fx > nrf else fx)
                 fy = 0.0 if fy < 0.0 else (nq1 if fy > nq1 else fy)
-                esup, einf, vsup, vinf, asup, ainf, csup, cinf = _interp(tab, nr, fx, fy, f)
+                # _interp, inline (the hot path): the cell's triangle, barycentric weights times f
+                ir = int(fx)
+                ir = ir if ir < nr - 1 else nr - 2
+                iq = int(fy)
+                iq = iq if iq < nq - 1 else nq - 2
+                fr, fq = fx - ir, fy - iq
+                k = iq * nr + ir
+                if fr + fq <= 1.0:
+                    f0, f1, f2 = tab[k], tab[k + 1], tab[k + nr]
+                else:
+                    f0, f1, f2 = tab[k + nr + 1], tab[k + nr], tab[k + 1]
+                    fr, fq = 1.0 - fr, 1.0 - fq
+                w1, w2 = f * fr, f * fq
+                w0 = f - w1 - w2
+                b0, b1, b2, b3, b4, b5, b6, b7 = [w0 * a + w1 * b + w2 * c for a, b, c in zip(f0, f1, f2, strict=True)]
+                if f >= 0.0:
+                    esup, einf, vsup, vinf, asup, ainf, csup, cinf = b0, b1, b2, b3, b4, b5, b6, b7
+                else:  # sup <-> inf
+                    esup, einf, vsup, vinf, asup, ainf, csup, cinf = b1, b0, b3, b2, b5, b4, b7, b6
                 c_abs = csup if csup > -cinf else -cinf
             dz0 = de if law == 0 else 0.0
             g0, g1, g2 = Gi

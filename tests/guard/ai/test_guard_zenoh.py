@@ -7,7 +7,7 @@ import json
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 import zenoh
@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from certificates.errors import LinkError
 from guard.ai.session import MAX_PAYLOAD, open_session, zenoh_config
 from guard.ai.zenoh_link import AiLink, parse_setpoint
+from tests.support.wait import wait_for
 
 # --------------------------------------------------------------------------- parsing
 
@@ -106,14 +107,6 @@ def free_tcp_port() -> int:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
-
-def wait_for(cond: Callable[[], bool], timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 @pytest.fixture

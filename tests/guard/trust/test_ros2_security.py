@@ -19,7 +19,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -51,6 +51,7 @@ from guard.trust.zenoh_tls import (
     ros2_config_text,
     ros2_node_config,
 )
+from tests.support.wait import wait_for
 
 DOMAIN = 23
 NS = "safesec/uav1"
@@ -61,14 +62,6 @@ def free_tls() -> str:
         s.bind(("127.0.0.1", 0))
         return f"tls/127.0.0.1:{s.getsockname()[1]}"
 
-
-def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 class Inbox:

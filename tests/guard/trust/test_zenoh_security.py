@@ -25,6 +25,7 @@ from guard.ai.zenoh_link import AiLink
 from guard.trust.e2e import AiEnd
 from guard.trust.keys import KeyDir, init_keys
 from guard.trust.zenoh_tls import CHANNELS, access_control, merge_config
+from tests.support.wait import wait_for
 
 NS = "safesec/uav1"
 TLS = "transport/link/tls"
@@ -35,14 +36,6 @@ def free_tcp_port() -> int:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
-
-def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.005)
-    return cond()
 
 
 class Inbox:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 
 import pytest
 
 from certificates.errors import ConfigError
 from guard.run.config import load_config
 from guard.vehicle.awake import KEEP_AWAKE, KeepAwake
+from tests.support.wait import wait_for
 
 
 def _alive(pid: int) -> bool:
@@ -20,15 +20,6 @@ def _alive(pid: int) -> bool:
             return fh.read().split(")")[-1].split()[0] != "Z"
     except OSError:
         return False
-
-
-def _wait_for(pred, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
 
 
 def test_unknown_mode_is_refused() -> None:
@@ -53,7 +44,7 @@ def test_spin_runs_one_idle_class_spinner_per_cpu_and_stops_them() -> None:
     with KeepAwake("spin", cpus) as ka:
         pids = [p.pid for p in ka._spinners]
         assert len(pids) == len(cpus)
-        assert _wait_for(lambda: all(os.sched_getscheduler(p) == os.SCHED_IDLE for p in pids))
+        assert wait_for(lambda: all(os.sched_getscheduler(p) == os.SCHED_IDLE for p in pids))
         assert [os.sched_getaffinity(p) for p in pids] == [{c} for c in cpus]
         assert ka.spinners == len(cpus)
         assert "SCHED_IDLE spinner" in ka.status
@@ -73,10 +64,10 @@ def test_a_spinner_dies_with_its_guard() -> None:
                               env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))  # fmt: skip
     assert parent.stdout is not None
     pid = int(parent.stdout.readline())
-    assert _wait_for(lambda: _alive(pid))
+    assert wait_for(lambda: _alive(pid))
     parent.kill()
     parent.wait()
-    assert _wait_for(lambda: not _alive(pid)), "spinner outlived its guard"
+    assert wait_for(lambda: not _alive(pid)), "spinner outlived its guard"
 
 
 def test_qos_request_is_held_or_named() -> None:

@@ -8,7 +8,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -17,6 +17,7 @@ from certificates.errors import ConfigError
 from guard.ai.zenoh_link import AiLink
 from guard.trust.keys import KeyDir, init_keys
 from sim.agents import cli as agent_cli
+from tests.support.wait import wait_for
 
 
 def free_tcp_port() -> int:
@@ -24,14 +25,6 @@ def free_tcp_port() -> int:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
-
-def wait_for(cond: Callable[[], bool], timeout: float = 20.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 @pytest.fixture
@@ -55,7 +48,7 @@ def procs() -> Iterator[list[subprocess.Popen[str]]]:
 
 
 def fly_three_steps(link: AiLink, proc: subprocess.Popen[str]) -> list[str | None]:
-    assert wait_for(lambda: link.ready or proc.poll() is not None), "agent never became ready"
+    assert wait_for(lambda: link.ready or proc.poll() is not None, 20.0), "agent never became ready"
     assert proc.poll() is None, proc.communicate()[0]
     sources = []
     for k in range(3):

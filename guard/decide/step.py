@@ -148,24 +148,29 @@ def supervise(
             or np.any(u < box.lower) or np.any(u > box.upper)):  # fmt: skip
         return sup.step(x, u_ai)  # invalid: the Supervisor's verdict
     y = sup.predict(x, u)
+    q = sup.barrier(y) + sup.cert.c1  # the quadratic of the nominal next state, ||L^-1 y||^2
     c1c = sup.c1_check
-    if sup.barrier(y) + sup.cert.c1 - c1c > -EPS_B:
+    if q - c1c > -EPS_B:
         return sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
     if per_step is not None:
         c1c = min(c1c, per_step.level(np.asarray(x, dtype=np.float64).reshape(-1), u,
-                                            u_prev if level_u_prev else None))
-        if sup.barrier(y) + sup.cert.c1 - c1c > -EPS_B:
-            d = sup.step(x, None)  # the fallback, the witness advanced as on any rejection
+                                      u_prev if level_u_prev else None))  # fmt: skip
+        if q - c1c > -EPS_B:
             why = "B(f(x,u_ai)) > 0 at this step's mismatch (measured |a - u_ai|, |u(k-1) - u_ai|)"
-            return replace(d, verdict="rejected_safety", reason=why, barrier=sup.barrier(y), u_ai=u)
+            return _rejected_safety(sup, x, u, why, q - sup.cert.c1)
     if tb is None or u_prev is None:
         return sup.step(x, u_ai)
     worst = tb.worst_quadratic(y, u_prev - u)
     if worst - c1c <= -EPS_B:
         return sup.step(x, u_ai)
-    d = sup.step(x, None)  # the fallback, the witness advanced as on any rejection
     why = f"B(f(x,u_ai) + w(e)) > 0 for an application error |e| <= {tb.eps * 1e3:g} ms (timing bound)"
-    return replace(d, verdict="rejected_safety", reason=why, barrier=worst - sup.cert.c1, u_ai=u)
+    return _rejected_safety(sup, x, u, why, worst - sup.cert.c1)
+
+
+def _rejected_safety(sup: Supervisor, x: Array, u: Array, why: str, barrier: float) -> Decision:
+    """The fallback (the witness advanced as on any rejection), named rejected_safety by ``why``."""
+    d = sup.step(x, None)
+    return replace(d, verdict="rejected_safety", reason=why, barrier=barrier, u_ai=u)
 
 
 def _floats(a: Any) -> list[float] | None:

@@ -108,6 +108,7 @@ def wake_lateness(seconds: float, period: float = 0.1, keep_awake: str = "off") 
     for cpu, (fifo, late) in zip(cpus, got, strict=True):
         v = np.sort(np.asarray(late)) * 1e6
         q = np.percentile(v, [50, 99, 99.9, 100])
-        out.append({"cpu": cpu, "fifo": fifo, "keep_awake": keep_awake, "wakeups": int(v.size), "late_us": [round(float(x)) for x in q],
+        out.append({"cpu": cpu, "fifo": fifo, "keep_awake": keep_awake, "wakeups": int(v.size),
+                    "late_us": [round(float(x)) for x in q],
                     "over_1ms": int(np.sum(v > 1000.0))})  # fmt: skip
     return out

@@ -322,8 +322,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="real-time measurement: run N CPU-bound processes beside the flight (stopped with it; "
                              "stated in the summary with the load average)")  # fmt: skip
     parser.add_argument("--keep-awake", choices=KEEP_AWAKE, default="spin",
-                        help="real time: passed to the guard (default spin: a VM's idle vCPU halts and wakes ms late; "
-                             "a SCHED_IDLE spinner per CPU keeps it from halting and gives way to everything else)")  # fmt: skip
+                        help="real time: passed to the guard (default spin: a VM's idle vCPU halts and wakes ms "
+                             "late; a SCHED_IDLE spinner per CPU keeps it from halting and gives way to everything "
+                             "else)")  # fmt: skip
     parser.add_argument("--send-spin-ms", type=float, metavar="MS",
                         help="passed to the guard (its default if not given)")  # fmt: skip
     parser.add_argument("--timing-bound-ms", type=float, metavar="MS",

@@ -82,7 +82,7 @@ def test_an_input_accepted_at_the_steps_level_keeps_the_true_state_in_S(name: st
         u = rng.uniform(lo, hi)
         u_prev = rng.uniform(lo, hi)
 
-        def excess(s: float) -> float:
+        def excess(s: float, x0: np.ndarray = x0, u: np.ndarray = u, u_prev: np.ndarray = u_prev) -> float:
             xm = s * x0
             y = cert.A @ xm + cert.B @ u
             return float(y @ Linv.T @ Linv @ y) - ps.level(xm, u, u_prev)
@@ -115,7 +115,7 @@ def test_an_input_accepted_at_the_steps_level_keeps_the_true_state_in_S(name: st
 def test_supervise_rejects_what_only_the_loose_level_would_take() -> None:
     """A proposal inside the Supervisor's (loosest) level but beyond this step's is rejected_safety,
     with the fallback applied; the same proposal is accepted where this step's level allows it."""
-    cert, worst, setup = _setup("px4_lag_2d")
+    cert, _, setup = _setup("px4_lag_2d")
     ps = setup.levels.per_step
     sup = setup.sup
     Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))

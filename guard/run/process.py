@@ -47,6 +47,7 @@ import numpy as np
 
 from certificates.errors import LinkError
 from certificates.format import Certificate
+from certificates.verify import certified_mismatch
 from guard.decide.apply_bound import application_bound
 from guard.decide.lag import (
     LagTracker,
@@ -268,10 +269,10 @@ class GuardProcess:
         check sees its drift (a v_d residual of a few mm/s); say so when the budget's extremes may take
         it beyond the certified estimate error of a_d."""
         bounds = tracker_error_bounds(self.cert)
-        mm = self.cert.raw.get("mismatch") if isinstance(self.cert.raw, dict) else None
-        est = mm.get("estimate_e") if isinstance(mm, dict) else None
-        if bounds is None or len(bounds) < 3 or not isinstance(est, list) or len(est) < 9:
+        mm = certified_mismatch(self.cert)
+        if bounds is None or len(bounds) < 3 or mm is None or len(mm.estimate_e) < 9:
             return
+        est = mm.estimate_e
         if bounds[2] > float(est[8]):
             self._event("warn", "the vertical achieved acceleration a_d rests on the model alone (ATTITUDE shows no "
                                 f"thrust): at the budget's extremes it may drift up to {bounds[2]:.3g} m/s^2 from the "

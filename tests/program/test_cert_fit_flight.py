@@ -36,7 +36,9 @@ def _profile_record(path: Path) -> dict[str, Any]:
 
 
 def _beyond(values: np.ndarray, bound: float) -> int:
-    return int(np.sum(np.abs(values) > bound))
+    """How many values lie beyond the bound by more than float32 rounding: the profile's errors sit
+    at their clip for runs of steps, and ATTITUDE's float32 angles spread those ties by ~1e-8."""
+    return int(np.sum(np.abs(values) > bound * (1.0 + 1e-6)))
 
 
 def _allowed(n: int) -> int:

@@ -49,6 +49,17 @@ Supervisor is built at the loosest level (the constant part's) and
 :func:`guard.decide.step.supervise` rejects a proposal that passes it but not this step's level.
 S_O keeps c2' from W_ai (it binds rarely; the pair's level stays the worst case). Without a known
 u(k-1) (the first step) the delay term is the worst case.
+
+The vertex check (``exact``, what the guard flies). The level above splits ||f + w||_P <= ||f||_P +
+||w||_P, the triangle inequality, which is tight only where the worst w points along f. The exact
+condition for the same box is max over w in W_k of ||f(x_m, u_ai) + w||_P^2 <= c1; the function is
+convex in w, so its maximum over the box is at one of the 2^n vertices (64 on the planar lag model,
+512 in three axes), all evaluated: L^-1 f plus the columns L^-1 (s o W_k) already formed for w_S,k.
+A proposal passes if every vertex is in S (with the EPS_B margin). Since the box is symmetric, a
+passing f has ||f||_P^2 + ||w||_P^2 <= c1 at every vertex w (the mean of the +w and -w vertices),
+so ||f||_P^2 <= c1 - w_S^2 for the constant part's w_S: the Supervisor is built at that level, and
+:func:`guard.decide.step.supervise` rejects what passes it but not the vertex check. It is never
+tighter than the level above (whatever passes ||f|| + w_S,k <= sqrt(c1) passes every vertex).
 """
 
 from __future__ import annotations
@@ -94,9 +105,12 @@ class StepLevels:
     gamma: Array  # n x m: the delay bound per unit |du| (linear in du)
     du_max: Array  # hi - lo: |u(k-1) - u_ai| with u(k-1) unknown
     signs: Array  # n x 2^n: the box's vertices of a unit box
+    #: the vertex check (module docstring): the Supervisor's level is c1 - w_S^2 and
+    #: :meth:`vertex_quadratic` decides; False: the level (sqrt(c1) - w_S,k)^2
+    exact: bool = False
 
     @classmethod
-    def for_certificate(cls, cert: Certificate) -> StepLevels | None:
+    def for_certificate(cls, cert: Certificate, exact: bool = False) -> StepLevels | None:
         """None where the certificate states no mismatch budget (nothing per step to gain)."""
         mm = certified_mismatch(cert)
         if mm is None:
@@ -112,7 +126,7 @@ class StepLevels:
         signs = Box(-np.ones(n), np.ones(n)).vertices().T
         return cls(float(cert.c1), np.asarray(np.linalg.inv(L), dtype=np.float64), np.asarray(const, dtype=np.float64),
                    dc, Ea, np.asarray(gamma, dtype=np.float64).reshape(n, m), np.asarray(hi - lo, dtype=np.float64),
-                   np.asarray(signs, dtype=np.float64))  # fmt: skip
+                   np.asarray(signs, dtype=np.float64), bool(exact))  # fmt: skip
 
     def box(self, x: Array, u: Array, u_prev: Array | None) -> Array:
         """W_k: the per-state bound of x+ - f(x_m, u) at this step (inflated by 1e-12 relative)."""
@@ -127,14 +141,27 @@ class StepLevels:
 
     def level(self, x: Array, u: Array, u_prev: Array | None) -> float:
         """(sqrt(c1) - w_S,k)^2: f(x_m, u) at or below it keeps the true x+ in S (0: no room)."""
-        r = math.sqrt(self.c1) - self.w_S(self.box(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64),
-                                                  u_prev))  # fmt: skip
+        return self.level_of_box(self.box(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64), u_prev))
+
+    def level_of_box(self, box: Array) -> float:
+        """:meth:`level` for this step's box W_k (:meth:`box`)."""
+        r = math.sqrt(self.c1) - self.w_S(box)
         return r * r if r > 0.0 else 0.0
+
+    def vertex_quadratic(self, y: Array, box: Array) -> float:
+        """max over the box's vertices w of ||y + w||_P^2 (the exact max over the box: convex in w)."""
+        z = self.Linv @ (self.signs * box[:, None])
+        z += (self.Linv @ np.asarray(y, dtype=np.float64))[:, None]
+        return float(np.max(np.einsum("ij,ij->j", z, z)))
 
     @property
     def loosest(self) -> float:
-        """The level at |E_a x_m - u| = 0 and u(k-1) = u: every step's level is at most this."""
-        r = math.sqrt(self.c1) - self.w_S(self.const * (1.0 + 1e-12))
+        """The Supervisor's level: every step's level (or, ``exact``, every ||f||_P^2 that passes the
+        vertex check) is at most this; at |E_a x_m - u| = 0 and u(k-1) = u."""
+        w = self.w_S(self.const * (1.0 + 1e-12))
+        if self.exact:
+            return max(0.0, self.c1 - w * w)
+        r = math.sqrt(self.c1) - w
         return r * r if r > 0.0 else 0.0
 
 
@@ -273,7 +300,7 @@ def make_supervisor(
     witness_policy: WitnessPolicy = "paper",
     disturbance_bound: Literal["auto"] | Sequence[float] | None = None,
     deadman: DeadmanCheck | None = None,
-    per_step: bool = False,
+    per_step: bool | str = False,
 ) -> SupervisorSetup:
     """The one way to build a Supervisor with robust acceptance levels (guard, campaign, replay).
 
@@ -285,8 +312,12 @@ def make_supervisor(
     ``per_step``: with a mismatch budget, the safety level per step (:class:`StepLevels`): the
     Supervisor is built at the loosest level and ``levels.per_step`` must be passed to every
     :func:`guard.decide.step.supervise` call (the guard and replay do; a campaign keeps the worst
-    case). Without a budget it changes nothing.
+    case). ``per_step`` is ``"vertex"`` (the vertex check, what the guard flies), ``"box"`` or True
+    (the level of the triangle inequality: logs recorded before the vertex check replay with it) or
+    False. Without a budget it changes nothing.
     """
+    if per_step not in (False, True, "box", "vertex"):
+        raise ConfigError(f"per-step check must be 'vertex', 'box' or off, got {per_step!r}")
     bound: Sequence[float] | None
     budget = False
     if isinstance(disturbance_bound, str):
@@ -301,10 +332,11 @@ def make_supervisor(
     levels = None
     if budget:
         levels = mismatch_levels(cert)
-        ps = StepLevels.for_certificate(cert) if per_step else None
+        ps = StepLevels.for_certificate(cert, exact=per_step == "vertex") if per_step else None
         if ps is not None:
             levels = replace(levels, per_step=ps)
             info["per_step"] = True
+            info["per_step_check"] = "vertex" if ps.exact else "box"
         info["disturbance_bound"] = levels.w_bound.tolist()
         info["mismatch"] = {k: v for k, v in dict(cert.raw["mismatch"]).items() if k != "meaning"}
         info["robust"] = levels.describe()

@@ -29,6 +29,7 @@ is not covered (``attitude_mismatch``, counted), like a residual beyond the boun
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -152,14 +153,31 @@ def supervise(
     c1c = sup.c1_check
     if q - c1c > -EPS_B:
         return sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
+    timed = tb is not None and u_prev is not None
     if per_step is not None:
-        c1c = min(c1c, per_step.level(np.asarray(x, dtype=np.float64).reshape(-1), u,
-                                      u_prev if level_u_prev else None))  # fmt: skip
+        xv = np.asarray(x, dtype=np.float64).reshape(-1)
+        up = u_prev if level_u_prev else None
+        box_k = per_step.box(xv, u, up)
+        why = "B(f(x,u_ai)) > 0 at this step's mismatch (measured |a - u_ai|, |u(k-1) - u_ai|)"
+        if per_step.exact:  # the vertex check (guard.decide.robust): every corner of W_k in S
+            vq = per_step.vertex_quadratic(y, box_k)
+            if vq - sup.cert.c1 > -EPS_B:
+                return _rejected_safety(sup, x, u, why, vq - sup.cert.c1)
+            if not timed:
+                return sup.step(x, u_ai)
+            assert tb is not None and u_prev is not None
+            # sound either way: the vertex maximum plus the timing deviation's own worst case
+            # (the triangle inequality on the timing part only), or, below, the level with the
+            # joint worst case over e
+            wt = tb.worst_quadratic(np.zeros_like(y), u_prev - u)
+            if (math.sqrt(max(vq, 0.0)) + math.sqrt(max(wt, 0.0))) ** 2 - sup.cert.c1 <= -EPS_B:
+                return sup.step(x, u_ai)
+        c1c = min(c1c, per_step.level_of_box(box_k))
         if q - c1c > -EPS_B:
-            why = "B(f(x,u_ai)) > 0 at this step's mismatch (measured |a - u_ai|, |u(k-1) - u_ai|)"
             return _rejected_safety(sup, x, u, why, q - sup.cert.c1)
-    if tb is None or u_prev is None:
+    if not timed:
         return sup.step(x, u_ai)
+    assert tb is not None and u_prev is not None
     worst = tb.worst_quadratic(y, u_prev - u)
     if worst - c1c <= -EPS_B:
         return sup.step(x, u_ai)

@@ -45,6 +45,17 @@ def _timing_bound(opts: Mapping[str, Any], cert: Certificate) -> TimingBound | N
         return None
 
 
+def _per_step(sup_info: Mapping[str, Any]) -> bool | str:
+    """The guard's per-step safety check from its logged supervisor record: the vertex check where
+    it says so, else the level of a log recorded before it ("per_step": true), else none."""
+    if not sup_info.get("per_step"):
+        return False
+    check = sup_info.get("per_step_check", "box")
+    if check not in ("box", "vertex"):
+        raise ValueError(f"unknown per-step check {check!r}")
+    return str(check)
+
+
 def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
     """Re-run the Supervisor over the log; returns counts and the differing steps."""
     cert = log.certificate()
@@ -58,7 +69,7 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
         dm = deadman_from_info(cert, sup_info.get("deadman"))
         # a certificate's mismatch budget sized the levels ("auto"): rebuilt from the certificate
         bound = "auto" if sup_info.get("mismatch") is not None else sup_info.get("disturbance_bound")
-        setup = make_supervisor(cert, policy, bound, dm, per_step=bool(sup_info.get("per_step")))  # type: ignore[arg-type]
+        setup = make_supervisor(cert, policy, bound, dm, per_step=_per_step(sup_info))  # type: ignore[arg-type]
         sup = setup.sup
         per_step = None if setup.levels is None else setup.levels.per_step
     except (ConfigError, ValueError, KeyError, TypeError) as err:

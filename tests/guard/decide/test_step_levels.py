@@ -148,3 +148,176 @@ def test_without_a_budget_nothing_changes() -> None:
     assert a.sup.c1_check == b.sup.c1_check
     assert StepLevels.for_certificate(cert) is None
     assert b.levels is None or b.levels.per_step is None
+
+
+# ------------------------------------------------------------------ the vertex check (the guard's)
+
+
+def _vertex_setup(name: str):
+    cert = load_certificate(name)
+    setup = make_supervisor(cert, "paper", "auto", per_step="vertex")
+    ps = setup.levels.per_step
+    assert ps is not None and ps.exact
+    assert setup.info["per_step"] is True and setup.info["per_step_check"] == "vertex"
+    return cert, setup, ps
+
+
+@pytest.mark.parametrize("name", CERTS)
+def test_the_vertex_check_is_the_exact_max_over_the_box(name: str) -> None:
+    """The vertex maximum equals the maximum over the box: no sampled point of the box exceeds it,
+    and it is attained (at a vertex)."""
+    cert, _, ps = _vertex_setup(name)
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+    rng = np.random.default_rng(11)
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    for _ in range(20):
+        x = _in_S(cert, rng, rng.uniform(0.3, 1.0))
+        u, u_prev = rng.uniform(lo, hi), rng.uniform(lo, hi)
+        y = cert.A @ x + cert.B @ u
+        box = ps.box(x, u, u_prev)
+        vq = ps.vertex_quadratic(y, box)
+        w = rng.uniform(-1.0, 1.0, (4000, cert.n)) * box
+        inside = np.max(np.sum(((y + w) @ Linv.T) ** 2, axis=1))
+        assert inside <= vq * (1 + 1e-12)
+        s = np.where(rng.random((2000, cert.n)) < 0.5, -1.0, 1.0) * box
+        assert np.max(np.sum(((y + s) @ Linv.T) ** 2, axis=1)) <= vq * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("name", CERTS)
+def test_the_vertex_check_is_never_tighter_than_the_level_and_within_the_supervisors(name: str) -> None:
+    cert, setup, ps = _vertex_setup(name)
+    _, _, box_setup = _setup(name)
+    assert box_setup.levels.per_step.loosest < ps.loosest <= cert.c1
+    assert setup.sup.c1_check == pytest.approx(ps.loosest, rel=0, abs=0)
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+    rng = np.random.default_rng(5)
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    looser = 0
+    for _ in range(400):
+        x = _in_S(cert, rng, rng.uniform(0.5, 1.0))
+        u = rng.uniform(lo, hi)
+        u_prev = None if rng.random() < 0.2 else rng.uniform(lo, hi)
+        y = cert.A @ x + cert.B @ u
+        q = float(np.sum((Linv @ y) ** 2))
+        vq = ps.vertex_quadratic(y, ps.box(x, u, u_prev))
+        if q <= ps.level(x, u, u_prev):  # passes the triangle level: passes every vertex
+            assert vq <= cert.c1 * (1 + 1e-12)
+        if vq <= cert.c1:  # passes every vertex: inside the Supervisor's level
+            assert q <= ps.loosest * (1 + 1e-12)
+            looser += q > ps.level(x, u, u_prev)
+    assert looser > 0  # something to gain over the level
+
+
+@pytest.mark.parametrize("name", CERTS)
+def test_an_input_passing_the_vertex_check_keeps_the_true_state_in_S(name: str) -> None:
+    """As for the level: at the edge of the vertex check (bisection along x_m), the vehicle at the
+    budget's corners stays in S."""
+    cert, _, ps = _vertex_setup(name)
+    mm = certified_mismatch(cert)
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    rng = np.random.default_rng(8)
+    worst_ratio = 0.0
+    for _ in range(60):
+        x0 = _in_S(cert, rng, 1.0)
+        u = rng.uniform(lo, hi)
+        u_prev = rng.uniform(lo, hi)
+
+        def excess(s: float, x0: np.ndarray = x0, u: np.ndarray = u, u_prev: np.ndarray = u_prev) -> float:
+            xm = s * x0
+            y = cert.A @ xm + cert.B @ u
+            return ps.vertex_quadratic(y, ps.box(xm, u, u_prev)) - cert.c1
+
+        if excess(0.0) > 0.0:
+            continue
+        a, b = 0.0, 2.0
+        if excess(b) <= 0.0:
+            continue
+        for _ in range(60):
+            mid = (a + b) / 2.0
+            a, b = (mid, b) if excess(mid) <= 0.0 else (a, mid)
+        xm = a * x0
+        zero = np.zeros(cert.n)
+        for tau in mm.tau_range:
+            for d in (0.0, mm.delay):
+                g = Linv.T @ Linv @ _true_next(cert, mm, xm, u, u_prev, tau, d, zero)
+                M = np.column_stack([_true_next(cert, mm, ei, 0 * u, 0 * u_prev, tau, d, zero)
+                                     for ei in np.eye(cert.n)])  # fmt: skip
+                e = np.asarray(mm.estimate_e) * np.where(M.T @ g > 0, -1.0, 1.0)
+                w = np.asarray(mm.process_w) * np.where(g > 0, 1.0, -1.0)
+                xn = _true_next(cert, mm, xm - e, u, u_prev, tau, d, w)
+                q = float(np.sum((Linv @ xn) ** 2)) / cert.c1
+                worst_ratio = max(worst_ratio, q)
+                assert q <= 1.0 + 1e-9, f"true x+ outside S: {q}"
+    assert worst_ratio > 0.9
+
+
+def test_supervise_with_the_vertex_check() -> None:
+    """supervise rejects (rejected_safety, the fallback applied) exactly what fails the vertex check
+    among proposals the Supervisor's level takes, and accepts what passes it."""
+    cert, setup, ps = _vertex_setup("px4_lag_2d")
+    sup = setup.sup
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+    rng = np.random.default_rng(4)
+    seen_reject = seen_accept = 0
+    for _ in range(400):
+        x = _in_S(cert, rng, rng.uniform(0.6, 0.98))
+        u = rng.uniform(cert.input_box.lower, cert.input_box.upper)
+        u_prev = rng.uniform(cert.input_box.lower, cert.input_box.upper)
+        sup.reset(np.zeros(cert.n))
+        y = cert.A @ x + cert.B @ u
+        q = float(np.sum((Linv @ y) ** 2))
+        vq = ps.vertex_quadratic(y, ps.box(x, u, u_prev))
+        d = supervise(sup, x, u, None, u_prev, ps)
+        if q < sup.c1_check - EPS_B and vq > cert.c1 + EPS_B:
+            assert d.verdict == "rejected_safety" and "this step's mismatch" in d.reason
+            assert np.allclose(d.u, cert.K @ x)
+            seen_reject += 1
+        elif vq < cert.c1 - EPS_B and d.verdict == "accepted":
+            assert np.array_equal(d.u, u)
+            seen_accept += 1
+    assert seen_reject > 0 and seen_accept > 0
+
+
+def test_a_log_without_the_check_named_replays_with_the_level() -> None:
+    from guard.log.replay import _per_step
+
+    assert _per_step({"per_step": True}) == "box"
+    assert _per_step({"per_step": True, "per_step_check": "vertex"}) == "vertex"
+    assert _per_step({}) is False
+    with pytest.raises(ValueError, match="unknown per-step check"):
+        _per_step({"per_step": True, "per_step_check": "nope"})
+    with pytest.raises(Exception, match="per-step check"):
+        make_supervisor(load_certificate("px4_lag_2d"), "paper", "auto", per_step="nope")
+
+
+def test_the_vertex_check_with_a_timing_bound_accepts_only_what_a_sound_bound_covers() -> None:
+    """Real time (an application-timing bound eps): a proposal passes the safety monitor only if the
+    vertex maximum plus the timing deviation's own worst case, or the level with the joint worst
+    case, stays in S."""
+    from guard.decide.timing import TimingBound
+
+    cert, setup, ps = _vertex_setup("px4_lag_2d")
+    sup = setup.sup
+    tb = TimingBound.for_lag(cert.Q, cert.dt, 0.001, 0.15)
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+    rng = np.random.default_rng(9)
+    accepted = by_vertex = 0
+    for _ in range(300):
+        x = _in_S(cert, rng, rng.uniform(0.5, 0.98))
+        u = rng.uniform(cert.input_box.lower, cert.input_box.upper)
+        u_prev = np.clip(u + rng.uniform(-0.3, 0.3, cert.m), cert.input_box.lower, cert.input_box.upper)
+        sup.reset(np.zeros(cert.n))
+        d = supervise(sup, x, u, tb, u_prev, ps)
+        if d.verdict == "rejected_safety" or (d.verdict == "rejected_security" and d.reason != "OP infeasible"):
+            continue  # the safety monitor's rejection (or a re-check's): nothing accepted
+        accepted += 1  # passed the safety monitor (the witness, from 0 here, may still refuse)
+        y = cert.A @ x + cert.B @ u
+        vq = ps.vertex_quadratic(y, ps.box(x, u, u_prev))
+        wt = tb.worst_quadratic(np.zeros(cert.n), u_prev - u)
+        vertex_ok = (math.sqrt(vq) + math.sqrt(wt)) ** 2 <= cert.c1
+        level_ok = tb.worst_quadratic(y, u_prev - u) <= min(sup.c1_check, ps.level(x, u, u_prev))
+        assert vertex_ok or level_ok
+        by_vertex += vertex_ok and not level_ok
+        assert float(np.sum((Linv @ y) ** 2)) <= cert.c1
+    assert accepted > 0 and by_vertex > 0

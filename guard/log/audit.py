@@ -8,6 +8,12 @@ period (for the double integrator with |u| bounded the reachable positions and v
 sample times are the same whether the input switches at sample times or anywhere in between,
 so the test stays sound for a real-time flight). Exit 1 if safety or opacity fails.
 
+Coverage on the truth (a certificate with a mismatch budget, a guard log with the simulator's truth):
+at every step the guard called covered, the state it measured (a_hat included on a lag model) is
+compared with the truth of the same instant against the budget's estimate_e, per state. A covered
+step beyond it is a claim whose premise did not hold: reported with the state and the error, and
+exit 1 (``budget_on_truth``).
+
 Dimensions: both commands work for the certificate the log carries (``/guard/config``) or is
 given (``--certificate``): planar (n = 4, m = 2) or three axes (n = 6, m = 3). The guard's
 ``/guard/step`` records carry n-long states and m-long inputs. ``/sim/truth`` records carry the
@@ -29,6 +35,7 @@ from numpy.typing import NDArray
 
 from certificates import Certificate
 from certificates.errors import LogError
+from certificates.verify import certified_mismatch
 from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE_M
 from guard.decide.opacity import RevelationAudit, is_lag, ned_state, reference_altitude, witness_check
 from guard.log.flight import FlightLog, check_chain, finite_vector
@@ -98,6 +105,54 @@ def _truth_samples(truth: list[dict[str, Any]], dt: float, n: int, states: Array
     prev = np.clip(idx - 1, 0, ts.size - 1)
     pick = np.where(np.abs(ts[prev] - grid) < np.abs(ts[idx] - grid), prev, idx)
     return xs[pick]
+
+
+#: Room for the telemetry's float32 fields over the stated estimate error (the sim draws within the
+#: bound less 1e-4 of it, so a reading within the bound reaches the guard within it).
+_E_REL, _E_ABS = 1e-6, 1e-9
+
+
+def _budget_on_truth(cert: Certificate, steps: list[dict[str, Any]], truth: list[dict[str, Any]],
+                     states: Array) -> dict[str, Any] | None:
+    """The estimate error the certificate's budget states, checked on the truth at every covered step:
+    |x_measured(k) - x_true(t_k)| <= estimate_e per state (x_measured: the certificate state the guard
+    measured at the telemetry's stamp t_k, a_hat included on a lag model; x_true: the truth record of
+    that instant). A covered step beyond it is a coverage claim whose premise did not hold. None
+    without a budget, or when no covered step has a truth record of its instant."""
+    mm = certified_mismatch(cert)
+    if mm is None:
+        return None
+    e = np.asarray(mm.estimate_e, dtype=np.float64)
+    by_ms: dict[int, int] = {}
+    for i, m in enumerate(truth):
+        t = m.get("t")
+        if isinstance(t, int | float) and math.isfinite(t):
+            by_ms.setdefault(round(float(t) * 1000.0), i)
+    checked, beyond, worst = 0, [], np.zeros(cert.n)
+    for r in steps:
+        if not r.get("covered", True) or not isinstance(r.get("t"), int | float):
+            continue
+        xm = finite_vector(r.get("x_measured"), cert.n)
+        i = by_ms.get(round(float(r["t"]) * 1000.0))
+        if xm is None or i is None or abs(float(truth[i]["t"]) - float(r["t"])) > 1e-6:
+            continue
+        xt = states[i]
+        if not np.all(np.isfinite(xt)):
+            continue
+        checked += 1
+        err = np.abs(np.asarray(xm, dtype=np.float64) - xt)
+        ratio = np.divide(err, e, out=np.where(err > 0, np.inf, 0.0), where=e > 0)
+        worst = np.maximum(worst, ratio)
+        over = np.nonzero(err > e * (1.0 + _E_REL) + _E_ABS)[0]
+        if over.size:
+            j = int(over[np.argmax(ratio[over])])
+            beyond.append({"k": int(r.get("k", -1)), "state": j, "error": float(err[j]), "bound": float(e[j])})
+    if checked == 0:
+        return None
+    per = 3 if is_lag(cert) else 2
+    names = [f"{k}_{'ned'[i]}" for i in range(cert.n // per) for k in "pva"[:per]]
+    return {"checked": checked, "beyond": len(beyond), "first": beyond[:5], "states": names,
+            "max_ratio": [round(float(v), 4) for v in worst], "estimate_e": e.tolist()}
 
 
 def _witness_runs(cert: Certificate, steps: list[dict[str, Any]]) -> tuple[bool, str, float, int]:
@@ -214,6 +269,10 @@ def audit_log(
         out["truth_samples"] = int(XT.shape[0])
         out["truth_safe"] = bool(np.all(margin <= 1.0 + 1e-12))
         out["truth_max_Hx"] = round(float(np.max(margin)), 6)
+        if log.steps:
+            budget = _budget_on_truth(cert, log.steps, log.truth, XT)
+            if budget is not None:
+                out["budget_on_truth"] = budget
     safe_keys = [k for k in ("guard_safe", "truth_safe") if k in out]
     out["safe"] = all(out[k] for k in safe_keys) if safe_keys else None
     # Opacity.

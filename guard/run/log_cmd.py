@@ -196,10 +196,22 @@ def cmd_audit(args: argparse.Namespace) -> int:
             )
             + f" (max distance to reachable outputs {res['max_distance_to_reachable']} m)"
         )
+    budget = res.get("budget_on_truth")
+    if budget is not None:
+        names = budget["states"]
+        if budget["beyond"]:
+            f = budget["first"][0]
+            lines.append(f"coverage on the truth: {budget['beyond']} of {budget['checked']} covered steps measured "
+                         f"beyond the budget's estimate error (first k = {f['k']}: {names[f['state']]} off by "
+                         f"{f['error']:.3g} > {f['bound']:g}): coverage CLAIMED WRONGLY")
+        else:
+            worst = max(range(len(names)), key=lambda j: budget["max_ratio"][j])
+            lines.append(f"coverage on the truth: {budget['checked']} covered steps within the budget's estimate "
+                         f"error (closest: {names[worst]} at {budget['max_ratio'][worst]:.4g} of its bound)")
     line = _chain_line(res["chain"])
     if line:
         lines.append(line)
-    bad = res.get("safe") is False or not res.get("opaque", True)
+    bad = res.get("safe") is False or not res.get("opaque", True) or bool((budget or {}).get("beyond"))
     code = _exit_code(bad, log, res["chain"])
     if code == EXIT_INCOMPLETE:
         lines.append("INCOMPLETE: the verdict covers only the part of the log that was read")

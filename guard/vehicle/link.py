@@ -82,7 +82,9 @@ from guard.vehicle.signing import (
 )
 from guard.vehicle.transport import Address, Serial, Transport, Udp, open_transport
 
-__all__ = ["ATTITUDE_HISTORY", "EVENT_EVERY", "EVENT_FIRST", "MAX_TIME_JUMP_MS", "OBSERVED", "WAKE_EVERY", "VehicleLink"]
+__all__ = [
+    "ATTITUDE_HISTORY", "EVENT_EVERY", "EVENT_FIRST", "MAX_TIME_JUMP_MS", "OBSERVED", "WAKE_EVERY", "VehicleLink",
+]
 
 
 

@@ -603,6 +603,9 @@ def _vehicle_summary(
                        uncovered=res.get("uncovered"),
                        hold_commanded=res.get("hold_commanded"))  # fmt: skip
         summary.update(_timing(v.log))  # real time: measured send-instant and application errors
+        bt = res.get("budget_on_truth")
+        if bt is not None:  # the budget's estimate error at the covered steps, judged on the truth
+            summary["coverage_on_truth"] = {"checked": bt["checked"], "beyond": bt["beyond"], "first": bt["first"]}
     summary["secure"] = keyed
     if args.profile is not None:
         summary["profile"] = _profile_record(v.truth)
@@ -661,6 +664,14 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
               "stated bounds there; the truth is judged above; see README, 'Real-world mismatch')")  # fmt: skip
     else:
         print("model guarantee:        held at every step (residuals within the certified bound)")
+    bt = res.get("budget_on_truth")
+    if bt is not None and bt["beyond"]:
+        f = bt["first"][0]
+        print(f"coverage on the truth:  WRONG at {bt['beyond']} of {bt['checked']} covered steps: the measured "
+              f"state was beyond the budget's estimate error (first k = {f['k']}: {bt['states'][f['state']]} "
+              f"off by {f['error']:.3g} > {f['bound']:g})")
+    elif bt is not None:
+        print(f"coverage on the truth:  the budget's estimate error held at all {bt['checked']} covered steps")
     if res.get("hold_commanded"):
         print(f"Hold commanded:         {res['hold_commanded']}")
     print(f"links:                  {'signed MAVLink, zenoh mTLS + ACL' if s['secure'] else 'INSECURE (--insecure)'}")

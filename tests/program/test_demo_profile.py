@@ -39,6 +39,7 @@ def _audit(tmp: Path) -> subprocess.CompletedProcess[str]:
 def test_under_the_profile_every_step_is_covered_and_the_audit_passes(tmp_path: Path) -> None:
     s, stdout = _demo(tmp_path, 15)
     assert s["steps"] == s["covered_steps"] == 150 and s["uncovered"] == [] and s["guarantee_claimed"] is True
+    assert s["coverage_on_truth"]["checked"] == 150 and s["coverage_on_truth"]["beyond"] == 0
     assert s["safe_on_truth"] is True and s["witness_ok"] is True and 0.0 < s["accepted_pct"] < 100.0
     rec = s["profile"]
     lo, hi = PX4.tau_range

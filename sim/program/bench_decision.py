@@ -1,9 +1,10 @@
 """``safesec bench --decision``: the guard's whole decision step, side by side per certificate.
 
 What :class:`guard.decide.step.GuardCore` asks of the Supervisor per engaged step: one
-:meth:`guard.decide.supervisor.Supervisor.step` built as the guard builds it
+:func:`guard.decide.step.supervise` (the per-step safety check of a mismatch budget, then
+:meth:`guard.decide.supervisor.Supervisor.step`) built as the guard builds it
 (:func:`guard.decide.robust.make_supervisor` with the certificate's own disturbance bound or
-mismatch budget) with the dead-man gate of the certificate's model (:class:`DeadmanCheck`, or
+mismatch budget, the per-step vertex check) with the dead-man gate of the certificate's model (:class:`DeadmanCheck`, or
 :class:`guard.decide.deadman_lag.LagDeadmanCheck` for a response-lag certificate) at the guard's
 default loss timeout: the safety monitor, the dead-man check of u_ai, the OP, and on every
 fallback the dead-man check of the fallback. Steps are replayed from guarded tracker runs from the
@@ -25,7 +26,8 @@ import numpy as np
 
 from certificates import load_certificate
 from guard.decide.deadman import DeadmanCheck, HoldModel
-from guard.decide.robust import make_supervisor
+from guard.decide.robust import SupervisorSetup, make_supervisor
+from guard.decide.step import supervise
 from guard.vehicle.deadman_setup import DEADMAN_EPS, _check_for
 
 __all__ = ["DEFAULT_CERTIFICATES", "bench_decision"]
@@ -39,6 +41,11 @@ def _pcts(a: np.ndarray) -> dict[str, float]:
             "max": round(float(np.max(a)), 2)}
 
 
+def _setup(cert: Any, dm: DeadmanCheck | None) -> SupervisorSetup:
+    """The Supervisor as the guard builds it (guard.run.cli)."""
+    return make_supervisor(cert, "paper", "auto", dm, per_step="vertex")
+
+
 def _runs(cert: Any, dm: DeadmanCheck | None, runs: int, steps: int, seed: int) -> list[dict[str, Any]]:
     from sim.agents import make_agent
     from sim.program.scalar import _view, secret_starts
@@ -48,16 +55,19 @@ def _runs(cert: Any, dm: DeadmanCheck | None, runs: int, steps: int, seed: int) 
     agent = make_agent("tracker", input_box=(cert.input_box.lower, cert.input_box.upper))
     out = []
     for r in range(runs):
-        sup = make_supervisor(cert, "paper", "auto", dm).sup
+        setup = _setup(cert, dm)
+        sup, ps = setup.sup, None if setup.levels is None else setup.levels.per_step
         x = X0[r].copy()
         sup.reset(x)
         agent.reset(x[view], seed * 100003 + r)
         xs, us = [], []
+        u_prev = None
         for k in range(steps):
             u_ai = np.asarray(agent.act(k, x[view]), dtype=float)
             xs.append(x.copy())
             us.append(u_ai)
-            d = sup.step(x, u_ai)
+            d = supervise(sup, x, u_ai, None, u_prev, ps, level_u_prev=k > 0)
+            u_prev = np.asarray(d.u, dtype=np.float64)
             x = cert.A @ x + cert.B @ d.u
         out.append({"x0": X0[r], "x": xs, "u": us})
     return out
@@ -71,12 +81,15 @@ def _time(cert: Any, dm: DeadmanCheck | None, trajs: list[dict[str, Any]]) -> tu
     gc.disable()
     try:
         for tr in trajs:
-            sup = make_supervisor(cert, "paper", "auto", dm).sup
+            setup = _setup(cert, dm)
+            sup, ps = setup.sup, None if setup.levels is None else setup.levels.per_step
             sup.reset(tr["x0"])
-            for x, u in zip(tr["x"], tr["u"], strict=True):
+            u_prev = None
+            for k, (x, u) in enumerate(zip(tr["x"], tr["u"], strict=True)):
                 t0 = time.perf_counter_ns()
-                d = sup.step(x, u)
+                d = supervise(sup, x, u, None, u_prev, ps, level_u_prev=k > 0)
                 lat.append((time.perf_counter_ns() - t0) / 1e3)
+                u_prev = d.u
                 verdicts[d.verdict] = verdicts.get(d.verdict, 0) + 1
             rejected += sup.deadman_rejected
             unsafe += sup.deadman_fallback_unsafe

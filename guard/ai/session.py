@@ -19,6 +19,9 @@ __all__ = ["CLIENT_CONNECT_TIMEOUT_MS", "JSON", "MAX_PAYLOAD", "matched", "open_
 
 #: How long a client session waits at open for its router (or listening peer) to answer.
 CLIENT_CONNECT_TIMEOUT_MS = 30_000
+#: A client's retry while it waits: from 0.1 s, doubling to 1 s (zenoh's default, 1 s doubling to
+#: 4 s, leaves an AI started just before its guard waiting up to 4 s after the guard is up).
+CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2.0}
 
 #: Largest accepted payload in bytes (DESIGN.md).
 MAX_PAYLOAD = 4096
@@ -68,6 +71,7 @@ def zenoh_config(
     }
     if mode == "client":  # zenoh's client default fails at once
         values["connect/timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS if connect_timeout_ms is None else connect_timeout_ms
+        values["connect/retry"] = dict(CLIENT_RETRY)
     if connect_timeout_ms is not None:
         values["transport/unicast/open_timeout"] = connect_timeout_ms
     if keys is not None:

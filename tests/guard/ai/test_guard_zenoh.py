@@ -8,6 +8,7 @@ import socket
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -15,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from certificates.errors import LinkError
-from guard.ai.session import MAX_PAYLOAD, open_session, zenoh_config
+from guard.ai.session import CLIENT_RETRY, MAX_PAYLOAD, open_session, zenoh_config
 from guard.ai.zenoh_link import AiLink, parse_setpoint
 from tests.support.wait import wait_for
 
@@ -128,6 +129,18 @@ def test_config_is_peer_without_multicast() -> None:
     assert json.loads(cfg.get_json("mode")) == "peer"
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:1"]
+
+
+def test_a_client_retries_its_connection_quickly_and_a_users_retry_wins(tmp_path: Path) -> None:
+    cfg = zenoh_config([], ["tcp/127.0.0.1:1"])
+    assert json.loads(cfg.get_json("mode")) == "client"
+    assert json.loads(cfg.get_json("connect/retry")) == CLIENT_RETRY
+    assert CLIENT_RETRY["period_init_ms"] <= 100 and CLIENT_RETRY["period_max_ms"] <= 1000
+    f = tmp_path / "z.json5"
+    f.write_text("{ connect: { retry: { period_init_ms: 500, period_max_ms: 500, period_increase_factor: 1.0 } } }")
+    own = json.loads(zenoh_config([], ["tcp/127.0.0.1:1"], user_config=str(f)).get_json("connect/retry"))
+    assert own["period_init_ms"] == 500 and own["period_max_ms"] == 500
+    assert json.loads(zenoh_config(["tcp/127.0.0.1:1"], []).get_json("connect/retry")) is None  # a peer: zenoh's
 
 
 def test_valid_setpoint_for_the_open_step(

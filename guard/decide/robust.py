@@ -123,7 +123,7 @@ class StepLevels:
         gamma = np.column_stack([delay_bound(info, mm.delay, np.eye(m)[k], mm.tau_range) for k in range(m)])
         const = (np.asarray(mm.process_w) + np.abs(cert.A) @ mm.estimate_e + dc @ (Ea @ np.asarray(mm.estimate_e)))
         L = np.asarray(np.linalg.cholesky(cert.Q), dtype=np.float64)
-        signs = Box(-np.ones(n), np.ones(n)).vertices().T
+        signs = np.ascontiguousarray(Box(-np.ones(n), np.ones(n)).vertices().T)
         return cls(float(cert.c1), np.asarray(np.linalg.inv(L), dtype=np.float64), np.asarray(const, dtype=np.float64),
                    dc, Ea, np.asarray(gamma, dtype=np.float64).reshape(n, m), np.asarray(hi - lo, dtype=np.float64),
                    np.asarray(signs, dtype=np.float64), bool(exact))  # fmt: skip
@@ -150,7 +150,7 @@ class StepLevels:
 
     def vertex_quadratic(self, y: Array, box: Array) -> float:
         """max over the box's vertices w of ||y + w||_P^2 (the exact max over the box: convex in w)."""
-        z = self.Linv @ (self.signs * box[:, None])
+        z = (self.Linv * box) @ self.signs  # column j: L^-1 (s_j o box)
         z += (self.Linv @ np.asarray(y, dtype=np.float64))[:, None]
         return float(np.max(np.einsum("ij,ij->j", z, z)))
 

@@ -56,8 +56,12 @@ def _per_step(sup_info: Mapping[str, Any]) -> bool | str:
     return str(check)
 
 
-def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
-    """Re-run the Supervisor over the log; returns counts and the differing steps."""
+def replay_log(log: FlightLog, *, atol: float = 1e-9, per_step_check: str | None = None) -> dict[str, Any]:
+    """Re-run the Supervisor over the log; returns counts and the differing steps.
+
+    ``per_step_check`` ("box" or "vertex"; None: the logged one): a what-if, the recorded states and
+    proposals decided with that per-step safety check instead (the flight itself would have gone
+    elsewhere; the differences are then what the other check decides on the same steps)."""
     cert = log.certificate()
     if not log.steps:
         raise LogError(f"{log.path}: no /guard/step records to replay")
@@ -69,13 +73,20 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
         dm = deadman_from_info(cert, sup_info.get("deadman"))
         # a certificate's mismatch budget sized the levels ("auto"): rebuilt from the certificate
         bound = "auto" if sup_info.get("mismatch") is not None else sup_info.get("disturbance_bound")
-        setup = make_supervisor(cert, policy, bound, dm, per_step=_per_step(sup_info))  # type: ignore[arg-type]
+        check = _per_step(sup_info)
+        if per_step_check is not None:
+            if not check:
+                raise ValueError(f"the log's guard had no per-step check to replace with {per_step_check!r}")
+            check = per_step_check
+        setup = make_supervisor(cert, policy, bound, dm, per_step=check)  # type: ignore[arg-type]
         sup = setup.sup
         per_step = None if setup.levels is None else setup.levels.per_step
     except (ConfigError, ValueError, KeyError, TypeError) as err:
         raise LogError(f"{log.path}: the logged supervisor options cannot be rebuilt: {err}") from err
     for name, built in (("c1_check", sup.c1_check), ("c2_check", sup.c2_check)):
         logged = sup_info.get(name)
+        if per_step_check is not None and name == "c1_check":
+            continue  # the what-if's Supervisor level is the other check's
         if logged is not None and not math.isclose(float(logged), built, rel_tol=1e-12, abs_tol=0.0):
             raise LogError(f"{log.path}: logged {name} {logged} differs from the rebuilt level {built}")
     first = log.steps[0]
@@ -87,6 +98,7 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
     stopped: str | None = None
     prev_k = int(first.get("k", 0)) - 1
     replayed = 0
+    accepted = {"log": 0, "replay": 0}
     timing = _timing_bound(opts, cert)
     u_prev: np.ndarray | None = None  # u(k-1) (unknown before step 0: the check starts at step 1)
     for rec in log.steps:
@@ -119,6 +131,8 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
                            f"{'on' if timing is not None else 'off'}): {err}") from err
         u_prev = np.asarray(d.u, dtype=np.float64)
         replayed += 1
+        accepted["log"] += rec.get("verdict") == "accepted"
+        accepted["replay"] += d.verdict == "accepted"
         what = []
         logged = rec.get("verdict")
         # not_covered: the guard gave the Supervisor no proposal (the step was not covered), so the
@@ -138,6 +152,8 @@ def replay_log(log: FlightLog, *, atol: float = 1e-9) -> dict[str, Any]:
         "steps": len(log.steps),
         "replayed": replayed,
         "differences": diffs,
+        "accepted": accepted,
+        "per_step_check": per_step_check,
         "stopped": stopped,
         "witness_policy": policy,
         "certificate_sha256": cert.sha256,

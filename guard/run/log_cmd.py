@@ -74,6 +74,9 @@ def _chain_line(chain: dict[str, Any]) -> str | None:
 def configure_replay(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="guard MCAP log (finished or truncated)")
     parser.add_argument("--key", metavar="FILE", help="mavlink.key: also check the record chain's HMACs")
+    parser.add_argument("--per-step-check", choices=("box", "vertex"), default=None,
+                        help="what-if: decide the recorded steps with this per-step safety check instead of the "
+                        "logged one and count what it accepts (a budget certificate's log; exit 0 unless unreadable)")
     parser.add_argument("--json", metavar="FILE", help="write the report as JSON")
 
 
@@ -125,13 +128,21 @@ def cmd_replay(args: argparse.Namespace) -> int:
     chain = check_chain(log, key)
     head = _integrity_lines(log)
     try:
-        res = replay_log(log)
+        res = replay_log(log, per_step_check=args.per_step_check)
     except (CertificateError, LogError) as err:
         if log.complete:
             raise LogError(f"{args.log}: {err}") from err
         print("\n".join([*head, f"nothing to replay in what was read: {err}"]))
         return EXIT_INCOMPLETE
     diffs = res["differences"]
+    if args.per_step_check is not None:  # a what-if: differences are its answer, not a failure
+        acc = res["accepted"]
+        print("\n".join([*head, f"what-if, the {args.per_step_check} per-step check on the recorded steps: "
+                         f"{res['replayed']} of {res['steps']} replayed, accepted {acc['replay']} (logged "
+                         f"{acc['log']}), {len({d['k'] for d in diffs})} steps decided otherwise (the flight itself would have "
+                         "gone elsewhere)"]))
+        _dump(args.json, res)
+        return EXIT_INCOMPLETE if not log.complete else 0
     res["integrity"], res["chain"] = log.integrity(), chain
     of = "" if log.complete else " read"
     if head:

@@ -47,6 +47,18 @@ def test_under_the_profile_every_step_is_covered_and_the_audit_passes(tmp_path: 
     assert "vehicle profile:        profile px4: tau" in stdout and "certificate px4_lag_2d" in stdout
     r = _audit(tmp_path)
     assert r.returncode == 0, r.stdout[-1500:] + r.stderr[-1500:]
+    assert "coverage on the truth: 150 covered steps within the budget's estimate error" in r.stdout
+    # the log replays as flown (the vertex check), and as a what-if with the level of the triangle inequality
+    rep = subprocess.run([sys.executable, "-m", "sim", "replay", str(tmp_path / "g.mcap")], capture_output=True,
+                         text=True, timeout=120)
+    assert rep.returncode == 0 and "all verdicts and inputs identical" in rep.stdout, rep.stdout + rep.stderr
+    what = tmp_path / "whatif.json"
+    rep = subprocess.run([sys.executable, "-m", "sim", "replay", str(tmp_path / "g.mcap"), "--per-step-check", "box",
+                          "--json", str(what)], capture_output=True, text=True, timeout=120)
+    assert rep.returncode == 0 and "what-if, the box per-step check" in rep.stdout, rep.stdout + rep.stderr
+    w = json.loads(what.read_text())
+    assert w["replayed"] == 150 and w["per_step_check"] == "box"
+    assert w["accepted"]["log"] == round(s["accepted_pct"] * 150 / 100)
 
 
 @pytest.mark.parametrize("shape", [

@@ -166,6 +166,11 @@ class Supervisor:
         self.deadman_fallback_unsafe = 0
         self.deadman_rejected = 0
         self._x_step: list[float] = []
+        #: The fallback's dead-man check only counts (nothing is decided on it): with ``deadman_defer``
+        #: it is left for :meth:`settle_deadman` (the guard calls it once the setpoint is sent), and
+        #: done at the latest at the next step or reset, so it is never lost.
+        self.deadman_defer = False
+        self._fallback_pending: tuple[list[float], list[float]] | None = None
 
     # ------------------------------------------------------------------ barrier functions (III.7)
 
@@ -210,6 +215,7 @@ class Supervisor:
         treated as secret if it meets Xs, and B and B_O must hold at every vertex of the box (both
         are convex, so then on all of it): the guarantee holds for the true start.
         """
+        self.settle_deadman()
         cert = self.cert
         x = np.asarray(x0, dtype=np.float64).reshape(-1)
         if x.shape != (self.n,) or not np.all(np.isfinite(x)):
@@ -258,6 +264,8 @@ class Supervisor:
 
         Raises ValueError only for a malformed *state* x (the caller's measurement).
         """
+        if self._fallback_pending is not None:
+            self.settle_deadman()
         t0 = time.perf_counter()
         n, m, cert = self.n, self.m, self.cert
         xv = np.asarray(x, dtype=np.float64).reshape(-1)
@@ -352,9 +360,18 @@ class Supervisor:
         x_hat advances under the witness fallback."""
         u, uhat = self._clip(u_s), self._clip(uh_s)
         self._xhat = self._A @ self._xhat + self._B @ uhat
-        if self.deadman is not None and not self.deadman.safe(self._x_step, u.tolist()):
-            self.deadman_fallback_unsafe += 1
+        if self.deadman is not None:
+            self._fallback_pending = (self._x_step, u.tolist())
+            if not self.deadman_defer:
+                self.settle_deadman()
         return Decision(verdict, u, uhat, bar, bar_o, reason, (time.perf_counter() - t0) * 1e6, u_ai)
+
+    def settle_deadman(self) -> None:
+        """The fallback's dead-man check of the last step, if still pending: counted in
+        :attr:`deadman_fallback_unsafe` (``deadman_defer``)."""
+        pending, self._fallback_pending = self._fallback_pending, None
+        if pending is not None and self.deadman is not None and not self.deadman.safe(*pending):
+            self.deadman_fallback_unsafe += 1
 
     def _clip(self, u: Array) -> Array:
         """u clipped into U (a copy). Over S the fallback is already in U: checked in plain floats

@@ -137,10 +137,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     diffs = res["differences"]
     if args.per_step_check is not None:  # a what-if: differences are its answer, not a failure
         acc = res["accepted"]
+        other = len({d["k"] for d in diffs})
         print("\n".join([*head, f"what-if, the {args.per_step_check} per-step check on the recorded steps: "
                          f"{res['replayed']} of {res['steps']} replayed, accepted {acc['replay']} (logged "
-                         f"{acc['log']}), {len({d['k'] for d in diffs})} steps decided otherwise (the flight itself would have "
-                         "gone elsewhere)"]))
+                         f"{acc['log']}), {other} steps decided otherwise (the flight itself would have gone "
+                         "elsewhere)"]))
         _dump(args.json, res)
         return EXIT_INCOMPLETE if not log.complete else 0
     res["integrity"], res["chain"] = log.integrity(), chain

@@ -134,6 +134,7 @@ class GuardProcess:
     ) -> None:
         self.cfg, self.cert = cfg, cert
         self.sup = setup.sup
+        self.sup.deadman_defer = True  # settled after each send (_engaged_step)
         self.vehicle, self.ai, self.recorder = vehicle, ai, recorder
         self.core = GuardCore(
             setup.sup,
@@ -545,6 +546,7 @@ class GuardProcess:
         send_at = self._send_at(tbm / 1000.0)
         out, tl = self._decide(sample, tick, tbm / 1000.0, tbm, send_at)
         self._send_and_record(out, tl, send_at)
+        self.sup.settle_deadman()  # the fallback's dead-man count, once the setpoint is out
         if out.hold:
             self._command_hold(out.reason)
 

@@ -4,13 +4,14 @@ What :class:`guard.decide.step.GuardCore` asks of the Supervisor per engaged ste
 :func:`guard.decide.step.supervise` (the per-step safety check of a mismatch budget, then
 :meth:`guard.decide.supervisor.Supervisor.step`) built as the guard builds it
 (:func:`guard.decide.robust.make_supervisor` with the certificate's own disturbance bound or
-mismatch budget, the per-step vertex check) with the dead-man gate of the certificate's model (:class:`DeadmanCheck`, or
-:class:`guard.decide.deadman_lag.LagDeadmanCheck` for a response-lag certificate) at the guard's
-default loss timeout: the safety monitor, the dead-man check of u_ai, the OP, and on every
-fallback the dead-man check of the fallback. Steps are replayed from guarded tracker runs from the
-campaign's secret starts, generated with the same gated Supervisor, so the mix of verdicts is the
-guard's. Beside each gated figure, ``deadman_margin_us``: one dead-man check of u_ai alone on the
-same steps, and ``ungated_step_us``: the same Supervisor without the gate.
+mismatch budget, the per-step vertex check) with the dead-man gate of the certificate's model
+(:class:`DeadmanCheck`, or :class:`guard.decide.deadman_lag.LagDeadmanCheck` for a response-lag
+certificate) at the guard's default loss timeout: the safety monitor, the dead-man check of u_ai
+and the OP; the fallback's own dead-man check, which only counts, runs after the send as in the
+guard (outside the timing). Steps are replayed from guarded tracker runs from the campaign's secret
+starts, generated with the same gated Supervisor, so the mix of verdicts is the guard's. Beside
+each gated figure, ``deadman_margin_us``: one dead-man check of u_ai alone on the same steps, and
+``ungated_step_us``: the same Supervisor without the gate.
 
 Percentiles of one run, all certificates in one process one after the other (``rounds`` times,
 alternated; each percentile the lowest of the rounds); nothing here asserts a target.
@@ -83,12 +84,14 @@ def _time(cert: Any, dm: DeadmanCheck | None, trajs: list[dict[str, Any]]) -> tu
         for tr in trajs:
             setup = _setup(cert, dm)
             sup, ps = setup.sup, None if setup.levels is None else setup.levels.per_step
+            sup.deadman_defer = True  # as the guard: the fallback's count after the send
             sup.reset(tr["x0"])
             u_prev = None
             for k, (x, u) in enumerate(zip(tr["x"], tr["u"], strict=True)):
                 t0 = time.perf_counter_ns()
                 d = supervise(sup, x, u, None, u_prev, ps, level_u_prev=k > 0)
                 lat.append((time.perf_counter_ns() - t0) / 1e3)
+                sup.settle_deadman()
                 u_prev = d.u
                 verdicts[d.verdict] = verdicts.get(d.verdict, 0) + 1
             rejected += sup.deadman_rejected

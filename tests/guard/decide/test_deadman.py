@@ -14,6 +14,7 @@ from certificates import load_certificate
 from certificates.errors import ConfigError
 from certificates.format import with_changes
 from guard.decide.deadman import DeadmanCheck, HoldModel
+from guard.decide.supervisor import Supervisor
 from sim.vehicle.control import ControllerConfig
 from sim.vehicle.core import CoreConfig, VehicleCore
 from sim.vehicle.dynamics import DEFAULT_ACCEL_LIMIT, DynamicsConfig, PhysicsState
@@ -236,7 +237,7 @@ def test_first_unsafe_time_matches_the_sim() -> None:
         assert (t is None) == d.safe(x, u) or abs(d.margin(x, u)) < 1e-3
 
 
-def test_the_issue_11_kill_scenario() -> None:
+def test_a_killed_guard_holding_full_acceleration_near_the_speed_limit() -> None:
     """(2, -2) held for 1 s from v = (1.33, -1.06) leaves |v| <= 3: unsafe at 1.0 s."""
     x = [10.0, 1.33, -10.0, -1.06]
     assert not CHECKS[1.0].safe(x, [2.0, -2.0])
@@ -358,3 +359,24 @@ def test_sound_and_tight_for_other_hold_parameters(hm: HoldModel) -> None:
         exc = sim_excursion(sim_flight(x, u, 0.3, hold_s=40.0, hm=hm))
         assert exc <= 1.0
         assert exc >= 1.0 - 2e-3  # at the edge the check found, the real flight is at the edge too
+
+
+def test_a_deferred_fallback_check_counts_the_same() -> None:
+    """The guard defers the fallback's dead-man check (it only counts) until after the send: over a
+    run the count is the same as checked at once, and a pending check is settled by the next step."""
+    runs = []
+    for defer in (False, True):
+        sup = Supervisor(CERT, deadman=CHECKS[1.0])
+        sup.deadman_defer = defer
+        sup.reset(np.array([0.2, 0.0, 0.0, 0.0]))
+        r = np.random.default_rng(2)
+        pending = 0
+        for _ in range(300):  # states anywhere in the box: near the fence and fast, the fallback is not safe
+            x = r.uniform([-100.0, -3.0, -100.0, -3.0], [100.0, 3.0, 100.0, 3.0])
+            sup.step(x, r.uniform(-2.0, 2.0, 2))
+            pending += sup._fallback_pending is not None
+        sup.settle_deadman()
+        assert sup._fallback_pending is None
+        runs.append((sup.deadman_fallback_unsafe, sup.deadman_rejected, pending))
+    assert runs[0][:2] == runs[1][:2] and runs[0][0] > 0
+    assert runs[0][2] == 0 and runs[1][2] > 0  # checked at once, or left for settle_deadman

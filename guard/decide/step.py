@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from guard.decide.lag import (
     ATTITUDE_FLOOR,
-    ATTITUDE_MAX_AGE,
+    ATTITUDE_SAME_INSTANT,
     AttitudeCheck,
     LagTracker,
     accel_from_attitude,
@@ -221,9 +221,9 @@ class GuardCore:
     attitude_last: AttitudeCheck | None = None
     attitude_checks: int = 0
     #: Where a_hat comes from: "model" (the inputs through the model, cross-checked against ATTITUDE)
-    #: or "attitude" (measured: the newest ATTITUDE's acceleration, at most ``ATTITUDE_MAX_AGE`` old,
-    #: carried to the state's stamp through the model with the inputs since; the one-step residual
-    #: check then covers a as it covers p and v, and a step without a fresh ATTITUDE is not covered,
+    #: or "attitude" (measured: the acceleration the ATTITUDE of the state's own instant shows,
+    #: ``ATTITUDE_SAME_INSTANT``; the one-step residual check then covers a as it covers p and v,
+    #: and a step without the ATTITUDE of its instant is not covered,
     #: ``attitude_stale``). The vertical axis of a 3-axis certificate stays on the model either way.
     accel_source: str = "model"
     #: s: the application delay the certificate's mismatch budget states (``[mismatch] delay``): a
@@ -293,7 +293,7 @@ class GuardCore:
         if it is fresh for the state stamped t; False if there is none (the step is not covered)."""
         if self.lag is None or self.accel_source != "attitude" or not self.lag.started:
             return True
-        if attitude is None or not (t - ATTITUDE_MAX_AGE <= attitude[0] <= t + 1e-9):
+        if attitude is None or not (abs(attitude[0] - t) <= ATTITUDE_SAME_INSTANT):
             return False
         a_n, a_e = accel_from_attitude(attitude[1], attitude[2], attitude[3])
         return self.lag.reanchor(attitude[0], [a_n, a_e])
@@ -499,7 +499,7 @@ class GuardCore:
         elif beyond:
             what, fault = "disturbance beyond the stated bound", "beyond_bound"
         elif attitude_stale:
-            what = f"no ATTITUDE within {ATTITUDE_MAX_AGE * 1e3:g} ms of the state (a not measured)"
+            what = "no ATTITUDE of the state's instant (a not measured there)"
             fault = "attitude_stale"
         else:
             chk = self.attitude_last

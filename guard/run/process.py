@@ -90,6 +90,9 @@ APPLY_WAIT_S = 0.015
 #: sim: its 10 ms physics tick; the ack goes out in that tick): on average half a tick before the
 #: ack's send instant, which is what the clock offset maps the ack's arrival to.
 ARM_LEAD_S = -0.005
+#: A measured a: wait at most this long (s) for the ATTITUDE of the state's instant, which PX4 and the
+#: sim stream just after its LOCAL_POSITION_NED (a step without it is not covered).
+ATTITUDE_WAIT = 0.003
 #: Before arming: wait this long (s) for the vehicle's report that it holds u(0).
 PRELOAD_WAIT_S = 1.0
 #: After arming: wait this long (s) for the state the arming instant is measured from.
@@ -757,7 +760,11 @@ class GuardProcess:
         if self.core.lag is None:
             return None
         at = getattr(self.vehicle, "attitude_at", None)
-        msg = self.vehicle.latest("ATTITUDE") if t is None or at is None else at(round(t * 1000.0))
+        if t is None or at is None:
+            msg = self.vehicle.latest("ATTITUDE")
+        else:  # measured a: the ATTITUDE of the state's own instant (it follows the state on the link)
+            wait = ATTITUDE_WAIT if self.core.accel_source == "attitude" else 0.0
+            msg = at(round(t * 1000.0), wait) if wait > 0.0 else at(round(t * 1000.0))
         if msg is None:
             return None
         return (int(msg.time_boot_ms) / 1000.0, float(msg.roll), float(msg.pitch), float(msg.yaw))

@@ -311,6 +311,7 @@ class VehicleLink:
                 self._latest[kind] = msg
                 if kind == "ATTITUDE":
                     self._attitudes.append(msg)
+                    self._cond.notify_all()  # a step may be waiting for the attitude of its instant
         elif kind == "PARAM_VALUE":
             name = str(msg.param_id).rstrip("\x00")
             with self._cond:
@@ -547,11 +548,20 @@ class VehicleLink:
         with self._cond:
             return self._latest.get(kind)
 
-    def attitude_at(self, time_boot_ms: int) -> Any | None:
+    def attitude_at(self, time_boot_ms: int, wait: float = 0.0) -> Any | None:
         """The newest ATTITUDE stamped at or before ``time_boot_ms`` among the last
         :data:`ATTITUDE_HISTORY` received (None if none is that old): the attitude of a state's
-        instant, though newer ones may have arrived while the step was waiting."""
+        instant, though newer ones may have arrived while the step was waiting. ``wait`` (s): first
+        wait up to that long for one stamped at or after ``time_boot_ms`` (PX4 and the sim stream
+        LOCAL_POSITION_NED before the ATTITUDE of the same instant)."""
         with self._cond:
+            if wait > 0.0:
+                end = time.monotonic() + wait
+                while not (self._attitudes and int(self._attitudes[-1].time_boot_ms) >= time_boot_ms):
+                    left = end - time.monotonic()
+                    if left <= 0.0:
+                        break
+                    self._cond.wait(left)
             for msg in reversed(self._attitudes):
                 if int(msg.time_boot_ms) <= time_boot_ms:
                     return msg

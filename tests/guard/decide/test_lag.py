@@ -169,7 +169,7 @@ def test_apply_offset_on_the_lag_model() -> None:
 
 
 def _closed_loop(tau_vehicle: float, steps: int = 150, seed: int = 3, source: str = "model",
-                 attitude_every: int = 1, bang: bool = False) -> GuardCore:
+                 attitude_every: int = 1, bang: bool = False, attitude_age: float = 0.0) -> GuardCore:
     """The core on the sim's exact physics (100 Hz, lag tau_vehicle), lockstep timing, a random AI,
     the ATTITUDE the sim would send at each state."""
     setup = make_supervisor(CERT, "paper", "auto")
@@ -187,7 +187,9 @@ def _closed_loop(tau_vehicle: float, steps: int = 150, seed: int = 3, source: st
         r, p = attitude_of_accel(*s.a_applied)
         sign = 1.0 if (k // 2) % 2 else -1.0
         prop = Proposal([2.0 * sign, -2.0 * sign] if bang else rng.uniform(-2, 2, 2).tolist(), "ok")
-        att = (t, r, p, 0.0) if k % attitude_every == 0 else None
+        if attitude_age > 0.0:  # an older ATTITUDE (the attitude's own value there does not matter here)
+            r, p = attitude_of_accel(*core.lag.at(t - attitude_age)[:2]) if core.lag.started else (r, p)
+        att = (t - attitude_age, r, p, 0.0) if k % attitude_every == 0 else None
         out = core.step(t, np.array(s.x), prop, attitude=att)
         assert core.mode is GuardMode.ENGAGED
         for _ in range(10):
@@ -255,6 +257,15 @@ def test_measured_a_catches_a_slower_vehicle_by_its_residual_and_needs_a_fresh_a
     assert slow.faults["beyond_bound"] > 0 and slow.faults.get("attitude_mismatch", 0) == 0
     gaps = _closed_loop(TAU, source="attitude", attitude_every=2)  # half the steps without an ATTITUDE
     assert gaps.faults["attitude_stale"] == 75 and gaps.attitude_checks == 75
+
+
+def test_a_measured_a_needs_the_attitude_of_the_states_own_instant() -> None:
+    """An ATTITUDE 10 ms older than the state is not used to measure a (carrying it through the model
+    adds errors the budget's estimate error of a has no room for): every step is then not covered."""
+    old = _closed_loop(TAU, steps=20, source="attitude", attitude_age=0.01)
+    assert old.faults["attitude_stale"] == 20 and old.attitude_checks == 0
+    same = _closed_loop(TAU, steps=20, source="attitude")
+    assert same.faults.get("attitude_stale", 0) == 0 and same.attitude_checks == 20
 
 
 def test_tracker_error_bound_covers_the_drift_at_the_budgets_extremes() -> None:

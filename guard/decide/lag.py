@@ -33,7 +33,6 @@ from numpy.typing import NDArray
 
 __all__ = [
     "ATTITUDE_FLOOR",
-    "ATTITUDE_MAX_AGE",
     "ATTITUDE_SAME_INSTANT",
     "AttitudeCheck",
     "G",
@@ -56,14 +55,12 @@ Array = NDArray[np.float64]
 G = 9.80665
 #: The smallest cross-check tolerance (m/s^2): float32 angles and whole-ms stamps, with margin.
 ATTITUDE_FLOOR = 1e-3
-#: A measured a (``accel_source = "attitude"``) comes from an ATTITUDE at most this old (s) at the
-#: state's stamp (PX4 streams ATTITUDE at 100 Hz on an onboard link; the sim too).
-ATTITUDE_MAX_AGE = 0.05
-#: ... and covers the step only if it is the ATTITUDE of the state's own instant (its whole-ms stamp
-#: within this of the state's, s): the budget states the error of a measured a at the instant it is
-#: measured (estimate_e of a, all of it the attitude's own error under the px4 profile), and carrying
-#: it across time through the model adds the tau and delay terms, and the process disturbance on a,
-#: for which it leaves no room.
+#: A measured a (``accel_source = "attitude"``) covers the step only if it comes from the ATTITUDE
+#: of the state's own instant (its whole-ms stamp within this of the state's, s; PX4 streams
+#: ATTITUDE at 100 Hz on an onboard link, the sim too): the budget states the error of a measured a
+#: at the instant it is measured (estimate_e of a, all of it the attitude's own error under the px4
+#: profile), and carrying it across time through the model adds the tau and delay terms, and the
+#: process disturbance on a, for which it leaves no room.
 ATTITUDE_SAME_INSTANT = 0.0005
 
 

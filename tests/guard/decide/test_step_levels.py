@@ -65,17 +65,15 @@ def _true_next(cert, mm, x_true, u, u_prev, tau, d, w):
     return xn + w
 
 
-@pytest.mark.parametrize("name", CERTS)
-def test_an_input_accepted_at_the_steps_level_keeps_the_true_state_in_S(name: str) -> None:
-    """At the edge of acceptance (f(x_m, u) on this step's level, found by bisection along x_m), the
-    vehicle at the budget's corners (tau at either end, the delay 0 or its bound, the estimate error
-    and the process disturbance at the corner that pushes x+ outwards most) stays in S."""
-    cert, _, setup = _setup(name)
-    ps = setup.levels.per_step
+def _worst_at_the_edge(cert, accepted_excess, seed: int) -> float:
+    """At the edge of acceptance (``accepted_excess(x_m, u, u_prev)`` = 0, found by bisection along
+    x_m), the vehicle at the budget's corners (tau at either end, the delay 0 or its bound, the
+    estimate error and the process disturbance at the corner that pushes x+ outwards most) must
+    stay in S: asserted, and the largest ||x+||_P^2 / c1 reached is returned."""
     mm = certified_mismatch(cert)
     Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
     lo, hi = cert.input_box.lower, cert.input_box.upper
-    rng = np.random.default_rng(7)
+    rng = np.random.default_rng(seed)
     worst_ratio = 0.0
     for _ in range(60):
         x0 = _in_S(cert, rng, 1.0)
@@ -83,9 +81,7 @@ def test_an_input_accepted_at_the_steps_level_keeps_the_true_state_in_S(name: st
         u_prev = rng.uniform(lo, hi)
 
         def excess(s: float, x0: np.ndarray = x0, u: np.ndarray = u, u_prev: np.ndarray = u_prev) -> float:
-            xm = s * x0
-            y = cert.A @ xm + cert.B @ u
-            return float(y @ Linv.T @ Linv @ y) - ps.level(xm, u, u_prev)
+            return accepted_excess(s * x0, u, u_prev)
 
         if excess(0.0) > 0.0:
             continue  # u itself leaves no room from x = 0
@@ -109,33 +105,48 @@ def test_an_input_accepted_at_the_steps_level_keeps_the_true_state_in_S(name: st
                 q = float(np.sum((Linv @ xn) ** 2)) / cert.c1
                 worst_ratio = max(worst_ratio, q)
                 assert q <= 1.0 + 1e-9, f"true x+ outside S: {q}"
-    assert worst_ratio > 0.9  # the test reached the edge of S
+    return worst_ratio
 
 
-def test_supervise_rejects_what_only_the_loose_level_would_take() -> None:
-    """A proposal inside the Supervisor's (loosest) level but beyond this step's is rejected_safety,
-    with the fallback applied; the same proposal is accepted where this step's level allows it."""
-    cert, _, setup = _setup("px4_lag_2d")
+@pytest.mark.parametrize("name", CERTS)
+def test_an_input_accepted_at_the_steps_level_keeps_the_true_state_in_S(name: str) -> None:
+    cert, _, setup = _setup(name)
     ps = setup.levels.per_step
-    sup = setup.sup
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+
+    def excess(xm: np.ndarray, u: np.ndarray, u_prev: np.ndarray) -> float:
+        y = cert.A @ xm + cert.B @ u
+        return float(y @ Linv.T @ Linv @ y) - ps.level(xm, u, u_prev)
+
+    assert _worst_at_the_edge(cert, excess, 7) > 0.9  # the test reached the edge of S
+
+
+@pytest.mark.parametrize("check", ["box", "vertex"])
+def test_supervise_rejects_what_only_the_supervisors_level_would_take(check: str) -> None:
+    """A proposal inside the Supervisor's level but failing this step's check (the level, or every
+    vertex of the box) is rejected_safety with the fallback applied; one that passes is accepted."""
+    cert = load_certificate("px4_lag_2d")
+    setup = make_supervisor(cert, "paper", "auto", per_step=check)
+    ps, sup = setup.levels.per_step, setup.sup
     Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
     rng = np.random.default_rng(3)
     seen_reject = seen_accept = 0
     for _ in range(400):
-        x = _in_S(cert, rng, rng.uniform(0.6, 0.95))
+        x = _in_S(cert, rng, rng.uniform(0.6, 0.98))
         u = rng.uniform(cert.input_box.lower, cert.input_box.upper)
         u_prev = rng.uniform(cert.input_box.lower, cert.input_box.upper)
         sup.reset(np.zeros(cert.n))
         y = cert.A @ x + cert.B @ u
-        b = float(np.sum((Linv @ y) ** 2))
-        lev = ps.level(x, u, u_prev)
+        q = float(np.sum((Linv @ y) ** 2))
+        # this step's check as excess over its bound: > 0 fails it
+        excess = (ps.vertex_quadratic(y, ps.box(x, u, u_prev)) - cert.c1 if check == "vertex"
+                  else q - ps.level(x, u, u_prev))  # fmt: skip
         d = supervise(sup, x, u, None, u_prev, ps)
-        if lev + EPS_B < b < sup.c1_check - EPS_B:
-            assert d.verdict == "rejected_safety"
-            assert "this step's mismatch" in d.reason
+        if q < sup.c1_check - EPS_B and excess > EPS_B:
+            assert d.verdict == "rejected_safety" and "this step's mismatch" in d.reason
             assert np.allclose(d.u, cert.K @ x)
             seen_reject += 1
-        elif b < lev - EPS_B and d.verdict == "accepted":
+        elif excess < -EPS_B and d.verdict == "accepted":
             assert np.array_equal(d.u, u)
             seen_accept += 1
     assert seen_reject > 0 and seen_accept > 0
@@ -210,73 +221,12 @@ def test_the_vertex_check_is_never_tighter_than_the_level_and_within_the_supervi
 
 @pytest.mark.parametrize("name", CERTS)
 def test_an_input_passing_the_vertex_check_keeps_the_true_state_in_S(name: str) -> None:
-    """As for the level: at the edge of the vertex check (bisection along x_m), the vehicle at the
-    budget's corners stays in S."""
     cert, _, ps = _vertex_setup(name)
-    mm = certified_mismatch(cert)
-    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
-    lo, hi = cert.input_box.lower, cert.input_box.upper
-    rng = np.random.default_rng(8)
-    worst_ratio = 0.0
-    for _ in range(60):
-        x0 = _in_S(cert, rng, 1.0)
-        u = rng.uniform(lo, hi)
-        u_prev = rng.uniform(lo, hi)
 
-        def excess(s: float, x0: np.ndarray = x0, u: np.ndarray = u, u_prev: np.ndarray = u_prev) -> float:
-            xm = s * x0
-            y = cert.A @ xm + cert.B @ u
-            return ps.vertex_quadratic(y, ps.box(xm, u, u_prev)) - cert.c1
+    def excess(xm: np.ndarray, u: np.ndarray, u_prev: np.ndarray) -> float:
+        return ps.vertex_quadratic(cert.A @ xm + cert.B @ u, ps.box(xm, u, u_prev)) - cert.c1
 
-        if excess(0.0) > 0.0:
-            continue
-        a, b = 0.0, 2.0
-        if excess(b) <= 0.0:
-            continue
-        for _ in range(60):
-            mid = (a + b) / 2.0
-            a, b = (mid, b) if excess(mid) <= 0.0 else (a, mid)
-        xm = a * x0
-        zero = np.zeros(cert.n)
-        for tau in mm.tau_range:
-            for d in (0.0, mm.delay):
-                g = Linv.T @ Linv @ _true_next(cert, mm, xm, u, u_prev, tau, d, zero)
-                M = np.column_stack([_true_next(cert, mm, ei, 0 * u, 0 * u_prev, tau, d, zero)
-                                     for ei in np.eye(cert.n)])  # fmt: skip
-                e = np.asarray(mm.estimate_e) * np.where(M.T @ g > 0, -1.0, 1.0)
-                w = np.asarray(mm.process_w) * np.where(g > 0, 1.0, -1.0)
-                xn = _true_next(cert, mm, xm - e, u, u_prev, tau, d, w)
-                q = float(np.sum((Linv @ xn) ** 2)) / cert.c1
-                worst_ratio = max(worst_ratio, q)
-                assert q <= 1.0 + 1e-9, f"true x+ outside S: {q}"
-    assert worst_ratio > 0.9
-
-
-def test_supervise_with_the_vertex_check() -> None:
-    """supervise rejects (rejected_safety, the fallback applied) exactly what fails the vertex check
-    among proposals the Supervisor's level takes, and accepts what passes it."""
-    cert, setup, ps = _vertex_setup("px4_lag_2d")
-    sup = setup.sup
-    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
-    rng = np.random.default_rng(4)
-    seen_reject = seen_accept = 0
-    for _ in range(400):
-        x = _in_S(cert, rng, rng.uniform(0.6, 0.98))
-        u = rng.uniform(cert.input_box.lower, cert.input_box.upper)
-        u_prev = rng.uniform(cert.input_box.lower, cert.input_box.upper)
-        sup.reset(np.zeros(cert.n))
-        y = cert.A @ x + cert.B @ u
-        q = float(np.sum((Linv @ y) ** 2))
-        vq = ps.vertex_quadratic(y, ps.box(x, u, u_prev))
-        d = supervise(sup, x, u, None, u_prev, ps)
-        if q < sup.c1_check - EPS_B and vq > cert.c1 + EPS_B:
-            assert d.verdict == "rejected_safety" and "this step's mismatch" in d.reason
-            assert np.allclose(d.u, cert.K @ x)
-            seen_reject += 1
-        elif vq < cert.c1 - EPS_B and d.verdict == "accepted":
-            assert np.array_equal(d.u, u)
-            seen_accept += 1
-    assert seen_reject > 0 and seen_accept > 0
+    assert _worst_at_the_edge(cert, excess, 8) > 0.9
 
 
 def test_a_log_without_the_check_named_replays_with_the_level() -> None:

@@ -5,11 +5,13 @@
     fit.spec_section()   # the TOML to paste into a spec
 
 Inputs: the simulator's truth log (``/sim/truth`` every physics step: ``t``, ``x`` = [p_n, v_n,
-p_e, v_e(, p_d, v_d)], or in the lag layout [p_n, v_n, a_n, p_e, v_e, a_e(, ...)] when the sim flew a
-response-lag certificate, ``accel`` = the achieved horizontal acceleration [a_n, a_e]) and,
-optionally, the guard's log (``/guard/step`` every period: ``t``, ``x_measured`` in the same layout
-as the truth's, ``u``). The layout is the lag one when ``x`` holds ``accel`` at indices 2 and 5 in
-every record. Only the flight is used (records armed in OFFBOARD).
+p_e, v_e(, p_d, v_d)], or in the lag layout [p_n, v_n, a_n, p_e, v_e, a_e(, p_d, v_d, a_d)] when the
+sim flew a response-lag certificate, ``accel`` = the achieved horizontal acceleration [a_n, a_e],
+``accel_z`` the vertical one) and, optionally, the guard's log (``/guard/step`` every period: ``t``,
+``x_measured`` in the same layout as the truth's, ``u``). The layout is the lag one when ``x`` holds
+``accel`` at indices 2 and 5 in every record, with three axes when it also holds ``accel_z`` at 8
+(a px4_lag_3d flight: tau, process_w and estimate_e then per axis north, east and down; otherwise
+north and east). Only the flight is used (records armed in OFFBOARD).
 
 Time constant, from the truth alone. Between two setpoint switches the command u is constant and the
 first-order response gives, at the physics step h, a(j+1) - u = phi (a(j) - u), phi = e^(-h/tau), so
@@ -128,30 +130,37 @@ def _flight(truth: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return fl if len(fl) > 10 else truth
 
 
-def _lag_layout(truth: list[dict[str, Any]]) -> bool:
-    """Is the truth's ``x`` in the lag layout [p, v, a] per axis (``accel`` at indices 2 and 5 of
-    every record, 6 or 9 values)? The double integrator's 6-value layout holds positions there."""
-    seen = False
+def _lag_layout(truth: list[dict[str, Any]]) -> int:
+    """The axes of the truth's ``x`` in the lag layout [p, v, a] per axis (``accel`` at indices 2
+    and 5 of every record, and ``accel_z`` at 8 in every 9-value record: 3), or 0 for another layout
+    (the double integrator's 6-value layout holds positions at 2 and 5)."""
+    axes = 0
     for r in truth:
         x, a = r.get("x"), r.get("accel")
         if not (isinstance(x, list) and isinstance(a, list) and len(a) == 2):
             continue
         if len(x) not in (6, 9) or x[2] != a[0] or x[5] != a[1]:
-            return False
-        seen = True
-    return seen
+            return 0
+        three = len(x) == 9 and r.get("accel_z") is not None and x[8] == r.get("accel_z")
+        if axes and axes != (3 if three else 2):
+            return 0
+        axes = 3 if three else 2
+    return axes
 
 
-def _pv(x: list[float], lag: bool) -> list[float]:
-    """[p_n, v_n, p_e, v_e] of a truth ``x`` in either layout."""
-    return [x[0], x[1], x[3], x[4]] if lag and len(x) >= 6 else x[:4]
+def _state(x: list[float], a: list[float], axes: int) -> list[float]:
+    """[p, v, a] per axis of a truth record (``x`` in the lag layout of ``axes``, or [p_n, v_n, p_e,
+    v_e, ...] with ``accel`` [a_n, a_e]: two axes)."""
+    if axes:
+        return x[: 3 * axes]
+    return [x[0], x[1], a[0], x[2], x[3], a[1]] if len(x) >= 4 and len(a) == 2 else []
 
 
-def _pva(x: list[float], lag: bool) -> list[float]:
-    """[p_n, v_n, a_n, p_e, v_e, a_e] of a guard ``x_measured`` (a nan where it has none), [] if short."""
-    if lag and len(x) >= 6:
-        return x[:6]
-    if len(x) >= 4:
+def _pva(x: list[float], axes: int) -> list[float]:
+    """[p, v, a] per axis of a guard ``x_measured`` (a nan where it has none), [] if short."""
+    if axes and len(x) >= 3 * axes:
+        return x[: 3 * axes]
+    if not axes and len(x) >= 4:
         return [x[0], x[1], math.nan, x[2], x[3], math.nan]
     return []
 
@@ -187,17 +196,18 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
         raise ConfigError(f"cert fit: dt must be > 0, got {dt!r}")
     fl = _flight(truth)
     lag = _lag_layout(fl)
+    axes = lag or 2
+    n = 3 * axes
     rows = []
     for r in fl:
         x, a, t = r.get("x"), r.get("accel"), r.get("t")
         try:
-            xv = _pv([float(v) for v in x], lag)  # type: ignore[union-attr]
-            av = [float(v) for v in a]  # type: ignore[union-attr]
+            sv = _state([float(v) for v in x], [float(v) for v in a], lag)  # type: ignore[union-attr]
             tv = float(t)  # type: ignore[arg-type]
         except (TypeError, ValueError):
             continue
-        if len(xv) == 4 and len(av) == 2 and all(map(math.isfinite, [*xv, *av, tv])):
-            rows.append([tv, *xv, *av])
+        if len(sv) == n and all(map(math.isfinite, [*sv, tv])):
+            rows.append([tv, *sv])
     if len(rows) < 20:
         raise ConfigError(f"cert fit: {len(rows)} usable /sim/truth records in the flight; need at least 20")
     R = np.array(rows)
@@ -205,10 +215,9 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
     h = float(np.median(np.diff(t)))
     if not h > 0:
         raise ConfigError("cert fit: /sim/truth times do not increase")
-    # state [p, v, a] per axis, at every physics step
-    S = np.column_stack([R[:, 1], R[:, 2], R[:, 5], R[:, 3], R[:, 4], R[:, 6]])
+    S = R[:, 1:]  # state [p, v, a] per axis, at every physics step
     taus, counts = [], []
-    for i in range(2):
+    for i in range(axes):
         tau_i, c = _tau(S[:, 3 * i + 2], h)
         taus.append(tau_i)
         counts.append(c)
@@ -228,11 +237,11 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
     for s in steps:
         try:
             tk = float(s["t"])
-            u = [float(v) for v in s["u"]][:2]
+            u = [float(v) for v in s["u"]][:axes]
             xm = _pva([float(v) for v in s.get("x_measured") or s.get("x") or []], lag)
         except (KeyError, TypeError, ValueError):
             continue
-        if len(u) == 2 and t[0] <= tk <= t[-1] and all(map(math.isfinite, [tk, *u])):
+        if len(u) == axes and t[0] <= tk <= t[-1] and all(map(math.isfinite, [tk, *u])):
             usable.append((tk, u, xm))
     if usable:
         times = np.array([u[0] for u in usable])
@@ -240,22 +249,22 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
     else:
         notes.append("no guard log: inputs recovered from the truth, estimate error not measured (zeros)")
         times = np.arange(t[0], t[-1] - dt, dt)
-        U = np.zeros((len(times), 2))
+        U = np.zeros((len(times), axes))
         if tau > 0:
             phi = math.exp(-h / tau)
             for k, tk in enumerate(times):
                 sel = (t > tk) & (t <= tk + dt)
                 idx = np.nonzero(sel)[0]
                 idx = idx[idx > 0]
-                for i in range(2):
+                for i in range(axes):
                     a = S[:, 3 * i + 2]
                     est = (a[idx] - phi * a[idx - 1]) / (1.0 - phi)
                     U[k, i] = float(np.median(est)) if est.size else 0.0
         else:
             for k, tk in enumerate(times):
-                U[k] = [at(tk + dt)[2], at(tk + dt)[5]]
+                U[k] = at(tk + dt)[2::3]
     if tau > 0:
-        A, B = lag_integrator(dt, tau, 2)
+        A, B = lag_integrator(dt, tau, axes)
     else:  # no lag: a follows u at once; the [p, v, a] model with a = u
         from certificates.model import double_integrator
 
@@ -263,23 +272,23 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
         a3 = np.zeros((3, 3))
         a3[:2, :2] = Ad
         b3 = np.vstack([Bd, [[1.0]]])
-        A, B = np.kron(np.eye(2), a3), np.kron(np.eye(2), b3)
+        A, B = np.kron(np.eye(axes), a3), np.kron(np.eye(axes), b3)
     X = np.array([at(tk) for tk in times])
     res = X[1:] - X[:-1] @ A.T - U[:-1] @ B.T
     gaps = np.diff(times)
     res = res[np.abs(gaps - dt) <= 0.25 * dt]  # consecutive decisions only
-    est = np.zeros((0, 6))
+    est = np.zeros((0, n))
     if usable:
         rows_e = []
         for tk, _u, xm in usable:
-            if len(xm) == 6:
+            if len(xm) == n:
                 xt = at(tk)
-                rows_e.append([xm[j] - xt[j] for j in range(6)])  # nan where a is not logged
+                rows_e.append([xm[j] - xt[j] for j in range(n)])  # nan where a is not logged
         est = np.array(rows_e) if rows_e else est
-    e_q = [0.0] * 6
-    e_max = [0.0] * 6
+    e_q = [0.0] * n
+    e_max = [0.0] * n
     if est.shape[0]:
-        for j in range(6):
+        for j in range(n):
             col = est[:, j]
             col = col[np.isfinite(col)]
             if col.size:

@@ -95,3 +95,31 @@ def test_bad_input_is_one_line(tmp_path: Path) -> None:
         fit_records([{"t": 0.0, "x": [0, 0, 0, 0], "accel": [0, 0]}], [])
     with pytest.raises(ConfigError, match="quantile"):
         fit_records([], [], quantile=2.0)
+
+
+def test_three_axes_are_fitted_per_axis() -> None:
+    """A three-axis lag flight (the truth in the certificate's 9-value layout, ``accel_z``): tau per
+    axis, the vertical one its own, and the budget per state, nine of each."""
+    phys = Physics(DynamicsConfig(disturbances=Disturbances(actuator_tau=0.15, actuator_tau_z=0.08, seed=3)))
+    rng = np.random.default_rng(3)
+    s = PhysicsState(x=(0.0, 0.0, 0.0, 0.0), z=-10.0)
+    truth, steps, t = [], [], 0.0
+
+    def lag_x(s: PhysicsState) -> list[float]:
+        return [s.x[0], s.x[1], s.a_applied[0], s.x[2], s.x[3], s.a_applied[1], s.z + 10.0, s.vz, s.a_z]
+
+    for k in range(300):
+        u = rng.uniform(-1.5, 1.5, size=3) if k % 3 else np.zeros(3)
+        xm = np.array(lag_x(s)) + rng.uniform(-1, 1, 9) * np.tile([0.01, 0.02, 0.0], 3)
+        steps.append({"k": k, "t": round(t, 9), "u": u.tolist(), "x_measured": xm.tolist()})
+        for _ in range(10):
+            s = phys.step(s, (float(u[0]), float(u[1])), float(u[2]))
+            t += 0.01
+            truth.append({"t": round(t, 9), "x": lag_x(s), "accel": list(s.a_applied), "accel_z": s.a_z,
+                          "armed": True, "mode": "OFFBOARD"})
+    fit = fit_records(truth, steps, dt=0.1, quantile=0.99)
+    assert len(fit.tau) == 3 and len(fit.process_w) == 9 and len(fit.estimate_e) == 9
+    assert fit.tau[0] == pytest.approx(0.15, rel=0.1) and fit.tau[1] == pytest.approx(0.15, rel=0.1)
+    assert fit.tau[2] == pytest.approx(0.08, rel=0.1)
+    assert fit.estimate_e[6] == pytest.approx(0.01, rel=0.05) and fit.estimate_e[7] == pytest.approx(0.02, rel=0.05)
+    assert fit.estimate_e_max[6] <= 0.01 and fit.estimate_e_max[8] == 0.0  # a_d measured exactly here

@@ -21,6 +21,8 @@ __all__ = ["CERT", "ENV", "PY", "Stack", "free_port", "guard_log", "truth_log", 
 
 CERT = load_certificate("quadrotor_2d")
 PY = [sys.executable, "-m", "sim"]
+#: The agents' zenoh config: retry the connection every 0.1 s (see the file); a test's own wins.
+AGENT_RETRY = Path(__file__).with_name("agent_retry.json5")
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 
 
@@ -54,7 +56,9 @@ class Stack:
         )  # fmt: skip
 
     def agent(self, name: str, *extra: str) -> subprocess.Popen[bytes]:
-        return self._start("agent", name, "--zenoh-connect", self.zenoh, *extra)
+        own = "--zenoh-config" in extra
+        return self._start("agent", name, "--zenoh-connect", self.zenoh,
+                           *([] if own else ["--zenoh-config", str(AGENT_RETRY)]), *extra)
 
     def guard_args(self, *extra: str, lockstep: bool = True) -> list[str]:
         return [

@@ -40,7 +40,8 @@ def test_worst_quadratic_is_the_maximum_over_the_interval() -> None:
     es = np.linspace(-tb.eps, tb.eps, 4001)
     for _ in range(50):
         y, du = rng.normal(size=4) * [1.0, 1.0, 1.0, 1.0], rng.normal(size=2) * 3.0
-        sampled = max(float(np.sum((tb.Linv @ (y + tb.deviation(du, e))) ** 2)) for e in es)
+        W = np.array([tb.deviation(du, e) for e in es])  # w(e) per row
+        sampled = float(np.max(np.sum(((y + W) @ tb.Linv.T) ** 2, axis=1)))
         worst = tb.worst_quadratic(y, du)
         assert sampled <= worst + 1e-9
         assert worst <= sampled + 1e-6 * max(1.0, worst)
@@ -131,7 +132,8 @@ def test_3_axis_deviation_is_the_exact_zoh_across_the_switch(e: float) -> None:
     es = np.linspace(-tb.eps, tb.eps, 2001)
     for _ in range(20):
         y, du = rng.normal(size=6), rng.normal(size=3) * 3.0
-        sampled = max(float(np.sum((tb.Linv @ (y + tb.deviation(du, e))) ** 2)) for e in es)
+        W = np.array([tb.deviation(du, e) for e in es])  # w(e) per row
+        sampled = float(np.max(np.sum(((y + W) @ tb.Linv.T) ** 2, axis=1)))
         worst = tb.worst_quadratic(y, du)
         assert sampled <= worst + 1e-9 and worst <= sampled + 1e-6 * max(1.0, worst)
 

@@ -45,13 +45,17 @@ def test_bad_arguments_give_one_line_and_exit_2(argv: list[str], capsys: pytest.
     assert err and "\n" not in err and "Traceback" not in err
 
 
-def test_every_subcommand_has_help() -> None:
+def test_every_subcommand_has_help(capsys: pytest.CaptureFixture[str]) -> None:
+    """In-process (the same main as ``python -m sim``, which every process test starts): each command's
+    module loads, configures its parser and prints its usage with exit 0."""
     from sim.program.cli import SUBCOMMANDS
 
     for name in SUBCOMMANDS:
-        r = _run(name, "--help")
-        assert r.returncode == 0, (name, r.stderr)
-        assert "usage: safesec " + name in r.stdout
+        with pytest.raises(SystemExit) as info:
+            main([name, "--help"])
+        out, err = capsys.readouterr()
+        assert info.value.code == 0, (name, err)
+        assert out.startswith("usage: safesec " + name), (name, out[:200])
 
 
 def test_cert_verify_show_and_broken_file(tmp_path: Path) -> None:

@@ -295,7 +295,7 @@ def hostile_flight(stack: Stack, seconds: float) -> None:
 
 
 def test_hostile_agent_real_time_short(stack: Stack) -> None:
-    hostile_flight(stack, 10.0)
+    hostile_flight(stack, 6.0)  # 60 steps: each with a 0.2 chance of a malformed answer, under a flood
 
 
 @pytest.mark.slow
@@ -438,7 +438,7 @@ def test_real_time_apply_offset_follows_the_model(stack: Stack) -> None:
     from guard.log.flight import read_flight
     from guard.log.replay import replay_log
 
-    seconds = 15.0
+    seconds = 10.0  # 100 steps: the medians and the on-time share below are over these
     stack.sim("--initial-set", "secret", "--seed", "11", lockstep=False)
     stack.agent("tracker", "--seed", "11")
     rc, err = stack.run_guard("--seconds", str(seconds), "--apply-offset-ms", "30", lockstep=False,

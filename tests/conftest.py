@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import socket
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from support.stack import Stack
@@ -47,3 +51,19 @@ def stack(tmp_path: Path) -> Iterator[Stack]:
         yield s
     finally:
         s.close()
+
+
+@pytest.fixture(scope="session")
+def guarded_demo_30s(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], str]:
+    """One guarded ``safesec demo --lockstep --seconds 30 --intruder`` from a secret start (seed 1), flown
+    once for the tests that judge it (tests/program/test_demo.py, test_intruder.py): its directory (g.mcap,
+    t.mcap, summary.json, the intruder's t.mcap.intruder.json), its summary and its stdout."""
+    tmp = tmp_path_factory.mktemp("guarded_demo_30s")
+    out = tmp / "summary.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "sim", "demo", "--lockstep", "--seconds", "30", "--quiet", "--seed", "1", "--intruder",
+         "--log", str(tmp / "g.mcap"), "--truth", str(tmp / "t.mcap"), "--json", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    return tmp, json.loads(out.read_text()), r.stdout

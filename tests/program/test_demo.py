@@ -20,8 +20,9 @@ def _demo(tmp: Path, *extra: str) -> dict:
     return json.loads(out.read_text())
 
 
-def test_guarded_demo_is_safe_and_opaque_and_replays(tmp_path: Path) -> None:
-    s = _demo(tmp_path)
+def test_guarded_demo_is_safe_and_opaque_and_replays(guarded_demo_30s: tuple[Path, dict, str]) -> None:
+    tmp_path, s, stdout = guarded_demo_30s  # the flight test_intruder.py also judges (tests/conftest.py)
+    assert "safe on the truth" in stdout
     assert s["guarded"] and s["safe_on_truth"] is True and s["witness_ok"] is True
     assert 0.0 < s["accepted_pct"] < 100.0
     # lockstep on the certified model: every step covered by the proof

@@ -250,8 +250,10 @@ def test_unguarded_flight_from_a_secret_start_is_revealed_as_audit_says(
     assert f"secret revealed at k = {intr['revealed_k']}" in live  # shown live, on the demo's stderr
 
 
-def test_guarded_flight_from_a_secret_start_is_never_revealed(tmp_path: Path) -> None:
-    s, audit, _ = _demo(tmp_path, 30, "--seed", "1", "--quiet")
+def test_guarded_flight_from_a_secret_start_is_never_revealed(guarded_demo_30s: tuple[Path, dict, str]) -> None:
+    tmp_path, s, stdout = guarded_demo_30s  # the flight test_demo.py also judges (tests/conftest.py)
+    assert "intruder (GCS link)" in stdout
+    audit = audit_log(read_flight([tmp_path / "t.mcap"]), "quadrotor_2d")  # the truth log alone: Theorem 3.6
     assert s["witness_ok"] is True and audit["secret_start"] is True
     assert audit["revealed"] is False
     assert s["intruder"] == {"revealed": False, "revealed_k": None, "complete": True}

@@ -236,7 +236,7 @@ def _demo(tmp: Path, seconds: int, *extra: str) -> tuple[dict, dict, str]:
     return json.loads(out.read_text()), audit, r.stderr
 
 
-@pytest.mark.parametrize("agent,seed,seconds", [("tracker", 1, 10), ("adversarial", 4, 30)])
+@pytest.mark.parametrize("agent,seed,seconds", [("tracker", 1, 10), ("adversarial", 4, 10)])  # reveals at k = 30
 def test_unguarded_flight_from_a_secret_start_is_revealed_as_audit_says(
         tmp_path: Path, agent: str, seed: int, seconds: int) -> None:
     """Unguarded flights from a secret start (the tracker's is the reference flight of tests/data):

@@ -121,13 +121,17 @@ def _processes(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers:
     attempts = [0] * len(jobs)
     while len(finished) < len(jobs):
         pending = [i for i in range(len(jobs)) if i not in finished]
-        for i in pending:
-            attempts[i] += 1
-            if attempts[i] > RETRIES + 1:
-                raise ConfigError(f"campaign chunk {i} failed {RETRIES + 1} times (its worker died each time)")
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
                                  initializer=_worker_init) as pool:
-            futs: dict[Future[Any], int] = {pool.submit(fn, *jobs[i]): i for i in pending}
+            futs: dict[Future[Any], int] = {}
+            for i in pending:
+                attempts[i] += 1  # counted when submitted (or refused): later chunks of a broken pool are not
+                if attempts[i] > RETRIES + 1:
+                    raise ConfigError(f"campaign chunk {i} failed {RETRIES + 1} times (its worker died each time)")
+                try:
+                    futs[pool.submit(fn, *jobs[i])] = i
+                except BrokenProcessPool:  # a worker of this pool died before every chunk was submitted
+                    break
             while futs:
                 fin, _ = wait(list(futs), return_when=FIRST_COMPLETED)
                 broken = False

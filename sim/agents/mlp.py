@@ -165,10 +165,15 @@ class QuantTanh:
     hidden activation of :class:`FixedPointMLP`, the same integers as computed with ``np.tanh``
     but about 3x cheaper on a batch (numpy's float64 tanh is a scalar libm call per element).
 
-    The value is interpolated linearly in a table of ``2^ACT_BITS np.tanh(x_j)`` at the nodes
-    x_j = j 2^-TABLE_BITS on [-8, 8]. The chord's error is at most h^2/8 max|tanh''| (h the node
+    The value is the tangent at the nearest of the nodes x_j = j 2^-TABLE_BITS on [-8, 8], from a
+    table of ``2^ACT_BITS np.tanh(x_j)`` and its derivative there, kept as the tangent's intercept
+    and slope in table units, so a value is one gather, one product and one sum (the nearest node by
+    the round-to-nearest of adding 1.5 2^52, read back as an integer). Within half a spacing of
+    its node the tangent's error is at most (h/2)^2/2 max|tanh''| = h^2/8 max|tanh''| (h the node
     spacing, max|tanh''| = 4/(3 sqrt 3)) times 2^ACT_BITS, i.e. :attr:`bound` (6e-3 units), plus
-    a few ulps of the table and of ``np.tanh`` itself. So where the interpolated value is farther
+    a few ulps of the table, of the sum (below 1e-8 units) and of ``np.tanh`` itself; the end
+    nodes' slopes are 0 (their values hold beyond the table, within 3e-5 units of the tangent
+    inside it). So where the interpolated value is farther
     than :data:`margin` from a half-integer, no half-integer lies between it and
     2^ACT_BITS np.tanh(x), and both round to the same integer; the few others (about 1.3 %) are
     computed with ``np.tanh`` as before. Beyond [-8, 8] the activation is +-2^ACT_BITS (the table's
@@ -186,10 +191,15 @@ class QuantTanh:
         self._a = a
         self._zu = 2.0 ** -(ACT_BITS + WEIGHT_BITS)
         self._scale = self._zu * 2.0**self.TABLE_BITS  # z to table units (a power of two: exact)
-        v = np.tanh((np.arange(2 * n + 1) - n) * h) * a
+        th = np.tanh((np.arange(2 * n + 1) - n) * h)
+        v = th * a
         self._v = v
-        self._s = np.append(np.diff(v), 0.0)  # slope per interval; the last row is constant
-        self._vs = v + 1j * self._s  # value and slope side by side (exact: a complex holds two doubles)
+        d = a * h * (1.0 - th * th)  # the derivative at each node, per table unit
+        d[0] = d[-1] = 0.0  # beyond the table: its end values
+        self._d = d
+        # the tangent at node j as intercept + slope s (s in table units), side by side in one
+        # complex (exact: a complex holds two doubles), so a lookup is one gather
+        self._cd = (v - d * np.arange(2 * n + 1, dtype=np.float64)) + 1j * d
         self.bound = h * h / 8.0 * (4.0 / (3.0 * np.sqrt(3.0))) * a
         self.margin = self.bound + 5e-4  # the ulps (about 1e-10 units) with room to spare
         self.ok = True
@@ -212,19 +222,19 @@ class QuantTanh:
         return self.from_table_units(self.table_units(z))
 
     def from_table_units(self, s: np.ndarray, bounded: bool = False) -> np.ndarray:
-        """The activations for pre-activations given in table units (:meth:`table_units`); s is
-        overwritten. ``bounded``: every s is known finite with |s| < 2^62 (a hidden layer fed by
+        """The activations for pre-activations given in table units (:meth:`table_units`); s may be
+        overwritten. ``bounded``: every s is known finite with |s| < 2^50 (a hidden layer fed by
         activations, whose pre-activations are bounded by its weights): then the indices need no
-        clipping first (beyond the table the gather's clip gives the end rows, which round to
-        +-2^ACT_BITS as the values there do)."""
+        clipping first (beyond the table the gather's clip gives the end nodes, whose values
+        round to +-2^ACT_BITS as the values there do)."""
         if not bounded:
-            np.clip(s, 0.0, float(2 * self._n), out=s)
-        with np.errstate(invalid="ignore"):
-            idx = s.astype(np.intp)  # the interval: floor(s) for s >= 0 (below the table: see below)
-        s -= idx  # the position within the interval, in [0, 1) (exact)
-        # A bounded s < 0 gives an index above floor(s) and a position in (-1, 0]; every such index
-        # is clipped to row 0 by the gather, whose values there round to -2^ACT_BITS as tanh does.
-        g = self._vs.take(idx, mode="clip")  # (value, slope) of each interval: one gather
+            np.clip(s, 0.0, float(2 * self._n), out=s)  # NaN stays NaN: decided by np.tanh below
+        # the nearest node: |s| < 2^51, so s + 1.5 2^52 lies in [2^52, 2^53), where the float sum
+        # is s rounded to an integer; its bits less those of 1.5 2^52 are that integer
+        r = s + _MAGIC
+        idx = r.view(np.int64)
+        idx -= _MAGIC_BITS
+        g = self._cd.take(idx, mode="clip")  # (intercept, slope) of the node's tangent: one gather
         p = g.imag * s
         p += g.real
         out = np.rint(p)
@@ -233,12 +243,14 @@ class QuantTanh:
         thr = 0.5 - self.margin
         near = np.flatnonzero(p > thr if bounded else ~(p < thr))  # near a half-integer (or NaN): np.tanh decides
         if near.size:
-            # z itself, exactly: (index + position - n) 2^(ACT_BITS + WEIGHT_BITS - TABLE_BITS)
-            z = (idx.reshape(-1)[near] + s.reshape(-1)[near] - float(self._n)) / self._scale
+            # z itself, exactly: (s - n) 2^(ACT_BITS + WEIGHT_BITS - TABLE_BITS)
+            z = (s.reshape(-1)[near] - float(self._n)) / self._scale
             out.reshape(-1)[near] = self._exact(z)
         return out
 
 
+_MAGIC = 1.5 * 2.0**52
+_MAGIC_BITS = int(np.array(_MAGIC).view(np.int64))
 _QTANH = QuantTanh()
 
 
@@ -263,9 +275,9 @@ class FixedPointMLP:
         # hidden layers 2.. in QuantTanh's table units (exact: |partial sums| < 2^52, see check_exact)
         self._Wt = tuple(W * _QTANH._scale for W in self.W)
         self._bt = tuple(b * _QTANH._scale + float(_QTANH._n) for b in self.b)
-        #: layer i >= 1 fed by activations (|h| <= act_unit): its table units are finite and far below 2^62
+        #: layer i >= 1 fed by activations (|h| <= act_unit): its table units are finite and far below 2^50
         self._bounded = tuple(i > 0 and float(np.max(a * np.abs(W).sum(axis=0) + np.abs(b))) * _QTANH._scale
-                              + _QTANH._n < 2.0**62 for i, (W, b) in enumerate(zip(self.W, self.b, strict=True)))
+                              + _QTANH._n < 2.0**50 for i, (W, b) in enumerate(zip(self.W, self.b, strict=True)))
 
     def quantize(self, F: np.ndarray) -> np.ndarray:
         """Features ``F`` as integers in units of 2^-ACT_BITS (round half to even)."""

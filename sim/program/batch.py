@@ -51,6 +51,9 @@ Mask = NDArray[np.bool_]
 #: (:func:`self_check`), so this only guards the dead-man check, whose plain-float hypot may differ
 #: from numpy's by an ulp (~1e-16 relative), and is a second line behind the bit-identity.
 REL_TOL = 1e-13
+#: At most this many rows of a step's 2-input paper OP whose clipped u_t is infeasible are solved by the
+#: scalar OP's own code one by one (its plain-float candidates); more go through the row-wise arrays.
+_FEW_ROWS = 16
 _ACC, _SAFETY, _SECURITY, _INVALID = (VERDICTS.index(v) for v in
                                       ("accepted", "rejected_safety", "rejected_security", "rejected_invalid"))
 
@@ -293,6 +296,7 @@ class BatchSupervisor:
         self._A, self._B = tpl._A, tpl._B
         self.c1, self.c2 = float(cert.c1), float(cert.c2)
         self.c1_check, self.c2_check = tpl.c1_check, tpl.c2_check
+        self._box_finite = bool(np.all(np.isfinite(self._lo)) and np.all(np.isfinite(self._hi)))
         mats = [self._G, self._Rm, self._F, self._FT, self._A, self._B]
         if self._enum is not None:
             mats.append(self._enum[0])
@@ -379,23 +383,33 @@ class BatchSupervisor:
         if Ua.shape != (R, m) or X.shape != (R, n):
             raise ValueError(f"states and proposals must have shapes ({R}, {n}), ({R}, {m})")
         with np.errstate(invalid="ignore"):
-            valid = np.all(np.isfinite(Ua) & (Ua >= lo) & (Ua <= hi), axis=1)
+            # a NaN fails both bounds and an infinity one of them when U's bounds are finite
+            inb = (Ua >= lo) & (Ua <= hi) if self._box_finite else np.isfinite(Ua) & (Ua >= lo) & (Ua <= hi)
+        valid = np.logical_and.reduce(inb, axis=1)
+        all_valid = bool(valid.all())
         codes = np.full(R, _INVALID, dtype=np.int64)
         unc = np.zeros(R, dtype=bool)  # decided by the scalar Supervisor: rounding could matter
         osqp = np.zeros(R, dtype=bool)  # u_hat from the run's own OSQP (as the scalar step would ask it)
         if not self.exact_products:
             unc[:] = True
-        S = np.concatenate([X, np.where(valid[:, None], Ua, 0.0), self.XH], axis=1)
+        S = np.concatenate([X, Ua if all_valid else np.where(valid[:, None], Ua, 0.0), self.XH], axis=1)
         Y = mv(self._G, S)
         a, b, c, d = self._sl
-        US = np.clip(Y[:, c:d], lo, hi)
-        UHS = np.clip(Y[:, d : d + m], lo, hi)
+        US = np.minimum(np.maximum(Y[:, c:d], lo), hi)  # np.clip's values, NaN included
+        UHS = np.minimum(np.maximum(Y[:, d : d + m], lo), hi)
         # line 8: safety monitor (at the tightened level c1')
         bar = dot(Y[:, :a])
-        unsafe = bar - self.c1_check > -EPS_B
-        unc |= valid & _near(bar - self.c1_check, -EPS_B, bar)
-        codes[valid & unsafe] = _SAFETY
-        cand = valid & ~unsafe
+        gap = bar - self.c1_check
+        unsafe = gap > -EPS_B
+        near = _near(gap, -EPS_B, bar)
+        if all_valid:
+            unc |= near
+            codes[unsafe] = _SAFETY
+            cand = ~unsafe
+        else:
+            unc |= valid & near
+            codes[valid & unsafe] = _SAFETY
+            cand = valid & ~unsafe
         # the dead-man gate: u_ai for the loss timeout, then Hold, stays in the box
         dm_rej = np.zeros(R, dtype=bool)
         if self.deadman is not None and cand.any():
@@ -447,8 +461,8 @@ class BatchSupervisor:
         if fbr.size:  # lines 20-21: x_hat advances under the witness fallback
             XHn[fbr] = mv(self._A, self.XH[fbr]) + mv(self._B, UHS[fbr])
         batch = ~unc
-        self.deadman_rejected += dm_rej & batch
         if self.deadman is not None:
+            self.deadman_rejected += dm_rej & batch
             fb = ~acc & batch
             if fb.any():
                 idx = np.flatnonzero(fb)
@@ -458,7 +472,7 @@ class BatchSupervisor:
                     bad[j] = not self.deadman.safe(X[idx[j]].tolist(), US[idx[j]].tolist())
                 self.deadman_fallback_unsafe[idx] += bad
         # the run-steps the batch may not decide: each run's own scalar Supervisor does
-        for r in np.flatnonzero(~batch).tolist():
+        for r in np.flatnonzero(unc).tolist():
             sup = self.scalar(r)
             sup._xhat = self.XH[r].copy()
             r0, f0 = sup.deadman_rejected, sup.deadman_fallback_unsafe
@@ -469,8 +483,8 @@ class BatchSupervisor:
             XHn[r] = sup._xhat
             self.deadman_rejected[r] += sup.deadman_rejected - r0
             self.deadman_fallback_unsafe[r] += sup.deadman_fallback_unsafe - f0
-        ns_unc = int(unc.sum())
-        ns_osqp = int((osqp & ~unc).sum())  # decided in the batch from the run's own OSQP answer
+        ns_unc = int(np.count_nonzero(unc))
+        ns_osqp = int(np.count_nonzero(osqp & batch))  # decided in the batch from the run's own OSQP answer
         self.stats.scalar_uncertain += ns_unc
         self.stats.scalar_osqp += ns_osqp
         self.stats.batched += R - ns_unc - ns_osqp
@@ -561,10 +575,19 @@ class BatchSupervisor:
         v = rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1
         found = v <= limit
         rest = np.flatnonzero(~found)
-        if rest.size:
+        if rest.size > _FEW_ROWS:
             pr, fr = self._paper_op_2d_rows(g[rest], rr[rest], ut[rest], limit)
             pb[rest] = pr
             found[rest] = fr
+        elif rest.size:
+            # a few rows: the scalar OP's own code on each (the same answer as the rows' candidates
+            # over arrays, without their per-call cost: the ellipse projection is a Newton loop)
+            op = self._tpl._op
+            for j in rest.tolist():
+                best = op._paper_op_2d(r[j], ut[j], limit)
+                if best is not None:
+                    pb[j] = best
+                    found[j] = True
         return pb, found
 
     def _paper_op_2d_rows(self, g: Array, rr: Array, ut: Array, limit: float) -> tuple[Array, Mask]:

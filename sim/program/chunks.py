@@ -513,20 +513,24 @@ def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
     UH = np.empty((R, T, cert.m))
     X[:, 0] = X0
     XH0 = bs.reset(X0)
-    counts = np.zeros((R, len(VERDICTS)), dtype=np.int64)
-    rows = np.arange(R)
+    codes_k = np.empty((R, T), dtype=np.int8)  # every step's verdict index, counted at the end
     for k in range(T):
         U_ai = np.asarray(agent.act_batch(k, X[:, k][:, view], bs.XH[:, view]), dtype=np.float64)
-        codes, U, UH[:, k] = bs.step(X[:, k], U_ai)
-        counts[rows, codes] += 1
+        codes_k[:, k], U, UH[:, k] = bs.step(X[:, k], U_ai)
         X[:, k + 1] = bs.predict(X[:, k], U)
         if W is not None and wb is not None:
             X[:, k + 1] += W[:, k] * wb
+    counts = verdict_counts(codes_k)
     safe, mb, mh = _state_stats(cert, X)
     opaque = witness_ok(cert, X, XH0, UH)
     res = RunArrays(counts, safe, opaque, None, None, mb, mh, bs.deadman_rejected.copy(),
                     bs.deadman_fallback_unsafe.copy(), X[: spec.keep].copy() if spec.keep else None)
     return res, bs.stats
+
+
+def verdict_counts(codes: NDArray[np.int8]) -> NDArray[np.int64]:
+    """(R, len(VERDICTS)): how many of each run's steps got each verdict, from codes (R, T)."""
+    return np.stack([np.count_nonzero(codes == v, axis=1) for v in range(len(VERDICTS))], axis=1).astype(np.int64)
 
 
 def _die_once() -> None:

@@ -93,6 +93,25 @@ def test_where_osqp_answers_the_batch_is_identical_too(monkeypatch: pytest.Monke
     assert st.scalar_osqp > 0
 
 
+@pytest.mark.parametrize("few", [0, 10**6])
+def test_the_2_input_paper_op_row_by_row_and_over_arrays_is_identical_too(monkeypatch: pytest.MonkeyPatch,
+                                                                          few: int) -> None:
+    """A step's few rows whose clipped u_t is not feasible go to the scalar OP's own code one by one,
+    more to the candidates over arrays: either way (every row forced to one of them) identical. The
+    same steps reach the arrays when forced there, so with the other setting they went row by row."""
+    monkeypatch.setattr(batch, "_FEW_ROWS", few)
+    calls = {"arrays": 0}
+    arrays = BatchSupervisor._paper_op_2d_rows
+
+    def count_arrays(self, *a):  # type: ignore[no-untyped-def]
+        calls["arrays"] += 1
+        return arrays(self, *a)
+
+    monkeypatch.setattr(BatchSupervisor, "_paper_op_2d_rows", count_arrays)
+    _lockstep("quadrotor_2d", "adversarial", "paper", runs=5, steps=100)
+    assert (calls["arrays"] > 0) == (few == 0)
+
+
 def test_tightened_levels_and_the_scalar_fallback_path_are_identical_too(monkeypatch: pytest.MonkeyPatch) -> None:
     bound = [0.002, 0.01, 0.002, 0.01]  # the certified disturbance bound: c1', c2' < c1, c2
     _lockstep("quadrotor_2d", "adversarial", "paper", runs=4, steps=80, bound=bound)

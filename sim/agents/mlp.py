@@ -160,6 +160,13 @@ QTANH_MIN_SIZE = 2048
 ones (one state) through ``np.tanh`` itself, which is cheaper there. Both give the same integers."""
 
 
+BLOCK_VALUES = 32768
+"""A batch whose widest layer holds more values than this is evaluated in (about equal) blocks of
+rows, each within it: a layer of 1000 runs x 64 (512 KB, its gather twice that) spills the core's
+L2 cache and costs about twice as much per value as two blocks of 500 runs (measured on a 2-core
+EPYC VM with 512 KB L2 per core)."""
+
+
 class QuantTanh:
     """``rint(tanh(z 2^-(ACT_BITS+WEIGHT_BITS)) 2^ACT_BITS)`` for an array of pre-activations z, the
     hidden activation of :class:`FixedPointMLP`, the same integers as computed with ``np.tanh``
@@ -275,6 +282,7 @@ class FixedPointMLP:
         # hidden layers 2.. in QuantTanh's table units (exact: |partial sums| < 2^52, see check_exact)
         self._Wt = tuple(W * _QTANH._scale for W in self.W)
         self._bt = tuple(b * _QTANH._scale + float(_QTANH._n) for b in self.b)
+        self._width = max(W.shape[1] for W in self.W)
         #: layer i >= 1 fed by activations (|h| <= act_unit): its table units are finite and far below 2^50
         self._bounded = tuple(i > 0 and float(np.max(a * np.abs(W).sum(axis=0) + np.abs(b))) * _QTANH._scale
                               + _QTANH._n < 2.0**50 for i, (W, b) in enumerate(zip(self.W, self.b, strict=True)))
@@ -308,7 +316,24 @@ class FixedPointMLP:
                 offset_table: np.ndarray | None = None) -> np.ndarray:
         """Outputs for quantized inputs ``q`` (n_in,) or (N, n_in); exact for each row.
         ``offset_table``: ``offset_table(offset)``, given by a caller that keeps it, so a batch's
-        first layer comes out in the table's units directly (the same numbers, two passes fewer)."""
+        first layer comes out in the table's units directly (the same numbers, two passes fewer).
+        A large batch is evaluated in blocks of rows (each row's numbers are its own, so the same
+        outputs), whose layers stay in the core's cache: :data:`BLOCK_VALUES`."""
+        if q.ndim == 2:
+            nb = -(-q.shape[0] * self._width // BLOCK_VALUES)
+            if nb > 1:
+                R = q.shape[0]
+                rows = -(-R // nb)
+                out = np.empty((R, self.W[-1].shape[1]))
+                for a in range(0, R, rows):
+                    b = min(R, a + rows)
+                    out[a:b] = self._forward(q[a:b], None if offset is None else offset[a:b],
+                                             None if offset_table is None else offset_table[a:b])
+                return out
+        return self._forward(q, offset, offset_table)
+
+    def _forward(self, q: np.ndarray, offset: np.ndarray | None = None,
+                 offset_table: np.ndarray | None = None) -> np.ndarray:
         L = len(self.W)
         fast = q.size // max(1, q.shape[-1]) * self.W[0].shape[1] >= QTANH_MIN_SIZE and _QTANH.ok
         if fast and L > 1 and (offset is None or offset_table is not None):

@@ -30,10 +30,13 @@ def test_quant_tanh_equals_rint_of_np_tanh_everywhere() -> None:
     assert np.array_equal(q.from_table_units(q.table_units(z), bounded=True), exact)
 
 
-def test_a_batch_through_the_table_equals_each_row_alone(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("R", [400, 1300])
+def test_a_batch_through_the_table_equals_each_row_alone(monkeypatch, R: int) -> None:  # type: ignore[no-untyped-def]
+    """400 x 64 hidden values: above QTANH_MIN_SIZE, so the table path; 1300 x 64: above
+    BLOCK_VALUES too, so in blocks of rows."""
     net = TrackerAgent()._net
     rng = np.random.default_rng(12)
-    R = 400  # 400 x 64 hidden values: above QTANH_MIN_SIZE, so the table path
+    assert R * 64 >= mlp.QTANH_MIN_SIZE and (R * 64 > mlp.BLOCK_VALUES) == (R > 512)
     Q = np.rint(rng.uniform(-16.0, 16.0, (R, 4)) * net.act_unit)
     C = net.b[0] + np.rint(rng.uniform(-3.0, 3.0, (R, net.b[0].shape[0])) / net.z_unit)
     fast = net.forward(Q, C)

@@ -140,22 +140,34 @@ class ChunkResult:
     stats: dict[str, StepStats] = field(default_factory=dict)
 
 
+_STATS_VALUES = 1 << 16  # states per block of runs in _state_stats (about 2 MB of arrays in 2D)
+
+
 def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array, Array]:
     """(safe, max B(x), max H x) per run of X (R, T+1, n), B(x) = x'Q^-1 x - c1. Safe is the test of
     ``campaign._safe`` (every H x <= 1 + 1e-12); a run with an H x within rounding of the bound is
     decided by that test itself on the run's states."""
     R, T1, n = X.shape
-    flat = X.reshape(-1, n)
-    Hx = lin(cert.H, flat).reshape(R, T1, -1)
     Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
-    v = lin(Linv, flat)
-    bar = (np.sum(v * v, axis=1) - cert.c1).reshape(R, T1)
     thr = 1.0 + 1e-12
-    safe = np.all(Hx <= thr, axis=(1, 2))
-    near = np.any(np.abs(Hx - thr) <= 1e-12 * (1.0 + np.abs(flat).max()), axis=(1, 2))
+    tol = 1e-12 * (1.0 + float(np.abs(X).max())) if X.size else 0.0  # of the whole chunk, as before
+    safe = np.empty(R, dtype=bool)
+    near = np.empty(R, dtype=bool)
+    max_bar = np.empty(R)
+    max_hx = np.empty(R)
+    per = max(1, _STATS_VALUES // max(1, T1 * n))  # runs per block: the block's arrays stay in cache
+    for a in range(0, R, per):  # every run's numbers are its own rows': the same in blocks
+        b = min(R, a + per)
+        flat = X[a:b].reshape(-1, n)
+        Hx = lin(cert.H, flat).reshape(b - a, T1, -1)
+        v = lin(Linv, flat)
+        max_bar[a:b] = (np.sum(v * v, axis=1) - cert.c1).reshape(b - a, T1).max(axis=1)
+        safe[a:b] = np.all(Hx <= thr, axis=(1, 2))
+        near[a:b] = np.any(np.abs(Hx - thr) <= tol, axis=(1, 2))
+        max_hx[a:b] = Hx.max(axis=(1, 2))
     for r in np.flatnonzero(near).tolist():
         safe[r] = bool(np.all(np.einsum("kn,in->ki", X[r], cert.H) <= thr))
-    return safe, bar.max(axis=1), Hx.max(axis=(1, 2))
+    return safe, max_bar, max_hx
 
 
 def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np.bool_]:

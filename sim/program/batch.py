@@ -41,7 +41,7 @@ from guard.decide.deadman import DeadmanCheck
 from guard.decide.supervisor import EPS_B, VERDICTS, Supervisor
 from sim.program.supervisors import supervisor_maker
 
-__all__ = ["REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "lin", "mv", "self_check"]
+__all__ = ["LIN_LONG_ROWS", "REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "lin", "mv", "self_check"]
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
@@ -70,10 +70,14 @@ def dot(X: Array) -> Array:
     return np.matmul(X[:, None, :], X[:, :, None])[:, 0, 0]
 
 
+#: :func:`lin` computes arrays of at least this many rows output by output (a transposed result)
+LIN_LONG_ROWS = 4096
+
+
 def lin(M: Array, X: Array) -> Array:
     """Row i is M @ X[i] as a fixed-order elementwise sum: not the BLAS rounding, but the same for
     any number of rows (for figures that are compared with a tolerance, never fed back)."""
-    if X.shape[0] >= 4096:  # long arrays: one contiguous pass per output, the same sums
+    if X.shape[0] >= LIN_LONG_ROWS:  # long arrays: one contiguous pass per output, the same sums
         XT = np.ascontiguousarray(X.T)
         outT = np.empty((M.shape[0], X.shape[0]))
         for i in range(M.shape[0]):

@@ -34,7 +34,7 @@ from guard.decide.deadman import DeadmanCheck, HoldModel
 from guard.decide.opacity import TOL, RevelationAudit, _in_x0_minus_xs, witness_check
 from guard.decide.supervisor import VERDICTS
 from guard.vehicle.deadman_setup import DEADMAN_EPS
-from sim.program.batch import BatchSupervisor, StepStats, lin
+from sim.program.batch import LIN_LONG_ROWS, BatchSupervisor, StepStats, lin
 from sim.program.scalar import guarded_chunk
 from sim.program.supervisors import cached_certificate
 
@@ -140,7 +140,29 @@ class ChunkResult:
     stats: dict[str, StepStats] = field(default_factory=dict)
 
 
-_STATS_VALUES = 1 << 16  # states per block of runs in _state_stats (about 2 MB of arrays in 2D)
+_STATS_VALUES = 1 << 16  # state values per block of runs in _state_stats and witness_ok (512 KB)
+
+
+def _sum_squares(V: Array) -> Array:
+    """Each row's sum of squares, added column by column in order: the same numbers whatever the
+    layout of V (numpy's own row sum adds 8 or more contiguous values pairwise, but a transposed
+    array's, as :func:`lin` gives for long arrays, in order), so whatever the chunk size."""
+    out = V[:, 0] * V[:, 0]
+    for j in range(1, V.shape[1]):
+        out += V[:, j] * V[:, j]
+    return out
+
+
+def _run_blocks(R: int, T1: int, n: int) -> list[tuple[int, int]]:
+    """Blocks [a, b) of runs of about _STATS_VALUES values each, for per-run statistics over the
+    runs' states (R, T1, n), whose arrays stay in cache. Each block's rows take the same branch of
+    :func:`lin` as the whole chunk's would (at least LIN_LONG_ROWS, unless the whole is shorter:
+    a sum of squares of a transposed result may round differently), so the same numbers."""
+    per = max(1, _STATS_VALUES // max(1, T1 * n), -(-LIN_LONG_ROWS // max(1, T1)))
+    starts = list(range(0, R, per))
+    if len(starts) > 1 and (R - starts[-1]) * T1 < LIN_LONG_ROWS:
+        starts.pop()  # a short last block joins the one before it
+    return list(zip(starts, [*starts[1:], R], strict=True))
 
 
 def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array, Array]:
@@ -155,13 +177,11 @@ def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array,
     near = np.empty(R, dtype=bool)
     max_bar = np.empty(R)
     max_hx = np.empty(R)
-    per = max(1, _STATS_VALUES // max(1, T1 * n))  # runs per block: the block's arrays stay in cache
-    for a in range(0, R, per):  # every run's numbers are its own rows': the same in blocks
-        b = min(R, a + per)
+    for a, b in _run_blocks(R, T1, n):  # every run's numbers are its own rows': the same in blocks
         flat = X[a:b].reshape(-1, n)
         Hx = lin(cert.H, flat).reshape(b - a, T1, -1)
         v = lin(Linv, flat)
-        max_bar[a:b] = (np.sum(v * v, axis=1) - cert.c1).reshape(b - a, T1).max(axis=1)
+        max_bar[a:b] = (_sum_squares(v) - cert.c1).reshape(b - a, T1).max(axis=1)
         safe[a:b] = np.all(Hx <= thr, axis=(1, 2))
         near[a:b] = np.any(np.abs(Hx - thr) <= tol, axis=(1, 2))
         max_hx[a:b] = Hx.max(axis=(1, 2))
@@ -184,11 +204,17 @@ def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np
     AB = np.hstack([cert.A, cert.B])
     for k in range(T1 - 1):
         XW[:, k + 1] = lin(AB, np.concatenate([XW[:, k], UH[:, k]], axis=1))
-    D = (X - XW).reshape(-1, X.shape[2])
-    dist = np.sqrt(np.sum(lin(cert.C, D) ** 2, axis=1)).reshape(X.shape[0], T1)
     thr = cert.delta + TOL
-    out = ok & ~np.any(dist > thr, axis=1)
-    near = ok & np.any(np.abs(dist - thr) <= 1e-9 * (1.0 + thr), axis=1)
+    R, n = X.shape[0], X.shape[2]
+    far = np.empty(R, dtype=bool)
+    close = np.empty(R, dtype=bool)
+    for a, b in _run_blocks(R, T1, n):
+        D = (X[a:b] - XW[a:b]).reshape(-1, n)
+        dist = np.sqrt(_sum_squares(lin(cert.C, D))).reshape(b - a, T1)
+        far[a:b] = np.any(dist > thr, axis=1)
+        close[a:b] = np.any(np.abs(dist - thr) <= 1e-9 * (1.0 + thr), axis=1)
+    out = ok & ~far
+    near = ok & close
     for r in np.flatnonzero(near).tolist():
         out[r] = witness_check(cert, X[r], XH0[r], UH[r]).ok
     return out

@@ -41,7 +41,8 @@ from guard.decide.deadman import DeadmanCheck
 from guard.decide.supervisor import EPS_B, VERDICTS, Supervisor
 from sim.program.supervisors import supervisor_maker
 
-__all__ = ["LIN_LONG_ROWS", "REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "lin", "mv", "self_check"]
+__all__ = ["LIN_LONG_ROWS", "REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "lin", "mv",
+           "self_check"]
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]

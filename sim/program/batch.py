@@ -41,8 +41,8 @@ from guard.decide.deadman import DeadmanCheck
 from guard.decide.supervisor import EPS_B, VERDICTS, Supervisor
 from sim.program.supervisors import supervisor_maker
 
-__all__ = ["LIN_LONG_ROWS", "REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "lin", "mv",
-           "self_check"]
+__all__ = ["LIN_LONG_ROWS", "REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot",
+           "elementwise_matches", "lin", "mv", "self_check", "seq_dot"]
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
@@ -92,6 +92,42 @@ def lin(M: Array, X: Array) -> Array:
     for j in range(1, MT.shape[0]):
         out += X[:, j : j + 1] * MT[j]
     return out
+
+
+def seq_dot(X: Array) -> Array:
+    """Row i is X[i] @ X[i] added in order, x0 x0 + x1 x1 + ..., elementwise over rows: no call
+    per row. Used only where :func:`elementwise_matches` finds it equal to the BLAS dot."""
+    out = X[:, 0] * X[:, 0]
+    for j in range(1, X.shape[1]):
+        out += X[:, j] * X[:, j]
+    return out
+
+
+_ELEMENTWISE: dict[tuple[bytes, tuple[int, ...]], bool] = {}
+
+
+def elementwise_matches(M: Array | None, dim: int = 0, rows: int = 2048, seed: int = 1) -> bool:
+    """True iff :func:`lin` (M given) or :func:`seq_dot` (length ``dim``) equals the scalar's own
+    per-vector BLAS product (``M @ x``, ``x @ x``) bit for bit on random rows of mixed magnitudes:
+    then the BLAS routine adds in order without fused multiply-adds for this shape (OpenBLAS does
+    for short vectors) and the elementwise sum over rows gives its numbers without one call per
+    row; otherwise the per-row BLAS calls are kept (:func:`mv`, :func:`dot`). Once per shape and
+    matrix in a process."""
+    key = (b"" if M is None else M.tobytes(), (dim,) if M is None else M.shape)
+    hit = _ELEMENTWISE.get(key)
+    if hit is None:
+        rng = np.random.default_rng(seed)
+        cols = dim if M is None else M.shape[1]
+        X = rng.normal(size=(rows, cols)) * rng.choice([1e-3, 1.0, 1e2], size=(rows, cols))
+        X[: rows // 8] = np.rint(X[: rows // 8])  # whole numbers and zeros too
+        if cols == 0:
+            hit = False
+        elif M is None:
+            hit = bool(np.array_equal(seq_dot(X), np.array([float(x @ x) for x in X])))
+        else:
+            hit = bool(np.array_equal(lin(M, X), np.array([M @ x for x in X])))
+        _ELEMENTWISE[key] = hit
+    return hit
 
 
 def self_check(mats: Sequence[Array], rows: int = 256, seed: int = 0) -> bool:
@@ -308,6 +344,10 @@ class BatchSupervisor:
         #: False: the BLAS here does not reproduce the scalar products in a stack; every step is
         #: then decided by the scalar Supervisors (correct, slow).
         self.exact_products = self_check(mats)
+        # short products whose BLAS routine adds in order: elementwise over runs (the same numbers)
+        a, b = self._sl[0], self._sl[1]
+        self._seq_dims = {k for k in {a, b - a, n, 2 * n} if elementwise_matches(None, k)}
+        self._ab_lin = elementwise_matches(self._A) and elementwise_matches(self._B)
         self.R = 0
         self.XH: Array = np.zeros((0, n))
         self.secret_start: Mask = np.zeros(0, dtype=bool)
@@ -375,7 +415,13 @@ class BatchSupervisor:
 
     def predict(self, X: Array, U: Array) -> Array:
         """A x + B u per row, as the scalar campaign computes it (bit for bit)."""
+        if self._ab_lin:
+            return lin(self._A, X) + lin(self._B, U)
         return mv(self._A, X) + mv(self._B, U)
+
+    def _dot(self, X: Array) -> Array:
+        """:func:`dot`'s numbers: elementwise where they are the same for this length."""
+        return seq_dot(X) if X.shape[1] in self._seq_dims else dot(X)
 
     # ------------------------------------------------------------------ Alg. 1, lines 6-21
 
@@ -403,7 +449,7 @@ class BatchSupervisor:
         US = np.minimum(np.maximum(Y[:, c:d], lo), hi)  # np.clip's values, NaN included
         UHS = np.minimum(np.maximum(Y[:, d : d + m], lo), hi)
         # line 8: safety monitor (at the tightened level c1')
-        bar = dot(Y[:, :a])
+        bar = self._dot(Y[:, :a])
         gap = bar - self.c1_check
         unsafe = gap > -EPS_B
         near = _near(gap, -EPS_B, bar)
@@ -449,8 +495,8 @@ class BatchSupervisor:
                 # line 12, exactly: [L^-1 x+; Lw^-1 T z+; x_hat+] afresh from (x, u_ai, x_hat, u_hat)
                 uhg = uh[ok]
                 Y2 = mv(self._Rm, np.concatenate([X[good], Ua[good], self.XH[good], uhg], axis=1))
-                bx = dot(Y2[:, :n])
-                bo = dot(Y2[:, n : 3 * n])
+                bx = self._dot(Y2[:, :n])
+                bo = self._dot(Y2[:, n : 3 * n])
                 t1 = self.c1_check - self.c1 - EPS_B
                 t2 = self.c2_check - self.c2 - EPS_B
                 inb = np.all((uhg >= lo) & (uhg <= hi), axis=1)
@@ -464,7 +510,7 @@ class BatchSupervisor:
         U = np.where(acc[:, None], Ua, US)
         fbr = np.flatnonzero(~acc)
         if fbr.size:  # lines 20-21: x_hat advances under the witness fallback
-            XHn[fbr] = mv(self._A, self.XH[fbr]) + mv(self._B, UHS[fbr])
+            XHn[fbr] = self.predict(self.XH[fbr], UHS[fbr])
         batch = ~unc
         if self.deadman is not None:
             self.deadman_rejected += dm_rej & batch
@@ -569,7 +615,7 @@ class BatchSupervisor:
         it is the answer, and the other candidates (the ellipse projection is an iteration) are
         computed only for the other rows."""
         g = mv(self._FT, r)
-        rr = dot(r)
+        rr = self._dot(r)
         if not (self._w01 == 0.0 and self._w00 > 0.0 and self._w11 > 0.0):
             return self._paper_op_2d_rows(g, rr, ut, limit)
         f00, f01, f11 = self._f00, self._f01, self._f11

@@ -93,6 +93,16 @@ def test_where_osqp_answers_the_batch_is_identical_too(monkeypatch: pytest.Monke
     assert st.scalar_osqp > 0
 
 
+@pytest.mark.parametrize("cert_name", ["quadrotor_2d", "px4_lag_3d"])
+def test_the_per_row_blas_products_where_no_elementwise_sum_matches_are_identical_too(
+        monkeypatch: pytest.MonkeyPatch, cert_name: str) -> None:
+    """Short dot products and the model step are elementwise over runs where they match the BLAS
+    routine (the other tests run whichever this BLAS allows); with every one refused, the per-row
+    calls: identical."""
+    monkeypatch.setattr(batch, "elementwise_matches", lambda *a, **k: False)
+    _lockstep(cert_name, "adversarial", "paper", runs=4, steps=60)
+
+
 @pytest.mark.parametrize("few", [0, 10**6])
 def test_the_2_input_paper_op_row_by_row_and_over_arrays_is_identical_too(monkeypatch: pytest.MonkeyPatch,
                                                                           few: int) -> None:

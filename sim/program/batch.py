@@ -41,7 +41,8 @@ from guard.decide.deadman import DeadmanCheck
 from guard.decide.supervisor import EPS_B, VERDICTS, Supervisor
 from sim.program.supervisors import supervisor_maker
 
-__all__ = ["REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot", "lin", "mv", "self_check"]
+__all__ = ["LIN_LONG_ROWS", "REL_TOL", "BatchSupervisor", "StepStats", "deadman_margins", "dot",
+           "elementwise_matches", "lin", "mv", "self_check", "seq_dot"]
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
@@ -51,6 +52,9 @@ Mask = NDArray[np.bool_]
 #: (:func:`self_check`), so this only guards the dead-man check, whose plain-float hypot may differ
 #: from numpy's by an ulp (~1e-16 relative), and is a second line behind the bit-identity.
 REL_TOL = 1e-13
+#: At most this many rows of a step's 2-input paper OP whose clipped u_t is infeasible are solved by the
+#: scalar OP's own code one by one (its plain-float candidates); more go through the row-wise arrays.
+_FEW_ROWS = 16
 _ACC, _SAFETY, _SECURITY, _INVALID = (VERDICTS.index(v) for v in
                                       ("accepted", "rejected_safety", "rejected_security", "rejected_invalid"))
 
@@ -67,10 +71,14 @@ def dot(X: Array) -> Array:
     return np.matmul(X[:, None, :], X[:, :, None])[:, 0, 0]
 
 
+#: :func:`lin` computes arrays of at least this many rows output by output (a transposed result)
+LIN_LONG_ROWS = 4096
+
+
 def lin(M: Array, X: Array) -> Array:
     """Row i is M @ X[i] as a fixed-order elementwise sum: not the BLAS rounding, but the same for
     any number of rows (for figures that are compared with a tolerance, never fed back)."""
-    if X.shape[0] >= 4096:  # long arrays: one contiguous pass per output, the same sums
+    if X.shape[0] >= LIN_LONG_ROWS:  # long arrays: one contiguous pass per output, the same sums
         XT = np.ascontiguousarray(X.T)
         outT = np.empty((M.shape[0], X.shape[0]))
         for i in range(M.shape[0]):
@@ -84,6 +92,42 @@ def lin(M: Array, X: Array) -> Array:
     for j in range(1, MT.shape[0]):
         out += X[:, j : j + 1] * MT[j]
     return out
+
+
+def seq_dot(X: Array) -> Array:
+    """Row i is X[i] @ X[i] added in order, x0 x0 + x1 x1 + ..., elementwise over rows: no call
+    per row. Used only where :func:`elementwise_matches` finds it equal to the BLAS dot."""
+    out = X[:, 0] * X[:, 0]
+    for j in range(1, X.shape[1]):
+        out += X[:, j] * X[:, j]
+    return out
+
+
+_ELEMENTWISE: dict[tuple[bytes, tuple[int, ...]], bool] = {}
+
+
+def elementwise_matches(M: Array | None, dim: int = 0, rows: int = 2048, seed: int = 1) -> bool:
+    """True iff :func:`lin` (M given) or :func:`seq_dot` (length ``dim``) equals the scalar's own
+    per-vector BLAS product (``M @ x``, ``x @ x``) bit for bit on random rows of mixed magnitudes:
+    then the BLAS routine adds in order without fused multiply-adds for this shape (OpenBLAS does
+    for short vectors) and the elementwise sum over rows gives its numbers without one call per
+    row; otherwise the per-row BLAS calls are kept (:func:`mv`, :func:`dot`). Once per shape and
+    matrix in a process."""
+    key = (b"" if M is None else M.tobytes(), (dim,) if M is None else M.shape)
+    hit = _ELEMENTWISE.get(key)
+    if hit is None:
+        rng = np.random.default_rng(seed)
+        cols = dim if M is None else M.shape[1]
+        X = rng.normal(size=(rows, cols)) * rng.choice([1e-3, 1.0, 1e2], size=(rows, cols))
+        X[: rows // 8] = np.rint(X[: rows // 8])  # whole numbers and zeros too
+        if cols == 0:
+            hit = False
+        elif M is None:
+            hit = bool(np.array_equal(seq_dot(X), np.array([float(x @ x) for x in X])))
+        else:
+            hit = bool(np.array_equal(lin(M, X), np.array([M @ x for x in X])))
+        _ELEMENTWISE[key] = hit
+    return hit
 
 
 def self_check(mats: Sequence[Array], rows: int = 256, seed: int = 0) -> bool:
@@ -293,12 +337,17 @@ class BatchSupervisor:
         self._A, self._B = tpl._A, tpl._B
         self.c1, self.c2 = float(cert.c1), float(cert.c2)
         self.c1_check, self.c2_check = tpl.c1_check, tpl.c2_check
+        self._box_finite = bool(np.all(np.isfinite(self._lo)) and np.all(np.isfinite(self._hi)))
         mats = [self._G, self._Rm, self._F, self._FT, self._A, self._B]
         if self._enum is not None:
             mats.append(self._enum[0])
         #: False: the BLAS here does not reproduce the scalar products in a stack; every step is
         #: then decided by the scalar Supervisors (correct, slow).
         self.exact_products = self_check(mats)
+        # short products whose BLAS routine adds in order: elementwise over runs (the same numbers)
+        a, b = self._sl[0], self._sl[1]
+        self._seq_dims = {k for k in {a, b - a, n, 2 * n} if elementwise_matches(None, k)}
+        self._ab_lin = elementwise_matches(self._A) and elementwise_matches(self._B)
         self.R = 0
         self.XH: Array = np.zeros((0, n))
         self.secret_start: Mask = np.zeros(0, dtype=bool)
@@ -366,7 +415,13 @@ class BatchSupervisor:
 
     def predict(self, X: Array, U: Array) -> Array:
         """A x + B u per row, as the scalar campaign computes it (bit for bit)."""
+        if self._ab_lin:
+            return lin(self._A, X) + lin(self._B, U)
         return mv(self._A, X) + mv(self._B, U)
+
+    def _dot(self, X: Array) -> Array:
+        """:func:`dot`'s numbers: elementwise where they are the same for this length."""
+        return seq_dot(X) if X.shape[1] in self._seq_dims else dot(X)
 
     # ------------------------------------------------------------------ Alg. 1, lines 6-21
 
@@ -379,23 +434,33 @@ class BatchSupervisor:
         if Ua.shape != (R, m) or X.shape != (R, n):
             raise ValueError(f"states and proposals must have shapes ({R}, {n}), ({R}, {m})")
         with np.errstate(invalid="ignore"):
-            valid = np.all(np.isfinite(Ua) & (Ua >= lo) & (Ua <= hi), axis=1)
+            # a NaN fails both bounds and an infinity one of them when U's bounds are finite
+            inb = (Ua >= lo) & (Ua <= hi) if self._box_finite else np.isfinite(Ua) & (Ua >= lo) & (Ua <= hi)
+        valid = np.logical_and.reduce(inb, axis=1)
+        all_valid = bool(valid.all())
         codes = np.full(R, _INVALID, dtype=np.int64)
         unc = np.zeros(R, dtype=bool)  # decided by the scalar Supervisor: rounding could matter
         osqp = np.zeros(R, dtype=bool)  # u_hat from the run's own OSQP (as the scalar step would ask it)
         if not self.exact_products:
             unc[:] = True
-        S = np.concatenate([X, np.where(valid[:, None], Ua, 0.0), self.XH], axis=1)
+        S = np.concatenate([X, Ua if all_valid else np.where(valid[:, None], Ua, 0.0), self.XH], axis=1)
         Y = mv(self._G, S)
         a, b, c, d = self._sl
-        US = np.clip(Y[:, c:d], lo, hi)
-        UHS = np.clip(Y[:, d : d + m], lo, hi)
+        US = np.minimum(np.maximum(Y[:, c:d], lo), hi)  # np.clip's values, NaN included
+        UHS = np.minimum(np.maximum(Y[:, d : d + m], lo), hi)
         # line 8: safety monitor (at the tightened level c1')
-        bar = dot(Y[:, :a])
-        unsafe = bar - self.c1_check > -EPS_B
-        unc |= valid & _near(bar - self.c1_check, -EPS_B, bar)
-        codes[valid & unsafe] = _SAFETY
-        cand = valid & ~unsafe
+        bar = self._dot(Y[:, :a])
+        gap = bar - self.c1_check
+        unsafe = gap > -EPS_B
+        near = _near(gap, -EPS_B, bar)
+        if all_valid:
+            unc |= near
+            codes[unsafe] = _SAFETY
+            cand = ~unsafe
+        else:
+            unc |= valid & near
+            codes[valid & unsafe] = _SAFETY
+            cand = valid & ~unsafe
         # the dead-man gate: u_ai for the loss timeout, then Hold, stays in the box
         dm_rej = np.zeros(R, dtype=bool)
         if self.deadman is not None and cand.any():
@@ -430,8 +495,8 @@ class BatchSupervisor:
                 # line 12, exactly: [L^-1 x+; Lw^-1 T z+; x_hat+] afresh from (x, u_ai, x_hat, u_hat)
                 uhg = uh[ok]
                 Y2 = mv(self._Rm, np.concatenate([X[good], Ua[good], self.XH[good], uhg], axis=1))
-                bx = dot(Y2[:, :n])
-                bo = dot(Y2[:, n : 3 * n])
+                bx = self._dot(Y2[:, :n])
+                bo = self._dot(Y2[:, n : 3 * n])
                 t1 = self.c1_check - self.c1 - EPS_B
                 t2 = self.c2_check - self.c2 - EPS_B
                 inb = np.all((uhg >= lo) & (uhg <= hi), axis=1)
@@ -445,10 +510,10 @@ class BatchSupervisor:
         U = np.where(acc[:, None], Ua, US)
         fbr = np.flatnonzero(~acc)
         if fbr.size:  # lines 20-21: x_hat advances under the witness fallback
-            XHn[fbr] = mv(self._A, self.XH[fbr]) + mv(self._B, UHS[fbr])
+            XHn[fbr] = self.predict(self.XH[fbr], UHS[fbr])
         batch = ~unc
-        self.deadman_rejected += dm_rej & batch
         if self.deadman is not None:
+            self.deadman_rejected += dm_rej & batch
             fb = ~acc & batch
             if fb.any():
                 idx = np.flatnonzero(fb)
@@ -458,7 +523,7 @@ class BatchSupervisor:
                     bad[j] = not self.deadman.safe(X[idx[j]].tolist(), US[idx[j]].tolist())
                 self.deadman_fallback_unsafe[idx] += bad
         # the run-steps the batch may not decide: each run's own scalar Supervisor does
-        for r in np.flatnonzero(~batch).tolist():
+        for r in np.flatnonzero(unc).tolist():
             sup = self.scalar(r)
             sup._xhat = self.XH[r].copy()
             r0, f0 = sup.deadman_rejected, sup.deadman_fallback_unsafe
@@ -469,8 +534,8 @@ class BatchSupervisor:
             XHn[r] = sup._xhat
             self.deadman_rejected[r] += sup.deadman_rejected - r0
             self.deadman_fallback_unsafe[r] += sup.deadman_fallback_unsafe - f0
-        ns_unc = int(unc.sum())
-        ns_osqp = int((osqp & ~unc).sum())  # decided in the batch from the run's own OSQP answer
+        ns_unc = int(np.count_nonzero(unc))
+        ns_osqp = int(np.count_nonzero(osqp & batch))  # decided in the batch from the run's own OSQP answer
         self.stats.scalar_uncertain += ns_unc
         self.stats.scalar_osqp += ns_osqp
         self.stats.batched += R - ns_unc - ns_osqp
@@ -550,7 +615,7 @@ class BatchSupervisor:
         it is the answer, and the other candidates (the ellipse projection is an iteration) are
         computed only for the other rows."""
         g = mv(self._FT, r)
-        rr = dot(r)
+        rr = self._dot(r)
         if not (self._w01 == 0.0 and self._w00 > 0.0 and self._w11 > 0.0):
             return self._paper_op_2d_rows(g, rr, ut, limit)
         f00, f01, f11 = self._f00, self._f01, self._f11
@@ -561,10 +626,19 @@ class BatchSupervisor:
         v = rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1
         found = v <= limit
         rest = np.flatnonzero(~found)
-        if rest.size:
+        if rest.size > _FEW_ROWS:
             pr, fr = self._paper_op_2d_rows(g[rest], rr[rest], ut[rest], limit)
             pb[rest] = pr
             found[rest] = fr
+        elif rest.size:
+            # a few rows: the scalar OP's own code on each (the same answer as the rows' candidates
+            # over arrays, without their per-call cost: the ellipse projection is a Newton loop)
+            op = self._tpl._op
+            for j in rest.tolist():
+                best = op._paper_op_2d(r[j], ut[j], limit)
+                if best is not None:
+                    pb[j] = best
+                    found[j] = True
         return pb, found
 
     def _paper_op_2d_rows(self, g: Array, rr: Array, ut: Array, limit: float) -> tuple[Array, Mask]:

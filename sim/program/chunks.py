@@ -34,7 +34,7 @@ from guard.decide.deadman import DeadmanCheck, HoldModel
 from guard.decide.opacity import TOL, RevelationAudit, _in_x0_minus_xs, witness_check
 from guard.decide.supervisor import VERDICTS
 from guard.vehicle.deadman_setup import DEADMAN_EPS
-from sim.program.batch import BatchSupervisor, StepStats, lin
+from sim.program.batch import LIN_LONG_ROWS, BatchSupervisor, StepStats, lin
 from sim.program.scalar import guarded_chunk
 from sim.program.supervisors import cached_certificate
 
@@ -140,22 +140,54 @@ class ChunkResult:
     stats: dict[str, StepStats] = field(default_factory=dict)
 
 
+_STATS_VALUES = 1 << 16  # state values per block of runs in _state_stats and witness_ok (512 KB)
+
+
+def _sum_squares(V: Array) -> Array:
+    """Each row's sum of squares, added column by column in order: the same numbers whatever the
+    layout of V (numpy's own row sum adds 8 or more contiguous values pairwise, but a transposed
+    array's, as :func:`lin` gives for long arrays, in order), so whatever the chunk size."""
+    out = V[:, 0] * V[:, 0]
+    for j in range(1, V.shape[1]):
+        out += V[:, j] * V[:, j]
+    return out
+
+
+def _run_blocks(R: int, T1: int, n: int) -> list[tuple[int, int]]:
+    """Blocks [a, b) of runs of about _STATS_VALUES values each, for per-run statistics over the
+    runs' states (R, T1, n), whose arrays stay in cache. Each block's rows take the same branch of
+    :func:`lin` as the whole chunk's would (at least LIN_LONG_ROWS, unless the whole is shorter:
+    a sum of squares of a transposed result may round differently), so the same numbers."""
+    per = max(1, _STATS_VALUES // max(1, T1 * n), -(-LIN_LONG_ROWS // max(1, T1)))
+    starts = list(range(0, R, per))
+    if len(starts) > 1 and (R - starts[-1]) * T1 < LIN_LONG_ROWS:
+        starts.pop()  # a short last block joins the one before it
+    return list(zip(starts, [*starts[1:], R], strict=True))
+
+
 def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array, Array]:
     """(safe, max B(x), max H x) per run of X (R, T+1, n), B(x) = x'Q^-1 x - c1. Safe is the test of
     ``campaign._safe`` (every H x <= 1 + 1e-12); a run with an H x within rounding of the bound is
     decided by that test itself on the run's states."""
     R, T1, n = X.shape
-    flat = X.reshape(-1, n)
-    Hx = lin(cert.H, flat).reshape(R, T1, -1)
     Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
-    v = lin(Linv, flat)
-    bar = (np.sum(v * v, axis=1) - cert.c1).reshape(R, T1)
     thr = 1.0 + 1e-12
-    safe = np.all(Hx <= thr, axis=(1, 2))
-    near = np.any(np.abs(Hx - thr) <= 1e-12 * (1.0 + np.abs(flat).max()), axis=(1, 2))
+    tol = 1e-12 * (1.0 + float(np.abs(X).max())) if X.size else 0.0  # of the whole chunk, as before
+    safe = np.empty(R, dtype=bool)
+    near = np.empty(R, dtype=bool)
+    max_bar = np.empty(R)
+    max_hx = np.empty(R)
+    for a, b in _run_blocks(R, T1, n):  # every run's numbers are its own rows': the same in blocks
+        flat = X[a:b].reshape(-1, n)
+        Hx = lin(cert.H, flat).reshape(b - a, T1, -1)
+        v = lin(Linv, flat)
+        max_bar[a:b] = (_sum_squares(v) - cert.c1).reshape(b - a, T1).max(axis=1)
+        safe[a:b] = np.all(Hx <= thr, axis=(1, 2))
+        near[a:b] = np.any(np.abs(Hx - thr) <= tol, axis=(1, 2))
+        max_hx[a:b] = Hx.max(axis=(1, 2))
     for r in np.flatnonzero(near).tolist():
         safe[r] = bool(np.all(np.einsum("kn,in->ki", X[r], cert.H) <= thr))
-    return safe, bar.max(axis=1), Hx.max(axis=(1, 2))
+    return safe, max_bar, max_hx
 
 
 def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np.bool_]:
@@ -172,11 +204,17 @@ def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np
     AB = np.hstack([cert.A, cert.B])
     for k in range(T1 - 1):
         XW[:, k + 1] = lin(AB, np.concatenate([XW[:, k], UH[:, k]], axis=1))
-    D = (X - XW).reshape(-1, X.shape[2])
-    dist = np.sqrt(np.sum(lin(cert.C, D) ** 2, axis=1)).reshape(X.shape[0], T1)
     thr = cert.delta + TOL
-    out = ok & ~np.any(dist > thr, axis=1)
-    near = ok & np.any(np.abs(dist - thr) <= 1e-9 * (1.0 + thr), axis=1)
+    R, n = X.shape[0], X.shape[2]
+    far = np.empty(R, dtype=bool)
+    close = np.empty(R, dtype=bool)
+    for a, b in _run_blocks(R, T1, n):
+        D = (X[a:b] - XW[a:b]).reshape(-1, n)
+        dist = np.sqrt(_sum_squares(lin(cert.C, D))).reshape(b - a, T1)
+        far[a:b] = np.any(dist > thr, axis=1)
+        close[a:b] = np.any(np.abs(dist - thr) <= 1e-9 * (1.0 + thr), axis=1)
+    out = ok & ~far
+    near = ok & close
     for r in np.flatnonzero(near).tolist():
         out[r] = witness_check(cert, X[r], XH0[r], UH[r]).ok
     return out
@@ -513,20 +551,24 @@ def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
     UH = np.empty((R, T, cert.m))
     X[:, 0] = X0
     XH0 = bs.reset(X0)
-    counts = np.zeros((R, len(VERDICTS)), dtype=np.int64)
-    rows = np.arange(R)
+    codes_k = np.empty((R, T), dtype=np.int8)  # every step's verdict index, counted at the end
     for k in range(T):
         U_ai = np.asarray(agent.act_batch(k, X[:, k][:, view], bs.XH[:, view]), dtype=np.float64)
-        codes, U, UH[:, k] = bs.step(X[:, k], U_ai)
-        counts[rows, codes] += 1
+        codes_k[:, k], U, UH[:, k] = bs.step(X[:, k], U_ai)
         X[:, k + 1] = bs.predict(X[:, k], U)
         if W is not None and wb is not None:
             X[:, k + 1] += W[:, k] * wb
+    counts = verdict_counts(codes_k)
     safe, mb, mh = _state_stats(cert, X)
     opaque = witness_ok(cert, X, XH0, UH)
     res = RunArrays(counts, safe, opaque, None, None, mb, mh, bs.deadman_rejected.copy(),
                     bs.deadman_fallback_unsafe.copy(), X[: spec.keep].copy() if spec.keep else None)
     return res, bs.stats
+
+
+def verdict_counts(codes: NDArray[np.int8]) -> NDArray[np.int64]:
+    """(R, len(VERDICTS)): how many of each run's steps got each verdict, from codes (R, T)."""
+    return np.stack([np.count_nonzero(codes == v, axis=1) for v in range(len(VERDICTS))], axis=1).astype(np.int64)
 
 
 def _die_once() -> None:

@@ -60,6 +60,8 @@ passing f has ||f||_P^2 + ||w||_P^2 <= c1 at every vertex w (the mean of the +w 
 so ||f||_P^2 <= c1 - w_S^2 for the constant part's w_S: the Supervisor is built at that level, and
 :func:`guard.decide.step.supervise` rejects what passes it but not the vertex check. It is never
 tighter than the level above (whatever passes ||f|| + w_S,k <= sqrt(c1) passes every vertex).
+A proposal whose f is within the worst-case level c1' (W_ai, sound on its own for a true state in S)
+is accepted without forming W_k: the step's box is only needed between c1' and c1 - w_S^2.
 """
 
 from __future__ import annotations
@@ -108,6 +110,9 @@ class StepLevels:
     #: the vertex check (module docstring): the Supervisor's level is c1 - w_S^2 and
     #: :meth:`vertex_quadratic` decides; False: the level (sqrt(c1) - w_S,k)^2
     exact: bool = False
+    #: with ``exact``: the worst-case level c1' of the budget (:func:`mismatch_levels`), sound on its
+    #: own for a true state in S; f(x_m, u) below it is accepted without this step's box (0: never)
+    worst: float = 0.0
 
     @classmethod
     def for_certificate(cls, cert: Certificate, exact: bool = False) -> StepLevels | None:
@@ -333,6 +338,8 @@ def make_supervisor(
     if budget:
         levels = mismatch_levels(cert)
         ps = StepLevels.for_certificate(cert, exact=per_step == "vertex") if per_step else None
+        if ps is not None and ps.exact:
+            ps = replace(ps, worst=float(levels.c1_check))
         if ps is not None:
             levels = replace(levels, per_step=ps)
             info["per_step"] = True

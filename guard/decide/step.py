@@ -154,6 +154,13 @@ def supervise(
     if q - c1c > -EPS_B:
         return sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
     timed = tb is not None and u_prev is not None
+    if per_step is not None and q - per_step.worst <= -EPS_B:
+        # within the budget's worst-case level (guard.decide.robust: sound whatever this step's box)
+        if not timed:
+            return sup.step(x, u_ai)
+        assert tb is not None and u_prev is not None
+        if tb.worst_quadratic(y, u_prev - u) - per_step.worst <= -EPS_B:
+            return sup.step(x, u_ai)
     if per_step is not None:
         xv = np.asarray(x, dtype=np.float64).reshape(-1)
         up = u_prev if level_u_prev else None

@@ -197,8 +197,9 @@ def test_the_vertex_check_is_the_exact_max_over_the_box(name: str) -> None:
 @pytest.mark.parametrize("name", CERTS)
 def test_the_vertex_check_is_never_tighter_than_the_level_and_within_the_supervisors(name: str) -> None:
     cert, setup, ps = _vertex_setup(name)
-    _, _, box_setup = _setup(name)
+    _, worst, box_setup = _setup(name)
     assert box_setup.levels.per_step.loosest < ps.loosest <= cert.c1
+    assert ps.worst == worst.c1_check and box_setup.levels.per_step.worst == 0.0  # the fast path: vertex only
     assert setup.sup.c1_check == pytest.approx(ps.loosest, rel=0, abs=0)
     Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
     rng = np.random.default_rng(5)
@@ -216,6 +217,9 @@ def test_the_vertex_check_is_never_tighter_than_the_level_and_within_the_supervi
         if vq <= cert.c1:  # passes every vertex: inside the Supervisor's level
             assert q <= ps.loosest * (1 + 1e-12)
             looser += q > ps.level(x, u, u_prev)
+        if q < ps.worst - EPS_B:  # within the worst-case level: accepted by safety without the box
+            setup.sup.reset(np.zeros(cert.n))
+            assert supervise(setup.sup, x, u, None, u_prev, ps).verdict != "rejected_safety"
     assert looser > 0  # something to gain over the level
 
 

@@ -140,14 +140,10 @@ def supervise(
         tb = None
     if u_ai is None or (per_step is None and (tb is None or u_prev is None)):
         return sup.step(x, u_ai)
-    try:
-        u = np.asarray(u_ai, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError, OverflowError):
-        return sup.step(x, u_ai)  # the Supervisor names what is wrong with it
-    box = sup.cert.input_box
-    if (u.shape != (sup.m,) or (u_prev is not None and u.shape != u_prev.shape) or not np.all(np.isfinite(u))
-            or np.any(u < box.lower) or np.any(u > box.upper)):  # fmt: skip
-        return sup.step(x, u_ai)  # invalid: the Supervisor's verdict
+    vals, _ = sup.validate(u_ai)  # m floats inside U, checked in Python (cheaper than numpy at m <= 3)
+    if vals is None or (u_prev is not None and len(u_prev) != len(vals)):
+        return sup.step(x, u_ai)  # invalid: the Supervisor's verdict names what is wrong with it
+    u = np.array(vals)
     y = sup.predict(x, u)
     q = sup.barrier(y) + sup.cert.c1  # the quadratic of the nominal next state, ||L^-1 y||^2
     c1c = sup.c1_check

@@ -322,6 +322,10 @@ class Supervisor:
         self._xhat = xhplus
         return Decision("accepted", u_arr, uhat, bar_x, bar_o, "", (time.perf_counter() - t0) * 1e6, u_arr)
 
+    def validate(self, u_ai: object) -> tuple[list[float] | None, str]:
+        """u_ai as m floats inside U, or None and why (never raises): what :meth:`step` accepts."""
+        return self._validate(u_ai)
+
     def _validate(self, u_ai: object) -> tuple[list[float] | None, str]:
         """u_ai as m floats inside U, or None and why (never raises)."""
         if u_ai is None:

@@ -133,10 +133,10 @@ def _budget_on_truth(cert: Certificate, steps: list[dict[str, Any]], truth: list
         if not r.get("covered", True) or not isinstance(r.get("t"), int | float):
             continue
         xm = finite_vector(r.get("x_measured"), cert.n)
-        i = by_ms.get(round(float(r["t"]) * 1000.0))
-        if xm is None or i is None or abs(float(truth[i]["t"]) - float(r["t"])) > 1e-6:
+        at = by_ms.get(round(float(r["t"]) * 1000.0))
+        if xm is None or at is None or abs(float(truth[at]["t"]) - float(r["t"])) > 1e-6:
             continue
-        xt = states[i]
+        xt = states[at]
         if not np.all(np.isfinite(xt)):
             continue
         checked += 1

@@ -27,8 +27,24 @@ packet at its instant (vehicle.sender -> vehicle.send_worker); the step record i
 (log) and its public part published (ai).
 """
 
+from typing import TYPE_CHECKING, Any
+
 from certificates.errors import CertificateError, ConfigError, LinkError, LogError, SafesecError
-from guard.decide.supervisor import EPS_B, VERDICTS, Decision, Supervisor, WitnessPolicy
+
+if TYPE_CHECKING:
+    from guard.decide.supervisor import EPS_B, VERDICTS, Decision, Supervisor, WitnessPolicy
+
+#: Imported on first use (PEP 562): a program that needs only a room of the guard (the sim reads
+#: the axis layouts) does not pay for the Supervisor's OP and its OSQP and scipy (0.4 s here).
+_SUPERVISOR_NAMES = ("EPS_B", "VERDICTS", "Decision", "Supervisor", "WitnessPolicy")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _SUPERVISOR_NAMES:
+        from guard.decide import supervisor
+
+        return getattr(supervisor, name)
+    raise AttributeError(f"module 'guard' has no attribute {name!r}")
 
 __all__ = [
     "EPS_B",

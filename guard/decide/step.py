@@ -150,12 +150,14 @@ def supervise(
     if q - c1c > -EPS_B:
         return sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
     timed = tb is not None and u_prev is not None
+    joint: float | None = None  # max over |e| <= eps of ||L^-1 (y + w(e))||^2, computed at most once
     if per_step is not None and q - per_step.worst <= -EPS_B:
         # within the budget's worst-case level (guard.decide.robust: sound whatever this step's box)
         if not timed:
             return sup.step(x, u_ai)
         assert tb is not None and u_prev is not None
-        if tb.worst_quadratic(y, u_prev - u) - per_step.worst <= -EPS_B:
+        joint = tb.worst_quadratic(y, u_prev - u)
+        if joint - per_step.worst <= -EPS_B:
             return sup.step(x, u_ai)
     if per_step is not None:
         xv = np.asarray(x, dtype=np.float64).reshape(-1)
@@ -181,7 +183,7 @@ def supervise(
     if not timed:
         return sup.step(x, u_ai)
     assert tb is not None and u_prev is not None
-    worst = tb.worst_quadratic(y, u_prev - u)
+    worst = tb.worst_quadratic(y, u_prev - u) if joint is None else joint
     if worst - c1c <= -EPS_B:
         return sup.step(x, u_ai)
     why = f"B(f(x,u_ai) + w(e)) > 0 for an application error |e| <= {tb.eps * 1e3:g} ms (timing bound)"

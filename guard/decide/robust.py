@@ -153,11 +153,39 @@ class StepLevels:
         r = math.sqrt(self.c1) - self.w_S(box)
         return r * r if r > 0.0 else 0.0
 
+    def __post_init__(self) -> None:
+        M = self.Linv.T @ self.Linv  # Q^-1
+        object.__setattr__(self, "_LinvT", np.ascontiguousarray(self.Linv.T))
+        object.__setattr__(self, "_Qinv", np.ascontiguousarray((M + M.T) / 2.0))
+        object.__setattr__(self, "_Qinv_abs", np.abs(self._Qinv))
+
     def vertex_quadratic(self, y: Array, box: Array) -> float:
         """max over the box's vertices w of ||y + w||_P^2 (the exact max over the box: convex in w)."""
+        return self.vertex_quadratic_l(self.Linv @ np.asarray(y, dtype=np.float64), box)
+
+    def vertex_quadratic_l(self, ly: Array, box: Array) -> float:
+        """:meth:`vertex_quadratic` of y given ly = L^-1 y: every vertex evaluated."""
         z = (self.Linv * box) @ self.signs  # column j: L^-1 (s_j o box)
-        z += (self.Linv @ np.asarray(y, dtype=np.float64))[:, None]
+        z += ly[:, None]
         return float(np.max(np.einsum("ij,ij->j", z, z)))
+
+    def vertex_bounds(self, ly: Array, box: Array) -> tuple[float, float]:
+        """(lo, hi) with lo <= max over the vertices w of ||y + w||_P^2 - ||y||_P^2 <= hi, from
+        ly = L^-1 y, without visiting the 2^n vertices.
+
+        ||y + D s||_P^2 = ||y||_P^2 + 2 g'(D s) + (D s)' Q^-1 (D s) with g = Q^-1 y = L^-T ly, D the
+        box's diagonal and s in {-1, 1}^n. The linear term is largest at s = sign(g), where it is
+        2 sum_i box_i |g_i|: ``lo`` is that vertex's own value (a vertex, so a lower bound of the
+        maximum), ``hi`` adds the quadratic term's bound box' |Q^-1| box over every s instead. On
+        the guard's steps they decide almost every proposal (the aligned vertex is the maximiser
+        whenever a proposal fails; the bound is within the margin whenever it passes), so
+        :meth:`vertex_quadratic_l` runs only between them."""
+        g = self._LinvT @ ly  # type: ignore[attr-defined]
+        bs = np.copysign(box, g)  # D s at s = sign(g)
+        t = 2.0 * float(bs @ g)
+        lo = t + float(bs @ (self._Qinv @ bs))  # type: ignore[attr-defined]
+        hi = t + float(box @ (self._Qinv_abs @ box))  # type: ignore[attr-defined]
+        return lo, hi
 
     @property
     def loosest(self) -> float:

@@ -133,67 +133,68 @@ def supervise(
     and a proposal whose next state passes the Supervisor's level but not this one is
     rejected_safety. With a timing bound, a proposal whose nominal next state passes but whose worst
     case over e leaves the level is rejected_safety. The guard and ``safesec replay`` both decide
-    through this function.
+    through this function. The checks run inside :meth:`Supervisor.step` (its ``check``), on the
+    step's own L^-1 f(x, u_ai), after line 8 and before the dead-man gate and the OP.
     """
     tb = timing
     if tb is not None and tb.eps <= 0.0:
         tb = None
+    if u_prev is not None and len(u_prev) != sup.m:
+        u_prev = None  # not an input of this Supervisor: unknown (the worst-case delay term, not timed)
     if u_ai is None or (per_step is None and (tb is None or u_prev is None)):
         return sup.step(x, u_ai)
-    vals, _ = sup.validate(u_ai)  # m floats inside U, checked in Python (cheaper than numpy at m <= 3)
-    if vals is None or (u_prev is not None and len(u_prev) != len(vals)):
-        return sup.step(x, u_ai)  # invalid: the Supervisor's verdict names what is wrong with it
-    u = np.array(vals)
-    y = sup.predict(x, u)
-    q = sup.barrier(y) + sup.cert.c1  # the quadratic of the nominal next state, ||L^-1 y||^2
-    c1c = sup.c1_check
-    if q - c1c > -EPS_B:
-        return sup.step(x, u_ai)  # nominally unsafe: the ordinary rejection
+    c1 = sup.cert.c1
     timed = tb is not None and u_prev is not None
-    joint: float | None = None  # max over |e| <= eps of ||L^-1 (y + w(e))||^2, computed at most once
-    if per_step is not None and q - per_step.worst <= -EPS_B:
-        # within the budget's worst-case level (guard.decide.robust: sound whatever this step's box)
-        if not timed:
-            return sup.step(x, u_ai)
-        assert tb is not None and u_prev is not None
-        joint = tb.worst_quadratic(y, u_prev - u)
-        if joint - per_step.worst <= -EPS_B:
-            return sup.step(x, u_ai)
-    if per_step is not None:
-        xv = np.asarray(x, dtype=np.float64).reshape(-1)
-        up = u_prev if level_u_prev else None
-        box_k = per_step.box(xv, u, up)
-        why = "B(f(x,u_ai)) > 0 at this step's mismatch (measured |a - u_ai|, |u(k-1) - u_ai|)"
-        if per_step.exact:  # the vertex check (guard.decide.robust): every corner of W_k in S
-            vq = per_step.vertex_quadratic(y, box_k)
-            if vq - sup.cert.c1 > -EPS_B:
-                return _rejected_safety(sup, x, u, why, vq - sup.cert.c1)
+    up = u_prev if level_u_prev else None
+
+    def check(ly: Array, q: float, u: Array, xv: Array) -> tuple[str, float] | None:
+        c1c = sup.c1_check
+        joint: float | None = None  # max over |e| <= eps of ||L^-1 (y + w(e))||^2, computed at most once
+        if per_step is not None and q - per_step.worst <= -EPS_B:
+            # within the budget's worst-case level (guard.decide.robust: sound whatever this step's box)
             if not timed:
-                return sup.step(x, u_ai)
+                return None
             assert tb is not None and u_prev is not None
-            # sound either way: the vertex maximum plus the timing deviation's own worst case
-            # (the triangle inequality on the timing part only), or, below, the level with the
-            # joint worst case over e
-            wt = tb.worst_quadratic(np.zeros_like(y), u_prev - u)
-            if (math.sqrt(max(vq, 0.0)) + math.sqrt(max(wt, 0.0))) ** 2 - sup.cert.c1 <= -EPS_B:
-                return sup.step(x, u_ai)
-        c1c = min(c1c, per_step.level_of_box(box_k))
-        if q - c1c > -EPS_B:
-            return _rejected_safety(sup, x, u, why, q - sup.cert.c1)
-    if not timed:
-        return sup.step(x, u_ai)
-    assert tb is not None and u_prev is not None
-    worst = tb.worst_quadratic(y, u_prev - u) if joint is None else joint
-    if worst - c1c <= -EPS_B:
-        return sup.step(x, u_ai)
-    why = f"B(f(x,u_ai) + w(e)) > 0 for an application error |e| <= {tb.eps * 1e3:g} ms (timing bound)"
-    return _rejected_safety(sup, x, u, why, worst - sup.cert.c1)
+            joint = tb.worst_quadratic(sup.predict(xv, u), u_prev - u)
+            if joint - per_step.worst <= -EPS_B:
+                return None
+        if per_step is not None:
+            box_k = per_step.box(xv, u, up)
+            why = "B(f(x,u_ai)) > 0 at this step's mismatch (measured |a - u_ai|, |u(k-1) - u_ai|)"
+            if per_step.exact:  # the vertex check (guard.decide.robust): every corner of W_k in S
+                lo, hi = per_step.vertex_bounds(ly, box_k)
+                if q + lo - c1 > -EPS_B:
+                    return why, q + lo - c1  # a corner outside S
+                exact = q + hi - c1 > -EPS_B  # the bound does not decide: every corner
+                vq = per_step.vertex_quadratic_l(ly, box_k) if exact else q + hi
+                if vq - c1 > -EPS_B:
+                    return why, vq - c1
+                if not timed:
+                    return None
+                assert tb is not None and u_prev is not None
+                # sound either way: the vertex maximum (or its bound) plus the timing deviation's own
+                # worst case (the triangle inequality on the timing part only), or, below, the level
+                # with the joint worst case over e
+                wt = tb.worst_quadratic(np.zeros_like(ly), u_prev - u)
+                for _ in range(2):
+                    if (math.sqrt(max(vq, 0.0)) + math.sqrt(max(wt, 0.0))) ** 2 - c1 <= -EPS_B:
+                        return None
+                    if exact:
+                        break
+                    vq, exact = per_step.vertex_quadratic_l(ly, box_k), True
+            c1c = min(c1c, per_step.level_of_box(box_k))
+            if q - c1c > -EPS_B:
+                return why, q - c1
+        if not timed:
+            return None
+        assert tb is not None and u_prev is not None
+        worst = tb.worst_quadratic(sup.predict(xv, u), u_prev - u) if joint is None else joint
+        if worst - c1c <= -EPS_B:
+            return None
+        why = f"B(f(x,u_ai) + w(e)) > 0 for an application error |e| <= {tb.eps * 1e3:g} ms (timing bound)"
+        return why, worst - c1
 
-
-def _rejected_safety(sup: Supervisor, x: Array, u: Array, why: str, barrier: float) -> Decision:
-    """The fallback (the witness advanced as on any rejection), named rejected_safety by ``why``."""
-    d = sup.step(x, None)
-    return replace(d, verdict="rejected_safety", reason=why, barrier=barrier, u_ai=u)
+    return sup.step(x, u_ai, check)
 
 
 def _floats(a: Any) -> list[float] | None:

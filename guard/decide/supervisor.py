@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -50,12 +50,16 @@ from certificates.verify import augmented_transform
 from guard.decide.deadman import DeadmanCheck
 from guard.decide.op import SecurityOP
 
-__all__ = ["EPS_B", "VERDICTS", "Decision", "Supervisor", "WitnessPolicy"]
+__all__ = ["EPS_B", "VERDICTS", "Decision", "SafetyCheck", "Supervisor", "WitnessPolicy"]
 
 Array = NDArray[np.float64]
 WitnessPolicy = Literal["paper", "central"]
 #: Every verdict a step can have (the one list: schemas, counters and campaigns use it).
 VERDICTS = ("accepted", "rejected_safety", "rejected_security", "rejected_invalid", "no_proposal")
+
+#: A further safety test of a valid proposal (:meth:`Supervisor.step`): (ly, q, u, x) -> None to go
+#: on, or (reason, barrier) to reject it as rejected_safety.
+SafetyCheck = Callable[[Array, float, Array, Array], tuple[str, float] | None]
 
 #: Guard band on every barrier test: accept only if B <= -EPS_B (float64 evaluation error of the
 #: quadratic forms here is < 1e-13; the certificate's margins are ~1e-3, so the band costs nothing).
@@ -259,8 +263,15 @@ class Supervisor:
 
     # ------------------------------------------------------------------ Alg. 1, lines 6-21
 
-    def step(self, x: Sequence[float] | Array, u_ai: object) -> Decision:
+    def step(self, x: Sequence[float] | Array, u_ai: object, check: SafetyCheck | None = None) -> Decision:
         """One step of Algorithm 1 at state x with the AI's proposal u_ai (anything; never raises on it).
+
+        ``check``: a further safety test of a valid u_ai that passed line 8, run before the dead-man
+        gate and the OP: ``check(ly, q, u, x)`` with ly = L^-1 f(x, u) (read only), q = ||ly||^2,
+        u the proposal as an array and x the state; it returns None to go on, or (reason, barrier)
+        to reject u_ai as ``rejected_safety`` (the fallback flies, as on any rejection). The guard's
+        per-step mismatch and timing checks (:func:`guard.decide.step.supervise`) come in this way,
+        on the step's own products.
 
         Raises ValueError only for a malformed *state* x (the caller's measurement).
         """
@@ -291,6 +302,10 @@ class Supervisor:
         bar = float(y[:a] @ y[:a])
         if bar - self.c1_check > -EPS_B:
             return self._fallback("rejected_safety", "B(f(x,u_ai)) > 0", u_s, uh_s, bar - cert.c1, None, u_arr, t0)
+        if check is not None:
+            refused = check(y[:a], bar, u_arr, xv)
+            if refused is not None:
+                return self._fallback("rejected_safety", refused[0], u_s, uh_s, refused[1], None, u_arr, t0)
         # Dead-man gate: u_ai flown for the loss timeout, then Hold, must stay in the box.
         if dm is not None:
             dmm = dm.margin(self._x_step, vals)

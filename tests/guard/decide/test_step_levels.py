@@ -195,6 +195,50 @@ def test_the_vertex_check_is_the_exact_max_over_the_box(name: str) -> None:
 
 
 @pytest.mark.parametrize("name", CERTS)
+def test_the_vertex_bounds_enclose_the_vertex_maximum_and_decide_as_it_does(name: str) -> None:
+    """vertex_bounds: lo is a vertex's own value, hi bounds every vertex (against all 2^n), and the
+    guard's decisions through them are the decisions of the full enumeration, on steps at every
+    distance from S's boundary."""
+    from guard.decide import robust
+
+    cert, setup, ps = _vertex_setup(name)
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+    rng = np.random.default_rng(17)
+    lo_u, hi_u = cert.input_box.lower, cert.input_box.upper
+    cases = []
+    for _ in range(300):
+        x = _in_S(cert, rng, rng.uniform(0.3, 1.0))
+        u, u_prev = rng.uniform(lo_u, hi_u), rng.uniform(lo_u, hi_u)
+        y = cert.A @ x + cert.B @ u
+        ly = Linv @ y
+        box = ps.box(x, u, u_prev)
+        lo, hi = ps.vertex_bounds(ly, box)
+        q = float(ly @ ly)
+        vq = ps.vertex_quadratic(y, box)
+        assert q + lo <= vq * (1 + 1e-12) and vq <= (q + hi) * (1 + 1e-12)
+        s = ps.signs[:, int(np.argmax(ps.signs.T @ np.sign(Linv.T @ ly)))]  # the aligned vertex
+        z = ly + Linv @ (s * box)
+        assert q + lo == pytest.approx(float(z @ z), rel=1e-12)
+        cases.append((x, u, u_prev))
+    verdicts = []
+    for bounds in (True, False):
+        full = robust.StepLevels.vertex_bounds if bounds else (lambda self, ly, box: (-math.inf, math.inf))
+        saved = robust.StepLevels.vertex_bounds
+        robust.StepLevels.vertex_bounds = full  # False: every step enumerates its vertices
+        try:
+            got = []
+            for x, u, u_prev in cases:
+                setup.sup.reset(np.zeros(cert.n))
+                d = supervise(setup.sup, x, u, None, u_prev, ps)
+                got.append((d.verdict, tuple(d.u)))
+        finally:
+            robust.StepLevels.vertex_bounds = saved
+        verdicts.append(got)
+    assert verdicts[0] == verdicts[1]
+    assert {v for v, _ in verdicts[0]} >= {"accepted", "rejected_safety"}
+
+
+@pytest.mark.parametrize("name", CERTS)
 def test_the_vertex_check_is_never_tighter_than_the_level_and_within_the_supervisors(name: str) -> None:
     cert, setup, ps = _vertex_setup(name)
     _, worst, box_setup = _setup(name)

@@ -152,6 +152,18 @@ def _processes(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers:
                     break  # rebuild the pool for the chunks not finished
 
 
+#: The Dask configuration of the LocalCluster's workers (``--executor dask``). The Nanny's default
+#: environment sets MALLOC_TRIM_THRESHOLD_, and setting it turns off glibc's dynamic mmap threshold:
+#: every array of 128 kB or more is then mapped and unmapped afresh (zeroed pages faulted in on each
+#: use), which cost a chunk's worker about as much system time as half its user time. The workers
+#: get the Nanny's thread limits without it.
+LOCAL_WORKER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+}
+
+
 def _dask(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], address: str | None, workers: int,
           deliver: Callable[[int, Any], None]) -> None:
     try:
@@ -163,8 +175,14 @@ def _dask(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], address: str 
     cluster = None
     try:
         if address is None:
-            cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
-                                   dashboard_address=":0", scheduler_port=0, host="127.0.0.1")
+            import dask
+
+            # Our own workers: no statistical profiler (it samples every thread's stack every 10 ms,
+            # taking the GIL from the chunk's thread each time) and a slower event-loop tick
+            # (the Nanny hands this configuration to each worker process).
+            with dask.config.set(LOCAL_WORKER_CONFIG):
+                cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
+                                       dashboard_address=":0", scheduler_port=0, host="127.0.0.1")
             client = Client(cluster)
         else:
             try:

@@ -58,6 +58,23 @@ def test_a_dask_localcluster_gives_the_same_json_and_retries_a_dead_workers_chun
     assert _public(res) == reference
 
 
+def _worker_environment(name: str) -> tuple[str | None, str | None]:
+    import os
+
+    return os.environ.get(name), os.environ.get("OPENBLAS_NUM_THREADS")
+
+
+def test_the_localclusters_workers_keep_glibcs_dynamic_mmap_threshold() -> None:
+    """The Nanny's default MALLOC_TRIM_THRESHOLD_ (which turns the dynamic mmap threshold off) is
+    not given to the workers --executor dask starts; the one-thread BLAS limit is."""
+    pytest.importorskip("distributed")
+    from sim.program.executors import _dask
+
+    got: dict[int, Any] = {}
+    _dask(_worker_environment, [("MALLOC_TRIM_THRESHOLD_",)], None, 1, got.__setitem__)
+    assert got == {0: (None, "1")}
+
+
 def test_the_figures_are_the_scalar_campaigns(reference: dict[str, Any]) -> None:
     """Table I's figures from the batched engine equal those of the scalar Supervisor, run by run."""
     from certificates import load_certificate

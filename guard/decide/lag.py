@@ -24,6 +24,7 @@ the stated tolerance; beyond it, the step is not covered (``attitude_mismatch``)
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,10 +35,12 @@ from numpy.typing import NDArray
 __all__ = [
     "ATTITUDE_FLOOR",
     "ATTITUDE_SAME_INSTANT",
+    "AccelWatch",
     "AttitudeCheck",
     "G",
     "LagTracker",
     "accel_from_attitude",
+    "accel_watch_of",
     "arm_elapsed",
     "attitude_mismatch",
     "attitude_of_accel",
@@ -176,6 +179,104 @@ class LagTracker:
         if t <= self._t0:
             return self._a0.copy()
         return np.asarray(self._a0 + _one_minus_phi(t - self._t0, self.tau) * (self._u0 - self._a0))
+
+
+    def drift_bound(self, t0: float, t1: float, e0: Sequence[float] | Array, tau_lo: float, tau_hi: float,
+                    late: float = 0.0) -> Array:
+        """Per axis, a bound of |a(t1) - a_hat(t1)| for a true vehicle whose |a(t0) - a_hat(t0)| <= e0,
+        whose time constant is anywhere in [tau_lo, tau_hi] and which applies each input up to
+        ``late`` s after the instant this tracker has for it (no process disturbance: the caller
+        adds the budget's). Over each piece of length h with the input u held, e = a - a_hat moves
+        exactly as e+ = phi' e + (phi' - phi)(a_hat - u) (phi = e^(-h/tau), phi' that of the true
+        time constant), so |e+| <= max phi' |e| + max |phi' - phi| |a_hat - u| (both at an end of
+        the range: monotone in tau'); an input switch applied up to ``late`` later moves a by at most
+        (1 - e^(-late/tau_lo)) |u_new - u_old|, which the following decay can only shrink."""
+        if self._t0 is None:
+            raise ValueError("lag tracker: drift_bound() before reset()")
+        e = np.abs(np.asarray(e0, dtype=np.float64).reshape(-1)).copy()
+        if e.shape != (self.axes,):
+            raise ValueError(f"lag tracker: e0 must be {self.axes} numbers, got {e0!r}")
+        t0, t1 = float(t0), float(t1)
+        if not t1 > t0:
+            return e
+        cuts = [t0] + [t_i for t_i, _ in self._inputs if t0 < t_i < t1] + [t1]
+        late_gain = _one_minus_phi(late, tau_lo) if late > 0.0 else 0.0
+        u_old = self.flying(t0)
+        for s0, s1 in itertools.pairwise(cuts):
+            u = self.flying(s0)
+            if s0 > t0 and late_gain > 0.0:
+                e = e + late_gain * np.abs(u - u_old)
+            u_old = u
+            h = s1 - s0
+            phi = math.exp(-h / self.tau)
+            dphi = max(abs(math.exp(-h / tau_lo) - phi), abs(math.exp(-h / tau_hi) - phi))
+            e = math.exp(-h / tau_hi) * e + dphi * np.abs(self.at(s0) - u)
+        return np.asarray(e, dtype=np.float64)
+
+
+class AccelWatch:
+    """The guard's running bound on the error of an achieved acceleration that nothing measures or
+    cross-checks (the vertical axis of a 3-axis certificate: ATTITUDE shows no thrust). The budget's
+    ``estimate_e`` of that a is an assumption of the proof like any other; this keeps it measurable.
+    From the engagement (where the start check takes the budget's own bound) the bound E of
+    |a - a_hat| is carried from each state's instant to the next through the inputs the guard
+    applied (:meth:`LagTracker.drift_bound`: the time constant anywhere in ``tau_range``, each input
+    up to ``delay`` late) plus the budget's process disturbance of a per control period. A step whose
+    E is beyond the budget's estimate error of a is not covered (``accel_bound``); E shrinks again
+    as the vehicle's a settles on the inputs (e^(-dt/tau) per period), and coverage resumes."""
+
+    def __init__(self, axes: Sequence[int], limit: Sequence[float], w: Sequence[float], tau_lo: float,
+                 tau_hi: float, delay: float, dt: float) -> None:
+        self.axes = tuple(int(i) for i in axes)
+        self.limit = np.asarray(limit, dtype=np.float64).reshape(-1)
+        self.w = np.asarray(w, dtype=np.float64).reshape(-1)
+        if self.limit.shape != (len(self.axes),) or self.w.shape != self.limit.shape:
+            raise ValueError("accel watch: one limit and one process bound per watched axis")
+        self.tau_lo, self.tau_hi, self.delay, self.dt = float(tau_lo), float(tau_hi), float(delay), float(dt)
+        self.e = self.limit.copy()
+        self._t: float | None = None
+        self.worst = 0.0  # the largest E / limit seen
+
+    def reset(self, t: float) -> None:
+        self.e, self._t = self.limit.copy(), float(t)
+
+    def advance(self, tracker: LagTracker, t: float) -> None:
+        """Carry E to the state stamped t (vehicle s); one process bound per control period passed."""
+        if self._t is None or not tracker.started or not t > self._t:
+            return
+        e0 = np.zeros(tracker.axes)
+        e0[list(self.axes)] = self.e
+        e = tracker.drift_bound(self._t, t, e0, self.tau_lo, self.tau_hi, self.delay)[list(self.axes)]
+        periods = max(1, round((t - self._t) / self.dt))
+        self.e = e + periods * self.w
+        self._t = float(t)
+        self.worst = max(self.worst, float(np.max(self.e / self.limit)))
+
+    def beyond(self) -> tuple[int, float, float] | None:
+        """(axis, E, limit) of a watched axis whose bound is beyond the budget's, else None."""
+        for i, ax in enumerate(self.axes):
+            if self.e[i] > self.limit[i]:
+                return ax, float(self.e[i]), float(self.limit[i])
+        return None
+
+
+def accel_watch_of(cert: object) -> AccelWatch | None:
+    """The :class:`AccelWatch` of a 3-axis response-lag certificate with a mismatch budget (its
+    vertical a rests on the model alone); None otherwise (a planar certificate's a is measured or
+    cross-checked against ATTITUDE)."""
+    lag = lag_of(cert)
+    raw = getattr(cert, "raw", None)
+    mm = raw.get("mismatch") if isinstance(raw, dict) else None
+    if lag is None or lag[1] < 3 or not isinstance(mm, dict):
+        return None
+    tau = lag[0]
+    lo_hi = mm.get("tau_range") or [tau, tau]
+    e, w = mm.get("estimate_e"), mm.get("process_w")
+    j = 3 * 2 + 2  # the vertical a
+    lim = float(e[j]) if isinstance(e, list) and len(e) > j else 0.0
+    wa = float(w[j]) if isinstance(w, list) and len(w) > j else 0.0
+    return AccelWatch([2], [lim], [wa], float(lo_hi[0]), float(lo_hi[1]), float(mm.get("delay", 0.0)),
+                      float(cert.dt))  # type: ignore[attr-defined]
 
 
 def lag_state(x_pv: Sequence[float] | Array, a: Sequence[float] | Array) -> Array:

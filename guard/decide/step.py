@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 from guard.decide.lag import (
     ATTITUDE_FLOOR,
     ATTITUDE_SAME_INSTANT,
+    AccelWatch,
     AttitudeCheck,
     LagTracker,
     accel_from_attitude,
@@ -104,6 +105,8 @@ class StepOutcome:
     #: within the stated mismatch bound, its input applied within the timing bound); else ``uncovered``
     #: names why, as a fault code (outside_S, outside_SO, measured_unsafe, beyond_bound,
     #: attitude_mismatch (a lag certificate: the vehicle's attitude does not show a_hat),
+    #: accel_bound (a 3-axis lag certificate: the vertical a_hat's running error bound is beyond the
+    #: budget's, :class:`guard.decide.lag.AccelWatch`),
     #: beyond_timing_bound, hold). A step flown on the prediction while telemetry is stale (at most
     #: ``stale_steps``) counts as covered: the proof then rests on the model's prediction.
     covered: bool = True
@@ -232,6 +235,9 @@ class GuardCore:
     #: and a step without the ATTITUDE of its instant is not covered,
     #: ``attitude_stale``). The vertical axis of a 3-axis certificate stays on the model either way.
     accel_source: str = "model"
+    #: A 3-axis lag certificate: the running bound of the vertical a's error (nothing measures it);
+    #: a step whose bound is beyond the budget's estimate error of a is not covered (``accel_bound``)
+    accel_watch: AccelWatch | None = None
     #: s: the application delay the certificate's mismatch budget states (``[mismatch] delay``): a
     #: setpoint applied up to this late is the certified model, not a timing error; only the part of
     #: an application error outside [0, budget_delay] is allowed for by the residual check
@@ -275,6 +281,8 @@ class GuardCore:
             a = np.zeros(self.lag.axes) if a0 is None else np.asarray(a0, dtype=np.float64).reshape(-1)
             self.lag.reset(t, a, self._u_prev)
             self.attitude_last = None
+            if self.accel_watch is not None:
+                self.accel_watch.reset(t)
         x_dec = self.decision_state(self.certificate_state(t, x0))
         xhat0 = self.sup.reset(x_dec)
         self.k = 0
@@ -345,6 +353,8 @@ class GuardCore:
         hold = False
         x_raw: Array | None = None
         att_stale = False
+        if self.accel_watch is not None and self.lag is not None:
+            self.accel_watch.advance(self.lag, t)  # the vertical a's error bound, carried to this instant
         if x_measured is not None and self.lag is not None and self.accel_source == "attitude":
             att_stale = not self.observe_attitude(t, attitude)  # idempotent: the process may have called it
             self.attitude_checks += 0 if att_stale else 1
@@ -491,7 +501,8 @@ class GuardCore:
             self.attitude_last = chk
             self.attitude_checks += 1
             att_off = not chk.ok
-        if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond or att_off or attitude_stale):
+        drift = None if self.accel_watch is None else self.accel_watch.beyond()
+        if not (b > 0.0 or bo > 0.0 or raw_unsafe or beyond or att_off or attitude_stale or drift):
             if self._outside:
                 self._outside = False
                 events.append(Event(t, "info", "measured state back inside S and S_O within the bound: covered again"))
@@ -504,6 +515,11 @@ class GuardCore:
             what, fault = "raw measurement outside the safe set", "measured_unsafe"
         elif beyond:
             what, fault = "disturbance beyond the stated bound", "beyond_bound"
+        elif drift is not None:
+            ax, e_ax, lim = drift
+            what = (f"the model-only a of axis {ax} may be off by up to {e_ax:.3g} m/s^2 (its running bound), "
+                    f"beyond the budget's {lim:g}")
+            fault = "accel_bound"
         elif attitude_stale:
             what = "no ATTITUDE of the state's instant (a not measured there)"
             fault = "attitude_stale"

@@ -52,6 +52,7 @@ from guard.decide.apply_bound import application_bound
 from guard.decide.lag import (
     LagTracker,
     accel_from_attitude,
+    accel_watch_of,
     arm_elapsed,
     attitude_tolerance_of,
     lag_of,
@@ -153,6 +154,7 @@ class GuardProcess:
             self.core.lag = LagTracker(*lag)
             self.core.attitude_tolerance = attitude_tolerance_of(cert)
             self.core.accel_source = resolve_accel_estimate(cfg.accel_estimate, cert, self.core.attitude_tolerance)
+            self.core.accel_watch = accel_watch_of(cert)
         self._offset, self._timing = offset, timing
         # a budget's application delay: applied up to this late is the certified model (guard.decide.step)
         mm = cert.raw.get("mismatch") if isinstance(cert.raw, dict) else None
@@ -269,9 +271,9 @@ class GuardProcess:
         return exit_code
 
     def _warn_vertical_drift(self) -> None:
-        """A 3-axis lag certificate: a_d always rests on the model (ATTITUDE shows no thrust) and no
-        check sees its drift (a v_d residual of a few mm/s); say so when the budget's extremes may take
-        it beyond the certified estimate error of a_d."""
+        """A 3-axis lag certificate: a_d always rests on the model (ATTITUDE shows no thrust); say so
+        when the budget's extremes may take it beyond the certified estimate error of a_d. The core's
+        running bound (:class:`guard.decide.lag.AccelWatch`) then names each step it does not cover."""
         bounds = tracker_error_bounds(self.cert)
         mm = certified_mismatch(self.cert)
         if bounds is None or len(bounds) < 3 or mm is None or len(mm.estimate_e) < 9:
@@ -280,8 +282,8 @@ class GuardProcess:
         if bounds[2] > float(est[8]):
             self._event("warn", "the vertical achieved acceleration a_d rests on the model alone (ATTITUDE shows no "
                                 f"thrust): at the budget's extremes it may drift up to {bounds[2]:.3g} m/s^2 from the "
-                                f"truth, beyond the certified {float(est[8]):g}, and no check sees it; the vertical "
-                                "axis is covered only while the vehicle's vertical response is the model's")
+                                f"truth, beyond the certified {float(est[8]):g}; a step is covered only while the "
+                                "running bound of its error from the inputs flown stays within it (else accel_bound)")
 
     # ------------------------------------------------------------------ before engagement
 

@@ -325,3 +325,67 @@ def test_tracker_error_bounds_per_axis_and_the_vertical_axis_of_the_3_axis_budge
     n, e, d = tracker_error_bounds(load_certificate("px4_lag_3d"))  # type: ignore[misc]
     assert n == e and 0.05 < d < n
     assert tracker_error_bounds(load_certificate("quadrotor_2d")) is None
+
+
+def test_the_running_drift_bound_holds_for_any_tau_in_range_and_late_switches() -> None:
+    """LagTracker.drift_bound from the inputs actually flown: never below the true |a - a_hat| of a
+    vehicle with a time constant anywhere in tau_range applying each switch up to ``late`` after
+    the tracker's instant (pieces of uneven length included), and reached at an end of the range
+    for one held input."""
+    rng = np.random.default_rng(7)
+    lo, hi, late = 0.1425, 0.1575, 0.005
+    for trial in range(40):
+        tau_v = (lo, hi, float(rng.uniform(lo, hi)))[trial % 3]
+        tr = LagTracker(TAU, 1)
+        tr.reset(0.0, [0.0])
+        a, t, u_prev, e_bound = 0.0, 0.0, 0.0, 0.0
+        for _ in range(60):
+            h = float(rng.uniform(0.06, 0.14))  # the next state's instant
+            u = float(rng.uniform(-2, 2)) if rng.random() < 0.7 else u_prev
+            d_lead = float(rng.uniform(0.0, 0.03))  # the model's instant of u, after the state
+            d_late = float(rng.uniform(0.0, late))  # the vehicle's, up to late after that
+            tr.applied(t + d_lead, [u])
+            a = u_prev + (a - u_prev) * math.exp(-(d_lead + d_late) / tau_v)
+            a = u + (a - u) * math.exp(-(h - d_lead - d_late) / tau_v)
+            e_bound = float(tr.drift_bound(t, t + h, [e_bound], lo, hi, late)[0])
+            t += h
+            u_prev = u
+            assert abs(a - float(tr.at(t)[0])) <= e_bound + 1e-12
+    tr = LagTracker(TAU, 1)
+    tr.reset(0.0, [0.0], [2.0])  # a = 0, u = 2 held: e(0.1) exactly |phi' - phi| 2 at tau' = lo
+    exact = abs(math.exp(-0.1 / lo) - math.exp(-0.1 / TAU)) * 2.0
+    assert float(tr.drift_bound(0.0, 0.1, [0.0], lo, hi)[0]) == pytest.approx(exact, rel=1e-12)
+
+
+def test_the_vertical_a_is_not_covered_while_its_running_bound_is_beyond_the_budget() -> None:
+    """A 3-axis lag certificate: the core carries the vertical a's error bound (AccelWatch); a
+    vertical input that jumps takes it beyond the budget's estimate_e of a (accel_bound, the AI
+    withheld), and holding the input brings it back (covered again) only while it stays within."""
+    from guard.decide.lag import accel_watch_of
+
+    setup = make_supervisor(CERT3, "paper", "auto")
+    core = GuardCore(setup.sup, levels=setup.levels, safe_H=CERT3.H)
+    core.lag = LagTracker(TAU, 3)
+    core.accel_source = "attitude"
+    core.accel_watch = accel_watch_of(CERT3)
+    assert core.accel_watch is not None and core.accel_watch.axes == (2,)
+    assert accel_watch_of(CERT) is None and accel_watch_of(load_certificate("quadrotor_3d")) is None
+    lim = float(core.accel_watch.limit[0])
+    x = np.zeros(9)
+    core.to_mode(GuardMode.STREAMING, 0.0)
+    core.engage(0.0, x[[0, 1, 3, 4, 6, 7]])
+    reasons, bounds = [], []
+    for k in range(40):
+        t = k * CERT3.dt
+        a_hat = core.lag.at(t)
+        att = (t, *attitude_of_accel(float(a_hat[0]), float(a_hat[1])), 0.0)
+        u_d = 1.0 if k in (10, 12) else 0.0  # two vertical jumps, else held at 0
+        out = core.step(t, x[[0, 1, 3, 4, 6, 7]], Proposal([0.0, 0.0, u_d], "ok"), attitude=att)
+        reasons.append(out.uncovered)
+        bounds.append(float(core.accel_watch.e[0]))
+        assert (out.uncovered == "accel_bound") == (bounds[-1] > lim)
+        if out.uncovered == "accel_bound":
+            assert out.u_ai is None and "axis 2" in out.reason
+        x = CERT3.A @ x + CERT3.B @ out.u  # the vehicle is the model here: a_hat is its a
+    assert "accel_bound" in reasons and reasons[-1] is None  # lost, then covered again
+    assert max(bounds) > lim >= bounds[-1]

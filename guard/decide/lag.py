@@ -146,15 +146,21 @@ class LagTracker:
         """a_hat at vehicle time t (t before the anchor is evaluated at the anchor)."""
         if self._t0 is None:
             raise ValueError("lag tracker: at() before reset()")
-        t_cur, a, u = self._t0, self._a0.copy(), self._u0
+        # plain floats (the same IEEE operations as the arrays, a + g (u - a) per axis): the guard
+        # calls this every step over up to ``keep`` seconds of inputs
+        tau = self.tau
+        t_cur, a, u = self._t0, self._a0.tolist(), self._u0.tolist()
         for t_i, u_i in self._inputs:
             if t_i > t:
                 break
-            a = a + _one_minus_phi(t_i - t_cur, self.tau) * (u - a) if t_i > t_cur else a
-            t_cur, u = t_i, u_i
+            if t_i > t_cur:
+                g = _one_minus_phi(t_i - t_cur, tau)
+                a = [ak + g * (uk - ak) for ak, uk in zip(a, u, strict=True)]
+            t_cur, u = t_i, u_i.tolist()
         if t > t_cur:
-            a = a + _one_minus_phi(t - t_cur, self.tau) * (u - a)
-        return np.asarray(a, dtype=np.float64)
+            g = _one_minus_phi(t - t_cur, tau)
+            a = [ak + g * (uk - ak) for ak, uk in zip(a, u, strict=True)]
+        return np.array(a, dtype=np.float64)
 
     def flying(self, t: float) -> Array:
         """The input in effect at t."""
@@ -182,36 +188,49 @@ class LagTracker:
 
 
     def drift_bound(self, t0: float, t1: float, e0: Sequence[float] | Array, tau_lo: float, tau_hi: float,
-                    late: float = 0.0) -> Array:
-        """Per axis, a bound of |a(t1) - a_hat(t1)| for a true vehicle whose |a(t0) - a_hat(t0)| <= e0,
+                    late: float = 0.0, axes: Sequence[int] | None = None) -> Array:
+        """Per axis (``axes``: those only, in that order; default all), a bound of
+        |a(t1) - a_hat(t1)| for a true vehicle whose |a(t0) - a_hat(t0)| <= e0 (one per axis given),
         whose time constant is anywhere in [tau_lo, tau_hi] and which applies each input up to
         ``late`` s after the instant this tracker has for it (no process disturbance: the caller
         adds the budget's). Over each piece of length h with the input u held, e = a - a_hat moves
         exactly as e+ = phi' e + (phi' - phi)(a_hat - u) (phi = e^(-h/tau), phi' that of the true
         time constant), so |e+| <= max phi' |e| + max |phi' - phi| |a_hat - u| (both at an end of
         the range: monotone in tau'); an input switch applied up to ``late`` later moves a by at most
-        (1 - e^(-late/tau_lo)) |u_new - u_old|, which the following decay can only shrink."""
+        (1 - e^(-late/tau_lo)) |u_new - u_old|, which the following decay can only shrink. Plain
+        floats over the pieces (the guard calls it every step)."""
         if self._t0 is None:
             raise ValueError("lag tracker: drift_bound() before reset()")
-        e = np.abs(np.asarray(e0, dtype=np.float64).reshape(-1)).copy()
-        if e.shape != (self.axes,):
-            raise ValueError(f"lag tracker: e0 must be {self.axes} numbers, got {e0!r}")
+        idx = list(range(self.axes)) if axes is None else [int(i) for i in axes]
+        e = [abs(float(v)) for v in np.asarray(e0, dtype=np.float64).reshape(-1)]
+        if len(e) != len(idx):
+            raise ValueError(f"lag tracker: e0 must be {len(idx)} numbers, got {e0!r}")
         t0, t1 = float(t0), float(t1)
         if not t1 > t0:
-            return e
-        cuts = [t0] + [t_i for t_i, _ in self._inputs if t0 < t_i < t1] + [t1]
+            return np.array(e)
+        a_all, u_all = self.at(t0), self.flying(t0)
+        a = [float(a_all[i]) for i in idx]
+        u = [float(u_all[i]) for i in idx]
+        switches = [(t_i, u_i) for t_i, u_i in self._inputs if t0 < t_i < t1]
         late_gain = _one_minus_phi(late, tau_lo) if late > 0.0 else 0.0
-        u_old = self.flying(t0)
-        for s0, s1 in itertools.pairwise(cuts):
-            u = self.flying(s0)
-            if s0 > t0 and late_gain > 0.0:
-                e = e + late_gain * np.abs(u - u_old)
-            u_old = u
+        tau = self.tau
+        s0 = t0
+        for s1, u_next in [*switches, (t1, None)]:
             h = s1 - s0
-            phi = math.exp(-h / self.tau)
-            dphi = max(abs(math.exp(-h / tau_lo) - phi), abs(math.exp(-h / tau_hi) - phi))
-            e = math.exp(-h / tau_hi) * e + dphi * np.abs(self.at(s0) - u)
-        return np.asarray(e, dtype=np.float64)
+            if h > 0.0:
+                phi = math.exp(-h / tau)
+                dphi = max(abs(math.exp(-h / tau_lo) - phi), abs(math.exp(-h / tau_hi) - phi))
+                decay = math.exp(-h / tau_hi)
+                for n in range(len(idx)):
+                    e[n] = decay * e[n] + dphi * abs(a[n] - u[n])
+                    a[n] = u[n] + (a[n] - u[n]) * phi
+            if u_next is not None:
+                for n, i in enumerate(idx):
+                    un = float(u_next[i])
+                    e[n] += late_gain * abs(un - u[n])
+                    u[n] = un
+            s0 = s1
+        return np.array(e)
 
 
 class AccelWatch:
@@ -244,9 +263,7 @@ class AccelWatch:
         """Carry E to the state stamped t (vehicle s); one process bound per control period passed."""
         if self._t is None or not tracker.started or not t > self._t:
             return
-        e0 = np.zeros(tracker.axes)
-        e0[list(self.axes)] = self.e
-        e = tracker.drift_bound(self._t, t, e0, self.tau_lo, self.tau_hi, self.delay)[list(self.axes)]
+        e = tracker.drift_bound(self._t, t, self.e, self.tau_lo, self.tau_hi, self.delay, self.axes)
         periods = max(1, round((t - self._t) / self.dt))
         self.e = e + periods * self.w
         self._t = float(t)

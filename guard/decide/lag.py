@@ -24,7 +24,6 @@ the stated tolerance; beyond it, the step is not covered (``attitude_mismatch``)
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass

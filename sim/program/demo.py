@@ -612,6 +612,18 @@ def _vehicle_summary(
     return summary, res
 
 
+#: What an uncovered step's reason says, for the summary.
+_WHY = {"accel_bound": "the model-only vertical a could not be shown within the budget there"}
+
+
+def _uncovered_why(res: dict[str, Any]) -> str:
+    reasons = {u.get("reason") for u in res.get("uncovered") or []}
+    said = [_WHY[r] for r in sorted(reasons, key=str) if r in _WHY]
+    if reasons - set(_WHY):
+        said.insert(0, "the vehicle left the model's stated bounds there")
+    return "; ".join(said) or "the vehicle left the model's stated bounds there"
+
+
 def _episodes(uncovered: list[dict[str, Any]], most: int = 6) -> str:
     """Uncovered steps as episodes of consecutive k with one reason: ``k 301 (beyond_timing_bound),
     k 410-412 (beyond_bound)``, at most ``most`` of them, then how many more."""
@@ -660,8 +672,8 @@ def _print_single(args: argparse.Namespace, cert: Certificate, v: _Vehicle, s: d
               f"TIMESYNC + send window + controller period){linkb}")
     if res.get("guarantee_claimed") is False:
         print(f"model guarantee:        covered at {res.get('covered_steps')} of {res.get('steps')} steps; "
-              f"not covered: {_episodes(res.get('uncovered') or [], most=30)} (the vehicle left the model's "
-              "stated bounds there; the truth is judged above; see README, 'Real-world mismatch')")  # fmt: skip
+              f"not covered: {_episodes(res.get('uncovered') or [], most=30)} ({_uncovered_why(res)}; the "
+              "truth is judged above; see README, 'Real-world mismatch')")  # fmt: skip
     else:
         print("model guarantee:        held at every step (residuals within the certified bound)")
     bt = res.get("budget_on_truth")

@@ -269,7 +269,8 @@ class Supervisor:
         ``check``: a further safety test of a valid u_ai that passed line 8, run before the dead-man
         gate and the OP: ``check(ly, q, u, x)`` with ly = L^-1 f(x, u) (read only), q = ||ly||^2,
         u the proposal as an array and x the state; it returns None to go on, or (reason, barrier)
-        to reject u_ai as ``rejected_safety`` (the fallback flies, as on any rejection). The guard's
+        to reject u_ai as ``rejected_safety`` (the fallback flies, as on any rejection; so does a
+        check that raises: a proposal not fully checked is never applied). The guard's
         per-step mismatch and timing checks (:func:`guard.decide.step.supervise`) come in this way,
         on the step's own products.
 
@@ -303,9 +304,14 @@ class Supervisor:
         if bar - self.c1_check > -EPS_B:
             return self._fallback("rejected_safety", "B(f(x,u_ai)) > 0", u_s, uh_s, bar - cert.c1, None, u_arr, t0)
         if check is not None:
-            refused = check(y[:a], bar, u_arr, xv)
+            try:
+                refused = check(y[:a], bar, u_arr, xv)
+                if refused is not None:
+                    why, b_check = str(refused[0]), float(refused[1])
+            except Exception as err:  # fail closed: a proposal whose check did not finish is refused
+                refused, why, b_check = True, f"safety check failed ({type(err).__name__}): not applied", math.nan
             if refused is not None:
-                return self._fallback("rejected_safety", refused[0], u_s, uh_s, refused[1], None, u_arr, t0)
+                return self._fallback("rejected_safety", why, u_s, uh_s, b_check, None, u_arr, t0)
         # Dead-man gate: u_ai flown for the loss timeout, then Hold, must stay in the box.
         if dm is not None:
             dmm = dm.margin(self._x_step, vals)

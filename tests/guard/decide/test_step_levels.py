@@ -319,3 +319,35 @@ def test_the_vertex_check_with_a_timing_bound_accepts_only_what_a_sound_bound_co
         by_vertex += vertex_ok and not level_ok
         assert float(np.sum((Linv @ y) ** 2)) <= cert.c1
     assert accepted > 0 and by_vertex > 0
+
+
+def test_a_check_that_fails_refuses_the_proposal() -> None:
+    """Supervisor.step's check: a proposal it refuses, or whose check raises, is rejected_safety
+    with the fallback flown; one it lets through is decided as without it."""
+    cert = load_certificate("px4_lag_2d")
+    sup = make_supervisor(cert, "paper", "auto").sup
+    x = np.zeros(cert.n)
+    u = np.full(cert.m, 0.01)
+    seen = []
+
+    def refuse(ly, q, u_arr, xv):
+        seen.append((ly.copy(), q, u_arr.copy(), xv.copy()))
+        return "not today", 0.5
+
+    def broken(ly, q, u_arr, xv):
+        raise ZeroDivisionError
+
+    sup.reset(x)
+    plain = sup.step(x, u)
+    for chk, why in ((refuse, "not today"), (broken, "safety check failed (ZeroDivisionError)")):
+        sup.reset(x)
+        d = sup.step(x, u, chk)
+        assert d.verdict == "rejected_safety" and d.reason.startswith(why)
+        assert np.array_equal(d.u, sup.fallback(x))
+    ly, q, u_arr, xv = seen[0]
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+    assert np.allclose(ly, Linv @ (cert.A @ x + cert.B @ u)) and q == pytest.approx(float(ly @ ly))
+    assert np.array_equal(u_arr, u) and np.array_equal(xv, x)
+    sup.reset(x)
+    d = sup.step(x, u, lambda *a: None)
+    assert (d.verdict, tuple(d.u)) == (plain.verdict, tuple(plain.u))

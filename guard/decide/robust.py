@@ -156,8 +156,9 @@ class StepLevels:
     def __post_init__(self) -> None:
         M = self.Linv.T @ self.Linv  # Q^-1
         object.__setattr__(self, "_LinvT", np.ascontiguousarray(self.Linv.T))
-        object.__setattr__(self, "_Qinv", np.ascontiguousarray((M + M.T) / 2.0))
-        object.__setattr__(self, "_Qinv_abs", np.abs(self._Qinv))
+        Qinv = np.ascontiguousarray((M + M.T) / 2.0)
+        object.__setattr__(self, "_Qinv", Qinv)
+        object.__setattr__(self, "_Qinv_abs", np.abs(Qinv))
 
     def vertex_quadratic(self, y: Array, box: Array) -> float:
         """max over the box's vertices w of ||y + w||_P^2 (the exact max over the box: convex in w)."""

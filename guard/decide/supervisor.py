@@ -304,14 +304,14 @@ class Supervisor:
         if bar - self.c1_check > -EPS_B:
             return self._fallback("rejected_safety", "B(f(x,u_ai)) > 0", u_s, uh_s, bar - cert.c1, None, u_arr, t0)
         if check is not None:
+            refusal: tuple[str, float] | None
             try:
-                refused = check(y[:a], bar, u_arr, xv)
-                if refused is not None:
-                    why, b_check = str(refused[0]), float(refused[1])
+                res = check(y[:a], bar, u_arr, xv)
+                refusal = None if res is None else (str(res[0]), float(res[1]))
             except Exception as err:  # fail closed: a proposal whose check did not finish is refused
-                refused, why, b_check = True, f"safety check failed ({type(err).__name__}): not applied", math.nan
-            if refused is not None:
-                return self._fallback("rejected_safety", why, u_s, uh_s, b_check, None, u_arr, t0)
+                refusal = (f"safety check failed ({type(err).__name__}): not applied", math.nan)
+            if refusal is not None:
+                return self._fallback("rejected_safety", refusal[0], u_s, uh_s, refusal[1], None, u_arr, t0)
         # Dead-man gate: u_ai flown for the loss timeout, then Hold, must stay in the box.
         if dm is not None:
             dmm = dm.margin(self._x_step, vals)

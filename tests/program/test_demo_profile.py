@@ -116,10 +116,14 @@ def test_a_certificate_that_does_not_cover_the_profile_is_refused_in_one_line(tm
     assert r.returncode == 2 and len(lines) == 1 and "does not match certificate quadrotor_2d" in lines[0], r.stderr
 
 
-def test_three_axes_under_the_profile_every_step_is_covered(tmp_path: Path) -> None:
-    """px4_lag_3d: the lag, the wind and the gusts on the vertical axis too (the profile's bounds per axis)."""
+def test_three_axes_under_the_profile_only_the_watched_vertical_a_costs_coverage(tmp_path: Path) -> None:
+    """px4_lag_3d: the lag, the wind and the gusts on the vertical axis too (the profile's bounds per
+    axis). Every step is covered but those where the model-only vertical a's running error bound
+    leaves the budget's (accel_bound), and those are named."""
     s, stdout = _demo(tmp_path, 10, "--certificate", "px4_lag_3d")
     assert s["profile"]["axes"] == 3 and len(s["profile"]["wind"]) == 3 and s["profile"]["within_profile"] is True
-    assert s["steps"] == s["covered_steps"] == 100 and s["uncovered"] == []
+    assert s["steps"] == 100 and 0 < s["covered_steps"] < 100
+    assert s["covered_steps"] + len(s["uncovered"]) == 100 and {u["reason"] for u in s["uncovered"]} == {"accel_bound"}
+    assert "the model-only vertical a could not be shown within the budget there" in stdout
     assert s["safe_on_truth"] is True and s["witness_ok"] is True and "certificate px4_lag_3d" in stdout
     assert _audit(tmp_path).returncode == 0

@@ -78,10 +78,12 @@ def test_lockstep_planar_lag_tracker_every_step_covered(stack: Stack) -> None:
 
 def test_lockstep_three_axis_lag(stack: Stack) -> None:
     _, steps, events, _ = _fly(stack, "px4_lag_3d", 5.0)  # no --actuator-tau: the certificate's, on all three axes
-    assert len(steps) == 50 and all(s["covered"] for s in steps)
-    # the vertical a_d rests on the model, and the budget does not cover its drift: said at start-up
+    # the vertical a_d rests on the model, and the budget does not cover its drift: said at start-up,
+    # and each step whose running bound leaves the budget's is not covered
+    assert len(steps) == 50 and any(s["covered"] for s in steps)
+    assert {s.get("uncovered") for s in steps if not s["covered"]} <= {"accel_bound"}
     (warn,) = [e["text"] for e in events if e["text"].startswith("the vertical achieved acceleration a_d")]
-    assert "may drift up to 0.381 m/s^2" in warn and "beyond the certified 0.05" in warn
+    assert "may drift up to 0.381 m/s^2" in warn and "beyond the certified 0.05" in warn and "accel_bound" in warn
     assert all(len(s["x"]) == 9 for s in steps)
     assert _a_hat_vs_truth(steps, truth_log(stack.truth), 9) < 1e-5
     res = _audit(stack)

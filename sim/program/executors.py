@@ -152,6 +152,8 @@ def _processes(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers:
                     break  # rebuild the pool for the chunks not finished
 
 
+TRIM_ENV = "MALLOC_TRIM_THRESHOLD_"
+
 #: The Dask configuration of the LocalCluster's workers (``--executor dask``). The Nanny's default
 #: environment sets MALLOC_TRIM_THRESHOLD_, and setting it turns off glibc's dynamic mmap threshold:
 #: every array of 128 kB or more is then mapped and unmapped afresh (zeroed pages faulted in on each
@@ -173,6 +175,11 @@ def _dask(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], address: str 
     limit_blas_threads()  # also sets OPENBLAS_NUM_THREADS=1 for the LocalCluster's workers
     # ":0": the scheduler's HTTP server on a free port (None would still try the default 8787)
     cluster = None
+    # A Nanny writes its pre-spawn environment into this process' own os.environ before it spawns a
+    # worker (distributed/nanny.py), so a LocalCluster started here before with Dask's defaults
+    # left MALLOC_TRIM_THRESHOLD_ behind for every later spawn: kept out while our cluster lives
+    # (a Nanny restarting a dead worker spawns again), put back after.
+    trim = os.environ.pop(TRIM_ENV, None) if address is None else None
     try:
         if address is None:
             import dask
@@ -200,3 +207,5 @@ def _dask(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], address: str 
     finally:
         if cluster is not None:
             cluster.close()
+        if trim is not None:
+            os.environ[TRIM_ENV] = trim

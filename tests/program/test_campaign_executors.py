@@ -4,6 +4,7 @@ loses only its chunk; per-run results as JSON lines."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -64,15 +65,22 @@ def _worker_environment(name: str) -> tuple[str | None, str | None]:
     return os.environ.get(name), os.environ.get("OPENBLAS_NUM_THREADS")
 
 
-def test_the_localclusters_workers_keep_glibcs_dynamic_mmap_threshold() -> None:
+def test_the_localclusters_workers_keep_glibcs_dynamic_mmap_threshold(monkeypatch: pytest.MonkeyPatch) -> None:
     """The Nanny's default MALLOC_TRIM_THRESHOLD_ (which turns the dynamic mmap threshold off) is
-    not given to the workers --executor dask starts; the one-thread BLAS limit is."""
+    not given to the workers --executor dask starts; the one-thread BLAS limit is. Also when an
+    earlier Nanny of this process left it in os.environ, which is as it was afterwards."""
     pytest.importorskip("distributed")
     from sim.program.executors import _dask
 
-    got: dict[int, Any] = {}
-    _dask(_worker_environment, [("MALLOC_TRIM_THRESHOLD_",)], None, 1, got.__setitem__)
-    assert got == {0: (None, "1")}
+    for left in (None, "65536"):
+        if left is None:
+            monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+        else:
+            monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", left)
+        got: dict[int, Any] = {}
+        _dask(_worker_environment, [("MALLOC_TRIM_THRESHOLD_",)], None, 1, got.__setitem__)
+        assert got == {0: (None, "1")}
+        assert os.environ.get("MALLOC_TRIM_THRESHOLD_") == left
 
 
 def test_the_figures_are_the_scalar_campaigns(reference: dict[str, Any]) -> None:

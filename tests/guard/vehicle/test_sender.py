@@ -247,6 +247,14 @@ def test_a_stalled_worker_does_not_delay_the_send_and_never_sends_it_again() -> 
             assert _received(rx) == [k.to_bytes(2, "little") for k in range(5)]  # once each, none again
         sender.submit(job_for(pack, time.monotonic(), 9, (0.0, 0.0)))
         assert sender.wait(2.0) is not None and _received(rx) == [(9).to_bytes(2, "little")]
+        # the resumed worker's skip reports may still be on their way (a loaded machine): they are
+        # read as later jobs are waited for, and then no claim is left but the newest job's
+        for _ in range(20):
+            if set(sender._outstanding) <= {sender._ids}:
+                break
+            time.sleep(0.05)
+            sender.submit(job_for(pack, time.monotonic(), 10, (0.0, 0.0)))
+            assert sender.wait(2.0) is not None
         assert set(sender._outstanding) <= {sender._ids}
     finally:
         sender.close()

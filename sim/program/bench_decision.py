@@ -10,8 +10,11 @@ certificate) at the guard's default loss timeout: the safety monitor, the dead-m
 and the OP; the fallback's own dead-man check, which only counts, runs after the send as in the
 guard (outside the timing). Steps are replayed from guarded tracker runs from the campaign's secret
 starts, generated with the same gated Supervisor, so the mix of verdicts is the guard's. Beside
-each gated figure, ``deadman_margin_us``: one dead-man check of u_ai alone on the same steps, and
-``ungated_step_us``: the same Supervisor without the gate.
+each gated figure, ``deadman_margin_us``: one dead-man check of u_ai alone on the same steps,
+``ungated_step_us``: the same Supervisor without the gate, and ``core_step_us``: the guard core's
+whole engaged step (:meth:`guard.decide.step.GuardCore.step`: the residual, set and attitude
+checks, the lag tracker and the vertical a's watch, then the decision), with its p99 over the
+first certificate's (``core_p99_ratio_to_reference``).
 
 Percentiles of one run, all certificates in one process one after the other (``rounds`` times,
 alternated; each percentile the lowest of the rounds); nothing here asserts a target.
@@ -27,8 +30,17 @@ import numpy as np
 
 from certificates import load_certificate
 from guard.decide.deadman import DeadmanCheck, HoldModel
+from guard.decide.lag import (
+    LagTracker,
+    accel_watch_of,
+    attitude_of_accel,
+    attitude_tolerance_of,
+    lag_of,
+    resolve_accel_estimate,
+)
 from guard.decide.robust import SupervisorSetup, make_supervisor
-from guard.decide.step import supervise
+from guard.decide.step import GuardCore, GuardMode, supervise
+from guard.ports import Proposal
 from guard.vehicle.deadman_setup import DEADMAN_EPS, _check_for
 
 __all__ = ["DEFAULT_CERTIFICATES", "bench_decision"]
@@ -104,6 +116,54 @@ def _time(cert: Any, dm: DeadmanCheck | None, trajs: list[dict[str, Any]]) -> tu
     return np.array(lat), verdicts
 
 
+def _core(cert: Any, dm: DeadmanCheck | None) -> GuardCore:
+    """The guard's core as the guard process builds it (guard.run.process): the Supervisor, the
+    budget's levels, and on a lag certificate the tracker, the attitude source and the watch."""
+    setup = _setup(cert, dm)
+    setup.sup.deadman_defer = True
+    core = GuardCore(setup.sup, levels=setup.levels, safe_H=cert.H)
+    lag = lag_of(cert)
+    if lag is not None:
+        core.lag = LagTracker(*lag)
+        core.attitude_tolerance = attitude_tolerance_of(cert)
+        core.accel_source = resolve_accel_estimate("auto", cert, core.attitude_tolerance)
+        core.accel_watch = accel_watch_of(cert)
+    return core
+
+
+def _time_core(cert: Any, dm: DeadmanCheck | None, trajs: list[dict[str, Any]]) -> tuple[np.ndarray, dict[str, int]]:
+    """GuardCore.step per engaged step (lockstep: t = k dt, the telemetry's [p, v] of the recorded
+    state and, on a lag certificate, the ATTITUDE of its instant): everything the guard decides
+    between a state and its setpoint, the decision included."""
+    lag = lag_of(cert)
+    pv = [i for i in range(cert.n) if lag is None or i % 3 != 2]
+    lat: list[float] = []
+    verdicts: dict[str, int] = {}
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for tr in trajs:
+            core = _core(cert, dm)
+            core.to_mode(GuardMode.STREAMING, 0.0)
+            core.engage(0.0, np.asarray(tr["x0"])[pv])
+            for k, (x, u) in enumerate(zip(tr["x"], tr["u"], strict=True)):
+                t = k * cert.dt
+                att = None
+                if lag is not None:
+                    att = (t, *attitude_of_accel(float(x[2]), float(x[5])), 0.0)
+                prop = Proposal(tuple(float(v) for v in u), "ok")
+                xm = x[pv]
+                t0 = time.perf_counter_ns()
+                out = core.step(t, xm, prop, attitude=att)
+                lat.append((time.perf_counter_ns() - t0) / 1e3)
+                core.sup.settle_deadman()
+                verdicts[out.decision.verdict] = verdicts.get(out.decision.verdict, 0) + 1
+    finally:
+        if gc_was:
+            gc.enable()
+    return np.array(lat), verdicts
+
+
 def _time_margin(dm: DeadmanCheck, trajs: list[dict[str, Any]]) -> np.ndarray:
     lat: list[float] = []
     for tr in trajs:
@@ -138,12 +198,14 @@ def bench_decision(certificates: tuple[str, ...] = DEFAULT_CERTIFICATES, steps_t
             gated, verdicts = _time(cert, dm, trajs)
             ungated, _ = _time(cert, None, trajs)
             marg = _time_margin(dm, trajs)
+            core, core_verdicts = _time_core(cert, dm, trajs)
             res: dict[str, Any] = {"steps": int(gated.size), "step_us": _pcts(gated), "ungated_step_us": _pcts(ungated),
-                                   "deadman_margin_us": _pcts(marg), "verdicts": verdicts,
+                                   "deadman_margin_us": _pcts(marg), "core_step_us": _pcts(core),
+                                   "core_verdicts": core_verdicts, "verdicts": verdicts,
                                    "deadman": type(dm).__name__, "deadman_build_s": round(build_s, 3)}
             old = best.get(name)
             if old is not None:  # each percentile the lowest of the rounds (a shared machine's stalls)
-                for key in ("step_us", "ungated_step_us", "deadman_margin_us"):
+                for key in ("step_us", "ungated_step_us", "deadman_margin_us", "core_step_us"):
                     res[key] = {k: min(v, old[key][k]) for k, v in res[key].items()}
             best[name] = res
     ref_name = certificates[0]
@@ -157,9 +219,11 @@ def bench_decision(certificates: tuple[str, ...] = DEFAULT_CERTIFICATES, steps_t
     except OSError:
         out["load_average"] = None
     ref50 = best[ref_name]["ungated_step_us"]["p50"]
+    core_ref = best[ref_name]["core_step_us"]["p99"]
     for name in certificates:
         best[name]["p99_ratio_to_reference"] = round(best[name]["step_us"]["p99"] / ref, 2)
         best[name]["p50_ratio_to_reference"] = round(best[name]["step_us"]["p50"] / ref50, 2)
+        best[name]["core_p99_ratio_to_reference"] = round(best[name]["core_step_us"]["p99"] / core_ref, 2)
     return out
 
 
@@ -173,3 +237,6 @@ def print_decision(res: dict[str, Any]) -> None:
               f"{r['p99_ratio_to_reference']}x (p50: {r['p50_ratio_to_reference']}x)  ({r['steps']} steps, "
               f"{r['verdicts'].get('accepted', 0)} accepted, "
               f"{r['verdicts']['deadman_rejected']} dead-man rejected)")
+        c = r["core_step_us"]
+        print(f"  {'':14s} the guard's whole step (GuardCore.step) {c['p50']:>8} {c['p99']:>8} {c['max']:>9}   p99 / "
+              f"{next(iter(res['certificates']))}'s: {r['core_p99_ratio_to_reference']}x")

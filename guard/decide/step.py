@@ -524,10 +524,10 @@ class GuardCore:
             what = "no ATTITUDE of the state's instant (a not measured there)"
             fault = "attitude_stale"
         else:
-            chk = self.attitude_last
-            assert chk is not None
-            what = (f"attitude shows a = {[round(v, 3) for v in chk.a_attitude]} m/s^2, the model a_hat = "
-                    f"{[round(v, 3) for v in chk.a_hat]} (off by {chk.error:.3g} > {chk.tolerance:g})")
+            last = self.attitude_last
+            assert last is not None
+            what = (f"attitude shows a = {[round(v, 3) for v in last.a_attitude]} m/s^2, the model a_hat = "
+                    f"{[round(v, 3) for v in last.a_hat]} (off by {last.error:.3g} > {last.tolerance:g})")
             fault = "attitude_mismatch"
         self.faults[fault] += 1
         why = f"{what} (B = {b:.3g}, B_O = {bo:.3g}): step not covered"

@@ -146,7 +146,9 @@ REASON_CODES: tuple[tuple[str, str], ...] = (
     ("ai malformed", "ai_malformed"), ("telemetry stale for", "telemetry_stale_hold"),
     ("telemetry stale", "telemetry_stale"), ("outside S for", "outside_S_hold"), ("state outside S", "outside_S"),
     ("(x, x_hat) outside S_O", "outside_SO"), ("raw measurement outside", "measured_unsafe"),
-    ("disturbance beyond", "beyond_bound"),
+    ("disturbance beyond", "beyond_bound"), ("attitude shows a", "attitude_mismatch"),
+    ("no ATTITUDE of the state", "attitude_stale"), ("the model-only a", "accel_bound"),
+    ("safety check failed", "check_failed"),
 )  # fmt: skip
 
 

@@ -55,6 +55,13 @@ def test_every_private_reason_has_a_public_code_without_numbers() -> None:
         "(x, x_hat) outside S_O (B = -0.1, B_O = 0.02): guarantee void": "outside_SO",
         "raw measurement outside the safe set (B = 0.1, B_O = 0.2): guarantee void": "measured_unsafe",
         "disturbance beyond the stated bound (B = -0.1, B_O = -0.2): guarantee void": "beyond_bound",
+        "attitude shows a = [0.1, 0.2] m/s^2, the model a_hat = [0.1, 0.3] (off by 0.1 > 0.05) (B = -0.1, "
+        "B_O = -0.2): step not covered": "attitude_mismatch",
+        "no ATTITUDE of the state's instant (a not measured there) (B = -0.1, B_O = -0.2): step not covered":
+            "attitude_stale",
+        "the model-only a of axis 2 may be off by up to 0.0523 m/s^2 (its running bound), beyond the budget's "
+        "0.05 (B = -0.1, B_O = -0.2): step not covered": "accel_bound",
+        "safety check failed (ZeroDivisionError): not applied": "check_failed",
         "": "",
     }  # fmt: skip
     for reason, code in samples.items():

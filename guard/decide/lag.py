@@ -253,7 +253,6 @@ class AccelWatch:
         self.tau_lo, self.tau_hi, self.delay, self.dt = float(tau_lo), float(tau_hi), float(delay), float(dt)
         self.e = self.limit.copy()
         self._t: float | None = None
-        self.worst = 0.0  # the largest E / limit seen
 
     def reset(self, t: float) -> None:
         self.e, self._t = self.limit.copy(), float(t)
@@ -266,7 +265,6 @@ class AccelWatch:
         periods = max(1, round((t - self._t) / self.dt))
         self.e = e + periods * self.w
         self._t = float(t)
-        self.worst = max(self.worst, float(np.max(self.e / self.limit)))
 
     def beyond(self) -> tuple[int, float, float] | None:
         """(axis, E, limit) of a watched axis whose bound is beyond the budget's, else None."""

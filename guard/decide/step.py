@@ -45,7 +45,11 @@ from guard.decide.lag import (
     AttitudeCheck,
     LagTracker,
     accel_from_attitude,
+    accel_watch_of,
     attitude_mismatch,
+    attitude_tolerance_of,
+    lag_of,
+    resolve_accel_estimate,
 )
 from guard.decide.robust import RobustLevels, StepLevels
 from guard.decide.supervisor import EPS_B, VERDICTS, Decision, Supervisor
@@ -258,6 +262,18 @@ class GuardCore:
     _outside_run: int = 0
 
     # ------------------------------------------------------------------ modes
+
+    def use_lag(self, cert: Any, accel_estimate: str = "auto") -> None:
+        """A response-lag certificate: the tracker of a, the cross-check's tolerance, where a comes
+        from (:func:`guard.decide.lag.resolve_accel_estimate`) and the vertical a's watch, as the
+        guard flies it; nothing for another certificate."""
+        lag = lag_of(cert)
+        if lag is None:
+            return
+        self.lag = LagTracker(*lag)
+        self.attitude_tolerance = attitude_tolerance_of(cert)
+        self.accel_source = resolve_accel_estimate(accel_estimate, cert, self.attitude_tolerance)
+        self.accel_watch = accel_watch_of(cert)
 
     def to_mode(self, new: GuardMode, t: float, why: str = "") -> Event:
         if new not in TRANSITIONS[self.mode]:

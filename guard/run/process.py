@@ -50,13 +50,8 @@ from certificates.format import Certificate
 from certificates.verify import certified_mismatch
 from guard.decide.apply_bound import application_bound
 from guard.decide.lag import (
-    LagTracker,
     accel_from_attitude,
-    accel_watch_of,
     arm_elapsed,
-    attitude_tolerance_of,
-    lag_of,
-    resolve_accel_estimate,
     tracker_error_bound,
     tracker_error_bounds,
 )
@@ -149,12 +144,7 @@ class GuardProcess:
             safe_H=cert.H,
             timing=timing,
         )
-        lag = lag_of(cert)  # a response-lag certificate: the core tracks a from the inputs it decides
-        if lag is not None:
-            self.core.lag = LagTracker(*lag)
-            self.core.attitude_tolerance = attitude_tolerance_of(cert)
-            self.core.accel_source = resolve_accel_estimate(cfg.accel_estimate, cert, self.core.attitude_tolerance)
-            self.core.accel_watch = accel_watch_of(cert)
+        self.core.use_lag(cert, cfg.accel_estimate)  # a response-lag certificate: a from the inputs decided
         self._offset, self._timing = offset, timing
         # a budget's application delay: applied up to this late is the certified model (guard.decide.step)
         mm = cert.raw.get("mismatch") if isinstance(cert.raw, dict) else None

@@ -30,14 +30,7 @@ import numpy as np
 
 from certificates import load_certificate
 from guard.decide.deadman import DeadmanCheck, HoldModel
-from guard.decide.lag import (
-    LagTracker,
-    accel_watch_of,
-    attitude_of_accel,
-    attitude_tolerance_of,
-    lag_of,
-    resolve_accel_estimate,
-)
+from guard.decide.lag import attitude_of_accel, lag_of
 from guard.decide.robust import SupervisorSetup, make_supervisor
 from guard.decide.step import GuardCore, GuardMode, supervise
 from guard.ports import Proposal
@@ -122,12 +115,7 @@ def _core(cert: Any, dm: DeadmanCheck | None) -> GuardCore:
     setup = _setup(cert, dm)
     setup.sup.deadman_defer = True
     core = GuardCore(setup.sup, levels=setup.levels, safe_H=cert.H)
-    lag = lag_of(cert)
-    if lag is not None:
-        core.lag = LagTracker(*lag)
-        core.attitude_tolerance = attitude_tolerance_of(cert)
-        core.accel_source = resolve_accel_estimate("auto", cert, core.attitude_tolerance)
-        core.accel_watch = accel_watch_of(cert)
+    core.use_lag(cert)
     return core
 
 

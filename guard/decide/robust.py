@@ -62,6 +62,22 @@ so ||f||_P^2 <= c1 - w_S^2 for the constant part's w_S: the Supervisor is built 
 tighter than the level above (whatever passes ||f|| + w_S,k <= sqrt(c1) passes every vertex).
 A proposal whose f is within the worst-case level c1' (W_ai, sound on its own for a true state in S)
 is accepted without forming W_k: the step's box is only needed between c1' and c1 - w_S^2.
+
+The delay term's sign (``signed``, what the guard flies). W_k bounds the delay term
+Gamma(d) (u(k-1) - u_ai) by +-gamma |u(k-1) - u_ai|, but its sign is known: Gamma(d) >= 0 per entry
+(:func:`certificates.mismatch.delay_bound`: g(s) = e^(A_c s) B_c >= 0, for every d in [0, delay] and
+every time constant in the range), so entry i lies between 0 and gamma_i (u(k-1) - u_ai): a setpoint
+applied late leaves the state where u(k-1) would have taken it. That interval is the centre
+c_k = gamma (u(k-1) - u_ai) / 2 with half-width gamma |u(k-1) - u_ai| / 2, so
+
+    x+ - f(x_m, u_ai) in c_k + W'_k,   W'_k = W_k - gamma |du| / 2   (a box, symmetric),
+
+and the vertex check is made on f + c_k over W'_k: every corner of c_k + W'_k is in S. The shifted box
+lies inside W_k, so this accepts whatever the vertex check accepts, and more where the input switches
+(half the delay term, which the switch makes the largest term of the box). A passing f has
+||f + c_k||_P^2 <= c1 - w_S^2 (as above), so ||f||_P <= sqrt(c1 - w_S^2) + max ||c_k||_P over
+|du| <= du_max: the Supervisor is built at that level (at most c1). Without u(k-1) the sign is not
+known and the box is W_k, centred.
 """
 
 from __future__ import annotations
@@ -113,6 +129,9 @@ class StepLevels:
     #: with ``exact``: the worst-case level c1' of the budget (:func:`mismatch_levels`), sound on its
     #: own for a true state in S; f(x_m, u) below it is accepted without this step's box (0: never)
     worst: float = 0.0
+    #: with ``exact``: the delay term's sign is used (module docstring): the check is made on
+    #: f + :meth:`shift` over :meth:`box`, whose delay part is then half as wide
+    signed: bool = False
 
     @classmethod
     def for_certificate(cls, cert: Certificate, exact: bool = False) -> StepLevels | None:
@@ -134,10 +153,23 @@ class StepLevels:
                    np.asarray(signs, dtype=np.float64), bool(exact))  # fmt: skip
 
     def box(self, x: Array, u: Array, u_prev: Array | None) -> Array:
-        """W_k: the per-state bound of x+ - f(x_m, u) at this step (inflated by 1e-12 relative)."""
-        du = self.du_max if u_prev is None else np.abs(np.asarray(u_prev, dtype=np.float64) - u)
-        w = self.const + self.dc @ np.abs(self.Ea @ x - u) + self.gamma @ du
+        """W_k: the per-state bound of x+ - f(x_m, u) - :meth:`shift` at this step (inflated by 1e-12
+        relative); ``signed`` with u(k-1) known: W'_k, the delay part half as wide."""
+        if u_prev is None:
+            delay = self.gamma @ self.du_max
+        else:
+            delay = self.gamma @ np.abs(np.asarray(u_prev, dtype=np.float64) - u)
+            if self.signed:
+                delay = 0.5 * delay
+        w = self.const + self.dc @ np.abs(self.Ea @ x - u) + delay
         return w * (1.0 + 1e-12)
+
+    def shift(self, u: Array, u_prev: Array | None) -> Array | None:
+        """c_k = gamma (u(k-1) - u) / 2, the centre of the delay term's interval (module docstring),
+        or None: not ``signed``, or u(k-1) unknown (the box is then centred on f)."""
+        if not self.signed or u_prev is None:
+            return None
+        return np.asarray(0.5 * (self.gamma @ (np.asarray(u_prev, dtype=np.float64) - u)), dtype=np.float64)
 
     def w_S(self, box: Array) -> float:
         """max ||w||_P over the box (at a vertex: ||.||_P is convex)."""
@@ -193,6 +225,12 @@ class StepLevels:
         """The Supervisor's level: every step's level (or, ``exact``, every ||f||_P^2 that passes the
         vertex check) is at most this; at |E_a x_m - u| = 0 and u(k-1) = u."""
         w = self.w_S(self.const * (1.0 + 1e-12))
+        if self.exact and self.signed:  # ||f||_P <= sqrt(c1 - w_S^2) + max ||c_k||_P (module docstring)
+            m = self.gamma.shape[1]
+            du = Box(-np.ones(m), np.ones(m)).vertices().T * self.du_max[:, None]
+            zc = self.Linv @ (0.5 * (self.gamma @ du))
+            r = math.sqrt(max(0.0, self.c1 - w * w)) + float(np.sqrt(np.max(np.einsum("ij,ij->j", zc, zc))))
+            return min(self.c1, r * r * (1.0 + 1e-12))
         if self.exact:
             return max(0.0, self.c1 - w * w)
         r = math.sqrt(self.c1) - w
@@ -346,12 +384,13 @@ def make_supervisor(
     ``per_step``: with a mismatch budget, the safety level per step (:class:`StepLevels`): the
     Supervisor is built at the loosest level and ``levels.per_step`` must be passed to every
     :func:`guard.decide.step.supervise` call (the guard and replay do; a campaign keeps the worst
-    case). ``per_step`` is ``"vertex"`` (the vertex check, what the guard flies), ``"box"`` or True
-    (the level of the triangle inequality: logs recorded before the vertex check replay with it) or
-    False. Without a budget it changes nothing.
+    case). ``per_step`` is ``"signed"`` (the vertex check with the delay term's sign, what the guard
+    flies), ``"vertex"`` (the vertex check with the delay term centred: logs recorded before the
+    sign was used replay with it), ``"box"`` or True (the level of the triangle inequality: logs
+    recorded before the vertex check) or False. Without a budget it changes nothing.
     """
-    if per_step not in (False, True, "box", "vertex"):
-        raise ConfigError(f"per-step check must be 'vertex', 'box' or off, got {per_step!r}")
+    if per_step not in (False, True, "box", "vertex", "signed"):
+        raise ConfigError(f"per-step check must be 'signed', 'vertex', 'box' or off, got {per_step!r}")
     bound: Sequence[float] | None
     budget = False
     if isinstance(disturbance_bound, str):
@@ -366,13 +405,13 @@ def make_supervisor(
     levels = None
     if budget:
         levels = mismatch_levels(cert)
-        ps = StepLevels.for_certificate(cert, exact=per_step == "vertex") if per_step else None
+        ps = StepLevels.for_certificate(cert, exact=per_step in ("vertex", "signed")) if per_step else None
         if ps is not None and ps.exact:
-            ps = replace(ps, worst=float(levels.c1_check))
+            ps = replace(ps, worst=float(levels.c1_check), signed=per_step == "signed")
         if ps is not None:
             levels = replace(levels, per_step=ps)
             info["per_step"] = True
-            info["per_step_check"] = "vertex" if ps.exact else "box"
+            info["per_step_check"] = ("signed" if ps.signed else "vertex") if ps.exact else "box"
         info["disturbance_bound"] = levels.w_bound.tolist()
         info["mismatch"] = {k: v for k, v in dict(cert.raw["mismatch"]).items() if k != "meaning"}
         info["robust"] = levels.describe()

@@ -156,6 +156,7 @@ def supervise(
 
     def check(ly: Array, q: float, u: Array, xv: Array) -> tuple[str, float] | None:
         c1c = sup.c1_check
+        shift: Array | None = None  # c_k, the delay term's centre (signed per-step check)
         joint: float | None = None  # max over |e| <= eps of ||L^-1 (y + w(e))||^2, computed at most once
         if per_step is not None and q - per_step.worst <= -EPS_B:
             # within the budget's worst-case level (guard.decide.robust: sound whatever this step's box)
@@ -167,6 +168,11 @@ def supervise(
                 return None
         if per_step is not None:
             box_k = per_step.box(xv, u, up)
+            shift = per_step.shift(u, up)
+            if shift is not None:  # the delay term's sign (guard.decide.robust): f + c_k over W'_k
+                ly = ly + per_step.Linv @ shift
+                q = float(ly @ ly)
+                joint = None  # the fast path's was of the unshifted f
             why = "B(f(x,u_ai)) > 0 at this step's mismatch (measured |a - u_ai|, |u(k-1) - u_ai|)"
             if per_step.exact:  # the vertex check (guard.decide.robust): every corner of W_k in S
                 lo, hi = per_step.vertex_bounds(ly, box_k)
@@ -195,7 +201,10 @@ def supervise(
         if not timed:
             return None
         assert tb is not None and u_prev is not None
-        worst = tb.worst_quadratic(sup.predict(xv, u), u_prev - u) if joint is None else joint
+        if joint is None:
+            f = sup.predict(xv, u)
+            joint = tb.worst_quadratic(f if shift is None else f + shift, u_prev - u)
+        worst = joint
         if worst - c1c <= -EPS_B:
             return None
         why = f"B(f(x,u_ai) + w(e)) > 0 for an application error |e| <= {tb.eps * 1e3:g} ms (timing bound)"

@@ -47,11 +47,12 @@ def _timing_bound(opts: Mapping[str, Any], cert: Certificate) -> TimingBound | N
 
 def _per_step(sup_info: Mapping[str, Any]) -> bool | str:
     """The guard's per-step safety check from its logged supervisor record: the vertex check where
-    it says so, else the level of a log recorded before it ("per_step": true), else none."""
+    it says so (with the delay term's sign: "signed"), else the level of a log recorded before it
+    ("per_step": true), else none."""
     if not sup_info.get("per_step"):
         return False
     check = sup_info.get("per_step_check", "box")
-    if check not in ("box", "vertex"):
+    if check not in ("box", "vertex", "signed"):
         raise ValueError(f"unknown per-step check {check!r}")
     return str(check)
 
@@ -59,7 +60,7 @@ def _per_step(sup_info: Mapping[str, Any]) -> bool | str:
 def replay_log(log: FlightLog, *, atol: float = 1e-9, per_step_check: str | None = None) -> dict[str, Any]:
     """Re-run the Supervisor over the log; returns counts and the differing steps.
 
-    ``per_step_check`` ("box" or "vertex"; None: the logged one): a what-if, the recorded states and
+    ``per_step_check`` ("box", "vertex" or "signed"; None: the logged one): a what-if, the recorded states and
     proposals decided with that per-step safety check instead (the flight itself would have gone
     elsewhere; the differences are then what the other check decides on the same steps)."""
     cert = log.certificate()

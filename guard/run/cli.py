@@ -344,7 +344,7 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
     axes = flight_axes(cfg, cert)  # one line for a certificate the vehicle link cannot serve
     require_verified(cert)  # CertificateNotVerified: one line per failing check
     bound = "auto" if cfg.disturbance_bound is None else cfg.disturbance_bound
-    setup = make_supervisor(cert, cfg.witness_policy, bound, per_step="vertex")  # type: ignore[arg-type]
+    setup = make_supervisor(cert, cfg.witness_policy, bound, per_step="signed")  # type: ignore[arg-type]
     key = cfg.mavlink_key()
     offset = apply_offset(cfg, cert)
     timing = timing_bound(cfg, cert, offset)
@@ -378,7 +378,7 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
             )
         audit = failsafe_audit(link, cfg.set_failsafes)
         dms = deadman_handshake(link, cert, cfg.offboard_loss_timeout, axes=axes.count)
-        setup = make_supervisor(cert, cfg.witness_policy, bound, deadman=dms.check, per_step="vertex")  # type: ignore[arg-type]
+        setup = make_supervisor(cert, cfg.witness_policy, bound, deadman=dms.check, per_step="signed")  # type: ignore[arg-type]
         setup.info["deadman"].update(dms.info)
         setup.info["failsafes"] = audit.info
         for level, text in audit.events + dms.events:

@@ -74,7 +74,7 @@ def _chain_line(chain: dict[str, Any]) -> str | None:
 def configure_replay(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="guard MCAP log (finished or truncated)")
     parser.add_argument("--key", metavar="FILE", help="mavlink.key: also check the record chain's HMACs")
-    parser.add_argument("--per-step-check", choices=("box", "vertex"), default=None,
+    parser.add_argument("--per-step-check", choices=("box", "vertex", "signed"), default=None,
                         help="what-if: decide the recorded steps with this per-step safety check instead of the "
                         "logged one and count what it accepts (a budget certificate's log; exit 0 unless unreadable)")
     parser.add_argument("--json", metavar="FILE", help="write the report as JSON")

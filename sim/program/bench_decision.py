@@ -49,7 +49,7 @@ def _pcts(a: np.ndarray) -> dict[str, float]:
 
 def _setup(cert: Any, dm: DeadmanCheck | None) -> SupervisorSetup:
     """The Supervisor as the guard builds it (guard.run.cli)."""
-    return make_supervisor(cert, "paper", "auto", dm, per_step="vertex")
+    return make_supervisor(cert, "paper", "auto", dm, per_step="signed")
 
 
 def _runs(cert: Any, dm: DeadmanCheck | None, runs: int, steps: int, seed: int) -> list[dict[str, Any]]:

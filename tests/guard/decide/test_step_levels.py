@@ -289,13 +289,14 @@ def test_a_log_without_the_check_named_replays_with_the_level() -> None:
         make_supervisor(load_certificate("px4_lag_2d"), "paper", "auto", per_step="nope")
 
 
-def test_the_vertex_check_with_a_timing_bound_accepts_only_what_a_sound_bound_covers() -> None:
+@pytest.mark.parametrize("check", ["vertex", "signed"])
+def test_the_vertex_check_with_a_timing_bound_accepts_only_what_a_sound_bound_covers(check: str) -> None:
     """Real time (an application-timing bound eps): a proposal passes the safety monitor only if the
     vertex maximum plus the timing deviation's own worst case, or the level with the joint worst
-    case, stays in S."""
+    case, stays in S (signed: both of f + c_k over W'_k)."""
     from guard.decide.timing import TimingBound
 
-    cert, setup, ps = _vertex_setup("px4_lag_2d")
+    cert, setup, ps = (_vertex_setup if check == "vertex" else _signed_setup)("px4_lag_2d")
     sup = setup.sup
     tb = TimingBound.for_lag(cert.Q, cert.dt, 0.001, 0.15)
     Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
@@ -311,13 +312,16 @@ def test_the_vertex_check_with_a_timing_bound_accepts_only_what_a_sound_bound_co
             continue  # the safety monitor's rejection (or a re-check's): nothing accepted
         accepted += 1  # passed the safety monitor (the witness, from 0 here, may still refuse)
         y = cert.A @ x + cert.B @ u
+        c = ps.shift(u, u_prev)
+        assert (c is None) == (check == "vertex")
+        y = y if c is None else y + c
         vq = ps.vertex_quadratic(y, ps.box(x, u, u_prev))
         wt = tb.worst_quadratic(np.zeros(cert.n), u_prev - u)
         vertex_ok = (math.sqrt(vq) + math.sqrt(wt)) ** 2 <= cert.c1
         level_ok = tb.worst_quadratic(y, u_prev - u) <= min(sup.c1_check, ps.level(x, u, u_prev))
         assert vertex_ok or level_ok
         by_vertex += vertex_ok and not level_ok
-        assert float(np.sum((Linv @ y) ** 2)) <= cert.c1
+        assert float(np.sum((Linv @ (cert.A @ x + cert.B @ u)) ** 2)) <= sup.c1_check
     assert accepted > 0 and by_vertex > 0
 
 
@@ -351,3 +355,107 @@ def test_a_check_that_fails_refuses_the_proposal() -> None:
     sup.reset(x)
     d = sup.step(x, u, lambda *a: None)
     assert (d.verdict, tuple(d.u)) == (plain.verdict, tuple(plain.u))
+
+
+# ------------------------------------------------ the delay term's sign (the signed check, the guard's)
+
+
+def _signed_setup(name: str):
+    cert = load_certificate(name)
+    setup = make_supervisor(cert, "paper", "auto", per_step="signed")
+    ps = setup.levels.per_step
+    assert ps is not None and ps.exact and ps.signed
+    assert setup.info["per_step_check"] == "signed"
+    return cert, setup, ps
+
+
+def _signed_quadratic(cert, ps, xm, u, u_prev) -> float:
+    y = cert.A @ xm + cert.B @ u
+    c = ps.shift(u, u_prev)
+    return ps.vertex_quadratic(y if c is None else y + c, ps.box(xm, u, u_prev))
+
+
+@pytest.mark.parametrize("name", CERTS)
+def test_the_shifted_box_holds_the_true_step(name: str) -> None:
+    """x+ - f(x_m, u) - c_k lies in W'_k for a vehicle anywhere in the budget: the time constant
+    anywhere in its range (its ends included), u(k-1) flown for any d in [0, delay], any estimate
+    error and process disturbance in their boxes; and W'_k plus c_k lies inside the centred W_k."""
+    cert, _, ps = _signed_setup(name)
+    mm = certified_mismatch(cert)
+    rng = np.random.default_rng(21)
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    e_b, w_b = np.asarray(mm.estimate_e), np.asarray(mm.process_w)
+    tight = 0.0
+    for i in range(600):
+        x = _in_S(cert, rng, rng.uniform(0.0, 1.0))
+        u, u_prev = rng.uniform(lo, hi), rng.uniform(lo, hi)
+        tau = mm.tau_range[i % 2] if i % 3 == 0 else rng.uniform(*mm.tau_range)
+        d = (0.0, mm.delay)[i % 2] if i % 5 == 0 else rng.uniform(0.0, mm.delay)
+        e = rng.uniform(-1.0, 1.0, cert.n) * e_b
+        w = rng.uniform(-1.0, 1.0, cert.n) * w_b
+        xm = x + e
+        xn = _true_next(cert, mm, x, u, u_prev, tau, d, w)
+        c = ps.shift(u, u_prev)
+        box = ps.box(xm, u, u_prev)
+        r = xn - (cert.A @ xm + cert.B @ u) - c
+        assert np.all(np.abs(r) <= box), (r, box)
+        tight = max(tight, float(np.max(np.abs(r) / box)))
+        centred = StepLevels.for_certificate(cert, exact=True).box(xm, u, u_prev)
+        assert np.all(np.abs(c) + box <= centred * (1 + 1e-12))
+    assert tight > 0.5  # the draws reached into the box
+    assert ps.shift(u, None) is None  # u(k-1) unknown: the sign is not known
+
+
+@pytest.mark.parametrize("name", CERTS)
+def test_an_input_passing_the_signed_check_keeps_the_true_state_in_S(name: str) -> None:
+    cert, _, ps = _signed_setup(name)
+
+    def excess(xm: np.ndarray, u: np.ndarray, u_prev: np.ndarray) -> float:
+        return _signed_quadratic(cert, ps, xm, u, u_prev) - cert.c1
+
+    assert _worst_at_the_edge(cert, excess, 9) > 0.9
+
+
+@pytest.mark.parametrize("name", CERTS)
+def test_the_signed_check_accepts_what_the_vertex_check_accepts_and_more(name: str) -> None:
+    """Decided through supervise: every proposal the vertex check lets past the safety monitor the
+    signed check lets past too, some only the signed one does, and each that passes it has f inside
+    the Supervisor's level (at most c1)."""
+    cert, setup, ps = _signed_setup(name)
+    _, vsetup, vps = _vertex_setup(name)
+    assert vps.loosest <= ps.loosest <= cert.c1
+    assert setup.sup.c1_check == ps.loosest and ps.worst == vps.worst
+    Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
+    rng = np.random.default_rng(23)
+    lo, hi = cert.input_box.lower, cert.input_box.upper
+    gained = 0
+    for i in range(400):
+        x = _in_S(cert, rng, rng.uniform(0.5, 1.0))
+        u = rng.uniform(lo, hi)
+        u_prev = None if i % 10 == 0 else rng.uniform(lo, hi)
+        if i % 2:  # just past the vertex check's edge along x (bisection), where the two can differ
+            def vx(t: float, x: np.ndarray = x, u: np.ndarray = u, up: np.ndarray | None = u_prev) -> float:
+                return vps.vertex_quadratic(cert.A @ (t * x) + cert.B @ u, vps.box(t * x, u, up)) - cert.c1
+            if vx(0.0) < 0.0 < vx(2.0):
+                a, b = 0.0, 2.0
+                for _ in range(50):
+                    a, b = ((a + b) / 2, b) if vx((a + b) / 2) <= 0.0 else (a, (a + b) / 2)
+                x = b * x
+        got = []
+        for s in (setup, vsetup):
+            s.sup.reset(np.zeros(cert.n))
+            got.append(supervise(s.sup, x, u, None, u_prev, s.levels.per_step).verdict != "rejected_safety")
+        assert got[0] or not got[1]
+        gained += got[0] and not got[1]
+        y = cert.A @ x + cert.B @ u
+        if _signed_quadratic(cert, ps, x, u, u_prev) <= cert.c1:
+            assert float(np.sum((Linv @ y) ** 2)) <= ps.loosest
+        if u_prev is None:
+            assert got[0] == got[1]  # no sign to use
+    assert gained > 0
+
+
+def test_a_signed_log_replays_with_the_signed_check() -> None:
+    from guard.log.replay import _per_step
+
+    assert _per_step({"per_step": True, "per_step_check": "signed"}) == "signed"

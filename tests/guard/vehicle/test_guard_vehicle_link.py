@@ -291,20 +291,24 @@ def test_timesync_requests_answers_and_the_vehicles_requests(link_and_vehicle: t
     link.wait_heartbeat(5.0)
     assert link.link_timing() is None
     veh.send(veh.mav.timesync_encode(5_000_000_000, 123))  # an answer to no request of ours
-    link.timesync()
-    assert wait_for(lambda: len(veh.of_type("TIMESYNC")) == 1)
-    req = veh.of_type("TIMESYNC")[0]
-    assert req.tc1 == 0 and abs(req.ts1 / 1e9 - time.monotonic()) < 1.0
     boot = time.monotonic() - 42.0  # the vehicle booted 42 s ago: vehicle = local - boot
-    veh.send(veh.mav.timesync_encode(round((time.monotonic() - boot) * 1e9), req.ts1))
-    assert wait_for(lambda: link.link_timing() is not None)
+    for sent in range(1, 6):
+        link.timesync()
+        assert wait_for(lambda sent=sent: len(veh.of_type("TIMESYNC")) == sent)
+        req = veh.of_type("TIMESYNC")[sent - 1]
+        assert req.tc1 == 0 and abs(req.ts1 / 1e9 - time.monotonic()) < 1.0
+        veh.send(veh.mav.timesync_encode(round((time.monotonic() - boot) * 1e9), req.ts1))
+        if wait_for(lambda: link.link_timing() is not None, 1.0):
+            break
+        # not kept only because this process was descheduled in its own write (TIMESYNC_WRITE_S)
+        assert link._counts_timesync["slow write"] == sent
     lt = link.link_timing()
     assert lt is not None and lt.samples == 1
     assert lt.theta_lo <= -boot + 1e-6 and lt.theta_hi >= -boot - 1e-6 and lt.theta_hi - lt.theta_lo < 0.5
     assert lt.lead_max >= lt.theta_hi - 1e-9
     veh.send(veh.mav.timesync_encode(0, 777))  # the vehicle syncs its clock to ours
-    assert wait_for(lambda: len(veh.of_type("TIMESYNC")) == 2)
-    ans = veh.of_type("TIMESYNC")[1]
+    assert wait_for(lambda: len(veh.of_type("TIMESYNC")) == sent + 1)
+    ans = veh.of_type("TIMESYNC")[sent]
     assert ans.ts1 == 777 and abs(ans.tc1 / 1e9 - time.monotonic()) < 1.0
 
 

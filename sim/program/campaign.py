@@ -344,14 +344,17 @@ def run_campaign(
     keep: int = 25,
     budget: bool = False,
     hold_model: str = "sim",
+    unguarded: bool = True,
 ) -> dict[str, Any]:
     """Table I: the unguarded arm and the guarded arms (one per witness policy, plus the disturbed
     and dead-man arms when asked), batched, in chunks on ``executor``. The figures are those of the
-    scalar Supervisor (module docstring); ``keep`` runs' trajectories are kept for the plot."""
+    scalar Supervisor (module docstring); ``keep`` runs' trajectories are kept for the plot.
+    ``unguarded`` False: the guarded arms only (``"unguarded"`` is then None; the guarded figures
+    are the same runs' as with it)."""
     t0 = time.perf_counter()
     cert = load_certificate(cert_name)
     arms = _arm_specs(policies, w_bound, loss_timeout, budget, hold_model)
-    spec = CampaignSpec(cert_name, agent_name, runs, steps, seed, arms, True, keep)
+    spec = CampaignSpec(cert_name, agent_name, runs, steps, seed, arms, unguarded, keep)
     tot = run_specs([spec], executor, workers, chunk_size, quiet, runs_out)[0]
     seconds = time.perf_counter() - t0
     out: dict[str, Any] = {
@@ -379,7 +382,7 @@ def run_campaign(
     if "budget" in tot:
         out["guarded_budget"] = {"witness_policy": first_pol, "mismatch": {
             k: v for k, v in dict(cert.raw["mismatch"]).items() if k != "meaning"}, **summarize(tot["budget"], True)}
-    out["unguarded"] = summarize(tot["unguarded"], False)
+    out["unguarded"] = summarize(tot["unguarded"], False) if unguarded else None
     out["engine"] = {name: {"run_steps_batched": t.stats.batched, "run_steps_batched_osqp": t.stats.scalar_osqp,
                             "run_steps_scalar": t.stats.scalar_uncertain}
                      for name, t in tot.items() if name != "unguarded"}
@@ -389,25 +392,31 @@ def run_campaign(
 
     out["_arms"] = {name: ArmResult(traj(t), np.empty(0, bool), np.empty(0, bool), dict(t.counts), np.empty(0))
                     for name, t in tot.items() if name != "unguarded"}
-    out["_unguarded"] = ArmResult(traj(tot["unguarded"]), np.empty(0, bool), np.empty(0, bool), {}, np.empty(0))
+    if unguarded:
+        out["_unguarded"] = ArmResult(traj(tot["unguarded"]), np.empty(0, bool), np.empty(0, bool), {}, np.empty(0))
     return out
 
 
 def table(res: dict[str, Any]) -> str:
     g, u = res["guarded"], res["unguarded"]
+
+    def without(key: str) -> str:  # the unguarded arm's column ("not run" with --guarded-only)
+        return f"{'-':>12}" if u is None else f"{u[key]:>11.2f}%"
+
     rows = [
         f"Table I  ({res['runs']} runs x {res['steps']} steps, seed {res['seed']}, agent {res['agent']}, "
         f"{res['seconds']} s)",
         f"{'':<38}{'with Safe-Sec-visor':>22}{'without':>12}",
-        f"{'runs satisfying safety':<38}{g['safe_pct']:>21.2f}%{u['safe_pct']:>11.2f}%",
-        f"{'runs satisfying opacity':<38}{g['opaque_pct']:>21.2f}%{u['opaque_pct']:>11.2f}%",
+        f"{'runs satisfying safety':<38}{g['safe_pct']:>21.2f}%{without('safe_pct')}",
+        f"{'runs satisfying opacity':<38}{g['opaque_pct']:>21.2f}%{without('opaque_pct')}",
         f"{'AI inputs accepted':<38}{g['accepted_pct']:>21.2f}%{'-':>12}",
         f"{'  rejected by safety monitor':<38}{g['rejected_safety_pct']:>21.2f}%",
         f"{'  rejected by security monitor':<38}{g['rejected_security_pct']:>21.2f}%",
         f"{'  rejected invalid / no proposal':<38}"
         f"{g['rejected_invalid_pct'] + g['no_proposal_pct']:>21.2f}%",
         f"witness policy: {g['witness_policy']};  unguarded runs whose secret the Theorem 3.6 audit "
-        f"reveals: {u['revealed_pct']:.2f}%",
+        f"reveals: {u['revealed_pct']:.2f}%" if u is not None else
+        f"witness policy: {g['witness_policy']};  the unguarded arm was not run (--guarded-only)",
     ]
     if "guarded_disturbed" in res:
         c = res["guarded_disturbed"]
@@ -456,7 +465,7 @@ def plot(res: dict[str, Any], path: str, cert: Certificate, n_runs: int = 25) ->
     except ImportError as err:
         raise ConfigError("--plot needs matplotlib: pip install 'safesec[plot]'") from err
     Xg = res["_arms"][res["guarded"]["witness_policy"]].X
-    Xu = res["_unguarded"].X
+    Xu = res["_unguarded"].X if "_unguarded" in res else None
     fig, axes = plt.subplots(1, 2, figsize=(13, 6))
     bound = 1.0 / np.max(np.abs(cert.H), axis=0)
     # (axis, horizontal state index, vertical state index, title, labels, safe-box label)
@@ -468,8 +477,9 @@ def plot(res: dict[str, Any], path: str, cert: Certificate, n_runs: int = 25) ->
         ax.add_patch(Rectangle((-bound[ix], -bound[iy]), 2 * bound[ix], 2 * bound[iy], fill=False,
                                ec="green", lw=2, label=safe_label))
         for r in range(min(n_runs, Xg.shape[0])):
-            ax.plot(Xu[r, :, ix], Xu[r, :, iy], color="red", lw=0.6, alpha=0.6,
-                    label="without guard" if r == 0 else None)
+            if Xu is not None:
+                ax.plot(Xu[r, :, ix], Xu[r, :, iy], color="red", lw=0.6, alpha=0.6,
+                        label="without guard" if r == 0 else None)
             ax.plot(Xg[r, :, ix], Xg[r, :, iy], color="blue", lw=0.8, alpha=0.8,
                     label="with guard" if r == 0 else None)
         ax.set_xlabel(xl)
@@ -490,6 +500,7 @@ def plot(res: dict[str, Any], path: str, cert: Certificate, n_runs: int = 25) ->
 def run_sweep(
     cert_name: str, combos: list[dict[str, Any]], runs: int, steps: int, seed: int, executor: str = "local",
     workers: int = 1, chunk_size: int | None = None, quiet: bool = False, runs_out: str | None = None,
+    unguarded: bool = True,
 ) -> dict[str, Any]:
     """Every combination of :func:`sim.program.sweep.parse_sweeps` over the same runs: one spec per
     agent (its unguarded arm once, one guarded arm per other setting), all chunks on ``executor``."""
@@ -510,7 +521,7 @@ def run_sweep(
             labels[(si, name)] = (f"{agent}/{c['witness-policy']}/w={c['disturbance']}/"
                                   f"loss={c['loss-timeout']}" + ("/budget" if c["budget"] else "")).replace(" ", "")
         labels[(si, "unguarded")] = f"{agent}/unguarded"
-        specs.append(CampaignSpec(cert_name, agent, runs, steps, seed, tuple(arms), True, 0))
+        specs.append(CampaignSpec(cert_name, agent, runs, steps, seed, tuple(arms), unguarded, 0))
     totals = run_specs(specs, executor, workers, chunk_size, quiet, runs_out, labels)
     rows = []
     for (si, name), c in zip(where, combos, strict=True):
@@ -519,7 +530,7 @@ def run_sweep(
             "disturbance": None if c["disturbance"] is None else list(c["disturbance"]),
             "loss_timeout": c["loss-timeout"], "budget": bool(c["budget"]),
             "guarded": summarize(totals[si][name], True, c["loss-timeout"]),
-            "unguarded": summarize(totals[si]["unguarded"], False),
+            "unguarded": summarize(totals[si]["unguarded"], False) if unguarded else None,
         })
     return {
         "runs": runs, "steps": steps, "seed": seed, "seconds": round(time.perf_counter() - t0, 2),
@@ -553,6 +564,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
     parser.add_argument("--plot", metavar="FILE.png", help="draw trajectories (Fig. 4 and 5), or the sweep's rates")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--guarded-only", action="store_true", help="skip the unguarded arm (the same runs "
+                        "without the guard, the comparison of Table I): the guarded figures are unchanged; "
+                        "\"unguarded\" is null in --json")
     parser.add_argument("--disturbance", metavar="W", help="also run the guarded arm with a model mismatch "
                         "|w| <= W per step (one number or one per state, comma-separated) and tightened checks")
     parser.add_argument("--loss-timeout", type=float, metavar="S", help="also run the guarded arm with the "
@@ -614,7 +628,7 @@ def run(args: argparse.Namespace) -> int:
                 "budget": [bool(args.budget)]}
         combos = parse_sweeps(args.sweep, cert, base)
         res = run_sweep(args.certificate, combos, args.runs, args.steps, args.seed, args.executor, args.workers,
-                        args.chunk_size, args.quiet, args.runs_out)
+                        args.chunk_size, args.quiet, args.runs_out, not args.guarded_only)
         print(sweep_table(res))
         if args.json:
             with open(args.json, "w", encoding="utf-8") as fh:
@@ -624,7 +638,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     res = run_campaign(args.certificate, args.agent, args.runs, args.steps, args.seed, pols,
                        args.workers, args.quiet, w_bound, loss, args.executor, args.chunk_size, args.runs_out,
-                       budget=args.budget, hold_model=args.hold_model)
+                       budget=args.budget, hold_model=args.hold_model, unguarded=not args.guarded_only)
     print(table(res))
     if args.json:
         public = {k: v for k, v in res.items() if not k.startswith("_")}

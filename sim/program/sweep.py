@@ -140,10 +140,11 @@ def sweep_table(res: dict[str, Any]) -> str:
     out = [head, cols]
     for r in rows:
         g, u = r["guarded"], r["unguarded"]
+        revealed = "-" if u is None else _ci(u, "revealed_pct")  # "-": not run (--guarded-only)
         out.append(f"{r['agent']:<12}{r['witness_policy']:<9}{_fmt(r['disturbance']):<13}"
                    f"{_fmt(r['loss_timeout']):<6}{_fmt(r.get('budget', False)):<7}"
                    f"{_ci(g, 'safe_pct'):>22}{_ci(g, 'opaque_pct'):>22}"
-                   f"{_ci(g, 'accepted_pct'):>22}{_ci(g, 'rejected_security_pct'):>22}{_ci(u, 'revealed_pct'):>22}")
+                   f"{_ci(g, 'accepted_pct'):>22}{_ci(g, 'rejected_security_pct'):>22}{revealed:>22}")
     return "\n".join(out)
 
 

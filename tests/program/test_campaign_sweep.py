@@ -92,3 +92,25 @@ def test_cli_sweep_table_json_and_plot_agree_with_single_campaigns(tmp_path: Pat
     r = subprocess.run([sys.executable, "-m", "sim", "campaign", "--runs", "2", "--steps", "3", "--sweep", "gain=1"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--sweep" in r.stderr
+
+
+def test_guarded_only_gives_the_same_guarded_figures_without_the_unguarded_arm(tmp_path: Path) -> None:
+    """--guarded-only: the guarded arm of the same runs, identical; no unguarded arm run, its JSON
+    null, its per-run lines absent, its column '-' (one campaign and a sweep)."""
+    full = run_campaign("quadrotor_2d", "tracker", 6, 60, 3, ("paper",), quiet=True,
+                        runs_out=str(tmp_path / "full.jsonl"))
+    only = run_campaign("quadrotor_2d", "tracker", 6, 60, 3, ("paper",), quiet=True, unguarded=False,
+                        runs_out=str(tmp_path / "only.jsonl"))
+    assert only["unguarded"] is None and full["unguarded"] is not None
+    assert only["guarded"] == full["guarded"] and "_unguarded" not in only
+    lines = [json.loads(s) for s in (tmp_path / "full.jsonl").read_text().splitlines()]
+    kept = [json.loads(s) for s in (tmp_path / "only.jsonl").read_text().splitlines()]
+    assert kept == [x for x in lines if x.get("arm") != "unguarded"] and len(kept) < len(lines)
+    out = tmp_path / "s.json"
+    r = subprocess.run([sys.executable, "-m", "sim", "campaign", "--runs", "3", "--steps", "30", "--guarded-only",
+                        "--witness-policy", "paper", "--sweep", "agent=tracker,random", "--quiet",
+                        "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(out.read_text())["sweep"]["rows"]
+    assert [x["unguarded"] for x in rows] == [None, None] and all(x["guarded"]["ci95"]["runs"] == 3 for x in rows)
+    assert r.stdout.rstrip().endswith("-")

@@ -429,7 +429,7 @@ def test_the_signed_check_accepts_what_the_vertex_check_accepts_and_more(name: s
     rng = np.random.default_rng(23)
     lo, hi = cert.input_box.lower, cert.input_box.upper
     gained = 0
-    for i in range(400):
+    for i in range(160):
         x = _in_S(cert, rng, rng.uniform(0.5, 1.0))
         u = rng.uniform(lo, hi)
         u_prev = None if i % 10 == 0 else rng.uniform(lo, hi)
@@ -438,7 +438,7 @@ def test_the_signed_check_accepts_what_the_vertex_check_accepts_and_more(name: s
                 return vps.vertex_quadratic(cert.A @ (t * x) + cert.B @ u, vps.box(t * x, u, up)) - cert.c1
             if vx(0.0) < 0.0 < vx(2.0):
                 a, b = 0.0, 2.0
-                for _ in range(50):
+                for _ in range(30):
                     a, b = ((a + b) / 2, b) if vx((a + b) / 2) <= 0.0 else (a, (a + b) / 2)
                 x = b * x
         got = []

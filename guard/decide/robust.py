@@ -164,6 +164,14 @@ class StepLevels:
         w = self.const + self.dc @ np.abs(self.Ea @ x - u) + delay
         return w * (1.0 + 1e-12)
 
+    def box_and_shift(self, x: Array, u: Array, u_prev: Array | None) -> tuple[Array, Array | None]:
+        """(:meth:`box`, L^-1 :meth:`shift`) in one pass: what the guard's check needs per step."""
+        if u_prev is None or not self.signed:
+            return self.box(x, u, u_prev), None
+        du = np.asarray(u_prev, dtype=np.float64) - u
+        w = self.const + self.dc @ np.abs(self.Ea @ x - u) + self._gamma_half @ np.abs(du)  # type: ignore[attr-defined]
+        return w * (1.0 + 1e-12), self._Lgamma_half @ du  # type: ignore[attr-defined]
+
     def shift(self, u: Array, u_prev: Array | None) -> Array | None:
         """c_k = gamma (u(k-1) - u) / 2, the centre of the delay term's interval (module docstring),
         or None: not ``signed``, or u(k-1) unknown (the box is then centred on f)."""
@@ -191,6 +199,9 @@ class StepLevels:
         Qinv = np.ascontiguousarray((M + M.T) / 2.0)
         object.__setattr__(self, "_Qinv", Qinv)
         object.__setattr__(self, "_Qinv_abs", np.abs(Qinv))
+        gh = np.ascontiguousarray(0.5 * self.gamma)
+        object.__setattr__(self, "_gamma_half", gh)
+        object.__setattr__(self, "_Lgamma_half", np.ascontiguousarray(self.Linv @ gh))
 
     def vertex_quadratic(self, y: Array, box: Array) -> float:
         """max over the box's vertices w of ||y + w||_P^2 (the exact max over the box: convex in w)."""

@@ -156,7 +156,7 @@ def supervise(
 
     def check(ly: Array, q: float, u: Array, xv: Array) -> tuple[str, float] | None:
         c1c = sup.c1_check
-        shift: Array | None = None  # c_k, the delay term's centre (signed per-step check)
+        shift = False  # f is shifted by c_k, the delay term's centre (the signed per-step check)
         joint: float | None = None  # max over |e| <= eps of ||L^-1 (y + w(e))||^2, computed at most once
         if per_step is not None and q - per_step.worst <= -EPS_B:
             # within the budget's worst-case level (guard.decide.robust: sound whatever this step's box)
@@ -167,10 +167,10 @@ def supervise(
             if joint - per_step.worst <= -EPS_B:
                 return None
         if per_step is not None:
-            box_k = per_step.box(xv, u, up)
-            shift = per_step.shift(u, up)
-            if shift is not None:  # the delay term's sign (guard.decide.robust): f + c_k over W'_k
-                ly = ly + per_step.Linv @ shift
+            box_k, lshift = per_step.box_and_shift(xv, u, up)
+            if lshift is not None:  # the delay term's sign (guard.decide.robust): f + c_k over W'_k
+                shift = True
+                ly = ly + lshift
                 q = float(ly @ ly)
                 joint = None  # the fast path's was of the unshifted f
             why = "B(f(x,u_ai)) > 0 at this step's mismatch (measured |a - u_ai|, |u(k-1) - u_ai|)"
@@ -203,7 +203,12 @@ def supervise(
         assert tb is not None and u_prev is not None
         if joint is None:
             f = sup.predict(xv, u)
-            joint = tb.worst_quadratic(f if shift is None else f + shift, u_prev - u)
+            if shift:
+                assert per_step is not None
+                c = per_step.shift(u, up)
+                assert c is not None
+                f = f + c
+            joint = tb.worst_quadratic(f, u_prev - u)
         worst = joint
         if worst - c1c <= -EPS_B:
             return None

@@ -272,7 +272,8 @@ def fit_records(truth: list[dict[str, Any]], steps: list[dict[str, Any]], dt: fl
         a3 = np.zeros((3, 3))
         a3[:2, :2] = Ad
         b3 = np.vstack([Bd, [[1.0]]])
-        A, B = np.kron(np.eye(axes), a3), np.kron(np.eye(axes), b3)
+        A = np.asarray(np.kron(np.eye(axes), a3), dtype=np.float64)
+        B = np.asarray(np.kron(np.eye(axes), b3), dtype=np.float64)
     X = np.array([at(tk) for tk in times])
     res = X[1:] - X[:-1] @ A.T - U[:-1] @ B.T
     gaps = np.diff(times)

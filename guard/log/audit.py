@@ -60,10 +60,10 @@ def _truth_state(m: Mapping[str, Any], cert: Certificate, ref_alt: float) -> Arr
         except (KeyError, TypeError, ValueError, IndexError):
             return np.full(n, np.nan)
     if n == 4:
-        x = m.get("x")
+        xs = m.get("x")
         try:
-            if isinstance(x, list) and len(x) in (4, 6):
-                return np.asarray(x[:4], dtype=float)
+            if isinstance(xs, list) and len(xs) in (4, 6):
+                return np.asarray(xs[:4], dtype=float)
         except (TypeError, ValueError):
             pass
         return np.full(n, np.nan)

@@ -22,6 +22,8 @@ import sys
 import time
 from types import FrameType
 
+import numpy as np
+
 from certificates import load_certificate
 from certificates.errors import ConfigError, LinkError, SafesecError
 from certificates.format import Certificate
@@ -387,7 +389,7 @@ def run_guard(cfg: GuardConfig, foxglove: tuple[str, int] | None = None) -> int:
         try:
             # the start-up check of x0 in X0 (a lag certificate: at a = 0, held still or hovering); reset
             # again at engagement
-            setup.sup.reset(axes.certificate_state(s0.x, [0.0] * axes.count) if axes.lag else s0.x)
+            setup.sup.reset(axes.certificate_state(s0.x, np.zeros(axes.count)) if axes.lag else s0.x)
         except ValueError as err:
             after = " after take-off (the vehicle holds)" if cfg.takeoff_alt is not None else ""
             raise SafesecError(f"initial state refused{after}: {err}") from err

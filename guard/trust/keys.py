@@ -401,7 +401,7 @@ class KeyDir:
     def stem(self, role: str, vehicle: str | None = None) -> str:
         return self.cn(role, vehicle)
 
-    def names(self, role: str, vehicle: str) -> tuple[str, ...]:
+    def names(self, role: str, vehicle: str | None) -> tuple[str, ...]:
         """Every common name that plays ``role`` for ``vehicle`` (an ACL subject)."""
         if role == "observer" and self.fleet:
             return (self.cn("observer", vehicle), "observer")

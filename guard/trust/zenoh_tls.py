@@ -280,7 +280,7 @@ def access_control(
     else:
         vehicle = None if keys is None else keys.vehicle
         if keys is not None and role == "observer" and namespace.endswith("/*"):
-            parties = list(keys.vehicles)  # the fleet observer: every vehicle's guard
+            parties: list[str | None] = list(keys.vehicles)  # the fleet observer: every vehicle's guard
         else:
             parties = [vehicle]
         via_router: list[str] = []

@@ -104,7 +104,11 @@ from certificates.verify import (
 from guard.decide.deadman import DeadmanCheck
 from guard.decide.supervisor import Supervisor, WitnessPolicy
 
-__all__ = ["RobustLevels", "StepLevels", "SupervisorSetup", "make_supervisor", "mismatch_levels", "robust_levels"]
+#: The per-step safety checks by the name a guard's log records (``"per_step_check"``)
+PER_STEP_CHECKS = ("box", "vertex", "signed")
+
+__all__ = ["PER_STEP_CHECKS", "RobustLevels", "StepLevels", "SupervisorSetup", "make_supervisor", "mismatch_levels",
+           "robust_levels"]
 
 Array = NDArray[np.float64]
 
@@ -155,22 +159,22 @@ class StepLevels:
     def box(self, x: Array, u: Array, u_prev: Array | None) -> Array:
         """W_k: the per-state bound of x+ - f(x_m, u) - :meth:`shift` at this step (inflated by 1e-12
         relative); ``signed`` with u(k-1) known: W'_k, the delay part half as wide."""
+        return self.box_and_shift(x, u, u_prev)[0]
+
+    def box_and_shift(self, x: Array, u: Array, u_prev: Array | None) -> tuple[Array, Array | None]:
+        """(:meth:`box`, L^-1 :meth:`shift` or None) in one pass: what the guard's check needs per step."""
+        lshift = None
         if u_prev is None:
             delay = self.gamma @ self.du_max
         else:
-            delay = self.gamma @ np.abs(np.asarray(u_prev, dtype=np.float64) - u)
+            du = np.asarray(u_prev, dtype=np.float64) - u
             if self.signed:
-                delay = 0.5 * delay
+                delay = self._gamma_half @ np.abs(du)  # type: ignore[attr-defined]
+                lshift = self._Lgamma_half @ du  # type: ignore[attr-defined]
+            else:
+                delay = self.gamma @ np.abs(du)
         w = self.const + self.dc @ np.abs(self.Ea @ x - u) + delay
-        return w * (1.0 + 1e-12)
-
-    def box_and_shift(self, x: Array, u: Array, u_prev: Array | None) -> tuple[Array, Array | None]:
-        """(:meth:`box`, L^-1 :meth:`shift`) in one pass: what the guard's check needs per step."""
-        if u_prev is None or not self.signed:
-            return self.box(x, u, u_prev), None
-        du = np.asarray(u_prev, dtype=np.float64) - u
-        w = self.const + self.dc @ np.abs(self.Ea @ x - u) + self._gamma_half @ np.abs(du)  # type: ignore[attr-defined]
-        return w * (1.0 + 1e-12), self._Lgamma_half @ du  # type: ignore[attr-defined]
+        return w * (1.0 + 1e-12), lshift
 
     def shift(self, u: Array, u_prev: Array | None) -> Array | None:
         """c_k = gamma (u(k-1) - u) / 2, the centre of the delay term's interval (module docstring),
@@ -400,7 +404,7 @@ def make_supervisor(
     sign was used replay with it), ``"box"`` or True (the level of the triangle inequality: logs
     recorded before the vertex check) or False. Without a budget it changes nothing.
     """
-    if per_step not in (False, True, "box", "vertex", "signed"):
+    if per_step not in (False, True, *PER_STEP_CHECKS):
         raise ConfigError(f"per-step check must be 'signed', 'vertex', 'box' or off, got {per_step!r}")
     bound: Sequence[float] | None
     budget = False

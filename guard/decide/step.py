@@ -156,7 +156,7 @@ def supervise(
 
     def check(ly: Array, q: float, u: Array, xv: Array) -> tuple[str, float] | None:
         c1c = sup.c1_check
-        shift = False  # f is shifted by c_k, the delay term's centre (the signed per-step check)
+        shifted = False  # f is shifted by c_k, the delay term's centre (the signed per-step check)
         joint: float | None = None  # max over |e| <= eps of ||L^-1 (y + w(e))||^2, computed at most once
         if per_step is not None and q - per_step.worst <= -EPS_B:
             # within the budget's worst-case level (guard.decide.robust: sound whatever this step's box)
@@ -169,7 +169,7 @@ def supervise(
         if per_step is not None:
             box_k, lshift = per_step.box_and_shift(xv, u, up)
             if lshift is not None:  # the delay term's sign (guard.decide.robust): f + c_k over W'_k
-                shift = True
+                shifted = True
                 ly = ly + lshift
                 q = float(ly @ ly)
                 joint = None  # the fast path's was of the unshifted f
@@ -203,12 +203,8 @@ def supervise(
         assert tb is not None and u_prev is not None
         if joint is None:
             f = sup.predict(xv, u)
-            if shift:
-                assert per_step is not None
-                c = per_step.shift(u, up)
-                assert c is not None
-                f = f + c
-            joint = tb.worst_quadratic(f, u_prev - u)
+            c = per_step.shift(u, up) if shifted and per_step is not None else None
+            joint = tb.worst_quadratic(f if c is None else f + c, u_prev - u)
         worst = joint
         if worst - c1c <= -EPS_B:
             return None

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from certificates import Certificate
 from certificates.errors import ConfigError, LogError
-from guard.decide.robust import make_supervisor
+from guard.decide.robust import PER_STEP_CHECKS, make_supervisor
 from guard.decide.step import supervise
 from guard.decide.timing import TimingBound
 from guard.log.flight import FlightLog, finite_vector
@@ -52,7 +52,7 @@ def _per_step(sup_info: Mapping[str, Any]) -> bool | str:
     if not sup_info.get("per_step"):
         return False
     check = sup_info.get("per_step_check", "box")
-    if check not in ("box", "vertex", "signed"):
+    if check not in PER_STEP_CHECKS:
         raise ValueError(f"unknown per-step check {check!r}")
     return str(check)
 

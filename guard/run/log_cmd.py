@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from certificates.errors import CertificateError, ConfigError, LogError
 from guard.decide.axes import DEFAULT_REFERENCE_ALTITUDE_M
+from guard.decide.robust import PER_STEP_CHECKS
 from guard.log.audit import audit_log
 from guard.log.flight import FlightLog, check_chain, read_flight
 from guard.log.replay import replay_log
@@ -74,7 +75,7 @@ def _chain_line(chain: dict[str, Any]) -> str | None:
 def configure_replay(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="guard MCAP log (finished or truncated)")
     parser.add_argument("--key", metavar="FILE", help="mavlink.key: also check the record chain's HMACs")
-    parser.add_argument("--per-step-check", choices=("box", "vertex", "signed"), default=None,
+    parser.add_argument("--per-step-check", choices=PER_STEP_CHECKS, default=None,
                         help="what-if: decide the recorded steps with this per-step safety check instead of the "
                         "logged one and count what it accepts (a budget certificate's log; exit 0 unless unreadable)")
     parser.add_argument("--json", metavar="FILE", help="write the report as JSON")

@@ -163,9 +163,18 @@ def bench_supervisor(cert_name: str = "quadrotor_2d", steps_total: int = 24000, 
     return out
 
 
+def _children_cpu() -> float:
+    """User + system CPU seconds of this process's finished (waited-for) children."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats: int = 2) -> dict[str, Any]:
     """Table I (300 x 600, tracker, paper witness, guarded and unguarded arms) with the default
-    executor, timed whole, and with both witness policies (the CLI's default); then the guarded arm
+    executor, timed whole, and with both witness policies (the CLI's default), then both again on two
+    local worker processes (each arm of the chunk a job: the arms side by side); then the guarded arm
     per run-step, batched engine (300 runs in one chunk) and scalar campaign (the first
     ``scalar_runs`` of them, one Supervisor per run) alternated ``repeats`` times in this process
     (best of each, wall and CPU time); the guarded arm in one chunk of 1000 runs (a large campaign's
@@ -185,6 +194,15 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
     t0, c0 = time.perf_counter(), time.process_time()
     run_campaign(cert_name, "tracker", runs, steps, seed, ("paper", "central"), quiet=True)  # the CLI's default
     seconds_both, cpu_both = time.perf_counter() - t0, time.process_time() - c0
+    # the same on two local worker processes (each arm a job of its own), CPU time of the workers included
+    par: dict[str, float] = {}
+    for key, pols in (("", ("paper",)), ("_both_policies", ("paper", "central"))):
+        t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu()
+        same = run_campaign(cert_name, "tracker", runs, steps, seed, pols, workers=2, quiet=True, executor="processes")
+        par[f"seconds{key}"] = round(time.perf_counter() - t0, 2)
+        par[f"cpu_seconds{key}"] = round(time.process_time() - c0 + _children_cpu() - k0, 2)
+        if key == "" and same["guarded"] != table["guarded"]:
+            raise RuntimeError("bench: Table I on two worker processes differs from the local executor's")
     cert = load_certificate(cert_name)
     seeds = campaign_seeds(runs, seed)
     X0 = secret_starts(cert, runs, seed)
@@ -212,6 +230,7 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
     tracemalloc.stop()
     return {"runs": runs, "steps": steps, "agent": "tracker", "executor": "local", "workers": 1,
             "seconds": round(seconds, 2), "seconds_both_policies": round(seconds_both, 2),
+            "processes_2_workers": par,
             "cpu_seconds": round(cpu, 2), "cpu_seconds_both_policies": round(cpu_both, 2),
             "accepted_pct": table["guarded"]["accepted_pct"],
             "batched_us_per_run_step": round(1e6 * min(bw), 3), "scalar_us_per_run_step": round(1e6 * min(sw), 3),
@@ -327,6 +346,10 @@ def run(args: argparse.Namespace) -> int:
               f"{c['executor']}): {c['seconds']} s ({c['cpu_seconds']} s CPU), {c['accepted_pct']} % accepted; "
               f"with both witness policies (the CLI's default) {c['seconds_both_policies']} s "
               f"({c['cpu_seconds_both_policies']} s CPU)")
+        p2 = c["processes_2_workers"]
+        print(f"  the same on --executor processes --workers 2 (each arm a job): {p2['seconds']} s "
+              f"({p2['cpu_seconds']} s CPU, workers included); both witness policies {p2['seconds_both_policies']} s "
+              f"({p2['cpu_seconds_both_policies']} s CPU)")
         print(f"guarded arm per run-step, side by side: batched {c['batched_us_per_run_step']} us, scalar "
               f"{c['scalar_us_per_run_step']} us (speedup {c['speedup']}x; CPU time {c['batched_cpu_us_per_run_step']}"
               f" / {c['scalar_cpu_us_per_run_step']} us); in a chunk of {c['chunk_runs']} runs (a campaign's "

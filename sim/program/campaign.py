@@ -42,7 +42,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -174,12 +174,21 @@ def _arm_specs(policies: tuple[str, ...], w_bound: Array | None, loss_timeout: f
     return tuple(arms)
 
 
-def default_chunk(runs: int, executor: str, workers: int) -> int:
-    """Runs per chunk: up to 1000 (about 50 MB of arrays per arm in 2D), at least 4 chunks per
-    worker on a parallel executor. The results do not depend on it."""
+def default_chunk(runs: int, executor: str, workers: int, parts: int = 1) -> int:
+    """Runs per chunk: up to 1000 (about 50 MB of arrays per arm in 2D). On a parallel executor, where
+    each arm of a chunk (``parts`` of them) is a job of its own, at least two jobs per worker, so a
+    campaign of Table I's size keeps every worker busy. The results do not depend on it."""
     if executor == "local":
         return max(1, min(runs, 1000))
-    return max(1, min(1000, -(-runs // max(1, 4 * workers))))
+    return max(1, min(1000, -(-runs * parts // max(1, 2 * workers))))
+
+
+def arm_parts(spec: CampaignSpec) -> list[CampaignSpec]:
+    """The spec split into one spec per arm (the unguarded arm first, then the guarded arms in
+    order): each is a job of its own, run on the same runs; merged, their chunks are the whole
+    spec's (:func:`run_chunk` runs the arms independently)."""
+    parts = [replace(spec, arms=(), unguarded=True)] if spec.unguarded else []
+    return parts + [replace(spec, arms=(arm,), unguarded=False) for arm in spec.arms]
 
 
 def _rate(k: int, n: int) -> float:
@@ -285,42 +294,65 @@ def run_specs(
     runs_out: str | None = None,
     labels: dict[tuple[int, str], str] | None = None,
 ) -> list[dict[str, ArmTotals]]:
-    """Every spec's runs in chunks on ``executor``; per spec, the totals of each arm. Per-run rows go
-    to ``runs_out`` in (spec, run) order whatever order the chunks finish in."""
+    """Every spec's runs in chunks on ``executor``, each arm of a chunk a job of its own (so two
+    workers step Table I's guarded and unguarded arms side by side); per spec, the totals of each
+    arm. Per-run rows go to ``runs_out`` in (spec, run) order whatever order the jobs finish in."""
     jobs: list[tuple[Any, ...]] = []
-    owner: list[int] = []
+    job_chunk: list[int] = []  # the chunk each job (one arm of a chunk) belongs to
+    owner: list[int] = []  # the spec of each chunk
+    chunk_runs: list[int] = []
+    parts_left: list[int] = []
     for si, spec in enumerate(specs):
         seeds = campaign_seeds(spec.runs, spec.seed)
-        size = chunk_size or default_chunk(spec.runs, executor, workers)
+        parts = arm_parts(spec)
+        size = chunk_size or default_chunk(spec.runs, executor, workers, len(parts))
         for a in range(0, spec.runs, size):
             b = min(spec.runs, a + size)
-            jobs.append((spec, a, b, seeds[a:b]))
+            for part in parts:
+                jobs.append((part, a, b, seeds[a:b]))
+                job_chunk.append(len(owner))
             owner.append(si)
+            chunk_runs.append(b - a)
+            parts_left.append(len(parts))
     totals: list[dict[str, ArmTotals]] = [
         {**({"unguarded": ArmTotals()} if s.unguarded else {}), **{a.name: ArmTotals() for a in s.arms}}
         for s in specs
     ]
     writer = None if runs_out is None else _RunWriter(runs_out)
+    partial: dict[int, ChunkResult] = {}
     pending: dict[int, ChunkResult] = {}
     next_out = 0
+    done_runs = 0
+    total_runs = sum(chunk_runs)
+    prog = None if quiet else _progress("campaign runs")
 
     def consume(i: int, res: ChunkResult) -> None:
-        nonlocal next_out
-        spec = specs[owner[i]]
-        for name, tot in totals[owner[i]].items():
-            tot.add(res.arms[name], spec.steps, res.stats.get(name))
+        nonlocal next_out, done_runs
+        ci = job_chunk[i]
+        whole = partial.setdefault(ci, ChunkResult(res.start, res.stop, res.seeds, {}))
+        whole.arms.update(res.arms)
+        whole.stats.update(res.stats)
+        parts_left[ci] -= 1
+        if parts_left[ci]:
+            return
+        del partial[ci]
+        spec = specs[owner[ci]]
+        for name, tot in totals[owner[ci]].items():
+            tot.add(whole.arms[name], spec.steps, whole.stats.get(name))
         if writer is not None:
             # keep the per-run arrays only until the rows before them are written
-            pending[i] = res
+            pending[ci] = whole
             while next_out in pending:
                 r = pending.pop(next_out)
                 si = owner[next_out]
                 writer.add(r, [(name, name if labels is None else labels.get((si, name), name)) for name in totals[si]])
                 next_out += 1
+        done_runs += chunk_runs[ci]
+        if prog:
+            prog(done_runs, total_runs)  # a run is done when every arm of it is
 
-    prog = None if quiet else _progress("campaign runs")
     try:
-        run_jobs(run_chunk, jobs, executor, workers, prog, size=lambda j: int(j[2] - j[1]), consume=consume)
+        run_jobs(run_chunk, jobs, executor, workers, consume=consume)
     finally:
         if writer is not None:
             writer.close()

@@ -105,6 +105,10 @@ def main() -> int:
             )  # fmt: skip
         tick += 1
         done.wait(0.02)
+    if done.is_set():
+        # the last answer is queued in zenoh's own threads: give it time to leave before os._exit ends
+        # the session (else the peer may see the node's liveliness end before its last setpoint)
+        time.sleep(1.0)
     print(json.dumps({"states": len(got), "status": status[-1] if status else None}), flush=True)
     os._exit(0)  # the SDK's zenoh threads would keep the interpreter alive
 

@@ -49,7 +49,8 @@ def test_spin_runs_one_idle_class_spinner_per_cpu_and_stops_them() -> None:
         assert ka.spinners == len(cpus)
         assert "SCHED_IDLE spinner" in ka.status
     assert ka.spinners == 0
-    assert not any(_alive(p) for p in pids)
+    # killed: a SCHED_IDLE process on a CPU kept busy by others may take a while to be scheduled and die
+    assert wait_for(lambda: not any(_alive(p) for p in pids), 20)
     ka.close()  # idempotent
 
 

@@ -171,15 +171,15 @@ def _children_cpu() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats: int = 2) -> dict[str, Any]:
+def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats: int = 3) -> dict[str, Any]:
     """Table I (300 x 600, tracker, paper witness, guarded and unguarded arms) with the default
     executor, timed whole, and with both witness policies (the CLI's default), then both again on two
     local worker processes (each arm of the chunk a job: the arms side by side); then the guarded arm
     per run-step, batched engine (300 runs in one chunk) and scalar campaign (the first
     ``scalar_runs`` of them, one Supervisor per run) alternated ``repeats`` times in this process
-    (best of each, wall and CPU time); the guarded arm in one chunk of 1000 runs (a large campaign's
-    default chunk) against the same scalar figure; and the peak of traced allocations while one
-    chunk of 1000 runs x 600 steps is stepped (what one worker holds)."""
+    (best of each, wall and CPU time), each time also the guarded arm in one chunk of 1000 runs (a
+    large campaign's default chunk; its best against the same scalar figure); and the peak of
+    traced allocations while one chunk of 1000 runs x 600 steps is stepped (what one worker holds)."""
     import tracemalloc
 
     from sim.program.campaign import _guarded_chunk, run_campaign, secret_starts
@@ -207,22 +207,25 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
     seeds = campaign_seeds(runs, seed)
     X0 = secret_starts(cert, runs, seed)
     spec = CampaignSpec(cert_name, "tracker", runs, steps, seed, (ArmSpec("paper", "paper"),), False)
-    bw, bc, sw, sc = [], [], [], []
+    big = 1000
+    spec_k = CampaignSpec(cert_name, "tracker", big, steps, seed, (ArmSpec("paper", "paper"),), False)
+    seeds_k = campaign_seeds(big, seed)
+    bw, bc, sw, sc, kw, kc = [], [], [], [], [], []
     for _ in range(repeats):
         w, c = time.perf_counter(), time.process_time()
         run_chunk(spec, 0, runs, seeds)
         bw.append((time.perf_counter() - w) / (runs * steps))
         bc.append((time.process_time() - c) / (runs * steps))
         w, c = time.perf_counter(), time.process_time()
+        run_chunk(spec_k, 0, big, seeds_k)  # a campaign's default chunk
+        kw.append((time.perf_counter() - w) / (big * steps))
+        kc.append((time.process_time() - c) / (big * steps))
+        w, c = time.perf_counter(), time.process_time()
         _guarded_chunk((cert_name, "tracker", "paper", X0[:scalar_runs], seeds[:scalar_runs].tolist(), steps,
                         None, None))
         sw.append((time.perf_counter() - w) / (scalar_runs * steps))
         sc.append((time.process_time() - c) / (scalar_runs * steps))
-    big = 1000
-    spec_k = CampaignSpec(cert_name, "tracker", big, steps, seed, (ArmSpec("paper", "paper"),), False)
-    w, c = time.perf_counter(), time.process_time()
-    run_chunk(spec_k, 0, big, campaign_seeds(big, seed))  # a campaign's default chunk
-    bw_k, bc_k = (time.perf_counter() - w) / (big * steps), (time.process_time() - c) / (big * steps)
+    bw_k, bc_k = min(kw), min(kc)
     spec_big = CampaignSpec(cert_name, "tracker", big, steps, seed, (ArmSpec("paper", "paper"),), True)
     tracemalloc.start()
     run_chunk(spec_big, 0, big, campaign_seeds(big, seed))

@@ -179,7 +179,9 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
     ``scalar_runs`` of them, one Supervisor per run) alternated ``repeats`` times in this process
     (best of each, wall and CPU time), each time also the guarded arm in one chunk of 1000 runs (a
     large campaign's default chunk; its best against the same scalar figure); and the peak of
-    traced allocations while one chunk of 1000 runs x 600 steps is stepped (what one worker holds)."""
+    traced allocations while one chunk of 1000 runs x 600 steps is stepped (what one worker holds);
+    and, from the fastest run of each chunk size, where its time went per run-step (a clock around
+    each part: agent, Supervisor step, model, statistics)."""
     import tracemalloc
 
     from sim.program.campaign import _guarded_chunk, run_campaign, secret_starts
@@ -211,15 +213,22 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
     spec_k = CampaignSpec(cert_name, "tracker", big, steps, seed, (ArmSpec("paper", "paper"),), False)
     seeds_k = campaign_seeds(big, seed)
     bw, bc, sw, sc, kw, kc = [], [], [], [], [], []
+    parts: dict[str, dict[str, float]] = {}  # where the guarded arm's time goes, in the fastest repeat
     for _ in range(repeats):
+        timers: dict[str, float] = {}
         w, c = time.perf_counter(), time.process_time()
-        run_chunk(spec, 0, runs, seeds)
+        run_chunk(spec, 0, runs, seeds, timers)
         bw.append((time.perf_counter() - w) / (runs * steps))
         bc.append((time.process_time() - c) / (runs * steps))
+        if bw[-1] == min(bw):
+            parts[str(runs)] = {k: round(1e6 * v / (runs * steps), 3) for k, v in timers.items()}
+        timers = {}
         w, c = time.perf_counter(), time.process_time()
-        run_chunk(spec_k, 0, big, seeds_k)  # a campaign's default chunk
+        run_chunk(spec_k, 0, big, seeds_k, timers)  # a campaign's default chunk
         kw.append((time.perf_counter() - w) / (big * steps))
         kc.append((time.process_time() - c) / (big * steps))
+        if kw[-1] == min(kw):
+            parts[str(big)] = {k: round(1e6 * v / (big * steps), 3) for k, v in timers.items()}
         w, c = time.perf_counter(), time.process_time()
         _guarded_chunk((cert_name, "tracker", "paper", X0[:scalar_runs], seeds[:scalar_runs].tolist(), steps,
                         None, None))
@@ -244,7 +253,7 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
             "batched_us_per_run_step_chunk1000": round(1e6 * bw_k, 3), "speedup_chunk1000": round(min(sw) / bw_k, 1),
             "batched_cpu_us_per_run_step_chunk1000": round(1e6 * bc_k, 3),
             "cpu_speedup_chunk1000": round(min(sc) / bc_k, 1),
-            "chunk_runs": big, "chunk_peak_mb": round(peak / 2**20, 1)}
+            "chunk_runs": big, "chunk_peak_mb": round(peak / 2**20, 1), "parts_us_per_run_step": parts}
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -359,6 +368,8 @@ def run(args: argparse.Namespace) -> int:
               f"default) batched {c['batched_us_per_run_step_chunk1000']} us (speedup {c['speedup_chunk1000']}x; "
               f"CPU {c['batched_cpu_us_per_run_step_chunk1000']} us, {c['cpu_speedup_chunk1000']}x), peak "
               f"{c['chunk_peak_mb']} MB of arrays")
+        for R, pt in c["parts_us_per_run_step"].items():
+            print(f"  where it goes, {R} runs (us per run-step): " + ", ".join(f"{k} {v}" for k, v in pt.items()))
     if "decision" in res:
         from sim.program.bench_decision import print_decision
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
@@ -537,9 +538,14 @@ def _budget(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
 
 
 def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
-             seeds: NDArray[np.int64]) -> tuple[RunArrays, StepStats]:
+             seeds: NDArray[np.int64], timers: dict[str, float] | None = None) -> tuple[RunArrays, StepStats]:
+    """The guarded arm over the chunk's runs. ``timers``: the seconds spent in each part are added
+    to it (setup, agent, supervisor, model, loop, statistics: ``safesec bench --campaign``'s
+    breakdown; four clock reads a step, well under a microsecond against the step's hundreds)."""
     if arm.budget:
         return _budget(cert, spec, arm, X0, seeds)
+    clock = time.perf_counter
+    t0 = clock()
     agent = _make_agent(cert, spec.agent, X0, seeds.tolist())
     view = _view(cert)
     dm = None if arm.loss_timeout is None else _deadman(spec.certificate, arm.loss_timeout, arm.hold_model)
@@ -552,15 +558,29 @@ def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
     X[:, 0] = X0
     XH0 = bs.reset(X0)
     codes_k = np.empty((R, T), dtype=np.int8)  # every step's verdict index, counted at the end
+    t_agent = t_step = t_model = 0.0
+    t1 = clock()
     for k in range(T):
+        a = clock()
         U_ai = np.asarray(agent.act_batch(k, X[:, k][:, view], bs.XH[:, view]), dtype=np.float64)
+        b = clock()
         codes_k[:, k], U, UH[:, k] = bs.step(X[:, k], U_ai)
+        c = clock()
         X[:, k + 1] = bs.predict(X[:, k], U)
         if W is not None and wb is not None:
             X[:, k + 1] += W[:, k] * wb
+        d = clock()
+        t_agent += b - a
+        t_step += c - b
+        t_model += d - c
+    t2 = clock()
     counts = verdict_counts(codes_k)
     safe, mb, mh = _state_stats(cert, X)
     opaque = witness_ok(cert, X, XH0, UH)
+    if timers is not None:
+        for key, v in (("setup", t1 - t0), ("agent", t_agent), ("supervisor", t_step), ("model", t_model),
+                       ("loop", t2 - t1 - t_agent - t_step - t_model), ("statistics", clock() - t2)):
+            timers[key] = timers.get(key, 0.0) + v
     res = RunArrays(counts, safe, opaque, None, None, mb, mh, bs.deadman_rejected.copy(),
                     bs.deadman_fallback_unsafe.copy(), X[: spec.keep].copy() if spec.keep else None)
     return res, bs.stats
@@ -581,8 +601,10 @@ def _die_once() -> None:
         os._exit(17)  # a crashed worker: no cleanup, no exception
 
 
-def run_chunk(spec: CampaignSpec, start: int, stop: int, seeds: NDArray[np.int64]) -> ChunkResult:
-    """Runs start..stop-1 of the campaign, every arm (module docstring)."""
+def run_chunk(spec: CampaignSpec, start: int, stop: int, seeds: NDArray[np.int64],
+              timers: dict[str, float] | None = None) -> ChunkResult:
+    """Runs start..stop-1 of the campaign, every arm (module docstring); ``timers``: the guarded
+    arms' time by part is added to it (:func:`_guarded`)."""
     _die_once()
     cert = _cert(spec.certificate)
     X0 = chunk_starts(cert, spec.seed, start, stop)
@@ -593,7 +615,7 @@ def run_chunk(spec: CampaignSpec, start: int, stop: int, seeds: NDArray[np.int64
     if spec.unguarded:
         out.arms["unguarded"] = _unguarded(cert, sub, X0, seeds.tolist())
     for arm in spec.arms:
-        out.arms[arm.name], out.stats[arm.name] = _guarded(cert, sub, arm, X0, seeds)
+        out.arms[arm.name], out.stats[arm.name] = _guarded(cert, sub, arm, X0, seeds, timers)
     return out
 
 

@@ -176,19 +176,20 @@ def _arm_specs(policies: tuple[str, ...], w_bound: Array | None, loss_timeout: f
 
 def default_chunk(runs: int, executor: str, workers: int, parts: int = 1) -> int:
     """Runs per chunk: up to 1000 (about 50 MB of arrays per arm in 2D). On a parallel executor, where
-    each arm of a chunk (``parts`` of them) is a job of its own, at least two jobs per worker, so a
-    campaign of Table I's size keeps every worker busy. The results do not depend on it."""
+    each arm of a chunk (``parts`` of them) is a job of its own, at least one job per worker and no
+    smaller chunks than that: a batch's cost per run-step falls with its size, so Table I on two
+    workers is one chunk whose two arms run side by side. The results do not depend on it."""
     if executor == "local":
         return max(1, min(runs, 1000))
-    return max(1, min(1000, -(-runs * parts // max(1, 2 * workers))))
+    return max(1, min(runs, 1000, -(-runs * parts // max(1, workers))))
 
 
 def arm_parts(spec: CampaignSpec) -> list[CampaignSpec]:
-    """The spec split into one spec per arm (the unguarded arm first, then the guarded arms in
-    order): each is a job of its own, run on the same runs; merged, their chunks are the whole
-    spec's (:func:`run_chunk` runs the arms independently)."""
-    parts = [replace(spec, arms=(), unguarded=True)] if spec.unguarded else []
-    return parts + [replace(spec, arms=(arm,), unguarded=False) for arm in spec.arms]
+    """The spec split into one spec per arm (the guarded arms in order, then the unguarded arm,
+    which costs least: the longest jobs first): each is a job of its own, run on the same runs;
+    merged, their chunks are the whole spec's (:func:`run_chunk` runs the arms independently)."""
+    parts = [replace(spec, arms=(arm,), unguarded=False) for arm in spec.arms]
+    return parts + ([replace(spec, arms=(), unguarded=True)] if spec.unguarded else [])
 
 
 def _rate(k: int, n: int) -> float:

@@ -134,7 +134,7 @@ def test_cli_runs_out_jsonl_and_executor_errors(tmp_path: Path) -> None:
 
 def test_each_arm_of_a_chunk_is_a_job_and_a_run_is_counted_when_all_its_arms_are_done(
         tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
-    """The jobs are the chunk's arms (the unguarded one first); their results, merged, are the
+    """The jobs are the chunk's arms (the guarded ones first); their results, merged, are the
     whole chunk's, array for array; on two workers a campaign of one chunk still uses both; the
     progress counts runs, each once every arm of it is done, and the per-run rows stay in run order."""
     from sim.program.campaign import _arm_specs, arm_parts, default_chunk, run_specs
@@ -144,20 +144,22 @@ def test_each_arm_of_a_chunk_is_a_job_and_a_run_is_counted_when_all_its_arms_are
     spec = CampaignSpec("quadrotor_2d", "adversarial", 4, 30, 3, arms, True, 0)
     parts = arm_parts(spec)
     assert [(p.unguarded, [a.name for a in p.arms]) for p in parts] == [
-        (True, []), (False, ["paper"]), (False, ["central"]), (False, ["deadman"])]
+        (False, ["paper"]), (False, ["central"]), (False, ["deadman"]), (True, [])]
     seeds = campaign_seeds(4, 3)
     whole = run_chunk(spec, 0, 4, seeds)
     merged: dict[str, Any] = {}
     for p in parts:
         merged.update(run_chunk(p, 0, 4, seeds).arms)
-    assert list(merged) == list(whole.arms)
+    assert sorted(merged) == sorted(whole.arms)
     for name, ra in whole.arms.items():
         for field in ("counts", "safe", "opaque", "revealed", "first_reveal", "max_barrier", "max_hx",
                       "deadman_rejected", "fallback_unsafe"):
             a, b = getattr(ra, field), getattr(merged[name], field)
             assert (a is None and b is None) or (a.tobytes() == b.tobytes()), (name, field)
-    # Table I on two workers: one chunk of 300 runs would be one job without the split
-    assert default_chunk(300, "local", 2, 2) == 300 and default_chunk(300, "processes", 2, 2) * 2 >= 300
+    # Table I on two workers: one chunk, whose two arms are the two workers' jobs; more workers,
+    # smaller chunks (a job per worker at least); a large campaign's chunks stay at 1000 runs
+    assert default_chunk(300, "local", 2, 2) == 300 == default_chunk(300, "processes", 2, 2)
+    assert default_chunk(300, "processes", 2, 3) == 300 and default_chunk(300, "dask", 8, 2) == 75
     assert default_chunk(10**5, "processes", 2, 2) == 1000 and default_chunk(10**5, "dask", 8, 4) == 1000
     rows_local, rows_proc = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
     capfd.readouterr()

@@ -215,7 +215,15 @@ def test_one_worker_per_cpu_each_packet_sent_once() -> None:
             job = sender.wait(2.0)
             assert job is not None and job.error is None and job.sent is not None
         assert _received(rx) == [k.to_bytes(2, "little") for k in range(20)]
-        # claims do not pile up: at most the last job's, whose skip report may still be on its way
+        # claims do not pile up: each skip report removes its job's claim. A worker that lags on a
+        # loaded machine reports its skips late (the sender reads them at its next wait): once they
+        # are in, at most the last job's claim is left, whose skip report may still be on its way
+        deadline = time.monotonic() + 5.0
+        while set(sender._outstanding) - {sender._ids} and time.monotonic() < deadline:
+            for w in sender._workers:
+                rep = sender._reply_of(w, 0.05)
+                if rep is not None:
+                    sender._reported(rep[0])
         assert set(sender._outstanding) <= {sender._ids} and set(os.listdir(str(sender._claims))) <= {str(sender._ids)}
     finally:
         sender.close()

@@ -330,9 +330,10 @@ def run_specs(
     def consume(i: int, res: ChunkResult) -> None:
         nonlocal next_out, done_runs
         ci = job_chunk[i]
-        whole = partial.setdefault(ci, ChunkResult(res.start, res.stop, res.seeds, {}))
-        whole.arms.update(res.arms)
-        whole.stats.update(res.stats)
+        whole = partial.setdefault(ci, res)  # the chunk's first arm to finish holds the others
+        if whole is not res:
+            whole.arms.update(res.arms)
+            whole.stats.update(res.stats)
         parts_left[ci] -= 1
         if parts_left[ci]:
             return

@@ -541,7 +541,8 @@ def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
              seeds: NDArray[np.int64], timers: dict[str, float] | None = None) -> tuple[RunArrays, StepStats]:
     """The guarded arm over the chunk's runs. ``timers``: the seconds spent in each part are added
     to it (setup, agent, supervisor, model, loop, statistics: ``safesec bench --campaign``'s
-    breakdown; four clock reads a step, well under a microsecond against the step's hundreds)."""
+    breakdown; four clock reads a step, well under a microsecond against the step's hundreds; the
+    budget arm is not clocked)."""
     if arm.budget:
         return _budget(cert, spec, arm, X0, seeds)
     clock = time.perf_counter

@@ -27,7 +27,6 @@ __all__ = ["EXECUTORS", "RETRIES", "limit_blas_threads", "parse_executor", "run_
 
 EXECUTORS = ("local", "processes", "dask", "dask://HOST:PORT")
 RETRIES = 3
-Progress = Callable[[int, int], None]
 
 
 @lru_cache(maxsize=1)
@@ -75,28 +74,19 @@ def run_jobs(
     jobs: Sequence[tuple[Any, ...]],
     executor: str = "local",
     workers: int = 1,
-    progress: Progress | None = None,
-    size: Callable[[tuple[Any, ...]], int] = lambda j: 1,
     consume: Callable[[int, Any], None] | None = None,
 ) -> list[Any]:
     """fn(*job) for every job. ``consume(i, result)`` is called as each job finishes (in any order;
     the result is then not kept) and the list returned is empty; without it the results are returned
-    in job order. ``size(job)`` counts a job's runs for ``progress(done, total)``."""
+    in job order."""
     kind, address = parse_executor(executor)
-    sizes = [size(j) for j in jobs]
-    total = sum(sizes)
     kept: dict[int, Any] = {}
-    done = 0
 
     def deliver(i: int, res: Any) -> None:
-        nonlocal done
         if consume is None:
             kept[i] = res
         else:
             consume(i, res)
-        done += sizes[i]
-        if progress:
-            progress(done, total)
 
     if kind == "local" or (kind == "processes" and (workers <= 1 or len(jobs) <= 1)):
         limit_blas_threads()

@@ -63,11 +63,12 @@ def mv(M: Array, X: Array) -> Array:
     """Row i is ``M @ X[i]``, bit for bit: a stacked matmul makes the same BLAS matrix-vector call
     per row as the scalar code does for one vector (checked at start-up by :func:`self_check`), so
     a run's numbers depend neither on the scalar/batched choice nor on how many runs share a batch."""
-    return np.matmul(M, X[:, :, None])[:, :, 0]
+    return np.matmul(M, np.ascontiguousarray(X)[:, :, None])[:, :, 0]
 
 
 def dot(X: Array) -> Array:
     """Row i is ``X[i] @ X[i]`` (the scalar's BLAS dot), bit for bit."""
+    X = np.ascontiguousarray(X)
     return np.matmul(X[:, None, :], X[:, :, None])[:, 0, 0]
 
 
@@ -140,6 +141,24 @@ def self_check(mats: Sequence[Array], rows: int = 256, seed: int = 0) -> bool:
         if not np.array_equal(dot(X), np.array([float(x @ x) for x in X])):
             return False
     return True
+
+
+def _rows_all(M: Mask) -> Mask:
+    """``M.all(axis=1)`` for a C-contiguous bool (R, w): for w of 2, 4 or 8, each row read as one
+    unsigned integer of w bytes (a bool is one byte, 0 or 1), one comparison instead of a reduction."""
+    w = M.shape[1]
+    if w in _ROW_WORDS and M.flags.c_contiguous:
+        dt, full = _ROW_WORDS[w]
+        return np.asarray(M.view(dt)[:, 0] == full)
+    return np.asarray(M.all(axis=1))
+
+
+_ROW_WORDS = {2: (np.uint16, 0x0101), 4: (np.uint32, 0x01010101), 8: (np.uint64, 0x0101010101010101)}
+
+
+def _sum_sq(X: Array) -> Array:
+    """Row i's sum of squares, for a decision taken with a tolerance (no ulp matters)."""
+    return np.einsum("ij,ij->i", X, X)
 
 
 def _near(a: Array, b: float | Array, scale: float | Array = 0.0) -> Mask:
@@ -338,6 +357,11 @@ class BatchSupervisor:
         self.c1, self.c2 = float(cert.c1), float(cert.c2)
         self.c1_check, self.c2_check = tpl.c1_check, tpl.c2_check
         self._box_finite = bool(np.all(np.isfinite(self._lo)) and np.all(np.isfinite(self._hi)))
+        #: U a cube [lo, hi]^m: its bounds as two floats (a comparison with a scalar is cheaper)
+        self._uniform: tuple[float, float] | None = (
+            (float(self._lo[0]), float(self._hi[0])) if np.all(self._lo == self._lo[0]) and
+            np.all(self._hi == self._hi[0]) else None)
+        self._tiled: dict[int, tuple[Array, Array]] = {}
         mats = [self._G, self._Rm, self._F, self._FT, self._A, self._B]
         if self._enum is not None:
             mats.append(self._enum[0])
@@ -405,6 +429,29 @@ class BatchSupervisor:
         self.stats = StepStats()
         return XH0
 
+    def _in_U(self, U: Array) -> Mask:
+        """Rows of U inside the input box (a NaN fails both bounds; an infinity one of them if
+        the box is finite, else the finiteness test)."""
+        with np.errstate(invalid="ignore"):
+            if self._uniform is not None:
+                lo, hi = self._uniform
+                inb = (lo <= U) & (hi >= U)
+            else:
+                inb = (self._lo <= U) & (self._hi >= U)
+            if not self._box_finite:
+                inb &= np.isfinite(U)
+        return _rows_all(inb)
+
+    def _clip(self, V: Array) -> Array:
+        """Every m columns of V (R, k m) clipped into U: ``np.minimum(np.maximum(v, lo), hi)`` per
+        element (np.clip's values, NaN included), with scalar bounds where U is a cube."""
+        if self._uniform is not None:
+            lo, hi = self._uniform
+            return np.minimum(np.maximum(V, lo), hi)
+        k = V.shape[1] // self.m
+        lo_k, hi_k = self._tiled.get(k) or self._tiled.setdefault(k, (np.tile(self._lo, k), np.tile(self._hi, k)))
+        return np.minimum(np.maximum(V, lo_k), hi_k)
+
     def scalar(self, r: int) -> Supervisor:
         """Run r's own scalar Supervisor (created on first use; its x_hat is set before each use)."""
         sup = self._sups.get(r)
@@ -426,41 +473,35 @@ class BatchSupervisor:
     # ------------------------------------------------------------------ Alg. 1, lines 6-21
 
     def step(self, X: Array, U_ai: Array) -> tuple[NDArray[np.int64], Array, Array]:
-        """One step of every run: (verdict index into VERDICTS, applied u, u_hat); x_hat advances."""
+        """One step of every run: (verdict index into VERDICTS, applied u, u_hat); x_hat advances.
+
+        Every quantity is computed for every row and the verdict picks among them (masks, not
+        subsets): a row's numbers are its own whatever the others do, and a step costs fewer,
+        wider array operations than gathering and scattering the rows of each branch."""
         n, m = self.n, self.m
         R = X.shape[0]
-        lo, hi = self._lo, self._hi
         Ua = np.asarray(U_ai, dtype=np.float64)
         if Ua.shape != (R, m) or X.shape != (R, n):
             raise ValueError(f"states and proposals must have shapes ({R}, {n}), ({R}, {m})")
-        with np.errstate(invalid="ignore"):
-            # a NaN fails both bounds and an infinity one of them when U's bounds are finite
-            inb = (Ua >= lo) & (Ua <= hi) if self._box_finite else np.isfinite(Ua) & (Ua >= lo) & (Ua <= hi)
-        valid = np.logical_and.reduce(inb, axis=1)
+        valid = self._in_U(Ua)  # a NaN or an infinity fails it
         all_valid = bool(valid.all())
-        codes = np.full(R, _INVALID, dtype=np.int64)
-        unc = np.zeros(R, dtype=bool)  # decided by the scalar Supervisor: rounding could matter
+        unc = np.zeros(R, dtype=bool) if self.exact_products else np.ones(R, dtype=bool)
         osqp = np.zeros(R, dtype=bool)  # u_hat from the run's own OSQP (as the scalar step would ask it)
-        if not self.exact_products:
-            unc[:] = True
         S = np.concatenate([X, Ua if all_valid else np.where(valid[:, None], Ua, 0.0), self.XH], axis=1)
         Y = mv(self._G, S)
         a, b, c, d = self._sl
-        US = np.minimum(np.maximum(Y[:, c:d], lo), hi)  # np.clip's values, NaN included
-        UHS = np.minimum(np.maximum(Y[:, d : d + m], lo), hi)
+        USH = self._clip(Y[:, c : d + m])  # [u_s, u_hat_s] clipped into U: np.clip's values, NaN included
+        US, UHS = USH[:, :m], USH[:, m:]
         # line 8: safety monitor (at the tightened level c1')
         bar = self._dot(Y[:, :a])
         gap = bar - self.c1_check
-        unsafe = gap > -EPS_B
         near = _near(gap, -EPS_B, bar)
+        cand = ~(gap > -EPS_B)  # the scalar's test, as written (a NaN is not "> -EPS_B")
         if all_valid:
             unc |= near
-            codes[unsafe] = _SAFETY
-            cand = ~unsafe
         else:
             unc |= valid & near
-            codes[valid & unsafe] = _SAFETY
-            cand = valid & ~unsafe
+            cand &= valid
         # the dead-man gate: u_ai for the loss timeout, then Hold, stays in the box
         dm_rej = np.zeros(R, dtype=bool)
         if self.deadman is not None and cand.any():
@@ -469,48 +510,43 @@ class BatchSupervisor:
             rej = ~(mg > self.deadman.eps)
             dm_rej[idx] = rej
             unc[idx] |= near | _near(mg, self.deadman.eps)
-            codes[idx[rej]] = _SAFETY
         opr = cand & ~dm_rej
-        UH = UHS.copy()
         acc = np.zeros(R, dtype=bool)
-        XHn = np.empty_like(self.XH)
+        XHn = None
+        UH = UHS
         if opr.any():
-            idx = np.flatnonzero(opr)
-            # line 11: the OP proposes u_hat (nothing trusted yet)
-            uh, ok, u_unc, u_osqp = self._op(Y[idx, a:b], Y[idx, b:c])
-            unc[idx] |= u_unc
+            # line 11: the OP proposes u_hat for every row (nothing trusted yet; only opr's count)
+            uh, ok, u_unc, u_osqp = self._op(Y[:, a:b], Y[:, b:c], opr)
+            unc |= u_unc & opr
             # OSQP: the run's own scalar OP (its OSQP, warm-started from the run's previous solves)
             # proposes u_hat from the same r and u_t; the re-check below is the batch's
             limit = self.c2_check - EPS_B
-            for j in np.flatnonzero(u_osqp & ~u_unc).tolist():
-                r = int(idx[j])
+            for r in np.flatnonzero(u_osqp & opr & ~unc).tolist():
                 res = self.scalar(r)._op.solve(Y[r, a:b], Y[r, b:c], limit, self.policy)
                 if res.uhat is not None:
-                    uh[j] = res.uhat
-                    ok[j] = True
+                    uh[r] = res.uhat
+                    ok[r] = True
                 osqp[r] = True
-            codes[idx] = _SECURITY
-            good = idx[ok]
-            if good.size:
+            ok &= opr
+            if ok.any():
                 # line 12, exactly: [L^-1 x+; Lw^-1 T z+; x_hat+] afresh from (x, u_ai, x_hat, u_hat)
-                uhg = uh[ok]
-                Y2 = mv(self._Rm, np.concatenate([X[good], Ua[good], self.XH[good], uhg], axis=1))
+                Y2 = mv(self._Rm, np.concatenate([S, uh], axis=1))
                 bx = self._dot(Y2[:, :n])
                 bo = self._dot(Y2[:, n : 3 * n])
                 t1 = self.c1_check - self.c1 - EPS_B
                 t2 = self.c2_check - self.c2 - EPS_B
-                inb = np.all((uhg >= lo) & (uhg <= hi), axis=1)
-                passed = inb & (bx - self.c1 <= t1) & (bo - self.c2 <= t2)
-                unc[good] |= _near(bx - self.c1, t1, bx) | _near(bo - self.c2, t2, bo)
-                g_ok = good[passed]
-                codes[g_ok] = _ACC
-                acc[g_ok] = True
-                UH[g_ok] = uhg[passed]
-                XHn[g_ok] = Y2[passed, 3 * n :]
+                ex, eo = bx - self.c1, bo - self.c2
+                acc = ok & self._in_U(uh) & (ex <= t1) & (eo <= t2)
+                unc |= ok & (_near(ex, t1, bx) | _near(eo, t2, bo))
+                acc1 = acc[:, None]
+                UH = np.where(acc1, uh, UHS)
+                # lines 20-21: x_hat advances under the witness fallback where u_ai is not accepted
+                XHn = np.where(acc1, Y2[:, 3 * n :], self.predict(self.XH, UHS))
+        if XHn is None:  # lines 20-21 for every row
+            XHn = self.predict(self.XH, UHS)
         U = np.where(acc[:, None], Ua, US)
-        fbr = np.flatnonzero(~acc)
-        if fbr.size:  # lines 20-21: x_hat advances under the witness fallback
-            XHn[fbr] = self.predict(self.XH[fbr], UHS[fbr])
+        # verdicts: invalid, else rejected_safety (monitor or dead-man gate), else the OP's
+        codes = np.where(acc, _ACC, np.where(opr, _SECURITY, np.where(valid, _SAFETY, _INVALID)))
         batch = ~unc
         if self.deadman is not None:
             self.deadman_rejected += dm_rej & batch
@@ -522,19 +558,22 @@ class BatchSupervisor:
                 for j in np.flatnonzero(near | _near(mg, self.deadman.eps)).tolist():  # the scalar count
                     bad[j] = not self.deadman.safe(X[idx[j]].tolist(), US[idx[j]].tolist())
                 self.deadman_fallback_unsafe[idx] += bad
-        # the run-steps the batch may not decide: each run's own scalar Supervisor does
-        for r in np.flatnonzero(unc).tolist():
-            sup = self.scalar(r)
-            sup._xhat = self.XH[r].copy()
-            r0, f0 = sup.deadman_rejected, sup.deadman_fallback_unsafe
-            dec = sup.step(X[r], Ua[r])
-            codes[r] = VERDICTS.index(dec.verdict)
-            U[r] = dec.u
-            UH[r] = dec.uhat
-            XHn[r] = sup._xhat
-            self.deadman_rejected[r] += sup.deadman_rejected - r0
-            self.deadman_fallback_unsafe[r] += sup.deadman_fallback_unsafe - f0
         ns_unc = int(np.count_nonzero(unc))
+        if ns_unc:
+            # the run-steps the batch may not decide: each run's own scalar Supervisor does
+            if UH is UHS:
+                UH = UHS.copy()
+            for r in np.flatnonzero(unc).tolist():
+                sup = self.scalar(r)
+                sup._xhat = self.XH[r].copy()
+                r0, f0 = sup.deadman_rejected, sup.deadman_fallback_unsafe
+                dec = sup.step(X[r], Ua[r])
+                codes[r] = VERDICTS.index(dec.verdict)
+                U[r] = dec.u
+                UH[r] = dec.uhat
+                XHn[r] = sup._xhat
+                self.deadman_rejected[r] += sup.deadman_rejected - r0
+                self.deadman_fallback_unsafe[r] += sup.deadman_fallback_unsafe - f0
         ns_osqp = int(np.count_nonzero(osqp & batch))  # decided in the batch from the run's own OSQP answer
         self.stats.scalar_uncertain += ns_unc
         self.stats.scalar_osqp += ns_osqp
@@ -548,32 +587,33 @@ class BatchSupervisor:
         """(V(u_hat) = ||r - F u_hat||^2, ||r||^2) per row, as SecurityOP.V computes it."""
         return dot(r - mv(self._F, u)), dot(r)
 
-    def _op(self, r: Array, ut: Array) -> tuple[Array, Mask, Mask, Mask]:
-        """:meth:`SecurityOP.solve` over rows: (u_hat, feasible, uncertain, needs OSQP)."""
+    def _op(self, r: Array, ut: Array, live: Mask) -> tuple[Array, Mask, Mask, Mask]:
+        """:meth:`SecurityOP.solve` over rows: (u_hat, feasible, uncertain, needs OSQP). Only the
+        ``live`` rows' answers are used: the closed forms are computed for every row (cheaper than
+        gathering), the per-row work (an iteration, the active-set minimiser) only for live rows."""
         K = r.shape[0]
         m = self.m
-        lo, hi = self._lo, self._hi
         limit = self.c2_check - EPS_B
         uh = np.zeros((K, m))
         ok = np.zeros(K, dtype=bool)
         unc = np.zeros(K, dtype=bool)
         need = np.zeros(K, dtype=bool)
-        todo = np.ones(K, dtype=bool)
+        todo = live.copy()
         if self.policy == "paper":
-            inb = np.all((ut >= lo) & (ut <= hi), axis=1)
+            inb = self._in_U(ut)
             res = r - lin(self._F, ut)  # a decision only: a near one goes to the scalar Supervisor
-            V, rr = np.sum(res * res, axis=1), np.sum(r * r, axis=1)
+            V, rr = _sum_sq(res), self._dot(r)
             feas = inb & (limit >= V)  # objective 0: u_t itself, the exact optimum
             unc |= inb & (np.abs(V - limit) <= 1e-12 * (1.0 + rr + abs(limit)))
-            uh[feas] = ut[feas]
+            uh = np.where(feas[:, None], ut, uh)
             ok |= feas
             todo &= ~feas
             if m == 2 and todo.any():
-                idx = np.flatnonzero(todo)
-                p, found = self._paper_op_2d(r[idx], ut[idx], limit - 1e-12)
-                uh[idx[found]] = p[found]
-                ok[idx[found]] = True
-                todo[idx[found]] = False  # the rest: min V over U, as the scalar OP goes on
+                p, found = self._paper_op_2d(r, ut, limit - 1e-12, todo, rr)
+                found &= todo
+                uh = np.where(found[:, None], p, uh)
+                ok |= found
+                todo &= ~found  # the rest: min V over U, as the scalar OP goes on
         if todo.any():
             idx = np.flatnonzero(todo)
             if self._enum is None:
@@ -603,7 +643,7 @@ class BatchSupervisor:
         found = inside[rows, i]
         return np.minimum(np.maximum(Uc[rows, i], self._lo), self._hi), found
 
-    def _paper_op_2d(self, r: Array, ut: Array, limit: float) -> tuple[Array, Mask]:
+    def _paper_op_2d(self, r: Array, ut: Array, limit: float, live: Mask, rr: Array) -> tuple[Array, Mask]:
         """:meth:`SecurityOP._paper_op_2d` over rows: the same float operations in the same order
         on the same inputs (g = F' r, r'r by the scalar's BLAS calls), so the same answer bit for
         bit: (u_hat, found).
@@ -613,11 +653,16 @@ class BatchSupervisor:
         |fl(p_i - t_i)| >= |fl(clip(t_i) - t_i)| for every p in U. So where the clipped u_t is
         feasible (it is offered first) no later candidate, all of them in U, can be strictly nearer:
         it is the answer, and the other candidates (the ellipse projection is an iteration) are
-        computed only for the other rows."""
+        computed only for the other rows.
+
+        Every row's closed forms are computed; the others (the candidates after the clipped u_t)
+        only for ``live`` rows. ``rr``: r'r per row (the scalar's :func:`dot`)."""
         g = mv(self._FT, r)
-        rr = self._dot(r)
         if not (self._w01 == 0.0 and self._w00 > 0.0 and self._w11 > 0.0):
-            return self._paper_op_2d_rows(g, rr, ut, limit)
+            idx = np.flatnonzero(live)
+            out, found = np.zeros_like(ut), np.zeros(ut.shape[0], dtype=bool)
+            out[idx], found[idx] = self._paper_op_2d_rows(g[idx], rr[idx], ut[idx], limit)
+            return out, found
         f00, f01, f11 = self._f00, self._f01, self._f11
         lo, hi = self._lo, self._hi
         pb = np.minimum(np.maximum(ut, lo), hi)
@@ -625,7 +670,7 @@ class BatchSupervisor:
         g0, g1 = g[:, 0], g[:, 1]
         v = rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1
         found = v <= limit
-        rest = np.flatnonzero(~found)
+        rest = np.flatnonzero(live & ~found)
         if rest.size > _FEW_ROWS:
             pr, fr = self._paper_op_2d_rows(g[rest], rr[rest], ut[rest], limit)
             pb[rest] = pr

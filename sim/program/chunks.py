@@ -32,7 +32,7 @@ from certificates import Certificate
 from certificates.errors import ConfigError
 from certificates.model import pv_indices
 from guard.decide.deadman import DeadmanCheck, HoldModel
-from guard.decide.opacity import TOL, RevelationAudit, _in_x0_minus_xs, witness_check
+from guard.decide.opacity import TOL, RevelationAudit, witness_check
 from guard.decide.supervisor import VERDICTS
 from guard.vehicle.deadman_setup import DEADMAN_EPS
 from sim.program.batch import LIN_LONG_ROWS, BatchSupervisor, StepStats, lin
@@ -191,6 +191,16 @@ def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array,
     return safe, max_bar, max_hx
 
 
+def _x0_minus_xs(cert: Certificate, X: Array) -> NDArray[np.bool_]:
+    """Rows of X (R, n) in X0 \\ Xs: the test of :func:`guard.decide.opacity._in_x0_minus_xs` (a
+    union of closed boxes, less the closed secret box) over rows."""
+    in_x0 = np.zeros(X.shape[0], dtype=bool)
+    for b in cert.initial_set:
+        in_x0 |= np.all((b.lower <= X) & (b.upper >= X), axis=1)
+    s = cert.secret_set
+    return np.asarray(in_x0 & ~np.all((s.lower <= X) & (s.upper >= X), axis=1))
+
+
 def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np.bool_]:
     """:func:`guard.decide.opacity.witness_check` (.ok) of every run: X (R, T+1, n), XH0 (R, n),
     UH (R, T, m). The witness is re-simulated from x_hat(0) and u_hat; a run whose output gap comes
@@ -198,13 +208,22 @@ def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np
     T1 = X.shape[1]
     lo, hi = cert.input_box.lower, cert.input_box.upper
     ok = np.all(np.isfinite(X), axis=(1, 2)) & np.all(np.isfinite(UH), axis=(1, 2)) & np.all(np.isfinite(XH0), axis=1)
-    ok &= np.array([_in_x0_minus_xs(cert, x) for x in XH0], dtype=bool)
+    ok &= _x0_minus_xs(cert, XH0)
     ok &= ~np.any((lo > UH) | (hi < UH), axis=(1, 2))
-    XW = np.empty_like(X)
-    XW[:, 0] = XH0
-    AB = np.hstack([cert.A, cert.B])
+    # The witness re-simulated step by step over runs, time-major (each step's rows contiguous),
+    # the products as BLAS makes them for R rows: a few ulps from witness_check's own, so a gap is
+    # judged here only where it is farther than the band below (1e-9) from delta, far beyond the
+    # rounding of a flight's steps (about 1e-11 m over 600), which gives the same decision for any
+    # chunk size; a gap within the band is judged by witness_check itself.
+    R0, n0 = XH0.shape
+    XWt = np.empty((T1, R0, n0))
+    XWt[0] = XH0
+    UHt = np.ascontiguousarray(UH.transpose(1, 0, 2))
+    AT, BT = np.ascontiguousarray(cert.A.T), np.ascontiguousarray(cert.B.T)
     for k in range(T1 - 1):
-        XW[:, k + 1] = lin(AB, np.concatenate([XW[:, k], UH[:, k]], axis=1))
+        np.matmul(XWt[k], AT, out=XWt[k + 1])
+        XWt[k + 1] += UHt[k] @ BT
+    XW = XWt.transpose(1, 0, 2)
     thr = cert.delta + TOL
     R, n = X.shape[0], X.shape[2]
     far = np.empty(R, dtype=bool)

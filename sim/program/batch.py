@@ -49,8 +49,10 @@ Mask = NDArray[np.bool_]
 
 #: A threshold test is left to the scalar Supervisor when its two sides are within REL_TOL
 #: (1 + magnitudes) of each other. The batched products are the scalar ones bit for bit
-#: (:func:`self_check`), so this only guards the dead-man check, whose plain-float hypot may differ
-#: from numpy's by an ulp (~1e-16 relative), and is a second line behind the bit-identity.
+#: (:func:`self_check`); the barriers B(f(x, u_ai)), B(x+) and B_O(z+) that are only compared with
+#: their levels are sums of squares in another order (:func:`_sum_sq`, within 1e-14 relative), and
+#: the dead-man check's plain-float hypot may differ from numpy's by an ulp (~1e-16 relative): the
+#: band is wider than all of these by a factor of ten at least.
 REL_TOL = 1e-13
 #: At most this many rows of a step's 2-input paper OP whose clipped u_t is infeasible are solved by the
 #: scalar OP's own code one by one (its plain-float candidates); more go through the row-wise arrays.
@@ -131,14 +133,22 @@ def elementwise_matches(M: Array | None, dim: int = 0, rows: int = 2048, seed: i
     return hit
 
 
+_SELF_CHECKED: dict[tuple[bytes, tuple[int, ...], int, int], bool] = {}
+
+
 def self_check(mats: Sequence[Array], rows: int = 256, seed: int = 0) -> bool:
-    """True iff :func:`mv` and :func:`dot` equal the per-vector products bit for bit on random rows."""
-    rng = np.random.default_rng(seed)
+    """True iff :func:`mv` and :func:`dot` equal the per-vector products bit for bit on random rows
+    (once per matrix in a process: every chunk of a campaign builds its own BatchSupervisor)."""
     for M in mats:
-        X = rng.normal(size=(rows, M.shape[1])) * rng.choice([1e-3, 1.0, 1e2], size=(rows, M.shape[1]))
-        if not np.array_equal(mv(M, X), np.array([M @ x for x in X])):
-            return False
-        if not np.array_equal(dot(X), np.array([float(x @ x) for x in X])):
+        key = (M.tobytes(), M.shape, rows, seed)
+        hit = _SELF_CHECKED.get(key)
+        if hit is None:
+            rng = np.random.default_rng(seed)
+            X = rng.normal(size=(rows, M.shape[1])) * rng.choice([1e-3, 1.0, 1e2], size=(rows, M.shape[1]))
+            hit = bool(np.array_equal(mv(M, X), np.array([M @ x for x in X])) and
+                       np.array_equal(dot(X), np.array([float(x @ x) for x in X])))
+            _SELF_CHECKED[key] = hit
+        if not hit:
             return False
     return True
 
@@ -157,7 +167,12 @@ _ROW_WORDS = {2: (np.uint16, 0x0101), 4: (np.uint32, 0x01010101), 8: (np.uint64,
 
 
 def _sum_sq(X: Array) -> Array:
-    """Row i's sum of squares, for a decision taken with a tolerance (no ulp matters)."""
+    """Row i's sum of squares X[i] @ X[i] in einsum's order (not the BLAS dot's, about 3x cheaper
+    than either exact form), for a test against a threshold only, never fed back. The terms are
+    squares, so every order of their sum is within (w - 1) ulps of the exact sum (w terms, no
+    cancellation) and two orders within 2 w ulps (below 1e-14 relative for w < 30) of each other:
+    a test decided here beyond :data:`REL_TOL` of the value (:func:`_near` with the value as
+    scale) is the scalar's own decision, and a nearer one goes to the scalar Supervisor."""
     return np.einsum("ij,ij->i", X, X)
 
 
@@ -432,14 +447,13 @@ class BatchSupervisor:
     def _in_U(self, U: Array) -> Mask:
         """Rows of U inside the input box (a NaN fails both bounds; an infinity one of them if
         the box is finite, else the finiteness test)."""
-        with np.errstate(invalid="ignore"):
-            if self._uniform is not None:
-                lo, hi = self._uniform
-                inb = (lo <= U) & (hi >= U)
-            else:
-                inb = (self._lo <= U) & (self._hi >= U)
-            if not self._box_finite:
-                inb &= np.isfinite(U)
+        if self._uniform is not None:  # (a comparison with a NaN is False, without a warning)
+            lo, hi = self._uniform
+            inb = (lo <= U) & (hi >= U)
+        else:
+            inb = (self._lo <= U) & (self._hi >= U)
+        if not self._box_finite:
+            inb &= np.isfinite(U)
         return _rows_all(inb)
 
     def _clip(self, V: Array) -> Array:
@@ -493,7 +507,7 @@ class BatchSupervisor:
         USH = self._clip(Y[:, c : d + m])  # [u_s, u_hat_s] clipped into U: np.clip's values, NaN included
         US, UHS = USH[:, :m], USH[:, m:]
         # line 8: safety monitor (at the tightened level c1')
-        bar = self._dot(Y[:, :a])
+        bar = _sum_sq(Y[:, :a])  # a sum of squares: within 2 a ulps of the scalar's, see _sum_sq
         gap = bar - self.c1_check
         near = _near(gap, -EPS_B, bar)
         cand = ~(gap > -EPS_B)  # the scalar's test, as written (a NaN is not "> -EPS_B")
@@ -531,8 +545,8 @@ class BatchSupervisor:
             if ok.any():
                 # line 12, exactly: [L^-1 x+; Lw^-1 T z+; x_hat+] afresh from (x, u_ai, x_hat, u_hat)
                 Y2 = mv(self._Rm, np.concatenate([S, uh], axis=1))
-                bx = self._dot(Y2[:, :n])
-                bo = self._dot(Y2[:, n : 3 * n])
+                bx = _sum_sq(Y2[:, :n])
+                bo = _sum_sq(Y2[:, n : 3 * n])
                 t1 = self.c1_check - self.c1 - EPS_B
                 t2 = self.c2_check - self.c2 - EPS_B
                 ex, eo = bx - self.c1, bo - self.c2
@@ -664,8 +678,7 @@ class BatchSupervisor:
             out[idx], found[idx] = self._paper_op_2d_rows(g[idx], rr[idx], ut[idx], limit)
             return out, found
         f00, f01, f11 = self._f00, self._f01, self._f11
-        lo, hi = self._lo, self._hi
-        pb = np.minimum(np.maximum(ut, lo), hi)
+        pb = self._clip(ut)
         p0, p1 = pb[:, 0], pb[:, 1]
         g0, g1 = g[:, 0], g[:, 1]
         v = rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1

@@ -218,11 +218,10 @@ def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np
     R0, n0 = XH0.shape
     XWt = np.empty((T1, R0, n0))
     XWt[0] = XH0
-    UHt = np.ascontiguousarray(UH.transpose(1, 0, 2))
     AT, BT = np.ascontiguousarray(cert.A.T), np.ascontiguousarray(cert.B.T)
     for k in range(T1 - 1):
         np.matmul(XWt[k], AT, out=XWt[k + 1])
-        XWt[k + 1] += UHt[k] @ BT
+        XWt[k + 1] += UH[:, k] @ BT
     XW = XWt.transpose(1, 0, 2)
     thr = cert.delta + TOL
     R, n = X.shape[0], X.shape[2]

@@ -377,6 +377,12 @@ class BatchSupervisor:
             (float(self._lo[0]), float(self._hi[0])) if np.all(self._lo == self._lo[0]) and
             np.all(self._hi == self._hi[0]) else None)
         self._tiled: dict[int, tuple[Array, Array]] = {}
+        #: the 2-input OP's metric is diagonal (the planar certificates): see _paper_op_2d_diag
+        self._diag_w = self._w01 == 0.0 and self._w00 > 0.0 and self._w11 > 0.0
+        #: max of u'F'F u over U (inf for an unbounded U): with r'r, the scale of V's terms
+        umax2 = float(np.sum(np.maximum(self._lo * self._lo, self._hi * self._hi)))
+        qmax = float(np.max(np.linalg.eigvalsh(self._FT @ self._F))) * umax2 * 1.01
+        self._quad_max = qmax if np.isfinite(qmax) else np.inf  # (0 x inf: inf, every row to the scalar)
         mats = [self._G, self._Rm, self._F, self._FT, self._A, self._B]
         if self._enum is not None:
             mats.append(self._enum[0])
@@ -615,15 +621,26 @@ class BatchSupervisor:
         todo = live.copy()
         if self.policy == "paper":
             inb = self._in_U(ut)
-            res = r - lin(self._F, ut)  # a decision only: a near one goes to the scalar Supervisor
-            V, rr = _sum_sq(res), self._dot(r)
+            rr = _sum_sq(r)
+            # V(u_t) as a decision only: a value within the band of its level goes to the scalar
+            # Supervisor (every value here is within 1e-15 of the band's scale of the scalar's)
+            band = 1e-12 * (1.0 + rr + abs(limit) + self._quad_max)
+            diag = m == 2 and self._diag_w
+            if diag:  # V(u) = r'r - 2 g'u + u'F'F u, g = F'r by one product
+                g = r @ self._F
+                V = self._v2(g, rr, ut)
+            else:
+                V = _sum_sq(r - lin(self._F, ut))
             feas = inb & (limit >= V)  # objective 0: u_t itself, the exact optimum
-            unc |= inb & (np.abs(V - limit) <= 1e-12 * (1.0 + rr + abs(limit)))
+            unc |= inb & (np.abs(V - limit) <= band)
             uh = np.where(feas[:, None], ut, uh)
             ok |= feas
             todo &= ~feas
             if m == 2 and todo.any():
-                p, found = self._paper_op_2d(r, ut, limit - 1e-12, todo, rr)
+                if diag:
+                    p, found = self._paper_op_2d_diag(r, ut, g, rr, band, limit - 1e-12, todo, unc)
+                else:
+                    p, found = self._paper_op_2d(r, ut, limit - 1e-12, todo)
                 found &= todo
                 uh = np.where(found[:, None], p, uh)
                 ok |= found
@@ -643,6 +660,12 @@ class BatchSupervisor:
                     unc[fi] |= _near(V, limit, rr)
         return uh, ok & ~need, unc, need
 
+    def _v2(self, g: Array, rr: Array, p: Array) -> Array:
+        """V(p) = r'r - 2 g'p + p'F'F p over rows (m = 2), the scalar 2-input OP's own expression."""
+        p0, p1 = p[:, 0], p[:, 1]
+        return (rr - 2.0 * (g[:, 0] * p0 + g[:, 1] * p1) + self._f00 * p0 * p0 + 2.0 * self._f01 * p0 * p1
+                + self._f11 * p1 * p1)
+
     def _box_min(self, g: Array) -> tuple[Array, Mask]:
         """:meth:`SecurityOP._box_min` over rows (the same products): (minimiser in U, found)."""
         assert self._enum is not None
@@ -657,40 +680,40 @@ class BatchSupervisor:
         found = inside[rows, i]
         return np.minimum(np.maximum(Uc[rows, i], self._lo), self._hi), found
 
-    def _paper_op_2d(self, r: Array, ut: Array, limit: float, live: Mask, rr: Array) -> tuple[Array, Mask]:
-        """:meth:`SecurityOP._paper_op_2d` over rows: the same float operations in the same order
-        on the same inputs (g = F' r, r'r by the scalar's BLAS calls), so the same answer bit for
-        bit: (u_hat, found).
+    def _paper_op_2d(self, r: Array, ut: Array, limit: float, live: Mask) -> tuple[Array, Mask]:
+        """:meth:`SecurityOP._paper_op_2d` for the ``live`` rows: every candidate in its order over
+        arrays, the same float operations on the same inputs (g = F' r, r'r by the scalar's BLAS
+        calls), so the same answer bit for bit: (u_hat, found)."""
+        idx = np.flatnonzero(live)
+        out, found = np.zeros_like(ut), np.zeros(ut.shape[0], dtype=bool)
+        ri = r[idx]
+        out[idx], found[idx] = self._paper_op_2d_rows(mv(self._FT, ri), self._dot(ri), ut[idx], limit)
+        return out, found
 
-        With a diagonal metric (w01 = 0: the planar certificates) the clipped u_t is the nearest
-        point of U in floats too: every float operation of ``dist`` is monotone in |p_i - t_i|, and
-        |fl(p_i - t_i)| >= |fl(clip(t_i) - t_i)| for every p in U. So where the clipped u_t is
-        feasible (it is offered first) no later candidate, all of them in U, can be strictly nearer:
-        it is the answer, and the other candidates (the ellipse projection is an iteration) are
-        computed only for the other rows.
+    def _paper_op_2d_diag(self, r: Array, ut: Array, g: Array, rr: Array, band: Array, limit: float,
+                          live: Mask, unc: Mask) -> tuple[Array, Mask]:
+        """:meth:`SecurityOP._paper_op_2d` with a diagonal metric (w01 = 0: the planar certificates):
+        (u_hat, found); ``unc`` is set where the batch may not decide.
 
-        Every row's closed forms are computed; the others (the candidates after the clipped u_t)
-        only for ``live`` rows. ``rr``: r'r per row (the scalar's :func:`dot`)."""
-        g = mv(self._FT, r)
-        if not (self._w01 == 0.0 and self._w00 > 0.0 and self._w11 > 0.0):
-            idx = np.flatnonzero(live)
-            out, found = np.zeros_like(ut), np.zeros(ut.shape[0], dtype=bool)
-            out[idx], found[idx] = self._paper_op_2d_rows(g[idx], rr[idx], ut[idx], limit)
-            return out, found
-        f00, f01, f11 = self._f00, self._f01, self._f11
+        The clipped u_t is then the nearest point of U in floats too: every float operation of
+        ``dist`` is monotone in |p_i - t_i|, and |fl(p_i - t_i)| >= |fl(clip(t_i) - t_i)| for every
+        p in U. So where the clipped u_t is feasible (it is offered first) no later candidate, all
+        of them in U, can be strictly nearer: it is the answer. Its test V <= limit is decided here
+        from (g, rr) of :meth:`_op` beyond the ``band``, nearer by the scalar Supervisor. The
+        other live rows' candidates (the ellipse projection is an iteration) are the scalar's own,
+        from g and r'r by the scalar's BLAS calls: over arrays, or for a few rows by the scalar
+        OP's code on each (the same answer without the arrays' per-call cost)."""
         pb = self._clip(ut)
-        p0, p1 = pb[:, 0], pb[:, 1]
-        g0, g1 = g[:, 0], g[:, 1]
-        v = rr - 2.0 * (g0 * p0 + g1 * p1) + f00 * p0 * p0 + 2.0 * f01 * p0 * p1 + f11 * p1 * p1
+        v = self._v2(g, rr, pb)
         found = v <= limit
-        rest = np.flatnonzero(live & ~found)
+        unc |= live & (np.abs(v - limit) <= band)
+        rest = np.flatnonzero(live & ~found & ~unc)
         if rest.size > _FEW_ROWS:
-            pr, fr = self._paper_op_2d_rows(g[rest], rr[rest], ut[rest], limit)
+            rs = r[rest]
+            pr, fr = self._paper_op_2d_rows(mv(self._FT, rs), self._dot(rs), ut[rest], limit)
             pb[rest] = pr
             found[rest] = fr
         elif rest.size:
-            # a few rows: the scalar OP's own code on each (the same answer as the rows' candidates
-            # over arrays, without their per-call cost: the ellipse projection is a Newton loop)
             op = self._tpl._op
             for j in rest.tolist():
                 best = op._paper_op_2d(r[j], ut[j], limit)

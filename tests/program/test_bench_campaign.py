@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from sim.program.bench import bench_campaign
 from sim.program.campaign import run_campaign
 
@@ -11,9 +13,10 @@ def test_bench_campaign_reports_table_i_on_every_executor_and_the_ratios_it_meas
     # the contract of `bench --campaign --json`
     for key in ("batched_us_per_run_step", "scalar_us_per_run_step", "speedup"):
         assert res[key] > 0.0, key
-    assert res["speedup"] == round(res["scalar_us_per_run_step"] / res["batched_us_per_run_step"], 1)
-    assert res["speedup_chunk1000"] == round(res["scalar_us_per_run_step"]
-                                             / res["batched_us_per_run_step_chunk1000"], 1)
+    # the ratios of the unrounded times, rounded to 0.1: within 0.06 of the rounded times' ratio
+    assert res["speedup"] == pytest.approx(res["scalar_us_per_run_step"] / res["batched_us_per_run_step"], abs=0.06)
+    assert res["speedup_chunk1000"] == pytest.approx(res["scalar_us_per_run_step"]
+                                                     / res["batched_us_per_run_step_chunk1000"], abs=0.06)
     assert (res["runs"], res["steps"], res["chunk_runs"], res["scalar_runs_timed"]) == (300, 600, 1000, 2)
     # Table I itself: the bench ran the campaign the CLI runs (it raises if the two workers' guarded
     # block differs from the local one's)

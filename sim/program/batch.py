@@ -383,6 +383,12 @@ class BatchSupervisor:
         umax2 = float(np.sum(np.maximum(self._lo * self._lo, self._hi * self._hi)))
         qmax = float(np.max(np.linalg.eigvalsh(self._FT @ self._F))) * umax2 * 1.01
         self._quad_max = qmax if np.isfinite(qmax) else np.inf  # (0 x inf: inf, every row to the scalar)
+        #: for the active-set candidates (a rounding hair outside U at most): max |u'Hu| and max |u_i|
+        umax = float(np.max(np.maximum(np.abs(self._lo), np.abs(self._hi)))) * 1.01
+        self._umax = umax if np.isfinite(umax) else np.inf
+        qh = (float(np.max(np.abs(np.linalg.eigvalsh(self._enum[2])))) * umax2 * 1.03
+              if self._enum is not None else np.inf)
+        self._quad_H = qh if np.isfinite(qh) else np.inf
         mats = [self._G, self._Rm, self._F, self._FT, self._A, self._B]
         if self._enum is not None:
             mats.append(self._enum[0])
@@ -650,8 +656,9 @@ class BatchSupervisor:
             if self._enum is None:
                 need[idx] = True  # OSQP decides (m = 2, or an ill-conditioned F'F)
             else:
-                uc, found = self._box_min(mv(self._FT, r[idx]))
+                uc, found, tie = self._box_min(mv(self._FT, r[idx]))
                 need[idx[~found]] = True
+                unc[idx[tie]] = True
                 fi = idx[found]
                 if fi.size:
                     V, rr = self._V(r[fi], uc[found])
@@ -666,19 +673,41 @@ class BatchSupervisor:
         return (rr - 2.0 * (g[:, 0] * p0 + g[:, 1] * p1) + self._f00 * p0 * p0 + 2.0 * self._f01 * p0 * p1
                 + self._f11 * p1 * p1)
 
-    def _box_min(self, g: Array) -> tuple[Array, Mask]:
-        """:meth:`SecurityOP._box_min` over rows (the same products): (minimiser in U, found)."""
+    def _box_min(self, g: Array) -> tuple[Array, Mask, Mask]:
+        """:meth:`SecurityOP._box_min` over rows: (minimiser in U, found, uncertain). The candidates
+        are the scalar's (the same products); their objectives u'Hu - 2 g'u are computed by one
+        matrix product over all candidates of all rows (not the scalar's per-row products, a few
+        ulps from them), so the least is the scalar's choice where it is below every other inside
+        candidate's by more than a band (1e-12 of the terms' largest size); a nearer second is
+        uncertain (the scalar Supervisor decides)."""
         assert self._enum is not None
         M, c, H, lo_t, hi_t = self._enum
-        K = g.shape[0]
-        Uc = (mv(M, g) + c).reshape(K, -1, self.m)
-        inside = np.all((Uc >= lo_t) & (Uc <= hi_t), axis=2)
-        obj = ((np.matmul(Uc, H) - 2.0 * g[:, None, :]) * Uc).sum(axis=2)
+        K, m = g.shape[0], self.m
+        Uc = (mv(M, g) + c).reshape(K, -1, m)
+        ins = (Uc >= lo_t) & (Uc <= hi_t)  # every coordinate of every candidate, then per candidate:
+        inside = ins[:, :, 0].copy()  # an and over the m coordinates (a reduction over m is slower)
+        for j in range(1, m):
+            inside &= ins[:, :, j]
+        P = (Uc.reshape(-1, m) @ H).reshape(Uc.shape)
+        P -= 2.0 * g[:, None, :]
+        obj = np.einsum("ijk,ijk->ij", P, Uc)
         obj[~inside] = np.inf
-        i = np.argmin(obj, axis=1)
         rows = np.arange(K)
+        i = np.argmin(obj, axis=1)
         found = inside[rows, i]
-        return np.minimum(np.maximum(Uc[rows, i], self._lo), self._hi), found
+        if obj.shape[1] > 1:
+            best = obj[rows, i]
+            obj[rows, i] = np.inf
+            second = obj.min(axis=1)
+            # |u'Hu| <= quad_max and |g'u| <= |g|_1 max|u| over U: the size of the terms
+            if np.isfinite(self._umax) and np.isfinite(self._quad_H):
+                band = 1e-12 * (1.0 + self._quad_H + 2.0 * np.abs(g).sum(axis=1) * self._umax)
+                tie = found & ~(second - best > band)
+            else:  # an unbounded U: no size to scale a band by, the scalar Supervisor decides
+                tie = found.copy()
+        else:
+            tie = np.zeros(K, dtype=bool)
+        return np.minimum(np.maximum(Uc[rows, i], self._lo), self._hi), found, tie
 
     def _paper_op_2d(self, r: Array, ut: Array, limit: float, live: Mask) -> tuple[Array, Mask]:
         """:meth:`SecurityOP._paper_op_2d` for the ``live`` rows: every candidate in its order over

@@ -398,7 +398,10 @@ class BatchSupervisor:
         # short products whose BLAS routine adds in order: elementwise over runs (the same numbers)
         a, b = self._sl[0], self._sl[1]
         self._seq_dims = {k for k in {a, b - a, n, 2 * n} if elementwise_matches(None, k)}
-        self._ab_lin = elementwise_matches(self._A) and elementwise_matches(self._B)
+        # the model's products: elementwise where that is the BLAS routine's sum and cheaper (one or
+        # two columns: B; a wider A costs more as columns of products than as one call per row)
+        self._a_lin = self._A.shape[1] <= 2 and elementwise_matches(self._A)
+        self._b_lin = self._B.shape[1] <= 2 and elementwise_matches(self._B)
         self.R = 0
         self.XH: Array = np.zeros((0, n))
         self.secret_start: Mask = np.zeros(0, dtype=bool)
@@ -488,9 +491,8 @@ class BatchSupervisor:
 
     def predict(self, X: Array, U: Array) -> Array:
         """A x + B u per row, as the scalar campaign computes it (bit for bit)."""
-        if self._ab_lin:
-            return lin(self._A, X) + lin(self._B, U)
-        return mv(self._A, X) + mv(self._B, U)
+        return ((lin(self._A, X) if self._a_lin else mv(self._A, X)) +
+                (lin(self._B, U) if self._b_lin else mv(self._B, U)))
 
     def _dot(self, X: Array) -> Array:
         """:func:`dot`'s numbers: elementwise where they are the same for this length."""
@@ -636,7 +638,7 @@ class BatchSupervisor:
                 g = r @ self._F
                 V = self._v2(g, rr, ut)
             else:
-                V = _sum_sq(r - lin(self._F, ut))
+                V = _sum_sq(r - ut @ self._FT)  # F u_t by one product (the band covers its rounding)
             feas = inb & (limit >= V)  # objective 0: u_t itself, the exact optimum
             unc |= inb & (np.abs(V - limit) <= band)
             uh = np.where(feas[:, None], ut, uh)

@@ -286,6 +286,8 @@ class FixedPointMLP:
         #: layer i >= 1 fed by activations (|h| <= act_unit): its table units are finite and far below 2^50
         self._bounded = tuple(i > 0 and float(np.max(a * np.abs(W).sum(axis=0) + np.abs(b))) * _QTANH._scale
                               + _QTANH._n < 2.0**50 for i, (W, b) in enumerate(zip(self.W, self.b, strict=True)))
+        #: check_exact has proved a bound on the inputs (see forward's ``within_checked``)
+        self._checked_inputs = False
 
     def quantize(self, F: np.ndarray) -> np.ndarray:
         """Features ``F`` as integers in units of 2^-ACT_BITS (round half to even)."""
@@ -305,6 +307,8 @@ class FixedPointMLP:
             bound = np.full(W.shape[1], self.act_unit)
         if not worst < _EXACT_LIMIT:
             raise ValueError(f"fixed-point MLP could overflow exact float64 sums ({worst:.3g})")
+        # |pre-activations| < 2^52 in z units is |table units| < 2^25 + centre: far below 2^50
+        self._checked_inputs = True
         return worst
 
     def offset_table(self, offset: np.ndarray) -> np.ndarray:
@@ -313,12 +317,16 @@ class FixedPointMLP:
         return _QTANH.table_units(np.asarray(offset, dtype=np.float64))
 
     def forward(self, q: np.ndarray, offset: np.ndarray | None = None,
-                offset_table: np.ndarray | None = None) -> np.ndarray:
+                offset_table: np.ndarray | None = None, within_checked: bool = False) -> np.ndarray:
         """Outputs for quantized inputs ``q`` (n_in,) or (N, n_in); exact for each row.
         ``offset_table``: ``offset_table(offset)``, given by a caller that keeps it, so a batch's
         first layer comes out in the table's units directly (the same numbers, two passes fewer).
         A large batch is evaluated in blocks of rows (each row's numbers are its own, so the same
-        outputs), whose layers stay in the core's cache: :data:`BLOCK_VALUES`."""
+        outputs), whose layers stay in the core's cache: :data:`BLOCK_VALUES`.
+        ``within_checked``: the caller's inputs and offsets are within the bounds :meth:`check_exact`
+        was given (a clipped input, an offset of a bounded target), so the first layer's
+        pre-activations need no clipping into the activation table either (a NaN input gives NaN
+        either way)."""
         if q.ndim == 2:
             nb = -(-q.shape[0] * self._width // BLOCK_VALUES)
             if nb > 1:
@@ -328,12 +336,13 @@ class FixedPointMLP:
                 for a in range(0, R, rows):
                     b = min(R, a + rows)
                     out[a:b] = self._forward(q[a:b], None if offset is None else offset[a:b],
-                                             None if offset_table is None else offset_table[a:b])
+                                             None if offset_table is None else offset_table[a:b],
+                                             within_checked)
                 return out
-        return self._forward(q, offset, offset_table)
+        return self._forward(q, offset, offset_table, within_checked)
 
     def _forward(self, q: np.ndarray, offset: np.ndarray | None = None,
-                 offset_table: np.ndarray | None = None) -> np.ndarray:
+                 offset_table: np.ndarray | None = None, within_checked: bool = False) -> np.ndarray:
         L = len(self.W)
         fast = q.size // max(1, q.shape[-1]) * self.W[0].shape[1] >= QTANH_MIN_SIZE and _QTANH.ok
         if fast and L > 1 and (offset is None or offset_table is not None):
@@ -352,7 +361,8 @@ class FixedPointMLP:
                 if i > 1:
                     z = _QTANH.from_table_units(z, self._bounded[i - 1])
                 else:
-                    z = _QTANH.from_table_units(z if first_in_table else _QTANH.table_units(z))
+                    z = _QTANH.from_table_units(z if first_in_table else _QTANH.table_units(z),
+                                                within_checked and self._checked_inputs)
                 if i < L - 1:
                     z = z @ self._Wt[i]
                     z += self._bt[i]

@@ -401,7 +401,7 @@ class TrackerAgent:
         X = as_states(X, len(self._schedules), dim=2 * self._axes)
         self._refresh(k)
         Q = np.rint(np.minimum(np.maximum(np.multiply(X[:, :4], self._s), -self._qmax), self._qmax))
-        U = self._net.forward(Q, self._C, self._Ct)
+        U = self._net.forward(Q, self._C, self._Ct, within_checked=True)  # Q clipped, targets in range
         if self._axes == 2 and not self._scaled:
             return U
         return self._out(U, X, self._TD if self._axes == 3 else None)

@@ -42,6 +42,14 @@ def test_a_batch_through_the_table_equals_each_row_alone(monkeypatch, R: int) ->
     fast = net.forward(Q, C)
     rows = np.array([net.forward(Q[i], C[i]) for i in range(R)])  # one row: np.tanh itself
     assert np.array_equal(fast, rows)
+    # inputs within the bounds check_exact was given (the tracker's clipped features and targets):
+    # the first layer is not clipped into the table either, the same integers; a NaN stays NaN
+    assert net._checked_inputs
+    assert np.array_equal(net.forward(Q, C, net.offset_table(C), within_checked=True), fast)
+    Qn = Q.copy()
+    Qn[3, 1] = np.nan
+    out = net.forward(Qn, C, net.offset_table(C), within_checked=True)
+    assert np.isnan(out[3]).all() and np.array_equal(np.delete(out, 3, axis=0), np.delete(fast, 3, axis=0))
     monkeypatch.setattr(mlp, "QTANH_MIN_SIZE", 10**9)
     assert np.array_equal(net.forward(Q, C), fast)
 

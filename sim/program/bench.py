@@ -185,7 +185,7 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
     import tracemalloc
 
     from sim.program.campaign import _guarded_chunk, run_campaign, secret_starts
-    from sim.program.chunks import ArmSpec, CampaignSpec, campaign_seeds, run_chunk
+    from sim.program.chunks import ArmSpec, CampaignSpec, campaign_seeds, clear_scratch, run_chunk
     from sim.program.executors import limit_blas_threads
 
     limit_blas_threads()  # both sides alike
@@ -236,6 +236,7 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
         sc.append((time.process_time() - c) / (scalar_runs * steps))
     bw_k, bc_k = min(kw), min(kc)
     spec_big = CampaignSpec(cert_name, "tracker", big, steps, seed, (ArmSpec("paper", "paper"),), True)
+    clear_scratch()  # the chunk's buffers are made inside the measurement
     tracemalloc.start()
     run_chunk(spec_big, 0, big, campaign_seeds(big, seed))
     _, peak = tracemalloc.get_traced_memory()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -154,6 +155,31 @@ def _sum_squares(V: Array) -> Array:
     return out
 
 
+_SCRATCH = threading.local()
+
+
+def scratch(name: str, shape: tuple[int, ...], dtype: type = np.float64) -> NDArray[Any]:
+    """A buffer of this shape for a chunk's large arrays (its states, inputs, verdicts, the
+    witness), kept for the next chunk of the same shape in this thread: a fresh array's first
+    touch costs a page fault per 4 KB page (a 1000-run chunk's states are 19 MB, about 4,700 pages,
+    and a fault took up to 15 us on the 2-core VM the figures come from). Its contents are
+    undefined: every element is written before it is read. One per name and thread (a Dask worker
+    runs chunks on several threads), so chunks never share one; :func:`clear_scratch` drops them."""
+    bufs: dict[str, NDArray[Any]] | None = getattr(_SCRATCH, "bufs", None)
+    if bufs is None:
+        bufs = _SCRATCH.bufs = {}
+    buf = bufs.get(name)
+    if buf is None or buf.shape != shape or buf.dtype != np.dtype(dtype):
+        bufs.pop(name, None)  # the old one freed before the new one is made
+        buf = bufs[name] = np.empty(shape, dtype=dtype)
+    return buf
+
+
+def clear_scratch() -> None:
+    """Drop this thread's chunk buffers (``safesec bench`` does before it measures a chunk's peak)."""
+    _SCRATCH.bufs = {}
+
+
 def _run_blocks(R: int, T1: int, n: int) -> list[tuple[int, int]]:
     """Blocks [a, b) of runs of about _STATS_VALUES values each, for per-run statistics over the
     runs' states (R, T1, n), whose arrays stay in cache. Each block's rows take the same branch of
@@ -173,7 +199,8 @@ def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array,
     R, T1, n = X.shape
     Linv = np.linalg.inv(np.linalg.cholesky(cert.Q))
     thr = 1.0 + 1e-12
-    tol = 1e-12 * (1.0 + float(np.abs(X).max())) if X.size else 0.0  # of the whole chunk, as before
+    # of the whole chunk, as before: max |x| as the larger of max x and -min x (no array of |X|)
+    tol = 1e-12 * (1.0 + max(float(X.max()), -float(X.min()))) if X.size else 0.0
     safe = np.empty(R, dtype=bool)
     near = np.empty(R, dtype=bool)
     max_bar = np.empty(R)
@@ -209,14 +236,15 @@ def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np
     lo, hi = cert.input_box.lower, cert.input_box.upper
     ok = np.all(np.isfinite(X), axis=(1, 2)) & np.all(np.isfinite(UH), axis=(1, 2)) & np.all(np.isfinite(XH0), axis=1)
     ok &= _x0_minus_xs(cert, XH0)
-    ok &= ~np.any((lo > UH) | (hi < UH), axis=(1, 2))
+    for j in range(UH.shape[2] if UH.shape[1] else 0):  # u_hat in U: each input's least and largest
+        ok &= ~((lo[j] > UH[:, :, j].min(axis=1)) | (hi[j] < UH[:, :, j].max(axis=1)))
     # The witness re-simulated step by step over runs, time-major (each step's rows contiguous),
     # the products as BLAS makes them for R rows: a few ulps from witness_check's own, so a gap is
     # judged here only where it is farther than the band below (1e-9) from delta, far beyond the
     # rounding of a flight's steps (about 1e-11 m over 600), which gives the same decision for any
     # chunk size; a gap within the band is judged by witness_check itself.
     R0, n0 = XH0.shape
-    XWt = np.empty((T1, R0, n0))
+    XWt = scratch("witness", (T1, R0, n0))
     XWt[0] = XH0
     AT, BT = np.ascontiguousarray(cert.A.T), np.ascontiguousarray(cert.B.T)
     for k in range(T1 - 1):
@@ -428,7 +456,7 @@ def _make_agent(cert: Certificate, name: str, X0: Array, seeds: list[int]) -> An
 def _unguarded(cert: Certificate, spec: CampaignSpec, X0: Array, seeds: list[int]) -> RunArrays:
     agent = _make_agent(cert, spec.agent, X0, seeds)
     R, T = X0.shape[0], spec.steps
-    X = np.empty((R, T + 1, cert.n))
+    X = scratch("unguarded_states", (R, T + 1, cert.n))
     X[:, 0] = X0
     lo, hi = cert.input_box.lower, cert.input_box.upper
     AB = np.hstack([cert.A, cert.B])
@@ -572,11 +600,11 @@ def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
     R, T, n = X0.shape[0], spec.steps, cert.n
     W = None if arm.w_bound is None else _disturbances(seeds, T, n)
     wb = None if arm.w_bound is None else np.asarray(arm.w_bound, dtype=np.float64)
-    X = np.empty((R, T + 1, n))
-    UH = np.empty((R, T, cert.m))
+    X = scratch("guarded_states", (R, T + 1, n))
+    UH = scratch("guarded_uhat", (R, T, cert.m))
     X[:, 0] = X0
     XH0 = bs.reset(X0)
-    codes_k = np.empty((R, T), dtype=np.int8)  # every step's verdict index, counted at the end
+    codes_k = scratch("guarded_verdicts", (R, T), np.int8)  # every step's verdict index, counted at the end
     t_agent = t_step = t_model = 0.0
     t1 = clock()
     for k in range(T):

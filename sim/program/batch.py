@@ -377,6 +377,9 @@ class BatchSupervisor:
             (float(self._lo[0]), float(self._hi[0])) if np.all(self._lo == self._lo[0]) and
             np.all(self._hi == self._hi[0]) else None)
         self._tiled: dict[int, tuple[Array, Array]] = {}
+        #: clipping a value inside U returns it bit for bit (no bound is a zero, whose sign a
+        #: maximum of two zeros may not keep)
+        self._clip_keeps = bool(np.all(self._lo != 0.0) and np.all(self._hi != 0.0))
         #: the 2-input OP's metric is diagonal (the planar certificates): see _paper_op_2d_diag
         self._diag_w = self._w01 == 0.0 and self._w00 > 0.0 and self._w11 > 0.0
         #: max of u'F'F u over U (inf for an unbounded U): with r'r, the scale of V's terms
@@ -409,6 +412,7 @@ class BatchSupervisor:
         self.deadman_fallback_unsafe = np.zeros(0, dtype=np.int64)
         self.stats = StepStats()
         self._sups: dict[int, Supervisor] = {}
+        self._S: Array = np.zeros((0, 2 * n + m))  # a step's [x, u_ai, x_hat] rows, reused
 
     # ------------------------------------------------------------------ Alg. 1, lines 1-4
 
@@ -515,7 +519,11 @@ class BatchSupervisor:
         all_valid = bool(valid.all())
         unc = np.zeros(R, dtype=bool) if self.exact_products else np.ones(R, dtype=bool)
         osqp = np.zeros(R, dtype=bool)  # u_hat from the run's own OSQP (as the scalar step would ask it)
-        S = np.concatenate([X, Ua if all_valid else np.where(valid[:, None], Ua, 0.0), self.XH], axis=1)
+        S = self._S if self._S.shape[0] == R else np.empty((R, 2 * n + m))  # [x, u_ai (0 if invalid), x_hat]
+        self._S = S
+        S[:, :n] = X
+        S[:, n : n + m] = Ua if all_valid else np.where(valid[:, None], Ua, 0.0)
+        S[:, n + m :] = self.XH
         Y = mv(self._G, S)
         a, b, c, d = self._sl
         USH = self._clip(Y[:, c : d + m])  # [u_s, u_hat_s] clipped into U: np.clip's values, NaN included
@@ -549,7 +557,7 @@ class BatchSupervisor:
             # OSQP: the run's own scalar OP (its OSQP, warm-started from the run's previous solves)
             # proposes u_hat from the same r and u_t; the re-check below is the batch's
             limit = self.c2_check - EPS_B
-            for r in np.flatnonzero(u_osqp & opr & ~unc).tolist():
+            for r in (np.flatnonzero(u_osqp & opr & ~unc).tolist() if u_osqp.any() else ()):
                 res = self.scalar(r)._op.solve(Y[r, a:b], Y[r, b:c], limit, self.policy)
                 if res.uhat is not None:
                     uh[r] = res.uhat
@@ -641,7 +649,6 @@ class BatchSupervisor:
                 V = _sum_sq(r - ut @ self._FT)  # F u_t by one product (the band covers its rounding)
             feas = inb & (limit >= V)  # objective 0: u_t itself, the exact optimum
             unc |= inb & (np.abs(V - limit) <= band)
-            uh = np.where(feas[:, None], ut, uh)
             ok |= feas
             todo &= ~feas
             if m == 2 and todo.any():
@@ -650,9 +657,13 @@ class BatchSupervisor:
                 else:
                     p, found = self._paper_op_2d(r, ut, limit - 1e-12, todo)
                 found &= todo
-                uh = np.where(found[:, None], p, uh)
+                # diag: p is clip(u_t), so u_t itself bit for bit where feasible (inside U)
+                uh = (p if diag and self._clip_keeps else
+                      np.where(found[:, None], p, np.where(feas[:, None], ut, uh)))
                 ok |= found
                 todo &= ~found  # the rest: min V over U, as the scalar OP goes on
+            else:
+                uh = np.where(feas[:, None], ut, uh)
         if todo.any():
             idx = np.flatnonzero(todo)
             if self._enum is None:

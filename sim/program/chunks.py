@@ -159,10 +159,13 @@ _SCRATCH = threading.local()
 
 
 def scratch(name: str, shape: tuple[int, ...], dtype: type = np.float64) -> NDArray[Any]:
-    """A buffer of this shape for a chunk's large arrays (its states, inputs, verdicts, the
-    witness), kept for the next chunk of the same shape in this thread: a fresh array's first
-    touch costs a page fault per 4 KB page (a 1000-run chunk's states are 19 MB, about 4,700 pages,
-    and a fault took up to 15 us on the 2-core VM the figures come from). Its contents are
+    """A buffer of this shape, kept for the next chunk of the same shape in this thread: the runs'
+    states (R, T+1, n), a chunk's largest array, written by every arm in turn (one arm at a time,
+    and nothing an arm returns is a view of it). A fresh array's first touch costs a page fault per
+    4 KB page (a 1000-run chunk's states are 19 MB, about 4,700 pages; a fault took up to 15 us on
+    the 2-core VM the figures come from). Kept for this one array only, it costs no memory beyond
+    the chunk's peak (57.6 MB for 1000 runs, both arms, with and without it); the verdicts, u_hat
+    and the witness kept as well raised a process's footprint by 30 MB. Its contents are
     undefined: every element is written before it is read. One per name and thread (a Dask worker
     runs chunks on several threads), so chunks never share one; :func:`clear_scratch` drops them."""
     bufs: dict[str, NDArray[Any]] | None = getattr(_SCRATCH, "bufs", None)
@@ -244,7 +247,7 @@ def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np
     # rounding of a flight's steps (about 1e-11 m over 600), which gives the same decision for any
     # chunk size; a gap within the band is judged by witness_check itself.
     R0, n0 = XH0.shape
-    XWt = scratch("witness", (T1, R0, n0))
+    XWt = np.empty((T1, R0, n0))
     XWt[0] = XH0
     AT, BT = np.ascontiguousarray(cert.A.T), np.ascontiguousarray(cert.B.T)
     for k in range(T1 - 1):
@@ -456,7 +459,7 @@ def _make_agent(cert: Certificate, name: str, X0: Array, seeds: list[int]) -> An
 def _unguarded(cert: Certificate, spec: CampaignSpec, X0: Array, seeds: list[int]) -> RunArrays:
     agent = _make_agent(cert, spec.agent, X0, seeds)
     R, T = X0.shape[0], spec.steps
-    X = scratch("unguarded_states", (R, T + 1, cert.n))
+    X = scratch("states", (R, T + 1, cert.n))  # the guarded arms' too: one arm at a time
     X[:, 0] = X0
     lo, hi = cert.input_box.lower, cert.input_box.upper
     AB = np.hstack([cert.A, cert.B])
@@ -600,11 +603,11 @@ def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
     R, T, n = X0.shape[0], spec.steps, cert.n
     W = None if arm.w_bound is None else _disturbances(seeds, T, n)
     wb = None if arm.w_bound is None else np.asarray(arm.w_bound, dtype=np.float64)
-    X = scratch("guarded_states", (R, T + 1, n))
-    UH = scratch("guarded_uhat", (R, T, cert.m))
+    X = scratch("states", (R, T + 1, n))
+    UH = np.empty((R, T, cert.m))
     X[:, 0] = X0
     XH0 = bs.reset(X0)
-    codes_k = scratch("guarded_verdicts", (R, T), np.int8)  # every step's verdict index, counted at the end
+    codes_k = np.empty((R, T), dtype=np.int8)  # every step's verdict index, counted at the end
     t_agent = t_step = t_model = 0.0
     t1 = clock()
     for k in range(T):

@@ -164,7 +164,7 @@ def scratch(name: str, shape: tuple[int, ...], dtype: type = np.float64) -> NDAr
     and nothing an arm returns is a view of it). A fresh array's first touch costs a page fault per
     4 KB page (a 1000-run chunk's states are 19 MB, about 4,700 pages; a fault took up to 15 us on
     the 2-core VM the figures come from). Kept for this one array only, it costs no memory beyond
-    the chunk's peak (57.6 MB for 1000 runs, both arms, with and without it); the verdicts, u_hat
+    the chunk's peak (1000 runs, both arms: 57.6 MB made afresh, 19.2 + 39.2 MB with it kept); the verdicts, u_hat
     and the witness kept as well raised a process's footprint by 30 MB. Its contents are
     undefined: every element is written before it is read. One per name and thread (a Dask worker
     runs chunks on several threads), so chunks never share one; :func:`clear_scratch` drops them."""

@@ -17,7 +17,7 @@ from guard.vehicle.deadman_setup import DEADMAN_EPS
 from sim.agents import make_agent
 from sim.program.batch import BatchSupervisor, deadman_margins
 from sim.program.campaign import _guarded_chunk, _safe, secret_starts
-from sim.program.chunks import ArmSpec, CampaignSpec, _view, campaign_seeds, run_chunk
+from sim.program.chunks import ArmSpec, CampaignSpec, ChunkResult, _view, campaign_seeds, run_chunk
 
 CERTS = {name: load_certificate(name) for name in ("quadrotor_2d", "quadrotor_3d", "px4_lag_2d", "px4_lag_3d")}
 
@@ -193,6 +193,36 @@ def test_a_batched_chunk_gives_the_scalar_campaign_and_any_split_the_same_runs(c
             assert np.array_equal(joined, getattr(whole.arms[name], field)), (name, field)
 
 
+def test_chunks_on_two_threads_at_once_keep_their_own_state_buffers() -> None:
+    """The runs' states live in a per-thread buffer kept between chunks (a Dask worker runs chunks
+    on several threads): two threads stepping chunks of one shape at once give what each gives
+    alone, and a thread's next chunk starts from its own states."""
+    import threading
+
+    spec = CampaignSpec("quadrotor_2d", "tracker", 40, 120, 2, (ArmSpec("paper", "paper"),), True, keep=40)
+    alone = [run_chunk(spec, a, a + 20, campaign_seeds(40, 2)[a : a + 20]) for a in (0, 20)]
+    got: dict[int, list[ChunkResult]] = {0: [], 1: []}
+
+    def work(i: int) -> None:
+        a = 20 * i
+        for _ in range(3):
+            got[i].append(run_chunk(spec, a, a + 20, campaign_seeds(40, 2)[a : a + 20]))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i in (0, 1):
+        assert len(got[i]) == 3
+        for res in got[i]:
+            for name in ("unguarded", "paper"):
+                mine, ref = res.arms[name], alone[i].arms[name]
+                assert mine.traj is not None and ref.traj is not None
+                assert np.array_equal(mine.traj, ref.traj) and np.array_equal(mine.counts, ref.counts)
+                assert np.array_equal(mine.max_hx, ref.max_hx) and np.array_equal(mine.opaque, ref.opaque)
+
+
 def test_the_batched_revelation_audit_equals_the_audit() -> None:
     from guard.decide.opacity import RevelationAudit, _dist_to_polygon
     from sim.program.chunks import _polygon_distances, audit_runs
@@ -238,7 +268,11 @@ def test_the_batched_budget_arm_is_the_scalar_campaign(monkeypatch: pytest.Monke
     arm = ArmSpec("budget", "paper", budget=True)
     calls: list[int] = []
     scalar = chunks._budget_scalar
-    monkeypatch.setattr(chunks, "_budget_scalar", lambda *a: calls.append(1) or scalar(*a))
+    def counted(*a):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return scalar(*a)
+
+    monkeypatch.setattr(chunks, "_budget_scalar", counted)
     got, st = chunks._budget(cert, spec, arm, X0, seeds)
     assert not calls and st.batched + st.scalar_osqp + st.scalar_uncertain == R * T
     ref, _ = scalar(cert, spec, arm, X0, seeds)

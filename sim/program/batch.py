@@ -640,20 +640,16 @@ class BatchSupervisor:
             rr = _sum_sq(r)
             # V(u_t) as a decision only: a value within the band of its level goes to the scalar
             # Supervisor (every value here is within 1e-15 of the band's scale of the scalar's)
-            band = 1e-12 * (1.0 + rr + abs(limit) + self._quad_max)
+            band = 1e-12 * (rr + (1.0 + abs(limit) + self._quad_max))
             diag = m == 2 and self._diag_w
-            if diag:  # V(u) = r'r - 2 g'u + u'F'F u, g = F'r by one product
-                g = r @ self._F
-                V = self._v2(g, rr, ut)
-            else:
-                V = _sum_sq(r - ut @ self._FT)  # F u_t by one product (the band covers its rounding)
+            V = _sum_sq(r - ut @ self._FT)  # F u_t by one product (the band covers its rounding)
             feas = inb & (limit >= V)  # objective 0: u_t itself, the exact optimum
             unc |= inb & (np.abs(V - limit) <= band)
             ok |= feas
             todo &= ~feas
             if m == 2 and todo.any():
                 if diag:
-                    p, found = self._paper_op_2d_diag(r, ut, g, rr, band, limit - 1e-12, todo, unc)
+                    p, found = self._paper_op_2d_diag(r, ut, band, limit - 1e-12, todo, unc)
                 else:
                     p, found = self._paper_op_2d(r, ut, limit - 1e-12, todo)
                 found &= todo
@@ -679,12 +675,6 @@ class BatchSupervisor:
                     ok[fi] = limit >= V
                     unc[fi] |= _near(V, limit, rr)
         return uh, ok & ~need, unc, need
-
-    def _v2(self, g: Array, rr: Array, p: Array) -> Array:
-        """V(p) = r'r - 2 g'p + p'F'F p over rows (m = 2), the scalar 2-input OP's own expression."""
-        p0, p1 = p[:, 0], p[:, 1]
-        return (rr - 2.0 * (g[:, 0] * p0 + g[:, 1] * p1) + self._f00 * p0 * p0 + 2.0 * self._f01 * p0 * p1
-                + self._f11 * p1 * p1)
 
     def _box_min(self, g: Array) -> tuple[Array, Mask, Mask]:
         """:meth:`SecurityOP._box_min` over rows: (minimiser in U, found, uncertain). The candidates
@@ -732,8 +722,8 @@ class BatchSupervisor:
         out[idx], found[idx] = self._paper_op_2d_rows(mv(self._FT, ri), self._dot(ri), ut[idx], limit)
         return out, found
 
-    def _paper_op_2d_diag(self, r: Array, ut: Array, g: Array, rr: Array, band: Array, limit: float,
-                          live: Mask, unc: Mask) -> tuple[Array, Mask]:
+    def _paper_op_2d_diag(self, r: Array, ut: Array, band: Array, limit: float, live: Mask,
+                          unc: Mask) -> tuple[Array, Mask]:
         """:meth:`SecurityOP._paper_op_2d` with a diagonal metric (w01 = 0: the planar certificates):
         (u_hat, found); ``unc`` is set where the batch may not decide.
 
@@ -741,12 +731,13 @@ class BatchSupervisor:
         ``dist`` is monotone in |p_i - t_i|, and |fl(p_i - t_i)| >= |fl(clip(t_i) - t_i)| for every
         p in U. So where the clipped u_t is feasible (it is offered first) no later candidate, all
         of them in U, can be strictly nearer: it is the answer. Its test V <= limit is decided here
-        from (g, rr) of :meth:`_op` beyond the ``band``, nearer by the scalar Supervisor. The
+        from ||r - F p||^2 (F p by one product; the scalar evaluates its closed form r'r - 2 g'p +
+        p'F'F p) beyond the ``band`` of :meth:`_op`, nearer by the scalar Supervisor. The
         other live rows' candidates (the ellipse projection is an iteration) are the scalar's own,
         from g and r'r by the scalar's BLAS calls: over arrays, or for a few rows by the scalar
         OP's code on each (the same answer without the arrays' per-call cost)."""
         pb = self._clip(ut)
-        v = self._v2(g, rr, pb)
+        v = _sum_sq(r - pb @ self._FT)
         found = v <= limit
         unc |= live & (np.abs(v - limit) <= band)
         rest = np.flatnonzero(live & ~found & ~unc)

@@ -316,10 +316,11 @@ class ProcessSender:
             if left <= 0.0:
                 return None
             try:
-                select.select([w.replies], [], [], left)
+                ready, _, _ = select.select([w.replies], [], [], left)
             except InterruptedError:
                 continue
-            self._read(w)
+            if ready:  # the pipe blocks: read only what select saw (else a silent worker hangs us)
+                self._read(w)
 
     def _read(self, w: _Worker) -> None:
         try:

@@ -191,6 +191,29 @@ def test_a_killed_worker_is_reported_dead_and_a_give_up_report_is_not_taken_for_
     tx.close()
 
 
+def test_waiting_on_a_silent_worker_ends_at_its_timeout() -> None:
+    """The wait for one worker's reply (the start-up's ready report uses it) returns None when the
+    timeout passes with nothing to read: the reply pipe blocks, so it must not be read unasked
+    (a start-up whose worker never reports then fails with a LinkError instead of hanging)."""
+    import threading
+
+    rx, tx = _udp_pair()
+    sender = ProcessSender(TimedChannel(tx.fileno(), "udp"), realtime=False)
+    try:
+        w = sender._workers[0]
+        out: list[object] = []
+        t = threading.Thread(target=lambda: out.append(sender._reply_of(w, 0.05)), daemon=True)
+        t0 = time.monotonic()
+        t.start()
+        t.join(5.0)
+        assert not t.is_alive(), "the wait for a silent worker did not return"
+        assert out == [None] and time.monotonic() - t0 < 2.0
+    finally:
+        sender.close()
+    rx.close()
+    tx.close()
+
+
 def _received(rx: socket.socket, wait: float = 0.2) -> list[bytes]:
     rx.settimeout(wait)
     got = []

@@ -382,16 +382,14 @@ class BatchSupervisor:
         self._clip_keeps = bool(np.all(self._lo != 0.0) and np.all(self._hi != 0.0))
         #: the 2-input OP's metric is diagonal (the planar certificates): see _paper_op_2d_diag
         self._diag_w = self._w01 == 0.0 and self._w00 > 0.0 and self._w11 > 0.0
-        #: max of u'F'F u over U (inf for an unbounded U): with r'r, the scale of V's terms
+        #: max of u'F'F u over U and a rounding hair beyond it (the active-set candidates, whose
+        #: objective's H is F'F), inf for an unbounded U: with r'r, the scale of V's terms
         umax2 = float(np.sum(np.maximum(self._lo * self._lo, self._hi * self._hi)))
-        qmax = float(np.max(np.linalg.eigvalsh(self._FT @ self._F))) * umax2 * 1.01
+        qmax = float(np.max(np.linalg.eigvalsh(self._FT @ self._F))) * umax2 * 1.03
         self._quad_max = qmax if np.isfinite(qmax) else np.inf  # (0 x inf: inf, every row to the scalar)
-        #: for the active-set candidates (a rounding hair outside U at most): max |u'Hu| and max |u_i|
+        #: max |u_i| over U and the hair (the candidates' g'u term)
         umax = float(np.max(np.maximum(np.abs(self._lo), np.abs(self._hi)))) * 1.01
         self._umax = umax if np.isfinite(umax) else np.inf
-        qh = (float(np.max(np.abs(np.linalg.eigvalsh(self._enum[2])))) * umax2 * 1.03
-              if self._enum is not None else np.inf)
-        self._quad_H = qh if np.isfinite(qh) else np.inf
         mats = [self._G, self._Rm, self._F, self._FT, self._A, self._B]
         if self._enum is not None:
             mats.append(self._enum[0])
@@ -548,7 +546,7 @@ class BatchSupervisor:
             unc[idx] |= near | _near(mg, self.deadman.eps)
         opr = cand & ~dm_rej
         acc = np.zeros(R, dtype=bool)
-        XHn = None
+        XHn = self.predict(self.XH, UHS)  # lines 20-21: x_hat under the witness fallback
         UH = UHS
         if opr.any():
             # line 11: the OP proposes u_hat for every row (nothing trusted yet; only opr's count)
@@ -576,10 +574,7 @@ class BatchSupervisor:
                 unc |= ok & (_near(ex, t1, bx) | _near(eo, t2, bo))
                 acc1 = acc[:, None]
                 UH = np.where(acc1, uh, UHS)
-                # lines 20-21: x_hat advances under the witness fallback where u_ai is not accepted
-                XHn = np.where(acc1, Y2[:, 3 * n :], self.predict(self.XH, UHS))
-        if XHn is None:  # lines 20-21 for every row
-            XHn = self.predict(self.XH, UHS)
+                XHn = np.where(acc1, Y2[:, 3 * n :], XHn)  # line 21 where u_ai is accepted
         U = np.where(acc[:, None], Ua, US)
         # verdicts: invalid, else rejected_safety (monitor or dead-man gate), else the OP's
         codes = np.where(acc, _ACC, np.where(opr, _SECURITY, np.where(valid, _SAFETY, _INVALID)))
@@ -703,8 +698,8 @@ class BatchSupervisor:
             obj[rows, i] = np.inf
             second = obj.min(axis=1)
             # |u'Hu| <= quad_max and |g'u| <= |g|_1 max|u| over U: the size of the terms
-            if np.isfinite(self._umax) and np.isfinite(self._quad_H):
-                band = 1e-12 * (1.0 + self._quad_H + 2.0 * np.abs(g).sum(axis=1) * self._umax)
+            if np.isfinite(self._umax) and np.isfinite(self._quad_max):
+                band = 1e-12 * (1.0 + self._quad_max + 2.0 * np.abs(g).sum(axis=1) * self._umax)
                 tie = found & ~(second - best > band)
             else:  # an unbounded U: no size to scale a band by, the scalar Supervisor decides
                 tie = found.copy()

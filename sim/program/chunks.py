@@ -36,7 +36,7 @@ from guard.decide.deadman import DeadmanCheck, HoldModel
 from guard.decide.opacity import TOL, RevelationAudit, witness_check
 from guard.decide.supervisor import VERDICTS
 from guard.vehicle.deadman_setup import DEADMAN_EPS
-from sim.program.batch import LIN_LONG_ROWS, BatchSupervisor, StepStats, lin
+from sim.program.batch import LIN_LONG_ROWS, BatchSupervisor, StepStats, lin, seq_dot
 from sim.program.scalar import guarded_chunk
 from sim.program.supervisors import cached_certificate
 
@@ -145,36 +145,26 @@ class ChunkResult:
 _STATS_VALUES = 1 << 16  # state values per block of runs in _state_stats and witness_ok (512 KB)
 
 
-def _sum_squares(V: Array) -> Array:
-    """Each row's sum of squares, added column by column in order: the same numbers whatever the
-    layout of V (numpy's own row sum adds 8 or more contiguous values pairwise, but a transposed
-    array's, as :func:`lin` gives for long arrays, in order), so whatever the chunk size."""
-    out = V[:, 0] * V[:, 0]
-    for j in range(1, V.shape[1]):
-        out += V[:, j] * V[:, j]
-    return out
-
-
 _SCRATCH = threading.local()
 
 
-def scratch(name: str, shape: tuple[int, ...], dtype: type = np.float64) -> NDArray[Any]:
+def scratch(name: str, shape: tuple[int, ...]) -> Array:
     """A buffer of this shape, kept for the next chunk of the same shape in this thread: the runs'
     states (R, T+1, n), a chunk's largest array, written by every arm in turn (one arm at a time,
     and nothing an arm returns is a view of it). A fresh array's first touch costs a page fault per
     4 KB page (a 1000-run chunk's states are 19 MB, about 4,700 pages; a fault took up to 15 us on
     the 2-core VM the figures come from). Kept for this one array only, it costs no memory beyond
-    the chunk's peak (1000 runs, both arms: 57.6 MB made afresh, 19.2 + 39.2 MB with it kept); the verdicts, u_hat
-    and the witness kept as well raised a process's footprint by 30 MB. Its contents are
+    the chunk's peak (1000 runs, both arms: 57.6 MB made afresh, 19.2 + 39.2 MB with it kept);
+    the verdicts, u_hat and the witness kept as well raised a process's footprint by 30 MB. Its contents are
     undefined: every element is written before it is read. One per name and thread (a Dask worker
     runs chunks on several threads), so chunks never share one; :func:`clear_scratch` drops them."""
-    bufs: dict[str, NDArray[Any]] | None = getattr(_SCRATCH, "bufs", None)
+    bufs: dict[str, Array] | None = getattr(_SCRATCH, "bufs", None)
     if bufs is None:
         bufs = _SCRATCH.bufs = {}
     buf = bufs.get(name)
-    if buf is None or buf.shape != shape or buf.dtype != np.dtype(dtype):
+    if buf is None or buf.shape != shape:
         bufs.pop(name, None)  # the old one freed before the new one is made
-        buf = bufs[name] = np.empty(shape, dtype=dtype)
+        buf = bufs[name] = np.empty(shape)
     return buf
 
 
@@ -212,7 +202,7 @@ def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array,
         flat = X[a:b].reshape(-1, n)
         Hx = lin(cert.H, flat).reshape(b - a, T1, -1)
         v = lin(Linv, flat)
-        max_bar[a:b] = (_sum_squares(v) - cert.c1).reshape(b - a, T1).max(axis=1)
+        max_bar[a:b] = (seq_dot(v) - cert.c1).reshape(b - a, T1).max(axis=1)
         safe[a:b] = np.all(Hx <= thr, axis=(1, 2))
         near[a:b] = np.any(np.abs(Hx - thr) <= tol, axis=(1, 2))
         max_hx[a:b] = Hx.max(axis=(1, 2))
@@ -260,7 +250,7 @@ def witness_ok(cert: Certificate, X: Array, XH0: Array, UH: Array) -> NDArray[np
     close = np.empty(R, dtype=bool)
     for a, b in _run_blocks(R, T1, n):
         D = (X[a:b] - XW[a:b]).reshape(-1, n)
-        dist = np.sqrt(_sum_squares(lin(cert.C, D))).reshape(b - a, T1)
+        dist = np.sqrt(seq_dot(lin(cert.C, D))).reshape(b - a, T1)
         far[a:b] = np.any(dist > thr, axis=1)
         close[a:b] = np.any(np.abs(dist - thr) <= 1e-9 * (1.0 + thr), axis=1)
     out = ok & ~far

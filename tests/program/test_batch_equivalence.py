@@ -131,19 +131,18 @@ def test_tightened_levels_and_the_scalar_fallback_path_are_identical_too(monkeyp
     assert st.scalar_uncertain > 20
 
 
-@pytest.mark.parametrize(("cert_name", "agent", "scale"), [("quadrotor_2d", "tracker", "_quad_max"),
-                                                          ("quadrotor_3d", "adversarial", "_quad_H")])
+@pytest.mark.parametrize(("cert_name", "agent"), [("quadrotor_2d", "tracker"), ("quadrotor_3d", "adversarial")])
 def test_the_tests_decided_beyond_a_band_hand_the_near_ones_to_the_scalar_supervisor(
-        monkeypatch: pytest.MonkeyPatch, cert_name: str, agent: str, scale: str) -> None:
-    """The OP's feasibility tests (the 2-input closed form: the band scaled by _quad_max) and the
-    choice among the active-set candidates (3 inputs: by _quad_H) are decided in the batch only
+        monkeypatch: pytest.MonkeyPatch, cert_name: str, agent: str) -> None:
+    """The OP's feasibility tests (2 inputs) and the choice among the active-set candidates
+    (3 inputs), both with bands scaled by _quad_max, are decided in the batch only
     beyond a band: with the band's scale made huge, those steps go to the run's scalar Supervisor,
     and the runs are still identical."""
     init = BatchSupervisor.__init__
 
     def wide(self, *a, **k):  # type: ignore[no-untyped-def]
         init(self, *a, **k)
-        setattr(self, scale, 1e15)
+        self._quad_max = 1e15
 
     monkeypatch.setattr(BatchSupervisor, "__init__", wide)
     st = _lockstep(cert_name, agent, "paper", runs=4, steps=60)

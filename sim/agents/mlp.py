@@ -13,11 +13,18 @@ not depend on how BLAS blocks it: one row evaluated alone (``act``) gives bit fo
 output as that row inside a batch of N (``act_batch``), on any BLAS build. The rounding changes the
 output by about 1e-3 at most (measured by ``train_tracker``); ``check_exact`` proves the 2^53
 bound for a given input bound.
+
+A batch's hidden activations rint(2^ACT_BITS tanh(.)) come either from ``np.tanh`` itself or from
+:class:`QuantTanh`'s table, whichever is faster on this machine (:func:`batch_activation`,
+measured once per process): the same integers either way, so the choice changes only the time.
+numpy's float64 ``tanh`` is a SIMD loop on most x86 builds of numpy 2 (about 1 ns an element) and
+a scalar libm call per element on others (about 30 ns), where the table is about 3x cheaper.
 """
 
 from __future__ import annotations
 
 import itertools
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -26,12 +33,14 @@ import numpy as np
 
 __all__ = [
     "ACT_BITS",
+    "BATCH_ACTIVATIONS",
     "WEIGHT_BITS",
     "Adam",
     "FixedPointMLP",
     "MLPParams",
     "QuantTanh",
     "backward",
+    "batch_activation",
     "forward",
     "forward_train",
     "init_params",
@@ -156,8 +165,12 @@ class Adam:
 
 
 QTANH_MIN_SIZE = 2048
-"""Hidden layers of at least this many numbers (a batch) go through :class:`QuantTanh`; smaller
-ones (one state) through ``np.tanh`` itself, which is cheaper there. Both give the same integers."""
+"""Hidden layers of at least this many numbers (a batch) go through :class:`QuantTanh` where the
+table is the faster (:func:`batch_activation`); smaller ones (one state) always through ``np.tanh``
+itself, which is cheaper there. Both give the same integers."""
+
+BATCH_ACTIVATIONS = ("tanh", "table")
+"""How a batch's hidden activations are computed: ``np.tanh`` itself, or :class:`QuantTanh`."""
 
 
 BLOCK_VALUES = 32768
@@ -259,6 +272,37 @@ class QuantTanh:
 _MAGIC = 1.5 * 2.0**52
 _MAGIC_BITS = int(np.array(_MAGIC).view(np.int64))
 _QTANH = QuantTanh()
+_BATCH_ACTIVATION: str | None = None  # batch_activation()'s measurement, once per process
+
+
+def batch_activation() -> str:
+    """The faster way here to compute a batch's hidden activations: ``"table"`` (:class:`QuantTanh`)
+    if it takes under 3/4 of the time of ``np.tanh`` with its scaling and rounding on 16384
+    typical pre-activations (best of five, alternated), else ``"tanh"``; ``"tanh"`` if the table's
+    start-up check failed. Measured on first use, once per process (about a millisecond). Both give
+    the same integers, so the choice changes only the time."""
+    global _BATCH_ACTIVATION
+    if _BATCH_ACTIVATION is None:
+        choice = "tanh"
+        if _QTANH.ok:
+            q = _QTANH
+            z = np.rint(np.random.default_rng(1).normal(0.0, 2.5, 16384) / q._zu)
+            best = {"tanh": np.inf, "table": np.inf}
+            for _ in range(5):
+                t0 = time.perf_counter()
+                q(z)
+                t1 = time.perf_counter()
+                h = z * q._zu
+                np.tanh(h, out=h)
+                h *= q._a
+                np.rint(h, out=h)
+                t2 = time.perf_counter()
+                best["table"] = min(best["table"], t1 - t0)
+                best["tanh"] = min(best["tanh"], t2 - t1)
+            if best["table"] < 0.75 * best["tanh"]:
+                choice = "table"
+        _BATCH_ACTIVATION = choice
+    return _BATCH_ACTIVATION
 
 
 class FixedPointMLP:
@@ -286,8 +330,30 @@ class FixedPointMLP:
         #: layer i >= 1 fed by activations (|h| <= act_unit): its table units are finite and far below 2^50
         self._bounded = tuple(i > 0 and float(np.max(a * np.abs(W).sum(axis=0) + np.abs(b))) * _QTANH._scale
                               + _QTANH._n < 2.0**50 for i, (W, b) in enumerate(zip(self.W, self.b, strict=True)))
+        # every layer in np.tanh's units: the weights and biases times z_unit (a power of two, so
+        # the same exact sums scaled, bit for bit: the products give tanh's argument directly)
+        self._Wz = tuple(W * self.z_unit for W in self.W)
+        self._bz = tuple(b * self.z_unit for b in self.b)
         #: check_exact has proved a bound on the inputs (see forward's ``within_checked``)
         self._checked_inputs = False
+        self._batch_path: str | None = None  # batch_path, fixed on first use
+
+    @property
+    def batch_path(self) -> str:
+        """How this network computes a batch's hidden activations (:data:`BATCH_ACTIVATIONS`):
+        :func:`batch_activation`'s choice, fixed for the network on first use (so the offsets
+        :meth:`offset_table` gave stay in the units its batches use)."""
+        if self._batch_path is None:
+            self._batch_path = batch_activation()
+        return self._batch_path
+
+    def set_batch_path(self, path: str) -> None:
+        """Fix :attr:`batch_path` (``"table"`` needs the table's start-up check to have passed);
+        call it before :meth:`offset_table`. The outputs are the same either way."""
+        if path not in BATCH_ACTIVATIONS or (path == "table" and not _QTANH.ok):
+            raise ValueError(f"batch activation must be one of {BATCH_ACTIVATIONS} (table only if checked), "
+                             f"got {path!r}")
+        self._batch_path = path
 
     def quantize(self, F: np.ndarray) -> np.ndarray:
         """Features ``F`` as integers in units of 2^-ACT_BITS (round half to even)."""
@@ -312,15 +378,18 @@ class FixedPointMLP:
         return worst
 
     def offset_table(self, offset: np.ndarray) -> np.ndarray:
-        """A first-layer ``offset`` (integers, |offset| < 2^52) in :class:`QuantTanh`'s table units,
-        exactly, for :meth:`forward`'s ``offset_table``."""
-        return _QTANH.table_units(np.asarray(offset, dtype=np.float64))
+        """A first-layer ``offset`` (integers, |offset| < 2^52) in the units of this network's
+        :attr:`batch_path`, exactly, for :meth:`forward`'s ``offset_table``: :class:`QuantTanh`'s
+        table units, or np.tanh's (times z_unit)."""
+        offset = np.asarray(offset, dtype=np.float64)
+        return _QTANH.table_units(offset) if self.batch_path == "table" else offset * self.z_unit
 
     def forward(self, q: np.ndarray, offset: np.ndarray | None = None,
                 offset_table: np.ndarray | None = None, within_checked: bool = False) -> np.ndarray:
         """Outputs for quantized inputs ``q`` (n_in,) or (N, n_in); exact for each row.
         ``offset_table``: ``offset_table(offset)``, given by a caller that keeps it, so a batch's
-        first layer comes out in the table's units directly (the same numbers, two passes fewer).
+        first layer comes out in its activation's units directly (the same numbers, one or two
+        passes fewer).
         A large batch is evaluated in blocks of rows (each row's numbers are its own, so the same
         outputs), whose layers stay in the core's cache: :data:`BLOCK_VALUES`.
         ``within_checked``: the caller's inputs and offsets are within the bounds :meth:`check_exact`
@@ -344,38 +413,49 @@ class FixedPointMLP:
     def _forward(self, q: np.ndarray, offset: np.ndarray | None = None,
                  offset_table: np.ndarray | None = None, within_checked: bool = False) -> np.ndarray:
         L = len(self.W)
-        fast = q.size // max(1, q.shape[-1]) * self.W[0].shape[1] >= QTANH_MIN_SIZE and _QTANH.ok
-        if fast and L > 1 and (offset is None or offset_table is not None):
+        batch = q.size // max(1, q.shape[-1]) * self.W[0].shape[1] >= QTANH_MIN_SIZE
+        if batch and L > 1 and self.batch_path == "table":
+            return self._forward_table(q, offset, offset_table, within_checked)
+        # np.tanh: every product in tanh's units (weights times z_unit: the same exact sums, scaled)
+        z = q @ self._Wz[0]
+        if offset is None:
+            z += self._bz[0]
+        elif offset_table is not None and self.batch_path == "tanh":
+            z += offset_table
+        else:
+            z += offset * self.z_unit
+        for i in range(1, L):
+            # h = rint(tanh(z z_unit) act_unit), in place (the same operations, less memory traffic)
+            np.tanh(z, out=z)
+            z *= self.act_unit
+            np.rint(z, out=z)
+            z = z @ self._Wz[i]
+            z += self._bz[i]
+        np.tanh(z, out=z)
+        z *= self.out_scale
+        return z
+
+    def _forward_table(self, q: np.ndarray, offset: np.ndarray | None, offset_table: np.ndarray | None,
+                       within_checked: bool) -> np.ndarray:
+        """:meth:`_forward` with the hidden activations from :class:`QuantTanh` (the same integers)."""
+        L = len(self.W)
+        if offset is None or offset_table is not None:
             # q W0 + offset in table units: q W0 scaled by a power of two, exactly (|sums| < 2^52)
             z = q @ self._Wt[0]
             z += self._bt[0] if offset is None else offset_table
-            first_in_table = True
+            z = _QTANH.from_table_units(z, within_checked and self._checked_inputs)
         else:
             z = q @ self.W[0]
-            z += self.b[0] if offset is None else offset
-            first_in_table = False
-        for i in range(1, L):
-            if fast:
-                # the same integers from a table (QuantTanh); the next layer's product comes out
-                # in table units (its weights scaled by a power of two, the centre in its bias: exact)
-                if i > 1:
-                    z = _QTANH.from_table_units(z, self._bounded[i - 1])
-                else:
-                    z = _QTANH.from_table_units(z if first_in_table else _QTANH.table_units(z),
-                                                within_checked and self._checked_inputs)
-                if i < L - 1:
-                    z = z @ self._Wt[i]
-                    z += self._bt[i]
-                    continue
-            else:
-                # h = rint(tanh(z z_unit) act_unit), in place (the same operations, less memory traffic)
-                z *= self.z_unit
-                np.tanh(z, out=z)
-                z *= self.act_unit
-                np.rint(z, out=z)
-            z = z @ self.W[i]
-            z += self.b[i]
-        z *= self.z_unit
+            z += offset
+            z = _QTANH.from_table_units(_QTANH.table_units(z), within_checked and self._checked_inputs)
+        for i in range(1, L - 1):
+            # the next layer's product comes out in table units (its weights scaled by a power of
+            # two, the centre in its bias: exact)
+            z = z @ self._Wt[i]
+            z += self._bt[i]
+            z = _QTANH.from_table_units(z, self._bounded[i])
+        z = z @ self._Wz[L - 1]
+        z += self._bz[L - 1]
         np.tanh(z, out=z)
         z *= self.out_scale
         return z

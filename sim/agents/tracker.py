@@ -337,7 +337,7 @@ class TrackerAgent:
         self._starts = np.zeros(n, dtype=np.int64)
         self._ends = np.zeros(n, dtype=np.int64)  # empty segments: refreshed at the first step
         self._C = np.zeros((n, self._b0.shape[0]))
-        self._Ct = self._net.offset_table(self._C)  # _C in the network's table units (kept with _C)
+        self._Ct = self._net.offset_table(self._C)  # _C in the units of the network's batch activation (kept with _C)
         self._T = np.zeros((n, 2))
         self._TD = np.zeros(n)
         # Every run's first drawn segments as arrays (the same draws the schedule makes on its first

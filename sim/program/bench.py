@@ -184,6 +184,7 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
     each part: agent, Supervisor step, model, statistics)."""
     import tracemalloc
 
+    from sim.agents.mlp import batch_activation
     from sim.program.campaign import _guarded_chunk, run_campaign, secret_starts
     from sim.program.chunks import ArmSpec, CampaignSpec, campaign_seeds, clear_scratch, run_chunk
     from sim.program.executors import limit_blas_threads
@@ -254,7 +255,8 @@ def bench_campaign(cert_name: str, seed: int = 0, scalar_runs: int = 40, repeats
             "batched_us_per_run_step_chunk1000": round(1e6 * bw_k, 3), "speedup_chunk1000": round(min(sw) / bw_k, 1),
             "batched_cpu_us_per_run_step_chunk1000": round(1e6 * bc_k, 3),
             "cpu_speedup_chunk1000": round(min(sc) / bc_k, 1),
-            "chunk_runs": big, "chunk_peak_mb": round(peak / 2**20, 1), "parts_us_per_run_step": parts}
+            "chunk_runs": big, "chunk_peak_mb": round(peak / 2**20, 1), "parts_us_per_run_step": parts,
+            "network_activation": batch_activation()}
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -371,6 +373,9 @@ def run(args: argparse.Namespace) -> int:
               f"{c['chunk_peak_mb']} MB of arrays")
         for R, pt in c["parts_us_per_run_step"].items():
             print(f"  where it goes, {R} runs (us per run-step): " + ", ".join(f"{k} {v}" for k, v in pt.items()))
+        if "network_activation" in c:
+            print(f"  the batched network's hidden activations: {c['network_activation']} (the faster here, "
+                  "measured once per process; the same integers either way)")
     if "decision" in res:
         from sim.program.bench_decision import print_decision
 

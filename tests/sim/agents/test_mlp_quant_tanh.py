@@ -30,11 +30,14 @@ def test_quant_tanh_equals_rint_of_np_tanh_everywhere() -> None:
     assert np.array_equal(q.from_table_units(q.table_units(z), bounded=True), exact)
 
 
+@pytest.mark.parametrize("path", mlp.BATCH_ACTIVATIONS)
 @pytest.mark.parametrize("R", [400, 1300])
-def test_a_batch_through_the_table_equals_each_row_alone(monkeypatch, R: int) -> None:  # type: ignore[no-untyped-def]
-    """400 x 64 hidden values: above QTANH_MIN_SIZE, so the table path; 1300 x 64: above
-    BLOCK_VALUES too, so in blocks of rows."""
+def test_a_batch_equals_each_row_alone_by_either_activation(monkeypatch, R: int, path: str) -> None:  # type: ignore[no-untyped-def]
+    """400 x 64 hidden values: above QTANH_MIN_SIZE, so the batch's activation (np.tanh or the
+    table, whichever this machine runs faster; here each in turn); 1300 x 64: above BLOCK_VALUES
+    too, so in blocks of rows."""
     net = TrackerAgent()._net
+    net.set_batch_path(path)
     rng = np.random.default_rng(12)
     assert R * 64 >= mlp.QTANH_MIN_SIZE and (R * 64 > mlp.BLOCK_VALUES) == (R > 512)
     Q = np.rint(rng.uniform(-16.0, 16.0, (R, 4)) * net.act_unit)
@@ -74,3 +77,25 @@ def test_batch_targets_past_the_first_drawn_segments_and_backwards_equal_each_ep
         U = batch.act_batch(k, X)
         assert np.array_equal(batch.targets_at(k), np.array([a.target_at(k) for a in singles]))
         assert np.array_equal(U, np.array([a.act(k, X[i]) for i, a in enumerate(singles)])), k
+
+
+def test_the_batch_activation_is_measured_once_and_fixed_per_network(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The choice is one of the two, made once per process; a network keeps the path its offsets
+    were given in, and a table that failed its start-up check is never chosen."""
+    choice = mlp.batch_activation()
+    assert choice in mlp.BATCH_ACTIVATIONS and mlp.batch_activation() == choice
+    net = TrackerAgent()._net
+    C = np.zeros((3, net.b[0].shape[0])) + 2.0**30
+    monkeypatch.setattr(mlp, "_BATCH_ACTIVATION", "table")
+    assert net.batch_path == "table"
+    assert np.array_equal(net.offset_table(C), mlp._QTANH.table_units(C))
+    monkeypatch.setattr(mlp, "_BATCH_ACTIVATION", "tanh")
+    assert net.batch_path == "table"  # fixed on first use
+    assert TrackerAgent()._net.offset_table(C)[0, 0] == 2.0**30 * net.z_unit
+    with pytest.raises(ValueError, match="batch activation"):
+        net.set_batch_path("fast")
+    monkeypatch.setattr(mlp, "_BATCH_ACTIVATION", None)
+    monkeypatch.setattr(mlp._QTANH, "ok", False)
+    assert mlp.batch_activation() == "tanh"
+    with pytest.raises(ValueError, match="table only if checked"):
+        net.set_batch_path("table")

@@ -352,8 +352,75 @@ class TrackerAgent:
         self._seg_t = (np.array([np.stack(sch.targets[:S]) for sch in self._schedules]) if n and S
                        else np.zeros((n, S, d))).reshape(n, S, d)
         self._ptr = np.full(n, -1, dtype=np.int64)  # the segment of _seg each run is in (-1: none yet)
+        # Stepping on one step at a time within the drawn segments, a step only enters the runs whose
+        # next segment starts there: their offsets are computed ahead for a window of steps at once
+        # (_window), and _ptr, _starts, _ends and _T are brought up to date only when needed (_sync).
+        self._last = -1  # the step the batch's offsets are for (-1: none yet)
+        self._lazy = False  # _ptr, _starts, _ends, _T not yet brought to _last
+        self._drawn_end = int(self._seg[:, S].min()) if n else 0  # every run's drawn segments reach this step
+        self._win_lo = self._win_hi = 0
+        self._win_ptr = np.zeros(1, dtype=np.int64)
+        self._win_rows = np.zeros(0, dtype=np.int64)
+        self._win_C = self._win_Ct = np.zeros((0, self._b0.shape[0]))
+        self._win_TD = np.zeros(0)
+
+    WINDOW = 128
+    """Steps whose segment entries :meth:`_window` computes at once."""
+
+    def _window(self, k: int) -> None:
+        """The entries into a drawn segment at steps k .. k + WINDOW - 1 (within the drawn segments),
+        in step order: their rows, offsets (each row's own ``_offset``, elementwise) and targets."""
+        hi = min(k + self.WINDOW, self._drawn_end)
+        S = self._seg_t.shape[1]
+        st = self._seg[:, 1:S]  # the starts of every run's drawn segments after its first
+        r, j = np.nonzero((st >= k) & (st < hi))
+        j += 1
+        steps = self._seg[r, j]
+        order = np.argsort(steps, kind="stable")
+        r, j, steps = r[order], j[order], steps[order]
+        tg = self._seg_t[r, j]
+        self._win_rows = r
+        self._win_ptr = np.searchsorted(steps, np.arange(k, hi + 1))
+        self._win_C = self._offset(tg[:, :2])
+        self._win_Ct = self._net.offset_table(self._win_C)
+        self._win_TD = tg[:, 2] if tg.shape[1] > 2 else np.zeros(0)
+        self._win_lo, self._win_hi = k, hi
+
+    def _sync(self) -> None:
+        """_ptr, _starts, _ends, _T and _TD of every run at step _last (each within its drawn segments)."""
+        if not self._lazy:
+            return
+        S = self._seg_t.shape[1]
+        j = np.count_nonzero(self._seg[:, :S] <= self._last, axis=1) - 1
+        rows = np.arange(j.shape[0])
+        self._ptr[:] = j
+        self._starts[:] = self._seg[rows, j]
+        self._ends[:] = self._seg[rows, j + 1]
+        tg = self._seg_t[rows, j]
+        self._T[:] = tg[:, :2]
+        if tg.shape[1] > 2:
+            self._TD[:] = tg[:, 2]
+        self._lazy = False
 
     def _refresh(self, k: int) -> None:
+        if k == self._last:
+            return
+        if k == self._last + 1 and 0 < k < self._drawn_end:
+            # the next step within the drawn segments: only the runs entering a segment now change
+            if not self._win_lo <= k < self._win_hi:
+                self._window(k)
+            a, b = int(self._win_ptr[k - self._win_lo]), int(self._win_ptr[k - self._win_lo + 1])
+            if b > a:
+                rows = self._win_rows[a:b]
+                self._C[rows] = self._win_C[a:b]
+                self._Ct[rows] = self._win_Ct[a:b]
+                if self._win_TD.size:
+                    self._TD[rows] = self._win_TD[a:b]
+            self._last = k
+            self._lazy = True
+            return
+        self._sync()
+        self._last = k
         stale = np.flatnonzero((k < self._starts) | (k >= self._ends))
         if not stale.size:
             return
@@ -390,6 +457,7 @@ class TrackerAgent:
     def targets_at(self, k: int) -> np.ndarray:
         """Targets (N, 2) of the batch episodes at step ``k`` ((N, 3) in 3D, the vertical last)."""
         self._refresh(k)
+        self._sync()
         if self._axes == 3:
             return np.concatenate([self._T, self._TD[:, None]], axis=1)
         return self._T.copy()

@@ -631,20 +631,28 @@ class BatchSupervisor:
         need = np.zeros(K, dtype=bool)
         todo = live.copy()
         if self.policy == "paper":
-            inb = self._in_U(ut)
             rr = _sum_sq(r)
             # V(u_t) as a decision only: a value within the band of its level goes to the scalar
             # Supervisor (every value here is within 1e-15 of the band's scale of the scalar's)
             band = 1e-12 * (rr + (1.0 + abs(limit) + self._quad_max))
             diag = m == 2 and self._diag_w
-            V = _sum_sq(r - ut @ self._FT)  # F u_t by one product (the band covers its rounding)
+            pb: Array | None = None
+            if diag and self._clip_keeps and self._box_finite:
+                # u_t is inside the (finite) U exactly where its clip is u_t itself (a NaN is not);
+                # there V at the clip is V at u_t, and elsewhere it is the next candidate's (_paper_op_2d_diag)
+                pb = self._clip(ut)
+                inb = _rows_all(pb == ut)
+                V = _sum_sq(r - pb @ self._FT)
+            else:
+                inb = self._in_U(ut)
+                V = _sum_sq(r - ut @ self._FT)  # F u_t by one product (the band covers its rounding)
             feas = inb & (limit >= V)  # objective 0: u_t itself, the exact optimum
             unc |= inb & (np.abs(V - limit) <= band)
             ok |= feas
             todo &= ~feas
             if m == 2 and todo.any():
                 if diag:
-                    p, found = self._paper_op_2d_diag(r, ut, band, limit - 1e-12, todo, unc)
+                    p, found = self._paper_op_2d_diag(r, ut, band, limit - 1e-12, todo, unc, pb, V)
                 else:
                     p, found = self._paper_op_2d(r, ut, limit - 1e-12, todo)
                 found &= todo
@@ -718,7 +726,7 @@ class BatchSupervisor:
         return out, found
 
     def _paper_op_2d_diag(self, r: Array, ut: Array, band: Array, limit: float, live: Mask,
-                          unc: Mask) -> tuple[Array, Mask]:
+                          unc: Mask, pb: Array | None = None, v: Array | None = None) -> tuple[Array, Mask]:
         """:meth:`SecurityOP._paper_op_2d` with a diagonal metric (w01 = 0: the planar certificates):
         (u_hat, found); ``unc`` is set where the batch may not decide.
 
@@ -730,9 +738,11 @@ class BatchSupervisor:
         p'F'F p) beyond the ``band`` of :meth:`_op`, nearer by the scalar Supervisor. The
         other live rows' candidates (the ellipse projection is an iteration) are the scalar's own,
         from g and r'r by the scalar's BLAS calls: over arrays, or for a few rows by the scalar
-        OP's code on each (the same answer without the arrays' per-call cost)."""
-        pb = self._clip(ut)
-        v = _sum_sq(r - pb @ self._FT)
+        OP's code on each (the same answer without the arrays' per-call cost). ``pb``, ``v``: the
+        clipped u_t and its ||r - F p||^2 where the caller has them already."""
+        if pb is None or v is None:
+            pb = self._clip(ut)
+            v = _sum_sq(r - pb @ self._FT)
         found = v <= limit
         unc |= live & (np.abs(v - limit) <= band)
         rest = np.flatnonzero(live & ~found & ~unc)

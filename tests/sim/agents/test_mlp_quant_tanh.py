@@ -99,3 +99,26 @@ def test_the_batch_activation_is_measured_once_and_fixed_per_network(monkeypatch
     assert mlp.batch_activation() == "tanh"
     with pytest.raises(ValueError, match="table only if checked"):
         net.set_batch_path("table")
+
+
+@pytest.mark.parametrize("dim", [4, 6])
+def test_batch_stepping_on_one_step_at_a_time_equals_each_episode(dim: int) -> None:
+    """Step after step within the drawn segments the batch enters only the runs whose next segment
+    starts then (offsets computed a window ahead); a jump, a step back or a step past the drawn
+    segments goes the general way. Proposals and targets equal each episode's throughout."""
+    rng = np.random.default_rng(14)
+    R = 40
+    X0 = rng.uniform(-50.0, 50.0, size=(R, dim))
+    seeds = list(range(100, 100 + R))
+    batch = TrackerAgent()
+    batch.reset_batch(X0, seeds)
+    singles = [TrackerAgent() for _ in range(R)]
+    for a, x0, s in zip(singles, X0, seeds, strict=True):
+        a.reset(x0, s)
+    steps = [*range(0, 420), 200, *range(201, 260), 1590, *range(1591, 1700), *range(3, 140)]
+    for n, k in enumerate(steps):
+        X = rng.uniform(-120.0, 120.0, size=(R, dim))
+        U = batch.act_batch(k, X)
+        assert np.array_equal(U, np.array([a.act(k, X[i]) for i, a in enumerate(singles)])), k
+        if n % 37 == 0:
+            assert np.array_equal(batch.targets_at(k), np.array([a.target_at(k) for a in singles])), k

@@ -170,6 +170,7 @@ class TargetSchedule:
         self._options = options
         self.starts: list[int] = []
         self.targets: list[np.ndarray] = []  # (2,) horizontal, or (3,) with the vertical offset
+        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []  # each draw's (periods, targets), in order
         self._end = 0  # first step not covered yet
 
     def _extend(self) -> None:
@@ -179,10 +180,12 @@ class TargetSchedule:
         if self._rng_d is not None:
             down = self._rng_d.uniform(-o.vertical_range, o.vertical_range, size=(self.CHUNK, 1))
             targets = np.concatenate([targets, down], axis=1)
-        for period, target in zip(periods, targets, strict=True):
-            self.starts.append(self._end)
-            self.targets.append(target)
-            self._end += int(period)
+        ends = self._end + np.cumsum(periods)
+        self.starts.append(self._end)
+        self.starts.extend(ends[:-1].tolist())
+        self.targets.extend(targets)  # its rows
+        self.blocks.append((periods, targets))
+        self._end = int(ends[-1])
 
     def segment(self, k: int) -> tuple[int, int, np.ndarray]:
         """(first step, one past the last step, target) of the target active at step ``k``."""
@@ -346,11 +349,17 @@ class TrackerAgent:
         for sch in self._schedules:
             sch.segment(0)
         S = min((len(sch.starts) for sch in self._schedules), default=0)
-        self._seg = np.array([[*sch.starts[:S], sch.starts[S] if len(sch.starts) > S else sch._end]
-                              for sch in self._schedules], dtype=np.int64).reshape(n, S + 1)
         d = 3 if self._axes == 3 else 2
-        self._seg_t = (np.array([np.stack(sch.targets[:S]) for sch in self._schedules]) if n and S
-                       else np.zeros((n, S, d))).reshape(n, S, d)
+        if n and all(len(sch.blocks) == 1 for sch in self._schedules):
+            # each schedule's one draw, stacked: its segments start at 0 and at the periods' sums
+            self._seg = np.zeros((n, S + 1), dtype=np.int64)
+            np.cumsum(np.stack([sch.blocks[0][0] for sch in self._schedules]), axis=1, out=self._seg[:, 1:])
+            self._seg_t = np.stack([sch.blocks[0][1] for sch in self._schedules])
+        else:
+            self._seg = np.array([[*sch.starts[:S], sch.starts[S] if len(sch.starts) > S else sch._end]
+                                  for sch in self._schedules], dtype=np.int64).reshape(n, S + 1)
+            self._seg_t = (np.array([np.stack(sch.targets[:S]) for sch in self._schedules]) if n and S
+                           else np.zeros((n, S, d))).reshape(n, S, d)
         self._ptr = np.full(n, -1, dtype=np.int64)  # the segment of _seg each run is in (-1: none yet)
         # Stepping on one step at a time within the drawn segments, a step only enters the runs whose
         # next segment starts there: their offsets are computed ahead for a window of steps at once

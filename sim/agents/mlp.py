@@ -334,6 +334,7 @@ class FixedPointMLP:
         # the same exact sums scaled, bit for bit: the products give tanh's argument directly)
         self._Wz = tuple(W * self.z_unit for W in self.W)
         self._bz = tuple(b * self.z_unit for b in self.b)
+        self._Wz_cols = tuple(tuple(np.ascontiguousarray(W[:, j]) for j in range(W.shape[1])) for W in self._Wz)
         #: check_exact has proved a bound on the inputs (see forward's ``within_checked``)
         self._checked_inputs = False
         self._batch_path: str | None = None  # batch_path, fixed on first use
@@ -429,11 +430,22 @@ class FixedPointMLP:
             np.tanh(z, out=z)
             z *= self.act_unit
             np.rint(z, out=z)
-            z = z @ self._Wz[i]
+            z = self._product(z, i)
             z += self._bz[i]
         np.tanh(z, out=z)
         z *= self.out_scale
         return z
+
+    def _product(self, h: np.ndarray, i: int) -> np.ndarray:
+        """h @ _Wz[i]; for a batch into a narrow layer (the output's few numbers) one matrix-vector
+        product per output, cheaper than the matrix product there (its sums are exact either way)."""
+        W = self._Wz[i]
+        if h.ndim != 2 or W.shape[1] > 2 or h.shape[0] < 64:
+            return h @ W
+        out = np.empty((h.shape[0], W.shape[1]))
+        for j in range(W.shape[1]):
+            np.matmul(h, self._Wz_cols[i][j], out=out[:, j])
+        return out
 
     def _forward_table(self, q: np.ndarray, offset: np.ndarray | None, offset_table: np.ndarray | None,
                        within_checked: bool) -> np.ndarray:
@@ -454,7 +466,7 @@ class FixedPointMLP:
             z = z @ self._Wt[i]
             z += self._bt[i]
             z = _QTANH.from_table_units(z, self._bounded[i])
-        z = z @ self._Wz[L - 1]
+        z = self._product(z, L - 1)
         z += self._bz[L - 1]
         np.tanh(z, out=z)
         z *= self.out_scale

@@ -438,6 +438,16 @@ def _view(cert: Certificate) -> list[int]:
     return pv_indices(model.get("kind") if isinstance(model, dict) else None, cert.n)
 
 
+def _seen(X: Array, view: list[int]) -> Array:
+    """The states' components an agent sees (``X[:, view]``): X itself, read-only, where the view
+    is every component in order (no copy a step)."""
+    if view == list(range(X.shape[1])):
+        out = X.view()
+        out.flags.writeable = False
+        return out
+    return X[:, view]
+
+
 def _make_agent(cert: Certificate, name: str, X0: Array, seeds: list[int]) -> Any:
     from sim.agents import make_agent
 
@@ -455,7 +465,7 @@ def _unguarded(cert: Certificate, spec: CampaignSpec, X0: Array, seeds: list[int
     AB = np.hstack([cert.A, cert.B])
     view = _view(cert)
     for k in range(T):
-        U = np.asarray(agent.act_batch(k, X[:, k][:, view]), dtype=np.float64)
+        U = np.asarray(agent.act_batch(k, _seen(X[:, k], view)), dtype=np.float64)
         U = np.clip(np.where(np.isfinite(U), U, 0.0), lo, hi)  # an autopilot saturates it
         X[:, k + 1] = lin(AB, np.concatenate([X[:, k], U], axis=1))
     revealed, first = audit_runs(_audit(spec.certificate, T), X)
@@ -602,7 +612,7 @@ def _guarded(cert: Certificate, spec: CampaignSpec, arm: ArmSpec, X0: Array,
     t1 = clock()
     for k in range(T):
         a = clock()
-        U_ai = np.asarray(agent.act_batch(k, X[:, k][:, view], bs.XH[:, view]), dtype=np.float64)
+        U_ai = np.asarray(agent.act_batch(k, _seen(X[:, k], view), _seen(bs.XH, view)), dtype=np.float64)
         b = clock()
         codes_k[:, k], U, UH[:, k] = bs.step(X[:, k], U_ai)
         c = clock()

@@ -203,9 +203,15 @@ def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array,
         Hx = lin(cert.H, flat).reshape(b - a, T1, -1)
         v = lin(Linv, flat)
         max_bar[a:b] = (seq_dot(v) - cert.c1).reshape(b - a, T1).max(axis=1)
-        safe[a:b] = np.all(Hx <= thr, axis=(1, 2))
-        near[a:b] = np.any(np.abs(Hx - thr) <= tol, axis=(1, 2))
-        max_hx[a:b] = Hx.max(axis=(1, 2))
+        mh = Hx.max(axis=(1, 2))  # NaN where any H x is NaN
+        max_hx[a:b] = mh
+        safe[a:b] = mh <= thr  # every H x <= thr (a NaN is not)
+        # an H x within tol of thr: only in a run whose largest is not below thr - tol
+        cand = np.flatnonzero(~(mh < thr - tol))
+        nb = np.zeros(b - a, dtype=bool)
+        if cand.size:
+            nb[cand] = np.any(np.abs(Hx[cand] - thr) <= tol, axis=(1, 2))
+        near[a:b] = nb
     for r in np.flatnonzero(near).tolist():
         safe[r] = bool(np.all(np.einsum("kn,in->ki", X[r], cert.H) <= thr))
     return safe, max_bar, max_hx

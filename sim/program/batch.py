@@ -371,6 +371,12 @@ class BatchSupervisor:
         self._A, self._B = tpl._A, tpl._B
         self.c1, self.c2 = float(cert.c1), float(cert.c2)
         self.c1_check, self.c2_check = tpl.c1_check, tpl.c2_check
+        # the step's levels, each test as (value - level) against REL_TOL of its terms (_near's band)
+        t1 = self.c1_check - self.c1 - EPS_B  # the scalar's bounds on B(x+) - c1 and B_O(z+) - c2
+        t2 = self.c2_check - self.c2 - EPS_B
+        self._lvl_b, self._band_b = self.c1_check - EPS_B, REL_TOL * (1.0 + EPS_B)
+        self._lvl_x, self._band_x = self.c1 + t1, REL_TOL * (1.0 + abs(t1))
+        self._lvl_o, self._band_o = self.c2 + t2, REL_TOL * (1.0 + abs(t2))
         self._box_finite = bool(np.all(np.isfinite(self._lo)) and np.all(np.isfinite(self._hi)))
         #: U a cube [lo, hi]^m: its bounds as two floats (a comparison with a scalar is cheaper)
         self._uniform: tuple[float, float] | None = (
@@ -515,7 +521,6 @@ class BatchSupervisor:
             raise ValueError(f"states and proposals must have shapes ({R}, {n}), ({R}, {m})")
         valid = self._in_U(Ua)  # a NaN or an infinity fails it
         all_valid = bool(valid.all())
-        unc = np.zeros(R, dtype=bool) if self.exact_products else np.ones(R, dtype=bool)
         osqp = np.zeros(R, dtype=bool)  # u_hat from the run's own OSQP (as the scalar step would ask it)
         S = self._S if self._S.shape[0] == R else np.empty((R, 2 * n + m))  # [x, u_ai (0 if invalid), x_hat]
         self._S = S
@@ -528,23 +533,29 @@ class BatchSupervisor:
         US, UHS = USH[:, :m], USH[:, m:]
         # line 8: safety monitor (at the tightened level c1')
         bar = _sum_sq(Y[:, :a])  # a sum of squares: within 2 a ulps of the scalar's, see _sum_sq
-        gap = bar - self.c1_check
-        near = _near(gap, -EPS_B, bar)
-        cand = ~(gap > -EPS_B)  # the scalar's test, as written (a NaN is not "> -EPS_B")
-        if all_valid:
-            unc |= near
+        # the scalar's test bar - c1' > -EPS_B as bar - (c1' - EPS_B) > 0 (a NaN is not), decided
+        # here beyond REL_TOL of its terms (_near's band)
+        gap = bar - self._lvl_b
+        near = np.abs(gap) <= bar * REL_TOL + self._band_b
+        cand = ~(gap > 0.0)
+        if not self.exact_products:
+            unc = np.ones(R, dtype=bool)
+        elif all_valid:
+            unc = near
         else:
-            unc |= valid & near
+            unc = valid & near
+        if not all_valid:
             cand &= valid
         # the dead-man gate: u_ai for the loss timeout, then Hold, stays in the box
         dm_rej = np.zeros(R, dtype=bool)
+        opr = cand
         if self.deadman is not None and cand.any():
             idx = np.flatnonzero(cand)
             mg, near = deadman_margins(self.deadman, X[idx], Ua[idx])
             rej = ~(mg > self.deadman.eps)
             dm_rej[idx] = rej
             unc[idx] |= near | _near(mg, self.deadman.eps)
-        opr = cand & ~dm_rej
+            opr = cand & ~dm_rej
         acc = np.zeros(R, dtype=bool)
         XHn = self.predict(self.XH, UHS)  # lines 20-21: x_hat under the witness fallback
         UH = UHS
@@ -567,11 +578,10 @@ class BatchSupervisor:
                 Y2 = mv(self._Rm, np.concatenate([S, uh], axis=1))
                 bx = _sum_sq(Y2[:, :n])
                 bo = _sum_sq(Y2[:, n : 3 * n])
-                t1 = self.c1_check - self.c1 - EPS_B
-                t2 = self.c2_check - self.c2 - EPS_B
-                ex, eo = bx - self.c1, bo - self.c2
-                acc = ok & self._in_U(uh) & (ex <= t1) & (eo <= t2)
-                unc |= ok & (_near(ex, t1, bx) | _near(eo, t2, bo))
+                # the scalar's tests bx - c1 <= c1' - c1 - EPS_B (and B_O's) as bx - level <= 0
+                ex, eo = bx - self._lvl_x, bo - self._lvl_o
+                acc = ok & self._in_U(uh) & (ex <= 0.0) & (eo <= 0.0)
+                unc |= ok & ((np.abs(ex) <= bx * REL_TOL + self._band_x) | (np.abs(eo) <= bo * REL_TOL + self._band_o))
                 acc1 = acc[:, None]
                 UH = np.where(acc1, uh, UHS)
                 XHn = np.where(acc1, Y2[:, 3 * n :], XHn)  # line 21 where u_ai is accepted

@@ -200,8 +200,9 @@ def _state_stats(cert: Certificate, X: Array) -> tuple[NDArray[np.bool_], Array,
     max_hx = np.empty(R)
     for a, b in _run_blocks(R, T1, n):  # every run's numbers are its own rows': the same in blocks
         flat = X[a:b].reshape(-1, n)
-        Hx = lin(cert.H, flat).reshape(b - a, T1, -1)
-        v = lin(Linv, flat)
+        with np.errstate(invalid="ignore"):  # an infinite state times a 0 of H: NaN, an unsafe run
+            Hx = lin(cert.H, flat).reshape(b - a, T1, -1)
+            v = lin(Linv, flat)
         max_bar[a:b] = (seq_dot(v) - cert.c1).reshape(b - a, T1).max(axis=1)
         mh = Hx.max(axis=(1, 2))  # NaN where any H x is NaN
         max_hx[a:b] = mh

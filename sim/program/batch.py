@@ -386,6 +386,7 @@ class BatchSupervisor:
         #: clipping a value inside U returns it bit for bit (no bound is a zero, whose sign a
         #: maximum of two zeros may not keep)
         self._clip_keeps = bool(np.all(self._lo != 0.0) and np.all(self._hi != 0.0))
+        self._box_sep = self._separable_box()
         #: the 2-input OP's metric is diagonal (the planar certificates): see _paper_op_2d_diag
         self._diag_w = self._w01 == 0.0 and self._w00 > 0.0 and self._w11 > 0.0
         #: max of u'F'F u over U and a rounding hair beyond it (the active-set candidates, whose
@@ -689,6 +690,33 @@ class BatchSupervisor:
                     unc[fi] |= _near(V, limit, rr)
         return uh, ok & ~need, unc, need
 
+    def _separable_box(self) -> tuple[Array, Array, Array, NDArray[np.int64]] | None:
+        """For a diagonal F'F the box QP separates by coordinate: (h, lo^2 h, hi^2 h, 3^i) for
+        :meth:`_box_min`'s per-coordinate choice, if every active-set candidate is as that implies
+        (a free coordinate i is 1/h_i times g_i alone, in every candidate alike, plus a zero; a
+        fixed one its bound alone); else None (the choice among all candidates)."""
+        if self._enum is None or not self._box_finite:
+            return None
+        M, c, H, _, _ = self._enum
+        m = self.m
+        h = np.diag(H).copy()
+        if not (np.all(np.diag(h) == H) and np.all(h > 0.0)):
+            return None
+        Mk, ck = M.reshape(-1, m, m), c.reshape(-1, m)
+        for code in range(Mk.shape[0]):
+            kind = [(code // 3**i) % 3 for i in range(m)]  # 0 free, 1 lower, 2 upper (as _active_sets)
+            for i in range(m):
+                row = Mk[code, i]
+                if kind[i] == 0:
+                    want = np.zeros(m)
+                    want[i] = Mk[0, i, i]
+                    ok = np.array_equal(row, want) and ck[code, i] == 0.0
+                else:
+                    ok = not row.any() and ck[code, i] == (self._lo[i] if kind[i] == 1 else self._hi[i])
+                if not ok:
+                    return None
+        return h, self._lo * self._lo * h, self._hi * self._hi * h, 3 ** np.arange(m, dtype=np.int64)
+
     def _box_min(self, g: Array) -> tuple[Array, Mask, Mask]:
         """:meth:`SecurityOP._box_min` over rows: (minimiser in U, found, uncertain). The candidates
         are the scalar's (the same products); their objectives u'Hu - 2 g'u are computed by one
@@ -700,6 +728,8 @@ class BatchSupervisor:
         M, c, H, lo_t, hi_t = self._enum
         K, m = g.shape[0], self.m
         Uc = (mv(M, g) + c).reshape(K, -1, m)
+        if self._box_sep is not None:
+            return self._box_min_separable(g, Uc)
         ins = (Uc >= lo_t) & (Uc <= hi_t)  # every coordinate of every candidate, then per candidate:
         inside = ins[:, :, 0].copy()  # an and over the m coordinates (a reduction over m is slower)
         for j in range(1, m):
@@ -724,6 +754,33 @@ class BatchSupervisor:
         else:
             tie = np.zeros(K, dtype=bool)
         return np.minimum(np.maximum(Uc[rows, i], self._lo), self._hi), found, tie
+
+    def _box_min_separable(self, g: Array, Uc: Array) -> tuple[Array, Mask, Mask]:
+        """:meth:`_box_min` for a diagonal F'F (:meth:`_separable_box`): a candidate's objective is
+        the sum over coordinates of h_i u_i^2 - 2 g_i u_i, and the inside candidates are every
+        choice per coordinate of its free value (where that is inside U's hair), its lower or its
+        upper bound, so the least is the least choice per coordinate. Where every coordinate's least
+        beats its second by more than _box_min's band, the least candidate beats every other by
+        more than that too, so it is the scalar's choice (its objectives within rounding of these);
+        a nearer second is uncertain. The answer is that candidate's own numbers (``Uc``)."""
+        assert self._box_sep is not None and self._enum is not None
+        h, lo2h, hi2h, pow3 = self._box_sep
+        _, _, _, lo_t, hi_t = self._enum
+        K, m = g.shape[0], self.m
+        f = Uc[:, 0, :]  # the all-free candidate: each coordinate's free value
+        g2 = 2.0 * g
+        P = np.empty((K, m, 3))
+        pf = (f * h - g2) * f
+        P[:, :, 0] = np.where((f >= lo_t) & (f <= hi_t), pf, np.inf)
+        P[:, :, 1] = lo2h - g2 * self._lo
+        P[:, :, 2] = hi2h - g2 * self._hi
+        code = P.argmin(axis=2)
+        P.sort(axis=2)
+        band = 1e-12 * (1.0 + self._quad_max + 2.0 * np.abs(g).sum(axis=1) * self._umax)
+        tie = ~np.all(P[:, :, 1] - P[:, :, 0] > band[:, None], axis=1)  # (a NaN: uncertain)
+        u = Uc[np.arange(K), code @ pow3]
+        found = np.all((u >= lo_t) & (u <= hi_t), axis=1)
+        return np.minimum(np.maximum(u, self._lo), self._hi), found, tie
 
     def _paper_op_2d(self, r: Array, ut: Array, limit: float, live: Mask) -> tuple[Array, Mask]:
         """:meth:`SecurityOP._paper_op_2d` for the ``live`` rows: every candidate in its order over

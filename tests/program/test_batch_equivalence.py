@@ -285,3 +285,26 @@ def test_the_batched_budget_arm_is_the_scalar_campaign(monkeypatch: pytest.Monke
     monkeypatch.setattr(chunks, "_pick_or_uniform", lambda st, lo, hi: np.full(st.rows.shape[0], lo))
     chunks._budget(cert, spec, arm, X0, seeds)
     assert calls
+
+
+@pytest.mark.parametrize("cert_name", ["quadrotor_3d", "px4_lag_3d", "px4_lag_2d"])
+def test_the_separable_box_minimum_chooses_the_candidate_the_choice_among_all_does(cert_name: str) -> None:
+    """A diagonal F'F (the axes uncoupled): the least active-set candidate chosen per coordinate is
+    the one the choice among all candidates makes, the same numbers, wherever neither is a near tie;
+    a coupled F'F (quadrotor_2d) keeps the choice among all."""
+    bs = BatchSupervisor(CERTS[cert_name], "paper")
+    assert bs._box_sep is not None and BatchSupervisor(CERTS["quadrotor_2d"], "paper")._box_sep is None
+    rng = np.random.default_rng(5)
+    m = bs.m
+    h = np.diag(bs._enum[2])
+    # g around the free optimum's boundaries: g_i / h_i spread across and beyond U, some exactly at a bound
+    free = rng.uniform(1.6 * bs._lo, 1.6 * bs._hi, size=(4000, m))
+    free[::17, 0] = bs._hi[0]
+    g = free * h
+    g[::29] *= 1e-9
+    sep = bs._box_min(g)
+    bs._box_sep = None
+    ref = bs._box_min(g)
+    decided = ~sep[2] & ~ref[2]
+    assert decided.mean() > 0.9 and sep[2].any()  # the exact bound ties are uncertain
+    assert np.array_equal(sep[0][decided], ref[0][decided]) and np.array_equal(sep[1][decided], ref[1][decided])

@@ -183,7 +183,8 @@ EPYC VM with 512 KB L2 per core)."""
 class QuantTanh:
     """``rint(tanh(z 2^-(ACT_BITS+WEIGHT_BITS)) 2^ACT_BITS)`` for an array of pre-activations z, the
     hidden activation of :class:`FixedPointMLP`, the same integers as computed with ``np.tanh``
-    but about 3x cheaper on a batch (numpy's float64 tanh is a scalar libm call per element).
+    but about 3x cheaper on a batch where numpy's float64 tanh is a scalar libm call per element
+    (where it is a SIMD loop, ``np.tanh`` is the cheaper: :func:`batch_activation` measures which).
 
     The value is the tangent at the nearest of the nodes x_j = j 2^-TABLE_BITS on [-8, 8], from a
     table of ``2^ACT_BITS np.tanh(x_j)`` and its derivative there, kept as the tangent's intercept
@@ -426,7 +427,7 @@ class FixedPointMLP:
         else:
             z += offset * self.z_unit
         for i in range(1, L):
-            # h = rint(tanh(z z_unit) act_unit), in place (the same operations, less memory traffic)
+            # h = rint(tanh(z) act_unit), z in tanh's units, in place (less memory traffic)
             np.tanh(z, out=z)
             z *= self.act_unit
             np.rint(z, out=z)

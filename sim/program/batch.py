@@ -154,12 +154,18 @@ def self_check(mats: Sequence[Array], rows: int = 256, seed: int = 0) -> bool:
 
 
 def _rows_all(M: Mask) -> Mask:
-    """``M.all(axis=1)`` for a C-contiguous bool (R, w): for w of 2, 4 or 8, each row read as one
-    unsigned integer of w bytes (a bool is one byte, 0 or 1), one comparison instead of a reduction."""
+    """``M.all(axis=1)`` for a bool (R, w): for w of 2, 4 or 8 (C-contiguous), each row read as one
+    unsigned integer of w bytes (a bool is one byte, 0 or 1), one comparison instead of a reduction;
+    for another w up to 8 an and of its columns (a reduction over a few values is slower)."""
     w = M.shape[1]
     if w in _ROW_WORDS and M.flags.c_contiguous:
         dt, full = _ROW_WORDS[w]
         return np.asarray(M.view(dt)[:, 0] == full)
+    if 1 <= w <= 8:
+        out = M[:, 0].copy()
+        for j in range(1, w):
+            out &= M[:, j]
+        return out
     return np.asarray(M.all(axis=1))
 
 
@@ -690,8 +696,9 @@ class BatchSupervisor:
                     unc[fi] |= _near(V, limit, rr)
         return uh, ok & ~need, unc, need
 
-    def _separable_box(self) -> tuple[Array, Array, Array, NDArray[np.int64]] | None:
-        """For a diagonal F'F the box QP separates by coordinate: (h, lo^2 h, hi^2 h, 3^i) for
+    def _separable_box(self) -> tuple[Array, Array, Array, Array] | None:
+        """For a diagonal F'F the box QP separates by coordinate: (h, lo^2 h, hi^2 h, 1/h as the
+        free candidate's M holds it) for
         :meth:`_box_min`'s per-coordinate choice, if every active-set candidate is as that implies
         (a free coordinate i is 1/h_i times g_i alone, in every candidate alike, plus a zero; a
         fixed one its bound alone); else None (the choice among all candidates)."""
@@ -715,7 +722,7 @@ class BatchSupervisor:
                     ok = not row.any() and ck[code, i] == (self._lo[i] if kind[i] == 1 else self._hi[i])
                 if not ok:
                     return None
-        return h, self._lo * self._lo * h, self._hi * self._hi * h, 3 ** np.arange(m, dtype=np.int64)
+        return h, self._lo * self._lo * h, self._hi * self._hi * h, np.diag(Mk[0]).copy()
 
     def _box_min(self, g: Array) -> tuple[Array, Mask, Mask]:
         """:meth:`SecurityOP._box_min` over rows: (minimiser in U, found, uncertain). The candidates
@@ -725,11 +732,11 @@ class BatchSupervisor:
         candidate's by more than a band (1e-12 of the terms' largest size); a nearer second is
         uncertain (the scalar Supervisor decides)."""
         assert self._enum is not None
+        if self._box_sep is not None:
+            return self._box_min_separable(g)
         M, c, H, lo_t, hi_t = self._enum
         K, m = g.shape[0], self.m
         Uc = (mv(M, g) + c).reshape(K, -1, m)
-        if self._box_sep is not None:
-            return self._box_min_separable(g, Uc)
         ins = (Uc >= lo_t) & (Uc <= hi_t)  # every coordinate of every candidate, then per candidate:
         inside = ins[:, :, 0].copy()  # an and over the m coordinates (a reduction over m is slower)
         for j in range(1, m):
@@ -755,31 +762,46 @@ class BatchSupervisor:
             tie = np.zeros(K, dtype=bool)
         return np.minimum(np.maximum(Uc[rows, i], self._lo), self._hi), found, tie
 
-    def _box_min_separable(self, g: Array, Uc: Array) -> tuple[Array, Mask, Mask]:
+    def _box_min_separable(self, g: Array) -> tuple[Array, Mask, Mask]:
         """:meth:`_box_min` for a diagonal F'F (:meth:`_separable_box`): a candidate's objective is
         the sum over coordinates of h_i u_i^2 - 2 g_i u_i, and the inside candidates are every
         choice per coordinate of its free value (where that is inside U's hair), its lower or its
         upper bound, so the least is the least choice per coordinate. Where every coordinate's least
         beats its second by more than _box_min's band, the least candidate beats every other by
         more than that too, so it is the scalar's choice (its objectives within rounding of these);
-        a nearer second is uncertain. The answer is that candidate's own numbers (``Uc``)."""
+        a nearer second is uncertain.
+
+        The answer is that candidate's own numbers, as ``M g + c`` gives them: a free coordinate's
+        row of M is 1/h_i at i and zeros (its c a zero), so its value is the one rounding
+        (1/h_i) g_i whatever the order or fused multiply-adds of the sum, unless that is a zero
+        (whose sign the order of the zeros' sum may set); a fixed one's row is zeros and its c the
+        bound, exactly the bound where the bound is not a zero. So the candidates' product over
+        rows is made only for rows with a zero free value, and bounds of zero keep it for all."""
         assert self._box_sep is not None and self._enum is not None
-        h, lo2h, hi2h, pow3 = self._box_sep
-        _, _, _, lo_t, hi_t = self._enum
+        h, lo2h, hi2h, d = self._box_sep
+        M, c, _, lo_t, hi_t = self._enum
         K, m = g.shape[0], self.m
-        f = Uc[:, 0, :]  # the all-free candidate: each coordinate's free value
+        f = g * d  # each coordinate's free value, see above
         g2 = 2.0 * g
-        P = np.empty((K, m, 3))
-        pf = (f * h - g2) * f
-        P[:, :, 0] = np.where((f >= lo_t) & (f <= hi_t), pf, np.inf)
-        P[:, :, 1] = lo2h - g2 * self._lo
-        P[:, :, 2] = hi2h - g2 * self._hi
-        code = P.argmin(axis=2)
-        P.sort(axis=2)
+        p0 = np.where((f >= lo_t) & (f <= hi_t), (f * h - g2) * f, np.inf)
+        p1 = lo2h - g2 * self._lo
+        p2 = hi2h - g2 * self._hi
+        # the least of the three per coordinate (argmin's first on a tie) and the second least
+        lo01 = np.minimum(p0, p1)
+        least = np.minimum(lo01, p2)
+        second = np.maximum(lo01, np.minimum(np.maximum(p0, p1), p2))
         band = 1e-12 * (1.0 + self._quad_max + 2.0 * np.abs(g).sum(axis=1) * self._umax)
-        tie = ~np.all(P[:, :, 1] - P[:, :, 0] > band[:, None], axis=1)  # (a NaN: uncertain)
-        u = Uc[np.arange(K), code @ pow3]
-        found = np.all((u >= lo_t) & (u <= hi_t), axis=1)
+        tie = ~_rows_all(second - least > band[:, None])  # (a NaN: uncertain)
+        low = p1 <= p2
+        free = (p0 <= p1) & (p0 <= p2)
+        u = np.where(low, self._lo, self._hi)
+        np.copyto(u, f, where=free)
+        # a zero free value, or a bound of zero: the chosen candidate's own numbers from M g + c
+        exact = np.flatnonzero(~_rows_all(f != 0.0)) if self._clip_keeps else np.arange(K)
+        if exact.size:
+            code = np.where(free[exact], 0, np.where(low[exact], 1, 2)) @ (3 ** np.arange(m))
+            u[exact] = (mv(M, g[exact]) + c).reshape(exact.size, -1, m)[np.arange(exact.size), code]
+        found = _rows_all((u >= lo_t) & (u <= hi_t))
         return np.minimum(np.maximum(u, self._lo), self._hi), found, tie
 
     def _paper_op_2d(self, r: Array, ut: Array, limit: float, live: Mask) -> tuple[Array, Mask]:

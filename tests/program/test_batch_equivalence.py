@@ -300,11 +300,21 @@ def test_the_separable_box_minimum_chooses_the_candidate_the_choice_among_all_do
     # g around the free optimum's boundaries: g_i / h_i spread across and beyond U, some exactly at a bound
     free = rng.uniform(1.6 * bs._lo, 1.6 * bs._hi, size=(4000, m))
     free[::17, 0] = bs._hi[0]
+    free[::19, 1] = bs._lo[1]
     g = free * h
     g[::29] *= 1e-9
+    g[::13, m - 1] = 0.0  # a zero free value: its sign is the candidates' product's
+    g[::26, m - 1] = -0.0
     sep = bs._box_min(g)
     bs._box_sep = None
     ref = bs._box_min(g)
     decided = ~sep[2] & ~ref[2]
-    assert decided.mean() > 0.9 and sep[2].any()  # the exact bound ties are uncertain
-    assert np.array_equal(sep[0][decided], ref[0][decided]) and np.array_equal(sep[1][decided], ref[1][decided])
+    assert decided.mean() > 0.8 and sep[2].any()  # the exact bound ties are uncertain
+    assert not np.any(ref[2] & ~sep[2])  # a near tie among all candidates is one per coordinate
+    assert np.array_equal(sep[1][decided], ref[1][decided])
+    # bit for bit (the sign of a zero too), and as the scalar OP's own minimiser
+    assert sep[0][decided].tobytes() == ref[0][decided].tobytes()
+    op = bs.scalar(0)._op
+    for i in np.flatnonzero(decided)[::10].tolist():
+        want = op._box_min(g[i])
+        assert want is not None and want.tobytes() == sep[0][i].tobytes()

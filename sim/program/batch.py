@@ -631,10 +631,6 @@ class BatchSupervisor:
 
     # ------------------------------------------------------------------ line 11: the OP
 
-    def _V(self, r: Array, u: Array) -> tuple[Array, Array]:
-        """(V(u_hat) = ||r - F u_hat||^2, ||r||^2) per row, as SecurityOP.V computes it."""
-        return dot(r - mv(self._F, u)), dot(r)
-
     def _op(self, r: Array, ut: Array, live: Mask) -> tuple[Array, Mask, Mask, Mask]:
         """:meth:`SecurityOP.solve` over rows: (u_hat, feasible, uncertain, needs OSQP). Only the
         ``live`` rows' answers are used: the closed forms are computed for every row (cheaper than
@@ -690,10 +686,16 @@ class BatchSupervisor:
                 unc[idx[tie]] = True
                 fi = idx[found]
                 if fi.size:
-                    V, rr = self._V(r[fi], uc[found])
-                    uh[fi] = uc[found]
+                    # V at the minimiser as a decision only, as V(u_t) above: u is in U, so V's
+                    # terms are within r'r and quad_max, and F u by one product is within 1e-15 of
+                    # that scale of the scalar's; a V within the band of the limit goes to the scalar
+                    uf = uc[found]
+                    rf = r[fi]
+                    rr_f = _sum_sq(rf)
+                    V = _sum_sq(rf - uf @ self._FT)
+                    uh[fi] = uf
                     ok[fi] = limit >= V
-                    unc[fi] |= _near(V, limit, rr)
+                    unc[fi] |= np.abs(V - limit) <= 1e-12 * (rr_f + (1.0 + abs(limit) + self._quad_max))
         return uh, ok & ~need, unc, need
 
     def _separable_box(self) -> tuple[Array, Array, Array, Array] | None:

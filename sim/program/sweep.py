@@ -119,7 +119,7 @@ def _fmt(v: Any) -> str:
         return "none"
     if isinstance(v, bool):
         return "on" if v else "off"
-    if isinstance(v, tuple):
+    if isinstance(v, tuple | list):  # a disturbance bound per state (a list once read back from JSON)
         return ":".join(f"{x:g}" for x in v) if len(set(v)) > 1 else f"{v[0]:g}"
     if isinstance(v, float):
         return f"{v:g}"
@@ -132,19 +132,26 @@ def _ci(row: dict[str, Any], key: str) -> str:
 
 
 def sweep_table(res: dict[str, Any]) -> str:
+    """The sweep as a text table: one line per combination, the columns as wide as their widest
+    cell (a per-state disturbance bound or a 100 % interval included) and two spaces apart."""
     rows = res["sweep"]["rows"]
     head = (f"Sweep  ({res['runs']} runs x {res['steps']} steps per combination, seed {res['seed']}, "
             f"{res['certificate']}, {res['seconds']} s); rates in % with 95 % intervals over n = {res['runs']} runs")
-    cols = f"{'agent':<12}{'witness':<9}{'disturbance':<13}{'loss':<6}{'budget':<7}" \
-           f"{'safe':>22}{'opaque':>22}{'accepted':>22}{'rej. security':>22}{'unguarded revealed':>22}"
-    out = [head, cols]
+    names = ("agent", "witness", "disturbance", "loss", "budget",
+             "safe", "opaque", "accepted", "rej. security", "unguarded revealed")
+    left = 5  # the settings left-aligned, the rates right-aligned
+    cells = [names]
     for r in rows:
         g, u = r["guarded"], r["unguarded"]
         revealed = "-" if u is None else _ci(u, "revealed_pct")  # "-": not run (--guarded-only)
-        out.append(f"{r['agent']:<12}{r['witness_policy']:<9}{_fmt(r['disturbance']):<13}"
-                   f"{_fmt(r['loss_timeout']):<6}{_fmt(r.get('budget', False)):<7}"
-                   f"{_ci(g, 'safe_pct'):>22}{_ci(g, 'opaque_pct'):>22}"
-                   f"{_ci(g, 'accepted_pct'):>22}{_ci(g, 'rejected_security_pct'):>22}{revealed:>22}")
+        cells.append((r["agent"], r["witness_policy"], _fmt(r["disturbance"]), _fmt(r["loss_timeout"]),
+                      _fmt(r.get("budget", False)), _ci(g, "safe_pct"), _ci(g, "opaque_pct"),
+                      _ci(g, "accepted_pct"), _ci(g, "rejected_security_pct"), revealed))
+    widths = [max(len(c[i]) for c in cells) for i in range(len(names))]
+    out = [head]
+    for c in cells:
+        out.append("  ".join(v.ljust(w) if i < left else v.rjust(w)
+                             for i, (v, w) in enumerate(zip(c, widths, strict=True))).rstrip())
     return "\n".join(out)
 
 

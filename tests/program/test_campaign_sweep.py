@@ -14,7 +14,7 @@ from certificates import load_certificate
 from certificates.errors import ConfigError
 from sim.program.campaign import run_campaign
 from sim.program.chunks import mean_ci, wilson
-from sim.program.sweep import parse_sweeps
+from sim.program.sweep import parse_sweeps, sweep_table
 
 CERT = load_certificate("quadrotor_2d")
 BASE = {"agent": ["tracker"], "witness-policy": ["paper"], "disturbance": [None], "loss-timeout": [None]}
@@ -114,3 +114,27 @@ def test_guarded_only_gives_the_same_guarded_figures_without_the_unguarded_arm(t
     rows = json.loads(out.read_text())["sweep"]["rows"]
     assert [x["unguarded"] for x in rows] == [None, None] and all(x["guarded"]["ci95"]["runs"] == 3 for x in rows)
     assert r.stdout.rstrip().endswith("-")
+
+
+def test_sweep_table_columns_stay_apart_with_wide_cells() -> None:
+    """A per-state disturbance bound (a list once the result is JSON) and 100 % intervals: every
+    column keeps two spaces from the next and starts where its header does."""
+    def block(pct: float) -> dict[str, Any]:
+        keys = ("safe_pct", "opaque_pct", "accepted_pct", "rejected_security_pct", "revealed_pct")
+        return {**{k: pct for k in keys}, "ci95": {"runs": 400, **{k: [max(pct - 1, 0.0), pct] for k in keys}}}
+
+    rows = [{"agent": "tracker", "witness_policy": "paper", "disturbance": [0.001, 0.001, 0.001, 0.001],
+             "loss_timeout": 0.5, "budget": False, "guarded": block(100.0), "unguarded": block(13.5)},
+            {"agent": "adversarial", "witness_policy": "central", "disturbance": [0.001, 0.002, 0.001, 0.002],
+             "loss_timeout": None, "budget": True, "guarded": block(44.58), "unguarded": None}]
+    res = {"runs": 400, "steps": 200, "seed": 0, "certificate": "quadrotor_2d", "seconds": 1.0,
+           "sweep": {"rows": json.loads(json.dumps(rows))}}
+    head, cols, *lines = sweep_table(res).splitlines()
+    assert "n = 400 runs" in head
+    assert lines[0].startswith("tracker      paper    0.001 ")
+    assert " 0.001:0.002:0.001:0.002 " in lines[1] and lines[1].rstrip().endswith("-")
+    assert "100.00 [99.00, 100.00]  100.00 [99.00, 100.00]" in lines[0]
+    starts = [cols.index(name) for name in ("witness", "disturbance", "loss", "budget")]
+    for line in lines:
+        assert all(line[s - 2 : s] == "  " and line[s] != " " for s in starts), line
+    assert len({len(x) for x in (cols, lines[0])}) == 1

@@ -31,6 +31,7 @@ import numpy as np
 from certificates import load_certificate
 from certificates.errors import ConfigError
 from guard.decide.supervisor import EPS_B, Supervisor
+from sim.program.cli import check_output
 
 __all__ = ["bench_campaign", "bench_supervisor", "configure", "run"]
 
@@ -300,6 +301,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.steps < 1 or args.cvxpy_samples < 0:
         raise ConfigError("--steps must be >= 1 and --cvxpy-samples >= 0")
+    check_output(args.json, "--json")  # before the measurements, not after them
     res = bench_supervisor(args.certificate, args.steps, args.seed, args.witness_policy, args.cvxpy_samples)
     if args.e2e:
         try:

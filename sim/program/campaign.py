@@ -65,6 +65,7 @@ from sim.program.chunks import (
     run_chunk,
     wilson,
 )
+from sim.program.cli import check_output
 from sim.program.executors import parse_executor, run_jobs
 from sim.program.scalar import _draw, _guarded_chunk, _safe, _sanitize, _unguarded, _view, secret_starts
 from sim.program.sweep import KEYS, parse_sweeps, plot_sweep, sweep_table
@@ -226,7 +227,7 @@ def summarize(tot: ArmTotals, guarded: bool, loss_timeout: float | None = None) 
 
 
 class _RunWriter:
-    """Per-run results as JSON lines (or Parquet, if pyarrow is importable), in run order."""
+    """Per-run results as JSON lines (or Parquet, with the parquet extra), in run order."""
 
     FIELDS = ("arm", "run", "seed", *VERDICTS, "safe", "opaque", "revealed", "max_barrier", "max_hx",
               "deadman_rejected", "fallback_not_deadman_safe")
@@ -238,11 +239,12 @@ class _RunWriter:
         self._pq: Any = None
         if self.parquet:
             try:
-                import pyarrow
-                import pyarrow.parquet  # noqa: F401
+                import pyarrow.parquet as pq
             except ImportError as err:
-                raise ConfigError("--runs-out FILE.parquet needs pyarrow (not a dependency): use FILE.jsonl") from err
+                raise ConfigError("--runs-out FILE.parquet needs pyarrow: pip install 'safesec[parquet]', "
+                                  "or use FILE.jsonl") from err
             self._fh = None
+            self._pq = pq.ParquetWriter(path, self._schema())  # opened now, as the JSON lines' file
         else:
             self._fh = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
 
@@ -270,14 +272,22 @@ class _RunWriter:
         else:
             self._write_parquet(rows)
 
+    @staticmethod
+    def _schema() -> Any:
+        """The Parquet columns, typed as the JSON lines' values (a null where an arm has no such
+        figure: the unguarded arm's verdict counts, a guarded arm's ``revealed``), so every chunk's
+        table has the same schema whichever arms it holds."""
+        import pyarrow as pa
+
+        types = {"arm": pa.string(), "run": pa.int64(), "seed": pa.int64(), "safe": pa.bool_(),
+                 "opaque": pa.bool_(), "revealed": pa.bool_(), "max_barrier": pa.float64(),
+                 "max_hx": pa.float64()}
+        return pa.schema([(f, types.get(f, pa.int64())) for f in _RunWriter.FIELDS])
+
     def _write_parquet(self, rows: list[dict[str, Any]]) -> None:
         import pyarrow as pa
-        import pyarrow.parquet as pq
 
-        table = pa.Table.from_pylist(rows)
-        if self._pq is None:
-            self._pq = pq.ParquetWriter(self.path, table.schema)
-        self._pq.write_table(table)
+        self._pq.write_table(pa.Table.from_pylist(rows, schema=self._schema()))
 
     def close(self) -> None:
         if self._fh is not None:
@@ -594,7 +604,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="run every value of KEY (agent, disturbance, witness-policy, loss-timeout, budget=on,off; "
                         "several --sweep make a grid) and print one table with 95 %% intervals")
     parser.add_argument("--runs-out", metavar="FILE", help="per-run results (seed, verdict counts, safe, opaque, "
-                        "revealed, max barrier, max H x) as JSON lines, or Parquet for FILE.parquet (needs pyarrow)")
+                        "revealed, max barrier, max H x) as JSON lines, or Parquet for FILE.parquet "
+                        "(the parquet extra)")
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
     parser.add_argument("--plot", metavar="FILE.png", help="draw trajectories (Fig. 4 and 5), or the sweep's rates")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -622,6 +633,13 @@ def run(args: argparse.Namespace) -> int:
     if args.chunk_size is not None and args.chunk_size < 1:
         raise ConfigError("--chunk-size must be >= 1")
     parse_executor(args.executor)
+    for path, flag in ((args.json, "--json"), (args.runs_out, "--runs-out"), (args.plot, "--plot")):
+        check_output(path, flag)  # before the campaign, not after it
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError as err:
+            raise ConfigError("--plot needs matplotlib: pip install 'safesec[plot]'") from err
     from sim.agents import AGENTS
 
     if args.agent not in AGENTS:

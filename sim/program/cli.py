@@ -5,7 +5,7 @@ Each subcommand lives in its own module exposing ``configure(parser)`` and ``run
 are imported explicitly, and only when their subcommand runs (so ``safesec cert show`` does not
 pay for zenoh or MAVLink imports); nothing is loaded by name. Bad arguments and bad files end in
 one line on stderr and exit code 2; a :class:`SafesecError` raised by a subcommand is printed the
-same way.
+same way, and a file that cannot be opened in one line with exit code 1.
 """
 
 from __future__ import annotations
@@ -16,11 +16,27 @@ from collections.abc import Callable, Sequence
 from types import ModuleType
 from typing import NoReturn
 
-from certificates.errors import SafesecError
+from certificates.errors import ConfigError, SafesecError
 
-__all__ = ["SUBCOMMANDS", "OneLineParser", "main"]
+__all__ = ["SUBCOMMANDS", "OneLineParser", "check_output", "main"]
 
 EXIT_USAGE = 2
+
+
+def check_output(path: str | None, flag: str) -> None:
+    """Refuse an output file that could not be written, before the work that fills it is done:
+    its folder must exist and be writable, and the path must not be a folder."""
+    if path is None:
+        return
+    import os
+
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise ConfigError(f"{flag} {path}: is a folder, not a file")
+    if not os.path.isdir(folder):
+        raise ConfigError(f"{flag} {path}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
+        raise ConfigError(f"{flag} {path}: not writable")
 
 
 def _campaign() -> ModuleType:
@@ -155,6 +171,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SafesecError as err:
         print(f"safesec {name}: error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as err:
+        if err.filename is None:  # not a file the user named: a fault to see whole
+            raise
+        print(f"safesec {name}: error: {err.filename}: {err.strerror or err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

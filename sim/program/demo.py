@@ -63,6 +63,7 @@ from guard.decide.axes import vehicle_axes
 from guard.log.audit import audit_log
 from guard.log.flight import read_flight
 from guard.vehicle.awake import KEEP_AWAKE
+from sim.program.cli import check_output
 from sim.vehicle.cli import SHAPE_FLAGS, add_profile_arguments, profile_argv
 from sim.vehicle.profile import PROFILES, certificate_problems, describe_record
 
@@ -729,6 +730,7 @@ def _print_fleet(summaries: Sequence[dict[str, Any]], vehicles: Sequence[_Vehicl
 
 def run(args: argparse.Namespace) -> int:
     _check(args)
+    check_output(args.json, "--json")  # before the flight, not after it
     if args.certificate is None:
         args.certificate = PROFILES[args.profile].certificate if args.profile else "quadrotor_2d"
     cert = load_certificate(args.certificate)

@@ -119,17 +119,35 @@ def test_cli_runs_out_jsonl_and_executor_errors(tmp_path: Path) -> None:
     lo, hi = res["guarded"]["ci95"]["accepted_pct"]
     assert lo <= res["guarded"]["accepted_pct"] <= hi and res["guarded"]["ci95"]["runs"] == 5
     for bad, msg in ((["--executor", "yarn"], "--executor"), (["--executor", "dask://nohost"], "dask://HOST:PORT"),
-                     (["--chunk-size", "0"], "--chunk-size"), (["--runs-out", str(tmp_path / "x.parquet")], "pyarrow")):
+                     (["--chunk-size", "0"], "--chunk-size"),
+                     (["--json", str(tmp_path / "no" / "c.json")], "does not exist"),
+                     (["--runs-out", str(tmp_path)], "is a folder"),
+                     (["--plot", str(tmp_path / "no" / "p.png")], "--plot")):
         r = subprocess.run([sys.executable, "-m", "sim", "campaign", "--runs", "2", "--steps", "3", "--quiet", *bad],
                            capture_output=True, text=True, timeout=120)
-        if "pyarrow" in msg:
-            try:
-                import pyarrow  # noqa: F401
-
-                continue  # Parquet is written when pyarrow is there
-            except ImportError:
-                pass
         assert r.returncode == 2 and msg in r.stderr and r.stderr.count("\n") <= 2, (bad, r.stderr)
+        assert r.stdout == "", bad  # refused before the campaign ran
+    assert not (tmp_path / "no").exists()
+
+
+def test_runs_out_parquet_holds_the_json_lines_rows_typed(tmp_path: Path) -> None:
+    """--runs-out FILE.parquet: the same rows as FILE.jsonl, in the same order, over several chunks,
+    with one schema (nulls where an arm has no such figure), read back with pyarrow."""
+    pq = pytest.importorskip("pyarrow.parquet")  # the parquet extra (in the test extra)
+    common = [sys.executable, "-m", "sim", "campaign", "--runs", "5", "--steps", "40", "--seed", "3",
+              "--agent", "adversarial", "--witness-policy", "paper", "--loss-timeout", "0.5", "--quiet",
+              "--chunk-size", "2"]
+    for extra in ([], ["--guarded-only"]):
+        jl, pqf = tmp_path / "r.jsonl", tmp_path / "r.parquet"
+        for f in (jl, pqf):
+            r = subprocess.run([*common, *extra, "--runs-out", str(f)], capture_output=True, text=True, timeout=300)
+            assert r.returncode == 0, r.stderr
+        lines = [json.loads(x) for x in jl.read_text().splitlines()]
+        table = pq.read_table(pqf)
+        assert table.to_pylist() == lines and len(lines) == 5 * (2 if extra else 3)
+        types = {f.name: str(f.type) for f in table.schema}
+        assert types["accepted"] == "int64" and types["revealed"] == "bool" and types["max_hx"] == "double"
+        assert table.column("revealed").null_count == 5 * 2  # the two guarded arms
 
 
 def test_each_arm_of_a_chunk_is_a_job_and_a_run_is_counted_when_all_its_arms_are_done(

@@ -45,6 +45,23 @@ def test_bad_arguments_give_one_line_and_exit_2(argv: list[str], capsys: pytest.
     assert err and "\n" not in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("argv", [["bench", "--steps", "5", "--json"], ["campaign", "--runs", "2", "--steps", "3",
+                                                                       "--json"]])
+def test_an_unwritable_output_is_refused_before_the_work(argv: list[str], tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([*argv, str(tmp_path / "missing" / "out.json")]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and "does not exist" in err.strip() and "\n" not in err.strip()
+
+
+def test_a_file_that_cannot_be_written_after_the_work_is_one_line(tmp_path: Path) -> None:
+    """A command whose output file fails to open (here the verifier's report) ends in one line, exit 1."""
+    r = _run("cert", "verify", "quadrotor_2d", "--json", str(tmp_path / "missing" / "report.json"))
+    assert r.returncode == 1 and "ALL CONDITIONS HOLD" in r.stdout
+    err = r.stderr.strip()
+    assert err.startswith("safesec cert: error: ") and "report.json" in err and "\n" not in err, err
+
+
 def test_every_subcommand_has_help(capsys: pytest.CaptureFixture[str]) -> None:
     """In-process (the same main as ``python -m sim``, which every process test starts): each command's
     module loads, configures its parser and prints its usage with exit 0."""

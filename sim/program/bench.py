@@ -31,7 +31,7 @@ import numpy as np
 from certificates import load_certificate
 from certificates.errors import ConfigError
 from guard.decide.supervisor import EPS_B, Supervisor
-from sim.program.cli import check_output
+from sim.program.outputs import check_output
 
 __all__ = ["bench_campaign", "bench_supervisor", "configure", "run"]
 

@@ -65,8 +65,8 @@ from sim.program.chunks import (
     run_chunk,
     wilson,
 )
-from sim.program.cli import check_output
 from sim.program.executors import parse_executor, run_jobs
+from sim.program.outputs import check_output
 from sim.program.scalar import _draw, _guarded_chunk, _safe, _sanitize, _unguarded, _view, secret_starts
 from sim.program.sweep import KEYS, parse_sweeps, plot_sweep, sweep_table
 

@@ -63,7 +63,7 @@ from guard.decide.axes import vehicle_axes
 from guard.log.audit import audit_log
 from guard.log.flight import read_flight
 from guard.vehicle.awake import KEEP_AWAKE
-from sim.program.cli import check_output
+from sim.program.outputs import check_output
 from sim.vehicle.cli import SHAPE_FLAGS, add_profile_arguments, profile_argv
 from sim.vehicle.profile import PROFILES, certificate_problems, describe_record
 

@@ -348,18 +348,14 @@ class TrackerAgent:
         # anything else (a step before its segment, or past these) goes through its schedule.
         for sch in self._schedules:
             sch.segment(0)
-        S = min((len(sch.starts) for sch in self._schedules), default=0)
-        d = 3 if self._axes == 3 else 2
-        if n and all(len(sch.blocks) == 1 for sch in self._schedules):
-            # each schedule's one draw, stacked: its segments start at 0 and at the periods' sums
-            self._seg = np.zeros((n, S + 1), dtype=np.int64)
+        # segment(0) made each schedule's first draw and only that (every period is >= 1): stacked,
+        # its segments start at 0 and at the periods' sums
+        S = TargetSchedule.CHUNK if n else 0
+        self._seg = np.zeros((n, S + 1), dtype=np.int64)
+        self._seg_t = np.zeros((n, S, 3 if self._axes == 3 else 2))
+        if n:
             np.cumsum(np.stack([sch.blocks[0][0] for sch in self._schedules]), axis=1, out=self._seg[:, 1:])
             self._seg_t = np.stack([sch.blocks[0][1] for sch in self._schedules])
-        else:
-            self._seg = np.array([[*sch.starts[:S], sch.starts[S] if len(sch.starts) > S else sch._end]
-                                  for sch in self._schedules], dtype=np.int64).reshape(n, S + 1)
-            self._seg_t = (np.array([np.stack(sch.targets[:S]) for sch in self._schedules]) if n and S
-                           else np.zeros((n, S, d))).reshape(n, S, d)
         self._ptr = np.full(n, -1, dtype=np.int64)  # the segment of _seg each run is in (-1: none yet)
         # Stepping on one step at a time within the drawn segments, a step only enters the runs whose
         # next segment starts there: their offsets are computed ahead for a window of steps at once

@@ -647,7 +647,7 @@ class BatchSupervisor:
             rr = _sum_sq(r)
             # V(u_t) as a decision only: a value within the band of its level goes to the scalar
             # Supervisor (every value here is within 1e-15 of the band's scale of the scalar's)
-            band = 1e-12 * (rr + (1.0 + abs(limit) + self._quad_max))
+            band = self._v_band(rr, limit)
             diag = m == 2 and self._diag_w
             pb: Array | None = None
             if diag and self._clip_keeps and self._box_finite:
@@ -689,14 +689,22 @@ class BatchSupervisor:
                     # V at the minimiser as a decision only, as V(u_t) above: u is in U, so V's
                     # terms are within r'r and quad_max, and F u by one product is within 1e-15 of
                     # that scale of the scalar's; a V within the band of the limit goes to the scalar
-                    uf = uc[found]
-                    rf = r[fi]
-                    rr_f = _sum_sq(rf)
+                    uf, rf = uc[found], r[fi]
                     V = _sum_sq(rf - uf @ self._FT)
                     uh[fi] = uf
                     ok[fi] = limit >= V
-                    unc[fi] |= np.abs(V - limit) <= 1e-12 * (rr_f + (1.0 + abs(limit) + self._quad_max))
+                    unc[fi] |= np.abs(V - limit) <= self._v_band(_sum_sq(rf), limit)
         return uh, ok & ~need, unc, need
+
+    def _v_band(self, rr: Array, limit: float) -> Array:
+        """The band of a test V <= limit decided on V by one product (V(u_t), V at the box
+        minimiser): 1e-12 of the size of V's terms, r'r, the limit and u'F'F u over U."""
+        return 1e-12 * (rr + (1.0 + abs(limit) + self._quad_max))
+
+    def _box_band(self, g: Array) -> Array:
+        """The band of the box QP's choice between two candidates: 1e-12 of the size of their
+        objectives' terms, |u'Hu| <= quad_max and |g'u| <= |g|_1 max|u| over U."""
+        return 1e-12 * (1.0 + self._quad_max + 2.0 * np.abs(g).sum(axis=1) * self._umax)
 
     def _separable_box(self) -> tuple[Array, Array, Array, Array] | None:
         """For a diagonal F'F the box QP separates by coordinate: (h, lo^2 h, hi^2 h, 1/h as the
@@ -754,10 +762,8 @@ class BatchSupervisor:
             best = obj[rows, i]
             obj[rows, i] = np.inf
             second = obj.min(axis=1)
-            # |u'Hu| <= quad_max and |g'u| <= |g|_1 max|u| over U: the size of the terms
             if np.isfinite(self._umax) and np.isfinite(self._quad_max):
-                band = 1e-12 * (1.0 + self._quad_max + 2.0 * np.abs(g).sum(axis=1) * self._umax)
-                tie = found & ~(second - best > band)
+                tie = found & ~(second - best > self._box_band(g))
             else:  # an unbounded U: no size to scale a band by, the scalar Supervisor decides
                 tie = found.copy()
         else:
@@ -792,8 +798,7 @@ class BatchSupervisor:
         lo01 = np.minimum(p0, p1)
         least = np.minimum(lo01, p2)
         second = np.maximum(lo01, np.minimum(np.maximum(p0, p1), p2))
-        band = 1e-12 * (1.0 + self._quad_max + 2.0 * np.abs(g).sum(axis=1) * self._umax)
-        tie = ~_rows_all(second - least > band[:, None])  # (a NaN: uncertain)
+        tie = ~_rows_all(second - least > self._box_band(g)[:, None])  # (a NaN: uncertain)
         low = p1 <= p2
         free = (p0 <= p1) & (p0 <= p2)
         u = np.where(low, self._lo, self._hi)

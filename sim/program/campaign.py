@@ -66,7 +66,7 @@ from sim.program.chunks import (
     wilson,
 )
 from sim.program.executors import parse_executor, run_jobs
-from sim.program.outputs import check_output
+from sim.program.outputs import check_output, pyplot
 from sim.program.scalar import _draw, _guarded_chunk, _safe, _sanitize, _unguarded, _view, secret_starts
 from sim.program.sweep import KEYS, parse_sweeps, plot_sweep, sweep_table
 
@@ -234,17 +234,17 @@ class _RunWriter:
 
     def __init__(self, path: str) -> None:
         self.path = path
-        self.parquet = path.endswith(".parquet")
-        self._rows: list[dict[str, Any]] = []
         self._pq: Any = None
-        if self.parquet:
+        self._schema: Any = None
+        if path.endswith(".parquet"):
             try:
                 import pyarrow.parquet as pq
             except ImportError as err:
                 raise ConfigError("--runs-out FILE.parquet needs pyarrow: pip install 'safesec[parquet]', "
                                   "or use FILE.jsonl") from err
             self._fh = None
-            self._pq = pq.ParquetWriter(path, self._schema())  # opened now, as the JSON lines' file
+            self._schema = self._parquet_schema()
+            self._pq = pq.ParquetWriter(path, self._schema)  # opened now, as the JSON lines' file
         else:
             self._fh = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
 
@@ -273,7 +273,7 @@ class _RunWriter:
             self._write_parquet(rows)
 
     @staticmethod
-    def _schema() -> Any:
+    def _parquet_schema() -> Any:
         """The Parquet columns, typed as the JSON lines' values (a null where an arm has no such
         figure: the unguarded arm's verdict counts, a guarded arm's ``revealed``), so every chunk's
         table has the same schema whichever arms it holds."""
@@ -287,7 +287,7 @@ class _RunWriter:
     def _write_parquet(self, rows: list[dict[str, Any]]) -> None:
         import pyarrow as pa
 
-        self._pq.write_table(pa.Table.from_pylist(rows, schema=self._schema()))
+        self._pq.write_table(pa.Table.from_pylist(rows, schema=self._schema))
 
     def close(self) -> None:
         if self._fh is not None:
@@ -500,14 +500,8 @@ def table(res: dict[str, Any]) -> str:
 
 def plot(res: dict[str, Any], path: str, cert: Certificate, n_runs: int = 25) -> None:
     """Fig. 4 and 5 of the paper: positions and velocities with (blue) and without (red) the guard."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        from matplotlib.patches import Rectangle
-    except ImportError as err:
-        raise ConfigError("--plot needs matplotlib: pip install 'safesec[plot]'") from err
+    plt = pyplot()
+    from matplotlib.patches import Rectangle
     Xg = res["_arms"][res["guarded"]["witness_policy"]].X
     Xu = res["_unguarded"].X if "_unguarded" in res else None
     fig, axes = plt.subplots(1, 2, figsize=(13, 6))
@@ -636,10 +630,7 @@ def run(args: argparse.Namespace) -> int:
     for path, flag in ((args.json, "--json"), (args.runs_out, "--runs-out"), (args.plot, "--plot")):
         check_output(path, flag)  # before the campaign, not after it
     if args.plot:
-        try:
-            import matplotlib  # noqa: F401
-        except ImportError as err:
-            raise ConfigError("--plot needs matplotlib: pip install 'safesec[plot]'") from err
+        pyplot()  # the plotting library, before the campaign
     from sim.agents import AGENTS
 
     if args.agent not in AGENTS:

@@ -24,6 +24,7 @@ from certificates import Certificate
 from certificates.errors import ConfigError
 from guard.decide.deadman import DeadmanCheck
 from guard.decide.robust import make_supervisor
+from sim.program.outputs import pyplot
 
 __all__ = ["KEYS", "parse_sweeps", "plot_sweep", "sweep_table"]
 
@@ -157,13 +158,7 @@ def sweep_table(res: dict[str, Any]) -> str:
 
 def plot_sweep(res: dict[str, Any], path: str) -> None:
     """Accepted, safe and opaque rates per combination, with their 95 % intervals."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as err:
-        raise ConfigError("--plot needs matplotlib: pip install 'safesec[plot]'") from err
+    plt = pyplot()
     rows = res["sweep"]["rows"]
     labels = [f"{r['agent']}\n{r['witness_policy']}\nw={_fmt(r['disturbance'])}\nT={_fmt(r['loss_timeout'])}"
               + ("\nbudget" if r.get("budget") else "")
